@@ -1,0 +1,518 @@
+//! The maze environments: an explicit reset/step API over one MuJoCo model and data.
+//!
+//! Conventions follow D4RL AntMaze (ant) and gymnasium-robotics PointMaze (point mass); see
+//! `EnvConfig::preset` for the exact numbers of each named environment.
+
+use crate::maze::{Cell, CellFrame, Maze, LARGE, MEDIUM, UMAZE};
+use crate::mjcf::{self, AntParams, PointParams, ANT_ACTUATOR_ORDER, ANT_JOINTS, POINT_JOINTS};
+use anyhow::{anyhow, bail, Context, Result};
+use mujoco_rs::prelude::*;
+use mujoco_rs::wrappers::mj_model::MjtObjBase;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Robot {
+    Ant,
+    Point,
+}
+
+/// Everything that defines one environment. Presets give the benchmark values; every field can be
+/// overridden from TOML.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvConfig {
+    pub name: String,
+    pub robot: Robot,
+    /// Grid rows, top to bottom, `1` = wall.
+    pub maze: Vec<String>,
+    pub scale: f64,
+    pub frame: CellFrame,
+    pub start_cell: Cell,
+    pub goal_cell: Cell,
+    /// Noise added to the goal per axis: a sum of `U(lo, hi)` terms (D4RL: U(0,1) + U(0,0.5)).
+    pub goal_noise: Vec<[f64; 2]>,
+    /// Start-position noise per axis, `U(-w, w)` around the start cell centre (PointMaze: 0.25*scale).
+    pub start_xy_noise: f64,
+    /// `U(-w, w)` added to every qpos entry at reset (D4RL ant: 0.1).
+    pub qpos_noise: f64,
+    /// `w * N(0,1)` added to every qvel entry at reset (D4RL ant: 0.1).
+    pub qvel_noise: f64,
+    pub frame_skip: usize,
+    pub max_episode_steps: usize,
+    pub success_radius: f64,
+    /// PointMaze clips qvel to +-this before each step.
+    pub velocity_clip: Option<f64>,
+    /// Simulation timestep of the generated model.
+    pub timestep: f64,
+    /// A user MJCF file replacing the generated model (must carry the expected joints/actuators).
+    #[serde(default)]
+    pub model_file: Option<PathBuf>,
+}
+
+pub const PRESETS: [&str; 6] = [
+    "antmaze-umaze",
+    "antmaze-medium",
+    "antmaze-large",
+    "pointmaze-umaze",
+    "pointmaze-medium",
+    "pointmaze-large",
+];
+
+impl EnvConfig {
+    /// A named benchmark environment.
+    pub fn preset(name: &str) -> Result<Self> {
+        let (robot, size) = name
+            .split_once('-')
+            .ok_or_else(|| anyhow!("unknown environment '{name}' (known: {})", PRESETS.join(", ")))?;
+        let (rows, goal): (&[&str], Cell) = match size {
+            "umaze" => (UMAZE, (3, 1)),
+            "medium" => (MEDIUM, (6, 6)),
+            "large" => (LARGE, (7, 9)),
+            _ => bail!("unknown environment '{name}' (known: {})", PRESETS.join(", ")),
+        };
+        let maze: Vec<String> = rows.iter().map(|r| r.to_string()).collect();
+        match robot {
+            "antmaze" => Ok(EnvConfig {
+                name: name.to_string(),
+                robot: Robot::Ant,
+                maze,
+                scale: 4.0,
+                frame: CellFrame::OriginAtCell { origin: (1, 1) },
+                start_cell: (1, 1),
+                goal_cell: goal,
+                goal_noise: vec![[0.0, 1.0], [0.0, 0.5]],
+                start_xy_noise: 0.0,
+                qpos_noise: 0.1,
+                qvel_noise: 0.1,
+                frame_skip: 5,
+                max_episode_steps: 1000,
+                success_radius: 0.5,
+                velocity_clip: None,
+                timestep: 0.02,
+                model_file: None,
+            }),
+            "pointmaze" => Ok(EnvConfig {
+                name: name.to_string(),
+                robot: Robot::Point,
+                maze,
+                scale: 1.0,
+                frame: CellFrame::Centered,
+                start_cell: (1, 1),
+                goal_cell: goal,
+                goal_noise: vec![[-0.25, 0.25]],
+                start_xy_noise: 0.25,
+                qpos_noise: 0.0,
+                qvel_noise: 0.0,
+                frame_skip: 1,
+                max_episode_steps: if size == "large" { 800 } else { 600 },
+                success_radius: 0.45,
+                velocity_clip: Some(5.0),
+                timestep: 0.01,
+                model_file: None,
+            }),
+            _ => bail!("unknown environment '{name}' (known: {})", PRESETS.join(", ")),
+        }
+    }
+
+    /// Load a TOML environment file; it may name a `preset` and override any field.
+    pub fn from_toml_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read environment config {}", path.display()))?;
+        let mut table: toml::Table = text
+            .parse()
+            .with_context(|| format!("{}: not valid TOML", path.display()))?;
+        let base = match table.remove("preset") {
+            Some(toml::Value::String(p)) => {
+                toml::Table::try_from(EnvConfig::preset(&p).with_context(|| path.display().to_string())?)?
+            }
+            Some(_) => bail!("{}: 'preset' must be a string", path.display()),
+            None => toml::Table::new(),
+        };
+        let mut merged = base;
+        merged.extend(table);
+        let cfg: EnvConfig = merged
+            .try_into()
+            .with_context(|| format!("{}: invalid environment config", path.display()))?;
+        cfg.maze_grid().with_context(|| path.display().to_string())?;
+        Ok(cfg)
+    }
+
+    /// A preset name or a path to a TOML file.
+    pub fn resolve(name_or_path: &str) -> Result<Self> {
+        if name_or_path.ends_with(".toml") {
+            Self::from_toml_file(Path::new(name_or_path))
+        } else {
+            Self::preset(name_or_path)
+        }
+    }
+
+    pub fn maze_grid(&self) -> Result<Maze> {
+        let rows: Vec<&str> = self.maze.iter().map(String::as_str).collect();
+        let maze = Maze::from_rows(&self.name, &rows, self.scale, self.frame)?;
+        for (what, cell) in [("start_cell", self.start_cell), ("goal_cell", self.goal_cell)] {
+            if !maze.is_free(cell) {
+                bail!("environment '{}': {what} {cell:?} is a wall or outside the maze", self.name);
+            }
+        }
+        Ok(maze)
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        match self.robot {
+            Robot::Ant => 29,
+            Robot::Point => 4,
+        }
+    }
+
+    pub fn act_dim(&self) -> usize {
+        match self.robot {
+            Robot::Ant => 8,
+            Robot::Point => 2,
+        }
+    }
+}
+
+/// Where each part of the observation and action lives in the MuJoCo arrays (resolved by name,
+/// so a user MJCF with extra joints or another actuator order still maps correctly).
+#[derive(Clone, Debug)]
+struct Layout {
+    obs_qpos: Vec<usize>,
+    obs_qvel: Vec<usize>,
+    /// `ctrl[act_to_ctrl[i]] = action[i] * ctrl_scale[i]`.
+    act_to_ctrl: Vec<usize>,
+    ctrl_scale: Vec<f64>,
+    /// qpos indices of the agent's planar position.
+    xy_qpos: [usize; 2],
+}
+
+fn resolve_layout(model: &MjModel, robot: Robot, source: &str) -> Result<Layout> {
+    let joint = |name: &str| -> Result<usize> {
+        model
+            .name_to_id(MjtObjBase::mjOBJ_JOINT, name)
+            .ok_or_else(|| anyhow!("{source}: model has no joint named '{name}'"))
+    };
+    let qposadr = model.jnt_qposadr();
+    let dofadr = model.jnt_dofadr();
+    let trnid = model.actuator_trnid();
+    let ctrlrange = model.actuator_ctrlrange();
+    let actuator_for = |jid: usize, jname: &str| -> Result<usize> {
+        (0..trnid.len())
+            .find(|&a| trnid[a][0] as usize == jid)
+            .ok_or_else(|| anyhow!("{source}: no actuator drives joint '{jname}'"))
+    };
+    let (mut obs_qpos, mut obs_qvel, mut act_to_ctrl, mut ctrl_scale) = (vec![], vec![], vec![], vec![]);
+    let xy_qpos;
+    match robot {
+        Robot::Ant => {
+            let root = joint("root")?;
+            if model.jnt_type()[root] != MjtJoint::mjJNT_FREE {
+                bail!("{source}: joint 'root' must be a free joint");
+            }
+            let (qa, da) = (qposadr[root] as usize, dofadr[root] as usize);
+            obs_qpos.extend(qa..qa + 7);
+            obs_qvel.extend(da..da + 6);
+            xy_qpos = [qa, qa + 1];
+            for name in ANT_JOINTS {
+                let j = joint(name)?;
+                obs_qpos.push(qposadr[j] as usize);
+                obs_qvel.push(dofadr[j] as usize);
+            }
+            for name in ANT_ACTUATOR_ORDER {
+                let a = actuator_for(joint(name)?, name)?;
+                act_to_ctrl.push(a);
+                ctrl_scale.push(ctrlrange[a][1]);
+            }
+        }
+        Robot::Point => {
+            let mut q = [0usize; 2];
+            for (i, name) in POINT_JOINTS.iter().enumerate() {
+                let j = joint(name)?;
+                if model.jnt_type()[j] != MjtJoint::mjJNT_SLIDE {
+                    bail!("{source}: joint '{name}' must be a slide joint");
+                }
+                q[i] = qposadr[j] as usize;
+                obs_qpos.push(q[i]);
+                obs_qvel.push(dofadr[j] as usize);
+            }
+            xy_qpos = q;
+            for name in POINT_JOINTS {
+                let a = actuator_for(joint(name)?, name)?;
+                act_to_ctrl.push(a);
+                ctrl_scale.push(ctrlrange[a][1]);
+            }
+        }
+    }
+    if ctrl_scale.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+        bail!("{source}: actuators must have a positive ctrlrange upper bound");
+    }
+    Ok(Layout { obs_qpos, obs_qvel, act_to_ctrl, ctrl_scale, xy_qpos })
+}
+
+/// A compiled environment: shared, read-only model plus layout. Cheap to instantiate many envs from.
+pub struct EnvModel {
+    pub config: EnvConfig,
+    pub maze: Maze,
+    model: Arc<MjModel>,
+    layout: Layout,
+}
+
+impl EnvModel {
+    pub fn new(config: EnvConfig) -> Result<Arc<Self>> {
+        let maze = config.maze_grid()?;
+        let (model, source) = match &config.model_file {
+            Some(path) => {
+                if !path.exists() {
+                    bail!("model file {} does not exist", path.display());
+                }
+                let m = MjModel::from_xml(path)
+                    .map_err(|e| anyhow!("model file {}: MuJoCo could not load it: {e}", path.display()))?;
+                (m, path.display().to_string())
+            }
+            None => {
+                let xml = match config.robot {
+                    Robot::Ant => mjcf::ant_maze_xml(&maze, &AntParams { timestep: config.timestep, ..Default::default() }),
+                    Robot::Point => mjcf::point_maze_xml(&maze, &PointParams { timestep: config.timestep, ..Default::default() }),
+                };
+                let m = MjModel::from_xml_string(&xml)
+                    .map_err(|e| anyhow!("generated model for '{}' failed to compile: {e}", config.name))?;
+                (m, format!("generated model '{}'", config.name))
+            }
+        };
+        let layout = resolve_layout(&model, config.robot, &source)?;
+        Ok(Arc::new(EnvModel { config, maze, model: Arc::new(model), layout }))
+    }
+
+    pub fn mj_model(&self) -> &Arc<MjModel> {
+        &self.model
+    }
+    pub fn obs_dim(&self) -> usize {
+        self.layout.obs_qpos.len() + self.layout.obs_qvel.len()
+    }
+    pub fn act_dim(&self) -> usize {
+        self.layout.act_to_ctrl.len()
+    }
+    pub fn nq(&self) -> usize {
+        self.model.ffi().nq as usize
+    }
+    pub fn nv(&self) -> usize {
+        self.model.ffi().nv as usize
+    }
+}
+
+/// What one `step` returns. The observation is read with `MazeEnv::observation`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepOutcome {
+    /// Sparse reward: 1 within the success radius of the goal, else 0 (D4RL).
+    pub reward: f32,
+    pub success: bool,
+    /// The environment never terminates by itself (D4RL AntMaze is continuing).
+    pub terminated: bool,
+    /// The episode reached `max_episode_steps`.
+    pub truncated: bool,
+}
+
+pub struct MazeEnv {
+    pub model: Arc<EnvModel>,
+    data: MjData<Arc<MjModel>>,
+    goal: [f64; 2],
+    t: usize,
+    rng: ChaCha8Rng,
+}
+
+impl MazeEnv {
+    pub fn new(model: Arc<EnvModel>) -> Self {
+        let data = MjData::new(model.model.clone());
+        MazeEnv { model, data, goal: [0.0; 2], t: 0, rng: ChaCha8Rng::seed_from_u64(0) }
+    }
+
+    pub fn from_config(config: EnvConfig) -> Result<Self> {
+        Ok(Self::new(EnvModel::new(config)?))
+    }
+
+    pub fn config(&self) -> &EnvConfig {
+        &self.model.config
+    }
+    pub fn maze(&self) -> &Maze {
+        &self.model.maze
+    }
+    pub fn obs_dim(&self) -> usize {
+        self.model.obs_dim()
+    }
+    pub fn act_dim(&self) -> usize {
+        self.model.act_dim()
+    }
+
+    /// Reset with the configured start and goal cells.
+    pub fn reset(&mut self, seed: u64) -> Vec<f32> {
+        let (s, g) = (self.config().start_cell, self.config().goal_cell);
+        self.reset_to(seed, s, g).expect("configured cells were validated")
+    }
+
+    /// Reset at `start` with a goal in `goal` (both free cells), noise as configured, seeded.
+    pub fn reset_to(&mut self, seed: u64, start: Cell, goal: Cell) -> Result<Vec<f32>> {
+        for (what, c) in [("start", start), ("goal", goal)] {
+            if !self.maze().is_free(c) {
+                bail!("{}: {what} cell {c:?} is a wall or outside the maze", self.config().name);
+            }
+        }
+        self.rng = ChaCha8Rng::seed_from_u64(seed);
+        self.data.reset();
+        let cfg = self.model.config.clone();
+        let start_xy = self.maze().cell_to_xy(start);
+        let rng = &mut self.rng;
+        {
+            let qpos = self.data.qpos_mut();
+            for q in qpos.iter_mut() {
+                *q += cfg.qpos_noise * rng.random_range(-1.0..=1.0);
+            }
+            let [ix, iy] = self.model.layout.xy_qpos;
+            qpos[ix] += start_xy[0] + cfg.start_xy_noise * cfg.scale * rng.random_range(-1.0..=1.0);
+            qpos[iy] += start_xy[1] + cfg.start_xy_noise * cfg.scale * rng.random_range(-1.0..=1.0);
+        }
+        for v in self.data.qvel_mut().iter_mut() {
+            *v = cfg.qvel_noise * rng.sample::<f64, _>(StandardNormal);
+        }
+        let mut g = self.model.maze.cell_to_xy(goal);
+        for axis in g.iter_mut() {
+            for &[lo, hi] in &cfg.goal_noise {
+                if hi > lo {
+                    *axis += rng.random_range(lo..hi);
+                }
+            }
+        }
+        self.goal = g;
+        self.t = 0;
+        self.data.forward();
+        Ok(self.observation())
+    }
+
+    /// Move the goal (diverse data collection re-targets the agent mid-episode, as D4RL did).
+    pub fn set_goal(&mut self, goal: [f64; 2]) {
+        self.goal = goal;
+    }
+
+    /// Apply `action` (in [-1, 1]^act_dim; clipped) for `frame_skip` simulation steps.
+    pub fn step(&mut self, action: &[f32]) -> Result<StepOutcome> {
+        let layout = &self.model.layout;
+        if action.len() != layout.act_to_ctrl.len() {
+            bail!("{}: action has {} entries, the environment takes {}", self.config().name, action.len(), layout.act_to_ctrl.len());
+        }
+        let ctrl = self.data.ctrl_mut();
+        for (i, &a) in action.iter().enumerate() {
+            if !a.is_finite() {
+                bail!("{}: action[{i}] is {a}", self.model.config.name);
+            }
+            ctrl[layout.act_to_ctrl[i]] = (a as f64).clamp(-1.0, 1.0) * layout.ctrl_scale[i];
+        }
+        let clip = self.model.config.velocity_clip;
+        for _ in 0..self.model.config.frame_skip {
+            if let Some(c) = clip {
+                for v in self.data.qvel_mut() {
+                    *v = v.clamp(-c, c);
+                }
+            }
+            self.data.step();
+        }
+        self.t += 1;
+        if self.data.qpos().iter().any(|q| !q.is_finite()) {
+            bail!("{}: simulation diverged (non-finite qpos) at step {}", self.model.config.name, self.t);
+        }
+        let success = self.is_success();
+        Ok(StepOutcome {
+            reward: success as u8 as f32,
+            success,
+            terminated: false,
+            truncated: self.t >= self.model.config.max_episode_steps,
+        })
+    }
+
+    /// The observation: selected qpos entries then selected qvel entries (ant: 15 + 14 = 29).
+    pub fn observation(&self) -> Vec<f32> {
+        let mut out = vec![0.0; self.obs_dim()];
+        self.write_observation(&mut out);
+        out
+    }
+
+    pub fn write_observation(&self, out: &mut [f32]) {
+        let (qpos, qvel) = (self.data.qpos(), self.data.qvel());
+        let l = &self.model.layout;
+        for (o, &i) in out.iter_mut().zip(l.obs_qpos.iter()) {
+            *o = qpos[i] as f32;
+        }
+        for (o, &i) in out[l.obs_qpos.len()..].iter_mut().zip(l.obs_qvel.iter()) {
+            *o = qvel[i] as f32;
+        }
+    }
+
+    pub fn xy(&self) -> [f64; 2] {
+        let [ix, iy] = self.model.layout.xy_qpos;
+        let q = self.data.qpos();
+        [q[ix], q[iy]]
+    }
+    pub fn goal(&self) -> [f64; 2] {
+        self.goal
+    }
+    pub fn distance_to_goal(&self) -> f64 {
+        let [x, y] = self.xy();
+        ((x - self.goal[0]).powi(2) + (y - self.goal[1]).powi(2)).sqrt()
+    }
+    pub fn is_success(&self) -> bool {
+        self.distance_to_goal() <= self.model.config.success_radius
+    }
+    pub fn steps(&self) -> usize {
+        self.t
+    }
+    /// Full generalised positions and velocities (stored as `infos/qpos`, `infos/qvel`).
+    pub fn qpos(&self) -> &[f64] {
+        self.data.qpos()
+    }
+    pub fn qvel(&self) -> &[f64] {
+        self.data.qvel()
+    }
+    /// Raw MuJoCo access for controllers and benchmarks.
+    pub fn mj_data(&self) -> &MjData<Arc<MjModel>> {
+        &self.data
+    }
+    pub(crate) fn mj_data_mut(&mut self) -> &mut MjData<Arc<MjModel>> {
+        &mut self.data
+    }
+    /// Torso yaw (ant) from the free joint's quaternion; 0 for the point mass.
+    pub fn yaw(&self) -> f64 {
+        match self.model.config.robot {
+            Robot::Point => 0.0,
+            Robot::Ant => {
+                let qa = self.model.layout.xy_qpos[0];
+                let q = &self.data.qpos()[qa + 3..qa + 7];
+                let (w, x, y, z) = (q[0], q[1], q[2], q[3]);
+                (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z))
+            }
+        }
+    }
+    /// Torso height and "up" component of the torso z-axis (1 upright, < 0 flipped).
+    pub fn torso_up(&self) -> (f64, f64) {
+        match self.model.config.robot {
+            Robot::Point => (0.0, 1.0),
+            Robot::Ant => {
+                let qa = self.model.layout.xy_qpos[0];
+                let q = &self.data.qpos()[qa..qa + 7];
+                let (x, y) = (q[4], q[5]);
+                (q[2], 1.0 - 2.0 * (x * x + y * y))
+            }
+        }
+    }
+}
+
+/// Step many environments in parallel on the rayon pool; one action slice per environment.
+pub fn step_parallel(envs: &mut [MazeEnv], actions: &[Vec<f32>]) -> Result<Vec<StepOutcome>> {
+    use rayon::prelude::*;
+    if envs.len() != actions.len() {
+        bail!("step_parallel: {} environments but {} actions", envs.len(), actions.len());
+    }
+    envs.par_iter_mut().zip(actions.par_iter()).map(|(e, a)| e.step(a)).collect()
+}

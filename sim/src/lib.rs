@@ -1,0 +1,10 @@
+//! Simulation side of SALT: maze environments on MuJoCo, scripted behaviour policies and the
+//! generation of offline datasets in D4RL's layout.
+
+pub mod env;
+pub mod maze;
+pub mod mjcf;
+
+pub use env::{EnvConfig, EnvModel, MazeEnv, Robot, StepOutcome};
+pub use maze::{Cell, Maze};
+pub mod controller;
