@@ -1,1 +1,52 @@
-fn main(){}
+//! `salt`: the command-line front end (datasets, plots, benchmarks, scripted controllers).
+
+mod cli_dataset;
+mod cli_sim;
+mod plot;
+mod progress;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(name = "salt", version, about = "SALT: state- and temporally-abstracted latent skills for temporal planning")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// The built-in default job: generate an antmaze-medium-diverse dataset and plot its coverage.
+    Demo(cli_dataset::DemoArgs),
+    /// Generate and inspect offline datasets (D4RL layout; D4RL and Minari files are read too).
+    #[command(subcommand)]
+    Dataset(cli_dataset::DatasetCommand),
+    /// Render pictures.
+    #[command(subcommand)]
+    Plot(cli_dataset::PlotCommand),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(cli_sim::BenchCommand),
+    /// Scripted behaviour controllers: measure and tune them.
+    #[command(subcommand)]
+    Controller(cli_sim::ControllerCommand),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Demo(a) => cli_dataset::demo(a),
+        Command::Dataset(c) => cli_dataset::run(c),
+        Command::Plot(c) => cli_dataset::plot(c),
+        Command::Bench(c) => cli_sim::bench(c),
+        Command::Controller(c) => cli_sim::controller(c),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

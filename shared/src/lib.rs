@@ -1,1 +1,6 @@
+//! What every SALT process shares: dataset formats and (in later modules) the neural engine and the
+//! messages that cross process boundaries.
 
+pub mod dataset;
+
+pub use dataset::{Dataset, Layout};

@@ -297,6 +297,20 @@ impl EnvModel {
     pub fn act_dim(&self) -> usize {
         self.layout.act_to_ctrl.len()
     }
+    /// Map an action in [-1, 1]^act_dim (clipped) to MuJoCo controls; rejects wrong sizes and NaN.
+    pub fn action_to_ctrl(&self, action: &[f32], ctrl: &mut [f64]) -> Result<()> {
+        let l = &self.layout;
+        if action.len() != l.act_to_ctrl.len() {
+            bail!("{}: action has {} entries, the environment takes {}", self.config.name, action.len(), l.act_to_ctrl.len());
+        }
+        for (i, &a) in action.iter().enumerate() {
+            if !a.is_finite() {
+                bail!("{}: action[{i}] is {a}", self.config.name);
+            }
+            ctrl[l.act_to_ctrl[i]] = (a as f64).clamp(-1.0, 1.0) * l.ctrl_scale[i];
+        }
+        Ok(())
+    }
     pub fn nq(&self) -> usize {
         self.model.ffi().nq as usize
     }
@@ -378,18 +392,23 @@ impl MazeEnv {
         for v in self.data.qvel_mut().iter_mut() {
             *v = cfg.qvel_noise * rng.sample::<f64, _>(StandardNormal);
         }
-        let mut g = self.model.maze.cell_to_xy(goal);
-        for axis in g.iter_mut() {
-            for &[lo, hi] in &cfg.goal_noise {
-                if hi > lo {
-                    *axis += rng.random_range(lo..hi);
-                }
-            }
-        }
-        self.goal = g;
+        self.goal = self.goal_point(goal);
         self.t = 0;
         self.data.forward();
         Ok(self.observation())
+    }
+
+    /// A goal point in `cell`: its centre plus the configured goal noise, from the episode's rng.
+    pub fn goal_point(&mut self, cell: Cell) -> [f64; 2] {
+        let mut g = self.model.maze.cell_to_xy(cell);
+        for axis in g.iter_mut() {
+            for &[lo, hi] in &self.model.config.goal_noise {
+                if hi > lo {
+                    *axis += self.rng.random_range(lo..hi);
+                }
+            }
+        }
+        g
     }
 
     /// Move the goal (diverse data collection re-targets the agent mid-episode, as D4RL did).
@@ -399,17 +418,7 @@ impl MazeEnv {
 
     /// Apply `action` (in [-1, 1]^act_dim; clipped) for `frame_skip` simulation steps.
     pub fn step(&mut self, action: &[f32]) -> Result<StepOutcome> {
-        let layout = &self.model.layout;
-        if action.len() != layout.act_to_ctrl.len() {
-            bail!("{}: action has {} entries, the environment takes {}", self.config().name, action.len(), layout.act_to_ctrl.len());
-        }
-        let ctrl = self.data.ctrl_mut();
-        for (i, &a) in action.iter().enumerate() {
-            if !a.is_finite() {
-                bail!("{}: action[{i}] is {a}", self.model.config.name);
-            }
-            ctrl[layout.act_to_ctrl[i]] = (a as f64).clamp(-1.0, 1.0) * layout.ctrl_scale[i];
-        }
+        self.model.action_to_ctrl(action, self.data.ctrl_mut())?;
         let clip = self.model.config.velocity_clip;
         for _ in 0..self.model.config.frame_skip {
             if let Some(c) = clip {
@@ -479,7 +488,7 @@ impl MazeEnv {
     pub fn mj_data(&self) -> &MjData<Arc<MjModel>> {
         &self.data
     }
-    pub(crate) fn mj_data_mut(&mut self) -> &mut MjData<Arc<MjModel>> {
+    pub fn mj_data_mut(&mut self) -> &mut MjData<Arc<MjModel>> {
         &mut self.data
     }
     /// Torso yaw (ant) from the free joint's quaternion; 0 for the point mass.

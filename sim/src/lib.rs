@@ -7,4 +7,6 @@ pub mod mjcf;
 
 pub use env::{EnvConfig, EnvModel, MazeEnv, Robot, StepOutcome};
 pub use maze::{Cell, Maze};
+pub mod bench;
+pub mod collect;
 pub mod controller;

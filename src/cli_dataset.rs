@@ -1,0 +1,204 @@
+//! `salt dataset ...`, `salt plot maze` and `salt demo`.
+
+use crate::plot::{self, MazePlot, Trajectory};
+use crate::progress;
+use anyhow::{bail, Result};
+use clap::{Args, Subcommand};
+use salt_shared::Dataset;
+use salt_sim::collect::{self, DatasetKind, GenerateOptions};
+use salt_sim::{EnvConfig, EnvModel};
+use std::path::{Path, PathBuf};
+
+#[derive(Subcommand)]
+pub enum DatasetCommand {
+    /// Generate a dataset with the scripted controller.
+    Generate(GenerateArgs),
+    /// Print the shape and statistics of a dataset file.
+    Info {
+        file: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Args)]
+pub struct GenerateArgs {
+    /// Environment preset (antmaze-medium, pointmaze-medium, ...) or a TOML file.
+    #[arg(long, default_value = "antmaze-medium")]
+    pub env: String,
+    /// diverse (random starts and goals) or play (fixed start, random goals).
+    #[arg(long, default_value = "diverse")]
+    pub kind: DatasetKind,
+    /// Episodes to generate; default: enough for 1e6 transitions, as D4RL.
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    pub workers: Option<usize>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Gaussian noise on the controller's actions.
+    #[arg(long, default_value_t = 0.1)]
+    pub action_noise: f32,
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Subcommand)]
+pub enum PlotCommand {
+    /// Draw the maze, and the trajectories of a dataset if given.
+    Maze(MazePlotArgs),
+}
+
+#[derive(Args)]
+pub struct MazePlotArgs {
+    #[arg(long, default_value = "antmaze-medium")]
+    pub env: String,
+    #[arg(long)]
+    pub dataset: Option<PathBuf>,
+    /// At most this many episodes are drawn (evenly spread over the file).
+    #[arg(long, default_value_t = 400)]
+    pub max_episodes: usize,
+    /// Output file, .png or .svg.
+    #[arg(long, default_value = "maze.png")]
+    pub out: PathBuf,
+}
+
+#[derive(Args)]
+pub struct DemoArgs {
+    #[arg(long, default_value = "antmaze-medium")]
+    pub env: String,
+    /// Episodes of the demo dataset (1000 gives the full 1e6-transition D4RL size).
+    #[arg(long, default_value_t = 100)]
+    pub episodes: usize,
+    #[arg(long, default_value = "runs/demo")]
+    pub out_dir: PathBuf,
+}
+
+pub fn run(cmd: DatasetCommand) -> Result<()> {
+    match cmd {
+        DatasetCommand::Generate(a) => generate(&a).map(|_| ()),
+        DatasetCommand::Info { file, json } => info(&file, json),
+    }
+}
+
+fn generate(a: &GenerateArgs) -> Result<Dataset> {
+    let cfg = EnvConfig::resolve(&a.env)?;
+    let model = EnvModel::new(cfg)?;
+    let episodes = a.episodes.unwrap_or_else(|| collect::default_episodes(model.config.max_episode_steps));
+    let workers = a.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    if a.out.extension().and_then(|e| e.to_str()) != Some("hdf5") {
+        bail!("{}: the output file must end in .hdf5", a.out.display());
+    }
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)?;
+    }
+    let opts = GenerateOptions { kind: a.kind, episodes, workers, seed: a.seed, action_noise: a.action_noise };
+    let pb = progress::bar((episodes * model.config.max_episode_steps) as u64, "transitions");
+    let (ds, report) = collect::generate(&model, &opts, |n| pb.set_position(n as u64))?;
+    pb.finish_and_clear();
+    ds.write_d4rl(&a.out)?;
+    eprintln!(
+        "wrote {}: {} transitions, {} episodes, {} goals reached, {:.1} s on {} workers ({:.0} transitions/s)",
+        a.out.display(),
+        report.transitions,
+        report.episodes,
+        report.goals_reached,
+        report.seconds,
+        workers,
+        report.transitions as f64 / report.seconds
+    );
+    Ok(ds)
+}
+
+fn info(file: &Path, json: bool) -> Result<()> {
+    let (ds, layout) = Dataset::read(file)?;
+    let i = ds.info();
+    if json {
+        println!("{}", serde_json::to_string_pretty(&i)?);
+        return Ok(());
+    }
+    println!("{} ({layout:?} layout)", file.display());
+    println!("  transitions      {}", i.transitions);
+    println!("  episodes         {} (length min {} / mean {:.1} / max {})", i.episodes, i.episode_len_min, i.episode_len_mean, i.episode_len_max);
+    println!("  observations     ({}, {})", i.transitions, i.obs_dim);
+    println!("  actions          ({}, {})  range [{:.3}, {:.3}]", i.transitions, i.act_dim, i.act_min, i.act_max);
+    println!("  rewards          sum {:.0}", i.reward_sum);
+    println!("  terminals        {}", i.terminals);
+    println!("  timeouts         {}", i.timeouts);
+    println!("  infos/goal       {}", if i.has_goals { "yes" } else { "no" });
+    println!("  infos/qpos,qvel  ({}, {})", i.nq, i.nv);
+    let fmt = |v: &[f32]| v.iter().map(|x| format!("{x:.3}")).collect::<Vec<_>>().join(" ");
+    println!("  obs mean         {}", fmt(&i.obs_mean));
+    println!("  obs std          {}", fmt(&i.obs_std));
+    println!("  act mean         {}", fmt(&i.act_mean));
+    println!("  act std          {}", fmt(&i.act_std));
+    for (k, v) in &i.metadata {
+        if k != "env_config" {
+            println!("  {k:<16} {v}");
+        }
+    }
+    Ok(())
+}
+
+/// x/y paths of up to `max` episodes spread evenly over the dataset.
+fn dataset_trajectories(ds: &Dataset, max: usize) -> Vec<Trajectory> {
+    let eps = ds.episodes();
+    let stride = eps.len().div_ceil(max.max(1)).max(1);
+    eps.iter()
+        .step_by(stride)
+        .enumerate()
+        .map(|(k, r)| Trajectory {
+            xy: r.clone().map(|i| [ds.observation(i)[0] as f64, ds.observation(i)[1] as f64]).collect(),
+            color: plot::palette(k),
+            label: None,
+        })
+        .collect()
+}
+
+pub fn plot(cmd: PlotCommand) -> Result<()> {
+    let PlotCommand::Maze(a) = cmd;
+    let cfg = EnvConfig::resolve(&a.env)?;
+    let maze = cfg.maze_grid()?;
+    let mut trajectories = vec![];
+    let mut title = cfg.name.clone();
+    if let Some(path) = &a.dataset {
+        let (ds, _) = Dataset::read(path)?;
+        if ds.obs_dim != cfg.obs_dim() {
+            bail!("dataset {}: observations have {} dims, environment '{}' has {}", path.display(), ds.obs_dim, cfg.name, cfg.obs_dim());
+        }
+        trajectories = dataset_trajectories(&ds, a.max_episodes);
+        title = format!("{} — {} ({} of {} episodes)", cfg.name, path.file_name().unwrap_or_default().to_string_lossy(), trajectories.len(), ds.episodes().len());
+    }
+    let p = MazePlot {
+        maze: &maze,
+        title,
+        alpha: if trajectories.len() > 50 { 0.35 } else { 0.9 },
+        trajectories,
+        start: Some(maze.cell_to_xy(cfg.start_cell)),
+        goal: Some(maze.cell_to_xy(cfg.goal_cell)),
+    };
+    plot::render(&p, &a.out)?;
+    eprintln!("wrote {}", a.out.display());
+    Ok(())
+}
+
+pub fn demo(a: DemoArgs) -> Result<()> {
+    let data = a.out_dir.join(format!("{}-diverse.hdf5", a.env));
+    generate(&GenerateArgs {
+        env: a.env.clone(),
+        kind: DatasetKind::Diverse,
+        episodes: Some(a.episodes),
+        workers: None,
+        seed: 0,
+        action_noise: 0.1,
+        out: data.clone(),
+    })?;
+    info(&data, false)?;
+    plot(PlotCommand::Maze(MazePlotArgs {
+        env: a.env,
+        dataset: Some(data),
+        max_episodes: 400,
+        out: a.out_dir.join("coverage.png"),
+    }))
+}

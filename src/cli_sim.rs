@@ -1,0 +1,136 @@
+//! `salt bench sim` and `salt controller ...`.
+
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand};
+use salt_sim::controller::{self, ant::AntGait, tune};
+use salt_sim::{bench, EnvConfig, EnvModel};
+use std::path::PathBuf;
+
+#[derive(Subcommand)]
+pub enum BenchCommand {
+    /// Env steps/s (one thread and all threads) against raw mj_step of the same model.
+    Sim(SimBenchArgs),
+}
+
+#[derive(Args)]
+pub struct SimBenchArgs {
+    /// Environments to measure (default: antmaze-medium and pointmaze-medium).
+    #[arg(long)]
+    pub env: Vec<String>,
+    /// Env steps per thread per repeat.
+    #[arg(long, default_value_t = 4000)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 5)]
+    pub repeats: usize,
+    /// Print one JSON object per measurement instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Subcommand)]
+pub enum ControllerCommand {
+    /// Success rate of the scripted controller from the start to the goal cell.
+    Eval(ControllerEvalArgs),
+    /// Tune the ant gait by CEM in an open arena and write the parameters.
+    TuneAnt(TuneArgs),
+}
+
+#[derive(Args)]
+pub struct ControllerEvalArgs {
+    #[arg(long, default_value = "antmaze-medium")]
+    pub env: String,
+    #[arg(long, default_value_t = 50)]
+    pub trials: usize,
+    #[arg(long, default_value_t = 1000)]
+    pub seed: u64,
+    /// Override the environment's success radius.
+    #[arg(long)]
+    pub success_radius: Option<f64>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args)]
+pub struct TuneArgs {
+    #[arg(long, default_value_t = 10)]
+    pub iterations: usize,
+    #[arg(long, default_value_t = 32)]
+    pub population: usize,
+    #[arg(long, default_value_t = 120)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 7)]
+    pub seed: u64,
+    #[arg(long, default_value = "sim/params/ant_gait.toml")]
+    pub out: PathBuf,
+}
+
+pub fn bench(cmd: BenchCommand) -> Result<()> {
+    let BenchCommand::Sim(a) = cmd;
+    let envs = if a.env.is_empty() { vec!["antmaze-medium".into(), "pointmaze-medium".into()] } else { a.env };
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let mut thread_counts = vec![1];
+    if cores > 1 {
+        thread_counts.push(cores);
+    }
+    if !a.json {
+        println!("{:<18} {:>7} {:>14} {:>14} {:>16} {:>10}", "env", "threads", "env steps/s", "per thread", "raw mj_step/s", "overhead");
+    }
+    for name in &envs {
+        let model = EnvModel::new(EnvConfig::resolve(name)?)?;
+        for &t in &thread_counts {
+            let r = bench::bench(&model, t, a.steps, a.repeats)?;
+            if a.json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "{:<18} {:>7} {:>14.0} {:>14.0} {:>16.0} {:>9.1}%",
+                    r.env, r.threads, r.env_steps_per_s, r.env_steps_per_s_per_thread, r.raw_mj_steps_per_s, 100.0 * r.overhead_fraction
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+pub fn controller(cmd: ControllerCommand) -> Result<()> {
+    match cmd {
+        ControllerCommand::Eval(a) => {
+            let mut cfg = EnvConfig::resolve(&a.env)?;
+            if let Some(r) = a.success_radius {
+                cfg.success_radius = r;
+            }
+            let radius = cfg.success_radius;
+            let model = EnvModel::new(cfg)?;
+            let results = controller::evaluate_scripted(&model, a.trials, a.seed)?;
+            let ok: Vec<_> = results.iter().filter_map(|r| r.steps_to_goal).collect();
+            let mean_steps = ok.iter().sum::<usize>() as f64 / ok.len().max(1) as f64;
+            let summary = serde_json::json!({
+                "env": a.env, "trials": a.trials, "seeds": format!("{}..{}", a.seed, a.seed + a.trials as u64),
+                "success_radius": radius, "successes": ok.len(),
+                "success_rate": ok.len() as f64 / a.trials as f64, "mean_steps_to_goal": mean_steps,
+            });
+            if a.json {
+                println!("{summary}");
+            } else {
+                println!(
+                    "{}: {}/{} trials reached the goal (radius {radius}) within {} steps; mean {:.0} steps; seeds {}..{}",
+                    a.env, ok.len(), a.trials, model.config.max_episode_steps, mean_steps, a.seed, a.seed + a.trials as u64
+                );
+            }
+            Ok(())
+        }
+        ControllerCommand::TuneAnt(a) => {
+            let start = AntGait::shipped()?;
+            let (best, score) = tune::tune(&start, a.iterations, a.population, a.steps, a.seed, |it, s, _| {
+                eprintln!("iteration {it}: best mean speed along command {:.3} m/step", s)
+            })?;
+            let text = format!(
+                "# Tuned by `salt controller tune-ant --iterations {} --population {} --steps {} --seed {}`: score {score:.4} m/step\n{}",
+                a.iterations, a.population, a.steps, a.seed, toml::to_string(&best)?
+            );
+            std::fs::write(&a.out, text).with_context(|| format!("cannot write {}", a.out.display()))?;
+            eprintln!("wrote {}", a.out.display());
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,109 @@
+//! Maze pictures: walls, start/goal and trajectories over the maze (the style of the paper's Fig. 2).
+
+use anyhow::{anyhow, Context, Result};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use salt_sim::Maze;
+use std::path::Path;
+
+/// One polyline to draw over the maze.
+pub struct Trajectory {
+    pub xy: Vec<[f64; 2]>,
+    pub color: RGBColor,
+    pub label: Option<String>,
+}
+
+pub struct MazePlot<'a> {
+    pub maze: &'a Maze,
+    pub title: String,
+    pub trajectories: Vec<Trajectory>,
+    pub start: Option<[f64; 2]>,
+    pub goal: Option<[f64; 2]>,
+    /// Line opacity (many overlapping trajectories read as density).
+    pub alpha: f64,
+}
+
+/// Render to PNG or SVG, chosen by the file extension.
+pub fn render(plot: &MazePlot, out: &Path) -> Result<()> {
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    let size = (900, 900);
+    match out.extension().and_then(|e| e.to_str()) {
+        Some("svg") => draw(&SVGBackend::new(out, size).into_drawing_area(), plot),
+        Some("png") => draw(&BitMapBackend::new(out, size).into_drawing_area(), plot),
+        _ => Err(anyhow!("{}: plot output must end in .png or .svg", out.display())),
+    }
+    .with_context(|| format!("cannot render {}", out.display()))
+}
+
+fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, p: &MazePlot) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow!("{e:?}");
+    root.fill(&WHITE).map_err(err)?;
+    let [x0, x1, y0, y1] = p.maze.extent();
+    let mut chart = ChartBuilder::on(root)
+        .caption(&p.title, ("sans-serif", 22))
+        .margin(15)
+        .x_label_area_size(35)
+        .y_label_area_size(45)
+        .build_cartesian_2d(x0..x1, y0..y1)
+        .map_err(err)?;
+    chart.configure_mesh().disable_mesh().x_desc("x").y_desc("y").draw().map_err(err)?;
+    let h = p.maze.scale / 2.0;
+    let wall = RGBColor(120, 90, 60).filled();
+    chart
+        .draw_series(p.maze.wall_cells().into_iter().map(|c| {
+            let [cx, cy] = p.maze.cell_to_xy(c);
+            Rectangle::new([(cx - h, cy - h), (cx + h, cy + h)], wall)
+        }))
+        .map_err(err)?;
+    let mut labelled = std::collections::HashSet::new();
+    for t in &p.trajectories {
+        let style = t.color.mix(p.alpha).stroke_width(1);
+        let series = chart
+            .draw_series(std::iter::once(PathElement::new(t.xy.iter().map(|q| (q[0], q[1])).collect::<Vec<_>>(), style)))
+            .map_err(err)?;
+        if let Some(l) = &t.label {
+            if labelled.insert(l.clone()) {
+                let c = t.color;
+                series.label(l.as_str()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3)));
+            }
+        }
+    }
+    let r = p.maze.scale * 0.12;
+    if let Some([x, y]) = p.start {
+        chart.draw_series(std::iter::once(Circle::new((x, y), 8, BLUE.filled()))).map_err(err)?.label("start")
+            .legend(|(x, y)| Circle::new((x + 10, y), 5, BLUE.filled()));
+    }
+    if let Some([x, y]) = p.goal {
+        chart.draw_series(std::iter::once(Rectangle::new([(x - r, y - r), (x + r, y + r)], RED.filled()))).map_err(err)?
+            .label("goal").legend(|(x, y)| Rectangle::new([(x + 5, y - 5), (x + 15, y + 5)], RED.filled()));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .position(SeriesLabelPosition::UpperLeft)
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// A palette that cycles through distinguishable colours.
+pub fn palette(i: usize) -> RGBColor {
+    const P: [RGBColor; 8] = [
+        RGBColor(31, 119, 180),
+        RGBColor(255, 127, 14),
+        RGBColor(44, 160, 44),
+        RGBColor(214, 39, 40),
+        RGBColor(148, 103, 189),
+        RGBColor(140, 86, 75),
+        RGBColor(227, 119, 194),
+        RGBColor(23, 190, 207),
+    ];
+    P[i % P.len()]
+}
