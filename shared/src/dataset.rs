@@ -7,6 +7,7 @@
 use anyhow::{anyhow, bail, Context, Result};
 use hdf5::types::{TypeDescriptor, VarLenUnicode};
 use ndarray::{ArrayView1, ArrayView2};
+use std::collections::BTreeMap;
 use std::ops::Range;
 use std::path::Path;
 
@@ -27,7 +28,7 @@ pub struct Dataset {
     pub nv: usize,
     pub qvel: Vec<f32>,
     /// Free-form provenance (environment name, generator, seed), stored as HDF5 attributes.
-    pub metadata: Vec<(String, String)>,
+    pub metadata: BTreeMap<String, String>,
 }
 
 /// Which on-disk layout a file used.
@@ -63,7 +64,7 @@ impl Dataset {
     }
 
     pub fn metadata(&self, key: &str) -> Option<&str> {
-        self.metadata.iter().find(|(k, _)| k == key).map(|(_, v)| v.as_str())
+        self.metadata.get(key).map(String::as_str)
     }
 
     /// Append another dataset's transitions (episodes stay separated by their flags).
@@ -258,7 +259,7 @@ fn read_d4rl(file: &hdf5::File, src: &str) -> Result<Dataset> {
     }
     for name in file.attr_names()? {
         if let Ok(v) = file.attr(&name).and_then(|a| a.read_scalar::<VarLenUnicode>()) {
-            ds.metadata.push((name, v.to_string()));
+            ds.metadata.insert(name, v.to_string());
         }
     }
     Ok(ds)
@@ -360,7 +361,7 @@ pub struct DatasetInfo {
     pub act_std: Vec<f32>,
     pub act_min: f32,
     pub act_max: f32,
-    pub metadata: Vec<(String, String)>,
+    pub metadata: BTreeMap<String, String>,
 }
 
 /// Column means and standard deviations of a row-major `(n, w)` array.

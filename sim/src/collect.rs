@@ -160,14 +160,15 @@ pub fn generate(
         ds.extend(&part);
         goals_reached += g;
     }
-    ds.metadata = vec![
+    ds.metadata = [
         ("env".into(), cfg.name.clone()),
         ("kind".into(), format!("{:?}", opts.kind).to_lowercase()),
         ("seed".into(), opts.seed.to_string()),
         ("action_noise".into(), opts.action_noise.to_string()),
         ("generator".into(), "salt dataset generate (scripted waypoint controller)".into()),
         ("env_config".into(), serde_json::to_string(cfg)?),
-    ];
+    ]
+    .into();
     let report = GenerateReport {
         transitions: ds.len(),
         episodes: ds.episodes().len(),

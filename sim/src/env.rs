@@ -411,6 +411,16 @@ impl MazeEnv {
         g
     }
 
+    /// Teleport the agent to `xy` at rest (evaluation set-ups, tests).
+    pub fn set_xy(&mut self, xy: [f64; 2]) {
+        let [ix, iy] = self.model.layout.xy_qpos;
+        let q = self.data.qpos_mut();
+        q[ix] = xy[0];
+        q[iy] = xy[1];
+        self.data.qvel_mut().fill(0.0);
+        self.data.forward();
+    }
+
     /// Move the goal (diverse data collection re-targets the agent mid-episode, as D4RL did).
     pub fn set_goal(&mut self, goal: [f64; 2]) {
         self.goal = goal;

@@ -1,0 +1,69 @@
+//! The `salt` binary end to end: generate -> info -> plot, benchmark JSON, and failures that name
+//! the file and exit non-zero.
+
+use std::process::Command;
+
+fn salt(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_salt")).args(args).output().expect("run salt");
+    (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+}
+
+#[test]
+fn generate_info_and_plot() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("pm.hdf5");
+    let d = data.to_str().unwrap();
+    let (ok, _, err) = salt(&["dataset", "generate", "--env", "pointmaze-medium", "--episodes", "4", "--workers", "2", "--out", d]);
+    assert!(ok, "{err}");
+    assert!(err.contains("2400 transitions"), "{err}");
+    let (ok, out, err) = salt(&["dataset", "info", d, "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["transitions"], 2400);
+    assert_eq!(v["episodes"], 4);
+    assert_eq!(v["obs_dim"], 4);
+    for ext in ["png", "svg"] {
+        let img = dir.path().join(format!("maze.{ext}"));
+        let (ok, _, err) = salt(&["plot", "maze", "--env", "pointmaze-medium", "--dataset", d, "--out", img.to_str().unwrap()]);
+        assert!(ok, "{err}");
+        assert!(std::fs::metadata(&img).unwrap().len() > 1000);
+    }
+}
+
+#[test]
+fn bench_sim_json_has_the_documented_fields() {
+    let (ok, out, err) = salt(&["bench", "sim", "--env", "pointmaze-medium", "--steps", "500", "--repeats", "1", "--json"]);
+    assert!(ok, "{err}");
+    for line in out.lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        for k in ["env", "env_steps_per_s", "raw_mj_steps_per_s", "overhead_fraction", "threads"] {
+            assert!(!v[k].is_null(), "missing {k} in {line}");
+        }
+        assert!(v["env_steps_per_s"].as_f64().unwrap() > 0.0);
+    }
+}
+
+#[test]
+fn failures_name_the_file_and_exit_nonzero() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("missing.hdf5");
+    let (ok, _, err) = salt(&["dataset", "info", missing.to_str().unwrap()]);
+    assert!(!ok && err.contains("missing.hdf5") && err.contains("does not exist"), "{err}");
+
+    let cfg = dir.path().join("env.toml");
+    std::fs::write(&cfg, "preset = \"antmaze-medium\"\nmodel_file = \"/nonexistent/ant.xml\"\n").unwrap();
+    let out = dir.path().join("x.hdf5");
+    let (ok, _, err) = salt(&["dataset", "generate", "--env", cfg.to_str().unwrap(), "--episodes", "1", "--out", out.to_str().unwrap()]);
+    assert!(!ok && err.contains("/nonexistent/ant.xml"), "{err}");
+    assert!(!out.exists(), "nothing is written on failure");
+
+    // A pointmaze dataset plotted over the ant maze: wrong dimensions.
+    let pm = dir.path().join("pm.hdf5");
+    let (ok, _, err) = salt(&["dataset", "generate", "--env", "pointmaze-umaze", "--episodes", "1", "--out", pm.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let (ok, _, err) = salt(&["plot", "maze", "--env", "antmaze-umaze", "--dataset", pm.to_str().unwrap(), "--out", dir.path().join("p.png").to_str().unwrap()]);
+    assert!(!ok && err.contains("pm.hdf5") && err.contains("4 dims") && err.contains("29"), "{err}");
+
+    let (ok, _, err) = salt(&["dataset", "generate", "--env", "antmaze-giant", "--out", out.to_str().unwrap()]);
+    assert!(!ok && err.contains("unknown environment 'antmaze-giant'"), "{err}");
+}
