@@ -28,45 +28,47 @@ fn random_actions(n: usize, act_dim: usize, seed: u64) -> Vec<f32> {
     (0..n * act_dim).map(|_| rng.random_range(-1.0..1.0)).collect()
 }
 
-/// Seconds for `steps` environment steps on one env.
-fn time_env(model: &Arc<EnvModel>, actions: &[f32], steps: usize, seed: u64) -> Result<f64> {
+/// Seconds spent by the environment wrapper and by raw `mj_step` calls doing the same work: `steps`
+/// env steps against `steps * frame_skip` raw steps with the same controls and resets. The two run
+/// interleaved in short chunks on the same thread so that outside load hits both alike.
+fn time_pair(model: &Arc<EnvModel>, actions: &[f32], steps: usize, seed: u64) -> Result<(f64, f64)> {
+    const CHUNK: usize = 100;
     let mut env = MazeEnv::new(model.clone());
+    let mut raw = MazeEnv::new(model.clone());
     env.reset(seed);
-    let ad = env.act_dim();
-    let mut obs = vec![0.0f32; env.obs_dim()];
-    let t = Instant::now();
-    for i in 0..steps {
-        let a = &actions[(i * ad) % actions.len()..][..ad];
-        if env.step(a)?.truncated {
-            env.reset(seed + i as u64);
-        }
-        env.write_observation(&mut obs);
-        std::hint::black_box(&obs);
-    }
-    Ok(t.elapsed().as_secs_f64())
-}
-
-/// Seconds for the same controls applied by hand with `steps * frame_skip` raw `mj_step` calls.
-fn time_raw(model: &Arc<EnvModel>, actions: &[f32], steps: usize, seed: u64) -> Result<f64> {
-    let mut env = MazeEnv::new(model.clone());
-    env.reset(seed);
+    raw.reset(seed);
     let ad = env.act_dim();
     let skip = model.config.frame_skip;
     let episode = model.config.max_episode_steps;
-    let t = Instant::now();
-    for i in 0..steps {
-        let a = &actions[(i * ad) % actions.len()..][..ad];
-        let data = env.mj_data_mut();
-        model.action_to_ctrl(a, data.ctrl_mut())?;
-        for _ in 0..skip {
-            data.step();
+    let mut obs = vec![0.0f32; env.obs_dim()];
+    let (mut t_env, mut t_raw) = (0.0, 0.0);
+    let action = |i: usize| &actions[(i * ad) % actions.len()..][..ad];
+    for c0 in (0..steps).step_by(CHUNK) {
+        let c1 = (c0 + CHUNK).min(steps);
+        let t = Instant::now();
+        for i in c0..c1 {
+            if env.step(action(i))?.truncated {
+                env.reset(seed + i as u64);
+            }
+            env.write_observation(&mut obs);
+            std::hint::black_box(&obs);
         }
-        // Reset exactly where the environment does, so both runs simulate the same states.
-        if (i + 1) % episode == 0 {
-            env.reset(seed + i as u64);
+        t_env += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        for i in c0..c1 {
+            let data = raw.mj_data_mut();
+            model.action_to_ctrl(action(i), data.ctrl_mut())?;
+            for _ in 0..skip {
+                data.step();
+            }
+            // Reset exactly where the environment does, so both simulate the same states.
+            if (i + 1) % episode == 0 {
+                raw.reset(seed + i as u64);
+            }
         }
+        t_raw += t.elapsed().as_secs_f64();
     }
-    Ok(t.elapsed().as_secs_f64())
+    Ok((t_env, t_raw))
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -74,22 +76,20 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Median over `repeats` of `threads` envs stepping `steps` each, env and raw runs alternated.
+/// Medians over `repeats` of `threads` envs stepping `steps` each (env and raw interleaved).
 pub fn bench(model: &Arc<EnvModel>, threads: usize, steps: usize, repeats: usize) -> Result<SimBench> {
     let actions = random_actions(4096, model.act_dim(), 1);
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
     let (mut env_t, mut raw_t) = (vec![], vec![]);
     for r in 0..repeats.max(1) {
         let seed = 100 * r as u64;
-        let e: Vec<f64> = pool.install(|| {
-            (0..threads).into_par_iter().map(|k| time_env(model, &actions, steps, seed + k as u64)).collect::<Result<_>>()
+        let times: Vec<(f64, f64)> = pool.install(|| {
+            (0..threads).into_par_iter().map(|k| time_pair(model, &actions, steps, seed + k as u64)).collect::<Result<_>>()
         })?;
-        let w: Vec<f64> = pool.install(|| {
-            (0..threads).into_par_iter().map(|k| time_raw(model, &actions, steps, seed + k as u64)).collect::<Result<_>>()
-        })?;
-        env_t.push(e.iter().cloned().fold(0.0, f64::max));
-        raw_t.push(w.iter().cloned().fold(0.0, f64::max));
+        env_t.push(times.iter().map(|t| t.0).fold(0.0, f64::max));
+        raw_t.push(times.iter().map(|t| t.1).fold(0.0, f64::max));
     }
+    let ratio = median(env_t.iter().zip(&raw_t).map(|(e, r)| e / r).collect());
     let (te, tr) = (median(env_t), median(raw_t));
     let skip = model.config.frame_skip;
     let total = (threads * steps) as f64;
@@ -100,6 +100,6 @@ pub fn bench(model: &Arc<EnvModel>, threads: usize, steps: usize, repeats: usize
         env_steps_per_s_per_thread: steps as f64 / te,
         raw_mj_steps_per_s: total * skip as f64 / tr,
         frame_skip: skip,
-        overhead_fraction: te / tr - 1.0,
+        overhead_fraction: ratio - 1.0,
     })
 }
