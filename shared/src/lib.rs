@@ -2,5 +2,6 @@
 //! messages that cross process boundaries.
 
 pub mod dataset;
+pub mod nn;
 
 pub use dataset::{Dataset, Layout};

@@ -1,0 +1,45 @@
+//! Linear layer `y = x W^T + b` (PyTorch layout: W is out x in) and its backward pass.
+
+use super::ops::{add_colsum, sgemm};
+use super::params::ParamLayout;
+use std::ops::Range;
+
+#[derive(Clone, Debug)]
+pub struct Linear {
+    pub inp: usize,
+    pub out: usize,
+    /// Ranges relative to the owning network's block.
+    pub w: Range<usize>,
+    pub b: Range<usize>,
+}
+
+impl Linear {
+    pub fn new(layout: &mut ParamLayout, name: &str, inp: usize, out: usize) -> Self {
+        let bound = 1.0 / (inp as f32).sqrt();
+        let w = layout.add(&format!("{name}.weight"), &[out, inp], bound);
+        let b = layout.add(&format!("{name}.bias"), &[out], bound);
+        Linear { inp, out, w, b }
+    }
+
+    pub fn flops(&self, rows: usize) -> f64 {
+        2.0 * (rows * self.inp * self.out) as f64
+    }
+
+    /// `y[rows x out] = x[rows x inp] W^T + b`.
+    pub fn forward(&self, p: &[f32], x: &[f32], rows: usize, y: &mut [f32]) {
+        let b = &p[self.b.clone()];
+        for r in 0..rows {
+            y[r * self.out..(r + 1) * self.out].copy_from_slice(b);
+        }
+        sgemm(rows, self.out, self.inp, 1.0, x, false, &p[self.w.clone()], true, 1.0, y);
+    }
+
+    /// Accumulate dW, db into `g` (same block layout as `p`); write (or add) dx if requested.
+    pub fn backward(&self, p: &[f32], g: &mut [f32], x: &[f32], rows: usize, dy: &[f32], dx: Option<(&mut [f32], bool)>) {
+        sgemm(self.out, self.inp, rows, 1.0, dy, true, x, false, 1.0, &mut g[self.w.clone()]);
+        add_colsum(dy, rows, self.out, &mut g[self.b.clone()]);
+        if let Some((dx, accumulate)) = dx {
+            sgemm(rows, self.inp, self.out, 1.0, dy, false, &p[self.w.clone()], false, if accumulate { 1.0 } else { 0.0 }, dx);
+        }
+    }
+}

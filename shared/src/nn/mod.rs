@@ -1,0 +1,13 @@
+//! The purpose-built neural engine: layers with their backward passes side by side, parameters in
+//! one flat buffer, activations in reusable caches, big GEMMs for the GRU time loops.
+
+pub mod adam;
+pub mod dist;
+pub mod gru;
+pub mod linear;
+pub mod mlp;
+pub mod ops;
+pub mod params;
+
+#[cfg(test)]
+mod gradcheck;

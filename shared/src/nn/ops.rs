@@ -1,0 +1,106 @@
+//! Matrix products and elementwise kernels. Everything is row-major f32.
+
+/// `c = alpha * op(a) * op(b) + beta * c` with `op(a)`: m x k and `op(b)`: k x n.
+/// `a_t`: `a` is stored k x m (use its transpose); `b_t`: `b` is stored n x k.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+pub fn sgemm(m: usize, n: usize, k: usize, alpha: f32, a: &[f32], a_t: bool, b: &[f32], b_t: bool, beta: f32, c: &mut [f32]) {
+    debug_assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n, "sgemm: buffer too small");
+    if m == 0 || n == 0 {
+        return;
+    }
+    let (rsa, csa) = if a_t { (1, m as isize) } else { (k as isize, 1) };
+    let (rsb, csb) = if b_t { (1, k as isize) } else { (n as isize, 1) };
+    if k == 0 {
+        c[..m * n].iter_mut().for_each(|x| *x *= beta);
+        return;
+    }
+    // SAFETY: the asserted buffer sizes cover every element addressed by these strides.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            n as isize,
+            beta != 0.0,
+            a.as_ptr(),
+            csa,
+            rsa,
+            b.as_ptr(),
+            csb,
+            rsb,
+            beta,
+            alpha,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+#[inline]
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// Numerically safe softplus: max(x, 0) + log1p(exp(-|x|)).
+#[inline]
+pub fn softplus(x: f32) -> f32 {
+    x.max(0.0) + (-x.abs()).exp().ln_1p()
+}
+
+/// Column sums of a row-major `rows x cols` matrix, added into `out`.
+pub fn add_colsum(x: &[f32], rows: usize, cols: usize, out: &mut [f32]) {
+    for r in 0..rows {
+        for (o, v) in out.iter_mut().zip(&x[r * cols..(r + 1) * cols]) {
+            *o += v;
+        }
+    }
+}
+
+/// Grow-only buffer resize: allocates on first use, then reuses the memory.
+#[inline]
+pub fn ensure(buf: &mut Vec<f32>, n: usize) {
+    if buf.len() != n {
+        buf.resize(n, 0.0);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn naive(m: usize, n: usize, k: usize, a: &[f32], a_t: bool, b: &[f32], b_t: bool) -> Vec<f32> {
+        let mut c = vec![0.0; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                for p in 0..k {
+                    let av = if a_t { a[p * m + i] } else { a[i * k + p] };
+                    let bv = if b_t { b[j * k + p] } else { b[p * n + j] };
+                    c[i * n + j] += av * bv;
+                }
+            }
+        }
+        c
+    }
+
+    #[test]
+    fn sgemm_matches_naive_for_all_transposes() {
+        let (m, n, k) = (7, 5, 3);
+        let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
+        for a_t in [false, true] {
+            for b_t in [false, true] {
+                let want = naive(m, n, k, &a, a_t, &b, b_t);
+                let mut c = vec![1.0; m * n];
+                sgemm(m, n, k, 2.0, &a, a_t, &b, b_t, 0.5, &mut c);
+                for (x, w) in c.iter().zip(&want) {
+                    assert!((x - (2.0 * w + 0.5)).abs() < 1e-5, "{a_t} {b_t}: {x} vs {}", 2.0 * w + 0.5);
+                }
+            }
+        }
+    }
+}
