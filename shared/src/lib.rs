@@ -3,5 +3,6 @@
 
 pub mod dataset;
 pub mod nn;
+pub mod salt;
 
 pub use dataset::{Dataset, Layout};

@@ -10,4 +10,4 @@ pub mod ops;
 pub mod params;
 
 #[cfg(test)]
-mod gradcheck;
+pub(crate) mod gradcheck;

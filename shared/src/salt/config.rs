@@ -1,0 +1,157 @@
+//! Model and training configuration: presets (`paper`, `small`, `tiny`) and TOML files.
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Network sizes. `obs_dim`/`act_dim` come from the dataset when a config leaves them out.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    #[serde(default)]
+    pub obs_dim: usize,
+    #[serde(default)]
+    pub act_dim: usize,
+    #[serde(default = "two")]
+    pub goal_dim: usize,
+    /// GRU hidden size h and the width of every MLP layer.
+    pub hidden: usize,
+    /// |S|, abstract state size.
+    pub state_dim: usize,
+    /// |z|, skill size.
+    pub skill_dim: usize,
+    /// H, steps per skill segment.
+    pub segment_len: usize,
+    /// K, segments per training window (and the planning horizon).
+    pub segments: usize,
+    /// Layers of the state encoder's causal GRU and of the skill encoder's bidirectional GRU.
+    pub gru_layers: usize,
+    /// Floor added to every softplus standard deviation.
+    pub min_std: f32,
+}
+
+fn two() -> usize {
+    2
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub batch_size: usize,
+    /// E-step (encoders) and M-step (generative model) learning rates.
+    pub lr_e: f32,
+    pub lr_m: f32,
+    pub epochs: usize,
+    /// EM steps per epoch (0: one pass over the training windows).
+    #[serde(default)]
+    pub steps_per_epoch: usize,
+    /// Offset between consecutive windows cut from an episode.
+    pub window_stride: usize,
+    /// Fraction of episodes held out for validation.
+    pub val_fraction: f64,
+    /// Global gradient-norm bound per parameter group (0: no clipping).
+    pub grad_clip: f32,
+    pub seed: u64,
+    /// Threads that split each batch (0: all cores).
+    #[serde(default)]
+    pub threads: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SaltConfig {
+    pub model: ModelConfig,
+    pub train: TrainConfig,
+}
+
+pub const PRESETS: [&str; 3] = ["paper", "small", "tiny"];
+
+impl SaltConfig {
+    /// `paper`: the appendix's hyper-parameters. `small`: CPU-friendly runs. `tiny`: tests.
+    pub fn preset(name: &str) -> Result<Self> {
+        let (hidden, state_dim, skill_dim, gru_layers, batch_size, lr, epochs) = match name {
+            "paper" => (256, 32, 256, 4, 100, 5e-5, 50),
+            "small" => (64, 16, 32, 2, 64, 1e-3, 20),
+            "tiny" => (16, 4, 6, 1, 8, 3e-3, 3),
+            _ => bail!("unknown preset '{name}' (known: {})", PRESETS.join(", ")),
+        };
+        Ok(SaltConfig {
+            model: ModelConfig { obs_dim: 0, act_dim: 0, goal_dim: 2, hidden, state_dim, skill_dim, segment_len: 10, segments: 4, gru_layers, min_std: 1e-3 },
+            train: TrainConfig {
+                batch_size,
+                lr_e: lr,
+                lr_m: lr,
+                epochs,
+                steps_per_epoch: 0,
+                window_stride: 10,
+                val_fraction: 0.1,
+                grad_clip: 100.0,
+                seed: 0,
+                threads: 0,
+            },
+        })
+    }
+
+    /// A TOML file; `preset = "..."` at the top level starts from a preset, then every table
+    /// entry overrides it. Unknown keys and missing keys are errors naming the file.
+    pub fn from_toml_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read config {}", path.display()))?;
+        let mut table: toml::Table = text.parse().with_context(|| format!("{}: not valid TOML", path.display()))?;
+        let mut merged = match table.remove("preset") {
+            Some(toml::Value::String(p)) => toml::Table::try_from(Self::preset(&p).with_context(|| path.display().to_string())?)?,
+            Some(_) => bail!("{}: 'preset' must be a string", path.display()),
+            None => toml::Table::new(),
+        };
+        for (k, v) in table {
+            match (merged.get_mut(&k), v) {
+                (Some(toml::Value::Table(base)), toml::Value::Table(over)) => base.extend(over),
+                (_, v) => {
+                    merged.insert(k, v);
+                }
+            }
+        }
+        let cfg: SaltConfig = merged.try_into().with_context(|| format!("{}: invalid SALT config", path.display()))?;
+        cfg.validate().with_context(|| path.display().to_string())?;
+        Ok(cfg)
+    }
+
+    /// A preset name or a `.toml` path.
+    pub fn resolve(name_or_path: &str) -> Result<Self> {
+        if name_or_path.ends_with(".toml") { Self::from_toml_file(Path::new(name_or_path)) } else { Self::preset(name_or_path) }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let m = &self.model;
+        for (name, v) in [("hidden", m.hidden), ("state_dim", m.state_dim), ("skill_dim", m.skill_dim), ("segment_len", m.segment_len), ("segments", m.segments), ("gru_layers", m.gru_layers), ("batch_size", self.train.batch_size), ("window_stride", self.train.window_stride)] {
+            if v == 0 {
+                bail!("'{name}' must be positive");
+            }
+        }
+        if !(m.min_std > 0.0) {
+            bail!("'min_std' must be positive");
+        }
+        if !(0.0..1.0).contains(&self.train.val_fraction) {
+            bail!("'val_fraction' must be in [0, 1)");
+        }
+        Ok(())
+    }
+
+    /// Fill in (or check) the data dimensions against a dataset's.
+    pub fn bind_data_dims(&mut self, obs_dim: usize, act_dim: usize, source: &str) -> Result<()> {
+        for (name, have, want) in [("obs_dim", &mut self.model.obs_dim, obs_dim), ("act_dim", &mut self.model.act_dim, act_dim)] {
+            if *have == 0 {
+                *have = want;
+            } else if *have != want {
+                bail!("{source}: the dataset has {name} = {want} but the config says {name} = {have}");
+            }
+        }
+        Ok(())
+    }
+}
+
+impl ModelConfig {
+    /// Steps per training window, T = K * H (the window holds T + 1 observations).
+    pub fn window(&self) -> usize {
+        self.segments * self.segment_len
+    }
+}

@@ -1,0 +1,120 @@
+//! Finite-difference check of the whole ELBO gradient on a tiny configuration, every tensor.
+
+use super::config::SaltConfig;
+use super::model::{Batch, Pass, SaltModel, Workspace};
+use crate::nn::gradcheck::randn;
+
+fn tiny() -> (SaltModel, Batch) {
+    let mut cfg = SaltConfig::preset("tiny").unwrap().model;
+    cfg.obs_dim = 4;
+    cfg.act_dim = 2;
+    cfg.hidden = 5;
+    cfg.state_dim = 3;
+    cfg.skill_dim = 4;
+    cfg.segment_len = 3;
+    cfg.segments = 2;
+    cfg.gru_layers = 2;
+    cfg.min_std = 0.05;
+    let m = SaltModel::new(&cfg);
+    let b = 3;
+    let t = cfg.window();
+    let batch = Batch {
+        size: b,
+        obs: randn(b * (t + 1) * 4, 11, 1.0),
+        act: randn(b * t * 2, 12, 1.0),
+        goal: randn(b * 2, 13, 1.0),
+        score: randn(b * 2, 14, 1.0),
+    };
+    (m, batch)
+}
+
+#[test]
+fn elbo_gradient_matches_finite_differences_for_every_tensor() {
+    let (m, batch) = tiny();
+    let p = m.layout.init(5);
+    let scale = 1.0 / batch.size as f32;
+    let mut w = Workspace::default();
+    let mut g = vec![0.0; p.len()];
+    m.elbo_shard(&p, &batch, 77, Pass::Full, scale, &mut g, &mut w);
+    let loss = |q: &[f32]| {
+        let mut w = Workspace::default();
+        let mut scratch = vec![0.0; q.len()];
+        m.elbo_shard(q, &batch, 77, Pass::Evaluate, scale, &mut scratch, &mut w).loss() * scale as f64
+    };
+    let mut q = p.clone();
+    let mut worst = (0.0f64, String::new());
+    for e in &m.layout.entries {
+        let r = e.range();
+        let picks = [r.start, r.start + r.len() / 2, r.end - 1];
+        for &i in &picks {
+            // ReLUs make the loss piecewise smooth: take the largest step whose one-sided
+            // differences agree (no kink inside [x-h, x+h]); f32 noise favours large steps.
+            let orig = q[i];
+            let base = loss(&q);
+            let mut num = f64::NAN;
+            for h in [1e-2f32, 5e-3, 2e-3, 1e-3] {
+                q[i] = orig + h;
+                let lp = loss(&q);
+                q[i] = orig - h;
+                let lm = loss(&q);
+                q[i] = orig;
+                let (fwd, bwd) = ((lp - base) / h as f64, (base - lm) / h as f64);
+                num = (lp - lm) / (2.0 * h as f64);
+                if (fwd - bwd).abs() <= 0.05 * fwd.abs().max(bwd.abs()) + 2e-3 {
+                    // Smooth here: Richardson-extrapolate with the half step.
+                    q[i] = orig + h / 2.0;
+                    let lp2 = loss(&q);
+                    q[i] = orig - h / 2.0;
+                    let lm2 = loss(&q);
+                    q[i] = orig;
+                    num = (4.0 * (lp2 - lm2) / h as f64 - num) / 3.0;
+                    break;
+                }
+            }
+            let ana = g[i] as f64;
+            let err = (num - ana).abs() / (num.abs().max(ana.abs()) + 1e-2);
+            if err > worst.0 {
+                worst = (err, format!("{}[{}]: analytic {ana:.5e} numeric {num:.5e}", e.name, i - r.start));
+            }
+            assert!(err < 3e-2, "{}[{}]: analytic {ana:.6e} vs numeric {num:.6e} (rel err {err:.2e})", e.name, i - r.start);
+        }
+    }
+    eprintln!("whole-model ELBO gradient: {} tensors, worst {:.2e} at {}", m.layout.entries.len(), worst.0, worst.1);
+}
+
+#[test]
+fn generative_pass_matches_full_pass_on_generative_params_and_skips_encoders() {
+    let (m, batch) = tiny();
+    let p = m.layout.init(6);
+    let mut w = Workspace::default();
+    let mut full = vec![0.0; p.len()];
+    let t1 = m.elbo_shard(&p, &batch, 3, Pass::Full, 0.5, &mut full, &mut w);
+    let mut gen = vec![0.0; p.len()];
+    let t2 = m.elbo_shard(&p, &batch, 3, Pass::Generative, 0.5, &mut gen, &mut w);
+    assert_eq!(t1, t2);
+    assert!(gen[m.encoder_params.clone()].iter().all(|&x| x == 0.0));
+    assert!(full[m.encoder_params.clone()].iter().any(|&x| x != 0.0));
+    assert_eq!(&gen[m.generative_params.clone()], &full[m.generative_params.clone()]);
+}
+
+#[test]
+fn parameter_names_follow_pytorch_conventions() {
+    let (m, _) = tiny();
+    for name in [
+        "state_encoder.gru.weight_ih_l0",
+        "state_encoder.gru.weight_hh_l1",
+        "skill_encoder.gru.weight_ih_l1_reverse",
+        "skill_encoder.gru.bias_hh_l0_reverse",
+        "skill_encoder.state_embed.weight",
+        "policy.net.head.mean.weight",
+        "dynamics.net.trunk.0.bias",
+    ] {
+        assert!(m.layout.find(name).is_some(), "missing {name}");
+    }
+    let e = m.layout.find("state_encoder.gru.weight_ih_l0").unwrap();
+    assert_eq!(e.shape, vec![3 * 5, 5 + 2]);
+    assert_eq!(m.encoder_params.end, m.generative_params.start);
+    assert_eq!(m.generative_params.end, m.num_params());
+}
+
+
