@@ -10,6 +10,8 @@ use std::path::PathBuf;
 pub enum BenchCommand {
     /// Env steps/s (one thread and all threads) against raw mj_step of the same model.
     Sim(SimBenchArgs),
+    /// ms per EM step of the SALT model and achieved GFLOP/s, beside PyTorch if installed.
+    Learner(crate::cli_learn::LearnerBenchArgs),
 }
 
 #[derive(Args)]
@@ -65,7 +67,10 @@ pub struct TuneArgs {
 }
 
 pub fn bench(cmd: BenchCommand) -> Result<()> {
-    let BenchCommand::Sim(a) = cmd;
+    let a = match cmd {
+        BenchCommand::Sim(a) => a,
+        BenchCommand::Learner(a) => return crate::cli_learn::bench_learner(a),
+    };
     let envs = if a.env.is_empty() { vec!["antmaze-medium".into(), "pointmaze-medium".into()] } else { a.env };
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let mut thread_counts = vec![1];

@@ -1,6 +1,7 @@
 //! `salt`: the command-line front end (datasets, plots, benchmarks, scripted controllers).
 
 mod cli_dataset;
+mod cli_learn;
 mod cli_sim;
 mod plot;
 mod progress;
@@ -25,6 +26,8 @@ enum Command {
     /// Render pictures.
     #[command(subcommand)]
     Plot(cli_dataset::PlotCommand),
+    /// Train the SALT world model offline (EM on the ELBO) from a dataset.
+    Train(cli_learn::TrainArgs),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(cli_sim::BenchCommand),
@@ -39,6 +42,7 @@ fn main() -> ExitCode {
         Command::Demo(a) => cli_dataset::demo(a),
         Command::Dataset(c) => cli_dataset::run(c),
         Command::Plot(c) => cli_dataset::plot(c),
+        Command::Train(a) => cli_learn::train_cmd(a),
         Command::Bench(c) => cli_sim::bench(c),
         Command::Controller(c) => cli_sim::controller(c),
     };

@@ -107,3 +107,52 @@ pub fn palette(i: usize) -> RGBColor {
     ];
     P[i % P.len()]
 }
+
+/// Learning curves from `metrics.jsonl`: training and validation loss per epoch, and the policy
+/// log-likelihood, in two panels.
+pub fn learning_curve(jsonl: &Path, out: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(jsonl).with_context(|| format!("cannot read {}", jsonl.display()))?;
+    let rows: Vec<serde_json::Value> = text.lines().filter(|l| !l.trim().is_empty()).map(serde_json::from_str).collect::<std::result::Result<_, _>>()
+        .with_context(|| format!("{}: malformed metrics line", jsonl.display()))?;
+    let series = |f: &dyn Fn(&serde_json::Value) -> Option<f64>| -> Vec<(f64, f64)> {
+        rows.iter().filter_map(|r| Some((r["epoch"].as_f64()?, f(r)?))).collect()
+    };
+    let train = series(&|r| r["train_loss"].as_f64());
+    let val = series(&|r| r["val_loss"].as_f64());
+    let pol = series(&|r| r["val"]["policy"].as_f64());
+    let panels: Vec<(&str, Vec<(&str, &[(f64, f64)], RGBColor)>)> = vec![
+        ("negative ELBO per window", vec![("train", &train, BLUE), ("validation", &val, RED)]),
+        ("validation policy log-likelihood per window", vec![("log-likelihood", &pol, GREEN)]),
+    ];
+    draw_curves(&BitMapBackend::new(out, (1100, 450)).into_drawing_area(), &panels).with_context(|| format!("cannot render {}", out.display()))
+}
+
+type Panel<'a> = (&'a str, Vec<(&'a str, &'a [(f64, f64)], RGBColor)>);
+
+fn draw_curves<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, panels: &[Panel]) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow!("{e:?}");
+    root.fill(&WHITE).map_err(err)?;
+    let areas = root.split_evenly((1, panels.len()));
+    let range = |pts: &[&[(f64, f64)]]| {
+        let all: Vec<(f64, f64)> = pts.iter().flat_map(|p| p.iter().copied()).collect();
+        let (x0, x1) = (all.iter().map(|p| p.0).fold(f64::INFINITY, f64::min), all.iter().map(|p| p.0).fold(f64::NEG_INFINITY, f64::max));
+        let (y0, y1) = (all.iter().map(|p| p.1).fold(f64::INFINITY, f64::min), all.iter().map(|p| p.1).fold(f64::NEG_INFINITY, f64::max));
+        let pad = ((y1 - y0) * 0.05).max(1e-6);
+        (x0..x1.max(x0 + 1.0), (y0 - pad)..(y1 + pad))
+    };
+    for (area, (title, lines)) in areas.iter().zip(panels) {
+        let (xr, yr) = range(&lines.iter().map(|l| l.1).collect::<Vec<_>>());
+        let mut chart = ChartBuilder::on(area).caption(*title, ("sans-serif", 18)).margin(12).x_label_area_size(30).y_label_area_size(60).build_cartesian_2d(xr, yr).map_err(err)?;
+        chart.configure_mesh().x_desc("epoch").draw().map_err(err)?;
+        for &(name, pts, color) in lines {
+            chart.draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2))).map_err(err)?.label(name).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled()))).map_err(err)?;
+        }
+        chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(err)?;
+    }
+    root.present().map_err(err)?;
+    Ok(())
+}

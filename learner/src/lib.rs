@@ -1,1 +1,6 @@
-//! placeholder
+//! The SALT learner: offline EM training of the world model from a dataset.
+
+pub mod bench;
+pub mod train;
+
+pub use train::{train, EpochMetrics, TrainOptions, TrainSummary};

@@ -6,12 +6,8 @@ use super::gru::{Gru, GruCache};
 use super::linear::Linear;
 use super::mlp::{GaussianMlp, GaussianMlpCache, Mlp, MlpCache};
 use super::params::ParamLayout;
-use rand::{Rng, SeedableRng};
 
-pub fn randn(n: usize, seed: u64, scale: f32) -> Vec<f32> {
-    let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    (0..n).map(|_| r.random_range(-scale..scale)).collect()
-}
+pub use super::testdata::randn;
 
 /// Compare analytic `grad` with (extrapolated) central differences of `f` at every index (or a sample of 60).
 pub fn check(name: &str, x: &[f32], grad: &[f32], f: &mut dyn FnMut(&[f32]) -> f64, eps: f32, tol: f64) {

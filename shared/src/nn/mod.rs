@@ -9,5 +9,7 @@ pub mod mlp;
 pub mod ops;
 pub mod params;
 
+pub mod testdata;
+
 #[cfg(test)]
 pub(crate) mod gradcheck;

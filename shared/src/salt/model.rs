@@ -112,7 +112,14 @@ impl SaltModel {
         let sk = &self.skill_encoder;
         se.embed.flops(t1 * b) + se.gru.flops(t1, b) + se.head.flops((k + 1) * b)
             + sk.embed.flops(hh * k * b) + sk.gru.flops(hh, k * b) + sk.state_embed.flops(k * b) + sk.head.flops(k * b)
-            + self.prior.mlp.flops(k * b) + self.dynamics.mlp.flops(k * b) + self.segment_decoder.mlp.flops(k * hh * b)
+            + self.generative_forward_flops(b)
+    }
+
+    /// Forward FLOPs of the generative networks alone (their backward is about twice this).
+    pub fn generative_forward_flops(&self, b: usize) -> f64 {
+        let c = &self.cfg;
+        let (k, hh) = (c.segments, c.segment_len);
+        self.prior.mlp.flops(k * b) + self.dynamics.mlp.flops(k * b) + self.segment_decoder.mlp.flops(k * hh * b)
             + self.obs_decoder.mlp.flops(b) + self.score.mlp.flops(k * b) + self.policy.mlp.flops(k * hh * b)
     }
 }
@@ -138,6 +145,8 @@ pub struct ElboTerms {
     pub kl_s0: f64,
     pub kl_s: f64,
     pub kl_z: f64,
+    /// Not an ELBO term: mean squared error of the policy's mean action (per action entry).
+    pub action_mse: f64,
 }
 
 impl ElboTerms {
@@ -155,6 +164,7 @@ impl ElboTerms {
         self.kl_s0 += w * o.kl_s0;
         self.kl_s += w * o.kl_s;
         self.kl_z += w * o.kl_z;
+        self.action_mse += w * o.action_mse;
     }
     pub fn is_finite(&self) -> bool {
         self.elbo().is_finite()
@@ -398,6 +408,8 @@ impl SaltModel {
         zeroed(&mut dm, nd * a);
         zeroed(&mut ds, nd * a);
         terms.policy = gaussian_log_lik(&w.act_tm, &w.policy.head.mean, &w.policy.head.std, ll, &mut dm, &mut ds);
+        // Summed over windows like the ELBO terms: per-window mean over its steps and entries.
+        terms.action_mse = w.act_tm.iter().zip(&w.policy.head.mean).map(|(x, m)| ((x - m) as f64).powi(2)).sum::<f64>() / (t * a) as f64;
         if want_grad {
             ensure(&mut din, nd * pw);
             let gpol = &mut grads[self.policy.block.clone()];

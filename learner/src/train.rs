@@ -1,0 +1,164 @@
+//! Offline training: windows from the dataset, EM steps, per-epoch validation, metrics to
+//! JSONL/CSV, checkpoints every epoch, resume, and a NaN/inf guard that stops cleanly.
+
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::SeedableRng;
+use salt_shared::salt::checkpoint::TrainState;
+use salt_shared::salt::{Checkpoint, ElboTerms, Normalizer, SaltConfig, SaltModel, Trainer, Windows};
+use salt_shared::Dataset;
+use serde::Serialize;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    pub config: SaltConfig,
+    pub dataset: PathBuf,
+    pub out_dir: PathBuf,
+    pub resume: Option<PathBuf>,
+    /// Validation batches per epoch (each of `batch_size` windows).
+    pub val_batches: usize,
+    pub progress: bool,
+}
+
+/// One row of `metrics.jsonl` / `metrics.csv`.
+#[derive(Clone, Debug, Serialize)]
+pub struct EpochMetrics {
+    pub epoch: usize,
+    pub steps: u64,
+    pub seconds: f64,
+    pub train: ElboTerms,
+    pub train_loss: f64,
+    pub val: ElboTerms,
+    pub val_loss: f64,
+    pub e_grad_norm: f32,
+    pub m_grad_norm: f32,
+}
+
+#[derive(Clone, Debug)]
+pub struct TrainSummary {
+    pub epochs: Vec<EpochMetrics>,
+    pub checkpoint: PathBuf,
+    pub metrics_jsonl: PathBuf,
+    pub metrics_csv: PathBuf,
+    pub train_windows: usize,
+    pub val_windows: usize,
+    pub num_params: usize,
+}
+
+fn bar(total: u64, show: bool) -> ProgressBar {
+    if !show {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new(total);
+    pb.set_style(ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} steps ({per_sec}, eta {eta})").expect("static template").progress_chars("=> "));
+    pb
+}
+
+pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
+    let (ds, _) = Dataset::read(&opts.dataset)?;
+    let src = opts.dataset.display().to_string();
+    let mut config = opts.config.clone();
+    config.validate()?;
+    config.bind_data_dims(ds.obs_dim, ds.act_dim, &src)?;
+    if ds.obs_dim < config.model.goal_dim {
+        bail!("{src}: observations have {} dims, fewer than the goal's {}", ds.obs_dim, config.model.goal_dim);
+    }
+    let resumed = match &opts.resume {
+        Some(path) => {
+            let ck = Checkpoint::load(path)?;
+            if ck.config.model != config.model {
+                bail!("checkpoint {}: its model config differs from the requested one (checkpoint: {:?})", path.display(), ck.config.model);
+            }
+            Some(ck)
+        }
+        None => None,
+    };
+    let tc = config.train.clone();
+    let windows = Windows::cut(&ds, &config.model, tc.window_stride, tc.val_fraction, tc.seed, &src)?;
+    let norm = match &resumed {
+        Some(ck) => ck.norm.clone(),
+        None => Normalizer::fit(&ds, config.model.goal_dim),
+    };
+    let model = SaltModel::new(&config.model);
+    let num_params = model.num_params();
+    let (params, start_epoch, step) = match &resumed {
+        Some(ck) => (ck.params.clone(), ck.state.epoch, ck.state.step),
+        None => (model.layout.init(tc.seed), 0, 0),
+    };
+    let mut trainer = Trainer::new(model, params, tc.threads, tc.seed)?;
+    trainer.step = step;
+    if let Some(a) = resumed.as_ref().and_then(|c| c.adam.clone()) {
+        trainer.adam = a;
+    }
+    std::fs::create_dir_all(&opts.out_dir).with_context(|| format!("cannot create {}", opts.out_dir.display()))?;
+    let ck_path = opts.out_dir.join("checkpoint.safetensors");
+    let jsonl = opts.out_dir.join("metrics.jsonl");
+    let csv = opts.out_dir.join("metrics.csv");
+    let append = resumed.is_some();
+    let open = |p: &Path| std::fs::OpenOptions::new().create(true).append(append).write(true).truncate(!append).open(p).with_context(|| format!("cannot open {}", p.display()));
+    let mut jf = open(&jsonl)?;
+    let mut cf = open(&csv)?;
+    if !append {
+        writeln!(cf, "epoch,steps,seconds,train_loss,val_loss,train_rec_o0,train_rec_segment,train_score,train_policy,train_kl_s0,train_kl_s,train_kl_z,val_rec_o0,val_rec_segment,val_score,val_policy,val_kl_s0,val_kl_s,val_kl_z,val_action_mse,e_grad_norm,m_grad_norm")?;
+    }
+    let steps_per_epoch = if tc.steps_per_epoch > 0 { tc.steps_per_epoch } else { windows.train.len().div_ceil(tc.batch_size) };
+    let val_sets: Vec<Vec<usize>> = {
+        let pool = if windows.val.is_empty() { &windows.train } else { &windows.val };
+        let n = opts.val_batches.max(1);
+        (0..n).map(|i| (0..tc.batch_size).map(|j| pool[(i * tc.batch_size + j) * 7919 % pool.len()]).collect()).collect()
+    };
+    let save = |trainer: &Trainer, epoch: usize| -> Result<()> {
+        let mut info = std::collections::HashMap::new();
+        info.insert("dataset".into(), src.clone());
+        if let Some(env) = ds.metadata("env") {
+            info.insert("env".into(), env.to_string());
+        }
+        Checkpoint { config: config.clone(), norm: norm.clone(), params: trainer.params.clone(), adam: Some(trainer.adam.clone()), state: TrainState { epoch, step: trainer.step, adam_steps: vec![], info } }.save(&ck_path)
+    };
+    let mut epochs = Vec::new();
+    for epoch in start_epoch + 1..=tc.epochs {
+        let t0 = std::time::Instant::now();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(tc.seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9));
+        let pb = bar(steps_per_epoch as u64, opts.progress);
+        pb.set_message(format!("epoch {epoch}/{}", tc.epochs));
+        let mut acc = ElboTerms::default();
+        let (mut en, mut mn) = (0.0f32, 0.0f32);
+        for _ in 0..steps_per_epoch {
+            let starts = windows.sample(&mut rng, tc.batch_size);
+            let batch = windows.batch(&ds, &norm, &config.model, &starts);
+            let st = trainer.em_step(&batch, tc.lr_e, tc.lr_m, tc.grad_clip, &[]);
+            if !st.e_terms.is_finite() || !st.m_terms.is_finite() || !st.e_grad_norm.is_finite() || !st.m_grad_norm.is_finite() || trainer.params.iter().any(|p| !p.is_finite()) {
+                pb.abandon();
+                bail!(
+                    "training diverged at epoch {epoch}, step {} (loss {:.4e}, gradient norms E {:.3e} / M {:.3e}); stopped without writing it. The last good checkpoint is {} (epoch {}). Try a lower learning rate or tighter grad_clip.",
+                    trainer.step, st.m_terms.loss(), st.e_grad_norm, st.m_grad_norm, ck_path.display(), epoch - 1
+                );
+            }
+            acc.add_scaled(&st.m_terms, 1.0 / steps_per_epoch as f64);
+            en += st.e_grad_norm / steps_per_epoch as f32;
+            mn += st.m_grad_norm / steps_per_epoch as f32;
+            pb.inc(1);
+        }
+        pb.finish_and_clear();
+        let mut val = ElboTerms::default();
+        for (i, starts) in val_sets.iter().enumerate() {
+            let batch = windows.batch(&ds, &norm, &config.model, starts);
+            val.add_scaled(&trainer.evaluate(&batch, 12345 + i as u64), 1.0 / val_sets.len() as f64);
+        }
+        save(&trainer, epoch)?;
+        let m = EpochMetrics { epoch, steps: trainer.step, seconds: t0.elapsed().as_secs_f64(), train_loss: acc.loss(), train: acc, val_loss: val.loss(), val, e_grad_norm: en, m_grad_norm: mn };
+        writeln!(jf, "{}", serde_json::to_string(&m)?)?;
+        let (a, v) = (&m.train, &m.val);
+        writeln!(cf, "{},{},{:.3},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.4},{:.4}",
+            m.epoch, m.steps, m.seconds, m.train_loss, m.val_loss, a.rec_o0, a.rec_segment, a.score, a.policy, a.kl_s0, a.kl_s, a.kl_z, v.rec_o0, v.rec_segment, v.score, v.policy, v.kl_s0, v.kl_s, v.kl_z, v.action_mse, m.e_grad_norm, m.m_grad_norm)?;
+        jf.flush()?;
+        cf.flush()?;
+        if opts.progress {
+            eprintln!("epoch {epoch}: train loss {:.3}  val loss {:.3}  val policy ll {:.3}  val action mse {:.4}  ({:.1} s)", m.train_loss, m.val_loss, v.policy, v.action_mse, m.seconds);
+        }
+        epochs.push(m);
+    }
+    Ok(TrainSummary { epochs, checkpoint: ck_path, metrics_jsonl: jsonl, metrics_csv: csv, train_windows: windows.train.len(), val_windows: windows.val.len(), num_params })
+}

@@ -1,0 +1,138 @@
+//! Checkpoints in safetensors: every parameter under its PyTorch-style name, the Adam moments
+//! (`adam.m.<name>`, `adam.v.<name>`), the normalisation vectors (`norm.*`), and the config and
+//! training state as JSON in the header's metadata. Written to a temporary file and renamed, so
+//! a crash never leaves a half-written checkpoint under the final name.
+
+use super::config::SaltConfig;
+use super::data::Normalizer;
+use super::model::SaltModel;
+use crate::nn::adam::Adam;
+use anyhow::{anyhow, bail, Context, Result};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::Path;
+
+/// Where training stood when the checkpoint was written.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainState {
+    pub epoch: usize,
+    pub step: u64,
+    pub adam_steps: Vec<u64>,
+    /// Free-form provenance (dataset path, environment name, ...).
+    #[serde(default)]
+    pub info: HashMap<String, String>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Checkpoint {
+    pub config: SaltConfig,
+    pub norm: Normalizer,
+    pub params: Vec<f32>,
+    /// Adam moments, absent in weights-only checkpoints.
+    pub adam: Option<Adam>,
+    pub state: TrainState,
+}
+
+fn bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+fn floats(b: &[u8]) -> Vec<f32> {
+    b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+}
+
+impl Checkpoint {
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let model = SaltModel::new(&self.config.model);
+        if self.params.len() != model.num_params() {
+            bail!("checkpoint {}: {} parameters for a model of {}", path.display(), self.params.len(), model.num_params());
+        }
+        let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+        for e in &model.layout.entries {
+            owned.push((e.name.clone(), e.shape.clone(), bytes(&self.params[e.range()])));
+            if let Some(adam) = &self.adam {
+                owned.push((format!("adam.m.{}", e.name), e.shape.clone(), bytes(&adam.m[e.range()])));
+                owned.push((format!("adam.v.{}", e.name), e.shape.clone(), bytes(&adam.v[e.range()])));
+            }
+        }
+        let n = &self.norm;
+        for (name, v) in [("norm.obs_mean", &n.obs_mean), ("norm.obs_std", &n.obs_std), ("norm.goal_mean", &n.goal_mean), ("norm.goal_std", &n.goal_std)] {
+            owned.push((name.to_string(), vec![v.len()], bytes(v)));
+        }
+        owned.push(("norm.score_scale".into(), vec![1], bytes(&[n.score_scale])));
+        let views: Vec<(String, TensorView)> = owned
+            .iter()
+            .map(|(name, shape, b)| Ok((name.clone(), TensorView::new(Dtype::F32, shape.clone(), b)?)))
+            .collect::<Result<_>>()?;
+        let mut meta = HashMap::new();
+        meta.insert("format".to_string(), "salt-checkpoint-v1".to_string());
+        meta.insert("config".to_string(), serde_json::to_string(&self.config)?);
+        let mut state = self.state.clone();
+        state.adam_steps = self.adam.as_ref().map(|a| a.steps.clone()).unwrap_or_default();
+        meta.insert("state".to_string(), serde_json::to_string(&state)?);
+        let tmp = path.with_extension("safetensors.partial");
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        }
+        safetensors::serialize_to_file(views, Some(meta), &tmp).map_err(|e| anyhow!("cannot write {}: {e}", tmp.display()))?;
+        std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))?;
+        Ok(())
+    }
+
+    pub fn load(path: &Path) -> Result<Self> {
+        let src = path.display();
+        if !path.exists() {
+            bail!("checkpoint {src} does not exist");
+        }
+        let buf = std::fs::read(path).with_context(|| format!("cannot read checkpoint {src}"))?;
+        let (_, meta) = SafeTensors::read_metadata(&buf).map_err(|e| anyhow!("checkpoint {src}: not a safetensors file ({e})"))?;
+        let st = SafeTensors::deserialize(&buf).map_err(|e| anyhow!("checkpoint {src}: corrupt or truncated safetensors data ({e})"))?;
+        let info = meta.metadata().clone().unwrap_or_default();
+        if info.get("format").map(String::as_str) != Some("salt-checkpoint-v1") {
+            bail!("checkpoint {src}: a safetensors file, but not a SALT checkpoint (no 'format: salt-checkpoint-v1' metadata)");
+        }
+        let config: SaltConfig = serde_json::from_str(info.get("config").ok_or_else(|| anyhow!("checkpoint {src}: no config in metadata"))?)
+            .with_context(|| format!("checkpoint {src}: invalid config in metadata"))?;
+        config.validate().with_context(|| format!("checkpoint {src}"))?;
+        let state: TrainState = serde_json::from_str(info.get("state").map(String::as_str).unwrap_or("{}")).with_context(|| format!("checkpoint {src}: invalid training state"))?;
+        let model = SaltModel::new(&config.model);
+        let get = |name: &str, shape: &[usize]| -> Result<Vec<f32>> {
+            let t = st.tensor(name).map_err(|_| anyhow!("checkpoint {src}: missing tensor '{name}'"))?;
+            if t.dtype() != Dtype::F32 {
+                bail!("checkpoint {src}: tensor '{name}' is {:?}, expected F32", t.dtype());
+            }
+            if t.shape() != shape {
+                bail!("checkpoint {src}: tensor '{name}' has shape {:?}, the config implies {shape:?}", t.shape());
+            }
+            Ok(floats(t.data()))
+        };
+        let mut params = vec![0.0; model.num_params()];
+        let has_adam = st.tensor(&format!("adam.m.{}", model.layout.entries[0].name)).is_ok();
+        let mut adam = has_adam.then(|| Adam::new(model.num_params(), 2));
+        for e in &model.layout.entries {
+            params[e.range()].copy_from_slice(&get(&e.name, &e.shape)?);
+            if let Some(a) = adam.as_mut() {
+                a.m[e.range()].copy_from_slice(&get(&format!("adam.m.{}", e.name), &e.shape)?);
+                a.v[e.range()].copy_from_slice(&get(&format!("adam.v.{}", e.name), &e.shape)?);
+            }
+        }
+        if let Some(a) = adam.as_mut() {
+            if state.adam_steps.len() == a.steps.len() {
+                a.steps = state.adam_steps.clone();
+            }
+        }
+        if let Some(i) = params.iter().position(|x| !x.is_finite()) {
+            bail!("checkpoint {src}: parameter {i} is not finite");
+        }
+        let (o, g) = (config.model.obs_dim, config.model.goal_dim.min(config.model.obs_dim));
+        let norm = Normalizer {
+            obs_mean: get("norm.obs_mean", &[o])?,
+            obs_std: get("norm.obs_std", &[o])?,
+            goal_mean: get("norm.goal_mean", &[g])?,
+            goal_std: get("norm.goal_std", &[g])?,
+            score_scale: get("norm.score_scale", &[1])?[0],
+        };
+        Ok(Checkpoint { config, norm, params, adam, state })
+    }
+}

@@ -1,0 +1,119 @@
+//! From a dataset to training batches: normalisation statistics, fixed-length windows cut from
+//! episodes with a stride, a train/validation split by episode, and batch assembly.
+
+use super::config::ModelConfig;
+use super::model::Batch;
+use crate::dataset::{column_stats, Dataset};
+use anyhow::{bail, Result};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+/// Normalisation applied to model inputs; stored with the model in checkpoints.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Normalizer {
+    pub obs_mean: Vec<f32>,
+    pub obs_std: Vec<f32>,
+    /// Goals are positions: normalised with the x/y statistics of the observation (dims 0, 1).
+    pub goal_mean: Vec<f32>,
+    pub goal_std: Vec<f32>,
+    /// Score targets (negative distances) are divided by this.
+    pub score_scale: f32,
+}
+
+impl Normalizer {
+    pub fn fit(ds: &Dataset, goal_dim: usize) -> Self {
+        let (obs_mean, obs_std) = column_stats(&ds.observations, ds.obs_dim);
+        let obs_std: Vec<f32> = obs_std.iter().map(|s| s.max(1e-3)).collect();
+        let g = goal_dim.min(ds.obs_dim);
+        // A typical distance: the spread of positions.
+        let score_scale = (obs_std[..g].iter().map(|s| s * s).sum::<f32>()).sqrt().max(1e-3);
+        Normalizer { goal_mean: obs_mean[..g].to_vec(), goal_std: obs_std[..g].to_vec(), obs_mean, obs_std, score_scale }
+    }
+    pub fn obs(&self, raw: &[f32], out: &mut [f32]) {
+        for (i, (o, r)) in out.iter_mut().zip(raw).enumerate() {
+            *o = (r - self.obs_mean[i]) / self.obs_std[i];
+        }
+    }
+    pub fn goal(&self, raw: &[f32], out: &mut [f32]) {
+        for (i, (o, r)) in out.iter_mut().zip(raw).enumerate() {
+            *o = (r - self.goal_mean[i]) / self.goal_std[i];
+        }
+    }
+    /// Normalised score target for an agent at `xy` and a goal `g`: -||xy - g|| / scale.
+    pub fn score(&self, xy: &[f32], g: &[f32]) -> f32 {
+        -xy.iter().zip(g).map(|(a, b)| (a - b) * (a - b)).sum::<f32>().sqrt() / self.score_scale
+    }
+}
+
+/// Start indices (into the dataset's flat arrays) of all windows, split by episode.
+#[derive(Clone, Debug)]
+pub struct Windows {
+    pub train: Vec<usize>,
+    pub val: Vec<usize>,
+    /// For each window start, the index where its episode ends (exclusive): hindsight goals.
+    episode_end: Vec<(usize, usize)>,
+}
+
+impl Windows {
+    pub fn cut(ds: &Dataset, cfg: &ModelConfig, stride: usize, val_fraction: f64, seed: u64, source: &str) -> Result<Self> {
+        let need = cfg.window() + 1;
+        let mut eps: Vec<std::ops::Range<usize>> = ds.episodes().into_iter().filter(|r| r.len() >= need).collect();
+        if eps.is_empty() {
+            bail!("{source}: no episode has the {need} steps one window needs (K*H + 1 with K = {}, H = {})", cfg.segments, cfg.segment_len);
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        eps.shuffle(&mut rng);
+        let n_val = if eps.len() > 1 { ((eps.len() as f64 * val_fraction).round() as usize).min(eps.len() - 1) } else { 0 };
+        let (mut train, mut val, mut episode_end) = (vec![], vec![], vec![]);
+        for (i, r) in eps.iter().enumerate() {
+            let dst = if i < n_val { &mut val } else { &mut train };
+            let mut s = r.start;
+            while s + need <= r.end {
+                dst.push(s);
+                episode_end.push((s, r.end));
+                s += stride;
+            }
+        }
+        episode_end.sort_unstable();
+        Ok(Windows { train, val, episode_end })
+    }
+
+    fn episode_end(&self, start: usize) -> usize {
+        let i = self.episode_end.partition_point(|&(s, _)| s <= start) - 1;
+        self.episode_end[i].1
+    }
+
+    /// Assemble the windows starting at `starts` into a normalised batch.
+    pub fn batch(&self, ds: &Dataset, norm: &Normalizer, cfg: &ModelConfig, starts: &[usize]) -> Batch {
+        let (t, o, a, g, k, hh) = (cfg.window(), cfg.obs_dim, cfg.act_dim, cfg.goal_dim, cfg.segments, cfg.segment_len);
+        let b = starts.len();
+        let mut batch = Batch { size: b, obs: vec![0.0; b * (t + 1) * o], act: vec![0.0; b * t * a], goal: vec![0.0; b * g], score: vec![0.0; b * k] };
+        for (bi, &s) in starts.iter().enumerate() {
+            for ti in 0..=t {
+                let dst = (bi * (t + 1) + ti) * o;
+                norm.obs(ds.observation(s + ti), &mut batch.obs[dst..dst + o]);
+            }
+            for ti in 0..t {
+                let dst = (bi * t + ti) * a;
+                batch.act[dst..dst + a].copy_from_slice(ds.action(s + ti));
+            }
+            // The goal the data was collected for; without goals, the episode's final position.
+            let goal: Vec<f32> = match ds.goal(s) {
+                Some(gv) => gv[..g].to_vec(),
+                None => ds.observation(self.episode_end(s) - 1)[..g].to_vec(),
+            };
+            norm.goal(&goal, &mut batch.goal[bi * g..(bi + 1) * g]);
+            for ki in 0..k {
+                let xy = &ds.observation(s + (ki + 1) * hh)[..g];
+                batch.score[bi * k + ki] = norm.score(xy, &goal);
+            }
+        }
+        batch
+    }
+
+    /// A random training batch.
+    pub fn sample(&self, rng: &mut impl Rng, size: usize) -> Vec<usize> {
+        (0..size).map(|_| self.train[rng.random_range(0..self.train.len())]).collect()
+    }
+}

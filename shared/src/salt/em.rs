@@ -1,0 +1,154 @@
+//! The EM training step of section 2.1 on the flat parameter buffer, with the batch split across
+//! threads (each shard has its own activations and gradient buffer; gradients are summed).
+//!
+//! E-step: a full forward/backward pass, then Adam (lr_E) on the encoder group only.
+//! M-step: a fresh forward pass with the updated encoders, backward through the generative
+//! networks only (the encoders are held fixed), then Adam (lr_M) on the generative group.
+
+use super::model::{Batch, ElboTerms, Pass, SaltModel, Workspace};
+use crate::nn::adam::{clip_grad_norm, Adam};
+use anyhow::Result;
+use rayon::prelude::*;
+use std::ops::Range;
+
+pub const GROUP_E: usize = 0;
+pub const GROUP_M: usize = 1;
+
+/// What one EM step measured (terms are per-window averages).
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct EmStats {
+    pub e_terms: ElboTerms,
+    pub m_terms: ElboTerms,
+    pub e_grad_norm: f32,
+    pub m_grad_norm: f32,
+}
+
+pub struct Trainer {
+    pub model: SaltModel,
+    pub params: Vec<f32>,
+    pub adam: Adam,
+    /// Adam steps taken and batches seen; seeds the reparameterisation noise.
+    pub step: u64,
+    pub seed: u64,
+    grads: Vec<f32>,
+    shard_grads: Vec<Vec<f32>>,
+    workspaces: Vec<Workspace>,
+    pool: rayon::ThreadPool,
+}
+
+impl Trainer {
+    pub fn new(model: SaltModel, params: Vec<f32>, threads: usize, seed: u64) -> Result<Self> {
+        let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
+        let n = model.num_params();
+        assert_eq!(params.len(), n, "parameter buffer does not match the model layout");
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
+        Ok(Trainer {
+            adam: Adam::new(n, 2),
+            params,
+            step: 0,
+            seed,
+            grads: vec![0.0; n],
+            shard_grads: (0..threads).map(|_| vec![0.0; n]).collect(),
+            workspaces: (0..threads).map(|_| Workspace::default()).collect(),
+            pool,
+            model,
+        })
+    }
+
+    pub fn threads(&self) -> usize {
+        self.workspaces.len()
+    }
+
+    /// One sharded pass; gradients (of the mean negative ELBO) summed into `self.grads[range]`.
+    fn pass(&mut self, batch: &Batch, pass: Pass, seed: u64, range: Range<usize>) -> ElboTerms {
+        let shards = batch.split(self.threads());
+        let scale = 1.0 / batch.size as f32;
+        let model = &self.model;
+        let params = &self.params;
+        let terms: Vec<ElboTerms> = self.pool.install(|| {
+            self.workspaces
+                .par_iter_mut()
+                .zip(self.shard_grads.par_iter_mut())
+                .zip(shards.par_iter().enumerate())
+                .map(|((w, g), (i, shard))| {
+                    if shard.size == 0 {
+                        return ElboTerms::default();
+                    }
+                    if pass != Pass::Evaluate {
+                        g[range.clone()].fill(0.0);
+                    }
+                    model.elbo_shard(params, shard, seed.wrapping_mul(1_000_003).wrapping_add(i as u64), pass, scale, g, w)
+                })
+                .collect()
+        });
+        if pass != Pass::Evaluate {
+            let g = &mut self.grads[range.clone()];
+            g.copy_from_slice(&self.shard_grads[0][range.clone()]);
+            for sg in &self.shard_grads[1..] {
+                g.iter_mut().zip(&sg[range.clone()]).for_each(|(a, b)| *a += b);
+            }
+        }
+        let mut total = ElboTerms::default();
+        for t in &terms {
+            total.add_scaled(t, 1.0 / batch.size as f64);
+        }
+        total
+    }
+
+    /// One E-step and one M-step on `batch`. `update_m = false` skips the M-step (encoder-only
+    /// finetuning); `frozen` parameter ranges (e.g. the score model online) are not updated.
+    pub fn em_step(&mut self, batch: &Batch, lr_e: f32, lr_m: f32, clip: f32, frozen: &[Range<usize>]) -> EmStats {
+        let base = self.seed.wrapping_add(self.step.wrapping_mul(2));
+        let enc = self.model.encoder_params.clone();
+        let gen = self.model.generative_params.clone();
+        let all = 0..self.model.num_params();
+        let e_terms = self.pass(batch, Pass::Full, base, all);
+        let e_grad_norm = if clip > 0.0 { clip_grad_norm(&mut self.grads, enc.clone(), clip) } else { crate::nn::adam::grad_norm(&self.grads, enc.clone()) };
+        self.adam.step(GROUP_E, enc, &mut self.params, &self.grads, lr_e);
+        let m_terms = self.pass(batch, Pass::Generative, base + 1, gen.clone());
+        for r in frozen {
+            self.grads[r.clone()].fill(0.0);
+        }
+        let m_grad_norm = if clip > 0.0 { clip_grad_norm(&mut self.grads, gen.clone(), clip) } else { crate::nn::adam::grad_norm(&self.grads, gen.clone()) };
+        let saved: Vec<(Range<usize>, Vec<f32>)> = frozen.iter().map(|r| (r.clone(), self.params[r.clone()].to_vec())).collect();
+        self.adam.step(GROUP_M, gen, &mut self.params, &self.grads, lr_m);
+        // Adam moves parameters with zero gradient through its momentum: restore frozen ones.
+        for (r, v) in saved {
+            self.params[r].copy_from_slice(&v);
+        }
+        self.step += 1;
+        EmStats { e_terms, m_terms, e_grad_norm, m_grad_norm }
+    }
+
+    /// ELBO terms without gradients (validation); fixed noise seed so epochs compare.
+    pub fn evaluate(&mut self, batch: &Batch, seed: u64) -> ElboTerms {
+        self.pass(batch, Pass::Evaluate, seed, 0..0)
+    }
+}
+
+impl Batch {
+    /// Split into `n` contiguous shards (some may be empty when `size < n`).
+    pub fn split(&self, n: usize) -> Vec<Batch> {
+        let per = self.size.div_ceil(n.max(1));
+        let (o, a, g, s) = (self.obs.len() / self.size.max(1), self.act.len() / self.size.max(1), self.goal.len() / self.size.max(1), self.score.len() / self.size.max(1));
+        (0..n)
+            .map(|i| {
+                let (lo, hi) = ((i * per).min(self.size), ((i + 1) * per).min(self.size));
+                Batch { size: hi - lo, obs: self.obs[lo * o..hi * o].to_vec(), act: self.act[lo * a..hi * a].to_vec(), goal: self.goal[lo * g..hi * g].to_vec(), score: self.score[lo * s..hi * s].to_vec() }
+            })
+            .collect()
+    }
+}
+
+impl Trainer {
+    /// A joint step: one full forward/backward and Adam on every parameter at `lr` (what a plain
+    /// framework training loop does; used to compare against PyTorch's step).
+    pub fn joint_step(&mut self, batch: &Batch, lr: f32) -> ElboTerms {
+        let all = 0..self.model.num_params();
+        let seed = self.seed.wrapping_add(self.step.wrapping_mul(2));
+        let terms = self.pass(batch, Pass::Full, seed, all.clone());
+        self.adam.step(GROUP_E, all, &mut self.params, &self.grads, lr);
+        self.step += 1;
+        terms
+    }
+}

@@ -1,0 +1,93 @@
+//! `salt train` and `salt bench learner`.
+
+use crate::plot;
+use anyhow::Result;
+use clap::Args;
+use salt_learner::{bench, train, TrainOptions};
+use salt_shared::salt::SaltConfig;
+use std::path::PathBuf;
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// A preset (paper, small, tiny) or a TOML file (may start from `preset = "..."`).
+    #[arg(long, default_value = "small")]
+    pub config: String,
+    #[arg(long)]
+    pub dataset: PathBuf,
+    #[arg(long, default_value = "runs/train")]
+    pub out: PathBuf,
+    /// Resume from a checkpoint (weights, Adam state, normalisation, epoch counter).
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    #[arg(long)]
+    pub steps_per_epoch: Option<usize>,
+    #[arg(long)]
+    pub threads: Option<usize>,
+    #[arg(long, default_value_t = 4)]
+    pub val_batches: usize,
+}
+
+#[derive(Args)]
+pub struct LearnerBenchArgs {
+    #[arg(long, default_value = "paper")]
+    pub preset: String,
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    #[arg(long, default_value_t = 5)]
+    pub repeats: usize,
+    /// Also time the same model in PyTorch (bench/torch_salt.py) if python3 can import torch.
+    #[arg(long, default_value = "python3")]
+    pub python: String,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn train_cmd(a: TrainArgs) -> Result<()> {
+    let mut config = SaltConfig::resolve(&a.config)?;
+    if let Some(e) = a.epochs {
+        config.train.epochs = e;
+    }
+    if let Some(s) = a.steps_per_epoch {
+        config.train.steps_per_epoch = s;
+    }
+    if let Some(t) = a.threads {
+        config.train.threads = t;
+    }
+    let opts = TrainOptions { config, dataset: a.dataset, out_dir: a.out.clone(), resume: a.resume, val_batches: a.val_batches, progress: true };
+    let s = train(&opts)?;
+    eprintln!("{} parameters, {} training / {} validation windows", s.num_params, s.train_windows, s.val_windows);
+    plot::learning_curve(&s.metrics_jsonl, &a.out.join("learning_curve.png"))?;
+    eprintln!("wrote {}, {}, {} and {}", s.checkpoint.display(), s.metrics_jsonl.display(), s.metrics_csv.display(), a.out.join("learning_curve.png").display());
+    Ok(())
+}
+
+pub fn bench_learner(a: LearnerBenchArgs) -> Result<()> {
+    let mut r = bench::bench(&a.preset, 29, 8, a.threads, a.repeats)?;
+    let torch = std::process::Command::new(&a.python)
+        .args(["bench/torch_salt.py", "--preset", &a.preset, "--threads", &r.threads.to_string(), "--repeats", &a.repeats.to_string()])
+        .output();
+    if let Ok(out) = torch {
+        if out.status.success() {
+            if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&out.stdout) {
+                r.torch_ms_per_step = v["ms_per_step"].as_f64();
+                r.torch_ms_per_full_pass = v["ms_per_full_pass"].as_f64();
+            }
+        } else if !a.json {
+            eprintln!("(PyTorch comparison skipped: {})", String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or(""));
+        }
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        println!("preset {} ({} parameters), B={} windows of T={}, {} threads", r.preset, r.params, r.batch, r.window, r.threads);
+        println!("  EM step (E + M pass):    {:8.1} ms  {:6.1} GFLOP/s  ({:.1} GFLOP)", r.ms_per_step, r.gflops, r.gflop_per_step);
+        println!("  joint fwd+bwd+Adam pass: {:8.1} ms  {:6.1} GFLOP/s", r.ms_per_full_pass, r.full_pass_gflops);
+        match (r.torch_ms_per_step, r.torch_ms_per_full_pass) {
+            (Some(t), Some(tf)) => println!("  PyTorch: EM step {t:.1} ms (ratio {:.2}), joint pass {tf:.1} ms (ratio {:.2})", r.ms_per_step / t, r.ms_per_full_pass / tf),
+            _ => println!("  PyTorch: not available"),
+        }
+    }
+    Ok(())
+}
