@@ -1,0 +1,159 @@
+//! Offline training on generated data: the loss falls, the trained policy imitates held-out
+//! actions better than an untrained one, checkpoints round-trip and resume, bad inputs fail clearly.
+
+use salt_learner::{train, TrainOptions};
+use salt_shared::salt::{Checkpoint, SaltConfig, SaltModel, Trainer, Windows};
+use salt_shared::Dataset;
+use salt_sim::collect::{generate, DatasetKind, GenerateOptions};
+use salt_sim::{EnvConfig, EnvModel};
+use std::path::{Path, PathBuf};
+
+fn dataset(env: &str, episodes: usize, steps: usize, dir: &Path) -> PathBuf {
+    let mut cfg = EnvConfig::preset(env).unwrap();
+    cfg.max_episode_steps = steps;
+    let model = EnvModel::new(cfg).unwrap();
+    let opts = GenerateOptions { kind: DatasetKind::Diverse, episodes, workers: 2, seed: 1, action_noise: 0.1 };
+    let (ds, _) = generate(&model, &opts, |_| {}).unwrap();
+    let path = dir.join(format!("{env}.hdf5"));
+    ds.write_d4rl(&path).unwrap();
+    path
+}
+
+fn tiny(epochs: usize, steps: usize) -> SaltConfig {
+    let mut c = SaltConfig::preset("tiny").unwrap();
+    c.train.epochs = epochs;
+    c.train.steps_per_epoch = steps;
+    c.train.batch_size = 16;
+    c.train.threads = 2;
+    c
+}
+
+/// Validation policy log-likelihood and action MSE of a parameter vector on held-out windows.
+fn policy_fit(ck: &Checkpoint, params: &[f32], data: &Path) -> (f64, f64) {
+    let (ds, _) = Dataset::read(data).unwrap();
+    let t = &ck.config.train;
+    let w = Windows::cut(&ds, &ck.config.model, t.window_stride, t.val_fraction, t.seed, "test").unwrap();
+    let mut tr = Trainer::new(SaltModel::new(&ck.config.model), params.to_vec(), 1, 0).unwrap();
+    let batch = w.batch(&ds, &ck.norm, &ck.config.model, &w.val[..w.val.len().min(64)]);
+    let e = tr.evaluate(&batch, 5);
+    (e.policy, e.action_mse)
+}
+
+fn learns_on(env: &str, episodes: usize, steps: usize) {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(env, episodes, steps, dir.path());
+    let out = dir.path().join("run");
+    let s = train(&TrainOptions { config: tiny(4, 40), dataset: data.clone(), out_dir: out.clone(), resume: None, val_batches: 2, progress: false }).unwrap();
+    let first = &s.epochs[0];
+    let last = s.epochs.last().unwrap();
+    assert!(last.val_loss < first.val_loss, "{env}: validation loss did not fall: {} -> {}", first.val_loss, last.val_loss);
+    assert!(last.train_loss < first.train_loss, "{env}: training loss did not fall");
+    let ck = Checkpoint::load(&s.checkpoint).unwrap();
+    let untrained = SaltModel::new(&ck.config.model).layout.init(ck.config.train.seed);
+    let (ll0, mse0) = policy_fit(&ck, &untrained, &data);
+    let (ll1, mse1) = policy_fit(&ck, &ck.params, &data);
+    assert!(ll1 > ll0 && mse1 < mse0, "{env}: trained policy should fit held-out actions better: ll {ll0:.2} -> {ll1:.2}, mse {mse0:.4} -> {mse1:.4}");
+    eprintln!("{env}: val loss {:.2} -> {:.2}; held-out policy ll {ll0:.2} -> {ll1:.2}, action mse {mse0:.4} -> {mse1:.4}", first.val_loss, last.val_loss);
+    // Metrics files have one row per epoch (plus the CSV header).
+    assert_eq!(std::fs::read_to_string(&s.metrics_jsonl).unwrap().lines().count(), 4);
+    assert_eq!(std::fs::read_to_string(&s.metrics_csv).unwrap().lines().count(), 5);
+}
+
+#[test]
+fn loss_falls_and_policy_improves_on_pointmaze() {
+    learns_on("pointmaze-medium", 24, 200);
+}
+
+#[test]
+fn loss_falls_and_policy_improves_on_antmaze() {
+    learns_on("antmaze-umaze", 8, 300);
+}
+
+#[test]
+fn checkpoints_round_trip_and_training_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset("pointmaze-umaze", 8, 120, dir.path());
+    let out = dir.path().join("run");
+    let s = train(&TrainOptions { config: tiny(2, 5), dataset: data.clone(), out_dir: out.clone(), resume: None, val_batches: 1, progress: false }).unwrap();
+    let ck = Checkpoint::load(&s.checkpoint).unwrap();
+    assert_eq!(ck.state.epoch, 2);
+    assert_eq!(ck.state.step, 10);
+    assert_eq!(ck.config.model.obs_dim, 4);
+    let adam = ck.adam.as_ref().expect("Adam state saved");
+    assert_eq!(adam.steps, vec![10, 10]);
+    let again = dir.path().join("copy.safetensors");
+    ck.save(&again).unwrap();
+    assert_eq!(Checkpoint::load(&again).unwrap(), ck);
+    // Resume for two more epochs: counters continue, metrics are appended.
+    let s2 = train(&TrainOptions { config: tiny(4, 5), dataset: data, out_dir: out, resume: Some(s.checkpoint.clone()), val_batches: 1, progress: false }).unwrap();
+    assert_eq!(s2.epochs.iter().map(|e| e.epoch).collect::<Vec<_>>(), vec![3, 4]);
+    let ck2 = Checkpoint::load(&s2.checkpoint).unwrap();
+    assert_eq!((ck2.state.epoch, ck2.state.step), (4, 20));
+    assert_ne!(ck2.params, ck.params);
+    assert_eq!(std::fs::read_to_string(&s2.metrics_jsonl).unwrap().lines().count(), 4);
+}
+
+#[test]
+fn divergence_stops_training_and_keeps_the_last_good_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset("pointmaze-umaze", 8, 120, dir.path());
+    let out = dir.path().join("run");
+    let mut cfg = tiny(1, 3);
+    train(&TrainOptions { config: cfg.clone(), dataset: data.clone(), out_dir: out.clone(), resume: None, val_batches: 1, progress: false }).unwrap();
+    let good = Checkpoint::load(&out.join("checkpoint.safetensors")).unwrap();
+    cfg.train.epochs = 3;
+    cfg.train.lr_e = 1e30;
+    cfg.train.lr_m = 1e30;
+    cfg.train.grad_clip = 0.0;
+    let err = train(&TrainOptions { config: cfg, dataset: data, out_dir: out.clone(), resume: Some(out.join("checkpoint.safetensors")), val_batches: 1, progress: false }).unwrap_err().to_string();
+    assert!(err.contains("diverged") && err.contains("last good checkpoint"), "{err}");
+    let after = Checkpoint::load(&out.join("checkpoint.safetensors")).unwrap();
+    assert!(after.params.iter().all(|p| p.is_finite()));
+    assert!(after.state.epoch >= good.state.epoch);
+}
+
+#[test]
+fn bad_inputs_name_the_file_and_the_problem() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset("pointmaze-umaze", 4, 120, dir.path());
+    // Dataset dimensions that do not fit the config.
+    let mut cfg = tiny(1, 1);
+    cfg.model.obs_dim = 29;
+    let err = train(&TrainOptions { config: cfg, dataset: data.clone(), out_dir: dir.path().join("x"), resume: None, val_batches: 1, progress: false }).unwrap_err().to_string();
+    assert!(err.contains("pointmaze-umaze.hdf5") && err.contains("obs_dim = 4") && err.contains("obs_dim = 29"), "{err}");
+    // Episodes too short for a window.
+    let short = dataset("antmaze-umaze", 2, 30, dir.path());
+    let err = train(&TrainOptions { config: tiny(1, 1), dataset: short, out_dir: dir.path().join("y"), resume: None, val_batches: 1, progress: false }).unwrap_err().to_string();
+    assert!(err.contains("antmaze-umaze.hdf5") && err.contains("41 steps"), "{err}");
+    // Foreign and truncated checkpoints.
+    let foreign = dir.path().join("foreign.safetensors");
+    std::fs::write(&foreign, b"definitely not safetensors").unwrap();
+    let err = format!("{:#}", Checkpoint::load(&foreign).unwrap_err());
+    assert!(err.contains("foreign.safetensors") && err.contains("not a safetensors file"), "{err}");
+    let s = train(&TrainOptions { config: tiny(1, 1), dataset: data, out_dir: dir.path().join("z"), resume: None, val_batches: 1, progress: false }).unwrap();
+    let bytes = std::fs::read(&s.checkpoint).unwrap();
+    let cut = dir.path().join("truncated.safetensors");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let err = format!("{:#}", Checkpoint::load(&cut).unwrap_err());
+    assert!(err.contains("truncated.safetensors") && (err.contains("truncated") || err.contains("corrupt")), "{err}");
+    let missing = dir.path().join("none.safetensors");
+    let err = format!("{:#}", Checkpoint::load(&missing).unwrap_err());
+    assert!(err.contains("none.safetensors") && err.contains("does not exist"), "{err}");
+}
+
+#[test]
+fn config_files_are_checked() {
+    let dir = tempfile::tempdir().unwrap();
+    let ok = dir.path().join("ok.toml");
+    std::fs::write(&ok, "preset = \"paper\"\n[train]\nepochs = 7\n").unwrap();
+    let c = SaltConfig::from_toml_file(&ok).unwrap();
+    assert_eq!((c.train.epochs, c.model.hidden, c.model.skill_dim), (7, 256, 256));
+    let missing = dir.path().join("missing.toml");
+    std::fs::write(&missing, "[model]\nhidden = 8\n[train]\nepochs = 1\n").unwrap();
+    let err = format!("{:#}", SaltConfig::from_toml_file(&missing).unwrap_err());
+    assert!(err.contains("missing.toml") && err.contains("missing field"), "{err}");
+    let typo = dir.path().join("typo.toml");
+    std::fs::write(&typo, "preset = \"small\"\n[model]\nhiden = 8\n").unwrap();
+    let err = format!("{:#}", SaltConfig::from_toml_file(&typo).unwrap_err());
+    assert!(err.contains("typo.toml") && err.contains("hiden"), "{err}");
+}
