@@ -8,7 +8,8 @@
 //! r = σ(x W_ir + b_ir + h W_hr + b_hr);  z = σ(x W_iz + b_iz + h W_hz + b_hz)
 //! n = tanh(x W_in + b_in + r ⊙ (h W_hn + b_hn));  h' = (1 - z) ⊙ n + z ⊙ h
 
-use super::ops::{add_colsum, ensure, sgemm, sigmoid};
+use super::kernels::{gru_step_backward, gru_step_forward, StepBackward, StepForward};
+use super::ops::{add_colsum, ensure, sgemm};
 use super::params::ParamLayout;
 use std::ops::Range;
 
@@ -89,31 +90,21 @@ impl GruLayer {
             for b in 0..batch {
                 c.hp[b * 3 * h..(b + 1) * 3 * h].copy_from_slice(b_hh);
             }
-            let prev: &[f32] = if s == 0 {
-                &c.h0
-            } else {
-                let pt = self.time(s - 1, steps);
-                &c.out[pt * batch * h..(pt + 1) * batch * h]
-            };
+            let cur = t * batch * h..(t + 1) * batch * h;
+            let prev_t = (s > 0).then(|| self.time(s - 1, steps));
+            let (out_t, prev) = step_rows(&mut c.out, &c.h0, cur.clone(), prev_t, batch * h);
             sgemm(batch, 3 * h, h, 1.0, prev, false, &p[self.w_hh.clone()], true, 1.0, &mut c.hp);
-            let base = t * batch * h;
-            for b in 0..batch {
-                let xp = &c.xp[(t * batch + b) * 3 * h..(t * batch + b + 1) * 3 * h];
-                let hp = &c.hp[b * 3 * h..(b + 1) * 3 * h];
-                for j in 0..h {
-                    let i = base + b * h + j;
-                    let hprev = if s == 0 { c.h0[b * h + j] } else { c.out[self.time(s - 1, steps) * batch * h + b * h + j] };
-                    let r = sigmoid(xp[j] + hp[j]);
-                    let z = sigmoid(xp[h + j] + hp[h + j]);
-                    let hn = hp[2 * h + j];
-                    let n = (xp[2 * h + j] + r * hn).tanh();
-                    c.r[i] = r;
-                    c.z[i] = z;
-                    c.n[i] = n;
-                    c.hn[i] = hn;
-                    c.out[i] = (1.0 - z) * n + z * hprev;
-                }
-            }
+            gru_step_forward(StepForward {
+                hid: h,
+                xp: &c.xp[t * batch * 3 * h..(t + 1) * batch * 3 * h],
+                hp: &c.hp,
+                prev,
+                r: &mut c.r[cur.clone()],
+                z: &mut c.z[cur.clone()],
+                n: &mut c.n[cur.clone()],
+                hn: &mut c.hn[cur],
+                out: out_t,
+            });
         }
     }
 
@@ -129,30 +120,28 @@ impl GruLayer {
         c.dh.fill(0.0);
         for s in (0..steps).rev() {
             let t = self.time(s, steps);
-            for b in 0..batch {
-                for j in 0..h {
-                    let i = (t * batch + b) * h + j;
-                    let dh = c.dh[b * h + j] + dout[i];
-                    let hprev = if s == 0 { c.h0[b * h + j] } else { c.out[self.time(s - 1, steps) * batch * h + b * h + j] };
-                    let (r, z, n, hn) = (c.r[i], c.z[i], c.n[i], c.hn[i]);
-                    let dn = dh * (1.0 - z);
-                    let dz = dh * (hprev - n);
-                    let dnp = dn * (1.0 - n * n);
-                    let drp = dnp * hn * r * (1.0 - r);
-                    let dzp = dz * z * (1.0 - z);
-                    let o = (t * batch + b) * 3 * h;
-                    c.dxp[o + j] = drp;
-                    c.dxp[o + h + j] = dzp;
-                    c.dxp[o + 2 * h + j] = dnp;
-                    c.dhp[o + j] = drp;
-                    c.dhp[o + h + j] = dzp;
-                    c.dhp[o + 2 * h + j] = dnp * r;
-                    // Direct path h' = ... + z * h; the recurrent-product path is added below.
-                    c.dh[b * h + j] = dh * z;
+            let cur = t * batch * h..(t + 1) * batch * h;
+            let prev: &[f32] = match s {
+                0 => &c.h0,
+                _ => {
+                    let pt = self.time(s - 1, steps);
+                    &c.out[pt * batch * h..(pt + 1) * batch * h]
                 }
-            }
-            let o = t * batch * 3 * h;
-            sgemm(batch, h, 3 * h, 1.0, &c.dhp[o..o + batch * 3 * h], false, &p[self.w_hh.clone()], false, 1.0, &mut c.dh);
+            };
+            let gates = t * batch * 3 * h..(t + 1) * batch * 3 * h;
+            gru_step_backward(StepBackward {
+                hid: h,
+                dout: &dout[cur.clone()],
+                prev,
+                r: &c.r[cur.clone()],
+                z: &c.z[cur.clone()],
+                n: &c.n[cur.clone()],
+                hn: &c.hn[cur],
+                dh: &mut c.dh,
+                dxp: &mut c.dxp[gates.clone()],
+                dhp: &mut c.dhp[gates.clone()],
+            });
+            sgemm(batch, h, 3 * h, 1.0, &c.dhp[gates], false, &p[self.w_hh.clone()], false, 1.0, &mut c.dh);
         }
         // dW_hh = sum_t dhp_t^T h_{t-1}: the previous states of all steps but the first are rows
         // of `out` shifted by one step, so this is one GEMM (plus the h0 term).
@@ -167,6 +156,24 @@ impl GruLayer {
         add_colsum(&c.dxp, rows, 3 * h, &mut g[self.b_ih.clone()]);
         if let Some(dx) = dx {
             sgemm(rows, self.inp, 3 * h, 1.0, &c.dxp, false, &p[self.w_ih.clone()], false, 0.0, dx);
+        }
+    }
+}
+
+/// The output rows of step `cur` (mutable) and the state they start from: the rows of step
+/// `prev_t` of the same buffer, or `h0` on the first step. The two row blocks never overlap.
+fn step_rows<'a>(out: &'a mut [f32], h0: &'a [f32], cur: Range<usize>, prev_t: Option<usize>, block: usize) -> (&'a mut [f32], &'a [f32]) {
+    match prev_t {
+        None => (&mut out[cur], h0),
+        Some(pt) => {
+            let p = pt * block;
+            if p < cur.start {
+                let (lo, hi) = out.split_at_mut(cur.start);
+                (&mut hi[..block], &lo[p..p + block])
+            } else {
+                let (lo, hi) = out.split_at_mut(p);
+                (&mut lo[cur], &hi[..block])
+            }
         }
     }
 }

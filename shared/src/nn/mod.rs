@@ -4,6 +4,7 @@
 pub mod adam;
 pub mod dist;
 pub mod gru;
+pub mod kernels;
 pub mod linear;
 pub mod mlp;
 pub mod ops;

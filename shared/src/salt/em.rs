@@ -33,6 +33,7 @@ pub struct Trainer {
     grads: Vec<f32>,
     shard_grads: Vec<Vec<f32>>,
     workspaces: Vec<Workspace>,
+    shards: Vec<Batch>,
     pool: rayon::ThreadPool,
 }
 
@@ -50,6 +51,7 @@ impl Trainer {
             grads: vec![0.0; n],
             shard_grads: (0..threads).map(|_| vec![0.0; n]).collect(),
             workspaces: (0..threads).map(|_| Workspace::default()).collect(),
+            shards: Vec::new(),
             pool,
             model,
         })
@@ -61,7 +63,8 @@ impl Trainer {
 
     /// One sharded pass; gradients (of the mean negative ELBO) summed into `self.grads[range]`.
     fn pass(&mut self, batch: &Batch, pass: Pass, seed: u64, range: Range<usize>) -> ElboTerms {
-        let shards = batch.split(self.threads());
+        let mut shards = std::mem::take(&mut self.shards);
+        batch.split_into(self.threads(), &mut shards);
         let scale = 1.0 / batch.size as f32;
         let model = &self.model;
         let params = &self.params;
@@ -88,6 +91,7 @@ impl Trainer {
                 g.iter_mut().zip(&sg[range.clone()]).for_each(|(a, b)| *a += b);
             }
         }
+        self.shards = shards;
         let mut total = ElboTerms::default();
         for t in &terms {
             total.add_scaled(t, 1.0 / batch.size as f64);
@@ -127,16 +131,21 @@ impl Trainer {
 }
 
 impl Batch {
-    /// Split into `n` contiguous shards (some may be empty when `size < n`).
-    pub fn split(&self, n: usize) -> Vec<Batch> {
+    /// Split into `n` contiguous shards (some may be empty when `size < n`), reusing the shards'
+    /// buffers so that a training step does not allocate.
+    pub fn split_into(&self, n: usize, shards: &mut Vec<Batch>) {
         let per = self.size.div_ceil(n.max(1));
-        let (o, a, g, s) = (self.obs.len() / self.size.max(1), self.act.len() / self.size.max(1), self.goal.len() / self.size.max(1), self.score.len() / self.size.max(1));
-        (0..n)
-            .map(|i| {
-                let (lo, hi) = ((i * per).min(self.size), ((i + 1) * per).min(self.size));
-                Batch { size: hi - lo, obs: self.obs[lo * o..hi * o].to_vec(), act: self.act[lo * a..hi * a].to_vec(), goal: self.goal[lo * g..hi * g].to_vec(), score: self.score[lo * s..hi * s].to_vec() }
-            })
-            .collect()
+        let width = |v: &Vec<f32>| v.len() / self.size.max(1);
+        let (o, a, g, s) = (width(&self.obs), width(&self.act), width(&self.goal), width(&self.score));
+        shards.resize_with(n, Batch::default);
+        for (i, sh) in shards.iter_mut().enumerate() {
+            let (lo, hi) = ((i * per).min(self.size), ((i + 1) * per).min(self.size));
+            sh.size = hi - lo;
+            for (dst, src, w) in [(&mut sh.obs, &self.obs, o), (&mut sh.act, &self.act, a), (&mut sh.goal, &self.goal, g), (&mut sh.score, &self.score, s)] {
+                dst.clear();
+                dst.extend_from_slice(&src[lo * w..hi * w]);
+            }
+        }
     }
 }
 

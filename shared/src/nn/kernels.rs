@@ -1,0 +1,166 @@
+//! Fused elementwise kernels of the GRU time loop. Written as plain slice loops over a whole time
+//! step so that LLVM vectorises them; compiled twice, for the baseline target and for AVX2+FMA,
+//! and picked at run time (binaries stay portable). `tanh` is a rational approximation (max abs
+//! error ~1e-7 on f32, see the test), which unlike libm's `tanhf` vectorises.
+
+#[inline(always)]
+pub fn tanh_fast(x: f32) -> f32 {
+    // Odd/even minimax polynomials p(x)/q(x) on [-7.9, 7.9]; tanh is +-1 to f32 precision beyond.
+    let x = x.clamp(-7.905_311, 7.905_311);
+    let x2 = x * x;
+    let mut p = x2 * -2.760_768_5e-16 + 2.000_187_9e-13;
+    p = p * x2 + -8.604_671_5e-11;
+    p = p * x2 + 5.122_297e-8;
+    p = p * x2 + 1.485_722_4e-5;
+    p = p * x2 + 6.372_619_3e-4;
+    p = p * x2 + 4.893_524_6e-3;
+    p *= x;
+    let mut q = x2 * 1.198_258_4e-6 + 1.185_347e-4;
+    q = q * x2 + 2.268_434_6e-3;
+    q = q * x2 + 4.893_525_2e-3;
+    p / q
+}
+
+#[inline(always)]
+pub fn sigmoid_fast(x: f32) -> f32 {
+    0.5 + 0.5 * tanh_fast(0.5 * x)
+}
+
+/// Slices of one time step, `rows x hid` (gates `rows x 3 hid`).
+pub struct StepForward<'a> {
+    pub hid: usize,
+    pub xp: &'a [f32],
+    pub hp: &'a [f32],
+    pub prev: &'a [f32],
+    pub r: &'a mut [f32],
+    pub z: &'a mut [f32],
+    pub n: &'a mut [f32],
+    pub hn: &'a mut [f32],
+    pub out: &'a mut [f32],
+}
+
+#[inline(always)]
+fn forward_impl(s: StepForward) {
+    let h = s.hid;
+    let rows = s.prev.len() / h;
+    for b in 0..rows {
+        let (xp, hp) = (&s.xp[b * 3 * h..(b + 1) * 3 * h], &s.hp[b * 3 * h..(b + 1) * 3 * h]);
+        let (xr, xz, xn) = (&xp[..h], &xp[h..2 * h], &xp[2 * h..]);
+        let (hr, hz, hnn) = (&hp[..h], &hp[h..2 * h], &hp[2 * h..]);
+        let prev = &s.prev[b * h..(b + 1) * h];
+        let r = &mut s.r[b * h..(b + 1) * h];
+        let z = &mut s.z[b * h..(b + 1) * h];
+        let n = &mut s.n[b * h..(b + 1) * h];
+        let hn = &mut s.hn[b * h..(b + 1) * h];
+        let out = &mut s.out[b * h..(b + 1) * h];
+        for j in 0..h {
+            let rj = sigmoid_fast(xr[j] + hr[j]);
+            let zj = sigmoid_fast(xz[j] + hz[j]);
+            let nj = tanh_fast(xn[j] + rj * hnn[j]);
+            r[j] = rj;
+            z[j] = zj;
+            n[j] = nj;
+            hn[j] = hnn[j];
+            out[j] = nj + zj * (prev[j] - nj);
+        }
+    }
+}
+
+/// Backward slices of one time step. `dh` holds dL/dh_t on entry (carry + output gradient added
+/// here from `dout`) and the direct part of dL/dh_{t-1} (`dh * z`) on exit.
+pub struct StepBackward<'a> {
+    pub hid: usize,
+    pub dout: &'a [f32],
+    pub prev: &'a [f32],
+    pub r: &'a [f32],
+    pub z: &'a [f32],
+    pub n: &'a [f32],
+    pub hn: &'a [f32],
+    pub dh: &'a mut [f32],
+    pub dxp: &'a mut [f32],
+    pub dhp: &'a mut [f32],
+}
+
+#[inline(always)]
+fn backward_impl(s: StepBackward) {
+    let h = s.hid;
+    let rows = s.prev.len() / h;
+    for b in 0..rows {
+        let o = b * h;
+        let (dout, prev) = (&s.dout[o..o + h], &s.prev[o..o + h]);
+        let (r, z, n, hn) = (&s.r[o..o + h], &s.z[o..o + h], &s.n[o..o + h], &s.hn[o..o + h]);
+        let dh = &mut s.dh[o..o + h];
+        let (dxr, rest) = s.dxp[b * 3 * h..(b + 1) * 3 * h].split_at_mut(h);
+        let (dxz, dxn) = rest.split_at_mut(h);
+        let (dhr, rest) = s.dhp[b * 3 * h..(b + 1) * 3 * h].split_at_mut(h);
+        let (dhz, dhn) = rest.split_at_mut(h);
+        for j in 0..h {
+            let g = dh[j] + dout[j];
+            let dnp = g * (1.0 - z[j]) * (1.0 - n[j] * n[j]);
+            let drp = dnp * hn[j] * r[j] * (1.0 - r[j]);
+            let dzp = g * (prev[j] - n[j]) * z[j] * (1.0 - z[j]);
+            dxr[j] = drp;
+            dxz[j] = dzp;
+            dxn[j] = dnp;
+            dhr[j] = drp;
+            dhz[j] = dzp;
+            dhn[j] = dnp * r[j];
+            dh[j] = g * z[j];
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn forward_avx2(s: StepForward) {
+    forward_impl(s)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn backward_avx2(s: StepBackward) {
+    backward_impl(s)
+}
+
+#[cfg(target_arch = "x86_64")]
+fn has_avx2() -> bool {
+    use std::sync::OnceLock;
+    static HAS: OnceLock<bool> = OnceLock::new();
+    *HAS.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
+}
+
+pub fn gru_step_forward(s: StepForward) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        // SAFETY: the CPU supports the features the function was compiled for.
+        return unsafe { forward_avx2(s) };
+    }
+    forward_impl(s)
+}
+
+pub fn gru_step_backward(s: StepBackward) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        // SAFETY: as above.
+        return unsafe { backward_avx2(s) };
+    }
+    backward_impl(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_tanh_and_sigmoid_match_libm() {
+        let (mut et, mut es) = (0.0f32, 0.0f32);
+        for i in -200_000..=200_000 {
+            let x = i as f32 * 1e-4;
+            et = et.max((tanh_fast(x) - x.tanh()).abs());
+            es = es.max((sigmoid_fast(x) - 1.0 / (1.0 + (-x).exp())).abs());
+        }
+        assert!(et < 1e-6 && es < 1e-6, "max errors: tanh {et:e}, sigmoid {es:e}");
+        assert_eq!(tanh_fast(100.0), tanh_fast(7.905_311));
+        assert!((tanh_fast(-50.0) + 1.0).abs() < 1e-6);
+    }
+}
