@@ -39,6 +39,7 @@ pub struct GruLayerCache {
     pub h0: Vec<f32>,
     xp: Vec<f32>,
     hp: Vec<f32>,
+    w_hh_t: Vec<f32>,
     dxp: Vec<f32>,
     dhp: Vec<f32>,
     dh: Vec<f32>,
@@ -84,6 +85,10 @@ impl GruLayer {
             c.xp[r * 3 * h..(r + 1) * 3 * h].copy_from_slice(b_ih);
         }
         sgemm(rows, 3 * h, self.inp, 1.0, x, false, &p[self.w_ih.clone()], true, 1.0, &mut c.xp);
+        // The recurrent product runs with few rows (the batch); gemm is about twice as fast on
+        // these shapes with W_hh^T stored row-major than with the transposed operand.
+        ensure(&mut c.w_hh_t, 3 * h * h);
+        transpose(&p[self.w_hh.clone()], 3 * h, h, &mut c.w_hh_t);
         let b_hh = &p[self.b_hh.clone()];
         for s in 0..steps {
             let t = self.time(s, steps);
@@ -93,7 +98,7 @@ impl GruLayer {
             let cur = t * batch * h..(t + 1) * batch * h;
             let prev_t = (s > 0).then(|| self.time(s - 1, steps));
             let (out_t, prev) = step_rows(&mut c.out, &c.h0, cur.clone(), prev_t, batch * h);
-            sgemm(batch, 3 * h, h, 1.0, prev, false, &p[self.w_hh.clone()], true, 1.0, &mut c.hp);
+            sgemm(batch, 3 * h, h, 1.0, prev, false, &c.w_hh_t, false, 1.0, &mut c.hp);
             gru_step_forward(StepForward {
                 hid: h,
                 xp: &c.xp[t * batch * 3 * h..(t + 1) * batch * 3 * h],
@@ -156,6 +161,15 @@ impl GruLayer {
         add_colsum(&c.dxp, rows, 3 * h, &mut g[self.b_ih.clone()]);
         if let Some(dx) = dx {
             sgemm(rows, self.inp, 3 * h, 1.0, &c.dxp, false, &p[self.w_ih.clone()], false, 0.0, dx);
+        }
+    }
+}
+
+/// `out[c][r] = w[r][c]` for a row-major `rows x cols` matrix.
+fn transpose(w: &[f32], rows: usize, cols: usize, out: &mut [f32]) {
+    for r in 0..rows {
+        for c in 0..cols {
+            out[c * rows + r] = w[r * cols + c];
         }
     }
 }
