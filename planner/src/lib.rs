@@ -1,1 +1,13 @@
-//! placeholder
+//! The SALT planner: run-time abstract-state filtering, CEM over whitened skill sequences through
+//! the learned abstract dynamics and score model, and MPC evaluation in the maze environments.
+
+pub mod agent;
+pub mod bench;
+pub mod cem;
+pub mod eval;
+pub mod filter;
+pub mod rollout;
+
+pub use agent::Agent;
+pub use cem::CemConfig;
+pub use eval::{evaluate, EvalOptions, Method, TrialRecord};

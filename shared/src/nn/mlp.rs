@@ -181,6 +181,14 @@ impl GaussianMlp {
         self.head.forward(p, c.trunk.output(), rows, &mut c.head);
     }
 
+    /// Inference: the mean head only (planning rolls out means), into `c.head.mean`.
+    pub fn forward_mean(&self, p: &[f32], x: &[f32], rows: usize, c: &mut GaussianMlpCache) {
+        self.trunk.forward(p, x, rows, &mut c.trunk);
+        ensure(&mut c.head.mean, rows * self.out_dim());
+        c.head.rows = rows;
+        self.head.mean.forward(p, c.trunk.output(), rows, &mut c.head.mean);
+    }
+
     /// Gradients of the distribution parameters in; `dstd` is used as scratch.
     pub fn backward(&self, p: &[f32], g: &mut [f32], c: &mut GaussianMlpCache, dmean: &[f32], dstd: &mut [f32], dx: Option<(&mut [f32], bool)>) {
         let rows = c.head.rows;

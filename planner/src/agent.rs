@@ -1,0 +1,79 @@
+//! A loaded SALT model for acting: checks against the environment, the batched planner and the
+//! skill-conditioned policy.
+
+use crate::cem::{optimise, shifted, CemConfig, CemWorkspace, Plan};
+use crate::rollout::{first_skills, SaltObjective};
+use anyhow::{bail, Result};
+use salt_shared::nn::mlp::GaussianMlpCache;
+use salt_shared::salt::{Checkpoint, SaltModel};
+use salt_sim::EnvConfig;
+
+pub struct Agent {
+    pub model: SaltModel,
+    pub ck: Checkpoint,
+    pool: rayon::ThreadPool,
+    cem_ws: CemWorkspace,
+    policy: GaussianMlpCache,
+    pol_in: Vec<f32>,
+}
+
+impl Agent {
+    pub fn new(ck: Checkpoint, threads: usize) -> Result<Self> {
+        let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
+        let model = SaltModel::new(&ck.config.model);
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
+        Ok(Agent { model, ck, pool, cem_ws: CemWorkspace::default(), policy: GaussianMlpCache::default(), pol_in: Vec::new() })
+    }
+
+    /// The checkpoint must have been trained for this environment's observation/action sizes.
+    pub fn check_env(&self, env: &EnvConfig, checkpoint: &str) -> Result<()> {
+        let m = &self.ck.config.model;
+        if m.obs_dim != env.obs_dim() || m.act_dim != env.act_dim() {
+            bail!(
+                "checkpoint {checkpoint}: trained for observations of {} and actions of {} dims, but '{}' has {} and {}",
+                m.obs_dim, m.act_dim, env.name, env.obs_dim(), env.act_dim()
+            );
+        }
+        Ok(())
+    }
+
+    pub fn params(&self) -> &[f32] {
+        &self.ck.params
+    }
+
+    /// Plan for several problems at once (one seed each); returns the first skill of each plan
+    /// and the plans.
+    pub fn plan(&mut self, cfg: &CemConfig, s0: &[f32], goals_norm: &[f32], seeds: &[u64], warm: Option<&[Vec<f32>]>) -> (Vec<Vec<f32>>, Vec<Plan>) {
+        let mut obj = SaltObjective::new(&self.model, &self.ck.params, s0.to_vec(), goals_norm.to_vec(), cfg.horizon, &self.pool);
+        let init: Option<Vec<Vec<f32>>> = if cfg.warm_start { warm.map(|w| w.iter().map(|m| shifted(m, self.model.cfg.skill_dim)).collect()) } else { None };
+        let plans = optimise(cfg, &mut obj, seeds, init.as_deref(), &mut self.cem_ws);
+        let zd = self.model.cfg.skill_dim;
+        let eps0: Vec<Vec<f32>> = plans.iter().map(|p| p.mean[..zd].to_vec()).collect();
+        (first_skills(&self.model, &self.ck.params, s0, &eps0), plans)
+    }
+
+    /// Policy means (clipped to the action box) for normalised observations and skills.
+    pub fn act(&mut self, obs_norm: &[f32], skills: &[Vec<f32>], actions: &mut [f32]) {
+        let c = &self.model.cfg;
+        let (o, z, a) = (c.obs_dim, c.skill_dim, c.act_dim);
+        let n = skills.len();
+        self.pol_in.resize(n * (o + z), 0.0);
+        for e in 0..n {
+            self.pol_in[e * (o + z)..e * (o + z) + o].copy_from_slice(&obs_norm[e * o..(e + 1) * o]);
+            self.pol_in[e * (o + z) + o..(e + 1) * (o + z)].copy_from_slice(&skills[e]);
+        }
+        let p = &self.ck.params[self.model.policy.block.clone()];
+        self.model.policy.mlp.forward_mean(p, &self.pol_in, n, &mut self.policy);
+        for (dst, m) in actions.iter_mut().zip(&self.policy.head.mean[..n * a]) {
+            *dst = m.clamp(-1.0, 1.0);
+        }
+    }
+
+    /// Skills sampled from the prior p(z | S) (the low-level-policy baseline).
+    pub fn prior_skills(&self, s: &[f32], rng: &mut impl rand::Rng) -> Vec<Vec<f32>> {
+        let zd = self.model.cfg.skill_dim;
+        let n = s.len() / self.model.cfg.state_dim;
+        let eps: Vec<Vec<f32>> = (0..n).map(|_| (0..zd).map(|_| rng.sample::<f32, _>(rand_distr::StandardNormal)).collect()).collect();
+        first_skills(&self.model, &self.ck.params, s, &eps)
+    }
+}

@@ -1,0 +1,129 @@
+//! The cross-entropy method over normalised skill sequences eps_{0:L-1} (section 2.2): each eps_k
+//! maps to a skill through the state-conditioned prior, z_k = mu(S_k) + sigma(S_k) * eps_k, so
+//! likely skills are near a unit Gaussian. The optimiser is generic over the objective; the SALT
+//! rollout (prior, dynamics, score model) is one objective, test functions are others.
+
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CemConfig {
+    pub population: usize,
+    /// Fraction of the population kept as elites.
+    pub elite_fraction: f64,
+    pub iterations: usize,
+    /// Skills per planned sequence.
+    pub horizon: usize,
+    /// Floor on the sampling standard deviation.
+    pub min_std: f32,
+    /// Start from the previous decision's mean shifted by one skill (off by default).
+    pub warm_start: bool,
+}
+
+impl Default for CemConfig {
+    /// The paper's planning hyper-parameters (Table 4).
+    fn default() -> Self {
+        CemConfig { population: 100, elite_fraction: 0.5, iterations: 100, horizon: 10, min_std: 0.05, warm_start: false }
+    }
+}
+
+impl CemConfig {
+    pub fn elites(&self) -> usize {
+        ((self.population as f64 * self.elite_fraction).round() as usize).clamp(1, self.population)
+    }
+}
+
+/// Scores candidate sequences for several problems at once.
+pub trait Objective {
+    /// `eps`: `[problems][population][horizon][dim]`; write `[problems][population]` scores
+    /// (higher is better).
+    fn evaluate(&mut self, eps: &[f32], population: usize, scores: &mut [f32]);
+    fn dim(&self) -> usize;
+    fn problems(&self) -> usize;
+}
+
+/// The sampling distribution of one problem and the best sequence found.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Plan {
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+    /// The highest-scoring candidate of the last iteration and its score.
+    pub best: Vec<f32>,
+    pub best_score: f32,
+}
+
+/// Indices of the `k` largest scores (ties broken by index, so results are deterministic).
+pub fn top_k(scores: &[f32], k: usize, idx: &mut Vec<usize>) {
+    idx.clear();
+    idx.extend(0..scores.len());
+    idx.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]).then(a.cmp(&b)));
+    idx.truncate(k);
+}
+
+/// Refit mean and std (per coordinate) to the elites; std floored at `min_std`.
+pub fn refit(cands: &[f32], width: usize, elites: &[usize], min_std: f32, mean: &mut [f32], std: &mut [f32]) {
+    let n = elites.len() as f32;
+    for d in 0..width {
+        let m = elites.iter().map(|&e| cands[e * width + d]).sum::<f32>() / n;
+        let v = elites.iter().map(|&e| (cands[e * width + d] - m).powi(2)).sum::<f32>() / n;
+        mean[d] = m;
+        std[d] = v.sqrt().max(min_std);
+    }
+}
+
+/// Preallocated buffers of the optimiser.
+#[derive(Default)]
+pub struct CemWorkspace {
+    eps: Vec<f32>,
+    scores: Vec<f32>,
+    idx: Vec<usize>,
+}
+
+/// Run CEM for all problems of `obj` together. Problem `p` draws its candidates from its own
+/// random stream seeded by `seeds[p]`, so a problem planned alone or in a batch gets the same plan.
+/// `init` optionally gives each problem's starting mean (warm start); otherwise N(0, I).
+pub fn optimise(cfg: &CemConfig, obj: &mut dyn Objective, seeds: &[u64], init: Option<&[Vec<f32>]>, ws: &mut CemWorkspace) -> Vec<Plan> {
+    let (np, pop, width) = (obj.problems(), cfg.population, cfg.horizon * obj.dim());
+    assert_eq!(seeds.len(), np, "one seed per problem");
+    let mut rngs: Vec<rand_chacha::ChaCha8Rng> = seeds.iter().map(|&s| rand_chacha::ChaCha8Rng::seed_from_u64(s)).collect();
+    let mut plans: Vec<Plan> = (0..np)
+        .map(|p| Plan {
+            mean: init.map(|m| m[p].clone()).unwrap_or_else(|| vec![0.0; width]),
+            std: vec![1.0; width],
+            best: vec![0.0; width],
+            best_score: f32::NEG_INFINITY,
+        })
+        .collect();
+    ws.eps.resize(np * pop * width, 0.0);
+    ws.scores.resize(np * pop, 0.0);
+    let elites = cfg.elites();
+    for _ in 0..cfg.iterations {
+        for (p, (plan, rng)) in plans.iter().zip(rngs.iter_mut()).enumerate() {
+            for c in 0..pop {
+                let row = &mut ws.eps[(p * pop + c) * width..(p * pop + c + 1) * width];
+                for d in 0..width {
+                    let n: f32 = StandardNormal.sample(rng);
+                    row[d] = plan.mean[d] + plan.std[d] * n;
+                }
+            }
+        }
+        obj.evaluate(&ws.eps, pop, &mut ws.scores);
+        for (p, plan) in plans.iter_mut().enumerate() {
+            let cands = &ws.eps[p * pop * width..(p + 1) * pop * width];
+            top_k(&ws.scores[p * pop..(p + 1) * pop], elites, &mut ws.idx);
+            plan.best.copy_from_slice(&cands[ws.idx[0] * width..(ws.idx[0] + 1) * width]);
+            plan.best_score = ws.scores[p * pop + ws.idx[0]];
+            refit(cands, width, &ws.idx, cfg.min_std, &mut plan.mean, &mut plan.std);
+        }
+    }
+    plans
+}
+
+/// The warm-start mean for the next decision: drop the executed skill, repeat zeros at the end.
+pub fn shifted(mean: &[f32], dim: usize) -> Vec<f32> {
+    let mut m = mean[dim..].to_vec();
+    m.extend(std::iter::repeat_n(0.0, dim));
+    m
+}

@@ -1,0 +1,117 @@
+//! The SALT planning objective: candidate normalised skill sequences are mapped through the skill
+//! prior, rolled out through the abstract dynamics (means) and scored by the goal-conditioned
+//! segment score model, summed over the horizon. Rows are split across threads; every buffer is
+//! allocated once.
+
+use crate::cem::Objective;
+use rayon::prelude::*;
+use salt_shared::nn::mlp::GaussianMlpCache;
+use salt_shared::salt::SaltModel;
+
+#[derive(Default)]
+struct ChunkWs {
+    s: Vec<f32>,
+    z: Vec<f32>,
+    prior: GaussianMlpCache,
+    sz: Vec<f32>,
+    szg: Vec<f32>,
+    dynamics: GaussianMlpCache,
+    score: GaussianMlpCache,
+}
+
+pub struct SaltObjective<'a> {
+    pub model: &'a SaltModel,
+    pub params: &'a [f32],
+    /// Start states `[problems][state]` and normalised goals `[problems][goal]`.
+    pub s0: Vec<f32>,
+    pub goals: Vec<f32>,
+    pub horizon: usize,
+    chunks: Vec<ChunkWs>,
+    pool: &'a rayon::ThreadPool,
+}
+
+impl<'a> SaltObjective<'a> {
+    pub fn new(model: &'a SaltModel, params: &'a [f32], s0: Vec<f32>, goals: Vec<f32>, horizon: usize, pool: &'a rayon::ThreadPool) -> Self {
+        let chunks = (0..pool.current_num_threads()).map(|_| ChunkWs::default()).collect();
+        SaltObjective { model, params, s0, goals, horizon, chunks, pool }
+    }
+
+    /// Multiply-add FLOPs of evaluating `rows` candidates (one CEM iteration's model work).
+    pub fn flops(&self, rows: usize) -> f64 {
+        let m = self.model;
+        let per = m.prior.mlp.flops(rows) + m.dynamics.mlp.trunk.flops(rows) + m.dynamics.mlp.head.mean.flops(rows) + m.score.mlp.trunk.flops(rows) + m.score.mlp.head.mean.flops(rows);
+        per * self.horizon as f64
+    }
+}
+
+fn rollout(model: &SaltModel, params: &[f32], s0: &[f32], goals: &[f32], horizon: usize, first_row: usize, pop: usize, eps: &[f32], scores: &mut [f32], w: &mut ChunkWs) {
+    let c = &model.cfg;
+    let (sd, zd, gd) = (c.state_dim, c.skill_dim, c.goal_dim);
+    let rows = scores.len();
+    w.s.resize(rows * sd, 0.0);
+    for r in 0..rows {
+        let p = (first_row + r) / pop;
+        w.s[r * sd..(r + 1) * sd].copy_from_slice(&s0[p * sd..(p + 1) * sd]);
+    }
+    scores.fill(0.0);
+    w.z.resize(rows * zd, 0.0);
+    w.sz.resize(rows * (sd + zd), 0.0);
+    w.szg.resize(rows * (sd + zd + gd), 0.0);
+    let (pp, pd, ps) = (&params[model.prior.block.clone()], &params[model.dynamics.block.clone()], &params[model.score.block.clone()]);
+    for l in 0..horizon {
+        model.prior.mlp.forward(pp, &w.s, rows, &mut w.prior);
+        for r in 0..rows {
+            let e = &eps[(r * horizon + l) * zd..(r * horizon + l + 1) * zd];
+            let (m, sdv) = (&w.prior.head.mean[r * zd..(r + 1) * zd], &w.prior.head.std[r * zd..(r + 1) * zd]);
+            let z = &mut w.z[r * zd..(r + 1) * zd];
+            for d in 0..zd {
+                z[d] = m[d] + sdv[d] * e[d];
+            }
+            let p = (first_row + r) / pop;
+            let row = &mut w.szg[r * (sd + zd + gd)..(r + 1) * (sd + zd + gd)];
+            row[..sd].copy_from_slice(&w.s[r * sd..(r + 1) * sd]);
+            row[sd..sd + zd].copy_from_slice(z);
+            row[sd + zd..].copy_from_slice(&goals[p * gd..(p + 1) * gd]);
+            w.sz[r * (sd + zd)..(r + 1) * (sd + zd)].copy_from_slice(&row[..sd + zd]);
+        }
+        model.score.mlp.forward_mean(ps, &w.szg, rows, &mut w.score);
+        for (s, u) in scores.iter_mut().zip(&w.score.head.mean) {
+            *s += u;
+        }
+        model.dynamics.mlp.forward_mean(pd, &w.sz, rows, &mut w.dynamics);
+        w.s.copy_from_slice(&w.dynamics.head.mean[..rows * sd]);
+    }
+}
+
+impl Objective for SaltObjective<'_> {
+    fn evaluate(&mut self, eps: &[f32], population: usize, scores: &mut [f32]) {
+        let rows = scores.len();
+        let per = rows.div_ceil(self.chunks.len());
+        let width = self.horizon * self.model.cfg.skill_dim;
+        let (model, params, s0, goals, horizon) = (self.model, self.params, &self.s0, &self.goals, self.horizon);
+        self.pool.install(|| {
+            scores
+                .par_chunks_mut(per)
+                .zip(self.chunks.par_iter_mut())
+                .enumerate()
+                .for_each(|(i, (sc, w))| rollout(model, params, s0, goals, horizon, i * per, population, &eps[i * per * width..(i * per + sc.len()) * width], sc, w));
+        });
+    }
+    fn dim(&self) -> usize {
+        self.model.cfg.skill_dim
+    }
+    fn problems(&self) -> usize {
+        self.s0.len() / self.model.cfg.state_dim
+    }
+}
+
+/// The skill to execute: z_0 = mu(S_0) + sigma(S_0) * eps_0 for each problem.
+pub fn first_skills(model: &SaltModel, params: &[f32], s0: &[f32], eps0: &[Vec<f32>]) -> Vec<Vec<f32>> {
+    let (sd, zd) = (model.cfg.state_dim, model.cfg.skill_dim);
+    let n = s0.len() / sd;
+    let mut cache = GaussianMlpCache::default();
+    model.prior.mlp.forward(&params[model.prior.block.clone()], s0, n, &mut cache);
+    (0..n)
+        .map(|p| (0..zd).map(|d| cache.head.mean[p * zd + d] + cache.head.std[p * zd + d] * eps0[p][d]).collect())
+        .collect()
+}

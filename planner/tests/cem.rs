@@ -1,0 +1,94 @@
+//! CEM: finds a known optimum in the whitened space, elite selection and refit are exact, seeded,
+//! and batched planning equals one-by-one planning.
+
+use salt_planner::cem::{optimise, refit, top_k, CemConfig, CemWorkspace, Objective};
+use salt_planner::rollout::SaltObjective;
+use salt_shared::nn::testdata::randn;
+use salt_shared::salt::{SaltConfig, SaltModel};
+
+/// score = -|eps - target_p|^2 per problem p.
+struct Quadratic {
+    targets: Vec<Vec<f32>>,
+    dim: usize,
+}
+
+impl Objective for Quadratic {
+    fn evaluate(&mut self, eps: &[f32], population: usize, scores: &mut [f32]) {
+        let w = self.targets[0].len();
+        for (r, s) in scores.iter_mut().enumerate() {
+            let t = &self.targets[r / population];
+            *s = -eps[r * w..(r + 1) * w].iter().zip(t).map(|(e, t)| (e - t).powi(2)).sum::<f32>();
+        }
+    }
+    fn dim(&self) -> usize {
+        self.dim
+    }
+    fn problems(&self) -> usize {
+        self.targets.len()
+    }
+}
+
+#[test]
+fn cem_finds_the_optimum_of_a_quadratic() {
+    let cfg = CemConfig { population: 64, elite_fraction: 0.25, iterations: 40, horizon: 3, min_std: 1e-3, warm_start: false };
+    let target: Vec<f32> = (0..6).map(|i| 0.5 * i as f32 - 1.2).collect();
+    let mut obj = Quadratic { targets: vec![target.clone()], dim: 2 };
+    let plans = optimise(&cfg, &mut obj, &[7], None, &mut CemWorkspace::default());
+    for (m, t) in plans[0].mean.iter().zip(&target) {
+        assert!((m - t).abs() < 0.02, "mean {:?} vs target {target:?}", plans[0].mean);
+    }
+    assert!(plans[0].best_score > -1e-2);
+}
+
+#[test]
+fn elite_selection_and_refit_are_exact() {
+    let scores = [0.1f32, 3.0, -2.0, 3.0, 1.0];
+    let mut idx = vec![];
+    top_k(&scores, 3, &mut idx);
+    assert_eq!(idx, vec![1, 3, 4]);
+    // Candidates of width 2; elites 1, 3, 4.
+    let cands = [0.0f32, 0.0, 1.0, 2.0, 9.0, 9.0, 3.0, 2.0, 2.0, 5.0];
+    let (mut mean, mut std) = (vec![0.0; 2], vec![0.0; 2]);
+    refit(&cands, 2, &idx, 1e-3, &mut mean, &mut std);
+    assert_eq!(mean, vec![2.0, 3.0]);
+    let sd0 = ((1.0f32 + 1.0 + 0.0) / 3.0).sqrt();
+    let sd1 = ((1.0f32 + 1.0 + 4.0) / 3.0).sqrt();
+    assert!((std[0] - sd0).abs() < 1e-6 && (std[1] - sd1).abs() < 1e-6);
+    // The floor applies when elites coincide.
+    refit(&cands, 2, &[1, 1], 0.05, &mut mean, &mut std);
+    assert_eq!(std, vec![0.05, 0.05]);
+}
+
+fn salt_setup() -> (SaltModel, Vec<f32>, rayon::ThreadPool) {
+    let mut cfg = SaltConfig::preset("tiny").unwrap().model;
+    cfg.obs_dim = 4;
+    cfg.act_dim = 2;
+    let model = SaltModel::new(&cfg);
+    let params = model.layout.init(3);
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+    (model, params, pool)
+}
+
+#[test]
+fn same_seed_same_plan_and_batched_equals_one_by_one() {
+    let (model, params, pool) = salt_setup();
+    let cfg = CemConfig { population: 20, iterations: 5, horizon: 4, ..CemConfig::default() };
+    let sd = model.cfg.state_dim;
+    let s0 = randn(3 * sd, 1, 1.0);
+    let goals = randn(3 * 2, 2, 1.0);
+    let seeds = [11u64, 12, 13];
+    let run = |s: Vec<f32>, g: Vec<f32>, seeds: &[u64]| {
+        let mut obj = SaltObjective::new(&model, &params, s, g, cfg.horizon, &pool);
+        optimise(&cfg, &mut obj, seeds, None, &mut CemWorkspace::default())
+    };
+    let batched = run(s0.clone(), goals.clone(), &seeds);
+    assert_eq!(batched, run(s0.clone(), goals.clone(), &seeds), "same seeds, same plans");
+    assert_ne!(batched[0], run(s0.clone(), goals.clone(), &[99, 12, 13])[0]);
+    for p in 0..3 {
+        let alone = run(s0[p * sd..(p + 1) * sd].to_vec(), goals[p * 2..(p + 1) * 2].to_vec(), &seeds[p..p + 1]);
+        let (a, b) = (&alone[0], &batched[p]);
+        let diff = a.mean.iter().zip(&b.mean).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(diff < 1e-4, "problem {p}: plan alone differs from the batched plan by {diff}");
+        assert!((a.best_score - b.best_score).abs() < 1e-4);
+    }
+}
