@@ -12,6 +12,8 @@ pub enum BenchCommand {
     Sim(SimBenchArgs),
     /// ms per EM step of the SALT model and achieved GFLOP/s, beside PyTorch if installed.
     Learner(crate::cli_learn::LearnerBenchArgs),
+    /// ms per CEM iteration and per decision, beside PyTorch if installed.
+    Planner(crate::cli_eval::PlannerBenchArgs),
 }
 
 #[derive(Args)]
@@ -70,6 +72,7 @@ pub fn bench(cmd: BenchCommand) -> Result<()> {
     let a = match cmd {
         BenchCommand::Sim(a) => a,
         BenchCommand::Learner(a) => return crate::cli_learn::bench_learner(a),
+        BenchCommand::Planner(a) => return crate::cli_eval::bench_planner(a),
     };
     let envs = if a.env.is_empty() { vec!["antmaze-medium".into(), "pointmaze-medium".into()] } else { a.env };
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());

@@ -1,6 +1,7 @@
 //! `salt`: the command-line front end (datasets, plots, benchmarks, scripted controllers).
 
 mod cli_dataset;
+mod cli_eval;
 mod cli_learn;
 mod cli_sim;
 mod plot;
@@ -28,6 +29,8 @@ enum Command {
     Plot(cli_dataset::PlotCommand),
     /// Train the SALT world model offline (EM on the ELBO) from a dataset.
     Train(cli_learn::TrainArgs),
+    /// Evaluate a checkpoint with MPC (CEM planning) and the low-level-policy baseline.
+    Eval(cli_eval::EvalArgs),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(cli_sim::BenchCommand),
@@ -43,6 +46,7 @@ fn main() -> ExitCode {
         Command::Dataset(c) => cli_dataset::run(c),
         Command::Plot(c) => cli_dataset::plot(c),
         Command::Train(a) => cli_learn::train_cmd(a),
+        Command::Eval(a) => cli_eval::eval_cmd(a),
         Command::Bench(c) => cli_sim::bench(c),
         Command::Controller(c) => cli_sim::controller(c),
     };

@@ -5,12 +5,15 @@ use crate::cem::{optimise, shifted, CemConfig, CemWorkspace, Plan};
 use crate::rollout::{first_skills, SaltObjective};
 use anyhow::{bail, Result};
 use salt_shared::nn::mlp::GaussianMlpCache;
+use salt_shared::nn::params::transposed_matrices;
 use salt_shared::salt::{Checkpoint, SaltModel};
 use salt_sim::EnvConfig;
 
 pub struct Agent {
     pub model: SaltModel,
     pub ck: Checkpoint,
+    /// `ck.params` with every matrix transposed, for the few-row products of acting and planning.
+    params_t: Vec<f32>,
     pool: rayon::ThreadPool,
     cem_ws: CemWorkspace,
     policy: GaussianMlpCache,
@@ -22,7 +25,8 @@ impl Agent {
         let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
         let model = SaltModel::new(&ck.config.model);
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
-        Ok(Agent { model, ck, pool, cem_ws: CemWorkspace::default(), policy: GaussianMlpCache::default(), pol_in: Vec::new() })
+        let params_t = transposed_matrices(&model.layout, &ck.params);
+        Ok(Agent { model, ck, params_t, pool, cem_ws: CemWorkspace::default(), policy: GaussianMlpCache::default(), pol_in: Vec::new() })
     }
 
     /// The checkpoint must have been trained for this environment's observation/action sizes.
@@ -44,7 +48,7 @@ impl Agent {
     /// Plan for several problems at once (one seed each); returns the first skill of each plan
     /// and the plans.
     pub fn plan(&mut self, cfg: &CemConfig, s0: &[f32], goals_norm: &[f32], seeds: &[u64], warm: Option<&[Vec<f32>]>) -> (Vec<Vec<f32>>, Vec<Plan>) {
-        let mut obj = SaltObjective::new(&self.model, &self.ck.params, s0.to_vec(), goals_norm.to_vec(), cfg.horizon, &self.pool);
+        let mut obj = SaltObjective::new(&self.model, &self.ck.params, &self.params_t, s0.to_vec(), goals_norm.to_vec(), cfg.horizon, &self.pool);
         let init: Option<Vec<Vec<f32>>> = if cfg.warm_start { warm.map(|w| w.iter().map(|m| shifted(m, self.model.cfg.skill_dim)).collect()) } else { None };
         let plans = optimise(cfg, &mut obj, seeds, init.as_deref(), &mut self.cem_ws);
         let zd = self.model.cfg.skill_dim;
@@ -63,7 +67,8 @@ impl Agent {
             self.pol_in[e * (o + z) + o..(e + 1) * (o + z)].copy_from_slice(&skills[e]);
         }
         let p = &self.ck.params[self.model.policy.block.clone()];
-        self.model.policy.mlp.forward_mean(p, &self.pol_in, n, &mut self.policy);
+        let pt = &self.params_t[self.model.policy.block.clone()];
+        self.model.policy.mlp.forward_mean(p, Some(pt), &self.pol_in, n, &mut self.policy);
         for (dst, m) in actions.iter_mut().zip(&self.policy.head.mean[..n * a]) {
             *dst = m.clamp(-1.0, 1.0);
         }

@@ -22,6 +22,8 @@ struct ChunkWs {
 pub struct SaltObjective<'a> {
     pub model: &'a SaltModel,
     pub params: &'a [f32],
+    /// The same parameters with every matrix transposed (`params::transposed_matrices`).
+    pub params_t: &'a [f32],
     /// Start states `[problems][state]` and normalised goals `[problems][goal]`.
     pub s0: Vec<f32>,
     pub goals: Vec<f32>,
@@ -31,9 +33,9 @@ pub struct SaltObjective<'a> {
 }
 
 impl<'a> SaltObjective<'a> {
-    pub fn new(model: &'a SaltModel, params: &'a [f32], s0: Vec<f32>, goals: Vec<f32>, horizon: usize, pool: &'a rayon::ThreadPool) -> Self {
+    pub fn new(model: &'a SaltModel, params: &'a [f32], params_t: &'a [f32], s0: Vec<f32>, goals: Vec<f32>, horizon: usize, pool: &'a rayon::ThreadPool) -> Self {
         let chunks = (0..pool.current_num_threads()).map(|_| ChunkWs::default()).collect();
-        SaltObjective { model, params, s0, goals, horizon, chunks, pool }
+        SaltObjective { model, params, params_t, s0, goals, horizon, chunks, pool }
     }
 
     /// Multiply-add FLOPs of evaluating `rows` candidates (one CEM iteration's model work).
@@ -44,7 +46,8 @@ impl<'a> SaltObjective<'a> {
     }
 }
 
-fn rollout(model: &SaltModel, params: &[f32], s0: &[f32], goals: &[f32], horizon: usize, first_row: usize, pop: usize, eps: &[f32], scores: &mut [f32], w: &mut ChunkWs) {
+#[allow(clippy::too_many_arguments)]
+fn rollout(model: &SaltModel, params: &[f32], params_t: &[f32], s0: &[f32], goals: &[f32], horizon: usize, first_row: usize, pop: usize, eps: &[f32], scores: &mut [f32], w: &mut ChunkWs) {
     let c = &model.cfg;
     let (sd, zd, gd) = (c.state_dim, c.skill_dim, c.goal_dim);
     let rows = scores.len();
@@ -58,8 +61,9 @@ fn rollout(model: &SaltModel, params: &[f32], s0: &[f32], goals: &[f32], horizon
     w.sz.resize(rows * (sd + zd), 0.0);
     w.szg.resize(rows * (sd + zd + gd), 0.0);
     let (pp, pd, ps) = (&params[model.prior.block.clone()], &params[model.dynamics.block.clone()], &params[model.score.block.clone()]);
+    let (tp, td, ts) = (&params_t[model.prior.block.clone()], &params_t[model.dynamics.block.clone()], &params_t[model.score.block.clone()]);
     for l in 0..horizon {
-        model.prior.mlp.forward(pp, &w.s, rows, &mut w.prior);
+        model.prior.mlp.forward_with(pp, Some(tp), &w.s, rows, &mut w.prior);
         for r in 0..rows {
             let e = &eps[(r * horizon + l) * zd..(r * horizon + l + 1) * zd];
             let (m, sdv) = (&w.prior.head.mean[r * zd..(r + 1) * zd], &w.prior.head.std[r * zd..(r + 1) * zd]);
@@ -74,11 +78,11 @@ fn rollout(model: &SaltModel, params: &[f32], s0: &[f32], goals: &[f32], horizon
             row[sd + zd..].copy_from_slice(&goals[p * gd..(p + 1) * gd]);
             w.sz[r * (sd + zd)..(r + 1) * (sd + zd)].copy_from_slice(&row[..sd + zd]);
         }
-        model.score.mlp.forward_mean(ps, &w.szg, rows, &mut w.score);
+        model.score.mlp.forward_mean(ps, Some(ts), &w.szg, rows, &mut w.score);
         for (s, u) in scores.iter_mut().zip(&w.score.head.mean) {
             *s += u;
         }
-        model.dynamics.mlp.forward_mean(pd, &w.sz, rows, &mut w.dynamics);
+        model.dynamics.mlp.forward_mean(pd, Some(td), &w.sz, rows, &mut w.dynamics);
         w.s.copy_from_slice(&w.dynamics.head.mean[..rows * sd]);
     }
 }
@@ -88,13 +92,13 @@ impl Objective for SaltObjective<'_> {
         let rows = scores.len();
         let per = rows.div_ceil(self.chunks.len());
         let width = self.horizon * self.model.cfg.skill_dim;
-        let (model, params, s0, goals, horizon) = (self.model, self.params, &self.s0, &self.goals, self.horizon);
+        let (model, params, params_t, s0, goals, horizon) = (self.model, self.params, self.params_t, &self.s0, &self.goals, self.horizon);
         self.pool.install(|| {
             scores
                 .par_chunks_mut(per)
                 .zip(self.chunks.par_iter_mut())
                 .enumerate()
-                .for_each(|(i, (sc, w))| rollout(model, params, s0, goals, horizon, i * per, population, &eps[i * per * width..(i * per + sc.len()) * width], sc, w));
+                .for_each(|(i, (sc, w))| rollout(model, params, params_t, s0, goals, horizon, i * per, population, &eps[i * per * width..(i * per + sc.len()) * width], sc, w));
         });
     }
     fn dim(&self) -> usize {

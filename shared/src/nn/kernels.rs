@@ -26,6 +26,73 @@ pub fn sigmoid_fast(x: f32) -> f32 {
     0.5 + 0.5 * tanh_fast(0.5 * x)
 }
 
+/// e^x by range reduction (x = n ln2 + r, |r| <= ln2/2) and a degree-6 polynomial; relative error
+/// ~1e-7; branch-free so that it vectorises. Inputs are clamped to [-87, 88].
+#[inline(always)]
+pub fn exp_fast(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * std::f32::consts::LOG2_E).round();
+    let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
+    let mut p = 1.0 / 720.0;
+    p = p * r + 1.0 / 120.0;
+    p = p * r + 1.0 / 24.0;
+    p = p * r + 1.0 / 6.0;
+    p = p * r + 0.5;
+    p = p * r + 1.0;
+    p = p * r + 1.0;
+    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+/// ln(x) for finite x > 0: exponent and mantissa split, mantissa centred on 1, then the atanh
+/// series 2(s + s^3/3 + ...) with s = f / (2 + f); absolute error ~1e-7.
+#[inline(always)]
+pub fn ln_fast(x: f32) -> f32 {
+    let bits = x.to_bits();
+    let mut e = ((bits >> 23) & 0xff) as i32 - 127;
+    let mut m = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000);
+    let big = m > std::f32::consts::SQRT_2;
+    m = if big { m * 0.5 } else { m };
+    e += big as i32;
+    let f = m - 1.0;
+    let s = f / (2.0 + f);
+    let s2 = s * s;
+    let mut q = 1.0 / 9.0;
+    q = q * s2 + 1.0 / 7.0;
+    q = q * s2 + 1.0 / 5.0;
+    q = q * s2 + 1.0 / 3.0;
+    q = q * s2 + 1.0;
+    2.0 * s * q + e as f32 * std::f32::consts::LN_2
+}
+
+/// softplus(x) = max(x, 0) + ln(1 + e^-|x|).
+#[inline(always)]
+pub fn softplus_fast(x: f32) -> f32 {
+    x.max(0.0) + ln_fast(1.0 + exp_fast(-x.abs()))
+}
+
+#[inline(always)]
+fn softplus_floor_impl(pre: &[f32], floor: f32, out: &mut [f32]) {
+    for (o, &x) in out.iter_mut().zip(pre) {
+        *o = softplus_fast(x) + floor;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn softplus_floor_avx2(pre: &[f32], floor: f32, out: &mut [f32]) {
+    softplus_floor_impl(pre, floor, out)
+}
+
+/// `out = softplus(pre) + floor`, elementwise (the standard deviations of every Gaussian head).
+pub fn softplus_floor(pre: &[f32], floor: f32, out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        // SAFETY: the CPU supports the features the function was compiled for.
+        return unsafe { softplus_floor_avx2(pre, floor, out) };
+    }
+    softplus_floor_impl(pre, floor, out)
+}
+
 /// Slices of one time step, `rows x hid` (gates `rows x 3 hid`).
 pub struct StepForward<'a> {
     pub hid: usize,
@@ -162,5 +229,26 @@ mod tests {
         assert!(et < 1e-6 && es < 1e-6, "max errors: tanh {et:e}, sigmoid {es:e}");
         assert_eq!(tanh_fast(100.0), tanh_fast(7.905_311));
         assert!((tanh_fast(-50.0) + 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn fast_exp_ln_and_softplus_match_libm() {
+        let (mut ee, mut el, mut es) = (0.0f32, 0.0f32, 0.0f32);
+        for i in -200_000..=200_000 {
+            let x = i as f32 * 4e-4;
+            ee = ee.max(((exp_fast(x) - x.exp()) / x.exp()).abs());
+            let sp = x.max(0.0) + (-x.abs()).exp().ln_1p();
+            es = es.max((softplus_fast(x) - sp).abs() / sp.max(1e-3));
+        }
+        for i in 1..=100_000 {
+            let x = i as f32 * 1e-3;
+            el = el.max((ln_fast(x) - x.ln()).abs());
+        }
+        assert!(ee < 1e-6, "exp rel err {ee:e}");
+        assert!(el < 1e-6, "ln abs err {el:e}");
+        assert!(es < 1e-4, "softplus err {es:e}");
+        let mut out = [0.0f32; 3];
+        softplus_floor(&[-30.0, 0.0, 30.0], 1e-3, &mut out);
+        assert!((out[1] - (std::f32::consts::LN_2 + 1e-3)).abs() < 1e-6 && (out[2] - 30.001).abs() < 1e-4 && out[0] >= 1e-3);
     }
 }

@@ -27,11 +27,21 @@ impl Linear {
 
     /// `y[rows x out] = x[rows x inp] W^T + b`.
     pub fn forward(&self, p: &[f32], x: &[f32], rows: usize, y: &mut [f32]) {
+        self.forward_with(p, None, x, rows, y)
+    }
+
+    /// As `forward`; with `wt` (a buffer of the same layout holding every weight transposed, see
+    /// `params::transposed_matrices`) the product runs on row-major W^T, which gemm does about
+    /// twice as fast when `rows` is small (planning, filtering).
+    pub fn forward_with(&self, p: &[f32], wt: Option<&[f32]>, x: &[f32], rows: usize, y: &mut [f32]) {
         let b = &p[self.b.clone()];
         for r in 0..rows {
             y[r * self.out..(r + 1) * self.out].copy_from_slice(b);
         }
-        sgemm(rows, self.out, self.inp, 1.0, x, false, &p[self.w.clone()], true, 1.0, y);
+        match wt {
+            Some(t) => sgemm(rows, self.out, self.inp, 1.0, x, false, &t[self.w.clone()], false, 1.0, y),
+            None => sgemm(rows, self.out, self.inp, 1.0, x, false, &p[self.w.clone()], true, 1.0, y),
+        }
     }
 
     /// Accumulate dW, db into `g` (same block layout as `p`); write (or add) dx if requested.

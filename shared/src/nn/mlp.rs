@@ -2,7 +2,8 @@
 //! standard deviation with a floor) that most SALT networks end in.
 
 use super::linear::Linear;
-use super::ops::{ensure, sigmoid, softplus};
+use super::kernels::{sigmoid_fast, softplus_floor};
+use super::ops::ensure;
 use super::params::ParamLayout;
 
 /// `Linear -> ReLU -> ... -> Linear`, with ReLU after the last layer too if `relu_last`.
@@ -40,6 +41,11 @@ impl Mlp {
 
     /// Forward pass; the input is copied into the cache, the output is `cache.output()`.
     pub fn forward(&self, p: &[f32], x: &[f32], rows: usize, c: &mut MlpCache) {
+        self.forward_with(p, None, x, rows, c)
+    }
+
+    /// Forward with optional transposed weights (see `Linear::forward_with`).
+    pub fn forward_with(&self, p: &[f32], wt: Option<&[f32]>, x: &[f32], rows: usize, c: &mut MlpCache) {
         c.rows = rows;
         c.acts.resize_with(self.layers.len() + 1, Vec::new);
         ensure(&mut c.acts[0], rows * self.in_dim());
@@ -48,7 +54,7 @@ impl Mlp {
             let (done, rest) = c.acts.split_at_mut(i + 1);
             let y = &mut rest[0];
             ensure(y, rows * l.out);
-            l.forward(p, &done[i], rows, y);
+            l.forward_with(p, wt, &done[i], rows, y);
             if i + 1 < self.layers.len() || self.relu_last {
                 y.iter_mut().for_each(|v| *v = v.max(0.0));
             }
@@ -120,22 +126,24 @@ impl GaussianHead {
     }
 
     pub fn forward(&self, p: &[f32], x: &[f32], rows: usize, c: &mut GaussianCache) {
+        self.forward_with(p, None, x, rows, c)
+    }
+
+    pub fn forward_with(&self, p: &[f32], wt: Option<&[f32]>, x: &[f32], rows: usize, c: &mut GaussianCache) {
         let n = rows * self.out_dim();
         c.rows = rows;
         ensure(&mut c.mean, n);
         ensure(&mut c.std_pre, n);
         ensure(&mut c.std, n);
-        self.mean.forward(p, x, rows, &mut c.mean);
-        self.std.forward(p, x, rows, &mut c.std_pre);
-        for (s, &pre) in c.std.iter_mut().zip(&c.std_pre) {
-            *s = softplus(pre) + self.min_std;
-        }
+        self.mean.forward_with(p, wt, x, rows, &mut c.mean);
+        self.std.forward_with(p, wt, x, rows, &mut c.std_pre);
+        softplus_floor(&c.std_pre, self.min_std, &mut c.std);
     }
 
     /// `dmean`, `dstd`: gradients w.r.t. the head's outputs. `dstd` is overwritten (scratch).
     pub fn backward(&self, p: &[f32], g: &mut [f32], x: &[f32], c: &GaussianCache, dmean: &[f32], dstd: &mut [f32], dx: &mut [f32], accumulate: bool) {
         for (d, &pre) in dstd.iter_mut().zip(&c.std_pre) {
-            *d *= sigmoid(pre);
+            *d *= sigmoid_fast(pre);
         }
         self.mean.backward(p, g, x, c.rows, dmean, Some((dx, accumulate)));
         self.std.backward(p, g, x, c.rows, dstd, Some((dx, true)));
@@ -177,16 +185,20 @@ impl GaussianMlp {
     }
 
     pub fn forward(&self, p: &[f32], x: &[f32], rows: usize, c: &mut GaussianMlpCache) {
-        self.trunk.forward(p, x, rows, &mut c.trunk);
-        self.head.forward(p, c.trunk.output(), rows, &mut c.head);
+        self.forward_with(p, None, x, rows, c)
+    }
+
+    pub fn forward_with(&self, p: &[f32], wt: Option<&[f32]>, x: &[f32], rows: usize, c: &mut GaussianMlpCache) {
+        self.trunk.forward_with(p, wt, x, rows, &mut c.trunk);
+        self.head.forward_with(p, wt, c.trunk.output(), rows, &mut c.head);
     }
 
     /// Inference: the mean head only (planning rolls out means), into `c.head.mean`.
-    pub fn forward_mean(&self, p: &[f32], x: &[f32], rows: usize, c: &mut GaussianMlpCache) {
-        self.trunk.forward(p, x, rows, &mut c.trunk);
+    pub fn forward_mean(&self, p: &[f32], wt: Option<&[f32]>, x: &[f32], rows: usize, c: &mut GaussianMlpCache) {
+        self.trunk.forward_with(p, wt, x, rows, &mut c.trunk);
         ensure(&mut c.head.mean, rows * self.out_dim());
         c.head.rows = rows;
-        self.head.mean.forward(p, c.trunk.output(), rows, &mut c.head.mean);
+        self.head.mean.forward_with(p, wt, c.trunk.output(), rows, &mut c.head.mean);
     }
 
     /// Gradients of the distribution parameters in; `dstd` is used as scratch.

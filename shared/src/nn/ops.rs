@@ -41,17 +41,6 @@ pub fn sgemm(m: usize, n: usize, k: usize, alpha: f32, a: &[f32], a_t: bool, b: 
     }
 }
 
-#[inline]
-pub fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
-}
-
-/// Numerically safe softplus: max(x, 0) + log1p(exp(-|x|)).
-#[inline]
-pub fn softplus(x: f32) -> f32 {
-    x.max(0.0) + (-x.abs()).exp().ln_1p()
-}
-
 /// Column sums of a row-major `rows x cols` matrix, added into `out`.
 pub fn add_colsum(x: &[f32], rows: usize, cols: usize, out: &mut [f32]) {
     for r in 0..rows {

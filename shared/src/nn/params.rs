@@ -85,3 +85,20 @@ impl ParamLayout {
         p
     }
 }
+
+/// A copy of `params` in which every matrix (2-D tensor, `out x in`) is stored transposed
+/// (`in x out`), for inference with few rows (`Linear::forward_with`). Vectors are copied as is.
+pub fn transposed_matrices(layout: &ParamLayout, params: &[f32]) -> Vec<f32> {
+    let mut out = params.to_vec();
+    for e in &layout.entries {
+        if let [rows, cols] = e.shape[..] {
+            let (src, dst) = (&params[e.range()], &mut out[e.range()]);
+            for r in 0..rows {
+                for c in 0..cols {
+                    dst[c * rows + r] = src[r * cols + c];
+                }
+            }
+        }
+    }
+    out
+}

@@ -1,0 +1,60 @@
+#!/usr/bin/env python3
+"""One CEM iteration of the SALT planner in PyTorch (prior, dynamics and score MLPs rolled out over
+the horizon for the whole population), for `salt bench planner`. Prints one JSON object."""
+import argparse, json, statistics, time
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+PRESETS = {"paper": (256, 32, 256), "small": (64, 16, 32), "tiny": (16, 4, 6)}
+
+
+def mlp(i, h, o):
+    return nn.Sequential(nn.Linear(i, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU(), nn.Linear(h, o))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--preset", default="paper")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--population", type=int, default=100)
+    ap.add_argument("--horizon", type=int, default=10)
+    ap.add_argument("--iterations", type=int, default=100)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    h, s, z = PRESETS[a.preset]
+    prior_trunk = nn.Sequential(nn.Linear(s, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU())
+    prior_mean, prior_std = nn.Linear(h, z), nn.Linear(h, z)
+    dyn, score = mlp(s + z, h, s), mlp(s + z + 2, h, 1)
+    s0, goal = torch.randn(1, s), torch.randn(1, 2)
+    mean, std = torch.zeros(a.horizon, z), torch.ones(a.horizon, z)
+    elites = a.population // 2
+
+    @torch.no_grad()
+    def iteration(mean, std):
+        eps = mean + std * torch.randn(a.population, a.horizon, z)
+        st, total = s0.expand(a.population, s), torch.zeros(a.population)
+        g = goal.expand(a.population, 2)
+        for k in range(a.horizon):
+            t = prior_trunk(st)
+            zk = prior_mean(t) + (F.softplus(prior_std(t)) + 1e-3) * eps[:, k]
+            total += score(torch.cat([st, zk, g], -1)).squeeze(-1)
+            st = dyn(torch.cat([st, zk], -1))
+        e = eps[total.topk(elites).indices]
+        return e.mean(0), e.std(0, unbiased=False).clamp_min(0.05)
+
+    for _ in range(3):
+        iteration(mean, std)
+    times = []
+    for _ in range(5):
+        t = time.perf_counter()
+        m, sd = mean, std
+        for _ in range(a.iterations):
+            m, sd = iteration(m, sd)
+        times.append((time.perf_counter() - t) * 1e3 / a.iterations)
+    print(json.dumps({"preset": a.preset, "threads": a.threads, "ms_per_iteration": statistics.median(times)}))
+
+
+if __name__ == "__main__":
+    main()

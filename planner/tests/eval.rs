@@ -1,0 +1,107 @@
+//! Run-time filtering agrees with the training encoder; MPC evaluation runs end to end on a small
+//! trained checkpoint; mismatched checkpoints and goals outside the maze are clear errors.
+
+use salt_learner::{train, TrainOptions};
+use salt_planner::filter::StateFilter;
+use salt_planner::{evaluate, Agent, CemConfig, EvalOptions, Method};
+use salt_shared::nn::testdata::randn;
+use salt_shared::salt::{Checkpoint, SaltConfig, SaltModel};
+use salt_sim::collect::{generate, DatasetKind, GenerateOptions};
+use salt_sim::{EnvConfig, EnvModel};
+
+#[test]
+fn filtering_step_by_step_equals_the_training_encoder() {
+    let mut cfg = SaltConfig::preset("tiny").unwrap().model;
+    cfg.obs_dim = 4;
+    cfg.act_dim = 2;
+    cfg.gru_layers = 2;
+    let model = SaltModel::new(&cfg);
+    let p = model.layout.init(9);
+    let (t1, envs) = (cfg.window() + 1, 3);
+    let obs = randn(t1 * envs * 4, 1, 1.0); // time-major [t][env][obs]
+    let act = randn(t1 * envs * 2, 2, 1.0);
+    // Whole-sequence encoder, as in training: input [emb(o_t), a_{t-1}].
+    let se = &model.state_encoder;
+    let pse = &p[se.block.clone()];
+    let mut emb = Default::default();
+    se.embed.forward(pse, &obs, t1 * envs, &mut emb);
+    let (h, a) = (cfg.hidden, cfg.act_dim);
+    let mut x = vec![0.0f32; t1 * envs * (h + a)];
+    for r in 0..t1 * envs {
+        x[r * (h + a)..r * (h + a) + h].copy_from_slice(&emb.output()[r * h..(r + 1) * h]);
+        if r >= envs {
+            x[r * (h + a) + h..(r + 1) * (h + a)].copy_from_slice(&act[(r - envs) * a..(r - envs + 1) * a]);
+        }
+    }
+    let mut gc = Default::default();
+    se.gru.forward(pse, &x, t1, envs, None, &mut gc);
+    let mut head = Default::default();
+    se.head.forward(pse, gc.output(), t1 * envs, &mut head);
+    // Step by step.
+    let mut f = StateFilter::new(&model, envs);
+    let zeros = vec![0.0f32; envs * a];
+    for t in 0..t1 {
+        let prev = if t == 0 { &zeros[..] } else { &act[(t - 1) * envs * a..t * envs * a] };
+        f.observe(&model, &p, &obs[t * envs * 4..(t + 1) * envs * 4], prev);
+        let (m, _) = f.state();
+        let want = &head.mean[t * envs * cfg.state_dim..(t + 1) * envs * cfg.state_dim];
+        let diff = m.iter().zip(want).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(diff < 1e-5, "t = {t}: filtered state differs by {diff}");
+    }
+}
+
+fn small_checkpoint(dir: &std::path::Path) -> std::path::PathBuf {
+    let mut env = EnvConfig::preset("pointmaze-umaze").unwrap();
+    env.max_episode_steps = 150;
+    let model = EnvModel::new(env).unwrap();
+    let (ds, _) = generate(&model, &GenerateOptions { kind: DatasetKind::Diverse, episodes: 12, workers: 2, seed: 3, action_noise: 0.1 }, |_| {}).unwrap();
+    let data = dir.join("pm.hdf5");
+    ds.write_d4rl(&data).unwrap();
+    let mut cfg = SaltConfig::preset("tiny").unwrap();
+    cfg.train.epochs = 1;
+    cfg.train.steps_per_epoch = 10;
+    cfg.train.threads = 2;
+    train(&TrainOptions { config: cfg, dataset: data, out_dir: dir.join("run"), resume: None, val_batches: 1, progress: false }).unwrap().checkpoint
+}
+
+#[test]
+fn mpc_evaluation_runs_and_is_reproducible() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
+    let mut env = EnvConfig::preset("pointmaze-umaze").unwrap();
+    env.max_episode_steps = 60;
+    let cem = CemConfig { population: 16, iterations: 3, horizon: 3, ..CemConfig::default() };
+    let run = |method, batch_envs| {
+        let mut agent = Agent::new(ck.clone(), 2).unwrap();
+        let opts = EvalOptions { env: env.clone(), method, trials: 4, seed: 5, cem: cem.clone(), batch_envs, goal: None, keep_paths: true };
+        evaluate(&mut agent, &opts, |_| {}).unwrap()
+    };
+    for method in [Method::Salt, Method::Lowlevel] {
+        let a = run(method, 2);
+        assert_eq!(a.len(), 4);
+        assert!(a.iter().all(|r| r.steps <= 60 && r.final_distance.is_finite() && !r.path.is_empty()));
+        assert!(a.iter().all(|r| r.decisions >= 1));
+        let b = run(method, 2);
+        assert_eq!(a.iter().map(|r| r.final_distance).collect::<Vec<_>>(), b.iter().map(|r| r.final_distance).collect::<Vec<_>>(), "{method:?}: same seed, same outcome");
+    }
+    // A trial's result does not depend on which batch it ran in (per-trial planning seeds).
+    let solo = run(Method::Salt, 1);
+    let batched = run(Method::Salt, 4);
+    for (x, y) in solo.iter().zip(&batched) {
+        assert!((x.final_distance - y.final_distance).abs() < 1e-3, "trial {}: {} vs {}", x.trial, x.final_distance, y.final_distance);
+    }
+}
+
+#[test]
+fn mismatched_checkpoints_and_goals_outside_the_maze_are_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = small_checkpoint(dir.path());
+    let agent = Agent::new(Checkpoint::load(&path).unwrap(), 1).unwrap();
+    let ant = EnvConfig::preset("antmaze-umaze").unwrap();
+    let err = agent.check_env(&ant, &path.display().to_string()).unwrap_err().to_string();
+    assert!(err.contains("checkpoint.safetensors") && err.contains("observations of 4") && err.contains("antmaze-umaze") && err.contains("29"), "{err}");
+    let mut agent = agent;
+    let opts = EvalOptions { env: EnvConfig::preset("pointmaze-umaze").unwrap(), method: Method::Salt, trials: 1, seed: 0, cem: CemConfig::default(), batch_envs: 1, goal: Some([40.0, 0.0]), keep_paths: false };
+    let err = evaluate(&mut agent, &opts, |_| {}).unwrap_err().to_string();
+    assert!(err.contains("goal (40.00, 0.00)") && err.contains("not inside a free cell"), "{err}");
+}

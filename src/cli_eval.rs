@@ -1,0 +1,156 @@
+//! `salt eval` (MPC evaluation with CEM, and the low-level-policy baseline, plus a Fig. 2-style
+//! picture) and `salt bench planner`.
+
+use crate::plot::{self, MazePlot, Trajectory};
+use crate::progress;
+use anyhow::{Context, Result};
+use clap::Args;
+use plotters::style::RGBColor;
+use salt_planner::{bench as pbench, evaluate, Agent, CemConfig, EvalOptions, Method, TrialRecord};
+use salt_shared::salt::Checkpoint;
+use salt_sim::EnvConfig;
+use std::io::Write;
+use std::path::PathBuf;
+
+#[derive(Args)]
+pub struct EvalArgs {
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    #[arg(long, default_value = "antmaze-medium")]
+    pub env: String,
+    #[arg(long, default_value_t = 300)]
+    pub trials: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Success radius (1.0 as the SALT paper; 0.5 as D4RL).
+    #[arg(long, default_value_t = 1.0)]
+    pub success_radius: f64,
+    /// salt (CEM planning), lowlevel (prior skills, no planning), or both.
+    #[arg(long, default_value = "both")]
+    pub method: String,
+    #[arg(long, default_value_t = 100)]
+    pub iterations: usize,
+    #[arg(long, default_value_t = 100)]
+    pub population: usize,
+    #[arg(long, default_value_t = 0.5)]
+    pub elite_fraction: f64,
+    /// Skills per planned sequence.
+    #[arg(long, default_value_t = 10)]
+    pub horizon: usize,
+    /// Start CEM from the previous decision's shifted mean.
+    #[arg(long)]
+    pub warm_start: bool,
+    /// Environments run (and planned for) together.
+    #[arg(long, default_value_t = 8)]
+    pub batch_envs: usize,
+    /// Override the goal: "x,y" in world coordinates.
+    #[arg(long)]
+    pub goal: Option<String>,
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    #[arg(long, default_value = "runs/eval")]
+    pub out: PathBuf,
+    /// Rollouts per method drawn in the Fig. 2-style plot (0: no plot).
+    #[arg(long, default_value_t = 3)]
+    pub plot_rollouts: usize,
+}
+
+#[derive(Args)]
+pub struct PlannerBenchArgs {
+    #[arg(long, default_value = "paper")]
+    pub preset: String,
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    #[arg(long, default_value_t = 100)]
+    pub iterations: usize,
+    #[arg(long, default_value_t = 3)]
+    pub repeats: usize,
+    #[arg(long, default_value = "python3")]
+    pub python: String,
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn parse_goal(s: &str) -> Result<[f64; 2]> {
+    let parts: Vec<&str> = s.split(',').collect();
+    let bad = || anyhow::anyhow!("--goal must be 'x,y', got '{s}'");
+    if parts.len() != 2 {
+        return Err(bad());
+    }
+    Ok([parts[0].trim().parse().map_err(|_| bad())?, parts[1].trim().parse().map_err(|_| bad())?])
+}
+
+pub fn eval_cmd(a: EvalArgs) -> Result<()> {
+    let ck = Checkpoint::load(&a.checkpoint)?;
+    let mut env = EnvConfig::resolve(&a.env)?;
+    env.success_radius = a.success_radius;
+    let mut agent = Agent::new(ck, a.threads)?;
+    agent.check_env(&env, &a.checkpoint.display().to_string())?;
+    let goal = a.goal.as_deref().map(parse_goal).transpose()?;
+    let methods = match a.method.as_str() {
+        "salt" => vec![Method::Salt],
+        "lowlevel" => vec![Method::Lowlevel],
+        "both" => vec![Method::Salt, Method::Lowlevel],
+        m => anyhow::bail!("unknown --method '{m}' (salt, lowlevel, both)"),
+    };
+    let cem = CemConfig { population: a.population, elite_fraction: a.elite_fraction, iterations: a.iterations, horizon: a.horizon, warm_start: a.warm_start, ..CemConfig::default() };
+    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+    let jsonl = a.out.join("trials.jsonl");
+    let mut f = std::fs::File::create(&jsonl).with_context(|| format!("cannot create {}", jsonl.display()))?;
+    let mut all: Vec<TrialRecord> = Vec::new();
+    println!("{:<10} {:>7} {:>9} {:>16} {:>11}", "method", "trials", "success", "95% CI", "mean steps");
+    for method in methods {
+        let opts = EvalOptions { env: env.clone(), method, trials: a.trials, seed: a.seed, cem: cem.clone(), batch_envs: a.batch_envs, goal, keep_paths: true };
+        let pb = progress::bar(a.trials as u64, &format!("{method:?}"));
+        let recs = evaluate(&mut agent, &opts, |r| {
+            let mut r = r.clone();
+            r.path.clear();
+            let _ = writeln!(f, "{}", serde_json::to_string(&r).unwrap_or_default());
+            pb.inc(1);
+        })?;
+        pb.finish_and_clear();
+        let k = recs.iter().filter(|r| r.success).count();
+        let (p, lo, hi) = salt_planner::eval::wilson(k, recs.len());
+        let steps = recs.iter().map(|r| r.steps as f64).sum::<f64>() / recs.len().max(1) as f64;
+        println!("{:<10} {:>7} {:>8.1}% {:>7.1}-{:>5.1}% {:>11.0}", format!("{method:?}").to_lowercase(), recs.len(), 100.0 * p, 100.0 * lo, 100.0 * hi, steps);
+        all.extend(recs);
+    }
+    eprintln!("per-trial results in {}", jsonl.display());
+    if a.plot_rollouts > 0 {
+        let maze = env.maze_grid()?;
+        let mut trajectories = vec![];
+        for (method, color, label) in [(Method::Salt, RGBColor(214, 39, 40), "SALT (CEM)"), (Method::Lowlevel, RGBColor(31, 119, 180), "low-level policy")] {
+            for r in all.iter().filter(|r| r.method == method).take(a.plot_rollouts) {
+                trajectories.push(Trajectory { xy: r.path.iter().map(|p| [p[0] as f64, p[1] as f64]).collect(), color, label: Some(label.into()) });
+            }
+        }
+        let g = all.first().map(|r| r.goal).unwrap_or(maze.cell_to_xy(env.goal_cell));
+        let out = a.out.join("rollouts.png");
+        plot::render(&MazePlot { maze: &maze, title: format!("{}: rollouts toward the goal", env.name), trajectories, start: Some(maze.cell_to_xy(env.start_cell)), goal: Some(g), alpha: 0.9 }, &out)?;
+        eprintln!("wrote {}", out.display());
+    }
+    Ok(())
+}
+
+pub fn bench_planner(a: PlannerBenchArgs) -> Result<()> {
+    let mut r = pbench::bench(&a.preset, a.threads, a.iterations, a.repeats)?;
+    if let Ok(out) = std::process::Command::new(&a.python).args(["bench/torch_cem.py", "--preset", &a.preset, "--threads", &r.threads.to_string()]).output() {
+        if out.status.success() {
+            if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&out.stdout) {
+                r.torch_ms_per_iteration = v["ms_per_iteration"].as_f64();
+            }
+        }
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        println!("preset {}: population {}, horizon {}, {} threads", r.preset, r.population, r.horizon, r.threads);
+        println!("  CEM iteration: {:7.2} ms  {:6.1} GFLOP/s", r.ms_per_iteration, r.gflops);
+        println!("  decision ({} iterations): {:7.1} ms", r.iterations, r.ms_per_decision);
+        match r.torch_ms_per_iteration {
+            Some(t) => println!("  PyTorch iteration: {t:.2} ms (ratio {:.2})", r.ms_per_iteration / t),
+            None => println!("  PyTorch: not available"),
+        }
+    }
+    Ok(())
+}
