@@ -1,5 +1,6 @@
 //! Adam with bias correction over a range of the flat parameter buffer, and global-norm clipping.
 
+use rayon::prelude::*;
 use std::ops::Range;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -30,17 +31,23 @@ impl Adam {
         let inv_sqrt_c2 = 1.0 / c2.sqrt();
         let (p, g) = (&mut params[range.clone()], &grads[range.clone()]);
         let (m, v) = (&mut self.m[range.clone()], &mut self.v[range]);
-        for i in 0..p.len() {
-            m[i] = b1 * m[i] + (1.0 - b1) * g[i];
-            v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
-            p[i] -= step * m[i] / (v[i].sqrt() * inv_sqrt_c2 + self.eps);
-        }
+        let eps = self.eps;
+        // Memory-bound over millions of entries: chunks run on the current rayon pool.
+        p.par_chunks_mut(CHUNK).zip(m.par_chunks_mut(CHUNK)).zip(v.par_chunks_mut(CHUNK)).zip(g.par_chunks(CHUNK)).for_each(|(((p, m), v), g)| {
+            for i in 0..p.len() {
+                m[i] = b1 * m[i] + (1.0 - b1) * g[i];
+                v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
+                p[i] -= step * m[i] / (v[i].sqrt() * inv_sqrt_c2 + eps);
+            }
+        });
     }
 }
 
+const CHUNK: usize = 1 << 16;
+
 /// L2 norm of `grads[range]`.
 pub fn grad_norm(grads: &[f32], range: Range<usize>) -> f32 {
-    grads[range].iter().map(|&g| (g as f64) * (g as f64)).sum::<f64>().sqrt() as f32
+    grads[range].par_chunks(CHUNK).map(|c| c.iter().map(|&g| (g as f64) * (g as f64)).sum::<f64>()).sum::<f64>().sqrt() as f32
 }
 
 /// Scale `grads[range]` so that its norm is at most `max_norm`; returns the norm before clipping.
@@ -48,7 +55,7 @@ pub fn clip_grad_norm(grads: &mut [f32], range: Range<usize>, max_norm: f32) -> 
     let n = grad_norm(grads, range.clone());
     if n > max_norm && n.is_finite() {
         let s = max_norm / n;
-        grads[range].iter_mut().for_each(|g| *g *= s);
+        grads[range].par_chunks_mut(CHUNK).for_each(|c| c.iter_mut().for_each(|g| *g *= s));
     }
     n
 }

@@ -6,7 +6,7 @@
 //! networks only (the encoders are held fixed), then Adam (lr_M) on the generative group.
 
 use super::model::{Batch, ElboTerms, Pass, SaltModel, Workspace};
-use crate::nn::adam::{clip_grad_norm, Adam};
+use crate::nn::adam::{clip_grad_norm, grad_norm, Adam};
 use anyhow::Result;
 use rayon::prelude::*;
 use std::ops::Range;
@@ -85,11 +85,18 @@ impl Trainer {
                 .collect()
         });
         if pass != Pass::Evaluate {
-            let g = &mut self.grads[range.clone()];
-            g.copy_from_slice(&self.shard_grads[0][range.clone()]);
-            for sg in &self.shard_grads[1..] {
-                g.iter_mut().zip(&sg[range.clone()]).for_each(|(a, b)| *a += b);
-            }
+            // Sum the shards' gradients, in parallel chunks.
+            let shard_grads = &self.shard_grads;
+            let start = range.start;
+            self.pool.install(|| {
+                self.grads[range].par_chunks_mut(1 << 16).enumerate().for_each(|(ci, g)| {
+                    let (off, len) = (start + ci * (1 << 16), g.len());
+                    g.copy_from_slice(&shard_grads[0][off..off + len]);
+                    for sg in &shard_grads[1..] {
+                        g.iter_mut().zip(&sg[off..off + len]).for_each(|(a, b)| *a += b);
+                    }
+                });
+            });
         }
         self.shards = shards;
         let mut total = ElboTerms::default();
@@ -107,15 +114,25 @@ impl Trainer {
         let gen = self.model.generative_params.clone();
         let all = 0..self.model.num_params();
         let e_terms = self.pass(batch, Pass::Full, base, all);
-        let e_grad_norm = if clip > 0.0 { clip_grad_norm(&mut self.grads, enc.clone(), clip) } else { crate::nn::adam::grad_norm(&self.grads, enc.clone()) };
-        self.adam.step(GROUP_E, enc, &mut self.params, &self.grads, lr_e);
+        let pool = &self.pool;
+        let (grads, params, adam) = (&mut self.grads, &mut self.params, &mut self.adam);
+        let e_grad_norm = pool.install(|| {
+            let n = if clip > 0.0 { clip_grad_norm(grads, enc.clone(), clip) } else { grad_norm(grads, enc.clone()) };
+            adam.step(GROUP_E, enc, params, grads, lr_e);
+            n
+        });
         let m_terms = self.pass(batch, Pass::Generative, base + 1, gen.clone());
         for r in frozen {
             self.grads[r.clone()].fill(0.0);
         }
-        let m_grad_norm = if clip > 0.0 { clip_grad_norm(&mut self.grads, gen.clone(), clip) } else { crate::nn::adam::grad_norm(&self.grads, gen.clone()) };
         let saved: Vec<(Range<usize>, Vec<f32>)> = frozen.iter().map(|r| (r.clone(), self.params[r.clone()].to_vec())).collect();
-        self.adam.step(GROUP_M, gen, &mut self.params, &self.grads, lr_m);
+        let pool = &self.pool;
+        let (grads, params, adam) = (&mut self.grads, &mut self.params, &mut self.adam);
+        let m_grad_norm = pool.install(|| {
+            let n = if clip > 0.0 { clip_grad_norm(grads, gen.clone(), clip) } else { grad_norm(grads, gen.clone()) };
+            adam.step(GROUP_M, gen, params, grads, lr_m);
+            n
+        });
         // Adam moves parameters with zero gradient through its momentum: restore frozen ones.
         for (r, v) in saved {
             self.params[r].copy_from_slice(&v);
@@ -156,7 +173,8 @@ impl Trainer {
         let all = 0..self.model.num_params();
         let seed = self.seed.wrapping_add(self.step.wrapping_mul(2));
         let terms = self.pass(batch, Pass::Full, seed, all.clone());
-        self.adam.step(GROUP_E, all, &mut self.params, &self.grads, lr);
+        let (grads, params, adam) = (&self.grads, &mut self.params, &mut self.adam);
+        self.pool.install(|| adam.step(GROUP_E, all, params, grads, lr));
         self.step += 1;
         terms
     }

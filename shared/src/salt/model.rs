@@ -395,6 +395,7 @@ impl SaltModel {
         let ll = -loss_scale; // gradient scale of log-likelihood terms (we descend on -ELBO)
         let kl = loss_scale;
         let want_grad = pass != Pass::Evaluate;
+        let full = pass == Pass::Full;
         zeroed(&mut w.d_s, ns);
         zeroed(&mut w.d_z, kb * zd);
         zeroed(&mut w.d_ms, ns);
@@ -413,10 +414,13 @@ impl SaltModel {
         if want_grad {
             ensure(&mut din, nd * pw);
             let gpol = &mut grads[self.policy.block.clone()];
-            self.policy.mlp.backward(ppol, gpol, &mut w.policy, &dm, &mut ds, Some((&mut din, false)));
-            for r in 0..nd {
-                let (ki, bi) = (r / (hh * b), r % b);
-                add_to(&mut w.d_z[(ki * b + bi) * zd..(ki * b + bi + 1) * zd], &din[r * pw + o..(r + 1) * pw]);
+            self.policy.mlp.backward(ppol, gpol, &mut w.policy, &dm, &mut ds, full.then_some((&mut din, false)));
+            // The inputs' gradients feed the encoders: only the E-step needs them.
+            if full {
+                for r in 0..nd {
+                    let (ki, bi) = (r / (hh * b), r % b);
+                    add_to(&mut w.d_z[(ki * b + bi) * zd..(ki * b + bi + 1) * zd], &din[r * pw + o..(r + 1) * pw]);
+                }
             }
         }
         // Segment decoder: log p(o_{kH+j+1} | interp(S_k, S_{k+1}), z_k).
@@ -426,19 +430,22 @@ impl SaltModel {
         if want_grad {
             ensure(&mut din, nd * dw);
             let gdec = &mut grads[self.segment_decoder.block.clone()];
-            self.segment_decoder.mlp.backward(pdec, gdec, &mut w.decoder, &dm, &mut ds, Some((&mut din, false)));
-            for ki in 0..k {
-                for j in 0..hh {
-                    let alpha = (j + 1) as f32 / hh as f32;
-                    for bi in 0..b {
-                        let r = (ki * hh + j) * b + bi;
-                        let (s0, s1) = ((ki * b + bi) * sd, ((ki + 1) * b + bi) * sd);
-                        for d in 0..sd {
-                            let g = din[r * dw + d];
-                            w.d_s[s0 + d] += (1.0 - alpha) * g;
-                            w.d_s[s1 + d] += alpha * g;
+            self.segment_decoder.mlp.backward(pdec, gdec, &mut w.decoder, &dm, &mut ds, full.then_some((&mut din, false)));
+            // The inputs' gradients feed the encoders: only the E-step needs them.
+            if full {
+                for ki in 0..k {
+                    for j in 0..hh {
+                        let alpha = (j + 1) as f32 / hh as f32;
+                        for bi in 0..b {
+                            let r = (ki * hh + j) * b + bi;
+                            let (s0, s1) = ((ki * b + bi) * sd, ((ki + 1) * b + bi) * sd);
+                            for d in 0..sd {
+                                let g = din[r * dw + d];
+                                w.d_s[s0 + d] += (1.0 - alpha) * g;
+                                w.d_s[s1 + d] += alpha * g;
+                            }
+                            add_to(&mut w.d_z[(ki * b + bi) * zd..(ki * b + bi + 1) * zd], &din[r * dw + sd..(r + 1) * dw]);
                         }
-                        add_to(&mut w.d_z[(ki * b + bi) * zd..(ki * b + bi + 1) * zd], &din[r * dw + sd..(r + 1) * dw]);
                     }
                 }
             }
@@ -450,8 +457,11 @@ impl SaltModel {
         if want_grad {
             ensure(&mut din, b * sd);
             let gobs = &mut grads[self.obs_decoder.block.clone()];
-            self.obs_decoder.mlp.backward(pobs, gobs, &mut w.obs_dec, &dm, &mut ds, Some((&mut din, false)));
-            add_to(&mut w.d_s[..b * sd], &din[..b * sd]);
+            self.obs_decoder.mlp.backward(pobs, gobs, &mut w.obs_dec, &dm, &mut ds, full.then_some((&mut din, false)));
+            // The inputs' gradients feed the encoders: only the E-step needs them.
+            if full {
+                add_to(&mut w.d_s[..b * sd], &din[..b * sd]);
+            }
         }
         // Score model: log p(u_k | S_k, z_k, g).
         zeroed(&mut dm, kb);
@@ -460,10 +470,13 @@ impl SaltModel {
         if want_grad {
             ensure(&mut din, kb * scw);
             let gsc = &mut grads[self.score.block.clone()];
-            self.score.mlp.backward(psc, gsc, &mut w.score, &dm, &mut ds, Some((&mut din, false)));
-            for r in 0..kb {
-                add_to(&mut w.d_s[r * sd..(r + 1) * sd], &din[r * scw..r * scw + sd]);
-                add_to(&mut w.d_z[r * zd..(r + 1) * zd], &din[r * scw + sd..r * scw + dw]);
+            self.score.mlp.backward(psc, gsc, &mut w.score, &dm, &mut ds, full.then_some((&mut din, false)));
+            // The inputs' gradients feed the encoders: only the E-step needs them.
+            if full {
+                for r in 0..kb {
+                    add_to(&mut w.d_s[r * sd..(r + 1) * sd], &din[r * scw..r * scw + sd]);
+                    add_to(&mut w.d_z[r * zd..(r + 1) * zd], &din[r * scw + sd..r * scw + dw]);
+                }
             }
         }
         // Abstract-state KLs: KL(q(S_0) || N(0, I)) and KL(q(S_k) || p_psi(S_k | S_{k-1}, z_{k-1})).
@@ -481,10 +494,13 @@ impl SaltModel {
         if want_grad {
             ensure(&mut din, kb * dw);
             let gd_ = &mut grads[self.dynamics.block.clone()];
-            self.dynamics.mlp.backward(pd, gd_, &mut w.dynamics, &dm, &mut ds, Some((&mut din, false)));
-            for r in 0..kb {
-                add_to(&mut w.d_s[r * sd..(r + 1) * sd], &din[r * dw..r * dw + sd]);
-                add_to(&mut w.d_z[r * zd..(r + 1) * zd], &din[r * dw + sd..(r + 1) * dw]);
+            self.dynamics.mlp.backward(pd, gd_, &mut w.dynamics, &dm, &mut ds, full.then_some((&mut din, false)));
+            // The inputs' gradients feed the encoders: only the E-step needs them.
+            if full {
+                for r in 0..kb {
+                    add_to(&mut w.d_s[r * sd..(r + 1) * sd], &din[r * dw..r * dw + sd]);
+                    add_to(&mut w.d_z[r * zd..(r + 1) * zd], &din[r * dw + sd..(r + 1) * dw]);
+                }
             }
         }
         // Skill KL: KL(q_chi(z_k) || p_omega(z_k | S_k)).
@@ -494,8 +510,11 @@ impl SaltModel {
         if want_grad {
             ensure(&mut din, kb * sd);
             let gp = &mut grads[self.prior.block.clone()];
-            self.prior.mlp.backward(pp, gp, &mut w.prior, &dm, &mut ds, Some((&mut din, false)));
-            add_to(&mut w.d_s[..kb * sd], &din[..kb * sd]);
+            self.prior.mlp.backward(pp, gp, &mut w.prior, &dm, &mut ds, full.then_some((&mut din, false)));
+            // The inputs' gradients feed the encoders: only the E-step needs them.
+            if full {
+                add_to(&mut w.d_s[..kb * sd], &din[..kb * sd]);
+            }
         }
 
         if pass == Pass::Full {
