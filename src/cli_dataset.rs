@@ -64,17 +64,6 @@ pub struct MazePlotArgs {
     pub out: PathBuf,
 }
 
-#[derive(Args)]
-pub struct DemoArgs {
-    #[arg(long, default_value = "antmaze-medium")]
-    pub env: String,
-    /// Episodes of the demo dataset (1000 gives the full 1e6-transition D4RL size).
-    #[arg(long, default_value_t = 100)]
-    pub episodes: usize,
-    #[arg(long, default_value = "runs/demo")]
-    pub out_dir: PathBuf,
-}
-
 pub fn run(cmd: DatasetCommand) -> Result<()> {
     match cmd {
         DatasetCommand::Generate(a) => generate(&a).map(|_| ()),
@@ -82,7 +71,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
     }
 }
 
-fn generate(a: &GenerateArgs) -> Result<Dataset> {
+pub fn generate(a: &GenerateArgs) -> Result<Dataset> {
     let cfg = EnvConfig::resolve(&a.env)?;
     let model = EnvModel::new(cfg)?;
     let episodes = a.episodes.unwrap_or_else(|| collect::default_episodes(model.config.max_episode_steps));
@@ -111,7 +100,7 @@ fn generate(a: &GenerateArgs) -> Result<Dataset> {
     Ok(ds)
 }
 
-fn info(file: &Path, json: bool) -> Result<()> {
+pub fn info(file: &Path, json: bool) -> Result<()> {
     let (ds, layout) = Dataset::read(file)?;
     let i = ds.info();
     if json {
@@ -181,24 +170,4 @@ pub fn plot(cmd: PlotCommand) -> Result<()> {
     plot::render(&p, &a.out)?;
     eprintln!("wrote {}", a.out.display());
     Ok(())
-}
-
-pub fn demo(a: DemoArgs) -> Result<()> {
-    let data = a.out_dir.join(format!("{}-diverse.hdf5", a.env));
-    generate(&GenerateArgs {
-        env: a.env.clone(),
-        kind: DatasetKind::Diverse,
-        episodes: Some(a.episodes),
-        workers: None,
-        seed: 0,
-        action_noise: 0.1,
-        out: data.clone(),
-    })?;
-    info(&data, false)?;
-    plot(PlotCommand::Maze(MazePlotArgs {
-        env: a.env,
-        dataset: Some(data),
-        max_episodes: 400,
-        out: a.out_dir.join("coverage.png"),
-    }))
 }

@@ -1,6 +1,7 @@
 //! `salt`: the command-line front end (datasets, plots, benchmarks, scripted controllers).
 
 mod cli_dataset;
+mod cli_demo;
 mod cli_eval;
 mod cli_learn;
 mod cli_sim;
@@ -19,8 +20,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// The built-in default job: generate an antmaze-medium-diverse dataset and plot its coverage.
-    Demo(cli_dataset::DemoArgs),
+    /// The built-in default job: dataset -> training -> MPC evaluation -> plots, on a small budget.
+    Demo(cli_demo::DemoArgs),
     /// Generate and inspect offline datasets (D4RL layout; D4RL and Minari files are read too).
     #[command(subcommand)]
     Dataset(cli_dataset::DatasetCommand),
@@ -42,7 +43,7 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Demo(a) => cli_dataset::demo(a),
+        Command::Demo(a) => cli_demo::demo(a),
         Command::Dataset(c) => cli_dataset::run(c),
         Command::Plot(c) => cli_dataset::plot(c),
         Command::Train(a) => cli_learn::train_cmd(a),
