@@ -48,12 +48,13 @@ pub fn demo(a: DemoArgs) -> Result<()> {
     })?;
     eprintln!("[3/4] evaluation (MPC with CEM, and the low-level policy without planning)");
     cli_eval::eval_cmd(cli_eval::EvalArgs {
-        checkpoint: run.join("checkpoint.safetensors"),
+        checkpoint: Some(run.join("checkpoint.safetensors")),
+        bc_checkpoint: None,
         env: a.env,
         trials: a.trials,
         seed: 0,
         success_radius: 1.0,
-        method: "both".into(),
+        method: None,
         iterations: a.iterations,
         population: 100,
         elite_fraction: 0.5,

@@ -6,7 +6,8 @@ use crate::progress;
 use anyhow::{Context, Result};
 use clap::Args;
 use plotters::style::RGBColor;
-use salt_planner::{bench as pbench, evaluate, Agent, CemConfig, EvalOptions, Method, TrialRecord};
+use salt_planner::{bench as pbench, evaluate, Agent, BatchPolicy, BcPolicy, CemConfig, EvalOptions, Method, SaltPolicy, TrialRecord};
+use salt_shared::salt::bc::BcCheckpoint;
 use salt_shared::salt::Checkpoint;
 use salt_sim::EnvConfig;
 use std::io::Write;
@@ -14,8 +15,12 @@ use std::path::PathBuf;
 
 #[derive(Args)]
 pub struct EvalArgs {
+    /// A SALT checkpoint (`salt train`), for the salt and lowlevel methods.
     #[arg(long)]
-    pub checkpoint: PathBuf,
+    pub checkpoint: Option<PathBuf>,
+    /// A behaviour-cloning checkpoint (`salt train-bc`), for the bc method.
+    #[arg(long)]
+    pub bc_checkpoint: Option<PathBuf>,
     #[arg(long, default_value = "antmaze-medium")]
     pub env: String,
     #[arg(long, default_value_t = 300)]
@@ -25,9 +30,10 @@ pub struct EvalArgs {
     /// Success radius (1.0 as the SALT paper; 0.5 as D4RL).
     #[arg(long, default_value_t = 1.0)]
     pub success_radius: f64,
-    /// salt (CEM planning), lowlevel (prior skills, no planning), or both.
-    #[arg(long, default_value = "both")]
-    pub method: String,
+    /// Comma-separated: salt (CEM planning), lowlevel (prior skills, no planning), bc; default:
+    /// salt,lowlevel with --checkpoint, plus bc with --bc-checkpoint.
+    #[arg(long)]
+    pub method: Option<String>,
     #[arg(long, default_value_t = 100)]
     pub iterations: usize,
     #[arg(long, default_value_t = 100)]
@@ -81,28 +87,47 @@ fn parse_goal(s: &str) -> Result<[f64; 2]> {
 }
 
 pub fn eval_cmd(a: EvalArgs) -> Result<()> {
-    let ck = Checkpoint::load(&a.checkpoint)?;
     let mut env = EnvConfig::resolve(&a.env)?;
     env.success_radius = a.success_radius;
-    let mut agent = Agent::new(ck, a.threads)?;
-    agent.check_env(&env, &a.checkpoint.display().to_string())?;
-    let goal = a.goal.as_deref().map(parse_goal).transpose()?;
-    let methods = match a.method.as_str() {
-        "salt" => vec![Method::Salt],
-        "lowlevel" => vec![Method::Lowlevel],
-        "both" => vec![Method::Salt, Method::Lowlevel],
-        m => anyhow::bail!("unknown --method '{m}' (salt, lowlevel, both)"),
+    let default_methods = [a.checkpoint.as_ref().map(|_| "salt,lowlevel"), a.bc_checkpoint.as_ref().map(|_| "bc")].into_iter().flatten().collect::<Vec<_>>().join(",");
+    let method_list = a.method.clone().unwrap_or(default_methods);
+    let methods: Vec<Method> = method_list
+        .split(',')
+        .filter(|m| !m.is_empty())
+        .map(|m| match m.trim() {
+            "salt" => Ok(Method::Salt),
+            "lowlevel" => Ok(Method::Lowlevel),
+            "bc" => Ok(Method::Bc),
+            other => Err(anyhow::anyhow!("unknown method '{other}' (salt, lowlevel, bc)")),
+        })
+        .collect::<Result<_>>()?;
+    if methods.is_empty() {
+        anyhow::bail!("nothing to evaluate: give --checkpoint (salt, lowlevel) and/or --bc-checkpoint (bc)");
+    }
+    let mut agent = match &a.checkpoint {
+        Some(path) => {
+            let agent = Agent::new(Checkpoint::load(path)?, a.threads)?;
+            agent.check_env(&env, &path.display().to_string())?;
+            Some(agent)
+        }
+        None => None,
     };
+    let bc = a.bc_checkpoint.as_ref().map(|p| BcCheckpoint::load(p)).transpose()?;
+    let goal = a.goal.as_deref().map(parse_goal).transpose()?;
     let cem = CemConfig { population: a.population, elite_fraction: a.elite_fraction, iterations: a.iterations, horizon: a.horizon, warm_start: a.warm_start, ..CemConfig::default() };
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     let jsonl = a.out.join("trials.jsonl");
     let mut f = std::fs::File::create(&jsonl).with_context(|| format!("cannot create {}", jsonl.display()))?;
     let mut all: Vec<TrialRecord> = Vec::new();
-    println!("{:<10} {:>7} {:>9} {:>16} {:>11}", "method", "trials", "success", "95% CI", "mean steps");
+    let opts = EvalOptions { env: env.clone(), trials: a.trials, seed: a.seed, batch_envs: a.batch_envs, goal, keep_paths: true };
+    println!("{:<10} {:>7} {:>9} {:>16} {:>11} {:>15}", "method", "trials", "success", "95% CI", "mean steps", "mean distance");
     for method in methods {
-        let opts = EvalOptions { env: env.clone(), method, trials: a.trials, seed: a.seed, cem: cem.clone(), batch_envs: a.batch_envs, goal, keep_paths: true };
+        let mut policy: Box<dyn BatchPolicy + '_> = match method {
+            Method::Bc => Box::new(BcPolicy::new(bc.clone().ok_or_else(|| anyhow::anyhow!("method bc needs --bc-checkpoint"))?)),
+            m => Box::new(SaltPolicy::new(agent.as_mut().ok_or_else(|| anyhow::anyhow!("method {m:?} needs --checkpoint"))?, m, cem.clone())),
+        };
         let pb = progress::bar(a.trials as u64, &format!("{method:?}"));
-        let recs = evaluate(&mut agent, &opts, |r| {
+        let recs = evaluate(policy.as_mut(), &opts, |r| {
             let mut r = r.clone();
             r.path.clear();
             let _ = writeln!(f, "{}", serde_json::to_string(&r).unwrap_or_default());
@@ -112,14 +137,15 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         let k = recs.iter().filter(|r| r.success).count();
         let (p, lo, hi) = salt_planner::eval::wilson(k, recs.len());
         let steps = recs.iter().map(|r| r.steps as f64).sum::<f64>() / recs.len().max(1) as f64;
-        println!("{:<10} {:>7} {:>8.1}% {:>7.1}-{:>5.1}% {:>11.0}", format!("{method:?}").to_lowercase(), recs.len(), 100.0 * p, 100.0 * lo, 100.0 * hi, steps);
+        let dist = recs.iter().map(|r| r.final_distance).sum::<f64>() / recs.len().max(1) as f64;
+        println!("{:<10} {:>7} {:>8.1}% {:>7.1}-{:>5.1}% {:>11.0} {:>15.2}", format!("{method:?}").to_lowercase(), recs.len(), 100.0 * p, 100.0 * lo, 100.0 * hi, steps, dist);
         all.extend(recs);
     }
     eprintln!("per-trial results in {}", jsonl.display());
     if a.plot_rollouts > 0 {
         let maze = env.maze_grid()?;
         let mut trajectories = vec![];
-        for (method, color, label) in [(Method::Salt, RGBColor(214, 39, 40), "SALT (CEM)"), (Method::Lowlevel, RGBColor(31, 119, 180), "low-level policy")] {
+        for (method, color, label) in [(Method::Salt, RGBColor(214, 39, 40), "SALT (CEM)"), (Method::Lowlevel, RGBColor(31, 119, 180), "low-level policy"), (Method::Bc, RGBColor(44, 160, 44), "behaviour cloning")] {
             for r in all.iter().filter(|r| r.method == method).take(a.plot_rollouts) {
                 trajectories.push(Trajectory { xy: r.path.iter().map(|p| [p[0] as f64, p[1] as f64]).collect(), color, label: Some(label.into()) });
             }

@@ -30,6 +30,33 @@ pub struct TrainArgs {
 }
 
 #[derive(Args)]
+pub struct BcArgs {
+    #[arg(long)]
+    pub dataset: PathBuf,
+    #[arg(long, default_value = "runs/bc/bc.safetensors")]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 256)]
+    pub hidden: usize,
+    #[arg(long, default_value_t = 5000)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 256)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f32,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+pub fn train_bc_cmd(a: BcArgs) -> Result<()> {
+    let opts = salt_learner::bc::BcOptions { hidden: a.hidden, steps: a.steps, batch: a.batch, lr: a.lr, seed: a.seed };
+    let t = std::time::Instant::now();
+    let (ck, first, last) = salt_learner::bc::train_bc(&a.dataset, &opts)?;
+    ck.save(&a.out)?;
+    eprintln!("behaviour cloning: action log-likelihood {first:.3} -> {last:.3} over {} steps ({:.1} s); wrote {}", a.steps, t.elapsed().as_secs_f64(), a.out.display());
+    Ok(())
+}
+
+#[derive(Args)]
 pub struct LearnerBenchArgs {
     #[arg(long, default_value = "paper")]
     pub preset: String,

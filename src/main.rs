@@ -30,6 +30,8 @@ enum Command {
     Plot(cli_dataset::PlotCommand),
     /// Train the SALT world model offline (EM on the ELBO) from a dataset.
     Train(cli_learn::TrainArgs),
+    /// Train the behaviour-cloning baseline (an MLP policy on the same data).
+    TrainBc(cli_learn::BcArgs),
     /// Evaluate a checkpoint with MPC (CEM planning) and the low-level-policy baseline.
     Eval(cli_eval::EvalArgs),
     /// Benchmarks.
@@ -47,6 +49,7 @@ fn main() -> ExitCode {
         Command::Dataset(c) => cli_dataset::run(c),
         Command::Plot(c) => cli_dataset::plot(c),
         Command::Train(a) => cli_learn::train_cmd(a),
+        Command::TrainBc(a) => cli_learn::train_bc_cmd(a),
         Command::Eval(a) => cli_eval::eval_cmd(a),
         Command::Bench(c) => cli_sim::bench(c),
         Command::Controller(c) => cli_sim::controller(c),

@@ -1,5 +1,6 @@
 //! The SALT learner: offline EM training of the world model from a dataset.
 
+pub mod bc;
 pub mod bench;
 pub mod train;
 

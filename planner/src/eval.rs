@@ -1,31 +1,160 @@
-//! MPC evaluation: infer S_k by filtering, plan with CEM, execute the first skill with the
-//! low-level policy for H steps, replan. Environments run in lock-step batches so that one CEM call
-//! plans for all of them.
+//! Evaluation harness: environments in lock-step batches driven by a `BatchPolicy` (SALT with MPC,
+//! the low-level policy without planning, behaviour cloning), success within the radius, per-trial
+//! records, Wilson intervals.
 
 use crate::agent::Agent;
 use crate::cem::{CemConfig, Plan};
 use crate::filter::StateFilter;
 use anyhow::{bail, Result};
 use rand::SeedableRng;
+use salt_shared::nn::mlp::GaussianMlpCache;
+use salt_shared::salt::bc::{BcCheckpoint, BcModel};
 use salt_sim::{env::step_parallel, EnvConfig, EnvModel, MazeEnv};
 use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Method {
-    /// CEM planning in the whitened skill space (SALT).
+    /// CEM planning in the whitened skill space, MPC over skills (SALT).
     Salt,
     /// No planning: every H steps a skill sampled from the prior p(z | S_k), held for the segment.
     Lowlevel,
+    /// Behaviour cloning: an MLP policy pi(a | o, g).
+    Bc,
+}
+
+/// Acts for a batch of environments that step together.
+pub trait BatchPolicy {
+    fn method(&self) -> Method;
+    fn obs_dim(&self) -> usize;
+    fn act_dim(&self) -> usize;
+    /// A new batch of `n` episodes starts.
+    fn begin(&mut self, n: usize);
+    /// Actions for step `t` from raw observations `[n][obs]` and goals `[n][2]`; `trial_seeds`
+    /// seed any randomness per trial. Returns true if the policy made a (re)planning decision.
+    fn act(&mut self, t: usize, obs: &[f32], goals: &[f32], trial_seeds: &[u64], actions: &mut [f32]) -> bool;
+}
+
+/// SALT's MPC (or its low-level policy without planning) on a loaded checkpoint.
+pub struct SaltPolicy<'a> {
+    agent: &'a mut Agent,
+    method: Method,
+    cem: CemConfig,
+    filter: Option<StateFilter>,
+    prev: Vec<f32>,
+    obs_norm: Vec<f32>,
+    goals_norm: Vec<f32>,
+    skills: Vec<Vec<f32>>,
+    warm: Option<Vec<Vec<f32>>>,
+}
+
+impl<'a> SaltPolicy<'a> {
+    pub fn new(agent: &'a mut Agent, method: Method, cem: CemConfig) -> Self {
+        assert!(method != Method::Bc, "behaviour cloning is BcPolicy");
+        SaltPolicy { agent, method, cem, filter: None, prev: vec![], obs_norm: vec![], goals_norm: vec![], skills: vec![], warm: None }
+    }
+}
+
+impl BatchPolicy for SaltPolicy<'_> {
+    fn method(&self) -> Method {
+        self.method
+    }
+    fn obs_dim(&self) -> usize {
+        self.agent.model.cfg.obs_dim
+    }
+    fn act_dim(&self) -> usize {
+        self.agent.model.cfg.act_dim
+    }
+    fn begin(&mut self, n: usize) {
+        let c = &self.agent.model.cfg;
+        self.filter = Some(StateFilter::new(&self.agent.model, n));
+        self.prev = vec![0.0; n * c.act_dim];
+        self.obs_norm = vec![0.0; n * c.obs_dim];
+        self.goals_norm = vec![0.0; n * 2];
+        self.skills = vec![vec![0.0; c.skill_dim]; n];
+        self.warm = None;
+    }
+    fn act(&mut self, t: usize, obs: &[f32], goals: &[f32], trial_seeds: &[u64], actions: &mut [f32]) -> bool {
+        let (o, n) = (self.obs_dim(), trial_seeds.len());
+        let norm = &self.agent.ck.norm;
+        for i in 0..n {
+            norm.obs(&obs[i * o..(i + 1) * o], &mut self.obs_norm[i * o..(i + 1) * o]);
+            norm.goal(&goals[i * 2..(i + 1) * 2], &mut self.goals_norm[i * 2..(i + 1) * 2]);
+        }
+        let filter = self.filter.as_mut().expect("begin() first");
+        filter.observe(&self.agent.model, self.agent.params(), &self.obs_norm, &self.prev);
+        let decide = t % self.agent.model.cfg.segment_len == 0;
+        if decide {
+            let s0 = filter.state().0.to_vec();
+            // Per trial and time step, so a trial's plans do not depend on its batch.
+            let seeds: Vec<u64> = trial_seeds.iter().map(|s| s.wrapping_mul(1_000_003).wrapping_add(t as u64)).collect();
+            self.skills = match self.method {
+                Method::Salt => {
+                    let (z, plans): (Vec<Vec<f32>>, Vec<Plan>) = self.agent.plan(&self.cem, &s0, &self.goals_norm, &seeds, self.warm.as_deref());
+                    self.warm = Some(plans.into_iter().map(|p| p.mean).collect());
+                    z
+                }
+                _ => {
+                    let sd = self.agent.model.cfg.state_dim;
+                    (0..n)
+                        .map(|i| {
+                            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[i] ^ 0x10_1e7);
+                            self.agent.prior_skills(&s0[i * sd..(i + 1) * sd], &mut rng).remove(0)
+                        })
+                        .collect()
+                }
+            };
+        }
+        self.agent.act(&self.obs_norm, &self.skills, actions);
+        let m = self.prev.len();
+        self.prev.copy_from_slice(&actions[..m]);
+        decide
+    }
+}
+
+/// Behaviour cloning baseline.
+pub struct BcPolicy {
+    pub ck: BcCheckpoint,
+    model: BcModel,
+    cache: GaussianMlpCache,
+    input: Vec<f32>,
+}
+
+impl BcPolicy {
+    pub fn new(ck: BcCheckpoint) -> Self {
+        let model = BcModel::new(&ck.cfg);
+        BcPolicy { ck, model, cache: GaussianMlpCache::default(), input: vec![] }
+    }
+}
+
+impl BatchPolicy for BcPolicy {
+    fn method(&self) -> Method {
+        Method::Bc
+    }
+    fn obs_dim(&self) -> usize {
+        self.ck.cfg.obs_dim
+    }
+    fn act_dim(&self) -> usize {
+        self.ck.cfg.act_dim
+    }
+    fn begin(&mut self, _n: usize) {}
+    fn act(&mut self, _t: usize, obs: &[f32], goals: &[f32], trial_seeds: &[u64], actions: &mut [f32]) -> bool {
+        let (o, n) = (self.obs_dim(), trial_seeds.len());
+        self.input.resize(n * (o + 2), 0.0);
+        for i in 0..n {
+            self.ck.norm.obs(&obs[i * o..(i + 1) * o], &mut self.input[i * (o + 2)..i * (o + 2) + o]);
+            self.ck.norm.goal(&goals[i * 2..(i + 1) * 2], &mut self.input[i * (o + 2) + o..(i + 1) * (o + 2)]);
+        }
+        self.model.act(&self.ck.params, &self.input, n, &mut self.cache, actions);
+        false
+    }
 }
 
 #[derive(Clone, Debug)]
 pub struct EvalOptions {
     pub env: EnvConfig,
-    pub method: Method,
     pub trials: usize,
     pub seed: u64,
-    pub cem: CemConfig,
     /// Environments stepped (and planned for) together.
     pub batch_envs: usize,
     /// Override the goal (world x, y); must lie in a free cell.
@@ -62,68 +191,48 @@ pub fn wilson(successes: usize, n: usize) -> (f64, f64, f64) {
     (p, (centre - half).max(0.0), (centre + half).min(1.0))
 }
 
-pub fn evaluate(agent: &mut Agent, opts: &EvalOptions, mut on_trial: impl FnMut(&TrialRecord)) -> Result<Vec<TrialRecord>> {
+pub fn evaluate(policy: &mut dyn BatchPolicy, opts: &EvalOptions, mut on_trial: impl FnMut(&TrialRecord)) -> Result<Vec<TrialRecord>> {
     let model = EnvModel::new(opts.env.clone())?;
+    if policy.obs_dim() != model.obs_dim() || policy.act_dim() != model.act_dim() {
+        bail!("the policy takes observations of {} and gives actions of {} dims, but '{}' has {} and {}", policy.obs_dim(), policy.act_dim(), model.config.name, model.obs_dim(), model.act_dim());
+    }
     if let Some(g) = opts.goal {
         match model.maze.xy_to_cell(g) {
             Some(c) if model.maze.is_free(c) => {}
             _ => bail!("goal ({:.2}, {:.2}) is not inside a free cell of maze '{}' (extent {:?})", g[0], g[1], model.config.name, model.maze.extent()),
         }
     }
-    let (hh, o, a) = (agent.model.cfg.segment_len, agent.model.cfg.obs_dim, agent.model.cfg.act_dim);
-    let norm = agent.ck.norm.clone();
+    let (o, a) = (model.obs_dim(), model.act_dim());
     let mut out = Vec::with_capacity(opts.trials);
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed ^ 0x10_1e7);
-    let batch = opts.batch_envs.max(1);
-    for chunk_start in (0..opts.trials).step_by(batch) {
-        let n = batch.min(opts.trials - chunk_start);
+    let max_steps = model.config.max_episode_steps;
+    for chunk_start in (0..opts.trials).step_by(opts.batch_envs.max(1)) {
+        let n = opts.batch_envs.max(1).min(opts.trials - chunk_start);
+        let seeds: Vec<u64> = (0..n).map(|i| opts.seed + (chunk_start + i) as u64).collect();
         let mut envs: Vec<MazeEnv> = (0..n).map(|_| MazeEnv::new(model.clone())).collect();
-        for (i, e) in envs.iter_mut().enumerate() {
-            e.reset(opts.seed + (chunk_start + i) as u64);
+        for (e, &s) in envs.iter_mut().zip(&seeds) {
+            e.reset(s);
             if let Some(g) = opts.goal {
                 e.set_goal(g);
             }
         }
-        let mut filter = StateFilter::new(&agent.model, n);
-        let mut prev = vec![0.0f32; n * a];
-        let mut obs_norm = vec![0.0f32; n * o];
-        let mut goals_norm = vec![0.0f32; n * 2];
-        let mut skills: Vec<Vec<f32>> = vec![vec![0.0; agent.model.cfg.skill_dim]; n];
-        let mut warm: Option<Vec<Vec<f32>>> = None;
+        policy.begin(n);
+        let (mut obs, mut goals, mut actions) = (vec![0.0f32; n * o], vec![0.0f32; n * 2], vec![0.0f32; n * a]);
         let mut done: Vec<Option<usize>> = vec![None; n];
-        let mut decisions = 0;
         let mut paths: Vec<Vec<[f32; 2]>> = vec![Vec::new(); n];
-        let mut actions = vec![0.0f32; n * a];
-        let max_steps = model.config.max_episode_steps;
+        let mut decisions = 0;
         for t in 0..max_steps {
             for (i, e) in envs.iter().enumerate() {
-                norm.obs(&e.observation(), &mut obs_norm[i * o..(i + 1) * o]);
+                e.write_observation(&mut obs[i * o..(i + 1) * o]);
                 let g = e.goal();
-                norm.goal(&[g[0] as f32, g[1] as f32], &mut goals_norm[i * 2..(i + 1) * 2]);
+                goals[i * 2..(i + 1) * 2].copy_from_slice(&[g[0] as f32, g[1] as f32]);
                 if opts.keep_paths && done[i].is_none() {
                     let xy = e.xy();
                     paths[i].push([xy[0] as f32, xy[1] as f32]);
                 }
             }
-            filter.observe(&agent.model, agent.params(), &obs_norm, &prev);
-            if t % hh == 0 {
-                let s0 = filter.state().0.to_vec();
-                skills = match opts.method {
-                    Method::Salt => {
-                        // Per trial and time step: a trial's plans do not depend on its batch.
-                        let seeds: Vec<u64> = (0..n).map(|i| (opts.seed + (chunk_start + i) as u64).wrapping_mul(1_000_003).wrapping_add(t as u64)).collect();
-                        let (z, plans): (Vec<Vec<f32>>, Vec<Plan>) = agent.plan(&opts.cem, &s0, &goals_norm, &seeds, warm.as_deref());
-                        warm = Some(plans.into_iter().map(|p| p.mean).collect());
-                        z
-                    }
-                    Method::Lowlevel => agent.prior_skills(&s0, &mut rng),
-                };
-                decisions += 1;
-            }
-            agent.act(&obs_norm, &skills, &mut actions);
+            decisions += policy.act(t, &obs, &goals, &seeds, &mut actions) as usize;
             let acts: Vec<Vec<f32>> = (0..n).map(|i| if done[i].is_some() { vec![0.0; a] } else { actions[i * a..(i + 1) * a].to_vec() }).collect();
             let outcomes = step_parallel(&mut envs, &acts)?;
-            prev.copy_from_slice(&actions);
             for (i, r) in outcomes.iter().enumerate() {
                 if done[i].is_none() && r.success {
                     done[i] = Some(t + 1);
@@ -136,8 +245,8 @@ pub fn evaluate(agent: &mut Agent, opts: &EvalOptions, mut on_trial: impl FnMut(
         for (i, e) in envs.iter().enumerate() {
             let rec = TrialRecord {
                 trial: chunk_start + i,
-                seed: opts.seed + (chunk_start + i) as u64,
-                method: opts.method,
+                seed: seeds[i],
+                method: policy.method(),
                 success: done[i].is_some(),
                 steps: done[i].unwrap_or(max_steps),
                 final_distance: e.distance_to_goal(),

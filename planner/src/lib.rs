@@ -10,4 +10,4 @@ pub mod rollout;
 
 pub use agent::Agent;
 pub use cem::CemConfig;
-pub use eval::{evaluate, EvalOptions, Method, TrialRecord};
+pub use eval::{evaluate, BatchPolicy, BcPolicy, EvalOptions, Method, SaltPolicy, TrialRecord};

@@ -3,7 +3,7 @@
 
 use salt_learner::{train, TrainOptions};
 use salt_planner::filter::StateFilter;
-use salt_planner::{evaluate, Agent, CemConfig, EvalOptions, Method};
+use salt_planner::{evaluate, Agent, BcPolicy, CemConfig, EvalOptions, Method, SaltPolicy};
 use salt_shared::nn::testdata::randn;
 use salt_shared::salt::{Checkpoint, SaltConfig, SaltModel};
 use salt_sim::collect::{generate, DatasetKind, GenerateOptions};
@@ -73,8 +73,9 @@ fn mpc_evaluation_runs_and_is_reproducible() {
     let cem = CemConfig { population: 16, iterations: 3, horizon: 3, ..CemConfig::default() };
     let run = |method, batch_envs| {
         let mut agent = Agent::new(ck.clone(), 2).unwrap();
-        let opts = EvalOptions { env: env.clone(), method, trials: 4, seed: 5, cem: cem.clone(), batch_envs, goal: None, keep_paths: true };
-        evaluate(&mut agent, &opts, |_| {}).unwrap()
+        let opts = EvalOptions { env: env.clone(), trials: 4, seed: 5, batch_envs, goal: None, keep_paths: true };
+        let mut policy = SaltPolicy::new(&mut agent, method, cem.clone());
+        evaluate(&mut policy, &opts, |_| {}).unwrap()
     };
     for method in [Method::Salt, Method::Lowlevel] {
         let a = run(method, 2);
@@ -101,7 +102,34 @@ fn mismatched_checkpoints_and_goals_outside_the_maze_are_errors() {
     let err = agent.check_env(&ant, &path.display().to_string()).unwrap_err().to_string();
     assert!(err.contains("checkpoint.safetensors") && err.contains("observations of 4") && err.contains("antmaze-umaze") && err.contains("29"), "{err}");
     let mut agent = agent;
-    let opts = EvalOptions { env: EnvConfig::preset("pointmaze-umaze").unwrap(), method: Method::Salt, trials: 1, seed: 0, cem: CemConfig::default(), batch_envs: 1, goal: Some([40.0, 0.0]), keep_paths: false };
-    let err = evaluate(&mut agent, &opts, |_| {}).unwrap_err().to_string();
+    let opts = EvalOptions { env: EnvConfig::preset("pointmaze-umaze").unwrap(), trials: 1, seed: 0, batch_envs: 1, goal: Some([40.0, 0.0]), keep_paths: false };
+    let mut policy = SaltPolicy::new(&mut agent, Method::Salt, CemConfig::default());
+    let err = evaluate(&mut policy, &opts, |_| {}).unwrap_err().to_string();
     assert!(err.contains("goal (40.00, 0.00)") && err.contains("not inside a free cell"), "{err}");
+}
+
+#[test]
+fn behaviour_cloning_trains_saves_and_evaluates() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut env = EnvConfig::preset("pointmaze-umaze").unwrap();
+    env.max_episode_steps = 150;
+    let model = EnvModel::new(env.clone()).unwrap();
+    let (ds, _) = generate(&model, &GenerateOptions { kind: DatasetKind::Diverse, episodes: 12, workers: 2, seed: 3, action_noise: 0.1 }, |_| {}).unwrap();
+    let data = dir.path().join("pm.hdf5");
+    ds.write_d4rl(&data).unwrap();
+    let opts = salt_learner::bc::BcOptions { hidden: 32, steps: 300, batch: 64, lr: 3e-3, seed: 0 };
+    let (ck, first, last) = salt_learner::bc::train_bc(&data, &opts).unwrap();
+    assert!(last > first + 0.5, "action log-likelihood should rise: {first} -> {last}");
+    let path = dir.path().join("bc.safetensors");
+    ck.save(&path).unwrap();
+    let back = salt_shared::salt::bc::BcCheckpoint::load(&path).unwrap();
+    assert_eq!(back, ck);
+    // A SALT checkpoint is not a BC checkpoint.
+    let salt_ck = small_checkpoint(dir.path());
+    let err = format!("{:#}", salt_shared::salt::bc::BcCheckpoint::load(&salt_ck).unwrap_err());
+    assert!(err.contains("not a behaviour-cloning checkpoint"), "{err}");
+    let mut policy = BcPolicy::new(back);
+    let recs = evaluate(&mut policy, &EvalOptions { env, trials: 3, seed: 1, batch_envs: 3, goal: None, keep_paths: false }, |_| {}).unwrap();
+    assert_eq!(recs.len(), 3);
+    assert!(recs.iter().all(|r| r.method == Method::Bc && r.decisions == 0 && r.final_distance.is_finite()));
 }

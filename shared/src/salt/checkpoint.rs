@@ -38,8 +38,45 @@ fn bytes(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 
-fn floats(b: &[u8]) -> Vec<f32> {
+pub(crate) fn floats(b: &[u8]) -> Vec<f32> {
     b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+}
+
+/// Write f32 tensors and string metadata as safetensors, via a temporary file and a rename.
+pub(crate) fn write_safetensors(path: &Path, tensors: &[(String, Vec<usize>, &[f32])], meta: HashMap<String, String>) -> Result<()> {
+    let owned: Vec<(String, Vec<usize>, Vec<u8>)> = tensors.iter().map(|(n, s, v)| (n.clone(), s.clone(), bytes(v))).collect();
+    let views: Vec<(String, TensorView)> = owned
+        .iter()
+        .map(|(name, shape, b)| Ok((name.clone(), TensorView::new(Dtype::F32, shape.clone(), b)?)))
+        .collect::<Result<_>>()?;
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    let tmp = path.with_extension("safetensors.partial");
+    safetensors::serialize_to_file(views, Some(meta), &tmp).map_err(|e| anyhow!("cannot write {}: {e}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))?;
+    Ok(())
+}
+
+/// Metadata and F32 tensors (shape, raw little-endian bytes) of a safetensors file, with errors
+/// that name the file for a missing, foreign, truncated or non-f32 file.
+#[allow(clippy::type_complexity)]
+pub(crate) fn read_safetensors(path: &Path) -> Result<(HashMap<String, String>, HashMap<String, (Vec<usize>, Vec<u8>)>)> {
+    let src = path.display();
+    if !path.exists() {
+        bail!("checkpoint {src} does not exist");
+    }
+    let buf = std::fs::read(path).with_context(|| format!("cannot read checkpoint {src}"))?;
+    let (_, meta) = SafeTensors::read_metadata(&buf).map_err(|e| anyhow!("checkpoint {src}: not a safetensors file ({e})"))?;
+    let st = SafeTensors::deserialize(&buf).map_err(|e| anyhow!("checkpoint {src}: corrupt or truncated safetensors data ({e})"))?;
+    let mut tensors = HashMap::new();
+    for (name, t) in st.tensors() {
+        if t.dtype() != Dtype::F32 {
+            bail!("checkpoint {src}: tensor '{name}' is {:?}, expected F32", t.dtype());
+        }
+        tensors.insert(name, (t.shape().to_vec(), t.data().to_vec()));
+    }
+    Ok((meta.metadata().clone().unwrap_or_default(), tensors))
 }
 
 impl Checkpoint {
@@ -48,47 +85,33 @@ impl Checkpoint {
         if self.params.len() != model.num_params() {
             bail!("checkpoint {}: {} parameters for a model of {}", path.display(), self.params.len(), model.num_params());
         }
-        let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
-        for e in &model.layout.entries {
-            owned.push((e.name.clone(), e.shape.clone(), bytes(&self.params[e.range()])));
+        let adam_m: Vec<String> = model.layout.entries.iter().map(|e| format!("adam.m.{}", e.name)).collect();
+        let adam_v: Vec<String> = model.layout.entries.iter().map(|e| format!("adam.v.{}", e.name)).collect();
+        let mut tensors: Vec<(String, Vec<usize>, &[f32])> = Vec::new();
+        for (i, e) in model.layout.entries.iter().enumerate() {
+            tensors.push((e.name.clone(), e.shape.clone(), &self.params[e.range()]));
             if let Some(adam) = &self.adam {
-                owned.push((format!("adam.m.{}", e.name), e.shape.clone(), bytes(&adam.m[e.range()])));
-                owned.push((format!("adam.v.{}", e.name), e.shape.clone(), bytes(&adam.v[e.range()])));
+                tensors.push((adam_m[i].clone(), e.shape.clone(), &adam.m[e.range()]));
+                tensors.push((adam_v[i].clone(), e.shape.clone(), &adam.v[e.range()]));
             }
         }
         let n = &self.norm;
-        for (name, v) in [("norm.obs_mean", &n.obs_mean), ("norm.obs_std", &n.obs_std), ("norm.goal_mean", &n.goal_mean), ("norm.goal_std", &n.goal_std)] {
-            owned.push((name.to_string(), vec![v.len()], bytes(v)));
+        let scale = [n.score_scale];
+        for (name, v) in [("norm.obs_mean", &n.obs_mean[..]), ("norm.obs_std", &n.obs_std[..]), ("norm.goal_mean", &n.goal_mean[..]), ("norm.goal_std", &n.goal_std[..]), ("norm.score_scale", &scale[..])] {
+            tensors.push((name.to_string(), vec![v.len()], v));
         }
-        owned.push(("norm.score_scale".into(), vec![1], bytes(&[n.score_scale])));
-        let views: Vec<(String, TensorView)> = owned
-            .iter()
-            .map(|(name, shape, b)| Ok((name.clone(), TensorView::new(Dtype::F32, shape.clone(), b)?)))
-            .collect::<Result<_>>()?;
         let mut meta = HashMap::new();
         meta.insert("format".to_string(), "salt-checkpoint-v1".to_string());
         meta.insert("config".to_string(), serde_json::to_string(&self.config)?);
         let mut state = self.state.clone();
         state.adam_steps = self.adam.as_ref().map(|a| a.steps.clone()).unwrap_or_default();
         meta.insert("state".to_string(), serde_json::to_string(&state)?);
-        let tmp = path.with_extension("safetensors.partial");
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-        }
-        safetensors::serialize_to_file(views, Some(meta), &tmp).map_err(|e| anyhow!("cannot write {}: {e}", tmp.display()))?;
-        std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))?;
-        Ok(())
+        write_safetensors(path, &tensors, meta)
     }
 
     pub fn load(path: &Path) -> Result<Self> {
         let src = path.display();
-        if !path.exists() {
-            bail!("checkpoint {src} does not exist");
-        }
-        let buf = std::fs::read(path).with_context(|| format!("cannot read checkpoint {src}"))?;
-        let (_, meta) = SafeTensors::read_metadata(&buf).map_err(|e| anyhow!("checkpoint {src}: not a safetensors file ({e})"))?;
-        let st = SafeTensors::deserialize(&buf).map_err(|e| anyhow!("checkpoint {src}: corrupt or truncated safetensors data ({e})"))?;
-        let info = meta.metadata().clone().unwrap_or_default();
+        let (info, tensors) = read_safetensors(path)?;
         if info.get("format").map(String::as_str) != Some("salt-checkpoint-v1") {
             bail!("checkpoint {src}: a safetensors file, but not a SALT checkpoint (no 'format: salt-checkpoint-v1' metadata)");
         }
@@ -98,17 +121,14 @@ impl Checkpoint {
         let state: TrainState = serde_json::from_str(info.get("state").map(String::as_str).unwrap_or("{}")).with_context(|| format!("checkpoint {src}: invalid training state"))?;
         let model = SaltModel::new(&config.model);
         let get = |name: &str, shape: &[usize]| -> Result<Vec<f32>> {
-            let t = st.tensor(name).map_err(|_| anyhow!("checkpoint {src}: missing tensor '{name}'"))?;
-            if t.dtype() != Dtype::F32 {
-                bail!("checkpoint {src}: tensor '{name}' is {:?}, expected F32", t.dtype());
+            match tensors.get(name) {
+                Some((s, b)) if s == shape => Ok(floats(b)),
+                Some((s, _)) => bail!("checkpoint {src}: tensor '{name}' has shape {s:?}, the config implies {shape:?}"),
+                None => bail!("checkpoint {src}: missing tensor '{name}'"),
             }
-            if t.shape() != shape {
-                bail!("checkpoint {src}: tensor '{name}' has shape {:?}, the config implies {shape:?}", t.shape());
-            }
-            Ok(floats(t.data()))
         };
         let mut params = vec![0.0; model.num_params()];
-        let has_adam = st.tensor(&format!("adam.m.{}", model.layout.entries[0].name)).is_ok();
+        let has_adam = tensors.contains_key(&format!("adam.m.{}", model.layout.entries[0].name));
         let mut adam = has_adam.then(|| Adam::new(model.num_params(), 2));
         for e in &model.layout.entries {
             params[e.range()].copy_from_slice(&get(&e.name, &e.shape)?);

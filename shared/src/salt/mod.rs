@@ -1,5 +1,6 @@
 //! The SALT model: configuration, networks, ELBO, EM training step, data windows, checkpoints.
 
+pub mod bc;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
