@@ -473,10 +473,7 @@ impl SaltModel {
             self.score.mlp.backward(psc, gsc, &mut w.score, &dm, &mut ds, full.then_some((&mut din, false)));
             // The inputs' gradients feed the encoders: only the E-step needs them.
             if full {
-                for r in 0..kb {
-                    add_to(&mut w.d_s[r * sd..(r + 1) * sd], &din[r * scw..r * scw + sd]);
-                    add_to(&mut w.d_z[r * zd..(r + 1) * zd], &din[r * scw + sd..r * scw + dw]);
-                }
+                scatter_state_skill(&din, scw, kb, sd, zd, &mut w.d_s, &mut w.d_z);
             }
         }
         // Abstract-state KLs: KL(q(S_0) || N(0, I)) and KL(q(S_k) || p_psi(S_k | S_{k-1}, z_{k-1})).
@@ -497,10 +494,7 @@ impl SaltModel {
             self.dynamics.mlp.backward(pd, gd_, &mut w.dynamics, &dm, &mut ds, full.then_some((&mut din, false)));
             // The inputs' gradients feed the encoders: only the E-step needs them.
             if full {
-                for r in 0..kb {
-                    add_to(&mut w.d_s[r * sd..(r + 1) * sd], &din[r * dw..r * dw + sd]);
-                    add_to(&mut w.d_z[r * zd..(r + 1) * zd], &din[r * dw + sd..(r + 1) * dw]);
-                }
+                scatter_state_skill(&din, dw, kb, sd, zd, &mut w.d_s, &mut w.d_z);
             }
         }
         // Skill KL: KL(q_chi(z_k) || p_omega(z_k | S_k)).
@@ -582,6 +576,14 @@ impl SaltModel {
 fn ensure_ret(buf: &mut Vec<f32>, n: usize) -> &mut [f32] {
     ensure(buf, n);
     &mut buf[..]
+}
+
+/// Add the `[S_k | z_k | ...]` input gradients of `rows` rows of width `width` into dS and dz.
+fn scatter_state_skill(din: &[f32], width: usize, rows: usize, sd: usize, zd: usize, d_s: &mut [f32], d_z: &mut [f32]) {
+    for r in 0..rows {
+        add_to(&mut d_s[r * sd..(r + 1) * sd], &din[r * width..r * width + sd]);
+        add_to(&mut d_z[r * zd..(r + 1) * zd], &din[r * width + sd..r * width + sd + zd]);
+    }
 }
 
 fn add_to(dst: &mut [f32], src: &[f32]) {
