@@ -67,3 +67,22 @@ fn failures_name_the_file_and_exit_nonzero() {
     let (ok, _, err) = salt(&["dataset", "generate", "--env", "antmaze-giant", "--out", out.to_str().unwrap()]);
     assert!(!ok && err.contains("unknown environment 'antmaze-giant'"), "{err}");
 }
+
+#[test]
+fn shipped_config_files_parse() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config");
+    let mut n = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        let name = path.file_name().unwrap().to_string_lossy().to_string();
+        if name.starts_with("train-") {
+            let c = salt_shared::salt::SaltConfig::from_toml_file(&path).unwrap();
+            assert_eq!(c, salt_shared::salt::SaltConfig::preset("paper").unwrap(), "{name} spells out the paper preset");
+        } else if name.starts_with("env-") {
+            let c = salt_sim::EnvConfig::from_toml_file(&path).unwrap();
+            assert_eq!(c.success_radius, 1.0);
+        }
+        n += 1;
+    }
+    assert!(n >= 2);
+}
