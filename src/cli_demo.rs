@@ -45,6 +45,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         steps_per_epoch: Some(a.steps_per_epoch),
         threads: None,
         val_batches: 4,
+        raw_state: false,
     })?;
     eprintln!("[3/4] evaluation (MPC with CEM, and the low-level policy without planning)");
     cli_eval::eval_cmd(cli_eval::EvalArgs {

@@ -27,6 +27,9 @@ pub struct TrainArgs {
     pub threads: Option<usize>,
     #[arg(long, default_value_t = 4)]
     pub val_batches: usize,
+    /// The raw-state variant (OPOSM-like baseline): no state abstraction, S_k = o_{kH}.
+    #[arg(long)]
+    pub raw_state: bool,
 }
 
 #[derive(Args)]
@@ -81,6 +84,9 @@ pub fn train_cmd(a: TrainArgs) -> Result<()> {
     }
     if let Some(t) = a.threads {
         config.train.threads = t;
+    }
+    if a.raw_state {
+        config.model.state_abstraction = false;
     }
     let opts = TrainOptions { config, dataset: a.dataset, out_dir: a.out.clone(), resume: a.resume, val_batches: a.val_batches, progress: true };
     let s = train(&opts)?;

@@ -67,7 +67,8 @@ impl BatchPolicy for SaltPolicy<'_> {
     }
     fn begin(&mut self, n: usize) {
         let c = &self.agent.model.cfg;
-        self.filter = Some(StateFilter::new(&self.agent.model, n));
+        // The raw-state variant plans from the normalised observation itself.
+        self.filter = self.agent.model.state_encoder.is_some().then(|| StateFilter::new(&self.agent.model, n));
         self.prev = vec![0.0; n * c.act_dim];
         self.obs_norm = vec![0.0; n * c.obs_dim];
         self.goals_norm = vec![0.0; n * 2];
@@ -81,11 +82,15 @@ impl BatchPolicy for SaltPolicy<'_> {
             norm.obs(&obs[i * o..(i + 1) * o], &mut self.obs_norm[i * o..(i + 1) * o]);
             norm.goal(&goals[i * 2..(i + 1) * 2], &mut self.goals_norm[i * 2..(i + 1) * 2]);
         }
-        let filter = self.filter.as_mut().expect("begin() first");
-        filter.observe(&self.agent.model, self.agent.params(), &self.obs_norm, &self.prev);
+        if let Some(filter) = self.filter.as_mut() {
+            filter.observe(&self.agent.model, self.agent.params(), &self.obs_norm, &self.prev);
+        }
         let decide = t % self.agent.model.cfg.segment_len == 0;
         if decide {
-            let s0 = filter.state().0.to_vec();
+            let s0 = match &self.filter {
+                Some(f) => f.state().0.to_vec(),
+                None => self.obs_norm.clone(),
+            };
             // Per trial and time step, so a trial's plans do not depend on its batch.
             let seeds: Vec<u64> = trial_seeds.iter().map(|s| s.wrapping_mul(1_000_003).wrapping_add(t as u64)).collect();
             self.skills = match self.method {

@@ -32,7 +32,7 @@ impl StateFilter {
     /// Advance every environment by one step. `obs`: normalised o_t, `[envs][obs]`;
     /// `prev_action`: a_{t-1} (zeros at t = 0), `[envs][act]`.
     pub fn observe(&mut self, model: &SaltModel, params: &[f32], obs: &[f32], prev_action: &[f32]) {
-        let se = &model.state_encoder;
+        let se = model.state_encoder.as_ref().expect("filtering needs a state encoder (not the raw-state variant)");
         let p = &params[se.block.clone()];
         let (h, a) = (model.cfg.hidden, model.cfg.act_dim);
         se.embed.forward(p, obs, self.envs, &mut self.embed);

@@ -21,7 +21,7 @@ fn filtering_step_by_step_equals_the_training_encoder() {
     let obs = randn(t1 * envs * 4, 1, 1.0); // time-major [t][env][obs]
     let act = randn(t1 * envs * 2, 2, 1.0);
     // Whole-sequence encoder, as in training: input [emb(o_t), a_{t-1}].
-    let se = &model.state_encoder;
+    let se = model.state_encoder.as_ref().unwrap();
     let pse = &p[se.block.clone()];
     let mut emb = Default::default();
     se.embed.forward(pse, &obs, t1 * envs, &mut emb);
@@ -51,6 +51,10 @@ fn filtering_step_by_step_equals_the_training_encoder() {
 }
 
 fn small_checkpoint(dir: &std::path::Path) -> std::path::PathBuf {
+    small_checkpoint_with(dir, true)
+}
+
+fn small_checkpoint_with(dir: &std::path::Path, state_abstraction: bool) -> std::path::PathBuf {
     let mut env = EnvConfig::preset("pointmaze-umaze").unwrap();
     env.max_episode_steps = 150;
     let model = EnvModel::new(env).unwrap();
@@ -61,7 +65,9 @@ fn small_checkpoint(dir: &std::path::Path) -> std::path::PathBuf {
     cfg.train.epochs = 1;
     cfg.train.steps_per_epoch = 10;
     cfg.train.threads = 2;
-    train(&TrainOptions { config: cfg, dataset: data, out_dir: dir.join("run"), resume: None, val_batches: 1, progress: false }).unwrap().checkpoint
+    cfg.model.state_abstraction = state_abstraction;
+    let out = dir.join(if state_abstraction { "run" } else { "run-raw" });
+    train(&TrainOptions { config: cfg, dataset: data, out_dir: out, resume: None, val_batches: 1, progress: false }).unwrap().checkpoint
 }
 
 #[test]
@@ -132,4 +138,20 @@ fn behaviour_cloning_trains_saves_and_evaluates() {
     let recs = evaluate(&mut policy, &EvalOptions { env, trials: 3, seed: 1, batch_envs: 3, goal: None, keep_paths: false }, |_| {}).unwrap();
     assert_eq!(recs.len(), 3);
     assert!(recs.iter().all(|r| r.method == Method::Bc && r.decisions == 0 && r.final_distance.is_finite()));
+}
+
+#[test]
+fn raw_state_variant_trains_and_plans_from_observations() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = Checkpoint::load(&small_checkpoint_with(dir.path(), false)).unwrap();
+    assert!(!ck.config.model.state_abstraction);
+    assert_eq!(ck.config.model.state_dim, 4, "S_k is the 4-dim pointmaze observation");
+    let mut agent = Agent::new(ck, 2).unwrap();
+    assert!(agent.model.state_encoder.is_none());
+    let mut env = EnvConfig::preset("pointmaze-umaze").unwrap();
+    env.max_episode_steps = 30;
+    let cem = CemConfig { population: 16, iterations: 2, horizon: 3, ..CemConfig::default() };
+    let mut policy = SaltPolicy::new(&mut agent, Method::Salt, cem);
+    let recs = evaluate(&mut policy, &EvalOptions { env, trials: 2, seed: 0, batch_envs: 2, goal: None, keep_paths: false }, |_| {}).unwrap();
+    assert!(recs.iter().all(|r| r.decisions == 3 && r.final_distance.is_finite()));
 }

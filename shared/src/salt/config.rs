@@ -28,6 +28,14 @@ pub struct ModelConfig {
     pub gru_layers: usize,
     /// Floor added to every softplus standard deviation.
     pub min_std: f32,
+    /// false: the raw-state variant (OPOSM-like baseline) with S_k = the normalised o_{kH}, no
+    /// state encoder, and dynamics on observations; `state_dim` then equals `obs_dim`.
+    #[serde(default = "yes")]
+    pub state_abstraction: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 fn two() -> usize {
@@ -76,7 +84,7 @@ impl SaltConfig {
             _ => bail!("unknown preset '{name}' (known: {})", PRESETS.join(", ")),
         };
         Ok(SaltConfig {
-            model: ModelConfig { obs_dim: 0, act_dim: 0, goal_dim: 2, hidden, state_dim, skill_dim, segment_len: 10, segments: 4, gru_layers, min_std: 1e-3 },
+            model: ModelConfig { obs_dim: 0, act_dim: 0, goal_dim: 2, hidden, state_dim, skill_dim, segment_len: 10, segments: 4, gru_layers, min_std: 1e-3, state_abstraction: true },
             train: TrainConfig {
                 batch_size,
                 lr_e: lr,
@@ -138,6 +146,9 @@ impl SaltConfig {
 
     /// Fill in (or check) the data dimensions against a dataset's.
     pub fn bind_data_dims(&mut self, obs_dim: usize, act_dim: usize, source: &str) -> Result<()> {
+        if !self.model.state_abstraction {
+            self.model.state_dim = obs_dim;
+        }
         for (name, have, want) in [("obs_dim", &mut self.model.obs_dim, obs_dim), ("act_dim", &mut self.model.act_dim, act_dim)] {
             if *have == 0 {
                 *have = want;

@@ -53,7 +53,8 @@ pub struct Net {
 pub struct SaltModel {
     pub cfg: ModelConfig,
     pub layout: ParamLayout,
-    pub state_encoder: StateEncoder,
+    /// `None` in the raw-state variant (OPOSM-like baseline): S_k is the normalised o_{kH}.
+    pub state_encoder: Option<StateEncoder>,
     pub skill_encoder: SkillEncoder,
     pub prior: Net,
     pub dynamics: Net,
@@ -78,11 +79,14 @@ impl SaltModel {
         let (h, s, z, o, a, g) = (c.hidden, c.state_dim, c.skill_dim, c.obs_dim, c.act_dim, c.goal_dim);
         assert!(o > 0 && a > 0, "obs_dim and act_dim must be bound before building the model");
         let mut layout = ParamLayout::new();
-        layout.begin_block("state_encoder");
-        let se_embed = Mlp::new(&mut layout, "embed", &[o, h, h], true);
-        let se_gru = Gru::new(&mut layout, "gru", h + a, h, c.gru_layers, false);
-        let se_head = GaussianHead::new(&mut layout, "head", h, s, c.min_std);
-        let state_encoder = StateEncoder { block: layout.end_block(), embed: se_embed, gru: se_gru, head: se_head };
+        assert!(c.state_abstraction || s == o, "the raw-state variant needs state_dim == obs_dim");
+        let state_encoder = c.state_abstraction.then(|| {
+            layout.begin_block("state_encoder");
+            let embed = Mlp::new(&mut layout, "embed", &[o, h, h], true);
+            let gru = Gru::new(&mut layout, "gru", h + a, h, c.gru_layers, false);
+            let head = GaussianHead::new(&mut layout, "head", h, s, c.min_std);
+            StateEncoder { block: layout.end_block(), embed, gru, head }
+        });
         layout.begin_block("skill_encoder");
         let sk_embed = Mlp::new(&mut layout, "embed", &[o, h, h], true);
         let sk_gru = Gru::new(&mut layout, "gru", h + a, h, c.gru_layers, true);
@@ -108,10 +112,9 @@ impl SaltModel {
     pub fn forward_flops(&self, b: usize) -> f64 {
         let c = &self.cfg;
         let (k, hh, t1) = (c.segments, c.segment_len, c.window() + 1);
-        let se = &self.state_encoder;
         let sk = &self.skill_encoder;
-        se.embed.flops(t1 * b) + se.gru.flops(t1, b) + se.head.flops((k + 1) * b)
-            + sk.embed.flops(hh * k * b) + sk.gru.flops(hh, k * b) + sk.state_embed.flops(k * b) + sk.head.flops(k * b)
+        let se = self.state_encoder.as_ref().map_or(0.0, |se| se.embed.flops(t1 * b) + se.gru.flops(t1, b) + se.head.flops((k + 1) * b));
+        se + sk.embed.flops(hh * k * b) + sk.gru.flops(hh, k * b) + sk.state_embed.flops(k * b) + sk.head.flops(k * b)
             + self.generative_forward_flops(b)
     }
 
@@ -263,31 +266,37 @@ impl SaltModel {
             }
         }
 
-        // ---- state encoder: S_0..S_K ----
-        let se = &self.state_encoder;
-        let pse = &params[se.block.clone()];
-        se.embed.forward(pse, &w.obs_tm, t1 * b, &mut w.se_embed);
+        // ---- state encoder: S_0..S_K (raw-state variant: the normalised boundary observations) ----
         let xw = h + a;
-        zeroed(&mut w.se_x, t1 * b * xw);
-        for r in 0..t1 * b {
-            w.se_x[r * xw..r * xw + h].copy_from_slice(&w.se_embed.output()[r * h..(r + 1) * h]);
-            if r >= b {
-                // a_{t-1} beside o_t; a_{-1} = 0.
-                w.se_x[r * xw + h..(r + 1) * xw].copy_from_slice(&w.act_tm[(r - b) * a..(r - b + 1) * a]);
+        let ns = (k + 1) * b * sd;
+        ensure(&mut w.s, ns);
+        if let Some(se) = &self.state_encoder {
+            let pse = &params[se.block.clone()];
+            se.embed.forward(pse, &w.obs_tm, t1 * b, &mut w.se_embed);
+            zeroed(&mut w.se_x, t1 * b * xw);
+            for r in 0..t1 * b {
+                w.se_x[r * xw..r * xw + h].copy_from_slice(&w.se_embed.output()[r * h..(r + 1) * h]);
+                if r >= b {
+                    // a_{t-1} beside o_t; a_{-1} = 0.
+                    w.se_x[r * xw + h..(r + 1) * xw].copy_from_slice(&w.act_tm[(r - b) * a..(r - b + 1) * a]);
+                }
+            }
+            se.gru.forward(pse, &w.se_x, t1, b, None, &mut w.se_gru);
+            ensure(&mut w.se_hb, (k + 1) * b * h);
+            for ki in 0..=k {
+                let src = ki * hh * b * h;
+                w.se_hb[ki * b * h..(ki + 1) * b * h].copy_from_slice(&w.se_gru.output()[src..src + b * h]);
+            }
+            se.head.forward(pse, &w.se_hb, (k + 1) * b, &mut w.se_head);
+            ensure(&mut w.eps_s, ns);
+            w.eps_s.iter_mut().for_each(|e| *e = StandardNormal.sample(&mut rng));
+            reparameterise(&w.se_head.mean, &w.se_head.std, &w.eps_s, &mut w.s);
+        } else {
+            for ki in 0..=k {
+                let src = ki * hh * b * o;
+                w.s[ki * b * sd..(ki + 1) * b * sd].copy_from_slice(&w.obs_tm[src..src + b * o]);
             }
         }
-        se.gru.forward(pse, &w.se_x, t1, b, None, &mut w.se_gru);
-        ensure(&mut w.se_hb, (k + 1) * b * h);
-        for ki in 0..=k {
-            let src = ki * hh * b * h;
-            w.se_hb[ki * b * h..(ki + 1) * b * h].copy_from_slice(&w.se_gru.output()[src..src + b * h]);
-        }
-        se.head.forward(pse, &w.se_hb, (k + 1) * b, &mut w.se_head);
-        let ns = (k + 1) * b * sd;
-        ensure(&mut w.eps_s, ns);
-        w.eps_s.iter_mut().for_each(|e| *e = StandardNormal.sample(&mut rng));
-        ensure(&mut w.s, ns);
-        reparameterise(&w.se_head.mean, &w.se_head.std, &w.eps_s, &mut w.s);
 
         // ---- skill encoder: z_0..z_{K-1} ----
         let sk = &self.skill_encoder;
@@ -453,8 +462,10 @@ impl SaltModel {
         // Observation decoder: log p(o_0 | S_0).
         zeroed(&mut dm, b * o);
         zeroed(&mut ds, b * o);
-        terms.rec_o0 = gaussian_log_lik(&w.obs_tm[..b * o], &w.obs_dec.head.mean, &w.obs_dec.head.std, ll, &mut dm, &mut ds);
-        if want_grad {
+        let abstraction = self.state_encoder.is_some();
+        // Raw-state variant: S_0 is o_0, there is nothing to reconstruct.
+        terms.rec_o0 = if abstraction { gaussian_log_lik(&w.obs_tm[..b * o], &w.obs_dec.head.mean, &w.obs_dec.head.std, ll, &mut dm, &mut ds) } else { 0.0 };
+        if want_grad && abstraction {
             ensure(&mut din, b * sd);
             let gobs = &mut grads[self.obs_decoder.block.clone()];
             self.obs_decoder.mlp.backward(pobs, gobs, &mut w.obs_dec, &dm, &mut ds, full.then_some((&mut din, false)));
@@ -477,7 +488,9 @@ impl SaltModel {
             }
         }
         // Abstract-state KLs: KL(q(S_0) || N(0, I)) and KL(q(S_k) || p_psi(S_k | S_{k-1}, z_{k-1})).
-        {
+        // Raw-state variant: no KL_S0, and the dynamics term is the log-likelihood of the observed
+        // next boundary observation, reported as kl_s = -log p so that the ELBO formula holds.
+        if abstraction {
             let ones = ensure_ret(&mut w.d_prior_std, b * sd);
             ones.fill(1.0);
             let zeros = ensure_ret(&mut w.d_prior_mean, b * sd);
@@ -487,7 +500,11 @@ impl SaltModel {
         }
         zeroed(&mut dm, kb * sd);
         zeroed(&mut ds, kb * sd);
-        terms.kl_s = gaussian_kl(&w.se_head.mean[b * sd..], &w.se_head.std[b * sd..], &w.dynamics.head.mean, &w.dynamics.head.std, kl, &mut w.d_ms[b * sd..], &mut w.d_ss[b * sd..], Some((&mut dm, &mut ds)));
+        terms.kl_s = if abstraction {
+            gaussian_kl(&w.se_head.mean[b * sd..], &w.se_head.std[b * sd..], &w.dynamics.head.mean, &w.dynamics.head.std, kl, &mut w.d_ms[b * sd..], &mut w.d_ss[b * sd..], Some((&mut dm, &mut ds)))
+        } else {
+            -gaussian_log_lik(&w.s[b * sd..], &w.dynamics.head.mean, &w.dynamics.head.std, ll, &mut dm, &mut ds)
+        };
         if want_grad {
             ensure(&mut din, kb * dw);
             let gd_ = &mut grads[self.dynamics.block.clone()];
@@ -545,7 +562,12 @@ impl SaltModel {
                 demb[r * h..(r + 1) * h].copy_from_slice(&w.d_gru_x[r * xw..r * xw + h]);
             }
             sk.embed.backward(psk, gsk, &mut w.sk_embed, &demb, None);
+            w.d_emb = demb;
+        }
+        if let (Pass::Full, Some(se)) = (pass, &self.state_encoder) {
             // ---- state encoder backward ----
+            let pse = &params[se.block.clone()];
+            let xw = h + a;
             reparameterise_backward(&w.d_s, &w.eps_s, &mut w.d_ms, &mut w.d_ss);
             let gse = &mut grads[se.block.clone()];
             ensure(&mut w.d_hb, (k + 1) * b * h);
@@ -559,6 +581,7 @@ impl SaltModel {
             }
             ensure(&mut w.d_gru_x, t1 * b * xw);
             se.gru.backward(pse, gse, &w.d_gru_out, &mut w.se_gru, Some(&mut w.d_gru_x));
+            let mut demb = std::mem::take(&mut w.d_emb);
             ensure(&mut demb, t1 * b * h);
             for r in 0..t1 * b {
                 demb[r * h..(r + 1) * h].copy_from_slice(&w.d_gru_x[r * xw..r * xw + h]);
