@@ -4,6 +4,7 @@
 //! rollout (prior, dynamics, score model) is one objective, test functions are others.
 
 use rand::SeedableRng;
+use rayon::prelude::*;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
@@ -81,13 +82,13 @@ pub struct CemWorkspace {
     idx: Vec<usize>,
 }
 
-/// Run CEM for all problems of `obj` together. Problem `p` draws its candidates from its own
-/// random stream seeded by `seeds[p]`, so a problem planned alone or in a batch gets the same plan.
+/// Run CEM for all problems of `obj` together. Problem `p` draws its candidates from random
+/// streams seeded by `seeds[p]`, so a problem planned alone or in a batch gets the same plan.
 /// `init` optionally gives each problem's starting mean (warm start); otherwise N(0, I).
 pub fn optimise(cfg: &CemConfig, obj: &mut dyn Objective, seeds: &[u64], init: Option<&[Vec<f32>]>, ws: &mut CemWorkspace) -> Vec<Plan> {
     let (np, pop, width) = (obj.problems(), cfg.population, cfg.horizon * obj.dim());
     assert_eq!(seeds.len(), np, "one seed per problem");
-    let mut rngs: Vec<rand_chacha::ChaCha8Rng> = seeds.iter().map(|&s| rand_chacha::ChaCha8Rng::seed_from_u64(s)).collect();
+
     let mut plans: Vec<Plan> = (0..np)
         .map(|p| Plan {
             mean: init.map(|m| m[p].clone()).unwrap_or_else(|| vec![0.0; width]),
@@ -99,16 +100,19 @@ pub fn optimise(cfg: &CemConfig, obj: &mut dyn Objective, seeds: &[u64], init: O
     ws.eps.resize(np * pop * width, 0.0);
     ws.scores.resize(np * pop, 0.0);
     let elites = cfg.elites();
-    for _ in 0..cfg.iterations {
-        for (p, (plan, rng)) in plans.iter().zip(rngs.iter_mut()).enumerate() {
-            for c in 0..pop {
-                let row = &mut ws.eps[(p * pop + c) * width..(p * pop + c + 1) * width];
-                for d in 0..width {
-                    let n: f32 = StandardNormal.sample(rng);
-                    row[d] = plan.mean[d] + plan.std[d] * n;
-                }
+    for it in 0..cfg.iterations {
+        // Every (problem, iteration, candidate) has its own ChaCha stream, so candidates are drawn
+        // in parallel and a problem's draws do not depend on the other problems in the batch.
+        ws.eps.par_chunks_mut(width).enumerate().for_each(|(row_i, row)| {
+            let (p, c) = (row_i / pop, row_i % pop);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[p]);
+            rng.set_stream((it * pop + c) as u64);
+            let plan = &plans[p];
+            for d in 0..width {
+                let n: f32 = StandardNormal.sample(&mut rng);
+                row[d] = plan.mean[d] + plan.std[d] * n;
             }
-        }
+        });
         obj.evaluate(&ws.eps, pop, &mut ws.scores);
         for (p, plan) in plans.iter_mut().enumerate() {
             let cands = &ws.eps[p * pop * width..(p + 1) * pop * width];
