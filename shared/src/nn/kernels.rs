@@ -31,7 +31,7 @@ pub fn sigmoid_fast(x: f32) -> f32 {
 #[inline(always)]
 pub fn exp_fast(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
-    let n = (x * std::f32::consts::LOG2_E).round();
+    let n = (x * std::f32::consts::LOG2_E + 0.5).floor(); // floor vectorises, round does not
     let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
     let mut p = 1.0 / 720.0;
     p = p * r + 1.0 / 120.0;
