@@ -3,9 +3,9 @@
 //! likely skills are near a unit Gaussian. The optimiser is generic over the objective; the SALT
 //! rollout (prior, dynamics, score model) is one objective, test functions are others.
 
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
-use rand_distr::{Distribution, StandardNormal};
+use salt_shared::nn::kernels::box_muller;
 use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -103,16 +103,21 @@ pub fn optimise(cfg: &CemConfig, obj: &mut dyn Objective, seeds: &[u64], init: O
     for it in 0..cfg.iterations {
         // Every (problem, iteration, candidate) has its own ChaCha stream, so candidates are drawn
         // in parallel and a problem's draws do not depend on the other problems in the batch.
-        ws.eps.par_chunks_mut(width).enumerate().for_each(|(row_i, row)| {
-            let (p, c) = (row_i / pop, row_i % pop);
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[p]);
-            rng.set_stream((it * pop + c) as u64);
-            let plan = &plans[p];
-            for d in 0..width {
-                let n: f32 = StandardNormal.sample(&mut rng);
-                row[d] = plan.mean[d] + plan.std[d] * n;
-            }
-        });
+        let padded = width + width % 2;
+        ws.eps.par_chunks_mut(width).enumerate().for_each_init(
+            || (vec![0u32; padded], vec![0.0f32; padded]),
+            |(bits, normal), (row_i, row)| {
+                let (p, c) = (row_i / pop, row_i % pop);
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[p]);
+                rng.set_stream((it * pop + c) as u64);
+                rng.fill(&mut bits[..]);
+                box_muller(bits, normal);
+                let plan = &plans[p];
+                for d in 0..width {
+                    row[d] = plan.mean[d] + plan.std[d] * normal[d];
+                }
+            },
+        );
         obj.evaluate(&ws.eps, pop, &mut ws.scores);
         for (p, plan) in plans.iter_mut().enumerate() {
             let cands = &ws.eps[p * pop * width..(p + 1) * pop * width];

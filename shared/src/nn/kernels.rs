@@ -93,6 +93,58 @@ pub fn softplus_floor(pre: &[f32], floor: f32, out: &mut [f32]) {
     softplus_floor_impl(pre, floor, out)
 }
 
+/// sin and cos of `x` in [-pi, pi] by odd/even Taylor polynomials to degree 11/12 (error ~1e-6
+/// at the ends of the range); branch-free.
+#[inline(always)]
+fn sincos_fast(x: f32) -> (f32, f32) {
+    let x2 = x * x;
+    let mut s = -2.505_210_8e-8; // -1/11!
+    s = s * x2 + 2.755_731_9e-6;
+    s = s * x2 - 1.984_127e-4;
+    s = s * x2 + 8.333_333e-3;
+    s = s * x2 - 1.666_666_7e-1;
+    s = s * x2 + 1.0;
+    let mut c = 2.087_675_7e-9; // 1/12!
+    c = c * x2 - 2.755_731_9e-7;
+    c = c * x2 + 2.480_158_7e-5;
+    c = c * x2 - 1.388_888_9e-3;
+    c = c * x2 + 4.166_666_7e-2;
+    c = c * x2 - 0.5;
+    c = c * x2 + 1.0;
+    (s * x, c)
+}
+
+#[inline(always)]
+fn box_muller_impl(bits: &[u32], out: &mut [f32]) {
+    // Pairs of 24-bit uniforms: u1 in (0, 1], u2 in [0, 1) -> two independent N(0, 1) values.
+    for (o, b) in out.chunks_exact_mut(2).zip(bits.chunks_exact(2)) {
+        let u1 = ((b[0] >> 8) as f32 + 1.0) * (1.0 / 16_777_216.0);
+        let u2 = (b[1] >> 8) as f32 * (1.0 / 16_777_216.0);
+        let r = (-2.0 * ln_fast(u1)).sqrt();
+        let (s, c) = sincos_fast(std::f32::consts::TAU * u2 - std::f32::consts::PI);
+        o[0] = r * c;
+        o[1] = r * s;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn box_muller_avx2(bits: &[u32], out: &mut [f32]) {
+    box_muller_impl(bits, out)
+}
+
+/// Standard normal samples from uniform random bits (Box-Muller, vectorised): `out.len()` must be
+/// even and `bits.len() == out.len()`.
+pub fn box_muller(bits: &[u32], out: &mut [f32]) {
+    debug_assert!(out.len() % 2 == 0 && bits.len() == out.len());
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        // SAFETY: the CPU supports the features the function was compiled for.
+        return unsafe { box_muller_avx2(bits, out) };
+    }
+    box_muller_impl(bits, out)
+}
+
 /// Slices of one time step, `rows x hid` (gates `rows x 3 hid`).
 pub struct StepForward<'a> {
     pub hid: usize,
@@ -229,6 +281,23 @@ mod tests {
         assert!(et < 1e-6 && es < 1e-6, "max errors: tanh {et:e}, sigmoid {es:e}");
         assert_eq!(tanh_fast(100.0), tanh_fast(7.905_311));
         assert!((tanh_fast(-50.0) + 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn box_muller_gives_standard_normals() {
+        use rand::{RngCore, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let n = 200_000;
+        let bits: Vec<u32> = (0..n).map(|_| rng.next_u32()).collect();
+        let mut x = vec![0.0f32; n];
+        box_muller(&bits, &mut x);
+        let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
+        let var = x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n as f64;
+        let kurt = x.iter().map(|&v| (v as f64 - mean).powi(4)).sum::<f64>() / n as f64 / (var * var);
+        let within1 = x.iter().filter(|v| v.abs() < 1.0).count() as f64 / n as f64;
+        assert!(mean.abs() < 0.01 && (var - 1.0).abs() < 0.01 && (kurt - 3.0).abs() < 0.05, "mean {mean} var {var} kurtosis {kurt}");
+        assert!((within1 - 0.6827).abs() < 0.005, "P(|x| < 1) = {within1}");
+        assert!(x.iter().all(|v| v.is_finite()));
     }
 
     #[test]
