@@ -46,6 +46,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         threads: None,
         val_batches: 4,
         raw_state: false,
+        state_kl_weight: None,
     })?;
     eprintln!("[3/4] evaluation (MPC with CEM, and the low-level policy without planning)");
     cli_eval::eval_cmd(cli_eval::EvalArgs {

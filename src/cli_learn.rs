@@ -30,6 +30,9 @@ pub struct TrainArgs {
     /// The raw-state variant (OPOSM-like baseline): no state abstraction, S_k = o_{kH}.
     #[arg(long)]
     pub raw_state: bool,
+    /// Weight of the abstract-state KL terms (1: the paper's ELBO).
+    #[arg(long)]
+    pub state_kl_weight: Option<f32>,
 }
 
 #[derive(Args)]
@@ -87,6 +90,9 @@ pub fn train_cmd(a: TrainArgs) -> Result<()> {
     }
     if a.raw_state {
         config.model.state_abstraction = false;
+    }
+    if let Some(w) = a.state_kl_weight {
+        config.model.state_kl_weight = w;
     }
     let opts = TrainOptions { config, dataset: a.dataset, out_dir: a.out.clone(), resume: a.resume, val_batches: a.val_batches, progress: true };
     let s = train(&opts)?;

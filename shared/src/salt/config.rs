@@ -32,6 +32,14 @@ pub struct ModelConfig {
     /// state encoder, and dynamics on observations; `state_dim` then equals `obs_dim`.
     #[serde(default = "yes")]
     pub state_abstraction: bool,
+    /// Weight of the abstract-state KL terms in the training objective (1: the ELBO of eq. 3;
+    /// < 1 lets S_k keep more of the observation). Reported ELBO terms are unweighted.
+    #[serde(default = "one")]
+    pub state_kl_weight: f32,
+}
+
+fn one() -> f32 {
+    1.0
 }
 
 fn yes() -> bool {
@@ -84,7 +92,7 @@ impl SaltConfig {
             _ => bail!("unknown preset '{name}' (known: {})", PRESETS.join(", ")),
         };
         Ok(SaltConfig {
-            model: ModelConfig { obs_dim: 0, act_dim: 0, goal_dim: 2, hidden, state_dim, skill_dim, segment_len: 10, segments: 4, gru_layers, min_std: 1e-3, state_abstraction: true },
+            model: ModelConfig { obs_dim: 0, act_dim: 0, goal_dim: 2, hidden, state_dim, skill_dim, segment_len: 10, segments: 4, gru_layers, min_std: 1e-3, state_abstraction: true, state_kl_weight: 1.0 },
             train: TrainConfig {
                 batch_size,
                 lr_e: lr,
@@ -137,6 +145,9 @@ impl SaltConfig {
         }
         if !(m.min_std > 0.0) {
             bail!("'min_std' must be positive");
+        }
+        if !(m.state_kl_weight >= 0.0) {
+            bail!("'state_kl_weight' must be >= 0");
         }
         if !(0.0..1.0).contains(&self.train.val_fraction) {
             bail!("'val_fraction' must be in [0, 1)");

@@ -135,3 +135,21 @@ fn parameter_names_follow_pytorch_conventions() {
 
 
 
+
+#[test]
+fn state_kl_weight_scales_the_state_kl_gradients_only() {
+    let (m1, batch) = tiny();
+    let mut cfg = m1.cfg.clone();
+    cfg.state_kl_weight = 0.0;
+    let m0 = SaltModel::new(&cfg);
+    let p = m1.layout.init(4);
+    let (mut g1, mut g0) = (vec![0.0; p.len()], vec![0.0; p.len()]);
+    let t1 = m1.elbo_shard(&p, &batch, 9, Pass::Full, 1.0, &mut g1, &mut Workspace::default());
+    let t0 = m0.elbo_shard(&p, &batch, 9, Pass::Full, 1.0, &mut g0, &mut Workspace::default());
+    assert_eq!(t1, t0, "reported terms are unweighted");
+    // With weight 0 the dynamics network only learns through nothing but its KL term: zero grad.
+    assert!(g0[m0.dynamics.block.clone()].iter().all(|&x| x == 0.0));
+    assert!(g1[m1.dynamics.block.clone()].iter().any(|&x| x != 0.0));
+    // Networks that never see the state KLs directly keep the same gradients.
+    assert_eq!(&g0[m0.policy.block.clone()], &g1[m1.policy.block.clone()]);
+}

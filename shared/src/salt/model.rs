@@ -403,6 +403,8 @@ impl SaltModel {
         // ---- ELBO terms and their gradients w.r.t. distribution parameters ----
         let ll = -loss_scale; // gradient scale of log-likelihood terms (we descend on -ELBO)
         let kl = loss_scale;
+        // beta on the abstract-state KLs (1 = the ELBO of eq. 3); the reported terms stay unweighted.
+        let kl_state = loss_scale * c.state_kl_weight;
         let want_grad = pass != Pass::Evaluate;
         let full = pass == Pass::Full;
         zeroed(&mut w.d_s, ns);
@@ -496,12 +498,12 @@ impl SaltModel {
             let zeros = ensure_ret(&mut w.d_prior_mean, b * sd);
             zeros.fill(0.0);
             let (m0, s0) = (&w.se_head.mean[..b * sd], &w.se_head.std[..b * sd]);
-            terms.kl_s0 = gaussian_kl(m0, s0, &w.d_prior_mean, &w.d_prior_std, kl, &mut w.d_ms[..b * sd], &mut w.d_ss[..b * sd], None);
+            terms.kl_s0 = gaussian_kl(m0, s0, &w.d_prior_mean, &w.d_prior_std, kl_state, &mut w.d_ms[..b * sd], &mut w.d_ss[..b * sd], None);
         }
         zeroed(&mut dm, kb * sd);
         zeroed(&mut ds, kb * sd);
         terms.kl_s = if abstraction {
-            gaussian_kl(&w.se_head.mean[b * sd..], &w.se_head.std[b * sd..], &w.dynamics.head.mean, &w.dynamics.head.std, kl, &mut w.d_ms[b * sd..], &mut w.d_ss[b * sd..], Some((&mut dm, &mut ds)))
+            gaussian_kl(&w.se_head.mean[b * sd..], &w.se_head.std[b * sd..], &w.dynamics.head.mean, &w.dynamics.head.std, kl_state, &mut w.d_ms[b * sd..], &mut w.d_ss[b * sd..], Some((&mut dm, &mut ds)))
         } else {
             -gaussian_log_lik(&w.s[b * sd..], &w.dynamics.head.mean, &w.dynamics.head.std, ll, &mut dm, &mut ds)
         };
