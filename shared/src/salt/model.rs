@@ -556,15 +556,7 @@ impl SaltModel {
                 w.d_gru_out[last..last + h].copy_from_slice(&w.d_cat[q * 3 * h..q * 3 * h + h]);
                 w.d_gru_out[first + h..first + 2 * h].copy_from_slice(&w.d_cat[q * 3 * h + h..q * 3 * h + 2 * h]);
             }
-            ensure(&mut w.d_gru_x, hh * kb * xw);
-            sk.gru.backward(psk, gsk, &w.d_gru_out, &mut w.sk_gru, Some(&mut w.d_gru_x));
-            let mut demb = std::mem::take(&mut w.d_emb);
-            ensure(&mut demb, hh * kb * h);
-            for r in 0..hh * kb {
-                demb[r * h..(r + 1) * h].copy_from_slice(&w.d_gru_x[r * xw..r * xw + h]);
-            }
-            sk.embed.backward(psk, gsk, &mut w.sk_embed, &demb, None);
-            w.d_emb = demb;
+            backward_embedded_gru(&sk.embed, &sk.gru, psk, gsk, &w.d_gru_out, &mut w.sk_gru, &mut w.sk_embed, &mut w.d_gru_x, &mut w.d_emb, hh * kb, xw);
         }
         if let (Pass::Full, Some(se)) = (pass, &self.state_encoder) {
             // ---- state encoder backward ----
@@ -581,15 +573,7 @@ impl SaltModel {
                 let dst = ki * hh * b * h;
                 w.d_gru_out[dst..dst + b * h].copy_from_slice(&w.d_hb[ki * b * h..(ki + 1) * b * h]);
             }
-            ensure(&mut w.d_gru_x, t1 * b * xw);
-            se.gru.backward(pse, gse, &w.d_gru_out, &mut w.se_gru, Some(&mut w.d_gru_x));
-            let mut demb = std::mem::take(&mut w.d_emb);
-            ensure(&mut demb, t1 * b * h);
-            for r in 0..t1 * b {
-                demb[r * h..(r + 1) * h].copy_from_slice(&w.d_gru_x[r * xw..r * xw + h]);
-            }
-            se.embed.backward(pse, gse, &mut w.se_embed, &demb, None);
-            w.d_emb = demb;
+            backward_embedded_gru(&se.embed, &se.gru, pse, gse, &w.d_gru_out, &mut w.se_gru, &mut w.se_embed, &mut w.d_gru_x, &mut w.d_emb, t1 * b, xw);
         }
         w.d_mean = dm;
         w.d_std = ds;
@@ -601,6 +585,20 @@ impl SaltModel {
 fn ensure_ret(buf: &mut Vec<f32>, n: usize) -> &mut [f32] {
     ensure(buf, n);
     &mut buf[..]
+}
+
+/// Backward through `[embedding(o), action] -> GRU` (both encoders): the GRU's input gradient,
+/// then the embedding MLP's columns of it (the action columns are data).
+#[allow(clippy::too_many_arguments)]
+fn backward_embedded_gru(embed: &Mlp, gru: &Gru, p: &[f32], g: &mut [f32], d_out: &[f32], gru_cache: &mut GruCache, embed_cache: &mut MlpCache, d_x: &mut Vec<f32>, d_emb: &mut Vec<f32>, rows: usize, xw: usize) {
+    let h = embed.out_dim();
+    ensure(d_x, rows * xw);
+    gru.backward(p, g, d_out, gru_cache, Some(d_x));
+    ensure(d_emb, rows * h);
+    for r in 0..rows {
+        d_emb[r * h..(r + 1) * h].copy_from_slice(&d_x[r * xw..r * xw + h]);
+    }
+    embed.backward(p, g, embed_cache, d_emb, None);
 }
 
 /// Add the `[S_k | z_k | ...]` input gradients of `rows` rows of width `width` into dS and dz.
