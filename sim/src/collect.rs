@@ -92,7 +92,6 @@ fn episode(model: &Arc<EnvModel>, opts: &GenerateOptions, index: usize, done: &A
             Ok(o) => o,
             // A diverged simulation ends the episode here; what was recorded stays valid.
             Err(_) => {
-                ds.actions.truncate(ds.observations.len() / od * ad);
                 *ds.timeouts.last_mut().unwrap_or(&mut false) = true;
                 break;
             }
@@ -113,8 +112,10 @@ fn episode(model: &Arc<EnvModel>, opts: &GenerateOptions, index: usize, done: &A
             break;
         }
     }
+    // A diverged step recorded its observation and action but no outcome: drop that row everywhere.
     let n = ds.rewards.len();
     ds.observations.truncate(n * od);
+    ds.actions.truncate(n * ad);
     ds.qpos.truncate(n * ds.nq);
     ds.qvel.truncate(n * ds.nv);
     ds.goals.truncate(n * 2);
