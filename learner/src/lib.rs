@@ -2,6 +2,7 @@
 
 pub mod bc;
 pub mod bench;
+pub mod replay;
 pub mod train;
 
 pub use train::{train, EpochMetrics, TrainOptions, TrainSummary};

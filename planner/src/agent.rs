@@ -4,9 +4,8 @@
 use crate::cem::{optimise, shifted, CemConfig, CemWorkspace, Plan};
 use crate::rollout::{first_skills, SaltObjective};
 use anyhow::{bail, Result};
-use salt_shared::nn::mlp::GaussianMlpCache;
 use salt_shared::nn::params::transposed_matrices;
-use salt_shared::salt::{Checkpoint, SaltModel};
+use salt_shared::salt::{Checkpoint, PolicyActor, SaltModel};
 use salt_sim::EnvConfig;
 
 pub struct Agent {
@@ -16,8 +15,8 @@ pub struct Agent {
     params_t: Vec<f32>,
     pool: rayon::ThreadPool,
     cem_ws: CemWorkspace,
-    policy: GaussianMlpCache,
-    pol_in: Vec<f32>,
+    actor: PolicyActor,
+    skills_flat: Vec<f32>,
 }
 
 impl Agent {
@@ -26,7 +25,7 @@ impl Agent {
         let model = SaltModel::new(&ck.config.model);
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
         let params_t = transposed_matrices(&model.layout, &ck.params);
-        Ok(Agent { model, ck, params_t, pool, cem_ws: CemWorkspace::default(), policy: GaussianMlpCache::default(), pol_in: Vec::new() })
+        Ok(Agent { model, ck, params_t, pool, cem_ws: CemWorkspace::default(), actor: PolicyActor::default(), skills_flat: Vec::new() })
     }
 
     /// The checkpoint must have been trained for this environment's observation/action sizes.
@@ -58,20 +57,16 @@ impl Agent {
 
     /// Policy means (clipped to the action box) for normalised observations and skills.
     pub fn act(&mut self, obs_norm: &[f32], skills: &[Vec<f32>], actions: &mut [f32]) {
-        let c = &self.model.cfg;
-        let (o, z, a) = (c.obs_dim, c.skill_dim, c.act_dim);
-        let n = skills.len();
-        self.pol_in.resize(n * (o + z), 0.0);
-        for e in 0..n {
-            self.pol_in[e * (o + z)..e * (o + z) + o].copy_from_slice(&obs_norm[e * o..(e + 1) * o]);
-            self.pol_in[e * (o + z) + o..(e + 1) * (o + z)].copy_from_slice(&skills[e]);
-        }
-        let p = &self.ck.params[self.model.policy.block.clone()];
-        let pt = &self.params_t[self.model.policy.block.clone()];
-        self.model.policy.mlp.forward_mean(p, Some(pt), &self.pol_in, n, &mut self.policy);
-        for (dst, m) in actions.iter_mut().zip(&self.policy.head.mean[..n * a]) {
-            *dst = m.clamp(-1.0, 1.0);
-        }
+        self.skills_flat.clear();
+        skills.iter().for_each(|z| self.skills_flat.extend_from_slice(z));
+        self.actor.act(&self.model, &self.ck.params, Some(&self.params_t), obs_norm, &self.skills_flat, actions);
+    }
+
+    /// Replace the weights (published by the learner online); same layout as the checkpoint's.
+    pub fn set_params(&mut self, params: &[f32]) {
+        assert_eq!(params.len(), self.ck.params.len(), "weights of another layout");
+        self.ck.params.copy_from_slice(params);
+        self.params_t = transposed_matrices(&self.model.layout, &self.ck.params);
     }
 
     /// Skills sampled from the prior p(z | S) (the low-level-policy baseline).

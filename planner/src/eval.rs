@@ -4,11 +4,11 @@
 
 use crate::agent::Agent;
 use crate::cem::{CemConfig, Plan};
-use crate::filter::StateFilter;
 use anyhow::{bail, Result};
 use rand::SeedableRng;
 use salt_shared::nn::mlp::GaussianMlpCache;
 use salt_shared::salt::bc::{BcCheckpoint, BcModel};
+use salt_shared::salt::StateFilter;
 use salt_sim::{env::step_parallel, EnvConfig, EnvModel, MazeEnv};
 use serde::{Deserialize, Serialize};
 

@@ -5,7 +5,6 @@ pub mod agent;
 pub mod bench;
 pub mod cem;
 pub mod eval;
-pub mod filter;
 pub mod rollout;
 
 pub use agent::Agent;

@@ -2,7 +2,7 @@
 //! trained checkpoint; mismatched checkpoints and goals outside the maze are clear errors.
 
 use salt_learner::{train, TrainOptions};
-use salt_planner::filter::StateFilter;
+use salt_shared::salt::StateFilter;
 use salt_planner::{evaluate, Agent, BcPolicy, CemConfig, EvalOptions, Method, SaltPolicy};
 use salt_shared::nn::testdata::randn;
 use salt_shared::salt::{Checkpoint, SaltConfig, SaltModel};

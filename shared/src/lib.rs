@@ -2,7 +2,9 @@
 //! messages that cross process boundaries.
 
 pub mod dataset;
+pub mod ipc;
 pub mod nn;
+pub mod run;
 pub mod salt;
 
 pub use dataset::{Dataset, Layout};

@@ -86,28 +86,17 @@ impl Windows {
 
     /// Assemble the windows starting at `starts` into a normalised batch.
     pub fn batch(&self, ds: &Dataset, norm: &Normalizer, cfg: &ModelConfig, starts: &[usize]) -> Batch {
-        let (t, o, a, g, k, hh) = (cfg.window(), cfg.obs_dim, cfg.act_dim, cfg.goal_dim, cfg.segments, cfg.segment_len);
-        let b = starts.len();
-        let mut batch = Batch { size: b, obs: vec![0.0; b * (t + 1) * o], act: vec![0.0; b * t * a], goal: vec![0.0; b * g], score: vec![0.0; b * k] };
+        let (t, o, a, g) = (cfg.window(), cfg.obs_dim, cfg.act_dim, cfg.goal_dim);
+        let mut batch = Batch::zeros(cfg, starts.len());
         for (bi, &s) in starts.iter().enumerate() {
-            for ti in 0..=t {
-                let dst = (bi * (t + 1) + ti) * o;
-                norm.obs(ds.observation(s + ti), &mut batch.obs[dst..dst + o]);
-            }
-            for ti in 0..t {
-                let dst = (bi * t + ti) * a;
-                batch.act[dst..dst + a].copy_from_slice(ds.action(s + ti));
-            }
             // The goal the data was collected for; without goals, the episode's final position.
             let goal: Vec<f32> = match ds.goal(s) {
                 Some(gv) => gv[..g].to_vec(),
                 None => ds.observation(self.episode_end(s) - 1)[..g].to_vec(),
             };
-            norm.goal(&goal, &mut batch.goal[bi * g..(bi + 1) * g]);
-            for ki in 0..k {
-                let xy = &ds.observation(s + (ki + 1) * hh)[..g];
-                batch.score[bi * k + ki] = norm.score(xy, &goal);
-            }
+            let obs = &ds.observations[s * o..(s + t + 1) * o];
+            let act = &ds.actions[s * a..(s + t) * a];
+            fill_window(norm, cfg, obs, act, &goal, &mut batch, bi);
         }
         batch
     }
@@ -115,5 +104,23 @@ impl Windows {
     /// A random training batch.
     pub fn sample(&self, rng: &mut impl Rng, size: usize) -> Vec<usize> {
         (0..size).map(|_| self.train[rng.random_range(0..self.train.len())]).collect()
+    }
+}
+
+/// Write one window (raw observations `[T+1][obs]`, actions `[T][act]`, raw goal) into row `bi`
+/// of `batch`, normalised, with its score targets: offline windows and online replay chunks
+/// become training rows through this one function.
+pub fn fill_window(norm: &Normalizer, cfg: &ModelConfig, obs: &[f32], act: &[f32], goal: &[f32], batch: &mut Batch, bi: usize) {
+    let (t, o, a, g, k, hh) = (cfg.window(), cfg.obs_dim, cfg.act_dim, cfg.goal_dim, cfg.segments, cfg.segment_len);
+    assert!(obs.len() >= (t + 1) * o && act.len() >= t * a, "window shorter than K*H steps");
+    for ti in 0..=t {
+        let dst = (bi * (t + 1) + ti) * o;
+        norm.obs(&obs[ti * o..(ti + 1) * o], &mut batch.obs[dst..dst + o]);
+    }
+    batch.act[bi * t * a..(bi + 1) * t * a].copy_from_slice(&act[..t * a]);
+    norm.goal(&goal[..g], &mut batch.goal[bi * g..(bi + 1) * g]);
+    for ki in 0..k {
+        let xy = &obs[(ki + 1) * hh * o..(ki + 1) * hh * o + g];
+        batch.score[bi * k + ki] = norm.score(xy, &goal[..g]);
     }
 }

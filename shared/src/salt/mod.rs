@@ -1,10 +1,12 @@
 //! The SALT model: configuration, networks, ELBO, EM training step, data windows, checkpoints.
 
+pub mod acting;
 pub mod bc;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
 pub mod em;
+pub mod filter;
 pub mod model;
 
 #[cfg(test)]
@@ -14,4 +16,6 @@ pub use checkpoint::Checkpoint;
 pub use config::{ModelConfig, SaltConfig, TrainConfig};
 pub use data::{Normalizer, Windows};
 pub use em::{EmStats, Trainer};
+pub use filter::StateFilter;
+pub use acting::PolicyActor;
 pub use model::{Batch, ElboTerms, Pass, SaltModel, Workspace};

@@ -138,6 +138,13 @@ pub struct Batch {
     pub score: Vec<f32>,
 }
 
+impl Batch {
+    pub fn zeros(cfg: &ModelConfig, b: usize) -> Self {
+        let t = cfg.window();
+        Batch { size: b, obs: vec![0.0; b * (t + 1) * cfg.obs_dim], act: vec![0.0; b * t * cfg.act_dim], goal: vec![0.0; b * cfg.goal_dim], score: vec![0.0; b * cfg.segments] }
+    }
+}
+
 /// Per-window ELBO terms (log-likelihoods and KLs), averaged over the batch.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ElboTerms {

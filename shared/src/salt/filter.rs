@@ -2,9 +2,9 @@
 //! and is advanced with each observed (o_t, a_{t-1}), so S_k is inferred from the whole history
 //! h_k exactly as in training.
 
-use salt_shared::nn::gru::GruCache;
-use salt_shared::nn::mlp::{GaussianCache, MlpCache};
-use salt_shared::salt::SaltModel;
+use crate::nn::gru::GruCache;
+use crate::nn::mlp::{GaussianCache, MlpCache};
+use super::model::SaltModel;
 
 pub struct StateFilter {
     envs: usize,

@@ -1,0 +1,423 @@
+//! The online replay buffer: a circular buffer of trajectory chunks, durable across crashes.
+//!
+//! Every chunk is appended to `replay.log` (length- and CRC-framed records) before the learner
+//! acknowledges it, so a SIGKILLed learner restarts with every acknowledged chunk. A checkpoint
+//! compacts the log into `replay.snapshot` (written aside and renamed), then empties the log; a
+//! crash between the two only leaves records that the snapshot already has, which the (worker,
+//! incarnation, seq) keys drop on replay. A torn last record (killed mid-write) is cut off.
+
+use anyhow::{bail, Context, Result};
+use rand::Rng;
+use salt_shared::ipc::{ChunkHeader, RECENT_EPISODES};
+use std::collections::{BTreeMap, HashSet, VecDeque};
+use std::fs::{File, OpenOptions};
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+
+const MAGIC: u32 = 0x4C50_5253; // "SRPL"
+const KIND_CHUNK: u32 = 1;
+const KIND_META: u32 = 2;
+
+/// Identifies a chunk for ever: worker id, worker incarnation, sequence number.
+pub type ChunkKey = (u32, u32, u64);
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct StoredChunk {
+    pub header: ChunkHeader,
+    /// Raw observations `[len+1][obs]` then actions `[len][act]`.
+    pub data: Vec<f32>,
+    /// Episodes completed (at the learner) when this chunk arrived.
+    pub arrival_episode: u64,
+}
+
+impl StoredChunk {
+    pub fn key(&self) -> ChunkKey {
+        (self.header.worker, self.header.incarnation, self.header.seq)
+    }
+    pub fn observations(&self) -> &[f32] {
+        &self.data[..(self.header.len as usize + 1) * self.header.obs_dim as usize]
+    }
+    pub fn actions(&self) -> &[f32] {
+        &self.data[(self.header.len as usize + 1) * self.header.obs_dim as usize..]
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EpisodeRecord {
+    pub worker: u32,
+    pub episode: u64,
+    pub ret: f32,
+    pub success: bool,
+    pub steps: u32,
+}
+
+/// Per-worker counters reported by `salt stats`.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct WorkerCounts {
+    pub chunks: u64,
+    pub worker_weights_version: u64,
+    pub planner_weights_version: u64,
+}
+
+#[derive(Debug, PartialEq, Eq)]
+pub enum Insert {
+    Stored,
+    Duplicate,
+}
+
+pub struct Replay {
+    pub capacity: usize,
+    chunks: VecDeque<StoredChunk>,
+    keys: HashSet<ChunkKey>,
+    pub per_worker: BTreeMap<u32, WorkerCounts>,
+    pub episodes: u64,
+    pub env_steps: u64,
+    pub duplicates: u64,
+    pub recent: VecDeque<EpisodeRecord>,
+    dir: PathBuf,
+    log: File,
+    scratch: Vec<u8>,
+}
+
+fn put_u32(b: &mut Vec<u8>, v: u32) {
+    b.extend_from_slice(&v.to_le_bytes());
+}
+fn put_u64(b: &mut Vec<u8>, v: u64) {
+    b.extend_from_slice(&v.to_le_bytes());
+}
+fn put_f32(b: &mut Vec<u8>, v: f32) {
+    b.extend_from_slice(&v.to_le_bytes());
+}
+
+/// Reads little-endian fields from a record body; running out is a corrupt record.
+struct Cursor<'a>(&'a [u8]);
+impl Cursor<'_> {
+    fn take(&mut self, n: usize) -> Result<&[u8]> {
+        if self.0.len() < n {
+            bail!("record too short");
+        }
+        let (a, b) = self.0.split_at(n);
+        self.0 = b;
+        Ok(a)
+    }
+    fn u32(&mut self) -> Result<u32> {
+        Ok(u32::from_le_bytes(self.take(4)?.try_into()?))
+    }
+    fn u64(&mut self) -> Result<u64> {
+        Ok(u64::from_le_bytes(self.take(8)?.try_into()?))
+    }
+    fn f32(&mut self) -> Result<f32> {
+        Ok(f32::from_le_bytes(self.take(4)?.try_into()?))
+    }
+}
+
+fn encode_header(b: &mut Vec<u8>, h: &ChunkHeader) {
+    put_u32(b, h.worker);
+    put_u32(b, h.incarnation);
+    put_u64(b, h.seq);
+    put_u64(b, h.episode);
+    put_u32(b, h.len);
+    put_u32(b, h.obs_dim);
+    put_u32(b, h.act_dim);
+    put_u32(b, h.episode_end);
+    put_f32(b, h.goal[0]);
+    put_f32(b, h.goal[1]);
+    put_f32(b, h.episode_return);
+    put_u32(b, h.episode_success);
+    put_u32(b, h.episode_steps);
+    put_u32(b, h.worker_weights_version);
+    put_u64(b, h.planner_weights_version);
+}
+
+fn decode_header(c: &mut Cursor) -> Result<ChunkHeader> {
+    Ok(ChunkHeader {
+        worker: c.u32()?,
+        incarnation: c.u32()?,
+        seq: c.u64()?,
+        episode: c.u64()?,
+        len: c.u32()?,
+        obs_dim: c.u32()?,
+        act_dim: c.u32()?,
+        episode_end: c.u32()?,
+        goal: [c.f32()?, c.f32()?],
+        episode_return: c.f32()?,
+        episode_success: c.u32()?,
+        episode_steps: c.u32()?,
+        worker_weights_version: c.u32()?,
+        planner_weights_version: c.u64()?,
+    })
+}
+
+/// Frame `body` as one record: magic, kind, length, CRC32, body.
+fn frame(out: &mut Vec<u8>, kind: u32, body: &[u8]) {
+    put_u32(out, MAGIC);
+    put_u32(out, kind);
+    put_u32(out, body.len() as u32);
+    put_u32(out, crc32fast::hash(body));
+    out.extend_from_slice(body);
+}
+
+/// Records of a file, and the byte length of its valid prefix (a torn tail is not an error).
+fn read_records(path: &Path) -> Result<(Vec<(u32, Vec<u8>)>, u64, bool)> {
+    let mut buf = Vec::new();
+    File::open(path).with_context(|| format!("cannot open {}", path.display()))?.read_to_end(&mut buf).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut out = Vec::new();
+    let mut off = 0usize;
+    while off + 16 <= buf.len() {
+        let word = |i: usize| u32::from_le_bytes(buf[off + i..off + i + 4].try_into().unwrap());
+        let (magic, kind, len, crc) = (word(0), word(4), word(8) as usize, word(12));
+        if magic != MAGIC || off + 16 + len > buf.len() || crc32fast::hash(&buf[off + 16..off + 16 + len]) != crc {
+            return Ok((out, off as u64, true));
+        }
+        out.push((kind, buf[off + 16..off + 16 + len].to_vec()));
+        off += 16 + len;
+    }
+    Ok((out, off as u64, off != buf.len()))
+}
+
+impl Replay {
+    /// Open (or create) the replay of a run folder, restoring the snapshot and the log.
+    pub fn open(dir: &Path, capacity: usize) -> Result<Self> {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let log_path = dir.join("replay.log");
+        let log = OpenOptions::new().create(true).append(true).open(&log_path).with_context(|| format!("cannot open {}", log_path.display()))?;
+        let mut r = Replay {
+            capacity: capacity.max(1),
+            chunks: VecDeque::new(),
+            keys: HashSet::new(),
+            per_worker: BTreeMap::new(),
+            episodes: 0,
+            env_steps: 0,
+            duplicates: 0,
+            recent: VecDeque::new(),
+            dir: dir.to_path_buf(),
+            log,
+            scratch: Vec::new(),
+        };
+        let snap = dir.join("replay.snapshot");
+        if snap.exists() {
+            let (records, _, torn) = read_records(&snap)?;
+            if torn {
+                bail!("replay snapshot {} is corrupt (it is written aside and renamed, so this is not a crash): move it away to start the buffer empty", snap.display());
+            }
+            for (kind, body) in records {
+                r.apply(kind, &body).with_context(|| format!("replay snapshot {}", snap.display()))?;
+            }
+        }
+        let (records, valid, torn) = read_records(&log_path)?;
+        for (kind, body) in records {
+            r.apply(kind, &body).with_context(|| format!("replay log {}", log_path.display()))?;
+        }
+        if torn {
+            eprintln!("learner: {} ends in a torn record (a crash mid-write); keeping its first {valid} bytes", log_path.display());
+            r.log.set_len(valid).with_context(|| format!("cannot truncate {}", log_path.display()))?;
+        }
+        Ok(r)
+    }
+
+    fn apply(&mut self, kind: u32, body: &[u8]) -> Result<()> {
+        let mut c = Cursor(body);
+        match kind {
+            KIND_CHUNK => {
+                let header = decode_header(&mut c)?;
+                let arrival_episode = c.u64()?;
+                let n = header.payload_len();
+                let data: Vec<f32> = c.take(n * 4)?.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect();
+                self.store(StoredChunk { header, data, arrival_episode });
+            }
+            KIND_META => {
+                self.episodes = self.episodes.max(c.u64()?);
+                self.env_steps = self.env_steps.max(c.u64()?);
+                self.duplicates = self.duplicates.max(c.u64()?);
+                for _ in 0..c.u64()? {
+                    self.keys.insert((c.u32()?, c.u32()?, c.u64()?));
+                }
+                for _ in 0..c.u64()? {
+                    let w = c.u32()?;
+                    let counts = WorkerCounts { chunks: c.u64()?, worker_weights_version: c.u64()?, planner_weights_version: c.u64()? };
+                    self.per_worker.insert(w, counts);
+                }
+                self.recent.clear();
+                for _ in 0..c.u64()? {
+                    self.recent.push_back(EpisodeRecord { worker: c.u32()?, episode: c.u64()?, ret: c.f32()?, success: c.u32()? != 0, steps: c.u32()? });
+                }
+            }
+            k => bail!("unknown record kind {k}"),
+        }
+        Ok(())
+    }
+
+    /// In-memory effect of a new chunk (also used on replay of the log).
+    fn store(&mut self, chunk: StoredChunk) {
+        if !self.keys.insert(chunk.key()) {
+            return;
+        }
+        let h = chunk.header;
+        let w = self.per_worker.entry(h.worker).or_default();
+        w.chunks += 1;
+        w.worker_weights_version = w.worker_weights_version.max(h.worker_weights_version as u64);
+        w.planner_weights_version = w.planner_weights_version.max(h.planner_weights_version);
+        if h.episode_end != 0 {
+            self.episodes += 1;
+            self.env_steps += h.episode_steps as u64;
+            self.recent.push_back(EpisodeRecord { worker: h.worker, episode: h.episode, ret: h.episode_return, success: h.episode_success != 0, steps: h.episode_steps });
+            if self.recent.len() > RECENT_EPISODES {
+                self.recent.pop_front();
+            }
+        }
+        self.chunks.push_back(chunk);
+        if self.chunks.len() > self.capacity {
+            self.chunks.pop_front();
+        }
+    }
+
+    /// Store a chunk durably (appended to the log, handed to the kernel) unless it is already
+    /// stored. Only after this returns may the chunk be acknowledged.
+    pub fn insert(&mut self, header: ChunkHeader, data: &[f32]) -> Result<Insert> {
+        if self.keys.contains(&(header.worker, header.incarnation, header.seq)) {
+            self.duplicates += 1;
+            return Ok(Insert::Duplicate);
+        }
+        if data.len() != header.payload_len() {
+            bail!("chunk {:?} carries {} floats, its header implies {}", (header.worker, header.seq), data.len(), header.payload_len());
+        }
+        let chunk = StoredChunk { header, data: data.to_vec(), arrival_episode: self.episodes };
+        let mut body = Vec::with_capacity(96 + data.len() * 4);
+        encode_header(&mut body, &header);
+        put_u64(&mut body, chunk.arrival_episode);
+        data.iter().for_each(|x| put_f32(&mut body, *x));
+        self.scratch.clear();
+        frame(&mut self.scratch, KIND_CHUNK, &body);
+        self.log.write_all(&self.scratch).with_context(|| format!("cannot append to {}", self.dir.join("replay.log").display()))?;
+        self.store(chunk);
+        Ok(Insert::Stored)
+    }
+
+    /// Rewrite the buffer as a snapshot and empty the log (at checkpoints).
+    pub fn compact(&mut self) -> Result<()> {
+        let snap = self.dir.join("replay.snapshot");
+        let tmp = self.dir.join("replay.snapshot.partial");
+        let mut out = Vec::new();
+        let mut meta = Vec::new();
+        put_u64(&mut meta, self.episodes);
+        put_u64(&mut meta, self.env_steps);
+        put_u64(&mut meta, self.duplicates);
+        put_u64(&mut meta, self.keys.len() as u64);
+        for &(w, i, s) in &self.keys {
+            put_u32(&mut meta, w);
+            put_u32(&mut meta, i);
+            put_u64(&mut meta, s);
+        }
+        put_u64(&mut meta, self.per_worker.len() as u64);
+        for (w, c) in &self.per_worker {
+            put_u32(&mut meta, *w);
+            put_u64(&mut meta, c.chunks);
+            put_u64(&mut meta, c.worker_weights_version);
+            put_u64(&mut meta, c.planner_weights_version);
+        }
+        put_u64(&mut meta, self.recent.len() as u64);
+        for e in &self.recent {
+            put_u32(&mut meta, e.worker);
+            put_u64(&mut meta, e.episode);
+            put_f32(&mut meta, e.ret);
+            put_u32(&mut meta, e.success as u32);
+            put_u32(&mut meta, e.steps);
+        }
+        for c in &self.chunks {
+            let mut body = Vec::with_capacity(96 + c.data.len() * 4);
+            encode_header(&mut body, &c.header);
+            put_u64(&mut body, c.arrival_episode);
+            c.data.iter().for_each(|x| put_f32(&mut body, *x));
+            frame(&mut out, KIND_CHUNK, &body);
+        }
+        // Meta last: replaying the chunks first would count their episodes again otherwise.
+        frame(&mut out, KIND_META, &meta);
+        let mut f = File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+        f.write_all(&out).and_then(|_| f.sync_all()).with_context(|| format!("cannot write {}", tmp.display()))?;
+        std::fs::rename(&tmp, &snap).with_context(|| format!("cannot move {} to {}", tmp.display(), snap.display()))?;
+        self.log.set_len(0).with_context(|| format!("cannot empty {}", self.dir.join("replay.log").display()))?;
+        Ok(())
+    }
+
+    pub fn len(&self) -> usize {
+        self.chunks.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.chunks.is_empty()
+    }
+    /// Unique chunks ever stored.
+    pub fn stored(&self) -> u64 {
+        self.keys.len() as u64
+    }
+    pub fn contains(&self, key: ChunkKey) -> bool {
+        self.keys.contains(&key)
+    }
+    pub fn oldest_episode(&self) -> u64 {
+        self.chunks.front().map_or(0, |c| c.arrival_episode)
+    }
+    pub fn sample<'a>(&'a self, rng: &mut impl Rng, n: usize) -> Vec<&'a StoredChunk> {
+        if self.chunks.is_empty() {
+            return vec![];
+        }
+        (0..n).map(|_| &self.chunks[rng.random_range(0..self.chunks.len())]).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn header(worker: u32, seq: u64, end: bool) -> ChunkHeader {
+        ChunkHeader { worker, incarnation: 0, seq, episode: seq / 3, len: 4, obs_dim: 2, act_dim: 1, episode_end: end as u32, episode_steps: 10, episode_success: 1, episode_return: -1.0, ..Default::default() }
+    }
+    fn data(seed: u64) -> Vec<f32> {
+        (0..14).map(|i| (seed * 100 + i) as f32).collect()
+    }
+
+    #[test]
+    fn survives_reopen_dedups_and_keeps_capacity() {
+        let dir = tempfile::tempdir().unwrap();
+        {
+            let mut r = Replay::open(dir.path(), 3).unwrap();
+            for s in 0..5 {
+                assert_eq!(r.insert(header(1, s, s % 3 == 2), &data(s)).unwrap(), Insert::Stored);
+            }
+            assert_eq!(r.insert(header(1, 2, true), &data(2)).unwrap(), Insert::Duplicate);
+            assert_eq!((r.len(), r.stored(), r.episodes), (3, 5, 1));
+        } // dropped without compaction: a crash
+        let mut r = Replay::open(dir.path(), 3).unwrap();
+        assert_eq!((r.len(), r.stored(), r.episodes, r.env_steps), (3, 5, 1, 10));
+        assert_eq!(r.chunks.back().unwrap().data, data(4));
+        assert_eq!(r.insert(header(1, 0, false), &data(0)).unwrap(), Insert::Duplicate, "evicted chunks are still known");
+        r.compact().unwrap();
+        r.insert(header(2, 0, true), &data(9)).unwrap();
+        drop(r);
+        let r = Replay::open(dir.path(), 3).unwrap();
+        assert_eq!((r.len(), r.stored(), r.episodes), (3, 6, 2));
+        assert_eq!(r.per_worker[&1].chunks, 5);
+        assert_eq!(r.per_worker[&2].chunks, 1);
+        assert_eq!(r.recent.len(), 2);
+    }
+
+    #[test]
+    fn torn_tail_is_cut_and_corrupt_snapshot_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        {
+            let mut r = Replay::open(dir.path(), 10).unwrap();
+            r.insert(header(1, 0, false), &data(0)).unwrap();
+            r.insert(header(1, 1, false), &data(1)).unwrap();
+        }
+        let log = dir.path().join("replay.log");
+        let len = std::fs::metadata(&log).unwrap().len();
+        let f = OpenOptions::new().write(true).open(&log).unwrap();
+        f.set_len(len - 7).unwrap();
+        let mut r = Replay::open(dir.path(), 10).unwrap();
+        assert_eq!(r.stored(), 1, "the torn second record is dropped");
+        r.insert(header(1, 1, false), &data(1)).unwrap();
+        drop(r);
+        assert_eq!(Replay::open(dir.path(), 10).unwrap().stored(), 2, "appending after the cut is readable");
+        std::fs::write(dir.path().join("replay.snapshot"), b"garbage that is long enough to be a header").unwrap();
+        let e = Replay::open(dir.path(), 10).err().unwrap();
+        assert!(format!("{e:#}").contains("replay.snapshot"), "{e:#}");
+    }
+}

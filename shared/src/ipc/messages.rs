@@ -1,0 +1,220 @@
+//! Every message that crosses a process boundary, defined once. All are `#[repr(C)]` plain data
+//! with an explicit iceoryx2 type name, so every process agrees on their identity (the name plus
+//! size and alignment). Variable-length data (chunks, weights, states, skills) travels as `[f32]`
+//! slice payloads; these structs are their user headers.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// At most this many sim workers per run: the services' port limits are sized from it.
+pub const MAX_WORKERS: usize = 16;
+/// At most this many environments per sim worker (outstanding skill requests per client).
+pub const MAX_ENVS_PER_WORKER: usize = 16;
+
+/// Skill request (worker -> planner). Payload: the abstract state S_k (`state_dim` floats, the
+/// filter's posterior mean: the summary of the observation history) then the normalised goal.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[type_name("salt::SkillRequestHeader")]
+#[repr(C)]
+pub struct SkillRequestHeader {
+    pub worker: u32,
+    pub env_slot: u32,
+    /// Seeds the planner's CEM for this decision (reproducible per worker, episode and step).
+    pub seed: u64,
+    /// CEM iterations asked for (0: the planner's default).
+    pub iterations: u32,
+    pub _pad: u32,
+}
+
+/// Skill response (planner -> worker). Payload: the first skill z_0 of the plan (`skill_dim`).
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[type_name("salt::SkillResponseHeader")]
+#[repr(C)]
+pub struct SkillResponseHeader {
+    pub env_slot: u32,
+    /// Requests planned together in the batch this one was part of.
+    pub batch_size: u32,
+    /// Version of the weights the plan was made with.
+    pub weights_version: u64,
+    /// Predicted score of the plan's mean and the CEM compute time for the whole batch.
+    pub plan_score: f32,
+    pub compute_us: u32,
+}
+
+/// A trajectory chunk (worker -> learner): `len + 1` observations then `len` actions, raw
+/// (unnormalised), as one `[f32]` payload. Chunks of an episode overlap by `len - stride` steps.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("salt::ChunkHeader")]
+#[repr(C)]
+pub struct ChunkHeader {
+    pub worker: u32,
+    /// Restart count of the worker: (worker, incarnation, seq) identifies a chunk for ever.
+    pub incarnation: u32,
+    pub seq: u64,
+    pub episode: u64,
+    pub len: u32,
+    pub obs_dim: u32,
+    pub act_dim: u32,
+    /// 1 on the last chunk of an episode: the episode summary fields below are then valid.
+    pub episode_end: u32,
+    pub goal: [f32; 2],
+    pub episode_return: f32,
+    pub episode_success: u32,
+    pub episode_steps: u32,
+    /// Weights versions in use at the worker and at the planner (last response) when sent.
+    pub worker_weights_version: u32,
+    pub planner_weights_version: u64,
+}
+
+impl ChunkHeader {
+    pub fn payload_len(&self) -> usize {
+        (self.len as usize + 1) * self.obs_dim as usize + self.len as usize * self.act_dim as usize
+    }
+}
+
+/// The learner has stored a chunk durably (appended to the replay log): the worker may forget it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("salt::ChunkAck")]
+#[repr(C)]
+pub struct ChunkAck {
+    pub worker: u32,
+    pub incarnation: u32,
+    pub seq: u64,
+}
+
+/// Header of a weights sample (learner -> planner, workers). Payload: the flat parameter buffer.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[type_name("salt::WeightsHeader")]
+#[repr(C)]
+pub struct WeightsHeader {
+    pub version: u64,
+    pub num_params: u64,
+    /// When the learner loaned the sample (µs since the Unix epoch): publish latency.
+    pub published_unix_us: u64,
+    pub em_steps: u64,
+}
+
+/// Replay-buffer statistics (learner -> supervisor, `salt stats`), published a few times a second.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("salt::ReplayStats")]
+#[repr(C)]
+pub struct ReplayStats {
+    pub size: u64,
+    pub capacity: u64,
+    /// Unique chunks ever stored (acknowledged), over the learner's restarts.
+    pub chunks_stored: u64,
+    pub duplicates_dropped: u64,
+    pub episodes: u64,
+    pub oldest_episode: u64,
+    pub newest_episode: u64,
+    pub env_steps: u64,
+    pub em_steps: u64,
+    pub weights_version: u64,
+    /// Fraction of each batch drawn from the online buffer (configured; 0 until it has data).
+    pub online_fraction: f32,
+    /// Over the most recent episodes (up to `RECENT_EPISODES`).
+    pub recent_episodes: u32,
+    pub recent_success_rate: f32,
+    pub recent_mean_return: f32,
+    /// Last EM step's -ELBO per window on the mixed batch.
+    pub last_loss: f32,
+    pub learner_incarnation: u32,
+    pub workers: u32,
+    pub worker_ids: [u32; MAX_WORKERS],
+    pub worker_chunks: [u64; MAX_WORKERS],
+    pub worker_weights_version: [u64; MAX_WORKERS],
+    pub planner_weights_version: [u64; MAX_WORKERS],
+    /// Median µs from loaning a weights sample to having sent it (copy included).
+    pub weights_publish_us: f32,
+    pub _pad: u32,
+}
+
+pub const RECENT_EPISODES: usize = 100;
+
+impl Default for ReplayStats {
+    fn default() -> Self {
+        ReplayStats {
+            size: 0,
+            capacity: 0,
+            chunks_stored: 0,
+            duplicates_dropped: 0,
+            episodes: 0,
+            oldest_episode: 0,
+            newest_episode: 0,
+            env_steps: 0,
+            em_steps: 0,
+            weights_version: 0,
+            online_fraction: 0.0,
+            recent_episodes: 0,
+            recent_success_rate: 0.0,
+            recent_mean_return: 0.0,
+            last_loss: 0.0,
+            learner_incarnation: 0,
+            workers: 0,
+            worker_ids: [0; MAX_WORKERS],
+            worker_chunks: [0; MAX_WORKERS],
+            worker_weights_version: [0; MAX_WORKERS],
+            planner_weights_version: [0; MAX_WORKERS],
+            weights_publish_us: 0.0,
+            _pad: 0,
+        }
+    }
+}
+
+/// Which process a telemetry sample comes from.
+pub const ROLE_WORKER: u32 = 1;
+pub const ROLE_PLANNER: u32 = 2;
+
+/// Cumulative counters a worker or the planner publishes about once a second (-> supervisor,
+/// `salt bench pipeline`). Times are in microseconds.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[type_name("salt::Telemetry")]
+#[repr(C)]
+pub struct Telemetry {
+    pub role: u32,
+    pub id: u32,
+    pub pid: u32,
+    pub envs: u32,
+    pub env_steps: u64,
+    pub episodes: u64,
+    /// MuJoCo stepping (the work the pipeline exists to feed).
+    pub sim_us: u64,
+    /// Inside iceoryx2 calls and the copies into/out of samples (not waiting for the planner).
+    pub ipc_us: u64,
+    /// Waiting for skill responses (the planner's compute as seen by the worker).
+    pub wait_us: u64,
+    /// Policy and filter forward passes.
+    pub policy_us: u64,
+    pub requests: u64,
+    /// Planner: CEM compute and batches served.
+    pub plan_us: u64,
+    pub batches: u64,
+    pub weights_version: u64,
+    pub chunks_sent: u64,
+    pub chunks_resent: u64,
+    pub chunks_unacked: u64,
+    pub chunks_dropped: u64,
+}
+
+/// `salt attach-worker` -> supervisor.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[type_name("salt::AttachRequest")]
+#[repr(C)]
+pub struct AttachRequest {
+    pub workers: u32,
+    pub envs_per_worker: u32,
+}
+
+/// Supervisor -> `salt attach-worker`: the ids given to the new workers (`count` of them), or
+/// `error` != 0 with nothing started.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[type_name("salt::AttachResponse")]
+#[repr(C)]
+pub struct AttachResponse {
+    pub count: u32,
+    pub error: u32,
+    pub ids: [u32; MAX_WORKERS],
+}
+
+pub const ATTACH_OK: u32 = 0;
+pub const ATTACH_TOO_MANY_WORKERS: u32 = 1;
+pub const ATTACH_TOO_MANY_ENVS: u32 = 2;

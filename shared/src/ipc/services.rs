@@ -1,0 +1,225 @@
+//! The services of one run, created in one place so that every process asks for the same limits
+//! (the creator of a service fixes them). Names are `salt/<run>/<service>`: two runs on one host
+//! never see each other. Every pub-sub service overflows instead of blocking: a SIGKILLed
+//! subscriber can never stall a publisher, and lost chunks are resent until acknowledged.
+
+use super::messages::*;
+use anyhow::{anyhow, bail, Result};
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
+
+pub type Svc = ipc::Service;
+pub type SkillService = request_response::PortFactory<Svc, [f32], SkillRequestHeader, [f32], SkillResponseHeader>;
+pub type ChunkService = publish_subscribe::PortFactory<Svc, [f32], ChunkHeader>;
+pub type WeightsService = publish_subscribe::PortFactory<Svc, [f32], WeightsHeader>;
+pub type AckService = publish_subscribe::PortFactory<Svc, ChunkAck, ()>;
+pub type StatsService = publish_subscribe::PortFactory<Svc, ReplayStats, ()>;
+pub type TelemetryService = publish_subscribe::PortFactory<Svc, Telemetry, ()>;
+pub type ControlService = request_response::PortFactory<Svc, AttachRequest, (), AttachResponse, ()>;
+pub type EventService = event::PortFactory<Svc>;
+
+/// Ports per service: every worker ever attached, a replacement for each process while its
+/// predecessor's resources are being cleaned, and the supervisor/benchmark.
+const PORTS: usize = MAX_WORKERS + 4;
+const NODES: usize = 2 * MAX_WORKERS + 8;
+/// Chunks a subscriber buffers: enough for an EM burst of the learner at full collection speed.
+pub const CHUNK_BUFFER: usize = 256;
+pub const ACK_BUFFER: usize = 1024;
+
+/// A run name is part of every service name and of the run folder: keep it plain.
+pub fn check_run_name(run: &str) -> Result<()> {
+    if run.is_empty() || run.len() > 48 || !run.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
+        bail!("run name '{run}' must be 1-48 characters of A-Z, a-z, 0-9, '-' and '_'");
+    }
+    Ok(())
+}
+
+fn err<E: std::fmt::Debug>(what: String) -> impl FnOnce(E) -> anyhow::Error {
+    move |e| anyhow!("{what}: {e:?}")
+}
+
+/// A process's handle on one run's services.
+pub struct RunServices {
+    pub node: Node<Svc>,
+    pub run: String,
+}
+
+impl RunServices {
+    /// `role` names the node (shown by iceoryx2's tools).
+    pub fn open(run: &str, role: &str) -> Result<Self> {
+        check_run_name(run)?;
+        let name: NodeName = format!("salt-{run}-{role}").as_str().try_into().map_err(err(format!("node name for {role}")))?;
+        // Signals are ours to handle (the supervisor forwards them; workers flush on SIGTERM).
+        let node = NodeBuilder::new()
+            .name(&name)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Svc>()
+            .map_err(err(format!("cannot create the iceoryx2 node for {role} of run '{run}'")))?;
+        Ok(RunServices { node, run: run.to_string() })
+    }
+
+    fn name(&self, service: &str) -> Result<ServiceName> {
+        format!("salt/{}/{service}", self.run).as_str().try_into().map_err(err(format!("service name {service}")))
+    }
+
+    fn what(&self, service: &str) -> String {
+        format!("cannot open service '{service}' of run '{}'", self.run)
+    }
+
+    pub fn skill(&self) -> Result<SkillService> {
+        self.node
+            .service_builder(&self.name("skill")?)
+            .request_response::<[f32], [f32]>()
+            .request_user_header::<SkillRequestHeader>()
+            .response_user_header::<SkillResponseHeader>()
+            .max_clients(PORTS)
+            .max_servers(2)
+            .max_nodes(NODES)
+            .max_active_requests_per_client(MAX_ENVS_PER_WORKER)
+            .max_loaned_requests(MAX_ENVS_PER_WORKER)
+            .max_response_buffer_size(2)
+            .enable_safe_overflow_for_responses(true)
+            .open_or_create()
+            .map_err(err(self.what("skill")))
+    }
+
+    pub fn chunks(&self) -> Result<ChunkService> {
+        self.node
+            .service_builder(&self.name("chunks")?)
+            .publish_subscribe::<[f32]>()
+            .user_header::<ChunkHeader>()
+            .max_publishers(PORTS)
+            .max_subscribers(2)
+            .max_nodes(NODES)
+            .subscriber_max_buffer_size(CHUNK_BUFFER)
+            .subscriber_max_borrowed_samples(4)
+            .history_size(0)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(err(self.what("chunks")))
+    }
+
+    pub fn acks(&self) -> Result<AckService> {
+        self.node
+            .service_builder(&self.name("acks")?)
+            .publish_subscribe::<ChunkAck>()
+            .max_publishers(2)
+            .max_subscribers(PORTS)
+            .max_nodes(NODES)
+            .subscriber_max_buffer_size(ACK_BUFFER)
+            .history_size(0)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(err(self.what("acks")))
+    }
+
+    /// The latest weights stay in the service (history 1): a process that starts or restarts
+    /// gets them at once.
+    pub fn weights(&self) -> Result<WeightsService> {
+        self.node
+            .service_builder(&self.name("weights")?)
+            .publish_subscribe::<[f32]>()
+            .user_header::<WeightsHeader>()
+            .max_publishers(2)
+            .max_subscribers(PORTS)
+            .max_nodes(NODES)
+            .subscriber_max_buffer_size(1)
+            .subscriber_max_borrowed_samples(1)
+            .history_size(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(err(self.what("weights")))
+    }
+
+    pub fn stats(&self) -> Result<StatsService> {
+        self.node
+            .service_builder(&self.name("replay-stats")?)
+            .publish_subscribe::<ReplayStats>()
+            .max_publishers(2)
+            .max_subscribers(8)
+            .max_nodes(NODES)
+            .subscriber_max_buffer_size(1)
+            .history_size(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(err(self.what("replay-stats")))
+    }
+
+    pub fn telemetry(&self) -> Result<TelemetryService> {
+        self.node
+            .service_builder(&self.name("telemetry")?)
+            .publish_subscribe::<Telemetry>()
+            .max_publishers(PORTS)
+            .max_subscribers(4)
+            .max_nodes(NODES)
+            .subscriber_max_buffer_size(64)
+            .history_size(0)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(err(self.what("telemetry")))
+    }
+
+    pub fn control(&self) -> Result<ControlService> {
+        self.node
+            .service_builder(&self.name("control")?)
+            .request_response::<AttachRequest, AttachResponse>()
+            .max_clients(8)
+            .max_servers(2)
+            .max_nodes(NODES)
+            .open_or_create()
+            .map_err(err(self.what("control")))
+    }
+
+    /// Wake-up events, so that idle processes block: `skill-requests` (workers -> planner),
+    /// `skill-responses` (planner -> workers, event id = worker id), `chunks` (workers -> learner).
+    pub fn event(&self, which: &str) -> Result<EventService> {
+        self.node
+            .service_builder(&self.name(&format!("{which}-event"))?)
+            .event()
+            .max_notifiers(PORTS)
+            .max_listeners(PORTS)
+            .max_nodes(NODES)
+            .event_id_max_value(MAX_WORKERS + 1)
+            .open_or_create()
+            .map_err(err(self.what(which)))
+    }
+
+    /// Remove what dead processes left in shared memory; returns how many nodes were cleaned.
+    pub fn clean_dead_nodes(&self) -> u64 {
+        self.node.try_cleanup_dead_nodes().cleanups
+    }
+}
+
+/// Bytes free in the shared-memory file system (a too-small /dev/shm shows up as SIGBUS later).
+pub fn shm_free_bytes() -> Result<u64> {
+    let path = std::ffi::CString::new("/dev/shm").unwrap();
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: statvfs writes into the zeroed struct we own; the path is NUL-terminated.
+    if unsafe { libc::statvfs(path.as_ptr(), &mut st) } != 0 {
+        bail!("cannot stat /dev/shm: {}", std::io::Error::last_os_error());
+    }
+    Ok(st.f_bavail as u64 * st.f_frsize as u64)
+}
+
+/// An upper estimate of the shared memory a run with these sizes preallocates.
+pub fn shm_estimate_bytes(num_params: usize, chunk_floats: usize, request_floats: usize) -> u64 {
+    let f = 4u64;
+    // Weights: the publisher preallocates a sample per subscriber buffer slot and borrow, plus history.
+    let weights = (2 * PORTS as u64 + 2) * num_params as u64 * f * 2;
+    let chunks = PORTS as u64 * (2 * (CHUNK_BUFFER as u64 + 4) + 2) * chunk_floats as u64 * f;
+    let skill = PORTS as u64 * (MAX_ENVS_PER_WORKER as u64 * 4) * request_floats as u64 * f;
+    weights + chunks + skill + (32 << 20)
+}
+
+/// Fail before anything starts if /dev/shm cannot hold the run.
+pub fn check_shm(need: u64) -> Result<()> {
+    let free = shm_free_bytes()?;
+    if free < need {
+        bail!(
+            "/dev/shm has {:.0} MiB free but this run needs about {:.0} MiB of shared memory; enlarge it (e.g. `mount -o remount,size=2G /dev/shm`, or docker --shm-size) or use a smaller model",
+            free as f64 / (1 << 20) as f64,
+            need as f64 / (1 << 20) as f64
+        );
+    }
+    Ok(())
+}
