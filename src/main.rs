@@ -4,9 +4,11 @@ mod cli_dataset;
 mod cli_demo;
 mod cli_eval;
 mod cli_learn;
+mod cli_pipeline;
 mod cli_sim;
 mod plot;
 mod progress;
+mod supervisor;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -40,6 +42,15 @@ enum Command {
     /// Scripted behaviour controllers: measure and tune them.
     #[command(subcommand)]
     Controller(cli_sim::ControllerCommand),
+    /// Online finetuning: launch learner, planner and sim workers from a run file and watch them.
+    Up(cli_pipeline::UpArgs),
+    /// Add sim workers to a running pipeline.
+    AttachWorker(cli_pipeline::AttachArgs),
+    /// Replay-buffer statistics of a running pipeline.
+    Stats(cli_pipeline::StatsArgs),
+    /// The processes `salt up` launches (not for direct use).
+    #[command(subcommand, hide = true)]
+    Process(cli_pipeline::ProcessCommand),
 }
 
 fn main() -> ExitCode {
@@ -53,6 +64,10 @@ fn main() -> ExitCode {
         Command::Eval(a) => cli_eval::eval_cmd(a),
         Command::Bench(c) => cli_sim::bench(c),
         Command::Controller(c) => cli_sim::controller(c),
+        Command::Up(a) => cli_pipeline::up(a),
+        Command::AttachWorker(a) => cli_pipeline::attach_worker(a),
+        Command::Stats(a) => cli_pipeline::stats(a),
+        Command::Process(c) => cli_pipeline::process(c),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

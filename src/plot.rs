@@ -1,6 +1,6 @@
 //! Maze pictures: walls, start/goal and trajectories over the maze (the style of the paper's Fig. 2).
 
-use anyhow::{anyhow, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use salt_sim::Maze;
@@ -124,12 +124,30 @@ pub fn learning_curve(jsonl: &Path, out: &Path) -> Result<()> {
         ("negative ELBO per window", vec![("train", &train, BLUE), ("validation", &val, RED)]),
         ("validation policy log-likelihood per window", vec![("log-likelihood", &pol, GREEN)]),
     ];
-    draw_curves(&BitMapBackend::new(out, (1100, 450)).into_drawing_area(), &panels).with_context(|| format!("cannot render {}", out.display()))
+    draw_curves(&BitMapBackend::new(out, (1100, 450)).into_drawing_area(), &panels, "epoch").with_context(|| format!("cannot render {}", out.display()))
+}
+
+/// The online run's curve from `online_progress.jsonl`: success rate of recent episodes and the
+/// EM loss against online episodes.
+pub fn online_curve(jsonl: &Path, out: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(jsonl).with_context(|| format!("cannot read {}", jsonl.display()))?;
+    let rows: Vec<serde_json::Value> = text.lines().filter(|l| !l.trim().is_empty()).filter_map(|l| serde_json::from_str(l).ok()).collect();
+    let series = |key: &str, scale: f64| -> Vec<(f64, f64)> { rows.iter().filter_map(|r| Some((r["episodes"].as_f64()?, r[key].as_f64()? * scale))).filter(|p| p.1.is_finite()).collect() };
+    let success = series("recent_success_rate", 100.0);
+    let loss = series("loss", 1.0);
+    if success.len() < 2 {
+        bail!("{}: fewer than two progress rows", jsonl.display());
+    }
+    let mut panels: Vec<Panel> = vec![("success rate of recent episodes (%)", vec![("success", &success, GREEN)])];
+    if loss.len() >= 2 {
+        panels.push(("negative ELBO per window (mixed batch)", vec![("loss", &loss, BLUE)]));
+    }
+    draw_curves(&BitMapBackend::new(out, (1100, 450)).into_drawing_area(), &panels, "online episodes").with_context(|| format!("cannot render {}", out.display()))
 }
 
 type Panel<'a> = (&'a str, Vec<(&'a str, &'a [(f64, f64)], RGBColor)>);
 
-fn draw_curves<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, panels: &[Panel]) -> Result<()>
+fn draw_curves<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, panels: &[Panel], x_desc: &str) -> Result<()>
 where
     DB::ErrorType: 'static,
 {
@@ -140,13 +158,15 @@ where
         let all: Vec<(f64, f64)> = pts.iter().flat_map(|p| p.iter().copied()).collect();
         let (x0, x1) = (all.iter().map(|p| p.0).fold(f64::INFINITY, f64::min), all.iter().map(|p| p.0).fold(f64::NEG_INFINITY, f64::max));
         let (y0, y1) = (all.iter().map(|p| p.1).fold(f64::INFINITY, f64::min), all.iter().map(|p| p.1).fold(f64::NEG_INFINITY, f64::max));
-        let pad = ((y1 - y0) * 0.05).max(1e-6);
+        // An empty or flat series still gets a finite, non-empty box (plotters loops on infinite ones).
+        let (x0, x1, y0, y1) = if all.is_empty() { (0.0, 1.0, 0.0, 1.0) } else { (x0, x1, y0, y1) };
+        let pad = ((y1 - y0) * 0.05).max(1e-3 * y0.abs().max(y1.abs()).max(1.0));
         (x0..x1.max(x0 + 1.0), (y0 - pad)..(y1 + pad))
     };
     for (area, (title, lines)) in areas.iter().zip(panels) {
         let (xr, yr) = range(&lines.iter().map(|l| l.1).collect::<Vec<_>>());
         let mut chart = ChartBuilder::on(area).caption(*title, ("sans-serif", 18)).margin(12).x_label_area_size(30).y_label_area_size(60).build_cartesian_2d(xr, yr).map_err(err)?;
-        chart.configure_mesh().x_desc("epoch").draw().map_err(err)?;
+        chart.configure_mesh().x_desc(x_desc).draw().map_err(err)?;
         for &(name, pts, color) in lines {
             chart.draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2))).map_err(err)?.label(name).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
             chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled()))).map_err(err)?;

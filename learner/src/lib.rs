@@ -2,6 +2,7 @@
 
 pub mod bc;
 pub mod bench;
+pub mod online;
 pub mod replay;
 pub mod train;
 

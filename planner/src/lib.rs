@@ -6,6 +6,7 @@ pub mod bench;
 pub mod cem;
 pub mod eval;
 pub mod rollout;
+pub mod server;
 
 pub use agent::Agent;
 pub use cem::CemConfig;

@@ -3,6 +3,7 @@
 
 pub mod env;
 pub mod maze;
+pub mod worker;
 pub mod mjcf;
 
 pub use env::{EnvConfig, EnvModel, MazeEnv, Robot, StepOutcome};

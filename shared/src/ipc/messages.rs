@@ -20,9 +20,6 @@ pub struct SkillRequestHeader {
     pub env_slot: u32,
     /// Seeds the planner's CEM for this decision (reproducible per worker, episode and step).
     pub seed: u64,
-    /// CEM iterations asked for (0: the planner's default).
-    pub iterations: u32,
-    pub _pad: u32,
 }
 
 /// Skill response (planner -> worker). Payload: the first skill z_0 of the plan (`skill_dim`).
@@ -123,6 +120,8 @@ pub struct ReplayStats {
     pub worker_chunks: [u64; MAX_WORKERS],
     pub worker_weights_version: [u64; MAX_WORKERS],
     pub planner_weights_version: [u64; MAX_WORKERS],
+    /// Episodes that got no EM steps because the learner was more than its backlog behind.
+    pub skipped_updates: u64,
     /// Median µs from loaning a weights sample to having sent it (copy included).
     pub weights_publish_us: f32,
     pub _pad: u32,
@@ -154,6 +153,7 @@ impl Default for ReplayStats {
             worker_chunks: [0; MAX_WORKERS],
             worker_weights_version: [0; MAX_WORKERS],
             planner_weights_version: [0; MAX_WORKERS],
+            skipped_updates: 0,
             weights_publish_us: 0.0,
             _pad: 0,
         }

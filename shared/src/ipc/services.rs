@@ -48,6 +48,9 @@ impl RunServices {
     /// `role` names the node (shown by iceoryx2's tools).
     pub fn open(run: &str, role: &str) -> Result<Self> {
         check_run_name(run)?;
+        // iceoryx2 warns on stderr that it found no config file and uses its defaults: we set
+        // every limit where services are created, so the defaults are what we want.
+        set_log_level(LogLevel::Error);
         let name: NodeName = format!("salt-{run}-{role}").as_str().try_into().map_err(err(format!("node name for {role}")))?;
         // Signals are ours to handle (the supervisor forwards them; workers flush on SIGTERM).
         let node = NodeBuilder::new()

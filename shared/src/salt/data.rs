@@ -86,19 +86,22 @@ impl Windows {
 
     /// Assemble the windows starting at `starts` into a normalised batch.
     pub fn batch(&self, ds: &Dataset, norm: &Normalizer, cfg: &ModelConfig, starts: &[usize]) -> Batch {
-        let (t, o, a, g) = (cfg.window(), cfg.obs_dim, cfg.act_dim, cfg.goal_dim);
         let mut batch = Batch::zeros(cfg, starts.len());
         for (bi, &s) in starts.iter().enumerate() {
-            // The goal the data was collected for; without goals, the episode's final position.
-            let goal: Vec<f32> = match ds.goal(s) {
-                Some(gv) => gv[..g].to_vec(),
-                None => ds.observation(self.episode_end(s) - 1)[..g].to_vec(),
-            };
-            let obs = &ds.observations[s * o..(s + t + 1) * o];
-            let act = &ds.actions[s * a..(s + t) * a];
-            fill_window(norm, cfg, obs, act, &goal, &mut batch, bi);
+            self.fill_row(ds, norm, cfg, s, &mut batch, bi);
         }
         batch
+    }
+
+    /// Write the window starting at `s` into row `bi` of `batch`.
+    pub fn fill_row(&self, ds: &Dataset, norm: &Normalizer, cfg: &ModelConfig, s: usize, batch: &mut Batch, bi: usize) {
+        let (t, o, a, g) = (cfg.window(), cfg.obs_dim, cfg.act_dim, cfg.goal_dim);
+        // The goal the data was collected for; without goals, the episode's final position.
+        let goal: Vec<f32> = match ds.goal(s) {
+            Some(gv) => gv[..g].to_vec(),
+            None => ds.observation(self.episode_end(s) - 1)[..g].to_vec(),
+        };
+        fill_window(norm, cfg, &ds.observations[s * o..(s + t + 1) * o], &ds.actions[s * a..(s + t) * a], &goal, batch, bi);
     }
 
     /// A random training batch.

@@ -1,0 +1,280 @@
+//! The learner process of the online pipeline (paper section 3.3): it owns the replay buffer,
+//! stores and acknowledges the chunks the sim workers publish, runs `em_steps_per_episode` EM
+//! steps per collected episode on batches of 80% offline windows and 20% online chunks (score
+//! model frozen), publishes the new weights, and writes checkpoints and replay snapshots.
+
+use crate::replay::{Insert, Replay};
+use anyhow::{bail, Context, Result};
+use rand::SeedableRng;
+use salt_shared::dataset::Dataset;
+use salt_shared::ipc::services::{check_shm, shm_estimate_bytes, CHUNK_BUFFER};
+use salt_shared::ipc::{unix_us, ChunkAck, ReplayStats, RunServices, WeightsHeader, MAX_WORKERS};
+use salt_shared::run::{run_section, section, RunSection};
+use salt_shared::salt::checkpoint::TrainState;
+use salt_shared::salt::data::fill_window;
+use salt_shared::salt::{Batch, Checkpoint, ModelConfig, Normalizer, SaltModel, Trainer, Windows};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerSection {
+    pub replay_capacity: usize,
+    pub em_steps_per_episode: usize,
+    pub lr_e: f32,
+    pub lr_m: f32,
+    /// Fraction of each batch drawn from the online buffer (the rest: offline windows).
+    pub online_fraction: f64,
+    /// 0: the checkpoint's training batch size.
+    pub batch_size: usize,
+    /// Checkpoint and compact the replay every this many episodes.
+    pub checkpoint_every: u64,
+    /// Keep the segment score model fixed, so online failures cannot corrupt the reward signal.
+    pub freeze_score: bool,
+    pub threads: usize,
+    /// Episodes whose EM steps may wait while the learner catches up; episodes beyond that get
+    /// none (counted in the statistics), so the model never trails the data without bound.
+    pub max_update_backlog: usize,
+}
+
+impl Default for LearnerSection {
+    /// The paper's online finetuning (section 3.3).
+    fn default() -> Self {
+        LearnerSection { replay_capacity: 5000, em_steps_per_episode: 10, lr_e: 1e-6, lr_m: 1e-6, online_fraction: 0.2, batch_size: 0, checkpoint_every: 10, freeze_score: true, threads: 1, max_update_backlog: 8 }
+    }
+}
+
+impl LearnerSection {
+    pub fn validate(&self, src: &str) -> Result<()> {
+        if !(0.0..=1.0).contains(&self.online_fraction) {
+            bail!("{src}: [learner] online_fraction must lie in [0, 1], not {}", self.online_fraction);
+        }
+        if self.replay_capacity == 0 || self.checkpoint_every == 0 {
+            bail!("{src}: [learner] replay_capacity and checkpoint_every must be positive");
+        }
+        Ok(())
+    }
+}
+
+/// The online checkpoint of a run (restarts resume from it).
+pub fn online_checkpoint(dir: &Path) -> PathBuf {
+    dir.join("online.safetensors")
+}
+
+fn version_file(dir: &Path) -> PathBuf {
+    dir.join("weights_version")
+}
+
+/// Everything the learner needs before it touches shared memory; also what `salt up` checks
+/// before starting anything.
+pub struct LearnerSetup {
+    pub run: RunSection,
+    pub cfg: LearnerSection,
+    pub ck: Checkpoint,
+    pub resumed: bool,
+    pub ds: Dataset,
+}
+
+pub fn prepare(run_file: &Path, known_sections: &[&str]) -> Result<LearnerSetup> {
+    let src = run_file.display().to_string();
+    let run = run_section(run_file, known_sections)?;
+    let cfg: LearnerSection = section(run_file, "learner")?;
+    cfg.validate(&src)?;
+    let online = online_checkpoint(&run.dir());
+    let resumed = online.exists();
+    let ck = Checkpoint::load(if resumed { &online } else { &run.checkpoint })?;
+    let (ds, _) = Dataset::read(&run.dataset)?;
+    let m = &ck.config.model;
+    if ds.obs_dim != m.obs_dim || ds.act_dim != m.act_dim {
+        bail!("dataset {}: observations of {} and actions of {} dims, but checkpoint {} was trained on {} and {}", run.dataset.display(), ds.obs_dim, ds.act_dim, run.checkpoint.display(), m.obs_dim, m.act_dim);
+    }
+    Ok(LearnerSetup { run, cfg, ck, resumed, ds })
+}
+
+pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, stop: &AtomicBool) -> Result<()> {
+    let LearnerSetup { run, cfg, ck, resumed, ds } = prepare(run_file, known_sections)?;
+    let dir = run.dir();
+    let mcfg = ck.config.model.clone();
+    let model = SaltModel::new(&mcfg);
+    let n_params = model.num_params();
+    let window = mcfg.window();
+    let chunk_floats = (window + 1) * mcfg.obs_dim + window * mcfg.act_dim;
+    check_shm(shm_estimate_bytes(n_params, chunk_floats, mcfg.state_dim + mcfg.skill_dim + 2))?;
+    let windows = Windows::cut(&ds, &mcfg, ck.config.train.window_stride, 0.0, run.seed, &run.dataset.display().to_string())?;
+    let mut replay = Replay::open(&dir, cfg.replay_capacity)?;
+    eprintln!(
+        "learner[{incarnation}]: {} from {}, replay {} chunks ({} stored ever, {} episodes)",
+        if resumed { "resumed" } else { "starting" },
+        if resumed { online_checkpoint(&dir) } else { run.checkpoint.clone() }.display(),
+        replay.len(),
+        replay.stored(),
+        replay.episodes
+    );
+
+    let svc = RunServices::open(&run.name, &format!("learner-{incarnation}"))?;
+    let chunk_service = svc.chunks()?;
+    let subscriber = chunk_service.subscriber_builder().buffer_size(CHUNK_BUFFER).create().map_err(|e| anyhow::anyhow!("chunk subscriber: {e:?}"))?;
+    let chunk_event = svc.event("chunks")?;
+    let listener = chunk_event.listener_builder().create().map_err(|e| anyhow::anyhow!("chunk listener: {e:?}"))?;
+    let acks = svc.acks()?.publisher_builder().create().map_err(|e| anyhow::anyhow!("ack publisher: {e:?}"))?;
+    let weights_service = svc.weights()?;
+    let weights = weights_service.publisher_builder().initial_max_slice_len(n_params).max_loaned_samples(1).create().map_err(|e| anyhow::anyhow!("weights publisher: {e:?}"))?;
+    let stats_pub = svc.stats()?.publisher_builder().create().map_err(|e| anyhow::anyhow!("stats publisher: {e:?}"))?;
+
+    let mut trainer = Trainer::new(model, ck.params.clone(), cfg.threads, ck.config.train.seed ^ 0x0_1e4)?;
+    trainer.step = ck.state.step;
+    if let Some(a) = ck.adam.clone() {
+        trainer.adam = a;
+    }
+    let frozen = if cfg.freeze_score { vec![trainer.model.score.block.clone()] } else { vec![] };
+    let batch_size = if cfg.batch_size > 0 { cfg.batch_size } else { ck.config.train.batch_size };
+    let clip = ck.config.train.grad_clip;
+    // Versions only grow, over restarts too: the file records the last one published.
+    let mut version = std::fs::read_to_string(version_file(&dir)).ok().and_then(|s| s.trim().parse::<u64>().ok()).unwrap_or(0);
+    let mut em_steps: u64 = ck.state.info.get("online_em_steps").and_then(|s| s.parse().ok()).unwrap_or(0);
+    let mut publish_us: Vec<f32> = Vec::new();
+    let publish = |params: &[f32], em_steps: u64, version: &mut u64, publish_us: &mut Vec<f32>| -> Result<()> {
+        *version += 1;
+        let t0 = Instant::now();
+        let mut sample = weights.loan_slice_uninit(params.len()).map_err(|e| anyhow::anyhow!("cannot loan a weights sample: {e:?}"))?;
+        *sample.user_header_mut() = WeightsHeader { version: *version, num_params: params.len() as u64, published_unix_us: unix_us(), em_steps };
+        let sample = sample.write_from_slice(params);
+        sample.send().map_err(|e| anyhow::anyhow!("cannot publish weights: {e:?}"))?;
+        publish_us.push(t0.elapsed().as_secs_f32() * 1e6);
+        std::fs::write(version_file(&dir), version.to_string()).with_context(|| format!("cannot write {}", version_file(&dir).display()))?;
+        Ok(())
+    };
+    publish(&trainer.params, em_steps, &mut version, &mut publish_us)?;
+
+    let save = |trainer: &Trainer, replay: &mut Replay, em_steps: u64, version: u64| -> Result<()> {
+        let mut state = TrainState { epoch: ck.state.epoch, step: trainer.step, adam_steps: vec![], info: ck.state.info.clone() };
+        state.info.insert("online_em_steps".into(), em_steps.to_string());
+        state.info.insert("weights_version".into(), version.to_string());
+        state.info.insert("online_episodes".into(), replay.episodes.to_string());
+        Checkpoint { config: ck.config.clone(), norm: ck.norm.clone(), params: trainer.params.clone(), adam: Some(trainer.adam.clone()), state }.save(&online_checkpoint(&dir))?;
+        replay.compact()
+    };
+
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(run.seed ^ (incarnation as u64) << 32 ^ replay.stored());
+    let mut pending_episodes = 0usize;
+    let mut last_stats = Instant::now() - Duration::from_secs(1);
+    let mut last_loss = f32::NAN;
+    let mut since_checkpoint = 0u64;
+    let mut rejected = 0u64;
+    let mut skipped_updates = 0u64;
+    // Store, then acknowledge, every chunk waiting in the subscriber.
+    let mut drain = |replay: &mut Replay, pending: &mut usize| -> Result<()> {
+        while let Some(sample) = subscriber.receive().map_err(|e| anyhow::anyhow!("receiving chunks: {e:?}"))? {
+            let h = *sample.user_header();
+            if h.len as usize != window || h.obs_dim as usize != mcfg.obs_dim || h.act_dim as usize != mcfg.act_dim || sample.payload().len() != h.payload_len() {
+                rejected += 1;
+                eprintln!("learner: dropped a malformed chunk from worker {} (len {}, dims {}x{}, {} floats)", h.worker, h.len, h.obs_dim, h.act_dim, sample.payload().len());
+                continue;
+            }
+            if replay.insert(h, sample.payload())? == Insert::Stored && h.episode_end != 0 {
+                *pending += 1;
+            }
+            let _ = acks.send_copy(ChunkAck { worker: h.worker, incarnation: h.incarnation, seq: h.seq });
+        }
+        Ok(())
+    };
+
+    while !stop.load(Ordering::Relaxed) {
+        let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
+        drain(&mut replay, &mut pending_episodes)?;
+        while pending_episodes > 0 && !stop.load(Ordering::Relaxed) {
+            if pending_episodes > cfg.max_update_backlog {
+                skipped_updates += (pending_episodes - cfg.max_update_backlog) as u64;
+                pending_episodes = cfg.max_update_backlog;
+            }
+            pending_episodes -= 1;
+            for _ in 0..cfg.em_steps_per_episode {
+                let batch = mixed_batch(&ds, &windows, &replay, &ck.norm, &mcfg, batch_size, cfg.online_fraction, &mut rng);
+                let st = trainer.em_step(&batch, cfg.lr_e, cfg.lr_m, clip, &frozen);
+                if !st.m_terms.is_finite() || trainer.params.iter().any(|p| !p.is_finite()) {
+                    bail!("online EM diverged at step {em_steps}; the last good checkpoint is {}", online_checkpoint(&dir).display());
+                }
+                last_loss = st.m_terms.loss() as f32;
+                em_steps += 1;
+                drain(&mut replay, &mut pending_episodes)?;
+                if last_stats.elapsed() >= Duration::from_millis(250) {
+                    let _ = stats_pub.send_copy(stats(&replay, &cfg, incarnation, em_steps, version, last_loss, &publish_us, skipped_updates));
+                    last_stats = Instant::now();
+                }
+            }
+            publish(&trainer.params, em_steps, &mut version, &mut publish_us)?;
+            since_checkpoint += 1;
+            if since_checkpoint >= cfg.checkpoint_every {
+                save(&trainer, &mut replay, em_steps, version)?;
+                since_checkpoint = 0;
+            }
+        }
+        if last_stats.elapsed() >= Duration::from_millis(250) {
+            let s = stats(&replay, &cfg, incarnation, em_steps, version, last_loss, &publish_us, skipped_updates);
+            let _ = stats_pub.send_copy(s);
+            last_stats = Instant::now();
+        }
+    }
+    save(&trainer, &mut replay, em_steps, version)?;
+    let _ = stats_pub.send_copy(stats(&replay, &cfg, incarnation, em_steps, version, last_loss, &publish_us, skipped_updates));
+    eprintln!("learner[{incarnation}]: stopped after {em_steps} EM steps; {} chunks stored, {rejected} rejected; checkpoint {}", replay.stored(), online_checkpoint(&dir).display());
+    Ok(())
+}
+
+/// `round(B * online_fraction)` chunks from the replay (none while it is empty), the rest
+/// offline windows; both become rows through the same `fill_window`.
+fn mixed_batch(ds: &Dataset, windows: &Windows, replay: &Replay, norm: &Normalizer, cfg: &ModelConfig, b: usize, online_fraction: f64, rng: &mut impl rand::Rng) -> Batch {
+    let n_online = if replay.is_empty() { 0 } else { ((b as f64 * online_fraction).round() as usize).min(b) };
+    let mut batch = Batch::zeros(cfg, b);
+    for (bi, s) in windows.sample(rng, b - n_online).into_iter().enumerate() {
+        windows.fill_row(ds, norm, cfg, s, &mut batch, bi);
+    }
+    for (i, c) in replay.sample(rng, n_online).into_iter().enumerate() {
+        fill_window(norm, cfg, c.observations(), c.actions(), &c.header.goal, &mut batch, b - n_online + i);
+    }
+    batch
+}
+
+fn median(v: &[f32]) -> f32 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f32::total_cmp);
+    s[s.len() / 2]
+}
+
+#[allow(clippy::too_many_arguments)]
+fn stats(replay: &Replay, cfg: &LearnerSection, incarnation: u32, em_steps: u64, version: u64, last_loss: f32, publish_us: &[f32], skipped_updates: u64) -> ReplayStats {
+    let mut s = ReplayStats {
+        size: replay.len() as u64,
+        capacity: replay.capacity as u64,
+        chunks_stored: replay.stored(),
+        duplicates_dropped: replay.duplicates,
+        episodes: replay.episodes,
+        oldest_episode: replay.oldest_episode(),
+        newest_episode: replay.episodes,
+        env_steps: replay.env_steps,
+        em_steps,
+        weights_version: version,
+        online_fraction: if replay.is_empty() { 0.0 } else { cfg.online_fraction as f32 },
+        recent_episodes: replay.recent.len() as u32,
+        recent_success_rate: replay.recent.iter().filter(|e| e.success).count() as f32 / replay.recent.len().max(1) as f32,
+        recent_mean_return: replay.recent.iter().map(|e| e.ret).sum::<f32>() / replay.recent.len().max(1) as f32,
+        last_loss,
+        learner_incarnation: incarnation,
+        weights_publish_us: median(publish_us),
+        skipped_updates,
+        ..Default::default()
+    };
+    for (i, (w, c)) in replay.per_worker.iter().take(MAX_WORKERS).enumerate() {
+        s.worker_ids[i] = *w;
+        s.worker_chunks[i] = c.chunks;
+        s.worker_weights_version[i] = c.worker_weights_version;
+        s.planner_weights_version[i] = c.planner_weights_version;
+        s.workers = i as u32 + 1;
+    }
+    s
+}

@@ -1,0 +1,126 @@
+//! The planner process of the online pipeline: it serves skill requests from the sim workers by
+//! CEM, planning every request waiting at that moment in one batched call, and picks up the
+//! weights the learner publishes.
+
+use crate::agent::Agent;
+use crate::cem::CemConfig;
+use anyhow::{anyhow, bail, Result};
+use iceoryx2::prelude::*;
+use salt_shared::ipc::{SkillResponseHeader, Telemetry, RunServices, ROLE_PLANNER};
+use salt_shared::run::{run_section, section};
+use salt_shared::salt::Checkpoint;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlannerSection {
+    /// CEM iterations per decision (100 when collecting, per the paper).
+    pub iterations: usize,
+    pub population: usize,
+    pub elite_fraction: f64,
+    /// Skills per planned sequence.
+    pub horizon: usize,
+    pub min_std: f32,
+    /// CEM threads (0: all cores).
+    pub threads: usize,
+    /// Most requests planned in one call.
+    pub max_batch: usize,
+}
+
+impl Default for PlannerSection {
+    fn default() -> Self {
+        let c = CemConfig::default();
+        PlannerSection { iterations: c.iterations, population: c.population, elite_fraction: c.elite_fraction, horizon: c.horizon, min_std: c.min_std, threads: 1, max_batch: 64 }
+    }
+}
+
+impl PlannerSection {
+    pub fn cem(&self) -> CemConfig {
+        CemConfig { population: self.population, elite_fraction: self.elite_fraction, iterations: self.iterations, horizon: self.horizon, min_std: self.min_std, warm_start: false }
+    }
+    pub fn validate(&self, src: &str) -> Result<()> {
+        if self.iterations == 0 || self.population < 2 || self.horizon == 0 || self.max_batch == 0 || !(0.0..=1.0).contains(&self.elite_fraction) {
+            bail!("{src}: [planner] needs iterations >= 1, population >= 2, horizon >= 1, max_batch >= 1 and elite_fraction in [0, 1]");
+        }
+        Ok(())
+    }
+}
+
+pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, stop: &AtomicBool) -> Result<()> {
+    let run = run_section(run_file, known_sections)?;
+    let cfg: PlannerSection = section(run_file, "planner")?;
+    cfg.validate(&run_file.display().to_string())?;
+    let cem = cfg.cem();
+    let mut agent = Agent::new(Checkpoint::load(&run.checkpoint)?, cfg.threads)?;
+    let (sd, zd) = (agent.model.cfg.state_dim, agent.model.cfg.skill_dim);
+
+    let svc = RunServices::open(&run.name, &format!("planner-{incarnation}"))?;
+    let skill = svc.skill()?;
+    let server = skill.server_builder().initial_max_slice_len(zd).create().map_err(|e| anyhow!("skill server: {e:?}"))?;
+    let requests_event = svc.event("skill-requests")?;
+    let listener = requests_event.listener_builder().create().map_err(|e| anyhow!("request listener: {e:?}"))?;
+    let responses_event = svc.event("skill-responses")?;
+    let notifier = responses_event.notifier_builder().create().map_err(|e| anyhow!("response notifier: {e:?}"))?;
+    let weights_service = svc.weights()?;
+    let weights = weights_service.subscriber_builder().create().map_err(|e| anyhow!("weights subscriber: {e:?}"))?;
+    let telemetry = svc.telemetry()?.publisher_builder().create().map_err(|e| anyhow!("telemetry publisher: {e:?}"))?;
+    eprintln!("planner[{incarnation}]: serving run '{}' ({} CEM iterations, population {}, horizon {})", run.name, cem.iterations, cem.population, cem.horizon);
+
+    let mut tel = Telemetry { role: ROLE_PLANNER, id: incarnation, pid: std::process::id(), ..Default::default() };
+    let mut last_tel = Instant::now();
+    let (mut s0, mut goals, mut seeds) = (Vec::new(), Vec::new(), Vec::new());
+    let mut batch = Vec::new();
+    while !stop.load(Ordering::Relaxed) {
+        let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
+        // The subscriber buffers one sample, the newest; copied out so it is released at once.
+        if let Some(sample) = weights.receive().map_err(|e| anyhow!("receiving weights: {e:?}"))? {
+            if sample.payload().len() == agent.params().len() {
+                agent.set_params(sample.payload());
+                tel.weights_version = sample.user_header().version;
+            } else {
+                eprintln!("planner: ignored weights of {} parameters (the model has {})", sample.payload().len(), agent.params().len());
+            }
+        }
+        while batch.len() < cfg.max_batch {
+            match server.receive().map_err(|e| anyhow!("receiving skill requests: {e:?}"))? {
+                Some(req) if req.payload().len() == sd + 2 => batch.push(req),
+                Some(req) => eprintln!("planner: dropped a request of {} floats from worker {} (expected {})", req.payload().len(), req.user_header().worker, sd + 2),
+                None => break,
+            }
+        }
+        if !batch.is_empty() {
+            s0.clear();
+            goals.clear();
+            seeds.clear();
+            for req in &batch {
+                s0.extend_from_slice(&req.payload()[..sd]);
+                goals.extend_from_slice(&req.payload()[sd..]);
+                seeds.push(req.user_header().seed);
+            }
+            let t0 = Instant::now();
+            let (skills, plans) = agent.plan(&cem, &s0, &goals, &seeds, None);
+            let compute_us = t0.elapsed().as_micros() as u32;
+            tel.plan_us += compute_us as u64;
+            tel.batches += 1;
+            tel.requests += batch.len() as u64;
+            let n = batch.len() as u32;
+            for ((req, z), plan) in batch.drain(..).zip(&skills).zip(&plans) {
+                let worker = req.user_header().worker;
+                let Ok(mut resp) = req.loan_slice_uninit(zd) else { continue };
+                *resp.user_header_mut() = SkillResponseHeader { env_slot: req.user_header().env_slot, batch_size: n, weights_version: tel.weights_version, plan_score: plan.best_score, compute_us };
+                // A worker that died meanwhile is no error: its replacement asks again.
+                let _ = resp.write_from_slice(z).send();
+                let _ = notifier.notify_with_custom_event_id(EventId::new(worker as usize));
+            }
+        }
+        if last_tel.elapsed() >= Duration::from_secs(1) {
+            let _ = telemetry.send_copy(tel);
+            last_tel = Instant::now();
+        }
+    }
+    eprintln!("planner[{incarnation}]: stopped after {} requests in {} batches", tel.requests, tel.batches);
+    Ok(())
+}

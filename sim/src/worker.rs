@@ -1,0 +1,301 @@
+//! A sim worker process of the online pipeline: it owns `envs` MuJoCo environments stepped in
+//! lock-step and a copy of the model's weights (for the abstract-state filter and the low-level
+//! policy). Every H steps it sends each environment's history summary S_k and goal to the planner
+//! and receives a skill; it runs pi_theta for H steps; at the end of an episode it publishes the
+//! trajectory as overlapping K*H-step chunks, keeping each until the learner acknowledges it.
+
+use crate::{EnvConfig, EnvModel, MazeEnv};
+use anyhow::{anyhow, bail, Result};
+use salt_shared::ipc::{ChunkHeader, RunServices, SkillRequestHeader, Telemetry, MAX_ENVS_PER_WORKER, ROLE_WORKER};
+use salt_shared::nn::params::transposed_matrices;
+use salt_shared::run::{run_section, section};
+use salt_shared::salt::{Checkpoint, PolicyActor, SaltModel, StateFilter};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WorkerSection {
+    /// Steps per episode (0: the environment's `max_episode_steps`).
+    pub episode_steps: usize,
+    /// Offset between consecutive chunks of an episode (chunks are K*H steps long).
+    pub chunk_stride: usize,
+    /// Publish an unacknowledged chunk again after this long.
+    pub resend_after_s: f64,
+    /// Chunks kept for resending at most; beyond that the oldest are dropped (and counted).
+    pub max_unacked: usize,
+    /// Ask the planner again if a skill has not come after this long (the planner may have died).
+    pub request_timeout_s: f64,
+}
+
+impl Default for WorkerSection {
+    fn default() -> Self {
+        WorkerSection { episode_steps: 0, chunk_stride: 10, resend_after_s: 5.0, max_unacked: 8192, request_timeout_s: 60.0 }
+    }
+}
+
+struct Unacked {
+    header: ChunkHeader,
+    data: Vec<f32>,
+    sent: Instant,
+}
+
+/// Adds the time spent in a closure to a counter (µs).
+fn timed<T>(acc: &mut u64, f: impl FnOnce() -> T) -> T {
+    let t0 = Instant::now();
+    let r = f();
+    *acc += t0.elapsed().as_micros() as u64;
+    r
+}
+
+pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarnation: u32, envs: usize, stop: &AtomicBool) -> Result<()> {
+    let run = run_section(run_file, known_sections)?;
+    let cfg: WorkerSection = section(run_file, "worker")?;
+    if envs == 0 || envs > MAX_ENVS_PER_WORKER {
+        bail!("a worker runs 1 to {MAX_ENVS_PER_WORKER} environments, not {envs}");
+    }
+    let ck = Checkpoint::load(&run.checkpoint)?;
+    let env_model = EnvModel::new(EnvConfig::resolve(&run.env)?)?;
+    let model = SaltModel::new(&ck.config.model);
+    let c = model.cfg.clone();
+    if c.obs_dim != env_model.obs_dim() || c.act_dim != env_model.act_dim() {
+        bail!("checkpoint {}: trained for {}-dim observations and {}-dim actions, '{}' has {} and {}", run.checkpoint.display(), c.obs_dim, c.act_dim, run.env, env_model.obs_dim(), env_model.act_dim());
+    }
+    if model.state_encoder.is_none() {
+        bail!("checkpoint {}: the raw-state variant has no state encoder to filter with; online finetuning needs a SALT checkpoint", run.checkpoint.display());
+    }
+    let (o, a, sd, zd, hh) = (c.obs_dim, c.act_dim, c.state_dim, c.skill_dim, c.segment_len);
+    let window = c.window();
+    let steps = if cfg.episode_steps > 0 { cfg.episode_steps } else { env_model.config.max_episode_steps };
+    if steps < window {
+        bail!("{}: [worker] episode_steps {steps} is shorter than one K*H = {window} step chunk", run_file.display());
+    }
+    let chunk_floats = (window + 1) * o + window * a;
+    let mut params = ck.params.clone();
+    let mut params_t = transposed_matrices(&model.layout, &params);
+    let norm = ck.norm.clone();
+
+    let svc = RunServices::open(&run.name, &format!("worker-{worker}-{incarnation}"))?;
+    let skill = svc.skill()?;
+    let client = skill.client_builder().initial_max_slice_len(sd + 2).max_active_requests(MAX_ENVS_PER_WORKER).create().map_err(|e| anyhow!("skill client: {e:?}"))?;
+    let req_event = svc.event("skill-requests")?;
+    let req_notifier = req_event.notifier_builder().create().map_err(|e| anyhow!("request notifier: {e:?}"))?;
+    let resp_event = svc.event("skill-responses")?;
+    let resp_listener = resp_event.listener_builder().create().map_err(|e| anyhow!("response listener: {e:?}"))?;
+    let chunk_service = svc.chunks()?;
+    let chunks = chunk_service.publisher_builder().initial_max_slice_len(chunk_floats).create().map_err(|e| anyhow!("chunk publisher: {e:?}"))?;
+    let chunk_event = svc.event("chunks")?;
+    let chunk_notifier = chunk_event.notifier_builder().create().map_err(|e| anyhow!("chunk notifier: {e:?}"))?;
+    let acks = svc.acks()?.subscriber_builder().create().map_err(|e| anyhow!("ack subscriber: {e:?}"))?;
+    let weights_service = svc.weights()?;
+    let weights = weights_service.subscriber_builder().create().map_err(|e| anyhow!("weights subscriber: {e:?}"))?;
+    let telemetry = svc.telemetry()?.publisher_builder().create().map_err(|e| anyhow!("telemetry publisher: {e:?}"))?;
+    eprintln!("worker {worker}[{incarnation}]: {envs} x {} for run '{}', {steps}-step episodes", run.env, run.name);
+
+    let mut envs_v: Vec<MazeEnv> = (0..envs).map(|_| MazeEnv::new(env_model.clone())).collect();
+    let mut filter = StateFilter::new(&model, envs);
+    let mut actor = PolicyActor::default();
+    let mut tel = Telemetry { role: ROLE_WORKER, id: worker, pid: std::process::id(), envs: envs as u32, ..Default::default() };
+    let mut planner_version = 0u64;
+    let mut unacked: BTreeMap<u64, Unacked> = BTreeMap::new();
+    let mut seq = 0u64;
+    let (mut obs, mut obs_norm, mut goals_norm, mut prev, mut actions) = (vec![0f32; envs * o], vec![0f32; envs * o], vec![0f32; envs * 2], vec![0f32; envs * a], vec![0f32; envs * a]);
+    let mut skills = vec![0f32; envs * zd];
+    let mut traj_obs: Vec<Vec<f32>> = vec![Vec::with_capacity((steps + 1) * o); envs];
+    let mut traj_act: Vec<Vec<f32>> = vec![Vec::with_capacity(steps * a); envs];
+    let mut last_tel = Instant::now();
+    let timeout = Duration::from_secs_f64(cfg.request_timeout_s);
+
+    let mut episode = 0u64;
+    'episodes: while !stop.load(Ordering::Relaxed) {
+        let (mut returns, mut success) = (vec![0f32; envs], vec![false; envs]);
+        for (e, env) in envs_v.iter_mut().enumerate() {
+            env.reset(run.seed ^ ((worker as u64) << 40) ^ ((incarnation as u64) << 32) ^ (episode * MAX_ENVS_PER_WORKER as u64 + e as u64));
+            filter.reset(e, c.hidden);
+            traj_obs[e].clear();
+            traj_act[e].clear();
+        }
+        prev.fill(0.0);
+        for t in 0..=steps {
+            for (e, env) in envs_v.iter().enumerate() {
+                env.write_observation(&mut obs[e * o..(e + 1) * o]);
+                traj_obs[e].extend_from_slice(&obs[e * o..(e + 1) * o]);
+                let g = env.goal();
+                norm.obs(&obs[e * o..(e + 1) * o], &mut obs_norm[e * o..(e + 1) * o]);
+                norm.goal(&[g[0] as f32, g[1] as f32], &mut goals_norm[e * 2..(e + 1) * 2]);
+            }
+            if t == steps {
+                break;
+            }
+            timed(&mut tel.policy_us, || filter.observe(&model, &params, &obs_norm, &prev));
+            if t % hh == 0 {
+                // New weights are picked up at decision points, so a skill and its policy match.
+                let fresh = timed(&mut tel.ipc_us, || -> Result<Option<u64>> {
+                    let Some(sample) = weights.receive().map_err(|e| anyhow!("receiving weights: {e:?}"))? else { return Ok(None) };
+                    if sample.payload().len() != params.len() {
+                        eprintln!("worker {worker}: ignored weights of {} parameters (the model has {})", sample.payload().len(), params.len());
+                        return Ok(None);
+                    }
+                    params.copy_from_slice(sample.payload());
+                    Ok(Some(sample.user_header().version))
+                })?;
+                if let Some(v) = fresh {
+                    params_t = transposed_matrices(&model.layout, &params);
+                    tel.weights_version = v;
+                }
+                let state = filter.state().0.to_vec();
+                let mut todo: Vec<usize> = (0..envs).collect();
+                while !todo.is_empty() {
+                    if stop.load(Ordering::Relaxed) {
+                        break 'episodes;
+                    }
+                    let mut pending = Vec::with_capacity(todo.len());
+                    for &e in &todo {
+                        let sent = timed(&mut tel.ipc_us, || -> Result<_> {
+                            let mut req = client.loan_slice_uninit(sd + 2).map_err(|e| anyhow!("cannot loan a skill request: {e:?}"))?;
+                            *req.user_header_mut() = SkillRequestHeader { worker, env_slot: e as u32, seed: run.seed ^ ((worker as u64) << 48) ^ (episode << 20) ^ ((t as u64) << 4) ^ e as u64 };
+                            let req = req.write_from_fn(|i| if i < sd { state[e * sd + i] } else { goals_norm[e * 2 + i - sd] });
+                            req.send().map_err(|e| anyhow!("cannot send a skill request: {e:?}"))
+                        })?;
+                        pending.push((e, sent));
+                    }
+                    tel.requests += todo.len() as u64;
+                    timed(&mut tel.ipc_us, || req_notifier.notify()).map_err(|e| anyhow!("notify planner: {e:?}"))?;
+                    let asked = Instant::now();
+                    let mut missing = Vec::new();
+                    for (e, p) in pending {
+                        loop {
+                            let got = timed(&mut tel.ipc_us, || -> Result<bool> {
+                                match p.receive().map_err(|e| anyhow!("receiving a skill: {e:?}"))? {
+                                    Some(resp) if resp.payload().len() == zd => {
+                                        skills[e * zd..(e + 1) * zd].copy_from_slice(resp.payload());
+                                        planner_version = resp.user_header().weights_version;
+                                        Ok(true)
+                                    }
+                                    Some(resp) => bail!("the planner answered with a skill of {} floats, the model's are {zd}", resp.payload().len()),
+                                    None => Ok(false),
+                                }
+                            })?;
+                            if got {
+                                break;
+                            }
+                            // No planner (yet, or any more): ask again once one is there.
+                            if !p.is_connected() || asked.elapsed() > timeout || stop.load(Ordering::Relaxed) {
+                                missing.push(e);
+                                break;
+                            }
+                            timed(&mut tel.wait_us, || resp_listener.timed_wait(|_| {}, Duration::from_millis(20))).ok();
+                        }
+                    }
+                    if !missing.is_empty() {
+                        timed(&mut tel.wait_us, || std::thread::sleep(Duration::from_millis(50)));
+                    }
+                    todo = missing;
+                }
+            }
+            timed(&mut tel.policy_us, || actor.act(&model, &params, Some(&params_t), &obs_norm, &skills, &mut actions));
+            for e in 0..envs {
+                traj_act[e].extend_from_slice(&actions[e * a..(e + 1) * a]);
+            }
+            let outcomes = timed(&mut tel.sim_us, || -> Result<Vec<_>> { envs_v.iter_mut().enumerate().map(|(e, env)| env.step(&actions[e * a..(e + 1) * a])).collect() })?;
+            for (e, r) in outcomes.iter().enumerate() {
+                returns[e] += r.reward;
+                success[e] |= r.success;
+            }
+            prev.copy_from_slice(&actions);
+            tel.env_steps += envs as u64;
+        }
+        // The episode as overlapping chunks; the last chunk of each carries its summary.
+        for e in 0..envs {
+            let starts: Vec<usize> = (0..=steps - window).step_by(cfg.chunk_stride.max(1)).collect();
+            for (i, &s) in starts.iter().enumerate() {
+                let mut data = Vec::with_capacity(chunk_floats);
+                data.extend_from_slice(&traj_obs[e][s * o..(s + window + 1) * o]);
+                data.extend_from_slice(&traj_act[e][s * a..(s + window) * a]);
+                let g = envs_v[e].goal();
+                let last = i + 1 == starts.len();
+                let header = ChunkHeader {
+                    worker,
+                    incarnation,
+                    seq,
+                    episode: episode * envs as u64 + e as u64,
+                    len: window as u32,
+                    obs_dim: o as u32,
+                    act_dim: a as u32,
+                    episode_end: last as u32,
+                    goal: [g[0] as f32, g[1] as f32],
+                    episode_return: returns[e],
+                    episode_success: success[e] as u32,
+                    episode_steps: steps as u32,
+                    worker_weights_version: tel.weights_version as u32,
+                    planner_weights_version: planner_version,
+                };
+                seq += 1;
+                timed(&mut tel.ipc_us, || publish_chunk(&chunks, &header, &data))?;
+                tel.chunks_sent += 1;
+                unacked.insert(header.seq, Unacked { header, data, sent: Instant::now() });
+            }
+        }
+        timed(&mut tel.ipc_us, || chunk_notifier.notify()).map_err(|e| anyhow!("notify learner: {e:?}"))?;
+        tel.episodes += envs as u64;
+        episode += 1;
+        settle_acks(&acks, &chunks, &chunk_notifier, &mut unacked, worker, incarnation, &cfg, &mut tel)?;
+        if last_tel.elapsed() >= Duration::from_secs(1) {
+            let _ = telemetry.send_copy(tel);
+            last_tel = Instant::now();
+        }
+    }
+    // Give the learner a moment to acknowledge what is still outstanding.
+    let t0 = Instant::now();
+    while !unacked.is_empty() && t0.elapsed() < Duration::from_secs(2) {
+        settle_acks(&acks, &chunks, &chunk_notifier, &mut unacked, worker, incarnation, &cfg, &mut tel)?;
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = telemetry.send_copy(tel);
+    eprintln!("worker {worker}[{incarnation}]: stopped after {} episodes; {} chunks sent, {} resent, {} unacknowledged", tel.episodes, tel.chunks_sent, tel.chunks_resent, unacked.len());
+    Ok(())
+}
+
+type ChunkPublisher = iceoryx2::port::publisher::Publisher<salt_shared::ipc::Svc, [f32], ChunkHeader>;
+type AckSubscriber = iceoryx2::port::subscriber::Subscriber<salt_shared::ipc::Svc, salt_shared::ipc::ChunkAck, ()>;
+type Notifier = iceoryx2::port::notifier::Notifier<salt_shared::ipc::Svc>;
+
+/// One chunk, copied once from the worker's trajectory into the loaned sample.
+fn publish_chunk(chunks: &ChunkPublisher, header: &ChunkHeader, data: &[f32]) -> Result<()> {
+    let mut sample = chunks.loan_slice_uninit(data.len()).map_err(|e| anyhow!("cannot loan a chunk sample: {e:?}"))?;
+    *sample.user_header_mut() = *header;
+    sample.write_from_slice(data).send().map_err(|e| anyhow!("cannot publish a chunk: {e:?}"))?;
+    Ok(())
+}
+
+/// Forget acknowledged chunks, resend overdue ones, drop the oldest beyond `max_unacked`.
+#[allow(clippy::too_many_arguments)]
+fn settle_acks(acks: &AckSubscriber, chunks: &ChunkPublisher, notifier: &Notifier, unacked: &mut BTreeMap<u64, Unacked>, worker: u32, incarnation: u32, cfg: &WorkerSection, tel: &mut Telemetry) -> Result<()> {
+    let t0 = Instant::now();
+    while let Some(ack) = acks.receive().map_err(|e| anyhow!("receiving acks: {e:?}"))? {
+        if ack.worker == worker && ack.incarnation == incarnation {
+            unacked.remove(&ack.seq);
+        }
+    }
+    let overdue = Duration::from_secs_f64(cfg.resend_after_s);
+    let mut resent = false;
+    for u in unacked.values_mut().filter(|u| u.sent.elapsed() > overdue) {
+        publish_chunk(chunks, &u.header, &u.data)?;
+        u.sent = Instant::now();
+        tel.chunks_resent += 1;
+        resent = true;
+    }
+    if resent {
+        let _ = notifier.notify();
+    }
+    while unacked.len() > cfg.max_unacked {
+        unacked.pop_first();
+        tel.chunks_dropped += 1;
+    }
+    tel.chunks_unacked = unacked.len() as u64;
+    tel.ipc_us += t0.elapsed().as_micros() as u64;
+    Ok(())
+}

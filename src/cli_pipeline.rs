@@ -1,0 +1,270 @@
+//! `salt up`, `salt attach-worker`, `salt stats` and the hidden `salt process ...` entry points of
+//! the learner, planner and sim-worker processes the supervisor launches.
+
+use crate::supervisor::{Event, Supervisor, SECTIONS};
+use anyhow::{anyhow, bail, Result};
+use clap::{Args, Subcommand};
+use iceoryx2::prelude::PortFactory;
+use indicatif::{ProgressBar, ProgressStyle};
+use salt_shared::ipc::{AttachRequest, ReplayStats, RunServices, ATTACH_OK, ATTACH_TOO_MANY_ENVS, MAX_WORKERS};
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+#[derive(Args)]
+pub struct UpArgs {
+    /// The run file: [run] (name, checkpoint, dataset, env, workers, ...) and optional
+    /// [worker], [planner], [learner] sections.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Stop after this many online episodes (default: [run] episodes; 0 runs until Ctrl-C).
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    /// Stop after this many seconds.
+    #[arg(long)]
+    pub seconds: Option<f64>,
+}
+
+#[derive(Args)]
+pub struct AttachArgs {
+    #[arg(long)]
+    pub run: String,
+    /// Environments in each new worker.
+    #[arg(long, default_value_t = 1)]
+    pub envs: u32,
+    /// Workers to add.
+    #[arg(long, default_value_t = 1)]
+    pub workers: u32,
+}
+
+#[derive(Args)]
+pub struct StatsArgs {
+    #[arg(long)]
+    pub run: String,
+    /// One JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Seconds to wait for the learner's statistics.
+    #[arg(long, default_value_t = 5.0)]
+    pub wait: f64,
+}
+
+#[derive(Subcommand)]
+pub enum ProcessCommand {
+    Learner(ProcArgs),
+    Planner(ProcArgs),
+    Worker(WorkerArgs),
+}
+
+#[derive(Args)]
+pub struct ProcArgs {
+    #[arg(long)]
+    pub config: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    pub incarnation: u32,
+}
+
+#[derive(Args)]
+pub struct WorkerArgs {
+    #[command(flatten)]
+    pub common: ProcArgs,
+    #[arg(long)]
+    pub id: u32,
+    #[arg(long, default_value_t = 1)]
+    pub envs: usize,
+}
+
+/// A flag set by SIGINT or SIGTERM.
+fn stop_flag() -> Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    ctrlc::set_handler(move || s.store(true, Ordering::Relaxed)).map_err(|e| anyhow!("cannot install the signal handler: {e}"))?;
+    Ok(stop)
+}
+
+pub fn process(c: ProcessCommand) -> Result<()> {
+    let stop = stop_flag()?;
+    match c {
+        ProcessCommand::Learner(a) => salt_learner::online::run_learner(&a.config, &SECTIONS, a.incarnation, &stop),
+        ProcessCommand::Planner(a) => salt_planner::server::run_planner(&a.config, &SECTIONS, a.incarnation, &stop),
+        ProcessCommand::Worker(a) => salt_sim::worker::run_worker(&a.common.config, &SECTIONS, a.id, a.common.incarnation, a.envs, &stop),
+    }
+}
+
+fn describe(e: &Event) -> String {
+    match e {
+        Event::Restarted { role, incarnation, status } => format!("supervisor: {role} exited ({status}); restarted it (incarnation {incarnation})"),
+        Event::Attached { ids } => format!("supervisor: attached worker(s) {ids:?}"),
+    }
+}
+
+/// Above the bar on a terminal; plain lines in logs (a hidden bar prints nothing).
+fn say(pb: &ProgressBar, msg: &str) {
+    if pb.is_hidden() {
+        eprintln!("{msg}");
+    } else {
+        pb.println(msg);
+    }
+}
+
+pub fn up(a: UpArgs) -> Result<()> {
+    let stop = stop_flag()?;
+    let mut sup = Supervisor::start(&a.config)?;
+    let dir = sup.dir();
+    let budget = a.episodes.unwrap_or(sup.run.episodes);
+    eprintln!(
+        "run '{}': learner, planner and {} sim worker(s) x {} env(s) of {}; folder {} (logs in {}/logs)",
+        sup.run.name, sup.run.workers, sup.run.envs_per_worker, sup.run.env, dir.display(), dir.display()
+    );
+    let pb = if budget > 0 { ProgressBar::new(budget) } else { ProgressBar::new_spinner() };
+    pb.set_style(ProgressStyle::with_template(if budget > 0 { "{elapsed_precise} [{bar:30}] {pos}/{len} episodes  {msg}" } else { "{elapsed_precise} {spinner} {msg}" }).expect("static template").progress_chars("=> "));
+    let curve_path = dir.join("online_progress.jsonl");
+    let mut curve = std::fs::OpenOptions::new().create(true).append(true).open(&curve_path)?;
+    let (mut last_row, mut last_steps, mut last_t) = (Instant::now(), 0u64, Instant::now());
+    let mut steps_per_s = 0.0;
+    let t0 = Instant::now();
+    let result = (|| -> Result<()> {
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                say(&pb, "supervisor: stopping (Ctrl-C or SIGTERM)");
+                return Ok(());
+            }
+            for e in sup.poll()? {
+                say(&pb, &describe(&e));
+            }
+            let totals = sup.worker_totals();
+            if last_t.elapsed() >= Duration::from_secs(2) {
+                steps_per_s = totals.env_steps.saturating_sub(last_steps) as f64 / last_t.elapsed().as_secs_f64();
+                last_steps = totals.env_steps;
+                last_t = Instant::now();
+            }
+            if let Some(s) = sup.stats {
+                pb.set_position(s.episodes.min(budget.max(1)));
+                pb.set_message(format!(
+                    "{:.0} steps/s | success {:.0}% (last {}) | replay {}/{} | EM {} | v{} | {} workers | {} restarts",
+                    steps_per_s, 100.0 * s.recent_success_rate, s.recent_episodes, s.size, s.capacity, s.em_steps, s.weights_version, sup.workers(), sup.restarts
+                ));
+                if last_row.elapsed() >= Duration::from_secs(1) {
+                    let row = serde_json::json!({"seconds": t0.elapsed().as_secs_f64(), "episodes": s.episodes, "env_steps": s.env_steps, "em_steps": s.em_steps,
+                        "recent_success_rate": s.recent_success_rate, "recent_episodes": s.recent_episodes, "loss": s.last_loss, "replay_size": s.size, "weights_version": s.weights_version, "restarts": sup.restarts});
+                    writeln!(curve, "{row}")?;
+                    last_row = Instant::now();
+                }
+                if budget > 0 && s.episodes >= budget {
+                    return Ok(());
+                }
+            }
+            if a.seconds.is_some_and(|s| t0.elapsed().as_secs_f64() >= s) {
+                return Ok(());
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    })();
+    pb.finish_and_clear();
+    eprintln!("supervisor: shutting down (the learner writes its checkpoint and replay snapshot)");
+    sup.shutdown(Duration::from_secs(20));
+    if let Some(s) = sup.stats {
+        eprintln!("{}", stats_table(&sup.run.name, &s));
+    }
+    match crate::plot::online_curve(&curve_path, &dir.join("online_curve.png")) {
+        Ok(()) => eprintln!("wrote {}", dir.join("online_curve.png").display()),
+        Err(e) => eprintln!("no learning curve: {e:#}"),
+    }
+    eprintln!("online checkpoint: {}", salt_learner::online::online_checkpoint(&dir).display());
+    result
+}
+
+pub fn attach_worker(a: AttachArgs) -> Result<()> {
+    let svc = RunServices::open(&a.run, &format!("attach-{}", std::process::id()))?;
+    let control = svc.control()?;
+    if control.dynamic_config().number_of_servers() == 0 {
+        bail!("no run '{}' is up on this host (start it with `salt up --config ...`)", a.run);
+    }
+    if a.workers == 0 || a.workers as usize > MAX_WORKERS {
+        bail!("--workers must be 1 to {MAX_WORKERS}");
+    }
+    let client = control.client_builder().create().map_err(|e| anyhow!("control client: {e:?}"))?;
+    let pending = client.send_copy(AttachRequest { workers: a.workers, envs_per_worker: a.envs }).map_err(|e| anyhow!("cannot ask the supervisor: {e:?}"))?;
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(10) {
+        if let Some(resp) = pending.receive().map_err(|e| anyhow!("waiting for the supervisor: {e:?}"))? {
+            let r = *resp.payload();
+            return match r.error {
+                ATTACH_OK => {
+                    println!("attached worker(s) {:?} to run '{}' ({} env(s) each)", &r.ids[..r.count as usize], a.run, a.envs);
+                    Ok(())
+                }
+                ATTACH_TOO_MANY_ENVS => bail!("the supervisor refused: a worker runs 1 to {} environments", salt_shared::ipc::MAX_ENVS_PER_WORKER),
+                _ => bail!("the supervisor refused: run '{}' would exceed the {MAX_WORKERS} workers its services allow", a.run),
+            };
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    bail!("the supervisor of run '{}' did not answer within 10 s", a.run)
+}
+
+/// The latest replay statistics of a running pipeline (`None` if none arrived within `wait`).
+pub fn read_stats(run: &str, wait: Duration) -> Result<Option<ReplayStats>> {
+    let svc = RunServices::open(run, &format!("stats-{}", std::process::id()))?;
+    let service = svc.stats()?;
+    let sub = service.subscriber_builder().create().map_err(|e| anyhow!("stats subscriber: {e:?}"))?;
+    let t0 = Instant::now();
+    let mut latest = None;
+    while t0.elapsed() < wait {
+        while let Some(s) = sub.receive().map_err(|e| anyhow!("receiving stats: {e:?}"))? {
+            latest = Some(*s.payload());
+        }
+        if latest.is_some() {
+            break;
+        }
+        if service.dynamic_config().number_of_publishers() == 0 && t0.elapsed() > Duration::from_millis(500) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Ok(latest)
+}
+
+pub fn stats_json(run: &str, s: &ReplayStats) -> serde_json::Value {
+    let n = s.workers as usize;
+    let workers: Vec<serde_json::Value> = (0..n)
+        .map(|i| serde_json::json!({"worker": s.worker_ids[i], "chunks": s.worker_chunks[i], "worker_weights_version": s.worker_weights_version[i], "planner_weights_version": s.planner_weights_version[i]}))
+        .collect();
+    serde_json::json!({
+        "run": run, "size": s.size, "capacity": s.capacity, "chunks_stored": s.chunks_stored, "duplicates_dropped": s.duplicates_dropped,
+        "episodes": s.episodes, "oldest_episode": s.oldest_episode, "newest_episode": s.newest_episode, "env_steps": s.env_steps,
+        "em_steps": s.em_steps, "weights_version": s.weights_version, "online_fraction": s.online_fraction, "offline_fraction": 1.0 - s.online_fraction,
+        "recent_episodes": s.recent_episodes, "recent_success_rate": s.recent_success_rate, "recent_mean_return": s.recent_mean_return,
+        "last_loss": s.last_loss, "skipped_updates": s.skipped_updates, "learner_incarnation": s.learner_incarnation, "weights_publish_us": s.weights_publish_us, "workers": workers,
+    })
+}
+
+pub fn stats_table(run: &str, s: &ReplayStats) -> String {
+    let mut t = format!(
+        "run '{run}': replay {}/{} chunks ({:.1}% full), {} stored ever, {} duplicates dropped\n\
+         episodes {} (oldest in buffer: {}, newest: {}), {} env steps, {} EM steps, weights v{} (publish {:.0} us)\n\
+         batches: {:.0}% offline / {:.0}% online; last loss {:.2}; {} episodes without EM steps (learner behind); learner incarnation {}\n\
+         recent {} episodes: success {:.1}%, mean return {:.2}\n\
+         worker   chunks   worker weights   planner weights\n",
+        s.size, s.capacity, 100.0 * s.size as f64 / s.capacity.max(1) as f64, s.chunks_stored, s.duplicates_dropped,
+        s.episodes, s.oldest_episode, s.newest_episode, s.env_steps, s.em_steps, s.weights_version, s.weights_publish_us,
+        100.0 * (1.0 - s.online_fraction), 100.0 * s.online_fraction, s.last_loss, s.skipped_updates, s.learner_incarnation,
+        s.recent_episodes, 100.0 * s.recent_success_rate, s.recent_mean_return
+    );
+    for i in 0..s.workers as usize {
+        t += &format!("{:>6} {:>8} {:>16} {:>17}\n", s.worker_ids[i], s.worker_chunks[i], format!("v{}", s.worker_weights_version[i]), format!("v{}", s.planner_weights_version[i]));
+    }
+    t
+}
+
+pub fn stats(a: StatsArgs) -> Result<()> {
+    match read_stats(&a.run, Duration::from_secs_f64(a.wait))? {
+        Some(s) if a.json => println!("{}", stats_json(&a.run, &s)),
+        Some(s) => print!("{}", stats_table(&a.run, &s)),
+        None => bail!("no statistics from run '{}' within {:.1} s: is it up (`salt up`)?", a.run, a.wait),
+    }
+    Ok(())
+}
+

@@ -1,0 +1,297 @@
+//! The supervisor of an online run: it checks everything before starting, launches the learner,
+//! the planner and the sim workers as child processes (this same executable, `salt process ...`),
+//! notices a dead child within a poll interval, cleans what it left in shared memory and restarts
+//! it, attaches extra workers on request (`salt attach-worker`), and collects replay statistics
+//! and telemetry for the live display, `salt stats` and `salt bench pipeline`.
+
+use anyhow::{anyhow, bail, Context, Result};
+use salt_shared::ipc::services::{check_shm, shm_estimate_bytes};
+use salt_shared::ipc::{AttachResponse, ReplayStats, RunServices, Telemetry, ATTACH_OK, ATTACH_TOO_MANY_ENVS, ATTACH_TOO_MANY_WORKERS, MAX_ENVS_PER_WORKER, MAX_WORKERS, ROLE_PLANNER, ROLE_WORKER};
+use salt_shared::run::RunSection;
+use salt_shared::salt::SaltModel;
+use std::collections::BTreeMap;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// The sections a run file may have.
+pub const SECTIONS: [&str; 3] = ["worker", "planner", "learner"];
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Role {
+    Learner,
+    Planner,
+    Worker { id: u32, envs: u32 },
+}
+
+impl Role {
+    fn label(&self) -> String {
+        match self {
+            Role::Learner => "learner".into(),
+            Role::Planner => "planner".into(),
+            Role::Worker { id, .. } => format!("worker-{id}"),
+        }
+    }
+}
+
+struct Proc {
+    role: Role,
+    incarnation: u32,
+    child: Child,
+}
+
+/// Something the supervisor did that the display should mention.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Event {
+    Restarted { role: String, incarnation: u32, status: String },
+    Attached { ids: Vec<u32> },
+}
+
+pub struct Supervisor {
+    pub run: RunSection,
+    /// The run file as the children read it (a copy inside the run folder).
+    pub run_file: PathBuf,
+    exe: PathBuf,
+    procs: Vec<Proc>,
+    next_worker: u32,
+    svc: RunServices,
+    control_server: iceoryx2::port::server::Server<salt_shared::ipc::Svc, salt_shared::ipc::AttachRequest, (), AttachResponse, ()>,
+    stats_sub: iceoryx2::port::subscriber::Subscriber<salt_shared::ipc::Svc, ReplayStats, ()>,
+    telemetry_sub: iceoryx2::port::subscriber::Subscriber<salt_shared::ipc::Svc, Telemetry, ()>,
+    pub stats: Option<ReplayStats>,
+    /// Latest telemetry per (role, id).
+    pub telemetry: BTreeMap<(u32, u32), Telemetry>,
+    pub restarts: u64,
+}
+
+fn err<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> anyhow::Error {
+    move |e| anyhow!("{what}: {e:?}")
+}
+
+/// Everything that can be checked before a process starts: the run file and its sections, the
+/// checkpoint and dataset (and that they fit each other and the environment), worker limits and
+/// free shared memory.
+pub fn check_run_file(path: &Path) -> Result<RunSection> {
+    let src = path.display().to_string();
+    let setup = salt_learner::online::prepare(path, &SECTIONS)?;
+    let run = setup.run.clone();
+    let _: salt_planner::server::PlannerSection = salt_shared::run::section(path, "planner").and_then(|p: salt_planner::server::PlannerSection| p.validate(&src).map(|_| p))?;
+    let _: salt_sim::worker::WorkerSection = salt_shared::run::section(path, "worker")?;
+    if run.workers == 0 || run.workers > MAX_WORKERS {
+        bail!("{src}: [run] workers = {} but a run's services allow 1 to {MAX_WORKERS} sim workers", run.workers);
+    }
+    if run.envs_per_worker == 0 || run.envs_per_worker > MAX_ENVS_PER_WORKER {
+        bail!("{src}: [run] envs_per_worker = {} but a worker runs 1 to {MAX_ENVS_PER_WORKER}", run.envs_per_worker);
+    }
+    let env = salt_sim::EnvConfig::resolve(&run.env).with_context(|| format!("{src}: [run] env"))?;
+    let m = &setup.ck.config.model;
+    if m.obs_dim != env.obs_dim() || m.act_dim != env.act_dim() {
+        bail!("{src}: checkpoint {} has {}-dim observations and {}-dim actions, environment '{}' has {} and {}", run.checkpoint.display(), m.obs_dim, m.act_dim, run.env, env.obs_dim(), env.act_dim());
+    }
+    if !m.state_abstraction {
+        bail!("{src}: checkpoint {} is the raw-state variant; online finetuning runs a SALT checkpoint", run.checkpoint.display());
+    }
+    let t = m.window();
+    check_shm(shm_estimate_bytes(SaltModel::new(m).num_params(), (t + 1) * m.obs_dim + t * m.act_dim, m.state_dim + m.skill_dim + 2))?;
+    Ok(run)
+}
+
+impl Supervisor {
+    /// Check the run file, refuse a run name that is already up, and start the processes.
+    pub fn start(config: &Path) -> Result<Self> {
+        let run = check_run_file(config)?;
+        let svc = RunServices::open(&run.name, "supervisor")?;
+        // Leftovers of a crashed earlier run with this name must not look alive.
+        svc.clean_dead_nodes();
+        let control = svc.control()?;
+        {
+            use iceoryx2::prelude::PortFactory;
+            if control.dynamic_config().number_of_servers() > 0 {
+                bail!("run '{}' is already up on this host (stop it, or pick another [run] name)", run.name);
+            }
+        }
+        let control_server = control.server_builder().create().map_err(err("control server"))?;
+        let stats_sub = svc.stats()?.subscriber_builder().create().map_err(err("stats subscriber"))?;
+        let telemetry_sub = svc.telemetry()?.subscriber_builder().create().map_err(err("telemetry subscriber"))?;
+        let dir = run.dir();
+        std::fs::create_dir_all(dir.join("logs")).with_context(|| format!("cannot create {}", dir.join("logs").display()))?;
+        let run_file = dir.join("run.toml");
+        if config.canonicalize().ok() != run_file.canonicalize().ok() {
+            std::fs::copy(config, &run_file).with_context(|| format!("cannot copy {} to {}", config.display(), run_file.display()))?;
+        }
+        let exe = std::env::current_exe().context("cannot find the salt executable")?;
+        let mut s = Supervisor { run_file, exe, procs: vec![], next_worker: 0, svc, control_server, stats_sub, telemetry_sub, stats: None, telemetry: BTreeMap::new(), restarts: 0, run };
+        s.spawn(Role::Learner, 0)?;
+        s.spawn(Role::Planner, 0)?;
+        for _ in 0..s.run.workers {
+            let envs = s.run.envs_per_worker as u32;
+            s.add_worker(envs)?;
+        }
+        Ok(s)
+    }
+
+    pub fn dir(&self) -> PathBuf {
+        self.run.dir()
+    }
+
+    fn spawn(&mut self, role: Role, incarnation: u32) -> Result<()> {
+        let mut cmd = Command::new(&self.exe);
+        cmd.arg("process");
+        match role {
+            Role::Learner => cmd.arg("learner"),
+            Role::Planner => cmd.arg("planner"),
+            Role::Worker { id, envs } => cmd.args(["worker", "--id", &id.to_string(), "--envs", &envs.to_string()]),
+        };
+        cmd.arg("--config").arg(&self.run_file).args(["--incarnation", &incarnation.to_string()]);
+        let log_path = self.dir().join("logs").join(format!("{}.log", role.label()));
+        let log = std::fs::OpenOptions::new().create(true).append(true).open(&log_path).with_context(|| format!("cannot open {}", log_path.display()))?;
+        // Own process group: a Ctrl-C at the terminal reaches the supervisor only, which stops
+        // the children in order instead of racing them.
+        cmd.stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log).process_group(0);
+        // SAFETY: prctl is async-signal-safe; it makes the child get SIGTERM if we die.
+        unsafe {
+            cmd.pre_exec(|| {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                Ok(())
+            });
+        }
+        let child = cmd.spawn().with_context(|| format!("cannot start {}", role.label()))?;
+        self.procs.push(Proc { role, incarnation, child });
+        self.write_process_table()
+    }
+
+    /// `processes.json` in the run folder: role, pid and incarnation of every child, rewritten
+    /// on each start (for operators, and for the fault tests that kill them).
+    fn write_process_table(&self) -> Result<()> {
+        let rows: Vec<serde_json::Value> = self
+            .procs
+            .iter()
+            .map(|p| serde_json::json!({"role": p.role.label(), "pid": p.child.id(), "incarnation": p.incarnation}))
+            .collect();
+        let path = self.dir().join("processes.json");
+        let tmp = path.with_extension("json.partial");
+        std::fs::write(&tmp, serde_json::to_string_pretty(&serde_json::json!({"supervisor": std::process::id(), "processes": rows}))?)
+            .and_then(|_| std::fs::rename(&tmp, &path))
+            .with_context(|| format!("cannot write {}", path.display()))
+    }
+
+    fn add_worker(&mut self, envs: u32) -> Result<u32> {
+        let id = self.next_worker;
+        self.next_worker += 1;
+        self.spawn(Role::Worker { id, envs }, 0)?;
+        Ok(id)
+    }
+
+    pub fn workers(&self) -> usize {
+        self.procs.iter().filter(|p| matches!(p.role, Role::Worker { .. })).count()
+    }
+
+    /// Add `count` workers, each with `envs` environments; refuses beyond the services' limits.
+    pub fn attach(&mut self, count: u32, envs: u32) -> Result<Vec<u32>> {
+        if self.next_worker as usize + count as usize > MAX_WORKERS {
+            bail!("run '{}' has had {} workers; the services allow {MAX_WORKERS}", self.run.name, self.next_worker);
+        }
+        if envs == 0 || envs as usize > MAX_ENVS_PER_WORKER {
+            bail!("a worker runs 1 to {MAX_ENVS_PER_WORKER} environments, not {envs}");
+        }
+        (0..count).map(|_| self.add_worker(envs)).collect()
+    }
+
+    /// One round of watching: restart dead children, serve attach requests, read statistics.
+    pub fn poll(&mut self) -> Result<Vec<Event>> {
+        let mut events = vec![];
+        let mut dead = vec![];
+        for (i, p) in self.procs.iter_mut().enumerate() {
+            if let Some(status) = p.child.try_wait()? {
+                dead.push((i, status));
+            }
+        }
+        for (i, status) in dead.into_iter().rev() {
+            let p = self.procs.remove(i);
+            // What a killed process left in shared memory would block its ports' slots.
+            self.svc.clean_dead_nodes();
+            let incarnation = p.incarnation + 1;
+            self.spawn(p.role, incarnation)?;
+            self.restarts += 1;
+            events.push(Event::Restarted { role: p.role.label(), incarnation, status: status.to_string() });
+        }
+        while let Some(req) = self.control_server.receive().map_err(err("control requests"))? {
+            let r = *req.payload();
+            let mut resp = AttachResponse::default();
+            if self.next_worker as usize + r.workers as usize > MAX_WORKERS {
+                resp.error = ATTACH_TOO_MANY_WORKERS;
+            } else if r.envs_per_worker == 0 || r.envs_per_worker as usize > MAX_ENVS_PER_WORKER {
+                resp.error = ATTACH_TOO_MANY_ENVS;
+            } else {
+                let ids = self.attach(r.workers, r.envs_per_worker)?;
+                resp.count = ids.len() as u32;
+                resp.ids[..ids.len()].copy_from_slice(&ids);
+                resp.error = ATTACH_OK;
+                events.push(Event::Attached { ids });
+            }
+            let _ = req.send_copy(resp);
+        }
+        while let Some(s) = self.stats_sub.receive().map_err(err("replay stats"))? {
+            self.stats = Some(*s.payload());
+        }
+        while let Some(t) = self.telemetry_sub.receive().map_err(err("telemetry"))? {
+            let t = *t.payload();
+            self.telemetry.insert((t.role, t.id), t);
+        }
+        Ok(events)
+    }
+
+    /// Sum of the workers' telemetry counters.
+    pub fn worker_totals(&self) -> Telemetry {
+        let mut s = Telemetry { role: ROLE_WORKER, ..Default::default() };
+        for t in self.telemetry.values().filter(|t| t.role == ROLE_WORKER) {
+            s.env_steps += t.env_steps;
+            s.episodes += t.episodes;
+            s.sim_us += t.sim_us;
+            s.ipc_us += t.ipc_us;
+            s.wait_us += t.wait_us;
+            s.policy_us += t.policy_us;
+            s.requests += t.requests;
+            s.chunks_sent += t.chunks_sent;
+            s.chunks_resent += t.chunks_resent;
+            s.chunks_unacked += t.chunks_unacked;
+            s.chunks_dropped += t.chunks_dropped;
+        }
+        s
+    }
+
+    pub fn planner_telemetry(&self) -> Option<Telemetry> {
+        self.telemetry.values().filter(|t| t.role == ROLE_PLANNER).max_by_key(|t| t.requests).copied()
+    }
+
+    /// Stop every child: SIGTERM, up to `grace` to finish (the learner writes its checkpoint and
+    /// replay snapshot), then SIGKILL; finally clean shared-memory leftovers.
+    pub fn shutdown(&mut self, grace: Duration) {
+        for p in &self.procs {
+            // SAFETY: kill(2) on our own child's pid.
+            unsafe { libc::kill(p.child.id() as i32, libc::SIGTERM) };
+        }
+        let t0 = Instant::now();
+        while t0.elapsed() < grace && self.procs.iter_mut().any(|p| matches!(p.child.try_wait(), Ok(None))) {
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        for p in &mut self.procs {
+            if matches!(p.child.try_wait(), Ok(None)) {
+                eprintln!("supervisor: {} did not stop within {grace:?}; killing it", p.role.label());
+                let _ = p.child.kill();
+                let _ = p.child.wait();
+            }
+        }
+        self.procs.clear();
+        self.svc.clean_dead_nodes();
+    }
+}
+
+impl Drop for Supervisor {
+    fn drop(&mut self) {
+        if !self.procs.is_empty() {
+            self.shutdown(Duration::from_secs(10));
+        }
+    }
+}
