@@ -74,16 +74,17 @@ fn err<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> anyhow::Erro
 /// free shared memory.
 pub fn check_run_file(path: &Path) -> Result<RunSection> {
     let src = path.display().to_string();
-    let setup = salt_learner::online::prepare(path, &SECTIONS)?;
-    let run = setup.run.clone();
-    let _: salt_planner::server::PlannerSection = salt_shared::run::section(path, "planner").and_then(|p: salt_planner::server::PlannerSection| p.validate(&src).map(|_| p))?;
-    let _: salt_sim::worker::WorkerSection = salt_shared::run::section(path, "worker")?;
+    let run = salt_shared::run::run_section(path, &SECTIONS)?;
     if run.workers == 0 || run.workers > MAX_WORKERS {
         bail!("{src}: [run] workers = {} but a run's services allow 1 to {MAX_WORKERS} sim workers", run.workers);
     }
     if run.envs_per_worker == 0 || run.envs_per_worker > MAX_ENVS_PER_WORKER {
         bail!("{src}: [run] envs_per_worker = {} but a worker runs 1 to {MAX_ENVS_PER_WORKER}", run.envs_per_worker);
     }
+    let planner: salt_planner::server::PlannerSection = salt_shared::run::section(path, "planner")?;
+    planner.validate(&src)?;
+    let _: salt_sim::worker::WorkerSection = salt_shared::run::section(path, "worker")?;
+    let setup = salt_learner::online::prepare(path, &SECTIONS)?;
     let env = salt_sim::EnvConfig::resolve(&run.env).with_context(|| format!("{src}: [run] env"))?;
     let m = &setup.ck.config.model;
     if m.obs_dim != env.obs_dim() || m.act_dim != env.act_dim() {
@@ -265,25 +266,31 @@ impl Supervisor {
         self.telemetry.values().filter(|t| t.role == ROLE_PLANNER).max_by_key(|t| t.requests).copied()
     }
 
-    /// Stop every child: SIGTERM, up to `grace` to finish (the learner writes its checkpoint and
-    /// replay snapshot), then SIGKILL; finally clean shared-memory leftovers.
+    /// Stop the children in order: sim workers first (they wait for the acknowledgement of their
+    /// last chunks while the learner still runs), then the planner, then the learner (which
+    /// writes its checkpoint and replay snapshot). Each gets SIGTERM and up to `grace`, then
+    /// SIGKILL; finally shared-memory leftovers are cleaned.
     pub fn shutdown(&mut self, grace: Duration) {
-        for p in &self.procs {
-            // SAFETY: kill(2) on our own child's pid.
-            unsafe { libc::kill(p.child.id() as i32, libc::SIGTERM) };
-        }
-        let t0 = Instant::now();
-        while t0.elapsed() < grace && self.procs.iter_mut().any(|p| matches!(p.child.try_wait(), Ok(None))) {
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        for p in &mut self.procs {
-            if matches!(p.child.try_wait(), Ok(None)) {
-                eprintln!("supervisor: {} did not stop within {grace:?}; killing it", p.role.label());
-                let _ = p.child.kill();
-                let _ = p.child.wait();
+        let stages: [fn(&Role) -> bool; 3] = [|r| matches!(r, Role::Worker { .. }), |r| *r == Role::Planner, |r| *r == Role::Learner];
+        for in_stage in stages {
+            let (mut stage, rest): (Vec<Proc>, Vec<Proc>) = self.procs.drain(..).partition(|p| in_stage(&p.role));
+            self.procs = rest;
+            for p in &stage {
+                // SAFETY: kill(2) on our own child's pid.
+                unsafe { libc::kill(p.child.id() as i32, libc::SIGTERM) };
+            }
+            let t0 = Instant::now();
+            while t0.elapsed() < grace && stage.iter_mut().any(|p| matches!(p.child.try_wait(), Ok(None))) {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            for p in &mut stage {
+                if matches!(p.child.try_wait(), Ok(None)) {
+                    eprintln!("supervisor: {} did not stop within {grace:?}; killing it", p.role.label());
+                    let _ = p.child.kill();
+                    let _ = p.child.wait();
+                }
             }
         }
-        self.procs.clear();
         self.svc.clean_dead_nodes();
     }
 }

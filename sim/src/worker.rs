@@ -248,11 +248,12 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
             last_tel = Instant::now();
         }
     }
-    // Give the learner a moment to acknowledge what is still outstanding.
+    // Give the learner a moment to acknowledge what is outstanding, resending it at once.
     let t0 = Instant::now();
-    while !unacked.is_empty() && t0.elapsed() < Duration::from_secs(2) {
-        settle_acks(&acks, &chunks, &chunk_notifier, &mut unacked, worker, incarnation, &cfg, &mut tel)?;
-        std::thread::sleep(Duration::from_millis(50));
+    let flush = WorkerSection { resend_after_s: 0.5, ..cfg.clone() };
+    while !unacked.is_empty() && t0.elapsed() < Duration::from_secs(3) {
+        settle_acks(&acks, &chunks, &chunk_notifier, &mut unacked, worker, incarnation, &flush, &mut tel)?;
+        std::thread::sleep(Duration::from_millis(20));
     }
     let _ = telemetry.send_copy(tel);
     eprintln!("worker {worker}[{incarnation}]: stopped after {} episodes; {} chunks sent, {} resent, {} unacknowledged", tel.episodes, tel.chunks_sent, tel.chunks_resent, unacked.len());

@@ -226,3 +226,24 @@ pub fn check_shm(need: u64) -> Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn too_little_shared_memory_is_a_clear_error() {
+        let e = check_shm(u64::MAX / 2).unwrap_err().to_string();
+        assert!(e.contains("/dev/shm") && e.contains("MiB"), "{e}");
+        assert!(check_shm(1).is_ok());
+        assert!(shm_estimate_bytes(1_000_000, 2000, 300) > 8_000_000);
+    }
+
+    #[test]
+    fn run_names_are_checked() {
+        assert!(check_run_name("pm-online_2").is_ok());
+        for bad in ["", "a/b", "with space", &"x".repeat(49)] {
+            assert!(check_run_name(bad).is_err(), "{bad}");
+        }
+    }
+}

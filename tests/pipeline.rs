@@ -1,0 +1,219 @@
+//! The online pipeline end to end, through the supervisor: `salt up` launches learner, planner
+//! and two sim workers on pointmaze with a tiny model; a third worker is attached mid-run; `salt
+//! stats` must show chunks from every worker and the learner's weights versions at the planner
+//! and at every worker. Then a sim worker, the planner and the learner are SIGKILLed in turn: the
+//! supervisor restarts each, the run goes on, and no chunk the learner acknowledged is lost.
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn salt(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_salt")).args(args).output().expect("run salt");
+    (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+}
+
+/// A pointmaze dataset and a tiny checkpoint trained on it for a few steps.
+fn offline_artifacts(dir: &Path) -> (PathBuf, PathBuf) {
+    let data = dir.join("pm.hdf5");
+    let (ok, _, err) = salt(&["dataset", "generate", "--env", "pointmaze-medium", "--episodes", "6", "--workers", "2", "--out", data.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let train = dir.join("train");
+    let (ok, _, err) = salt(&["train", "--config", "tiny", "--dataset", data.to_str().unwrap(), "--out", train.to_str().unwrap(), "--epochs", "1", "--steps-per-epoch", "20", "--val-batches", "1"]);
+    assert!(ok, "{err}");
+    (data, train.join("checkpoint.safetensors"))
+}
+
+fn write_run_file(dir: &Path, name: &str, data: &Path, ck: &Path) -> PathBuf {
+    let path = dir.join("run.toml");
+    std::fs::write(
+        &path,
+        format!(
+            r#"[run]
+name = "{name}"
+checkpoint = "{}"
+dataset = "{}"
+env = "pointmaze-medium"
+workers = 2
+envs_per_worker = 1
+dir = "{}"
+
+[worker]
+episode_steps = 60
+resend_after_s = 2.0
+
+[planner]
+iterations = 3
+population = 16
+horizon = 3
+
+[learner]
+em_steps_per_episode = 2
+checkpoint_every = 2
+batch_size = 8
+"#,
+            ck.display(),
+            data.display(),
+            dir.join("run").display()
+        ),
+    )
+    .unwrap();
+    path
+}
+
+fn stats(run: &str) -> Option<Value> {
+    let (ok, out, _) = salt(&["stats", "--run", run, "--json", "--wait", "3"]);
+    ok.then(|| serde_json::from_str(&out).expect("stats --json prints one JSON object"))
+}
+
+/// Poll `salt stats` until `pred` holds; panics with the last statistics after `secs`.
+fn wait_for(run: &str, secs: u64, what: &str, pred: impl Fn(&Value) -> bool) -> Value {
+    let t0 = Instant::now();
+    let mut last = None;
+    while t0.elapsed() < Duration::from_secs(secs) {
+        if let Some(s) = stats(run) {
+            if pred(&s) {
+                return s;
+            }
+            last = Some(s);
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    panic!("timed out waiting for {what}; last stats: {last:?}");
+}
+
+fn worker<'a>(s: &'a Value, id: u64) -> Option<&'a Value> {
+    s["workers"].as_array()?.iter().find(|w| w["worker"] == id)
+}
+
+fn process(dir: &Path, role: &str) -> (i32, u64) {
+    let table: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("run/processes.json")).unwrap()).unwrap();
+    let p = table["processes"].as_array().unwrap().iter().find(|p| p["role"] == role).unwrap_or_else(|| panic!("no {role} in {table}"));
+    (p["pid"].as_i64().unwrap() as i32, p["incarnation"].as_u64().unwrap())
+}
+
+/// SIGKILL `role` and wait until the supervisor has started its next incarnation.
+fn kill_and_await_restart(dir: &Path, role: &str) -> Duration {
+    let (pid, inc) = process(dir, role);
+    let t0 = Instant::now();
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0, "kill {role} ({pid})");
+    while t0.elapsed() < Duration::from_secs(10) {
+        if std::fs::read_to_string(dir.join("run/processes.json")).is_ok_and(|t| t.contains(role)) {
+            let (_, now) = process(dir, role);
+            if now == inc + 1 {
+                return t0.elapsed();
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    panic!("{role} was not restarted within 10 s");
+}
+
+struct Up(Child);
+impl Drop for Up {
+    fn drop(&mut self) {
+        unsafe { libc::kill(self.0.id() as i32, libc::SIGTERM) };
+        let _ = self.0.wait();
+    }
+}
+
+#[test]
+fn supervised_pipeline_attaches_workers_publishes_weights_and_survives_kills() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, ck) = offline_artifacts(dir.path());
+    let run = format!("test-{}", std::process::id());
+    let run_file = write_run_file(dir.path(), &run, &data, &ck);
+    let log = std::fs::File::create(dir.path().join("up.log")).unwrap();
+    let child = Command::new(env!("CARGO_BIN_EXE_salt"))
+        .args(["up", "--config", run_file.to_str().unwrap(), "--episodes", "0", "--seconds", "300"])
+        .stdout(Stdio::null())
+        .stderr(log)
+        .spawn()
+        .unwrap();
+    let mut up = Up(child);
+
+    // Both initial workers deliver chunks, and weights from EM steps come back.
+    wait_for(&run, 90, "chunks from workers 0 and 1", |s| worker(s, 0).is_some() && worker(s, 1).is_some() && s["em_steps"].as_u64() > Some(0));
+
+    let (ok, out, err) = salt(&["attach-worker", "--run", &run, "--envs", "1"]);
+    assert!(ok, "attach-worker failed: {err}");
+    assert!(out.contains("[2]"), "{out}");
+    let s = wait_for(&run, 90, "chunks from the attached worker and weights v3+ everywhere", |s| {
+        let v = s["weights_version"].as_u64().unwrap_or(0);
+        v >= 3 && (0..3).all(|w| worker(s, w).is_some_and(|w| w["chunks"].as_u64() > Some(0) && w["worker_weights_version"].as_u64() >= Some(2) && w["planner_weights_version"].as_u64() >= Some(2)))
+    });
+    assert_eq!(s["capacity"], 5000);
+    assert!((s["online_fraction"].as_f64().unwrap() - 0.2).abs() < 1e-6);
+    let (ok, table, _) = salt(&["stats", "--run", &run]);
+    assert!(ok && table.contains("worker weights"), "{table}");
+
+    // A sim worker dies: noticed and replaced within a second; its replacement contributes.
+    let before = stats(&run).unwrap();
+    let took = kill_and_await_restart(dir.path(), "worker-0");
+    assert!(took < Duration::from_secs(1), "worker restart took {took:?}");
+    let c0 = worker(&before, 0).unwrap()["chunks"].as_u64().unwrap();
+    wait_for(&run, 60, "new chunks from the restarted worker 0", |s| worker(s, 0).is_some_and(|w| w["chunks"].as_u64() > Some(c0)));
+
+    // The planner dies: workers re-ask the new one and episodes keep coming.
+    let e0 = stats(&run).unwrap()["episodes"].as_u64().unwrap();
+    let took = kill_and_await_restart(dir.path(), "planner");
+    assert!(took < Duration::from_secs(1), "planner restart took {took:?}");
+    wait_for(&run, 60, "episodes after the planner restart", |s| s["episodes"].as_u64() > Some(e0 + 3));
+
+    // The learner dies: it comes back from its checkpoint and replay log with every chunk it had
+    // acknowledged (stats only count acknowledged chunks).
+    let acked = stats(&run).unwrap();
+    let took = kill_and_await_restart(dir.path(), "learner");
+    assert!(took < Duration::from_secs(1), "learner restart took {took:?}");
+    let after = wait_for(&run, 60, "statistics of the restarted learner", |s| s["learner_incarnation"] == 1);
+    assert!(after["chunks_stored"].as_u64() >= acked["chunks_stored"].as_u64(), "acknowledged chunks lost: {acked} -> {after}");
+    for w in 0..3 {
+        let (a, b) = (worker(&acked, w).unwrap()["chunks"].as_u64().unwrap(), worker(&after, w).unwrap()["chunks"].as_u64().unwrap());
+        assert!(b >= a, "worker {w}: {a} acknowledged chunks before the kill, {b} after");
+    }
+    assert!(after["weights_version"].as_u64() > acked["weights_version"].as_u64(), "versions keep growing over a learner restart");
+    let n = after["chunks_stored"].as_u64().unwrap();
+    wait_for(&run, 60, "new chunks stored by the restarted learner", |s| s["chunks_stored"].as_u64() > Some(n));
+
+    // Clean shutdown: exit 0, an online checkpoint, no child left behind.
+    let table: Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("run/processes.json")).unwrap()).unwrap();
+    unsafe { libc::kill(up.0.id() as i32, libc::SIGTERM) };
+    let status = up.0.wait().unwrap();
+    let log = std::fs::read_to_string(dir.path().join("up.log")).unwrap();
+    assert!(status.success(), "salt up exited with {status}: {log}");
+    assert!(log.contains("restarted it"), "{log}");
+    assert!(dir.path().join("run/online.safetensors").exists());
+    for p in table["processes"].as_array().unwrap() {
+        let pid = p["pid"].as_i64().unwrap() as i32;
+        assert!(unsafe { libc::kill(pid, 0) } != 0, "{} (pid {pid}) still runs after shutdown", p["role"]);
+    }
+    assert!(stats(&run).is_none(), "statistics still published after shutdown");
+}
+
+#[test]
+fn bad_run_files_fail_before_anything_starts() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run.toml");
+    let write = |body: &str| std::fs::write(&run, body).unwrap();
+    let up = || salt(&["up", "--config", run.to_str().unwrap()]);
+
+    let (ok, _, err) = salt(&["up", "--config", dir.path().join("missing.toml").to_str().unwrap()]);
+    assert!(!ok && err.contains("missing.toml"), "{err}");
+    write("[run]\nname = \"x\"\ncheckpoint = \"nope.safetensors\"\ndataset = \"nope.hdf5\"\nenv = \"pointmaze-medium\"\n");
+    let (ok, _, err) = up();
+    assert!(!ok && err.contains("nope.safetensors") && err.contains("does not exist"), "{err}");
+    write("[run]\nname = \"bad name!\"\ncheckpoint = \"a\"\ndataset = \"b\"\nenv = \"pointmaze-medium\"\n");
+    let (ok, _, err) = up();
+    assert!(!ok && err.contains("run name"), "{err}");
+    write("[run]\nname = \"x\"\ncheckpoint = \"a\"\ndataset = \"b\"\nenv = \"pointmaze-medium\"\n[planer]\niterations = 3\n");
+    let (ok, _, err) = up();
+    assert!(!ok && err.contains("unknown section [planer]"), "{err}");
+    write("[run]\nname = \"x\"\ncheckpoint = \"a\"\ndataset = \"b\"\nenv = \"pointmaze-medium\"\nworkers = 17\n");
+    let (ok, _, err) = up();
+    assert!(!ok && err.contains("workers = 17") && err.contains("allow 1 to 16"), "{err}");
+    let (ok, _, err) = salt(&["attach-worker", "--run", &format!("absent-{}", std::process::id())]);
+    assert!(!ok && err.contains("is up"), "{err}");
+    let (ok, _, err) = salt(&["stats", "--run", &format!("absent-{}", std::process::id()), "--wait", "0.5"]);
+    assert!(!ok && err.contains("no statistics"), "{err}");
+}
