@@ -14,6 +14,9 @@ pub enum BenchCommand {
     Learner(crate::cli_learn::LearnerBenchArgs),
     /// ms per CEM iteration and per decision, beside PyTorch if installed.
     Planner(crate::cli_eval::PlannerBenchArgs),
+    /// The online pipeline with 1, 2 and 4 sim workers: env steps/s, IPC cost, planner latency,
+    /// weight publishing, overhead; and iceoryx2 against a Unix socket.
+    Pipeline(crate::bench_pipeline::PipelineBenchArgs),
 }
 
 #[derive(Args)]
@@ -73,6 +76,7 @@ pub fn bench(cmd: BenchCommand) -> Result<()> {
         BenchCommand::Sim(a) => a,
         BenchCommand::Learner(a) => return crate::cli_learn::bench_learner(a),
         BenchCommand::Planner(a) => return crate::cli_eval::bench_planner(a),
+        BenchCommand::Pipeline(a) => return crate::bench_pipeline::bench_pipeline(a),
     };
     let envs = if a.env.is_empty() { vec!["antmaze-medium".into(), "pointmaze-medium".into()] } else { a.env };
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());

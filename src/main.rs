@@ -1,5 +1,6 @@
 //! `salt`: the command-line front end (datasets, plots, benchmarks, scripted controllers).
 
+mod bench_pipeline;
 mod cli_dataset;
 mod cli_demo;
 mod cli_eval;

@@ -254,6 +254,7 @@ impl Supervisor {
             s.wait_us += t.wait_us;
             s.policy_us += t.policy_us;
             s.requests += t.requests;
+            s.decisions += t.decisions;
             s.chunks_sent += t.chunks_sent;
             s.chunks_resent += t.chunks_resent;
             s.chunks_unacked += t.chunks_unacked;

@@ -147,6 +147,7 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
                     tel.weights_version = v;
                 }
                 let state = filter.state().0.to_vec();
+                tel.decisions += 1;
                 let mut todo: Vec<usize> = (0..envs).collect();
                 while !todo.is_empty() {
                     if stop.load(Ordering::Relaxed) {
@@ -166,6 +167,8 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
                     timed(&mut tel.ipc_us, || req_notifier.notify()).map_err(|e| anyhow!("notify planner: {e:?}"))?;
                     let asked = Instant::now();
                     let mut missing = Vec::new();
+                    // Planning takes milliseconds: wait for the planner's signal before polling.
+                    timed(&mut tel.wait_us, || resp_listener.timed_wait(|_| {}, Duration::from_millis(100))).ok();
                     for (e, p) in pending {
                         loop {
                             let got = timed(&mut tel.ipc_us, || -> Result<bool> {
@@ -182,12 +185,15 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
                             if got {
                                 break;
                             }
-                            // No planner (yet, or any more): ask again once one is there.
-                            if !p.is_connected() || asked.elapsed() > timeout || stop.load(Ordering::Relaxed) {
+                            // Block until the planner signals this worker (other workers' signals
+                            // wake us too; they are ignored), at most 100 ms.
+                            let mut ours = false;
+                            timed(&mut tel.wait_us, || resp_listener.timed_wait(|ev| ours |= ev.id.as_value() == worker as usize, Duration::from_millis(100))).ok();
+                            // After a quiet second: is there still a planner? If not, ask its successor.
+                            if !ours && ((asked.elapsed() > Duration::from_secs(1) && !timed(&mut tel.ipc_us, || p.is_connected())) || asked.elapsed() > timeout || stop.load(Ordering::Relaxed)) {
                                 missing.push(e);
                                 break;
                             }
-                            timed(&mut tel.wait_us, || resp_listener.timed_wait(|_| {}, Duration::from_millis(20))).ok();
                         }
                     }
                     if !missing.is_empty() {
@@ -207,6 +213,11 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
             }
             prev.copy_from_slice(&actions);
             tel.env_steps += envs as u64;
+            if last_tel.elapsed() >= Duration::from_secs(1) {
+                let snapshot = tel;
+                let _ = timed(&mut tel.ipc_us, || telemetry.send_copy(snapshot));
+                last_tel = Instant::now();
+            }
         }
         // The episode as overlapping chunks; the last chunk of each carries its summary.
         for e in 0..envs {
@@ -243,10 +254,6 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
         tel.episodes += envs as u64;
         episode += 1;
         settle_acks(&acks, &chunks, &chunk_notifier, &mut unacked, worker, incarnation, &cfg, &mut tel)?;
-        if last_tel.elapsed() >= Duration::from_secs(1) {
-            let _ = telemetry.send_copy(tel);
-            last_tel = Instant::now();
-        }
     }
     // Give the learner a moment to acknowledge what is outstanding, resending it at once.
     let t0 = Instant::now();

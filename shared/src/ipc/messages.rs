@@ -185,6 +185,8 @@ pub struct Telemetry {
     /// Policy and filter forward passes.
     pub policy_us: u64,
     pub requests: u64,
+    /// Worker: planning rounds (every H steps all its environments ask at once).
+    pub decisions: u64,
     /// Planner: CEM compute and batches served.
     pub plan_us: u64,
     pub batches: u64,
