@@ -81,6 +81,18 @@ fn shipped_config_files_parse() {
         } else if name.starts_with("env-") {
             let c = salt_sim::EnvConfig::from_toml_file(&path).unwrap();
             assert_eq!(c.success_radius, 1.0);
+        } else if name.starts_with("online-") {
+            let sections = ["worker", "planner", "learner"];
+            let run = salt_shared::run::run_section(&path, &sections).unwrap();
+            salt_sim::EnvConfig::resolve(&run.env).unwrap();
+            let _: salt_sim::worker::WorkerSection = salt_shared::run::section(&path, "worker").unwrap();
+            let p: salt_planner::server::PlannerSection = salt_shared::run::section(&path, "planner").unwrap();
+            p.validate(&name).unwrap();
+            let l: salt_learner::online::LearnerSection = salt_shared::run::section(&path, "learner").unwrap();
+            l.validate(&name).unwrap();
+            if name.contains("antmaze") {
+                assert_eq!((l.replay_capacity, l.em_steps_per_episode, l.lr_m, l.online_fraction, p.iterations), (5000, 10, 1e-6, 0.2, 100), "{name} uses the paper's online settings");
+            }
         }
         n += 1;
     }

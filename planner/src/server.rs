@@ -5,8 +5,8 @@
 use crate::agent::Agent;
 use crate::cem::CemConfig;
 use anyhow::{anyhow, bail, Result};
-use iceoryx2::prelude::*;
-use salt_shared::ipc::{SkillResponseHeader, Telemetry, RunServices, ROLE_PLANNER};
+use salt_shared::ipc::services::response_event_name;
+use salt_shared::ipc::{RunServices, SkillResponseHeader, Telemetry, ROLE_PLANNER};
 use salt_shared::run::{run_section, section};
 use salt_shared::salt::Checkpoint;
 use serde::{Deserialize, Serialize};
@@ -62,8 +62,8 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     let server = skill.server_builder().initial_max_slice_len(zd).create().map_err(|e| anyhow!("skill server: {e:?}"))?;
     let requests_event = svc.event("skill-requests")?;
     let listener = requests_event.listener_builder().create().map_err(|e| anyhow!("request listener: {e:?}"))?;
-    let responses_event = svc.event("skill-responses")?;
-    let notifier = responses_event.notifier_builder().create().map_err(|e| anyhow!("response notifier: {e:?}"))?;
+    // One wake-up service per worker, so a response wakes only the worker it is for.
+    let mut notifiers = std::collections::HashMap::new();
     let weights_service = svc.weights()?;
     let weights = weights_service.subscriber_builder().create().map_err(|e| anyhow!("weights subscriber: {e:?}"))?;
     let telemetry = svc.telemetry()?.publisher_builder().create().map_err(|e| anyhow!("telemetry publisher: {e:?}"))?;
@@ -107,13 +107,21 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
             tel.batches += 1;
             tel.requests += batch.len() as u64;
             let n = batch.len() as u32;
+            let mut answered = std::collections::BTreeSet::new();
             for ((req, z), plan) in batch.drain(..).zip(&skills).zip(&plans) {
                 let worker = req.user_header().worker;
+                answered.insert(worker);
                 let Ok(mut resp) = req.loan_slice_uninit(zd) else { continue };
                 *resp.user_header_mut() = SkillResponseHeader { env_slot: req.user_header().env_slot, batch_size: n, weights_version: tel.weights_version, plan_score: plan.best_score, compute_us };
                 // A worker that died meanwhile is no error: its replacement asks again.
                 let _ = resp.write_from_slice(z).send();
-                let _ = notifier.notify_with_custom_event_id(EventId::new(worker as usize));
+            }
+            for worker in answered {
+                if let std::collections::hash_map::Entry::Vacant(slot) = notifiers.entry(worker) {
+                    let service = svc.event(&response_event_name(worker))?;
+                    slot.insert((service.notifier_builder().create().map_err(|e| anyhow!("response notifier: {e:?}"))?, service));
+                }
+                let _ = notifiers[&worker].0.notify();
             }
         }
         if last_tel.elapsed() >= Duration::from_secs(1) {

@@ -83,7 +83,7 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
     let client = skill.client_builder().initial_max_slice_len(sd + 2).max_active_requests(MAX_ENVS_PER_WORKER).create().map_err(|e| anyhow!("skill client: {e:?}"))?;
     let req_event = svc.event("skill-requests")?;
     let req_notifier = req_event.notifier_builder().create().map_err(|e| anyhow!("request notifier: {e:?}"))?;
-    let resp_event = svc.event("skill-responses")?;
+    let resp_event = svc.event(&salt_shared::ipc::services::response_event_name(worker))?;
     let resp_listener = resp_event.listener_builder().create().map_err(|e| anyhow!("response listener: {e:?}"))?;
     let chunk_service = svc.chunks()?;
     let chunks = chunk_service.publisher_builder().initial_max_slice_len(chunk_floats).create().map_err(|e| anyhow!("chunk publisher: {e:?}"))?;
@@ -185,10 +185,9 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
                             if got {
                                 break;
                             }
-                            // Block until the planner signals this worker (other workers' signals
-                            // wake us too; they are ignored), at most 100 ms.
+                            // Block until the planner signals this worker, at most 100 ms.
                             let mut ours = false;
-                            timed(&mut tel.wait_us, || resp_listener.timed_wait(|ev| ours |= ev.id.as_value() == worker as usize, Duration::from_millis(100))).ok();
+                            timed(&mut tel.wait_us, || resp_listener.timed_wait(|_| ours = true, Duration::from_millis(100))).ok();
                             // After a quiet second: is there still a planner? If not, ask its successor.
                             if !ours && ((asked.elapsed() > Duration::from_secs(1) && !timed(&mut tel.ipc_us, || p.is_connected())) || asked.elapsed() > timeout || stop.load(Ordering::Relaxed)) {
                                 missing.push(e);

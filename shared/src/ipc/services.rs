@@ -174,7 +174,7 @@ impl RunServices {
     }
 
     /// Wake-up events, so that idle processes block: `skill-requests` (workers -> planner),
-    /// `skill-responses` (planner -> workers, event id = worker id), `chunks` (workers -> learner).
+    /// `response_event_name(worker)` (planner -> that worker), `chunks` (workers -> learner).
     pub fn event(&self, which: &str) -> Result<EventService> {
         self.node
             .service_builder(&self.name(&format!("{which}-event"))?)
@@ -191,6 +191,11 @@ impl RunServices {
     pub fn clean_dead_nodes(&self) -> u64 {
         self.node.try_cleanup_dead_nodes().cleanups
     }
+}
+
+/// The wake-up event of one worker's skill responses.
+pub fn response_event_name(worker: u32) -> String {
+    format!("skill-responses-{worker}")
 }
 
 /// Bytes free in the shared-memory file system (a too-small /dev/shm shows up as SIGBUS later).
