@@ -1,13 +1,14 @@
-//! `salt demo`: the whole offline pipeline on a small budget: generate a dataset with the scripted
-//! controller, train a SALT model on it, evaluate it with MPC against the low-level baseline, and
-//! draw the coverage, the learning curve and the rollouts.
+//! `salt demo`: the whole system on a small budget: generate a dataset with the scripted
+//! controller, train a SALT model on it, evaluate it with MPC against the low-level baseline, draw
+//! the coverage, the learning curve and the rollouts, then finetune it online for a few episodes
+//! with the full pipeline (supervisor, learner, planner, two sim workers over iceoryx2).
 
 use crate::cli_dataset::{self, GenerateArgs, MazePlotArgs, PlotCommand};
-use crate::{cli_eval, cli_learn};
-use anyhow::Result;
+use crate::{cli_eval, cli_learn, cli_pipeline};
+use anyhow::{Context, Result};
 use clap::Args;
 use salt_sim::collect::DatasetKind;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(Args)]
 pub struct DemoArgs {
@@ -24,21 +25,24 @@ pub struct DemoArgs {
     pub trials: usize,
     #[arg(long, default_value_t = 30)]
     pub iterations: usize,
+    /// Online episodes of the finetuning stage (0 skips it).
+    #[arg(long, default_value_t = 20)]
+    pub online_episodes: u64,
     #[arg(long, default_value = "runs/demo")]
     pub out_dir: PathBuf,
 }
 
 pub fn demo(a: DemoArgs) -> Result<()> {
     let data = a.out_dir.join(format!("{}-diverse.hdf5", a.env));
-    eprintln!("[1/4] dataset");
+    eprintln!("[1/5] dataset");
     cli_dataset::generate(&GenerateArgs { env: a.env.clone(), kind: DatasetKind::Diverse, episodes: Some(a.episodes), workers: None, seed: 0, action_noise: 0.1, out: data.clone() })?;
     cli_dataset::info(&data, false)?;
     cli_dataset::plot(PlotCommand::Maze(MazePlotArgs { env: a.env.clone(), dataset: Some(data.clone()), max_episodes: 400, out: a.out_dir.join("coverage.png") }))?;
-    eprintln!("[2/4] training (small preset)");
+    eprintln!("[2/5] training (small preset)");
     let run = a.out_dir.join("train");
     cli_learn::train_cmd(cli_learn::TrainArgs {
         config: "small".into(),
-        dataset: data,
+        dataset: data.clone(),
         out: run.clone(),
         resume: None,
         epochs: Some(a.epochs),
@@ -48,11 +52,11 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         raw_state: false,
         state_kl_weight: None,
     })?;
-    eprintln!("[3/4] evaluation (MPC with CEM, and the low-level policy without planning)");
+    eprintln!("[3/5] evaluation (MPC with CEM, and the low-level policy without planning)");
     cli_eval::eval_cmd(cli_eval::EvalArgs {
         checkpoint: Some(run.join("checkpoint.safetensors")),
         bc_checkpoint: None,
-        env: a.env,
+        env: a.env.clone(),
         trials: a.trials,
         seed: 0,
         success_radius: 1.0,
@@ -68,6 +72,33 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         out: a.out_dir.join("eval"),
         plot_rollouts: 3,
     })?;
-    eprintln!("[4/4] done: {}/coverage.png, {}/train/learning_curve.png, {}/eval/rollouts.png", a.out_dir.display(), a.out_dir.display(), a.out_dir.display());
+    if a.online_episodes > 0 {
+        eprintln!("[4/5] online finetuning: supervisor, learner, planner and 2 sim workers over iceoryx2");
+        let online = a.out_dir.join("online");
+        if online.exists() {
+            std::fs::remove_dir_all(&online).with_context(|| format!("cannot clear {}", online.display()))?;
+        }
+        std::fs::create_dir_all(&online)?;
+        let run_file = online.join("demo-run.toml");
+        let abs = |p: &Path| std::fs::canonicalize(p).with_context(|| format!("cannot resolve {}", p.display()));
+        std::fs::write(
+            &run_file,
+            format!(
+                "[run]\nname = \"demo-{}\"\ncheckpoint = \"{}\"\ndataset = \"{}\"\nenv = \"{}\"\nworkers = 2\nenvs_per_worker = 1\ndir = \"{}\"\n\n[planner]\niterations = {}\n",
+                std::process::id(),
+                abs(&run.join("checkpoint.safetensors"))?.display(),
+                abs(&data)?.display(),
+                a.env,
+                abs(&online)?.display(),
+                a.iterations
+            ),
+        )?;
+        cli_pipeline::up(cli_pipeline::UpArgs { config: run_file, episodes: Some(a.online_episodes), seconds: None })?;
+    }
+    eprintln!(
+        "[5/5] done: {d}/coverage.png, {d}/train/learning_curve.png, {d}/eval/rollouts.png{}",
+        if a.online_episodes > 0 { format!(", {}/online/online_curve.png", a.out_dir.display()) } else { String::new() },
+        d = a.out_dir.display()
+    );
     Ok(())
 }

@@ -5,6 +5,7 @@
 
 use crate::replay::{Insert, Replay};
 use anyhow::{bail, Context, Result};
+use iceoryx2::port::update_connections::UpdateConnections;
 use rand::SeedableRng;
 use salt_shared::dataset::Dataset;
 use salt_shared::ipc::services::{check_shm, shm_estimate_bytes, CHUNK_BUFFER};
@@ -183,6 +184,9 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
 
     while !stop.load(Ordering::Relaxed) {
         let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
+        // A subscriber that connected since the last publish (a new or restarted planner or
+        // worker) gets the latest weights from the history only when the publisher looks.
+        let _ = weights.update_connections();
         drain(&mut replay, &mut pending_episodes)?;
         while pending_episodes > 0 && !stop.load(Ordering::Relaxed) {
             if pending_episodes > cfg.max_update_backlog {
