@@ -8,7 +8,7 @@ use crate::supervisor::Supervisor;
 use anyhow::{anyhow, Context, Result};
 use clap::Args;
 use iceoryx2::prelude::*;
-use salt_shared::ipc::{RunServices, Telemetry};
+use salt_shared::ipc::RunServices;
 use salt_shared::salt::{Checkpoint, Normalizer, SaltConfig, SaltModel};
 use salt_sim::collect::{generate, DatasetKind, GenerateOptions};
 use salt_sim::{EnvConfig, EnvModel};
@@ -60,21 +60,6 @@ fn artifacts(dir: &Path, env: &EnvConfig, preset: &str) -> Result<(PathBuf, Path
     Ok((data, path, m.num_params()))
 }
 
-fn delta(a: &Telemetry, b: &Telemetry) -> Telemetry {
-    Telemetry {
-        env_steps: b.env_steps - a.env_steps,
-        sim_us: b.sim_us - a.sim_us,
-        ipc_us: b.ipc_us - a.ipc_us,
-        wait_us: b.wait_us - a.wait_us,
-        policy_us: b.policy_us - a.policy_us,
-        requests: b.requests - a.requests,
-        decisions: b.decisions - a.decisions,
-        plan_us: b.plan_us.saturating_sub(a.plan_us),
-        batches: b.batches.saturating_sub(a.batches),
-        ..Default::default()
-    }
-}
-
 fn measure(dir: &Path, a: &PipelineBenchArgs, workers: usize, data: &Path, ck: &Path) -> Result<serde_json::Value> {
     let name = format!("bench-{}-{workers}", std::process::id());
     let run_dir = dir.join(&name);
@@ -103,8 +88,8 @@ fn measure(dir: &Path, a: &PipelineBenchArgs, workers: usize, data: &Path, ck: &
     let (w1, p1, secs) = (sup.worker_totals(), sup.planner_telemetry().unwrap_or_default(), t0.elapsed().as_secs_f64());
     let stats = sup.stats;
     sup.shutdown(Duration::from_secs(20));
-    let w = delta(&w0, &w1);
-    let p = delta(&p0, &p1);
+    let w = w1.since(&w0);
+    let p = p1.since(&p0);
     if w.env_steps == 0 {
         anyhow::bail!("no env steps in {secs:.0} s with {workers} worker(s): see the logs in {}", run_dir.join("logs").display());
     }

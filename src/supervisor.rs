@@ -247,18 +247,7 @@ impl Supervisor {
     pub fn worker_totals(&self) -> Telemetry {
         let mut s = Telemetry { role: ROLE_WORKER, ..Default::default() };
         for t in self.telemetry.values().filter(|t| t.role == ROLE_WORKER) {
-            s.env_steps += t.env_steps;
-            s.episodes += t.episodes;
-            s.sim_us += t.sim_us;
-            s.ipc_us += t.ipc_us;
-            s.wait_us += t.wait_us;
-            s.policy_us += t.policy_us;
-            s.requests += t.requests;
-            s.decisions += t.decisions;
-            s.chunks_sent += t.chunks_sent;
-            s.chunks_resent += t.chunks_resent;
-            s.chunks_unacked += t.chunks_unacked;
-            s.chunks_dropped += t.chunks_dropped;
+            s.add(t);
         }
         s
     }

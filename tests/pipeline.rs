@@ -83,7 +83,7 @@ fn wait_for(run: &str, secs: u64, what: &str, pred: impl Fn(&Value) -> bool) -> 
     panic!("timed out waiting for {what}; last stats: {last:?}");
 }
 
-fn worker<'a>(s: &'a Value, id: u64) -> Option<&'a Value> {
+fn worker(s: &Value, id: u64) -> Option<&Value> {
     s["workers"].as_array()?.iter().find(|w| w["worker"] == id)
 }
 

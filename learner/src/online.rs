@@ -158,6 +158,7 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
         replay.compact()
     };
 
+    let offline = Offline { ds: &ds, windows: &windows, norm: &ck.norm, cfg: &mcfg };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(run.seed ^ (incarnation as u64) << 32 ^ replay.stored());
     let mut pending_episodes = 0usize;
     let mut last_stats = Instant::now() - Duration::from_secs(1);
@@ -195,7 +196,7 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
             }
             pending_episodes -= 1;
             for _ in 0..cfg.em_steps_per_episode {
-                let batch = mixed_batch(&ds, &windows, &replay, &ck.norm, &mcfg, batch_size, cfg.online_fraction, &mut rng);
+                let batch = mixed_batch(&offline, &replay, batch_size, cfg.online_fraction, &mut rng);
                 let st = trainer.em_step(&batch, cfg.lr_e, cfg.lr_m, clip, &frozen);
                 if !st.m_terms.is_finite() || trainer.params.iter().any(|p| !p.is_finite()) {
                     bail!("online EM diverged at step {em_steps}; the last good checkpoint is {}", online_checkpoint(&dir).display());
@@ -227,16 +228,24 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     Ok(())
 }
 
+/// The offline half of the data, normalised as the checkpoint says.
+struct Offline<'a> {
+    ds: &'a Dataset,
+    windows: &'a Windows,
+    norm: &'a Normalizer,
+    cfg: &'a ModelConfig,
+}
+
 /// `round(B * online_fraction)` chunks from the replay (none while it is empty), the rest
 /// offline windows; both become rows through the same `fill_window`.
-fn mixed_batch(ds: &Dataset, windows: &Windows, replay: &Replay, norm: &Normalizer, cfg: &ModelConfig, b: usize, online_fraction: f64, rng: &mut impl rand::Rng) -> Batch {
+fn mixed_batch(off: &Offline, replay: &Replay, b: usize, online_fraction: f64, rng: &mut impl rand::Rng) -> Batch {
     let n_online = if replay.is_empty() { 0 } else { ((b as f64 * online_fraction).round() as usize).min(b) };
-    let mut batch = Batch::zeros(cfg, b);
-    for (bi, s) in windows.sample(rng, b - n_online).into_iter().enumerate() {
-        windows.fill_row(ds, norm, cfg, s, &mut batch, bi);
+    let mut batch = Batch::zeros(off.cfg, b);
+    for (bi, s) in off.windows.sample(rng, b - n_online).into_iter().enumerate() {
+        off.windows.fill_row(off.ds, off.norm, off.cfg, s, &mut batch, bi);
     }
     for (i, c) in replay.sample(rng, n_online).into_iter().enumerate() {
-        fill_window(norm, cfg, c.observations(), c.actions(), &c.header.goal, &mut batch, b - n_online + i);
+        fill_window(off.norm, off.cfg, c.observations(), c.actions(), &c.header.goal, &mut batch, b - n_online + i);
     }
     batch
 }
@@ -281,4 +290,46 @@ fn stats(replay: &Replay, cfg: &LearnerSection, incarnation: u32, em_steps: u64,
         s.workers = i as u32 + 1;
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use salt_shared::ipc::ChunkHeader;
+    use salt_shared::salt::SaltConfig;
+
+    #[test]
+    fn batches_mix_offline_windows_and_online_chunks() {
+        let mut cfg = SaltConfig::preset("tiny").unwrap();
+        cfg.model.obs_dim = 4;
+        cfg.model.act_dim = 2;
+        let m = cfg.model.clone();
+        let t = m.window();
+        // One offline episode whose observations are all 1, one online chunk of all 5.
+        let mut ds = Dataset::new(4, 2, 2, 2);
+        let n = 3 * t;
+        ds.observations = vec![1.0; n * 4];
+        ds.actions = vec![0.1; n * 2];
+        ds.rewards = vec![0.0; n];
+        ds.terminals = vec![false; n];
+        ds.timeouts = (0..n).map(|i| i == n - 1).collect();
+        let windows = Windows::cut(&ds, &m, 10, 0.0, 0, "test").unwrap();
+        let norm = Normalizer { obs_mean: vec![0.0; 4], obs_std: vec![1.0; 4], goal_mean: vec![0.0; 2], goal_std: vec![1.0; 2], score_scale: 1.0 };
+        let dir = tempfile::tempdir().unwrap();
+        let mut replay = Replay::open(dir.path(), 10).unwrap();
+        let off = Offline { ds: &ds, windows: &windows, norm: &norm, cfg: &m };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let row = |b: &Batch, i: usize| b.obs[i * (t + 1) * 4];
+        let only_offline = mixed_batch(&off, &replay, 10, 0.2, &mut rng);
+        assert!((0..10).all(|i| row(&only_offline, i) == 1.0), "an empty replay gives offline rows only");
+        let h = ChunkHeader { len: t as u32, obs_dim: 4, act_dim: 2, goal: [3.0, 4.0], ..Default::default() };
+        let data: Vec<f32> = (0..h.payload_len()).map(|i| if i < (t + 1) * 4 { 5.0 } else { 0.2 }).collect();
+        replay.insert(h, &data).unwrap();
+        let b = mixed_batch(&off, &replay, 10, 0.2, &mut rng);
+        let rows: Vec<f32> = (0..10).map(|i| row(&b, i)).collect();
+        assert_eq!(rows, [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 5.0, 5.0], "8 offline rows, then 2 online");
+        assert_eq!(&b.goal[16..18], &[3.0, 4.0]);
+        // Score target of an online row: minus the distance from (5, 5) to the goal (3, 4).
+        assert!((b.score[8 * m.segments] + 5f32.sqrt()).abs() < 1e-5);
+    }
 }

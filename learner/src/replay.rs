@@ -157,8 +157,12 @@ fn frame(out: &mut Vec<u8>, kind: u32, body: &[u8]) {
     out.extend_from_slice(body);
 }
 
-/// Records of a file, and the byte length of its valid prefix (a torn tail is not an error).
-fn read_records(path: &Path) -> Result<(Vec<(u32, Vec<u8>)>, u64, bool)> {
+/// (kind, body) of each record.
+type Records = Vec<(u32, Vec<u8>)>;
+
+/// Records of a file, the byte length of its valid prefix, and whether anything follows it (a
+/// torn tail is not an error).
+fn read_records(path: &Path) -> Result<(Records, u64, bool)> {
     let mut buf = Vec::new();
     File::open(path).with_context(|| format!("cannot open {}", path.display()))?.read_to_end(&mut buf).with_context(|| format!("cannot read {}", path.display()))?;
     let mut out = Vec::new();

@@ -197,6 +197,32 @@ pub struct Telemetry {
     pub chunks_dropped: u64,
 }
 
+impl Telemetry {
+    fn counters_mut(&mut self) -> [&mut u64; 14] {
+        [
+            &mut self.env_steps, &mut self.episodes, &mut self.sim_us, &mut self.ipc_us, &mut self.wait_us, &mut self.policy_us, &mut self.requests,
+            &mut self.decisions, &mut self.plan_us, &mut self.batches, &mut self.chunks_sent, &mut self.chunks_resent, &mut self.chunks_unacked, &mut self.chunks_dropped,
+        ]
+    }
+
+    /// Add another process's counters (totals over workers).
+    pub fn add(&mut self, other: &Telemetry) {
+        let mut o = *other;
+        for (a, b) in self.counters_mut().into_iter().zip(o.counters_mut()) {
+            *a += *b;
+        }
+    }
+
+    /// What accumulated since `earlier` (saturating: a restarted process counts from zero).
+    pub fn since(&self, earlier: &Telemetry) -> Telemetry {
+        let (mut d, mut e) = (*self, *earlier);
+        for (a, b) in d.counters_mut().into_iter().zip(e.counters_mut()) {
+            *a = a.saturating_sub(*b);
+        }
+        d
+    }
+}
+
 /// `salt attach-worker` -> supervisor.
 #[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
 #[type_name("salt::AttachRequest")]
