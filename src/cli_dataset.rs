@@ -48,6 +48,18 @@ pub struct GenerateArgs {
 pub enum PlotCommand {
     /// Draw the maze, and the trajectories of a dataset if given.
     Maze(MazePlotArgs),
+    /// Draw an online run's curve (success rate, loss) from its folder, also while it runs.
+    Online(OnlinePlotArgs),
+}
+
+#[derive(Args)]
+pub struct OnlinePlotArgs {
+    /// The run folder (`[run] dir`, default `runs/<name>`).
+    #[arg(long)]
+    pub run_dir: PathBuf,
+    /// Default: `<run_dir>/online_curve.png`.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -146,7 +158,15 @@ fn dataset_trajectories(ds: &Dataset, max: usize) -> Vec<Trajectory> {
 }
 
 pub fn plot(cmd: PlotCommand) -> Result<()> {
-    let PlotCommand::Maze(a) = cmd;
+    let a = match cmd {
+        PlotCommand::Maze(a) => a,
+        PlotCommand::Online(o) => {
+            let out = o.out.unwrap_or_else(|| o.run_dir.join("online_curve.png"));
+            crate::plot::online_curve(&o.run_dir.join("online_progress.jsonl"), &out)?;
+            eprintln!("wrote {}", out.display());
+            return Ok(());
+        }
+    };
     let cfg = EnvConfig::resolve(&a.env)?;
     let maze = cfg.maze_grid()?;
     let mut trajectories = vec![];

@@ -245,12 +245,12 @@ pub fn stats_table(run: &str, s: &ReplayStats) -> String {
     let mut t = format!(
         "run '{run}': replay {}/{} chunks ({:.1}% full), {} stored ever, {} duplicates dropped\n\
          episodes {} (oldest in buffer: {}, newest: {}), {} env steps, {} EM steps, weights v{} (publish {:.0} us)\n\
-         batches: {:.0}% offline / {:.0}% online; last loss {:.2}; {} episodes without EM steps (learner behind); learner incarnation {}\n\
+         batches: {:.0}% offline / {:.0}% online; last loss {}; {} episodes without EM steps (learner behind); learner incarnation {}\n\
          recent {} episodes: success {:.1}%, mean return {:.2}\n\
          worker   chunks   worker weights   planner weights\n",
         s.size, s.capacity, 100.0 * s.size as f64 / s.capacity.max(1) as f64, s.chunks_stored, s.duplicates_dropped,
         s.episodes, s.oldest_episode, s.newest_episode, s.env_steps, s.em_steps, s.weights_version, s.weights_publish_us,
-        100.0 * (1.0 - s.online_fraction), 100.0 * s.online_fraction, s.last_loss, s.skipped_updates, s.learner_incarnation,
+        100.0 * (1.0 - s.online_fraction), 100.0 * s.online_fraction, if s.last_loss.is_finite() { format!("{:.2}", s.last_loss) } else { "n/a (no EM step yet)".into() }, s.skipped_updates, s.learner_incarnation,
         s.recent_episodes, 100.0 * s.recent_success_rate, s.recent_mean_return
     );
     for i in 0..s.workers as usize {

@@ -120,9 +120,9 @@ pub fn learning_curve(jsonl: &Path, out: &Path) -> Result<()> {
     let train = series(&|r| r["train_loss"].as_f64());
     let val = series(&|r| r["val_loss"].as_f64());
     let pol = series(&|r| r["val"]["policy"].as_f64());
-    let panels: Vec<(&str, Vec<(&str, &[(f64, f64)], RGBColor)>)> = vec![
-        ("negative ELBO per window", vec![("train", &train, BLUE), ("validation", &val, RED)]),
-        ("validation policy log-likelihood per window", vec![("log-likelihood", &pol, GREEN)]),
+    let panels: Vec<Panel> = vec![
+        ("negative ELBO per window", vec![("train", &train, BLUE), ("validation", &val, RED)], None),
+        ("validation policy log-likelihood per window", vec![("log-likelihood", &pol, GREEN)], None),
     ];
     draw_curves(&BitMapBackend::new(out, (1100, 450)).into_drawing_area(), &panels, "epoch").with_context(|| format!("cannot render {}", out.display()))
 }
@@ -138,14 +138,15 @@ pub fn online_curve(jsonl: &Path, out: &Path) -> Result<()> {
     if success.len() < 2 {
         bail!("{}: fewer than two progress rows", jsonl.display());
     }
-    let mut panels: Vec<Panel> = vec![("success rate of recent episodes (%)", vec![("success", &success, GREEN)])];
+    let mut panels: Vec<Panel> = vec![("success rate of recent episodes (%)", vec![("success", &success, GREEN)], Some((0.0, 100.0)))];
     if loss.len() >= 2 {
-        panels.push(("negative ELBO per window (mixed batch)", vec![("loss", &loss, BLUE)]));
+        panels.push(("negative ELBO per window (mixed batch)", vec![("loss", &loss, BLUE)], None));
     }
     draw_curves(&BitMapBackend::new(out, (1100, 450)).into_drawing_area(), &panels, "online episodes").with_context(|| format!("cannot render {}", out.display()))
 }
 
-type Panel<'a> = (&'a str, Vec<(&'a str, &'a [(f64, f64)], RGBColor)>);
+/// Title, named series, and a fixed y range (or `None` to fit the data).
+type Panel<'a> = (&'a str, Vec<(&'a str, &'a [(f64, f64)], RGBColor)>, Option<(f64, f64)>);
 
 fn draw_curves<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, panels: &[Panel], x_desc: &str) -> Result<()>
 where
@@ -163,8 +164,9 @@ where
         let pad = ((y1 - y0) * 0.05).max(1e-3 * y0.abs().max(y1.abs()).max(1.0));
         (x0..x1.max(x0 + 1.0), (y0 - pad)..(y1 + pad))
     };
-    for (area, (title, lines)) in areas.iter().zip(panels) {
-        let (xr, yr) = range(&lines.iter().map(|l| l.1).collect::<Vec<_>>());
+    for (area, (title, lines, fixed_y)) in areas.iter().zip(panels) {
+        let (xr, fitted_y) = range(&lines.iter().map(|l| l.1).collect::<Vec<_>>());
+        let yr = fixed_y.map_or(fitted_y, |(lo, hi)| lo..hi);
         let mut chart = ChartBuilder::on(area).caption(*title, ("sans-serif", 18)).margin(12).x_label_area_size(30).y_label_area_size(60).build_cartesian_2d(xr, yr).map_err(err)?;
         chart.configure_mesh().x_desc(x_desc).draw().map_err(err)?;
         for &(name, pts, color) in lines {
