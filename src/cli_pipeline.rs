@@ -74,6 +74,9 @@ pub struct WorkerArgs {
     pub id: u32,
     #[arg(long, default_value_t = 1)]
     pub envs: usize,
+    /// Sessions of this run folder before this one (numbers the chunks apart).
+    #[arg(long, default_value_t = 0)]
+    pub session: u64,
 }
 
 /// A flag set by SIGINT or SIGTERM.
@@ -89,7 +92,7 @@ pub fn process(c: ProcessCommand) -> Result<()> {
     match c {
         ProcessCommand::Learner(a) => salt_learner::online::run_learner(&a.config, &SECTIONS, a.incarnation, &stop),
         ProcessCommand::Planner(a) => salt_planner::server::run_planner(&a.config, &SECTIONS, a.incarnation, &stop),
-        ProcessCommand::Worker(a) => salt_sim::worker::run_worker(&a.common.config, &SECTIONS, a.id, a.common.incarnation, a.envs, &stop),
+        ProcessCommand::Worker(a) => salt_sim::worker::run_worker(&a.common.config, &SECTIONS, a.id, a.common.incarnation, a.session, a.envs, &stop),
     }
 }
 

@@ -63,6 +63,9 @@ pub struct Supervisor {
     /// Latest telemetry per (role, id).
     pub telemetry: BTreeMap<(u32, u32), Telemetry>,
     pub restarts: u64,
+    /// How many times `salt up` has started this run folder before: workers number their
+    /// chunks from `session << 40`, so a resumed run's chunks never collide with stored ones.
+    session: u64,
 }
 
 fn err<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> anyhow::Error {
@@ -122,7 +125,13 @@ impl Supervisor {
             std::fs::copy(config, &run_file).with_context(|| format!("cannot copy {} to {}", config.display(), run_file.display()))?;
         }
         let exe = std::env::current_exe().context("cannot find the salt executable")?;
-        let mut s = Supervisor { run_file, exe, procs: vec![], next_worker: 0, svc, control_server, stats_sub, telemetry_sub, stats: None, telemetry: BTreeMap::new(), restarts: 0, run };
+        let sessions = dir.join("sessions");
+        let session: u64 = match std::fs::read_to_string(&sessions) {
+            Ok(t) => t.trim().parse().with_context(|| format!("{}: not a number", sessions.display()))?,
+            Err(_) => 0,
+        };
+        std::fs::write(&sessions, (session + 1).to_string()).with_context(|| format!("cannot write {}", sessions.display()))?;
+        let mut s = Supervisor { run_file, exe, procs: vec![], next_worker: 0, svc, control_server, stats_sub, telemetry_sub, stats: None, telemetry: BTreeMap::new(), restarts: 0, session, run };
         s.spawn(Role::Learner, 0)?;
         s.spawn(Role::Planner, 0)?;
         for _ in 0..s.run.workers {
@@ -142,7 +151,7 @@ impl Supervisor {
         match role {
             Role::Learner => cmd.arg("learner"),
             Role::Planner => cmd.arg("planner"),
-            Role::Worker { id, envs } => cmd.args(["worker", "--id", &id.to_string(), "--envs", &envs.to_string()]),
+            Role::Worker { id, envs } => cmd.args(["worker", "--id", &id.to_string(), "--envs", &envs.to_string(), "--session", &self.session.to_string()]),
         };
         cmd.arg("--config").arg(&self.run_file).args(["--incarnation", &incarnation.to_string()]);
         let log_path = self.dir().join("logs").join(format!("{}.log", role.label()));

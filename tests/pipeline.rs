@@ -189,6 +189,17 @@ fn supervised_pipeline_attaches_workers_publishes_weights_and_survives_kills() {
         assert!(unsafe { libc::kill(pid, 0) } != 0, "{} (pid {pid}) still runs after shutdown", p["role"]);
     }
     assert!(stats(&run).is_none(), "statistics still published after shutdown");
+
+    // Starting the same run file again resumes: the learner restores its replay, and the new
+    // workers' chunks are stored, not taken for the ones of the first session.
+    let log = std::fs::File::create(dir.path().join("up2.log")).unwrap();
+    let child = Command::new(env!("CARGO_BIN_EXE_salt")).args(["up", "--config", run_file.to_str().unwrap(), "--episodes", "0", "--seconds", "120"]).stdout(Stdio::null()).stderr(log).spawn().unwrap();
+    let _up2 = Up(child);
+    let first = wait_for(&run, 60, "statistics of the resumed run", |s| s["learner_incarnation"] == 0);
+    assert!(first["chunks_stored"].as_u64() >= after["chunks_stored"].as_u64(), "the resumed learner restored its replay: {first}");
+    let (n0, d0) = (first["chunks_stored"].as_u64().unwrap(), first["duplicates_dropped"].as_u64().unwrap());
+    let s = wait_for(&run, 60, "new chunks in the resumed run", |s| s["chunks_stored"].as_u64() >= Some(n0 + 30));
+    assert!(s["duplicates_dropped"].as_u64().unwrap() < d0 + 30, "new chunks were taken for old ones: {s}");
 }
 
 #[test]

@@ -51,7 +51,9 @@ fn timed<T>(acc: &mut u64, f: impl FnOnce() -> T) -> T {
     r
 }
 
-pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarnation: u32, envs: usize, stop: &AtomicBool) -> Result<()> {
+/// `session`: how often the run folder was started before; chunk numbers start at `session << 40`
+/// so that the chunks of a resumed run are never taken for ones already stored.
+pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarnation: u32, session: u64, envs: usize, stop: &AtomicBool) -> Result<()> {
     let run = run_section(run_file, known_sections)?;
     let cfg: WorkerSection = section(run_file, "worker")?;
     if envs == 0 || envs > MAX_ENVS_PER_WORKER {
@@ -101,7 +103,7 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
     let mut tel = Telemetry { role: ROLE_WORKER, id: worker, pid: std::process::id(), envs: envs as u32, ..Default::default() };
     let mut planner_version = 0u64;
     let mut unacked: BTreeMap<u64, Unacked> = BTreeMap::new();
-    let mut seq = 0u64;
+    let mut seq = session << 40;
     let (mut obs, mut obs_norm, mut goals_norm, mut prev, mut actions) = (vec![0f32; envs * o], vec![0f32; envs * o], vec![0f32; envs * 2], vec![0f32; envs * a], vec![0f32; envs * a]);
     let mut skills = vec![0f32; envs * zd];
     let mut traj_obs: Vec<Vec<f32>> = vec![Vec::with_capacity((steps + 1) * o); envs];
@@ -113,7 +115,7 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
     'episodes: while !stop.load(Ordering::Relaxed) {
         let (mut returns, mut success) = (vec![0f32; envs], vec![false; envs]);
         for (e, env) in envs_v.iter_mut().enumerate() {
-            env.reset(run.seed ^ ((worker as u64) << 40) ^ ((incarnation as u64) << 32) ^ (episode * MAX_ENVS_PER_WORKER as u64 + e as u64));
+            env.reset(run.seed ^ (session << 52) ^ ((worker as u64) << 40) ^ ((incarnation as u64) << 32) ^ (episode * MAX_ENVS_PER_WORKER as u64 + e as u64));
             filter.reset(e, c.hidden);
             traj_obs[e].clear();
             traj_act[e].clear();
