@@ -1,4 +1,5 @@
-//! `salt`: the command-line front end (datasets, plots, benchmarks, scripted controllers).
+//! `salt`: the command-line front end (datasets, training, evaluation, plots, benchmarks, scripted
+//! controllers) and the supervisor of the online pipeline (`up`, `attach-worker`, `stats`).
 
 mod bench_pipeline;
 mod cli_dataset;

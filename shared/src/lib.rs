@@ -1,5 +1,5 @@
-//! What every SALT process shares: dataset formats and (in later modules) the neural engine and the
-//! messages that cross process boundaries.
+//! What every SALT process shares: dataset formats, the neural engine and the SALT model, the
+//! messages that cross process boundaries and the services they travel on, and the run file.
 
 pub mod dataset;
 pub mod ipc;
