@@ -119,3 +119,47 @@ pub fn first_skills(model: &SaltModel, params: &[f32], s0: &[f32], eps0: &[Vec<f
         .map(|p| (0..zd).map(|d| cache.head.mean[p * zd + d] + cache.head.std[p * zd + d] * eps0[p][d]).collect())
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use salt_shared::nn::params::transposed_matrices;
+    use salt_shared::salt::SaltConfig;
+
+    /// The batched, threaded rollout gives the scores of the networks run row by row on [S, z, g].
+    #[test]
+    fn rollout_scores_match_the_networks_run_row_by_row() {
+        let mut cfg = SaltConfig::preset("tiny").unwrap().model;
+        cfg.obs_dim = 5;
+        cfg.act_dim = 2;
+        let model = SaltModel::new(&cfg);
+        let params = model.layout.init(3);
+        let params_t = transposed_matrices(&model.layout, &params);
+        let (sd, zd, gd, horizon, pop, problems) = (cfg.state_dim, cfg.skill_dim, cfg.goal_dim, 3, 4, 2);
+        let s0: Vec<f32> = (0..problems * sd).map(|i| (i as f32 * 0.37).sin()).collect();
+        let goals: Vec<f32> = (0..problems * gd).map(|i| 1.0 - i as f32 * 0.6).collect();
+        let eps: Vec<f32> = (0..problems * pop * horizon * zd).map(|i| (i as f32 * 0.71).cos()).collect();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        let mut obj = SaltObjective::new(&model, &params, &params_t, s0.clone(), goals.clone(), horizon, &pool);
+        let mut scores = vec![0.0; problems * pop];
+        obj.evaluate(&eps, pop, &mut scores);
+        let block = |n: &salt_shared::salt::model::Net| &params[n.block.clone()];
+        for r in 0..problems * pop {
+            let p = r / pop;
+            let mut s = s0[p * sd..(p + 1) * sd].to_vec();
+            let mut total = 0.0;
+            for l in 0..horizon {
+                let mut c = GaussianMlpCache::default();
+                model.prior.mlp.forward(block(&model.prior), &s, 1, &mut c);
+                let e = &eps[(r * horizon + l) * zd..(r * horizon + l + 1) * zd];
+                let z: Vec<f32> = (0..zd).map(|d| c.head.mean[d] + c.head.std[d] * e[d]).collect();
+                let szg: Vec<f32> = s.iter().chain(&z).chain(&goals[p * gd..(p + 1) * gd]).copied().collect();
+                model.score.mlp.forward_mean(block(&model.score), None, &szg, 1, &mut c);
+                total += c.head.mean[0];
+                model.dynamics.mlp.forward_mean(block(&model.dynamics), None, &szg[..sd + zd], 1, &mut c);
+                s = c.head.mean[..sd].to_vec();
+            }
+            assert!((scores[r] - total).abs() < 1e-4 * (1.0 + total.abs()), "row {r}: {} vs {total}", scores[r]);
+        }
+    }
+}
