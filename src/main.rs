@@ -24,7 +24,7 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// The built-in default job: dataset -> training -> MPC evaluation -> plots, on a small budget.
+    /// The built-in default job: dataset -> training -> MPC evaluation -> plots -> online finetuning, on a small budget.
     Demo(cli_demo::DemoArgs),
     /// Generate and inspect offline datasets (D4RL layout; D4RL and Minari files are read too).
     #[command(subcommand)]
