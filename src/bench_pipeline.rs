@@ -8,6 +8,7 @@ use crate::supervisor::Supervisor;
 use anyhow::{anyhow, Context, Result};
 use clap::Args;
 use iceoryx2::prelude::*;
+use salt_shared::ipc::services::ipc_error;
 use salt_shared::ipc::RunServices;
 use salt_shared::salt::{Checkpoint, Normalizer, SaltConfig, SaltModel};
 use salt_sim::collect::{generate, DatasetKind, GenerateOptions};
@@ -130,25 +131,25 @@ fn iceoryx_transfer(floats: usize, messages: usize, tag: &str) -> Result<f64> {
     let run = format!("xfer-{}-{tag}", std::process::id());
     let open = |svc: &RunServices| {
         svc.node
-            .service_builder(&format!("salt/{}/transfer", svc.run).as_str().try_into().map_err(|e| anyhow!("{e:?}"))?)
+            .service_builder(&format!("salt/{}/transfer", svc.run).as_str().try_into().map_err(ipc_error("transfer service name"))?)
             .publish_subscribe::<[f32]>()
             .subscriber_max_buffer_size(8)
             .enable_safe_overflow(false)
             .open_or_create()
-            .map_err(|e| anyhow!("transfer service: {e:?}"))
+            .map_err(ipc_error("transfer service"))
     };
     let rx_run = run.clone();
     let (ready_tx, ready_rx) = std::sync::mpsc::channel();
     let receiver = std::thread::spawn(move || -> Result<f64> {
         let svc = RunServices::open(&rx_run, "rx")?;
         let service = open(&svc)?;
-        let sub = service.subscriber_builder().create().map_err(|e| anyhow!("{e:?}"))?;
+        let sub = service.subscriber_builder().create().map_err(ipc_error("transfer subscriber"))?;
         ready_tx.send(()).ok();
         let mut local = vec![0f32; floats];
         let mut got = 0;
         let mut check = 0f32;
         while got < messages {
-            match sub.receive().map_err(|e| anyhow!("{e:?}"))? {
+            match sub.receive().map_err(ipc_error("transfer receive"))? {
                 Some(s) => {
                     local.copy_from_slice(s.payload());
                     check += local[floats - 1];
@@ -162,7 +163,7 @@ fn iceoryx_transfer(floats: usize, messages: usize, tag: &str) -> Result<f64> {
     ready_rx.recv().context("receiver thread")?;
     let svc = RunServices::open(&run, "tx")?;
     let service = open(&svc)?;
-    let publisher = service.publisher_builder().initial_max_slice_len(floats).backpressure_strategy(BackpressureStrategy::RetryUntilDelivered).create().map_err(|e| anyhow!("{e:?}"))?;
+    let publisher = service.publisher_builder().initial_max_slice_len(floats).backpressure_strategy(BackpressureStrategy::RetryUntilDelivered).create().map_err(ipc_error("transfer publisher"))?;
     while service.dynamic_config().number_of_subscribers() == 0 {
         std::thread::yield_now();
     }
@@ -170,9 +171,9 @@ fn iceoryx_transfer(floats: usize, messages: usize, tag: &str) -> Result<f64> {
     let t0 = Instant::now();
     let mut sent = 0;
     while sent < messages {
-        let sample = publisher.loan_slice_uninit(floats).map_err(|e| anyhow!("{e:?}"))?;
+        let sample = publisher.loan_slice_uninit(floats).map_err(ipc_error("transfer loan"))?;
         // Until the subscriber's connection is set up, a send reaches no one: send it again.
-        if sample.write_from_slice(&src).send().map_err(|e| anyhow!("{e:?}"))? > 0 {
+        if sample.write_from_slice(&src).send().map_err(ipc_error("transfer send"))? > 0 {
             sent += 1;
         }
     }
@@ -204,8 +205,7 @@ pub fn bench_pipeline(a: PipelineBenchArgs) -> Result<()> {
     let dir = tempfile::tempdir()?;
     let (data, ck, num_params) = artifacts(dir.path(), &env, &a.preset)?;
     let cfg = Checkpoint::load(&ck)?.config.model;
-    let t = cfg.window();
-    let chunk_floats = (t + 1) * cfg.obs_dim + t * cfg.act_dim;
+    let chunk_floats = cfg.chunk_floats();
     let mut rows = vec![];
     for &w in &a.workers {
         if !a.json {

@@ -6,6 +6,7 @@ use anyhow::{anyhow, bail, Result};
 use clap::{Args, Subcommand};
 use iceoryx2::prelude::PortFactory;
 use indicatif::{ProgressBar, ProgressStyle};
+use salt_shared::ipc::services::ipc_error;
 use salt_shared::ipc::{AttachRequest, ReplayStats, RunServices, ATTACH_OK, ATTACH_TOO_MANY_ENVS, MAX_WORKERS};
 use std::io::Write;
 use std::path::PathBuf;
@@ -188,11 +189,11 @@ pub fn attach_worker(a: AttachArgs) -> Result<()> {
     if a.workers == 0 || a.workers as usize > MAX_WORKERS {
         bail!("--workers must be 1 to {MAX_WORKERS}");
     }
-    let client = control.client_builder().create().map_err(|e| anyhow!("control client: {e:?}"))?;
-    let pending = client.send_copy(AttachRequest { workers: a.workers, envs_per_worker: a.envs }).map_err(|e| anyhow!("cannot ask the supervisor: {e:?}"))?;
+    let client = control.client_builder().create().map_err(ipc_error("control client"))?;
+    let pending = client.send_copy(AttachRequest { workers: a.workers, envs_per_worker: a.envs }).map_err(ipc_error("cannot ask the supervisor"))?;
     let t0 = Instant::now();
     while t0.elapsed() < Duration::from_secs(10) {
-        if let Some(resp) = pending.receive().map_err(|e| anyhow!("waiting for the supervisor: {e:?}"))? {
+        if let Some(resp) = pending.receive().map_err(ipc_error("waiting for the supervisor"))? {
             let r = *resp.payload();
             return match r.error {
                 ATTACH_OK => {
@@ -212,11 +213,11 @@ pub fn attach_worker(a: AttachArgs) -> Result<()> {
 pub fn read_stats(run: &str, wait: Duration) -> Result<Option<ReplayStats>> {
     let svc = RunServices::open(run, &format!("stats-{}", std::process::id()))?;
     let service = svc.stats()?;
-    let sub = service.subscriber_builder().create().map_err(|e| anyhow!("stats subscriber: {e:?}"))?;
+    let sub = service.subscriber_builder().create().map_err(ipc_error("stats subscriber"))?;
     let t0 = Instant::now();
     let mut latest = None;
     while t0.elapsed() < wait {
-        while let Some(s) = sub.receive().map_err(|e| anyhow!("receiving stats: {e:?}"))? {
+        while let Some(s) = sub.receive().map_err(ipc_error("receiving stats"))? {
             latest = Some(*s.payload());
         }
         if latest.is_some() {

@@ -111,9 +111,7 @@ pub fn palette(i: usize) -> RGBColor {
 /// Learning curves from `metrics.jsonl`: training and validation loss per epoch, and the policy
 /// log-likelihood, in two panels.
 pub fn learning_curve(jsonl: &Path, out: &Path) -> Result<()> {
-    let text = std::fs::read_to_string(jsonl).with_context(|| format!("cannot read {}", jsonl.display()))?;
-    let rows: Vec<serde_json::Value> = text.lines().filter(|l| !l.trim().is_empty()).map(serde_json::from_str).collect::<std::result::Result<_, _>>()
-        .with_context(|| format!("{}: malformed metrics line", jsonl.display()))?;
+    let rows = read_jsonl(jsonl, false)?;
     let series = |f: &dyn Fn(&serde_json::Value) -> Option<f64>| -> Vec<(f64, f64)> {
         rows.iter().filter_map(|r| Some((r["epoch"].as_f64()?, f(r)?))).collect()
     };
@@ -124,14 +122,28 @@ pub fn learning_curve(jsonl: &Path, out: &Path) -> Result<()> {
         ("negative ELBO per window", vec![("train", &train, BLUE), ("validation", &val, RED)], None),
         ("validation policy log-likelihood per window", vec![("log-likelihood", &pol, GREEN)], None),
     ];
-    draw_curves(&BitMapBackend::new(out, (1100, 450)).into_drawing_area(), &panels, "epoch").with_context(|| format!("cannot render {}", out.display()))
+    render_curves(out, &panels, "epoch")
+}
+
+/// One JSON object per non-empty line. `skip_malformed` for a file another process is still
+/// appending to, whose last line may be partial.
+fn read_jsonl(path: &Path, skip_malformed: bool) -> Result<Vec<serde_json::Value>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let lines = text.lines().filter(|l| !l.trim().is_empty());
+    if skip_malformed {
+        return Ok(lines.filter_map(|l| serde_json::from_str(l).ok()).collect());
+    }
+    lines.map(serde_json::from_str).collect::<std::result::Result<_, _>>().with_context(|| format!("{}: malformed line", path.display()))
+}
+
+fn render_curves(out: &Path, panels: &[Panel], x_desc: &str) -> Result<()> {
+    draw_curves(&BitMapBackend::new(out, (1100, 450)).into_drawing_area(), panels, x_desc).with_context(|| format!("cannot render {}", out.display()))
 }
 
 /// The online run's curve from `online_progress.jsonl`: success rate of recent episodes and the
 /// EM loss against online episodes.
 pub fn online_curve(jsonl: &Path, out: &Path) -> Result<()> {
-    let text = std::fs::read_to_string(jsonl).with_context(|| format!("cannot read {}", jsonl.display()))?;
-    let rows: Vec<serde_json::Value> = text.lines().filter(|l| !l.trim().is_empty()).filter_map(|l| serde_json::from_str(l).ok()).collect();
+    let rows = read_jsonl(jsonl, true)?;
     let series = |key: &str, scale: f64| -> Vec<(f64, f64)> { rows.iter().filter_map(|r| Some((r["episodes"].as_f64()?, r[key].as_f64()? * scale))).filter(|p| p.1.is_finite()).collect() };
     let success = series("recent_success_rate", 100.0);
     let loss = series("loss", 1.0);
@@ -142,7 +154,7 @@ pub fn online_curve(jsonl: &Path, out: &Path) -> Result<()> {
     if loss.len() >= 2 {
         panels.push(("negative ELBO per window (mixed batch)", vec![("loss", &loss, BLUE)], None));
     }
-    draw_curves(&BitMapBackend::new(out, (1100, 450)).into_drawing_area(), &panels, "online episodes").with_context(|| format!("cannot render {}", out.display()))
+    render_curves(out, &panels, "online episodes")
 }
 
 /// Title, named series, and a fixed y range (or `None` to fit the data).

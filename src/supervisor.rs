@@ -4,8 +4,8 @@
 //! it, attaches extra workers on request (`salt attach-worker`), and collects replay statistics
 //! and telemetry for the live display, `salt stats` and `salt bench pipeline`.
 
-use anyhow::{anyhow, bail, Context, Result};
-use salt_shared::ipc::services::{check_shm, shm_estimate_bytes};
+use anyhow::{bail, Context, Result};
+use salt_shared::ipc::services::{check_shm, ipc_error, shm_estimate_bytes};
 use salt_shared::ipc::{AttachResponse, ReplayStats, RunServices, Telemetry, ATTACH_OK, ATTACH_TOO_MANY_ENVS, ATTACH_TOO_MANY_WORKERS, MAX_ENVS_PER_WORKER, MAX_WORKERS, ROLE_PLANNER, ROLE_WORKER};
 use salt_shared::run::RunSection;
 use salt_shared::salt::SaltModel;
@@ -68,9 +68,6 @@ pub struct Supervisor {
     session: u64,
 }
 
-fn err<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> anyhow::Error {
-    move |e| anyhow!("{what}: {e:?}")
-}
 
 /// Everything that can be checked before a process starts: the run file and its sections, the
 /// checkpoint and dataset (and that they fit each other and the environment), worker limits and
@@ -90,14 +87,11 @@ pub fn check_run_file(path: &Path) -> Result<RunSection> {
     let setup = salt_learner::online::prepare(path, &SECTIONS)?;
     let env = salt_sim::EnvConfig::resolve(&run.env).with_context(|| format!("{src}: [run] env"))?;
     let m = &setup.ck.config.model;
-    if m.obs_dim != env.obs_dim() || m.act_dim != env.act_dim() {
-        bail!("{src}: checkpoint {} has {}-dim observations and {}-dim actions, environment '{}' has {} and {}", run.checkpoint.display(), m.obs_dim, m.act_dim, run.env, env.obs_dim(), env.act_dim());
-    }
+    env.check_model_dims(m.obs_dim, m.act_dim, &run.checkpoint.display().to_string()).with_context(|| src.clone())?;
     if !m.state_abstraction {
         bail!("{src}: checkpoint {} is the raw-state variant; online finetuning runs a SALT checkpoint", run.checkpoint.display());
     }
-    let t = m.window();
-    check_shm(shm_estimate_bytes(SaltModel::new(m).num_params(), (t + 1) * m.obs_dim + t * m.act_dim, m.state_dim + m.skill_dim + 2))?;
+    check_shm(shm_estimate_bytes(m, SaltModel::new(m).num_params()))?;
     Ok(run)
 }
 
@@ -115,9 +109,9 @@ impl Supervisor {
                 bail!("run '{}' is already up on this host (stop it, or pick another [run] name)", run.name);
             }
         }
-        let control_server = control.server_builder().create().map_err(err("control server"))?;
-        let stats_sub = svc.stats()?.subscriber_builder().create().map_err(err("stats subscriber"))?;
-        let telemetry_sub = svc.telemetry()?.subscriber_builder().create().map_err(err("telemetry subscriber"))?;
+        let control_server = control.server_builder().create().map_err(ipc_error("control server"))?;
+        let stats_sub = svc.stats()?.subscriber_builder().create().map_err(ipc_error("stats subscriber"))?;
+        let telemetry_sub = svc.telemetry()?.subscriber_builder().create().map_err(ipc_error("telemetry subscriber"))?;
         let dir = run.dir();
         std::fs::create_dir_all(dir.join("logs")).with_context(|| format!("cannot create {}", dir.join("logs").display()))?;
         let run_file = dir.join("run.toml");
@@ -226,7 +220,7 @@ impl Supervisor {
             self.restarts += 1;
             events.push(Event::Restarted { role: p.role.label(), incarnation, status: status.to_string() });
         }
-        while let Some(req) = self.control_server.receive().map_err(err("control requests"))? {
+        while let Some(req) = self.control_server.receive().map_err(ipc_error("control requests"))? {
             let r = *req.payload();
             let mut resp = AttachResponse::default();
             if self.next_worker as usize + r.workers as usize > MAX_WORKERS {
@@ -242,10 +236,10 @@ impl Supervisor {
             }
             let _ = req.send_copy(resp);
         }
-        while let Some(s) = self.stats_sub.receive().map_err(err("replay stats"))? {
+        while let Some(s) = self.stats_sub.receive().map_err(ipc_error("replay stats"))? {
             self.stats = Some(*s.payload());
         }
-        while let Some(t) = self.telemetry_sub.receive().map_err(err("telemetry"))? {
+        while let Some(t) = self.telemetry_sub.receive().map_err(ipc_error("telemetry"))? {
             let t = *t.payload();
             self.telemetry.insert((t.role, t.id), t);
         }

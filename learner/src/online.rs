@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use iceoryx2::port::update_connections::UpdateConnections;
 use rand::SeedableRng;
 use salt_shared::dataset::Dataset;
-use salt_shared::ipc::services::{check_shm, shm_estimate_bytes, CHUNK_BUFFER};
+use salt_shared::ipc::services::{check_shm, ipc_error, shm_estimate_bytes, CHUNK_BUFFER};
 use salt_shared::ipc::{unix_us, ChunkAck, ReplayStats, RunServices, WeightsHeader, MAX_WORKERS};
 use salt_shared::run::{run_section, section, RunSection};
 use salt_shared::salt::checkpoint::TrainState;
@@ -101,8 +101,7 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     let model = SaltModel::new(&mcfg);
     let n_params = model.num_params();
     let window = mcfg.window();
-    let chunk_floats = (window + 1) * mcfg.obs_dim + window * mcfg.act_dim;
-    check_shm(shm_estimate_bytes(n_params, chunk_floats, mcfg.state_dim + mcfg.skill_dim + 2))?;
+    check_shm(shm_estimate_bytes(&mcfg, n_params))?;
     let windows = Windows::cut(&ds, &mcfg, ck.config.train.window_stride, 0.0, run.seed, &run.dataset.display().to_string())?;
     let mut replay = Replay::open(&dir, cfg.replay_capacity)?;
     eprintln!(
@@ -116,13 +115,13 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
 
     let svc = RunServices::open(&run.name, &format!("learner-{incarnation}"))?;
     let chunk_service = svc.chunks()?;
-    let subscriber = chunk_service.subscriber_builder().buffer_size(CHUNK_BUFFER).create().map_err(|e| anyhow::anyhow!("chunk subscriber: {e:?}"))?;
+    let subscriber = chunk_service.subscriber_builder().buffer_size(CHUNK_BUFFER).create().map_err(ipc_error("chunk subscriber"))?;
     let chunk_event = svc.event("chunks")?;
-    let listener = chunk_event.listener_builder().create().map_err(|e| anyhow::anyhow!("chunk listener: {e:?}"))?;
-    let acks = svc.acks()?.publisher_builder().create().map_err(|e| anyhow::anyhow!("ack publisher: {e:?}"))?;
+    let listener = chunk_event.listener_builder().create().map_err(ipc_error("chunk listener"))?;
+    let acks = svc.acks()?.publisher_builder().create().map_err(ipc_error("ack publisher"))?;
     let weights_service = svc.weights()?;
-    let weights = weights_service.publisher_builder().initial_max_slice_len(n_params).max_loaned_samples(1).create().map_err(|e| anyhow::anyhow!("weights publisher: {e:?}"))?;
-    let stats_pub = svc.stats()?.publisher_builder().create().map_err(|e| anyhow::anyhow!("stats publisher: {e:?}"))?;
+    let weights = weights_service.publisher_builder().initial_max_slice_len(n_params).max_loaned_samples(1).create().map_err(ipc_error("weights publisher"))?;
+    let stats_pub = svc.stats()?.publisher_builder().create().map_err(ipc_error("stats publisher"))?;
 
     let mut trainer = Trainer::new(model, ck.params.clone(), cfg.threads, ck.config.train.seed ^ 0x0_1e4)?;
     trainer.step = ck.state.step;
@@ -139,10 +138,10 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     let publish = |params: &[f32], em_steps: u64, version: &mut u64, publish_us: &mut Vec<f32>| -> Result<()> {
         *version += 1;
         let t0 = Instant::now();
-        let mut sample = weights.loan_slice_uninit(params.len()).map_err(|e| anyhow::anyhow!("cannot loan a weights sample: {e:?}"))?;
+        let mut sample = weights.loan_slice_uninit(params.len()).map_err(ipc_error("cannot loan a weights sample"))?;
         *sample.user_header_mut() = WeightsHeader { version: *version, num_params: params.len() as u64, published_unix_us: unix_us(), em_steps };
         let sample = sample.write_from_slice(params);
-        sample.send().map_err(|e| anyhow::anyhow!("cannot publish weights: {e:?}"))?;
+        sample.send().map_err(ipc_error("cannot publish weights"))?;
         publish_us.push(t0.elapsed().as_secs_f32() * 1e6);
         std::fs::write(version_file(&dir), version.to_string()).with_context(|| format!("cannot write {}", version_file(&dir).display()))?;
         Ok(())
@@ -168,7 +167,7 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     let mut skipped_updates = 0u64;
     // Store, then acknowledge, every chunk waiting in the subscriber.
     let mut drain = |replay: &mut Replay, pending: &mut usize| -> Result<()> {
-        while let Some(sample) = subscriber.receive().map_err(|e| anyhow::anyhow!("receiving chunks: {e:?}"))? {
+        while let Some(sample) = subscriber.receive().map_err(ipc_error("receiving chunks"))? {
             let h = *sample.user_header();
             if h.len as usize != window || h.obs_dim as usize != mcfg.obs_dim || h.act_dim as usize != mcfg.act_dim || sample.payload().len() != h.payload_len() {
                 rejected += 1;

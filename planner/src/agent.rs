@@ -3,7 +3,7 @@
 
 use crate::cem::{optimise, shifted, CemConfig, CemWorkspace, Plan};
 use crate::rollout::{first_skills, SaltObjective};
-use anyhow::{bail, Result};
+use anyhow::Result;
 use salt_shared::nn::params::transposed_matrices;
 use salt_shared::salt::{Checkpoint, PolicyActor, SaltModel};
 use salt_sim::EnvConfig;
@@ -31,13 +31,7 @@ impl Agent {
     /// The checkpoint must have been trained for this environment's observation/action sizes.
     pub fn check_env(&self, env: &EnvConfig, checkpoint: &str) -> Result<()> {
         let m = &self.ck.config.model;
-        if m.obs_dim != env.obs_dim() || m.act_dim != env.act_dim() {
-            bail!(
-                "checkpoint {checkpoint}: trained for observations of {} and actions of {} dims, but '{}' has {} and {}",
-                m.obs_dim, m.act_dim, env.name, env.obs_dim(), env.act_dim()
-            );
-        }
-        Ok(())
+        env.check_model_dims(m.obs_dim, m.act_dim, checkpoint)
     }
 
     pub fn params(&self) -> &[f32] {

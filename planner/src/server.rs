@@ -4,8 +4,8 @@
 
 use crate::agent::Agent;
 use crate::cem::CemConfig;
-use anyhow::{anyhow, bail, Result};
-use salt_shared::ipc::services::response_event_name;
+use anyhow::{bail, Result};
+use salt_shared::ipc::services::{ipc_error, receive_weights, response_event_name};
 use salt_shared::ipc::{RunServices, SkillResponseHeader, Telemetry, ROLE_PLANNER};
 use salt_shared::run::{run_section, section};
 use salt_shared::salt::Checkpoint;
@@ -59,14 +59,14 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
 
     let svc = RunServices::open(&run.name, &format!("planner-{incarnation}"))?;
     let skill = svc.skill()?;
-    let server = skill.server_builder().initial_max_slice_len(zd).create().map_err(|e| anyhow!("skill server: {e:?}"))?;
+    let server = skill.server_builder().initial_max_slice_len(zd).create().map_err(ipc_error("skill server"))?;
     let requests_event = svc.event("skill-requests")?;
-    let listener = requests_event.listener_builder().create().map_err(|e| anyhow!("request listener: {e:?}"))?;
+    let listener = requests_event.listener_builder().create().map_err(ipc_error("request listener"))?;
     // One wake-up service per worker, so a response wakes only the worker it is for.
     let mut notifiers = std::collections::HashMap::new();
     let weights_service = svc.weights()?;
-    let weights = weights_service.subscriber_builder().create().map_err(|e| anyhow!("weights subscriber: {e:?}"))?;
-    let telemetry = svc.telemetry()?.publisher_builder().create().map_err(|e| anyhow!("telemetry publisher: {e:?}"))?;
+    let weights = weights_service.subscriber_builder().create().map_err(ipc_error("weights subscriber"))?;
+    let telemetry = svc.telemetry()?.publisher_builder().create().map_err(ipc_error("telemetry publisher"))?;
     eprintln!("planner[{incarnation}]: serving run '{}' ({} CEM iterations, population {}, horizon {})", run.name, cem.iterations, cem.population, cem.horizon);
 
     let mut tel = Telemetry { role: ROLE_PLANNER, id: incarnation, pid: std::process::id(), ..Default::default() };
@@ -75,17 +75,12 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     let mut batch = Vec::new();
     while !stop.load(Ordering::Relaxed) {
         let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
-        // The subscriber buffers one sample, the newest; copied out so it is released at once.
-        if let Some(sample) = weights.receive().map_err(|e| anyhow!("receiving weights: {e:?}"))? {
-            if sample.payload().len() == agent.params().len() {
-                agent.set_params(sample.payload());
-                tel.weights_version = sample.user_header().version;
-            } else {
-                eprintln!("planner: ignored weights of {} parameters (the model has {})", sample.payload().len(), agent.params().len());
-            }
+        // Newest weights, if the learner published since the last look.
+        if let Some(v) = receive_weights(&weights, agent.params().len(), "planner", |w| agent.set_params(w))? {
+            tel.weights_version = v;
         }
         while batch.len() < cfg.max_batch {
-            match server.receive().map_err(|e| anyhow!("receiving skill requests: {e:?}"))? {
+            match server.receive().map_err(ipc_error("receiving skill requests"))? {
                 Some(req) if req.payload().len() == sd + 2 => batch.push(req),
                 Some(req) => eprintln!("planner: dropped a request of {} floats from worker {} (expected {})", req.payload().len(), req.user_header().worker, sd + 2),
                 None => break,
@@ -119,7 +114,7 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
             for worker in answered {
                 if let std::collections::hash_map::Entry::Vacant(slot) = notifiers.entry(worker) {
                     let service = svc.event(&response_event_name(worker))?;
-                    slot.insert((service.notifier_builder().create().map_err(|e| anyhow!("response notifier: {e:?}"))?, service));
+                    slot.insert((service.notifier_builder().create().map_err(ipc_error("response notifier"))?, service));
                 }
                 let _ = notifiers[&worker].0.notify();
             }

@@ -176,6 +176,19 @@ impl EnvConfig {
             Robot::Point => 2,
         }
     }
+
+    /// A model trained for `obs_dim`/`act_dim` (from `checkpoint`) must fit this environment.
+    pub fn check_model_dims(&self, obs_dim: usize, act_dim: usize, checkpoint: &str) -> Result<()> {
+        if obs_dim != self.obs_dim() || act_dim != self.act_dim() {
+            bail!(
+                "checkpoint {checkpoint}: trained for observations of {obs_dim} and actions of {act_dim} dims, but '{}' has {} and {}",
+                self.name,
+                self.obs_dim(),
+                self.act_dim()
+            );
+        }
+        Ok(())
+    }
 }
 
 /// Where each part of the observation and action lives in the MuJoCo arrays (resolved by name,

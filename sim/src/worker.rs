@@ -5,7 +5,8 @@
 //! trajectory as overlapping K*H-step chunks, keeping each until the learner acknowledges it.
 
 use crate::{EnvConfig, EnvModel, MazeEnv};
-use anyhow::{anyhow, bail, Result};
+use anyhow::{bail, Result};
+use salt_shared::ipc::services::{ipc_error, receive_weights};
 use salt_shared::ipc::{ChunkHeader, RunServices, SkillRequestHeader, Telemetry, MAX_ENVS_PER_WORKER, ROLE_WORKER};
 use salt_shared::nn::params::transposed_matrices;
 use salt_shared::run::{run_section, section};
@@ -63,9 +64,7 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
     let env_model = EnvModel::new(EnvConfig::resolve(&run.env)?)?;
     let model = SaltModel::new(&ck.config.model);
     let c = model.cfg.clone();
-    if c.obs_dim != env_model.obs_dim() || c.act_dim != env_model.act_dim() {
-        bail!("checkpoint {}: trained for {}-dim observations and {}-dim actions, '{}' has {} and {}", run.checkpoint.display(), c.obs_dim, c.act_dim, run.env, env_model.obs_dim(), env_model.act_dim());
-    }
+    env_model.config.check_model_dims(c.obs_dim, c.act_dim, &run.checkpoint.display().to_string())?;
     if model.state_encoder.is_none() {
         bail!("checkpoint {}: the raw-state variant has no state encoder to filter with; online finetuning needs a SALT checkpoint", run.checkpoint.display());
     }
@@ -75,26 +74,26 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
     if steps < window {
         bail!("{}: [worker] episode_steps {steps} is shorter than one K*H = {window} step chunk", run_file.display());
     }
-    let chunk_floats = (window + 1) * o + window * a;
+    let chunk_floats = c.chunk_floats();
     let mut params = ck.params.clone();
     let mut params_t = transposed_matrices(&model.layout, &params);
     let norm = ck.norm.clone();
 
     let svc = RunServices::open(&run.name, &format!("worker-{worker}-{incarnation}"))?;
     let skill = svc.skill()?;
-    let client = skill.client_builder().initial_max_slice_len(sd + 2).max_active_requests(MAX_ENVS_PER_WORKER).create().map_err(|e| anyhow!("skill client: {e:?}"))?;
+    let client = skill.client_builder().initial_max_slice_len(sd + 2).max_active_requests(MAX_ENVS_PER_WORKER).create().map_err(ipc_error("skill client"))?;
     let req_event = svc.event("skill-requests")?;
-    let req_notifier = req_event.notifier_builder().create().map_err(|e| anyhow!("request notifier: {e:?}"))?;
+    let req_notifier = req_event.notifier_builder().create().map_err(ipc_error("request notifier"))?;
     let resp_event = svc.event(&salt_shared::ipc::services::response_event_name(worker))?;
-    let resp_listener = resp_event.listener_builder().create().map_err(|e| anyhow!("response listener: {e:?}"))?;
+    let resp_listener = resp_event.listener_builder().create().map_err(ipc_error("response listener"))?;
     let chunk_service = svc.chunks()?;
-    let chunks = chunk_service.publisher_builder().initial_max_slice_len(chunk_floats).create().map_err(|e| anyhow!("chunk publisher: {e:?}"))?;
+    let chunks = chunk_service.publisher_builder().initial_max_slice_len(chunk_floats).create().map_err(ipc_error("chunk publisher"))?;
     let chunk_event = svc.event("chunks")?;
-    let chunk_notifier = chunk_event.notifier_builder().create().map_err(|e| anyhow!("chunk notifier: {e:?}"))?;
-    let acks = svc.acks()?.subscriber_builder().create().map_err(|e| anyhow!("ack subscriber: {e:?}"))?;
+    let chunk_notifier = chunk_event.notifier_builder().create().map_err(ipc_error("chunk notifier"))?;
+    let acks = svc.acks()?.subscriber_builder().create().map_err(ipc_error("ack subscriber"))?;
     let weights_service = svc.weights()?;
-    let weights = weights_service.subscriber_builder().create().map_err(|e| anyhow!("weights subscriber: {e:?}"))?;
-    let telemetry = svc.telemetry()?.publisher_builder().create().map_err(|e| anyhow!("telemetry publisher: {e:?}"))?;
+    let weights = weights_service.subscriber_builder().create().map_err(ipc_error("weights subscriber"))?;
+    let telemetry = svc.telemetry()?.publisher_builder().create().map_err(ipc_error("telemetry publisher"))?;
     eprintln!("worker {worker}[{incarnation}]: {envs} x {} for run '{}', {steps}-step episodes", run.env, run.name);
 
     let mut envs_v: Vec<MazeEnv> = (0..envs).map(|_| MazeEnv::new(env_model.clone())).collect();
@@ -135,15 +134,8 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
             timed(&mut tel.policy_us, || filter.observe(&model, &params, &obs_norm, &prev));
             if t % hh == 0 {
                 // New weights are picked up at decision points, so a skill and its policy match.
-                let fresh = timed(&mut tel.ipc_us, || -> Result<Option<u64>> {
-                    let Some(sample) = weights.receive().map_err(|e| anyhow!("receiving weights: {e:?}"))? else { return Ok(None) };
-                    if sample.payload().len() != params.len() {
-                        eprintln!("worker {worker}: ignored weights of {} parameters (the model has {})", sample.payload().len(), params.len());
-                        return Ok(None);
-                    }
-                    params.copy_from_slice(sample.payload());
-                    Ok(Some(sample.user_header().version))
-                })?;
+                let n_params = params.len();
+                let fresh = timed(&mut tel.ipc_us, || receive_weights(&weights, n_params, &format!("worker {worker}"), |w| params.copy_from_slice(w)))?;
                 if let Some(v) = fresh {
                     params_t = transposed_matrices(&model.layout, &params);
                     tel.weights_version = v;
@@ -158,15 +150,15 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
                     let mut pending = Vec::with_capacity(todo.len());
                     for &e in &todo {
                         let sent = timed(&mut tel.ipc_us, || -> Result<_> {
-                            let mut req = client.loan_slice_uninit(sd + 2).map_err(|e| anyhow!("cannot loan a skill request: {e:?}"))?;
+                            let mut req = client.loan_slice_uninit(sd + 2).map_err(ipc_error("cannot loan a skill request"))?;
                             *req.user_header_mut() = SkillRequestHeader { worker, env_slot: e as u32, seed: run.seed ^ ((worker as u64) << 48) ^ (episode << 20) ^ ((t as u64) << 4) ^ e as u64 };
                             let req = req.write_from_fn(|i| if i < sd { state[e * sd + i] } else { goals_norm[e * 2 + i - sd] });
-                            req.send().map_err(|e| anyhow!("cannot send a skill request: {e:?}"))
+                            req.send().map_err(ipc_error("cannot send a skill request"))
                         })?;
                         pending.push((e, sent));
                     }
                     tel.requests += todo.len() as u64;
-                    timed(&mut tel.ipc_us, || req_notifier.notify()).map_err(|e| anyhow!("notify planner: {e:?}"))?;
+                    timed(&mut tel.ipc_us, || req_notifier.notify()).map_err(ipc_error("notify planner"))?;
                     let asked = Instant::now();
                     let mut missing = Vec::new();
                     // Planning takes milliseconds: wait for the planner's signal before polling.
@@ -174,7 +166,7 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
                     for (e, p) in pending {
                         loop {
                             let got = timed(&mut tel.ipc_us, || -> Result<bool> {
-                                match p.receive().map_err(|e| anyhow!("receiving a skill: {e:?}"))? {
+                                match p.receive().map_err(ipc_error("receiving a skill"))? {
                                     Some(resp) if resp.payload().len() == zd => {
                                         skills[e * zd..(e + 1) * zd].copy_from_slice(resp.payload());
                                         planner_version = resp.user_header().weights_version;
@@ -251,7 +243,7 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
                 unacked.insert(header.seq, Unacked { header, data, sent: Instant::now() });
             }
         }
-        timed(&mut tel.ipc_us, || chunk_notifier.notify()).map_err(|e| anyhow!("notify learner: {e:?}"))?;
+        timed(&mut tel.ipc_us, || chunk_notifier.notify()).map_err(ipc_error("notify learner"))?;
         tel.episodes += envs as u64;
         episode += 1;
         settle_acks(&acks, &chunks, &chunk_notifier, &mut unacked, worker, incarnation, &cfg, &mut tel)?;
@@ -274,9 +266,9 @@ type Notifier = iceoryx2::port::notifier::Notifier<salt_shared::ipc::Svc>;
 
 /// One chunk, copied once from the worker's trajectory into the loaned sample.
 fn publish_chunk(chunks: &ChunkPublisher, header: &ChunkHeader, data: &[f32]) -> Result<()> {
-    let mut sample = chunks.loan_slice_uninit(data.len()).map_err(|e| anyhow!("cannot loan a chunk sample: {e:?}"))?;
+    let mut sample = chunks.loan_slice_uninit(data.len()).map_err(ipc_error("cannot loan a chunk sample"))?;
     *sample.user_header_mut() = *header;
-    sample.write_from_slice(data).send().map_err(|e| anyhow!("cannot publish a chunk: {e:?}"))?;
+    sample.write_from_slice(data).send().map_err(ipc_error("cannot publish a chunk"))?;
     Ok(())
 }
 
@@ -284,7 +276,7 @@ fn publish_chunk(chunks: &ChunkPublisher, header: &ChunkHeader, data: &[f32]) ->
 #[allow(clippy::too_many_arguments)]
 fn settle_acks(acks: &AckSubscriber, chunks: &ChunkPublisher, notifier: &Notifier, unacked: &mut BTreeMap<u64, Unacked>, worker: u32, incarnation: u32, cfg: &WorkerSection, tel: &mut Telemetry) -> Result<()> {
     let t0 = Instant::now();
-    while let Some(ack) = acks.receive().map_err(|e| anyhow!("receiving acks: {e:?}"))? {
+    while let Some(ack) = acks.receive().map_err(ipc_error("receiving acks"))? {
         if ack.worker == worker && ack.incarnation == incarnation {
             unacked.remove(&ack.seq);
         }

@@ -4,6 +4,7 @@
 //! subscriber can never stall a publisher, and lost chunks are resent until acknowledged.
 
 use super::messages::*;
+use crate::salt::ModelConfig;
 use anyhow::{anyhow, bail, Result};
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
@@ -34,7 +35,8 @@ pub fn check_run_name(run: &str) -> Result<()> {
     Ok(())
 }
 
-fn err<E: std::fmt::Debug>(what: String) -> impl FnOnce(E) -> anyhow::Error {
+/// iceoryx2's errors are enums without messages: `map_err(ipc_error("what failed"))`.
+pub fn ipc_error<E: std::fmt::Debug>(what: impl std::fmt::Display) -> impl FnOnce(E) -> anyhow::Error {
     move |e| anyhow!("{what}: {e:?}")
 }
 
@@ -51,18 +53,18 @@ impl RunServices {
         // iceoryx2 warns on stderr that it found no config file and uses its defaults: we set
         // every limit where services are created, so the defaults are what we want.
         set_log_level(LogLevel::Error);
-        let name: NodeName = format!("salt-{run}-{role}").as_str().try_into().map_err(err(format!("node name for {role}")))?;
+        let name: NodeName = format!("salt-{run}-{role}").as_str().try_into().map_err(ipc_error(format!("node name for {role}")))?;
         // Signals are ours to handle (the supervisor forwards them; workers flush on SIGTERM).
         let node = NodeBuilder::new()
             .name(&name)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Svc>()
-            .map_err(err(format!("cannot create the iceoryx2 node for {role} of run '{run}'")))?;
+            .map_err(ipc_error(format!("cannot create the iceoryx2 node for {role} of run '{run}'")))?;
         Ok(RunServices { node, run: run.to_string() })
     }
 
     fn name(&self, service: &str) -> Result<ServiceName> {
-        format!("salt/{}/{service}", self.run).as_str().try_into().map_err(err(format!("service name {service}")))
+        format!("salt/{}/{service}", self.run).as_str().try_into().map_err(ipc_error(format!("service name {service}")))
     }
 
     fn what(&self, service: &str) -> String {
@@ -83,7 +85,7 @@ impl RunServices {
             .max_response_buffer_size(2)
             .enable_safe_overflow_for_responses(true)
             .open_or_create()
-            .map_err(err(self.what("skill")))
+            .map_err(ipc_error(self.what("skill")))
     }
 
     pub fn chunks(&self) -> Result<ChunkService> {
@@ -99,7 +101,7 @@ impl RunServices {
             .history_size(0)
             .enable_safe_overflow(true)
             .open_or_create()
-            .map_err(err(self.what("chunks")))
+            .map_err(ipc_error(self.what("chunks")))
     }
 
     pub fn acks(&self) -> Result<AckService> {
@@ -113,7 +115,7 @@ impl RunServices {
             .history_size(0)
             .enable_safe_overflow(true)
             .open_or_create()
-            .map_err(err(self.what("acks")))
+            .map_err(ipc_error(self.what("acks")))
     }
 
     /// The latest weights stay in the service (history 1): a process that starts or restarts
@@ -131,7 +133,7 @@ impl RunServices {
             .history_size(1)
             .enable_safe_overflow(true)
             .open_or_create()
-            .map_err(err(self.what("weights")))
+            .map_err(ipc_error(self.what("weights")))
     }
 
     pub fn stats(&self) -> Result<StatsService> {
@@ -145,7 +147,7 @@ impl RunServices {
             .history_size(1)
             .enable_safe_overflow(true)
             .open_or_create()
-            .map_err(err(self.what("replay-stats")))
+            .map_err(ipc_error(self.what("replay-stats")))
     }
 
     pub fn telemetry(&self) -> Result<TelemetryService> {
@@ -159,7 +161,7 @@ impl RunServices {
             .history_size(0)
             .enable_safe_overflow(true)
             .open_or_create()
-            .map_err(err(self.what("telemetry")))
+            .map_err(ipc_error(self.what("telemetry")))
     }
 
     pub fn control(&self) -> Result<ControlService> {
@@ -170,7 +172,7 @@ impl RunServices {
             .max_servers(2)
             .max_nodes(NODES)
             .open_or_create()
-            .map_err(err(self.what("control")))
+            .map_err(ipc_error(self.what("control")))
     }
 
     /// Wake-up events, so that idle processes block: `skill-requests` (workers -> planner),
@@ -184,13 +186,28 @@ impl RunServices {
             .max_nodes(NODES)
             .event_id_max_value(MAX_WORKERS + 1)
             .open_or_create()
-            .map_err(err(self.what(which)))
+            .map_err(ipc_error(self.what(which)))
     }
 
     /// Remove what dead processes left in shared memory; returns how many nodes were cleaned.
     pub fn clean_dead_nodes(&self) -> u64 {
         self.node.try_cleanup_dead_nodes().cleanups
     }
+}
+
+pub type WeightsSubscriber = iceoryx2::port::subscriber::Subscriber<Svc, [f32], WeightsHeader>;
+
+/// Take the newest published weights if any arrived (the subscriber buffers one): `apply` gets the
+/// parameters while the sample is held, and the version is returned. Weights of another size
+/// than `expected` are reported and ignored.
+pub fn receive_weights(sub: &WeightsSubscriber, expected: usize, who: &str, apply: impl FnOnce(&[f32])) -> Result<Option<u64>> {
+    let Some(sample) = sub.receive().map_err(ipc_error("receiving weights"))? else { return Ok(None) };
+    if sample.payload().len() != expected {
+        eprintln!("{who}: ignored weights of {} parameters (the model has {expected})", sample.payload().len());
+        return Ok(None);
+    }
+    apply(sample.payload());
+    Ok(Some(sample.user_header().version))
 }
 
 /// The wake-up event of one worker's skill responses.
@@ -209,8 +226,9 @@ pub fn shm_free_bytes() -> Result<u64> {
     Ok(st.f_bavail as u64 * st.f_frsize as u64)
 }
 
-/// An upper estimate of the shared memory a run with these sizes preallocates.
-pub fn shm_estimate_bytes(num_params: usize, chunk_floats: usize, request_floats: usize) -> u64 {
+/// An upper estimate of the shared memory a run of this model (`num_params` parameters) preallocates.
+pub fn shm_estimate_bytes(cfg: &ModelConfig, num_params: usize) -> u64 {
+    let (chunk_floats, request_floats) = (cfg.chunk_floats(), cfg.state_dim + cfg.goal_dim + cfg.skill_dim);
     let f = 4u64;
     // Weights: the publisher preallocates a sample per subscriber buffer slot and borrow, plus history.
     let weights = (2 * PORTS as u64 + 2) * num_params as u64 * f * 2;
@@ -241,7 +259,9 @@ mod tests {
         let e = check_shm(u64::MAX / 2).unwrap_err().to_string();
         assert!(e.contains("/dev/shm") && e.contains("MiB"), "{e}");
         assert!(check_shm(1).is_ok());
-        assert!(shm_estimate_bytes(1_000_000, 2000, 300) > 8_000_000);
+        let mut cfg = crate::salt::SaltConfig::preset("small").unwrap().model;
+        (cfg.obs_dim, cfg.act_dim) = (29, 8);
+        assert!(shm_estimate_bytes(&cfg, 1_000_000) > 8_000_000);
     }
 
     #[test]

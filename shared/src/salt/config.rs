@@ -176,4 +176,10 @@ impl ModelConfig {
     pub fn window(&self) -> usize {
         self.segments * self.segment_len
     }
+
+    /// Floats of one trajectory chunk: `window + 1` observations and `window` actions.
+    pub fn chunk_floats(&self) -> usize {
+        let t = self.window();
+        (t + 1) * self.obs_dim + t * self.act_dim
+    }
 }

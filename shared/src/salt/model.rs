@@ -73,6 +73,21 @@ fn net(layout: &mut ParamLayout, name: &str, inp: usize, hidden: usize, out: usi
     Net { block: layout.end_block(), mlp }
 }
 
+/// The segment decoder's rows, shared by its forward and backward: for segment k, step j and
+/// window b, `f(row, alpha, i0, i1)` with row `(k*H + j)*B + b` of the interpolated input
+/// `(1 - alpha) S_k + alpha S_{k+1}`, alpha = (j+1)/H, and `i0`, `i1` the rows of S_k (also of
+/// z_k) and S_{k+1} in the segment-major `[K+1][B]` state buffer.
+fn for_each_interpolated_row(k: usize, hh: usize, b: usize, mut f: impl FnMut(usize, f32, usize, usize)) {
+    for ki in 0..k {
+        for j in 0..hh {
+            let alpha = (j + 1) as f32 / hh as f32;
+            for bi in 0..b {
+                f((ki * hh + j) * b + bi, alpha, ki * b + bi, (ki + 1) * b + bi);
+            }
+        }
+    }
+}
+
 impl SaltModel {
     pub fn new(cfg: &ModelConfig) -> Self {
         let c = cfg.clone();
@@ -366,19 +381,13 @@ impl SaltModel {
         let nd = k * hh * b;
         let dw = sd + zd;
         ensure(&mut w.dec_in, nd * dw);
-        for ki in 0..k {
-            for j in 0..hh {
-                let alpha = (j + 1) as f32 / hh as f32;
-                for bi in 0..b {
-                    let r = (ki * hh + j) * b + bi;
-                    let (s0, s1) = ((ki * b + bi) * sd, ((ki + 1) * b + bi) * sd);
-                    for d in 0..sd {
-                        w.dec_in[r * dw + d] = w.s[s0 + d] + alpha * (w.s[s1 + d] - w.s[s0 + d]);
-                    }
-                    w.dec_in[r * dw + sd..(r + 1) * dw].copy_from_slice(&w.z[(ki * b + bi) * zd..(ki * b + bi + 1) * zd]);
-                }
+        for_each_interpolated_row(k, hh, b, |r, alpha, i0, i1| {
+            let (s0, s1) = (i0 * sd, i1 * sd);
+            for d in 0..sd {
+                w.dec_in[r * dw + d] = w.s[s0 + d] + alpha * (w.s[s1 + d] - w.s[s0 + d]);
             }
-        }
+            w.dec_in[r * dw + sd..(r + 1) * dw].copy_from_slice(&w.z[i0 * zd..(i0 + 1) * zd]);
+        });
         self.segment_decoder.mlp.forward(pdec, &w.dec_in, nd, &mut w.decoder);
         self.obs_decoder.mlp.forward(pobs, &w.s[..b * sd], b, &mut w.obs_dec);
         let scw = sd + zd + gd;
@@ -451,21 +460,15 @@ impl SaltModel {
             self.segment_decoder.mlp.backward(pdec, gdec, &mut w.decoder, &dm, &mut ds, full.then_some((&mut din, false)));
             // The inputs' gradients feed the encoders: only the E-step needs them.
             if full {
-                for ki in 0..k {
-                    for j in 0..hh {
-                        let alpha = (j + 1) as f32 / hh as f32;
-                        for bi in 0..b {
-                            let r = (ki * hh + j) * b + bi;
-                            let (s0, s1) = ((ki * b + bi) * sd, ((ki + 1) * b + bi) * sd);
-                            for d in 0..sd {
-                                let g = din[r * dw + d];
-                                w.d_s[s0 + d] += (1.0 - alpha) * g;
-                                w.d_s[s1 + d] += alpha * g;
-                            }
-                            add_to(&mut w.d_z[(ki * b + bi) * zd..(ki * b + bi + 1) * zd], &din[r * dw + sd..(r + 1) * dw]);
-                        }
+                for_each_interpolated_row(k, hh, b, |r, alpha, i0, i1| {
+                    let (s0, s1) = (i0 * sd, i1 * sd);
+                    for d in 0..sd {
+                        let g = din[r * dw + d];
+                        w.d_s[s0 + d] += (1.0 - alpha) * g;
+                        w.d_s[s1 + d] += alpha * g;
                     }
-                }
+                    add_to(&mut w.d_z[i0 * zd..(i0 + 1) * zd], &din[r * dw + sd..(r + 1) * dw]);
+                });
             }
         }
         // Observation decoder: log p(o_0 | S_0).
