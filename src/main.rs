@@ -5,6 +5,7 @@ mod bench_pipeline;
 mod cli_dataset;
 mod cli_demo;
 mod cli_eval;
+mod cli_inspect;
 mod cli_learn;
 mod cli_pipeline;
 mod cli_sim;
@@ -36,6 +37,8 @@ enum Command {
     Train(cli_learn::TrainArgs),
     /// Train the behaviour-cloning baseline (an MLP policy on the same data).
     TrainBc(cli_learn::BcArgs),
+    /// What a checkpoint knows: position in its abstract states, score-model accuracy on posterior and imagined states.
+    Inspect(cli_inspect::InspectArgs),
     /// Evaluate a checkpoint with MPC (CEM planning) and the low-level-policy baseline.
     Eval(cli_eval::EvalArgs),
     /// Benchmarks.
@@ -64,6 +67,7 @@ fn main() -> ExitCode {
         Command::Train(a) => cli_learn::train_cmd(a),
         Command::TrainBc(a) => cli_learn::train_bc_cmd(a),
         Command::Eval(a) => cli_eval::eval_cmd(a),
+        Command::Inspect(a) => cli_inspect::inspect_cmd(a),
         Command::Bench(c) => cli_sim::bench(c),
         Command::Controller(c) => cli_sim::controller(c),
         Command::Up(a) => cli_pipeline::up(a),

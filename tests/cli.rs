@@ -98,3 +98,26 @@ fn shipped_config_files_parse() {
     }
     assert!(n >= 2);
 }
+
+#[test]
+fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
+    let (ok, _, err) = salt(&["dataset", "generate", "--env", "pointmaze-medium", "--episodes", "6", "--workers", "2", "--out", &p("pm.hdf5")]);
+    assert!(ok, "{err}");
+    let (ok, _, err) = salt(&["train", "--config", "tiny", "--dataset", &p("pm.hdf5"), "--out", &p("train"), "--epochs", "1", "--steps-per-epoch", "10", "--val-batches", "1"]);
+    assert!(ok, "{err}");
+    let ck = p("train/checkpoint.safetensors");
+    let (ok, out, err) = salt(&["inspect", "--checkpoint", &ck, "--dataset", &p("pm.hdf5"), "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["position_r2"].as_array().unwrap().len(), 5, "K + 1 boundaries: {out}");
+    assert!(v["windows"].as_u64().unwrap() >= 8);
+    for k in ["score_r2_posterior", "score_r2_imagined", "score_mae_imagined_m"] {
+        assert!(v[k].as_f64().is_some(), "missing {k} in {out}");
+    }
+    let (ok, _, err) = salt(&["dataset", "generate", "--env", "antmaze-umaze", "--episodes", "1", "--out", &p("am.hdf5")]);
+    assert!(ok, "{err}");
+    let (ok, _, err) = salt(&["inspect", "--checkpoint", &ck, "--dataset", &p("am.hdf5")]);
+    assert!(!ok && err.contains("am.hdf5") && err.contains("29/8"), "{err}");
+}

@@ -4,7 +4,7 @@
 use crate::cem::{optimise, shifted, CemConfig, CemWorkspace, Plan};
 use crate::rollout::{first_skills, SaltObjective};
 use anyhow::Result;
-use salt_shared::nn::params::transposed_matrices;
+use salt_shared::nn::params::packed_matrices;
 use salt_shared::salt::{Checkpoint, PolicyActor, SaltModel};
 use salt_sim::EnvConfig;
 
@@ -24,7 +24,7 @@ impl Agent {
         let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
         let model = SaltModel::new(&ck.config.model);
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
-        let params_t = transposed_matrices(&model.layout, &ck.params);
+        let params_t = packed_matrices(&model.layout, &ck.params);
         Ok(Agent { model, ck, params_t, pool, cem_ws: CemWorkspace::default(), actor: PolicyActor::default(), skills_flat: Vec::new() })
     }
 
@@ -53,14 +53,14 @@ impl Agent {
     pub fn act(&mut self, obs_norm: &[f32], skills: &[Vec<f32>], actions: &mut [f32]) {
         self.skills_flat.clear();
         skills.iter().for_each(|z| self.skills_flat.extend_from_slice(z));
-        self.actor.act(&self.model, &self.ck.params, Some(&self.params_t), obs_norm, &self.skills_flat, actions);
+        self.actor.act(&self.model, &self.ck.params, &self.params_t, obs_norm, &self.skills_flat, actions);
     }
 
     /// Replace the weights (published by the learner online); same layout as the checkpoint's.
     pub fn set_params(&mut self, params: &[f32]) {
         assert_eq!(params.len(), self.ck.params.len(), "weights of another layout");
         self.ck.params.copy_from_slice(params);
-        self.params_t = transposed_matrices(&self.model.layout, &self.ck.params);
+        self.params_t = packed_matrices(&self.model.layout, &self.ck.params);
     }
 
     /// Skills sampled from the prior p(z | S) (the low-level-policy baseline).

@@ -63,15 +63,25 @@ pub fn top_k(scores: &[f32], k: usize, idx: &mut Vec<usize>) {
     idx.truncate(k);
 }
 
-/// Refit mean and std (per coordinate) to the elites; std floored at `min_std`.
+/// Refit mean and std (per coordinate) to the elites; std floored at `min_std`. Reads contiguous
+/// pieces of the elite rows (a per-coordinate loop strides across rows), in parallel over
+/// coordinate chunks.
 pub fn refit(cands: &[f32], width: usize, elites: &[usize], min_std: f32, mean: &mut [f32], std: &mut [f32]) {
+    const CHUNK: usize = 512;
     let n = elites.len() as f32;
-    for d in 0..width {
-        let m = elites.iter().map(|&e| cands[e * width + d]).sum::<f32>() / n;
-        let v = elites.iter().map(|&e| (cands[e * width + d] - m).powi(2)).sum::<f32>() / n;
-        mean[d] = m;
-        std[d] = v.sqrt().max(min_std);
-    }
+    mean[..width].par_chunks_mut(CHUNK).zip(std[..width].par_chunks_mut(CHUNK)).enumerate().for_each(|(ci, (m, s))| {
+        let d0 = ci * CHUNK;
+        m.fill(0.0);
+        for &e in elites {
+            m.iter_mut().zip(&cands[e * width + d0..]).for_each(|(a, x)| *a += x);
+        }
+        m.iter_mut().for_each(|a| *a /= n);
+        s.fill(0.0);
+        for &e in elites {
+            s.iter_mut().zip(m.iter()).zip(&cands[e * width + d0..]).for_each(|((v, mu), x)| *v += (x - mu) * (x - mu));
+        }
+        s.iter_mut().for_each(|v| *v = (*v / n).sqrt().max(min_std));
+    });
 }
 
 /// Preallocated buffers of the optimiser.

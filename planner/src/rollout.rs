@@ -11,9 +11,9 @@ use salt_shared::salt::SaltModel;
 #[derive(Default)]
 struct ChunkWs {
     s: Vec<f32>,
-    z: Vec<f32>,
     prior: GaussianMlpCache,
-    sz: Vec<f32>,
+    /// Rows `[S | z | goal]`: the score model's input, whose first `S + z` columns the dynamics
+    /// reads in place (stride `S + z + goal`).
     szg: Vec<f32>,
     dynamics: GaussianMlpCache,
     score: GaussianMlpCache,
@@ -22,7 +22,7 @@ struct ChunkWs {
 pub struct SaltObjective<'a> {
     pub model: &'a SaltModel,
     pub params: &'a [f32],
-    /// The same parameters with every matrix transposed (`params::transposed_matrices`).
+    /// The same parameters with every matrix packed (`params::packed_matrices`).
     pub params_t: &'a [f32],
     /// Start states `[problems][state]` and normalised goals `[problems][goal]`.
     pub s0: Vec<f32>,
@@ -57,32 +57,30 @@ fn rollout(model: &SaltModel, params: &[f32], params_t: &[f32], s0: &[f32], goal
         w.s[r * sd..(r + 1) * sd].copy_from_slice(&s0[p * sd..(p + 1) * sd]);
     }
     scores.fill(0.0);
-    w.z.resize(rows * zd, 0.0);
-    w.sz.resize(rows * (sd + zd), 0.0);
-    w.szg.resize(rows * (sd + zd + gd), 0.0);
+    let width = sd + zd + gd;
+    w.szg.resize(rows * width, 0.0);
+    for r in 0..rows {
+        let p = (first_row + r) / pop;
+        w.szg[r * width + sd + zd..(r + 1) * width].copy_from_slice(&goals[p * gd..(p + 1) * gd]);
+    }
     let (pp, pd, ps) = (&params[model.prior.block.clone()], &params[model.dynamics.block.clone()], &params[model.score.block.clone()]);
     let (tp, td, ts) = (&params_t[model.prior.block.clone()], &params_t[model.dynamics.block.clone()], &params_t[model.score.block.clone()]);
     for l in 0..horizon {
-        model.prior.mlp.forward_with(pp, Some(tp), &w.s, rows, &mut w.prior);
+        model.prior.mlp.infer(pp, tp, &w.s, sd, rows, &mut w.prior);
         for r in 0..rows {
             let e = &eps[(r * horizon + l) * zd..(r * horizon + l + 1) * zd];
             let (m, sdv) = (&w.prior.head.mean[r * zd..(r + 1) * zd], &w.prior.head.std[r * zd..(r + 1) * zd]);
-            let z = &mut w.z[r * zd..(r + 1) * zd];
-            for d in 0..zd {
-                z[d] = m[d] + sdv[d] * e[d];
-            }
-            let p = (first_row + r) / pop;
-            let row = &mut w.szg[r * (sd + zd + gd)..(r + 1) * (sd + zd + gd)];
+            let row = &mut w.szg[r * width..(r + 1) * width];
             row[..sd].copy_from_slice(&w.s[r * sd..(r + 1) * sd]);
-            row[sd..sd + zd].copy_from_slice(z);
-            row[sd + zd..].copy_from_slice(&goals[p * gd..(p + 1) * gd]);
-            w.sz[r * (sd + zd)..(r + 1) * (sd + zd)].copy_from_slice(&row[..sd + zd]);
+            for (((z, m), s), e) in row[sd..sd + zd].iter_mut().zip(m).zip(sdv).zip(e) {
+                *z = m + s * e;
+            }
         }
-        model.score.mlp.forward_mean(ps, Some(ts), &w.szg, rows, &mut w.score);
+        model.score.mlp.infer_mean(ps, ts, &w.szg, width, rows, &mut w.score);
         for (s, u) in scores.iter_mut().zip(&w.score.head.mean) {
             *s += u;
         }
-        model.dynamics.mlp.forward_mean(pd, Some(td), &w.sz, rows, &mut w.dynamics);
+        model.dynamics.mlp.infer_mean(pd, td, &w.szg, width, rows, &mut w.dynamics);
         w.s.copy_from_slice(&w.dynamics.head.mean[..rows * sd]);
     }
 }
@@ -123,7 +121,7 @@ pub fn first_skills(model: &SaltModel, params: &[f32], s0: &[f32], eps0: &[Vec<f
 #[cfg(test)]
 mod tests {
     use super::*;
-    use salt_shared::nn::params::transposed_matrices;
+    use salt_shared::nn::params::packed_matrices;
     use salt_shared::salt::SaltConfig;
 
     /// The batched, threaded rollout gives the scores of the networks run row by row on [S, z, g].
@@ -134,7 +132,7 @@ mod tests {
         cfg.act_dim = 2;
         let model = SaltModel::new(&cfg);
         let params = model.layout.init(3);
-        let params_t = transposed_matrices(&model.layout, &params);
+        let params_t = packed_matrices(&model.layout, &params);
         let (sd, zd, gd, horizon, pop, problems) = (cfg.state_dim, cfg.skill_dim, cfg.goal_dim, 3, 4, 2);
         let s0: Vec<f32> = (0..problems * sd).map(|i| (i as f32 * 0.37).sin()).collect();
         let goals: Vec<f32> = (0..problems * gd).map(|i| 1.0 - i as f32 * 0.6).collect();
@@ -154,9 +152,9 @@ mod tests {
                 let e = &eps[(r * horizon + l) * zd..(r * horizon + l + 1) * zd];
                 let z: Vec<f32> = (0..zd).map(|d| c.head.mean[d] + c.head.std[d] * e[d]).collect();
                 let szg: Vec<f32> = s.iter().chain(&z).chain(&goals[p * gd..(p + 1) * gd]).copied().collect();
-                model.score.mlp.forward_mean(block(&model.score), None, &szg, 1, &mut c);
+                model.score.mlp.forward(block(&model.score), &szg, 1, &mut c);
                 total += c.head.mean[0];
-                model.dynamics.mlp.forward_mean(block(&model.dynamics), None, &szg[..sd + zd], 1, &mut c);
+                model.dynamics.mlp.forward(block(&model.dynamics), &szg[..sd + zd], 1, &mut c);
                 s = c.head.mean[..sd].to_vec();
             }
             assert!((scores[r] - total).abs() < 1e-4 * (1.0 + total.abs()), "row {r}: {} vs {total}", scores[r]);

@@ -65,7 +65,7 @@ fn salt_setup() -> (SaltModel, Vec<f32>, Vec<f32>, rayon::ThreadPool) {
     cfg.act_dim = 2;
     let model = SaltModel::new(&cfg);
     let params = model.layout.init(3);
-    let params_t = salt_shared::nn::params::transposed_matrices(&model.layout, &params);
+    let params_t = salt_shared::nn::params::packed_matrices(&model.layout, &params);
     let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
     (model, params, params_t, pool)
 }

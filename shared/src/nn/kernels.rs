@@ -1,7 +1,77 @@
 //! Fused elementwise kernels of the GRU time loop. Written as plain slice loops over a whole time
-//! step so that LLVM vectorises them; compiled twice, for the baseline target and for AVX2+FMA,
-//! and picked at run time (binaries stay portable). `tanh` is a rational approximation (max abs
+//! step so that LLVM vectorises them; compiled three times, for the baseline target, AVX2+FMA and
+//! AVX-512, and picked at run time (binaries stay portable). `tanh` is a rational approximation (max abs
 //! error ~1e-7 on f32, see the test), which unlike libm's `tanhf` vectorises.
+
+/// Defines `pub fn $name(args)` that runs `$body(args)` compiled for the best instruction set the
+/// CPU has (AVX-512, AVX2+FMA, or the baseline), detected once.
+macro_rules! dispatch {
+    ($(#[$doc:meta])* pub fn $name:ident($($arg:ident: $ty:ty),*) => $body:ident) => {
+        $(#[$doc])*
+        pub fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
+                unsafe fn avx512($($arg: $ty),*) {
+                    $body($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn avx2($($arg: $ty),*) {
+                    $body($($arg),*)
+                }
+                match $crate::nn::kernels::simd_tier() {
+                    // SAFETY: the CPU supports the features each variant was compiled for.
+                    $crate::nn::kernels::SimdTier::Avx512 => return unsafe { avx512($($arg),*) },
+                    $crate::nn::kernels::SimdTier::Avx2 => return unsafe { avx2($($arg),*) },
+                    $crate::nn::kernels::SimdTier::Baseline => {}
+                }
+            }
+            $body($($arg),*)
+        }
+    };
+}
+
+/// Ordered widest first, so `max` picks the narrower of two tiers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum SimdTier {
+    Avx512,
+    Avx2,
+    Baseline,
+}
+
+/// The widest instruction set the kernels may use on this CPU (detected once). The environment
+/// variable `SALT_SIMD` (`avx512`, `avx2` or `baseline`) caps it, for A/B measurements.
+pub fn simd_tier() -> SimdTier {
+    use std::sync::OnceLock;
+    static TIER: OnceLock<SimdTier> = OnceLock::new();
+    *TIER.get_or_init(|| {
+        let cap = match std::env::var("SALT_SIMD").as_deref() {
+            Ok("baseline") => SimdTier::Baseline,
+            Ok("avx2") => SimdTier::Avx2,
+            _ => SimdTier::Avx512,
+        };
+        detected_tier().max(cap)
+    })
+}
+
+fn detected_tier() -> SimdTier {
+    {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let has = |f: &str| match f {
+                "avx512" => is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512vl") && is_x86_feature_detected!("avx512dq") && is_x86_feature_detected!("avx512bw"),
+                _ => is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"),
+            };
+            if has("avx512") && has("avx2") {
+                return SimdTier::Avx512;
+            }
+            if has("avx2") {
+                return SimdTier::Avx2;
+            }
+        }
+        SimdTier::Baseline
+    }
+}
 
 #[inline(always)]
 pub fn tanh_fast(x: f32) -> f32 {
@@ -77,20 +147,9 @@ fn softplus_floor_impl(pre: &[f32], floor: f32, out: &mut [f32]) {
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn softplus_floor_avx2(pre: &[f32], floor: f32, out: &mut [f32]) {
-    softplus_floor_impl(pre, floor, out)
-}
-
-/// `out = softplus(pre) + floor`, elementwise (the standard deviations of every Gaussian head).
-pub fn softplus_floor(pre: &[f32], floor: f32, out: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if has_avx2() {
-        // SAFETY: the CPU supports the features the function was compiled for.
-        return unsafe { softplus_floor_avx2(pre, floor, out) };
-    }
-    softplus_floor_impl(pre, floor, out)
+dispatch! {
+    /// `out = softplus(pre) + floor`, elementwise (the standard deviations of every Gaussian head).
+    pub fn softplus_floor(pre: &[f32], floor: f32, out: &mut [f32]) => softplus_floor_impl
 }
 
 /// sin and cos of `x` in [-pi, pi] by odd/even Taylor polynomials to degree 11/12 (error ~1e-6
@@ -127,22 +186,16 @@ fn box_muller_impl(bits: &[u32], out: &mut [f32]) {
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn box_muller_avx2(bits: &[u32], out: &mut [f32]) {
+#[inline(always)]
+fn box_muller_checked(bits: &[u32], out: &mut [f32]) {
+    debug_assert!(out.len() % 2 == 0 && bits.len() == out.len());
     box_muller_impl(bits, out)
 }
 
-/// Standard normal samples from uniform random bits (Box-Muller, vectorised): `out.len()` must be
-/// even and `bits.len() == out.len()`.
-pub fn box_muller(bits: &[u32], out: &mut [f32]) {
-    debug_assert!(out.len() % 2 == 0 && bits.len() == out.len());
-    #[cfg(target_arch = "x86_64")]
-    if has_avx2() {
-        // SAFETY: the CPU supports the features the function was compiled for.
-        return unsafe { box_muller_avx2(bits, out) };
-    }
-    box_muller_impl(bits, out)
+dispatch! {
+    /// Standard normal samples from uniform random bits (Box-Muller, vectorised): `out.len()` must
+    /// be even and `bits.len() == out.len()`.
+    pub fn box_muller(bits: &[u32], out: &mut [f32]) => box_muller_checked
 }
 
 /// Slices of one time step, `rows x hid` (gates `rows x 3 hid`).
@@ -229,41 +282,12 @@ fn backward_impl(s: StepBackward) {
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn forward_avx2(s: StepForward) {
-    forward_impl(s)
+dispatch! {
+    pub fn gru_step_forward(s: StepForward) => forward_impl
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn backward_avx2(s: StepBackward) {
-    backward_impl(s)
-}
-
-#[cfg(target_arch = "x86_64")]
-fn has_avx2() -> bool {
-    use std::sync::OnceLock;
-    static HAS: OnceLock<bool> = OnceLock::new();
-    *HAS.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
-}
-
-pub fn gru_step_forward(s: StepForward) {
-    #[cfg(target_arch = "x86_64")]
-    if has_avx2() {
-        // SAFETY: the CPU supports the features the function was compiled for.
-        return unsafe { forward_avx2(s) };
-    }
-    forward_impl(s)
-}
-
-pub fn gru_step_backward(s: StepBackward) {
-    #[cfg(target_arch = "x86_64")]
-    if has_avx2() {
-        // SAFETY: as above.
-        return unsafe { backward_avx2(s) };
-    }
-    backward_impl(s)
+dispatch! {
+    pub fn gru_step_backward(s: StepBackward) => backward_impl
 }
 
 #[cfg(test)]

@@ -1,6 +1,7 @@
 //! Linear layer `y = x W^T + b` (PyTorch layout: W is out x in) and its backward pass.
 
 use super::ops::{add_colsum, sgemm};
+use super::packed::matmul_bias;
 use super::params::ParamLayout;
 use std::ops::Range;
 
@@ -27,21 +28,20 @@ impl Linear {
 
     /// `y[rows x out] = x[rows x inp] W^T + b`.
     pub fn forward(&self, p: &[f32], x: &[f32], rows: usize, y: &mut [f32]) {
-        self.forward_with(p, None, x, rows, y)
-    }
-
-    /// As `forward`; with `wt` (a buffer of the same layout holding every weight transposed, see
-    /// `params::transposed_matrices`) the product runs on row-major W^T, which gemm does about
-    /// twice as fast when `rows` is small (planning, filtering).
-    pub fn forward_with(&self, p: &[f32], wt: Option<&[f32]>, x: &[f32], rows: usize, y: &mut [f32]) {
         let b = &p[self.b.clone()];
         for r in 0..rows {
             y[r * self.out..(r + 1) * self.out].copy_from_slice(b);
         }
-        match wt {
-            Some(t) => sgemm(rows, self.out, self.inp, 1.0, x, false, &t[self.w.clone()], false, 1.0, y),
-            None => sgemm(rows, self.out, self.inp, 1.0, x, false, &p[self.w.clone()], true, 1.0, y),
-        }
+        sgemm(rows, self.out, self.inp, 1.0, x, false, &p[self.w.clone()], true, 1.0, y);
+    }
+
+    /// Inference: `y = act(x W^T + b)` on `packed`, a buffer of the same layout holding every
+    /// weight packed (`params::packed_matrices`), with ReLU if `relu`; rows of `x` are `ldx`
+    /// apart. Bias and ReLU are fused into the product, which is 2-3x faster than `forward` when
+    /// `rows` is small (planning, filtering, acting).
+    #[allow(clippy::too_many_arguments)]
+    pub fn infer(&self, p: &[f32], packed: &[f32], x: &[f32], ldx: usize, rows: usize, relu: bool, y: &mut [f32]) {
+        matmul_bias(rows, self.inp, self.out, x, ldx, &packed[self.w.clone()], &p[self.b.clone()], relu, y, self.out);
     }
 
     /// Accumulate dW, db into `g` (same block layout as `p`); write (or add) dx if requested.

@@ -41,11 +41,6 @@ impl Mlp {
 
     /// Forward pass; the input is copied into the cache, the output is `cache.output()`.
     pub fn forward(&self, p: &[f32], x: &[f32], rows: usize, c: &mut MlpCache) {
-        self.forward_with(p, None, x, rows, c)
-    }
-
-    /// Forward with optional transposed weights (see `Linear::forward_with`).
-    pub fn forward_with(&self, p: &[f32], wt: Option<&[f32]>, x: &[f32], rows: usize, c: &mut MlpCache) {
         c.rows = rows;
         c.acts.resize_with(self.layers.len() + 1, Vec::new);
         ensure(&mut c.acts[0], rows * self.in_dim());
@@ -54,11 +49,30 @@ impl Mlp {
             let (done, rest) = c.acts.split_at_mut(i + 1);
             let y = &mut rest[0];
             ensure(y, rows * l.out);
-            l.forward_with(p, wt, &done[i], rows, y);
-            if i + 1 < self.layers.len() || self.relu_last {
+            l.forward(p, &done[i], rows, y);
+            if self.relu_after(i) {
                 y.iter_mut().for_each(|v| *v = v.max(0.0));
             }
         }
+    }
+
+    /// Inference on packed weights (see `Linear::infer`): the input (rows `ldx` apart) is read in
+    /// place, not cached, so `backward` cannot follow; the output is `cache.output()`.
+    pub fn infer(&self, p: &[f32], packed: &[f32], x: &[f32], ldx: usize, rows: usize, c: &mut MlpCache) {
+        c.rows = rows;
+        c.acts.resize_with(self.layers.len() + 1, Vec::new);
+        c.acts[0].clear();
+        for (i, l) in self.layers.iter().enumerate() {
+            let (done, rest) = c.acts.split_at_mut(i + 1);
+            let y = &mut rest[0];
+            ensure(y, rows * l.out);
+            let (input, ld) = if i == 0 { (x, ldx) } else { (&done[i][..], l.inp) };
+            l.infer(p, packed, input, ld, rows, self.relu_after(i), y);
+        }
+    }
+
+    fn relu_after(&self, layer: usize) -> bool {
+        layer + 1 < self.layers.len() || self.relu_last
     }
 
     /// Backward from `dy` (gradient of the output); gradient w.r.t. the input into `dx` if given.
@@ -72,7 +86,7 @@ impl Mlp {
         let mut dx = dx;
         for i in (0..n).rev() {
             let l = &self.layers[i];
-            if i + 1 < n || self.relu_last {
+            if self.relu_after(i) {
                 for (d, &a) in cur.iter_mut().zip(&c.acts[i + 1]) {
                     if a <= 0.0 {
                         *d = 0.0;
@@ -126,18 +140,26 @@ impl GaussianHead {
     }
 
     pub fn forward(&self, p: &[f32], x: &[f32], rows: usize, c: &mut GaussianCache) {
-        self.forward_with(p, None, x, rows, c)
+        self.resize(rows, c);
+        self.mean.forward(p, x, rows, &mut c.mean);
+        self.std.forward(p, x, rows, &mut c.std_pre);
+        softplus_floor(&c.std_pre, self.min_std, &mut c.std);
     }
 
-    pub fn forward_with(&self, p: &[f32], wt: Option<&[f32]>, x: &[f32], rows: usize, c: &mut GaussianCache) {
+    /// Inference on packed weights (see `Linear::infer`).
+    pub fn infer(&self, p: &[f32], packed: &[f32], x: &[f32], rows: usize, c: &mut GaussianCache) {
+        self.resize(rows, c);
+        self.mean.infer(p, packed, x, self.mean.inp, rows, false, &mut c.mean);
+        self.std.infer(p, packed, x, self.std.inp, rows, false, &mut c.std_pre);
+        softplus_floor(&c.std_pre, self.min_std, &mut c.std);
+    }
+
+    fn resize(&self, rows: usize, c: &mut GaussianCache) {
         let n = rows * self.out_dim();
         c.rows = rows;
         ensure(&mut c.mean, n);
         ensure(&mut c.std_pre, n);
         ensure(&mut c.std, n);
-        self.mean.forward_with(p, wt, x, rows, &mut c.mean);
-        self.std.forward_with(p, wt, x, rows, &mut c.std_pre);
-        softplus_floor(&c.std_pre, self.min_std, &mut c.std);
     }
 
     /// `dmean`, `dstd`: gradients w.r.t. the head's outputs. `dstd` is overwritten (scratch).
@@ -185,20 +207,23 @@ impl GaussianMlp {
     }
 
     pub fn forward(&self, p: &[f32], x: &[f32], rows: usize, c: &mut GaussianMlpCache) {
-        self.forward_with(p, None, x, rows, c)
+        self.trunk.forward(p, x, rows, &mut c.trunk);
+        self.head.forward(p, c.trunk.output(), rows, &mut c.head);
     }
 
-    pub fn forward_with(&self, p: &[f32], wt: Option<&[f32]>, x: &[f32], rows: usize, c: &mut GaussianMlpCache) {
-        self.trunk.forward_with(p, wt, x, rows, &mut c.trunk);
-        self.head.forward_with(p, wt, c.trunk.output(), rows, &mut c.head);
+    /// Inference on packed weights (see `Linear::infer`); input rows `ldx` apart.
+    pub fn infer(&self, p: &[f32], packed: &[f32], x: &[f32], ldx: usize, rows: usize, c: &mut GaussianMlpCache) {
+        self.trunk.infer(p, packed, x, ldx, rows, &mut c.trunk);
+        self.head.infer(p, packed, c.trunk.output(), rows, &mut c.head);
     }
 
-    /// Inference: the mean head only (planning rolls out means), into `c.head.mean`.
-    pub fn forward_mean(&self, p: &[f32], wt: Option<&[f32]>, x: &[f32], rows: usize, c: &mut GaussianMlpCache) {
-        self.trunk.forward_with(p, wt, x, rows, &mut c.trunk);
+    /// Inference of the mean head only (planning rolls out means), into `c.head.mean`.
+    pub fn infer_mean(&self, p: &[f32], packed: &[f32], x: &[f32], ldx: usize, rows: usize, c: &mut GaussianMlpCache) {
+        self.trunk.infer(p, packed, x, ldx, rows, &mut c.trunk);
         ensure(&mut c.head.mean, rows * self.out_dim());
         c.head.rows = rows;
-        self.head.mean.forward_with(p, wt, c.trunk.output(), rows, &mut c.head.mean);
+        let h = self.trunk.out_dim();
+        self.head.mean.infer(p, packed, c.trunk.output(), h, rows, false, &mut c.head.mean);
     }
 
     /// Gradients of the distribution parameters in; `dstd` is used as scratch.

@@ -8,6 +8,7 @@ pub mod kernels;
 pub mod linear;
 pub mod mlp;
 pub mod ops;
+pub mod packed;
 pub mod params;
 
 pub mod testdata;

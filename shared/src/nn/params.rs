@@ -86,18 +86,14 @@ impl ParamLayout {
     }
 }
 
-/// A copy of `params` in which every matrix (2-D tensor, `out x in`) is stored transposed
-/// (`in x out`), for inference with few rows (`Linear::forward_with`). Vectors are copied as is.
-pub fn transposed_matrices(layout: &ParamLayout, params: &[f32]) -> Vec<f32> {
+/// A copy of `params` in which every matrix (2-D tensor, `out x in`) is packed for the few-row
+/// kernel (`packed::pack_transposed`), for inference (`Linear::infer`). Vectors are
+/// copied as is, so the copy has the layout of `params`.
+pub fn packed_matrices(layout: &ParamLayout, params: &[f32]) -> Vec<f32> {
     let mut out = params.to_vec();
     for e in &layout.entries {
         if let [rows, cols] = e.shape[..] {
-            let (src, dst) = (&params[e.range()], &mut out[e.range()]);
-            for r in 0..rows {
-                for c in 0..cols {
-                    dst[c * rows + r] = src[r * cols + c];
-                }
-            }
+            super::packed::pack_transposed(&params[e.range()], rows, cols, &mut out[e.range()]);
         }
     }
     out

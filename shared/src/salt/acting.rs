@@ -13,8 +13,8 @@ pub struct PolicyActor {
 
 impl PolicyActor {
     /// `obs_norm`: `[n][obs]`; `skills`: `[n][skill]`; writes `[n][act]` into `actions`.
-    /// `params_t` (the transposed-matrix copy of `params`) speeds up the few-row products.
-    pub fn act(&mut self, model: &SaltModel, params: &[f32], params_t: Option<&[f32]>, obs_norm: &[f32], skills: &[f32], actions: &mut [f32]) {
+    /// `packed`: the packed-matrix copy of `params` (`params::packed_matrices`).
+    pub fn act(&mut self, model: &SaltModel, params: &[f32], packed: &[f32], obs_norm: &[f32], skills: &[f32], actions: &mut [f32]) {
         let c = &model.cfg;
         let (o, z, a) = (c.obs_dim, c.skill_dim, c.act_dim);
         let n = obs_norm.len() / o;
@@ -25,7 +25,7 @@ impl PolicyActor {
             self.input[e * (o + z) + o..(e + 1) * (o + z)].copy_from_slice(&skills[e * z..(e + 1) * z]);
         }
         let block = model.policy.block.clone();
-        model.policy.mlp.forward_mean(&params[block.clone()], params_t.map(|p| &p[block]), &self.input, n, &mut self.cache);
+        model.policy.mlp.infer_mean(&params[block.clone()], &packed[block], &self.input, o + z, n, &mut self.cache);
         for (dst, m) in actions.iter_mut().zip(&self.cache.head.mean[..n * a]) {
             *dst = m.clamp(-1.0, 1.0);
         }

@@ -37,7 +37,7 @@ impl BcModel {
 
     /// Mean actions (clipped to [-1, 1]) for rows of normalised `[obs | goal]`.
     pub fn act(&self, params: &[f32], input: &[f32], rows: usize, cache: &mut GaussianMlpCache, actions: &mut [f32]) {
-        self.net.forward_mean(params, None, input, rows, cache);
+        self.net.forward(params, input, rows, cache);
         for (a, m) in actions.iter_mut().zip(&cache.head.mean) {
             *a = m.clamp(-1.0, 1.0);
         }

@@ -77,14 +77,14 @@ impl Trainer {
                     if shard.size == 0 {
                         return ElboTerms::default();
                     }
-                    if pass != Pass::Evaluate {
+                    if !pass.forward_only() {
                         g[range.clone()].fill(0.0);
                     }
                     model.elbo_shard(params, shard, seed.wrapping_mul(1_000_003).wrapping_add(i as u64), pass, scale, g, w)
                 })
                 .collect()
         });
-        if pass != Pass::Evaluate {
+        if !pass.forward_only() {
             // Sum the shards' gradients, in parallel chunks.
             let shard_grads = &self.shard_grads;
             let start = range.start;

@@ -5,6 +5,7 @@ pub mod bc;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
+pub mod diagnose;
 pub mod em;
 pub mod filter;
 pub mod model;

@@ -201,6 +201,9 @@ impl ElboTerms {
 pub enum Pass {
     /// Forward only (evaluation).
     Evaluate,
+    /// Forward only, with every posterior replaced by its mean (no sampling noise): diagnostics
+    /// read the boundary states, skills and score predictions from the workspace afterwards.
+    PosteriorMeans,
     /// Gradients of the generative networks only; the encoders are held fixed (M-step).
     Generative,
     /// Gradients of everything (the E-step uses the encoder part).
@@ -257,6 +260,36 @@ pub struct Workspace {
     d_emb: Vec<f32>,
 }
 
+impl Pass {
+    pub fn forward_only(self) -> bool {
+        matches!(self, Pass::Evaluate | Pass::PosteriorMeans)
+    }
+}
+
+/// Reparameterisation noise: standard normal, or zero for `Pass::PosteriorMeans`.
+fn sample_noise(eps: &mut [f32], pass: Pass, rng: &mut impl rand::Rng) {
+    if pass == Pass::PosteriorMeans {
+        eps.fill(0.0);
+    } else {
+        eps.iter_mut().for_each(|e| *e = StandardNormal.sample(rng));
+    }
+}
+
+impl Workspace {
+    /// After a pass over a shard of B windows: the boundary states `[K+1][B][S]`.
+    pub fn boundary_states(&self) -> &[f32] {
+        &self.s
+    }
+    /// The skills `[K][B][Z]`.
+    pub fn skills(&self) -> &[f32] {
+        &self.z
+    }
+    /// The score model's predicted means and the targets, `[K][B]`.
+    pub fn scores(&self) -> (&[f32], &[f32]) {
+        (&self.score.head.mean, &self.score_target)
+    }
+}
+
 fn zeroed(buf: &mut Vec<f32>, n: usize) {
     ensure(buf, n);
     buf.fill(0.0);
@@ -311,7 +344,7 @@ impl SaltModel {
             }
             se.head.forward(pse, &w.se_hb, (k + 1) * b, &mut w.se_head);
             ensure(&mut w.eps_s, ns);
-            w.eps_s.iter_mut().for_each(|e| *e = StandardNormal.sample(&mut rng));
+            sample_noise(&mut w.eps_s, pass, &mut rng);
             reparameterise(&w.se_head.mean, &w.se_head.std, &w.eps_s, &mut w.s);
         } else {
             for ki in 0..=k {
@@ -362,7 +395,7 @@ impl SaltModel {
         }
         sk.head.forward(psk, &w.sk_cat, kb, &mut w.sk_head);
         ensure(&mut w.eps_z, kb * zd);
-        w.eps_z.iter_mut().for_each(|e| *e = StandardNormal.sample(&mut rng));
+        sample_noise(&mut w.eps_z, pass, &mut rng);
         ensure(&mut w.z, kb * zd);
         reparameterise(&w.sk_head.mean, &w.sk_head.std, &w.eps_z, &mut w.z);
 
@@ -421,7 +454,7 @@ impl SaltModel {
         let kl = loss_scale;
         // beta on the abstract-state KLs (1 = the ELBO of eq. 3); the reported terms stay unweighted.
         let kl_state = loss_scale * c.state_kl_weight;
-        let want_grad = pass != Pass::Evaluate;
+        let want_grad = !pass.forward_only();
         let full = pass == Pass::Full;
         zeroed(&mut w.d_s, ns);
         zeroed(&mut w.d_z, kb * zd);

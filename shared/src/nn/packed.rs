@@ -1,0 +1,237 @@
+//! Few-row products on pre-packed weights: `y = act(x B + bias)` where B (`k x n`) was laid out
+//! once in column panels, so the product streams each panel from L1 and never re-packs it.
+//!
+//! Why: planning, filtering and the GRU time loops multiply a handful of rows (50 per thread)
+//! by the same weights thousands of times; a general GEMM packs B on every call and leaves the
+//! bias and ReLU to separate passes. With the weights packed once per weights version and bias
+//! and ReLU fused into the kernel's store, these products run close to the FMA peak.
+//!
+//! Layout (AVX-512 CPUs): panel `j` holds columns `32j .. 32j + w_j` of B (`w_j = min(32, n -
+//! 32j)`), row by row (`w_j` floats per row of B), starting at offset `32 j k`. A packed matrix
+//! therefore has exactly `k * n` floats and can replace the plain matrix in a buffer of the same
+//! layout. Other CPUs keep B row-major and multiply with gemm.
+
+/// Columns per panel: two AVX-512 registers.
+pub const PANEL: usize = 32;
+/// Most rows one kernel call keeps in registers (2 accumulators each).
+const MAX_ROWS: usize = 8;
+
+/// Whether this CPU uses the panel layout and kernel (AVX-512); elsewhere "packed" means plain
+/// row-major B and the products go to gemm, which is faster there than portable panel code.
+fn use_panels() -> bool {
+    super::kernels::simd_tier() == super::kernels::SimdTier::Avx512
+}
+
+/// Pack the PyTorch-layout weight `w` (`n x k`, i.e. `out x in`) as B = W^T.
+pub fn pack_transposed(w: &[f32], n: usize, k: usize, dst: &mut [f32]) {
+    pack_with(use_panels(), n, k, dst, |row, col| w[col * k + row]);
+}
+
+/// Pack a row-major `k x n` matrix as B.
+pub fn pack(b: &[f32], k: usize, n: usize, dst: &mut [f32]) {
+    pack_with(use_panels(), n, k, dst, |row, col| b[row * n + col]);
+}
+
+fn pack_with(panels: bool, n: usize, k: usize, dst: &mut [f32], at: impl Fn(usize, usize) -> f32) {
+    assert!(dst.len() >= k * n, "packed buffer too small");
+    let panel_width = if panels { PANEL } else { n.max(1) };
+    for c0 in (0..n).step_by(panel_width) {
+        let w = (n - c0).min(panel_width);
+        let panel = &mut dst[k * c0..k * (c0 + w)];
+        for row in 0..k {
+            for c in 0..w {
+                panel[row * w + c] = at(row, c0 + c);
+            }
+        }
+    }
+}
+
+/// `y[r][..n] = act(x[r][..k] . B + bias)` for `rows` rows, B packed by `pack`/`pack_transposed`;
+/// `x` rows are `ldx` apart and `y` rows `ldy` apart; `relu` applies max(0, .) on the way out.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_bias(rows: usize, k: usize, n: usize, x: &[f32], ldx: usize, packed: &[f32], bias: &[f32], relu: bool, y: &mut [f32], ldy: usize) {
+    matmul_bias_with(use_panels(), rows, k, n, x, ldx, packed, bias, relu, y, ldy)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn matmul_bias_with(panels: bool, rows: usize, k: usize, n: usize, x: &[f32], ldx: usize, packed: &[f32], bias: &[f32], relu: bool, y: &mut [f32], ldy: usize) {
+    if rows == 0 || n == 0 {
+        return;
+    }
+    assert!(x.len() >= (rows - 1) * ldx + k && ldx >= k, "matmul_bias: x too small");
+    assert!(y.len() >= (rows - 1) * ldy + n && ldy >= n, "matmul_bias: y too small");
+    assert!(packed.len() >= k * n && bias.len() >= n, "matmul_bias: weights too small");
+    #[cfg(target_arch = "x86_64")]
+    if panels {
+        // SAFETY: panels are only chosen where AVX-512 was detected; the asserts above bound
+        // every access.
+        unsafe { avx512::matmul_bias(rows, k, n, x.as_ptr(), ldx, packed.as_ptr(), bias.as_ptr(), relu, y.as_mut_ptr(), ldy) };
+        return;
+    }
+    for r in 0..rows {
+        y[r * ldy..r * ldy + n].copy_from_slice(&bias[..n]);
+    }
+    // SAFETY: the asserts above cover every element addressed by these strides.
+    unsafe {
+        gemm::gemm(rows, n, k, y.as_mut_ptr(), 1, ldy as isize, true, x.as_ptr(), 1, ldx as isize, packed.as_ptr(), 1, n as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
+    }
+    if relu {
+        for r in 0..rows {
+            y[r * ldy..r * ldy + n].iter_mut().for_each(|v| *v = v.max(0.0));
+        }
+    }
+}
+
+/// Split `rows` into blocks of at most `MAX_ROWS`, as even as possible (50 rows: 8,7,7,7,7,7,7),
+/// so that every kernel call keeps enough accumulators in flight.
+fn row_blocks(rows: usize) -> impl Iterator<Item = (usize, usize)> {
+    let blocks = rows.div_ceil(MAX_ROWS);
+    let (base, extra) = (rows / blocks, rows % blocks);
+    (0..blocks).scan(0, move |start, i| {
+        let len = base + usize::from(i < extra);
+        let s = *start;
+        *start += len;
+        Some((s, len))
+    })
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::{row_blocks, PANEL};
+    use std::arch::x86_64::*;
+
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn matmul_bias(rows: usize, k: usize, n: usize, x: *const f32, ldx: usize, packed: *const f32, bias: *const f32, relu: bool, y: *mut f32, ldy: usize) {
+        for c0 in (0..n).step_by(PANEL) {
+            let w = (n - c0).min(PANEL);
+            let panel = packed.add(k * c0);
+            for (r0, len) in row_blocks(rows) {
+                let (xr, yr, b) = (x.add(r0 * ldx), y.add(r0 * ldy + c0), bias.add(c0));
+                macro_rules! call {
+                    ($($m:literal)*) => {
+                        match (len, w > 16) {
+                            $(($m, true) => block::<$m, true>(k, xr, ldx, panel, w, b, relu, yr, ldy),
+                              ($m, false) => block::<$m, false>(k, xr, ldx, panel, w, b, relu, yr, ldy),)*
+                            _ => unreachable!("row block of {len}"),
+                        }
+                    };
+                }
+                call!(1 2 3 4 5 6 7 8);
+            }
+        }
+    }
+
+    /// `M` rows times one panel of width `w` (`TWO`: w > 16, two registers per row).
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn block<const M: usize, const TWO: bool>(k: usize, x: *const f32, ldx: usize, panel: *const f32, w: usize, bias: *const f32, relu: bool, y: *mut f32, ldy: usize) {
+        let mask = |width: usize| -> __mmask16 { if width >= 16 { 0xffff } else { ((1u32 << width) - 1) as __mmask16 } };
+        let (m0, m1) = (mask(w), mask(w.saturating_sub(16)));
+        let b0 = _mm512_maskz_loadu_ps(m0, bias);
+        let b1 = if TWO { _mm512_maskz_loadu_ps(m1, bias.add(16)) } else { _mm512_setzero_ps() };
+        let mut acc0 = [b0; M];
+        let mut acc1 = [b1; M];
+        for kk in 0..k {
+            let p = panel.add(kk * w);
+            let v0 = _mm512_maskz_loadu_ps(m0, p);
+            let v1 = if TWO { _mm512_maskz_loadu_ps(m1, p.add(16)) } else { v0 };
+            for r in 0..M {
+                let a = _mm512_set1_ps(*x.add(r * ldx + kk));
+                acc0[r] = _mm512_fmadd_ps(a, v0, acc0[r]);
+                if TWO {
+                    acc1[r] = _mm512_fmadd_ps(a, v1, acc1[r]);
+                }
+            }
+        }
+        let zero = _mm512_setzero_ps();
+        for r in 0..M {
+            let (mut a0, mut a1) = (acc0[r], acc1[r]);
+            if relu {
+                a0 = _mm512_max_ps(a0, zero);
+                a1 = _mm512_max_ps(a1, zero);
+            }
+            _mm512_mask_storeu_ps(y.add(r * ldy), m0, a0);
+            if TWO {
+                _mm512_mask_storeu_ps(y.add(r * ldy + 16), m1, a1);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn naive(rows: usize, k: usize, n: usize, x: &[f32], b: &[f32], bias: &[f32], relu: bool) -> Vec<f32> {
+        let mut y = vec![0.0; rows * n];
+        for r in 0..rows {
+            for c in 0..n {
+                let v = bias[c] + (0..k).map(|i| x[r * k + i] * b[i * n + c]).sum::<f32>();
+                y[r * n + c] = if relu { v.max(0.0) } else { v };
+            }
+        }
+        y
+    }
+
+    #[test]
+    fn packed_products_match_the_naive_product() {
+        for &(rows, k, n) in &[(1, 1, 1), (3, 7, 5), (8, 33, 16), (9, 17, 17), (50, 290, 256), (13, 64, 33), (17, 40, 63), (2, 256, 1)] {
+            let x: Vec<f32> = (0..rows * k).map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| ((i * 53 % 97) as f32 - 48.0) / 48.0).collect();
+            let bias: Vec<f32> = (0..n).map(|i| i as f32 * 0.1 - 1.0).collect();
+            // The same B given transposed (PyTorch layout) must pack to the same panels.
+            let w: Vec<f32> = (0..n * k).map(|i| b[(i % k) * n + i / k]).collect();
+            // Both layouts: panels (AVX-512 CPUs) and plain row-major (elsewhere, via gemm).
+            for panels in [use_panels(), false] {
+                let (mut packed, mut packed_t) = (vec![0.0; k * n], vec![0.0; k * n]);
+                pack_with(panels, n, k, &mut packed, |row, col| b[row * n + col]);
+                pack_with(panels, n, k, &mut packed_t, |row, col| w[col * k + row]);
+                assert_eq!(packed, packed_t);
+                for relu in [false, true] {
+                    let want = naive(rows, k, n, &x, &b, &bias, relu);
+                    let mut got = vec![f32::NAN; rows * n];
+                    matmul_bias_with(panels, rows, k, n, &x, k, &packed, &bias, relu, &mut got, n);
+                    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                        let tol = 1e-4 * (1.0 + w.abs()) * (k as f32).sqrt();
+                        assert!((g - w).abs() < tol, "{rows}x{k}x{n} relu {relu} panels {panels} at {i}: {g} vs {w}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn strided_rows_leave_the_gaps_untouched() {
+        let (rows, k, n, ldx, ldy) = (5, 6, 20, 9, 23);
+        let x: Vec<f32> = (0..rows * ldx).map(|i| i as f32 * 0.01).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| (i % 7) as f32 - 3.0).collect();
+        let mut packed = vec![0.0; k * n];
+        pack(&b, k, n, &mut packed);
+        let bias = vec![0.5; n];
+        let mut y = vec![-7.0; rows * ldy];
+        matmul_bias(rows, k, n, &x, ldx, &packed, &bias, false, &mut y, ldy);
+        for r in 0..rows {
+            for c in 0..ldy {
+                let got = y[r * ldy + c];
+                if c < n {
+                    let want = 0.5 + (0..k).map(|i| x[r * ldx + i] * b[i * n + c]).sum::<f32>();
+                    assert!((got - want).abs() < 1e-4, "({r},{c}): {got} vs {want}");
+                } else {
+                    assert_eq!(got, -7.0, "gap ({r},{c}) overwritten");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn row_blocks_cover_the_rows_evenly() {
+        for rows in 1..70 {
+            let blocks: Vec<_> = row_blocks(rows).collect();
+            assert_eq!(blocks.iter().map(|b| b.1).sum::<usize>(), rows);
+            assert!(blocks.iter().all(|b| b.1 >= 1 && b.1 <= MAX_ROWS));
+            assert!(blocks.windows(2).all(|w| w[0].0 + w[0].1 == w[1].0));
+        }
+    }
+}

@@ -1,0 +1,193 @@
+//! What a trained model knows, measured on held-out windows (`salt inspect`): how much of the
+//! agent's position the abstract states carry (a linear probe), how well the score model predicts
+//! its target from posterior states, and whether that survives when the states are imagined by
+//! the abstract dynamics instead, as in planning. Planning can only work where all three hold.
+
+use super::data::{Normalizer, Windows};
+use super::model::{Batch, Pass, SaltModel, Workspace};
+use crate::dataset::Dataset;
+use crate::nn::mlp::GaussianMlpCache;
+use anyhow::{bail, Result};
+use nalgebra::{DMatrix, DVector};
+use serde::Serialize;
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Diagnosis {
+    /// Held-out windows measured (half fit the probe, half score it).
+    pub windows: usize,
+    /// R^2 of a linear probe from the boundary state (posterior mean) to the normalised (x, y)
+    /// position at that boundary, on the scoring half; one value per boundary k = 0..K.
+    pub position_r2: Vec<f64>,
+    /// The same probe applied to states imagined by the dynamics from S_0 with the posterior
+    /// skills, k = 0..K (k = 0 is the posterior itself).
+    pub imagined_position_r2: Vec<f64>,
+    /// R^2 of the score model's mean against the target, with posterior states and skills.
+    pub score_r2_posterior: f64,
+    /// The same with imagined states (posterior skills), as a plan would be scored.
+    pub score_r2_imagined: f64,
+    /// Mean absolute error of the imagined scores, in metres of distance to the goal.
+    pub score_mae_imagined_m: f64,
+}
+
+/// R^2 of predictions `pred` for targets `y` (1 - SSE / SST).
+fn r2(pred: &[f64], y: &[f64]) -> f64 {
+    let mean = y.iter().sum::<f64>() / y.len().max(1) as f64;
+    let sst: f64 = y.iter().map(|v| (v - mean).powi(2)).sum();
+    let sse: f64 = pred.iter().zip(y).map(|(p, v)| (p - v).powi(2)).sum();
+    if sst > 0.0 {
+        1.0 - sse / sst
+    } else {
+        f64::NAN
+    }
+}
+
+/// Least-squares linear map (with bias) from `x` rows to `y` rows, ridge-regularised a little so
+/// that collapsed (constant) state dimensions do not make it singular.
+struct Probe {
+    w: DMatrix<f64>,
+}
+
+impl Probe {
+    fn fit(x: &[Vec<f64>], y: &[Vec<f64>]) -> Self {
+        let (n, d, m) = (x.len(), x[0].len() + 1, y[0].len());
+        let xm = DMatrix::from_fn(n, d, |i, j| if j + 1 == d { 1.0 } else { x[i][j] });
+        let ym = DMatrix::from_fn(n, m, |i, j| y[i][j]);
+        let gram = xm.transpose() * &xm + DMatrix::identity(d, d) * 1e-6 * n as f64;
+        let w = gram.lu().solve(&(xm.transpose() * ym)).unwrap_or_else(|| DMatrix::zeros(d, m));
+        Probe { w }
+    }
+    fn predict(&self, x: &[f64]) -> Vec<f64> {
+        let v = DVector::from_iterator(x.len() + 1, x.iter().copied().chain([1.0]));
+        (self.w.transpose() * v).iter().copied().collect()
+    }
+    /// Mean R^2 over the output dimensions.
+    fn r2(&self, x: &[Vec<f64>], y: &[Vec<f64>]) -> f64 {
+        let preds: Vec<Vec<f64>> = x.iter().map(|r| self.predict(r)).collect();
+        let m = y[0].len();
+        (0..m).map(|j| r2(&preds.iter().map(|p| p[j]).collect::<Vec<_>>(), &y.iter().map(|r| r[j]).collect::<Vec<_>>())).sum::<f64>() / m as f64
+    }
+}
+
+/// Measure `params` on up to `max_windows` validation windows of `ds`.
+pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Dataset, windows: &Windows, max_windows: usize) -> Result<Diagnosis> {
+    let c = &model.cfg;
+    let (k, hh, sd, zd, gd, o) = (c.segments, c.segment_len, c.state_dim, c.skill_dim, c.goal_dim, c.obs_dim);
+    let starts: Vec<usize> = windows.val.iter().copied().take(max_windows).collect();
+    if starts.len() < 8 {
+        bail!("only {} validation windows: too few to measure (need 8)", starts.len());
+    }
+    // Per window: boundary states (posterior means), imagined states, positions, score data.
+    let (mut post, mut imag, mut pos) = (vec![vec![]; k + 1], vec![vec![]; k + 1], vec![vec![]; k + 1]);
+    let (mut sc_post, mut sc_imag, mut sc_target) = (vec![], vec![], vec![]);
+    let mut w = Workspace::default();
+    let mut grads = vec![];
+    let (mut dyn_c, mut score_c) = (GaussianMlpCache::default(), GaussianMlpCache::default());
+    let (pd, ps) = (&params[model.dynamics.block.clone()], &params[model.score.block.clone()]);
+    for chunk in starts.chunks(64) {
+        let batch: Batch = windows.batch(ds, norm, c, chunk);
+        let b = batch.size;
+        model.elbo_shard(params, &batch, 0, Pass::PosteriorMeans, 1.0, &mut grads, &mut w);
+        let (s, z) = (w.boundary_states(), w.skills());
+        let (pred, target) = w.scores();
+        for bi in 0..b {
+            for ki in 0..=k {
+                post[ki].push(s[(ki * b + bi) * sd..(ki * b + bi + 1) * sd].iter().map(|&v| v as f64).collect::<Vec<_>>());
+                let t = bi * (c.window() + 1) + ki * hh;
+                pos[ki].push(batch.obs[t * o..t * o + 2].iter().map(|&v| v as f64).collect::<Vec<_>>());
+            }
+            // Imagine S_1..S_K from S_0 with the posterior skills, scoring each step on the way.
+            let mut cur: Vec<f32> = s[bi * sd..(bi + 1) * sd].to_vec();
+            imag[0].push(cur.iter().map(|&v| v as f64).collect());
+            for ki in 0..k {
+                let zk = &z[(ki * b + bi) * zd..(ki * b + bi + 1) * zd];
+                let szg: Vec<f32> = cur.iter().chain(zk).chain(&batch.goal[bi * gd..(bi + 1) * gd]).copied().collect();
+                model.score.mlp.forward(ps, &szg, 1, &mut score_c);
+                sc_imag.push(score_c.head.mean[0] as f64);
+                sc_post.push(pred[ki * b + bi] as f64);
+                sc_target.push(target[ki * b + bi] as f64);
+                model.dynamics.mlp.forward(pd, &szg[..sd + zd], 1, &mut dyn_c);
+                cur.copy_from_slice(&dyn_c.head.mean[..sd]);
+                imag[ki + 1].push(cur.iter().map(|&v| v as f64).collect());
+            }
+        }
+    }
+    // One probe for all boundaries, fit on the first half of the windows.
+    let half = starts.len() / 2;
+    let fit_x: Vec<Vec<f64>> = post.iter().flat_map(|p| p[..half].iter().cloned()).collect();
+    let fit_y: Vec<Vec<f64>> = pos.iter().flat_map(|p| p[..half].iter().cloned()).collect();
+    let probe = Probe::fit(&fit_x, &fit_y);
+    let position_r2 = (0..=k).map(|ki| probe.r2(&post[ki][half..], &pos[ki][half..])).collect();
+    let imagined_position_r2 = (0..=k).map(|ki| probe.r2(&imag[ki][half..], &pos[ki][half..])).collect();
+    let mae = sc_imag.iter().zip(&sc_target).map(|(p, t)| (p - t).abs()).sum::<f64>() / sc_target.len() as f64;
+    Ok(Diagnosis {
+        windows: starts.len(),
+        position_r2,
+        imagined_position_r2,
+        score_r2_posterior: r2(&sc_post, &sc_target),
+        score_r2_imagined: r2(&sc_imag, &sc_target),
+        score_mae_imagined_m: mae * norm.score_scale as f64,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::salt::SaltConfig;
+
+    /// Random-walk episodes with observations (x, y, vx, vy) and the walk's steps as actions.
+    fn walks(episodes: usize, len: usize) -> Dataset {
+        let mut ds = Dataset::new(4, 2, 0, 0);
+        let mut seed = 12345u64;
+        let mut next = || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        };
+        for _ in 0..episodes {
+            let (mut x, mut y) = (next() * 3.0, next() * 3.0);
+            let goal = [next() * 3.0, next() * 3.0];
+            for t in 0..len {
+                let (ax, ay) = (next(), next());
+                ds.observations.extend_from_slice(&[x, y, ax, ay]);
+                ds.actions.extend_from_slice(&[ax, ay]);
+                ds.rewards.push(0.0);
+                ds.terminals.push(false);
+                ds.timeouts.push(t + 1 == len);
+                ds.goals.extend_from_slice(&goal);
+                x += 0.1 * ax;
+                y += 0.1 * ay;
+            }
+        }
+        ds
+    }
+
+    #[test]
+    fn probe_recovers_a_linear_map_and_not_noise() {
+        let x: Vec<Vec<f64>> = (0..200).map(|i| vec![(i as f64 * 0.37).sin(), (i as f64 * 0.11).cos(), (i as f64 * 0.07).sin()]).collect();
+        let y: Vec<Vec<f64>> = x.iter().map(|r| vec![2.0 * r[0] - r[2] + 0.5, r[1]]).collect();
+        let probe = Probe::fit(&x[..100], &y[..100]);
+        assert!(probe.r2(&x[100..], &y[100..]) > 0.9999);
+        let noise: Vec<Vec<f64>> = (0..200).map(|i| vec![((i * 7919) % 101) as f64 / 101.0]).collect();
+        let probe = Probe::fit(&x[..100], &noise[..100]);
+        assert!(probe.r2(&x[100..], &noise[100..]) < 0.3);
+    }
+
+    /// In the raw-state variant the boundary state is the normalised observation, so the probe
+    /// must read the position exactly at every boundary: this pins the window and boundary
+    /// indexing of the diagnosis.
+    #[test]
+    fn raw_state_boundaries_carry_the_position_exactly() {
+        let ds = walks(40, 60);
+        let mut cfg = SaltConfig::preset("tiny").unwrap();
+        cfg.model.state_abstraction = false;
+        cfg.bind_data_dims(4, 2, "walks").unwrap();
+        let model = SaltModel::new(&cfg.model);
+        let params = model.layout.init(1);
+        let norm = Normalizer::fit(&ds, 2);
+        let windows = Windows::cut(&ds, &cfg.model, 5, 0.5, 0, "walks").unwrap();
+        let d = diagnose(&model, &params, &norm, &ds, &windows, 256).unwrap();
+        assert_eq!(d.position_r2.len(), cfg.model.segments + 1);
+        assert!(d.position_r2.iter().all(|&r| r > 0.9999), "{:?}", d.position_r2);
+        // An untrained score model knows nothing about the distance to the goal.
+        assert!(d.score_r2_posterior < 0.5, "{}", d.score_r2_posterior);
+    }
+}
