@@ -4,7 +4,7 @@
 //! with the full pipeline (supervisor, learner, planner, two sim workers over iceoryx2).
 
 use crate::cli_dataset::{self, GenerateArgs, MazePlotArgs, PlotCommand};
-use crate::{cli_eval, cli_learn, cli_pipeline};
+use crate::{cli_eval, cli_inspect, cli_learn, cli_pipeline};
 use anyhow::{Context, Result};
 use clap::Args;
 use salt_sim::collect::DatasetKind;
@@ -52,6 +52,8 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         raw_state: false,
         state_kl_weight: None,
     })?;
+    // What the trained model knows, on its validation episodes (explains the success rates).
+    cli_inspect::inspect_cmd(cli_inspect::InspectArgs { checkpoint: run.join("checkpoint.safetensors"), dataset: data.clone(), windows: 512, json: false })?;
     eprintln!("[3/5] evaluation (MPC with CEM, and the low-level policy without planning)");
     cli_eval::eval_cmd(cli_eval::EvalArgs {
         checkpoint: Some(run.join("checkpoint.safetensors")),

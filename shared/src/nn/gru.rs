@@ -10,6 +10,7 @@
 
 use super::kernels::{gru_step_backward, gru_step_forward, StepBackward, StepForward};
 use super::ops::{add_colsum, ensure, sgemm};
+use super::packed::{matmul_add, matmul_bias, pack, pack_transposed};
 use super::params::ParamLayout;
 use std::ops::Range;
 
@@ -39,7 +40,9 @@ pub struct GruLayerCache {
     pub h0: Vec<f32>,
     xp: Vec<f32>,
     hp: Vec<f32>,
-    w_hh_t: Vec<f32>,
+    /// W_hh packed for the per-step products: as W_hh^T (forward) and as W_hh (backward).
+    w_hh_fwd: Vec<f32>,
+    w_hh_bwd: Vec<f32>,
     dxp: Vec<f32>,
     dhp: Vec<f32>,
     dh: Vec<f32>,
@@ -85,20 +88,17 @@ impl GruLayer {
             c.xp[r * 3 * h..(r + 1) * 3 * h].copy_from_slice(b_ih);
         }
         sgemm(rows, 3 * h, self.inp, 1.0, x, false, &p[self.w_ih.clone()], true, 1.0, &mut c.xp);
-        // The recurrent product runs with few rows (the batch); gemm is about twice as fast on
-        // these shapes with W_hh^T stored row-major than with the transposed operand.
-        ensure(&mut c.w_hh_t, 3 * h * h);
-        transpose(&p[self.w_hh.clone()], 3 * h, h, &mut c.w_hh_t);
+        // The recurrent product runs with few rows (the batch) once per step: W_hh is packed
+        // once here and the bias is fused into the product.
+        ensure(&mut c.w_hh_fwd, 3 * h * h);
+        pack_transposed(&p[self.w_hh.clone()], 3 * h, h, &mut c.w_hh_fwd);
         let b_hh = &p[self.b_hh.clone()];
         for s in 0..steps {
             let t = self.time(s, steps);
-            for b in 0..batch {
-                c.hp[b * 3 * h..(b + 1) * 3 * h].copy_from_slice(b_hh);
-            }
             let cur = t * batch * h..(t + 1) * batch * h;
             let prev_t = (s > 0).then(|| self.time(s - 1, steps));
             let (out_t, prev) = step_rows(&mut c.out, &c.h0, cur.clone(), prev_t, batch * h);
-            sgemm(batch, 3 * h, h, 1.0, prev, false, &c.w_hh_t, false, 1.0, &mut c.hp);
+            matmul_bias(batch, h, 3 * h, prev, h, &c.w_hh_fwd, b_hh, false, &mut c.hp, 3 * h);
             gru_step_forward(StepForward {
                 hid: h,
                 xp: &c.xp[t * batch * 3 * h..(t + 1) * batch * 3 * h],
@@ -123,6 +123,8 @@ impl GruLayer {
         ensure(&mut c.dhp, rows * 3 * h);
         ensure(&mut c.dh, batch * h);
         c.dh.fill(0.0);
+        ensure(&mut c.w_hh_bwd, 3 * h * h);
+        pack(&p[self.w_hh.clone()], 3 * h, h, &mut c.w_hh_bwd);
         for s in (0..steps).rev() {
             let t = self.time(s, steps);
             let cur = t * batch * h..(t + 1) * batch * h;
@@ -146,7 +148,7 @@ impl GruLayer {
                 dxp: &mut c.dxp[gates.clone()],
                 dhp: &mut c.dhp[gates.clone()],
             });
-            sgemm(batch, h, 3 * h, 1.0, &c.dhp[gates], false, &p[self.w_hh.clone()], false, 1.0, &mut c.dh);
+            matmul_add(batch, 3 * h, h, &c.dhp[gates], 3 * h, &c.w_hh_bwd, &mut c.dh, h);
         }
         // dW_hh = sum_t dhp_t^T h_{t-1}: the previous states of all steps but the first are rows
         // of `out` shifted by one step, so this is one GEMM (plus the h0 term).
@@ -161,15 +163,6 @@ impl GruLayer {
         add_colsum(&c.dxp, rows, 3 * h, &mut g[self.b_ih.clone()]);
         if let Some(dx) = dx {
             sgemm(rows, self.inp, 3 * h, 1.0, &c.dxp, false, &p[self.w_ih.clone()], false, 0.0, dx);
-        }
-    }
-}
-
-/// `out[c][r] = w[r][c]` for a row-major `rows x cols` matrix.
-fn transpose(w: &[f32], rows: usize, cols: usize, out: &mut [f32]) {
-    for r in 0..rows {
-        for c in 0..cols {
-            out[c * rows + r] = w[r * cols + c];
         }
     }
 }

@@ -50,26 +50,36 @@ fn pack_with(panels: bool, n: usize, k: usize, dst: &mut [f32], at: impl Fn(usiz
 /// `x` rows are `ldx` apart and `y` rows `ldy` apart; `relu` applies max(0, .) on the way out.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul_bias(rows: usize, k: usize, n: usize, x: &[f32], ldx: usize, packed: &[f32], bias: &[f32], relu: bool, y: &mut [f32], ldy: usize) {
-    matmul_bias_with(use_panels(), rows, k, n, x, ldx, packed, bias, relu, y, ldy)
+    assert!(bias.len() >= n, "matmul_bias: bias too small");
+    matmul_with(use_panels(), rows, k, n, x, ldx, packed, Some(bias), relu, y, ldy)
 }
 
+/// `y[r][..n] += x[r][..k] . B` (B packed as for `matmul_bias`).
 #[allow(clippy::too_many_arguments)]
-fn matmul_bias_with(panels: bool, rows: usize, k: usize, n: usize, x: &[f32], ldx: usize, packed: &[f32], bias: &[f32], relu: bool, y: &mut [f32], ldy: usize) {
+pub fn matmul_add(rows: usize, k: usize, n: usize, x: &[f32], ldx: usize, packed: &[f32], y: &mut [f32], ldy: usize) {
+    matmul_with(use_panels(), rows, k, n, x, ldx, packed, None, false, y, ldy)
+}
+
+/// The product starting from `bias` (`Some`) or from the current `y` (`None`).
+#[allow(clippy::too_many_arguments)]
+fn matmul_with(panels: bool, rows: usize, k: usize, n: usize, x: &[f32], ldx: usize, packed: &[f32], bias: Option<&[f32]>, relu: bool, y: &mut [f32], ldy: usize) {
     if rows == 0 || n == 0 {
         return;
     }
-    assert!(x.len() >= (rows - 1) * ldx + k && ldx >= k, "matmul_bias: x too small");
-    assert!(y.len() >= (rows - 1) * ldy + n && ldy >= n, "matmul_bias: y too small");
-    assert!(packed.len() >= k * n && bias.len() >= n, "matmul_bias: weights too small");
+    assert!(x.len() >= (rows - 1) * ldx + k && ldx >= k, "matmul: x too small");
+    assert!(y.len() >= (rows - 1) * ldy + n && ldy >= n, "matmul: y too small");
+    assert!(packed.len() >= k * n, "matmul: weights too small");
     #[cfg(target_arch = "x86_64")]
     if panels {
-        // SAFETY: panels are only chosen where AVX-512 was detected; the asserts above bound
-        // every access.
-        unsafe { avx512::matmul_bias(rows, k, n, x.as_ptr(), ldx, packed.as_ptr(), bias.as_ptr(), relu, y.as_mut_ptr(), ldy) };
+        // SAFETY: panels are only chosen where AVX-512 was detected; the asserts above (and the
+        // callers' on `bias`) bound every access.
+        unsafe { avx512::matmul(rows, k, n, x.as_ptr(), ldx, packed.as_ptr(), bias.map(<[f32]>::as_ptr), relu, y.as_mut_ptr(), ldy) };
         return;
     }
-    for r in 0..rows {
-        y[r * ldy..r * ldy + n].copy_from_slice(&bias[..n]);
+    if let Some(bias) = bias {
+        for r in 0..rows {
+            y[r * ldy..r * ldy + n].copy_from_slice(&bias[..n]);
+        }
     }
     // SAFETY: the asserts above cover every element addressed by these strides.
     unsafe {
@@ -100,14 +110,15 @@ mod avx512 {
     use super::{row_blocks, PANEL};
     use std::arch::x86_64::*;
 
+    /// Accumulators start from `bias` if given, else from `y`.
     #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn matmul_bias(rows: usize, k: usize, n: usize, x: *const f32, ldx: usize, packed: *const f32, bias: *const f32, relu: bool, y: *mut f32, ldy: usize) {
+    pub unsafe fn matmul(rows: usize, k: usize, n: usize, x: *const f32, ldx: usize, packed: *const f32, bias: Option<*const f32>, relu: bool, y: *mut f32, ldy: usize) {
         for c0 in (0..n).step_by(PANEL) {
             let w = (n - c0).min(PANEL);
             let panel = packed.add(k * c0);
             for (r0, len) in row_blocks(rows) {
-                let (xr, yr, b) = (x.add(r0 * ldx), y.add(r0 * ldy + c0), bias.add(c0));
+                let (xr, yr, b) = (x.add(r0 * ldx), y.add(r0 * ldy + c0), bias.map(|b| b.add(c0)));
                 macro_rules! call {
                     ($($m:literal)*) => {
                         match (len, w > 16) {
@@ -126,13 +137,18 @@ mod avx512 {
     #[allow(clippy::too_many_arguments)]
     #[inline]
     #[target_feature(enable = "avx512f")]
-    unsafe fn block<const M: usize, const TWO: bool>(k: usize, x: *const f32, ldx: usize, panel: *const f32, w: usize, bias: *const f32, relu: bool, y: *mut f32, ldy: usize) {
+    unsafe fn block<const M: usize, const TWO: bool>(k: usize, x: *const f32, ldx: usize, panel: *const f32, w: usize, bias: Option<*const f32>, relu: bool, y: *mut f32, ldy: usize) {
         let mask = |width: usize| -> __mmask16 { if width >= 16 { 0xffff } else { ((1u32 << width) - 1) as __mmask16 } };
         let (m0, m1) = (mask(w), mask(w.saturating_sub(16)));
-        let b0 = _mm512_maskz_loadu_ps(m0, bias);
-        let b1 = if TWO { _mm512_maskz_loadu_ps(m1, bias.add(16)) } else { _mm512_setzero_ps() };
-        let mut acc0 = [b0; M];
-        let mut acc1 = [b1; M];
+        let zero = _mm512_setzero_ps();
+        let (mut acc0, mut acc1) = ([zero; M], [zero; M]);
+        for r in 0..M {
+            let init = bias.unwrap_or(y.add(r * ldy));
+            acc0[r] = _mm512_maskz_loadu_ps(m0, init);
+            if TWO {
+                acc1[r] = _mm512_maskz_loadu_ps(m1, init.add(16));
+            }
+        }
         for kk in 0..k {
             let p = panel.add(kk * w);
             let v0 = _mm512_maskz_loadu_ps(m0, p);
@@ -145,7 +161,6 @@ mod avx512 {
                 }
             }
         }
-        let zero = _mm512_setzero_ps();
         for r in 0..M {
             let (mut a0, mut a1) = (acc0[r], acc1[r]);
             if relu {
@@ -192,10 +207,16 @@ mod tests {
                 for relu in [false, true] {
                     let want = naive(rows, k, n, &x, &b, &bias, relu);
                     let mut got = vec![f32::NAN; rows * n];
-                    matmul_bias_with(panels, rows, k, n, &x, k, &packed, &bias, relu, &mut got, n);
-                    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                    matmul_with(panels, rows, k, n, &x, k, &packed, Some(&bias), relu, &mut got, n);
+                    // Accumulating onto y = bias gives the same product.
+                    let mut acc: Vec<f32> = (0..rows * n).map(|i| bias[i % n]).collect();
+                    if !relu {
+                        matmul_with(panels, rows, k, n, &x, k, &packed, None, false, &mut acc, n);
+                    }
+                    for (i, ((g, a), w)) in got.iter().zip(&acc).zip(&want).enumerate() {
                         let tol = 1e-4 * (1.0 + w.abs()) * (k as f32).sqrt();
                         assert!((g - w).abs() < tol, "{rows}x{k}x{n} relu {relu} panels {panels} at {i}: {g} vs {w}");
+                        assert!(relu || (a - w).abs() < tol, "{rows}x{k}x{n} accumulate panels {panels} at {i}: {a} vs {w}");
                     }
                 }
             }
