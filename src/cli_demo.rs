@@ -51,6 +51,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         val_batches: 4,
         raw_state: false,
         state_kl_weight: None,
+        lr_final_scale: None,
     })?;
     // What the trained model knows, on its validation episodes (explains the success rates).
     cli_inspect::inspect_cmd(cli_inspect::InspectArgs { checkpoint: run.join("checkpoint.safetensors"), dataset: data.clone(), windows: 512, json: false })?;

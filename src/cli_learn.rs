@@ -33,6 +33,9 @@ pub struct TrainArgs {
     /// Weight of the abstract-state KL terms (1: the paper's ELBO).
     #[arg(long)]
     pub state_kl_weight: Option<f32>,
+    /// Decay both learning rates along a cosine to this fraction by the last epoch (1: constant).
+    #[arg(long)]
+    pub lr_final_scale: Option<f32>,
 }
 
 #[derive(Args)]
@@ -90,6 +93,9 @@ pub fn train_cmd(a: TrainArgs) -> Result<()> {
     }
     if a.raw_state {
         config.model.state_abstraction = false;
+    }
+    if let Some(f) = a.lr_final_scale {
+        config.train.lr_final_scale = f;
     }
     if let Some(w) = a.state_kl_weight {
         config.model.state_kl_weight = w;

@@ -117,6 +117,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         }
         Checkpoint { config: config.clone(), norm: norm.clone(), params: trainer.params.clone(), adam: Some(trainer.adam.clone()), state: TrainState { epoch, step: trainer.step, adam_steps: vec![], info } }.save(&ck_path)
     };
+    // The learning-rate schedule runs over every step of every epoch, resumed runs included.
+    let total_steps = tc.epochs * steps_per_epoch;
     let mut epochs = Vec::new();
     for epoch in start_epoch + 1..=tc.epochs {
         let t0 = std::time::Instant::now();
@@ -128,7 +130,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         for _ in 0..steps_per_epoch {
             let starts = windows.sample(&mut rng, tc.batch_size);
             let batch = windows.batch(&ds, &norm, &config.model, &starts);
-            let st = trainer.em_step(&batch, tc.lr_e, tc.lr_m, tc.grad_clip, &[]);
+            let scale = tc.lr_scale(trainer.step as usize, total_steps);
+            let st = trainer.em_step(&batch, tc.lr_e * scale, tc.lr_m * scale, tc.grad_clip, &[]);
             if !st.e_terms.is_finite() || !st.m_terms.is_finite() || !st.e_grad_norm.is_finite() || !st.m_grad_norm.is_finite() || trainer.params.iter().any(|p| !p.is_finite()) {
                 pb.abandon();
                 bail!(

@@ -71,6 +71,19 @@ pub struct TrainConfig {
     /// Threads that split each batch (0: all cores).
     #[serde(default)]
     pub threads: usize,
+    /// Both learning rates decay along a cosine to this fraction of `lr_e` / `lr_m` by the last
+    /// step of the last epoch (1: constant, as in the paper).
+    #[serde(default = "one")]
+    pub lr_final_scale: f32,
+}
+
+impl TrainConfig {
+    /// The learning-rate factor at `step` of `total` (cosine from 1 to `lr_final_scale`).
+    pub fn lr_scale(&self, step: usize, total: usize) -> f32 {
+        let f = self.lr_final_scale;
+        let progress = (step as f64 / total.max(1) as f64).min(1.0);
+        f + (1.0 - f) * (0.5 * (1.0 + (std::f64::consts::PI * progress).cos())) as f32
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -104,6 +117,7 @@ impl SaltConfig {
                 grad_clip: 100.0,
                 seed: 0,
                 threads: 0,
+                lr_final_scale: 1.0,
             },
         })
     }
@@ -152,6 +166,9 @@ impl SaltConfig {
         if !(0.0..1.0).contains(&self.train.val_fraction) {
             bail!("'val_fraction' must be in [0, 1)");
         }
+        if !(self.train.lr_final_scale > 0.0 && self.train.lr_final_scale <= 1.0) {
+            bail!("'lr_final_scale' must be in (0, 1]");
+        }
         Ok(())
     }
 
@@ -181,5 +198,24 @@ impl ModelConfig {
     pub fn chunk_floats(&self) -> usize {
         let t = self.window();
         (t + 1) * self.obs_dim + t * self.act_dim
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cosine_schedule_runs_from_one_to_the_final_scale() {
+        let mut tc = SaltConfig::preset("small").unwrap().train;
+        assert_eq!(tc.lr_scale(500, 1000), 1.0, "constant by default (the paper)");
+        tc.lr_final_scale = 0.01;
+        let s: Vec<f32> = (0..=10).map(|i| tc.lr_scale(i * 100, 1000)).collect();
+        assert!((s[0] - 1.0).abs() < 1e-6 && (s[10] - 0.01).abs() < 1e-6 && (s[5] - 0.505).abs() < 1e-4, "{s:?}");
+        assert!(s.windows(2).all(|w| w[1] < w[0]), "decreasing: {s:?}");
+        assert_eq!(tc.lr_scale(5000, 1000), tc.lr_scale(1000, 1000), "held at the end");
+        let mut c = SaltConfig::preset("small").unwrap();
+        c.train.lr_final_scale = 0.0;
+        assert!(c.validate().unwrap_err().to_string().contains("lr_final_scale"));
     }
 }
