@@ -12,7 +12,7 @@ pub struct Agent {
     pub model: SaltModel,
     pub ck: Checkpoint,
     /// `ck.params` with every matrix transposed, for the few-row products of acting and planning.
-    params_t: Vec<f32>,
+    packed: Vec<f32>,
     pool: rayon::ThreadPool,
     cem_ws: CemWorkspace,
     actor: PolicyActor,
@@ -24,8 +24,8 @@ impl Agent {
         let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
         let model = SaltModel::new(&ck.config.model);
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
-        let params_t = packed_matrices(&model.layout, &ck.params);
-        Ok(Agent { model, ck, params_t, pool, cem_ws: CemWorkspace::default(), actor: PolicyActor::default(), skills_flat: Vec::new() })
+        let packed = packed_matrices(&model.layout, &ck.params);
+        Ok(Agent { model, ck, packed, pool, cem_ws: CemWorkspace::default(), actor: PolicyActor::default(), skills_flat: Vec::new() })
     }
 
     /// The checkpoint must have been trained for this environment's observation/action sizes.
@@ -41,7 +41,7 @@ impl Agent {
     /// Plan for several problems at once (one seed each); returns the first skill of each plan
     /// and the plans.
     pub fn plan(&mut self, cfg: &CemConfig, s0: &[f32], goals_norm: &[f32], seeds: &[u64], warm: Option<&[Vec<f32>]>) -> (Vec<Vec<f32>>, Vec<Plan>) {
-        let mut obj = SaltObjective::new(&self.model, &self.ck.params, &self.params_t, s0.to_vec(), goals_norm.to_vec(), cfg.horizon, &self.pool);
+        let mut obj = SaltObjective::new(&self.model, &self.ck.params, &self.packed, s0.to_vec(), goals_norm.to_vec(), cfg.horizon, &self.pool);
         let init: Option<Vec<Vec<f32>>> = if cfg.warm_start { warm.map(|w| w.iter().map(|m| shifted(m, self.model.cfg.skill_dim)).collect()) } else { None };
         let plans = optimise(cfg, &mut obj, seeds, init.as_deref(), &mut self.cem_ws);
         let zd = self.model.cfg.skill_dim;
@@ -53,14 +53,14 @@ impl Agent {
     pub fn act(&mut self, obs_norm: &[f32], skills: &[Vec<f32>], actions: &mut [f32]) {
         self.skills_flat.clear();
         skills.iter().for_each(|z| self.skills_flat.extend_from_slice(z));
-        self.actor.act(&self.model, &self.ck.params, &self.params_t, obs_norm, &self.skills_flat, actions);
+        self.actor.act(&self.model, &self.ck.params, &self.packed, obs_norm, &self.skills_flat, actions);
     }
 
     /// Replace the weights (published by the learner online); same layout as the checkpoint's.
     pub fn set_params(&mut self, params: &[f32]) {
         assert_eq!(params.len(), self.ck.params.len(), "weights of another layout");
         self.ck.params.copy_from_slice(params);
-        self.params_t = packed_matrices(&self.model.layout, &self.ck.params);
+        self.packed = packed_matrices(&self.model.layout, &self.ck.params);
     }
 
     /// Skills sampled from the prior p(z | S) (the low-level-policy baseline).

@@ -32,8 +32,8 @@ pub fn bench(preset: &str, threads: usize, iterations: usize, repeats: usize) ->
     let cem = CemConfig { iterations, ..CemConfig::default() };
     let s0 = randn(cfg.model.state_dim, 1, 1.0);
     let goal = randn(2, 2, 1.0);
-    let params_t = salt_shared::nn::params::packed_matrices(&model.layout, &params);
-    let mut obj = SaltObjective::new(&model, &params, &params_t, s0, goal, cem.horizon, &pool);
+    let packed = salt_shared::nn::params::packed_matrices(&model.layout, &params);
+    let mut obj = SaltObjective::new(&model, &params, &packed, s0, goal, cem.horizon, &pool);
     let flops = obj.flops(cem.population);
     let mut ws = CemWorkspace::default();
     optimise(&CemConfig { iterations: 2, ..cem.clone() }, &mut obj, &[0], None, &mut ws); // warm-up

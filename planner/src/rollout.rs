@@ -23,7 +23,7 @@ pub struct SaltObjective<'a> {
     pub model: &'a SaltModel,
     pub params: &'a [f32],
     /// The same parameters with every matrix packed (`params::packed_matrices`).
-    pub params_t: &'a [f32],
+    pub packed: &'a [f32],
     /// Start states `[problems][state]` and normalised goals `[problems][goal]`.
     pub s0: Vec<f32>,
     pub goals: Vec<f32>,
@@ -33,9 +33,9 @@ pub struct SaltObjective<'a> {
 }
 
 impl<'a> SaltObjective<'a> {
-    pub fn new(model: &'a SaltModel, params: &'a [f32], params_t: &'a [f32], s0: Vec<f32>, goals: Vec<f32>, horizon: usize, pool: &'a rayon::ThreadPool) -> Self {
+    pub fn new(model: &'a SaltModel, params: &'a [f32], packed: &'a [f32], s0: Vec<f32>, goals: Vec<f32>, horizon: usize, pool: &'a rayon::ThreadPool) -> Self {
         let chunks = (0..pool.current_num_threads()).map(|_| ChunkWs::default()).collect();
-        SaltObjective { model, params, params_t, s0, goals, horizon, chunks, pool }
+        SaltObjective { model, params, packed, s0, goals, horizon, chunks, pool }
     }
 
     /// Multiply-add FLOPs of evaluating `rows` candidates (one CEM iteration's model work).
@@ -47,7 +47,7 @@ impl<'a> SaltObjective<'a> {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn rollout(model: &SaltModel, params: &[f32], params_t: &[f32], s0: &[f32], goals: &[f32], horizon: usize, first_row: usize, pop: usize, eps: &[f32], scores: &mut [f32], w: &mut ChunkWs) {
+fn rollout(model: &SaltModel, params: &[f32], packed: &[f32], s0: &[f32], goals: &[f32], horizon: usize, first_row: usize, pop: usize, eps: &[f32], scores: &mut [f32], w: &mut ChunkWs) {
     let c = &model.cfg;
     let (sd, zd, gd) = (c.state_dim, c.skill_dim, c.goal_dim);
     let rows = scores.len();
@@ -64,7 +64,7 @@ fn rollout(model: &SaltModel, params: &[f32], params_t: &[f32], s0: &[f32], goal
         w.szg[r * width + sd + zd..(r + 1) * width].copy_from_slice(&goals[p * gd..(p + 1) * gd]);
     }
     let (pp, pd, ps) = (&params[model.prior.block.clone()], &params[model.dynamics.block.clone()], &params[model.score.block.clone()]);
-    let (tp, td, ts) = (&params_t[model.prior.block.clone()], &params_t[model.dynamics.block.clone()], &params_t[model.score.block.clone()]);
+    let (tp, td, ts) = (&packed[model.prior.block.clone()], &packed[model.dynamics.block.clone()], &packed[model.score.block.clone()]);
     for l in 0..horizon {
         model.prior.mlp.infer(pp, tp, &w.s, sd, rows, &mut w.prior);
         for r in 0..rows {
@@ -90,13 +90,13 @@ impl Objective for SaltObjective<'_> {
         let rows = scores.len();
         let per = rows.div_ceil(self.chunks.len());
         let width = self.horizon * self.model.cfg.skill_dim;
-        let (model, params, params_t, s0, goals, horizon) = (self.model, self.params, self.params_t, &self.s0, &self.goals, self.horizon);
+        let (model, params, packed, s0, goals, horizon) = (self.model, self.params, self.packed, &self.s0, &self.goals, self.horizon);
         self.pool.install(|| {
             scores
                 .par_chunks_mut(per)
                 .zip(self.chunks.par_iter_mut())
                 .enumerate()
-                .for_each(|(i, (sc, w))| rollout(model, params, params_t, s0, goals, horizon, i * per, population, &eps[i * per * width..(i * per + sc.len()) * width], sc, w));
+                .for_each(|(i, (sc, w))| rollout(model, params, packed, s0, goals, horizon, i * per, population, &eps[i * per * width..(i * per + sc.len()) * width], sc, w));
         });
     }
     fn dim(&self) -> usize {
@@ -132,13 +132,13 @@ mod tests {
         cfg.act_dim = 2;
         let model = SaltModel::new(&cfg);
         let params = model.layout.init(3);
-        let params_t = packed_matrices(&model.layout, &params);
+        let packed = packed_matrices(&model.layout, &params);
         let (sd, zd, gd, horizon, pop, problems) = (cfg.state_dim, cfg.skill_dim, cfg.goal_dim, 3, 4, 2);
         let s0: Vec<f32> = (0..problems * sd).map(|i| (i as f32 * 0.37).sin()).collect();
         let goals: Vec<f32> = (0..problems * gd).map(|i| 1.0 - i as f32 * 0.6).collect();
         let eps: Vec<f32> = (0..problems * pop * horizon * zd).map(|i| (i as f32 * 0.71).cos()).collect();
         let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
-        let mut obj = SaltObjective::new(&model, &params, &params_t, s0.clone(), goals.clone(), horizon, &pool);
+        let mut obj = SaltObjective::new(&model, &params, &packed, s0.clone(), goals.clone(), horizon, &pool);
         let mut scores = vec![0.0; problems * pop];
         obj.evaluate(&eps, pop, &mut scores);
         let block = |n: &salt_shared::salt::model::Net| &params[n.block.clone()];

@@ -65,21 +65,21 @@ fn salt_setup() -> (SaltModel, Vec<f32>, Vec<f32>, rayon::ThreadPool) {
     cfg.act_dim = 2;
     let model = SaltModel::new(&cfg);
     let params = model.layout.init(3);
-    let params_t = salt_shared::nn::params::packed_matrices(&model.layout, &params);
+    let packed = salt_shared::nn::params::packed_matrices(&model.layout, &params);
     let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
-    (model, params, params_t, pool)
+    (model, params, packed, pool)
 }
 
 #[test]
 fn same_seed_same_plan_and_batched_equals_one_by_one() {
-    let (model, params, params_t, pool) = salt_setup();
+    let (model, params, packed, pool) = salt_setup();
     let cfg = CemConfig { population: 20, iterations: 5, horizon: 4, ..CemConfig::default() };
     let sd = model.cfg.state_dim;
     let s0 = randn(3 * sd, 1, 1.0);
     let goals = randn(3 * 2, 2, 1.0);
     let seeds = [11u64, 12, 13];
     let run = |s: Vec<f32>, g: Vec<f32>, seeds: &[u64]| {
-        let mut obj = SaltObjective::new(&model, &params, &params_t, s, g, cfg.horizon, &pool);
+        let mut obj = SaltObjective::new(&model, &params, &packed, s, g, cfg.horizon, &pool);
         optimise(&cfg, &mut obj, seeds, None, &mut CemWorkspace::default())
     };
     let batched = run(s0.clone(), goals.clone(), &seeds);

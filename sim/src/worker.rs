@@ -76,7 +76,7 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
     }
     let chunk_floats = c.chunk_floats();
     let mut params = ck.params.clone();
-    let mut params_t = packed_matrices(&model.layout, &params);
+    let mut packed = packed_matrices(&model.layout, &params);
     let norm = ck.norm.clone();
 
     let svc = RunServices::open(&run.name, &format!("worker-{worker}-{incarnation}"))?;
@@ -137,7 +137,7 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
                 let n_params = params.len();
                 let fresh = timed(&mut tel.ipc_us, || receive_weights(&weights, n_params, &format!("worker {worker}"), |w| params.copy_from_slice(w)))?;
                 if let Some(v) = fresh {
-                    params_t = packed_matrices(&model.layout, &params);
+                    packed = packed_matrices(&model.layout, &params);
                     tel.weights_version = v;
                 }
                 let state = filter.state().0.to_vec();
@@ -195,7 +195,7 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
                     todo = missing;
                 }
             }
-            timed(&mut tel.policy_us, || actor.act(&model, &params, &params_t, &obs_norm, &skills, &mut actions));
+            timed(&mut tel.policy_us, || actor.act(&model, &params, &packed, &obs_norm, &skills, &mut actions));
             for e in 0..envs {
                 traj_act[e].extend_from_slice(&actions[e * a..(e + 1) * a]);
             }

@@ -55,22 +55,18 @@ pub fn simd_tier() -> SimdTier {
 }
 
 fn detected_tier() -> SimdTier {
+    #[cfg(target_arch = "x86_64")]
     {
-        #[cfg(target_arch = "x86_64")]
-        {
-            let has = |f: &str| match f {
-                "avx512" => is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512vl") && is_x86_feature_detected!("avx512dq") && is_x86_feature_detected!("avx512bw"),
-                _ => is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"),
-            };
-            if has("avx512") && has("avx2") {
-                return SimdTier::Avx512;
-            }
-            if has("avx2") {
-                return SimdTier::Avx2;
-            }
+        let avx2 = is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma");
+        let avx512 = is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512vl") && is_x86_feature_detected!("avx512dq") && is_x86_feature_detected!("avx512bw");
+        if avx2 && avx512 {
+            return SimdTier::Avx512;
         }
-        SimdTier::Baseline
+        if avx2 {
+            return SimdTier::Avx2;
+        }
     }
+    SimdTier::Baseline
 }
 
 #[inline(always)]
@@ -175,6 +171,7 @@ fn sincos_fast(x: f32) -> (f32, f32) {
 
 #[inline(always)]
 fn box_muller_impl(bits: &[u32], out: &mut [f32]) {
+    debug_assert!(out.len() % 2 == 0 && bits.len() == out.len());
     // Pairs of 24-bit uniforms: u1 in (0, 1], u2 in [0, 1) -> two independent N(0, 1) values.
     for (o, b) in out.chunks_exact_mut(2).zip(bits.chunks_exact(2)) {
         let u1 = ((b[0] >> 8) as f32 + 1.0) * (1.0 / 16_777_216.0);
@@ -186,16 +183,11 @@ fn box_muller_impl(bits: &[u32], out: &mut [f32]) {
     }
 }
 
-#[inline(always)]
-fn box_muller_checked(bits: &[u32], out: &mut [f32]) {
-    debug_assert!(out.len() % 2 == 0 && bits.len() == out.len());
-    box_muller_impl(bits, out)
-}
 
 dispatch! {
     /// Standard normal samples from uniform random bits (Box-Muller, vectorised): `out.len()` must
     /// be even and `bits.len() == out.len()`.
-    pub fn box_muller(bits: &[u32], out: &mut [f32]) => box_muller_checked
+    pub fn box_muller(bits: &[u32], out: &mut [f32]) => box_muller_impl
 }
 
 /// Slices of one time step, `rows x hid` (gates `rows x 3 hid`).

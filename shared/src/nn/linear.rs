@@ -37,8 +37,8 @@ impl Linear {
 
     /// Inference: `y = act(x W^T + b)` on `packed`, a buffer of the same layout holding every
     /// weight packed (`params::packed_matrices`), with ReLU if `relu`; rows of `x` are `ldx`
-    /// apart. Bias and ReLU are fused into the product, which is 2-3x faster than `forward` when
-    /// `rows` is small (planning, filtering, acting).
+    /// apart. Bias and ReLU are fused into the product; with 50 rows and the planner's
+    /// shapes it ran 1.3-1.9x faster than `forward` in isolation (planning, filtering, acting).
     #[allow(clippy::too_many_arguments)]
     pub fn infer(&self, p: &[f32], packed: &[f32], x: &[f32], ldx: usize, rows: usize, relu: bool, y: &mut [f32]) {
         matmul_bias(rows, self.inp, self.out, x, ldx, &packed[self.w.clone()], &p[self.b.clone()], relu, y, self.out);
