@@ -52,6 +52,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         raw_state: false,
         state_kl_weight: None,
         lr_final_scale: None,
+        policy_hidden: None,
     })?;
     // What the trained model knows, on its validation episodes (explains the success rates).
     cli_inspect::inspect_cmd(cli_inspect::InspectArgs { checkpoint: run.join("checkpoint.safetensors"), dataset: data.clone(), windows: 512, json: false })?;

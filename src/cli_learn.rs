@@ -36,6 +36,9 @@ pub struct TrainArgs {
     /// Decay both learning rates along a cosine to this fraction by the last epoch (1: constant).
     #[arg(long)]
     pub lr_final_scale: Option<f32>,
+    /// Width of the low-level policy's hidden layers (default: the model's `hidden`).
+    #[arg(long)]
+    pub policy_hidden: Option<usize>,
 }
 
 #[derive(Args)]
@@ -99,6 +102,9 @@ pub fn train_cmd(a: TrainArgs) -> Result<()> {
     }
     if let Some(w) = a.state_kl_weight {
         config.model.state_kl_weight = w;
+    }
+    if let Some(w) = a.policy_hidden {
+        config.model.policy_hidden = Some(w);
     }
     let opts = TrainOptions { config, dataset: a.dataset, out_dir: a.out.clone(), resume: a.resume, val_batches: a.val_batches, progress: true };
     let s = train(&opts)?;

@@ -14,8 +14,13 @@ pub struct ModelConfig {
     pub act_dim: usize,
     #[serde(default = "two")]
     pub goal_dim: usize,
-    /// GRU hidden size h and the width of every MLP layer.
+    /// GRU hidden size h and the width of every MLP layer (the policy's too, unless
+    /// `policy_hidden` is set).
     pub hidden: usize,
+    /// Width of the low-level policy's two hidden layers (absent: `hidden`). The policy is cheap
+    /// next to the GRUs, so a small model can keep the paper's 256-wide policy.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy_hidden: Option<usize>,
     /// |S|, abstract state size.
     pub state_dim: usize,
     /// |z|, skill size.
@@ -105,7 +110,7 @@ impl SaltConfig {
             _ => bail!("unknown preset '{name}' (known: {})", PRESETS.join(", ")),
         };
         Ok(SaltConfig {
-            model: ModelConfig { obs_dim: 0, act_dim: 0, goal_dim: 2, hidden, state_dim, skill_dim, segment_len: 10, segments: 4, gru_layers, min_std: 1e-3, state_abstraction: true, state_kl_weight: 1.0 },
+            model: ModelConfig { obs_dim: 0, act_dim: 0, goal_dim: 2, hidden, state_dim, skill_dim, segment_len: 10, segments: 4, gru_layers, min_std: 1e-3, state_abstraction: true, state_kl_weight: 1.0, policy_hidden: None },
             train: TrainConfig {
                 batch_size,
                 lr_e: lr,
@@ -157,6 +162,9 @@ impl SaltConfig {
                 bail!("'{name}' must be positive");
             }
         }
+        if m.policy_hidden == Some(0) {
+            bail!("'policy_hidden' must be positive");
+        }
         if !(m.min_std > 0.0) {
             bail!("'min_std' must be positive");
         }
@@ -189,6 +197,11 @@ impl SaltConfig {
 }
 
 impl ModelConfig {
+    /// Width of the low-level policy's hidden layers.
+    pub fn policy_width(&self) -> usize {
+        self.policy_hidden.unwrap_or(self.hidden)
+    }
+
     /// Steps per training window, T = K * H (the window holds T + 1 observations).
     pub fn window(&self) -> usize {
         self.segments * self.segment_len

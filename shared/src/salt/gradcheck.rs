@@ -13,6 +13,7 @@ fn tiny_with(state_abstraction: bool) -> (SaltModel, Batch) {
     cfg.obs_dim = 4;
     cfg.act_dim = 2;
     cfg.hidden = 5;
+    cfg.policy_hidden = Some(7); // a policy wider than the rest, as `policy_hidden` allows
     cfg.state_dim = 3;
     cfg.skill_dim = 4;
     cfg.segment_len = 3;

@@ -114,7 +114,7 @@ impl SaltModel {
         let segment_decoder = net(&mut layout, "segment_decoder", s + z, h, o, c.min_std);
         let obs_decoder = net(&mut layout, "obs_decoder", s, h, o, c.min_std);
         let score = net(&mut layout, "score", s + z + g, h, 1, c.min_std);
-        let policy = net(&mut layout, "policy", o + z, h, a, c.min_std);
+        let policy = net(&mut layout, "policy", o + z, c.policy_width(), a, c.min_std);
         let generative_params = encoder_params.end..layout.len();
         SaltModel { cfg: c, layout, state_encoder, skill_encoder, prior, dynamics, segment_decoder, obs_decoder, score, policy, encoder_params, generative_params }
     }
