@@ -55,7 +55,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         policy_hidden: None,
     })?;
     // What the trained model knows, on its validation episodes (explains the success rates).
-    cli_inspect::inspect_cmd(cli_inspect::InspectArgs { checkpoint: run.join("checkpoint.safetensors"), dataset: data.clone(), windows: 512, json: false })?;
+    cli_inspect::inspect_cmd(cli_inspect::InspectArgs { checkpoint: run.join("checkpoint.safetensors"), dataset: data.clone(), env: None, replay_windows: 64, windows: 512, json: false })?;
     eprintln!("[3/5] evaluation (MPC with CEM, and the low-level policy without planning)");
     cli_eval::eval_cmd(cli_eval::EvalArgs {
         checkpoint: Some(run.join("checkpoint.safetensors")),

@@ -1,10 +1,13 @@
 //! `salt inspect`: what a trained checkpoint knows (see `salt_shared::salt::diagnose`).
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use clap::Args;
 use salt_shared::dataset::Dataset;
 use salt_shared::salt::diagnose::diagnose;
+use salt_planner::replay::replay_skills;
+use salt_planner::Agent;
 use salt_shared::salt::{Checkpoint, SaltModel, Windows};
+use salt_sim::{EnvConfig, EnvModel};
 use std::path::PathBuf;
 
 #[derive(Args)]
@@ -17,8 +20,27 @@ pub struct InspectArgs {
     /// Most validation windows to measure.
     #[arg(long, default_value_t = 1024)]
     pub windows: usize,
+    /// Environment for the skill replay (default: the one the dataset records; `none` skips it).
+    #[arg(long)]
+    pub env: Option<String>,
+    /// Most validation windows replayed in the simulator.
+    #[arg(long, default_value_t = 256)]
+    pub replay_windows: usize,
     #[arg(long)]
     pub json: bool,
+}
+
+/// The environment a dataset was generated in, from its metadata, unless `--env` names one.
+fn replay_env(flag: Option<&str>, ds: &Dataset, src: &str) -> Result<Option<EnvConfig>> {
+    match flag {
+        Some("none") => Ok(None),
+        Some(name) => EnvConfig::resolve(name).map(Some),
+        None => match (ds.metadata.get("env_config"), ds.metadata.get("env")) {
+            (Some(json), _) => serde_json::from_str(json).map(Some).with_context(|| format!("{src}: invalid 'env_config' attribute")),
+            (None, Some(name)) => EnvConfig::resolve(name).map(Some),
+            (None, None) => Ok(None),
+        },
+    }
 }
 
 pub fn inspect_cmd(a: InspectArgs) -> Result<()> {
@@ -33,8 +55,18 @@ pub fn inspect_cmd(a: InspectArgs) -> Result<()> {
     let windows = Windows::cut(&ds, m, tc.window_stride, tc.val_fraction, tc.seed, &src)?;
     let model = SaltModel::new(m);
     let d = diagnose(&model, &ck.params, &ck.norm, &ds, &windows, a.windows).map_err(|e| e.context(format!("{src}: validation split")))?;
+    let replay = match replay_env(a.env.as_deref(), &ds, &src)? {
+        Some(env) => {
+            env.check_model_dims(m.obs_dim, m.act_dim, &a.checkpoint.display().to_string())?;
+            let mut agent = Agent::new(ck.clone(), 0)?;
+            Some(replay_skills(&mut agent, &EnvModel::new(env)?, &ds, &windows, a.replay_windows).map_err(|e| e.context(format!("{src}: skill replay")))?)
+        }
+        None => None,
+    };
     if a.json {
-        println!("{}", serde_json::to_string(&d)?);
+        let mut v = serde_json::to_value(&d)?;
+        v["skill_replay"] = serde_json::to_value(&replay)?;
+        println!("{v}");
         return Ok(());
     }
     let list = |v: &[f64]| v.iter().map(|x| format!("{x:.3}")).collect::<Vec<_>>().join(" ");
@@ -43,5 +75,16 @@ pub fn inspect_cmd(a: InspectArgs) -> Result<()> {
     println!("position from imagined states (dynamics from S_0, same probe):  {}", list(&d.imagined_position_r2));
     println!("score model R^2, posterior states and skills:                 {:.3}", d.score_r2_posterior);
     println!("score model R^2, imagined states (as in planning):            {:.3} (mean abs error {:.2} m)", d.score_r2_imagined, d.score_mae_imagined_m);
+    match replay {
+        Some(r) => {
+            let list = |v: &[f64]| v.iter().map(|x| format!("{x:.2}")).collect::<Vec<_>>().join(" ");
+            println!("skill replay in the simulator, {} windows, at the end of segment k = 1..K:", r.windows);
+            println!("  distance the data moved (m):                                {}", list(&r.data_displacement_m));
+            println!("  policy with the posterior skills, off the data by (m):      {}", list(&r.policy_error_m));
+            println!("  recorded actions replayed, off the data by (m):             {}", list(&r.replay_error_m));
+            println!("  direction cosine, policy vs data over the window:           {:.3}", r.direction_cosine);
+        }
+        None => println!("skill replay: skipped (no environment; pass --env)"),
+    }
     Ok(())
 }

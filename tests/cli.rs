@@ -116,6 +116,16 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     for k in ["score_r2_posterior", "score_r2_imagined", "score_mae_imagined_m"] {
         assert!(v[k].as_f64().is_some(), "missing {k} in {out}");
     }
+    // The skill replay runs in the environment the dataset records. The recorded actions,
+    // replayed from the recorded state, must retrace the data: this pins the state restore and
+    // the window indexing of the replay.
+    let r = &v["skill_replay"];
+    let floats = |k: &str| r[k].as_array().unwrap_or_else(|| panic!("missing {k} in {out}")).iter().map(|x| x.as_f64().unwrap()).collect::<Vec<_>>();
+    assert_eq!(floats("policy_error_m").len(), 4, "one entry per segment: {out}");
+    assert!(floats("data_displacement_m").iter().all(|&d| d > 0.0), "{out}");
+    assert!(floats("replay_error_m").iter().all(|&e| e < 1e-3), "recorded actions drift: {out}");
+    let (ok, out, err) = salt(&["inspect", "--checkpoint", &ck, "--dataset", &p("pm.hdf5"), "--env", "none"]);
+    assert!(ok && out.contains("skill replay: skipped"), "{out}{err}");
     let (ok, _, err) = salt(&["dataset", "generate", "--env", "antmaze-umaze", "--episodes", "1", "--out", &p("am.hdf5")]);
     assert!(ok, "{err}");
     let (ok, _, err) = salt(&["inspect", "--checkpoint", &ck, "--dataset", &p("am.hdf5")]);

@@ -434,6 +434,18 @@ impl MazeEnv {
         self.data.forward();
     }
 
+    /// Put the simulation in a recorded state (full qpos and qvel, as a dataset's infos hold).
+    pub fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<()> {
+        let (nq, nv) = (self.data.qpos().len(), self.data.qvel().len());
+        if qpos.len() != nq || qvel.len() != nv {
+            bail!("{}: a state needs {nq} qpos and {nv} qvel entries, got {} and {}", self.model.config.name, qpos.len(), qvel.len());
+        }
+        self.data.qpos_mut().copy_from_slice(qpos);
+        self.data.qvel_mut().copy_from_slice(qvel);
+        self.data.forward();
+        Ok(())
+    }
+
     /// Move the goal (diverse data collection re-targets the agent mid-episode, as D4RL did).
     pub fn set_goal(&mut self, goal: [f64; 2]) {
         self.goal = goal;

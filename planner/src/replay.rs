@@ -1,0 +1,126 @@
+//! Skill replay: does the low-level policy carry out the skills the model inferred?
+//!
+//! For held-out windows, the simulator is put in the window's recorded first state, the skill
+//! encoder's posterior means z_0..z_{K-1} are computed from the recorded segment, and the
+//! skill-conditioned policy then acts (closed loop, mean actions) for the K*H steps, skill k
+//! during segment k. Where the policy executes its skills, the agent ends each segment where the
+//! data did. The recorded actions replayed open loop from the same state give the floor (the
+//! simulator's own sensitivity). Planning can only work as well as this replay does.
+
+use crate::agent::Agent;
+use anyhow::{bail, Result};
+use salt_shared::dataset::Dataset;
+use salt_shared::salt::{Pass, Windows, Workspace};
+use salt_sim::env::{step_parallel, EnvModel, MazeEnv};
+use serde::Serialize;
+use std::sync::Arc;
+
+#[derive(Clone, Debug, Serialize)]
+pub struct SkillReplay {
+    pub windows: usize,
+    /// Mean distance (m) of the recorded position at the end of segment k (k = 1..K) from the
+    /// window's first position: how far the data moved.
+    pub data_displacement_m: Vec<f64>,
+    /// Mean distance (m) between the policy's position and the recorded one at the end of segment k.
+    pub policy_error_m: Vec<f64>,
+    /// The same for the recorded actions replayed open loop (the simulator's floor).
+    pub replay_error_m: Vec<f64>,
+    /// Mean cosine between the policy's and the data's displacement over the whole window.
+    pub direction_cosine: f64,
+}
+
+/// Which source of actions drives the simulator.
+#[derive(Clone, Copy, PartialEq)]
+enum Driver {
+    Policy,
+    Recorded,
+}
+
+/// Replay up to `max_windows` validation windows of `ds` in environments built from `env`.
+pub fn replay_skills(agent: &mut Agent, env: &Arc<EnvModel>, ds: &Dataset, windows: &Windows, max_windows: usize) -> Result<SkillReplay> {
+    let cfg = agent.model.cfg.clone();
+    let (k, hh, o, a, zd) = (cfg.segments, cfg.segment_len, cfg.obs_dim, cfg.act_dim, cfg.skill_dim);
+    let t = cfg.window();
+    let starts: Vec<usize> = windows.val.iter().copied().take(max_windows).collect();
+    if starts.is_empty() {
+        bail!("no validation windows to replay");
+    }
+    let (nq, nv) = (env.nq(), env.nv());
+    // The first state of each window: the recorded qpos/qvel, or the observation where it is the
+    // full state (D4RL's maze observations are qpos then qvel).
+    let state = |s: usize| -> Result<(Vec<f64>, Vec<f64>)> {
+        if ds.nq == nq && ds.nv == nv && !ds.qpos.is_empty() {
+            Ok((ds.qpos[s * nq..(s + 1) * nq].iter().map(|&v| v as f64).collect(), ds.qvel[s * nv..(s + 1) * nv].iter().map(|&v| v as f64).collect()))
+        } else if o == nq + nv {
+            let ob = ds.observation(s);
+            Ok((ob[..nq].iter().map(|&v| v as f64).collect(), ob[nq..].iter().map(|&v| v as f64).collect()))
+        } else {
+            bail!("the dataset holds neither the simulator state (qpos {nq}, qvel {nv}) nor observations that are it")
+        }
+    };
+    let mut skills: Vec<Vec<Vec<f32>>> = Vec::with_capacity(starts.len()); // [window][k][z]
+    let mut w = Workspace::default();
+    let mut grads = vec![];
+    for chunk in starts.chunks(64) {
+        let batch = windows.batch(ds, &agent.ck.norm, &cfg, chunk);
+        let b = batch.size;
+        agent.model.elbo_shard(&agent.ck.params, &batch, 0, Pass::PosteriorMeans, 1.0, &mut grads, &mut w);
+        let z = w.skills();
+        for bi in 0..b {
+            skills.push((0..k).map(|ki| z[(ki * b + bi) * zd..(ki * b + bi + 1) * zd].to_vec()).collect());
+        }
+    }
+    let xy = |s: usize| -> [f64; 2] {
+        let ob = ds.observation(s);
+        [ob[0] as f64, ob[1] as f64]
+    };
+    let run = |driver: Driver, agent: &mut Agent| -> Result<Vec<Vec<[f64; 2]>>> {
+        let mut envs: Vec<MazeEnv> = starts.iter().map(|_| MazeEnv::new(env.clone())).collect();
+        for (e, &s) in envs.iter_mut().zip(&starts) {
+            let (q, v) = state(s)?;
+            e.set_state(&q, &v)?;
+        }
+        let n = envs.len();
+        let mut ends = vec![Vec::with_capacity(k); n];
+        let (mut obs_norm, mut act) = (vec![0.0f32; n * o], vec![0.0f32; n * a]);
+        for ti in 0..t {
+            let ki = ti / hh;
+            let actions: Vec<Vec<f32>> = match driver {
+                Driver::Recorded => starts.iter().map(|&s| ds.actions[(s + ti) * a..(s + ti + 1) * a].to_vec()).collect(),
+                Driver::Policy => {
+                    for (i, e) in envs.iter().enumerate() {
+                        agent.ck.norm.obs(&e.observation(), &mut obs_norm[i * o..(i + 1) * o]);
+                    }
+                    let zk: Vec<Vec<f32>> = skills.iter().map(|s| s[ki].clone()).collect();
+                    agent.act(&obs_norm, &zk, &mut act);
+                    act.chunks(a).map(<[f32]>::to_vec).collect()
+                }
+            };
+            step_parallel(&mut envs, &actions)?;
+            if (ti + 1) % hh == 0 {
+                for (i, e) in envs.iter().enumerate() {
+                    ends[i].push(e.xy());
+                }
+            }
+        }
+        Ok(ends)
+    };
+    let policy = run(Driver::Policy, agent)?;
+    let recorded = run(Driver::Recorded, agent)?;
+    let dist = |p: [f64; 2], q: [f64; 2]| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt();
+    let n = starts.len() as f64;
+    let mean_over = |f: &dyn Fn(usize, usize) -> f64| -> Vec<f64> { (0..k).map(|ki| (0..starts.len()).map(|i| f(i, ki)).sum::<f64>() / n).collect() };
+    let data_displacement_m = mean_over(&|i, ki| dist(xy(starts[i] + (ki + 1) * hh), xy(starts[i])));
+    let policy_error_m = mean_over(&|i, ki| dist(policy[i][ki], xy(starts[i] + (ki + 1) * hh)));
+    let replay_error_m = mean_over(&|i, ki| dist(recorded[i][ki], xy(starts[i] + (ki + 1) * hh)));
+    let direction_cosine = (0..starts.len())
+        .map(|i| {
+            let (s0, d, p) = (xy(starts[i]), xy(starts[i] + t), policy[i][k - 1]);
+            let (u, v) = ([d[0] - s0[0], d[1] - s0[1]], [p[0] - s0[0], p[1] - s0[1]]);
+            let norms = (u[0].hypot(u[1]) * v[0].hypot(v[1])).max(1e-9);
+            (u[0] * v[0] + u[1] * v[1]) / norms
+        })
+        .sum::<f64>()
+        / n;
+    Ok(SkillReplay { windows: starts.len(), data_displacement_m, policy_error_m, replay_error_m, direction_cosine })
+}
