@@ -231,4 +231,22 @@ mod tests {
         c.train.lr_final_scale = 0.0;
         assert!(c.validate().unwrap_err().to_string().contains("lr_final_scale"));
     }
+
+    #[test]
+    fn policy_width_comes_from_toml_and_defaults_to_hidden() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        std::fs::write(&path, "preset = \"small\"\n[model]\npolicy_hidden = 96\n").unwrap();
+        let c = SaltConfig::from_toml_file(&path).unwrap();
+        assert_eq!((c.model.policy_width(), c.model.hidden), (96, 64));
+        assert_eq!(SaltConfig::preset("small").unwrap().model.policy_width(), 64);
+        let mut m = c.model.clone();
+        (m.obs_dim, m.act_dim) = (4, 2);
+        let model = crate::salt::SaltModel::new(&m);
+        let first = model.layout.entries.iter().find(|e| e.name.starts_with("policy.") && e.name.ends_with("weight")).unwrap();
+        assert_eq!(first.shape[0], 96, "{}: {:?}", first.name, first.shape);
+        std::fs::write(&path, "preset = \"small\"\n[model]\npolicy_hidden = 0\n").unwrap();
+        let err = format!("{:#}", SaltConfig::from_toml_file(&path).unwrap_err());
+        assert!(err.contains("c.toml") && err.contains("policy_hidden"), "{err}");
+    }
 }
