@@ -144,7 +144,18 @@ fn render_curves(out: &Path, panels: &[Panel], x_desc: &str) -> Result<()> {
 /// EM loss against online episodes.
 pub fn online_curve(jsonl: &Path, out: &Path) -> Result<()> {
     let rows = read_jsonl(jsonl, true)?;
-    let series = |key: &str, scale: f64| -> Vec<(f64, f64)> { rows.iter().filter_map(|r| Some((r["episodes"].as_f64()?, r[key].as_f64()? * scale))).filter(|p| p.1.is_finite()).collect() };
+    // Progress is written every second, so an episode count repeats while its EM steps run:
+    // keep the last row of each count (one point per episode).
+    let series = |key: &str, scale: f64| -> Vec<(f64, f64)> {
+        let mut pts: Vec<(f64, f64)> = Vec::new();
+        for p in rows.iter().filter_map(|r| Some((r["episodes"].as_f64()?, r[key].as_f64()? * scale))).filter(|p| p.1.is_finite()) {
+            match pts.last_mut() {
+                Some(last) if last.0 == p.0 => *last = p,
+                _ => pts.push(p),
+            }
+        }
+        pts
+    };
     let success = series("recent_success_rate", 100.0);
     let loss = series("loss", 1.0);
     if success.len() < 2 {
