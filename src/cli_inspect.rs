@@ -58,7 +58,7 @@ pub fn inspect_cmd(a: InspectArgs) -> Result<()> {
     let replay = match replay_env(a.env.as_deref(), &ds, &src)? {
         Some(env) => {
             env.check_model_dims(m.obs_dim, m.act_dim, &a.checkpoint.display().to_string())?;
-            let mut agent = Agent::new(ck.clone(), 0)?;
+            let mut agent = Agent::new(ck, 0)?;
             Some(replay_skills(&mut agent, &EnvModel::new(env)?, &ds, &windows, a.replay_windows).map_err(|e| e.context(format!("{src}: skill replay")))?)
         }
         None => None,

@@ -10,7 +10,8 @@
 use crate::agent::Agent;
 use anyhow::{bail, Result};
 use salt_shared::dataset::Dataset;
-use salt_shared::salt::{Pass, Windows, Workspace};
+use salt_shared::salt::diagnose::posterior_means_pass;
+use salt_shared::salt::Windows;
 use salt_sim::env::{step_parallel, EnvModel, MazeEnv};
 use serde::Serialize;
 use std::sync::Arc;
@@ -30,7 +31,7 @@ pub struct SkillReplay {
 }
 
 /// Which source of actions drives the simulator.
-#[derive(Clone, Copy, PartialEq)]
+#[derive(Clone, Copy)]
 enum Driver {
     Policy,
     Recorded,
@@ -38,9 +39,8 @@ enum Driver {
 
 /// Replay up to `max_windows` validation windows of `ds` in environments built from `env`.
 pub fn replay_skills(agent: &mut Agent, env: &Arc<EnvModel>, ds: &Dataset, windows: &Windows, max_windows: usize) -> Result<SkillReplay> {
-    let cfg = agent.model.cfg.clone();
-    let (k, hh, o, a, zd) = (cfg.segments, cfg.segment_len, cfg.obs_dim, cfg.act_dim, cfg.skill_dim);
-    let t = cfg.window();
+    let cfg = &agent.model.cfg;
+    let (k, hh, o, a, zd, t) = (cfg.segments, cfg.segment_len, cfg.obs_dim, cfg.act_dim, cfg.skill_dim, cfg.window());
     let starts: Vec<usize> = windows.val.iter().copied().take(max_windows).collect();
     if starts.is_empty() {
         bail!("no validation windows to replay");
@@ -58,18 +58,14 @@ pub fn replay_skills(agent: &mut Agent, env: &Arc<EnvModel>, ds: &Dataset, windo
             bail!("the dataset holds neither the simulator state (qpos {nq}, qvel {nv}) nor observations that are it")
         }
     };
-    let mut skills: Vec<Vec<Vec<f32>>> = Vec::with_capacity(starts.len()); // [window][k][z]
-    let mut w = Workspace::default();
-    let mut grads = vec![];
-    for chunk in starts.chunks(64) {
-        let batch = windows.batch(ds, &agent.ck.norm, &cfg, chunk);
-        let b = batch.size;
-        agent.model.elbo_shard(&agent.ck.params, &batch, 0, Pass::PosteriorMeans, 1.0, &mut grads, &mut w);
-        let z = w.skills();
-        for bi in 0..b {
-            skills.push((0..k).map(|ki| z[(ki * b + bi) * zd..(ki * b + bi + 1) * zd].to_vec()).collect());
+    // Posterior skill means per segment, `[k][window]`, in the layout `Agent::act` takes.
+    let mut skills: Vec<Vec<Vec<f32>>> = vec![Vec::with_capacity(starts.len()); k];
+    posterior_means_pass(&agent.model, &agent.ck.params, &agent.ck.norm, ds, windows, &starts, |batch, w| {
+        let (b, z) = (batch.size, w.skills());
+        for (ki, seg) in skills.iter_mut().enumerate() {
+            seg.extend((0..b).map(|bi| z[(ki * b + bi) * zd..(ki * b + bi + 1) * zd].to_vec()));
         }
-    }
+    });
     let xy = |s: usize| -> [f64; 2] {
         let ob = ds.observation(s);
         [ob[0] as f64, ob[1] as f64]
@@ -84,15 +80,13 @@ pub fn replay_skills(agent: &mut Agent, env: &Arc<EnvModel>, ds: &Dataset, windo
         let mut ends = vec![Vec::with_capacity(k); n];
         let (mut obs_norm, mut act) = (vec![0.0f32; n * o], vec![0.0f32; n * a]);
         for ti in 0..t {
-            let ki = ti / hh;
             let actions: Vec<Vec<f32>> = match driver {
                 Driver::Recorded => starts.iter().map(|&s| ds.actions[(s + ti) * a..(s + ti + 1) * a].to_vec()).collect(),
                 Driver::Policy => {
                     for (i, e) in envs.iter().enumerate() {
                         agent.ck.norm.obs(&e.observation(), &mut obs_norm[i * o..(i + 1) * o]);
                     }
-                    let zk: Vec<Vec<f32>> = skills.iter().map(|s| s[ki].clone()).collect();
-                    agent.act(&obs_norm, &zk, &mut act);
+                    agent.act(&obs_norm, &skills[ti / hh], &mut act);
                     act.chunks(a).map(<[f32]>::to_vec).collect()
                 }
             };

@@ -68,6 +68,18 @@ impl Probe {
     }
 }
 
+/// The pass with every posterior replaced by its mean over the windows starting at `starts`, in
+/// batches of 64; `f` sees each batch and the workspace that holds its pass.
+pub fn posterior_means_pass(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Dataset, windows: &Windows, starts: &[usize], mut f: impl FnMut(&Batch, &Workspace)) {
+    let mut w = Workspace::default();
+    let mut grads = vec![];
+    for chunk in starts.chunks(64) {
+        let batch = windows.batch(ds, norm, &model.cfg, chunk);
+        model.elbo_shard(params, &batch, 0, Pass::PosteriorMeans, 1.0, &mut grads, &mut w);
+        f(&batch, &w);
+    }
+}
+
 /// Measure `params` on up to `max_windows` validation windows of `ds`.
 pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Dataset, windows: &Windows, max_windows: usize) -> Result<Diagnosis> {
     let c = &model.cfg;
@@ -79,14 +91,10 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
     // Per window: boundary states (posterior means), imagined states, positions, score data.
     let (mut post, mut imag, mut pos) = (vec![vec![]; k + 1], vec![vec![]; k + 1], vec![vec![]; k + 1]);
     let (mut sc_post, mut sc_imag, mut sc_target) = (vec![], vec![], vec![]);
-    let mut w = Workspace::default();
-    let mut grads = vec![];
     let (mut dyn_c, mut score_c) = (GaussianMlpCache::default(), GaussianMlpCache::default());
     let (pd, ps) = (&params[model.dynamics.block.clone()], &params[model.score.block.clone()]);
-    for chunk in starts.chunks(64) {
-        let batch: Batch = windows.batch(ds, norm, c, chunk);
+    posterior_means_pass(model, params, norm, ds, windows, &starts, |batch, w| {
         let b = batch.size;
-        model.elbo_shard(params, &batch, 0, Pass::PosteriorMeans, 1.0, &mut grads, &mut w);
         let (s, z) = (w.boundary_states(), w.skills());
         let (pred, target) = w.scores();
         for bi in 0..b {
@@ -110,7 +118,7 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
                 imag[ki + 1].push(cur.iter().map(|&v| v as f64).collect());
             }
         }
-    }
+    });
     // One probe for all boundaries, fit on the first half of the windows.
     let half = starts.len() / 2;
     let fit_x: Vec<Vec<f64>> = post.iter().flat_map(|p| p[..half].iter().cloned()).collect();
