@@ -15,6 +15,7 @@ use salt_shared::salt::checkpoint::TrainState;
 use salt_shared::salt::data::fill_window;
 use salt_shared::salt::{Batch, Checkpoint, ModelConfig, Normalizer, SaltModel, Trainer, Windows};
 use serde::{Deserialize, Serialize};
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -34,6 +35,10 @@ pub struct LearnerSection {
     pub checkpoint_every: u64,
     /// Keep the segment score model fixed, so online failures cannot corrupt the reward signal.
     pub freeze_score: bool,
+    /// Keep the low-level policy fixed. Trained on its own online actions the policy imitates
+    /// whatever it collected, stuck behaviour included (README, online antmaze); frozen, the
+    /// encoders, prior and dynamics still adapt to the online states, in its skill space.
+    pub freeze_policy: bool,
     pub threads: usize,
     /// Episodes whose EM steps may wait while the learner catches up; episodes beyond that get
     /// none (counted in the statistics), so the model never trails the data without bound.
@@ -43,7 +48,7 @@ pub struct LearnerSection {
 impl Default for LearnerSection {
     /// The paper's online finetuning (section 3.3).
     fn default() -> Self {
-        LearnerSection { replay_capacity: 5000, em_steps_per_episode: 10, lr_e: 1e-6, lr_m: 1e-6, online_fraction: 0.2, batch_size: 0, checkpoint_every: 10, freeze_score: true, threads: 1, max_update_backlog: 8 }
+        LearnerSection { replay_capacity: 5000, em_steps_per_episode: 10, lr_e: 1e-6, lr_m: 1e-6, online_fraction: 0.2, batch_size: 0, checkpoint_every: 10, freeze_score: true, freeze_policy: false, threads: 1, max_update_backlog: 8 }
     }
 }
 
@@ -56,6 +61,18 @@ impl LearnerSection {
             bail!("{src}: [learner] replay_capacity and checkpoint_every must be positive");
         }
         Ok(())
+    }
+
+    /// The parameter ranges that online EM steps leave unchanged.
+    pub fn frozen_blocks(&self, model: &SaltModel) -> Vec<Range<usize>> {
+        let mut frozen = Vec::new();
+        if self.freeze_score {
+            frozen.push(model.score.block.clone());
+        }
+        if self.freeze_policy {
+            frozen.push(model.policy.block.clone());
+        }
+        frozen
     }
 }
 
@@ -128,7 +145,7 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     if let Some(a) = ck.adam.clone() {
         trainer.adam = a;
     }
-    let frozen = if cfg.freeze_score { vec![trainer.model.score.block.clone()] } else { vec![] };
+    let frozen = cfg.frozen_blocks(&trainer.model);
     let batch_size = if cfg.batch_size > 0 { cfg.batch_size } else { ck.config.train.batch_size };
     let clip = ck.config.train.grad_clip;
     // Versions only grow, over restarts too: the file records the last one published.
@@ -331,5 +348,29 @@ mod tests {
         assert_eq!(&b.goal[16..18], &[3.0, 4.0]);
         // Score target of an online row: minus the distance from (5, 5) to the goal (3, 4).
         assert!((b.score[8 * m.segments] + 5f32.sqrt()).abs() < 1e-5);
+    }
+
+    #[test]
+    fn frozen_blocks_stay_fixed_while_the_rest_learns() {
+        let mut cfg = SaltConfig::preset("tiny").unwrap();
+        cfg.model.obs_dim = 4;
+        cfg.model.act_dim = 2;
+        let model = SaltModel::new(&cfg.model);
+        let params = model.layout.init(3);
+        let learner = LearnerSection { freeze_policy: true, ..LearnerSection::default() };
+        let frozen = learner.frozen_blocks(&model);
+        let (score, policy, prior) = (model.score.block.clone(), model.policy.block.clone(), model.prior.block.clone());
+        assert_eq!(frozen, vec![score.clone(), policy.clone()]);
+        assert_eq!(LearnerSection::default().frozen_blocks(&model), vec![score.clone()], "the default freezes the score model only");
+        let mut tr = Trainer::new(model, params.clone(), 1, 0).unwrap();
+        let batch = crate::bench::synthetic_batch(&cfg, 1);
+        for _ in 0..2 {
+            tr.em_step(&batch, 1e-3, 1e-3, 1.0, &frozen);
+        }
+        assert_eq!(tr.params[score.clone()], params[score]);
+        assert_eq!(tr.params[policy.clone()], params[policy]);
+        assert_ne!(tr.params[prior.clone()], params[prior], "unfrozen blocks move");
+        let enc = tr.model.encoder_params.clone();
+        assert_ne!(tr.params[enc.clone()], params[enc], "the encoders move");
     }
 }
