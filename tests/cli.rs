@@ -91,7 +91,13 @@ fn shipped_config_files_parse() {
             let l: salt_learner::online::LearnerSection = salt_shared::run::section(&path, "learner").unwrap();
             l.validate(&name).unwrap();
             if name.contains("antmaze") {
-                assert_eq!((l.replay_capacity, l.em_steps_per_episode, l.lr_m, l.online_fraction, p.iterations), (5000, 10, 1e-6, 0.2, 100), "{name} uses the paper's online settings");
+                assert_eq!((l.replay_capacity, l.em_steps_per_episode, l.online_fraction, p.iterations, l.freeze_score), (5000, 10, 0.2, 100, true), "{name} uses the paper's online settings");
+            }
+            if name == "online-antmaze-medium.toml" {
+                assert_eq!((l.lr_e, l.lr_m, l.freeze_policy), (1e-6, 1e-6, false), "{name} is the paper's run");
+            }
+            if name.contains("frozen-policy") {
+                assert!(l.freeze_policy, "{name} freezes the policy");
             }
         }
         n += 1;
