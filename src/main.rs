@@ -9,6 +9,7 @@ mod cli_inspect;
 mod cli_learn;
 mod cli_pipeline;
 mod cli_sim;
+mod cli_splice;
 mod plot;
 mod progress;
 mod supervisor;
@@ -39,6 +40,8 @@ enum Command {
     TrainBc(cli_learn::BcArgs),
     /// What a checkpoint knows: position in its abstract states, score-model accuracy on posterior and imagined states.
     Inspect(cli_inspect::InspectArgs),
+    /// A checkpoint with the named networks taken from another one (ablations).
+    Splice(cli_splice::SpliceArgs),
     /// Evaluate a checkpoint with MPC (CEM planning) and the low-level-policy baseline.
     Eval(cli_eval::EvalArgs),
     /// Benchmarks.
@@ -67,6 +70,7 @@ fn main() -> ExitCode {
         Command::Train(a) => cli_learn::train_cmd(a),
         Command::TrainBc(a) => cli_learn::train_bc_cmd(a),
         Command::Eval(a) => cli_eval::eval_cmd(a),
+        Command::Splice(a) => cli_splice::splice_cmd(a),
         Command::Inspect(a) => cli_inspect::inspect_cmd(a),
         Command::Bench(c) => cli_sim::bench(c),
         Command::Controller(c) => cli_sim::controller(c),

@@ -132,6 +132,20 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     assert!(floats("replay_error_m").iter().all(|&e| e < 1e-3), "recorded actions drift: {out}");
     let (ok, out, err) = salt(&["inspect", "--checkpoint", &ck, "--dataset", &p("pm.hdf5"), "--env", "none"]);
     assert!(ok && out.contains("skill replay: skipped"), "{out}{err}");
+
+    // Splice: the policy of a checkpoint trained 10 steps further, the rest of the first one.
+    let (ok, _, err) = salt(&["train", "--config", "tiny", "--dataset", &p("pm.hdf5"), "--resume", &ck, "--out", &p("train2"), "--epochs", "2", "--steps-per-epoch", "10", "--val-batches", "1"]);
+    assert!(ok, "{err}");
+    let (ok, _, err) = salt(&["splice", "--base", &ck, "--donor", &p("train2/checkpoint.safetensors"), "--nets", "policy", "--out", &p("spliced.safetensors")]);
+    assert!(ok, "{err}");
+    let load = |f: &str| salt_shared::salt::Checkpoint::load(std::path::Path::new(f)).unwrap();
+    let (base, donor, spliced) = (load(&ck), load(&p("train2/checkpoint.safetensors")), load(&p("spliced.safetensors")));
+    let policy = salt_shared::salt::SaltModel::new(&base.config.model).policy.block;
+    assert_ne!(base.params[policy.clone()], donor.params[policy.clone()], "training moved the policy");
+    assert_eq!(spliced.params[policy.clone()], donor.params[policy.clone()]);
+    assert_eq!(spliced.params[..policy.start], base.params[..policy.start]);
+    let (ok, _, err) = salt(&["splice", "--base", &ck, "--donor", &ck, "--nets", "planner", "--out", &p("x.safetensors")]);
+    assert!(!ok && err.contains("no network 'planner'"), "{err}");
     let (ok, _, err) = salt(&["dataset", "generate", "--env", "antmaze-umaze", "--episodes", "1", "--out", &p("am.hdf5")]);
     assert!(ok, "{err}");
     let (ok, _, err) = salt(&["inspect", "--checkpoint", &ck, "--dataset", &p("am.hdf5")]);

@@ -155,4 +155,81 @@ impl Checkpoint {
         };
         Ok(Checkpoint { config, norm, params, adam, state })
     }
+
+    /// The networks of this checkpoint's model, by the first part of their tensor names
+    /// (`state_encoder`, `skill_prior`, `policy`, ...), in layout order.
+    pub fn networks(&self) -> Vec<String> {
+        let mut nets: Vec<String> = Vec::new();
+        for e in &SaltModel::new(&self.config.model).layout.entries {
+            let net = e.name.split('.').next().unwrap_or_default();
+            if nets.last().map(String::as_str) != Some(net) {
+                nets.push(net.to_string());
+            }
+        }
+        nets
+    }
+
+    /// Replace the named networks' parameters (and Adam moments, where both have them) with the
+    /// donor's: for ablations that ask which network a change of weights matters in. Both must
+    /// share the model config and the normalisation, or the donor's networks would read inputs
+    /// scaled differently. Returns how many parameters were replaced.
+    pub fn splice_from(&mut self, donor: &Checkpoint, nets: &[String]) -> Result<usize> {
+        if donor.config.model != self.config.model {
+            bail!("the two checkpoints have different model configs");
+        }
+        if donor.norm != self.norm {
+            bail!("the two checkpoints normalise observations differently (trained on different data?)");
+        }
+        let known = self.networks();
+        if let Some(n) = nets.iter().find(|n| !known.contains(n)) {
+            bail!("no network '{n}' in this model (it has: {})", known.join(", "));
+        }
+        let model = SaltModel::new(&self.config.model);
+        let mut replaced = 0;
+        for e in model.layout.entries.iter().filter(|e| nets.iter().any(|n| e.name.split('.').next() == Some(n.as_str()))) {
+            self.params[e.range()].copy_from_slice(&donor.params[e.range()]);
+            if let (Some(a), Some(d)) = (self.adam.as_mut(), donor.adam.as_ref()) {
+                a.m[e.range()].copy_from_slice(&d.m[e.range()]);
+                a.v[e.range()].copy_from_slice(&d.v[e.range()]);
+            }
+            replaced += e.len();
+        }
+        self.state.info.insert("spliced".to_string(), nets.join(","));
+        Ok(replaced)
+    }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn checkpoint(seed: u64) -> Checkpoint {
+        let mut config = SaltConfig::preset("tiny").unwrap();
+        config.model.obs_dim = 4;
+        config.model.act_dim = 2;
+        let model = SaltModel::new(&config.model);
+        let norm = Normalizer { obs_mean: vec![0.0; 4], obs_std: vec![1.0; 4], goal_mean: vec![0.0; 2], goal_std: vec![1.0; 2], score_scale: 1.0 };
+        Checkpoint { config, norm, params: model.layout.init(seed), adam: None, state: TrainState::default() }
+    }
+
+    #[test]
+    fn splicing_replaces_exactly_the_named_networks() {
+        let (mut base, donor) = (checkpoint(1), checkpoint(2));
+        let original = base.clone();
+        let nets = base.networks();
+        assert!(nets.contains(&"policy".to_string()) && nets.contains(&"skill_prior".to_string()), "{nets:?}");
+        let model = SaltModel::new(&base.config.model);
+        let n = base.splice_from(&donor, &["policy".to_string()]).unwrap();
+        assert_eq!(n, model.policy.block.len());
+        assert_eq!(base.params[model.policy.block.clone()], donor.params[model.policy.block.clone()]);
+        assert_eq!(base.params[..model.policy.block.start], original.params[..model.policy.block.start]);
+        assert_eq!(base.params[model.policy.block.end..], original.params[model.policy.block.end..]);
+
+        let err = base.splice_from(&donor, &["planner".to_string()]).unwrap_err().to_string();
+        assert!(err.contains("no network 'planner'") && err.contains("skill_prior"), "{err}");
+        let mut other = checkpoint(2);
+        other.norm.obs_std[0] = 2.0;
+        assert!(base.splice_from(&other, &["policy".to_string()]).unwrap_err().to_string().contains("normalise"));
+    }
+}
+
