@@ -36,11 +36,14 @@ def main():
         eps = mean + std * torch.randn(a.population, a.horizon, z)
         st, total = s0.expand(a.population, s), torch.zeros(a.population)
         g = goal.expand(a.population, 2)
+        # As the Rust rollout: the prior runs once on the shared S_0 at the first step, and the
+        # state after the last skill (never scored) is not computed.
         for k in range(a.horizon):
-            t = prior_trunk(st)
+            t = prior_trunk(s0 if k == 0 else st)
             zk = prior_mean(t) + (F.softplus(prior_std(t)) + 1e-3) * eps[:, k]
             total += score(torch.cat([st, zk, g], -1)).squeeze(-1)
-            st = dyn(torch.cat([st, zk], -1))
+            if k + 1 < a.horizon:
+                st = dyn(torch.cat([st, zk], -1))
         e = eps[total.topk(elites).indices]
         return e.mean(0), e.std(0, unbiased=False).clamp_min(0.05)
 

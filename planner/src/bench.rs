@@ -34,7 +34,7 @@ pub fn bench(preset: &str, threads: usize, iterations: usize, repeats: usize) ->
     let goal = randn(2, 2, 1.0);
     let packed = salt_shared::nn::params::packed_matrices(&model.layout, &params);
     let mut obj = SaltObjective::new(&model, &params, &packed, s0, goal, cem.horizon, &pool);
-    let flops = obj.flops(cem.population);
+    let flops = obj.flops(cem.population, 1);
     let mut ws = CemWorkspace::default();
     optimise(&CemConfig { iterations: 2, ..cem.clone() }, &mut obj, &[0], None, &mut ws); // warm-up
     let mut times = vec![];

@@ -38,11 +38,15 @@ impl<'a> SaltObjective<'a> {
         SaltObjective { model, params, packed, s0, goals, horizon, chunks, pool }
     }
 
-    /// Multiply-add FLOPs of evaluating `rows` candidates (one CEM iteration's model work).
-    pub fn flops(&self, rows: usize) -> f64 {
+    /// Multiply-add FLOPs of evaluating `rows` candidates of `problems` problems (one CEM
+    /// iteration's model work, as `rollout` does it).
+    pub fn flops(&self, rows: usize, problems: usize) -> f64 {
         let m = self.model;
-        let per = m.prior.mlp.flops(rows) + m.dynamics.mlp.trunk.flops(rows) + m.dynamics.mlp.head.mean.flops(rows) + m.score.mlp.trunk.flops(rows) + m.score.mlp.head.mean.flops(rows);
-        per * self.horizon as f64
+        let h = self.horizon as f64;
+        let prior = m.prior.mlp.flops(rows) * (h - 1.0) + m.prior.mlp.flops(problems);
+        let dynamics = (m.dynamics.mlp.trunk.flops(rows) + m.dynamics.mlp.head.mean.flops(rows)) * (h - 1.0);
+        let score = (m.score.mlp.trunk.flops(rows) + m.score.mlp.head.mean.flops(rows)) * h;
+        prior + dynamics + score
     }
 }
 
@@ -65,11 +69,21 @@ fn rollout(model: &SaltModel, params: &[f32], packed: &[f32], s0: &[f32], goals:
     }
     let (pp, pd, ps) = (&params[model.prior.block.clone()], &params[model.dynamics.block.clone()], &params[model.score.block.clone()]);
     let (tp, td, ts) = (&packed[model.prior.block.clone()], &packed[model.dynamics.block.clone()], &packed[model.score.block.clone()]);
+    // At the first step every candidate of a problem starts from the same S_0: the prior runs
+    // once per problem of this chunk, not once per row.
+    let first_problem = first_row / pop;
+    let chunk_problems = if rows == 0 { 0 } else { (first_row + rows - 1) / pop - first_problem + 1 };
     for l in 0..horizon {
-        model.prior.mlp.infer(pp, tp, &w.s, sd, rows, &mut w.prior);
+        let prior_row = |r: usize| if l == 0 { (first_row + r) / pop - first_problem } else { r };
+        if l == 0 {
+            model.prior.mlp.infer(pp, tp, &s0[first_problem * sd..(first_problem + chunk_problems) * sd], sd, chunk_problems, &mut w.prior);
+        } else {
+            model.prior.mlp.infer(pp, tp, &w.s, sd, rows, &mut w.prior);
+        }
         for r in 0..rows {
             let e = &eps[(r * horizon + l) * zd..(r * horizon + l + 1) * zd];
-            let (m, sdv) = (&w.prior.head.mean[r * zd..(r + 1) * zd], &w.prior.head.std[r * zd..(r + 1) * zd]);
+            let q = prior_row(r);
+            let (m, sdv) = (&w.prior.head.mean[q * zd..(q + 1) * zd], &w.prior.head.std[q * zd..(q + 1) * zd]);
             let row = &mut w.szg[r * width..(r + 1) * width];
             row[..sd].copy_from_slice(&w.s[r * sd..(r + 1) * sd]);
             for (((z, m), s), e) in row[sd..sd + zd].iter_mut().zip(m).zip(sdv).zip(e) {
@@ -80,8 +94,11 @@ fn rollout(model: &SaltModel, params: &[f32], packed: &[f32], s0: &[f32], goals:
         for (s, u) in scores.iter_mut().zip(&w.score.head.mean) {
             *s += u;
         }
-        model.dynamics.mlp.infer_mean(pd, td, &w.szg, width, rows, &mut w.dynamics);
-        w.s.copy_from_slice(&w.dynamics.head.mean[..rows * sd]);
+        // The state after the last skill is never scored.
+        if l + 1 < horizon {
+            model.dynamics.mlp.infer_mean(pd, td, &w.szg, width, rows, &mut w.dynamics);
+            w.s.copy_from_slice(&w.dynamics.head.mean[..rows * sd]);
+        }
     }
 }
 
@@ -133,11 +150,12 @@ mod tests {
         let model = SaltModel::new(&cfg);
         let params = model.layout.init(3);
         let packed = packed_matrices(&model.layout, &params);
-        let (sd, zd, gd, horizon, pop, problems) = (cfg.state_dim, cfg.skill_dim, cfg.goal_dim, 3, 4, 2);
+        // 10 rows over 3 threads: chunks of 4 rows, one of them spanning both problems.
+        let (sd, zd, gd, horizon, pop, problems) = (cfg.state_dim, cfg.skill_dim, cfg.goal_dim, 3, 5, 2);
         let s0: Vec<f32> = (0..problems * sd).map(|i| (i as f32 * 0.37).sin()).collect();
         let goals: Vec<f32> = (0..problems * gd).map(|i| 1.0 - i as f32 * 0.6).collect();
         let eps: Vec<f32> = (0..problems * pop * horizon * zd).map(|i| (i as f32 * 0.71).cos()).collect();
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
         let mut obj = SaltObjective::new(&model, &params, &packed, s0.clone(), goals.clone(), horizon, &pool);
         let mut scores = vec![0.0; problems * pop];
         obj.evaluate(&eps, pop, &mut scores);
