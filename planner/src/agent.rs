@@ -38,6 +38,11 @@ impl Agent {
         &self.ck.params
     }
 
+    /// The parameters with every matrix packed for inference (`params::packed_matrices`).
+    pub fn packed(&self) -> &[f32] {
+        &self.packed
+    }
+
     /// Plan for several problems at once (one seed each); returns the first skill of each plan
     /// and the plans.
     pub fn plan(&mut self, cfg: &CemConfig, s0: &[f32], goals_norm: &[f32], seeds: &[u64], warm: Option<&[Vec<f32>]>) -> (Vec<Vec<f32>>, Vec<Plan>) {

@@ -83,7 +83,7 @@ impl BatchPolicy for SaltPolicy<'_> {
             norm.goal(&goals[i * 2..(i + 1) * 2], &mut self.goals_norm[i * 2..(i + 1) * 2]);
         }
         if let Some(filter) = self.filter.as_mut() {
-            filter.observe(&self.agent.model, self.agent.params(), &self.obs_norm, &self.prev);
+            filter.observe(&self.agent.model, self.agent.params(), self.agent.packed(), &self.obs_norm, &self.prev);
         }
         let decide = t % self.agent.model.cfg.segment_len == 0;
         if decide {

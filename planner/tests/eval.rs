@@ -37,12 +37,13 @@ fn filtering_step_by_step_equals_the_training_encoder() {
     se.gru.forward(pse, &x, t1, envs, None, &mut gc);
     let mut head = Default::default();
     se.head.forward(pse, gc.output(), t1 * envs, &mut head);
-    // Step by step.
+    // Step by step, on pre-packed weights.
+    let packed = salt_shared::nn::params::packed_matrices(&model.layout, &p);
     let mut f = StateFilter::new(&model, envs);
     let zeros = vec![0.0f32; envs * a];
     for t in 0..t1 {
         let prev = if t == 0 { &zeros[..] } else { &act[(t - 1) * envs * a..t * envs * a] };
-        f.observe(&model, &p, &obs[t * envs * 4..(t + 1) * envs * 4], prev);
+        f.observe(&model, &p, &packed, &obs[t * envs * 4..(t + 1) * envs * 4], prev);
         let (m, _) = f.state();
         let want = &head.mean[t * envs * cfg.state_dim..(t + 1) * envs * cfg.state_dim];
         let diff = m.iter().zip(want).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);

@@ -131,7 +131,7 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
             if t == steps {
                 break;
             }
-            timed(&mut tel.policy_us, || filter.observe(&model, &params, &obs_norm, &prev));
+            timed(&mut tel.policy_us, || filter.observe(&model, &params, &packed, &obs_norm, &prev));
             if t % hh == 0 {
                 // New weights are picked up at decision points, so a skill and its policy match.
                 let n_params = params.len();

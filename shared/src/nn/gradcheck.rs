@@ -106,6 +106,12 @@ fn gru_check(bidirectional: bool, with_h0: bool) {
     };
     let mut c = GruCache::default();
     run(&p, &x, &mut c);
+    // Inference on pre-packed weights computes the same outputs.
+    let packed = crate::nn::params::packed_matrices(&lay, &p);
+    let mut ci = GruCache::default();
+    gru.infer(&p, &packed, &x, steps, batch, h0.as_deref(), &mut ci);
+    let diff = c.output().iter().zip(ci.output()).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    assert!(diff < 1e-5 && ci.output().len() == c.output().len(), "infer differs from forward by {diff}");
     let mut g = vec![0.0; p.len()];
     let mut dx = vec![0.0; x.len()];
     gru.backward(&p, &mut g, &w, &mut c, Some(&mut dx));

@@ -70,6 +70,25 @@ impl GruLayer {
 
     /// Run over `x` (`[T][B][inp]`), from `h0` (`[B][hid]`, zero if `None`).
     pub fn forward(&self, p: &[f32], x: &[f32], steps: usize, batch: usize, h0: Option<&[f32]>, c: &mut GruLayerCache) {
+        // The recurrent product runs with few rows (the batch) once per step: W_hh is packed
+        // once here.
+        let mut w_hh = std::mem::take(&mut c.w_hh_fwd);
+        ensure(&mut w_hh, 3 * self.hid * self.hid);
+        pack_transposed(&p[self.w_hh.clone()], 3 * self.hid, self.hid, &mut w_hh);
+        self.run(p, None, &w_hh, x, steps, batch, h0, c);
+        c.w_hh_fwd = w_hh;
+    }
+
+    /// `forward` on weights packed once per weight version (`params::packed_matrices`), for
+    /// inference with few rows such as the per-step state filter: nothing is packed per call.
+    pub fn infer(&self, p: &[f32], packed: &[f32], x: &[f32], steps: usize, batch: usize, h0: Option<&[f32]>, c: &mut GruLayerCache) {
+        self.run(p, Some(&packed[self.w_ih.clone()]), &packed[self.w_hh.clone()], x, steps, batch, h0, c);
+    }
+
+    /// The forward recursion; `w_ih_packed`: W_ih packed for the few-row kernel (else the input
+    /// projection is one large GEMM on W_ih), `w_hh_packed`: W_hh packed likewise.
+    #[allow(clippy::too_many_arguments)]
+    fn run(&self, p: &[f32], w_ih_packed: Option<&[f32]>, w_hh_packed: &[f32], x: &[f32], steps: usize, batch: usize, h0: Option<&[f32]>, c: &mut GruLayerCache) {
         let (h, rows) = (self.hid, steps * batch);
         c.steps = steps;
         c.batch = batch;
@@ -84,21 +103,22 @@ impl GruLayer {
         ensure(&mut c.xp, rows * 3 * h);
         ensure(&mut c.hp, batch * 3 * h);
         let b_ih = &p[self.b_ih.clone()];
-        for r in 0..rows {
-            c.xp[r * 3 * h..(r + 1) * 3 * h].copy_from_slice(b_ih);
+        match w_ih_packed {
+            Some(w) => matmul_bias(rows, self.inp, 3 * h, x, self.inp, w, b_ih, false, &mut c.xp, 3 * h),
+            None => {
+                for r in 0..rows {
+                    c.xp[r * 3 * h..(r + 1) * 3 * h].copy_from_slice(b_ih);
+                }
+                sgemm(rows, 3 * h, self.inp, 1.0, x, false, &p[self.w_ih.clone()], true, 1.0, &mut c.xp);
+            }
         }
-        sgemm(rows, 3 * h, self.inp, 1.0, x, false, &p[self.w_ih.clone()], true, 1.0, &mut c.xp);
-        // The recurrent product runs with few rows (the batch) once per step: W_hh is packed
-        // once here and the bias is fused into the product.
-        ensure(&mut c.w_hh_fwd, 3 * h * h);
-        pack_transposed(&p[self.w_hh.clone()], 3 * h, h, &mut c.w_hh_fwd);
         let b_hh = &p[self.b_hh.clone()];
         for s in 0..steps {
             let t = self.time(s, steps);
             let cur = t * batch * h..(t + 1) * batch * h;
             let prev_t = (s > 0).then(|| self.time(s - 1, steps));
             let (out_t, prev) = step_rows(&mut c.out, &c.h0, cur.clone(), prev_t, batch * h);
-            matmul_bias(batch, h, 3 * h, prev, h, &c.w_hh_fwd, b_hh, false, &mut c.hp, 3 * h);
+            matmul_bias(batch, h, 3 * h, prev, h, w_hh_packed, b_hh, false, &mut c.hp, 3 * h);
             gru_step_forward(StepForward {
                 hid: h,
                 xp: &c.xp[t * batch * 3 * h..(t + 1) * batch * 3 * h],
@@ -238,6 +258,16 @@ impl Gru {
     /// Forward over `x` (`[T][B][inp]`); `h0[l][d]` optional initial states. Output in
     /// `cache.output()`, `[T][B][hid * dirs]`.
     pub fn forward(&self, p: &[f32], x: &[f32], steps: usize, batch: usize, h0: Option<&[Vec<f32>]>, c: &mut GruCache) {
+        self.run(p, None, x, steps, batch, h0, c)
+    }
+
+    /// `forward` on pre-packed weights (`GruLayer::infer`).
+    pub fn infer(&self, p: &[f32], packed: &[f32], x: &[f32], steps: usize, batch: usize, h0: Option<&[Vec<f32>]>, c: &mut GruCache) {
+        self.run(p, Some(packed), x, steps, batch, h0, c)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn run(&self, p: &[f32], packed: Option<&[f32]>, x: &[f32], steps: usize, batch: usize, h0: Option<&[Vec<f32>]>, c: &mut GruCache) {
         let rows = steps * batch;
         let dirs = self.dirs();
         c.steps = steps;
@@ -250,7 +280,10 @@ impl Gru {
             c.layers[l].resize_with(dirs, Default::default);
             for (d, dir) in layer.iter().enumerate() {
                 let init = h0.map(|h| h[l * dirs + d].as_slice());
-                dir.forward(p, &c.inputs[l], steps, batch, init, &mut c.layers[l][d]);
+                match packed {
+                    Some(w) => dir.infer(p, w, &c.inputs[l], steps, batch, init, &mut c.layers[l][d]),
+                    None => dir.forward(p, &c.inputs[l], steps, batch, init, &mut c.layers[l][d]),
+                }
             }
             let next = &mut c.inputs[l + 1];
             ensure(next, rows * self.hid * dirs);

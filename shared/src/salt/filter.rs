@@ -30,22 +30,24 @@ impl StateFilter {
     }
 
     /// Advance every environment by one step. `obs`: normalised o_t, `[envs][obs]`;
-    /// `prev_action`: a_{t-1} (zeros at t = 0), `[envs][act]`.
-    pub fn observe(&mut self, model: &SaltModel, params: &[f32], obs: &[f32], prev_action: &[f32]) {
+    /// `prev_action`: a_{t-1} (zeros at t = 0), `[envs][act]`. `packed`: the same parameters
+    /// packed once per weight version (`params::packed_matrices`); this runs every env step, so
+    /// nothing is packed here.
+    pub fn observe(&mut self, model: &SaltModel, params: &[f32], packed: &[f32], obs: &[f32], prev_action: &[f32]) {
         let se = model.state_encoder.as_ref().expect("filtering needs a state encoder (not the raw-state variant)");
-        let p = &params[se.block.clone()];
+        let (p, w) = (&params[se.block.clone()], &packed[se.block.clone()]);
         let (h, a) = (model.cfg.hidden, model.cfg.act_dim);
-        se.embed.forward(p, obs, self.envs, &mut self.embed);
+        se.embed.infer(p, w, obs, model.cfg.obs_dim, self.envs, &mut self.embed);
         self.x.resize(self.envs * (h + a), 0.0);
         for e in 0..self.envs {
             self.x[e * (h + a)..e * (h + a) + h].copy_from_slice(&self.embed.output()[e * h..(e + 1) * h]);
             self.x[e * (h + a) + h..(e + 1) * (h + a)].copy_from_slice(&prev_action[e * a..(e + 1) * a]);
         }
-        se.gru.forward(p, &self.x, 1, self.envs, Some(&self.hidden), &mut self.gru);
+        se.gru.infer(p, w, &self.x, 1, self.envs, Some(&self.hidden), &mut self.gru);
         for (l, layer) in self.hidden.iter_mut().enumerate() {
             layer.copy_from_slice(&self.gru.layers[l][0].out);
         }
-        se.head.forward(p, self.hidden.last().unwrap(), self.envs, &mut self.head);
+        se.head.infer(p, w, self.hidden.last().unwrap(), self.envs, &mut self.head);
     }
 
     /// q_phi(S | h) after the last `observe`: means and standard deviations, `[envs][state]`.
