@@ -81,6 +81,7 @@ impl GruLayer {
 
     /// `forward` on weights packed once per weight version (`params::packed_matrices`), for
     /// inference with few rows such as the per-step state filter: nothing is packed per call.
+    #[allow(clippy::too_many_arguments)]
     pub fn infer(&self, p: &[f32], packed: &[f32], x: &[f32], steps: usize, batch: usize, h0: Option<&[f32]>, c: &mut GruLayerCache) {
         self.run(p, Some(&packed[self.w_ih.clone()]), &packed[self.w_hh.clone()], x, steps, batch, h0, c);
     }
@@ -262,6 +263,7 @@ impl Gru {
     }
 
     /// `forward` on pre-packed weights (`GruLayer::infer`).
+    #[allow(clippy::too_many_arguments)]
     pub fn infer(&self, p: &[f32], packed: &[f32], x: &[f32], steps: usize, batch: usize, h0: Option<&[Vec<f32>]>, c: &mut GruCache) {
         self.run(p, Some(packed), x, steps, batch, h0, c)
     }
