@@ -162,7 +162,7 @@ pub fn plot(cmd: PlotCommand) -> Result<()> {
         PlotCommand::Maze(a) => a,
         PlotCommand::Online(o) => {
             let out = o.out.unwrap_or_else(|| o.run_dir.join("online_curve.png"));
-            crate::plot::online_curve(&o.run_dir.join("online_progress.jsonl"), &out)?;
+            crate::plot::online_curve(&o.run_dir, &out)?;
             eprintln!("wrote {}", out.display());
             return Ok(());
         }

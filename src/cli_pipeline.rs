@@ -172,7 +172,7 @@ pub fn up(a: UpArgs) -> Result<()> {
     if let Some(s) = sup.stats {
         eprintln!("{}", stats_table(&sup.run.name, &s));
     }
-    match crate::plot::online_curve(&curve_path, &dir.join("online_curve.png")) {
+    match crate::plot::online_curve(&dir, &dir.join("online_curve.png")) {
         Ok(()) => eprintln!("wrote {}", dir.join("online_curve.png").display()),
         Err(e) => eprintln!("no learning curve: {e:#}"),
     }

@@ -140,9 +140,11 @@ fn render_curves(out: &Path, panels: &[Panel], x_desc: &str) -> Result<()> {
     draw_curves(&BitMapBackend::new(out, (1100, 450)).into_drawing_area(), panels, x_desc).with_context(|| format!("cannot render {}", out.display()))
 }
 
-/// The online run's curve from `online_progress.jsonl`: success rate of recent episodes and the
-/// EM loss against online episodes.
-pub fn online_curve(jsonl: &Path, out: &Path) -> Result<()> {
+/// The online run's curves: success rate of recent episodes and the EM loss against online
+/// episodes (`online_progress.jsonl`), and where the workers recorded their episodes
+/// (`episodes/`), the mean final distance to the goal over consecutive groups of episodes.
+pub fn online_curve(run_dir: &Path, out: &Path) -> Result<()> {
+    let jsonl = &run_dir.join("online_progress.jsonl");
     let rows = read_jsonl(jsonl, true)?;
     // Progress is written every second, so an episode count repeats while its EM steps run:
     // keep the last row of each count (one point per episode).
@@ -165,7 +167,18 @@ pub fn online_curve(jsonl: &Path, out: &Path) -> Result<()> {
     if loss.len() >= 2 {
         panels.push(("negative ELBO per window (mixed batch)", vec![("loss", &loss, BLUE)], None));
     }
+    let records = salt_shared::run::read_episode_records(run_dir)?;
+    let distance = group_means(&records.iter().map(|r| r.final_distance).collect::<Vec<_>>(), 20);
+    if distance.len() >= 2 {
+        panels.push(("final distance to goal (mean of 20 episodes)", vec![("distance", &distance, RED)], None));
+    }
     render_curves(out, &panels, "online episodes")
+}
+
+/// Means of consecutive groups of `group` values, at the number of values seen by each group's
+/// end (a last, partial group is dropped).
+fn group_means(values: &[f64], group: usize) -> Vec<(f64, f64)> {
+    values.chunks_exact(group).enumerate().map(|(i, g)| (((i + 1) * group) as f64, g.iter().sum::<f64>() / group as f64)).collect()
 }
 
 /// Title, named series, and a fixed y range (or `None` to fit the data).

@@ -184,6 +184,11 @@ fn supervised_pipeline_attaches_workers_publishes_weights_and_survives_kills() {
     assert!(status.success(), "salt up exited with {status}: {log}");
     assert!(log.contains("restarted it"), "{log}");
     assert!(dir.path().join("run/online.safetensors").exists());
+    // Every worker records its finished episodes (a killed one loses at most its last line).
+    let records = salt_shared::run::read_episode_records(&dir.path().join("run")).unwrap();
+    let recorded: std::collections::BTreeSet<u32> = records.iter().map(|r| r.worker).collect();
+    assert!(records.len() as u64 + 4 >= e0 && recorded.len() >= 2, "{} episode records from workers {recorded:?}, {e0} episodes counted", records.len());
+    assert!(records.iter().all(|r| r.final_distance.is_finite() && r.final_distance >= 0.0 && r.steps > 0), "{records:?}");
     for p in table["processes"].as_array().unwrap() {
         let pid = p["pid"].as_i64().unwrap() as i32;
         assert!(unsafe { libc::kill(pid, 0) } != 0, "{} (pid {pid}) still runs after shutdown", p["role"]);

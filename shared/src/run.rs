@@ -73,3 +73,71 @@ pub fn run_section(path: &Path, known_sections: &[&str]) -> Result<RunSection> {
     check_run_name(&run.name).with_context(|| path.display().to_string())?;
     Ok(run)
 }
+
+/// One finished online episode, as a sim worker records it: one JSON line per episode in
+/// `<run dir>/episodes/worker-<id>.jsonl` (read by `salt plot online`). Success alone says little
+/// while it is rare; the final distance moves before it does.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    pub unix_ms: u64,
+    pub worker: u32,
+    pub incarnation: u32,
+    /// The worker's episode number times its env count plus the env slot (as in chunk headers).
+    pub episode: u64,
+    pub success: bool,
+    pub episode_return: f32,
+    pub steps: u32,
+    /// Distance from the agent to the goal at the end of the episode.
+    pub final_distance: f64,
+    pub weights_version: u64,
+}
+
+pub fn episodes_dir(run_dir: &Path) -> PathBuf {
+    run_dir.join("episodes")
+}
+
+/// Every worker's episode records of a run, oldest first (empty if none were written).
+pub fn read_episode_records(run_dir: &Path) -> Result<Vec<EpisodeRecord>> {
+    let dir = episodes_dir(run_dir);
+    let mut all = Vec::new();
+    let Ok(entries) = std::fs::read_dir(&dir) else { return Ok(all) };
+    for entry in entries {
+        let path = entry.with_context(|| format!("cannot list {}", dir.display()))?.path();
+        if path.extension().and_then(|e| e.to_str()) != Some("jsonl") {
+            continue;
+        }
+        let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+        let lines: Vec<&str> = text.lines().collect();
+        for (i, line) in lines.iter().enumerate() {
+            match serde_json::from_str::<EpisodeRecord>(line) {
+                Ok(r) => all.push(r),
+                // A worker killed mid-write leaves at most a torn last line.
+                Err(_) if i + 1 == lines.len() => {}
+                Err(e) => bail!("{}: line {}: not an episode record ({e})", path.display(), i + 1),
+            }
+        }
+    }
+    all.sort_by_key(|r| r.unix_ms);
+    Ok(all)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn episode_records_read_back_oldest_first_and_tolerate_only_a_torn_last_line() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(episodes_dir(dir.path())).unwrap();
+        let rec = |t: u64, w: u32| EpisodeRecord { unix_ms: t, worker: w, incarnation: 0, episode: t, success: t % 2 == 0, episode_return: 0.0, steps: 10, final_distance: t as f64, weights_version: 1 };
+        let lines = |rs: &[EpisodeRecord]| rs.iter().map(|r| serde_json::to_string(r).unwrap() + "\n").collect::<String>();
+        std::fs::write(episodes_dir(dir.path()).join("worker-0.jsonl"), lines(&[rec(1, 0), rec(5, 0)]) + "{\"unix_ms\": 7, \"wor").unwrap();
+        std::fs::write(episodes_dir(dir.path()).join("worker-1.jsonl"), lines(&[rec(3, 1)])).unwrap();
+        let got = read_episode_records(dir.path()).unwrap();
+        assert_eq!(got.iter().map(|r| r.unix_ms).collect::<Vec<_>>(), [1, 3, 5]);
+        assert!(read_episode_records(&dir.path().join("none")).unwrap().is_empty());
+        std::fs::write(episodes_dir(dir.path()).join("worker-2.jsonl"), "garbage\n".to_string() + &lines(&[rec(9, 2)])).unwrap();
+        let err = read_episode_records(dir.path()).unwrap_err().to_string();
+        assert!(err.contains("worker-2.jsonl") && err.contains("line 1"), "{err}");
+    }
+}

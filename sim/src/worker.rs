@@ -5,14 +5,15 @@
 //! trajectory as overlapping K*H-step chunks, keeping each until the learner acknowledges it.
 
 use crate::{EnvConfig, EnvModel, MazeEnv};
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use salt_shared::ipc::services::{ipc_error, receive_weights};
-use salt_shared::ipc::{ChunkHeader, RunServices, SkillRequestHeader, Telemetry, MAX_ENVS_PER_WORKER, ROLE_WORKER};
+use salt_shared::ipc::{unix_us, ChunkHeader, RunServices, SkillRequestHeader, Telemetry, MAX_ENVS_PER_WORKER, ROLE_WORKER};
 use salt_shared::nn::params::packed_matrices;
-use salt_shared::run::{run_section, section};
+use salt_shared::run::{episodes_dir, run_section, section, EpisodeRecord};
 use salt_shared::salt::{Checkpoint, PolicyActor, SaltModel, StateFilter};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+use std::io::Write;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -96,6 +97,9 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
     let telemetry = svc.telemetry()?.publisher_builder().create().map_err(ipc_error("telemetry publisher"))?;
     eprintln!("worker {worker}[{incarnation}]: {envs} x {} for run '{}', {steps}-step episodes", run.env, run.name);
 
+    let episodes_path = episodes_dir(&run.dir()).join(format!("worker-{worker}.jsonl"));
+    std::fs::create_dir_all(episodes_dir(&run.dir())).with_context(|| format!("cannot create {}", episodes_dir(&run.dir()).display()))?;
+    let mut episodes_log = std::fs::OpenOptions::new().create(true).append(true).open(&episodes_path).with_context(|| format!("cannot open {}", episodes_path.display()))?;
     let mut envs_v: Vec<MazeEnv> = (0..envs).map(|_| MazeEnv::new(env_model.clone())).collect();
     let mut filter = StateFilter::new(&model, envs);
     let mut actor = PolicyActor::default();
@@ -244,6 +248,20 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
             }
         }
         timed(&mut tel.ipc_us, || chunk_notifier.notify()).map_err(ipc_error("notify learner"))?;
+        for (e, env) in envs_v.iter().enumerate() {
+            let record = EpisodeRecord {
+                unix_ms: unix_us() / 1000,
+                worker,
+                incarnation,
+                episode: episode * envs as u64 + e as u64,
+                success: success[e],
+                episode_return: returns[e],
+                steps: steps as u32,
+                final_distance: env.distance_to_goal(),
+                weights_version: tel.weights_version,
+            };
+            writeln!(episodes_log, "{}", serde_json::to_string(&record)?).with_context(|| format!("cannot append to {}", episodes_path.display()))?;
+        }
         tel.episodes += envs as u64;
         episode += 1;
         settle_acks(&acks, &chunks, &chunk_notifier, &mut unacked, worker, incarnation, &cfg, &mut tel)?;
