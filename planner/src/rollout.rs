@@ -12,8 +12,8 @@ use salt_shared::salt::SaltModel;
 struct ChunkWs {
     s: Vec<f32>,
     prior: GaussianMlpCache,
-    /// Rows `[S | z | goal]` of every horizon step: the score model's input, whose first `S + z`
-    /// columns the dynamics reads in place (stride `S + z + goal`).
+    /// Rows `[S | z | goal]`: the score model's input, whose first `S + z` columns the dynamics
+    /// reads in place (stride `S + z + goal`).
     szg: Vec<f32>,
     dynamics: GaussianMlpCache,
     score: GaussianMlpCache,
@@ -60,18 +60,12 @@ fn rollout(model: &SaltModel, params: &[f32], packed: &[f32], s0: &[f32], goals:
         let p = (first_row + r) / pop;
         w.s[r * sd..(r + 1) * sd].copy_from_slice(&s0[p * sd..(p + 1) * sd]);
     }
+    scores.fill(0.0);
     let width = sd + zd + gd;
-    // Rows `[S_l | z_l | goal]` of every step l, step-major: the dynamics reads step l's rows
-    // as it goes, and the score model, which nothing in the rollout waits for, runs once over
-    // all steps at the end (one large product instead of H small ones, and only the prior and
-    // the dynamics compete for the cache inside the loop).
-    w.szg.resize(horizon * rows * width, 0.0);
-    for l in 0..horizon {
-        for r in 0..rows {
-            let p = (first_row + r) / pop;
-            let at = (l * rows + r) * width;
-            w.szg[at + sd + zd..at + width].copy_from_slice(&goals[p * gd..(p + 1) * gd]);
-        }
+    w.szg.resize(rows * width, 0.0);
+    for r in 0..rows {
+        let p = (first_row + r) / pop;
+        w.szg[r * width + sd + zd..(r + 1) * width].copy_from_slice(&goals[p * gd..(p + 1) * gd]);
     }
     let (pp, pd, ps) = (&params[model.prior.block.clone()], &params[model.dynamics.block.clone()], &params[model.score.block.clone()]);
     let (tp, td, ts) = (&packed[model.prior.block.clone()], &packed[model.dynamics.block.clone()], &packed[model.score.block.clone()]);
@@ -86,26 +80,25 @@ fn rollout(model: &SaltModel, params: &[f32], packed: &[f32], s0: &[f32], goals:
         } else {
             model.prior.mlp.infer(pp, tp, &w.s, sd, rows, &mut w.prior);
         }
-        let step = &mut w.szg[l * rows * width..(l + 1) * rows * width];
         for r in 0..rows {
             let e = &eps[(r * horizon + l) * zd..(r * horizon + l + 1) * zd];
             let q = prior_row(r);
             let (m, sdv) = (&w.prior.head.mean[q * zd..(q + 1) * zd], &w.prior.head.std[q * zd..(q + 1) * zd]);
-            let row = &mut step[r * width..(r + 1) * width];
+            let row = &mut w.szg[r * width..(r + 1) * width];
             row[..sd].copy_from_slice(&w.s[r * sd..(r + 1) * sd]);
             for (((z, m), s), e) in row[sd..sd + zd].iter_mut().zip(m).zip(sdv).zip(e) {
                 *z = m + s * e;
             }
         }
+        model.score.mlp.infer_mean(ps, ts, &w.szg, width, rows, &mut w.score);
+        for (s, u) in scores.iter_mut().zip(&w.score.head.mean) {
+            *s += u;
+        }
         // The state after the last skill is never scored.
         if l + 1 < horizon {
-            model.dynamics.mlp.infer_mean(pd, td, step, width, rows, &mut w.dynamics);
+            model.dynamics.mlp.infer_mean(pd, td, &w.szg, width, rows, &mut w.dynamics);
             w.s.copy_from_slice(&w.dynamics.head.mean[..rows * sd]);
         }
-    }
-    model.score.mlp.infer_mean(ps, ts, &w.szg, width, horizon * rows, &mut w.score);
-    for (r, s) in scores.iter_mut().enumerate() {
-        *s = (0..horizon).map(|l| w.score.head.mean[l * rows + r]).sum();
     }
 }
 
