@@ -168,7 +168,10 @@ pub fn online_curve(run_dir: &Path, out: &Path) -> Result<()> {
         panels.push(("negative ELBO per window (mixed batch)", vec![("loss", &loss, BLUE)], None));
     }
     let records = salt_shared::run::read_episode_records(run_dir)?;
-    let distance = group_means(&records.iter().map(|r| r.final_distance).collect::<Vec<_>>(), 20);
+    // Records began with the run unless it was resumed from a run that wrote none: they are the
+    // latest episodes, so shift them to the run's count.
+    let offset = success.last().map_or(0.0, |p| (p.0 - records.len() as f64).max(0.0));
+    let distance: Vec<(f64, f64)> = group_means(&records.iter().map(|r| r.final_distance).collect::<Vec<_>>(), 20).into_iter().map(|(x, y)| (x + offset, y)).collect();
     if distance.len() >= 2 {
         panels.push(("final distance to goal (mean of 20 episodes)", vec![("distance", &distance, RED)], None));
     }
@@ -204,7 +207,7 @@ where
         let (xr, fitted_y) = range(&lines.iter().map(|l| l.1).collect::<Vec<_>>());
         let yr = fixed_y.map_or(fitted_y, |(lo, hi)| lo..hi);
         let mut chart = ChartBuilder::on(area).caption(*title, ("sans-serif", 18)).margin(12).x_label_area_size(30).y_label_area_size(60).build_cartesian_2d(xr, yr).map_err(err)?;
-        chart.configure_mesh().x_desc(x_desc).draw().map_err(err)?;
+        chart.configure_mesh().x_desc(x_desc).x_label_formatter(&|x| format!("{x:.0}")).draw().map_err(err)?;
         for &(name, pts, color) in lines {
             chart.draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2))).map_err(err)?.label(name).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
             chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled()))).map_err(err)?;
