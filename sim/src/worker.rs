@@ -97,8 +97,9 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
     let telemetry = svc.telemetry()?.publisher_builder().create().map_err(ipc_error("telemetry publisher"))?;
     eprintln!("worker {worker}[{incarnation}]: {envs} x {} for run '{}', {steps}-step episodes", run.env, run.name);
 
-    let episodes_path = episodes_dir(&run.dir()).join(format!("worker-{worker}.jsonl"));
-    std::fs::create_dir_all(episodes_dir(&run.dir())).with_context(|| format!("cannot create {}", episodes_dir(&run.dir()).display()))?;
+    let episodes_folder = episodes_dir(&run.dir());
+    std::fs::create_dir_all(&episodes_folder).with_context(|| format!("cannot create {}", episodes_folder.display()))?;
+    let episodes_path = episodes_folder.join(format!("worker-{worker}.jsonl"));
     let mut episodes_log = std::fs::OpenOptions::new().create(true).append(true).open(&episodes_path).with_context(|| format!("cannot open {}", episodes_path.display()))?;
     let mut envs_v: Vec<MazeEnv> = (0..envs).map(|_| MazeEnv::new(env_model.clone())).collect();
     let mut filter = StateFilter::new(&model, envs);

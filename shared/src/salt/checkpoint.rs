@@ -159,14 +159,7 @@ impl Checkpoint {
     /// The networks of this checkpoint's model, by the first part of their tensor names
     /// (`state_encoder`, `skill_prior`, `policy`, ...), in layout order.
     pub fn networks(&self) -> Vec<String> {
-        let mut nets: Vec<String> = Vec::new();
-        for e in &SaltModel::new(&self.config.model).layout.entries {
-            let net = e.name.split('.').next().unwrap_or_default();
-            if nets.last().map(String::as_str) != Some(net) {
-                nets.push(net.to_string());
-            }
-        }
-        nets
+        networks_of(&SaltModel::new(&self.config.model))
     }
 
     /// Replace the named networks' parameters (and Adam moments, where both have them) with the
@@ -180,13 +173,13 @@ impl Checkpoint {
         if donor.norm != self.norm {
             bail!("the two checkpoints normalise observations differently (trained on different data?)");
         }
-        let known = self.networks();
+        let model = SaltModel::new(&self.config.model);
+        let known = networks_of(&model);
         if let Some(n) = nets.iter().find(|n| !known.contains(n)) {
             bail!("no network '{n}' in this model (it has: {})", known.join(", "));
         }
-        let model = SaltModel::new(&self.config.model);
         let mut replaced = 0;
-        for e in model.layout.entries.iter().filter(|e| nets.iter().any(|n| e.name.split('.').next() == Some(n.as_str()))) {
+        for e in model.layout.entries.iter().filter(|e| nets.iter().any(|n| n == network_of(&e.name))) {
             self.params[e.range()].copy_from_slice(&donor.params[e.range()]);
             if let (Some(a), Some(d)) = (self.adam.as_mut(), donor.adam.as_ref()) {
                 a.m[e.range()].copy_from_slice(&d.m[e.range()]);
@@ -197,6 +190,23 @@ impl Checkpoint {
         self.state.info.insert("spliced".to_string(), nets.join(","));
         Ok(replaced)
     }
+}
+
+/// The network a tensor belongs to: the first part of its name (`policy.mlp.0.weight` -> `policy`).
+fn network_of(tensor: &str) -> &str {
+    tensor.split('.').next().unwrap_or_default()
+}
+
+/// The networks of `model`, in layout order (each network's tensors are contiguous).
+fn networks_of(model: &SaltModel) -> Vec<String> {
+    let mut nets: Vec<String> = Vec::new();
+    for e in &model.layout.entries {
+        let net = network_of(&e.name);
+        if nets.last().map(String::as_str) != Some(net) {
+            nets.push(net.to_string());
+        }
+    }
+    nets
 }
 
 #[cfg(test)]
@@ -232,4 +242,3 @@ mod tests {
         assert!(base.splice_from(&other, &["policy".to_string()]).unwrap_err().to_string().contains("normalise"));
     }
 }
-
