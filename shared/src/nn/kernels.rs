@@ -106,7 +106,11 @@ pub fn exp_fast(x: f32) -> f32 {
     p = p * r + 0.5;
     p = p * r + 1.0;
     p = p * r + 1.0;
-    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    // 2^n without a float-to-int cast (Rust's saturating `as` does not vectorise): adding
+    // 1.5 * 2^23 puts the integer n + 127 (in 2..=254 after the clamp) in the low mantissa bits,
+    // and the shift moves it into the exponent field while dropping everything above.
+    let biased = n + (12_582_912.0 + 127.0);
+    p * f32::from_bits(biased.to_bits() << 23)
 }
 
 /// ln(x) for finite x > 0: exponent and mantissa split, mantissa centred on 1, then the atanh
@@ -329,6 +333,12 @@ mod tests {
             let x = i as f32 * 1e-3;
             el = el.max((ln_fast(x) - x.ln()).abs());
         }
+        // The clamp ends: 2^n for n = -125 and 127 must still be built correctly.
+        for x in [-87.0f32, -86.5, 87.5, 88.0] {
+            ee = ee.max(((exp_fast(x) - x.exp()) / x.exp()).abs());
+        }
+        assert_eq!(exp_fast(-1e4), exp_fast(-87.0));
+        assert!(exp_fast(1e4).is_finite() && exp_fast(1e4) == exp_fast(88.0));
         assert!(ee < 1e-6, "exp rel err {ee:e}");
         assert!(el < 1e-6, "ln abs err {el:e}");
         assert!(es < 1e-4, "softplus err {es:e}");

@@ -108,27 +108,40 @@ fn row_blocks(rows: usize) -> impl Iterator<Item = (usize, usize)> {
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
     use super::{row_blocks, PANEL};
+    /// Deepest slice of B per pass over the row blocks (32 KB of panel).
+    const K_SLICE: usize = 256;
     use std::arch::x86_64::*;
 
     /// Accumulators start from `bias` if given, else from `y`.
     #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "avx512f")]
     pub unsafe fn matmul(rows: usize, k: usize, n: usize, x: *const f32, ldx: usize, packed: *const f32, bias: Option<*const f32>, relu: bool, y: *mut f32, ldy: usize) {
+        // The panel is reused by every row block, so it must stay in L1 beside a block of x: a
+        // 288-deep panel (36 KB) and its x block (9 KB) do not fit a 48 KB L1, so deep products
+        // run in equal slices of at most K_SLICE rows of B, accumulating through y.
+        let slices = k.div_ceil(K_SLICE);
+        let slice = k.div_ceil(slices);
         for c0 in (0..n).step_by(PANEL) {
             let w = (n - c0).min(PANEL);
             let panel = packed.add(k * c0);
-            for (r0, len) in row_blocks(rows) {
-                let (xr, yr, b) = (x.add(r0 * ldx), y.add(r0 * ldy + c0), bias.map(|b| b.add(c0)));
-                macro_rules! call {
-                    ($($m:literal)*) => {
-                        match (len, w > 16) {
-                            $(($m, true) => block::<$m, true>(k, xr, ldx, panel, w, b, relu, yr, ldy),
-                              ($m, false) => block::<$m, false>(k, xr, ldx, panel, w, b, relu, yr, ldy),)*
-                            _ => unreachable!("row block of {len}"),
-                        }
-                    };
+            for k0 in (0..k).step_by(slice) {
+                let kc = (k - k0).min(slice);
+                let last = k0 + kc == k;
+                let (p, act) = (panel.add(k0 * w), relu && last);
+                for (r0, len) in row_blocks(rows) {
+                    let (xr, yr) = (x.add(r0 * ldx + k0), y.add(r0 * ldy + c0));
+                    let b = if k0 == 0 { bias.map(|b| b.add(c0)) } else { None };
+                    macro_rules! call {
+                        ($($m:literal)*) => {
+                            match (len, w > 16) {
+                                $(($m, true) => block::<$m, true>(kc, xr, ldx, p, w, b, act, yr, ldy),
+                                  ($m, false) => block::<$m, false>(kc, xr, ldx, p, w, b, act, yr, ldy),)*
+                                _ => unreachable!("row block of {len}"),
+                            }
+                        };
+                    }
+                    call!(1 2 3 4 5 6 7 8);
                 }
-                call!(1 2 3 4 5 6 7 8);
             }
         }
     }
@@ -192,7 +205,7 @@ mod tests {
 
     #[test]
     fn packed_products_match_the_naive_product() {
-        for &(rows, k, n) in &[(1, 1, 1), (3, 7, 5), (8, 33, 16), (9, 17, 17), (50, 290, 256), (13, 64, 33), (17, 40, 63), (2, 256, 1)] {
+        for &(rows, k, n) in &[(1, 1, 1), (3, 7, 5), (8, 33, 16), (9, 17, 17), (50, 290, 256), (13, 64, 33), (17, 40, 63), (2, 256, 1), (11, 768, 40), (5, 513, 3)] {
             let x: Vec<f32> = (0..rows * k).map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0).collect();
             let b: Vec<f32> = (0..k * n).map(|i| ((i * 53 % 97) as f32 - 48.0) / 48.0).collect();
             let bias: Vec<f32> = (0..n).map(|i| i as f32 * 0.1 - 1.0).collect();
