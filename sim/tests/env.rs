@@ -88,7 +88,7 @@ fn walls_stop_the_point_mass() {
 fn walls_stop_the_ant() {
     let mut e = env("antmaze-medium");
     e.reset(0);
-    let mut ctl = salt_sim::controller::ant::AntController::new(
+    let ctl = salt_sim::controller::ant::AntController::new(
         salt_sim::controller::ant::AntGait::shipped().unwrap(),
         e.maze().clone(),
     );

@@ -1,10 +1,18 @@
-//! The scripted ant: a trotting central-pattern generator whose stride direction is set in the body
-//! frame, feeding joint PD control, steered along maze waypoints.
+//! The scripted ant: a trotting gait whose stride direction is set in the body frame, feeding joint
+//! PD control, steered along maze waypoints.
+//!
+//! The gait has no clock: its phase is read from the ankles' angles and velocities and advanced by
+//! `phase_lead`, so the legs drive themselves round a limit cycle. The action is then a function of
+//! the observation and the goal alone, as it is for the RL policies behind D4RL's data, and a
+//! policy conditioned on the observation can imitate it. (A clock-driven gait's action depends on
+//! the time step, which the observation shows only approximately; with these high PD gains a small
+//! phase error changes the action a lot, and policies trained on such data drifted.)
 //!
 //! The ant is four-fold symmetric, so it need not turn to change course: each hip sweeps its leg
 //! along the leg's tangent, and projecting the desired body-frame direction onto that tangent gives
 //! each leg's signed stride amplitude. Diagonal legs trot in phase; the ankle lifts the leg during
-//! the swing half of its cycle. A common-mode hip amplitude holds the heading.
+//! the swing half of its cycle. A common-mode hip amplitude holds the heading at yaw 0 (where
+//! every episode starts, up to the reset noise).
 
 use super::waypoints::WaypointFollower;
 use super::Controller;
@@ -18,8 +26,11 @@ use std::f64::consts::PI;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AntGait {
-    /// Stride frequency in cycles per environment step.
+    /// Nominal stride frequency in cycles per environment step (scales the ankle velocities when
+    /// the phase is read from them).
     pub cycles_per_step: f64,
+    /// How far (rad) the commanded phase runs ahead of the phase the ankles are at.
+    pub phase_lead: f64,
     /// Hip sweep amplitude (rad) for a leg whose tangent is aligned with the direction of travel.
     pub hip_amp: f64,
     /// Mean ankle bend magnitude (rad, inside the [30, 70] deg range).
@@ -31,7 +42,7 @@ pub struct AntGait {
     /// PD gains on the joint targets (torque units of the actuators' ctrlrange).
     pub kp: f64,
     pub kd: f64,
-    /// Common-mode hip amplitude per radian of heading error (holds the initial heading).
+    /// Common-mode hip amplitude per radian of heading error (holds yaw 0).
     pub yaw_gain: f64,
     /// Clearance kept between the waypoint line and the walls (m).
     pub clearance: f64,
@@ -73,6 +84,24 @@ pub fn joint_targets(g: &AntGait, phase: f64, dir_body: [f64; 2], turn: f64) -> 
     out
 }
 
+/// The gait phase the legs are at, read from the ankles: each ankle follows `ankle_mean + ankle_amp
+/// cos(theta + LEG_PHASE + ankle_phase)`, so its angle and velocity (over the stride frequency)
+/// give a phasor; rotated by the leg's phase offset the four agree, and their sum is robust to one
+/// ankle held at its joint limit.
+pub fn observed_phase(g: &AntGait, obs: &[f32]) -> f64 {
+    let omega = 2.0 * PI * g.cycles_per_step;
+    let (mut re, mut im) = (0.0, 0.0);
+    for leg in 0..4 {
+        let j = 2 * leg + 1;
+        let u = ANKLE_SIGN[leg] * obs[7 + j] as f64 - g.ankle_mean;
+        let v = -ANKLE_SIGN[leg] * obs[21 + j] as f64 / omega;
+        let sign = LEG_PHASE[leg].cos();
+        re += sign * u;
+        im += sign * v;
+    }
+    im.atan2(re) - g.ankle_phase
+}
+
 /// Index into the 8-dim action (D4RL actuator order hip_4, ankle_4, hip_1, ...) of qpos joint j.
 fn action_slot(joint: usize) -> usize {
     (joint + 2) % 8
@@ -81,34 +110,30 @@ fn action_slot(joint: usize) -> usize {
 pub struct AntController {
     pub gait: AntGait,
     follower: WaypointFollower,
-    step: u64,
-    heading: Option<f64>,
 }
 
 impl AntController {
     pub fn new(gait: AntGait, maze: Maze) -> Self {
         let follower = WaypointFollower::new(maze, gait.clearance);
-        AntController { gait, follower, step: 0, heading: None }
+        AntController { gait, follower }
     }
 
     /// Action that walks along `dir_world` (unit vector) from the env's current state.
-    pub fn walk(&mut self, env: &MazeEnv, dir_world: [f64; 2], action: &mut [f32]) {
+    pub fn walk(&self, env: &MazeEnv, dir_world: [f64; 2], action: &mut [f32]) {
         let yaw = env.yaw();
-        let heading = *self.heading.get_or_insert(yaw);
         let (c, s) = (yaw.cos(), yaw.sin());
         let dir_body = [c * dir_world[0] + s * dir_world[1], -s * dir_world[0] + c * dir_world[1]];
-        let heading_err = wrap_angle(heading - yaw);
+        let heading_err = wrap_angle(-yaw);
         let turn = (self.gait.yaw_gain * heading_err).clamp(-HIP_LIMIT, HIP_LIMIT);
-        let phase = 2.0 * PI * self.gait.cycles_per_step * self.step as f64;
-        let targets = joint_targets(&self.gait, phase, dir_body, turn);
         let obs = env.observation(); // qpos[7..15] = joints, qvel[6..14] = joint velocities
+        let phase = observed_phase(&self.gait, &obs) + self.gait.phase_lead;
+        let targets = joint_targets(&self.gait, phase, dir_body, turn);
         for j in 0..8 {
             let q = obs[7 + j] as f64;
             let qd = obs[15 + 6 + j] as f64;
             let torque = self.gait.kp * (targets[j] - q) - self.gait.kd * qd;
             action[action_slot(j)] = (torque / 30.0).clamp(-1.0, 1.0) as f32;
         }
-        self.step += 1;
     }
 }
 
@@ -124,10 +149,7 @@ impl Controller for AntController {
         let n = (dx * dx + dy * dy).sqrt().max(1e-9);
         self.walk(env, [dx / n, dy / n], action);
     }
-    fn reset(&mut self) {
-        self.step = 0;
-        self.heading = None;
-    }
+    fn reset(&mut self) {}
 }
 
 #[cfg(test)]
@@ -141,6 +163,43 @@ mod tests {
         assert_eq!(action_slot(6), 0);
         assert_eq!(action_slot(7), 1);
         assert_eq!(action_slot(5), 7);
+    }
+
+    #[test]
+    fn observed_phase_recovers_the_phase_of_tracking_ankles() {
+        let g = AntGait::shipped().unwrap();
+        let omega = 2.0 * PI * g.cycles_per_step;
+        for k in 0..40 {
+            let theta = -PI + k as f64 * 0.157;
+            let mut obs = vec![0.0f32; 29];
+            for leg in 0..4 {
+                let a = theta + LEG_PHASE[leg] + g.ankle_phase;
+                obs[7 + 2 * leg + 1] = (ANKLE_SIGN[leg] * (g.ankle_mean + g.ankle_amp * a.cos())) as f32;
+                obs[21 + 2 * leg + 1] = (ANKLE_SIGN[leg] * -g.ankle_amp * omega * a.sin()) as f32;
+            }
+            let err = wrap_angle(observed_phase(&g, &obs) - theta);
+            assert!(err.abs() < 1e-5, "theta {theta}: error {err}");
+        }
+    }
+
+    /// The gait keeps no state: a controller that has walked for a while and a fresh one give the
+    /// same action in the same state, so the action is a function of the observation and goal.
+    #[test]
+    fn actions_depend_only_on_the_state_and_goal() {
+        let mut env = MazeEnv::from_config(crate::env::EnvConfig::preset("antmaze-umaze").unwrap()).unwrap();
+        env.reset(3);
+        let mut walked = super::super::scripted_for(&env).unwrap();
+        let (mut a, mut b) = (vec![0.0f32; 8], vec![0.0f32; 8]);
+        for step in 0..120 {
+            walked.act(&env, &mut a);
+            if step % 20 == 19 {
+                let mut fresh = super::super::scripted_for(&env).unwrap();
+                fresh.act(&env, &mut b);
+                assert_eq!(a, b, "step {step}");
+            }
+            env.step(&a).unwrap();
+        }
+        assert!(env.xy()[0].abs() + env.xy()[1].abs() > 0.5, "the ant did not walk: {:?}", env.xy());
     }
 
     #[test]

@@ -32,7 +32,7 @@ pub fn score(env: &mut MazeEnv, gait: &AntGait, steps: usize, seed: u64) -> f64 
         let d = [deg.to_radians().cos(), deg.to_radians().sin()];
         env.reset(seed + k as u64);
         let start = env.xy();
-        let mut ctl = AntController::new(gait.clone(), env.maze().clone());
+        let ctl = AntController::new(gait.clone(), env.maze().clone());
         let mut action = vec![0.0f32; 8];
         let mut fallen = false;
         for _ in 0..steps {
@@ -56,20 +56,23 @@ pub fn score(env: &mut MazeEnv, gait: &AntGait, steps: usize, seed: u64) -> f64 
     total / (dirs.len() * steps) as f64
 }
 
-fn to_vec(g: &AntGait) -> [f64; 8] {
-    [g.cycles_per_step, g.hip_amp, g.ankle_mean, g.ankle_amp, g.ankle_phase, g.kp, g.kd, g.yaw_gain]
+const PARAMS: usize = 9;
+
+fn to_vec(g: &AntGait) -> [f64; PARAMS] {
+    [g.cycles_per_step, g.phase_lead, g.hip_amp, g.ankle_mean, g.ankle_amp, g.ankle_phase, g.kp, g.kd, g.yaw_gain]
 }
 
-fn from_vec(v: &[f64; 8], clearance: f64) -> AntGait {
+fn from_vec(v: &[f64; PARAMS], clearance: f64) -> AntGait {
     AntGait {
         cycles_per_step: v[0].clamp(0.05, 0.45),
-        hip_amp: v[1].clamp(0.05, 1.2),
-        ankle_mean: v[2].clamp(0.52, 1.22),
-        ankle_amp: v[3].clamp(0.0, 0.7),
-        ankle_phase: v[4],
-        kp: v[5].clamp(5.0, 300.0),
-        kd: v[6].clamp(0.0, 20.0),
-        yaw_gain: v[7].clamp(0.0, 3.0),
+        phase_lead: v[1].clamp(0.0, 3.0),
+        hip_amp: v[2].clamp(0.05, 1.2),
+        ankle_mean: v[3].clamp(0.52, 1.22),
+        ankle_amp: v[4].clamp(0.0, 0.7),
+        ankle_phase: v[5],
+        kp: v[6].clamp(5.0, 300.0),
+        kd: v[7].clamp(0.0, 20.0),
+        yaw_gain: v[8].clamp(0.0, 3.0),
         clearance,
     }
 }
@@ -86,7 +89,7 @@ pub fn tune(
     let cfg = open_arena();
     let model = crate::env::EnvModel::new(cfg)?;
     let mut mean = to_vec(start);
-    let mut std = [0.08, 0.25, 0.2, 0.15, 0.8, 30.0, 2.0, 0.4];
+    let mut std = [0.08, 0.3, 0.25, 0.2, 0.15, 0.8, 30.0, 2.0, 0.4];
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut best = (start.clone(), f64::NEG_INFINITY);
     for it in 0..iterations {
@@ -111,7 +114,7 @@ pub fn tune(
             best = (scored[0].1.clone(), scored[0].0);
         }
         let elites = &scored[..(population / 4).max(2)];
-        for p in 0..8 {
+        for p in 0..PARAMS {
             let vals: Vec<f64> = elites.iter().map(|(_, g)| to_vec(g)[p]).collect();
             let m = vals.iter().sum::<f64>() / vals.len() as f64;
             let var = vals.iter().map(|x| (x - m).powi(2)).sum::<f64>() / vals.len() as f64;
