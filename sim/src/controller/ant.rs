@@ -149,7 +149,6 @@ impl Controller for AntController {
         let n = (dx * dx + dy * dy).sqrt().max(1e-9);
         self.walk(env, [dx / n, dy / n], action);
     }
-    fn reset(&mut self) {}
 }
 
 #[cfg(test)]

@@ -13,8 +13,6 @@ use anyhow::Result;
 pub trait Controller: Send {
     /// Write the next action (in [-1, 1]^act_dim) for the environment's current state and goal.
     fn act(&mut self, env: &MazeEnv, action: &mut [f32]);
-    /// Forget per-episode state (gait phase, cached path).
-    fn reset(&mut self);
 }
 
 /// The scripted controller for an environment's robot, with the parameters shipped in the repo.

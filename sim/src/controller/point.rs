@@ -50,5 +50,4 @@ impl Controller for PointController {
         action[0] = (g.kv * (speed * dx / dist - v[0])).clamp(-1.0, 1.0) as f32;
         action[1] = (g.kv * (speed * dy / dist - v[1])).clamp(-1.0, 1.0) as f32;
     }
-    fn reset(&mut self) {}
 }
