@@ -51,6 +51,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         val_batches: 4,
         raw_state: false,
         state_kl_weight: None,
+        skill_e_step: None,
         lr_final_scale: None,
         policy_hidden: None,
     })?;

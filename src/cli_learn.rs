@@ -4,7 +4,7 @@ use crate::plot;
 use anyhow::Result;
 use clap::Args;
 use salt_learner::{bench, train, TrainOptions};
-use salt_shared::salt::SaltConfig;
+use salt_shared::salt::{SaltConfig, SkillEStep};
 use std::path::PathBuf;
 
 #[derive(Args)]
@@ -33,6 +33,10 @@ pub struct TrainArgs {
     /// Weight of the abstract-state KL terms (1: the paper's ELBO).
     #[arg(long)]
     pub state_kl_weight: Option<f32>,
+    /// What trains the skill encoder in the E-step: `policy` (eq. 4 of the paper: the prior and
+    /// the policy's likelihood of the actions; the default) or `elbo` (every term that depends on z).
+    #[arg(long, value_parser = ["policy", "elbo"])]
+    pub skill_e_step: Option<String>,
     /// Decay both learning rates along a cosine to this fraction by the last epoch (1: constant).
     #[arg(long)]
     pub lr_final_scale: Option<f32>,
@@ -102,6 +106,9 @@ pub fn train_cmd(a: TrainArgs) -> Result<()> {
     }
     if let Some(w) = a.state_kl_weight {
         config.model.state_kl_weight = w;
+    }
+    if let Some(e) = a.skill_e_step.as_deref() {
+        config.model.skill_e_step = if e == "elbo" { SkillEStep::Elbo } else { SkillEStep::Policy };
     }
     if let Some(w) = a.policy_hidden {
         config.model.policy_hidden = Some(w);

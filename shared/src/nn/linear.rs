@@ -49,7 +49,13 @@ impl Linear {
         sgemm(self.out, self.inp, rows, 1.0, dy, true, x, false, 1.0, &mut g[self.w.clone()]);
         add_colsum(dy, rows, self.out, &mut g[self.b.clone()]);
         if let Some((dx, accumulate)) = dx {
-            sgemm(rows, self.inp, self.out, 1.0, dy, false, &p[self.w.clone()], false, if accumulate { 1.0 } else { 0.0 }, dx);
+            self.backward_input(p, rows, dy, dx, accumulate);
         }
+    }
+
+    /// dx = dy W (written, or added if `accumulate`), without the weight gradients: for a
+    /// gradient that must reach the input but not this layer's parameters.
+    pub fn backward_input(&self, p: &[f32], rows: usize, dy: &[f32], dx: &mut [f32], accumulate: bool) {
+        sgemm(rows, self.inp, self.out, 1.0, dy, false, &p[self.w.clone()], false, if accumulate { 1.0 } else { 0.0 }, dx);
     }
 }

@@ -170,6 +170,15 @@ impl GaussianHead {
         self.mean.backward(p, g, x, c.rows, dmean, Some((dx, accumulate)));
         self.std.backward(p, g, x, c.rows, dstd, Some((dx, true)));
     }
+
+    /// The input gradient of `backward` alone (no parameter gradients); `dstd` is overwritten.
+    pub fn backward_input(&self, p: &[f32], c: &GaussianCache, dmean: &[f32], dstd: &mut [f32], dx: &mut [f32], accumulate: bool) {
+        for (d, &pre) in dstd.iter_mut().zip(&c.std_pre) {
+            *d *= sigmoid_fast(pre);
+        }
+        self.mean.backward_input(p, c.rows, dmean, dx, accumulate);
+        self.std.backward_input(p, c.rows, dstd, dx, true);
+    }
 }
 
 /// An MLP trunk followed by a Gaussian head: the shape of the prior, dynamics, decoders, score

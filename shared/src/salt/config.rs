@@ -41,6 +41,23 @@ pub struct ModelConfig {
     /// < 1 lets S_k keep more of the observation). Reported ELBO terms are unweighted.
     #[serde(default = "one")]
     pub state_kl_weight: f32,
+    /// What moves the skill encoder in the E-step (the state encoder always follows the ELBO).
+    #[serde(default)]
+    pub skill_e_step: SkillEStep,
+}
+
+/// The skill encoder's E-step target.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SkillEStep {
+    /// Eq. (4): the action-conditioned posterior p*(z | S, tau) ~ p_omega(z | S) prod_t
+    /// pi_theta(a_t | o_t, z): only the policy's likelihood and the skill KL reach the skill
+    /// encoder, so skills explain behaviour and cannot carry what only the decoders want (such as
+    /// the position, which then has to go into S).
+    #[default]
+    Policy,
+    /// Every ELBO term that depends on z (the decoders, the score and the dynamics too).
+    Elbo,
 }
 
 fn one() -> f32 {
@@ -110,7 +127,7 @@ impl SaltConfig {
             _ => bail!("unknown preset '{name}' (known: {})", PRESETS.join(", ")),
         };
         Ok(SaltConfig {
-            model: ModelConfig { obs_dim: 0, act_dim: 0, goal_dim: 2, hidden, state_dim, skill_dim, segment_len: 10, segments: 4, gru_layers, min_std: 1e-3, state_abstraction: true, state_kl_weight: 1.0, policy_hidden: None },
+            model: ModelConfig { obs_dim: 0, act_dim: 0, goal_dim: 2, hidden, state_dim, skill_dim, segment_len: 10, segments: 4, gru_layers, min_std: 1e-3, state_abstraction: true, state_kl_weight: 1.0, policy_hidden: None, skill_e_step: SkillEStep::Policy },
             train: TrainConfig {
                 batch_size,
                 lr_e: lr,

@@ -1,10 +1,12 @@
 //! The EM training step of section 2.1 on the flat parameter buffer, with the batch split across
 //! threads (each shard has its own activations and gradient buffer; gradients are summed).
 //!
-//! E-step: a full forward/backward pass, then Adam (lr_E) on the encoder group only.
+//! E-step: a full forward/backward pass, then Adam (lr_E) on the encoder group only; the skill
+//! encoder follows eq. (4) (`SkillEStep::Policy`) or the whole ELBO (`SkillEStep::Elbo`).
 //! M-step: a fresh forward pass with the updated encoders, backward through the generative
 //! networks only (the encoders are held fixed), then Adam (lr_M) on the generative group.
 
+use super::config::SkillEStep;
 use super::model::{Batch, ElboTerms, Pass, SaltModel, Workspace};
 use crate::nn::adam::{clip_grad_norm, grad_norm, Adam};
 use anyhow::Result;
@@ -113,7 +115,11 @@ impl Trainer {
         let enc = self.model.encoder_params.clone();
         let gen = self.model.generative_params.clone();
         let all = 0..self.model.num_params();
-        let e_terms = self.pass(batch, Pass::Full, base, all);
+        let e_pass = match self.model.cfg.skill_e_step {
+            SkillEStep::Policy => Pass::Expectation,
+            SkillEStep::Elbo => Pass::Full,
+        };
+        let e_terms = self.pass(batch, e_pass, base, all);
         let pool = &self.pool;
         let (grads, params, adam) = (&mut self.grads, &mut self.params, &mut self.adam);
         let e_grad_norm = pool.install(|| {

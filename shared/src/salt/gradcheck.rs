@@ -53,20 +53,25 @@ fn check_whole_model(state_abstraction: bool) {
     let (m, batch) = tiny_with(state_abstraction);
     let p = m.layout.init(5);
     let scale = 1.0 / batch.size as f32;
-    let mut w = Workspace::default();
     let mut g = vec![0.0; p.len()];
-    m.elbo_shard(&p, &batch, 77, Pass::Full, scale, &mut g, &mut w);
-    let loss = |q: &[f32]| {
-        let mut w = Workspace::default();
-        let mut scratch = vec![0.0; q.len()];
-        m.elbo_shard(q, &batch, 77, Pass::Evaluate, scale, &mut scratch, &mut w).loss() * scale as f64
-    };
-    let mut q = p.clone();
+    m.elbo_shard(&p, &batch, 77, Pass::Full, scale, &mut g, &mut Workspace::default());
+    let loss = |q: &[f32]| evaluate(&m, &batch, q).loss() * scale as f64;
+    // Without state abstraction the observation decoder is unused: its gradient is zero by construction.
+    let worst = check_against_finite_differences(&m, &p, &g, loss, |name| state_abstraction || !name.starts_with("obs_decoder"));
+    eprintln!("whole-model ELBO gradient: {} tensors, worst {worst}", m.layout.entries.len());
+}
+
+fn evaluate(m: &SaltModel, batch: &Batch, q: &[f32]) -> super::model::ElboTerms {
+    let mut scratch = vec![0.0; q.len()];
+    m.elbo_shard(q, batch, 77, Pass::Evaluate, 1.0, &mut scratch, &mut Workspace::default())
+}
+
+/// Compare `g` with central differences of `loss` at three entries of every tensor that
+/// `include` names; returns the worst relative error found, with where.
+fn check_against_finite_differences(m: &SaltModel, p: &[f32], g: &[f32], loss: impl Fn(&[f32]) -> f64, include: impl Fn(&str) -> bool) -> String {
+    let mut q = p.to_vec();
     let mut worst = (0.0f64, String::new());
-    for e in &m.layout.entries {
-        if !state_abstraction && e.name.starts_with("obs_decoder") {
-            continue; // unused without state abstraction: its gradient is zero by construction
-        }
+    for e in m.layout.entries.iter().filter(|e| include(&e.name)) {
         let r = e.range();
         let picks = [r.start, r.start + r.len() / 2, r.end - 1];
         for &i in &picks {
@@ -95,7 +100,34 @@ fn check_whole_model(state_abstraction: bool) {
             assert!(err < 3e-2, "{}[{}]: analytic {ana:.6e} vs numeric {num:.6e} (rel err {err:.2e})", e.name, i - r.start);
         }
     }
-    eprintln!("whole-model ELBO gradient: {} tensors, worst {:.2e} at {}", m.layout.entries.len(), worst.0, worst.1);
+    format!("{:.2e} at {}", worst.0, worst.1)
+}
+
+/// The E-step of eq. (4): the skill encoder's gradient is that of -(policy log-likelihood - skill
+/// KL) alone, the state encoder's and the generative networks' are the whole ELBO's.
+#[test]
+fn expectation_pass_moves_the_skill_encoder_by_eq4_only() {
+    let (m, batch) = tiny();
+    let p = m.layout.init(5);
+    let scale = 1.0 / batch.size as f32;
+    let (mut full, mut estep) = (vec![0.0; p.len()], vec![0.0; p.len()]);
+    let t_full = m.elbo_shard(&p, &batch, 77, Pass::Full, scale, &mut full, &mut Workspace::default());
+    let t_e = m.elbo_shard(&p, &batch, 77, Pass::Expectation, scale, &mut estep, &mut Workspace::default());
+    assert_eq!(t_full, t_e, "the same forward pass");
+    assert_eq!(&estep[m.generative_params.clone()], &full[m.generative_params.clone()]);
+    let se = m.state_encoder.as_ref().unwrap().block.clone();
+    for (i, (a, b)) in estep[se.clone()].iter().zip(&full[se]).enumerate() {
+        assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "state encoder [{i}]: {a} vs {b}");
+    }
+    let sk = m.skill_encoder.block.clone();
+    let differs = estep[sk.clone()].iter().zip(&full[sk]).filter(|(a, b)| (*a - *b).abs() > 1e-6).count();
+    assert!(differs > 0, "the skill encoder's gradient must lose the decoder, score and dynamics terms");
+    let eq4_loss = |q: &[f32]| {
+        let t = evaluate(&m, &batch, q);
+        (t.kl_z - t.policy) * scale as f64
+    };
+    let worst = check_against_finite_differences(&m, &p, &estep, eq4_loss, |name| name.starts_with("skill_encoder"));
+    eprintln!("eq. (4) skill-encoder gradient: worst {worst}");
 }
 
 #[test]

@@ -14,7 +14,7 @@ pub mod model;
 mod gradcheck;
 
 pub use checkpoint::Checkpoint;
-pub use config::{ModelConfig, SaltConfig, TrainConfig};
+pub use config::{ModelConfig, SaltConfig, SkillEStep, TrainConfig};
 pub use data::{Normalizer, Windows};
 pub use em::{EmStats, Trainer};
 pub use filter::StateFilter;

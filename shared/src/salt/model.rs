@@ -206,8 +206,12 @@ pub enum Pass {
     PosteriorMeans,
     /// Gradients of the generative networks only; the encoders are held fixed (M-step).
     Generative,
-    /// Gradients of everything (the E-step uses the encoder part).
+    /// Gradients of everything, of the whole ELBO (a joint step; the E-step with
+    /// `SkillEStep::Elbo`).
     Full,
+    /// The E-step of eq. (4): like `Full`, except that the skill encoder's gradient is that of
+    /// the policy term and the skill KL alone; the state encoder still gets the whole ELBO's.
+    Expectation,
 }
 
 /// Activations and scratch of one shard; reused across steps.
@@ -248,6 +252,7 @@ pub struct Workspace {
     d_mz: Vec<f32>,
     d_sz: Vec<f32>,
     d_z: Vec<f32>,
+    d_z_elbo: Vec<f32>,
     d_mean: Vec<f32>,
     d_std: Vec<f32>,
     d_prior_mean: Vec<f32>,
@@ -455,7 +460,12 @@ impl SaltModel {
         // beta on the abstract-state KLs (1 = the ELBO of eq. 3); the reported terms stay unweighted.
         let kl_state = loss_scale * c.state_kl_weight;
         let want_grad = !pass.forward_only();
-        let full = pass == Pass::Full;
+        // Encoder gradients are wanted (an E-step or a joint step).
+        let full = matches!(pass, Pass::Full | Pass::Expectation);
+        // Eq. (4): the z-gradients of the decoders, score and dynamics go to d_z_elbo, which
+        // reaches S through the skill encoder's state embedding but not the skill encoder.
+        let eq4 = pass == Pass::Expectation;
+        zeroed(&mut w.d_z_elbo, if eq4 { kb * zd } else { 0 });
         zeroed(&mut w.d_s, ns);
         zeroed(&mut w.d_z, kb * zd);
         zeroed(&mut w.d_ms, ns);
@@ -500,7 +510,8 @@ impl SaltModel {
                         w.d_s[s0 + d] += (1.0 - alpha) * g;
                         w.d_s[s1 + d] += alpha * g;
                     }
-                    add_to(&mut w.d_z[i0 * zd..(i0 + 1) * zd], &din[r * dw + sd..(r + 1) * dw]);
+                    let d_z = if eq4 { &mut w.d_z_elbo } else { &mut w.d_z };
+                    add_to(&mut d_z[i0 * zd..(i0 + 1) * zd], &din[r * dw + sd..(r + 1) * dw]);
                 });
             }
         }
@@ -529,7 +540,7 @@ impl SaltModel {
             self.score.mlp.backward(psc, gsc, &mut w.score, &dm, &mut ds, full.then_some((&mut din, false)));
             // The inputs' gradients feed the encoders: only the E-step needs them.
             if full {
-                scatter_state_skill(&din, scw, kb, sd, zd, &mut w.d_s, &mut w.d_z);
+                scatter_state_skill(&din, scw, kb, sd, zd, &mut w.d_s, if eq4 { &mut w.d_z_elbo } else { &mut w.d_z });
             }
         }
         // Abstract-state KLs: KL(q(S_0) || N(0, I)) and KL(q(S_k) || p_psi(S_k | S_{k-1}, z_{k-1})).
@@ -556,7 +567,7 @@ impl SaltModel {
             self.dynamics.mlp.backward(pd, gd_, &mut w.dynamics, &dm, &mut ds, full.then_some((&mut din, false)));
             // The inputs' gradients feed the encoders: only the E-step needs them.
             if full {
-                scatter_state_skill(&din, dw, kb, sd, zd, &mut w.d_s, &mut w.d_z);
+                scatter_state_skill(&din, dw, kb, sd, zd, &mut w.d_s, if eq4 { &mut w.d_z_elbo } else { &mut w.d_z });
             }
         }
         // Skill KL: KL(q_chi(z_k) || p_omega(z_k | S_k)).
@@ -573,7 +584,25 @@ impl SaltModel {
             }
         }
 
-        if pass == Pass::Full {
+        if eq4 {
+            // The whole ELBO's path into S through z = mu_chi(., S) + sigma_chi(., S) eps: input
+            // gradients only, through the skill head and the state embedding.
+            let (mut dmz, mut dsz) = (std::mem::take(&mut dm), std::mem::take(&mut ds));
+            ensure(&mut dmz, kb * zd);
+            ensure(&mut dsz, kb * zd);
+            dmz.fill(0.0);
+            dsz.fill(0.0);
+            reparameterise_backward(&w.d_z_elbo, &w.eps_z, &mut dmz, &mut dsz);
+            ensure(&mut w.d_cat, kb * 3 * h);
+            sk.head.backward_input(psk, &w.sk_head, &dmz, &mut dsz, &mut w.d_cat, false);
+            ensure(&mut din, kb * h);
+            for q in 0..kb {
+                din[q * h..(q + 1) * h].copy_from_slice(&w.d_cat[q * 3 * h + 2 * h..(q + 1) * 3 * h]);
+            }
+            sk.state_embed.backward_input(psk, kb, &din[..kb * h], &mut w.d_s[..kb * sd], true);
+            (dm, ds) = (dmz, dsz);
+        }
+        if full {
             // ---- skill encoder backward ----
             reparameterise_backward(&w.d_z, &w.eps_z, &mut w.d_mz, &mut w.d_sz);
             let gsk = &mut grads[sk.block.clone()];
@@ -601,7 +630,7 @@ impl SaltModel {
             }
             backward_embedded_gru(&sk.embed, &sk.gru, psk, gsk, &w.d_gru_out, &mut w.sk_gru, &mut w.sk_embed, &mut w.d_gru_x, &mut w.d_emb, hh * kb, xw);
         }
-        if let (Pass::Full, Some(se)) = (pass, &self.state_encoder) {
+        if let (true, Some(se)) = (full, &self.state_encoder) {
             // ---- state encoder backward ----
             let pse = &params[se.block.clone()];
             let xw = h + a;
