@@ -115,8 +115,7 @@ impl Checkpoint {
         if info.get("format").map(String::as_str) != Some("salt-checkpoint-v1") {
             bail!("checkpoint {src}: a safetensors file, but not a SALT checkpoint (no 'format: salt-checkpoint-v1' metadata)");
         }
-        let config: SaltConfig = serde_json::from_str(info.get("config").ok_or_else(|| anyhow!("checkpoint {src}: no config in metadata"))?)
-            .with_context(|| format!("checkpoint {src}: invalid config in metadata"))?;
+        let config = stored_config(info.get("config").ok_or_else(|| anyhow!("checkpoint {src}: no config in metadata"))?, &src)?;
         config.validate().with_context(|| format!("checkpoint {src}"))?;
         let state: TrainState = serde_json::from_str(info.get("state").map(String::as_str).unwrap_or("{}")).with_context(|| format!("checkpoint {src}: invalid training state"))?;
         let model = SaltModel::new(&config.model);
@@ -192,6 +191,17 @@ impl Checkpoint {
     }
 }
 
+/// The config stored in a checkpoint. Checkpoints written before `skill_e_step` existed were
+/// trained with the whole-ELBO E-step: resuming or finetuning them keeps it.
+fn stored_config(json: &str, src: impl std::fmt::Display) -> Result<SaltConfig> {
+    let mut config: SaltConfig = serde_json::from_str(json).with_context(|| format!("checkpoint {src}: invalid config in metadata"))?;
+    let keys_e_step = serde_json::from_str::<serde_json::Value>(json).ok().and_then(|v| v.get("model").map(|m| m.get("skill_e_step").is_some()));
+    if keys_e_step == Some(false) {
+        config.model.skill_e_step = super::config::SkillEStep::Elbo;
+    }
+    Ok(config)
+}
+
 /// The network a tensor belongs to: the first part of its name (`policy.mlp.0.weight` -> `policy`).
 fn network_of(tensor: &str) -> &str {
     tensor.split('.').next().unwrap_or_default()
@@ -212,6 +222,7 @@ fn networks_of(model: &SaltModel) -> Vec<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::salt::config::SkillEStep;
 
     fn checkpoint(seed: u64) -> Checkpoint {
         let mut config = SaltConfig::preset("tiny").unwrap();
@@ -220,6 +231,17 @@ mod tests {
         let model = SaltModel::new(&config.model);
         let norm = Normalizer { obs_mean: vec![0.0; 4], obs_std: vec![1.0; 4], goal_mean: vec![0.0; 2], goal_std: vec![1.0; 2], score_scale: 1.0 };
         Checkpoint { config, norm, params: model.layout.init(seed), adam: None, state: TrainState::default() }
+    }
+
+    #[test]
+    fn checkpoints_from_before_skill_e_step_keep_the_whole_elbo_e_step() {
+        let config = checkpoint(1).config;
+        assert_eq!(config.model.skill_e_step, SkillEStep::Policy);
+        let json = serde_json::to_string(&config).unwrap();
+        assert_eq!(stored_config(&json, "new").unwrap().model.skill_e_step, SkillEStep::Policy);
+        let mut old: serde_json::Value = serde_json::from_str(&json).unwrap();
+        old["model"].as_object_mut().unwrap().remove("skill_e_step");
+        assert_eq!(stored_config(&old.to_string(), "old").unwrap().model.skill_e_step, SkillEStep::Elbo);
     }
 
     #[test]
