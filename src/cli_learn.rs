@@ -33,8 +33,8 @@ pub struct TrainArgs {
     /// Weight of the abstract-state KL terms (1: the paper's ELBO).
     #[arg(long)]
     pub state_kl_weight: Option<f32>,
-    /// What trains the skill encoder in the E-step: `policy` (eq. 4 of the paper: the prior and
-    /// the policy's likelihood of the actions; the default) or `elbo` (every term that depends on z).
+    /// What trains the skill encoder in the E-step: `elbo` (every term that depends on z; the
+    /// default) or `policy` (eq. 4 of the paper: the prior and the policy's likelihood of the actions).
     #[arg(long, value_parser = ["policy", "elbo"])]
     pub skill_e_step: Option<String>,
     /// Decay both learning rates along a cosine to this fraction by the last epoch (1: constant).

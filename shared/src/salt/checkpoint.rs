@@ -192,14 +192,9 @@ impl Checkpoint {
 }
 
 /// The config stored in a checkpoint. Checkpoints written before `skill_e_step` existed were
-/// trained with the whole-ELBO E-step: resuming or finetuning them keeps it.
+/// trained with the whole-ELBO E-step, the field's default, so resuming them keeps it.
 fn stored_config(json: &str, src: impl std::fmt::Display) -> Result<SaltConfig> {
-    let mut config: SaltConfig = serde_json::from_str(json).with_context(|| format!("checkpoint {src}: invalid config in metadata"))?;
-    let keys_e_step = serde_json::from_str::<serde_json::Value>(json).ok().and_then(|v| v.get("model").map(|m| m.get("skill_e_step").is_some()));
-    if keys_e_step == Some(false) {
-        config.model.skill_e_step = super::config::SkillEStep::Elbo;
-    }
-    Ok(config)
+    serde_json::from_str(json).with_context(|| format!("checkpoint {src}: invalid config in metadata"))
 }
 
 /// The network a tensor belongs to: the first part of its name (`policy.mlp.0.weight` -> `policy`).
@@ -235,8 +230,9 @@ mod tests {
 
     #[test]
     fn checkpoints_from_before_skill_e_step_keep_the_whole_elbo_e_step() {
-        let config = checkpoint(1).config;
-        assert_eq!(config.model.skill_e_step, SkillEStep::Policy);
+        let mut config = checkpoint(1).config;
+        assert_eq!(config.model.skill_e_step, SkillEStep::Elbo);
+        config.model.skill_e_step = SkillEStep::Policy;
         let json = serde_json::to_string(&config).unwrap();
         assert_eq!(stored_config(&json, "new").unwrap().model.skill_e_step, SkillEStep::Policy);
         let mut old: serde_json::Value = serde_json::from_str(&json).unwrap();

@@ -54,9 +54,11 @@ pub enum SkillEStep {
     /// pi_theta(a_t | o_t, z): only the policy's likelihood and the skill KL reach the skill
     /// encoder, so skills explain behaviour and cannot carry what only the decoders want (such as
     /// the position, which then has to go into S).
-    #[default]
     Policy,
-    /// Every ELBO term that depends on z (the decoders, the score and the dynamics too).
+    /// Every ELBO term that depends on z (the decoders, the score and the dynamics too). The
+    /// default: the README's headline results were trained so, and on pointmaze eq. (4) got
+    /// there faster but ended a 30,000-step run lower (README, Results).
+    #[default]
     Elbo,
 }
 
@@ -127,7 +129,7 @@ impl SaltConfig {
             _ => bail!("unknown preset '{name}' (known: {})", PRESETS.join(", ")),
         };
         Ok(SaltConfig {
-            model: ModelConfig { obs_dim: 0, act_dim: 0, goal_dim: 2, hidden, state_dim, skill_dim, segment_len: 10, segments: 4, gru_layers, min_std: 1e-3, state_abstraction: true, state_kl_weight: 1.0, policy_hidden: None, skill_e_step: SkillEStep::Policy },
+            model: ModelConfig { obs_dim: 0, act_dim: 0, goal_dim: 2, hidden, state_dim, skill_dim, segment_len: 10, segments: 4, gru_layers, min_std: 1e-3, state_abstraction: true, state_kl_weight: 1.0, policy_hidden: None, skill_e_step: SkillEStep::Elbo },
             train: TrainConfig {
                 batch_size,
                 lr_e: lr,
