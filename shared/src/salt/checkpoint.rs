@@ -115,7 +115,8 @@ impl Checkpoint {
         if info.get("format").map(String::as_str) != Some("salt-checkpoint-v1") {
             bail!("checkpoint {src}: a safetensors file, but not a SALT checkpoint (no 'format: salt-checkpoint-v1' metadata)");
         }
-        let config = stored_config(info.get("config").ok_or_else(|| anyhow!("checkpoint {src}: no config in metadata"))?, &src)?;
+        let config: SaltConfig = serde_json::from_str(info.get("config").ok_or_else(|| anyhow!("checkpoint {src}: no config in metadata"))?)
+            .with_context(|| format!("checkpoint {src}: invalid config in metadata"))?;
         config.validate().with_context(|| format!("checkpoint {src}"))?;
         let state: TrainState = serde_json::from_str(info.get("state").map(String::as_str).unwrap_or("{}")).with_context(|| format!("checkpoint {src}: invalid training state"))?;
         let model = SaltModel::new(&config.model);
@@ -191,12 +192,6 @@ impl Checkpoint {
     }
 }
 
-/// The config stored in a checkpoint. Checkpoints written before `skill_e_step` existed were
-/// trained with the whole-ELBO E-step, the field's default, so resuming them keeps it.
-fn stored_config(json: &str, src: impl std::fmt::Display) -> Result<SaltConfig> {
-    serde_json::from_str(json).with_context(|| format!("checkpoint {src}: invalid config in metadata"))
-}
-
 /// The network a tensor belongs to: the first part of its name (`policy.mlp.0.weight` -> `policy`).
 fn network_of(tensor: &str) -> &str {
     tensor.split('.').next().unwrap_or_default()
@@ -234,10 +229,11 @@ mod tests {
         assert_eq!(config.model.skill_e_step, SkillEStep::Elbo);
         config.model.skill_e_step = SkillEStep::Policy;
         let json = serde_json::to_string(&config).unwrap();
-        assert_eq!(stored_config(&json, "new").unwrap().model.skill_e_step, SkillEStep::Policy);
+        assert_eq!(serde_json::from_str::<SaltConfig>(&json).unwrap().model.skill_e_step, SkillEStep::Policy);
+        // A config stored before the field existed reads as the whole-ELBO E-step it was trained with.
         let mut old: serde_json::Value = serde_json::from_str(&json).unwrap();
         old["model"].as_object_mut().unwrap().remove("skill_e_step");
-        assert_eq!(stored_config(&old.to_string(), "old").unwrap().model.skill_e_step, SkillEStep::Elbo);
+        assert_eq!(serde_json::from_str::<SaltConfig>(&old.to_string()).unwrap().model.skill_e_step, SkillEStep::Elbo);
     }
 
     #[test]

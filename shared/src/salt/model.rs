@@ -588,17 +588,12 @@ impl SaltModel {
             // The whole ELBO's path into S through z = mu_chi(., S) + sigma_chi(., S) eps: input
             // gradients only, through the skill head and the state embedding.
             let (mut dmz, mut dsz) = (std::mem::take(&mut dm), std::mem::take(&mut ds));
-            ensure(&mut dmz, kb * zd);
-            ensure(&mut dsz, kb * zd);
-            dmz.fill(0.0);
-            dsz.fill(0.0);
+            zeroed(&mut dmz, kb * zd);
+            zeroed(&mut dsz, kb * zd);
             reparameterise_backward(&w.d_z_elbo, &w.eps_z, &mut dmz, &mut dsz);
             ensure(&mut w.d_cat, kb * 3 * h);
             sk.head.backward_input(psk, &w.sk_head, &dmz, &mut dsz, &mut w.d_cat, false);
-            ensure(&mut din, kb * h);
-            for q in 0..kb {
-                din[q * h..(q + 1) * h].copy_from_slice(&w.d_cat[q * 3 * h + 2 * h..(q + 1) * 3 * h]);
-            }
+            state_embedding_columns(&w.d_cat, h, kb, &mut din);
             sk.state_embed.backward_input(psk, kb, &din[..kb * h], &mut w.d_s[..kb * sd], true);
             (dm, ds) = (dmz, dsz);
         }
@@ -611,10 +606,7 @@ impl SaltModel {
             sk.head.backward(psk, gsk, &w.sk_cat, &w.sk_head, &w.d_mz, &mut dsz, &mut w.d_cat, false);
             w.d_sz = dsz;
             // State embedding of S_k.
-            ensure(&mut din, kb * h);
-            for q in 0..kb {
-                din[q * h..(q + 1) * h].copy_from_slice(&w.d_cat[q * 3 * h + 2 * h..(q + 1) * 3 * h]);
-            }
+            state_embedding_columns(&w.d_cat, h, kb, &mut din);
             let mut dsemb = std::mem::take(&mut w.d_emb);
             ensure(&mut dsemb, kb * sd);
             sk.state_embed.backward(psk, gsk, &w.s[..kb * sd], kb, &din[..kb * h], Some((&mut dsemb, false)));
@@ -671,6 +663,15 @@ fn backward_embedded_gru(embed: &Mlp, gru: &Gru, p: &[f32], g: &mut [f32], d_out
         d_emb[r * h..(r + 1) * h].copy_from_slice(&d_x[r * xw..r * xw + h]);
     }
     embed.backward(p, g, embed_cache, d_emb, None);
+}
+
+/// The state-embedding part of the skill head's input gradient: the last `h` of each row's
+/// `[forward summary | reverse summary | embedding of S_k]` (`3h` wide), into `out` (`rows x h`).
+fn state_embedding_columns(d_cat: &[f32], h: usize, rows: usize, out: &mut Vec<f32>) {
+    ensure(out, rows * h);
+    for q in 0..rows {
+        out[q * h..(q + 1) * h].copy_from_slice(&d_cat[q * 3 * h + 2 * h..(q + 1) * 3 * h]);
+    }
 }
 
 /// Add the `[S_k | z_k | ...]` input gradients of `rows` rows of width `width` into dS and dz.
