@@ -71,6 +71,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         elite_fraction: 0.5,
         horizon: 10,
         warm_start: false,
+        max_skill_rms: None,
         batch_envs: 10,
         goal: None,
         threads: 0,

@@ -6,7 +6,7 @@ use crate::progress;
 use anyhow::{Context, Result};
 use clap::Args;
 use plotters::style::RGBColor;
-use salt_planner::{bench as pbench, evaluate, Agent, BatchPolicy, BcPolicy, CemConfig, EvalOptions, Method, SaltPolicy, TrialRecord};
+use salt_planner::{bench as pbench, evaluate, Agent, BatchPolicy, BcPolicy, CemConfig, EvalOptions, Method, PlanCheck, SaltPolicy, TrialRecord};
 use salt_shared::salt::bc::BcCheckpoint;
 use salt_shared::salt::Checkpoint;
 use salt_sim::EnvConfig;
@@ -46,6 +46,10 @@ pub struct EvalArgs {
     /// Start CEM from the previous decision's shifted mean.
     #[arg(long)]
     pub warm_start: bool,
+    /// Keep each planned skill eps_k within this RMS in the whitened space (prior draws: ~1);
+    /// default: unconstrained, as the paper.
+    #[arg(long)]
+    pub max_skill_rms: Option<f32>,
     /// Environments run (and planned for) together.
     #[arg(long, default_value_t = 8)]
     pub batch_envs: usize,
@@ -114,7 +118,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     };
     let bc = a.bc_checkpoint.as_ref().map(|p| BcCheckpoint::load(p)).transpose()?;
     let goal = a.goal.as_deref().map(parse_goal).transpose()?;
-    let cem = CemConfig { population: a.population, elite_fraction: a.elite_fraction, iterations: a.iterations, horizon: a.horizon, warm_start: a.warm_start, ..CemConfig::default() };
+    let cem = CemConfig { population: a.population, elite_fraction: a.elite_fraction, iterations: a.iterations, horizon: a.horizon, warm_start: a.warm_start, max_skill_rms: a.max_skill_rms, ..CemConfig::default() };
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     let jsonl = a.out.join("trials.jsonl");
     let mut f = std::fs::File::create(&jsonl).with_context(|| format!("cannot create {}", jsonl.display()))?;
@@ -139,6 +143,10 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         let steps = recs.iter().map(|r| r.steps as f64).sum::<f64>() / recs.len().max(1) as f64;
         let dist = recs.iter().map(|r| r.final_distance).sum::<f64>() / recs.len().max(1) as f64;
         println!("{:<10} {:>7} {:>8.1}% {:>7.1}-{:>5.1}% {:>11.0} {:>15.2}", format!("{method:?}").to_lowercase(), recs.len(), 100.0 * p, 100.0 * lo, 100.0 * hi, steps, dist);
+        if let Some(c) = PlanCheck::pooled(recs.iter().filter_map(|r| r.plan_check)) {
+            let eps = c.skill_eps_rms.map(|e| format!(", executed eps RMS {e:.2}")).unwrap_or_default();
+            println!("{:<10} score model over {} executed skills: predicted {:.2} m to go, realised {:.2} m (mean |error| {:.2} m){eps}", "", c.decisions, c.predicted_distance, c.realised_distance, c.abs_error);
+        }
         all.extend(recs);
     }
     eprintln!("per-trial results in {}", jsonl.display());

@@ -4,6 +4,7 @@
 use crate::cem::{optimise, shifted, CemConfig, CemWorkspace, Plan};
 use crate::rollout::{first_skills, SaltObjective};
 use anyhow::Result;
+use salt_shared::nn::mlp::GaussianMlpCache;
 use salt_shared::nn::params::packed_matrices;
 use salt_shared::salt::{Checkpoint, PolicyActor, SaltModel};
 use salt_sim::EnvConfig;
@@ -66,6 +67,21 @@ impl Agent {
         assert_eq!(params.len(), self.ck.params.len(), "weights of another layout");
         self.ck.params.copy_from_slice(params);
         self.packed = packed_matrices(&self.model.layout, &self.ck.params);
+    }
+
+    /// The score model's distance to the goal (metres) after one skill from each start state:
+    /// `-score(S, z, g) * score_scale`, the prediction a plan's first segment can be checked by.
+    pub fn predicted_distances(&self, s: &[f32], skills: &[Vec<f32>], goals_norm: &[f32]) -> Vec<f64> {
+        let c = &self.model.cfg;
+        let (sd, gd) = (c.state_dim, c.goal_dim);
+        let rows: Vec<f32> = skills
+            .iter()
+            .enumerate()
+            .flat_map(|(i, z)| s[i * sd..(i + 1) * sd].iter().chain(z).chain(&goals_norm[i * gd..(i + 1) * gd]).copied().collect::<Vec<f32>>())
+            .collect();
+        let mut cache = GaussianMlpCache::default();
+        self.model.score.mlp.forward(&self.ck.params[self.model.score.block.clone()], &rows, skills.len(), &mut cache);
+        cache.head.mean[..skills.len()].iter().map(|&u| -(u as f64) * self.ck.norm.score_scale as f64).collect()
     }
 
     /// Skills sampled from the prior p(z | S) (the low-level-policy baseline).

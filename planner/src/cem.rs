@@ -21,12 +21,18 @@ pub struct CemConfig {
     pub min_std: f32,
     /// Start from the previous decision's mean shifted by one skill (off by default).
     pub warm_start: bool,
+    /// Trust region in the whitened space: each candidate skill eps_k whose RMS exceeds this is
+    /// scaled back onto that sphere (None: unconstrained, as the paper). Prior draws have RMS
+    /// about 1 (+- 1/sqrt(2 dim)); skills far outside that are ones the model never saw, where a
+    /// planner finds predicted progress that the policy does not deliver.
+    #[serde(default)]
+    pub max_skill_rms: Option<f32>,
 }
 
 impl Default for CemConfig {
     /// The paper's planning hyper-parameters (Table 4).
     fn default() -> Self {
-        CemConfig { population: 100, elite_fraction: 0.5, iterations: 100, horizon: 10, min_std: 0.05, warm_start: false }
+        CemConfig { population: 100, elite_fraction: 0.5, iterations: 100, horizon: 10, min_std: 0.05, warm_start: false, max_skill_rms: None }
     }
 }
 
@@ -96,7 +102,8 @@ pub struct CemWorkspace {
 /// streams seeded by `seeds[p]`, so a problem planned alone or in a batch gets the same plan.
 /// `init` optionally gives each problem's starting mean (warm start); otherwise N(0, I).
 pub fn optimise(cfg: &CemConfig, obj: &mut dyn Objective, seeds: &[u64], init: Option<&[Vec<f32>]>, ws: &mut CemWorkspace) -> Vec<Plan> {
-    let (np, pop, width) = (obj.problems(), cfg.population, cfg.horizon * obj.dim());
+    let (np, pop, dim) = (obj.problems(), cfg.population, obj.dim());
+    let width = cfg.horizon * dim;
     assert_eq!(seeds.len(), np, "one seed per problem");
 
     let mut plans: Vec<Plan> = (0..np)
@@ -126,6 +133,9 @@ pub fn optimise(cfg: &CemConfig, obj: &mut dyn Objective, seeds: &[u64], init: O
                 for d in 0..width {
                     row[d] = plan.mean[d] + plan.std[d] * normal[d];
                 }
+                if let Some(r) = cfg.max_skill_rms {
+                    row.chunks_mut(dim).for_each(|e| project_rms(e, r));
+                }
             },
         );
         obj.evaluate(&ws.eps, pop, &mut ws.scores);
@@ -138,6 +148,15 @@ pub fn optimise(cfg: &CemConfig, obj: &mut dyn Objective, seeds: &[u64], init: O
         }
     }
     plans
+}
+
+/// Scale `e` onto the sphere of RMS `max_rms` if it lies outside.
+pub fn project_rms(e: &mut [f32], max_rms: f32) {
+    let rms = (e.iter().map(|x| x * x).sum::<f32>() / e.len() as f32).sqrt();
+    if rms > max_rms {
+        let k = max_rms / rms;
+        e.iter_mut().for_each(|x| *x *= k);
+    }
 }
 
 /// The warm-start mean for the next decision: drop the executed skill, repeat zeros at the end.

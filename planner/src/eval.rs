@@ -33,6 +33,59 @@ pub trait BatchPolicy {
     /// Actions for step `t` from raw observations `[n][obs]` and goals `[n][2]`; `trial_seeds`
     /// seed any randomness per trial. Returns true if the policy made a (re)planning decision.
     fn act(&mut self, t: usize, obs: &[f32], goals: &[f32], trial_seeds: &[u64], actions: &mut [f32]) -> bool;
+    /// Episode `i` of the batch has ended (reached the goal); its later steps are not its own.
+    fn finished(&mut self, _i: usize) {}
+    /// How the model's predictions for episode `i`'s executed skills turned out (model-based
+    /// policies only).
+    fn plan_check(&self, _i: usize) -> Option<PlanCheck> {
+        None
+    }
+}
+
+/// The score model's prediction for each executed skill against the outcome: the distance to the
+/// goal it predicted after the skill's H steps and the distance the agent was at when the next
+/// decision came (metres, means over the episode's checked decisions). A planner that exploits
+/// model errors shows `realised - predicted` well above the prior-skill baseline's.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct PlanCheck {
+    pub decisions: usize,
+    pub predicted_distance: f64,
+    pub realised_distance: f64,
+    pub abs_error: f64,
+    /// RMS of the executed normalised skills eps_0 (planned skills only; about 1 for prior draws).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub skill_eps_rms: Option<f64>,
+}
+
+impl PlanCheck {
+    fn add(&mut self, predicted: f64, realised: f64, eps_rms: Option<f64>) {
+        self.decisions += 1;
+        let n = self.decisions as f64;
+        let mean = |m: &mut f64, x: f64| *m += (x - *m) / n;
+        mean(&mut self.predicted_distance, predicted);
+        mean(&mut self.realised_distance, realised);
+        mean(&mut self.abs_error, (realised - predicted).abs());
+        if let Some(e) = eps_rms {
+            mean(self.skill_eps_rms.get_or_insert(0.0), e);
+        }
+    }
+
+    /// Decision-weighted mean over episodes.
+    pub fn pooled(checks: impl IntoIterator<Item = PlanCheck>) -> Option<PlanCheck> {
+        let cs: Vec<PlanCheck> = checks.into_iter().filter(|c| c.decisions > 0).collect();
+        let n: usize = cs.iter().map(|c| c.decisions).sum();
+        let weighted = |f: &dyn Fn(&PlanCheck) -> Option<f64>| {
+            let (sum, w) = cs.iter().filter_map(|c| f(c).map(|x| (x * c.decisions as f64, c.decisions as f64))).fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+            (w > 0.0).then(|| sum / w)
+        };
+        (n > 0).then(|| PlanCheck {
+            decisions: n,
+            predicted_distance: weighted(&|c| Some(c.predicted_distance)).unwrap_or(0.0),
+            realised_distance: weighted(&|c| Some(c.realised_distance)).unwrap_or(0.0),
+            abs_error: weighted(&|c| Some(c.abs_error)).unwrap_or(0.0),
+            skill_eps_rms: weighted(&|c| c.skill_eps_rms),
+        })
+    }
 }
 
 /// SALT's MPC (or its low-level policy without planning) on a loaded checkpoint.
@@ -46,12 +99,17 @@ pub struct SaltPolicy<'a> {
     goals_norm: Vec<f32>,
     skills: Vec<Vec<f32>>,
     warm: Option<Vec<Vec<f32>>>,
+    /// Per episode: the distance predicted for the skill in execution (and its eps RMS), checked
+    /// at the next decision.
+    pending: Vec<Option<(f64, Option<f64>)>>,
+    checks: Vec<PlanCheck>,
+    done: Vec<bool>,
 }
 
 impl<'a> SaltPolicy<'a> {
     pub fn new(agent: &'a mut Agent, method: Method, cem: CemConfig) -> Self {
         assert!(method != Method::Bc, "behaviour cloning is BcPolicy");
-        SaltPolicy { agent, method, cem, filter: None, prev: vec![], obs_norm: vec![], goals_norm: vec![], skills: vec![], warm: None }
+        SaltPolicy { agent, method, cem, filter: None, prev: vec![], obs_norm: vec![], goals_norm: vec![], skills: vec![], warm: None, pending: vec![], checks: vec![], done: vec![] }
     }
 }
 
@@ -74,6 +132,15 @@ impl BatchPolicy for SaltPolicy<'_> {
         self.goals_norm = vec![0.0; n * 2];
         self.skills = vec![vec![0.0; c.skill_dim]; n];
         self.warm = None;
+        self.pending = vec![None; n];
+        self.checks = vec![PlanCheck::default(); n];
+        self.done = vec![false; n];
+    }
+    fn finished(&mut self, i: usize) {
+        self.done[i] = true;
+    }
+    fn plan_check(&self, i: usize) -> Option<PlanCheck> {
+        self.checks.get(i).copied().filter(|c| c.decisions > 0)
     }
     fn act(&mut self, t: usize, obs: &[f32], goals: &[f32], trial_seeds: &[u64], actions: &mut [f32]) -> bool {
         let (o, n) = (self.obs_dim(), trial_seeds.len());
@@ -93,9 +160,21 @@ impl BatchPolicy for SaltPolicy<'_> {
             };
             // Per trial and time step, so a trial's plans do not depend on its batch.
             let seeds: Vec<u64> = trial_seeds.iter().map(|s| s.wrapping_mul(1_000_003).wrapping_add(t as u64)).collect();
+            // The skill that ends here: compare its predicted distance with where the agent is.
+            for i in 0..n {
+                if let (Some((predicted, eps_rms)), false) = (self.pending[i].take(), self.done[i]) {
+                    let realised = ((obs[i * o] - goals[i * 2]) as f64).hypot((obs[i * o + 1] - goals[i * 2 + 1]) as f64);
+                    self.checks[i].add(predicted, realised, eps_rms);
+                }
+            }
+            let zd = self.agent.model.cfg.skill_dim;
+            let mut eps_rms = vec![None; n];
             self.skills = match self.method {
                 Method::Salt => {
                     let (z, plans): (Vec<Vec<f32>>, Vec<Plan>) = self.agent.plan(&self.cem, &s0, &self.goals_norm, &seeds, self.warm.as_deref());
+                    for (e, p) in eps_rms.iter_mut().zip(&plans) {
+                        *e = Some((p.mean[..zd].iter().map(|x| (x * x) as f64).sum::<f64>() / zd as f64).sqrt());
+                    }
                     self.warm = Some(plans.into_iter().map(|p| p.mean).collect());
                     z
                 }
@@ -109,6 +188,10 @@ impl BatchPolicy for SaltPolicy<'_> {
                         .collect()
                 }
             };
+            let predicted = self.agent.predicted_distances(&s0, &self.skills, &self.goals_norm);
+            for i in 0..n {
+                self.pending[i] = Some((predicted[i], eps_rms[i]));
+            }
         }
         self.agent.act(&self.obs_norm, &self.skills, actions);
         let m = self.prev.len();
@@ -178,6 +261,8 @@ pub struct TrialRecord {
     pub final_distance: f64,
     pub goal: [f64; 2],
     pub decisions: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub plan_check: Option<PlanCheck>,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub path: Vec<[f32; 2]>,
 }
@@ -241,6 +326,7 @@ pub fn evaluate(policy: &mut dyn BatchPolicy, opts: &EvalOptions, mut on_trial: 
             for (i, r) in outcomes.iter().enumerate() {
                 if done[i].is_none() && r.success {
                     done[i] = Some(t + 1);
+                    policy.finished(i);
                 }
             }
             if done.iter().all(Option::is_some) {
@@ -257,6 +343,7 @@ pub fn evaluate(policy: &mut dyn BatchPolicy, opts: &EvalOptions, mut on_trial: 
                 final_distance: e.distance_to_goal(),
                 goal: e.goal(),
                 decisions,
+                plan_check: policy.plan_check(i),
                 path: std::mem::take(&mut paths[i]),
             };
             on_trial(&rec);

@@ -24,6 +24,8 @@ pub struct PlannerSection {
     /// Skills per planned sequence.
     pub horizon: usize,
     pub min_std: f32,
+    /// Trust region on the whitened skills (`CemConfig::max_skill_rms`); absent: none.
+    pub max_skill_rms: Option<f32>,
     /// CEM threads (0: all cores).
     pub threads: usize,
     /// Most requests planned in one call.
@@ -33,17 +35,17 @@ pub struct PlannerSection {
 impl Default for PlannerSection {
     fn default() -> Self {
         let c = CemConfig::default();
-        PlannerSection { iterations: c.iterations, population: c.population, elite_fraction: c.elite_fraction, horizon: c.horizon, min_std: c.min_std, threads: 1, max_batch: 64 }
+        PlannerSection { iterations: c.iterations, population: c.population, elite_fraction: c.elite_fraction, horizon: c.horizon, min_std: c.min_std, max_skill_rms: c.max_skill_rms, threads: 1, max_batch: 64 }
     }
 }
 
 impl PlannerSection {
     pub fn cem(&self) -> CemConfig {
-        CemConfig { population: self.population, elite_fraction: self.elite_fraction, iterations: self.iterations, horizon: self.horizon, min_std: self.min_std, warm_start: false }
+        CemConfig { population: self.population, elite_fraction: self.elite_fraction, iterations: self.iterations, horizon: self.horizon, min_std: self.min_std, warm_start: false, max_skill_rms: self.max_skill_rms }
     }
     pub fn validate(&self, src: &str) -> Result<()> {
-        if self.iterations == 0 || self.population < 2 || self.horizon == 0 || self.max_batch == 0 || !(0.0..=1.0).contains(&self.elite_fraction) {
-            bail!("{src}: [planner] needs iterations >= 1, population >= 2, horizon >= 1, max_batch >= 1 and elite_fraction in [0, 1]");
+        if self.iterations == 0 || self.population < 2 || self.horizon == 0 || self.max_batch == 0 || !(0.0..=1.0).contains(&self.elite_fraction) || self.max_skill_rms.is_some_and(|r| !(r > 0.0)) {
+            bail!("{src}: [planner] needs iterations >= 1, population >= 2, horizon >= 1, max_batch >= 1, elite_fraction in [0, 1] and max_skill_rms > 0");
         }
         Ok(())
     }

@@ -1,7 +1,7 @@
 //! CEM: finds a known optimum in the whitened space, elite selection and refit are exact, seeded,
 //! and batched planning equals one-by-one planning.
 
-use salt_planner::cem::{optimise, refit, top_k, CemConfig, CemWorkspace, Objective};
+use salt_planner::cem::{optimise, project_rms, refit, top_k, CemConfig, CemWorkspace, Objective};
 use salt_planner::rollout::SaltObjective;
 use salt_shared::nn::testdata::randn;
 use salt_shared::salt::{SaltConfig, SaltModel};
@@ -30,7 +30,7 @@ impl Objective for Quadratic {
 
 #[test]
 fn cem_finds_the_optimum_of_a_quadratic() {
-    let cfg = CemConfig { population: 64, elite_fraction: 0.25, iterations: 40, horizon: 3, min_std: 1e-3, warm_start: false };
+    let cfg = CemConfig { population: 64, elite_fraction: 0.25, iterations: 40, horizon: 3, min_std: 1e-3, warm_start: false, max_skill_rms: None };
     let target: Vec<f32> = (0..6).map(|i| 0.5 * i as f32 - 1.2).collect();
     let mut obj = Quadratic { targets: vec![target.clone()], dim: 2 };
     let plans = optimise(&cfg, &mut obj, &[7], None, &mut CemWorkspace::default());
@@ -38,6 +38,32 @@ fn cem_finds_the_optimum_of_a_quadratic() {
         assert!((m - t).abs() < 0.02, "mean {:?} vs target {target:?}", plans[0].mean);
     }
     assert!(plans[0].best_score > -1e-2);
+}
+
+/// With the trust region, a target outside the sphere is approached along its direction and the
+/// plan stops on the sphere; skills inside it are left alone.
+#[test]
+fn the_skill_trust_region_keeps_plans_on_the_sphere() {
+    let mut e = vec![3.0f32, -3.0, 3.0, -3.0];
+    project_rms(&mut e, 1.5);
+    assert_eq!(e, vec![1.5, -1.5, 1.5, -1.5]);
+    let mut inside = vec![0.5f32, -1.0, 0.2, 0.0];
+    project_rms(&mut inside, 1.5);
+    assert_eq!(inside, vec![0.5, -1.0, 0.2, 0.0]);
+
+    // Skill 0's target has RMS 2 (outside), skill 1's RMS 0.5 (inside).
+    let target = vec![2.0f32, -2.0, 0.5, -0.5];
+    let cfg = CemConfig { population: 64, elite_fraction: 0.25, iterations: 60, horizon: 2, min_std: 1e-3, warm_start: false, max_skill_rms: Some(1.0) };
+    let mut obj = Quadratic { targets: vec![target], dim: 2 };
+    let plan = &optimise(&cfg, &mut obj, &[3], None, &mut CemWorkspace::default())[0];
+    let want = [1.0f32, -1.0, 0.5, -0.5];
+    for (m, w) in plan.mean.iter().zip(&want) {
+        assert!((m - w).abs() < 0.03, "mean {:?}, want {want:?}", plan.mean);
+    }
+    for skill in plan.best.chunks(2) {
+        let rms = (skill.iter().map(|x| x * x).sum::<f32>() / 2.0).sqrt();
+        assert!(rms <= 1.0 + 1e-5, "best candidate's skill {skill:?} lies outside the sphere");
+    }
 }
 
 #[test]

@@ -89,6 +89,14 @@ fn mpc_evaluation_runs_and_is_reproducible() {
         assert_eq!(a.len(), 4);
         assert!(a.iter().all(|r| r.steps <= 60 && r.final_distance.is_finite() && !r.path.is_empty()));
         assert!(a.iter().all(|r| r.decisions >= 1));
+        // Every decision of an episode that ran to the end is checked at the next one (6
+        // decisions in 60 steps, the last unchecked); planned skills report their eps RMS.
+        for r in a.iter().filter(|r| !r.success) {
+            let c = r.plan_check.expect("model-based methods check their predictions");
+            assert_eq!(c.decisions, 5, "{c:?}");
+            assert!(c.predicted_distance.is_finite() && c.realised_distance > 0.0 && c.abs_error >= 0.0, "{c:?}");
+            assert_eq!(c.skill_eps_rms.is_some(), method == Method::Salt, "{c:?}");
+        }
         let b = run(method, 2);
         assert_eq!(a.iter().map(|r| r.final_distance).collect::<Vec<_>>(), b.iter().map(|r| r.final_distance).collect::<Vec<_>>(), "{method:?}: same seed, same outcome");
     }
