@@ -72,6 +72,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         horizon: 10,
         warm_start: false,
         max_skill_rms: None,
+        log_decisions: false,
         batch_envs: 10,
         goal: None,
         threads: 0,

@@ -50,6 +50,10 @@ pub struct EvalArgs {
     /// default: unconstrained, as the paper.
     #[arg(long)]
     pub max_skill_rms: Option<f32>,
+    /// Write every planning decision of each trial (position, predicted and realised distance)
+    /// into trials.jsonl.
+    #[arg(long)]
+    pub log_decisions: bool,
     /// Environments run (and planned for) together.
     #[arg(long, default_value_t = 8)]
     pub batch_envs: usize,
@@ -123,7 +127,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     let jsonl = a.out.join("trials.jsonl");
     let mut f = std::fs::File::create(&jsonl).with_context(|| format!("cannot create {}", jsonl.display()))?;
     let mut all: Vec<TrialRecord> = Vec::new();
-    let opts = EvalOptions { env: env.clone(), trials: a.trials, seed: a.seed, batch_envs: a.batch_envs, goal, keep_paths: true };
+    let opts = EvalOptions { env: env.clone(), trials: a.trials, seed: a.seed, batch_envs: a.batch_envs, goal, keep_paths: true, keep_decisions: a.log_decisions };
     println!("{:<10} {:>7} {:>9} {:>16} {:>11} {:>15}", "method", "trials", "success", "95% CI", "mean steps", "mean distance");
     for method in methods {
         let mut policy: Box<dyn BatchPolicy + '_> = match method {

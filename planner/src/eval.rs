@@ -37,9 +37,28 @@ pub trait BatchPolicy {
     fn finished(&mut self, _i: usize) {}
     /// How the model's predictions for episode `i`'s executed skills turned out (model-based
     /// policies only).
-    fn plan_check(&self, _i: usize) -> Option<PlanCheck> {
-        None
+    fn plan_check(&self, i: usize) -> Option<PlanCheck> {
+        PlanCheck::of(self.decisions(i))
     }
+    /// Episode `i`'s decisions so far (model-based policies only).
+    fn decisions(&self, _i: usize) -> &[Decision] {
+        &[]
+    }
+}
+
+/// One planning decision and how its skill turned out.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Decision {
+    pub t: usize,
+    /// Where the agent was (world x, y).
+    pub xy: [f32; 2],
+    /// The score model's distance to the goal after the skill (metres).
+    pub predicted_distance: f64,
+    /// The distance at the next decision; None for the episode's last decision.
+    pub realised_distance: Option<f64>,
+    /// RMS of the executed normalised skill eps_0 (planned skills only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub skill_eps_rms: Option<f64>,
 }
 
 /// The score model's prediction for each executed skill against the outcome: the distance to the
@@ -58,16 +77,19 @@ pub struct PlanCheck {
 }
 
 impl PlanCheck {
-    fn add(&mut self, predicted: f64, realised: f64, eps_rms: Option<f64>) {
-        self.decisions += 1;
-        let n = self.decisions as f64;
-        let mean = |m: &mut f64, x: f64| *m += (x - *m) / n;
-        mean(&mut self.predicted_distance, predicted);
-        mean(&mut self.realised_distance, realised);
-        mean(&mut self.abs_error, (realised - predicted).abs());
-        if let Some(e) = eps_rms {
-            mean(self.skill_eps_rms.get_or_insert(0.0), e);
-        }
+    /// The means over the decisions whose outcome is known.
+    pub fn of(decisions: &[Decision]) -> Option<PlanCheck> {
+        let checked: Vec<(&Decision, f64)> = decisions.iter().filter_map(|d| d.realised_distance.map(|r| (d, r))).collect();
+        let n = checked.len();
+        let mean = |f: &dyn Fn(&Decision, f64) -> f64| checked.iter().map(|&(d, r)| f(d, r)).sum::<f64>() / n as f64;
+        let eps: Vec<f64> = checked.iter().filter_map(|(d, _)| d.skill_eps_rms).collect();
+        (n > 0).then(|| PlanCheck {
+            decisions: n,
+            predicted_distance: mean(&|d, _| d.predicted_distance),
+            realised_distance: mean(&|_, r| r),
+            abs_error: mean(&|d, r| (r - d.predicted_distance).abs()),
+            skill_eps_rms: (!eps.is_empty()).then(|| eps.iter().sum::<f64>() / eps.len() as f64),
+        })
     }
 
     /// Decision-weighted mean over episodes.
@@ -99,17 +121,15 @@ pub struct SaltPolicy<'a> {
     goals_norm: Vec<f32>,
     skills: Vec<Vec<f32>>,
     warm: Option<Vec<Vec<f32>>>,
-    /// Per episode: the distance predicted for the skill in execution (and its eps RMS), checked
-    /// at the next decision.
-    pending: Vec<Option<(f64, Option<f64>)>>,
-    checks: Vec<PlanCheck>,
+    /// Per episode: its decisions, the last one's outcome filled in at the next.
+    log: Vec<Vec<Decision>>,
     done: Vec<bool>,
 }
 
 impl<'a> SaltPolicy<'a> {
     pub fn new(agent: &'a mut Agent, method: Method, cem: CemConfig) -> Self {
         assert!(method != Method::Bc, "behaviour cloning is BcPolicy");
-        SaltPolicy { agent, method, cem, filter: None, prev: vec![], obs_norm: vec![], goals_norm: vec![], skills: vec![], warm: None, pending: vec![], checks: vec![], done: vec![] }
+        SaltPolicy { agent, method, cem, filter: None, prev: vec![], obs_norm: vec![], goals_norm: vec![], skills: vec![], warm: None, log: vec![], done: vec![] }
     }
 }
 
@@ -132,15 +152,14 @@ impl BatchPolicy for SaltPolicy<'_> {
         self.goals_norm = vec![0.0; n * 2];
         self.skills = vec![vec![0.0; c.skill_dim]; n];
         self.warm = None;
-        self.pending = vec![None; n];
-        self.checks = vec![PlanCheck::default(); n];
+        self.log = vec![Vec::new(); n];
         self.done = vec![false; n];
     }
     fn finished(&mut self, i: usize) {
         self.done[i] = true;
     }
-    fn plan_check(&self, i: usize) -> Option<PlanCheck> {
-        self.checks.get(i).copied().filter(|c| c.decisions > 0)
+    fn decisions(&self, i: usize) -> &[Decision] {
+        &self.log[i]
     }
     fn act(&mut self, t: usize, obs: &[f32], goals: &[f32], trial_seeds: &[u64], actions: &mut [f32]) -> bool {
         let (o, n) = (self.obs_dim(), trial_seeds.len());
@@ -161,10 +180,9 @@ impl BatchPolicy for SaltPolicy<'_> {
             // Per trial and time step, so a trial's plans do not depend on its batch.
             let seeds: Vec<u64> = trial_seeds.iter().map(|s| s.wrapping_mul(1_000_003).wrapping_add(t as u64)).collect();
             // The skill that ends here: compare its predicted distance with where the agent is.
-            for i in 0..n {
-                if let (Some((predicted, eps_rms)), false) = (self.pending[i].take(), self.done[i]) {
-                    let realised = ((obs[i * o] - goals[i * 2]) as f64).hypot((obs[i * o + 1] - goals[i * 2 + 1]) as f64);
-                    self.checks[i].add(predicted, realised, eps_rms);
+            for i in (0..n).filter(|&i| !self.done[i]) {
+                if let Some(last) = self.log[i].last_mut() {
+                    last.realised_distance = Some(((obs[i * o] - goals[i * 2]) as f64).hypot((obs[i * o + 1] - goals[i * 2 + 1]) as f64));
                 }
             }
             let zd = self.agent.model.cfg.skill_dim;
@@ -189,8 +207,9 @@ impl BatchPolicy for SaltPolicy<'_> {
                 }
             };
             let predicted = self.agent.predicted_distances(&s0, &self.skills, &self.goals_norm);
-            for i in 0..n {
-                self.pending[i] = Some((predicted[i], eps_rms[i]));
+            for i in (0..n).filter(|&i| !self.done[i]) {
+                let xy = [obs[i * o], obs[i * o + 1]];
+                self.log[i].push(Decision { t, xy, predicted_distance: predicted[i], realised_distance: None, skill_eps_rms: eps_rms[i] });
             }
         }
         self.agent.act(&self.obs_norm, &self.skills, actions);
@@ -249,6 +268,8 @@ pub struct EvalOptions {
     pub goal: Option<[f64; 2]>,
     /// Keep every position of each trial (for plots).
     pub keep_paths: bool,
+    /// Keep each trial's planning decisions (`TrialRecord::decision_log`).
+    pub keep_decisions: bool,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -263,6 +284,8 @@ pub struct TrialRecord {
     pub decisions: usize,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub plan_check: Option<PlanCheck>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub decision_log: Vec<Decision>,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub path: Vec<[f32; 2]>,
 }
@@ -344,6 +367,7 @@ pub fn evaluate(policy: &mut dyn BatchPolicy, opts: &EvalOptions, mut on_trial: 
                 goal: e.goal(),
                 decisions,
                 plan_check: policy.plan_check(i),
+                decision_log: if opts.keep_decisions { policy.decisions(i).to_vec() } else { Vec::new() },
                 path: std::mem::take(&mut paths[i]),
             };
             on_trial(&rec);

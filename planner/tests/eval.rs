@@ -80,7 +80,7 @@ fn mpc_evaluation_runs_and_is_reproducible() {
     let cem = CemConfig { population: 16, iterations: 3, horizon: 3, ..CemConfig::default() };
     let run = |method, batch_envs| {
         let mut agent = Agent::new(ck.clone(), 2).unwrap();
-        let opts = EvalOptions { env: env.clone(), trials: 4, seed: 5, batch_envs, goal: None, keep_paths: true };
+        let opts = EvalOptions { env: env.clone(), trials: 4, seed: 5, batch_envs, goal: None, keep_paths: true, keep_decisions: true };
         let mut policy = SaltPolicy::new(&mut agent, method, cem.clone());
         evaluate(&mut policy, &opts, |_| {}).unwrap()
     };
@@ -96,6 +96,14 @@ fn mpc_evaluation_runs_and_is_reproducible() {
             assert_eq!(c.decisions, 5, "{c:?}");
             assert!(c.predicted_distance.is_finite() && c.realised_distance > 0.0 && c.abs_error >= 0.0, "{c:?}");
             assert_eq!(c.skill_eps_rms.is_some(), method == Method::Salt, "{c:?}");
+            let log = &r.decision_log;
+            assert_eq!(log.iter().map(|d| d.t).collect::<Vec<_>>(), vec![0, 10, 20, 30, 40, 50]);
+            assert!(log[..5].iter().all(|d| d.realised_distance.is_some()) && log[5].realised_distance.is_none());
+            // Each realised distance is where the agent stood at the next decision.
+            for w in log.windows(2) {
+                let d = ((w[1].xy[0] - r.goal[0] as f32) as f64).hypot((w[1].xy[1] - r.goal[1] as f32) as f64);
+                assert!((w[0].realised_distance.unwrap() - d).abs() < 1e-4, "{w:?}");
+            }
         }
         let b = run(method, 2);
         assert_eq!(a.iter().map(|r| r.final_distance).collect::<Vec<_>>(), b.iter().map(|r| r.final_distance).collect::<Vec<_>>(), "{method:?}: same seed, same outcome");
@@ -117,7 +125,7 @@ fn mismatched_checkpoints_and_goals_outside_the_maze_are_errors() {
     let err = agent.check_env(&ant, &path.display().to_string()).unwrap_err().to_string();
     assert!(err.contains("checkpoint.safetensors") && err.contains("observations of 4") && err.contains("antmaze-umaze") && err.contains("29"), "{err}");
     let mut agent = agent;
-    let opts = EvalOptions { env: EnvConfig::preset("pointmaze-umaze").unwrap(), trials: 1, seed: 0, batch_envs: 1, goal: Some([40.0, 0.0]), keep_paths: false };
+    let opts = EvalOptions { env: EnvConfig::preset("pointmaze-umaze").unwrap(), trials: 1, seed: 0, batch_envs: 1, goal: Some([40.0, 0.0]), keep_paths: false, keep_decisions: false };
     let mut policy = SaltPolicy::new(&mut agent, Method::Salt, CemConfig::default());
     let err = evaluate(&mut policy, &opts, |_| {}).unwrap_err().to_string();
     assert!(err.contains("goal (40.00, 0.00)") && err.contains("not inside a free cell"), "{err}");
@@ -144,7 +152,7 @@ fn behaviour_cloning_trains_saves_and_evaluates() {
     let err = format!("{:#}", salt_shared::salt::bc::BcCheckpoint::load(&salt_ck).unwrap_err());
     assert!(err.contains("not a behaviour-cloning checkpoint"), "{err}");
     let mut policy = BcPolicy::new(back);
-    let recs = evaluate(&mut policy, &EvalOptions { env, trials: 3, seed: 1, batch_envs: 3, goal: None, keep_paths: false }, |_| {}).unwrap();
+    let recs = evaluate(&mut policy, &EvalOptions { env, trials: 3, seed: 1, batch_envs: 3, goal: None, keep_paths: false, keep_decisions: false }, |_| {}).unwrap();
     assert_eq!(recs.len(), 3);
     assert!(recs.iter().all(|r| r.method == Method::Bc && r.decisions == 0 && r.final_distance.is_finite()));
 }
@@ -161,6 +169,6 @@ fn raw_state_variant_trains_and_plans_from_observations() {
     env.max_episode_steps = 30;
     let cem = CemConfig { population: 16, iterations: 2, horizon: 3, ..CemConfig::default() };
     let mut policy = SaltPolicy::new(&mut agent, Method::Salt, cem);
-    let recs = evaluate(&mut policy, &EvalOptions { env, trials: 2, seed: 0, batch_envs: 2, goal: None, keep_paths: false }, |_| {}).unwrap();
+    let recs = evaluate(&mut policy, &EvalOptions { env, trials: 2, seed: 0, batch_envs: 2, goal: None, keep_paths: false, keep_decisions: false }, |_| {}).unwrap();
     assert!(recs.iter().all(|r| r.decisions == 3 && r.final_distance.is_finite()));
 }
