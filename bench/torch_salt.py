@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """The SALT model of salt-shared in PyTorch, for `salt bench learner`: same networks, sizes, ELBO
-and EM procedure (E: full backward, Adam on the encoders; M: encoders held fixed, backward through
-the generative networks, Adam on them). Prints one JSON object. Not part of the tests."""
+and EM procedure (one encoder forward per step; M: encoders held fixed, backward through the
+generative networks, Adam on them; then E: the generative networks rerun, full backward, Adam on
+the encoders). Prints one JSON object. Not part of the tests."""
 import argparse, json, math, statistics, time
 
 import torch
@@ -118,14 +119,15 @@ def main():
     goal, score = torch.randn(b, GOAL), -torch.rand(b, K)
 
     def em_step():
-        opt_e.zero_grad(set_to_none=False)
-        m.elbo(obs, act, goal, score, m.encode(obs, act)).backward()
-        opt_e.step()
+        # The M-step, then the E-step on the same encoder forward (as salt-shared's em_step): the
+        # M-step's loss sees the posterior samples detached, the E-step's the live graph.
+        enc = m.encode(obs, act)
         opt_m.zero_grad(set_to_none=False)
-        with torch.no_grad():
-            enc = m.encode(obs, act)
-        m.elbo(obs, act, goal, score, enc).backward()
+        m.elbo(obs, act, goal, score, [e.detach() for e in enc]).backward()
         opt_m.step()
+        opt_e.zero_grad(set_to_none=False)
+        m.elbo(obs, act, goal, score, enc).backward()
+        opt_e.step()
 
     def full_pass():
         opt_all.zero_grad(set_to_none=False)

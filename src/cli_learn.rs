@@ -140,7 +140,7 @@ pub fn bench_learner(a: LearnerBenchArgs) -> Result<()> {
         println!("{}", serde_json::to_string(&r)?);
     } else {
         println!("preset {} ({} parameters), B={} windows of T={}, {} threads", r.preset, r.params, r.batch, r.window, r.threads);
-        println!("  EM step (E + M pass):    {:8.1} ms  {:6.1} GFLOP/s  ({:.1} GFLOP)", r.ms_per_step, r.gflops, r.gflop_per_step);
+        println!("  EM step (M + E pass):    {:8.1} ms  {:6.1} GFLOP/s  ({:.1} GFLOP)", r.ms_per_step, r.gflops, r.gflop_per_step);
         println!("  joint fwd+bwd+Adam pass: {:8.1} ms  {:6.1} GFLOP/s", r.ms_per_full_pass, r.full_pass_gflops);
         match (r.torch_ms_per_step, r.torch_ms_per_full_pass) {
             (Some(t), Some(tf)) => println!("  PyTorch: EM step {t:.1} ms (ratio {:.2}), joint pass {tf:.1} ms (ratio {:.2})", r.ms_per_step / t, r.ms_per_full_pass / tf),

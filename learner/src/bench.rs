@@ -1,5 +1,6 @@
-//! `salt bench learner`: time of the EM step (E pass + M pass, each forward + backward + Adam) and
-//! of a single full training pass, on synthetic windows of the AntMaze shapes.
+//! `salt bench learner`: time of the EM step (one encoder forward; the M pass's generative forward,
+//! backward and Adam; the E pass's generative forward, full backward and Adam) and of a single
+//! full training pass, on synthetic windows of the AntMaze shapes.
 
 use anyhow::Result;
 use salt_shared::nn::testdata::randn;
@@ -14,8 +15,9 @@ pub struct LearnerBench {
     pub batch: usize,
     pub window: usize,
     pub params: usize,
-    /// Median ms of one EM step (E: full forward/backward + Adam on the encoders; M: forward +
-    /// generative backward + Adam on the generative networks).
+    /// Median ms of one EM step (M: forward + generative backward + Adam on the generative
+    /// networks; E on the same encoder forward: generative forward + full backward + Adam on the
+    /// encoders).
     pub ms_per_step: f64,
     /// Achieved GFLOP/s of the EM step.
     pub gflops: f64,
@@ -54,7 +56,8 @@ pub fn bench(preset: &str, obs_dim: usize, act_dim: usize, threads: usize, repea
     let b = cfg.train.batch_size;
     let f = model.forward_flops(b);
     let fg = model.generative_forward_flops(b);
-    let em_flops = 3.0 * f + (f + 2.0 * fg);
+    // M: forward f, generative backward 2 fg; E: generative forward fg, full backward 2 f.
+    let em_flops = 3.0 * f + 3.0 * fg;
     let full_flops = 3.0 * f;
     let n = model.num_params();
     let mut tr = Trainer::new(model, params, threads, 0)?;

@@ -21,6 +21,11 @@ pub struct Diagnosis {
     /// The same probe applied to states imagined by the dynamics from S_0 with the posterior
     /// skills, k = 0..K (k = 0 is the posterior itself).
     pub imagined_position_r2: Vec<f64>,
+    /// R^2 of a linear probe from the posterior skill z_k (mean) to the position at the start of
+    /// its segment, k = 0..K-1 pooled. High where the states' is low: the position reaches the
+    /// decoders through the skills (the skill encoder sees the segment's observations), so the
+    /// states, the prior and the dynamics need not carry it, and planning cannot use it.
+    pub skill_position_r2: f64,
     /// R^2 of the score model's mean against the target, with posterior states and skills.
     pub score_r2_posterior: f64,
     /// The same with imagined states (posterior skills), as a plan would be scored.
@@ -90,6 +95,7 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
     }
     // Per window: boundary states (posterior means), imagined states, positions, score data.
     let (mut post, mut imag, mut pos) = (vec![vec![]; k + 1], vec![vec![]; k + 1], vec![vec![]; k + 1]);
+    let mut skills: Vec<Vec<f64>> = vec![];
     let (mut sc_post, mut sc_imag, mut sc_target) = (vec![], vec![], vec![]);
     let (mut dyn_c, mut score_c) = (GaussianMlpCache::default(), GaussianMlpCache::default());
     let (pd, ps) = (&params[model.dynamics.block.clone()], &params[model.score.block.clone()]);
@@ -108,6 +114,7 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
             imag[0].push(cur.iter().map(|&v| v as f64).collect());
             for ki in 0..k {
                 let zk = &z[(ki * b + bi) * zd..(ki * b + bi + 1) * zd];
+                skills.push(zk.iter().map(|&v| v as f64).collect());
                 let szg: Vec<f32> = cur.iter().chain(zk).chain(&batch.goal[bi * gd..(bi + 1) * gd]).copied().collect();
                 model.score.mlp.forward(ps, &szg, 1, &mut score_c);
                 sc_imag.push(score_c.head.mean[0] as f64);
@@ -126,11 +133,16 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
     let probe = Probe::fit(&fit_x, &fit_y);
     let position_r2 = (0..=k).map(|ki| probe.r2(&post[ki][half..], &pos[ki][half..])).collect();
     let imagined_position_r2 = (0..=k).map(|ki| probe.r2(&imag[ki][half..], &pos[ki][half..])).collect();
+    // Skills in window-major order, k fastest; their segments' start positions likewise.
+    let skill_pos: Vec<Vec<f64>> = (0..starts.len()).flat_map(|wi| (0..k).map(|ki| pos[ki][wi].clone()).collect::<Vec<_>>()).collect();
+    let skill_probe = Probe::fit(&skills[..half * k], &skill_pos[..half * k]);
+    let skill_position_r2 = skill_probe.r2(&skills[half * k..], &skill_pos[half * k..]);
     let mae = sc_imag.iter().zip(&sc_target).map(|(p, t)| (p - t).abs()).sum::<f64>() / sc_target.len() as f64;
     Ok(Diagnosis {
         windows: starts.len(),
         position_r2,
         imagined_position_r2,
+        skill_position_r2,
         score_r2_posterior: r2(&sc_post, &sc_target),
         score_r2_imagined: r2(&sc_imag, &sc_target),
         score_mae_imagined_m: mae * norm.score_scale as f64,

@@ -1,10 +1,15 @@
 //! The EM training step of section 2.1 on the flat parameter buffer, with the batch split across
 //! threads (each shard has its own activations and gradient buffer; gradients are summed).
 //!
-//! E-step: a full forward/backward pass, then Adam (lr_E) on the encoder group only; the skill
-//! encoder follows eq. (4) (`SkillEStep::Policy`) or the whole ELBO (`SkillEStep::Elbo`).
-//! M-step: a fresh forward pass with the updated encoders, backward through the generative
-//! networks only (the encoders are held fixed), then Adam (lr_M) on the generative group.
+//! Each step runs the M-step, then the E-step, on one forward pass of the encoders:
+//! M-step: the forward pass, backward through the generative networks only (the encoders are
+//! held fixed), then Adam (lr_M) on the generative group.
+//! E-step: the generative networks rerun with their new parameters on the same posterior
+//! samples (the encoders' forward depends on the encoder parameters only, which the M-step did
+//! not change), a full backward, then Adam (lr_E) on the encoder group; the skill encoder follows
+//! eq. (4) (`SkillEStep::Policy`) or the whole ELBO (`SkillEStep::Elbo`).
+//! Over the steps this alternates E and M exactly as E-then-M does, and saves one encoder
+//! forward pass per step.
 
 use super::config::SkillEStep;
 use super::model::{Batch, ElboTerms, Pass, SaltModel, Workspace};
@@ -64,9 +69,13 @@ impl Trainer {
     }
 
     /// One sharded pass; gradients (of the mean negative ELBO) summed into `self.grads[range]`.
-    fn pass(&mut self, batch: &Batch, pass: Pass, seed: u64, range: Range<usize>) -> ElboTerms {
+    /// `encode`: run the encoders with this noise seed; None reuses the encoder forward that the
+    /// previous pass left in the workspaces (same batch, encoder parameters unchanged since).
+    fn pass(&mut self, batch: &Batch, pass: Pass, encode: Option<u64>, range: Range<usize>) -> ElboTerms {
         let mut shards = std::mem::take(&mut self.shards);
-        batch.split_into(self.threads(), &mut shards);
+        if encode.is_some() {
+            batch.split_into(self.threads(), &mut shards);
+        }
         let scale = 1.0 / batch.size as f32;
         let model = &self.model;
         let params = &self.params;
@@ -82,7 +91,10 @@ impl Trainer {
                     if !pass.forward_only() {
                         g[range.clone()].fill(0.0);
                     }
-                    model.elbo_shard(params, shard, seed.wrapping_mul(1_000_003).wrapping_add(i as u64), pass, scale, g, w)
+                    if let Some(seed) = encode {
+                        model.encode(params, shard, seed.wrapping_mul(1_000_003).wrapping_add(i as u64), pass, w);
+                    }
+                    model.generative_shard(params, shard, pass, scale, g, w)
                 })
                 .collect()
         });
@@ -108,48 +120,47 @@ impl Trainer {
         total
     }
 
-    /// One E-step and one M-step on `batch`. `update_m = false` skips the M-step (encoder-only
-    /// finetuning); `frozen` parameter ranges (e.g. the score model online) are not updated.
+    /// One M-step and one E-step on `batch` (see the module comment); `frozen` parameter ranges
+    /// (e.g. the score model online) are not updated.
     pub fn em_step(&mut self, batch: &Batch, lr_e: f32, lr_m: f32, clip: f32, frozen: &[Range<usize>]) -> EmStats {
-        let base = self.seed.wrapping_add(self.step.wrapping_mul(2));
+        let seed = self.seed.wrapping_add(self.step.wrapping_mul(2));
         let enc = self.model.encoder_params.clone();
         let gen = self.model.generative_params.clone();
         let all = 0..self.model.num_params();
-        let e_pass = match self.model.cfg.skill_e_step {
-            SkillEStep::Policy => Pass::Expectation,
-            SkillEStep::Elbo => Pass::Full,
-        };
-        let e_terms = self.pass(batch, e_pass, base, all);
-        let pool = &self.pool;
-        let (grads, params, adam) = (&mut self.grads, &mut self.params, &mut self.adam);
-        let e_grad_norm = pool.install(|| {
-            let n = if clip > 0.0 { clip_grad_norm(grads, enc.clone(), clip) } else { grad_norm(grads, enc.clone()) };
-            adam.step(GROUP_E, enc, params, grads, lr_e);
-            n
-        });
-        let m_terms = self.pass(batch, Pass::Generative, base + 1, gen.clone());
+        let m_terms = self.pass(batch, Pass::Generative, Some(seed), gen.clone());
         for r in frozen {
             self.grads[r.clone()].fill(0.0);
         }
         let saved: Vec<(Range<usize>, Vec<f32>)> = frozen.iter().map(|r| (r.clone(), self.params[r.clone()].to_vec())).collect();
-        let pool = &self.pool;
-        let (grads, params, adam) = (&mut self.grads, &mut self.params, &mut self.adam);
-        let m_grad_norm = pool.install(|| {
-            let n = if clip > 0.0 { clip_grad_norm(grads, gen.clone(), clip) } else { grad_norm(grads, gen.clone()) };
-            adam.step(GROUP_M, gen, params, grads, lr_m);
-            n
-        });
+        let m_grad_norm = self.adam_step(GROUP_M, gen, lr_m, clip);
         // Adam moves parameters with zero gradient through its momentum: restore frozen ones.
         for (r, v) in saved {
             self.params[r].copy_from_slice(&v);
         }
+        let e_pass = match self.model.cfg.skill_e_step {
+            SkillEStep::Policy => Pass::Expectation,
+            SkillEStep::Elbo => Pass::Full,
+        };
+        let e_terms = self.pass(batch, e_pass, None, all);
+        let e_grad_norm = self.adam_step(GROUP_E, enc, lr_e, clip);
         self.step += 1;
         EmStats { e_terms, m_terms, e_grad_norm, m_grad_norm }
     }
 
+    /// Clip (if `clip > 0`) and apply Adam to one group's range; returns the gradient norm before
+    /// clipping.
+    fn adam_step(&mut self, group: usize, range: Range<usize>, lr: f32, clip: f32) -> f32 {
+        let (grads, params, adam) = (&mut self.grads, &mut self.params, &mut self.adam);
+        self.pool.install(|| {
+            let n = if clip > 0.0 { clip_grad_norm(grads, range.clone(), clip) } else { grad_norm(grads, range.clone()) };
+            adam.step(group, range, params, grads, lr);
+            n
+        })
+    }
+
     /// ELBO terms without gradients (validation); fixed noise seed so epochs compare.
     pub fn evaluate(&mut self, batch: &Batch, seed: u64) -> ElboTerms {
-        self.pass(batch, Pass::Evaluate, seed, 0..0)
+        self.pass(batch, Pass::Evaluate, Some(seed), 0..0)
     }
 }
 
@@ -178,7 +189,7 @@ impl Trainer {
     pub fn joint_step(&mut self, batch: &Batch, lr: f32) -> ElboTerms {
         let all = 0..self.model.num_params();
         let seed = self.seed.wrapping_add(self.step.wrapping_mul(2));
-        let terms = self.pass(batch, Pass::Full, seed, all.clone());
+        let terms = self.pass(batch, Pass::Full, Some(seed), all.clone());
         let (grads, params, adam) = (&self.grads, &mut self.params, &mut self.adam);
         self.pool.install(|| adam.step(GROUP_E, all, params, grads, lr));
         self.step += 1;

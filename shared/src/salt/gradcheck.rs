@@ -145,6 +145,33 @@ fn generative_pass_matches_full_pass_on_generative_params_and_skips_encoders() {
     assert_eq!(&gen[m.generative_params.clone()], &full[m.generative_params.clone()]);
 }
 
+/// The EM step's E-pass reuses the M-pass's encoder forward after the M-step changed the
+/// generative parameters: its terms and gradients must be those of a fresh pass, bit for bit,
+/// for both E-steps.
+#[test]
+fn an_e_pass_on_the_reused_encoder_forward_equals_a_fresh_pass() {
+    let (m, batch) = tiny();
+    let p0 = m.layout.init(8);
+    for e_pass in [Pass::Full, Pass::Expectation] {
+        let mut w = Workspace::default();
+        let mut gm = vec![0.0; p0.len()];
+        m.encode(&p0, &batch, 21, Pass::Generative, &mut w);
+        m.generative_shard(&p0, &batch, Pass::Generative, 0.5, &mut gm, &mut w);
+        // An M-step: only the generative parameters move.
+        let mut p1 = p0.clone();
+        for (i, (x, g)) in p1[m.generative_params.clone()].iter_mut().zip(&gm[m.generative_params.clone()]).enumerate() {
+            *x -= 0.05 * g + 1e-3 * (i as f32).sin();
+        }
+        let mut reused = vec![0.0; p0.len()];
+        let t_reused = m.generative_shard(&p1, &batch, e_pass, 0.5, &mut reused, &mut w);
+        let mut fresh = vec![0.0; p0.len()];
+        let t_fresh = m.elbo_shard(&p1, &batch, 21, e_pass, 0.5, &mut fresh, &mut Workspace::default());
+        assert_eq!(t_reused, t_fresh, "{e_pass:?}");
+        assert!(reused == fresh, "{e_pass:?}: gradients differ");
+        assert!(fresh[m.encoder_params.clone()].iter().any(|&x| x != 0.0));
+    }
+}
+
 #[test]
 fn parameter_names_follow_pytorch_conventions() {
     let (m, _) = tiny();

@@ -305,14 +305,21 @@ impl SaltModel {
     /// pass into `grads` (same layout as `params`, accumulated). Gradients are of
     /// `loss_scale * (-ELBO sum)`; pass `1 / total_batch` to get the gradient of the mean loss.
     pub fn elbo_shard(&self, params: &[f32], batch: &Batch, seed: u64, pass: Pass, loss_scale: f32, grads: &mut [f32], w: &mut Workspace) -> ElboTerms {
+        self.encode(params, batch, seed, pass, w);
+        self.generative_shard(params, batch, pass, loss_scale, grads, w)
+    }
+
+    /// The encoders' forward pass: posterior samples S_0..S_K and z_0..z_{K-1} (and the caches
+    /// their backward needs) in `w`. Depends on the encoder parameters only, so a later
+    /// `generative_shard` on the same batch may reuse it after the generative networks change.
+    pub fn encode(&self, params: &[f32], batch: &Batch, seed: u64, pass: Pass, w: &mut Workspace) {
         let c = &self.cfg;
         let (b, k, hh) = (batch.size, c.segments, c.segment_len);
-        let (o, a, sd, zd, gd, h) = (c.obs_dim, c.act_dim, c.state_dim, c.skill_dim, c.goal_dim, c.hidden);
+        let (o, a, sd, zd, h) = (c.obs_dim, c.act_dim, c.state_dim, c.skill_dim, c.hidden);
         let t = c.window();
         let t1 = t + 1;
         let kb = k * b;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let mut terms = ElboTerms::default();
 
         // ---- inputs to time-major ----
         ensure(&mut w.obs_tm, t1 * b * o);
@@ -403,6 +410,24 @@ impl SaltModel {
         sample_noise(&mut w.eps_z, pass, &mut rng);
         ensure(&mut w.z, kb * zd);
         reparameterise(&w.sk_head.mean, &w.sk_head.std, &w.eps_z, &mut w.z);
+    }
+
+    /// Everything after `encode` (which must have run on `batch` with the current encoder
+    /// parameters): the generative networks' forward pass, the ELBO terms (summed over the
+    /// shard) and, per `pass`, the backward pass into `grads`.
+    pub fn generative_shard(&self, params: &[f32], batch: &Batch, pass: Pass, loss_scale: f32, grads: &mut [f32], w: &mut Workspace) -> ElboTerms {
+        let c = &self.cfg;
+        let (b, k, hh) = (batch.size, c.segments, c.segment_len);
+        let (o, a, sd, zd, gd, h) = (c.obs_dim, c.act_dim, c.state_dim, c.skill_dim, c.goal_dim, c.hidden);
+        let t = c.window();
+        let t1 = t + 1;
+        let kb = k * b;
+        let xw = h + a;
+        let ns = (k + 1) * b * sd;
+        let sk = &self.skill_encoder;
+        let psk = &params[sk.block.clone()];
+        let go = sk.gru.out_dim();
+        let mut terms = ElboTerms::default();
 
         // ---- generative networks, forward ----
         let (pp, pd, pdec, pobs, psc, ppol) = (
