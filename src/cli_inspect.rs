@@ -74,6 +74,7 @@ pub fn inspect_cmd(a: InspectArgs) -> Result<()> {
     println!("position from the boundary state (linear probe R^2, k = 0..K):  {}", list(&d.position_r2));
     println!("position from imagined states (dynamics from S_0, same probe):  {}", list(&d.imagined_position_r2));
     println!("position from the skills z_k (linear probe R^2, pooled over k): {:.3}", d.skill_position_r2);
+    println!("position as the segment decoder reconstructs it (R^2):         {:.3}", d.decoded_position_r2);
     println!("score model R^2, posterior states and skills:                 {:.3}", d.score_r2_posterior);
     println!("score model R^2, imagined states (as in planning):            {:.3} (mean abs error {:.2} m)", d.score_r2_imagined, d.score_mae_imagined_m);
     match replay {

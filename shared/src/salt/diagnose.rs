@@ -26,6 +26,9 @@ pub struct Diagnosis {
     /// decoders through the skills (the skill encoder sees the segment's observations), so the
     /// states, the prior and the dynamics need not carry it, and planning cannot use it.
     pub skill_position_r2: f64,
+    /// R^2 of the segment decoder's reconstruction of the (normalised) position, o_1..o_T: whether
+    /// the model knows the position at all, in whatever form its latents hold it.
+    pub decoded_position_r2: f64,
     /// R^2 of the score model's mean against the target, with posterior states and skills.
     pub score_r2_posterior: f64,
     /// The same with imagined states (posterior skills), as a plan would be scored.
@@ -96,6 +99,7 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
     // Per window: boundary states (posterior means), imagined states, positions, score data.
     let (mut post, mut imag, mut pos) = (vec![vec![]; k + 1], vec![vec![]; k + 1], vec![vec![]; k + 1]);
     let mut skills: Vec<Vec<f64>> = vec![];
+    let (mut dec_xy, mut true_xy): (Vec<[f64; 2]>, Vec<[f64; 2]>) = (vec![], vec![]);
     let (mut sc_post, mut sc_imag, mut sc_target) = (vec![], vec![], vec![]);
     let (mut dyn_c, mut score_c) = (GaussianMlpCache::default(), GaussianMlpCache::default());
     let (pd, ps) = (&params[model.dynamics.block.clone()], &params[model.score.block.clone()]);
@@ -103,6 +107,15 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
         let b = batch.size;
         let (s, z) = (w.boundary_states(), w.skills());
         let (pred, target) = w.scores();
+        let rec = w.reconstructions();
+        for t in 1..=c.window() {
+            for bi in 0..b {
+                let r = ((t - 1) * b + bi) * o;
+                let q = (bi * (c.window() + 1) + t) * o;
+                dec_xy.push([rec[r] as f64, rec[r + 1] as f64]);
+                true_xy.push([batch.obs[q] as f64, batch.obs[q + 1] as f64]);
+            }
+        }
         for bi in 0..b {
             for ki in 0..=k {
                 post[ki].push(s[(ki * b + bi) * sd..(ki * b + bi + 1) * sd].iter().map(|&v| v as f64).collect::<Vec<_>>());
@@ -137,12 +150,14 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
     let skill_pos: Vec<Vec<f64>> = (0..starts.len()).flat_map(|wi| (0..k).map(|ki| pos[ki][wi].clone()).collect::<Vec<_>>()).collect();
     let skill_probe = Probe::fit(&skills[..half * k], &skill_pos[..half * k]);
     let skill_position_r2 = skill_probe.r2(&skills[half * k..], &skill_pos[half * k..]);
+    let decoded_position_r2 = (0..2).map(|d| r2(&dec_xy.iter().map(|p| p[d]).collect::<Vec<_>>(), &true_xy.iter().map(|p| p[d]).collect::<Vec<_>>())).sum::<f64>() / 2.0;
     let mae = sc_imag.iter().zip(&sc_target).map(|(p, t)| (p - t).abs()).sum::<f64>() / sc_target.len() as f64;
     Ok(Diagnosis {
         windows: starts.len(),
         position_r2,
         imagined_position_r2,
         skill_position_r2,
+        decoded_position_r2,
         score_r2_posterior: r2(&sc_post, &sc_target),
         score_r2_imagined: r2(&sc_imag, &sc_target),
         score_mae_imagined_m: mae * norm.score_scale as f64,

@@ -289,6 +289,10 @@ impl Workspace {
     pub fn skills(&self) -> &[f32] {
         &self.z
     }
+    /// The segment decoder's predicted means of o_1..o_T, time-major rows `(t - 1) * B + b`.
+    pub fn reconstructions(&self) -> &[f32] {
+        &self.decoder.head.mean
+    }
     /// The score model's predicted means and the targets, `[K][B]`.
     pub fn scores(&self) -> (&[f32], &[f32]) {
         (&self.score.head.mean, &self.score_target)
