@@ -376,3 +376,27 @@ pub fn evaluate(policy: &mut dyn BatchPolicy, opts: &EvalOptions, mut on_trial: 
     }
     Ok(out)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn decision(predicted: f64, realised: Option<f64>, eps: Option<f64>) -> Decision {
+        Decision { t: 0, xy: [0.0, 0.0], predicted_distance: predicted, realised_distance: realised, skill_eps_rms: eps }
+    }
+
+    /// Decisions without an outcome do not count; episodes are pooled by their decision counts.
+    #[test]
+    fn plan_checks_average_over_checked_decisions() {
+        let a = PlanCheck::of(&[decision(2.0, Some(3.0), Some(1.0)), decision(1.0, None, Some(9.0))]).unwrap();
+        assert_eq!(a, PlanCheck { decisions: 1, predicted_distance: 2.0, realised_distance: 3.0, abs_error: 1.0, skill_eps_rms: Some(1.0) });
+        let b = PlanCheck::of(&[decision(4.0, Some(2.0), Some(2.0)); 3]).unwrap();
+        let p = PlanCheck::pooled([a, b]).unwrap();
+        assert_eq!(p.decisions, 4);
+        assert!((p.predicted_distance - 3.5).abs() < 1e-12 && (p.realised_distance - 2.25).abs() < 1e-12 && (p.abs_error - 1.75).abs() < 1e-12);
+        assert!((p.skill_eps_rms.unwrap() - 1.75).abs() < 1e-12);
+        assert_eq!(PlanCheck::of(&[decision(1.0, None, None)]), None);
+        // Prior-skill decisions carry no eps RMS.
+        assert_eq!(PlanCheck::of(&[decision(1.0, Some(1.5), None)]).unwrap().skill_eps_rms, None);
+    }
+}
