@@ -44,7 +44,7 @@ impl PlannerSection {
         CemConfig { population: self.population, elite_fraction: self.elite_fraction, iterations: self.iterations, horizon: self.horizon, min_std: self.min_std, warm_start: false, max_skill_rms: self.max_skill_rms }
     }
     pub fn validate(&self, src: &str) -> Result<()> {
-        if self.iterations == 0 || self.population < 2 || self.horizon == 0 || self.max_batch == 0 || !(0.0..=1.0).contains(&self.elite_fraction) || self.max_skill_rms.is_some_and(|r| !(r > 0.0)) {
+        if self.iterations == 0 || self.population < 2 || self.horizon == 0 || self.max_batch == 0 || !(0.0..=1.0).contains(&self.elite_fraction) || self.max_skill_rms.is_some_and(|r| !r.is_finite() || r <= 0.0) {
             bail!("{src}: [planner] needs iterations >= 1, population >= 2, horizon >= 1, max_batch >= 1, elite_fraction in [0, 1] and max_skill_rms > 0");
         }
         Ok(())
@@ -128,4 +128,21 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     }
     eprintln!("planner[{incarnation}]: stopped after {} requests in {} batches", tel.requests, tel.batches);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_planner_section_carries_and_checks_the_trust_region() {
+        let ok = PlannerSection { max_skill_rms: Some(1.2), ..PlannerSection::default() };
+        ok.validate("run.toml").unwrap();
+        assert_eq!(ok.cem().max_skill_rms, Some(1.2));
+        assert_eq!(PlannerSection::default().cem(), CemConfig { iterations: 100, ..CemConfig::default() });
+        for bad in [0.0, -1.0, f32::NAN] {
+            let err = PlannerSection { max_skill_rms: Some(bad), ..PlannerSection::default() }.validate("run.toml").unwrap_err().to_string();
+            assert!(err.contains("run.toml") && err.contains("max_skill_rms > 0"), "{err}");
+        }
+    }
 }
