@@ -6,7 +6,7 @@ use crate::progress;
 use anyhow::{Context, Result};
 use clap::Args;
 use plotters::style::RGBColor;
-use salt_planner::{bench as pbench, evaluate, Agent, BatchPolicy, BcPolicy, CemConfig, EvalOptions, Method, PlanCheck, SaltPolicy, TrialRecord};
+use salt_planner::{bench as pbench, evaluate, Agent, BatchPolicy, BcPolicy, CemConfig, EvalOptions, Method, MethodSummary, SaltPolicy, TrialRecord};
 use salt_shared::salt::bc::BcCheckpoint;
 use salt_shared::salt::Checkpoint;
 use salt_sim::EnvConfig;
@@ -127,8 +127,9 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     let jsonl = a.out.join("trials.jsonl");
     let mut f = std::fs::File::create(&jsonl).with_context(|| format!("cannot create {}", jsonl.display()))?;
     let mut all: Vec<TrialRecord> = Vec::new();
+    let mut summaries: Vec<MethodSummary> = Vec::new();
     let opts = EvalOptions { env: env.clone(), trials: a.trials, seed: a.seed, batch_envs: a.batch_envs, goal, keep_paths: true, keep_decisions: a.log_decisions };
-    println!("{:<10} {:>7} {:>9} {:>16} {:>11} {:>15}", "method", "trials", "success", "95% CI", "mean steps", "mean distance");
+    println!("{:<10} {:>7} {:>9} {:>16} {:>11} {:>15}", "method", "trials", "success", "95% CI", "mean steps", "mean distance +- SE");
     for method in methods {
         let mut policy: Box<dyn BatchPolicy + '_> = match method {
             Method::Bc => Box::new(BcPolicy::new(bc.clone().ok_or_else(|| anyhow::anyhow!("method bc needs --bc-checkpoint"))?)),
@@ -142,18 +143,18 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             pb.inc(1);
         })?;
         pb.finish_and_clear();
-        let k = recs.iter().filter(|r| r.success).count();
-        let (p, lo, hi) = salt_planner::eval::wilson(k, recs.len());
-        let steps = recs.iter().map(|r| r.steps as f64).sum::<f64>() / recs.len().max(1) as f64;
-        let dist = recs.iter().map(|r| r.final_distance).sum::<f64>() / recs.len().max(1) as f64;
-        println!("{:<10} {:>7} {:>8.1}% {:>7.1}-{:>5.1}% {:>11.0} {:>15.2}", format!("{method:?}").to_lowercase(), recs.len(), 100.0 * p, 100.0 * lo, 100.0 * hi, steps, dist);
-        if let Some(c) = PlanCheck::pooled(recs.iter().filter_map(|r| r.plan_check)) {
+        let m = MethodSummary::of(method, &recs);
+        println!("{:<10} {:>7} {:>8.1}% {:>7.1}-{:>5.1}% {:>11.0} {:>9.2} +- {:.2}", format!("{method:?}").to_lowercase(), m.trials, 100.0 * m.success_rate, 100.0 * m.ci_low, 100.0 * m.ci_high, m.mean_steps, m.mean_final_distance, m.final_distance_se);
+        if let Some(c) = m.plan_check {
             let eps = c.skill_eps_rms.map(|e| format!(", executed eps RMS {e:.2}")).unwrap_or_default();
             println!("{:<10} score model over {} executed skills: predicted {:.2} m to go, realised {:.2} m (mean |error| {:.2} m){eps}", "", c.decisions, c.predicted_distance, c.realised_distance, c.abs_error);
         }
+        summaries.push(m);
         all.extend(recs);
     }
-    eprintln!("per-trial results in {}", jsonl.display());
+    let summary = a.out.join("summary.json");
+    std::fs::write(&summary, serde_json::to_string_pretty(&summaries)?).with_context(|| format!("cannot write {}", summary.display()))?;
+    eprintln!("per-trial results in {}, per-method summary in {}", jsonl.display(), summary.display());
     if a.plot_rollouts > 0 {
         let maze = env.maze_grid()?;
         let mut trajectories = vec![];

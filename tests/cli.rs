@@ -119,7 +119,7 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["position_r2"].as_array().unwrap().len(), 5, "K + 1 boundaries: {out}");
     assert!(v["windows"].as_u64().unwrap() >= 8);
-    for k in ["score_r2_posterior", "score_r2_imagined", "score_mae_imagined_m"] {
+    for k in ["score_r2_posterior", "score_r2_imagined", "score_mae_imagined_m", "skill_position_r2", "decoded_position_r2"] {
         assert!(v[k].as_f64().is_some(), "missing {k} in {out}");
     }
     // The skill replay runs in the environment the dataset records. The recorded actions,
@@ -132,6 +132,20 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     assert!(floats("replay_error_m").iter().all(|&e| e < 1e-3), "recorded actions drift: {out}");
     let (ok, out, err) = salt(&["inspect", "--checkpoint", &ck, "--dataset", &p("pm.hdf5"), "--env", "none"]);
     assert!(ok && out.contains("skill replay: skipped"), "{out}{err}");
+
+    // Evaluation writes the per-method summary and, with --log-decisions, every decision.
+    let (ok, out, err) = salt(&["eval", "--checkpoint", &ck, "--env", "pointmaze-medium", "--trials", "2", "--iterations", "2", "--batch-envs", "2", "--plot-rollouts", "0", "--log-decisions", "--out", &p("eval")]);
+    assert!(ok && out.contains("score model over"), "{out}{err}");
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p("eval/summary.json")).unwrap()).unwrap();
+    let methods: Vec<&str> = summary.as_array().unwrap().iter().map(|m| m["method"].as_str().unwrap()).collect();
+    assert_eq!(methods, ["salt", "lowlevel"], "{summary}");
+    assert!(summary.as_array().unwrap().iter().all(|m| m["trials"] == 2 && m["final_distance_se"].as_f64().is_some() && m["plan_check"]["decisions"].as_u64().unwrap() > 0), "{summary}");
+    let trials = std::fs::read_to_string(p("eval/trials.jsonl")).unwrap();
+    assert_eq!(trials.lines().count(), 4);
+    for line in trials.lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        assert!(!v["decision_log"].as_array().unwrap().is_empty(), "{line}");
+    }
 
     // Splice: the policy of a checkpoint trained 10 steps further, the rest of the first one.
     let (ok, _, err) = salt(&["train", "--config", "tiny", "--dataset", &p("pm.hdf5"), "--resume", &ck, "--out", &p("train2"), "--epochs", "2", "--steps-per-epoch", "10", "--val-batches", "1"]);

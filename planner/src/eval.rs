@@ -290,6 +290,47 @@ pub struct TrialRecord {
     pub path: Vec<[f32; 2]>,
 }
 
+/// One method's results over its trials (`salt eval` prints it and writes `summary.json`).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct MethodSummary {
+    pub method: Method,
+    pub trials: usize,
+    pub successes: usize,
+    pub success_rate: f64,
+    /// 95% Wilson interval of the success rate.
+    pub ci_low: f64,
+    pub ci_high: f64,
+    pub mean_steps: f64,
+    pub mean_final_distance: f64,
+    /// Standard error of the mean final distance.
+    pub final_distance_se: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub plan_check: Option<PlanCheck>,
+}
+
+impl MethodSummary {
+    pub fn of(method: Method, recs: &[TrialRecord]) -> Self {
+        let n = recs.len();
+        let successes = recs.iter().filter(|r| r.success).count();
+        let (success_rate, ci_low, ci_high) = wilson(successes, n);
+        let mean = |f: &dyn Fn(&TrialRecord) -> f64| recs.iter().map(f).sum::<f64>() / n.max(1) as f64;
+        let mean_final_distance = mean(&|r| r.final_distance);
+        let var = if n > 1 { recs.iter().map(|r| (r.final_distance - mean_final_distance).powi(2)).sum::<f64>() / (n - 1) as f64 } else { 0.0 };
+        MethodSummary {
+            method,
+            trials: n,
+            successes,
+            success_rate,
+            ci_low,
+            ci_high,
+            mean_steps: mean(&|r| r.steps as f64),
+            mean_final_distance,
+            final_distance_se: (var / n.max(1) as f64).sqrt(),
+            plan_check: PlanCheck::pooled(recs.iter().filter_map(|r| r.plan_check)),
+        }
+    }
+}
+
 /// Success rate with a 95% Wilson score interval.
 pub fn wilson(successes: usize, n: usize) -> (f64, f64, f64) {
     if n == 0 {
@@ -396,6 +437,13 @@ mod tests {
         assert!((p.predicted_distance - 3.5).abs() < 1e-12 && (p.realised_distance - 2.25).abs() < 1e-12 && (p.abs_error - 1.75).abs() < 1e-12);
         assert!((p.skill_eps_rms.unwrap() - 1.75).abs() < 1e-12);
         assert_eq!(PlanCheck::of(&[decision(1.0, None, None)]), None);
+        let rec = |success, d| TrialRecord { trial: 0, seed: 0, method: Method::Salt, success, steps: if success { 100 } else { 300 }, final_distance: d, goal: [0.0; 2], decisions: 1, plan_check: Some(b), decision_log: vec![], path: vec![] };
+        let s = MethodSummary::of(Method::Salt, &[rec(true, 0.5), rec(false, 2.5), rec(false, 3.5)]);
+        assert_eq!((s.trials, s.successes, s.mean_steps), (3, 1, 700.0 / 3.0));
+        assert!((s.mean_final_distance - 6.5 / 3.0).abs() < 1e-12);
+        // Sample sd of (0.5, 2.5, 3.5) is sqrt(7/3); SE = sd / sqrt(3).
+        assert!((s.final_distance_se - (7.0f64 / 9.0).sqrt()).abs() < 1e-12);
+        assert!(s.ci_low < 1.0 / 3.0 && s.ci_high > 1.0 / 3.0 && s.plan_check.unwrap().decisions == 9);
         // Prior-skill decisions carry no eps RMS.
         assert_eq!(PlanCheck::of(&[decision(1.0, Some(1.5), None)]).unwrap().skill_eps_rms, None);
     }

@@ -11,4 +11,4 @@ pub mod server;
 
 pub use agent::Agent;
 pub use cem::CemConfig;
-pub use eval::{evaluate, BatchPolicy, BcPolicy, Decision, EvalOptions, Method, PlanCheck, SaltPolicy, TrialRecord};
+pub use eval::{evaluate, BatchPolicy, BcPolicy, Decision, EvalOptions, Method, MethodSummary, PlanCheck, SaltPolicy, TrialRecord};
