@@ -145,8 +145,11 @@ fn supervised_pipeline_attaches_workers_publishes_weights_and_survives_kills() {
     });
     assert_eq!(s["capacity"], 5000);
     assert!((s["online_fraction"].as_f64().unwrap() - 0.2).abs() < 1e-6);
+    // Episodes have ended (chunks carry episode ends), so their final distances are reported.
+    let d = s["recent_mean_final_distance"].as_f64().unwrap_or_else(|| panic!("no final distance in {s}"));
+    assert!(d > 0.0 && d < 20.0, "{s}");
     let (ok, table, _) = salt(&["stats", "--run", &run]);
-    assert!(ok && table.contains("worker weights"), "{table}");
+    assert!(ok && table.contains("worker weights") && table.contains("mean final distance"), "{table}");
 
     // A sim worker dies: noticed and replaced within a second; its replacement contributes.
     let before = stats(&run).unwrap();

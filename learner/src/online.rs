@@ -266,6 +266,12 @@ fn mixed_batch(off: &Offline, replay: &Replay, b: usize, online_fraction: f64, r
     batch
 }
 
+/// Mean of the finite values (NaN if there are none: episodes restored from an older log).
+fn mean_finite(v: impl Iterator<Item = f32>) -> f32 {
+    let (sum, n) = v.filter(|x| x.is_finite()).fold((0.0f64, 0usize), |(s, n), x| (s + x as f64, n + 1));
+    if n == 0 { f32::NAN } else { (sum / n as f64) as f32 }
+}
+
 fn median(v: &[f32]) -> f32 {
     if v.is_empty() {
         return 0.0;
@@ -293,6 +299,7 @@ fn stats(replay: &Replay, cfg: &LearnerSection, incarnation: u32, em_steps: u64,
         recent_success_rate: replay.recent.iter().filter(|e| e.success).count() as f32 / replay.recent.len().max(1) as f32,
         // (+ 0.0: an empty f32 sum is -0.0)
         recent_mean_return: replay.recent.iter().map(|e| e.ret).sum::<f32>() / replay.recent.len().max(1) as f32 + 0.0,
+        recent_mean_final_distance: mean_finite(replay.recent.iter().map(|e| e.final_distance)),
         last_loss,
         learner_incarnation: incarnation,
         weights_publish_us: median(publish_us),

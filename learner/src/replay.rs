@@ -15,8 +15,12 @@ use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
 const MAGIC: u32 = 0x4C50_5253; // "SRPL"
-const KIND_CHUNK: u32 = 1;
-const KIND_META: u32 = 2;
+// Kinds 1 and 2 are the first format's chunk and meta records; 3 and 4 add each episode's final
+// distance to the goal. Both are read; the second is written.
+const KIND_CHUNK_V1: u32 = 1;
+const KIND_META_V1: u32 = 2;
+const KIND_CHUNK: u32 = 3;
+const KIND_META: u32 = 4;
 
 /// Identifies a chunk for ever: worker id, worker incarnation, sequence number.
 pub type ChunkKey = (u32, u32, u64);
@@ -49,6 +53,8 @@ pub struct EpisodeRecord {
     pub ret: f32,
     pub success: bool,
     pub steps: u32,
+    /// NaN for episodes restored from a first-format log.
+    pub final_distance: f32,
 }
 
 /// Per-worker counters reported by `salt stats`.
@@ -111,7 +117,13 @@ impl Cursor<'_> {
     }
 }
 
+/// The header as kind-3 records store it: the first format's fields, then the final distance.
 fn encode_header(b: &mut Vec<u8>, h: &ChunkHeader) {
+    encode_header_v1(b, h);
+    put_f32(b, h.episode_final_distance);
+}
+
+fn encode_header_v1(b: &mut Vec<u8>, h: &ChunkHeader) {
     put_u32(b, h.worker);
     put_u32(b, h.incarnation);
     put_u64(b, h.seq);
@@ -129,7 +141,13 @@ fn encode_header(b: &mut Vec<u8>, h: &ChunkHeader) {
     put_u64(b, h.planner_weights_version);
 }
 
-fn decode_header(c: &mut Cursor) -> Result<ChunkHeader> {
+fn decode_header(c: &mut Cursor, with_distance: bool) -> Result<ChunkHeader> {
+    let mut h = decode_header_v1(c)?;
+    h.episode_final_distance = if with_distance { c.f32()? } else { f32::NAN };
+    Ok(h)
+}
+
+fn decode_header_v1(c: &mut Cursor) -> Result<ChunkHeader> {
     Ok(ChunkHeader {
         worker: c.u32()?,
         incarnation: c.u32()?,
@@ -145,6 +163,7 @@ fn decode_header(c: &mut Cursor) -> Result<ChunkHeader> {
         episode_steps: c.u32()?,
         worker_weights_version: c.u32()?,
         planner_weights_version: c.u64()?,
+        ..Default::default()
     })
 }
 
@@ -222,14 +241,14 @@ impl Replay {
     fn apply(&mut self, kind: u32, body: &[u8]) -> Result<()> {
         let mut c = Cursor(body);
         match kind {
-            KIND_CHUNK => {
-                let header = decode_header(&mut c)?;
+            KIND_CHUNK | KIND_CHUNK_V1 => {
+                let header = decode_header(&mut c, kind == KIND_CHUNK)?;
                 let arrival_episode = c.u64()?;
                 let n = header.payload_len();
                 let data: Vec<f32> = c.take(n * 4)?.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect();
                 self.store(StoredChunk { header, data, arrival_episode });
             }
-            KIND_META => {
+            KIND_META | KIND_META_V1 => {
                 self.episodes = self.episodes.max(c.u64()?);
                 self.env_steps = self.env_steps.max(c.u64()?);
                 self.duplicates = self.duplicates.max(c.u64()?);
@@ -243,7 +262,9 @@ impl Replay {
                 }
                 self.recent.clear();
                 for _ in 0..c.u64()? {
-                    self.recent.push_back(EpisodeRecord { worker: c.u32()?, episode: c.u64()?, ret: c.f32()?, success: c.u32()? != 0, steps: c.u32()? });
+                    let (worker, episode, ret, success, steps) = (c.u32()?, c.u64()?, c.f32()?, c.u32()? != 0, c.u32()?);
+                    let final_distance = if kind == KIND_META { c.f32()? } else { f32::NAN };
+                    self.recent.push_back(EpisodeRecord { worker, episode, ret, success, steps, final_distance });
                 }
             }
             k => bail!("unknown record kind {k}"),
@@ -264,7 +285,7 @@ impl Replay {
         if h.episode_end != 0 {
             self.episodes += 1;
             self.env_steps += h.episode_steps as u64;
-            self.recent.push_back(EpisodeRecord { worker: h.worker, episode: h.episode, ret: h.episode_return, success: h.episode_success != 0, steps: h.episode_steps });
+            self.recent.push_back(EpisodeRecord { worker: h.worker, episode: h.episode, ret: h.episode_return, success: h.episode_success != 0, steps: h.episode_steps, final_distance: h.episode_final_distance });
             if self.recent.len() > RECENT_EPISODES {
                 self.recent.pop_front();
             }
@@ -326,6 +347,7 @@ impl Replay {
             put_f32(&mut meta, e.ret);
             put_u32(&mut meta, e.success as u32);
             put_u32(&mut meta, e.steps);
+            put_f32(&mut meta, e.final_distance);
         }
         for c in &self.chunks {
             let mut body = Vec::with_capacity(96 + c.data.len() * 4);
@@ -376,6 +398,38 @@ mod tests {
     }
     fn data(seed: u64) -> Vec<f32> {
         (0..14).map(|i| (seed * 100 + i) as f32).collect()
+    }
+
+    /// Each episode's final distance reaches the recent-episode records through the log and
+    /// through a snapshot; a log of the first format (kinds 1 and 2, without it) still opens.
+    #[test]
+    fn final_distances_survive_and_first_format_logs_still_open() {
+        let dir = tempfile::tempdir().unwrap();
+        {
+            let mut r = Replay::open(dir.path(), 10).unwrap();
+            r.insert(ChunkHeader { episode_final_distance: 3.25, ..header(1, 2, true) }, &data(2)).unwrap();
+        }
+        let mut r = Replay::open(dir.path(), 10).unwrap();
+        assert_eq!(r.recent.back().unwrap().final_distance, 3.25, "from the log");
+        r.compact().unwrap();
+        drop(r);
+        let r = Replay::open(dir.path(), 10).unwrap();
+        assert_eq!(r.recent.back().unwrap().final_distance, 3.25, "from the snapshot");
+        assert_eq!(r.chunks[0].header.episode_final_distance, 3.25);
+
+        let old = tempfile::tempdir().unwrap();
+        let mut body = Vec::new();
+        encode_header_v1(&mut body, &header(4, 2, true));
+        put_u64(&mut body, 0);
+        data(7).iter().for_each(|x| put_f32(&mut body, *x));
+        let mut log = Vec::new();
+        frame(&mut log, KIND_CHUNK_V1, &body);
+        std::fs::write(old.path().join("replay.log"), &log).unwrap();
+        let r = Replay::open(old.path(), 10).unwrap();
+        assert_eq!((r.len(), r.episodes), (1, 1));
+        assert_eq!(r.chunks[0].data, data(7));
+        assert_eq!(r.chunks[0].header.worker, 4);
+        assert!(r.recent[0].final_distance.is_nan() && r.chunks[0].header.episode_final_distance.is_nan());
     }
 
     #[test]

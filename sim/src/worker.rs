@@ -241,6 +241,8 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
                     episode_steps: steps as u32,
                     worker_weights_version: tel.weights_version as u32,
                     planner_weights_version: planner_version,
+                    episode_final_distance: envs_v[e].distance_to_goal() as f32,
+                    _pad: 0,
                 };
                 seq += 1;
                 timed(&mut tel.ipc_us, || publish_chunk(&chunks, &header, &data))?;

@@ -60,6 +60,9 @@ pub struct ChunkHeader {
     /// Weights versions in use at the worker and at the planner (last response) when sent.
     pub worker_weights_version: u32,
     pub planner_weights_version: u64,
+    /// Distance from the agent to the goal when the episode ended (with `episode_end`).
+    pub episode_final_distance: f32,
+    pub _pad: u32,
 }
 
 impl ChunkHeader {
@@ -124,7 +127,8 @@ pub struct ReplayStats {
     pub skipped_updates: u64,
     /// Median µs from loaning a weights sample to having sent it (copy included).
     pub weights_publish_us: f32,
-    pub _pad: u32,
+    /// Mean distance to the goal at the end of the recent episodes (NaN if none reports it).
+    pub recent_mean_final_distance: f32,
 }
 
 pub const RECENT_EPISODES: usize = 100;
@@ -155,7 +159,7 @@ impl Default for ReplayStats {
             planner_weights_version: [0; MAX_WORKERS],
             skipped_updates: 0,
             weights_publish_us: 0.0,
-            _pad: 0,
+            recent_mean_final_distance: f32::NAN,
         }
     }
 }
