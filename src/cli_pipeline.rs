@@ -147,12 +147,12 @@ pub fn up(a: UpArgs) -> Result<()> {
             if let Some(s) = sup.stats {
                 pb.set_position(s.episodes.min(budget.max(1)));
                 pb.set_message(format!(
-                    "{:.0} steps/s | success {:.0}% (last {}), final distance {:.2} m | replay {}/{} | EM {} | v{} | {} workers | {} restarts",
-                    steps_per_s, 100.0 * s.recent_success_rate, s.recent_episodes, s.recent_mean_final_distance, s.size, s.capacity, s.em_steps, s.weights_version, sup.workers(), sup.restarts
+                    "{:.0} steps/s | success {:.0}% (last {}), final distance {} | replay {}/{} | EM {} | v{} | {} workers | {} restarts",
+                    steps_per_s, 100.0 * s.recent_success_rate, s.recent_episodes, final_distance_text(&s), s.size, s.capacity, s.em_steps, s.weights_version, sup.workers(), sup.restarts
                 ));
                 if last_row.elapsed() >= Duration::from_secs(1) {
                     let row = serde_json::json!({"seconds": t0.elapsed().as_secs_f64(), "episodes": s.episodes, "env_steps": s.env_steps, "em_steps": s.em_steps,
-                        "recent_success_rate": s.recent_success_rate, "recent_episodes": s.recent_episodes, "recent_mean_final_distance": s.recent_mean_final_distance.is_finite().then_some(s.recent_mean_final_distance), "loss": s.last_loss, "replay_size": s.size, "weights_version": s.weights_version, "restarts": sup.restarts});
+                        "recent_success_rate": s.recent_success_rate, "recent_episodes": s.recent_episodes, "recent_mean_final_distance": s.recent_final_distance(), "loss": s.last_loss, "replay_size": s.size, "weights_version": s.weights_version, "restarts": sup.restarts});
                     writeln!(curve, "{row}")?;
                     last_row = Instant::now();
                 }
@@ -241,9 +241,13 @@ pub fn stats_json(run: &str, s: &ReplayStats) -> serde_json::Value {
         "episodes": s.episodes, "oldest_episode": s.oldest_episode, "newest_episode": s.newest_episode, "env_steps": s.env_steps,
         "em_steps": s.em_steps, "weights_version": s.weights_version, "online_fraction": s.online_fraction, "offline_fraction": 1.0 - s.online_fraction,
         "recent_episodes": s.recent_episodes, "recent_success_rate": s.recent_success_rate, "recent_mean_return": s.recent_mean_return,
-        "recent_mean_final_distance": s.recent_mean_final_distance.is_finite().then_some(s.recent_mean_final_distance),
+        "recent_mean_final_distance": s.recent_final_distance(),
         "last_loss": s.last_loss, "skipped_updates": s.skipped_updates, "learner_incarnation": s.learner_incarnation, "weights_publish_us": s.weights_publish_us, "workers": workers,
     })
+}
+
+fn final_distance_text(s: &ReplayStats) -> String {
+    s.recent_final_distance().map_or("n/a".into(), |d| format!("{d:.2} m"))
 }
 
 pub fn stats_table(run: &str, s: &ReplayStats) -> String {
@@ -257,7 +261,7 @@ pub fn stats_table(run: &str, s: &ReplayStats) -> String {
         s.episodes, s.oldest_episode, s.newest_episode, s.env_steps, s.em_steps, s.weights_version, s.weights_publish_us,
         100.0 * (1.0 - s.online_fraction), 100.0 * s.online_fraction, if s.last_loss.is_finite() { format!("{:.2}", s.last_loss) } else { "n/a (no EM step yet)".into() }, s.skipped_updates, s.learner_incarnation,
         s.recent_episodes, 100.0 * s.recent_success_rate, s.recent_mean_return,
-        if s.recent_mean_final_distance.is_finite() { format!("{:.2} m", s.recent_mean_final_distance) } else { "n/a".into() }
+        final_distance_text(s)
     );
     for i in 0..s.workers as usize {
         t += &format!("{:>6} {:>8} {:>16} {:>17}\n", s.worker_ids[i], s.worker_chunks[i], format!("v{}", s.worker_weights_version[i]), format!("v{}", s.planner_weights_version[i]));

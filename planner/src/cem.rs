@@ -150,9 +150,14 @@ pub fn optimise(cfg: &CemConfig, obj: &mut dyn Objective, seeds: &[u64], init: O
     plans
 }
 
+/// Root mean square of a normalised skill (about 1 for a prior draw).
+pub fn rms(e: &[f32]) -> f32 {
+    (e.iter().map(|x| x * x).sum::<f32>() / e.len() as f32).sqrt()
+}
+
 /// Scale `e` onto the sphere of RMS `max_rms` if it lies outside.
 pub fn project_rms(e: &mut [f32], max_rms: f32) {
-    let rms = (e.iter().map(|x| x * x).sum::<f32>() / e.len() as f32).sqrt();
+    let rms = rms(e);
     if rms > max_rms {
         let k = max_rms / rms;
         e.iter_mut().for_each(|x| *x *= k);

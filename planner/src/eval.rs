@@ -3,7 +3,7 @@
 //! records, Wilson intervals.
 
 use crate::agent::Agent;
-use crate::cem::{CemConfig, Plan};
+use crate::cem::{rms, CemConfig, Plan};
 use anyhow::{bail, Result};
 use rand::SeedableRng;
 use salt_shared::nn::mlp::GaussianMlpCache;
@@ -191,7 +191,7 @@ impl BatchPolicy for SaltPolicy<'_> {
                 Method::Salt => {
                     let (z, plans): (Vec<Vec<f32>>, Vec<Plan>) = self.agent.plan(&self.cem, &s0, &self.goals_norm, &seeds, self.warm.as_deref());
                     for (e, p) in eps_rms.iter_mut().zip(&plans) {
-                        *e = Some((p.mean[..zd].iter().map(|x| (x * x) as f64).sum::<f64>() / zd as f64).sqrt());
+                        *e = Some(rms(&p.mean[..zd]) as f64);
                     }
                     self.warm = Some(plans.into_iter().map(|p| p.mean).collect());
                     z

@@ -131,6 +131,13 @@ pub struct ReplayStats {
     pub recent_mean_final_distance: f32,
 }
 
+impl ReplayStats {
+    /// `recent_mean_final_distance`, or None if no recent episode reports one.
+    pub fn recent_final_distance(&self) -> Option<f32> {
+        self.recent_mean_final_distance.is_finite().then_some(self.recent_mean_final_distance)
+    }
+}
+
 pub const RECENT_EPISODES: usize = 100;
 
 impl Default for ReplayStats {

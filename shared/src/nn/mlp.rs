@@ -164,20 +164,23 @@ impl GaussianHead {
 
     /// `dmean`, `dstd`: gradients w.r.t. the head's outputs. `dstd` is overwritten (scratch).
     pub fn backward(&self, p: &[f32], g: &mut [f32], x: &[f32], c: &GaussianCache, dmean: &[f32], dstd: &mut [f32], dx: &mut [f32], accumulate: bool) {
-        for (d, &pre) in dstd.iter_mut().zip(&c.std_pre) {
-            *d *= sigmoid_fast(pre);
-        }
+        softplus_backward(c, dstd);
         self.mean.backward(p, g, x, c.rows, dmean, Some((dx, accumulate)));
         self.std.backward(p, g, x, c.rows, dstd, Some((dx, true)));
     }
 
     /// The input gradient of `backward` alone (no parameter gradients); `dstd` is overwritten.
     pub fn backward_input(&self, p: &[f32], c: &GaussianCache, dmean: &[f32], dstd: &mut [f32], dx: &mut [f32], accumulate: bool) {
-        for (d, &pre) in dstd.iter_mut().zip(&c.std_pre) {
-            *d *= sigmoid_fast(pre);
-        }
+        softplus_backward(c, dstd);
         self.mean.backward_input(p, c.rows, dmean, dx, accumulate);
         self.std.backward_input(p, c.rows, dstd, dx, true);
+    }
+}
+
+/// dstd (w.r.t. sigma = softplus(pre) + floor) into the gradient w.r.t. the pre-activation, in place.
+fn softplus_backward(c: &GaussianCache, dstd: &mut [f32]) {
+    for (d, &pre) in dstd.iter_mut().zip(&c.std_pre) {
+        *d *= sigmoid_fast(pre);
     }
 }
 

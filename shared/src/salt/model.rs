@@ -654,7 +654,6 @@ impl SaltModel {
         if let (true, Some(se)) = (full, &self.state_encoder) {
             // ---- state encoder backward ----
             let pse = &params[se.block.clone()];
-            let xw = h + a;
             reparameterise_backward(&w.d_s, &w.eps_s, &mut w.d_ms, &mut w.d_ss);
             let gse = &mut grads[se.block.clone()];
             ensure(&mut w.d_hb, (k + 1) * b * h);
