@@ -1,7 +1,11 @@
 #!/usr/bin/env python3
 """One CEM iteration of the SALT planner in PyTorch (prior, dynamics and score MLPs rolled out over
-the horizon for the whole population), for `salt bench planner`. Prints one JSON object."""
-import argparse, json, statistics, time
+the horizon for the whole population), for `salt bench planner`. Prints one JSON object.
+
+With --serve it stays alive for a paired comparison: it prints {"ready": true} after warming up,
+then times one decision (--iterations iterations) per line read from stdin and prints one JSON
+object per decision, so that `salt bench planner` can alternate its rounds with these."""
+import argparse, json, statistics, sys, time
 
 import torch
 import torch.nn as nn
@@ -21,6 +25,7 @@ def main():
     ap.add_argument("--population", type=int, default=100)
     ap.add_argument("--horizon", type=int, default=10)
     ap.add_argument("--iterations", type=int, default=100)
+    ap.add_argument("--serve", action="store_true")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     h, s, z = PRESETS[a.preset]
@@ -47,15 +52,21 @@ def main():
         e = eps[total.topk(elites).indices]
         return e.mean(0), e.std(0, unbiased=False).clamp_min(0.05)
 
-    for _ in range(3):
-        iteration(mean, std)
-    times = []
-    for _ in range(5):
+    def decision():
         t = time.perf_counter()
         m, sd = mean, std
         for _ in range(a.iterations):
             m, sd = iteration(m, sd)
-        times.append((time.perf_counter() - t) * 1e3 / a.iterations)
+        return (time.perf_counter() - t) * 1e3 / a.iterations
+
+    for _ in range(3):
+        iteration(mean, std)
+    if a.serve:
+        print(json.dumps({"ready": True}), flush=True)
+        for _ in sys.stdin:
+            print(json.dumps({"ms_per_iteration": decision()}), flush=True)
+        return
+    times = [decision() for _ in range(5)]
     print(json.dumps({"preset": a.preset, "threads": a.threads, "ms_per_iteration": statistics.median(times)}))
 
 

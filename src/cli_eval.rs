@@ -77,7 +77,8 @@ pub struct PlannerBenchArgs {
     pub threads: usize,
     #[arg(long, default_value_t = 100)]
     pub iterations: usize,
-    #[arg(long, default_value_t = 3)]
+    /// Timed decisions; with PyTorch each is paired with one PyTorch decision right after it.
+    #[arg(long, default_value_t = 7)]
     pub repeats: usize,
     #[arg(long, default_value = "python3")]
     pub python: String,
@@ -172,23 +173,23 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
 }
 
 pub fn bench_planner(a: PlannerBenchArgs) -> Result<()> {
-    let mut r = pbench::bench(&a.preset, a.threads, a.iterations, a.repeats)?;
-    if let Ok(out) = std::process::Command::new(&a.python).args(["bench/torch_cem.py", "--preset", &a.preset, "--threads", &r.threads.to_string()]).output() {
-        if out.status.success() {
-            if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&out.stdout) {
-                r.torch_ms_per_iteration = v["ms_per_iteration"].as_f64();
-            }
-        }
-    }
+    let threads = if a.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { a.threads };
+    let args = ["--preset".to_string(), a.preset.clone(), "--threads".into(), threads.to_string(), "--iterations".into(), a.iterations.to_string()];
+    let mut torch = crate::paired::PairedScript::start(&a.python, "bench/torch_cem.py", &args);
+    let r = pbench::bench(&a.preset, threads, a.iterations, a.repeats, || torch.as_mut()?.round("ms_per_iteration"))?;
     if a.json {
         println!("{}", serde_json::to_string(&r)?);
     } else {
         println!("preset {}: population {}, horizon {}, {} threads", r.preset, r.population, r.horizon, r.threads);
         println!("  CEM iteration: {:7.2} ms  {:6.1} GFLOP/s", r.ms_per_iteration, r.gflops);
         println!("  decision ({} iterations): {:7.1} ms", r.iterations, r.ms_per_decision);
-        match r.torch_ms_per_iteration {
-            Some(t) => println!("  PyTorch iteration: {t:.2} ms (ratio {:.2})", r.ms_per_iteration / t),
-            None => println!("  PyTorch: not available"),
+        match (r.torch_ms_per_iteration, r.ratio) {
+            (Some(t), Some(ratio)) => {
+                println!("  PyTorch iteration: {t:.2} ms; ratio {ratio:.2} (median of {} paired rounds)", r.rounds.len());
+                let per: Vec<String> = r.rounds.iter().filter_map(|&(o, t)| t.map(|t| format!("{o:.2}/{t:.2}"))).collect();
+                println!("  rounds (ours/PyTorch ms): {}", per.join("  "));
+            }
+            _ => println!("  PyTorch: not available"),
         }
     }
     Ok(())

@@ -11,6 +11,7 @@ mod cli_pipeline;
 mod cli_sim;
 mod cli_splice;
 mod plot;
+mod paired;
 mod progress;
 mod supervisor;
 

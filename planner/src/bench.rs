@@ -1,4 +1,9 @@
 //! `salt bench planner`: ms per CEM iteration and per full decision at the paper's settings.
+//!
+//! The comparison with PyTorch is paired: the caller's `after_round` (which times one PyTorch
+//! decision in a process kept alive for the whole run) runs after each of our rounds, so both
+//! sides of a ratio see the same state of a noisy machine, and the reported ratio is the median
+//! of the per-round ratios.
 
 use crate::cem::{optimise, CemConfig, CemWorkspace};
 use crate::rollout::SaltObjective;
@@ -15,13 +20,19 @@ pub struct PlannerBench {
     pub population: usize,
     pub horizon: usize,
     pub iterations: usize,
+    /// Medians over the rounds.
     pub ms_per_iteration: f64,
     pub ms_per_decision: f64,
     pub gflops: f64,
     pub torch_ms_per_iteration: Option<f64>,
+    /// Median over the rounds of ours / PyTorch's time in the same round.
+    pub ratio: Option<f64>,
+    /// Per round: our ms per iteration and PyTorch's right after it.
+    pub rounds: Vec<(f64, Option<f64>)>,
 }
 
-pub fn bench(preset: &str, threads: usize, iterations: usize, repeats: usize) -> Result<PlannerBench> {
+/// Time `rounds` decisions; after each, `after_round` may time the other side (ms per iteration).
+pub fn bench(preset: &str, threads: usize, iterations: usize, rounds: usize, mut after_round: impl FnMut() -> Option<f64>) -> Result<PlannerBench> {
     let mut cfg = SaltConfig::resolve(preset)?;
     cfg.model.obs_dim = 29;
     cfg.model.act_dim = 8;
@@ -36,16 +47,18 @@ pub fn bench(preset: &str, threads: usize, iterations: usize, repeats: usize) ->
     let mut obj = SaltObjective::new(&model, &params, &packed, s0, goal, cem.horizon, &pool);
     let flops = obj.flops(cem.population, 1);
     let mut ws = CemWorkspace::default();
-    optimise(&CemConfig { iterations: 2, ..cem.clone() }, &mut obj, &[0], None, &mut ws); // warm-up
-    let mut times = vec![];
-    for r in 0..repeats.max(1) {
+    // As the agent does: sampling and refitting on the rollout's pool.
+    pool.install(|| optimise(&CemConfig { iterations: 2, ..cem.clone() }, &mut obj, &[0], None, &mut ws)); // warm-up
+    let mut timed = vec![];
+    for r in 0..rounds.max(1) {
         let t = Instant::now();
-        optimise(&cem, &mut obj, &[r as u64], None, &mut ws);
-        times.push(t.elapsed().as_secs_f64() * 1e3);
+        pool.install(|| optimise(&cem, &mut obj, &[r as u64], None, &mut ws));
+        let ours = t.elapsed().as_secs_f64() * 1e3 / iterations as f64;
+        timed.push((ours, after_round()));
     }
-    times.sort_by(f64::total_cmp);
-    let ms_decision = times[times.len() / 2];
-    let ms_iter = ms_decision / iterations as f64;
+    let ms_iter = median(timed.iter().map(|r| r.0).collect());
+    let torch: Vec<f64> = timed.iter().filter_map(|r| r.1).collect();
+    let ratios: Vec<f64> = timed.iter().filter_map(|&(o, t)| t.map(|t| o / t)).collect();
     Ok(PlannerBench {
         preset: preset.into(),
         threads,
@@ -53,8 +66,20 @@ pub fn bench(preset: &str, threads: usize, iterations: usize, repeats: usize) ->
         horizon: cem.horizon,
         iterations,
         ms_per_iteration: ms_iter,
-        ms_per_decision: ms_decision,
+        ms_per_decision: ms_iter * iterations as f64,
         gflops: flops / ms_iter / 1e6,
-        torch_ms_per_iteration: None,
+        torch_ms_per_iteration: (!torch.is_empty()).then(|| median(torch)),
+        ratio: (!ratios.is_empty()).then(|| median(ratios)),
+        rounds: timed,
     })
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        (v[n / 2 - 1] + v[n / 2]) / 2.0
+    }
 }
