@@ -2,8 +2,9 @@
 """The SALT model of salt-shared in PyTorch, for `salt bench learner`: same networks, sizes, ELBO
 and EM procedure (one encoder forward per step; M: encoders held fixed, backward through the
 generative networks, Adam on them; then E: the generative networks rerun, full backward, Adam on
-the encoders). Prints one JSON object. Not part of the tests."""
-import argparse, json, math, statistics, time
+the encoders). Prints one JSON object; with --serve, one per stdin line after {"ready": true}
+(paired rounds). Not part of the tests."""
+import argparse, json, math, statistics, sys, time
 
 import torch
 import torch.nn as nn
@@ -107,6 +108,7 @@ def main():
     ap.add_argument("--preset", default="paper")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--serve", action="store_true")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
@@ -134,11 +136,20 @@ def main():
         m.elbo(obs, act, goal, score, m.encode(obs, act)).backward()
         opt_all.step()
 
+    def timed(f):
+        t = time.perf_counter(); f(); return (time.perf_counter() - t) * 1e3
+
     em_step(); full_pass()  # warm-up
+    if a.serve:
+        # Paired rounds for `salt bench learner`: one EM step and one joint pass per stdin line.
+        print(json.dumps({"ready": True}), flush=True)
+        for _ in sys.stdin:
+            print(json.dumps({"ms_per_step": timed(em_step), "ms_per_full_pass": timed(full_pass)}), flush=True)
+        return
     em, full = [], []
     for _ in range(a.repeats):
-        t = time.perf_counter(); em_step(); em.append((time.perf_counter() - t) * 1e3)
-        t = time.perf_counter(); full_pass(); full.append((time.perf_counter() - t) * 1e3)
+        em.append(timed(em_step))
+        full.append(timed(full_pass))
     print(json.dumps({"preset": a.preset, "threads": a.threads, "torch": torch.__version__,
                       "ms_per_step": statistics.median(em), "ms_per_full_pass": statistics.median(full)}))
 

@@ -122,28 +122,28 @@ pub fn train_cmd(a: TrainArgs) -> Result<()> {
 }
 
 pub fn bench_learner(a: LearnerBenchArgs) -> Result<()> {
-    let mut r = bench::bench(&a.preset, 29, 8, a.threads, a.repeats)?;
-    let torch = std::process::Command::new(&a.python)
-        .args(["bench/torch_salt.py", "--preset", &a.preset, "--threads", &r.threads.to_string(), "--repeats", &a.repeats.to_string()])
-        .output();
-    if let Ok(out) = torch {
-        if out.status.success() {
-            if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&out.stdout) {
-                r.torch_ms_per_step = v["ms_per_step"].as_f64();
-                r.torch_ms_per_full_pass = v["ms_per_full_pass"].as_f64();
-            }
-        } else if !a.json {
-            eprintln!("(PyTorch comparison skipped: {})", String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or(""));
-        }
+    let threads = if a.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { a.threads };
+    let args = ["--preset".to_string(), a.preset.clone(), "--threads".into(), threads.to_string()];
+    let mut torch = crate::paired::PairedScript::start(&a.python, "bench/torch_salt.py", &args);
+    if torch.is_none() && !a.json {
+        eprintln!("(PyTorch comparison skipped: {} bench/torch_salt.py did not start; is torch installed?)", a.python);
     }
+    let r = bench::bench(&a.preset, 29, 8, threads, a.repeats, || {
+        let v = torch.as_mut()?.round()?;
+        Some((v["ms_per_step"].as_f64()?, v["ms_per_full_pass"].as_f64()?))
+    })?;
     if a.json {
         println!("{}", serde_json::to_string(&r)?);
     } else {
         println!("preset {} ({} parameters), B={} windows of T={}, {} threads", r.preset, r.params, r.batch, r.window, r.threads);
         println!("  EM step (M + E pass):    {:8.1} ms  {:6.1} GFLOP/s  ({:.1} GFLOP)", r.ms_per_step, r.gflops, r.gflop_per_step);
         println!("  joint fwd+bwd+Adam pass: {:8.1} ms  {:6.1} GFLOP/s", r.ms_per_full_pass, r.full_pass_gflops);
-        match (r.torch_ms_per_step, r.torch_ms_per_full_pass) {
-            (Some(t), Some(tf)) => println!("  PyTorch: EM step {t:.1} ms (ratio {:.2}), joint pass {tf:.1} ms (ratio {:.2})", r.ms_per_step / t, r.ms_per_full_pass / tf),
+        match (r.torch_ms_per_step, r.torch_ms_per_full_pass, r.ratio_step, r.ratio_full_pass) {
+            (Some(t), Some(tf), Some(rs), Some(rf)) => {
+                println!("  PyTorch: EM step {t:.1} ms (ratio {rs:.2}), joint pass {tf:.1} ms (ratio {rf:.2}); ratios are medians of {} paired rounds", r.rounds.len());
+                let per: Vec<String> = r.rounds.iter().filter_map(|x| Some(format!("{:.0}/{:.0}", x.ms_per_step, x.torch_ms_per_step?))).collect();
+                println!("  EM step rounds (ours/PyTorch ms): {}", per.join("  "));
+            }
             _ => println!("  PyTorch: not available"),
         }
     }

@@ -25,11 +25,11 @@ impl PairedScript {
         }
     }
 
-    /// Ask for one round and read `field` of its reply.
-    pub fn round(&mut self, field: &str) -> Option<f64> {
+    /// Ask for one round and read its reply.
+    pub fn round(&mut self) -> Option<serde_json::Value> {
         writeln!(self.stdin).ok()?;
         self.stdin.flush().ok()?;
-        self.read_line()?[field].as_f64()
+        self.read_line()
     }
 
     fn read_line(&mut self) -> Option<serde_json::Value> {

@@ -43,6 +43,45 @@ fn bench_sim_json_has_the_documented_fields() {
     }
 }
 
+/// The planner and learner benchmarks pair each of their rounds with one round of a process kept
+/// alive for the run: here a stand-in for the PyTorch script that reports fixed times.
+#[test]
+fn benchmarks_pair_their_rounds_with_the_other_side() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    let fake = dir.path().join("fake-python");
+    std::fs::write(&fake, "#!/bin/sh\necho '{\"ready\": true}'\nwhile read line; do echo '{\"ms_per_iteration\": 1000.0, \"ms_per_step\": 100000.0, \"ms_per_full_pass\": 50000.0}'; done\n").unwrap();
+    std::fs::set_permissions(&fake, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let fake = fake.to_str().unwrap();
+    let (ok, out, err) = salt(&["bench", "planner", "--preset", "tiny", "--iterations", "3", "--repeats", "3", "--threads", "1", "--python", fake, "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    for k in ["ms_per_iteration", "ms_per_decision", "gflops", "threads"] {
+        assert!(v[k].as_f64().unwrap() > 0.0, "{k} in {out}");
+    }
+    let rounds = v["rounds"].as_array().unwrap();
+    assert_eq!(rounds.len(), 3);
+    assert!(rounds.iter().all(|r| r[1].as_f64() == Some(1000.0)), "{out}");
+    assert_eq!(v["torch_ms_per_iteration"].as_f64(), Some(1000.0));
+    let ratio = v["ratio"].as_f64().unwrap();
+    assert!((ratio - v["ms_per_iteration"].as_f64().unwrap() / 1000.0).abs() < 1e-9, "{out}");
+
+    let (ok, out, err) = salt(&["bench", "learner", "--preset", "tiny", "--repeats", "2", "--threads", "1", "--python", fake, "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["rounds"].as_array().unwrap().len(), 2);
+    assert_eq!(v["torch_ms_per_step"].as_f64(), Some(100000.0));
+    // Two rounds: the ratio is the mean of the two per-round ratios.
+    let per: Vec<f64> = v["rounds"].as_array().unwrap().iter().map(|r| r["ms_per_step"].as_f64().unwrap() / 100000.0).collect();
+    assert!((v["ratio_step"].as_f64().unwrap() - (per[0] + per[1]) / 2.0).abs() < 1e-9, "{out}");
+
+    // Without the other side: its fields are null.
+    let (ok, out, err) = salt(&["bench", "planner", "--preset", "tiny", "--iterations", "2", "--repeats", "1", "--python", "/nonexistent/python", "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert!(v["torch_ms_per_iteration"].is_null() && v["ratio"].is_null(), "{out}");
+}
+
 #[test]
 fn failures_name_the_file_and_exit_nonzero() {
     let dir = tempfile::tempdir().unwrap();

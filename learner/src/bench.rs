@@ -1,8 +1,10 @@
 //! `salt bench learner`: time of the EM step (one encoder forward; the M pass's generative forward,
 //! backward and Adam; the E pass's generative forward, full backward and Adam) and of a single
-//! full training pass, on synthetic windows of the AntMaze shapes.
+//! full training pass, on synthetic windows of the AntMaze shapes. As `salt bench planner`, the
+//! comparison is paired: after each of our rounds the caller times one round of the other side.
 
 use anyhow::Result;
+use salt_shared::bench_stats::{median, paired_ratio};
 use salt_shared::nn::testdata::randn;
 use salt_shared::salt::{Batch, SaltConfig, SaltModel, Trainer};
 use serde::Serialize;
@@ -25,13 +27,22 @@ pub struct LearnerBench {
     pub ms_per_full_pass: f64,
     pub full_pass_gflops: f64,
     pub gflop_per_step: f64,
+    /// Medians of PyTorch's rounds.
     pub torch_ms_per_step: Option<f64>,
     pub torch_ms_per_full_pass: Option<f64>,
+    /// Medians of the per-round ratios ours / PyTorch's.
+    pub ratio_step: Option<f64>,
+    pub ratio_full_pass: Option<f64>,
+    /// Per round: our EM step and joint pass (ms), and PyTorch's right after them.
+    pub rounds: Vec<BenchRound>,
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct BenchRound {
+    pub ms_per_step: f64,
+    pub ms_per_full_pass: f64,
+    pub torch_ms_per_step: Option<f64>,
+    pub torch_ms_per_full_pass: Option<f64>,
 }
 
 /// Synthetic normalised windows (N(0,1)-ish observations, actions in [-1, 1]).
@@ -47,7 +58,8 @@ pub fn synthetic_batch(cfg: &SaltConfig, seed: u64) -> Batch {
     }
 }
 
-pub fn bench(preset: &str, obs_dim: usize, act_dim: usize, threads: usize, repeats: usize) -> Result<LearnerBench> {
+/// `after_round` times the other side's EM step and joint pass (ms) after each of our rounds.
+pub fn bench(preset: &str, obs_dim: usize, act_dim: usize, threads: usize, repeats: usize, mut after_round: impl FnMut() -> Option<(f64, f64)>) -> Result<LearnerBench> {
     let mut cfg = SaltConfig::resolve(preset)?;
     cfg.model.obs_dim = obs_dim;
     cfg.model.act_dim = act_dim;
@@ -64,17 +76,21 @@ pub fn bench(preset: &str, obs_dim: usize, act_dim: usize, threads: usize, repea
     let batch = synthetic_batch(&cfg, 1);
     let (lr_e, lr_m) = (cfg.train.lr_e, cfg.train.lr_m);
     tr.em_step(&batch, lr_e, lr_m, cfg.train.grad_clip, &[]); // warm-up: buffers sized once
-    let mut em = vec![];
-    let mut full = vec![];
+    let mut rounds = vec![];
     for _ in 0..repeats.max(1) {
         let t = Instant::now();
         tr.em_step(&batch, lr_e, lr_m, cfg.train.grad_clip, &[]);
-        em.push(t.elapsed().as_secs_f64() * 1e3);
+        let ms_per_step = t.elapsed().as_secs_f64() * 1e3;
         let t = Instant::now();
         tr.joint_step(&batch, lr_e);
-        full.push(t.elapsed().as_secs_f64() * 1e3);
+        let ms_per_full_pass = t.elapsed().as_secs_f64() * 1e3;
+        let torch = after_round();
+        rounds.push(BenchRound { ms_per_step, ms_per_full_pass, torch_ms_per_step: torch.map(|t| t.0), torch_ms_per_full_pass: torch.map(|t| t.1) });
     }
-    let (ms, msf) = (median(em), median(full));
+    let ms = median(rounds.iter().map(|r| r.ms_per_step).collect());
+    let msf = median(rounds.iter().map(|r| r.ms_per_full_pass).collect());
+    let torch: Vec<&BenchRound> = rounds.iter().filter(|r| r.torch_ms_per_step.is_some()).collect();
+    let torch_median = |f: fn(&BenchRound) -> Option<f64>| (!torch.is_empty()).then(|| median(torch.iter().filter_map(|r| f(r)).collect()));
     Ok(LearnerBench {
         preset: preset.to_string(),
         threads: tr.threads(),
@@ -86,7 +102,10 @@ pub fn bench(preset: &str, obs_dim: usize, act_dim: usize, threads: usize, repea
         ms_per_full_pass: msf,
         full_pass_gflops: full_flops / msf / 1e6,
         gflop_per_step: em_flops / 1e9,
-        torch_ms_per_step: None,
-        torch_ms_per_full_pass: None,
+        torch_ms_per_step: torch_median(|r| r.torch_ms_per_step),
+        torch_ms_per_full_pass: torch_median(|r| r.torch_ms_per_full_pass),
+        ratio_step: paired_ratio(rounds.iter().map(|r| (r.ms_per_step, r.torch_ms_per_step))),
+        ratio_full_pass: paired_ratio(rounds.iter().map(|r| (r.ms_per_full_pass, r.torch_ms_per_full_pass))),
+        rounds,
     })
 }

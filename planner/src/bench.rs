@@ -8,6 +8,7 @@
 use crate::cem::{optimise, CemConfig, CemWorkspace};
 use crate::rollout::SaltObjective;
 use anyhow::Result;
+use salt_shared::bench_stats::{median, paired_ratio};
 use salt_shared::nn::testdata::randn;
 use salt_shared::salt::{SaltConfig, SaltModel};
 use serde::Serialize;
@@ -58,7 +59,6 @@ pub fn bench(preset: &str, threads: usize, iterations: usize, rounds: usize, mut
     }
     let ms_iter = median(timed.iter().map(|r| r.0).collect());
     let torch: Vec<f64> = timed.iter().filter_map(|r| r.1).collect();
-    let ratios: Vec<f64> = timed.iter().filter_map(|&(o, t)| t.map(|t| o / t)).collect();
     Ok(PlannerBench {
         preset: preset.into(),
         threads,
@@ -69,17 +69,7 @@ pub fn bench(preset: &str, threads: usize, iterations: usize, rounds: usize, mut
         ms_per_decision: ms_iter * iterations as f64,
         gflops: flops / ms_iter / 1e6,
         torch_ms_per_iteration: (!torch.is_empty()).then(|| median(torch)),
-        ratio: (!ratios.is_empty()).then(|| median(ratios)),
+        ratio: paired_ratio(timed.iter().copied()),
         rounds: timed,
     })
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        (v[n / 2 - 1] + v[n / 2]) / 2.0
-    }
 }

@@ -1,6 +1,7 @@
 //! What every SALT process shares: dataset formats, the neural engine and the SALT model, the
 //! messages that cross process boundaries and the services they travel on, and the run file.
 
+pub mod bench_stats;
 pub mod dataset;
 pub mod ipc;
 pub mod nn;

@@ -5,6 +5,7 @@ use anyhow::Result;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
+use salt_shared::bench_stats::median;
 use serde::Serialize;
 use std::sync::Arc;
 use std::time::Instant;
@@ -69,11 +70,6 @@ fn time_pair(model: &Arc<EnvModel>, actions: &[f32], steps: usize, seed: u64) ->
         t_raw += t.elapsed().as_secs_f64();
     }
     Ok((t_env, t_raw))
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
 }
 
 /// Medians over `repeats` of `threads` envs stepping `steps` each (env and raw interleaved).
