@@ -135,9 +135,9 @@ impl GruLayer {
     }
 
     /// Backward from `dout` (`[T][B][hid]`, gradient w.r.t. every output). Accumulates the weight
-    /// gradients into `g`, writes the input gradient into `dx` if given, and returns the gradient
-    /// w.r.t. `h0` in `c` (see `dh0`).
-    pub fn backward(&self, p: &[f32], g: &mut [f32], x: &[f32], dout: &[f32], c: &mut GruLayerCache, dx: Option<&mut [f32]>) {
+    /// gradients into `g`, writes (`false`) or adds (`true`) the input gradient into `dx` if
+    /// given, and returns the gradient w.r.t. `h0` in `c` (see `dh0`).
+    pub fn backward(&self, p: &[f32], g: &mut [f32], x: &[f32], dout: &[f32], c: &mut GruLayerCache, dx: Option<(&mut [f32], bool)>) {
         let (h, steps, batch) = (self.hid, c.steps, c.batch);
         let rows = steps * batch;
         ensure(&mut c.dxp, rows * 3 * h);
@@ -182,8 +182,8 @@ impl GruLayer {
         add_colsum(&c.dhp, rows, 3 * h, &mut g[self.b_hh.clone()]);
         sgemm(3 * h, self.inp, rows, 1.0, &c.dxp, true, x, false, 1.0, &mut g[self.w_ih.clone()]);
         add_colsum(&c.dxp, rows, 3 * h, &mut g[self.b_ih.clone()]);
-        if let Some(dx) = dx {
-            sgemm(rows, self.inp, 3 * h, 1.0, &c.dxp, false, &p[self.w_ih.clone()], false, 0.0, dx);
+        if let Some((dx, accumulate)) = dx {
+            sgemm(rows, self.inp, 3 * h, 1.0, &c.dxp, false, &p[self.w_ih.clone()], false, if accumulate { 1.0 } else { 0.0 }, dx);
         }
     }
 }
@@ -231,7 +231,6 @@ pub struct GruCache {
     dy: Vec<f32>,
     dprev: Vec<f32>,
     ddir: Vec<f32>,
-    dxdir: Vec<f32>,
 }
 
 impl Gru {
@@ -308,7 +307,6 @@ impl Gru {
         let mut cur = std::mem::take(&mut c.dy);
         let mut dprev = std::mem::take(&mut c.dprev);
         let mut ddir = std::mem::take(&mut c.ddir);
-        let mut dxdir = std::mem::take(&mut c.dxdir);
         ensure(&mut cur, rows * hid * dirs);
         cur.copy_from_slice(&dy[..rows * hid * dirs]);
         let mut dx = dx;
@@ -319,23 +317,18 @@ impl Gru {
                 ensure(&mut dprev, rows * inp);
             }
             if dirs == 1 {
-                let out = if want_dx { Some(dprev.as_mut_slice()) } else { None };
+                let out = if want_dx { Some((dprev.as_mut_slice(), false)) } else { None };
                 self.layers[l][0].backward(p, g, &c.inputs[l], &cur, &mut c.layers[l][0], out);
             } else {
-                if want_dx {
-                    dprev.fill(0.0);
-                    ensure(&mut dxdir, rows * inp);
-                }
                 ensure(&mut ddir, rows * hid);
                 for d in 0..dirs {
                     for r in 0..rows {
                         ddir[r * hid..(r + 1) * hid].copy_from_slice(&cur[r * dirs * hid + d * hid..r * dirs * hid + (d + 1) * hid]);
                     }
-                    let out = if want_dx { Some(dxdir.as_mut_slice()) } else { None };
+                    // Both directions read the same input: the first writes its gradient, the
+                    // second adds to it inside its GEMM.
+                    let out = if want_dx { Some((dprev.as_mut_slice(), d > 0)) } else { None };
                     self.layers[l][d].backward(p, g, &c.inputs[l], &ddir, &mut c.layers[l][d], out);
-                    if want_dx {
-                        dprev.iter_mut().zip(&dxdir).for_each(|(a, b)| *a += b);
-                    }
                 }
             }
             if l == 0 {
@@ -349,7 +342,6 @@ impl Gru {
         c.dy = cur;
         c.dprev = dprev;
         c.ddir = ddir;
-        c.dxdir = dxdir;
     }
 }
 
