@@ -72,6 +72,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         horizon: 10,
         warm_start: false,
         max_skill_rms: None,
+        execute: salt_planner::Execute::Mean,
         log_decisions: false,
         batch_envs: 10,
         goal: None,

@@ -6,7 +6,7 @@ use crate::progress;
 use anyhow::{Context, Result};
 use clap::Args;
 use plotters::style::RGBColor;
-use salt_planner::{bench as pbench, evaluate, Agent, BatchPolicy, BcPolicy, CemConfig, EvalOptions, Method, MethodSummary, SaltPolicy, TrialRecord};
+use salt_planner::{bench as pbench, evaluate, Agent, BatchPolicy, BcPolicy, CemConfig, EvalOptions, Execute, Method, MethodSummary, SaltPolicy, TrialRecord};
 use salt_shared::salt::bc::BcCheckpoint;
 use salt_shared::salt::Checkpoint;
 use salt_sim::EnvConfig;
@@ -50,6 +50,10 @@ pub struct EvalArgs {
     /// default: unconstrained, as the paper.
     #[arg(long)]
     pub max_skill_rms: Option<f32>,
+    /// Execute the first skill of the final CEM mean (`mean`, the paper) or of the best
+    /// candidate of the last iteration (`best`; with `--iterations 1`: random shooting).
+    #[arg(long, default_value = "mean")]
+    pub execute: Execute,
     /// Write every planning decision of each trial (position, predicted and realised distance)
     /// into trials.jsonl.
     #[arg(long)]
@@ -123,7 +127,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     };
     let bc = a.bc_checkpoint.as_ref().map(|p| BcCheckpoint::load(p)).transpose()?;
     let goal = a.goal.as_deref().map(parse_goal).transpose()?;
-    let cem = CemConfig { population: a.population, elite_fraction: a.elite_fraction, iterations: a.iterations, horizon: a.horizon, warm_start: a.warm_start, max_skill_rms: a.max_skill_rms, ..CemConfig::default() };
+    let cem = CemConfig { population: a.population, elite_fraction: a.elite_fraction, iterations: a.iterations, horizon: a.horizon, warm_start: a.warm_start, max_skill_rms: a.max_skill_rms, execute: a.execute, ..CemConfig::default() };
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     let jsonl = a.out.join("trials.jsonl");
     let mut f = std::fs::File::create(&jsonl).with_context(|| format!("cannot create {}", jsonl.display()))?;

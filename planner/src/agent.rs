@@ -54,7 +54,7 @@ impl Agent {
         let ws = &mut self.cem_ws;
         let plans = self.pool.install(|| optimise(cfg, &mut obj, seeds, init.as_deref(), ws));
         let zd = self.model.cfg.skill_dim;
-        let eps0: Vec<Vec<f32>> = plans.iter().map(|p| p.mean[..zd].to_vec()).collect();
+        let eps0: Vec<Vec<f32>> = plans.iter().map(|p| p.executed(cfg.execute)[..zd].to_vec()).collect();
         (first_skills(&self.model, &self.ck.params, s0, &eps0), plans)
     }
 

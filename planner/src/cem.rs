@@ -27,12 +27,39 @@ pub struct CemConfig {
     /// planner finds predicted progress that the policy does not deliver.
     #[serde(default)]
     pub max_skill_rms: Option<f32>,
+    /// Which sequence's first skill MPC executes (the paper: the final mean).
+    #[serde(default)]
+    pub execute: Execute,
+}
+
+/// The sequence a plan hands to MPC.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Execute {
+    /// The sampling distribution's mean after the last refit (the paper's CEM).
+    #[default]
+    Mean,
+    /// The highest-scoring candidate of the last iteration. With one iteration this is random
+    /// shooting: the best of `population` sequences drawn from the skill prior, every one a
+    /// typical skill, where a refitted mean of few iterations shrinks toward the prior's mean skill.
+    Best,
+}
+
+impl std::str::FromStr for Execute {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "mean" => Ok(Execute::Mean),
+            "best" => Ok(Execute::Best),
+            _ => Err(format!("'{s}': expected mean or best")),
+        }
+    }
 }
 
 impl Default for CemConfig {
     /// The paper's planning hyper-parameters (Table 4).
     fn default() -> Self {
-        CemConfig { population: 100, elite_fraction: 0.5, iterations: 100, horizon: 10, min_std: 0.05, warm_start: false, max_skill_rms: None }
+        CemConfig { population: 100, elite_fraction: 0.5, iterations: 100, horizon: 10, min_std: 0.05, warm_start: false, max_skill_rms: None, execute: Execute::Mean }
     }
 }
 
@@ -59,6 +86,16 @@ pub struct Plan {
     /// The highest-scoring candidate of the last iteration and its score.
     pub best: Vec<f32>,
     pub best_score: f32,
+}
+
+impl Plan {
+    /// The normalised sequence MPC executes the first skill of.
+    pub fn executed(&self, execute: Execute) -> &[f32] {
+        match execute {
+            Execute::Mean => &self.mean,
+            Execute::Best => &self.best,
+        }
+    }
 }
 
 /// Indices of the `k` largest scores (ties broken by index, so results are deterministic).

@@ -191,7 +191,7 @@ impl BatchPolicy for SaltPolicy<'_> {
                 Method::Salt => {
                     let (z, plans): (Vec<Vec<f32>>, Vec<Plan>) = self.agent.plan(&self.cem, &s0, &self.goals_norm, &seeds, self.warm.as_deref());
                     for (e, p) in eps_rms.iter_mut().zip(&plans) {
-                        *e = Some(rms(&p.mean[..zd]) as f64);
+                        *e = Some(rms(&p.executed(self.cem.execute)[..zd]) as f64);
                     }
                     self.warm = Some(plans.into_iter().map(|p| p.mean).collect());
                     z

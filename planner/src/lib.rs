@@ -10,5 +10,5 @@ pub mod rollout;
 pub mod server;
 
 pub use agent::Agent;
-pub use cem::CemConfig;
+pub use cem::{CemConfig, Execute};
 pub use eval::{evaluate, BatchPolicy, BcPolicy, Decision, EvalOptions, Method, MethodSummary, PlanCheck, SaltPolicy, TrialRecord};

@@ -3,7 +3,7 @@
 //! weights the learner publishes.
 
 use crate::agent::Agent;
-use crate::cem::CemConfig;
+use crate::cem::{CemConfig, Execute};
 use anyhow::{bail, Result};
 use salt_shared::ipc::services::{ipc_error, receive_weights, response_event_name};
 use salt_shared::ipc::{RunServices, SkillResponseHeader, Telemetry, ROLE_PLANNER};
@@ -26,6 +26,8 @@ pub struct PlannerSection {
     pub min_std: f32,
     /// Trust region on the whitened skills (`CemConfig::max_skill_rms`); absent: none.
     pub max_skill_rms: Option<f32>,
+    /// `mean` (the paper) or `best` (`CemConfig::execute`).
+    pub execute: Execute,
     /// CEM threads (0: all cores).
     pub threads: usize,
     /// Most requests planned in one call.
@@ -35,13 +37,13 @@ pub struct PlannerSection {
 impl Default for PlannerSection {
     fn default() -> Self {
         let c = CemConfig::default();
-        PlannerSection { iterations: c.iterations, population: c.population, elite_fraction: c.elite_fraction, horizon: c.horizon, min_std: c.min_std, max_skill_rms: c.max_skill_rms, threads: 1, max_batch: 64 }
+        PlannerSection { iterations: c.iterations, population: c.population, elite_fraction: c.elite_fraction, horizon: c.horizon, min_std: c.min_std, max_skill_rms: c.max_skill_rms, execute: c.execute, threads: 1, max_batch: 64 }
     }
 }
 
 impl PlannerSection {
     pub fn cem(&self) -> CemConfig {
-        CemConfig { population: self.population, elite_fraction: self.elite_fraction, iterations: self.iterations, horizon: self.horizon, min_std: self.min_std, warm_start: false, max_skill_rms: self.max_skill_rms }
+        CemConfig { population: self.population, elite_fraction: self.elite_fraction, iterations: self.iterations, horizon: self.horizon, min_std: self.min_std, warm_start: false, max_skill_rms: self.max_skill_rms, execute: self.execute }
     }
     pub fn validate(&self, src: &str) -> Result<()> {
         if self.iterations == 0 || self.population < 2 || self.horizon == 0 || self.max_batch == 0 || !(0.0..=1.0).contains(&self.elite_fraction) || self.max_skill_rms.is_some_and(|r| !r.is_finite() || r <= 0.0) {

@@ -1,7 +1,7 @@
 //! CEM: finds a known optimum in the whitened space, elite selection and refit are exact, seeded,
 //! and batched planning equals one-by-one planning.
 
-use salt_planner::cem::{optimise, project_rms, refit, top_k, CemConfig, CemWorkspace, Objective};
+use salt_planner::cem::{optimise, project_rms, refit, rms, top_k, CemConfig, CemWorkspace, Execute, Objective};
 use salt_planner::rollout::SaltObjective;
 use salt_shared::nn::testdata::randn;
 use salt_shared::salt::{SaltConfig, SaltModel};
@@ -30,7 +30,7 @@ impl Objective for Quadratic {
 
 #[test]
 fn cem_finds_the_optimum_of_a_quadratic() {
-    let cfg = CemConfig { population: 64, elite_fraction: 0.25, iterations: 40, horizon: 3, min_std: 1e-3, warm_start: false, max_skill_rms: None };
+    let cfg = CemConfig { population: 64, elite_fraction: 0.25, iterations: 40, horizon: 3, min_std: 1e-3, ..CemConfig::default() };
     let target: Vec<f32> = (0..6).map(|i| 0.5 * i as f32 - 1.2).collect();
     let mut obj = Quadratic { targets: vec![target.clone()], dim: 2 };
     let plans = optimise(&cfg, &mut obj, &[7], None, &mut CemWorkspace::default());
@@ -38,6 +38,45 @@ fn cem_finds_the_optimum_of_a_quadratic() {
         assert!((m - t).abs() < 0.02, "mean {:?} vs target {target:?}", plans[0].mean);
     }
     assert!(plans[0].best_score > -1e-2);
+}
+
+/// Records the candidates it scored, to check which one a plan picked.
+struct Recording {
+    inner: Quadratic,
+    seen: Vec<(Vec<f32>, f32)>,
+}
+
+impl Objective for Recording {
+    fn evaluate(&mut self, eps: &[f32], population: usize, scores: &mut [f32]) {
+        self.inner.evaluate(eps, population, scores);
+        let w = eps.len() / scores.len();
+        self.seen = scores.iter().enumerate().map(|(r, &s)| (eps[r * w..(r + 1) * w].to_vec(), s)).collect();
+    }
+    fn dim(&self) -> usize {
+        self.inner.dim
+    }
+    fn problems(&self) -> usize {
+        1
+    }
+}
+
+/// One iteration executing the best candidate is random shooting: the executed sequence is the
+/// highest-scoring of the prior draws (a typical draw, RMS about 1), whereas the refitted mean of
+/// the elites shrinks toward zero.
+#[test]
+fn executing_the_best_candidate_is_random_shooting() {
+    let (dim, horizon) = (32, 4);
+    let cfg = CemConfig { population: 50, iterations: 1, horizon, execute: Execute::Best, ..CemConfig::default() };
+    let mut obj = Recording { inner: Quadratic { targets: vec![vec![0.3; dim * horizon]], dim }, seen: vec![] };
+    let plan = &optimise(&cfg, &mut obj, &[5], None, &mut CemWorkspace::default())[0];
+    let (best, score) = obj.seen.iter().max_by(|a, b| a.1.total_cmp(&b.1)).unwrap();
+    assert_eq!(plan.executed(Execute::Best), &best[..]);
+    assert_eq!(plan.best_score, *score);
+    assert_eq!(plan.executed(Execute::Mean), &plan.mean[..]);
+    let (r_best, r_mean) = (rms(plan.executed(Execute::Best)), rms(&plan.mean));
+    assert!((0.8..1.2).contains(&r_best) && r_mean < 0.4, "RMS of the best draw {r_best}, of the elites' mean {r_mean}");
+    assert_eq!("best".parse::<Execute>(), Ok(Execute::Best));
+    assert!("median".parse::<Execute>().is_err());
 }
 
 /// With the trust region, a target outside the sphere is approached along its direction and the
@@ -53,7 +92,7 @@ fn the_skill_trust_region_keeps_plans_on_the_sphere() {
 
     // Skill 0's target has RMS 2 (outside), skill 1's RMS 0.5 (inside).
     let target = vec![2.0f32, -2.0, 0.5, -0.5];
-    let cfg = CemConfig { population: 64, elite_fraction: 0.25, iterations: 60, horizon: 2, min_std: 1e-3, warm_start: false, max_skill_rms: Some(1.0) };
+    let cfg = CemConfig { population: 64, elite_fraction: 0.25, iterations: 60, horizon: 2, min_std: 1e-3, max_skill_rms: Some(1.0), ..CemConfig::default() };
     let mut obj = Quadratic { targets: vec![target], dim: 2 };
     let plan = &optimise(&cfg, &mut obj, &[3], None, &mut CemWorkspace::default())[0];
     let want = [1.0f32, -1.0, 0.5, -0.5];
