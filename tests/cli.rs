@@ -130,7 +130,13 @@ fn shipped_config_files_parse() {
             let l: salt_learner::online::LearnerSection = salt_shared::run::section(&path, "learner").unwrap();
             l.validate(&name).unwrap();
             if name.contains("antmaze") {
-                assert_eq!((l.replay_capacity, l.em_steps_per_episode, l.online_fraction, p.iterations, l.freeze_score), (5000, 10, 0.2, 100, true), "{name} uses the paper's online settings");
+                assert_eq!((l.replay_capacity, l.em_steps_per_episode, l.online_fraction, l.freeze_score), (5000, 10, 0.2, true), "{name} uses the paper's online settings");
+            }
+            // Every run file collects with the paper's CEM except the one that names its planner.
+            if name.contains("best-of-n") {
+                assert_eq!((p.iterations, p.population, p.execute), (1, 300, salt_planner::Execute::Best), "{name} collects with random shooting");
+            } else if name.contains("antmaze") {
+                assert_eq!((p.iterations, p.execute), (100, salt_planner::Execute::Mean), "{name} collects with the paper's CEM");
             }
             if name == "online-antmaze-medium.toml" {
                 assert_eq!((l.lr_e, l.lr_m, l.freeze_policy), (1e-6, 1e-6, false), "{name} is the paper's run");
