@@ -3,48 +3,109 @@
 //! the same state of a noisy machine.
 
 use std::io::{BufRead, BufReader, Write};
-use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::sync::mpsc::{self, Receiver};
+use std::time::Duration;
+
+/// Longest wait for the script's start (importing torch, warm-up) or for one round; past it the
+/// script is taken as hung, killed, and the benchmark goes on alone.
+const REPLY_TIMEOUT: Duration = Duration::from_secs(300);
 
 pub struct PairedScript {
     child: Child,
     stdin: ChildStdin,
-    stdout: BufReader<ChildStdout>,
+    /// Lines of the script's stdout, read on their own thread so that a wait can time out.
+    lines: Receiver<String>,
+    timeout: Duration,
 }
 
 impl PairedScript {
     /// Start `python script args... --serve` and wait for its `{"ready": true}` line; None when
     /// python or torch is missing or the script fails (the benchmark then runs alone).
     pub fn start(python: &str, script: &str, args: &[String]) -> Option<Self> {
+        Self::start_with_timeout(python, script, args, REPLY_TIMEOUT)
+    }
+
+    fn start_with_timeout(python: &str, script: &str, args: &[String], timeout: Duration) -> Option<Self> {
         let mut child = Command::new(python).arg(script).args(args).arg("--serve").stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().ok()?;
         let stdin = child.stdin.take()?;
         let stdout = BufReader::new(child.stdout.take()?);
-        let mut s = PairedScript { child, stdin, stdout };
-        match s.read_line() {
+        let (tx, lines) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in stdout.lines() {
+                let Ok(line) = line else { break };
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        let mut s = PairedScript { child, stdin, lines, timeout };
+        match s.reply() {
             Some(v) if v["ready"].as_bool() == Some(true) => Some(s),
             _ => None,
         }
     }
 
-    /// Ask for one round and read its reply.
+    /// Ask for one round and read its reply (None if the script died, hung or answered garbage).
     pub fn round(&mut self) -> Option<serde_json::Value> {
         writeln!(self.stdin).ok()?;
         self.stdin.flush().ok()?;
-        self.read_line()
+        self.reply()
     }
 
-    fn read_line(&mut self) -> Option<serde_json::Value> {
-        let mut line = String::new();
-        match self.stdout.read_line(&mut line) {
-            Ok(n) if n > 0 => serde_json::from_str(&line).ok(),
-            _ => None,
+    fn reply(&mut self) -> Option<serde_json::Value> {
+        match self.lines.recv_timeout(self.timeout) {
+            Ok(line) => serde_json::from_str(&line).ok(),
+            Err(_) => {
+                // Dead or hung: make sure it is gone, so later rounds fail at once.
+                let _ = self.child.kill();
+                None
+            }
         }
     }
 }
 
 impl Drop for PairedScript {
     fn drop(&mut self) {
-        // Closing stdin ends the script's request loop; kill in case it is stuck.
+        // The request loop would end with stdin; kill in case the script is stuck.
         let _ = self.child.kill();
         let _ = self.child.wait();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::os::unix::fs::PermissionsExt;
+    use std::time::Instant;
+
+    fn script(dir: &std::path::Path, body: &str) -> String {
+        let p = dir.join("fake-python");
+        std::fs::write(&p, format!("#!/bin/sh\n{body}\n")).unwrap();
+        std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o755)).unwrap();
+        p.to_str().unwrap().to_string()
+    }
+
+    #[test]
+    fn a_hung_script_times_out_and_later_rounds_fail_at_once() {
+        let dir = tempfile::tempdir().unwrap();
+        // Ready, one good round, then it hangs.
+        let py = script(dir.path(), "echo '{\"ready\": true}'\nread line; echo '{\"ms\": 2.5}'\nsleep 60");
+        let mut s = PairedScript::start_with_timeout(&py, "x.py", &[], Duration::from_millis(500)).expect("started");
+        assert_eq!(s.round().unwrap()["ms"].as_f64(), Some(2.5));
+        let t = Instant::now();
+        assert!(s.round().is_none(), "a hung round gives nothing");
+        assert!(t.elapsed() < Duration::from_secs(5), "waited {:?}", t.elapsed());
+        let t = Instant::now();
+        assert!(s.round().is_none());
+        assert!(t.elapsed() < Duration::from_secs(1), "a killed script is not waited for again");
+    }
+
+    #[test]
+    fn a_script_that_never_gets_ready_is_not_started() {
+        let dir = tempfile::tempdir().unwrap();
+        let py = script(dir.path(), "echo 'Traceback: no module named torch' >&2; exit 1");
+        assert!(PairedScript::start_with_timeout(&py, "x.py", &[], Duration::from_secs(5)).is_none());
+        assert!(PairedScript::start_with_timeout("/nonexistent/python", "x.py", &[], Duration::from_secs(5)).is_none());
     }
 }
