@@ -177,7 +177,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
 }
 
 pub fn bench_planner(a: PlannerBenchArgs) -> Result<()> {
-    let threads = if a.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { a.threads };
+    let threads = salt_shared::threads_or_all_cores(a.threads);
     let args = ["--preset".to_string(), a.preset.clone(), "--threads".into(), threads.to_string(), "--iterations".into(), a.iterations.to_string()];
     let mut torch = crate::paired::PairedScript::start(&a.python, "bench/torch_cem.py", &args);
     let r = pbench::bench(&a.preset, threads, a.iterations, a.repeats, || torch.as_mut()?.round()?["ms_per_iteration"].as_f64())?;

@@ -122,7 +122,7 @@ pub fn train_cmd(a: TrainArgs) -> Result<()> {
 }
 
 pub fn bench_learner(a: LearnerBenchArgs) -> Result<()> {
-    let threads = if a.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { a.threads };
+    let threads = salt_shared::threads_or_all_cores(a.threads);
     let args = ["--preset".to_string(), a.preset.clone(), "--threads".into(), threads.to_string()];
     let mut torch = crate::paired::PairedScript::start(&a.python, "bench/torch_salt.py", &args);
     if torch.is_none() && !a.json {

@@ -4,7 +4,7 @@
 //! comparison is paired: after each of our rounds the caller times one round of the other side.
 
 use anyhow::Result;
-use salt_shared::bench_stats::{median, paired_ratio};
+use salt_shared::bench_stats::{median, median_of_present, paired_ratio};
 use salt_shared::nn::testdata::randn;
 use salt_shared::salt::{Batch, SaltConfig, SaltModel, Trainer};
 use serde::Serialize;
@@ -89,8 +89,6 @@ pub fn bench(preset: &str, obs_dim: usize, act_dim: usize, threads: usize, repea
     }
     let ms = median(rounds.iter().map(|r| r.ms_per_step).collect());
     let msf = median(rounds.iter().map(|r| r.ms_per_full_pass).collect());
-    let torch: Vec<&BenchRound> = rounds.iter().filter(|r| r.torch_ms_per_step.is_some()).collect();
-    let torch_median = |f: fn(&BenchRound) -> Option<f64>| (!torch.is_empty()).then(|| median(torch.iter().filter_map(|r| f(r)).collect()));
     Ok(LearnerBench {
         preset: preset.to_string(),
         threads: tr.threads(),
@@ -102,8 +100,8 @@ pub fn bench(preset: &str, obs_dim: usize, act_dim: usize, threads: usize, repea
         ms_per_full_pass: msf,
         full_pass_gflops: full_flops / msf / 1e6,
         gflop_per_step: em_flops / 1e9,
-        torch_ms_per_step: torch_median(|r| r.torch_ms_per_step),
-        torch_ms_per_full_pass: torch_median(|r| r.torch_ms_per_full_pass),
+        torch_ms_per_step: median_of_present(rounds.iter().map(|r| r.torch_ms_per_step)),
+        torch_ms_per_full_pass: median_of_present(rounds.iter().map(|r| r.torch_ms_per_full_pass)),
         ratio_step: paired_ratio(rounds.iter().map(|r| (r.ms_per_step, r.torch_ms_per_step))),
         ratio_full_pass: paired_ratio(rounds.iter().map(|r| (r.ms_per_full_pass, r.torch_ms_per_full_pass))),
         rounds,

@@ -22,7 +22,7 @@ pub struct Agent {
 
 impl Agent {
     pub fn new(ck: Checkpoint, threads: usize) -> Result<Self> {
-        let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
+        let threads = salt_shared::threads_or_all_cores(threads);
         let model = SaltModel::new(&ck.config.model);
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
         let packed = packed_matrices(&model.layout, &ck.params);

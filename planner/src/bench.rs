@@ -8,7 +8,7 @@
 use crate::cem::{optimise, CemConfig, CemWorkspace};
 use crate::rollout::SaltObjective;
 use anyhow::Result;
-use salt_shared::bench_stats::{median, paired_ratio};
+use salt_shared::bench_stats::{median, median_of_present, paired_ratio};
 use salt_shared::nn::testdata::randn;
 use salt_shared::salt::{SaltConfig, SaltModel};
 use serde::Serialize;
@@ -39,7 +39,7 @@ pub fn bench(preset: &str, threads: usize, iterations: usize, rounds: usize, mut
     cfg.model.act_dim = 8;
     let model = SaltModel::new(&cfg.model);
     let params = model.layout.init(0);
-    let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
+    let threads = salt_shared::threads_or_all_cores(threads);
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
     let cem = CemConfig { iterations, ..CemConfig::default() };
     let s0 = randn(cfg.model.state_dim, 1, 1.0);
@@ -58,7 +58,6 @@ pub fn bench(preset: &str, threads: usize, iterations: usize, rounds: usize, mut
         timed.push((ours, after_round()));
     }
     let ms_iter = median(timed.iter().map(|r| r.0).collect());
-    let torch: Vec<f64> = timed.iter().filter_map(|r| r.1).collect();
     Ok(PlannerBench {
         preset: preset.into(),
         threads,
@@ -68,7 +67,7 @@ pub fn bench(preset: &str, threads: usize, iterations: usize, rounds: usize, mut
         ms_per_iteration: ms_iter,
         ms_per_decision: ms_iter * iterations as f64,
         gflops: flops / ms_iter / 1e6,
-        torch_ms_per_iteration: (!torch.is_empty()).then(|| median(torch)),
+        torch_ms_per_iteration: median_of_present(timed.iter().map(|r| r.1)),
         ratio: paired_ratio(timed.iter().copied()),
         rounds: timed,
     })

@@ -11,11 +11,17 @@ pub fn median(mut v: Vec<f64>) -> f64 {
     }
 }
 
+/// The median of the values that are present; None if none is (the other side of a benchmark
+/// was never timed).
+pub fn median_of_present(values: impl IntoIterator<Item = Option<f64>>) -> Option<f64> {
+    let v: Vec<f64> = values.into_iter().flatten().collect();
+    (!v.is_empty()).then(|| median(v))
+}
+
 /// The median of the per-round ratios `ours / theirs` over the rounds where the other side was
 /// timed, so both sides of each ratio saw the same state of the machine; None without any.
 pub fn paired_ratio(rounds: impl IntoIterator<Item = (f64, Option<f64>)>) -> Option<f64> {
-    let r: Vec<f64> = rounds.into_iter().filter_map(|(ours, theirs)| theirs.map(|t| ours / t)).collect();
-    (!r.is_empty()).then(|| median(r))
+    median_of_present(rounds.into_iter().map(|(ours, theirs)| theirs.map(|t| ours / t)))
 }
 
 #[cfg(test)]
@@ -32,5 +38,7 @@ mod tests {
         let rounds = [(4.0, Some(10.0)), (6.0, Some(10.0)), (8.0, Some(10.0)), (5.0, None)];
         assert!((paired_ratio(rounds).unwrap() - 0.6).abs() < 1e-12);
         assert_eq!(paired_ratio([(1.0, None)]), None);
+        assert_eq!(median_of_present([Some(3.0), None, Some(1.0), Some(2.0)]), Some(2.0));
+        assert_eq!(median_of_present([None]), None);
     }
 }

@@ -9,3 +9,12 @@ pub mod run;
 pub mod salt;
 
 pub use dataset::{Dataset, Layout};
+
+/// A thread count from the command line or a config: 0 means all cores.
+pub fn threads_or_all_cores(threads: usize) -> usize {
+    if threads == 0 {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    } else {
+        threads
+    }
+}

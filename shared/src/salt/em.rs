@@ -46,7 +46,7 @@ pub struct Trainer {
 
 impl Trainer {
     pub fn new(model: SaltModel, params: Vec<f32>, threads: usize, seed: u64) -> Result<Self> {
-        let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
+        let threads = crate::threads_or_all_cores(threads);
         let n = model.num_params();
         assert_eq!(params.len(), n, "parameter buffer does not match the model layout");
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
