@@ -109,8 +109,13 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--serve", action="store_true")
+    ap.add_argument("--matmul", choices=["f32", "bf16"], default="f32",
+                    help="bf16: oneDNN rounds the inputs of fp32 matmuls to bf16 (AMX), sums in fp32")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
+    if a.matmul == "bf16":
+        torch.backends.mkldnn.matmul.fp32_precision = "bf16"
+        torch.backends.mkldnn.rnn.fp32_precision = "bf16"
     torch.manual_seed(0)
     h, s, z, layers, b = PRESETS[a.preset]
     m = Salt(h, s, z, layers)

@@ -4,6 +4,7 @@ use crate::plot;
 use anyhow::Result;
 use clap::Args;
 use salt_learner::{bench, train, TrainOptions};
+use salt_shared::nn::amx::MatmulPrecision;
 use salt_shared::salt::{SaltConfig, SkillEStep};
 use std::path::PathBuf;
 
@@ -83,6 +84,10 @@ pub struct LearnerBenchArgs {
     /// Also time the same model in PyTorch (bench/torch_salt.py) if python3 can import torch.
     #[arg(long, default_value = "python3")]
     pub python: String,
+    /// Precision of the matrix products' inputs, on both sides: f32, or bf16 with f32 sums (AMX
+    /// tiles here; PyTorch's `mkldnn` fp32_precision "bf16").
+    #[arg(long, default_value = "f32")]
+    pub matmul: MatmulPrecision,
     #[arg(long)]
     pub json: bool,
 }
@@ -123,19 +128,19 @@ pub fn train_cmd(a: TrainArgs) -> Result<()> {
 
 pub fn bench_learner(a: LearnerBenchArgs) -> Result<()> {
     let threads = salt_shared::threads_or_all_cores(a.threads);
-    let args = ["--preset".to_string(), a.preset.clone(), "--threads".into(), threads.to_string()];
+    let args = ["--preset".to_string(), a.preset.clone(), "--threads".into(), threads.to_string(), "--matmul".into(), a.matmul.to_string()];
     let mut torch = crate::paired::PairedScript::start(&a.python, "bench/torch_salt.py", &args);
     if torch.is_none() && !a.json {
         eprintln!("(PyTorch comparison skipped: {} bench/torch_salt.py did not start; is torch installed?)", a.python);
     }
-    let r = bench::bench(&a.preset, 29, 8, threads, a.repeats, || {
+    let r = bench::bench(&a.preset, 29, 8, threads, a.repeats, a.matmul, || {
         let v = torch.as_mut()?.round()?;
         Some((v["ms_per_step"].as_f64()?, v["ms_per_full_pass"].as_f64()?))
     })?;
     if a.json {
         println!("{}", serde_json::to_string(&r)?);
     } else {
-        println!("preset {} ({} parameters), B={} windows of T={}, {} threads", r.preset, r.params, r.batch, r.window, r.threads);
+        println!("preset {} ({} parameters), B={} windows of T={}, {} threads, {} matmuls", r.preset, r.params, r.batch, r.window, r.threads, r.matmul);
         println!("  EM step (M + E pass):    {:8.1} ms  {:6.1} GFLOP/s  ({:.1} GFLOP)", r.ms_per_step, r.gflops, r.gflop_per_step);
         println!("  joint fwd+bwd+Adam pass: {:8.1} ms  {:6.1} GFLOP/s", r.ms_per_full_pass, r.full_pass_gflops);
         match (r.torch_ms_per_step, r.torch_ms_per_full_pass, r.ratio_step, r.ratio_full_pass) {

@@ -5,6 +5,7 @@
 
 use anyhow::Result;
 use salt_shared::bench_stats::{median, median_of_present, paired_ratio};
+use salt_shared::nn::amx::{set_matmul_precision, MatmulPrecision};
 use salt_shared::nn::testdata::randn;
 use salt_shared::salt::{Batch, SaltConfig, SaltModel, Trainer};
 use serde::Serialize;
@@ -14,6 +15,8 @@ use std::time::Instant;
 pub struct LearnerBench {
     pub preset: String,
     pub threads: usize,
+    /// Precision of the matrix products' inputs (f32, or bf16 with f32 sums).
+    pub matmul: MatmulPrecision,
     pub batch: usize,
     pub window: usize,
     pub params: usize,
@@ -59,7 +62,9 @@ pub fn synthetic_batch(cfg: &SaltConfig, seed: u64) -> Batch {
 }
 
 /// `after_round` times the other side's EM step and joint pass (ms) after each of our rounds.
-pub fn bench(preset: &str, obs_dim: usize, act_dim: usize, threads: usize, repeats: usize, mut after_round: impl FnMut() -> Option<(f64, f64)>) -> Result<LearnerBench> {
+#[allow(clippy::too_many_arguments)]
+pub fn bench(preset: &str, obs_dim: usize, act_dim: usize, threads: usize, repeats: usize, matmul: MatmulPrecision, mut after_round: impl FnMut() -> Option<(f64, f64)>) -> Result<LearnerBench> {
+    set_matmul_precision(matmul).map_err(anyhow::Error::msg)?;
     let mut cfg = SaltConfig::resolve(preset)?;
     cfg.model.obs_dim = obs_dim;
     cfg.model.act_dim = act_dim;
@@ -92,6 +97,7 @@ pub fn bench(preset: &str, obs_dim: usize, act_dim: usize, threads: usize, repea
     Ok(LearnerBench {
         preset: preset.to_string(),
         threads: tr.threads(),
+        matmul,
         batch: b,
         window: cfg.model.window(),
         params: n,

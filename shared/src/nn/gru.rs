@@ -8,6 +8,7 @@
 //! r = σ(x W_ir + b_ir + h W_hr + b_hr);  z = σ(x W_iz + b_iz + h W_hz + b_hz)
 //! n = tanh(x W_in + b_in + r ⊙ (h W_hn + b_hn));  h' = (1 - z) ⊙ n + z ⊙ h
 
+use super::amx::{self, PackedB};
 use super::kernels::{gru_step_backward, gru_step_forward, StepBackward, StepForward};
 use super::ops::{add_colsum, ensure, sgemm};
 use super::packed::{matmul_add, matmul_bias, pack, pack_transposed};
@@ -43,6 +44,9 @@ pub struct GruLayerCache {
     /// W_hh packed for the per-step products: as W_hh^T (forward) and as W_hh (backward).
     w_hh_fwd: Vec<f32>,
     w_hh_bwd: Vec<f32>,
+    /// The same two in bf16 tiles, when training-time products run in bf16 (`amx`).
+    w_hh_fwd_bf16: PackedB,
+    w_hh_bwd_bf16: PackedB,
     dxp: Vec<f32>,
     dhp: Vec<f32>,
     dh: Vec<f32>,
@@ -72,24 +76,32 @@ impl GruLayer {
     pub fn forward(&self, p: &[f32], x: &[f32], steps: usize, batch: usize, h0: Option<&[f32]>, c: &mut GruLayerCache) {
         // The recurrent product runs with few rows (the batch) once per step: W_hh is packed
         // once here.
-        let mut w_hh = std::mem::take(&mut c.w_hh_fwd);
-        ensure(&mut w_hh, 3 * self.hid * self.hid);
-        pack_transposed(&p[self.w_hh.clone()], 3 * self.hid, self.hid, &mut w_hh);
-        self.run(p, None, &w_hh, x, steps, batch, h0, c);
-        c.w_hh_fwd = w_hh;
+        let w_hh = &p[self.w_hh.clone()];
+        if amx::enabled() {
+            let mut packed = std::mem::take(&mut c.w_hh_fwd_bf16);
+            packed.pack(self.hid, 3 * self.hid, w_hh, true);
+            self.run(p, None, StepWeights::Bf16(&packed), x, steps, batch, h0, c);
+            c.w_hh_fwd_bf16 = packed;
+        } else {
+            let mut packed = std::mem::take(&mut c.w_hh_fwd);
+            ensure(&mut packed, 3 * self.hid * self.hid);
+            pack_transposed(w_hh, 3 * self.hid, self.hid, &mut packed);
+            self.run(p, None, StepWeights::F32(&packed), x, steps, batch, h0, c);
+            c.w_hh_fwd = packed;
+        }
     }
 
     /// `forward` on weights packed once per weight version (`params::packed_matrices`), for
     /// inference with few rows such as the per-step state filter: nothing is packed per call.
     #[allow(clippy::too_many_arguments)]
     pub fn infer(&self, p: &[f32], packed: &[f32], x: &[f32], steps: usize, batch: usize, h0: Option<&[f32]>, c: &mut GruLayerCache) {
-        self.run(p, Some(&packed[self.w_ih.clone()]), &packed[self.w_hh.clone()], x, steps, batch, h0, c);
+        self.run(p, Some(&packed[self.w_ih.clone()]), StepWeights::F32(&packed[self.w_hh.clone()]), x, steps, batch, h0, c);
     }
 
     /// The forward recursion; `w_ih_packed`: W_ih packed for the few-row kernel (else the input
-    /// projection is one large GEMM on W_ih), `w_hh_packed`: W_hh packed likewise.
+    /// projection is one large GEMM on W_ih), `w_hh`: W_hh^T packed for the per-step product.
     #[allow(clippy::too_many_arguments)]
-    fn run(&self, p: &[f32], w_ih_packed: Option<&[f32]>, w_hh_packed: &[f32], x: &[f32], steps: usize, batch: usize, h0: Option<&[f32]>, c: &mut GruLayerCache) {
+    fn run(&self, p: &[f32], w_ih_packed: Option<&[f32]>, w_hh: StepWeights, x: &[f32], steps: usize, batch: usize, h0: Option<&[f32]>, c: &mut GruLayerCache) {
         let (h, rows) = (self.hid, steps * batch);
         c.steps = steps;
         c.batch = batch;
@@ -119,7 +131,7 @@ impl GruLayer {
             let cur = t * batch * h..(t + 1) * batch * h;
             let prev_t = (s > 0).then(|| self.time(s - 1, steps));
             let (out_t, prev) = step_rows(&mut c.out, &c.h0, cur.clone(), prev_t, batch * h);
-            matmul_bias(batch, h, 3 * h, prev, h, w_hh_packed, b_hh, false, &mut c.hp, 3 * h);
+            w_hh.matmul(batch, h, 3 * h, prev, Some(b_hh), &mut c.hp);
             gru_step_forward(StepForward {
                 hid: h,
                 xp: &c.xp[t * batch * 3 * h..(t + 1) * batch * 3 * h],
@@ -144,8 +156,14 @@ impl GruLayer {
         ensure(&mut c.dhp, rows * 3 * h);
         ensure(&mut c.dh, batch * h);
         c.dh.fill(0.0);
-        ensure(&mut c.w_hh_bwd, 3 * h * h);
-        pack(&p[self.w_hh.clone()], 3 * h, h, &mut c.w_hh_bwd);
+        let w_hh = &p[self.w_hh.clone()];
+        let bf16 = amx::enabled();
+        if bf16 {
+            c.w_hh_bwd_bf16.pack(3 * h, h, w_hh, false);
+        } else {
+            ensure(&mut c.w_hh_bwd, 3 * h * h);
+            pack(w_hh, 3 * h, h, &mut c.w_hh_bwd);
+        }
         for s in (0..steps).rev() {
             let t = self.time(s, steps);
             let cur = t * batch * h..(t + 1) * batch * h;
@@ -169,7 +187,8 @@ impl GruLayer {
                 dxp: &mut c.dxp[gates.clone()],
                 dhp: &mut c.dhp[gates.clone()],
             });
-            matmul_add(batch, 3 * h, h, &c.dhp[gates], 3 * h, &c.w_hh_bwd, &mut c.dh, h);
+            let w = if bf16 { StepWeights::Bf16(&c.w_hh_bwd_bf16) } else { StepWeights::F32(&c.w_hh_bwd) };
+            w.matmul(batch, 3 * h, h, &c.dhp[gates], None, &mut c.dh);
         }
         // dW_hh = sum_t dhp_t^T h_{t-1}: the previous states of all steps but the first are rows
         // of `out` shifted by one step, so this is one GEMM (plus the h0 term).
@@ -184,6 +203,24 @@ impl GruLayer {
         add_colsum(&c.dxp, rows, 3 * h, &mut g[self.b_ih.clone()]);
         if let Some((dx, accumulate)) = dx {
             sgemm(rows, self.inp, 3 * h, 1.0, &c.dxp, false, &p[self.w_ih.clone()], false, if accumulate { 1.0 } else { 0.0 }, dx);
+        }
+    }
+}
+
+/// The recurrent weights as packed for the per-step product: f32 panels (`packed`) or bf16 tiles.
+#[derive(Clone, Copy)]
+enum StepWeights<'a> {
+    F32(&'a [f32]),
+    Bf16(&'a PackedB),
+}
+
+impl StepWeights<'_> {
+    /// `y = x B + bias` (`Some`) or `y += x B` for `rows` contiguous rows (`x`: rows x k).
+    fn matmul(self, rows: usize, k: usize, n: usize, x: &[f32], bias: Option<&[f32]>, y: &mut [f32]) {
+        match (self, bias) {
+            (StepWeights::F32(w), Some(b)) => matmul_bias(rows, k, n, x, k, w, b, false, y, n),
+            (StepWeights::F32(w), None) => matmul_add(rows, k, n, x, k, w, y, n),
+            (StepWeights::Bf16(w), bias) => amx::matmul_rows(rows, x, k, w, bias, y, n),
         }
     }
 }

@@ -2,6 +2,7 @@
 //! one flat buffer, activations in reusable caches, big GEMMs for the GRU time loops.
 
 pub mod adam;
+pub mod amx;
 pub mod dist;
 pub mod gru;
 pub mod kernels;

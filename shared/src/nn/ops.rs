@@ -15,6 +15,9 @@ pub fn sgemm(m: usize, n: usize, k: usize, alpha: f32, a: &[f32], a_t: bool, b: 
         c[..m * n].iter_mut().for_each(|x| *x *= beta);
         return;
     }
+    if super::amx::enabled() {
+        return super::amx::gemm(m, n, k, alpha, a, a_t, b, b_t, beta, c);
+    }
     // SAFETY: the asserted buffer sizes cover every element addressed by these strides.
     unsafe {
         gemm::gemm(
