@@ -54,6 +54,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         skill_e_step: None,
         lr_final_scale: None,
         policy_hidden: None,
+        matmul: None,
     })?;
     // What the trained model knows, on its validation episodes (explains the success rates).
     cli_inspect::inspect_cmd(cli_inspect::InspectArgs { checkpoint: run.join("checkpoint.safetensors"), dataset: data.clone(), env: None, replay_windows: 64, windows: 512, json: false })?;

@@ -44,6 +44,10 @@ pub struct TrainArgs {
     /// Width of the low-level policy's hidden layers (default: the model's `hidden`).
     #[arg(long)]
     pub policy_hidden: Option<usize>,
+    /// Precision of the matrix products' inputs (overrides `[train] matmul`): f32, or bf16
+    /// with f32 sums on AMX tiles.
+    #[arg(long)]
+    pub matmul: Option<MatmulPrecision>,
 }
 
 #[derive(Args)]
@@ -117,6 +121,9 @@ pub fn train_cmd(a: TrainArgs) -> Result<()> {
     }
     if let Some(w) = a.policy_hidden {
         config.model.policy_hidden = Some(w);
+    }
+    if let Some(m) = a.matmul {
+        config.train.matmul = m;
     }
     let opts = TrainOptions { config, dataset: a.dataset, out_dir: a.out.clone(), resume: a.resume, val_batches: a.val_batches, progress: true };
     let s = train(&opts)?;

@@ -1,9 +1,10 @@
 //! Offline training: windows from the dataset, EM steps, per-epoch validation, metrics to
 //! JSONL/CSV, checkpoints every epoch, resume, and a NaN/inf guard that stops cleanly.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
+use salt_shared::nn::amx::set_matmul_precision;
 use salt_shared::salt::checkpoint::TrainState;
 use salt_shared::salt::{Checkpoint, ElboTerms, Normalizer, SaltConfig, SaltModel, Trainer, Windows};
 use salt_shared::Dataset;
@@ -76,6 +77,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         None => None,
     };
     let tc = config.train.clone();
+    set_matmul_precision(tc.matmul).map_err(|e| anyhow!("[train] matmul = \"{}\": {e}", tc.matmul))?;
     let windows = Windows::cut(&ds, &config.model, tc.window_stride, tc.val_fraction, tc.seed, &src)?;
     let norm = match &resumed {
         Some(ck) => ck.norm.clone(),

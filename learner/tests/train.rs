@@ -4,29 +4,10 @@
 use salt_learner::{train, TrainOptions};
 use salt_shared::salt::{Checkpoint, SaltConfig, SaltModel, Trainer, Windows};
 use salt_shared::Dataset;
-use salt_sim::collect::{generate, DatasetKind, GenerateOptions};
-use salt_sim::{EnvConfig, EnvModel};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-fn dataset(env: &str, episodes: usize, steps: usize, dir: &Path) -> PathBuf {
-    let mut cfg = EnvConfig::preset(env).unwrap();
-    cfg.max_episode_steps = steps;
-    let model = EnvModel::new(cfg).unwrap();
-    let opts = GenerateOptions { kind: DatasetKind::Diverse, episodes, workers: 2, seed: 1, action_noise: 0.1 };
-    let (ds, _) = generate(&model, &opts, |_| {}).unwrap();
-    let path = dir.join(format!("{env}.hdf5"));
-    ds.write_d4rl(&path).unwrap();
-    path
-}
-
-fn tiny(epochs: usize, steps: usize) -> SaltConfig {
-    let mut c = SaltConfig::preset("tiny").unwrap();
-    c.train.epochs = epochs;
-    c.train.steps_per_epoch = steps;
-    c.train.batch_size = 16;
-    c.train.threads = 2;
-    c
-}
+mod common;
+use common::{dataset, tiny};
 
 /// Validation policy log-likelihood and action MSE of a parameter vector on held-out windows.
 fn policy_fit(ck: &Checkpoint, params: &[f32], data: &Path) -> (f64, f64) {

@@ -1,6 +1,11 @@
+//! GFLOP/s of `ops::sgemm` at the model's shapes on one thread; `-- bf16` runs them on AMX tiles.
+use salt_shared::nn::amx::{set_matmul_precision, MatmulPrecision};
 use salt_shared::nn::ops::sgemm;
 use std::time::Instant;
 fn main() {
+    if std::env::args().any(|a| a == "bf16") {
+        set_matmul_precision(MatmulPrecision::Bf16).expect("bf16 products");
+    }
     for &(m, n, k, at, bt, label) in &[
         (50usize, 768usize, 256usize, false, true, "recurrent fwd B=50"),
         (50, 768, 256, false, false, "recurrent fwd B=50 pre-transposed"),
@@ -13,6 +18,8 @@ fn main() {
         (768, 256, 2000, true, false, "dW_hh 3h x h, K=2000"),
         (768, 512, 2000, true, false, "dW_ih 3h x 2h, K=2000"),
         (2000, 512, 768, false, false, "dX 2000x512 from 768"),
+        (2000, 256, 768, false, false, "dX 2000x256 from 768"),
+        (768, 256, 2000, true, false, "dW_ih 3h x h, K=2000"),
     ] {
         let a = vec![0.5f32; m * k];
         let b = vec![0.25f32; k * n];

@@ -9,12 +9,17 @@
 //! whole process. Inference on pre-packed weights (planner, filter) always runs in f32.
 //!
 //! Layouts (`op(A)`: m x k, `op(B)`: k x n):
-//! - A is rounded into row-major bf16 with k padded to a multiple of 32 and m to a multiple of
-//!   32 (zero rows), so that a 16 x 32 tile is one strided load.
+//! - A is rounded into bf16 tiles of 16 rows x 32 values of k (1 KiB each, rows 64 bytes apart),
+//!   m padded to a multiple of 32 and k to a multiple of 32 (zeros); the tiles of one band of 16
+//!   rows follow each other along k. Contiguous tiles keep the loads free of the cache-set
+//!   conflicts that rows a power of two apart cause.
 //! - B is rounded into panels of 16 columns; panel `j` holds `kp / 2` rows of 16 (k, k+1) pairs
 //!   ("VNNI" layout), 64 bytes per row, panels one after another.
-//! - The kernel keeps a 32 x 32 block of C in four tiles and multiplies 32 values of k at a time.
+//! - The kernel keeps a 32 x 32 block of C in four tiles and multiplies 32 values of k at a time;
+//!   it runs over 64 x 64 groups of C, so that each band of A and each panel pair of B is read
+//!   twice in a row. Full blocks of a plain product load and store C in place.
 
+use std::ops::Range;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Precision of the inputs of training-time matrix products.
@@ -95,9 +100,15 @@ pub fn from_bf16(x: u16) -> f32 {
 
 const TILE_K: usize = 32;
 const BLOCK: usize = 32;
-/// Values of k per pass over C: keeps a 32-row block of A (32 KiB) in L1 and the matching rows
-/// of B in L2.
-const K_CHUNK: usize = 512;
+/// Rows and columns of C per group of 2 x 2 kernel blocks (each band of A and panel pair of B
+/// is read twice in a row).
+const GROUP: usize = 64;
+/// Values of k per pass over C when B is too large for L2 (weight gradients, k = batch x time):
+/// the rows of B of one pass stay in L2 (1024 measured 5% faster than 256 or 512 on the model's
+/// weight-gradient shapes, `examples/gemm_shapes.rs`).
+const K_CHUNK: usize = 1024;
+/// Packed B up to this size (weights) is used whole in one pass over C.
+const B_IN_L2: usize = 1 << 20;
 
 fn round_up(x: usize, to: usize) -> usize {
     x.div_ceil(to) * to
@@ -118,11 +129,22 @@ pub struct PackedB {
 impl PackedB {
     /// Pack `op(b)` (`k x n`; `b_t`: `b` is stored `n x k`).
     pub fn pack(&mut self, k: usize, n: usize, b: &[f32], b_t: bool) {
+        SCRATCH.with(|s| self.pack_with(k, n, b, b_t, &mut s.borrow_mut().row));
+    }
+
+    fn pack_with(&mut self, k: usize, n: usize, b: &[f32], b_t: bool, row: &mut Vec<u32>) {
         self.k = k;
         self.n = n;
         self.kp = round_up(k.max(1), TILE_K);
         self.np = round_up(n.max(1), BLOCK);
-        pack_b(k, n, b, b_t, self.kp, self.np, &mut self.data);
+        ensure_len(&mut self.data, self.kp * self.np / 2);
+        ensure_len(row, self.kp / 2);
+        // SAFETY: AMX CPUs have AVX-512 (checked with the tile permission).
+        unsafe { pack_b(k, n, b, b_t, self.kp, self.np, &mut self.data, row) }
+    }
+
+    fn bytes(&self) -> usize {
+        self.kp * self.np * 2
     }
 }
 
@@ -132,6 +154,12 @@ fn pairs(lo: &[f32], hi: &[f32], out: &mut [u32]) {
     for ((o, &l), &h) in out.iter_mut().zip(lo).zip(hi) {
         *o = to_bf16(l) as u32 | (to_bf16(h) as u32) << 16;
     }
+}
+
+/// A pair whose second value lies in the k padding.
+#[inline(always)]
+fn singles(lo: &[f32], out: &mut [u32]) {
+    out.iter_mut().zip(lo).for_each(|(o, &l)| *o = to_bf16(l) as u32);
 }
 
 #[inline(always)]
@@ -152,36 +180,46 @@ fn as_bf16(buf: &mut [u32]) -> &mut [u16] {
     unsafe { std::slice::from_raw_parts_mut(buf.as_mut_ptr() as *mut u16, buf.len() * 2) }
 }
 
-/// Row-major A: `op(a)` rounded into `mp x kp` bf16 (rows `lda` apart in `a`); the k padding is
-/// zero (the padded rows of m only reach rows of the result that are dropped).
-fn pack_a(m: usize, k: usize, a: &[f32], lda: usize, a_t: bool, mp: usize, kp: usize, dst: &mut Vec<u32>) {
-    ensure_len(dst, mp * kp / 2);
-    // SAFETY: AMX CPUs have AVX-512 (checked with the tile permission).
-    unsafe { pack_a_avx512(m, k, a, lda, a_t, kp, dst) }
-}
-
+/// Row-major A: `op(a)` (`m x k`, rows `lda` apart in `a`) rounded into `mp x kp` bf16 in `dst`
+/// (`mp * kp / 2` pairs). The k padding is zero; the padded rows of m only reach rows of the
+/// result that are dropped. `block`: scratch for the transposing pack.
 #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,avx2,fma"))]
-unsafe fn pack_a_avx512(m: usize, k: usize, a: &[f32], lda: usize, a_t: bool, kp: usize, dst: &mut [u32]) {
+#[allow(clippy::too_many_arguments)]
+unsafe fn pack_a(m: usize, k: usize, a: &[f32], lda: usize, a_t: bool, kp: usize, dst: &mut [u32], block: &mut Vec<u32>) {
+    let tiles_k = kp / TILE_K;
+    // Offset (in pairs) of row i's 16 pairs in k-tile `kt`.
+    let at = |i: usize, kt: usize| (((i / 16) * tiles_k + kt) * 16 + i % 16) * 16;
     if !a_t {
-        for (i, row) in as_bf16(dst).chunks_exact_mut(kp).take(m).enumerate() {
-            round_row(&a[i * lda..i * lda + k], &mut row[..k]);
-            row[k..].fill(0);
+        let half = as_bf16(dst);
+        for i in 0..m {
+            let src = &a[i * lda..i * lda + k];
+            // kp < k + 32, so every k-tile starts inside the row; only the last one is padded.
+            for (kt, chunk) in src.chunks(TILE_K).enumerate() {
+                let o = 2 * at(i, kt);
+                let row = &mut half[o..o + TILE_K];
+                round_row(chunk, &mut row[..chunk.len()]);
+                row[chunk.len()..].fill(0);
+            }
         }
         return;
     }
     // `a` is stored k x m: rows 2r and 2r + 1 give the pairs of all m rows of A at once
     // (vectorised), which then scatter to their rows, 16 pairs (one tile width) at a time.
-    let (kh, zeros) = (kp / 2, vec![0.0f32; m]);
-    let mut block = vec![0u32; 16 * m];
+    let kh = kp / 2;
+    ensure_len(block, 16 * m);
+    debug_assert_eq!(kh % 16, 0);
     for r0 in (0..kh).step_by(16) {
         for rr in 0..16 {
-            let p = 2 * (r0 + rr);
-            let lo = if p < k { &a[p * lda..p * lda + m] } else { &zeros[..] };
-            let hi = if p + 1 < k { &a[(p + 1) * lda..(p + 1) * lda + m] } else { &zeros[..] };
-            pairs(lo, hi, &mut block[rr * m..(rr + 1) * m]);
+            let (p, out) = (2 * (r0 + rr), &mut block[rr * m..(rr + 1) * m]);
+            match (p < k, p + 1 < k) {
+                (true, true) => pairs(&a[p * lda..p * lda + m], &a[(p + 1) * lda..(p + 1) * lda + m], out),
+                (true, false) => singles(&a[p * lda..p * lda + m], out),
+                _ => out.fill(0),
+            }
         }
         for i in 0..m {
-            let row = &mut dst[i * kh + r0..i * kh + r0 + 16];
+            let o = at(i, r0 / 16);
+            let row = &mut dst[o..o + 16];
             for (rr, d) in row.iter_mut().enumerate() {
                 *d = block[rr * m + i];
             }
@@ -189,23 +227,18 @@ unsafe fn pack_a_avx512(m: usize, k: usize, a: &[f32], lda: usize, a_t: bool, kp
     }
 }
 
-/// VNNI panels of `op(b)` (see the module comment), zero-padded to `kp x np`.
-fn pack_b(k: usize, n: usize, b: &[f32], b_t: bool, kp: usize, np: usize, dst: &mut Vec<u32>) {
-    ensure_len(dst, kp * np / 2);
-    // SAFETY: as for `pack_a`.
-    unsafe { pack_b_avx512(k, n, b, b_t, kp, np, dst) }
-}
-
+/// VNNI panels of `op(b)` (see the module comment), zero-padded to `kp x np`; `row`: scratch of
+/// `kp / 2` pairs.
 #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,avx2,fma"))]
-unsafe fn pack_b_avx512(k: usize, n: usize, b: &[f32], b_t: bool, kp: usize, np: usize, dst: &mut [u32]) {
+#[allow(clippy::too_many_arguments)]
+unsafe fn pack_b(k: usize, n: usize, b: &[f32], b_t: bool, kp: usize, np: usize, dst: &mut [u32], row: &mut [u32]) {
     let kh = kp / 2;
-    let panel = kh * 16; // u32 pairs per panel of 16 columns
+    let panel = kh * 16; // pairs per panel of 16 columns
     let dst = &mut dst[..kp * np / 2];
     if !b_t {
         // Stored k x n: rows 2r and 2r + 1 interleave into pair row r of every panel.
-        let zeros = [0.0f32; 16];
         for r in 0..kh {
-            let (p, q) = (2 * r, 2 * r + 1);
+            let p = 2 * r;
             for j in 0..np / 16 {
                 let (c0, c1) = (16 * j, (16 * j + 16).min(n));
                 let out = &mut dst[j * panel + r * 16..j * panel + r * 16 + 16];
@@ -213,26 +246,79 @@ unsafe fn pack_b_avx512(k: usize, n: usize, b: &[f32], b_t: bool, kp: usize, np:
                     out.fill(0);
                     continue;
                 }
-                let lo = &b[p * n + c0..p * n + c1];
-                let hi = if q < k { &b[q * n + c0..q * n + c1] } else { &zeros[..c1 - c0] };
-                pairs(lo, hi, &mut out[..c1 - c0]);
-                out[c1 - c0..].fill(0);
+                let w = c1 - c0;
+                if p + 1 < k {
+                    pairs(&b[p * n + c0..p * n + c1], &b[(p + 1) * n + c0..(p + 1) * n + c1], &mut out[..w]);
+                } else {
+                    singles(&b[p * n + c0..p * n + c1], &mut out[..w]);
+                }
+                out[w..].fill(0);
             }
         }
         return;
     }
     // Stored n x k: row q of `b` is column q of op(b), its (k, k + 1) pairs already adjacent:
     // round it, then scatter its pairs down the column of its panel.
-    dst.fill(0);
-    let mut row = vec![0u32; kh];
+    if n % 16 != 0 {
+        dst[(n / 16) * panel..].fill(0);
+    }
     for q in 0..n {
-        let half = as_bf16(&mut row);
+        let half = as_bf16(&mut row[..kh]);
         round_row(&b[q * k..q * k + k], &mut half[..k]);
         half[k..].fill(0);
         let (j, c) = (q / 16, q % 16);
         let col = &mut dst[j * panel..(j + 1) * panel];
-        for (r, &v) in row.iter().enumerate() {
+        for (r, &v) in row[..kh].iter().enumerate() {
             col[r * 16 + c] = v;
+        }
+    }
+}
+
+/// How a finished block of the f32 result lands in the caller's matrix.
+#[derive(Clone, Copy)]
+enum Finish<'a> {
+    /// `c = alpha * acc + beta * c`, `transposed`: the block holds rows of C^T.
+    Scale { alpha: f32, beta: f32, transposed: bool },
+    /// `y = acc + bias`.
+    Bias(&'a [f32]),
+    /// `y += acc`.
+    Add,
+}
+
+/// Write the part `rows x cols` of the result, held in `acc` (`lda` apart, indexed like the
+/// result), into `c` (`ldc` apart; for `transposed`, result row `i` is column `i` of `c`).
+#[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,avx2,fma"))]
+unsafe fn finish(f: Finish, acc: &[f32], lda: usize, rows: Range<usize>, cols: Range<usize>, c: &mut [f32], ldc: usize) {
+    if cols.is_empty() {
+        return;
+    }
+    if let Finish::Scale { alpha, beta, transposed: true } = f {
+        // Column writes in 16 x 16 blocks, so that each line of `c` is written whole.
+        for i0 in rows.clone().step_by(16) {
+            let i1 = (i0 + 16).min(rows.end);
+            for j in cols.clone() {
+                let dst = &mut c[j * ldc + i0..j * ldc + i1];
+                for (d, i) in dst.iter_mut().zip(i0..i1) {
+                    let v = alpha * acc[i * lda + j];
+                    *d = if beta == 0.0 { v } else { v + beta * *d };
+                }
+            }
+        }
+        return;
+    }
+    for i in rows {
+        let src = &acc[i * lda + cols.start..i * lda + cols.end];
+        let dst = &mut c[i * ldc + cols.start..i * ldc + cols.end];
+        match f {
+            Finish::Scale { alpha, beta, .. } => {
+                if beta == 0.0 {
+                    dst.iter_mut().zip(src).for_each(|(d, &v)| *d = alpha * v);
+                } else {
+                    dst.iter_mut().zip(src).for_each(|(d, &v)| *d = alpha * v + beta * *d);
+                }
+            }
+            Finish::Bias(bias) => dst.iter_mut().zip(src).zip(&bias[cols.clone()]).for_each(|((d, &v), &b)| *d = v + b),
+            Finish::Add => dst.iter_mut().zip(src).for_each(|(d, &v)| *d += v),
         }
     }
 }
@@ -247,6 +333,52 @@ struct Scratch {
     a: Vec<u32>,
     b: PackedB,
     acc: Vec<f32>,
+    block: Vec<u32>,
+    row: Vec<u32>,
+}
+
+/// `result (m x b.n) = op(a) B`, finished into `c` by `f`: A packed here, B already packed.
+#[allow(clippy::too_many_arguments)]
+fn product(s: &mut Scratch, m: usize, a: &[f32], lda: usize, a_t: bool, b: &PackedB, f: Finish, c: &mut [f32], ldc: usize) {
+    let (k, n, kp, np) = (b.k, b.n, b.kp, b.np);
+    if m == 0 || n == 0 {
+        return;
+    }
+    let (rows, cols) = if matches!(f, Finish::Scale { transposed: true, .. }) { (n, m) } else { (m, n) };
+    assert!(c.len() >= (rows - 1) * ldc + cols && ldc >= cols, "bf16 product: result buffer too small");
+    let mp = round_up(m, BLOCK);
+    ensure_len(&mut s.a, mp * kp / 2);
+    // SAFETY: AMX CPUs have AVX-512 (checked with the tile permission).
+    unsafe { pack_a(m, k, a, lda, a_t, kp, &mut s.a, &mut s.block) };
+    // Full 32 x 32 blocks of a plain product go straight between the tiles and `c`; only the
+    // ragged edges (and scaled or transposed results) pass through `acc`.
+    let (direct, c_starts_sum, f) = match f {
+        Finish::Scale { alpha, beta, transposed: false } if alpha == 1.0 && (beta == 0.0 || beta == 1.0) => (true, beta == 1.0, f),
+        Finish::Add => (true, true, f),
+        Finish::Bias(bias) => {
+            for i in 0..m {
+                c[i * ldc..i * ldc + n].copy_from_slice(&bias[..n]);
+            }
+            (true, true, Finish::Add)
+        }
+        Finish::Scale { .. } => (false, false, f),
+    };
+    let full = direct.then(|| imp::Direct { c: c.as_mut_ptr(), ldc, rows: m / BLOCK * BLOCK, cols: n / BLOCK * BLOCK, starts_sum: c_starts_sum });
+    ensure_len(&mut s.acc, mp * np);
+    let chunk = if b.bytes() <= B_IN_L2 { kp } else { K_CHUNK };
+    for k0 in (0..kp).step_by(chunk) {
+        imp::product(&s.a, mp, kp, b, k0..(k0 + chunk).min(kp), &mut s.acc, full);
+    }
+    // SAFETY: as above.
+    unsafe {
+        match full {
+            Some(d) => {
+                finish(f, &s.acc, np, 0..d.rows, d.cols..n, c, ldc);
+                finish(f, &s.acc, np, d.rows..m, 0..n, c, ldc);
+            }
+            None => finish(f, &s.acc, np, 0..m, 0..n, c, ldc),
+        }
+    }
 }
 
 /// `c = alpha * op(a) * op(b) + beta * c`, the contract of `ops::sgemm`, in bf16 on AMX tiles.
@@ -257,65 +389,34 @@ pub fn gemm(m: usize, n: usize, k: usize, alpha: f32, a: &[f32], a_t: bool, b: &
     let swap = a_t && (b_t || n < m);
     SCRATCH.with(|s| {
         let s = &mut *s.borrow_mut();
-        let (mm, nn) = if swap { (n, m) } else { (m, n) };
-        let (mp, kp) = (round_up(mm, BLOCK), round_up(k, TILE_K));
+        let mut packed = std::mem::take(&mut s.b);
+        let f = Finish::Scale { alpha, beta, transposed: swap };
         if swap {
-            // op(B)^T is `b` with the opposite flag; rows of `b` are k (b_t) or n long.
-            pack_a(n, k, b, if b_t { k } else { n }, !b_t, mp, kp, &mut s.a);
-            s.b.pack(k, m, a, !a_t);
+            // op(B)^T is `b` with the opposite flag; op(A)^T likewise.
+            packed.pack_with(k, m, a, !a_t, &mut s.row);
+            product(s, n, b, if b_t { k } else { n }, !b_t, &packed, f, c, n);
         } else {
-            pack_a(m, k, a, if a_t { m } else { k }, a_t, mp, kp, &mut s.a);
-            s.b.pack(k, n, b, b_t);
+            packed.pack_with(k, n, b, b_t, &mut s.row);
+            product(s, m, a, if a_t { m } else { k }, a_t, &packed, f, c, n);
         }
-        let np = s.b.np;
-        ensure_len(&mut s.acc, mp * np);
-        imp::product(&s.a, mp, kp, &s.b, &mut s.acc);
-        let acc = &s.acc;
-        if swap {
-            for i in 0..m {
-                for j in 0..n {
-                    let v = alpha * acc[j * np + i];
-                    let d = &mut c[i * n + j];
-                    *d = if beta == 0.0 { v } else { v + beta * *d };
-                }
-            }
-        } else {
-            for i in 0..mm {
-                let (src, dst) = (&acc[i * np..i * np + nn], &mut c[i * nn..(i + 1) * nn]);
-                if beta == 0.0 {
-                    dst.iter_mut().zip(src).for_each(|(d, &v)| *d = alpha * v);
-                } else {
-                    dst.iter_mut().zip(src).for_each(|(d, &v)| *d = alpha * v + beta * *d);
-                }
-            }
-        }
+        s.b = packed;
     });
 }
 
 /// `y[r][..n] = x[r][..k] . B + bias` (`bias` given) or `+= x[r][..k] . B` for `rows` rows
 /// (`x` rows `ldx` apart, `y` rows `ldy` apart), B packed once by `PackedB::pack`.
-#[allow(clippy::too_many_arguments)]
 pub fn matmul_rows(rows: usize, x: &[f32], ldx: usize, b: &PackedB, bias: Option<&[f32]>, y: &mut [f32], ldy: usize) {
-    let (k, n, np) = (b.k, b.n, b.np);
-    SCRATCH.with(|s| {
-        let s = &mut *s.borrow_mut();
-        let mp = round_up(rows, BLOCK);
-        pack_a(rows, k, x, ldx, false, mp, b.kp, &mut s.a);
-        ensure_len(&mut s.acc, mp * np);
-        imp::product(&s.a, mp, b.kp, b, &mut s.acc);
-        for r in 0..rows {
-            let (src, dst) = (&s.acc[r * np..r * np + n], &mut y[r * ldy..r * ldy + n]);
-            match bias {
-                Some(bias) => dst.iter_mut().zip(src).zip(bias).for_each(|((d, &v), &b)| *d = v + b),
-                None => dst.iter_mut().zip(src).for_each(|(d, &v)| *d += v),
-            }
-        }
-    });
+    let f = match bias {
+        Some(bias) => Finish::Bias(bias),
+        None => Finish::Add,
+    };
+    SCRATCH.with(|s| product(&mut s.borrow_mut(), rows, x, ldx, false, b, f, y, ldy));
 }
 
 #[cfg(target_arch = "x86_64")]
 mod imp {
-    use super::{PackedB, BLOCK, K_CHUNK, TILE_K};
+    use super::{PackedB, BLOCK, GROUP, TILE_K};
+    use std::ops::Range;
     use std::arch::asm;
     use std::cell::Cell;
     use std::sync::OnceLock;
@@ -367,45 +468,62 @@ mod imp {
         unsafe { asm!("ldtilecfg [{0}]", in(reg) cfg.0.as_ptr(), options(nostack, readonly)) };
     }
 
-    /// `acc = A B` over all of k: `a` is `mp x kp` bf16 row-major (as pairs), `acc` is
-    /// `mp x b.np` f32 (its previous contents are ignored).
-    pub fn product(a: &[u32], mp: usize, kp: usize, b: &PackedB, acc: &mut [f32]) {
-        assert!(a.len() >= mp * kp / 2 && acc.len() >= mp * b.np && b.data.len() >= kp * b.np / 2 && kp == b.kp);
+    /// Where the full 32 x 32 blocks of the result go: `rows x cols` of `c` (`ldc` apart),
+    /// whose values start the sums if `starts_sum`.
+    #[derive(Clone, Copy)]
+    pub struct Direct {
+        pub c: *mut f32,
+        pub ldc: usize,
+        pub rows: usize,
+        pub cols: usize,
+        pub starts_sum: bool,
+    }
+
+    /// `acc (mp x b.np) = A B` over the values `ks` of k (`+=` unless `ks` starts at 0), except
+    /// the blocks that `direct` sends to the caller's matrix: `a` is `mp x kp` bf16 in tiles.
+    pub fn product(a: &[u32], mp: usize, kp: usize, b: &PackedB, ks: Range<usize>, acc: &mut [f32], direct: Option<Direct>) {
+        assert!(a.len() >= mp * kp / 2 && acc.len() >= mp * b.np && b.data.len() >= kp * b.np / 2 && kp == b.kp && ks.end <= kp);
         // Without the kernel's permission the first tile instruction would kill the process.
         if let Err(e) = request_permission() {
             panic!("bf16 product without AMX: {e}");
         }
         configure_thread();
-        let panel = kp * 8; // u32 pairs per panel of 16 columns
-        for k0 in (0..kp).step_by(K_CHUNK) {
-            let steps = ((kp - k0).min(K_CHUNK)) / TILE_K;
-            for m0 in (0..mp).step_by(BLOCK) {
-                for n0 in (0..b.np).step_by(BLOCK) {
-                    let j = n0 / 16;
-                    // SAFETY: every tile load reads 16 rows inside the packed buffers (their
-                    // sizes are asserted above) and every store writes inside `acc`.
-                    unsafe {
-                        block_32x32(
-                            a.as_ptr().add((m0 * kp + k0) / 2),
-                            kp * 2,
-                            b.data.as_ptr().add(j * panel + (k0 / 2) * 16),
-                            b.data.as_ptr().add((j + 1) * panel + (k0 / 2) * 16),
-                            steps,
-                            acc.as_mut_ptr().add(m0 * b.np + n0),
-                            b.np * 4,
-                            k0 == 0,
-                        )
-                    };
+        let panel = kp * 8; // pairs per panel of 16 columns (and per band of 16 rows of A)
+        let steps = ks.len() / TILE_K;
+        for g0 in (0..mp).step_by(GROUP) {
+            for h0 in (0..b.np).step_by(GROUP) {
+                for m0 in (g0..(g0 + GROUP).min(mp)).step_by(BLOCK) {
+                    for n0 in (h0..(h0 + GROUP).min(b.np)).step_by(BLOCK) {
+                        let (c, ldc, zero) = match direct {
+                            // SAFETY: the block lies inside the caller's `rows x cols` of `c`.
+                            Some(d) if m0 + BLOCK <= d.rows && n0 + BLOCK <= d.cols => (unsafe { d.c.add(m0 * d.ldc + n0) }, d.ldc * 4, ks.start == 0 && !d.starts_sum),
+                            _ => (acc[m0 * b.np + n0..].as_mut_ptr(), b.np * 4, ks.start == 0),
+                        };
+                        // SAFETY: every tile load reads 1 KiB inside the packed buffers (sizes
+                        // asserted above); the C block is inside `acc` or the caller's matrix.
+                        unsafe {
+                            block_32x32(
+                                a.as_ptr().add((m0 / 16) * panel + (ks.start / 2) * 16),
+                                panel * 4,
+                                b.data.as_ptr().add((n0 / 16) * panel + (ks.start / 2) * 16),
+                                b.data.as_ptr().add((n0 / 16 + 1) * panel + (ks.start / 2) * 16),
+                                steps,
+                                c,
+                                ldc,
+                                zero,
+                            )
+                        };
+                    }
                 }
             }
         }
     }
 
-    /// C (32 x 32 f32 at `c`, rows `ldc` bytes apart) = (`zero`) or += A (32 rows `lda` bytes
-    /// apart) times two B panels, over `steps` x 32 values of k.
+    /// C (32 x 32 f32 at `c`, rows `ldc` bytes apart) = (`zero`) or += two bands of A (the
+    /// second `band` bytes after the first) times two B panels, over `steps` x 32 values of k.
     #[inline]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn block_32x32(a: *const u32, lda: usize, b0: *const u32, b1: *const u32, steps: usize, c: *mut f32, ldc: usize, zero: bool) {
+    unsafe fn block_32x32(a: *const u32, band: usize, b0: *const u32, b1: *const u32, steps: usize, c: *mut f32, ldc: usize, zero: bool) {
         if zero {
             asm!("tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3", options(nostack, nomem));
         } else {
@@ -425,16 +543,16 @@ mod imp {
         // The tile registers are not the compiler's: they keep C between the two asm blocks.
         asm!(
             "2:",
-            "tileloadd tmm4, [{a0} + {lda}*1]",
-            "tileloadd tmm5, [{a1} + {lda}*1]",
+            "tileloadd tmm4, [{a0} + {row}*1]",
+            "tileloadd tmm5, [{a1} + {row}*1]",
             "tileloadd tmm6, [{b0} + {row}*1]",
             "tileloadd tmm7, [{b1} + {row}*1]",
             "tdpbf16ps tmm0, tmm4, tmm6",
             "tdpbf16ps tmm1, tmm4, tmm7",
             "tdpbf16ps tmm2, tmm5, tmm6",
             "tdpbf16ps tmm3, tmm5, tmm7",
-            "add {a0}, 64",
-            "add {a1}, 64",
+            "add {a0}, 1024",
+            "add {a1}, 1024",
             "add {b0}, 1024",
             "add {b1}, 1024",
             "dec {steps}",
@@ -444,10 +562,9 @@ mod imp {
             "tilestored [{c2} + {ldc}*1], tmm2",
             "tilestored [{c3} + {ldc}*1], tmm3",
             a0 = inout(reg) a => _,
-            a1 = inout(reg) a.byte_add(16 * lda) => _,
+            a1 = inout(reg) a.byte_add(band) => _,
             b0 = inout(reg) b0 => _,
             b1 = inout(reg) b1 => _,
-            lda = in(reg) lda,
             row = in(reg) 64usize,
             steps = inout(reg) steps => _,
             c0 = in(reg) c,
@@ -466,7 +583,15 @@ mod imp {
     pub fn request_permission() -> Result<(), String> {
         Err("bf16 matmuls need AMX (x86_64); use matmul precision f32".into())
     }
-    pub fn product(_: &[u32], _: usize, _: usize, _: &PackedB, _: &mut [f32]) {
+    #[derive(Clone, Copy)]
+    pub struct Direct {
+        pub c: *mut f32,
+        pub ldc: usize,
+        pub rows: usize,
+        pub cols: usize,
+        pub starts_sum: bool,
+    }
+    pub fn product(_: &[u32], _: usize, _: usize, _: &PackedB, _: std::ops::Range<usize>, _: &mut [f32], _: Option<Direct>) {
         unreachable!("bf16 products are never enabled off x86_64")
     }
 }
@@ -511,18 +636,21 @@ mod tests {
             eprintln!("no AMX-BF16 on this machine: skipped");
             return;
         }
-        for &(m, n, k) in &[(37, 45, 19), (70, 33, 600), (5, 96, 64), (64, 20, 1100)] {
+        for &(m, n, k) in &[(37, 45, 19), (70, 33, 600), (5, 96, 64), (64, 20, 1100), (40, 520, 1100)] {
             let a = randn(m * k, 1, 1.0);
             let b = randn(k * n, 2, 1.0);
             for a_t in [false, true] {
                 for b_t in [false, true] {
                     let want = reference(m, n, k, &a, a_t, &b, b_t);
-                    let mut c = randn(m * n, 3, 1.0);
-                    let c0 = c.clone();
-                    gemm(m, n, k, 0.5, &a, a_t, &b, b_t, 2.0, &mut c);
-                    for i in 0..m * n {
-                        let w = 0.5 * want[i] + 2.0 * c0[i] as f64;
-                        assert!((c[i] as f64 - w).abs() < 1e-4 * (k as f64).sqrt(), "{m}x{n}x{k} {a_t} {b_t} [{i}]: {} vs {w}", c[i]);
+                    // Scaled (through the accumulator) and plain (tiles straight to C).
+                    for (alpha, beta) in [(0.5f32, 2.0f32), (1.0, 0.0), (1.0, 1.0)] {
+                        let mut c = randn(m * n, 3, 1.0);
+                        let c0 = c.clone();
+                        gemm(m, n, k, alpha, &a, a_t, &b, b_t, beta, &mut c);
+                        for i in 0..m * n {
+                            let w = alpha as f64 * want[i] + beta as f64 * c0[i] as f64;
+                            assert!((c[i] as f64 - w).abs() < 1e-4 * (k as f64).sqrt(), "{m}x{n}x{k} {a_t} {b_t} {alpha} {beta} [{i}]: {} vs {w}", c[i]);
+                        }
                     }
                 }
             }

@@ -99,6 +99,10 @@ pub struct TrainConfig {
     /// step of the last epoch (1: constant, as in the paper).
     #[serde(default = "one")]
     pub lr_final_scale: f32,
+    /// Inputs of the matrix products: `f32`, or `bf16` with f32 sums on AMX tiles (about 1.7x
+    /// faster EM steps where the CPU has them; see `nn::amx`).
+    #[serde(default)]
+    pub matmul: crate::nn::amx::MatmulPrecision,
 }
 
 impl TrainConfig {
@@ -142,6 +146,7 @@ impl SaltConfig {
                 seed: 0,
                 threads: 0,
                 lr_final_scale: 1.0,
+                matmul: Default::default(),
             },
         })
     }

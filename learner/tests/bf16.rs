@@ -1,0 +1,51 @@
+//! Training with bf16 matrix products (`[train] matmul = "bf16"`). Its own test binary: the
+//! precision is a process-wide switch and must not reach the f32 tests running in parallel.
+
+use salt_learner::{train, TrainOptions};
+use salt_shared::nn::amx::{matmul_precision, set_matmul_precision, MatmulPrecision};
+use salt_shared::salt::{Checkpoint, SaltModel, Trainer, Windows};
+use salt_shared::Dataset;
+
+mod common;
+use common::{dataset, tiny};
+
+/// Where the CPU has AMX-BF16: the loss falls about as far as with f32 products, and one model
+/// evaluated both ways gives nearly the same ELBO. Elsewhere: asking for it fails, naming the
+/// setting and the missing tiles.
+#[test]
+fn bf16_products_train_like_f32_or_fail_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset("pointmaze-medium", 24, 200, dir.path());
+    let run = |m: MatmulPrecision, name: &str| {
+        let mut config = tiny(4, 40);
+        config.train.matmul = m;
+        train(&TrainOptions { config, dataset: data.clone(), out_dir: dir.path().join(name), resume: None, val_batches: 2, progress: false })
+    };
+    if set_matmul_precision(MatmulPrecision::Bf16).is_err() {
+        let err = format!("{:#}", run(MatmulPrecision::Bf16, "bf16").unwrap_err());
+        assert!(err.contains("[train] matmul = \"bf16\"") && err.contains("AMX"), "{err}");
+        return;
+    }
+    let f32_run = run(MatmulPrecision::F32, "f32").unwrap();
+    assert_eq!(matmul_precision(), MatmulPrecision::F32, "training sets the precision of its config");
+    let bf16_run = run(MatmulPrecision::Bf16, "bf16").unwrap();
+    assert_eq!(matmul_precision(), MatmulPrecision::Bf16);
+    let (a0, a1) = (f32_run.epochs[0].val_loss, f32_run.epochs.last().unwrap().val_loss);
+    let (b0, b1) = (bf16_run.epochs[0].val_loss, bf16_run.epochs.last().unwrap().val_loss);
+    eprintln!("validation loss: f32 {a0:.2} -> {a1:.2}, bf16 {b0:.2} -> {b1:.2}");
+    assert!(b1 < b0, "bf16: validation loss did not fall: {b0} -> {b1}");
+    assert!((b1 - a1).abs() < 0.25 * (a0 - a1).abs(), "bf16 ends at {b1:.2}, f32 at {a1:.2} (f32 fell {:.2})", a0 - a1);
+    let ck = Checkpoint::load(&bf16_run.checkpoint).unwrap();
+    assert_eq!(ck.config.train.matmul, MatmulPrecision::Bf16, "the checkpoint records the precision");
+
+    // The same parameters and noise, evaluated with f32 and with bf16 products.
+    let (ds, _) = Dataset::read(&data).unwrap();
+    let t = &ck.config.train;
+    let w = Windows::cut(&ds, &ck.config.model, t.window_stride, t.val_fraction, t.seed, "test").unwrap();
+    let batch = w.batch(&ds, &ck.norm, &ck.config.model, &w.val[..w.val.len().min(64)]);
+    let mut tr = Trainer::new(SaltModel::new(&ck.config.model), ck.params.clone(), 2, 0).unwrap();
+    let bf = -tr.evaluate(&batch, 5).elbo();
+    set_matmul_precision(MatmulPrecision::F32).unwrap();
+    let fp = -tr.evaluate(&batch, 5).elbo();
+    assert!(bf.is_finite() && ((bf - fp) / fp).abs() < 1e-2, "negative ELBO: bf16 {bf}, f32 {fp}");
+}
