@@ -278,6 +278,30 @@ fn backward_impl(s: StepBackward) {
     }
 }
 
+#[inline(always)]
+fn relu_backward_impl(grad: &mut [f32], act: &[f32]) {
+    grad.iter_mut().zip(act).for_each(|(d, &a)| *d = if a <= 0.0 { 0.0 } else { *d });
+}
+
+dispatch! {
+    /// Zero the gradient where the ReLU's output `act` is not positive.
+    pub fn relu_backward(grad: &mut [f32], act: &[f32]) => relu_backward_impl
+}
+
+#[inline(always)]
+fn add_colsum_impl(x: &[f32], rows: usize, cols: usize, out: &mut [f32]) {
+    for r in 0..rows {
+        for (o, v) in out[..cols].iter_mut().zip(&x[r * cols..(r + 1) * cols]) {
+            *o += v;
+        }
+    }
+}
+
+dispatch! {
+    /// Column sums of a row-major `rows x cols` matrix, added into `out` (bias gradients).
+    pub fn add_colsum(x: &[f32], rows: usize, cols: usize, out: &mut [f32]) => add_colsum_impl
+}
+
 dispatch! {
     pub fn gru_step_forward(s: StepForward) => forward_impl
 }

@@ -2,7 +2,7 @@
 //! standard deviation with a floor) that most SALT networks end in.
 
 use super::linear::Linear;
-use super::kernels::{sigmoid_fast, softplus_floor};
+use super::kernels::{relu_backward, sigmoid_fast, softplus_floor};
 use super::ops::ensure;
 use super::params::ParamLayout;
 
@@ -87,11 +87,7 @@ impl Mlp {
         for i in (0..n).rev() {
             let l = &self.layers[i];
             if self.relu_after(i) {
-                for (d, &a) in cur.iter_mut().zip(&c.acts[i + 1]) {
-                    if a <= 0.0 {
-                        *d = 0.0;
-                    }
-                }
+                relu_backward(&mut cur, &c.acts[i + 1]);
             }
             if i == 0 {
                 l.backward(p, g, &c.acts[0], rows, &cur, dx.take());

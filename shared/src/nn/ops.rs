@@ -44,14 +44,7 @@ pub fn sgemm(m: usize, n: usize, k: usize, alpha: f32, a: &[f32], a_t: bool, b: 
     }
 }
 
-/// Column sums of a row-major `rows x cols` matrix, added into `out`.
-pub fn add_colsum(x: &[f32], rows: usize, cols: usize, out: &mut [f32]) {
-    for r in 0..rows {
-        for (o, v) in out.iter_mut().zip(&x[r * cols..(r + 1) * cols]) {
-            *o += v;
-        }
-    }
-}
+pub use super::kernels::add_colsum;
 
 /// Grow-only buffer resize: allocates on first use, then reuses the memory.
 #[inline]
