@@ -4,7 +4,7 @@
 //! model frozen), publishes the new weights, and writes checkpoints and replay snapshots.
 
 use crate::replay::{Insert, Replay};
-use anyhow::{bail, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use iceoryx2::port::update_connections::UpdateConnections;
 use rand::SeedableRng;
 use salt_shared::dataset::Dataset;
@@ -12,6 +12,7 @@ use salt_shared::ipc::services::{check_shm, ipc_error, shm_estimate_bytes, CHUNK
 use salt_shared::ipc::{unix_us, ChunkAck, ReplayStats, RunServices, WeightsHeader, MAX_WORKERS};
 use salt_shared::run::{run_section, section, RunSection};
 use salt_shared::salt::checkpoint::TrainState;
+use salt_shared::nn::amx::{self, MatmulPrecision};
 use salt_shared::salt::data::fill_window;
 use salt_shared::salt::{Batch, Checkpoint, ModelConfig, Normalizer, SaltModel, Trainer, Windows};
 use serde::{Deserialize, Serialize};
@@ -43,12 +44,14 @@ pub struct LearnerSection {
     /// Episodes whose EM steps may wait while the learner catches up; episodes beyond that get
     /// none (counted in the statistics), so the model never trails the data without bound.
     pub max_update_backlog: usize,
+    /// Inputs of the EM steps' matrix products: f32, or bf16 with f32 sums on AMX tiles.
+    pub matmul: MatmulPrecision,
 }
 
 impl Default for LearnerSection {
     /// The paper's online finetuning (section 3.3).
     fn default() -> Self {
-        LearnerSection { replay_capacity: 5000, em_steps_per_episode: 10, lr_e: 1e-6, lr_m: 1e-6, online_fraction: 0.2, batch_size: 0, checkpoint_every: 10, freeze_score: true, freeze_policy: false, threads: 1, max_update_backlog: 8 }
+        LearnerSection { replay_capacity: 5000, em_steps_per_episode: 10, lr_e: 1e-6, lr_m: 1e-6, online_fraction: 0.2, batch_size: 0, checkpoint_every: 10, freeze_score: true, freeze_policy: false, threads: 1, max_update_backlog: 8, matmul: MatmulPrecision::F32 }
     }
 }
 
@@ -59,6 +62,9 @@ impl LearnerSection {
         }
         if self.replay_capacity == 0 || self.checkpoint_every == 0 {
             bail!("{src}: [learner] replay_capacity and checkpoint_every must be positive");
+        }
+        if self.matmul == MatmulPrecision::Bf16 {
+            amx::check_available().map_err(|e| anyhow!("{src}: [learner] matmul = \"bf16\": {e}"))?;
         }
         Ok(())
     }
@@ -140,6 +146,7 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     let weights = weights_service.publisher_builder().initial_max_slice_len(n_params).max_loaned_samples(1).create().map_err(ipc_error("weights publisher"))?;
     let stats_pub = svc.stats()?.publisher_builder().create().map_err(ipc_error("stats publisher"))?;
 
+    amx::set_matmul_precision(cfg.matmul).map_err(anyhow::Error::msg)?;
     let mut trainer = Trainer::new(model, ck.params.clone(), cfg.threads, ck.config.train.seed ^ 0x0_1e4)?;
     trainer.step = ck.state.step;
     if let Some(a) = ck.adam.clone() {
@@ -321,6 +328,23 @@ mod tests {
     use super::*;
     use salt_shared::ipc::ChunkHeader;
     use salt_shared::salt::SaltConfig;
+
+    /// `[learner] matmul`: f32 by default; bf16 passes the check only where AMX tiles exist,
+    /// and an unknown precision is a parse error naming the key's values.
+    #[test]
+    fn the_learner_precision_is_checked_before_the_run_starts() {
+        assert_eq!(LearnerSection::default().matmul, MatmulPrecision::F32);
+        let bf16: LearnerSection = toml::from_str("matmul = \"bf16\"").unwrap();
+        match (amx::check_available(), bf16.validate("run.toml")) {
+            (Ok(()), r) => r.unwrap(),
+            (Err(_), r) => {
+                let e = format!("{:#}", r.unwrap_err());
+                assert!(e.contains("run.toml: [learner] matmul = \"bf16\"") && e.contains("AMX"), "{e}");
+            }
+        }
+        let err = toml::from_str::<LearnerSection>("matmul = \"fp8\"").unwrap_err().to_string();
+        assert!(err.contains("fp8") && err.contains("bf16"), "{err}");
+    }
 
     #[test]
     fn batches_mix_offline_windows_and_online_chunks() {

@@ -71,6 +71,11 @@ pub fn set_matmul_precision(p: MatmulPrecision) -> Result<(), String> {
     Ok(())
 }
 
+/// Whether bf16 products can run here (AMX-BF16 tiles granted by the kernel), without switching.
+pub fn check_available() -> Result<(), String> {
+    imp::request_permission()
+}
+
 /// The current precision.
 pub fn matmul_precision() -> MatmulPrecision {
     if enabled() {
@@ -337,6 +342,17 @@ struct Scratch {
     row: Vec<u32>,
 }
 
+/// Where the tile kernel puts the full 32 x 32 blocks of a result: `rows x cols` of `c` (`ldc`
+/// apart), whose values start the sums if `starts_sum`.
+#[derive(Clone, Copy)]
+struct Direct {
+    c: *mut f32,
+    ldc: usize,
+    rows: usize,
+    cols: usize,
+    starts_sum: bool,
+}
+
 /// `result (m x b.n) = op(a) B`, finished into `c` by `f`: A packed here, B already packed.
 #[allow(clippy::too_many_arguments)]
 fn product(s: &mut Scratch, m: usize, a: &[f32], lda: usize, a_t: bool, b: &PackedB, f: Finish, c: &mut [f32], ldc: usize) {
@@ -363,7 +379,7 @@ fn product(s: &mut Scratch, m: usize, a: &[f32], lda: usize, a_t: bool, b: &Pack
         }
         Finish::Scale { .. } => (false, false, f),
     };
-    let full = direct.then(|| imp::Direct { c: c.as_mut_ptr(), ldc, rows: m / BLOCK * BLOCK, cols: n / BLOCK * BLOCK, starts_sum: c_starts_sum });
+    let full = direct.then(|| Direct { c: c.as_mut_ptr(), ldc, rows: m / BLOCK * BLOCK, cols: n / BLOCK * BLOCK, starts_sum: c_starts_sum });
     ensure_len(&mut s.acc, mp * np);
     let chunk = if b.bytes() <= B_IN_L2 { kp } else { K_CHUNK };
     for k0 in (0..kp).step_by(chunk) {
@@ -415,7 +431,7 @@ pub fn matmul_rows(rows: usize, x: &[f32], ldx: usize, b: &PackedB, bias: Option
 
 #[cfg(target_arch = "x86_64")]
 mod imp {
-    use super::{PackedB, BLOCK, GROUP, TILE_K};
+    use super::{Direct, PackedB, BLOCK, GROUP, TILE_K};
     use std::ops::Range;
     use std::arch::asm;
     use std::cell::Cell;
@@ -466,17 +482,6 @@ mod imp {
         }
         // SAFETY: permission was granted by `set_matmul_precision`; the config is valid.
         unsafe { asm!("ldtilecfg [{0}]", in(reg) cfg.0.as_ptr(), options(nostack, readonly)) };
-    }
-
-    /// Where the full 32 x 32 blocks of the result go: `rows x cols` of `c` (`ldc` apart),
-    /// whose values start the sums if `starts_sum`.
-    #[derive(Clone, Copy)]
-    pub struct Direct {
-        pub c: *mut f32,
-        pub ldc: usize,
-        pub rows: usize,
-        pub cols: usize,
-        pub starts_sum: bool,
     }
 
     /// `acc (mp x b.np) = A B` over the values `ks` of k (`+=` unless `ks` starts at 0), except
@@ -579,17 +584,9 @@ mod imp {
 
 #[cfg(not(target_arch = "x86_64"))]
 mod imp {
-    use super::PackedB;
+    use super::{Direct, PackedB};
     pub fn request_permission() -> Result<(), String> {
         Err("bf16 matmuls need AMX (x86_64); use matmul precision f32".into())
-    }
-    #[derive(Clone, Copy)]
-    pub struct Direct {
-        pub c: *mut f32,
-        pub ldc: usize,
-        pub rows: usize,
-        pub cols: usize,
-        pub starts_sum: bool,
     }
     pub fn product(_: &[u32], _: usize, _: usize, _: &PackedB, _: std::ops::Range<usize>, _: &mut [f32], _: Option<Direct>) {
         unreachable!("bf16 products are never enabled off x86_64")
@@ -599,22 +596,11 @@ mod imp {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::testdata::randn;
+    use crate::nn::testdata::{naive_product, randn};
 
+    /// Products of the bf16-rounded inputs in f64: what the tiles compute, up to f32 sums.
     fn reference(m: usize, n: usize, k: usize, a: &[f32], a_t: bool, b: &[f32], b_t: bool) -> Vec<f64> {
-        // Products of the bf16-rounded inputs in f64: what the tiles compute, up to f32 sums.
-        let r = |x: f32| from_bf16(to_bf16(x)) as f64;
-        let mut c = vec![0.0; m * n];
-        for i in 0..m {
-            for j in 0..n {
-                for p in 0..k {
-                    let av = if a_t { a[p * m + i] } else { a[i * k + p] };
-                    let bv = if b_t { b[j * k + p] } else { b[p * n + j] };
-                    c[i * n + j] += r(av) * r(bv);
-                }
-            }
-        }
-        c
+        naive_product(m, n, k, a, a_t, b, b_t, |x| from_bf16(to_bf16(x)) as f64)
     }
 
     #[test]

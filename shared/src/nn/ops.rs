@@ -57,20 +57,7 @@ pub fn ensure(buf: &mut Vec<f32>, n: usize) {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn naive(m: usize, n: usize, k: usize, a: &[f32], a_t: bool, b: &[f32], b_t: bool) -> Vec<f32> {
-        let mut c = vec![0.0; m * n];
-        for i in 0..m {
-            for j in 0..n {
-                for p in 0..k {
-                    let av = if a_t { a[p * m + i] } else { a[i * k + p] };
-                    let bv = if b_t { b[j * k + p] } else { b[p * n + j] };
-                    c[i * n + j] += av * bv;
-                }
-            }
-        }
-        c
-    }
+    use crate::nn::testdata::naive_product;
 
     #[test]
     fn sgemm_matches_naive_for_all_transposes() {
@@ -79,11 +66,11 @@ mod tests {
         let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
         for a_t in [false, true] {
             for b_t in [false, true] {
-                let want = naive(m, n, k, &a, a_t, &b, b_t);
+                let want = naive_product(m, n, k, &a, a_t, &b, b_t, |x| x as f64);
                 let mut c = vec![1.0; m * n];
                 sgemm(m, n, k, 2.0, &a, a_t, &b, b_t, 0.5, &mut c);
                 for (x, w) in c.iter().zip(&want) {
-                    assert!((x - (2.0 * w + 0.5)).abs() < 1e-5, "{a_t} {b_t}: {x} vs {}", 2.0 * w + 0.5);
+                    assert!((*x as f64 - (2.0 * w + 0.5)).abs() < 1e-5, "{a_t} {b_t}: {x} vs {}", 2.0 * w + 0.5);
                 }
             }
         }
