@@ -4,7 +4,7 @@
 use anyhow::{anyhow, bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
-use salt_shared::nn::amx::set_matmul_precision;
+use salt_shared::nn::amx::PrecisionGuard;
 use salt_shared::salt::checkpoint::TrainState;
 use salt_shared::salt::{Checkpoint, ElboTerms, Normalizer, SaltConfig, SaltModel, Trainer, Windows};
 use salt_shared::Dataset;
@@ -77,7 +77,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         None => None,
     };
     let tc = config.train.clone();
-    set_matmul_precision(tc.matmul).map_err(|e| anyhow!("[train] matmul = \"{}\": {e}", tc.matmul))?;
+    let _precision = PrecisionGuard::set(tc.matmul).map_err(|e| anyhow!("[train] matmul = \"{}\": {e}", tc.matmul))?;
     let windows = Windows::cut(&ds, &config.model, tc.window_stride, tc.val_fraction, tc.seed, &src)?;
     let norm = match &resumed {
         Some(ck) => ck.norm.clone(),

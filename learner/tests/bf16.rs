@@ -26,10 +26,10 @@ fn bf16_products_train_like_f32_or_fail_clearly() {
         assert!(err.contains("[train] matmul = \"bf16\"") && err.contains("AMX"), "{err}");
         return;
     }
+    set_matmul_precision(MatmulPrecision::F32).unwrap();
     let f32_run = run(MatmulPrecision::F32, "f32").unwrap();
-    assert_eq!(matmul_precision(), MatmulPrecision::F32, "training sets the precision of its config");
     let bf16_run = run(MatmulPrecision::Bf16, "bf16").unwrap();
-    assert_eq!(matmul_precision(), MatmulPrecision::Bf16);
+    assert_eq!(matmul_precision(), MatmulPrecision::F32, "training restores the precision it found");
     let (a0, a1) = (f32_run.epochs[0].val_loss, f32_run.epochs.last().unwrap().val_loss);
     let (b0, b1) = (bf16_run.epochs[0].val_loss, bf16_run.epochs.last().unwrap().val_loss);
     eprintln!("validation loss: f32 {a0:.2} -> {a1:.2}, bf16 {b0:.2} -> {b1:.2}");
@@ -44,6 +44,7 @@ fn bf16_products_train_like_f32_or_fail_clearly() {
     let w = Windows::cut(&ds, &ck.config.model, t.window_stride, t.val_fraction, t.seed, "test").unwrap();
     let batch = w.batch(&ds, &ck.norm, &ck.config.model, &w.val[..w.val.len().min(64)]);
     let mut tr = Trainer::new(SaltModel::new(&ck.config.model), ck.params.clone(), 2, 0).unwrap();
+    set_matmul_precision(MatmulPrecision::Bf16).unwrap();
     let bf = -tr.evaluate(&batch, 5).elbo();
     set_matmul_precision(MatmulPrecision::F32).unwrap();
     let fp = -tr.evaluate(&batch, 5).elbo();

@@ -71,6 +71,25 @@ pub fn set_matmul_precision(p: MatmulPrecision) -> Result<(), String> {
     Ok(())
 }
 
+/// Sets a precision and restores the previous one when dropped, so that a command that trains
+/// in bf16 leaves later work in the same process (evaluation, inspection) as it found it.
+pub struct PrecisionGuard(MatmulPrecision);
+
+impl PrecisionGuard {
+    pub fn set(p: MatmulPrecision) -> Result<Self, String> {
+        let previous = matmul_precision();
+        set_matmul_precision(p)?;
+        Ok(PrecisionGuard(previous))
+    }
+}
+
+impl Drop for PrecisionGuard {
+    fn drop(&mut self) {
+        // The previous precision was in effect before, so switching back cannot fail.
+        let _ = set_matmul_precision(self.0);
+    }
+}
+
 /// Whether bf16 products can run here (AMX-BF16 tiles granted by the kernel), without switching.
 pub fn check_available() -> Result<(), String> {
     imp::request_permission()
