@@ -128,7 +128,14 @@ fn shipped_config_files_parse() {
             let p: salt_planner::server::PlannerSection = salt_shared::run::section(&path, "planner").unwrap();
             p.validate(&name).unwrap();
             let l: salt_learner::online::LearnerSection = salt_shared::run::section(&path, "learner").unwrap();
-            l.validate(&name).unwrap();
+            // A run file that trains in bf16 is refused, by name, where the CPU has no AMX.
+            match (l.matmul, salt_shared::nn::amx::check_available()) {
+                (salt_shared::nn::amx::MatmulPrecision::Bf16, Err(_)) => {
+                    let e = format!("{:#}", l.validate(&name).unwrap_err());
+                    assert!(e.contains(&name) && e.contains("matmul"), "{e}");
+                }
+                _ => l.validate(&name).unwrap(),
+            }
             if name.contains("antmaze") {
                 assert_eq!((l.replay_capacity, l.em_steps_per_episode, l.online_fraction, l.freeze_score), (5000, 10, 0.2, true), "{name} uses the paper's online settings");
             }
@@ -143,6 +150,9 @@ fn shipped_config_files_parse() {
             }
             if name.contains("frozen-policy") {
                 assert!(l.freeze_policy, "{name} freezes the policy");
+            }
+            if name.contains("-policy.toml") && !name.contains("frozen") {
+                assert!(!l.freeze_policy, "{name} trains the policy online");
             }
         }
         n += 1;
