@@ -163,7 +163,13 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     if a.plot_rollouts > 0 {
         let maze = env.maze_grid()?;
         let mut trajectories = vec![];
-        for (method, color, label) in [(Method::Salt, RGBColor(214, 39, 40), "SALT (CEM)"), (Method::Lowlevel, RGBColor(31, 119, 180), "low-level policy"), (Method::Bc, RGBColor(44, 160, 44), "behaviour cloning")] {
+        // Name the planner that ran: with one iteration and the best candidate executed, CEM
+        // is random shooting.
+        let salt_label = match (a.execute, a.iterations) {
+            (Execute::Best, 1) => format!("SALT (best of {} prior draws)", a.population),
+            _ => format!("SALT (CEM, {} iterations)", a.iterations),
+        };
+        for (method, color, label) in [(Method::Salt, RGBColor(214, 39, 40), salt_label.as_str()), (Method::Lowlevel, RGBColor(31, 119, 180), "low-level policy"), (Method::Bc, RGBColor(44, 160, 44), "behaviour cloning")] {
             for r in all.iter().filter(|r| r.method == method).take(a.plot_rollouts) {
                 trajectories.push(Trajectory { xy: r.path.iter().map(|p| [p[0] as f64, p[1] as f64]).collect(), color, label: Some(label.into()) });
             }
