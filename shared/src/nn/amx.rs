@@ -283,7 +283,7 @@ unsafe fn pack_b(k: usize, n: usize, b: &[f32], b_t: bool, kp: usize, np: usize,
     }
     // Stored n x k: row q of `b` is column q of op(b), its (k, k + 1) pairs already adjacent:
     // round it, then scatter its pairs down the column of its panel.
-    if n % 16 != 0 {
+    if !n.is_multiple_of(16) {
         dst[(n / 16) * panel..].fill(0);
     }
     for q in 0..n {
