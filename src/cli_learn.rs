@@ -127,7 +127,7 @@ pub fn train_cmd(a: TrainArgs) -> Result<()> {
     }
     let opts = TrainOptions { config, dataset: a.dataset, out_dir: a.out.clone(), resume: a.resume, val_batches: a.val_batches, progress: true };
     let s = train(&opts)?;
-    eprintln!("{} parameters, {} training / {} validation windows", s.num_params, s.train_windows, s.val_windows);
+    eprintln!("{} parameters, {} training / {} validation windows, {} matmuls", s.num_params, s.train_windows, s.val_windows, opts.config.train.matmul);
     plot::learning_curve(&s.metrics_jsonl, &a.out.join("learning_curve.png"))?;
     eprintln!("wrote {}, {}, {} and {}", s.checkpoint.display(), s.metrics_jsonl.display(), s.metrics_csv.display(), a.out.join("learning_curve.png").display());
     Ok(())
