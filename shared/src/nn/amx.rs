@@ -300,11 +300,9 @@ unsafe fn pack_b(k: usize, n: usize, b: &[f32], b_t: bool, kp: usize, np: usize,
 
 /// How a finished block of the f32 result lands in the caller's matrix.
 #[derive(Clone, Copy)]
-enum Finish<'a> {
+enum Finish {
     /// `c = alpha * acc + beta * c`, `transposed`: the block holds rows of C^T.
     Scale { alpha: f32, beta: f32, transposed: bool },
-    /// `y = acc + bias`.
-    Bias(&'a [f32]),
     /// `y += acc`.
     Add,
 }
@@ -341,7 +339,6 @@ unsafe fn finish(f: Finish, acc: &[f32], lda: usize, rows: Range<usize>, cols: R
                     dst.iter_mut().zip(src).for_each(|(d, &v)| *d = alpha * v + beta * *d);
                 }
             }
-            Finish::Bias(bias) => dst.iter_mut().zip(src).zip(&bias[cols.clone()]).for_each(|((d, &v), &b)| *d = v + b),
             Finish::Add => dst.iter_mut().zip(src).for_each(|(d, &v)| *d += v),
         }
     }
@@ -387,16 +384,10 @@ fn product(s: &mut Scratch, m: usize, a: &[f32], lda: usize, a_t: bool, b: &Pack
     unsafe { pack_a(m, k, a, lda, a_t, kp, &mut s.a, &mut s.block) };
     // Full 32 x 32 blocks of a plain product go straight between the tiles and `c`; only the
     // ragged edges (and scaled or transposed results) pass through `acc`.
-    let (direct, c_starts_sum, f) = match f {
-        Finish::Scale { alpha, beta, transposed: false } if alpha == 1.0 && (beta == 0.0 || beta == 1.0) => (true, beta == 1.0, f),
-        Finish::Add => (true, true, f),
-        Finish::Bias(bias) => {
-            for i in 0..m {
-                c[i * ldc..i * ldc + n].copy_from_slice(&bias[..n]);
-            }
-            (true, true, Finish::Add)
-        }
-        Finish::Scale { .. } => (false, false, f),
+    let (direct, c_starts_sum) = match f {
+        Finish::Scale { alpha, beta, transposed: false } if alpha == 1.0 && (beta == 0.0 || beta == 1.0) => (true, beta == 1.0),
+        Finish::Add => (true, true),
+        Finish::Scale { .. } => (false, false),
     };
     let full = direct.then(|| Direct { c: c.as_mut_ptr(), ldc, rows: m / BLOCK * BLOCK, cols: n / BLOCK * BLOCK, starts_sum: c_starts_sum });
     ensure_len(&mut s.acc, mp * np);
@@ -441,11 +432,13 @@ pub fn gemm(m: usize, n: usize, k: usize, alpha: f32, a: &[f32], a_t: bool, b: &
 /// `y[r][..n] = x[r][..k] . B + bias` (`bias` given) or `+= x[r][..k] . B` for `rows` rows
 /// (`x` rows `ldx` apart, `y` rows `ldy` apart), B packed once by `PackedB::pack`.
 pub fn matmul_rows(rows: usize, x: &[f32], ldx: usize, b: &PackedB, bias: Option<&[f32]>, y: &mut [f32], ldy: usize) {
-    let f = match bias {
-        Some(bias) => Finish::Bias(bias),
-        None => Finish::Add,
-    };
-    SCRATCH.with(|s| product(&mut s.borrow_mut(), rows, x, ldx, false, b, f, y, ldy));
+    // With a bias the rows start from it, and the product adds to them in place.
+    if let Some(bias) = bias {
+        for r in 0..rows {
+            y[r * ldy..r * ldy + b.n].copy_from_slice(&bias[..b.n]);
+        }
+    }
+    SCRATCH.with(|s| product(&mut s.borrow_mut(), rows, x, ldx, false, b, Finish::Add, y, ldy));
 }
 
 #[cfg(target_arch = "x86_64")]

@@ -9,8 +9,8 @@
 //! n = tanh(x W_in + b_in + r ⊙ (h W_hn + b_hn));  h' = (1 - z) ⊙ n + z ⊙ h
 
 use super::amx::{self, PackedB};
-use super::kernels::{gru_step_backward, gru_step_forward, StepBackward, StepForward};
-use super::ops::{add_colsum, ensure, sgemm};
+use super::kernels::{add_colsum, gru_step_backward, gru_step_forward, StepBackward, StepForward};
+use super::ops::{ensure, sgemm};
 use super::packed::{matmul_add, matmul_bias, pack, pack_transposed};
 use super::params::ParamLayout;
 use std::ops::Range;

@@ -1,6 +1,7 @@
 //! Linear layer `y = x W^T + b` (PyTorch layout: W is out x in) and its backward pass.
 
-use super::ops::{add_colsum, sgemm};
+use super::kernels::add_colsum;
+use super::ops::sgemm;
 use super::packed::matmul_bias;
 use super::params::ParamLayout;
 use std::ops::Range;

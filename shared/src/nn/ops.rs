@@ -44,8 +44,6 @@ pub fn sgemm(m: usize, n: usize, k: usize, alpha: f32, a: &[f32], a_t: bool, b: 
     }
 }
 
-pub use super::kernels::add_colsum;
-
 /// Grow-only buffer resize: allocates on first use, then reuses the memory.
 #[inline]
 pub fn ensure(buf: &mut Vec<f32>, n: usize) {
