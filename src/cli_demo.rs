@@ -55,6 +55,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         lr_final_scale: None,
         policy_hidden: None,
         matmul: None,
+        score_target: None,
     })?;
     // What the trained model knows, on its validation episodes (explains the success rates).
     cli_inspect::inspect_cmd(cli_inspect::InspectArgs { checkpoint: run.join("checkpoint.safetensors"), dataset: data.clone(), env: None, replay_windows: 64, windows: 512, json: false })?;

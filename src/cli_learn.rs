@@ -5,7 +5,7 @@ use anyhow::Result;
 use clap::Args;
 use salt_learner::{bench, train, TrainOptions};
 use salt_shared::nn::amx::MatmulPrecision;
-use salt_shared::salt::{SaltConfig, SkillEStep};
+use salt_shared::salt::{SaltConfig, ScoreTarget, SkillEStep};
 use std::path::PathBuf;
 
 #[derive(Args)]
@@ -48,6 +48,11 @@ pub struct TrainArgs {
     /// with f32 sums on AMX tiles.
     #[arg(long)]
     pub matmul: Option<MatmulPrecision>,
+    /// What the score targets measure (overrides `[train] score_target`): `euclidean`, the
+    /// paper's straight distance to the goal, or `maze`, the shortest path around the walls of
+    /// the dataset's maze.
+    #[arg(long)]
+    pub score_target: Option<ScoreTarget>,
 }
 
 #[derive(Args)]
@@ -124,6 +129,9 @@ pub fn train_cmd(a: TrainArgs) -> Result<()> {
     }
     if let Some(m) = a.matmul {
         config.train.matmul = m;
+    }
+    if let Some(t) = a.score_target {
+        config.train.score_target = Some(t);
     }
     let opts = TrainOptions { config, dataset: a.dataset, out_dir: a.out.clone(), resume: a.resume, val_batches: a.val_batches, progress: true };
     let s = train(&opts)?;

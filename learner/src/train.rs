@@ -6,7 +6,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
 use salt_shared::nn::amx::PrecisionGuard;
 use salt_shared::salt::checkpoint::TrainState;
-use salt_shared::salt::{Checkpoint, ElboTerms, Normalizer, SaltConfig, SaltModel, Trainer, Windows};
+use salt_shared::salt::{Checkpoint, ElboTerms, Normalizer, SaltConfig, SaltModel, ScoreMetric, Trainer, Windows};
 use salt_shared::Dataset;
 use serde::Serialize;
 use std::io::Write;
@@ -79,10 +79,19 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let tc = config.train.clone();
     let _precision = PrecisionGuard::set(tc.matmul).map_err(|e| anyhow!("[train] matmul = \"{}\": {e}", tc.matmul))?;
     let windows = Windows::cut(&ds, &config.model, tc.window_stride, tc.val_fraction, tc.seed, &src)?;
-    let norm = match &resumed {
+    let mut norm = match &resumed {
         Some(ck) => ck.norm.clone(),
         None => Normalizer::fit(&ds, config.model.goal_dim),
     };
+    if let Some(target) = tc.score_target {
+        if target == salt_shared::salt::ScoreTarget::Maze && config.model.goal_dim != 2 {
+            bail!("score_target = \"maze\" needs 2-D goals (x, y); the model's goal_dim is {}", config.model.goal_dim);
+        }
+        if target != norm.score_metric.target() && resumed.is_some() && opts.progress {
+            eprintln!("score targets switch from the checkpoint's {:?} distance to the {target:?} distance", norm.score_metric.target());
+        }
+        norm.score_metric = ScoreMetric::for_dataset(target, &ds, &src)?;
+    }
     let model = SaltModel::new(&config.model);
     let num_params = model.num_params();
     let (params, start_epoch, step) = match &resumed {

@@ -2,7 +2,7 @@
 //! actions better than an untrained one, checkpoints round-trip and resume, bad inputs fail clearly.
 
 use salt_learner::{train, TrainOptions};
-use salt_shared::salt::{Checkpoint, SaltConfig, SaltModel, Trainer, Windows};
+use salt_shared::salt::{Checkpoint, Normalizer, SaltConfig, SaltModel, Trainer, Windows};
 use salt_shared::Dataset;
 use std::path::Path;
 
@@ -137,4 +137,38 @@ fn config_files_are_checked() {
     std::fs::write(&typo, "preset = \"small\"\n[model]\nhiden = 8\n").unwrap();
     let err = format!("{:#}", SaltConfig::from_toml_file(&typo).unwrap_err());
     assert!(err.contains("typo.toml") && err.contains("hiden"), "{err}");
+}
+
+#[test]
+fn maze_score_targets_follow_the_corridors_and_persist_in_checkpoints() {
+    use salt_shared::salt::{ScoreMetric, ScoreTarget};
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset("pointmaze-umaze", 8, 120, dir.path());
+    let out = dir.path().join("run");
+    let mut cfg = tiny(1, 3);
+    cfg.train.score_target = Some(ScoreTarget::Maze);
+    let s = train(&TrainOptions { config: cfg, dataset: data.clone(), out_dir: out.clone(), resume: None, val_batches: 1, progress: false }).unwrap();
+    let ck = Checkpoint::load(&s.checkpoint).unwrap();
+    let ScoreMetric::Maze(geo) = &ck.norm.score_metric else { panic!("checkpoint lost the maze metric: {:?}", ck.norm.score_metric) };
+    // pointmaze-umaze: cells (1,1) and (3,1) are 2 m apart across the U's wall, about 4.5 m round it.
+    let m = geo.maze();
+    let (a, b) = (m.cell_to_xy((1, 1)), m.cell_to_xy((3, 1)));
+    let (a32, b32) = ([a[0] as f32, a[1] as f32], [b[0] as f32, b[1] as f32]);
+    assert!(ck.norm.distance(&a32, &b32) > 4.0, "{}", ck.norm.distance(&a32, &b32));
+    let straight = Normalizer { score_metric: ScoreMetric::Euclidean, ..ck.norm.clone() };
+    assert!((straight.distance(&a32, &b32) - 2.0).abs() < 1e-5);
+    // Training batches carry the maze targets.
+    let (ds, _) = Dataset::read(&data).unwrap();
+    let w = Windows::cut(&ds, &ck.config.model, 10, 0.1, 0, "test").unwrap();
+    let batch = w.batch(&ds, &ck.norm, &ck.config.model, &w.train[..8]);
+    let plain = w.batch(&ds, &straight, &ck.config.model, &w.train[..8]);
+    assert!(batch.score.iter().zip(&plain.score).all(|(m, e)| m <= &(e + 1e-6)), "a maze distance is never shorter than the straight one");
+    // Resuming without naming a target keeps the checkpoint's.
+    let s2 = train(&TrainOptions { config: tiny(2, 3), dataset: data, out_dir: out, resume: Some(s.checkpoint), val_batches: 1, progress: false }).unwrap();
+    assert_eq!(Checkpoint::load(&s2.checkpoint).unwrap().norm.score_metric, ck.norm.score_metric);
+    // A dataset without its maze layout cannot give maze targets.
+    let mut bare = ds.clone();
+    bare.metadata.remove("env_config");
+    let err = ScoreMetric::for_dataset(ScoreTarget::Maze, &bare, "bare.hdf5").unwrap_err().to_string();
+    assert!(err.contains("bare.hdf5") && err.contains("env_config"), "{err}");
 }

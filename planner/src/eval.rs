@@ -179,10 +179,12 @@ impl BatchPolicy for SaltPolicy<'_> {
             };
             // Per trial and time step, so a trial's plans do not depend on its batch.
             let seeds: Vec<u64> = trial_seeds.iter().map(|s| s.wrapping_mul(1_000_003).wrapping_add(t as u64)).collect();
-            // The skill that ends here: compare its predicted distance with where the agent is.
+            // The skill that ends here: compare its predicted distance with where the agent is,
+            // measured as the score model was taught to (straight or through the maze).
+            let norm = &self.agent.ck.norm;
             for i in (0..n).filter(|&i| !self.done[i]) {
                 if let Some(last) = self.log[i].last_mut() {
-                    last.realised_distance = Some(((obs[i * o] - goals[i * 2]) as f64).hypot((obs[i * o + 1] - goals[i * 2 + 1]) as f64));
+                    last.realised_distance = Some(norm.distance(&obs[i * o..i * o + 2], &goals[i * 2..i * 2 + 2]) as f64);
                 }
             }
             let zd = self.agent.model.cfg.skill_dim;

@@ -2,7 +2,7 @@
 //! generation of offline datasets in D4RL's layout.
 
 pub mod env;
-pub mod maze;
+pub use salt_shared::maze;
 pub mod worker;
 pub mod mjcf;
 

@@ -90,6 +90,7 @@ impl BcCheckpoint {
             goal_mean: get("norm.goal_mean", &[g])?,
             goal_std: get("norm.goal_std", &[g])?,
             score_scale: get("norm.score_scale", &[1])?[0],
+            score_metric: Default::default(),
         };
         Ok(BcCheckpoint { cfg, norm, params })
     }

@@ -4,7 +4,7 @@
 //! a crash never leaves a half-written checkpoint under the final name.
 
 use super::config::SaltConfig;
-use super::data::Normalizer;
+use super::data::{Normalizer, ScoreMetric};
 use super::model::SaltModel;
 use crate::nn::adam::Adam;
 use anyhow::{anyhow, bail, Context, Result};
@@ -103,6 +103,7 @@ impl Checkpoint {
         let mut meta = HashMap::new();
         meta.insert("format".to_string(), "salt-checkpoint-v1".to_string());
         meta.insert("config".to_string(), serde_json::to_string(&self.config)?);
+        meta.insert("score_metric".to_string(), serde_json::to_string(&self.norm.score_metric)?);
         let mut state = self.state.clone();
         state.adam_steps = self.adam.as_ref().map(|a| a.steps.clone()).unwrap_or_default();
         meta.insert("state".to_string(), serde_json::to_string(&state)?);
@@ -152,6 +153,11 @@ impl Checkpoint {
             goal_mean: get("norm.goal_mean", &[g])?,
             goal_std: get("norm.goal_std", &[g])?,
             score_scale: get("norm.score_scale", &[1])?[0],
+            // Checkpoints from before the maze metric have none: theirs was the straight distance.
+            score_metric: match info.get("score_metric") {
+                Some(text) => serde_json::from_str(text).with_context(|| format!("checkpoint {src}: invalid score_metric"))?,
+                None => ScoreMetric::Euclidean,
+            },
         };
         Ok(Checkpoint { config, norm, params, adam, state })
     }
@@ -219,7 +225,7 @@ mod tests {
         config.model.obs_dim = 4;
         config.model.act_dim = 2;
         let model = SaltModel::new(&config.model);
-        let norm = Normalizer { obs_mean: vec![0.0; 4], obs_std: vec![1.0; 4], goal_mean: vec![0.0; 2], goal_std: vec![1.0; 2], score_scale: 1.0 };
+        let norm = Normalizer { obs_mean: vec![0.0; 4], obs_std: vec![1.0; 4], goal_mean: vec![0.0; 2], goal_std: vec![1.0; 2], score_scale: 1.0, score_metric: ScoreMetric::Euclidean };
         Checkpoint { config, norm, params: model.layout.init(seed), adam: None, state: TrainState::default() }
     }
 

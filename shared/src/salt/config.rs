@@ -103,6 +103,31 @@ pub struct TrainConfig {
     /// faster EM steps where the CPU has them; see `nn::amx`).
     #[serde(default)]
     pub matmul: crate::nn::amx::MatmulPrecision,
+    /// What the score targets measure: `euclidean` (the paper's straight distance to the goal) or
+    /// `maze` (the shortest path through the dataset's maze). Unset: a resumed checkpoint keeps
+    /// its own, a new model uses `euclidean`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub score_target: Option<ScoreTarget>,
+}
+
+/// The distance a score target is the negative of.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ScoreTarget {
+    #[default]
+    Euclidean,
+    Maze,
+}
+
+impl std::str::FromStr for ScoreTarget {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "euclidean" => Ok(ScoreTarget::Euclidean),
+            "maze" => Ok(ScoreTarget::Maze),
+            _ => bail!("unknown score target '{s}' (known: euclidean, maze)"),
+        }
+    }
 }
 
 impl TrainConfig {
@@ -147,6 +172,7 @@ impl SaltConfig {
                 threads: 0,
                 lr_final_scale: 1.0,
                 matmul: Default::default(),
+                score_target: None,
             },
         })
     }

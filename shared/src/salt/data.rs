@@ -1,10 +1,12 @@
 //! From a dataset to training batches: normalisation statistics, fixed-length windows cut from
 //! episodes with a stride, a train/validation split by episode, and batch assembly.
 
-use super::config::ModelConfig;
+use super::config::{ModelConfig, ScoreTarget};
 use super::model::Batch;
 use crate::dataset::{column_stats, Dataset};
-use anyhow::{bail, Result};
+use crate::geodesic::Geodesic;
+use crate::maze::{CellFrame, Maze};
+use anyhow::{bail, Context, Result};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -19,6 +21,53 @@ pub struct Normalizer {
     pub goal_std: Vec<f32>,
     /// Score targets (negative distances) are divided by this.
     pub score_scale: f32,
+    /// The distance the score targets measure.
+    #[serde(default)]
+    pub score_metric: ScoreMetric,
+}
+
+/// The distance a score target is the negative of: straight, or through a maze's free space.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ScoreMetric {
+    #[default]
+    Euclidean,
+    Maze(Geodesic),
+}
+
+/// The part of a generated dataset's `env_config` attribute that describes its maze.
+#[derive(Deserialize)]
+struct EnvMaze {
+    name: String,
+    maze: Vec<String>,
+    scale: f64,
+    frame: CellFrame,
+}
+
+impl ScoreMetric {
+    /// The metric `target` asks for on the dataset read from `source`; the maze distance needs
+    /// the layout that `salt dataset generate` writes into the `env_config` attribute.
+    pub fn for_dataset(target: ScoreTarget, ds: &Dataset, source: &str) -> Result<Self> {
+        match target {
+            ScoreTarget::Euclidean => Ok(ScoreMetric::Euclidean),
+            ScoreTarget::Maze => {
+                let Some(text) = ds.metadata("env_config") else {
+                    bail!("{source}: score_target = \"maze\" needs the maze layout, and this file has no 'env_config' attribute (datasets from `salt dataset generate` have one)");
+                };
+                let env: EnvMaze = serde_json::from_str(text).with_context(|| format!("{source}: the 'env_config' attribute does not describe a maze"))?;
+                let rows: Vec<&str> = env.maze.iter().map(String::as_str).collect();
+                let maze = Maze::from_rows(&env.name, &rows, env.scale, env.frame).with_context(|| format!("{source}: env_config"))?;
+                Ok(ScoreMetric::Maze(Geodesic::new(maze, Geodesic::DEFAULT_SUBDIVISIONS)?))
+            }
+        }
+    }
+
+    pub fn target(&self) -> ScoreTarget {
+        match self {
+            ScoreMetric::Euclidean => ScoreTarget::Euclidean,
+            ScoreMetric::Maze(_) => ScoreTarget::Maze,
+        }
+    }
 }
 
 impl Normalizer {
@@ -28,7 +77,7 @@ impl Normalizer {
         let g = goal_dim.min(ds.obs_dim);
         // A typical distance: the spread of positions.
         let score_scale = (obs_std[..g].iter().map(|s| s * s).sum::<f32>()).sqrt().max(1e-3);
-        Normalizer { goal_mean: obs_mean[..g].to_vec(), goal_std: obs_std[..g].to_vec(), obs_mean, obs_std, score_scale }
+        Normalizer { goal_mean: obs_mean[..g].to_vec(), goal_std: obs_std[..g].to_vec(), obs_mean, obs_std, score_scale, score_metric: ScoreMetric::Euclidean }
     }
     pub fn obs(&self, raw: &[f32], out: &mut [f32]) {
         for (i, (o, r)) in out.iter_mut().zip(raw).enumerate() {
@@ -40,9 +89,16 @@ impl Normalizer {
             *o = (r - self.goal_mean[i]) / self.goal_std[i];
         }
     }
-    /// Normalised score target for an agent at `xy` and a goal `g`: -||xy - g|| / scale.
+    /// Distance in metres from `xy` to the goal `g` under the score metric.
+    pub fn distance(&self, xy: &[f32], g: &[f32]) -> f32 {
+        match &self.score_metric {
+            ScoreMetric::Euclidean => xy.iter().zip(g).map(|(a, b)| (a - b) * (a - b)).sum::<f32>().sqrt(),
+            ScoreMetric::Maze(geo) => geo.distance([xy[0] as f64, xy[1] as f64], [g[0] as f64, g[1] as f64]) as f32,
+        }
+    }
+    /// Normalised score target for an agent at `xy` and a goal `g`: -distance / scale.
     pub fn score(&self, xy: &[f32], g: &[f32]) -> f32 {
-        -xy.iter().zip(g).map(|(a, b)| (a - b) * (a - b)).sum::<f32>().sqrt() / self.score_scale
+        -self.distance(xy, g) / self.score_scale
     }
 }
 

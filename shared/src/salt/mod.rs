@@ -14,8 +14,8 @@ pub mod model;
 mod gradcheck;
 
 pub use checkpoint::Checkpoint;
-pub use config::{ModelConfig, SaltConfig, SkillEStep, TrainConfig};
-pub use data::{Normalizer, Windows};
+pub use config::{ModelConfig, SaltConfig, ScoreTarget, SkillEStep, TrainConfig};
+pub use data::{Normalizer, ScoreMetric, Windows};
 pub use em::{EmStats, Trainer};
 pub use filter::StateFilter;
 pub use acting::PolicyActor;

@@ -202,7 +202,7 @@ impl Maze {
 }
 
 /// Liang-Barsky clip of a segment against an axis-aligned box `[xmin, xmax, ymin, ymax]`.
-fn segment_hits_box(a: [f64; 2], b: [f64; 2], bx: [f64; 4]) -> bool {
+pub(crate) fn segment_hits_box(a: [f64; 2], b: [f64; 2], bx: [f64; 4]) -> bool {
     let d = [b[0] - a[0], b[1] - a[1]];
     let (mut t0, mut t1) = (0.0f64, 1.0f64);
     for (p, q) in [
