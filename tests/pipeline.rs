@@ -51,6 +51,7 @@ horizon = 3
 [learner]
 em_steps_per_episode = 2
 checkpoint_every = 2
+snapshot_every = 3
 batch_size = 8
 "#,
             ck.display(),
@@ -187,6 +188,11 @@ fn supervised_pipeline_attaches_workers_publishes_weights_and_survives_kills() {
     assert!(status.success(), "salt up exited with {status}: {log}");
     assert!(log.contains("restarted it"), "{log}");
     assert!(dir.path().join("run/online.safetensors").exists());
+    // Weight snapshots along the way, named by the episodes collected, loadable for evaluation.
+    let snaps: Vec<PathBuf> = std::fs::read_dir(dir.path().join("run/snapshots")).unwrap().map(|e| e.unwrap().path()).collect();
+    assert!(!snaps.is_empty() && snaps.iter().all(|p| p.file_name().unwrap().to_string_lossy().starts_with("online-ep")), "{snaps:?}");
+    let snap = salt_shared::salt::Checkpoint::load(&snaps[0]).unwrap();
+    assert!(snap.adam.is_none() && snap.state.info.contains_key("online_episodes"));
     // Every worker records its finished episodes (a killed one loses at most its last line).
     let records = salt_shared::run::read_episode_records(&dir.path().join("run")).unwrap();
     let recorded: std::collections::BTreeSet<u32> = records.iter().map(|r| r.worker).collect();

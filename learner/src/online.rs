@@ -34,6 +34,10 @@ pub struct LearnerSection {
     pub batch_size: usize,
     /// Checkpoint and compact the replay every this many episodes.
     pub checkpoint_every: u64,
+    /// Also keep a copy of the weights every this many collected episodes, as
+    /// `snapshots/online-ep<N>.safetensors` (0: none), so that a run can be evaluated along its
+    /// way and not only where it stopped.
+    pub snapshot_every: u64,
     /// Keep the segment score model fixed, so online failures cannot corrupt the reward signal.
     pub freeze_score: bool,
     /// Keep the low-level policy fixed. Trained on its own online actions the policy imitates
@@ -51,7 +55,7 @@ pub struct LearnerSection {
 impl Default for LearnerSection {
     /// The paper's online finetuning (section 3.3).
     fn default() -> Self {
-        LearnerSection { replay_capacity: 5000, em_steps_per_episode: 10, lr_e: 1e-6, lr_m: 1e-6, online_fraction: 0.2, batch_size: 0, checkpoint_every: 10, freeze_score: true, freeze_policy: false, threads: 1, max_update_backlog: 8, matmul: MatmulPrecision::F32 }
+        LearnerSection { replay_capacity: 5000, em_steps_per_episode: 10, lr_e: 1e-6, lr_m: 1e-6, online_fraction: 0.2, batch_size: 0, checkpoint_every: 10, snapshot_every: 0, freeze_score: true, freeze_policy: false, threads: 1, max_update_backlog: 8, matmul: MatmulPrecision::F32 }
     }
 }
 
@@ -85,6 +89,11 @@ impl LearnerSection {
 /// The online checkpoint of a run (restarts resume from it).
 pub fn online_checkpoint(dir: &Path) -> PathBuf {
     dir.join("online.safetensors")
+}
+
+/// Where the weights after `episodes` collected episodes are kept (`[learner] snapshot_every`).
+pub fn snapshot_path(dir: &Path, episodes: u64) -> PathBuf {
+    dir.join("snapshots").join(format!("online-ep{episodes:05}.safetensors"))
 }
 
 fn version_file(dir: &Path) -> PathBuf {
@@ -172,14 +181,19 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     };
     publish(&trainer.params, em_steps, &mut version, &mut publish_us)?;
 
-    let save = |trainer: &Trainer, replay: &mut Replay, em_steps: u64, version: u64| -> Result<()> {
+    let checkpoint = |trainer: &Trainer, replay: &Replay, em_steps: u64, version: u64, with_adam: bool| -> Checkpoint {
         let mut state = TrainState { epoch: ck.state.epoch, step: trainer.step, adam_steps: vec![], info: ck.state.info.clone() };
         state.info.insert("online_em_steps".into(), em_steps.to_string());
         state.info.insert("weights_version".into(), version.to_string());
         state.info.insert("online_episodes".into(), replay.episodes.to_string());
-        Checkpoint { config: ck.config.clone(), norm: ck.norm.clone(), params: trainer.params.clone(), adam: Some(trainer.adam.clone()), state }.save(&online_checkpoint(&dir))?;
+        Checkpoint { config: ck.config.clone(), norm: ck.norm.clone(), params: trainer.params.clone(), adam: with_adam.then(|| trainer.adam.clone()), state }
+    };
+    let save = |trainer: &Trainer, replay: &mut Replay, em_steps: u64, version: u64| -> Result<()> {
+        checkpoint(trainer, replay, em_steps, version, true).save(&online_checkpoint(&dir))?;
         replay.compact()
     };
+    // Snapshots hold the weights only (no Adam moments): they are for evaluation.
+    let mut snapshot_bucket = if cfg.snapshot_every > 0 { replay.episodes / cfg.snapshot_every } else { 0 };
 
     let offline = Offline { ds: &ds, windows: &windows, norm: &ck.norm, cfg: &mcfg };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(run.seed ^ (incarnation as u64) << 32 ^ replay.stored());
@@ -233,6 +247,12 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
                 }
             }
             publish(&trainer.params, em_steps, &mut version, &mut publish_us)?;
+            if cfg.snapshot_every > 0 && replay.episodes / cfg.snapshot_every > snapshot_bucket {
+                snapshot_bucket = replay.episodes / cfg.snapshot_every;
+                let path = snapshot_path(&dir, replay.episodes);
+                std::fs::create_dir_all(path.parent().expect("snapshot paths have a folder")).with_context(|| format!("cannot create {}", path.display()))?;
+                checkpoint(&trainer, &replay, em_steps, version, false).save(&path)?;
+            }
             since_checkpoint += 1;
             if since_checkpoint >= cfg.checkpoint_every {
                 save(&trainer, &mut replay, em_steps, version)?;
