@@ -154,6 +154,9 @@ fn shipped_config_files_parse() {
             if name.contains("-policy.toml") && !name.contains("frozen") {
                 assert!(!l.freeze_policy, "{name} trains the policy online");
             }
+            if name.contains("maze-score") {
+                assert!(!l.freeze_policy && l.snapshot_every > 0, "{name} trains the policy online and keeps snapshots");
+            }
         }
         n += 1;
     }
