@@ -17,6 +17,9 @@ pub struct PairedScript {
     /// Lines of the script's stdout, read on their own thread so that a wait can time out.
     lines: Receiver<String>,
     timeout: Duration,
+    /// Set once a reply timed out and the script was killed: later rounds fail at once (a
+    /// grandchild of the script may still hold its pipes open, so they would wait otherwise).
+    gone: bool,
 }
 
 impl PairedScript {
@@ -39,7 +42,7 @@ impl PairedScript {
                 }
             }
         });
-        let mut s = PairedScript { child, stdin, lines, timeout };
+        let mut s = PairedScript { child, stdin, lines, timeout, gone: false };
         match s.reply() {
             Some(v) if v["ready"].as_bool() == Some(true) => Some(s),
             _ => None,
@@ -48,6 +51,9 @@ impl PairedScript {
 
     /// Ask for one round and read its reply (None if the script died, hung or answered garbage).
     pub fn round(&mut self) -> Option<serde_json::Value> {
+        if self.gone {
+            return None;
+        }
         writeln!(self.stdin).ok()?;
         self.stdin.flush().ok()?;
         self.reply()
@@ -59,6 +65,7 @@ impl PairedScript {
             Err(_) => {
                 // Dead or hung: make sure it is gone, so later rounds fail at once.
                 let _ = self.child.kill();
+                self.gone = true;
                 None
             }
         }
@@ -76,13 +83,14 @@ impl Drop for PairedScript {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::os::unix::fs::PermissionsExt;
     use std::time::Instant;
 
+    /// A fake benchmark script, run by `/bin/sh` in place of python. It is not executed itself:
+    /// exec'ing a file just written races with the fork of a test running beside it, whose
+    /// child briefly holds the file open for writing (ETXTBSY).
     fn script(dir: &std::path::Path, body: &str) -> String {
-        let p = dir.join("fake-python");
-        std::fs::write(&p, format!("#!/bin/sh\n{body}\n")).unwrap();
-        std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o755)).unwrap();
+        let p = dir.join("fake-bench.sh");
+        std::fs::write(&p, format!("{body}\n")).unwrap();
         p.to_str().unwrap().to_string()
     }
 
@@ -90,8 +98,8 @@ mod tests {
     fn a_hung_script_times_out_and_later_rounds_fail_at_once() {
         let dir = tempfile::tempdir().unwrap();
         // Ready, one good round, then it hangs.
-        let py = script(dir.path(), "echo '{\"ready\": true}'\nread line; echo '{\"ms\": 2.5}'\nsleep 60");
-        let mut s = PairedScript::start_with_timeout(&py, "x.py", &[], Duration::from_millis(500)).expect("started");
+        let body = script(dir.path(), "echo '{\"ready\": true}'\nread line; echo '{\"ms\": 2.5}'\nsleep 60");
+        let mut s = PairedScript::start_with_timeout("/bin/sh", &body, &[], Duration::from_millis(1000)).expect("started");
         assert_eq!(s.round().unwrap()["ms"].as_f64(), Some(2.5));
         let t = Instant::now();
         assert!(s.round().is_none(), "a hung round gives nothing");
@@ -104,8 +112,8 @@ mod tests {
     #[test]
     fn a_script_that_never_gets_ready_is_not_started() {
         let dir = tempfile::tempdir().unwrap();
-        let py = script(dir.path(), "echo 'Traceback: no module named torch' >&2; exit 1");
-        assert!(PairedScript::start_with_timeout(&py, "x.py", &[], Duration::from_secs(5)).is_none());
+        let body = script(dir.path(), "echo 'Traceback: no module named torch' >&2; exit 1");
+        assert!(PairedScript::start_with_timeout("/bin/sh", &body, &[], Duration::from_secs(5)).is_none());
         assert!(PairedScript::start_with_timeout("/nonexistent/python", "x.py", &[], Duration::from_secs(5)).is_none());
     }
 }
