@@ -193,7 +193,7 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
         replay.compact()
     };
     // Snapshots hold the weights only (no Adam moments): they are for evaluation.
-    let mut snapshot_bucket = if cfg.snapshot_every > 0 { replay.episodes / cfg.snapshot_every } else { 0 };
+    let mut snapshot_bucket = replay.episodes.checked_div(cfg.snapshot_every).unwrap_or(0);
 
     let offline = Offline { ds: &ds, windows: &windows, norm: &ck.norm, cfg: &mcfg };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(run.seed ^ (incarnation as u64) << 32 ^ replay.stored());
@@ -247,8 +247,8 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
                 }
             }
             publish(&trainer.params, em_steps, &mut version, &mut publish_us)?;
-            if cfg.snapshot_every > 0 && replay.episodes / cfg.snapshot_every > snapshot_bucket {
-                snapshot_bucket = replay.episodes / cfg.snapshot_every;
+            if let Some(bucket) = replay.episodes.checked_div(cfg.snapshot_every).filter(|&b| b > snapshot_bucket) {
+                snapshot_bucket = bucket;
                 let path = snapshot_path(&dir, replay.episodes);
                 std::fs::create_dir_all(path.parent().expect("snapshot paths have a folder")).with_context(|| format!("cannot create {}", path.display()))?;
                 checkpoint(&trainer, &replay, em_steps, version, false).save(&path)?;
