@@ -44,7 +44,7 @@ struct Table {
     centres: Vec<[f64; 2]>,
     /// `dist[a * n + b]`: grid path length between nodes a and b.
     dist: Vec<f32>,
-    /// Wall-cell boxes `[xmin, xmax, ymin, ymax]`, for line-of-sight tests.
+    /// `Maze::wall_boxes(0.0)`, kept so that line-of-sight tests do not rebuild them per query.
     walls: Vec<[f64; 4]>,
 }
 
@@ -153,11 +153,7 @@ impl Geodesic {
                 *o = *b as f32;
             }
         }
-        let h = maze.scale / 2.0;
-        let walls = maze.wall_cells().into_iter().map(|cell| {
-            let [x, y] = maze.cell_to_xy(cell);
-            [x - h, x + h, y - h, y + h]
-        }).collect();
+        let walls = maze.wall_boxes(0.0);
         Ok(Geodesic { spec: GeodesicSpec { maze, subdivisions }, table: Arc::new(Table { step, row_dir, node_of, centres, dist, walls }) })
     }
 

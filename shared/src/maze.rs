@@ -191,13 +191,18 @@ impl Maze {
         None
     }
 
+    /// Every wall cell as a box `[xmin, xmax, ymin, ymax]`, grown by `clearance` on each side.
+    pub fn wall_boxes(&self, clearance: f64) -> Vec<[f64; 4]> {
+        let h = self.scale / 2.0 + clearance;
+        self.wall_cells().into_iter().map(|cell| {
+            let [cx, cy] = self.cell_to_xy(cell);
+            [cx - h, cx + h, cy - h, cy + h]
+        }).collect()
+    }
+
     /// True if the straight segment a-b stays at least `clearance` away from every wall cell.
     pub fn segment_clear(&self, a: [f64; 2], b: [f64; 2], clearance: f64) -> bool {
-        let h = self.scale / 2.0 + clearance;
-        self.wall_cells().iter().all(|&cell| {
-            let [cx, cy] = self.cell_to_xy(cell);
-            !segment_hits_box(a, b, [cx - h, cx + h, cy - h, cy + h])
-        })
+        !self.wall_boxes(clearance).into_iter().any(|bx| segment_hits_box(a, b, bx))
     }
 }
 

@@ -111,10 +111,9 @@ pub struct TrainConfig {
 }
 
 /// The distance a score target is the negative of.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ScoreTarget {
-    #[default]
     Euclidean,
     Maze,
 }
