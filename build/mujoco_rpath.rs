@@ -5,8 +5,6 @@ fn main() {
     println!("cargo::rerun-if-env-changed=MUJOCO_DYNAMIC_LINK_DIR");
     match std::env::var("MUJOCO_DYNAMIC_LINK_DIR") {
         Ok(dir) => println!("cargo::rustc-link-arg=-Wl,-rpath,{dir}"),
-        Err(_) => println!(
-            "cargo::warning=MUJOCO_DYNAMIC_LINK_DIR is not set; run scripts/setup.sh (binaries will need LD_LIBRARY_PATH)"
-        ),
+        Err(_) => println!("cargo::warning=MUJOCO_DYNAMIC_LINK_DIR is not set; run scripts/setup.sh (binaries will need LD_LIBRARY_PATH)"),
     }
 }

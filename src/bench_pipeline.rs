@@ -55,7 +55,8 @@ fn artifacts(dir: &Path, env: &EnvConfig, preset: &str) -> Result<(PathBuf, Path
     let mut config = SaltConfig::preset(preset)?;
     config.bind_data_dims(ds.obs_dim, ds.act_dim, "bench dataset")?;
     let m = SaltModel::new(&config.model);
-    let ck = Checkpoint { norm: Normalizer::fit(&ds, config.model.goal_dim), params: m.layout.init(0), adam: None, state: Default::default(), config };
+    let ck =
+        Checkpoint { norm: Normalizer::fit(&ds, config.model.goal_dim), params: m.layout.init(0), adam: None, state: Default::default(), config };
     let path = dir.join("bench.safetensors");
     ck.save(&path)?;
     Ok((data, path, m.num_params()))
@@ -163,7 +164,12 @@ fn iceoryx_transfer(floats: usize, messages: usize, tag: &str) -> Result<f64> {
     ready_rx.recv().context("receiver thread")?;
     let svc = RunServices::open(&run, "tx")?;
     let service = open(&svc)?;
-    let publisher = service.publisher_builder().initial_max_slice_len(floats).backpressure_strategy(BackpressureStrategy::RetryUntilDelivered).create().map_err(ipc_error("transfer publisher"))?;
+    let publisher = service
+        .publisher_builder()
+        .initial_max_slice_len(floats)
+        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .create()
+        .map_err(ipc_error("transfer publisher"))?;
     while service.dynamic_config().number_of_subscribers() == 0 {
         std::thread::yield_now();
     }
@@ -218,12 +224,20 @@ pub fn bench_pipeline(a: PipelineBenchArgs) -> Result<()> {
         rows.push(row);
     }
     if !a.json {
-        println!("{:>7} {:>12} {:>13} {:>13} {:>15} {:>14} {:>12} {:>10}", "workers", "env steps/s", "IPC us/step", "sim us/step", "skill ms/req", "CEM ms/batch", "publish us", "overhead");
+        println!(
+            "{:>7} {:>12} {:>13} {:>13} {:>15} {:>14} {:>12} {:>10}",
+            "workers", "env steps/s", "IPC us/step", "sim us/step", "skill ms/req", "CEM ms/batch", "publish us", "overhead"
+        );
         for r in &rows {
             println!(
                 "{:>7} {:>12.0} {:>13.2} {:>13.1} {:>15.1} {:>14.1} {:>12.0} {:>9.2}%",
-                r["workers"], r["env_steps_per_s"].as_f64().unwrap(), r["ipc_us_per_step"].as_f64().unwrap(), r["sim_us_per_step"].as_f64().unwrap(),
-                r["planner_ms_per_request"].as_f64().unwrap(), r["planner_compute_ms_per_batch"].as_f64().unwrap(), r["weights_publish_us"].as_f64().unwrap_or(0.0),
+                r["workers"],
+                r["env_steps_per_s"].as_f64().unwrap(),
+                r["ipc_us_per_step"].as_f64().unwrap(),
+                r["sim_us_per_step"].as_f64().unwrap(),
+                r["planner_ms_per_request"].as_f64().unwrap(),
+                r["planner_compute_ms_per_batch"].as_f64().unwrap(),
+                r["weights_publish_us"].as_f64().unwrap_or(0.0),
                 100.0 * r["pipeline_loss_fraction"].as_f64().unwrap()
             );
         }
@@ -236,10 +250,17 @@ pub fn bench_pipeline(a: PipelineBenchArgs) -> Result<()> {
             if a.json {
                 eprintln!("{line}");
             } else {
-                println!("{what} ({} KiB): iceoryx2 {:.0} msg/s ({:.2} GB/s), Unix socket {:.0} msg/s ({:.2} GB/s): {:.1}x", floats * 4 / 1024, ice, gb(ice), sock, gb(sock), ice / sock);
+                println!(
+                    "{what} ({} KiB): iceoryx2 {:.0} msg/s ({:.2} GB/s), Unix socket {:.0} msg/s ({:.2} GB/s): {:.1}x",
+                    floats * 4 / 1024,
+                    ice,
+                    gb(ice),
+                    sock,
+                    gb(sock),
+                    ice / sock
+                );
             }
         }
     }
     Ok(())
 }
-

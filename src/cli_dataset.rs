@@ -177,7 +177,13 @@ pub fn plot(cmd: PlotCommand) -> Result<()> {
             bail!("dataset {}: observations have {} dims, environment '{}' has {}", path.display(), ds.obs_dim, cfg.name, cfg.obs_dim());
         }
         trajectories = dataset_trajectories(&ds, a.max_episodes);
-        title = format!("{} — {} ({} of {} episodes)", cfg.name, path.file_name().unwrap_or_default().to_string_lossy(), trajectories.len(), ds.episodes().len());
+        title = format!(
+            "{} — {} ({} of {} episodes)",
+            cfg.name,
+            path.file_name().unwrap_or_default().to_string_lossy(),
+            trajectories.len(),
+            ds.episodes().len()
+        );
     }
     let p = MazePlot {
         maze: &maze,

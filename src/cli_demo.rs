@@ -35,9 +35,22 @@ pub struct DemoArgs {
 pub fn demo(a: DemoArgs) -> Result<()> {
     let data = a.out_dir.join(format!("{}-diverse.hdf5", a.env));
     eprintln!("[1/5] dataset");
-    cli_dataset::generate(&GenerateArgs { env: a.env.clone(), kind: DatasetKind::Diverse, episodes: Some(a.episodes), workers: None, seed: 0, action_noise: 0.1, out: data.clone() })?;
+    cli_dataset::generate(&GenerateArgs {
+        env: a.env.clone(),
+        kind: DatasetKind::Diverse,
+        episodes: Some(a.episodes),
+        workers: None,
+        seed: 0,
+        action_noise: 0.1,
+        out: data.clone(),
+    })?;
     cli_dataset::info(&data, false)?;
-    cli_dataset::plot(PlotCommand::Maze(MazePlotArgs { env: a.env.clone(), dataset: Some(data.clone()), max_episodes: 400, out: a.out_dir.join("coverage.png") }))?;
+    cli_dataset::plot(PlotCommand::Maze(MazePlotArgs {
+        env: a.env.clone(),
+        dataset: Some(data.clone()),
+        max_episodes: 400,
+        out: a.out_dir.join("coverage.png"),
+    }))?;
     eprintln!("[2/5] training (small preset)");
     let run = a.out_dir.join("train");
     cli_learn::train_cmd(cli_learn::TrainArgs {
@@ -58,7 +71,14 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         score_target: None,
     })?;
     // What the trained model knows, on its validation episodes (explains the success rates).
-    cli_inspect::inspect_cmd(cli_inspect::InspectArgs { checkpoint: run.join("checkpoint.safetensors"), dataset: data.clone(), env: None, replay_windows: 64, windows: 512, json: false })?;
+    cli_inspect::inspect_cmd(cli_inspect::InspectArgs {
+        checkpoint: run.join("checkpoint.safetensors"),
+        dataset: data.clone(),
+        env: None,
+        replay_windows: 64,
+        windows: 512,
+        json: false,
+    })?;
     eprintln!("[3/5] evaluation (MPC with CEM, and the low-level policy without planning)");
     cli_eval::eval_cmd(cli_eval::EvalArgs {
         checkpoint: Some(run.join("checkpoint.safetensors")),

@@ -6,7 +6,9 @@ use crate::progress;
 use anyhow::{Context, Result};
 use clap::Args;
 use plotters::style::RGBColor;
-use salt_planner::{bench as pbench, evaluate, Agent, BatchPolicy, BcPolicy, CemConfig, EvalOptions, Execute, Method, MethodSummary, SaltPolicy, TrialRecord};
+use salt_planner::{
+    bench as pbench, evaluate, Agent, BatchPolicy, BcPolicy, CemConfig, EvalOptions, Execute, Method, MethodSummary, SaltPolicy, TrialRecord,
+};
 use salt_shared::salt::bc::BcCheckpoint;
 use salt_shared::salt::Checkpoint;
 use salt_sim::EnvConfig;
@@ -102,7 +104,8 @@ fn parse_goal(s: &str) -> Result<[f64; 2]> {
 pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     let mut env = EnvConfig::resolve(&a.env)?;
     env.success_radius = a.success_radius;
-    let default_methods = [a.checkpoint.as_ref().map(|_| "salt,lowlevel"), a.bc_checkpoint.as_ref().map(|_| "bc")].into_iter().flatten().collect::<Vec<_>>().join(",");
+    let default_methods =
+        [a.checkpoint.as_ref().map(|_| "salt,lowlevel"), a.bc_checkpoint.as_ref().map(|_| "bc")].into_iter().flatten().collect::<Vec<_>>().join(",");
     let method_list = a.method.clone().unwrap_or(default_methods);
     let methods: Vec<Method> = method_list
         .split(',')
@@ -127,13 +130,30 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     };
     let bc = a.bc_checkpoint.as_ref().map(|p| BcCheckpoint::load(p)).transpose()?;
     let goal = a.goal.as_deref().map(parse_goal).transpose()?;
-    let cem = CemConfig { population: a.population, elite_fraction: a.elite_fraction, iterations: a.iterations, horizon: a.horizon, warm_start: a.warm_start, max_skill_rms: a.max_skill_rms, execute: a.execute, ..CemConfig::default() };
+    let cem = CemConfig {
+        population: a.population,
+        elite_fraction: a.elite_fraction,
+        iterations: a.iterations,
+        horizon: a.horizon,
+        warm_start: a.warm_start,
+        max_skill_rms: a.max_skill_rms,
+        execute: a.execute,
+        ..CemConfig::default()
+    };
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     let jsonl = a.out.join("trials.jsonl");
     let mut f = std::fs::File::create(&jsonl).with_context(|| format!("cannot create {}", jsonl.display()))?;
     let mut all: Vec<TrialRecord> = Vec::new();
     let mut summaries: Vec<MethodSummary> = Vec::new();
-    let opts = EvalOptions { env: env.clone(), trials: a.trials, seed: a.seed, batch_envs: a.batch_envs, goal, keep_paths: true, keep_decisions: a.log_decisions };
+    let opts = EvalOptions {
+        env: env.clone(),
+        trials: a.trials,
+        seed: a.seed,
+        batch_envs: a.batch_envs,
+        goal,
+        keep_paths: true,
+        keep_decisions: a.log_decisions,
+    };
     println!("{:<10} {:>7} {:>9} {:>16} {:>11} {:>15}", "method", "trials", "success", "95% CI", "mean steps", "mean distance +- SE");
     for method in methods {
         let mut policy: Box<dyn BatchPolicy + '_> = match method {
@@ -149,10 +169,23 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         })?;
         pb.finish_and_clear();
         let m = MethodSummary::of(method, &recs);
-        println!("{:<10} {:>7} {:>8.1}% {:>7.1}-{:>5.1}% {:>11.0} {:>9.2} +- {:.2}", format!("{method:?}").to_lowercase(), m.trials, 100.0 * m.success_rate, 100.0 * m.ci_low, 100.0 * m.ci_high, m.mean_steps, m.mean_final_distance, m.final_distance_se);
+        println!(
+            "{:<10} {:>7} {:>8.1}% {:>7.1}-{:>5.1}% {:>11.0} {:>9.2} +- {:.2}",
+            format!("{method:?}").to_lowercase(),
+            m.trials,
+            100.0 * m.success_rate,
+            100.0 * m.ci_low,
+            100.0 * m.ci_high,
+            m.mean_steps,
+            m.mean_final_distance,
+            m.final_distance_se
+        );
         if let Some(c) = m.plan_check {
             let eps = c.skill_eps_rms.map(|e| format!(", executed eps RMS {e:.2}")).unwrap_or_default();
-            println!("{:<10} score model over {} executed skills: predicted {:.2} m to go, realised {:.2} m (mean |error| {:.2} m){eps}", "", c.decisions, c.predicted_distance, c.realised_distance, c.abs_error);
+            println!(
+                "{:<10} score model over {} executed skills: predicted {:.2} m to go, realised {:.2} m (mean |error| {:.2} m){eps}",
+                "", c.decisions, c.predicted_distance, c.realised_distance, c.abs_error
+            );
         }
         summaries.push(m);
         all.extend(recs);
@@ -169,14 +202,28 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             (Execute::Best, 1) => format!("SALT (best of {} prior draws)", a.population),
             _ => format!("SALT (CEM, {} iterations)", a.iterations),
         };
-        for (method, color, label) in [(Method::Salt, RGBColor(214, 39, 40), salt_label.as_str()), (Method::Lowlevel, RGBColor(31, 119, 180), "low-level policy"), (Method::Bc, RGBColor(44, 160, 44), "behaviour cloning")] {
+        for (method, color, label) in [
+            (Method::Salt, RGBColor(214, 39, 40), salt_label.as_str()),
+            (Method::Lowlevel, RGBColor(31, 119, 180), "low-level policy"),
+            (Method::Bc, RGBColor(44, 160, 44), "behaviour cloning"),
+        ] {
             for r in all.iter().filter(|r| r.method == method).take(a.plot_rollouts) {
                 trajectories.push(Trajectory { xy: r.path.iter().map(|p| [p[0] as f64, p[1] as f64]).collect(), color, label: Some(label.into()) });
             }
         }
         let g = all.first().map(|r| r.goal).unwrap_or(maze.cell_to_xy(env.goal_cell));
         let out = a.out.join("rollouts.png");
-        plot::render(&MazePlot { maze: &maze, title: format!("{}: rollouts toward the goal", env.name), trajectories, start: Some(maze.cell_to_xy(env.start_cell)), goal: Some(g), alpha: 0.9 }, &out)?;
+        plot::render(
+            &MazePlot {
+                maze: &maze,
+                title: format!("{}: rollouts toward the goal", env.name),
+                trajectories,
+                start: Some(maze.cell_to_xy(env.start_cell)),
+                goal: Some(g),
+                alpha: 0.9,
+            },
+            &out,
+        )?;
         eprintln!("wrote {}", out.display());
     }
     Ok(())

@@ -2,10 +2,10 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use salt_shared::dataset::Dataset;
-use salt_shared::salt::diagnose::diagnose;
 use salt_planner::replay::replay_skills;
 use salt_planner::Agent;
+use salt_shared::dataset::Dataset;
+use salt_shared::salt::diagnose::diagnose;
 use salt_shared::salt::{Checkpoint, SaltModel, Windows};
 use salt_sim::{EnvConfig, EnvModel};
 use std::path::PathBuf;
@@ -49,7 +49,14 @@ pub fn inspect_cmd(a: InspectArgs) -> Result<()> {
     let src = a.dataset.display().to_string();
     let m = &ck.config.model;
     if (ds.obs_dim, ds.act_dim) != (m.obs_dim, m.act_dim) {
-        bail!("{src}: observations/actions have {}/{} dims but checkpoint {} was trained on {}/{}", ds.obs_dim, ds.act_dim, a.checkpoint.display(), m.obs_dim, m.act_dim);
+        bail!(
+            "{src}: observations/actions have {}/{} dims but checkpoint {} was trained on {}/{}",
+            ds.obs_dim,
+            ds.act_dim,
+            a.checkpoint.display(),
+            m.obs_dim,
+            m.act_dim
+        );
     }
     let tc = &ck.config.train;
     let windows = Windows::cut(&ds, m, tc.window_stride, tc.val_fraction, tc.seed, &src)?;
@@ -59,7 +66,10 @@ pub fn inspect_cmd(a: InspectArgs) -> Result<()> {
         Some(env) => {
             env.check_model_dims(m.obs_dim, m.act_dim, &a.checkpoint.display().to_string())?;
             let mut agent = Agent::new(ck, 0)?;
-            Some(replay_skills(&mut agent, &EnvModel::new(env)?, &ds, &windows, a.replay_windows).map_err(|e| e.context(format!("{src}: skill replay")))?)
+            Some(
+                replay_skills(&mut agent, &EnvModel::new(env)?, &ds, &windows, a.replay_windows)
+                    .map_err(|e| e.context(format!("{src}: skill replay")))?,
+            )
         }
         None => None,
     };
@@ -76,7 +86,10 @@ pub fn inspect_cmd(a: InspectArgs) -> Result<()> {
     println!("position from the skills z_k (linear probe R^2, pooled over k): {:.3}", d.skill_position_r2);
     println!("position as the segment decoder reconstructs it (R^2):         {:.3}", d.decoded_position_r2);
     println!("score model R^2, posterior states and skills:                 {:.3}", d.score_r2_posterior);
-    println!("score model R^2, imagined states (as in planning):            {:.3} (mean abs error {:.2} m)", d.score_r2_imagined, d.score_mae_imagined_m);
+    println!(
+        "score model R^2, imagined states (as in planning):            {:.3} (mean abs error {:.2} m)",
+        d.score_r2_imagined, d.score_mae_imagined_m
+    );
     match replay {
         Some(r) => {
             let list = |v: &[f64]| v.iter().map(|x| format!("{x:.2}")).collect::<Vec<_>>().join(" ");

@@ -78,7 +78,12 @@ pub fn train_bc_cmd(a: BcArgs) -> Result<()> {
     let t = std::time::Instant::now();
     let (ck, first, last) = salt_learner::bc::train_bc(&a.dataset, &opts)?;
     ck.save(&a.out)?;
-    eprintln!("behaviour cloning: action log-likelihood {first:.3} -> {last:.3} over {} steps ({:.1} s); wrote {}", a.steps, t.elapsed().as_secs_f64(), a.out.display());
+    eprintln!(
+        "behaviour cloning: action log-likelihood {first:.3} -> {last:.3} over {} steps ({:.1} s); wrote {}",
+        a.steps,
+        t.elapsed().as_secs_f64(),
+        a.out.display()
+    );
     Ok(())
 }
 
@@ -135,9 +140,18 @@ pub fn train_cmd(a: TrainArgs) -> Result<()> {
     }
     let opts = TrainOptions { config, dataset: a.dataset, out_dir: a.out.clone(), resume: a.resume, val_batches: a.val_batches, progress: true };
     let s = train(&opts)?;
-    eprintln!("{} parameters, {} training / {} validation windows, {} matmuls", s.num_params, s.train_windows, s.val_windows, opts.config.train.matmul);
+    eprintln!(
+        "{} parameters, {} training / {} validation windows, {} matmuls",
+        s.num_params, s.train_windows, s.val_windows, opts.config.train.matmul
+    );
     plot::learning_curve(&s.metrics_jsonl, &a.out.join("learning_curve.png"))?;
-    eprintln!("wrote {}, {}, {} and {}", s.checkpoint.display(), s.metrics_jsonl.display(), s.metrics_csv.display(), a.out.join("learning_curve.png").display());
+    eprintln!(
+        "wrote {}, {}, {} and {}",
+        s.checkpoint.display(),
+        s.metrics_jsonl.display(),
+        s.metrics_csv.display(),
+        a.out.join("learning_curve.png").display()
+    );
     Ok(())
 }
 
@@ -155,12 +169,18 @@ pub fn bench_learner(a: LearnerBenchArgs) -> Result<()> {
     if a.json {
         println!("{}", serde_json::to_string(&r)?);
     } else {
-        println!("preset {} ({} parameters), B={} windows of T={}, {} threads, {} matmuls", r.preset, r.params, r.batch, r.window, r.threads, r.matmul);
+        println!(
+            "preset {} ({} parameters), B={} windows of T={}, {} threads, {} matmuls",
+            r.preset, r.params, r.batch, r.window, r.threads, r.matmul
+        );
         println!("  EM step (M + E pass):    {:8.1} ms  {:6.1} GFLOP/s  ({:.1} GFLOP)", r.ms_per_step, r.gflops, r.gflop_per_step);
         println!("  joint fwd+bwd+Adam pass: {:8.1} ms  {:6.1} GFLOP/s", r.ms_per_full_pass, r.full_pass_gflops);
         match (r.torch_ms_per_step, r.torch_ms_per_full_pass, r.ratio_step, r.ratio_full_pass) {
             (Some(t), Some(tf), Some(rs), Some(rf)) => {
-                println!("  PyTorch: EM step {t:.1} ms (ratio {rs:.2}), joint pass {tf:.1} ms (ratio {rf:.2}); ratios are medians of {} paired rounds", r.rounds.len());
+                println!(
+                    "  PyTorch: EM step {t:.1} ms (ratio {rs:.2}), joint pass {tf:.1} ms (ratio {rf:.2}); ratios are medians of {} paired rounds",
+                    r.rounds.len()
+                );
                 let per: Vec<String> = r.rounds.iter().filter_map(|x| Some(format!("{:.0}/{:.0}", x.ms_per_step, x.torch_ms_per_step?))).collect();
                 println!("  EM step rounds (ours/PyTorch ms): {}", per.join("  "));
             }

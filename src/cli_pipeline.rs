@@ -120,10 +120,23 @@ pub fn up(a: UpArgs) -> Result<()> {
     let budget = a.episodes.unwrap_or(sup.run.episodes);
     eprintln!(
         "run '{}': learner, planner and {} sim worker(s) x {} env(s) of {}; folder {} (logs in {}/logs)",
-        sup.run.name, sup.run.workers, sup.run.envs_per_worker, sup.run.env, dir.display(), dir.display()
+        sup.run.name,
+        sup.run.workers,
+        sup.run.envs_per_worker,
+        sup.run.env,
+        dir.display(),
+        dir.display()
     );
     let pb = if budget > 0 { ProgressBar::new(budget) } else { ProgressBar::new_spinner() };
-    pb.set_style(ProgressStyle::with_template(if budget > 0 { "{elapsed_precise} [{bar:30}] {pos}/{len} episodes  {msg}" } else { "{elapsed_precise} {spinner} {msg}" }).expect("static template").progress_chars("=> "));
+    pb.set_style(
+        ProgressStyle::with_template(if budget > 0 {
+            "{elapsed_precise} [{bar:30}] {pos}/{len} episodes  {msg}"
+        } else {
+            "{elapsed_precise} {spinner} {msg}"
+        })
+        .expect("static template")
+        .progress_chars("=> "),
+    );
     let curve_path = dir.join("online_progress.jsonl");
     let mut curve = std::fs::OpenOptions::new().create(true).append(true).open(&curve_path)?;
     let (mut last_row, mut last_steps, mut last_t) = (Instant::now(), 0u64, Instant::now());
@@ -148,7 +161,16 @@ pub fn up(a: UpArgs) -> Result<()> {
                 pb.set_position(s.episodes.min(budget.max(1)));
                 pb.set_message(format!(
                     "{:.0} steps/s | success {:.0}% (last {}), final distance {} | replay {}/{} | EM {} | v{} | {} workers | {} restarts",
-                    steps_per_s, 100.0 * s.recent_success_rate, s.recent_episodes, final_distance_text(&s), s.size, s.capacity, s.em_steps, s.weights_version, sup.workers(), sup.restarts
+                    steps_per_s,
+                    100.0 * s.recent_success_rate,
+                    s.recent_episodes,
+                    final_distance_text(&s),
+                    s.size,
+                    s.capacity,
+                    s.em_steps,
+                    s.weights_version,
+                    sup.workers(),
+                    sup.restarts
                 ));
                 if last_row.elapsed() >= Duration::from_secs(1) {
                     let row = serde_json::json!({"seconds": t0.elapsed().as_secs_f64(), "episodes": s.episodes, "env_steps": s.env_steps, "em_steps": s.em_steps,
@@ -257,14 +279,36 @@ pub fn stats_table(run: &str, s: &ReplayStats) -> String {
          batches: {:.0}% offline / {:.0}% online; last loss {}; {} episodes without EM steps (learner behind); learner incarnation {}\n\
          recent {} episodes: success {:.1}%, mean return {:.2}, mean final distance {}\n\
          worker   chunks   worker weights   planner weights\n",
-        s.size, s.capacity, 100.0 * s.size as f64 / s.capacity.max(1) as f64, s.chunks_stored, s.duplicates_dropped,
-        s.episodes, s.oldest_episode, s.newest_episode, s.env_steps, s.em_steps, s.weights_version, s.weights_publish_us,
-        100.0 * (1.0 - s.online_fraction), 100.0 * s.online_fraction, if s.last_loss.is_finite() { format!("{:.2}", s.last_loss) } else { "n/a (no EM step yet)".into() }, s.skipped_updates, s.learner_incarnation,
-        s.recent_episodes, 100.0 * s.recent_success_rate, s.recent_mean_return,
+        s.size,
+        s.capacity,
+        100.0 * s.size as f64 / s.capacity.max(1) as f64,
+        s.chunks_stored,
+        s.duplicates_dropped,
+        s.episodes,
+        s.oldest_episode,
+        s.newest_episode,
+        s.env_steps,
+        s.em_steps,
+        s.weights_version,
+        s.weights_publish_us,
+        100.0 * (1.0 - s.online_fraction),
+        100.0 * s.online_fraction,
+        if s.last_loss.is_finite() { format!("{:.2}", s.last_loss) } else { "n/a (no EM step yet)".into() },
+        s.skipped_updates,
+        s.learner_incarnation,
+        s.recent_episodes,
+        100.0 * s.recent_success_rate,
+        s.recent_mean_return,
         final_distance_text(s)
     );
     for i in 0..s.workers as usize {
-        t += &format!("{:>6} {:>8} {:>16} {:>17}\n", s.worker_ids[i], s.worker_chunks[i], format!("v{}", s.worker_weights_version[i]), format!("v{}", s.planner_weights_version[i]));
+        t += &format!(
+            "{:>6} {:>8} {:>16} {:>17}\n",
+            s.worker_ids[i],
+            s.worker_chunks[i],
+            format!("v{}", s.worker_weights_version[i]),
+            format!("v{}", s.planner_weights_version[i])
+        );
     }
     t
 }
@@ -277,4 +321,3 @@ pub fn stats(a: StatsArgs) -> Result<()> {
     }
     Ok(())
 }
-

@@ -96,7 +96,12 @@ pub fn bench(cmd: BenchCommand) -> Result<()> {
             } else {
                 println!(
                     "{:<18} {:>7} {:>14.0} {:>14.0} {:>16.0} {:>9.1}%",
-                    r.env, r.threads, r.env_steps_per_s, r.env_steps_per_s_per_thread, r.raw_mj_steps_per_s, 100.0 * r.overhead_fraction
+                    r.env,
+                    r.threads,
+                    r.env_steps_per_s,
+                    r.env_steps_per_s_per_thread,
+                    r.raw_mj_steps_per_s,
+                    100.0 * r.overhead_fraction
                 );
             }
         }
@@ -126,7 +131,13 @@ pub fn controller(cmd: ControllerCommand) -> Result<()> {
             } else {
                 println!(
                     "{}: {}/{} trials reached the goal (radius {radius}) within {} steps; mean {:.0} steps; seeds {}..{}",
-                    a.env, ok.len(), a.trials, model.config.max_episode_steps, mean_steps, a.seed, a.seed + a.trials as u64
+                    a.env,
+                    ok.len(),
+                    a.trials,
+                    model.config.max_episode_steps,
+                    mean_steps,
+                    a.seed,
+                    a.seed + a.trials as u64
                 );
             }
             Ok(())
@@ -138,7 +149,11 @@ pub fn controller(cmd: ControllerCommand) -> Result<()> {
             })?;
             let text = format!(
                 "# Tuned by `salt controller tune-ant --iterations {} --population {} --steps {} --seed {}`: score {score:.4} m/step\n{}",
-                a.iterations, a.population, a.steps, a.seed, toml::to_string(&best)?
+                a.iterations,
+                a.population,
+                a.steps,
+                a.seed,
+                toml::to_string(&best)?
             );
             std::fs::write(&a.out, text).with_context(|| format!("cannot write {}", a.out.display()))?;
             eprintln!("wrote {}", a.out.display());

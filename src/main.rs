@@ -10,8 +10,8 @@ mod cli_learn;
 mod cli_pipeline;
 mod cli_sim;
 mod cli_splice;
-mod plot;
 mod paired;
+mod plot;
 mod progress;
 mod supervisor;
 

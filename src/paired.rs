@@ -30,7 +30,15 @@ impl PairedScript {
     }
 
     fn start_with_timeout(python: &str, script: &str, args: &[String], timeout: Duration) -> Option<Self> {
-        let mut child = Command::new(python).arg(script).args(args).arg("--serve").stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().ok()?;
+        let mut child = Command::new(python)
+            .arg(script)
+            .args(args)
+            .arg("--serve")
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .ok()?;
         let stdin = child.stdin.take()?;
         let stdout = BufReader::new(child.stdout.take()?);
         let (tx, lines) = mpsc::channel();

@@ -63,9 +63,8 @@ where
     let mut labelled = std::collections::HashSet::new();
     for t in &p.trajectories {
         let style = t.color.mix(p.alpha).stroke_width(1);
-        let series = chart
-            .draw_series(std::iter::once(PathElement::new(t.xy.iter().map(|q| (q[0], q[1])).collect::<Vec<_>>(), style)))
-            .map_err(err)?;
+        let series =
+            chart.draw_series(std::iter::once(PathElement::new(t.xy.iter().map(|q| (q[0], q[1])).collect::<Vec<_>>(), style))).map_err(err)?;
         if let Some(l) = &t.label {
             if labelled.insert(l.clone()) {
                 let c = t.color;
@@ -75,12 +74,18 @@ where
     }
     let r = p.maze.scale * 0.12;
     if let Some([x, y]) = p.start {
-        chart.draw_series(std::iter::once(Circle::new((x, y), 8, BLUE.filled()))).map_err(err)?.label("start")
+        chart
+            .draw_series(std::iter::once(Circle::new((x, y), 8, BLUE.filled())))
+            .map_err(err)?
+            .label("start")
             .legend(|(x, y)| Circle::new((x + 10, y), 5, BLUE.filled()));
     }
     if let Some([x, y]) = p.goal {
-        chart.draw_series(std::iter::once(Rectangle::new([(x - r, y - r), (x + r, y + r)], RED.filled()))).map_err(err)?
-            .label("goal").legend(|(x, y)| Rectangle::new([(x + 5, y - 5), (x + 15, y + 5)], RED.filled()));
+        chart
+            .draw_series(std::iter::once(Rectangle::new([(x - r, y - r), (x + r, y + r)], RED.filled())))
+            .map_err(err)?
+            .label("goal")
+            .legend(|(x, y)| Rectangle::new([(x + 5, y - 5), (x + 15, y + 5)], RED.filled()));
     }
     chart
         .configure_series_labels()
@@ -171,7 +176,8 @@ pub fn online_curve(run_dir: &Path, out: &Path) -> Result<()> {
     // Records began with the run unless it was resumed from a run that wrote none: they are the
     // latest episodes, so shift them to the run's count.
     let offset = success.last().map_or(0.0, |p| (p.0 - records.len() as f64).max(0.0));
-    let distance: Vec<(f64, f64)> = group_means(&records.iter().map(|r| r.final_distance).collect::<Vec<_>>(), 20).into_iter().map(|(x, y)| (x + offset, y)).collect();
+    let distance: Vec<(f64, f64)> =
+        group_means(&records.iter().map(|r| r.final_distance).collect::<Vec<_>>(), 20).into_iter().map(|(x, y)| (x + offset, y)).collect();
     if distance.len() >= 2 {
         panels.push(("final distance to goal (mean of 20 episodes)", vec![("distance", &distance, RED)], None));
     }
@@ -206,10 +212,20 @@ where
     for (area, (title, lines, fixed_y)) in areas.iter().zip(panels) {
         let (xr, fitted_y) = range(&lines.iter().map(|l| l.1).collect::<Vec<_>>());
         let yr = fixed_y.map_or(fitted_y, |(lo, hi)| lo..hi);
-        let mut chart = ChartBuilder::on(area).caption(*title, ("sans-serif", 18)).margin(12).x_label_area_size(30).y_label_area_size(60).build_cartesian_2d(xr, yr).map_err(err)?;
+        let mut chart = ChartBuilder::on(area)
+            .caption(*title, ("sans-serif", 18))
+            .margin(12)
+            .x_label_area_size(30)
+            .y_label_area_size(60)
+            .build_cartesian_2d(xr, yr)
+            .map_err(err)?;
         chart.configure_mesh().x_desc(x_desc).x_label_formatter(&|x| format!("{x:.0}")).draw().map_err(err)?;
         for &(name, pts, color) in lines {
-            chart.draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2))).map_err(err)?.label(name).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            chart
+                .draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2)))
+                .map_err(err)?
+                .label(name)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
             chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled()))).map_err(err)?;
         }
         chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(err)?;

@@ -6,7 +6,10 @@
 
 use anyhow::{bail, Context, Result};
 use salt_shared::ipc::services::{check_shm, ipc_error, shm_estimate_bytes};
-use salt_shared::ipc::{AttachResponse, ReplayStats, RunServices, Telemetry, ATTACH_OK, ATTACH_TOO_MANY_ENVS, ATTACH_TOO_MANY_WORKERS, MAX_ENVS_PER_WORKER, MAX_WORKERS, ROLE_PLANNER, ROLE_WORKER};
+use salt_shared::ipc::{
+    AttachResponse, ReplayStats, RunServices, Telemetry, ATTACH_OK, ATTACH_TOO_MANY_ENVS, ATTACH_TOO_MANY_WORKERS, MAX_ENVS_PER_WORKER, MAX_WORKERS,
+    ROLE_PLANNER, ROLE_WORKER,
+};
 use salt_shared::run::RunSection;
 use salt_shared::salt::SaltModel;
 use std::collections::BTreeMap;
@@ -68,7 +71,6 @@ pub struct Supervisor {
     session: u64,
 }
 
-
 /// Everything that can be checked before a process starts: the run file and its sections, the
 /// checkpoint and dataset (and that they fit each other and the environment), worker limits and
 /// free shared memory.
@@ -125,7 +127,21 @@ impl Supervisor {
             Err(_) => 0,
         };
         std::fs::write(&sessions, (session + 1).to_string()).with_context(|| format!("cannot write {}", sessions.display()))?;
-        let mut s = Supervisor { run_file, exe, procs: vec![], next_worker: 0, svc, control_server, stats_sub, telemetry_sub, stats: None, telemetry: BTreeMap::new(), restarts: 0, session, run };
+        let mut s = Supervisor {
+            run_file,
+            exe,
+            procs: vec![],
+            next_worker: 0,
+            svc,
+            control_server,
+            stats_sub,
+            telemetry_sub,
+            stats: None,
+            telemetry: BTreeMap::new(),
+            restarts: 0,
+            session,
+            run,
+        };
         s.spawn(Role::Learner, 0)?;
         s.spawn(Role::Planner, 0)?;
         for _ in 0..s.run.workers {
@@ -145,11 +161,14 @@ impl Supervisor {
         match role {
             Role::Learner => cmd.arg("learner"),
             Role::Planner => cmd.arg("planner"),
-            Role::Worker { id, envs } => cmd.args(["worker", "--id", &id.to_string(), "--envs", &envs.to_string(), "--session", &self.session.to_string()]),
+            Role::Worker { id, envs } => {
+                cmd.args(["worker", "--id", &id.to_string(), "--envs", &envs.to_string(), "--session", &self.session.to_string()])
+            }
         };
         cmd.arg("--config").arg(&self.run_file).args(["--incarnation", &incarnation.to_string()]);
         let log_path = self.dir().join("logs").join(format!("{}.log", role.label()));
-        let log = std::fs::OpenOptions::new().create(true).append(true).open(&log_path).with_context(|| format!("cannot open {}", log_path.display()))?;
+        let log =
+            std::fs::OpenOptions::new().create(true).append(true).open(&log_path).with_context(|| format!("cannot open {}", log_path.display()))?;
         // Own process group: a Ctrl-C at the terminal reaches the supervisor only, which stops
         // the children in order instead of racing them.
         cmd.stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log).process_group(0);
@@ -168,11 +187,8 @@ impl Supervisor {
     /// `processes.json` in the run folder: role, pid and incarnation of every child, rewritten
     /// on each start (for operators, and for the fault tests that kill them).
     fn write_process_table(&self) -> Result<()> {
-        let rows: Vec<serde_json::Value> = self
-            .procs
-            .iter()
-            .map(|p| serde_json::json!({"role": p.role.label(), "pid": p.child.id(), "incarnation": p.incarnation}))
-            .collect();
+        let rows: Vec<serde_json::Value> =
+            self.procs.iter().map(|p| serde_json::json!({"role": p.role.label(), "pid": p.child.id(), "incarnation": p.incarnation})).collect();
         let path = self.dir().join("processes.json");
         let tmp = path.with_extension("json.partial");
         std::fs::write(&tmp, serde_json::to_string_pretty(&serde_json::json!({"supervisor": std::process::id(), "processes": rows}))?)

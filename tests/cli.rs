@@ -53,7 +53,8 @@ fn benchmarks_pair_their_rounds_with_the_other_side() {
     std::fs::write(&fake, "#!/bin/sh\necho '{\"ready\": true}'\nwhile read line; do echo '{\"ms_per_iteration\": 1000.0, \"ms_per_step\": 100000.0, \"ms_per_full_pass\": 50000.0}'; done\n").unwrap();
     std::fs::set_permissions(&fake, std::fs::Permissions::from_mode(0o755)).unwrap();
     let fake = fake.to_str().unwrap();
-    let (ok, out, err) = salt(&["bench", "planner", "--preset", "tiny", "--iterations", "3", "--repeats", "3", "--threads", "1", "--python", fake, "--json"]);
+    let (ok, out, err) =
+        salt(&["bench", "planner", "--preset", "tiny", "--iterations", "3", "--repeats", "3", "--threads", "1", "--python", fake, "--json"]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
     for k in ["ms_per_iteration", "ms_per_decision", "gflops", "threads"] {
@@ -76,7 +77,8 @@ fn benchmarks_pair_their_rounds_with_the_other_side() {
     assert!((v["ratio_step"].as_f64().unwrap() - (per[0] + per[1]) / 2.0).abs() < 1e-9, "{out}");
 
     // Without the other side: its fields are null.
-    let (ok, out, err) = salt(&["bench", "planner", "--preset", "tiny", "--iterations", "2", "--repeats", "1", "--python", "/nonexistent/python", "--json"]);
+    let (ok, out, err) =
+        salt(&["bench", "planner", "--preset", "tiny", "--iterations", "2", "--repeats", "1", "--python", "/nonexistent/python", "--json"]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
     assert!(v["torch_ms_per_iteration"].is_null() && v["ratio"].is_null(), "{out}");
@@ -100,7 +102,8 @@ fn failures_name_the_file_and_exit_nonzero() {
     let pm = dir.path().join("pm.hdf5");
     let (ok, _, err) = salt(&["dataset", "generate", "--env", "pointmaze-umaze", "--episodes", "1", "--out", pm.to_str().unwrap()]);
     assert!(ok, "{err}");
-    let (ok, _, err) = salt(&["plot", "maze", "--env", "antmaze-umaze", "--dataset", pm.to_str().unwrap(), "--out", dir.path().join("p.png").to_str().unwrap()]);
+    let (ok, _, err) =
+        salt(&["plot", "maze", "--env", "antmaze-umaze", "--dataset", pm.to_str().unwrap(), "--out", dir.path().join("p.png").to_str().unwrap()]);
     assert!(!ok && err.contains("pm.hdf5") && err.contains("4 dims") && err.contains("29"), "{err}");
 
     let (ok, _, err) = salt(&["dataset", "generate", "--env", "antmaze-giant", "--out", out.to_str().unwrap()]);
@@ -137,7 +140,11 @@ fn shipped_config_files_parse() {
                 _ => l.validate(&name).unwrap(),
             }
             if name.contains("antmaze") {
-                assert_eq!((l.replay_capacity, l.em_steps_per_episode, l.online_fraction, l.freeze_score), (5000, 10, 0.2, true), "{name} uses the paper's online settings");
+                assert_eq!(
+                    (l.replay_capacity, l.em_steps_per_episode, l.online_fraction, l.freeze_score),
+                    (5000, 10, 0.2, true),
+                    "{name} uses the paper's online settings"
+                );
             }
             // Every run file collects with the paper's CEM except the one that names its planner.
             if name.contains("best-of-n") {
@@ -169,7 +176,21 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
     let (ok, _, err) = salt(&["dataset", "generate", "--env", "pointmaze-medium", "--episodes", "6", "--workers", "2", "--out", &p("pm.hdf5")]);
     assert!(ok, "{err}");
-    let (ok, _, err) = salt(&["train", "--config", "tiny", "--dataset", &p("pm.hdf5"), "--out", &p("train"), "--epochs", "1", "--steps-per-epoch", "10", "--val-batches", "1"]);
+    let (ok, _, err) = salt(&[
+        "train",
+        "--config",
+        "tiny",
+        "--dataset",
+        &p("pm.hdf5"),
+        "--out",
+        &p("train"),
+        "--epochs",
+        "1",
+        "--steps-per-epoch",
+        "10",
+        "--val-batches",
+        "1",
+    ]);
     assert!(ok, "{err}");
     let ck = p("train/checkpoint.safetensors");
     let (ok, out, err) = salt(&["inspect", "--checkpoint", &ck, "--dataset", &p("pm.hdf5"), "--json"]);
@@ -192,12 +213,36 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     assert!(ok && out.contains("skill replay: skipped"), "{out}{err}");
 
     // Evaluation writes the per-method summary and, with --log-decisions, every decision.
-    let (ok, out, err) = salt(&["eval", "--checkpoint", &ck, "--env", "pointmaze-medium", "--trials", "2", "--iterations", "2", "--batch-envs", "2", "--plot-rollouts", "0", "--log-decisions", "--out", &p("eval")]);
+    let (ok, out, err) = salt(&[
+        "eval",
+        "--checkpoint",
+        &ck,
+        "--env",
+        "pointmaze-medium",
+        "--trials",
+        "2",
+        "--iterations",
+        "2",
+        "--batch-envs",
+        "2",
+        "--plot-rollouts",
+        "0",
+        "--log-decisions",
+        "--out",
+        &p("eval"),
+    ]);
     assert!(ok && out.contains("score model over"), "{out}{err}");
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p("eval/summary.json")).unwrap()).unwrap();
     let methods: Vec<&str> = summary.as_array().unwrap().iter().map(|m| m["method"].as_str().unwrap()).collect();
     assert_eq!(methods, ["salt", "lowlevel"], "{summary}");
-    assert!(summary.as_array().unwrap().iter().all(|m| m["trials"] == 2 && m["final_distance_se"].as_f64().is_some() && m["plan_check"]["decisions"].as_u64().unwrap() > 0), "{summary}");
+    assert!(
+        summary
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|m| m["trials"] == 2 && m["final_distance_se"].as_f64().is_some() && m["plan_check"]["decisions"].as_u64().unwrap() > 0),
+        "{summary}"
+    );
     let trials = std::fs::read_to_string(p("eval/trials.jsonl")).unwrap();
     assert_eq!(trials.lines().count(), 4);
     for line in trials.lines() {
@@ -206,9 +251,26 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     }
 
     // Splice: the policy of a checkpoint trained 10 steps further, the rest of the first one.
-    let (ok, _, err) = salt(&["train", "--config", "tiny", "--dataset", &p("pm.hdf5"), "--resume", &ck, "--out", &p("train2"), "--epochs", "2", "--steps-per-epoch", "10", "--val-batches", "1"]);
+    let (ok, _, err) = salt(&[
+        "train",
+        "--config",
+        "tiny",
+        "--dataset",
+        &p("pm.hdf5"),
+        "--resume",
+        &ck,
+        "--out",
+        &p("train2"),
+        "--epochs",
+        "2",
+        "--steps-per-epoch",
+        "10",
+        "--val-batches",
+        "1",
+    ]);
     assert!(ok, "{err}");
-    let (ok, _, err) = salt(&["splice", "--base", &ck, "--donor", &p("train2/checkpoint.safetensors"), "--nets", "policy", "--out", &p("spliced.safetensors")]);
+    let (ok, _, err) =
+        salt(&["splice", "--base", &ck, "--donor", &p("train2/checkpoint.safetensors"), "--nets", "policy", "--out", &p("spliced.safetensors")]);
     assert!(ok, "{err}");
     let load = |f: &str| salt_shared::salt::Checkpoint::load(std::path::Path::new(f)).unwrap();
     let (base, donor, spliced) = (load(&ck), load(&p("train2/checkpoint.safetensors")), load(&p("spliced.safetensors")));

@@ -108,7 +108,10 @@ fn reads_a_minari_layout_file_and_restores_xy() {
         let g = f.create_group(&format!("episode_{e}")).unwrap();
         let o = g.create_group("observations").unwrap();
         o.new_dataset_builder().with_data(&Array2::from_shape_fn((t + 1, 27), |(i, j)| (100 * e + 10 * i + j) as f64)).create("observation").unwrap();
-        o.new_dataset_builder().with_data(&Array2::from_shape_fn((t + 1, 2), |(i, j)| -((100 * e + i) as f64) - j as f64 * 0.5)).create("achieved_goal").unwrap();
+        o.new_dataset_builder()
+            .with_data(&Array2::from_shape_fn((t + 1, 2), |(i, j)| -((100 * e + i) as f64) - j as f64 * 0.5))
+            .create("achieved_goal")
+            .unwrap();
         o.new_dataset_builder().with_data(&Array2::from_shape_fn((t + 1, 2), |_| 7.0f64)).create("desired_goal").unwrap();
         g.new_dataset_builder().with_data(&Array2::from_shape_fn((t, 8), |(i, j)| (i * 8 + j) as f32 / 100.0)).create("actions").unwrap();
         g.new_dataset_builder().with_data(&Array1::from_shape_fn(t, |_| 0.0f64)).create("rewards").unwrap();

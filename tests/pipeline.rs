@@ -17,10 +17,25 @@ fn salt(args: &[&str]) -> (bool, String, String) {
 /// A pointmaze dataset and a tiny checkpoint trained on it for a few steps.
 fn offline_artifacts(dir: &Path) -> (PathBuf, PathBuf) {
     let data = dir.join("pm.hdf5");
-    let (ok, _, err) = salt(&["dataset", "generate", "--env", "pointmaze-medium", "--episodes", "6", "--workers", "2", "--out", data.to_str().unwrap()]);
+    let (ok, _, err) =
+        salt(&["dataset", "generate", "--env", "pointmaze-medium", "--episodes", "6", "--workers", "2", "--out", data.to_str().unwrap()]);
     assert!(ok, "{err}");
     let train = dir.join("train");
-    let (ok, _, err) = salt(&["train", "--config", "tiny", "--dataset", data.to_str().unwrap(), "--out", train.to_str().unwrap(), "--epochs", "1", "--steps-per-epoch", "20", "--val-batches", "1"]);
+    let (ok, _, err) = salt(&[
+        "train",
+        "--config",
+        "tiny",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--out",
+        train.to_str().unwrap(),
+        "--epochs",
+        "1",
+        "--steps-per-epoch",
+        "20",
+        "--val-batches",
+        "1",
+    ]);
     assert!(ok, "{err}");
     (data, train.join("checkpoint.safetensors"))
 }
@@ -142,7 +157,14 @@ fn supervised_pipeline_attaches_workers_publishes_weights_and_survives_kills() {
     assert!(out.contains("[2]"), "{out}");
     let s = wait_for(&run, 90, "chunks from the attached worker and weights v3+ everywhere", |s| {
         let v = s["weights_version"].as_u64().unwrap_or(0);
-        v >= 3 && (0..3).all(|w| worker(s, w).is_some_and(|w| w["chunks"].as_u64() > Some(0) && w["worker_weights_version"].as_u64() >= Some(2) && w["planner_weights_version"].as_u64() >= Some(2)))
+        v >= 3
+            && (0..3).all(|w| {
+                worker(s, w).is_some_and(|w| {
+                    w["chunks"].as_u64() > Some(0)
+                        && w["worker_weights_version"].as_u64() >= Some(2)
+                        && w["planner_weights_version"].as_u64() >= Some(2)
+                })
+            })
     });
     assert_eq!(s["capacity"], 5000);
     assert!((s["online_fraction"].as_f64().unwrap() - 0.2).abs() < 1e-6);
@@ -196,7 +218,11 @@ fn supervised_pipeline_attaches_workers_publishes_weights_and_survives_kills() {
     // Every worker records its finished episodes (a killed one loses at most its last line).
     let records = salt_shared::run::read_episode_records(&dir.path().join("run")).unwrap();
     let recorded: std::collections::BTreeSet<u32> = records.iter().map(|r| r.worker).collect();
-    assert!(records.len() as u64 + 4 >= e0 && recorded.len() >= 2, "{} episode records from workers {recorded:?}, {e0} episodes counted", records.len());
+    assert!(
+        records.len() as u64 + 4 >= e0 && recorded.len() >= 2,
+        "{} episode records from workers {recorded:?}, {e0} episodes counted",
+        records.len()
+    );
     assert!(records.iter().all(|r| r.final_distance.is_finite() && r.final_distance >= 0.0 && r.steps > 0), "{records:?}");
     for p in table["processes"].as_array().unwrap() {
         let pid = p["pid"].as_i64().unwrap() as i32;
@@ -207,7 +233,12 @@ fn supervised_pipeline_attaches_workers_publishes_weights_and_survives_kills() {
     // Starting the same run file again resumes: the learner restores its replay, and the new
     // workers' chunks are stored, not taken for the ones of the first session.
     let log = std::fs::File::create(dir.path().join("up2.log")).unwrap();
-    let child = Command::new(env!("CARGO_BIN_EXE_salt")).args(["up", "--config", run_file.to_str().unwrap(), "--episodes", "0", "--seconds", "120"]).stdout(Stdio::null()).stderr(log).spawn().unwrap();
+    let child = Command::new(env!("CARGO_BIN_EXE_salt"))
+        .args(["up", "--config", run_file.to_str().unwrap(), "--episodes", "0", "--seconds", "120"])
+        .stdout(Stdio::null())
+        .stderr(log)
+        .spawn()
+        .unwrap();
     let _up2 = Up(child);
     let first = wait_for(&run, 60, "statistics of the resumed run", |s| s["learner_incarnation"] == 0);
     assert!(first["chunks_stored"].as_u64() >= after["chunks_stored"].as_u64(), "the resumed learner restored its replay: {first}");

@@ -63,7 +63,15 @@ pub fn synthetic_batch(cfg: &SaltConfig, seed: u64) -> Batch {
 
 /// `after_round` times the other side's EM step and joint pass (ms) after each of our rounds.
 #[allow(clippy::too_many_arguments)]
-pub fn bench(preset: &str, obs_dim: usize, act_dim: usize, threads: usize, repeats: usize, matmul: MatmulPrecision, mut after_round: impl FnMut() -> Option<(f64, f64)>) -> Result<LearnerBench> {
+pub fn bench(
+    preset: &str,
+    obs_dim: usize,
+    act_dim: usize,
+    threads: usize,
+    repeats: usize,
+    matmul: MatmulPrecision,
+    mut after_round: impl FnMut() -> Option<(f64, f64)>,
+) -> Result<LearnerBench> {
     set_matmul_precision(matmul).map_err(anyhow::Error::msg)?;
     let mut cfg = SaltConfig::resolve(preset)?;
     cfg.model.obs_dim = obs_dim;

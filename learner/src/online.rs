@@ -10,9 +10,9 @@ use rand::SeedableRng;
 use salt_shared::dataset::Dataset;
 use salt_shared::ipc::services::{check_shm, ipc_error, shm_estimate_bytes, CHUNK_BUFFER};
 use salt_shared::ipc::{unix_us, ChunkAck, ReplayStats, RunServices, WeightsHeader, MAX_WORKERS};
+use salt_shared::nn::amx::{self, MatmulPrecision};
 use salt_shared::run::{run_section, section, RunSection};
 use salt_shared::salt::checkpoint::TrainState;
-use salt_shared::nn::amx::{self, MatmulPrecision};
 use salt_shared::salt::data::fill_window;
 use salt_shared::salt::{Batch, Checkpoint, ModelConfig, Normalizer, SaltModel, Trainer, Windows};
 use serde::{Deserialize, Serialize};
@@ -55,7 +55,21 @@ pub struct LearnerSection {
 impl Default for LearnerSection {
     /// The paper's online finetuning (section 3.3).
     fn default() -> Self {
-        LearnerSection { replay_capacity: 5000, em_steps_per_episode: 10, lr_e: 1e-6, lr_m: 1e-6, online_fraction: 0.2, batch_size: 0, checkpoint_every: 10, snapshot_every: 0, freeze_score: true, freeze_policy: false, threads: 1, max_update_backlog: 8, matmul: MatmulPrecision::F32 }
+        LearnerSection {
+            replay_capacity: 5000,
+            em_steps_per_episode: 10,
+            lr_e: 1e-6,
+            lr_m: 1e-6,
+            online_fraction: 0.2,
+            batch_size: 0,
+            checkpoint_every: 10,
+            snapshot_every: 0,
+            freeze_score: true,
+            freeze_policy: false,
+            threads: 1,
+            max_update_backlog: 8,
+            matmul: MatmulPrecision::F32,
+        }
     }
 }
 
@@ -121,7 +135,15 @@ pub fn prepare(run_file: &Path, known_sections: &[&str]) -> Result<LearnerSetup>
     let (ds, _) = Dataset::read(&run.dataset)?;
     let m = &ck.config.model;
     if ds.obs_dim != m.obs_dim || ds.act_dim != m.act_dim {
-        bail!("dataset {}: observations of {} and actions of {} dims, but checkpoint {} was trained on {} and {}", run.dataset.display(), ds.obs_dim, ds.act_dim, run.checkpoint.display(), m.obs_dim, m.act_dim);
+        bail!(
+            "dataset {}: observations of {} and actions of {} dims, but checkpoint {} was trained on {} and {}",
+            run.dataset.display(),
+            ds.obs_dim,
+            ds.act_dim,
+            run.checkpoint.display(),
+            m.obs_dim,
+            m.act_dim
+        );
     }
     Ok(LearnerSetup { run, cfg, ck, resumed, ds })
 }
@@ -152,7 +174,8 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     let listener = chunk_event.listener_builder().create().map_err(ipc_error("chunk listener"))?;
     let acks = svc.acks()?.publisher_builder().create().map_err(ipc_error("ack publisher"))?;
     let weights_service = svc.weights()?;
-    let weights = weights_service.publisher_builder().initial_max_slice_len(n_params).max_loaned_samples(1).create().map_err(ipc_error("weights publisher"))?;
+    let weights =
+        weights_service.publisher_builder().initial_max_slice_len(n_params).max_loaned_samples(1).create().map_err(ipc_error("weights publisher"))?;
     let stats_pub = svc.stats()?.publisher_builder().create().map_err(ipc_error("stats publisher"))?;
 
     amx::set_matmul_precision(cfg.matmul).map_err(anyhow::Error::msg)?;
@@ -186,7 +209,13 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
         state.info.insert("online_em_steps".into(), em_steps.to_string());
         state.info.insert("weights_version".into(), version.to_string());
         state.info.insert("online_episodes".into(), replay.episodes.to_string());
-        Checkpoint { config: ck.config.clone(), norm: ck.norm.clone(), params: trainer.params.clone(), adam: with_adam.then(|| trainer.adam.clone()), state }
+        Checkpoint {
+            config: ck.config.clone(),
+            norm: ck.norm.clone(),
+            params: trainer.params.clone(),
+            adam: with_adam.then(|| trainer.adam.clone()),
+            state,
+        }
     };
     let save = |trainer: &Trainer, replay: &mut Replay, em_steps: u64, version: u64| -> Result<()> {
         checkpoint(trainer, replay, em_steps, version, true).save(&online_checkpoint(&dir))?;
@@ -207,9 +236,20 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     let mut drain = |replay: &mut Replay, pending: &mut usize| -> Result<()> {
         while let Some(sample) = subscriber.receive().map_err(ipc_error("receiving chunks"))? {
             let h = *sample.user_header();
-            if h.len as usize != window || h.obs_dim as usize != mcfg.obs_dim || h.act_dim as usize != mcfg.act_dim || sample.payload().len() != h.payload_len() {
+            if h.len as usize != window
+                || h.obs_dim as usize != mcfg.obs_dim
+                || h.act_dim as usize != mcfg.act_dim
+                || sample.payload().len() != h.payload_len()
+            {
                 rejected += 1;
-                eprintln!("learner: dropped a malformed chunk from worker {} (len {}, dims {}x{}, {} floats)", h.worker, h.len, h.obs_dim, h.act_dim, sample.payload().len());
+                eprintln!(
+                    "learner: dropped a malformed chunk from worker {} (len {}, dims {}x{}, {} floats)",
+                    h.worker,
+                    h.len,
+                    h.obs_dim,
+                    h.act_dim,
+                    sample.payload().len()
+                );
                 continue;
             }
             if replay.insert(h, sample.payload())? == Insert::Stored && h.episode_end != 0 {
@@ -250,7 +290,8 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
             if let Some(bucket) = replay.episodes.checked_div(cfg.snapshot_every).filter(|&b| b > snapshot_bucket) {
                 snapshot_bucket = bucket;
                 let path = snapshot_path(&dir, replay.episodes);
-                std::fs::create_dir_all(path.parent().expect("snapshot paths have a folder")).with_context(|| format!("cannot create {}", path.display()))?;
+                std::fs::create_dir_all(path.parent().expect("snapshot paths have a folder"))
+                    .with_context(|| format!("cannot create {}", path.display()))?;
                 checkpoint(&trainer, &replay, em_steps, version, false).save(&path)?;
             }
             since_checkpoint += 1;
@@ -267,7 +308,11 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     }
     save(&trainer, &mut replay, em_steps, version)?;
     let _ = stats_pub.send_copy(stats(&replay, &cfg, incarnation, em_steps, version, last_loss, &publish_us, skipped_updates));
-    eprintln!("learner[{incarnation}]: stopped after {em_steps} EM steps; {} chunks stored, {rejected} rejected; checkpoint {}", replay.stored(), online_checkpoint(&dir).display());
+    eprintln!(
+        "learner[{incarnation}]: stopped after {em_steps} EM steps; {} chunks stored, {rejected} rejected; checkpoint {}",
+        replay.stored(),
+        online_checkpoint(&dir).display()
+    );
     Ok(())
 }
 
@@ -296,7 +341,11 @@ fn mixed_batch(off: &Offline, replay: &Replay, b: usize, online_fraction: f64, r
 /// Mean of the finite values (NaN if there are none: episodes restored from an older log).
 fn mean_finite(v: impl Iterator<Item = f32>) -> f32 {
     let (sum, n) = v.filter(|x| x.is_finite()).fold((0.0f64, 0usize), |(s, n), x| (s + x as f64, n + 1));
-    if n == 0 { f32::NAN } else { (sum / n as f64) as f32 }
+    if n == 0 {
+        f32::NAN
+    } else {
+        (sum / n as f64) as f32
+    }
 }
 
 fn median(v: &[f32]) -> f32 {
@@ -309,7 +358,16 @@ fn median(v: &[f32]) -> f32 {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn stats(replay: &Replay, cfg: &LearnerSection, incarnation: u32, em_steps: u64, version: u64, last_loss: f32, publish_us: &[f32], skipped_updates: u64) -> ReplayStats {
+fn stats(
+    replay: &Replay,
+    cfg: &LearnerSection,
+    incarnation: u32,
+    em_steps: u64,
+    version: u64,
+    last_loss: f32,
+    publish_us: &[f32],
+    skipped_updates: u64,
+) -> ReplayStats {
     let mut s = ReplayStats {
         size: replay.len() as u64,
         capacity: replay.capacity as u64,
@@ -382,7 +440,14 @@ mod tests {
         ds.terminals = vec![false; n];
         ds.timeouts = (0..n).map(|i| i == n - 1).collect();
         let windows = Windows::cut(&ds, &m, 10, 0.0, 0, "test").unwrap();
-        let norm = Normalizer { obs_mean: vec![0.0; 4], obs_std: vec![1.0; 4], goal_mean: vec![0.0; 2], goal_std: vec![1.0; 2], score_scale: 1.0, score_metric: Default::default() };
+        let norm = Normalizer {
+            obs_mean: vec![0.0; 4],
+            obs_std: vec![1.0; 4],
+            goal_mean: vec![0.0; 2],
+            goal_std: vec![1.0; 2],
+            score_scale: 1.0,
+            score_metric: Default::default(),
+        };
         let dir = tempfile::tempdir().unwrap();
         let mut replay = Replay::open(dir.path(), 10).unwrap();
         let off = Offline { ds: &ds, windows: &windows, norm: &norm, cfg: &m };

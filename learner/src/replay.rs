@@ -15,8 +15,8 @@ use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
 const MAGIC: u32 = 0x4C50_5253; // "SRPL"
-// Kinds 1 and 2 are the first format's chunk and meta records; 3 and 4 add each episode's final
-// distance to the goal. Both are read; the second is written.
+                                // Kinds 1 and 2 are the first format's chunk and meta records; 3 and 4 add each episode's final
+                                // distance to the goal. Both are read; the second is written.
 const KIND_CHUNK_V1: u32 = 1;
 const KIND_META_V1: u32 = 2;
 const KIND_CHUNK: u32 = 3;
@@ -183,7 +183,10 @@ type Records = Vec<(u32, Vec<u8>)>;
 /// torn tail is not an error).
 fn read_records(path: &Path) -> Result<(Records, u64, bool)> {
     let mut buf = Vec::new();
-    File::open(path).with_context(|| format!("cannot open {}", path.display()))?.read_to_end(&mut buf).with_context(|| format!("cannot read {}", path.display()))?;
+    File::open(path)
+        .with_context(|| format!("cannot open {}", path.display()))?
+        .read_to_end(&mut buf)
+        .with_context(|| format!("cannot read {}", path.display()))?;
     let mut out = Vec::new();
     let mut off = 0usize;
     while off + 16 <= buf.len() {
@@ -221,7 +224,10 @@ impl Replay {
         if snap.exists() {
             let (records, _, torn) = read_records(&snap)?;
             if torn {
-                bail!("replay snapshot {} is corrupt (it is written aside and renamed, so this is not a crash): move it away to start the buffer empty", snap.display());
+                bail!(
+                    "replay snapshot {} is corrupt (it is written aside and renamed, so this is not a crash): move it away to start the buffer empty",
+                    snap.display()
+                );
             }
             for (kind, body) in records {
                 r.apply(kind, &body).with_context(|| format!("replay snapshot {}", snap.display()))?;
@@ -285,7 +291,14 @@ impl Replay {
         if h.episode_end != 0 {
             self.episodes += 1;
             self.env_steps += h.episode_steps as u64;
-            self.recent.push_back(EpisodeRecord { worker: h.worker, episode: h.episode, ret: h.episode_return, success: h.episode_success != 0, steps: h.episode_steps, final_distance: h.episode_final_distance });
+            self.recent.push_back(EpisodeRecord {
+                worker: h.worker,
+                episode: h.episode,
+                ret: h.episode_return,
+                success: h.episode_success != 0,
+                steps: h.episode_steps,
+                final_distance: h.episode_final_distance,
+            });
             if self.recent.len() > RECENT_EPISODES {
                 self.recent.pop_front();
             }
@@ -394,7 +407,20 @@ mod tests {
     use super::*;
 
     fn header(worker: u32, seq: u64, end: bool) -> ChunkHeader {
-        ChunkHeader { worker, incarnation: 0, seq, episode: seq / 3, len: 4, obs_dim: 2, act_dim: 1, episode_end: end as u32, episode_steps: 10, episode_success: 1, episode_return: -1.0, ..Default::default() }
+        ChunkHeader {
+            worker,
+            incarnation: 0,
+            seq,
+            episode: seq / 3,
+            len: 4,
+            obs_dim: 2,
+            act_dim: 1,
+            episode_end: end as u32,
+            episode_steps: 10,
+            episode_success: 1,
+            episode_return: -1.0,
+            ..Default::default()
+        }
     }
     fn data(seed: u64) -> Vec<f32> {
         (0..14).map(|i| (seed * 100 + i) as f32).collect()

@@ -53,7 +53,9 @@ fn bar(total: u64, show: bool) -> ProgressBar {
         return ProgressBar::hidden();
     }
     let pb = ProgressBar::new(total);
-    pb.set_style(ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} steps ({per_sec}, eta {eta})").expect("static template").progress_chars("=> "));
+    pb.set_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} steps ({per_sec}, eta {eta})").expect("static template").progress_chars("=> "),
+    );
     pb
 }
 
@@ -108,7 +110,15 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     let jsonl = opts.out_dir.join("metrics.jsonl");
     let csv = opts.out_dir.join("metrics.csv");
     let append = resumed.is_some();
-    let open = |p: &Path| std::fs::OpenOptions::new().create(true).append(append).write(true).truncate(!append).open(p).with_context(|| format!("cannot open {}", p.display()));
+    let open = |p: &Path| {
+        std::fs::OpenOptions::new()
+            .create(true)
+            .append(append)
+            .write(true)
+            .truncate(!append)
+            .open(p)
+            .with_context(|| format!("cannot open {}", p.display()))
+    };
     let mut jf = open(&jsonl)?;
     let mut cf = open(&csv)?;
     if !append {
@@ -126,7 +136,14 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         if let Some(env) = ds.metadata("env") {
             info.insert("env".into(), env.to_string());
         }
-        Checkpoint { config: config.clone(), norm: norm.clone(), params: trainer.params.clone(), adam: Some(trainer.adam.clone()), state: TrainState { epoch, step: trainer.step, adam_steps: vec![], info } }.save(&ck_path)
+        Checkpoint {
+            config: config.clone(),
+            norm: norm.clone(),
+            params: trainer.params.clone(),
+            adam: Some(trainer.adam.clone()),
+            state: TrainState { epoch, step: trainer.step, adam_steps: vec![], info },
+        }
+        .save(&ck_path)
     };
     // The learning-rate schedule runs over every step of every epoch, resumed runs included.
     let total_steps = tc.epochs * steps_per_epoch;
@@ -143,7 +160,12 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             let batch = windows.batch(&ds, &norm, &config.model, &starts);
             let scale = tc.lr_scale(trainer.step as usize, total_steps);
             let st = trainer.em_step(&batch, tc.lr_e * scale, tc.lr_m * scale, tc.grad_clip, &[]);
-            if !st.e_terms.is_finite() || !st.m_terms.is_finite() || !st.e_grad_norm.is_finite() || !st.m_grad_norm.is_finite() || trainer.params.iter().any(|p| !p.is_finite()) {
+            if !st.e_terms.is_finite()
+                || !st.m_terms.is_finite()
+                || !st.e_grad_norm.is_finite()
+                || !st.m_grad_norm.is_finite()
+                || trainer.params.iter().any(|p| !p.is_finite())
+            {
                 pb.abandon();
                 bail!(
                     "training diverged at epoch {epoch}, step {} (loss {:.4e}, gradient norms E {:.3e} / M {:.3e}); stopped without writing it. The last good checkpoint is {} (epoch {}). Try a lower learning rate or tighter grad_clip.",
@@ -162,17 +184,62 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             val.add_scaled(&trainer.evaluate(&batch, 12345 + i as u64), 1.0 / val_sets.len() as f64);
         }
         save(&trainer, epoch)?;
-        let m = EpochMetrics { epoch, steps: trainer.step, seconds: t0.elapsed().as_secs_f64(), train_loss: acc.loss(), train: acc, val_loss: val.loss(), val, e_grad_norm: en, m_grad_norm: mn };
+        let m = EpochMetrics {
+            epoch,
+            steps: trainer.step,
+            seconds: t0.elapsed().as_secs_f64(),
+            train_loss: acc.loss(),
+            train: acc,
+            val_loss: val.loss(),
+            val,
+            e_grad_norm: en,
+            m_grad_norm: mn,
+        };
         writeln!(jf, "{}", serde_json::to_string(&m)?)?;
         let (a, v) = (&m.train, &m.val);
-        writeln!(cf, "{},{},{:.3},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.4},{:.4}",
-            m.epoch, m.steps, m.seconds, m.train_loss, m.val_loss, a.rec_o0, a.rec_segment, a.score, a.policy, a.kl_s0, a.kl_s, a.kl_z, v.rec_o0, v.rec_segment, v.score, v.policy, v.kl_s0, v.kl_s, v.kl_z, v.action_mse, m.e_grad_norm, m.m_grad_norm)?;
+        writeln!(
+            cf,
+            "{},{},{:.3},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.4},{:.4}",
+            m.epoch,
+            m.steps,
+            m.seconds,
+            m.train_loss,
+            m.val_loss,
+            a.rec_o0,
+            a.rec_segment,
+            a.score,
+            a.policy,
+            a.kl_s0,
+            a.kl_s,
+            a.kl_z,
+            v.rec_o0,
+            v.rec_segment,
+            v.score,
+            v.policy,
+            v.kl_s0,
+            v.kl_s,
+            v.kl_z,
+            v.action_mse,
+            m.e_grad_norm,
+            m.m_grad_norm
+        )?;
         jf.flush()?;
         cf.flush()?;
         if opts.progress {
-            eprintln!("epoch {epoch}: train loss {:.3}  val loss {:.3}  val policy ll {:.3}  val action mse {:.4}  ({:.1} s)", m.train_loss, m.val_loss, v.policy, v.action_mse, m.seconds);
+            eprintln!(
+                "epoch {epoch}: train loss {:.3}  val loss {:.3}  val policy ll {:.3}  val action mse {:.4}  ({:.1} s)",
+                m.train_loss, m.val_loss, v.policy, v.action_mse, m.seconds
+            );
         }
         epochs.push(m);
     }
-    Ok(TrainSummary { epochs, checkpoint: ck_path, metrics_jsonl: jsonl, metrics_csv: csv, train_windows: windows.train.len(), val_windows: windows.val.len(), num_params })
+    Ok(TrainSummary {
+        epochs,
+        checkpoint: ck_path,
+        metrics_jsonl: jsonl,
+        metrics_csv: csv,
+        train_windows: windows.train.len(),
+        val_windows: windows.val.len(),
+        num_params,
+    })
 }

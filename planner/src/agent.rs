@@ -48,7 +48,8 @@ impl Agent {
     /// and the plans.
     pub fn plan(&mut self, cfg: &CemConfig, s0: &[f32], goals_norm: &[f32], seeds: &[u64], warm: Option<&[Vec<f32>]>) -> (Vec<Vec<f32>>, Vec<Plan>) {
         let mut obj = SaltObjective::new(&self.model, &self.ck.params, &self.packed, s0.to_vec(), goals_norm.to_vec(), cfg.horizon, &self.pool);
-        let init: Option<Vec<Vec<f32>>> = if cfg.warm_start { warm.map(|w| w.iter().map(|m| shifted(m, self.model.cfg.skill_dim)).collect()) } else { None };
+        let init: Option<Vec<Vec<f32>>> =
+            if cfg.warm_start { warm.map(|w| w.iter().map(|m| shifted(m, self.model.cfg.skill_dim)).collect()) } else { None };
         // Sampling and refitting run on the same pool as the rollout: two pools on two cores
         // would leave one pool's spinning workers competing with the other's work.
         let ws = &mut self.cem_ws;

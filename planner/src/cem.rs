@@ -59,7 +59,16 @@ impl std::str::FromStr for Execute {
 impl Default for CemConfig {
     /// The paper's planning hyper-parameters (Table 4).
     fn default() -> Self {
-        CemConfig { population: 100, elite_fraction: 0.5, iterations: 100, horizon: 10, min_std: 0.05, warm_start: false, max_skill_rms: None, execute: Execute::Mean }
+        CemConfig {
+            population: 100,
+            elite_fraction: 0.5,
+            iterations: 100,
+            horizon: 10,
+            min_std: 0.05,
+            warm_start: false,
+            max_skill_rms: None,
+            execute: Execute::Mean,
+        }
     }
 }
 

@@ -97,7 +97,8 @@ impl PlanCheck {
         let cs: Vec<PlanCheck> = checks.into_iter().filter(|c| c.decisions > 0).collect();
         let n: usize = cs.iter().map(|c| c.decisions).sum();
         let weighted = |f: &dyn Fn(&PlanCheck) -> Option<f64>| {
-            let (sum, w) = cs.iter().filter_map(|c| f(c).map(|x| (x * c.decisions as f64, c.decisions as f64))).fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+            let (sum, w) =
+                cs.iter().filter_map(|c| f(c).map(|x| (x * c.decisions as f64, c.decisions as f64))).fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
             (w > 0.0).then(|| sum / w)
         };
         (n > 0).then(|| PlanCheck {
@@ -129,7 +130,19 @@ pub struct SaltPolicy<'a> {
 impl<'a> SaltPolicy<'a> {
     pub fn new(agent: &'a mut Agent, method: Method, cem: CemConfig) -> Self {
         assert!(method != Method::Bc, "behaviour cloning is BcPolicy");
-        SaltPolicy { agent, method, cem, filter: None, prev: vec![], obs_norm: vec![], goals_norm: vec![], skills: vec![], warm: None, log: vec![], done: vec![] }
+        SaltPolicy {
+            agent,
+            method,
+            cem,
+            filter: None,
+            prev: vec![],
+            obs_norm: vec![],
+            goals_norm: vec![],
+            skills: vec![],
+            warm: None,
+            log: vec![],
+            done: vec![],
+        }
     }
 }
 
@@ -350,12 +363,21 @@ pub fn wilson(successes: usize, n: usize) -> (f64, f64, f64) {
 pub fn evaluate(policy: &mut dyn BatchPolicy, opts: &EvalOptions, mut on_trial: impl FnMut(&TrialRecord)) -> Result<Vec<TrialRecord>> {
     let model = EnvModel::new(opts.env.clone())?;
     if policy.obs_dim() != model.obs_dim() || policy.act_dim() != model.act_dim() {
-        bail!("the policy takes observations of {} and gives actions of {} dims, but '{}' has {} and {}", policy.obs_dim(), policy.act_dim(), model.config.name, model.obs_dim(), model.act_dim());
+        bail!(
+            "the policy takes observations of {} and gives actions of {} dims, but '{}' has {} and {}",
+            policy.obs_dim(),
+            policy.act_dim(),
+            model.config.name,
+            model.obs_dim(),
+            model.act_dim()
+        );
     }
     if let Some(g) = opts.goal {
         match model.maze.xy_to_cell(g) {
             Some(c) if model.maze.is_free(c) => {}
-            _ => bail!("goal ({:.2}, {:.2}) is not inside a free cell of maze '{}' (extent {:?})", g[0], g[1], model.config.name, model.maze.extent()),
+            _ => {
+                bail!("goal ({:.2}, {:.2}) is not inside a free cell of maze '{}' (extent {:?})", g[0], g[1], model.config.name, model.maze.extent())
+            }
         }
     }
     let (o, a) = (model.obs_dim(), model.act_dim());
@@ -439,7 +461,19 @@ mod tests {
         assert!((p.predicted_distance - 3.5).abs() < 1e-12 && (p.realised_distance - 2.25).abs() < 1e-12 && (p.abs_error - 1.75).abs() < 1e-12);
         assert!((p.skill_eps_rms.unwrap() - 1.75).abs() < 1e-12);
         assert_eq!(PlanCheck::of(&[decision(1.0, None, None)]), None);
-        let rec = |success, d| TrialRecord { trial: 0, seed: 0, method: Method::Salt, success, steps: if success { 100 } else { 300 }, final_distance: d, goal: [0.0; 2], decisions: 1, plan_check: Some(b), decision_log: vec![], path: vec![] };
+        let rec = |success, d| TrialRecord {
+            trial: 0,
+            seed: 0,
+            method: Method::Salt,
+            success,
+            steps: if success { 100 } else { 300 },
+            final_distance: d,
+            goal: [0.0; 2],
+            decisions: 1,
+            plan_check: Some(b),
+            decision_log: vec![],
+            path: vec![],
+        };
         let s = MethodSummary::of(Method::Salt, &[rec(true, 0.5), rec(false, 2.5), rec(false, 3.5)]);
         assert_eq!((s.trials, s.successes, s.mean_steps), (3, 1, 700.0 / 3.0));
         assert!((s.mean_final_distance - 6.5 / 3.0).abs() < 1e-12);

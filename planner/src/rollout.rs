@@ -33,7 +33,15 @@ pub struct SaltObjective<'a> {
 }
 
 impl<'a> SaltObjective<'a> {
-    pub fn new(model: &'a SaltModel, params: &'a [f32], packed: &'a [f32], s0: Vec<f32>, goals: Vec<f32>, horizon: usize, pool: &'a rayon::ThreadPool) -> Self {
+    pub fn new(
+        model: &'a SaltModel,
+        params: &'a [f32],
+        packed: &'a [f32],
+        s0: Vec<f32>,
+        goals: Vec<f32>,
+        horizon: usize,
+        pool: &'a rayon::ThreadPool,
+    ) -> Self {
         let chunks = (0..pool.current_num_threads()).map(|_| ChunkWs::default()).collect();
         SaltObjective { model, params, packed, s0, goals, horizon, chunks, pool }
     }
@@ -51,7 +59,19 @@ impl<'a> SaltObjective<'a> {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn rollout(model: &SaltModel, params: &[f32], packed: &[f32], s0: &[f32], goals: &[f32], horizon: usize, first_row: usize, pop: usize, eps: &[f32], scores: &mut [f32], w: &mut ChunkWs) {
+fn rollout(
+    model: &SaltModel,
+    params: &[f32],
+    packed: &[f32],
+    s0: &[f32],
+    goals: &[f32],
+    horizon: usize,
+    first_row: usize,
+    pop: usize,
+    eps: &[f32],
+    scores: &mut [f32],
+    w: &mut ChunkWs,
+) {
     let c = &model.cfg;
     let (sd, zd, gd) = (c.state_dim, c.skill_dim, c.goal_dim);
     let rows = scores.len();
@@ -109,11 +129,9 @@ impl Objective for SaltObjective<'_> {
         let width = self.horizon * self.model.cfg.skill_dim;
         let (model, params, packed, s0, goals, horizon) = (self.model, self.params, self.packed, &self.s0, &self.goals, self.horizon);
         self.pool.install(|| {
-            scores
-                .par_chunks_mut(per)
-                .zip(self.chunks.par_iter_mut())
-                .enumerate()
-                .for_each(|(i, (sc, w))| rollout(model, params, packed, s0, goals, horizon, i * per, population, &eps[i * per * width..(i * per + sc.len()) * width], sc, w));
+            scores.par_chunks_mut(per).zip(self.chunks.par_iter_mut()).enumerate().for_each(|(i, (sc, w))| {
+                rollout(model, params, packed, s0, goals, horizon, i * per, population, &eps[i * per * width..(i * per + sc.len()) * width], sc, w)
+            });
         });
     }
     fn dim(&self) -> usize {
@@ -130,9 +148,7 @@ pub fn first_skills(model: &SaltModel, params: &[f32], s0: &[f32], eps0: &[Vec<f
     let n = s0.len() / sd;
     let mut cache = GaussianMlpCache::default();
     model.prior.mlp.forward(&params[model.prior.block.clone()], s0, n, &mut cache);
-    (0..n)
-        .map(|p| (0..zd).map(|d| cache.head.mean[p * zd + d] + cache.head.std[p * zd + d] * eps0[p][d]).collect())
-        .collect()
+    (0..n).map(|p| (0..zd).map(|d| cache.head.mean[p * zd + d] + cache.head.std[p * zd + d] * eps0[p][d]).collect()).collect()
 }
 
 #[cfg(test)]

@@ -37,16 +37,41 @@ pub struct PlannerSection {
 impl Default for PlannerSection {
     fn default() -> Self {
         let c = CemConfig::default();
-        PlannerSection { iterations: c.iterations, population: c.population, elite_fraction: c.elite_fraction, horizon: c.horizon, min_std: c.min_std, max_skill_rms: c.max_skill_rms, execute: c.execute, threads: 1, max_batch: 64 }
+        PlannerSection {
+            iterations: c.iterations,
+            population: c.population,
+            elite_fraction: c.elite_fraction,
+            horizon: c.horizon,
+            min_std: c.min_std,
+            max_skill_rms: c.max_skill_rms,
+            execute: c.execute,
+            threads: 1,
+            max_batch: 64,
+        }
     }
 }
 
 impl PlannerSection {
     pub fn cem(&self) -> CemConfig {
-        CemConfig { population: self.population, elite_fraction: self.elite_fraction, iterations: self.iterations, horizon: self.horizon, min_std: self.min_std, warm_start: false, max_skill_rms: self.max_skill_rms, execute: self.execute }
+        CemConfig {
+            population: self.population,
+            elite_fraction: self.elite_fraction,
+            iterations: self.iterations,
+            horizon: self.horizon,
+            min_std: self.min_std,
+            warm_start: false,
+            max_skill_rms: self.max_skill_rms,
+            execute: self.execute,
+        }
     }
     pub fn validate(&self, src: &str) -> Result<()> {
-        if self.iterations == 0 || self.population < 2 || self.horizon == 0 || self.max_batch == 0 || !(0.0..=1.0).contains(&self.elite_fraction) || self.max_skill_rms.is_some_and(|r| !r.is_finite() || r <= 0.0) {
+        if self.iterations == 0
+            || self.population < 2
+            || self.horizon == 0
+            || self.max_batch == 0
+            || !(0.0..=1.0).contains(&self.elite_fraction)
+            || self.max_skill_rms.is_some_and(|r| !r.is_finite() || r <= 0.0)
+        {
             bail!("{src}: [planner] needs iterations >= 1, population >= 2, horizon >= 1, max_batch >= 1, elite_fraction in [0, 1] and max_skill_rms > 0");
         }
         Ok(())
@@ -71,7 +96,10 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     let weights_service = svc.weights()?;
     let weights = weights_service.subscriber_builder().create().map_err(ipc_error("weights subscriber"))?;
     let telemetry = svc.telemetry()?.publisher_builder().create().map_err(ipc_error("telemetry publisher"))?;
-    eprintln!("planner[{incarnation}]: serving run '{}' ({} CEM iterations, population {}, horizon {})", run.name, cem.iterations, cem.population, cem.horizon);
+    eprintln!(
+        "planner[{incarnation}]: serving run '{}' ({} CEM iterations, population {}, horizon {})",
+        run.name, cem.iterations, cem.population, cem.horizon
+    );
 
     let mut tel = Telemetry { role: ROLE_PLANNER, id: incarnation, pid: std::process::id(), ..Default::default() };
     let mut last_tel = Instant::now();
@@ -86,7 +114,12 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
         while batch.len() < cfg.max_batch {
             match server.receive().map_err(ipc_error("receiving skill requests"))? {
                 Some(req) if req.payload().len() == sd + 2 => batch.push(req),
-                Some(req) => eprintln!("planner: dropped a request of {} floats from worker {} (expected {})", req.payload().len(), req.user_header().worker, sd + 2),
+                Some(req) => eprintln!(
+                    "planner: dropped a request of {} floats from worker {} (expected {})",
+                    req.payload().len(),
+                    req.user_header().worker,
+                    sd + 2
+                ),
                 None => break,
             }
         }
@@ -111,7 +144,13 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
                 let worker = req.user_header().worker;
                 answered.insert(worker);
                 let Ok(mut resp) = req.loan_slice_uninit(zd) else { continue };
-                *resp.user_header_mut() = SkillResponseHeader { env_slot: req.user_header().env_slot, batch_size: n, weights_version: tel.weights_version, plan_score: plan.best_score, compute_us };
+                *resp.user_header_mut() = SkillResponseHeader {
+                    env_slot: req.user_header().env_slot,
+                    batch_size: n,
+                    weights_version: tel.weights_version,
+                    plan_score: plan.best_score,
+                    compute_us,
+                };
                 // A worker that died meanwhile is no error: its replacement asks again.
                 let _ = resp.write_from_slice(z).send();
             }

@@ -92,7 +92,15 @@ fn the_skill_trust_region_keeps_plans_on_the_sphere() {
 
     // Skill 0's target has RMS 2 (outside), skill 1's RMS 0.5 (inside).
     let target = vec![2.0f32, -2.0, 0.5, -0.5];
-    let cfg = CemConfig { population: 64, elite_fraction: 0.25, iterations: 60, horizon: 2, min_std: 1e-3, max_skill_rms: Some(1.0), ..CemConfig::default() };
+    let cfg = CemConfig {
+        population: 64,
+        elite_fraction: 0.25,
+        iterations: 60,
+        horizon: 2,
+        min_std: 1e-3,
+        max_skill_rms: Some(1.0),
+        ..CemConfig::default()
+    };
     let mut obj = Quadratic { targets: vec![target], dim: 2 };
     let plan = &optimise(&cfg, &mut obj, &[3], None, &mut CemWorkspace::default())[0];
     let want = [1.0f32, -1.0, 0.5, -0.5];

@@ -2,9 +2,9 @@
 //! trained checkpoint; mismatched checkpoints and goals outside the maze are clear errors.
 
 use salt_learner::{train, TrainOptions};
-use salt_shared::salt::StateFilter;
 use salt_planner::{evaluate, Agent, BcPolicy, CemConfig, EvalOptions, Method, SaltPolicy};
 use salt_shared::nn::testdata::randn;
+use salt_shared::salt::StateFilter;
 use salt_shared::salt::{Checkpoint, SaltConfig, SaltModel};
 use salt_sim::collect::{generate, DatasetKind, GenerateOptions};
 use salt_sim::{EnvConfig, EnvModel};
@@ -59,7 +59,8 @@ fn small_checkpoint_with(dir: &std::path::Path, state_abstraction: bool) -> std:
     let mut env = EnvConfig::preset("pointmaze-umaze").unwrap();
     env.max_episode_steps = 150;
     let model = EnvModel::new(env).unwrap();
-    let (ds, _) = generate(&model, &GenerateOptions { kind: DatasetKind::Diverse, episodes: 12, workers: 2, seed: 3, action_noise: 0.1 }, |_| {}).unwrap();
+    let (ds, _) =
+        generate(&model, &GenerateOptions { kind: DatasetKind::Diverse, episodes: 12, workers: 2, seed: 3, action_noise: 0.1 }, |_| {}).unwrap();
     let data = dir.join("pm.hdf5");
     ds.write_d4rl(&data).unwrap();
     let mut cfg = SaltConfig::preset("tiny").unwrap();
@@ -106,7 +107,11 @@ fn mpc_evaluation_runs_and_is_reproducible() {
             }
         }
         let b = run(method, 2);
-        assert_eq!(a.iter().map(|r| r.final_distance).collect::<Vec<_>>(), b.iter().map(|r| r.final_distance).collect::<Vec<_>>(), "{method:?}: same seed, same outcome");
+        assert_eq!(
+            a.iter().map(|r| r.final_distance).collect::<Vec<_>>(),
+            b.iter().map(|r| r.final_distance).collect::<Vec<_>>(),
+            "{method:?}: same seed, same outcome"
+        );
     }
     // A trial's result does not depend on which batch it ran in (per-trial planning seeds).
     let solo = run(Method::Salt, 1);
@@ -123,9 +128,20 @@ fn mismatched_checkpoints_and_goals_outside_the_maze_are_errors() {
     let agent = Agent::new(Checkpoint::load(&path).unwrap(), 1).unwrap();
     let ant = EnvConfig::preset("antmaze-umaze").unwrap();
     let err = agent.check_env(&ant, &path.display().to_string()).unwrap_err().to_string();
-    assert!(err.contains("checkpoint.safetensors") && err.contains("observations of 4") && err.contains("antmaze-umaze") && err.contains("29"), "{err}");
+    assert!(
+        err.contains("checkpoint.safetensors") && err.contains("observations of 4") && err.contains("antmaze-umaze") && err.contains("29"),
+        "{err}"
+    );
     let mut agent = agent;
-    let opts = EvalOptions { env: EnvConfig::preset("pointmaze-umaze").unwrap(), trials: 1, seed: 0, batch_envs: 1, goal: Some([40.0, 0.0]), keep_paths: false, keep_decisions: false };
+    let opts = EvalOptions {
+        env: EnvConfig::preset("pointmaze-umaze").unwrap(),
+        trials: 1,
+        seed: 0,
+        batch_envs: 1,
+        goal: Some([40.0, 0.0]),
+        keep_paths: false,
+        keep_decisions: false,
+    };
     let mut policy = SaltPolicy::new(&mut agent, Method::Salt, CemConfig::default());
     let err = evaluate(&mut policy, &opts, |_| {}).unwrap_err().to_string();
     assert!(err.contains("goal (40.00, 0.00)") && err.contains("not inside a free cell"), "{err}");
@@ -137,7 +153,8 @@ fn behaviour_cloning_trains_saves_and_evaluates() {
     let mut env = EnvConfig::preset("pointmaze-umaze").unwrap();
     env.max_episode_steps = 150;
     let model = EnvModel::new(env.clone()).unwrap();
-    let (ds, _) = generate(&model, &GenerateOptions { kind: DatasetKind::Diverse, episodes: 12, workers: 2, seed: 3, action_noise: 0.1 }, |_| {}).unwrap();
+    let (ds, _) =
+        generate(&model, &GenerateOptions { kind: DatasetKind::Diverse, episodes: 12, workers: 2, seed: 3, action_noise: 0.1 }, |_| {}).unwrap();
     let data = dir.path().join("pm.hdf5");
     ds.write_d4rl(&data).unwrap();
     let opts = salt_learner::bc::BcOptions { hidden: 32, steps: 300, batch: 64, lr: 3e-3, seed: 0 };
@@ -152,7 +169,9 @@ fn behaviour_cloning_trains_saves_and_evaluates() {
     let err = format!("{:#}", salt_shared::salt::bc::BcCheckpoint::load(&salt_ck).unwrap_err());
     assert!(err.contains("not a behaviour-cloning checkpoint"), "{err}");
     let mut policy = BcPolicy::new(back);
-    let recs = evaluate(&mut policy, &EvalOptions { env, trials: 3, seed: 1, batch_envs: 3, goal: None, keep_paths: false, keep_decisions: false }, |_| {}).unwrap();
+    let recs =
+        evaluate(&mut policy, &EvalOptions { env, trials: 3, seed: 1, batch_envs: 3, goal: None, keep_paths: false, keep_decisions: false }, |_| {})
+            .unwrap();
     assert_eq!(recs.len(), 3);
     assert!(recs.iter().all(|r| r.method == Method::Bc && r.decisions == 0 && r.final_distance.is_finite()));
 }
@@ -169,6 +188,8 @@ fn raw_state_variant_trains_and_plans_from_observations() {
     env.max_episode_steps = 30;
     let cem = CemConfig { population: 16, iterations: 2, horizon: 3, ..CemConfig::default() };
     let mut policy = SaltPolicy::new(&mut agent, Method::Salt, cem);
-    let recs = evaluate(&mut policy, &EvalOptions { env, trials: 2, seed: 0, batch_envs: 2, goal: None, keep_paths: false, keep_decisions: false }, |_| {}).unwrap();
+    let recs =
+        evaluate(&mut policy, &EvalOptions { env, trials: 2, seed: 0, batch_envs: 2, goal: None, keep_paths: false, keep_decisions: false }, |_| {})
+            .unwrap();
     assert!(recs.iter().all(|r| r.decisions == 3 && r.final_distance.is_finite()));
 }

@@ -27,7 +27,9 @@ fn main() {
         let reps = (2e9 / (2.0 * (m * n * k) as f64)).max(3.0) as usize;
         sgemm(m, n, k, 1.0, &a, at, &b, bt, 0.0, &mut c);
         let t = Instant::now();
-        for _ in 0..reps { sgemm(m, n, k, 1.0, &a, at, &b, bt, 1.0, &mut c); }
+        for _ in 0..reps {
+            sgemm(m, n, k, 1.0, &a, at, &b, bt, 1.0, &mut c);
+        }
         let s = t.elapsed().as_secs_f64() / reps as f64;
         println!("{label:32} {:7.1} GFLOP/s ({:.3} ms)", 2.0 * (m * n * k) as f64 / s / 1e9, s * 1e3);
     }

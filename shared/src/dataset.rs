@@ -117,12 +117,9 @@ impl Dataset {
         if !self.qvel.is_empty() {
             check("infos/qvel", self.qvel.len(), self.nv)?;
         }
-        for (name, data) in [
-            ("observations", &self.observations),
-            ("actions", &self.actions),
-            ("rewards", &self.rewards),
-            ("infos/goal", &self.goals),
-        ] {
+        for (name, data) in
+            [("observations", &self.observations), ("actions", &self.actions), ("rewards", &self.rewards), ("infos/goal", &self.goals)]
+        {
             if let Some(i) = data.iter().position(|x| !x.is_finite()) {
                 bail!("{source}: '{name}' holds a non-finite value at flat index {i}");
             }
@@ -136,8 +133,7 @@ impl Dataset {
         self.validate(&path.display().to_string())?;
         let tmp = path.with_extension("hdf5.partial");
         {
-            let file = hdf5::File::create(&tmp)
-                .with_context(|| format!("cannot create {}", tmp.display()))?;
+            let file = hdf5::File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
             let n = self.len();
             let put2 = |g: &hdf5::Group, name: &str, data: &[f32], w: usize| -> Result<()> {
                 let view = ArrayView2::from_shape((n, w), data)?;
@@ -165,8 +161,7 @@ impl Dataset {
             }
             file.flush()?;
         }
-        std::fs::rename(&tmp, path)
-            .with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))?;
+        std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))?;
         Ok(())
     }
 
@@ -268,11 +263,8 @@ fn read_d4rl(file: &hdf5::File, src: &str) -> Result<Dataset> {
 /// Minari: `episode_<i>` groups; observations have T+1 rows (the last is dropped, D4RL stores none),
 /// goal environments keep a dict of `observation`, `achieved_goal`, `desired_goal`.
 fn read_minari(file: &hdf5::File, src: &str) -> Result<Dataset> {
-    let mut names: Vec<(usize, String)> = file
-        .member_names()?
-        .into_iter()
-        .filter_map(|n| n.strip_prefix("episode_").and_then(|i| i.parse().ok()).map(|i| (i, n)))
-        .collect();
+    let mut names: Vec<(usize, String)> =
+        file.member_names()?.into_iter().filter_map(|n| n.strip_prefix("episode_").and_then(|i| i.parse().ok()).map(|i| (i, n))).collect();
     names.sort();
     let mut ds = Dataset::default();
     for (_, name) in names {
@@ -376,11 +368,7 @@ pub fn column_stats(data: &[f32], w: usize) -> (Vec<f32>, Vec<f32>) {
         }
     }
     let m: Vec<f32> = mean.iter().map(|s| (s / n) as f32).collect();
-    let s: Vec<f32> = mean
-        .iter()
-        .zip(&sq)
-        .map(|(s, q)| ((q / n - (s / n).powi(2)).max(0.0)).sqrt() as f32)
-        .collect();
+    let s: Vec<f32> = mean.iter().zip(&sq).map(|(s, q)| ((q / n - (s / n).powi(2)).max(0.0)).sqrt() as f32).collect();
     (m, s)
 }
 

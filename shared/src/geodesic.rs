@@ -112,7 +112,8 @@ impl Geodesic {
         }
         let n = centres.len();
         // Neighbours of each node: 4 sides, and diagonals whose two side squares are both free.
-        let free = |r: isize, c: isize| r >= 0 && c >= 0 && (r as usize) < gr && (c as usize) < gc && node_of[r as usize * gc + c as usize] != u32::MAX;
+        let free =
+            |r: isize, c: isize| r >= 0 && c >= 0 && (r as usize) < gr && (c as usize) < gc && node_of[r as usize * gc + c as usize] != u32::MAX;
         let mut adj: Vec<Vec<(u32, f64)>> = vec![Vec::new(); n];
         for r in 0..gr as isize {
             for c in 0..gc as isize {

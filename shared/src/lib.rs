@@ -4,8 +4,8 @@
 pub mod bench_stats;
 pub mod dataset;
 pub mod geodesic;
-pub mod maze;
 pub mod ipc;
+pub mod maze;
 pub mod nn;
 pub mod run;
 pub mod salt;

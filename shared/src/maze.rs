@@ -30,20 +30,9 @@ pub struct Maze {
 
 /// D4RL's layouts, rows top to bottom, `1` = wall.
 pub const UMAZE: &[&str] = &["11111", "10001", "11101", "10001", "11111"];
-pub const MEDIUM: &[&str] = &[
-    "11111111", "10011001", "10010001", "11000111", "10010001", "10100101", "10001001", "11111111",
-];
-pub const LARGE: &[&str] = &[
-    "111111111111",
-    "100001000001",
-    "101101010101",
-    "100000010001",
-    "101111011101",
-    "100101000001",
-    "110101010111",
-    "100100010001",
-    "111111111111",
-];
+pub const MEDIUM: &[&str] = &["11111111", "10011001", "10010001", "11000111", "10010001", "10100101", "10001001", "11111111"];
+pub const LARGE: &[&str] =
+    &["111111111111", "100001000001", "101101010101", "100000010001", "101111011101", "100101000001", "110101010111", "100100010001", "111111111111"];
 
 impl Maze {
     /// Parse rows of `0`/`1` characters. Fails on ragged rows, unknown characters or an open border.
@@ -123,13 +112,8 @@ impl Maze {
     pub fn cell_to_xy(&self, (r, c): Cell) -> [f64; 2] {
         let s = self.scale;
         match self.frame {
-            CellFrame::OriginAtCell { origin } => {
-                [s * (c as f64 - origin.1 as f64), s * (r as f64 - origin.0 as f64)]
-            }
-            CellFrame::Centered => [
-                (c as f64 + 0.5) * s - self.cols() as f64 * s / 2.0,
-                self.rows() as f64 * s / 2.0 - (r as f64 + 0.5) * s,
-            ],
+            CellFrame::OriginAtCell { origin } => [s * (c as f64 - origin.1 as f64), s * (r as f64 - origin.0 as f64)],
+            CellFrame::Centered => [(c as f64 + 0.5) * s - self.cols() as f64 * s / 2.0, self.rows() as f64 * s / 2.0 - (r as f64 + 0.5) * s],
         }
     }
 
@@ -137,12 +121,8 @@ impl Maze {
     pub fn xy_to_cell(&self, [x, y]: [f64; 2]) -> Option<Cell> {
         let s = self.scale;
         let (cf, rf) = match self.frame {
-            CellFrame::OriginAtCell { origin } => {
-                (x / s + origin.1 as f64 + 0.5, y / s + origin.0 as f64 + 0.5)
-            }
-            CellFrame::Centered => {
-                (x / s + self.cols() as f64 / 2.0, self.rows() as f64 / 2.0 - y / s)
-            }
+            CellFrame::OriginAtCell { origin } => (x / s + origin.1 as f64 + 0.5, y / s + origin.0 as f64 + 0.5),
+            CellFrame::Centered => (x / s + self.cols() as f64 / 2.0, self.rows() as f64 / 2.0 - y / s),
         };
         if cf < 0.0 || rf < 0.0 {
             return None;
@@ -194,10 +174,13 @@ impl Maze {
     /// Every wall cell as a box `[xmin, xmax, ymin, ymax]`, grown by `clearance` on each side.
     pub fn wall_boxes(&self, clearance: f64) -> Vec<[f64; 4]> {
         let h = self.scale / 2.0 + clearance;
-        self.wall_cells().into_iter().map(|cell| {
-            let [cx, cy] = self.cell_to_xy(cell);
-            [cx - h, cx + h, cy - h, cy + h]
-        }).collect()
+        self.wall_cells()
+            .into_iter()
+            .map(|cell| {
+                let [cx, cy] = self.cell_to_xy(cell);
+                [cx - h, cx + h, cy - h, cy + h]
+            })
+            .collect()
     }
 
     /// True if the straight segment a-b stays at least `clearance` away from every wall cell.
@@ -210,12 +193,7 @@ impl Maze {
 pub(crate) fn segment_hits_box(a: [f64; 2], b: [f64; 2], bx: [f64; 4]) -> bool {
     let d = [b[0] - a[0], b[1] - a[1]];
     let (mut t0, mut t1) = (0.0f64, 1.0f64);
-    for (p, q) in [
-        (-d[0], a[0] - bx[0]),
-        (d[0], bx[1] - a[0]),
-        (-d[1], a[1] - bx[2]),
-        (d[1], bx[3] - a[1]),
-    ] {
+    for (p, q) in [(-d[0], a[0] - bx[0]), (d[0], bx[1] - a[0]), (-d[1], a[1] - bx[2]), (d[1], bx[3] - a[1])] {
         if p == 0.0 {
             if q < 0.0 {
                 return false;

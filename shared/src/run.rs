@@ -129,7 +129,17 @@ mod tests {
     fn episode_records_read_back_oldest_first_and_tolerate_only_a_torn_last_line() {
         let dir = tempfile::tempdir().unwrap();
         std::fs::create_dir_all(episodes_dir(dir.path())).unwrap();
-        let rec = |t: u64, w: u32| EpisodeRecord { unix_ms: t, worker: w, incarnation: 0, episode: t, success: t % 2 == 0, episode_return: 0.0, steps: 10, final_distance: t as f64, weights_version: 1 };
+        let rec = |t: u64, w: u32| EpisodeRecord {
+            unix_ms: t,
+            worker: w,
+            incarnation: 0,
+            episode: t,
+            success: t % 2 == 0,
+            episode_return: 0.0,
+            steps: 10,
+            final_distance: t as f64,
+            weights_version: 1,
+        };
         let lines = |rs: &[EpisodeRecord]| rs.iter().map(|r| serde_json::to_string(r).unwrap() + "\n").collect::<String>();
         std::fs::write(episodes_dir(dir.path()).join("worker-0.jsonl"), lines(&[rec(1, 0), rec(5, 0)]) + "{\"unix_ms\": 7, \"wor").unwrap();
         std::fs::write(episodes_dir(dir.path()).join("worker-1.jsonl"), lines(&[rec(3, 1)])).unwrap();

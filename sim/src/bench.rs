@@ -79,9 +79,8 @@ pub fn bench(model: &Arc<EnvModel>, threads: usize, steps: usize, repeats: usize
     let (mut env_t, mut raw_t) = (vec![], vec![]);
     for r in 0..repeats.max(1) {
         let seed = 100 * r as u64;
-        let times: Vec<(f64, f64)> = pool.install(|| {
-            (0..threads).into_par_iter().map(|k| time_pair(model, &actions, steps, seed + k as u64)).collect::<Result<_>>()
-        })?;
+        let times: Vec<(f64, f64)> =
+            pool.install(|| (0..threads).into_par_iter().map(|k| time_pair(model, &actions, steps, seed + k as u64)).collect::<Result<_>>())?;
         env_t.push(times.iter().map(|t| t.0).fold(0.0, f64::max));
         raw_t.push(times.iter().map(|t| t.1).fold(0.0, f64::max));
     }

@@ -132,11 +132,7 @@ pub struct GenerateReport {
 }
 
 /// Generate a dataset; `progress` receives the number of transitions done so far (from any thread).
-pub fn generate(
-    model: &Arc<EnvModel>,
-    opts: &GenerateOptions,
-    progress: impl Fn(usize) + Sync,
-) -> Result<(Dataset, GenerateReport)> {
+pub fn generate(model: &Arc<EnvModel>, opts: &GenerateOptions, progress: impl Fn(usize) + Sync) -> Result<(Dataset, GenerateReport)> {
     if opts.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
@@ -170,11 +166,6 @@ pub fn generate(
         ("env_config".into(), serde_json::to_string(cfg)?),
     ]
     .into();
-    let report = GenerateReport {
-        transitions: ds.len(),
-        episodes: ds.episodes().len(),
-        goals_reached,
-        seconds: t0.elapsed().as_secs_f64(),
-    };
+    let report = GenerateReport { transitions: ds.len(), episodes: ds.episodes().len(), goals_reached, seconds: t0.elapsed().as_secs_f64() };
     Ok((ds, report))
 }

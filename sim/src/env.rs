@@ -55,21 +55,12 @@ pub struct EnvConfig {
     pub model_file: Option<PathBuf>,
 }
 
-pub const PRESETS: [&str; 6] = [
-    "antmaze-umaze",
-    "antmaze-medium",
-    "antmaze-large",
-    "pointmaze-umaze",
-    "pointmaze-medium",
-    "pointmaze-large",
-];
+pub const PRESETS: [&str; 6] = ["antmaze-umaze", "antmaze-medium", "antmaze-large", "pointmaze-umaze", "pointmaze-medium", "pointmaze-large"];
 
 impl EnvConfig {
     /// A named benchmark environment.
     pub fn preset(name: &str) -> Result<Self> {
-        let (robot, size) = name
-            .split_once('-')
-            .ok_or_else(|| anyhow!("unknown environment '{name}' (known: {})", PRESETS.join(", ")))?;
+        let (robot, size) = name.split_once('-').ok_or_else(|| anyhow!("unknown environment '{name}' (known: {})", PRESETS.join(", ")))?;
         let (rows, goal): (&[&str], Cell) = match size {
             "umaze" => (UMAZE, (3, 1)),
             "medium" => (MEDIUM, (6, 6)),
@@ -122,23 +113,16 @@ impl EnvConfig {
 
     /// Load a TOML environment file; it may name a `preset` and override any field.
     pub fn from_toml_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("cannot read environment config {}", path.display()))?;
-        let mut table: toml::Table = text
-            .parse()
-            .with_context(|| format!("{}: not valid TOML", path.display()))?;
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read environment config {}", path.display()))?;
+        let mut table: toml::Table = text.parse().with_context(|| format!("{}: not valid TOML", path.display()))?;
         let base = match table.remove("preset") {
-            Some(toml::Value::String(p)) => {
-                toml::Table::try_from(EnvConfig::preset(&p).with_context(|| path.display().to_string())?)?
-            }
+            Some(toml::Value::String(p)) => toml::Table::try_from(EnvConfig::preset(&p).with_context(|| path.display().to_string())?)?,
             Some(_) => bail!("{}: 'preset' must be a string", path.display()),
             None => toml::Table::new(),
         };
         let mut merged = base;
         merged.extend(table);
-        let cfg: EnvConfig = merged
-            .try_into()
-            .with_context(|| format!("{}: invalid environment config", path.display()))?;
+        let cfg: EnvConfig = merged.try_into().with_context(|| format!("{}: invalid environment config", path.display()))?;
         cfg.maze_grid().with_context(|| path.display().to_string())?;
         Ok(cfg)
     }
@@ -206,18 +190,14 @@ struct Layout {
 
 fn resolve_layout(model: &MjModel, robot: Robot, source: &str) -> Result<Layout> {
     let joint = |name: &str| -> Result<usize> {
-        model
-            .name_to_id(MjtObjBase::mjOBJ_JOINT, name)
-            .ok_or_else(|| anyhow!("{source}: model has no joint named '{name}'"))
+        model.name_to_id(MjtObjBase::mjOBJ_JOINT, name).ok_or_else(|| anyhow!("{source}: model has no joint named '{name}'"))
     };
     let qposadr = model.jnt_qposadr();
     let dofadr = model.jnt_dofadr();
     let trnid = model.actuator_trnid();
     let ctrlrange = model.actuator_ctrlrange();
     let actuator_for = |jid: usize, jname: &str| -> Result<usize> {
-        (0..trnid.len())
-            .find(|&a| trnid[a][0] as usize == jid)
-            .ok_or_else(|| anyhow!("{source}: no actuator drives joint '{jname}'"))
+        (0..trnid.len()).find(|&a| trnid[a][0] as usize == jid).ok_or_else(|| anyhow!("{source}: no actuator drives joint '{jname}'"))
     };
     let (mut obs_qpos, mut obs_qvel, mut act_to_ctrl, mut ctrl_scale) = (vec![], vec![], vec![], vec![]);
     let xy_qpos;
@@ -283,8 +263,7 @@ impl EnvModel {
                 if !path.exists() {
                     bail!("model file {} does not exist", path.display());
                 }
-                let m = MjModel::from_xml(path)
-                    .map_err(|e| anyhow!("model file {}: MuJoCo could not load it: {e}", path.display()))?;
+                let m = MjModel::from_xml(path).map_err(|e| anyhow!("model file {}: MuJoCo could not load it: {e}", path.display()))?;
                 (m, path.display().to_string())
             }
             None => {
@@ -292,8 +271,7 @@ impl EnvModel {
                     Robot::Ant => mjcf::ant_maze_xml(&maze, &AntParams { timestep: config.timestep, ..Default::default() }),
                     Robot::Point => mjcf::point_maze_xml(&maze, &PointParams { timestep: config.timestep, ..Default::default() }),
                 };
-                let m = MjModel::from_xml_string(&xml)
-                    .map_err(|e| anyhow!("generated model for '{}' failed to compile: {e}", config.name))?;
+                let m = MjModel::from_xml_string(&xml).map_err(|e| anyhow!("generated model for '{}' failed to compile: {e}", config.name))?;
                 (m, format!("generated model '{}'", config.name))
             }
         };
@@ -468,12 +446,7 @@ impl MazeEnv {
             bail!("{}: simulation diverged (non-finite qpos) at step {}", self.model.config.name, self.t);
         }
         let success = self.is_success();
-        Ok(StepOutcome {
-            reward: success as u8 as f32,
-            success,
-            terminated: false,
-            truncated: self.t >= self.model.config.max_episode_steps,
-        })
+        Ok(StepOutcome { reward: success as u8 as f32, success, terminated: false, truncated: self.t >= self.model.config.max_episode_steps })
     }
 
     /// The observation: selected qpos entries then selected qvel entries (ant: 15 + 14 = 29).

@@ -3,8 +3,8 @@
 
 pub mod env;
 pub use salt_shared::maze;
-pub mod worker;
 pub mod mjcf;
+pub mod worker;
 
 pub use env::{EnvConfig, EnvModel, MazeEnv, Robot, StepOutcome};
 pub use maze::{Cell, Maze};

@@ -34,10 +34,8 @@ impl Default for PointParams {
 }
 
 /// The ant's joints in qpos order and its actuators in D4RL's actuator order.
-pub const ANT_JOINTS: [&str; 8] =
-    ["hip_1", "ankle_1", "hip_2", "ankle_2", "hip_3", "ankle_3", "hip_4", "ankle_4"];
-pub const ANT_ACTUATOR_ORDER: [&str; 8] =
-    ["hip_4", "ankle_4", "hip_1", "ankle_1", "hip_2", "ankle_2", "hip_3", "ankle_3"];
+pub const ANT_JOINTS: [&str; 8] = ["hip_1", "ankle_1", "hip_2", "ankle_2", "hip_3", "ankle_3", "hip_4", "ankle_4"];
+pub const ANT_ACTUATOR_ORDER: [&str; 8] = ["hip_4", "ankle_4", "hip_1", "ankle_1", "hip_2", "ankle_2", "hip_3", "ankle_3"];
 pub const POINT_JOINTS: [&str; 2] = ["ball_x", "ball_y"];
 
 fn walls_xml(maze: &Maze, height: f64, out: &mut String) {
@@ -131,12 +129,8 @@ pub fn ant_maze_xml(maze: &Maze, p: &AntParams) -> String {
     ant_leg(&mut s, 4, [1.0, -1.0], [1.0, 1.0], [30.0, 70.0]);
     s.push_str("    </body>\n  </worldbody>\n  <actuator>\n");
     for j in ANT_ACTUATOR_ORDER {
-        let _ = writeln!(
-            s,
-            r#"    <motor name="{j}" joint="{j}" gear="{g}" ctrllimited="true" ctrlrange="-{c} {c}"/>"#,
-            g = p.gear,
-            c = p.ctrl_limit
-        );
+        let _ =
+            writeln!(s, r#"    <motor name="{j}" joint="{j}" gear="{g}" ctrllimited="true" ctrlrange="-{c} {c}"/>"#, g = p.gear, c = p.ctrl_limit);
     }
     s.push_str("  </actuator>\n</mujoco>\n");
     s

@@ -55,7 +55,15 @@ fn timed<T>(acc: &mut u64, f: impl FnOnce() -> T) -> T {
 
 /// `session`: how often the run folder was started before; chunk numbers start at `session << 40`
 /// so that the chunks of a resumed run are never taken for ones already stored.
-pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarnation: u32, session: u64, envs: usize, stop: &AtomicBool) -> Result<()> {
+pub fn run_worker(
+    run_file: &Path,
+    known_sections: &[&str],
+    worker: u32,
+    incarnation: u32,
+    session: u64,
+    envs: usize,
+    stop: &AtomicBool,
+) -> Result<()> {
     let run = run_section(run_file, known_sections)?;
     let cfg: WorkerSection = section(run_file, "worker")?;
     if envs == 0 || envs > MAX_ENVS_PER_WORKER {
@@ -67,7 +75,10 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
     let c = model.cfg.clone();
     env_model.config.check_model_dims(c.obs_dim, c.act_dim, &run.checkpoint.display().to_string())?;
     if model.state_encoder.is_none() {
-        bail!("checkpoint {}: the raw-state variant has no state encoder to filter with; online finetuning needs a SALT checkpoint", run.checkpoint.display());
+        bail!(
+            "checkpoint {}: the raw-state variant has no state encoder to filter with; online finetuning needs a SALT checkpoint",
+            run.checkpoint.display()
+        );
     }
     let (o, a, sd, zd, hh) = (c.obs_dim, c.act_dim, c.state_dim, c.skill_dim, c.segment_len);
     let window = c.window();
@@ -82,7 +93,8 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
 
     let svc = RunServices::open(&run.name, &format!("worker-{worker}-{incarnation}"))?;
     let skill = svc.skill()?;
-    let client = skill.client_builder().initial_max_slice_len(sd + 2).max_active_requests(MAX_ENVS_PER_WORKER).create().map_err(ipc_error("skill client"))?;
+    let client =
+        skill.client_builder().initial_max_slice_len(sd + 2).max_active_requests(MAX_ENVS_PER_WORKER).create().map_err(ipc_error("skill client"))?;
     let req_event = svc.event("skill-requests")?;
     let req_notifier = req_event.notifier_builder().create().map_err(ipc_error("request notifier"))?;
     let resp_event = svc.event(&salt_shared::ipc::services::response_event_name(worker))?;
@@ -100,7 +112,11 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
     let episodes_folder = episodes_dir(&run.dir());
     std::fs::create_dir_all(&episodes_folder).with_context(|| format!("cannot create {}", episodes_folder.display()))?;
     let episodes_path = episodes_folder.join(format!("worker-{worker}.jsonl"));
-    let mut episodes_log = std::fs::OpenOptions::new().create(true).append(true).open(&episodes_path).with_context(|| format!("cannot open {}", episodes_path.display()))?;
+    let mut episodes_log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&episodes_path)
+        .with_context(|| format!("cannot open {}", episodes_path.display()))?;
     let mut envs_v: Vec<MazeEnv> = (0..envs).map(|_| MazeEnv::new(env_model.clone())).collect();
     let mut filter = StateFilter::new(&model, envs);
     let mut actor = PolicyActor::default();
@@ -108,7 +124,8 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
     let mut planner_version = 0u64;
     let mut unacked: BTreeMap<u64, Unacked> = BTreeMap::new();
     let mut seq = session << 40;
-    let (mut obs, mut obs_norm, mut goals_norm, mut prev, mut actions) = (vec![0f32; envs * o], vec![0f32; envs * o], vec![0f32; envs * 2], vec![0f32; envs * a], vec![0f32; envs * a]);
+    let (mut obs, mut obs_norm, mut goals_norm, mut prev, mut actions) =
+        (vec![0f32; envs * o], vec![0f32; envs * o], vec![0f32; envs * 2], vec![0f32; envs * a], vec![0f32; envs * a]);
     let mut skills = vec![0f32; envs * zd];
     let mut traj_obs: Vec<Vec<f32>> = vec![Vec::with_capacity((steps + 1) * o); envs];
     let mut traj_act: Vec<Vec<f32>> = vec![Vec::with_capacity(steps * a); envs];
@@ -119,7 +136,13 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
     'episodes: while !stop.load(Ordering::Relaxed) {
         let (mut returns, mut success) = (vec![0f32; envs], vec![false; envs]);
         for (e, env) in envs_v.iter_mut().enumerate() {
-            env.reset(run.seed ^ (session << 52) ^ ((worker as u64) << 40) ^ ((incarnation as u64) << 32) ^ (episode * MAX_ENVS_PER_WORKER as u64 + e as u64));
+            env.reset(
+                run.seed
+                    ^ (session << 52)
+                    ^ ((worker as u64) << 40)
+                    ^ ((incarnation as u64) << 32)
+                    ^ (episode * MAX_ENVS_PER_WORKER as u64 + e as u64),
+            );
             filter.reset(e, c.hidden);
             traj_obs[e].clear();
             traj_act[e].clear();
@@ -140,7 +163,8 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
             if t % hh == 0 {
                 // New weights are picked up at decision points, so a skill and its policy match.
                 let n_params = params.len();
-                let fresh = timed(&mut tel.ipc_us, || receive_weights(&weights, n_params, &format!("worker {worker}"), |w| params.copy_from_slice(w)))?;
+                let fresh =
+                    timed(&mut tel.ipc_us, || receive_weights(&weights, n_params, &format!("worker {worker}"), |w| params.copy_from_slice(w)))?;
                 if let Some(v) = fresh {
                     packed = packed_matrices(&model.layout, &params);
                     tel.weights_version = v;
@@ -156,7 +180,11 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
                     for &e in &todo {
                         let sent = timed(&mut tel.ipc_us, || -> Result<_> {
                             let mut req = client.loan_slice_uninit(sd + 2).map_err(ipc_error("cannot loan a skill request"))?;
-                            *req.user_header_mut() = SkillRequestHeader { worker, env_slot: e as u32, seed: run.seed ^ ((worker as u64) << 48) ^ (episode << 20) ^ ((t as u64) << 4) ^ e as u64 };
+                            *req.user_header_mut() = SkillRequestHeader {
+                                worker,
+                                env_slot: e as u32,
+                                seed: run.seed ^ ((worker as u64) << 48) ^ (episode << 20) ^ ((t as u64) << 4) ^ e as u64,
+                            };
                             let req = req.write_from_fn(|i| if i < sd { state[e * sd + i] } else { goals_norm[e * 2 + i - sd] });
                             req.send().map_err(ipc_error("cannot send a skill request"))
                         })?;
@@ -188,7 +216,11 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
                             let mut ours = false;
                             timed(&mut tel.wait_us, || resp_listener.timed_wait(|_| ours = true, Duration::from_millis(100))).ok();
                             // After a quiet second: is there still a planner? If not, ask its successor.
-                            if !ours && ((asked.elapsed() > Duration::from_secs(1) && !timed(&mut tel.ipc_us, || p.is_connected())) || asked.elapsed() > timeout || stop.load(Ordering::Relaxed)) {
+                            if !ours
+                                && ((asked.elapsed() > Duration::from_secs(1) && !timed(&mut tel.ipc_us, || p.is_connected()))
+                                    || asked.elapsed() > timeout
+                                    || stop.load(Ordering::Relaxed))
+                            {
                                 missing.push(e);
                                 break;
                             }
@@ -204,7 +236,9 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
             for e in 0..envs {
                 traj_act[e].extend_from_slice(&actions[e * a..(e + 1) * a]);
             }
-            let outcomes = timed(&mut tel.sim_us, || -> Result<Vec<_>> { envs_v.iter_mut().enumerate().map(|(e, env)| env.step(&actions[e * a..(e + 1) * a])).collect() })?;
+            let outcomes = timed(&mut tel.sim_us, || -> Result<Vec<_>> {
+                envs_v.iter_mut().enumerate().map(|(e, env)| env.step(&actions[e * a..(e + 1) * a])).collect()
+            })?;
             for (e, r) in outcomes.iter().enumerate() {
                 returns[e] += r.reward;
                 success[e] |= r.success;
@@ -277,7 +311,13 @@ pub fn run_worker(run_file: &Path, known_sections: &[&str], worker: u32, incarna
         std::thread::sleep(Duration::from_millis(20));
     }
     let _ = telemetry.send_copy(tel);
-    eprintln!("worker {worker}[{incarnation}]: stopped after {} episodes; {} chunks sent, {} resent, {} unacknowledged", tel.episodes, tel.chunks_sent, tel.chunks_resent, unacked.len());
+    eprintln!(
+        "worker {worker}[{incarnation}]: stopped after {} episodes; {} chunks sent, {} resent, {} unacknowledged",
+        tel.episodes,
+        tel.chunks_sent,
+        tel.chunks_resent,
+        unacked.len()
+    );
     Ok(())
 }
 
@@ -295,7 +335,16 @@ fn publish_chunk(chunks: &ChunkPublisher, header: &ChunkHeader, data: &[f32]) ->
 
 /// Forget acknowledged chunks, resend overdue ones, drop the oldest beyond `max_unacked`.
 #[allow(clippy::too_many_arguments)]
-fn settle_acks(acks: &AckSubscriber, chunks: &ChunkPublisher, notifier: &Notifier, unacked: &mut BTreeMap<u64, Unacked>, worker: u32, incarnation: u32, cfg: &WorkerSection, tel: &mut Telemetry) -> Result<()> {
+fn settle_acks(
+    acks: &AckSubscriber,
+    chunks: &ChunkPublisher,
+    notifier: &Notifier,
+    unacked: &mut BTreeMap<u64, Unacked>,
+    worker: u32,
+    incarnation: u32,
+    cfg: &WorkerSection,
+    tel: &mut Telemetry,
+) -> Result<()> {
     let t0 = Instant::now();
     while let Some(ack) = acks.receive().map_err(ipc_error("receiving acks"))? {
         if ack.worker == worker && ack.incarnation == incarnation {

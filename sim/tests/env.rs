@@ -88,10 +88,7 @@ fn walls_stop_the_point_mass() {
 fn walls_stop_the_ant() {
     let mut e = env("antmaze-medium");
     e.reset(0);
-    let ctl = salt_sim::controller::ant::AntController::new(
-        salt_sim::controller::ant::AntGait::shipped().unwrap(),
-        e.maze().clone(),
-    );
+    let ctl = salt_sim::controller::ant::AntController::new(salt_sim::controller::ant::AntGait::shipped().unwrap(), e.maze().clone());
     let mut a = vec![0.0f32; 8];
     // Walk west into the wall of cell (1,0), whose face is at x = -2, for 10 s.
     let mut min_x = f64::INFINITY;

@@ -24,4 +24,3 @@ pub fn tiny(epochs: usize, steps: usize) -> SaltConfig {
     c.train.threads = 2;
     c
 }
-

@@ -211,8 +211,20 @@ pub struct Telemetry {
 impl Telemetry {
     fn counters_mut(&mut self) -> [&mut u64; 14] {
         [
-            &mut self.env_steps, &mut self.episodes, &mut self.sim_us, &mut self.ipc_us, &mut self.wait_us, &mut self.policy_us, &mut self.requests,
-            &mut self.decisions, &mut self.plan_us, &mut self.batches, &mut self.chunks_sent, &mut self.chunks_resent, &mut self.chunks_unacked, &mut self.chunks_dropped,
+            &mut self.env_steps,
+            &mut self.episodes,
+            &mut self.sim_us,
+            &mut self.ipc_us,
+            &mut self.wait_us,
+            &mut self.policy_us,
+            &mut self.requests,
+            &mut self.decisions,
+            &mut self.plan_us,
+            &mut self.batches,
+            &mut self.chunks_sent,
+            &mut self.chunks_resent,
+            &mut self.chunks_unacked,
+            &mut self.chunks_dropped,
         ]
     }
 

@@ -444,9 +444,9 @@ pub fn matmul_rows(rows: usize, x: &[f32], ldx: usize, b: &PackedB, bias: Option
 #[cfg(target_arch = "x86_64")]
 mod imp {
     use super::{Direct, PackedB, BLOCK, GROUP, TILE_K};
-    use std::ops::Range;
     use std::arch::asm;
     use std::cell::Cell;
+    use std::ops::Range;
     use std::sync::OnceLock;
 
     /// CPUID leaf 7: EDX bit 22 is AMX-BF16, bit 24 AMX-TILE; then ask Linux for the tile state
@@ -457,7 +457,10 @@ mod imp {
             .get_or_init(|| {
                 let leaf = std::arch::x86_64::__cpuid_count(7, 0);
                 // The packing loops are compiled for AVX-512, which every AMX CPU has.
-                let avx512 = is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bw") && is_x86_feature_detected!("avx512vl") && is_x86_feature_detected!("avx512dq");
+                let avx512 = is_x86_feature_detected!("avx512f")
+                    && is_x86_feature_detected!("avx512bw")
+                    && is_x86_feature_detected!("avx512vl")
+                    && is_x86_feature_detected!("avx512dq");
                 if leaf.edx & (1 << 22) == 0 || leaf.edx & (1 << 24) == 0 || !avx512 {
                     return Err("this CPU has no AMX-BF16 tiles; use matmul precision f32".into());
                 }
@@ -513,7 +516,9 @@ mod imp {
                     for n0 in (h0..(h0 + GROUP).min(b.np)).step_by(BLOCK) {
                         let (c, ldc, zero) = match direct {
                             // SAFETY: the block lies inside the caller's `rows x cols` of `c`.
-                            Some(d) if m0 + BLOCK <= d.rows && n0 + BLOCK <= d.cols => (unsafe { d.c.add(m0 * d.ldc + n0) }, d.ldc * 4, ks.start == 0 && !d.starts_sum),
+                            Some(d) if m0 + BLOCK <= d.rows && n0 + BLOCK <= d.cols => {
+                                (unsafe { d.c.add(m0 * d.ldc + n0) }, d.ldc * 4, ks.start == 0 && !d.starts_sum)
+                            }
                             _ => (acc[m0 * b.np + n0..].as_mut_ptr(), b.np * 4, ks.start == 0),
                         };
                         // SAFETY: every tile load reads 1 KiB inside the packed buffers (sizes
@@ -647,7 +652,11 @@ mod tests {
                         gemm(m, n, k, alpha, &a, a_t, &b, b_t, beta, &mut c);
                         for i in 0..m * n {
                             let w = alpha as f64 * want[i] + beta as f64 * c0[i] as f64;
-                            assert!((c[i] as f64 - w).abs() < 1e-4 * (k as f64).sqrt(), "{m}x{n}x{k} {a_t} {b_t} {alpha} {beta} [{i}]: {} vs {w}", c[i]);
+                            assert!(
+                                (c[i] as f64 - w).abs() < 1e-4 * (k as f64).sqrt(),
+                                "{m}x{n}x{k} {a_t} {b_t} {alpha} {beta} [{i}]: {} vs {w}",
+                                c[i]
+                            );
                         }
                     }
                 }

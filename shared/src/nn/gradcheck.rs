@@ -122,12 +122,19 @@ fn gru_check(bidirectional: bool, with_h0: bool) {
         // The first layer's initial state.
         let dh0 = c.layers[0][0].dh0().to_vec();
         let mut hh = h0.clone();
-        check(&format!("{tag}.h0"), &h0[0], &dh0, &mut |q| {
-            hh[0] = q.to_vec();
-            let mut c = GruCache::default();
-            gru.forward(&p, &x, steps, batch, Some(&hh), &mut c);
-            weighted(c.output(), &w)
-        }, 1e-2, 2e-2);
+        check(
+            &format!("{tag}.h0"),
+            &h0[0],
+            &dh0,
+            &mut |q| {
+                hh[0] = q.to_vec();
+                let mut c = GruCache::default();
+                gru.forward(&p, &x, steps, batch, Some(&hh), &mut c);
+                weighted(c.output(), &w)
+            },
+            1e-2,
+            2e-2,
+        );
     }
 }
 

@@ -69,7 +69,11 @@ impl GruLayer {
 
     /// Time index processed at step `s` (reverse layers run from the end).
     fn time(&self, s: usize, steps: usize) -> usize {
-        if self.reverse { steps - 1 - s } else { s }
+        if self.reverse {
+            steps - 1 - s
+        } else {
+            s
+        }
     }
 
     /// Run over `x` (`[T][B][inp]`), from `h0` (`[B][hid]`, zero if `None`).
@@ -101,7 +105,17 @@ impl GruLayer {
     /// The forward recursion; `w_ih_packed`: W_ih packed for the few-row kernel (else the input
     /// projection is one large GEMM on W_ih), `w_hh`: W_hh^T packed for the per-step product.
     #[allow(clippy::too_many_arguments)]
-    fn run(&self, p: &[f32], w_ih_packed: Option<&[f32]>, w_hh: StepWeights, x: &[f32], steps: usize, batch: usize, h0: Option<&[f32]>, c: &mut GruLayerCache) {
+    fn run(
+        &self,
+        p: &[f32],
+        w_ih_packed: Option<&[f32]>,
+        w_hh: StepWeights,
+        x: &[f32],
+        steps: usize,
+        batch: usize,
+        h0: Option<&[f32]>,
+        c: &mut GruLayerCache,
+    ) {
         let (h, rows) = (self.hid, steps * batch);
         c.steps = steps;
         c.batch = batch;
@@ -194,7 +208,18 @@ impl GruLayer {
         // of `out` shifted by one step, so this is one GEMM (plus the h0 term).
         let (dhp_rows, prev_rows) = if self.reverse { (0..(steps - 1) * batch, batch..rows) } else { (batch..rows, 0..(steps - 1) * batch) };
         if steps > 1 {
-            sgemm(3 * h, h, (steps - 1) * batch, 1.0, &c.dhp[dhp_rows.start * 3 * h..dhp_rows.end * 3 * h], true, &c.out[prev_rows.start * h..prev_rows.end * h], false, 1.0, &mut g[self.w_hh.clone()]);
+            sgemm(
+                3 * h,
+                h,
+                (steps - 1) * batch,
+                1.0,
+                &c.dhp[dhp_rows.start * 3 * h..dhp_rows.end * 3 * h],
+                true,
+                &c.out[prev_rows.start * h..prev_rows.end * h],
+                false,
+                1.0,
+                &mut g[self.w_hh.clone()],
+            );
         }
         let t0 = self.time(0, steps);
         sgemm(3 * h, h, batch, 1.0, &c.dhp[t0 * batch * 3 * h..(t0 + 1) * batch * 3 * h], true, &c.h0, false, 1.0, &mut g[self.w_hh.clone()]);

@@ -58,7 +58,10 @@ fn detected_tier() -> SimdTier {
     #[cfg(target_arch = "x86_64")]
     {
         let avx2 = is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma");
-        let avx512 = is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512vl") && is_x86_feature_detected!("avx512dq") && is_x86_feature_detected!("avx512bw");
+        let avx512 = is_x86_feature_detected!("avx512f")
+            && is_x86_feature_detected!("avx512vl")
+            && is_x86_feature_detected!("avx512dq")
+            && is_x86_feature_detected!("avx512bw");
         if avx2 && avx512 {
             return SimdTier::Avx512;
         }
@@ -186,7 +189,6 @@ fn box_muller_impl(bits: &[u32], out: &mut [f32]) {
         o[1] = r * s;
     }
 }
-
 
 dispatch! {
     /// Standard normal samples from uniform random bits (Box-Muller, vectorised): `out.len()` must

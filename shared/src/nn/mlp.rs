@@ -1,8 +1,8 @@
 //! Multi-layer perceptrons with ReLU between layers, and the Gaussian head (linear mean, softplus
 //! standard deviation with a floor) that most SALT networks end in.
 
-use super::linear::Linear;
 use super::kernels::{relu_backward, sigmoid_fast, softplus_floor};
+use super::linear::Linear;
 use super::ops::ensure;
 use super::params::ParamLayout;
 
@@ -126,7 +126,11 @@ pub struct GaussianCache {
 
 impl GaussianHead {
     pub fn new(layout: &mut ParamLayout, name: &str, inp: usize, out: usize, min_std: f32) -> Self {
-        GaussianHead { mean: Linear::new(layout, &format!("{name}.mean"), inp, out), std: Linear::new(layout, &format!("{name}.std"), inp, out), min_std }
+        GaussianHead {
+            mean: Linear::new(layout, &format!("{name}.mean"), inp, out),
+            std: Linear::new(layout, &format!("{name}.std"), inp, out),
+            min_std,
+        }
     }
     pub fn out_dim(&self) -> usize {
         self.mean.out
@@ -159,7 +163,17 @@ impl GaussianHead {
     }
 
     /// `dmean`, `dstd`: gradients w.r.t. the head's outputs. `dstd` is overwritten (scratch).
-    pub fn backward(&self, p: &[f32], g: &mut [f32], x: &[f32], c: &GaussianCache, dmean: &[f32], dstd: &mut [f32], dx: &mut [f32], accumulate: bool) {
+    pub fn backward(
+        &self,
+        p: &[f32],
+        g: &mut [f32],
+        x: &[f32],
+        c: &GaussianCache,
+        dmean: &[f32],
+        dstd: &mut [f32],
+        dx: &mut [f32],
+        accumulate: bool,
+    ) {
         softplus_backward(c, dstd);
         self.mean.backward(p, g, x, c.rows, dmean, Some((dx, accumulate)));
         self.std.backward(p, g, x, c.rows, dstd, Some((dx, true)));

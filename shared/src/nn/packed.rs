@@ -62,7 +62,19 @@ pub fn matmul_add(rows: usize, k: usize, n: usize, x: &[f32], ldx: usize, packed
 
 /// The product starting from `bias` (`Some`) or from the current `y` (`None`).
 #[allow(clippy::too_many_arguments)]
-fn matmul_with(panels: bool, rows: usize, k: usize, n: usize, x: &[f32], ldx: usize, packed: &[f32], bias: Option<&[f32]>, relu: bool, y: &mut [f32], ldy: usize) {
+fn matmul_with(
+    panels: bool,
+    rows: usize,
+    k: usize,
+    n: usize,
+    x: &[f32],
+    ldx: usize,
+    packed: &[f32],
+    bias: Option<&[f32]>,
+    relu: bool,
+    y: &mut [f32],
+    ldy: usize,
+) {
     if rows == 0 || n == 0 {
         return;
     }
@@ -83,7 +95,27 @@ fn matmul_with(panels: bool, rows: usize, k: usize, n: usize, x: &[f32], ldx: us
     }
     // SAFETY: the asserts above cover every element addressed by these strides.
     unsafe {
-        gemm::gemm(rows, n, k, y.as_mut_ptr(), 1, ldy as isize, true, x.as_ptr(), 1, ldx as isize, packed.as_ptr(), 1, n as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
+        gemm::gemm(
+            rows,
+            n,
+            k,
+            y.as_mut_ptr(),
+            1,
+            ldy as isize,
+            true,
+            x.as_ptr(),
+            1,
+            ldx as isize,
+            packed.as_ptr(),
+            1,
+            n as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
     }
     if relu {
         for r in 0..rows {
@@ -115,7 +147,18 @@ mod avx512 {
     /// Accumulators start from `bias` if given, else from `y`.
     #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn matmul(rows: usize, k: usize, n: usize, x: *const f32, ldx: usize, packed: *const f32, bias: Option<*const f32>, relu: bool, y: *mut f32, ldy: usize) {
+    pub unsafe fn matmul(
+        rows: usize,
+        k: usize,
+        n: usize,
+        x: *const f32,
+        ldx: usize,
+        packed: *const f32,
+        bias: Option<*const f32>,
+        relu: bool,
+        y: *mut f32,
+        ldy: usize,
+    ) {
         // The panel is reused by every row block, so it must stay in L1 beside a block of x: a
         // 288-deep panel (36 KB) and its x block (9 KB) do not fit a 48 KB L1, so deep products
         // run in equal slices of at most K_SLICE rows of B, accumulating through y.
@@ -150,8 +193,24 @@ mod avx512 {
     #[allow(clippy::too_many_arguments)]
     #[inline]
     #[target_feature(enable = "avx512f")]
-    unsafe fn block<const M: usize, const TWO: bool>(k: usize, x: *const f32, ldx: usize, panel: *const f32, w: usize, bias: Option<*const f32>, relu: bool, y: *mut f32, ldy: usize) {
-        let mask = |width: usize| -> __mmask16 { if width >= 16 { 0xffff } else { ((1u32 << width) - 1) as __mmask16 } };
+    unsafe fn block<const M: usize, const TWO: bool>(
+        k: usize,
+        x: *const f32,
+        ldx: usize,
+        panel: *const f32,
+        w: usize,
+        bias: Option<*const f32>,
+        relu: bool,
+        y: *mut f32,
+        ldy: usize,
+    ) {
+        let mask = |width: usize| -> __mmask16 {
+            if width >= 16 {
+                0xffff
+            } else {
+                ((1u32 << width) - 1) as __mmask16
+            }
+        };
         let (m0, m1) = (mask(w), mask(w.saturating_sub(16)));
         let zero = _mm512_setzero_ps();
         let (mut acc0, mut acc1) = ([zero; M], [zero; M]);
@@ -205,7 +264,9 @@ mod tests {
 
     #[test]
     fn packed_products_match_the_naive_product() {
-        for &(rows, k, n) in &[(1, 1, 1), (3, 7, 5), (8, 33, 16), (9, 17, 17), (50, 290, 256), (13, 64, 33), (17, 40, 63), (2, 256, 1), (11, 768, 40), (5, 513, 3)] {
+        for &(rows, k, n) in
+            &[(1, 1, 1), (3, 7, 5), (8, 33, 16), (9, 17, 17), (50, 290, 256), (13, 64, 33), (17, 40, 63), (2, 256, 1), (11, 768, 40), (5, 513, 3)]
+        {
             let x: Vec<f32> = (0..rows * k).map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0).collect();
             let b: Vec<f32> = (0..k * n).map(|i| ((i * 53 % 97) as f32 - 48.0) / 48.0).collect();
             let bias: Vec<f32> = (0..n).map(|i| i as f32 * 0.1 - 1.0).collect();

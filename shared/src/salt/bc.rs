@@ -54,10 +54,17 @@ pub struct BcCheckpoint {
 impl BcCheckpoint {
     pub fn save(&self, path: &Path) -> Result<()> {
         let model = BcModel::new(&self.cfg);
-        let mut tensors: Vec<(String, Vec<usize>, &[f32])> = model.layout.entries.iter().map(|e| (e.name.clone(), e.shape.clone(), &self.params[e.range()])).collect();
+        let mut tensors: Vec<(String, Vec<usize>, &[f32])> =
+            model.layout.entries.iter().map(|e| (e.name.clone(), e.shape.clone(), &self.params[e.range()])).collect();
         let n = &self.norm;
         let scale = [n.score_scale];
-        for (name, v) in [("norm.obs_mean", &n.obs_mean[..]), ("norm.obs_std", &n.obs_std[..]), ("norm.goal_mean", &n.goal_mean[..]), ("norm.goal_std", &n.goal_std[..]), ("norm.score_scale", &scale[..])] {
+        for (name, v) in [
+            ("norm.obs_mean", &n.obs_mean[..]),
+            ("norm.obs_std", &n.obs_std[..]),
+            ("norm.goal_mean", &n.goal_mean[..]),
+            ("norm.goal_std", &n.goal_std[..]),
+            ("norm.score_scale", &scale[..]),
+        ] {
             tensors.push((name.to_string(), vec![v.len()], v));
         }
         let meta = HashMap::from([("format".to_string(), "salt-bc-v1".to_string()), ("config".to_string(), serde_json::to_string(&self.cfg)?)]);
@@ -70,7 +77,8 @@ impl BcCheckpoint {
         if meta.get("format").map(String::as_str) != Some("salt-bc-v1") {
             bail!("{src}: not a behaviour-cloning checkpoint (no 'format: salt-bc-v1' metadata)");
         }
-        let cfg: BcConfig = serde_json::from_str(meta.get("config").map(String::as_str).unwrap_or("")).with_context(|| format!("{src}: invalid config"))?;
+        let cfg: BcConfig =
+            serde_json::from_str(meta.get("config").map(String::as_str).unwrap_or("")).with_context(|| format!("{src}: invalid config"))?;
         let model = BcModel::new(&cfg);
         let get = |name: &str, shape: &[usize]| -> Result<Vec<f32>> {
             match tensors.get(name) {

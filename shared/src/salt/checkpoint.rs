@@ -45,10 +45,8 @@ pub(crate) fn floats(b: &[u8]) -> Vec<f32> {
 /// Write f32 tensors and string metadata as safetensors, via a temporary file and a rename.
 pub(crate) fn write_safetensors(path: &Path, tensors: &[(String, Vec<usize>, &[f32])], meta: HashMap<String, String>) -> Result<()> {
     let owned: Vec<(String, Vec<usize>, Vec<u8>)> = tensors.iter().map(|(n, s, v)| (n.clone(), s.clone(), bytes(v))).collect();
-    let views: Vec<(String, TensorView)> = owned
-        .iter()
-        .map(|(name, shape, b)| Ok((name.clone(), TensorView::new(Dtype::F32, shape.clone(), b)?)))
-        .collect::<Result<_>>()?;
+    let views: Vec<(String, TensorView)> =
+        owned.iter().map(|(name, shape, b)| Ok((name.clone(), TensorView::new(Dtype::F32, shape.clone(), b)?))).collect::<Result<_>>()?;
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
@@ -97,7 +95,13 @@ impl Checkpoint {
         }
         let n = &self.norm;
         let scale = [n.score_scale];
-        for (name, v) in [("norm.obs_mean", &n.obs_mean[..]), ("norm.obs_std", &n.obs_std[..]), ("norm.goal_mean", &n.goal_mean[..]), ("norm.goal_std", &n.goal_std[..]), ("norm.score_scale", &scale[..])] {
+        for (name, v) in [
+            ("norm.obs_mean", &n.obs_mean[..]),
+            ("norm.obs_std", &n.obs_std[..]),
+            ("norm.goal_mean", &n.goal_mean[..]),
+            ("norm.goal_std", &n.goal_std[..]),
+            ("norm.score_scale", &scale[..]),
+        ] {
             tensors.push((name.to_string(), vec![v.len()], v));
         }
         let mut meta = HashMap::new();
@@ -119,7 +123,8 @@ impl Checkpoint {
         let config: SaltConfig = serde_json::from_str(info.get("config").ok_or_else(|| anyhow!("checkpoint {src}: no config in metadata"))?)
             .with_context(|| format!("checkpoint {src}: invalid config in metadata"))?;
         config.validate().with_context(|| format!("checkpoint {src}"))?;
-        let state: TrainState = serde_json::from_str(info.get("state").map(String::as_str).unwrap_or("{}")).with_context(|| format!("checkpoint {src}: invalid training state"))?;
+        let state: TrainState = serde_json::from_str(info.get("state").map(String::as_str).unwrap_or("{}"))
+            .with_context(|| format!("checkpoint {src}: invalid training state"))?;
         let model = SaltModel::new(&config.model);
         let get = |name: &str, shape: &[usize]| -> Result<Vec<f32>> {
             match tensors.get(name) {
@@ -225,7 +230,14 @@ mod tests {
         config.model.obs_dim = 4;
         config.model.act_dim = 2;
         let model = SaltModel::new(&config.model);
-        let norm = Normalizer { obs_mean: vec![0.0; 4], obs_std: vec![1.0; 4], goal_mean: vec![0.0; 2], goal_std: vec![1.0; 2], score_scale: 1.0, score_metric: ScoreMetric::Euclidean };
+        let norm = Normalizer {
+            obs_mean: vec![0.0; 4],
+            obs_std: vec![1.0; 4],
+            goal_mean: vec![0.0; 2],
+            goal_std: vec![1.0; 2],
+            score_scale: 1.0,
+            score_metric: ScoreMetric::Euclidean,
+        };
         Checkpoint { config, norm, params: model.layout.init(seed), adam: None, state: TrainState::default() }
     }
 

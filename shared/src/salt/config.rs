@@ -157,7 +157,22 @@ impl SaltConfig {
             _ => bail!("unknown preset '{name}' (known: {})", PRESETS.join(", ")),
         };
         Ok(SaltConfig {
-            model: ModelConfig { obs_dim: 0, act_dim: 0, goal_dim: 2, hidden, state_dim, skill_dim, segment_len: 10, segments: 4, gru_layers, min_std: 1e-3, state_abstraction: true, state_kl_weight: 1.0, policy_hidden: None, skill_e_step: SkillEStep::Elbo },
+            model: ModelConfig {
+                obs_dim: 0,
+                act_dim: 0,
+                goal_dim: 2,
+                hidden,
+                state_dim,
+                skill_dim,
+                segment_len: 10,
+                segments: 4,
+                gru_layers,
+                min_std: 1e-3,
+                state_abstraction: true,
+                state_kl_weight: 1.0,
+                policy_hidden: None,
+                skill_e_step: SkillEStep::Elbo,
+            },
             train: TrainConfig {
                 batch_size,
                 lr_e: lr,
@@ -201,12 +216,25 @@ impl SaltConfig {
 
     /// A preset name or a `.toml` path.
     pub fn resolve(name_or_path: &str) -> Result<Self> {
-        if name_or_path.ends_with(".toml") { Self::from_toml_file(Path::new(name_or_path)) } else { Self::preset(name_or_path) }
+        if name_or_path.ends_with(".toml") {
+            Self::from_toml_file(Path::new(name_or_path))
+        } else {
+            Self::preset(name_or_path)
+        }
     }
 
     pub fn validate(&self) -> Result<()> {
         let m = &self.model;
-        for (name, v) in [("hidden", m.hidden), ("state_dim", m.state_dim), ("skill_dim", m.skill_dim), ("segment_len", m.segment_len), ("segments", m.segments), ("gru_layers", m.gru_layers), ("batch_size", self.train.batch_size), ("window_stride", self.train.window_stride)] {
+        for (name, v) in [
+            ("hidden", m.hidden),
+            ("state_dim", m.state_dim),
+            ("skill_dim", m.skill_dim),
+            ("segment_len", m.segment_len),
+            ("segments", m.segments),
+            ("gru_layers", m.gru_layers),
+            ("batch_size", self.train.batch_size),
+            ("window_stride", self.train.window_stride),
+        ] {
             if v == 0 {
                 bail!("'{name}' must be positive");
             }

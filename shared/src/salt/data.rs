@@ -54,7 +54,8 @@ impl ScoreMetric {
                 let Some(text) = ds.metadata("env_config") else {
                     bail!("{source}: score_target = \"maze\" needs the maze layout, and this file has no 'env_config' attribute (datasets from `salt dataset generate` have one)");
                 };
-                let env: EnvMaze = serde_json::from_str(text).with_context(|| format!("{source}: the 'env_config' attribute does not describe a maze"))?;
+                let env: EnvMaze =
+                    serde_json::from_str(text).with_context(|| format!("{source}: the 'env_config' attribute does not describe a maze"))?;
                 let rows: Vec<&str> = env.maze.iter().map(String::as_str).collect();
                 let maze = Maze::from_rows(&env.name, &rows, env.scale, env.frame).with_context(|| format!("{source}: env_config"))?;
                 Ok(ScoreMetric::Maze(Geodesic::new(maze, Geodesic::DEFAULT_SUBDIVISIONS)?))
@@ -77,7 +78,14 @@ impl Normalizer {
         let g = goal_dim.min(ds.obs_dim);
         // A typical distance: the spread of positions.
         let score_scale = (obs_std[..g].iter().map(|s| s * s).sum::<f32>()).sqrt().max(1e-3);
-        Normalizer { goal_mean: obs_mean[..g].to_vec(), goal_std: obs_std[..g].to_vec(), obs_mean, obs_std, score_scale, score_metric: ScoreMetric::Euclidean }
+        Normalizer {
+            goal_mean: obs_mean[..g].to_vec(),
+            goal_std: obs_std[..g].to_vec(),
+            obs_mean,
+            obs_std,
+            score_scale,
+            score_metric: ScoreMetric::Euclidean,
+        }
     }
     pub fn obs(&self, raw: &[f32], out: &mut [f32]) {
         for (i, (o, r)) in out.iter_mut().zip(raw).enumerate() {

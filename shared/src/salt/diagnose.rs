@@ -78,7 +78,15 @@ impl Probe {
 
 /// The pass with every posterior replaced by its mean over the windows starting at `starts`, in
 /// batches of 64; `f` sees each batch and the workspace that holds its pass.
-pub fn posterior_means_pass(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Dataset, windows: &Windows, starts: &[usize], mut f: impl FnMut(&Batch, &Workspace)) {
+pub fn posterior_means_pass(
+    model: &SaltModel,
+    params: &[f32],
+    norm: &Normalizer,
+    ds: &Dataset,
+    windows: &Windows,
+    starts: &[usize],
+    mut f: impl FnMut(&Batch, &Workspace),
+) {
     let mut w = Workspace::default();
     let mut grads = vec![];
     for chunk in starts.chunks(64) {
@@ -150,7 +158,8 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
     let skill_pos: Vec<Vec<f64>> = (0..starts.len()).flat_map(|wi| (0..k).map(|ki| pos[ki][wi].clone()).collect::<Vec<_>>()).collect();
     let skill_probe = Probe::fit(&skills[..half * k], &skill_pos[..half * k]);
     let skill_position_r2 = skill_probe.r2(&skills[half * k..], &skill_pos[half * k..]);
-    let decoded_position_r2 = (0..2).map(|d| r2(&dec_xy.iter().map(|p| p[d]).collect::<Vec<_>>(), &true_xy.iter().map(|p| p[d]).collect::<Vec<_>>())).sum::<f64>() / 2.0;
+    let decoded_position_r2 =
+        (0..2).map(|d| r2(&dec_xy.iter().map(|p| p[d]).collect::<Vec<_>>(), &true_xy.iter().map(|p| p[d]).collect::<Vec<_>>())).sum::<f64>() / 2.0;
     let mae = sc_imag.iter().zip(&sc_target).map(|(p, t)| (p - t).abs()).sum::<f64>() / sc_target.len() as f64;
     Ok(Diagnosis {
         windows: starts.len(),

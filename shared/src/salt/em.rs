@@ -175,7 +175,9 @@ impl Batch {
         for (i, sh) in shards.iter_mut().enumerate() {
             let (lo, hi) = ((i * per).min(self.size), ((i + 1) * per).min(self.size));
             sh.size = hi - lo;
-            for (dst, src, w) in [(&mut sh.obs, &self.obs, o), (&mut sh.act, &self.act, a), (&mut sh.goal, &self.goal, g), (&mut sh.score, &self.score, s)] {
+            for (dst, src, w) in
+                [(&mut sh.obs, &self.obs, o), (&mut sh.act, &self.act, a), (&mut sh.goal, &self.goal, g), (&mut sh.score, &self.score, s)]
+            {
                 dst.clear();
                 dst.extend_from_slice(&src[lo * w..hi * w]);
             }

@@ -2,9 +2,9 @@
 //! and is advanced with each observed (o_t, a_{t-1}), so S_k is inferred from the whole history
 //! h_k exactly as in training.
 
+use super::model::SaltModel;
 use crate::nn::gru::GruCache;
 use crate::nn::mlp::{GaussianCache, MlpCache};
-use super::model::SaltModel;
 
 pub struct StateFilter {
     envs: usize,
@@ -19,7 +19,14 @@ pub struct StateFilter {
 impl StateFilter {
     pub fn new(model: &SaltModel, envs: usize) -> Self {
         let h = model.cfg.hidden;
-        StateFilter { envs, hidden: vec![vec![0.0; envs * h]; model.cfg.gru_layers], embed: MlpCache::default(), gru: GruCache::default(), head: GaussianCache::default(), x: Vec::new() }
+        StateFilter {
+            envs,
+            hidden: vec![vec![0.0; envs * h]; model.cfg.gru_layers],
+            embed: MlpCache::default(),
+            gru: GruCache::default(),
+            head: GaussianCache::default(),
+            x: Vec::new(),
+        }
     }
 
     /// Start a new episode for environment `env` (history forgotten).

@@ -192,10 +192,6 @@ fn parameter_names_follow_pytorch_conventions() {
     assert_eq!(m.generative_params.end, m.num_params());
 }
 
-
-
-
-
 #[test]
 fn state_kl_weight_scales_the_state_kl_gradients_only() {
     let (m1, batch) = tiny();

@@ -13,10 +13,10 @@ pub mod model;
 #[cfg(test)]
 mod gradcheck;
 
+pub use acting::PolicyActor;
 pub use checkpoint::Checkpoint;
 pub use config::{ModelConfig, SaltConfig, ScoreTarget, SkillEStep, TrainConfig};
 pub use data::{Normalizer, ScoreMetric, Windows};
 pub use em::{EmStats, Trainer};
 pub use filter::StateFilter;
-pub use acting::PolicyActor;
 pub use model::{Batch, ElboTerms, Pass, SaltModel, Workspace};

@@ -116,7 +116,20 @@ impl SaltModel {
         let score = net(&mut layout, "score", s + z + g, h, 1, c.min_std);
         let policy = net(&mut layout, "policy", o + z, c.policy_width(), a, c.min_std);
         let generative_params = encoder_params.end..layout.len();
-        SaltModel { cfg: c, layout, state_encoder, skill_encoder, prior, dynamics, segment_decoder, obs_decoder, score, policy, encoder_params, generative_params }
+        SaltModel {
+            cfg: c,
+            layout,
+            state_encoder,
+            skill_encoder,
+            prior,
+            dynamics,
+            segment_decoder,
+            obs_decoder,
+            score,
+            policy,
+            encoder_params,
+            generative_params,
+        }
     }
 
     pub fn num_params(&self) -> usize {
@@ -129,7 +142,10 @@ impl SaltModel {
         let (k, hh, t1) = (c.segments, c.segment_len, c.window() + 1);
         let sk = &self.skill_encoder;
         let se = self.state_encoder.as_ref().map_or(0.0, |se| se.embed.flops(t1 * b) + se.gru.flops(t1, b) + se.head.flops((k + 1) * b));
-        se + sk.embed.flops(hh * k * b) + sk.gru.flops(hh, k * b) + sk.state_embed.flops(k * b) + sk.head.flops(k * b)
+        se + sk.embed.flops(hh * k * b)
+            + sk.gru.flops(hh, k * b)
+            + sk.state_embed.flops(k * b)
+            + sk.head.flops(k * b)
             + self.generative_forward_flops(b)
     }
 
@@ -137,8 +153,12 @@ impl SaltModel {
     pub fn generative_forward_flops(&self, b: usize) -> f64 {
         let c = &self.cfg;
         let (k, hh) = (c.segments, c.segment_len);
-        self.prior.mlp.flops(k * b) + self.dynamics.mlp.flops(k * b) + self.segment_decoder.mlp.flops(k * hh * b)
-            + self.obs_decoder.mlp.flops(b) + self.score.mlp.flops(k * b) + self.policy.mlp.flops(k * hh * b)
+        self.prior.mlp.flops(k * b)
+            + self.dynamics.mlp.flops(k * b)
+            + self.segment_decoder.mlp.flops(k * hh * b)
+            + self.obs_decoder.mlp.flops(b)
+            + self.score.mlp.flops(k * b)
+            + self.policy.mlp.flops(k * hh * b)
     }
 }
 
@@ -156,7 +176,13 @@ pub struct Batch {
 impl Batch {
     pub fn zeros(cfg: &ModelConfig, b: usize) -> Self {
         let t = cfg.window();
-        Batch { size: b, obs: vec![0.0; b * (t + 1) * cfg.obs_dim], act: vec![0.0; b * t * cfg.act_dim], goal: vec![0.0; b * cfg.goal_dim], score: vec![0.0; b * cfg.segments] }
+        Batch {
+            size: b,
+            obs: vec![0.0; b * (t + 1) * cfg.obs_dim],
+            act: vec![0.0; b * t * cfg.act_dim],
+            goal: vec![0.0; b * cfg.goal_dim],
+            score: vec![0.0; b * cfg.segments],
+        }
     }
 }
 
@@ -308,7 +334,16 @@ impl SaltModel {
     /// Forward pass (ELBO terms summed over the shard, not averaged) and, per `pass`, the backward
     /// pass into `grads` (same layout as `params`, accumulated). Gradients are of
     /// `loss_scale * (-ELBO sum)`; pass `1 / total_batch` to get the gradient of the mean loss.
-    pub fn elbo_shard(&self, params: &[f32], batch: &Batch, seed: u64, pass: Pass, loss_scale: f32, grads: &mut [f32], w: &mut Workspace) -> ElboTerms {
+    pub fn elbo_shard(
+        &self,
+        params: &[f32],
+        batch: &Batch,
+        seed: u64,
+        pass: Pass,
+        loss_scale: f32,
+        grads: &mut [f32],
+        w: &mut Workspace,
+    ) -> ElboTerms {
         self.encode(params, batch, seed, pass, w);
         self.generative_shard(params, batch, pass, loss_scale, grads, w)
     }
@@ -549,7 +584,8 @@ impl SaltModel {
         zeroed(&mut ds, b * o);
         let abstraction = self.state_encoder.is_some();
         // Raw-state variant: S_0 is o_0, there is nothing to reconstruct.
-        terms.rec_o0 = if abstraction { gaussian_log_lik(&w.obs_tm[..b * o], &w.obs_dec.head.mean, &w.obs_dec.head.std, ll, &mut dm, &mut ds) } else { 0.0 };
+        terms.rec_o0 =
+            if abstraction { gaussian_log_lik(&w.obs_tm[..b * o], &w.obs_dec.head.mean, &w.obs_dec.head.std, ll, &mut dm, &mut ds) } else { 0.0 };
         if want_grad && abstraction {
             ensure(&mut din, b * sd);
             let gobs = &mut grads[self.obs_decoder.block.clone()];
@@ -586,7 +622,16 @@ impl SaltModel {
         zeroed(&mut dm, kb * sd);
         zeroed(&mut ds, kb * sd);
         terms.kl_s = if abstraction {
-            gaussian_kl(&w.se_head.mean[b * sd..], &w.se_head.std[b * sd..], &w.dynamics.head.mean, &w.dynamics.head.std, kl_state, &mut w.d_ms[b * sd..], &mut w.d_ss[b * sd..], Some((&mut dm, &mut ds)))
+            gaussian_kl(
+                &w.se_head.mean[b * sd..],
+                &w.se_head.std[b * sd..],
+                &w.dynamics.head.mean,
+                &w.dynamics.head.std,
+                kl_state,
+                &mut w.d_ms[b * sd..],
+                &mut w.d_ss[b * sd..],
+                Some((&mut dm, &mut ds)),
+            )
         } else {
             -gaussian_log_lik(&w.s[b * sd..], &w.dynamics.head.mean, &w.dynamics.head.std, ll, &mut dm, &mut ds)
         };
@@ -602,7 +647,16 @@ impl SaltModel {
         // Skill KL: KL(q_chi(z_k) || p_omega(z_k | S_k)).
         zeroed(&mut dm, kb * zd);
         zeroed(&mut ds, kb * zd);
-        terms.kl_z = gaussian_kl(&w.sk_head.mean, &w.sk_head.std, &w.prior.head.mean, &w.prior.head.std, kl, &mut w.d_mz, &mut w.d_sz, Some((&mut dm, &mut ds)));
+        terms.kl_z = gaussian_kl(
+            &w.sk_head.mean,
+            &w.sk_head.std,
+            &w.prior.head.mean,
+            &w.prior.head.std,
+            kl,
+            &mut w.d_mz,
+            &mut w.d_sz,
+            Some((&mut dm, &mut ds)),
+        );
         if want_grad {
             ensure(&mut din, kb * sd);
             let gp = &mut grads[self.prior.block.clone()];
@@ -649,7 +703,19 @@ impl SaltModel {
                 w.d_gru_out[last..last + h].copy_from_slice(&w.d_cat[q * 3 * h..q * 3 * h + h]);
                 w.d_gru_out[first + h..first + 2 * h].copy_from_slice(&w.d_cat[q * 3 * h + h..q * 3 * h + 2 * h]);
             }
-            backward_embedded_gru(&sk.embed, &sk.gru, psk, gsk, &w.d_gru_out, &mut w.sk_gru, &mut w.sk_embed, &mut w.d_gru_x, &mut w.d_emb, hh * kb, xw);
+            backward_embedded_gru(
+                &sk.embed,
+                &sk.gru,
+                psk,
+                gsk,
+                &w.d_gru_out,
+                &mut w.sk_gru,
+                &mut w.sk_embed,
+                &mut w.d_gru_x,
+                &mut w.d_emb,
+                hh * kb,
+                xw,
+            );
         }
         if let (true, Some(se)) = (full, &self.state_encoder) {
             // ---- state encoder backward ----
@@ -665,7 +731,19 @@ impl SaltModel {
                 let dst = ki * hh * b * h;
                 w.d_gru_out[dst..dst + b * h].copy_from_slice(&w.d_hb[ki * b * h..(ki + 1) * b * h]);
             }
-            backward_embedded_gru(&se.embed, &se.gru, pse, gse, &w.d_gru_out, &mut w.se_gru, &mut w.se_embed, &mut w.d_gru_x, &mut w.d_emb, t1 * b, xw);
+            backward_embedded_gru(
+                &se.embed,
+                &se.gru,
+                pse,
+                gse,
+                &w.d_gru_out,
+                &mut w.se_gru,
+                &mut w.se_embed,
+                &mut w.d_gru_x,
+                &mut w.d_emb,
+                t1 * b,
+                xw,
+            );
         }
         w.d_mean = dm;
         w.d_std = ds;
@@ -682,7 +760,19 @@ fn ensure_ret(buf: &mut Vec<f32>, n: usize) -> &mut [f32] {
 /// Backward through `[embedding(o), action] -> GRU` (both encoders): the GRU's input gradient,
 /// then the embedding MLP's columns of it (the action columns are data).
 #[allow(clippy::too_many_arguments)]
-fn backward_embedded_gru(embed: &Mlp, gru: &Gru, p: &[f32], g: &mut [f32], d_out: &[f32], gru_cache: &mut GruCache, embed_cache: &mut MlpCache, d_x: &mut Vec<f32>, d_emb: &mut Vec<f32>, rows: usize, xw: usize) {
+fn backward_embedded_gru(
+    embed: &Mlp,
+    gru: &Gru,
+    p: &[f32],
+    g: &mut [f32],
+    d_out: &[f32],
+    gru_cache: &mut GruCache,
+    embed_cache: &mut MlpCache,
+    d_x: &mut Vec<f32>,
+    d_emb: &mut Vec<f32>,
+    rows: usize,
+    xw: usize,
+) {
     let h = embed.out_dim();
     ensure(d_x, rows * xw);
     gru.backward(p, g, d_out, gru_cache, Some(d_x));

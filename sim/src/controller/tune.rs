@@ -14,10 +14,7 @@ use rayon::prelude::*;
 pub fn open_arena() -> EnvConfig {
     let mut cfg = EnvConfig::preset("antmaze-medium").expect("preset exists");
     cfg.name = "antmaze-open".into();
-    cfg.maze = ["1111111", "1000001", "1000001", "1000001", "1000001", "1000001", "1111111"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
+    cfg.maze = ["1111111", "1000001", "1000001", "1000001", "1000001", "1000001", "1111111"].iter().map(|s| s.to_string()).collect();
     cfg.frame = CellFrame::OriginAtCell { origin: (3, 3) };
     cfg.start_cell = (3, 3);
     cfg.goal_cell = (3, 3);
@@ -105,10 +102,8 @@ pub fn tune(
                 from_vec(&v, start.clearance)
             })
             .collect();
-        let mut scored: Vec<(f64, AntGait)> = candidates
-            .into_par_iter()
-            .map_init(|| MazeEnv::new(model.clone()), |env, g| (score(env, &g, steps, seed), g))
-            .collect();
+        let mut scored: Vec<(f64, AntGait)> =
+            candidates.into_par_iter().map_init(|| MazeEnv::new(model.clone()), |env, g| (score(env, &g, steps, seed), g)).collect();
         scored.sort_by(|a, b| b.0.total_cmp(&a.0));
         if scored[0].0 > best.1 {
             best = (scored[0].1.clone(), scored[0].0);

@@ -24,11 +24,7 @@ impl WaypointFollower {
             let p = self.maze.cell_to_xy(*c);
             (p[0] - xy[0]).powi(2) + (p[1] - xy[1]).powi(2)
         };
-        self.maze
-            .free_cells()
-            .into_iter()
-            .min_by(|a, b| dist(a).total_cmp(&dist(b)))
-            .expect("a maze has free cells")
+        self.maze.free_cells().into_iter().min_by(|a, b| dist(a).total_cmp(&dist(b))).expect("a maze has free cells")
     }
 
     /// The point to head for now on the way from `xy` to `goal`.
