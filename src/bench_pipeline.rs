@@ -48,7 +48,14 @@ pub struct PipelineBenchArgs {
 /// A dataset and a freshly initialised checkpoint for the bench run.
 fn artifacts(dir: &Path, env: &EnvConfig, preset: &str) -> Result<(PathBuf, PathBuf, usize)> {
     let model = EnvModel::new(env.clone())?;
-    let opts = GenerateOptions { kind: DatasetKind::Diverse, episodes: 8, workers: 2, seed: 0, action_noise: 0.1 };
+    let opts = GenerateOptions {
+        kind: DatasetKind::Diverse,
+        episodes: 8,
+        workers: 2,
+        seed: 0,
+        action_noise: 0.1,
+        behaviour: salt_sim::controller::Behaviour::Scripted,
+    };
     let (ds, _) = generate(&model, &opts, |_| {})?;
     let data = dir.join("bench.hdf5");
     ds.write_d4rl(&data)?;

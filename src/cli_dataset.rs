@@ -6,12 +6,13 @@ use anyhow::{bail, Result};
 use clap::{Args, Subcommand};
 use salt_shared::Dataset;
 use salt_sim::collect::{self, DatasetKind, GenerateOptions};
+use salt_sim::controller::Behaviour;
 use salt_sim::{EnvConfig, EnvModel};
 use std::path::{Path, PathBuf};
 
 #[derive(Subcommand)]
 pub enum DatasetCommand {
-    /// Generate a dataset with the scripted controller.
+    /// Generate a dataset with a behaviour policy (the scripted one, or --policy).
     Generate(GenerateArgs),
     /// Print the shape and statistics of a dataset file.
     Info {
@@ -40,6 +41,9 @@ pub struct GenerateArgs {
     /// Gaussian noise on the controller's actions.
     #[arg(long, default_value_t = 0.1)]
     pub action_noise: f32,
+    /// A neural behaviour policy (`salt controller train-ant-policy`) instead of the scripted one.
+    #[arg(long)]
+    pub policy: Option<PathBuf>,
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -94,7 +98,12 @@ pub fn generate(a: &GenerateArgs) -> Result<Dataset> {
     if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)?;
     }
-    let opts = GenerateOptions { kind: a.kind, episodes, workers, seed: a.seed, action_noise: a.action_noise };
+    if !(a.action_noise.is_finite() && (0.0..=2.0).contains(&a.action_noise)) {
+        bail!("--action-noise must be in [0, 2], got {}", a.action_noise);
+    }
+    let behaviour = Behaviour::load(a.policy.as_deref(), &model)?;
+    eprintln!("behaviour policy: {}", behaviour.describe(model.config.robot));
+    let opts = GenerateOptions { kind: a.kind, episodes, workers, seed: a.seed, action_noise: a.action_noise, behaviour };
     let pb = progress::bar((episodes * model.config.max_episode_steps) as u64, "transitions");
     let (ds, report) = collect::generate(&model, &opts, |n| pb.set_position(n as u64))?;
     pb.finish_and_clear();

@@ -42,6 +42,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         workers: None,
         seed: 0,
         action_noise: 0.1,
+        policy: None,
         out: data.clone(),
     })?;
     cli_dataset::info(&data, false)?;
@@ -80,6 +81,11 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         json: false,
     })?;
     eprintln!("[3/5] evaluation (MPC with CEM, and the low-level policy without planning)");
+    // The demo trains a new model each time, so an earlier run's trials are not its own.
+    let eval_dir = a.out_dir.join("eval");
+    if eval_dir.exists() {
+        std::fs::remove_dir_all(&eval_dir).with_context(|| format!("cannot clear {}", eval_dir.display()))?;
+    }
     cli_eval::eval_cmd(cli_eval::EvalArgs {
         checkpoint: Some(run.join("checkpoint.safetensors")),
         bc_checkpoint: None,
@@ -99,8 +105,9 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         batch_envs: 10,
         goal: None,
         threads: 0,
-        out: a.out_dir.join("eval"),
+        out: eval_dir,
         plot_rollouts: 3,
+        resume: false,
     })?;
     if a.online_episodes > 0 {
         eprintln!("[4/5] online finetuning: supervisor, learner, planner and 2 sim workers over iceoryx2");

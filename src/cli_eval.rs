@@ -7,12 +7,12 @@ use anyhow::{Context, Result};
 use clap::Args;
 use plotters::style::RGBColor;
 use salt_planner::{
-    bench as pbench, evaluate, Agent, BatchPolicy, BcPolicy, CemConfig, EvalOptions, Execute, Method, MethodSummary, SaltPolicy, TrialRecord,
+    bench as pbench, evaluate, trial_log, Agent, BatchPolicy, BcPolicy, CemConfig, EvalOptions, EvalSettings, Execute, Method, MethodSummary,
+    SaltPolicy, TrialLog, TrialRecord,
 };
 use salt_shared::salt::bc::BcCheckpoint;
 use salt_shared::salt::Checkpoint;
 use salt_sim::EnvConfig;
-use std::io::Write;
 use std::path::PathBuf;
 
 #[derive(Args)]
@@ -73,6 +73,10 @@ pub struct EvalArgs {
     /// Rollouts per method drawn in the Fig. 2-style plot (0: no plot).
     #[arg(long, default_value_t = 3)]
     pub plot_rollouts: usize,
+    /// Go on with the evaluation in --out: its finished trials (trials.jsonl) are kept and the
+    /// rest run with the same seeds. The settings must match its eval.json; --trials may grow.
+    #[arg(long)]
+    pub resume: bool,
 }
 
 #[derive(Args)]
@@ -140,34 +144,55 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         execute: a.execute,
         ..CemConfig::default()
     };
-    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
-    let jsonl = a.out.join("trials.jsonl");
-    let mut f = std::fs::File::create(&jsonl).with_context(|| format!("cannot create {}", jsonl.display()))?;
-    let mut all: Vec<TrialRecord> = Vec::new();
-    let mut summaries: Vec<MethodSummary> = Vec::new();
-    let opts = EvalOptions {
-        env: env.clone(),
-        trials: a.trials,
+    let settings = EvalSettings {
+        env: env.name.clone(),
+        success_radius: env.success_radius,
         seed: a.seed,
         batch_envs: a.batch_envs,
         goal,
-        keep_paths: true,
-        keep_decisions: a.log_decisions,
+        methods: methods.clone(),
+        cem: cem.clone(),
+        checkpoint_sha256: a.checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
+        bc_checkpoint_sha256: a.bc_checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
     };
+    let (mut log, earlier) = TrialLog::open(&a.out, &settings, a.resume)?;
+    if a.resume {
+        eprintln!("resuming {}: {} trials already recorded", log.path().display(), earlier.len());
+    }
+    let mut all: Vec<TrialRecord> = Vec::new();
+    let mut summaries: Vec<MethodSummary> = Vec::new();
     println!("{:<10} {:>7} {:>9} {:>16} {:>11} {:>15}", "method", "trials", "success", "95% CI", "mean steps", "mean distance +- SE");
     for method in methods {
+        let skip = trial_log::finished(&earlier, method);
+        let opts = EvalOptions {
+            env: env.clone(),
+            trials: a.trials,
+            seed: a.seed,
+            batch_envs: a.batch_envs,
+            goal,
+            keep_paths: true,
+            keep_decisions: a.log_decisions,
+            skip,
+        };
         let mut policy: Box<dyn BatchPolicy + '_> = match method {
             Method::Bc => Box::new(BcPolicy::new(bc.clone().ok_or_else(|| anyhow::anyhow!("method bc needs --bc-checkpoint"))?)),
             m => Box::new(SaltPolicy::new(agent.as_mut().ok_or_else(|| anyhow::anyhow!("method {m:?} needs --checkpoint"))?, m, cem.clone())),
         };
-        let pb = progress::bar(a.trials as u64, &format!("{method:?}"));
-        let recs = evaluate(policy.as_mut(), &opts, |r| {
-            let mut r = r.clone();
-            r.path.clear();
-            let _ = writeln!(f, "{}", serde_json::to_string(&r).unwrap_or_default());
+        let pending = (0..a.trials).filter(|i| !opts.skip.contains(i)).count();
+        let pb = progress::bar(pending as u64, &format!("{method:?}"));
+        let mut write_error = None;
+        let fresh = evaluate(policy.as_mut(), &opts, |r| {
+            if let Err(e) = log.append(r) {
+                write_error.get_or_insert(e);
+            }
             pb.inc(1);
         })?;
         pb.finish_and_clear();
+        if let Some(e) = write_error {
+            return Err(e);
+        }
+        let mut recs: Vec<TrialRecord> = earlier.iter().filter(|r| r.method == method && r.trial < a.trials).cloned().chain(fresh).collect();
+        recs.sort_by_key(|r| r.trial);
         let m = MethodSummary::of(method, &recs);
         println!(
             "{:<10} {:>7} {:>8.1}% {:>7.1}-{:>5.1}% {:>11.0} {:>9.2} +- {:.2}",
@@ -190,6 +215,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         summaries.push(m);
         all.extend(recs);
     }
+    let jsonl = log.path().to_path_buf();
     let summary = a.out.join("summary.json");
     std::fs::write(&summary, serde_json::to_string_pretty(&summaries)?).with_context(|| format!("cannot write {}", summary.display()))?;
     eprintln!("per-trial results in {}, per-method summary in {}", jsonl.display(), summary.display());
@@ -207,7 +233,8 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             (Method::Lowlevel, RGBColor(31, 119, 180), "low-level policy"),
             (Method::Bc, RGBColor(44, 160, 44), "behaviour cloning"),
         ] {
-            for r in all.iter().filter(|r| r.method == method).take(a.plot_rollouts) {
+            // Trials recorded before a resume kept no path.
+            for r in all.iter().filter(|r| r.method == method && !r.path.is_empty()).take(a.plot_rollouts) {
                 trajectories.push(Trajectory { xy: r.path.iter().map(|p| [p[0] as f64, p[1] as f64]).collect(), color, label: Some(label.into()) });
             }
         }

@@ -2,7 +2,8 @@
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
-use salt_sim::controller::{self, ant::AntGait, tune};
+use salt_sim::controller::dagger::{self, DaggerOptions};
+use salt_sim::controller::{self, ant::AntGait, tune, Behaviour};
 use salt_sim::{bench, EnvConfig, EnvModel};
 use std::path::PathBuf;
 
@@ -36,10 +37,48 @@ pub struct SimBenchArgs {
 
 #[derive(Subcommand)]
 pub enum ControllerCommand {
-    /// Success rate of the scripted controller from the start to the goal cell.
+    /// Success rate of a behaviour policy (scripted, or neural with --policy) from the start to
+    /// the goal cell.
     Eval(ControllerEvalArgs),
     /// Tune the ant gait by CEM in an open arena and write the parameters.
     TuneAnt(TuneArgs),
+    /// Train the neural ant behaviour policy by DAgger against the scripted gait.
+    TrainAntPolicy(TrainPolicyArgs),
+}
+
+#[derive(Args)]
+pub struct TrainPolicyArgs {
+    /// Mazes to collect in (repeat the flag; episodes cycle through them). Success is measured
+    /// in the first.
+    #[arg(long, default_values_t = ["antmaze-medium".to_string()])]
+    pub env: Vec<String>,
+    #[arg(long, default_value_t = 12)]
+    pub iterations: usize,
+    /// Episodes collected per iteration.
+    #[arg(long, default_value_t = 60)]
+    pub episodes: usize,
+    #[arg(long, default_value_t = 1000)]
+    pub episode_steps: usize,
+    /// Adam steps after each iteration's collection.
+    #[arg(long, default_value_t = 4000)]
+    pub train_steps: usize,
+    #[arg(long, default_value_t = 512)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f32,
+    /// Hidden layer widths, comma-separated.
+    #[arg(long, default_value = "256,256", value_delimiter = ',')]
+    pub hidden: Vec<usize>,
+    /// Gaussian noise on executed actions during collection (labels stay clean).
+    #[arg(long, default_value_t = 0.1)]
+    pub action_noise: f32,
+    /// Start-to-goal trials after each iteration.
+    #[arg(long, default_value_t = 20)]
+    pub eval_trials: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value = "models/ant-behaviour.safetensors")]
+    pub out: PathBuf,
 }
 
 #[derive(Args)]
@@ -53,6 +92,9 @@ pub struct ControllerEvalArgs {
     /// Override the environment's success radius.
     #[arg(long)]
     pub success_radius: Option<f64>,
+    /// A neural behaviour policy (`salt controller train-ant-policy`); default: the scripted one.
+    #[arg(long)]
+    pub policy: Option<PathBuf>,
     #[arg(long)]
     pub json: bool,
 }
@@ -114,23 +156,34 @@ pub fn controller(cmd: ControllerCommand) -> Result<()> {
         ControllerCommand::Eval(a) => {
             let mut cfg = EnvConfig::resolve(&a.env)?;
             if let Some(r) = a.success_radius {
+                if !(r.is_finite() && r > 0.0) {
+                    anyhow::bail!("--success-radius must be a positive distance, got {r}");
+                }
                 cfg.success_radius = r;
+            }
+            if !(1..=100_000).contains(&a.trials) {
+                anyhow::bail!("--trials must be 1 to 100000, got {}", a.trials);
             }
             let radius = cfg.success_radius;
             let model = EnvModel::new(cfg)?;
-            let results = controller::evaluate_scripted(&model, a.trials, a.seed)?;
+            let behaviour = Behaviour::load(a.policy.as_deref(), &model)?;
+            let results = controller::evaluate(&model, &behaviour, a.trials, a.seed)?;
             let ok: Vec<_> = results.iter().filter_map(|r| r.steps_to_goal).collect();
             let mean_steps = ok.iter().sum::<usize>() as f64 / ok.len().max(1) as f64;
+            let mean_dist = results.iter().map(|r| r.final_distance).sum::<f64>() / results.len().max(1) as f64;
+            let name = behaviour.describe(model.config.robot);
             let summary = serde_json::json!({
-                "env": a.env, "trials": a.trials, "seeds": format!("{}..{}", a.seed, a.seed + a.trials as u64),
+                "env": a.env, "behaviour": name, "policy": a.policy, "policy_sha256": behaviour.sha256(),
+                "trials": a.trials, "seeds": format!("{}..{}", a.seed, a.seed + a.trials as u64),
                 "success_radius": radius, "successes": ok.len(),
                 "success_rate": ok.len() as f64 / a.trials as f64, "mean_steps_to_goal": mean_steps,
+                "mean_final_distance": mean_dist,
             });
             if a.json {
                 println!("{summary}");
             } else {
                 println!(
-                    "{}: {}/{} trials reached the goal (radius {radius}) within {} steps; mean {:.0} steps; seeds {}..{}",
+                    "{} ({name}): {}/{} trials reached the goal (radius {radius}) within {} steps; mean {:.0} steps; seeds {}..{}",
                     a.env,
                     ok.len(),
                     a.trials,
@@ -142,6 +195,7 @@ pub fn controller(cmd: ControllerCommand) -> Result<()> {
             }
             Ok(())
         }
+        ControllerCommand::TrainAntPolicy(a) => train_ant_policy(a),
         ControllerCommand::TuneAnt(a) => {
             let start = AntGait::shipped()?;
             let (best, score) = tune::tune(&start, a.iterations, a.population, a.steps, a.seed, |it, s, _| {
@@ -160,4 +214,42 @@ pub fn controller(cmd: ControllerCommand) -> Result<()> {
             Ok(())
         }
     }
+}
+
+fn train_ant_policy(a: TrainPolicyArgs) -> Result<()> {
+    let models = a.env.iter().map(|e| EnvModel::new(EnvConfig::resolve(e)?)).collect::<Result<Vec<_>>>()?;
+    let opts = DaggerOptions {
+        iterations: a.iterations,
+        episodes_per_iteration: a.episodes,
+        episode_steps: a.episode_steps,
+        train_steps: a.train_steps,
+        batch: a.batch,
+        lr: a.lr,
+        hidden: a.hidden.clone(),
+        action_noise: a.action_noise,
+        eval_trials: a.eval_trials,
+        seed: a.seed,
+    };
+    let pb = crate::progress::bar(a.iterations as u64, "DAgger iterations");
+    let (mut policy, reports) = dagger::train(&models, &opts, |r| {
+        pb.suspend(|| eprintln!(
+            "iteration {:>2}: beta {:.3}, {} new states ({} in all), action MSE train {:.4} / held-out {:.4}, {}: {:.0}% success, {:.2} m mean final distance ({:.0} s)",
+            r.iteration, r.beta, r.new_states, r.aggregate_states, r.train_mse, r.heldout_mse, a.env[0], 100.0 * r.success_rate, r.mean_final_distance, r.seconds
+        ));
+        pb.inc(1);
+    })?;
+    pb.finish_and_clear();
+    let command: Vec<String> = std::env::args().collect();
+    policy.info.insert("command".into(), command.join(" "));
+    policy.save(&a.out)?;
+    let last = reports.last().expect("at least one iteration");
+    eprintln!(
+        "wrote {}: {} after {} iterations ({:.0}% success on {})",
+        a.out.display(),
+        policy.describe(),
+        reports.len(),
+        100.0 * last.success_rate,
+        a.env[0]
+    );
+    Ok(())
 }

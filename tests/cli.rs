@@ -249,6 +249,47 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
         let v: serde_json::Value = serde_json::from_str(line).unwrap();
         assert!(!v["decision_log"].as_array().unwrap().is_empty(), "{line}");
     }
+    // The finished trials are never overwritten; --resume goes on from them with the same seeds,
+    // and refuses other settings.
+    let eval_dir = p("eval");
+    let eval_args = [
+        "eval",
+        "--checkpoint",
+        &ck,
+        "--env",
+        "pointmaze-medium",
+        "--iterations",
+        "2",
+        "--batch-envs",
+        "2",
+        "--plot-rollouts",
+        "0",
+        "--log-decisions",
+        "--out",
+        &eval_dir,
+    ];
+    let with = |extra: &[&'static str]| -> Vec<String> { eval_args.iter().chain(extra).map(|s| s.to_string()).collect() };
+    let salt_owned = |v: Vec<String>| salt(&v.iter().map(String::as_str).collect::<Vec<_>>());
+    let (ok, _, err) = salt_owned(with(&["--trials", "2"]));
+    assert!(!ok && err.contains("--resume") && err.contains("trials.jsonl"), "{err}");
+    let (ok, _, err) = salt_owned(with(&["--trials", "4", "--resume", "--seed", "5"]));
+    assert!(!ok && err.contains("eval.json") && err.contains("seed: 0 then, 5 now"), "{err}");
+    let (ok, out, err) = salt_owned(with(&["--trials", "4", "--resume"]));
+    assert!(ok && err.contains("4 trials already recorded"), "{out}{err}");
+    let resumed = std::fs::read_to_string(p("eval/trials.jsonl")).unwrap();
+    assert!(resumed.starts_with(&trials), "the earlier trials are kept as they were");
+    let seeds: Vec<(String, u64)> = resumed
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .map(|v| (v["method"].as_str().unwrap().to_string(), v["seed"].as_u64().unwrap()))
+        .collect();
+    for m in ["salt", "lowlevel"] {
+        let mut s: Vec<u64> = seeds.iter().filter(|(k, _)| k == m).map(|x| x.1).collect();
+        s.sort();
+        assert_eq!(s, [0, 1, 2, 3], "{m}");
+    }
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p("eval/summary.json")).unwrap()).unwrap();
+    assert!(summary.as_array().unwrap().iter().all(|m| m["trials"] == 4), "{summary}");
 
     // Splice: the policy of a checkpoint trained 10 steps further, the rest of the first one.
     let (ok, _, err) = salt(&[
@@ -284,4 +325,26 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     assert!(ok, "{err}");
     let (ok, _, err) = salt(&["inspect", "--checkpoint", &ck, "--dataset", &p("am.hdf5")]);
     assert!(!ok && err.contains("am.hdf5") && err.contains("29/8"), "{err}");
+}
+
+#[test]
+fn controller_eval_names_the_behaviour_policy_that_ran() {
+    let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/models/ant-behaviour.safetensors");
+    let (ok, out, err) = salt(&["controller", "eval", "--env", "antmaze-umaze", "--policy", shipped, "--trials", "2", "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert!(v["behaviour"].as_str().unwrap().starts_with("neural MLP"), "{out}");
+    assert_eq!(v["policy_sha256"].as_str().unwrap().len(), 64, "{out}");
+    assert_eq!(v["success_rate"], 1.0, "{out}");
+    let (ok, out, err) = salt(&["controller", "eval", "--env", "antmaze-umaze", "--trials", "1", "--json"]);
+    assert!(ok && out.contains("scripted ant gait"), "{out}{err}");
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.safetensors");
+    std::fs::write(&bad, b"garbage").unwrap();
+    let (ok, _, err) = salt(&["controller", "eval", "--env", "antmaze-umaze", "--policy", bad.to_str().unwrap(), "--trials", "1"]);
+    assert!(!ok && err.contains("bad.safetensors"), "{err}");
+    let (ok, _, err) = salt(&["controller", "eval", "--env", "pointmaze-umaze", "--policy", shipped, "--trials", "1"]);
+    assert!(!ok && err.contains("drives the ant"), "{err}");
+    let (ok, _, err) = salt(&["controller", "eval", "--env", "antmaze-umaze", "--trials", "0"]);
+    assert!(!ok && err.contains("--trials"), "{err}");
 }

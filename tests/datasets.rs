@@ -10,7 +10,14 @@ fn small_generated(name: &str, episodes: usize) -> Dataset {
     let mut cfg = EnvConfig::preset(name).unwrap();
     cfg.max_episode_steps = 60;
     let model = EnvModel::new(cfg).unwrap();
-    let opts = GenerateOptions { kind: DatasetKind::Diverse, episodes, workers: 2, seed: 9, action_noise: 0.1 };
+    let opts = GenerateOptions {
+        kind: DatasetKind::Diverse,
+        episodes,
+        workers: 2,
+        seed: 9,
+        action_noise: 0.1,
+        behaviour: salt_sim::controller::Behaviour::Scripted,
+    };
     generate(&model, &opts, |_| {}).unwrap().0
 }
 
@@ -41,7 +48,14 @@ fn generation_is_reproducible_and_independent_of_worker_count() {
     cfg.max_episode_steps = 50;
     let model = EnvModel::new(cfg).unwrap();
     let run = |workers, seed| {
-        let o = GenerateOptions { kind: DatasetKind::Diverse, episodes: 4, workers, seed, action_noise: 0.1 };
+        let o = GenerateOptions {
+            kind: DatasetKind::Diverse,
+            episodes: 4,
+            workers,
+            seed,
+            action_noise: 0.1,
+            behaviour: salt_sim::controller::Behaviour::Scripted,
+        };
         generate(&model, &o, |_| {}).unwrap().0
     };
     let a = run(1, 3);
@@ -56,7 +70,7 @@ fn play_data_starts_in_the_start_cell_and_diverse_data_anywhere() {
     let model = EnvModel::new(cfg.clone()).unwrap();
     let maze = cfg.maze_grid().unwrap();
     let starts = |kind| {
-        let o = GenerateOptions { kind, episodes: 16, workers: 2, seed: 0, action_noise: 0.0 };
+        let o = GenerateOptions { kind, episodes: 16, workers: 2, seed: 0, action_noise: 0.0, behaviour: salt_sim::controller::Behaviour::Scripted };
         let ds = generate(&model, &o, |_| {}).unwrap().0;
         ds.episodes()
             .iter()

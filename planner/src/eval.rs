@@ -47,7 +47,7 @@ pub trait BatchPolicy {
 }
 
 /// One planning decision and how its skill turned out.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Decision {
     pub t: usize,
     /// Where the agent was (world x, y).
@@ -65,7 +65,7 @@ pub struct Decision {
 /// goal it predicted after the skill's H steps and the distance the agent was at when the next
 /// decision came (metres, means over the episode's checked decisions). A planner that exploits
 /// model errors shows `realised - predicted` well above the prior-skill baseline's.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct PlanCheck {
     pub decisions: usize,
     pub predicted_distance: f64,
@@ -285,9 +285,13 @@ pub struct EvalOptions {
     pub keep_paths: bool,
     /// Keep each trial's planning decisions (`TrialRecord::decision_log`).
     pub keep_decisions: bool,
+    /// Trial indices already recorded (a resumed evaluation): they are not run again. Batches
+    /// keep their boundaries (`batch_envs` consecutive trials), so a resumed trial runs in the
+    /// same company as it would have.
+    pub skip: std::collections::BTreeSet<usize>,
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrialRecord {
     pub trial: usize,
     pub seed: u64,
@@ -297,11 +301,11 @@ pub struct TrialRecord {
     pub final_distance: f64,
     pub goal: [f64; 2],
     pub decisions: usize,
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub plan_check: Option<PlanCheck>,
-    #[serde(skip_serializing_if = "Vec::is_empty")]
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub decision_log: Vec<Decision>,
-    #[serde(skip_serializing_if = "Vec::is_empty")]
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub path: Vec<[f32; 2]>,
 }
 
@@ -384,8 +388,13 @@ pub fn evaluate(policy: &mut dyn BatchPolicy, opts: &EvalOptions, mut on_trial: 
     let mut out = Vec::with_capacity(opts.trials);
     let max_steps = model.config.max_episode_steps;
     for chunk_start in (0..opts.trials).step_by(opts.batch_envs.max(1)) {
-        let n = opts.batch_envs.max(1).min(opts.trials - chunk_start);
-        let seeds: Vec<u64> = (0..n).map(|i| opts.seed + (chunk_start + i) as u64).collect();
+        let chunk_end = (chunk_start + opts.batch_envs.max(1)).min(opts.trials);
+        let trials: Vec<usize> = (chunk_start..chunk_end).filter(|i| !opts.skip.contains(i)).collect();
+        if trials.is_empty() {
+            continue;
+        }
+        let n = trials.len();
+        let seeds: Vec<u64> = trials.iter().map(|&i| opts.seed + i as u64).collect();
         let mut envs: Vec<MazeEnv> = (0..n).map(|_| MazeEnv::new(model.clone())).collect();
         for (e, &s) in envs.iter_mut().zip(&seeds) {
             e.reset(s);
@@ -423,7 +432,7 @@ pub fn evaluate(policy: &mut dyn BatchPolicy, opts: &EvalOptions, mut on_trial: 
         }
         for (i, e) in envs.iter().enumerate() {
             let rec = TrialRecord {
-                trial: chunk_start + i,
+                trial: trials[i],
                 seed: seeds[i],
                 method: policy.method(),
                 success: done[i].is_some(),

@@ -8,7 +8,9 @@ pub mod eval;
 pub mod replay;
 pub mod rollout;
 pub mod server;
+pub mod trial_log;
 
 pub use agent::Agent;
 pub use cem::{CemConfig, Execute};
 pub use eval::{evaluate, BatchPolicy, BcPolicy, Decision, EvalOptions, Method, MethodSummary, PlanCheck, SaltPolicy, TrialRecord};
+pub use trial_log::{EvalSettings, TrialLog};

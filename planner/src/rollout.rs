@@ -94,7 +94,13 @@ fn rollout(
     let first_problem = first_row / pop;
     let chunk_problems = if rows == 0 { 0 } else { (first_row + rows - 1) / pop - first_problem + 1 };
     for l in 0..horizon {
-        let prior_row = |r: usize| if l == 0 { (first_row + r) / pop - first_problem } else { r };
+        let prior_row = |r: usize| {
+            if l == 0 {
+                (first_row + r) / pop - first_problem
+            } else {
+                r
+            }
+        };
         if l == 0 {
             model.prior.mlp.infer(pp, tp, &s0[first_problem * sd..(first_problem + chunk_problems) * sd], sd, chunk_problems, &mut w.prior);
         } else {

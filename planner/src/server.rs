@@ -143,7 +143,9 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
             for ((req, z), plan) in batch.drain(..).zip(&skills).zip(&plans) {
                 let worker = req.user_header().worker;
                 answered.insert(worker);
-                let Ok(mut resp) = req.loan_slice_uninit(zd) else { continue };
+                let Ok(mut resp) = req.loan_slice_uninit(zd) else {
+                    continue;
+                };
                 *resp.user_header_mut() = SkillResponseHeader {
                     env_slot: req.user_header().env_slot,
                     batch_size: n,

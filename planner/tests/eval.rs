@@ -59,8 +59,19 @@ fn small_checkpoint_with(dir: &std::path::Path, state_abstraction: bool) -> std:
     let mut env = EnvConfig::preset("pointmaze-umaze").unwrap();
     env.max_episode_steps = 150;
     let model = EnvModel::new(env).unwrap();
-    let (ds, _) =
-        generate(&model, &GenerateOptions { kind: DatasetKind::Diverse, episodes: 12, workers: 2, seed: 3, action_noise: 0.1 }, |_| {}).unwrap();
+    let (ds, _) = generate(
+        &model,
+        &GenerateOptions {
+            kind: DatasetKind::Diverse,
+            episodes: 12,
+            workers: 2,
+            seed: 3,
+            action_noise: 0.1,
+            behaviour: salt_sim::controller::Behaviour::Scripted,
+        },
+        |_| {},
+    )
+    .unwrap();
     let data = dir.join("pm.hdf5");
     ds.write_d4rl(&data).unwrap();
     let mut cfg = SaltConfig::preset("tiny").unwrap();
@@ -81,7 +92,16 @@ fn mpc_evaluation_runs_and_is_reproducible() {
     let cem = CemConfig { population: 16, iterations: 3, horizon: 3, ..CemConfig::default() };
     let run = |method, batch_envs| {
         let mut agent = Agent::new(ck.clone(), 2).unwrap();
-        let opts = EvalOptions { env: env.clone(), trials: 4, seed: 5, batch_envs, goal: None, keep_paths: true, keep_decisions: true };
+        let opts = EvalOptions {
+            env: env.clone(),
+            trials: 4,
+            seed: 5,
+            batch_envs,
+            goal: None,
+            keep_paths: true,
+            keep_decisions: true,
+            skip: Default::default(),
+        };
         let mut policy = SaltPolicy::new(&mut agent, method, cem.clone());
         evaluate(&mut policy, &opts, |_| {}).unwrap()
     };
@@ -121,6 +141,30 @@ fn mpc_evaluation_runs_and_is_reproducible() {
     }
 }
 
+/// A resumed evaluation (the finished trials skipped) gives the trials it runs exactly the
+/// records a single uninterrupted run gives them, when the parts end on batch boundaries (a
+/// trial planned in another batch can differ in the last bits of its floating-point sums).
+#[test]
+fn a_resumed_evaluation_matches_an_uninterrupted_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
+    let mut env = EnvConfig::preset("pointmaze-umaze").unwrap();
+    env.max_episode_steps = 40;
+    let cem = CemConfig { population: 16, iterations: 2, horizon: 3, ..CemConfig::default() };
+    let run = |trials, skip: std::collections::BTreeSet<usize>| {
+        let mut agent = Agent::new(ck.clone(), 2).unwrap();
+        let opts = EvalOptions { env: env.clone(), trials, seed: 7, batch_envs: 2, goal: None, keep_paths: false, keep_decisions: true, skip };
+        let mut policy = SaltPolicy::new(&mut agent, Method::Salt, cem.clone());
+        evaluate(&mut policy, &opts, |_| {}).unwrap()
+    };
+    let whole = run(6, Default::default());
+    let part = run(4, Default::default());
+    let rest = run(6, part.iter().map(|r| r.trial).collect());
+    assert_eq!(rest.iter().map(|r| r.trial).collect::<Vec<_>>(), vec![4, 5]);
+    let resumed: Vec<_> = part.into_iter().chain(rest).collect();
+    assert_eq!(resumed, whole);
+}
+
 #[test]
 fn mismatched_checkpoints_and_goals_outside_the_maze_are_errors() {
     let dir = tempfile::tempdir().unwrap();
@@ -141,6 +185,7 @@ fn mismatched_checkpoints_and_goals_outside_the_maze_are_errors() {
         goal: Some([40.0, 0.0]),
         keep_paths: false,
         keep_decisions: false,
+        skip: Default::default(),
     };
     let mut policy = SaltPolicy::new(&mut agent, Method::Salt, CemConfig::default());
     let err = evaluate(&mut policy, &opts, |_| {}).unwrap_err().to_string();
@@ -153,8 +198,19 @@ fn behaviour_cloning_trains_saves_and_evaluates() {
     let mut env = EnvConfig::preset("pointmaze-umaze").unwrap();
     env.max_episode_steps = 150;
     let model = EnvModel::new(env.clone()).unwrap();
-    let (ds, _) =
-        generate(&model, &GenerateOptions { kind: DatasetKind::Diverse, episodes: 12, workers: 2, seed: 3, action_noise: 0.1 }, |_| {}).unwrap();
+    let (ds, _) = generate(
+        &model,
+        &GenerateOptions {
+            kind: DatasetKind::Diverse,
+            episodes: 12,
+            workers: 2,
+            seed: 3,
+            action_noise: 0.1,
+            behaviour: salt_sim::controller::Behaviour::Scripted,
+        },
+        |_| {},
+    )
+    .unwrap();
     let data = dir.path().join("pm.hdf5");
     ds.write_d4rl(&data).unwrap();
     let opts = salt_learner::bc::BcOptions { hidden: 32, steps: 300, batch: 64, lr: 3e-3, seed: 0 };
@@ -169,9 +225,12 @@ fn behaviour_cloning_trains_saves_and_evaluates() {
     let err = format!("{:#}", salt_shared::salt::bc::BcCheckpoint::load(&salt_ck).unwrap_err());
     assert!(err.contains("not a behaviour-cloning checkpoint"), "{err}");
     let mut policy = BcPolicy::new(back);
-    let recs =
-        evaluate(&mut policy, &EvalOptions { env, trials: 3, seed: 1, batch_envs: 3, goal: None, keep_paths: false, keep_decisions: false }, |_| {})
-            .unwrap();
+    let recs = evaluate(
+        &mut policy,
+        &EvalOptions { env, trials: 3, seed: 1, batch_envs: 3, goal: None, keep_paths: false, keep_decisions: false, skip: Default::default() },
+        |_| {},
+    )
+    .unwrap();
     assert_eq!(recs.len(), 3);
     assert!(recs.iter().all(|r| r.method == Method::Bc && r.decisions == 0 && r.final_distance.is_finite()));
 }
@@ -188,8 +247,11 @@ fn raw_state_variant_trains_and_plans_from_observations() {
     env.max_episode_steps = 30;
     let cem = CemConfig { population: 16, iterations: 2, horizon: 3, ..CemConfig::default() };
     let mut policy = SaltPolicy::new(&mut agent, Method::Salt, cem);
-    let recs =
-        evaluate(&mut policy, &EvalOptions { env, trials: 2, seed: 0, batch_envs: 2, goal: None, keep_paths: false, keep_decisions: false }, |_| {})
-            .unwrap();
+    let recs = evaluate(
+        &mut policy,
+        &EvalOptions { env, trials: 2, seed: 0, batch_envs: 2, goal: None, keep_paths: false, keep_decisions: false, skip: Default::default() },
+        |_| {},
+    )
+    .unwrap();
     assert!(recs.iter().all(|r| r.decisions == 3 && r.final_distance.is_finite()));
 }

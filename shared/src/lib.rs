@@ -20,3 +20,17 @@ pub fn threads_or_all_cores(threads: usize) -> usize {
         threads
     }
 }
+
+/// SHA-256 of a file's bytes, as lowercase hex: names the exact weights a dataset or an
+/// evaluation came from.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::{Digest, Sha256};
+    format!("{:x}", Sha256::digest(bytes))
+}
+
+/// SHA-256 of the file at `path` (an error names the file).
+pub fn file_sha256(path: &std::path::Path) -> anyhow::Result<String> {
+    use anyhow::Context;
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    Ok(sha256_hex(&bytes))
+}

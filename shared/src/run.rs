@@ -100,7 +100,9 @@ pub fn episodes_dir(run_dir: &Path) -> PathBuf {
 pub fn read_episode_records(run_dir: &Path) -> Result<Vec<EpisodeRecord>> {
     let dir = episodes_dir(run_dir);
     let mut all = Vec::new();
-    let Ok(entries) = std::fs::read_dir(&dir) else { return Ok(all) };
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return Ok(all);
+    };
     for entry in entries {
         let path = entry.with_context(|| format!("cannot list {}", dir.display()))?.path();
         if path.extension().and_then(|e| e.to_str()) != Some("jsonl") {

@@ -1,7 +1,7 @@
-//! Offline dataset generation with the scripted controllers, in D4RL's layout, parallel over
+//! Offline dataset generation with a behaviour policy (scripted or neural), in D4RL's layout, parallel over
 //! episodes and reproducible: episode `i` is seeded with `seed + i` whatever the worker count.
 
-use crate::controller::scripted_for;
+use crate::controller::Behaviour;
 use crate::env::{EnvModel, MazeEnv};
 use crate::maze::Cell;
 use anyhow::{bail, Result};
@@ -43,6 +43,7 @@ pub struct GenerateOptions {
     pub seed: u64,
     /// Gaussian noise added to the controller's actions (then clipped), for coverage.
     pub action_noise: f32,
+    pub behaviour: Behaviour,
 }
 
 /// Transitions needed for D4RL-sized data (1e6) at a given episode length.
@@ -50,7 +51,7 @@ pub fn default_episodes(max_episode_steps: usize) -> usize {
     1_000_000usize.div_ceil(max_episode_steps)
 }
 
-fn random_cell(rng: &mut ChaCha8Rng, cells: &[Cell], not: Option<Cell>) -> Cell {
+pub(crate) fn random_cell(rng: &mut ChaCha8Rng, cells: &[Cell], not: Option<Cell>) -> Cell {
     loop {
         let c = *cells.choose(rng).expect("maze has free cells");
         if Some(c) != not || cells.len() == 1 {
@@ -71,7 +72,7 @@ fn episode(model: &Arc<EnvModel>, opts: &GenerateOptions, index: usize, done: &A
     };
     let goal = random_cell(&mut rng, &cells, Some(start));
     env.reset_to(seed, start, goal)?;
-    let mut ctl = scripted_for(&env)?;
+    let mut ctl = opts.behaviour.controller(&env)?;
     let (od, ad) = (env.obs_dim(), env.act_dim());
     let mut ds = Dataset::new(od, ad, model.nq(), model.nv());
     let mut action = vec![0.0f32; ad];
@@ -162,10 +163,14 @@ pub fn generate(model: &Arc<EnvModel>, opts: &GenerateOptions, progress: impl Fn
         ("kind".into(), format!("{:?}", opts.kind).to_lowercase()),
         ("seed".into(), opts.seed.to_string()),
         ("action_noise".into(), opts.action_noise.to_string()),
-        ("generator".into(), "salt dataset generate (scripted waypoint controller)".into()),
+        ("generator".into(), format!("salt dataset generate ({} on maze waypoints)", opts.behaviour.describe(cfg.robot))),
+        ("behaviour".into(), opts.behaviour.describe(cfg.robot)),
         ("env_config".into(), serde_json::to_string(cfg)?),
     ]
     .into();
+    if let Some(hash) = opts.behaviour.sha256() {
+        ds.metadata.insert("behaviour_sha256".into(), hash.to_string());
+    }
     let report = GenerateReport { transitions: ds.len(), episodes: ds.episodes().len(), goals_reached, seconds: t0.elapsed().as_secs_f64() };
     Ok((ds, report))
 }

@@ -1,6 +1,6 @@
 //! Environment behaviour: layouts, walls, success radius, reset noise and seeding, bad models.
 
-use salt_sim::controller::evaluate_scripted;
+use salt_sim::controller::{evaluate, Behaviour};
 use salt_sim::mjcf::{ANT_ACTUATOR_ORDER, ANT_JOINTS};
 use salt_sim::{EnvConfig, EnvModel, MazeEnv};
 use std::io::Write;
@@ -244,7 +244,7 @@ fn scripted_controllers_reach_the_goal() {
     // 20 seeded trials each; the README reports the 50-trial figures.
     for (name, min) in [("antmaze-medium", 16), ("pointmaze-medium", 20)] {
         let model = EnvModel::new(EnvConfig::preset(name).unwrap()).unwrap();
-        let r = evaluate_scripted(&model, 20, 1000).unwrap();
+        let r = evaluate(&model, &Behaviour::Scripted, 20, 1000).unwrap();
         let ok = r.iter().filter(|t| t.success).count();
         assert!(ok >= min, "{name}: {ok}/20 successes");
         assert!(r.iter().filter_map(|t| t.steps_to_goal).all(|s| s <= model.config.max_episode_steps));

@@ -9,7 +9,14 @@ pub fn dataset(env: &str, episodes: usize, steps: usize, dir: &Path) -> PathBuf 
     let mut cfg = EnvConfig::preset(env).unwrap();
     cfg.max_episode_steps = steps;
     let model = EnvModel::new(cfg).unwrap();
-    let opts = GenerateOptions { kind: DatasetKind::Diverse, episodes, workers: 2, seed: 1, action_noise: 0.1 };
+    let opts = GenerateOptions {
+        kind: DatasetKind::Diverse,
+        episodes,
+        workers: 2,
+        seed: 1,
+        action_noise: 0.1,
+        behaviour: salt_sim::controller::Behaviour::Scripted,
+    };
     let (ds, _) = generate(&model, &opts, |_| {}).unwrap();
     let path = dir.join(format!("{env}.hdf5"));
     ds.write_d4rl(&path).unwrap();

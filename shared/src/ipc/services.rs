@@ -201,7 +201,9 @@ pub type WeightsSubscriber = iceoryx2::port::subscriber::Subscriber<Svc, [f32], 
 /// parameters while the sample is held, and the version is returned. Weights of another size
 /// than `expected` are reported and ignored.
 pub fn receive_weights(sub: &WeightsSubscriber, expected: usize, who: &str, apply: impl FnOnce(&[f32])) -> Result<Option<u64>> {
-    let Some(sample) = sub.receive().map_err(ipc_error("receiving weights"))? else { return Ok(None) };
+    let Some(sample) = sub.receive().map_err(ipc_error("receiving weights"))? else {
+        return Ok(None);
+    };
     if sample.payload().len() != expected {
         eprintln!("{who}: ignored weights of {} parameters (the model has {expected})", sample.payload().len());
         return Ok(None);

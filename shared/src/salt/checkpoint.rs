@@ -38,12 +38,12 @@ fn bytes(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 
-pub(crate) fn floats(b: &[u8]) -> Vec<f32> {
+pub fn floats(b: &[u8]) -> Vec<f32> {
     b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }
 
 /// Write f32 tensors and string metadata as safetensors, via a temporary file and a rename.
-pub(crate) fn write_safetensors(path: &Path, tensors: &[(String, Vec<usize>, &[f32])], meta: HashMap<String, String>) -> Result<()> {
+pub fn write_safetensors(path: &Path, tensors: &[(String, Vec<usize>, &[f32])], meta: HashMap<String, String>) -> Result<()> {
     let owned: Vec<(String, Vec<usize>, Vec<u8>)> = tensors.iter().map(|(n, s, v)| (n.clone(), s.clone(), bytes(v))).collect();
     let views: Vec<(String, TensorView)> =
         owned.iter().map(|(name, shape, b)| Ok((name.clone(), TensorView::new(Dtype::F32, shape.clone(), b)?))).collect::<Result<_>>()?;
@@ -59,7 +59,7 @@ pub(crate) fn write_safetensors(path: &Path, tensors: &[(String, Vec<usize>, &[f
 /// Metadata and F32 tensors (shape, raw little-endian bytes) of a safetensors file, with errors
 /// that name the file for a missing, foreign, truncated or non-f32 file.
 #[allow(clippy::type_complexity)]
-pub(crate) fn read_safetensors(path: &Path) -> Result<(HashMap<String, String>, HashMap<String, (Vec<usize>, Vec<u8>)>)> {
+pub fn read_safetensors(path: &Path) -> Result<(HashMap<String, String>, HashMap<String, (Vec<usize>, Vec<u8>)>)> {
     let src = path.display();
     if !path.exists() {
         bail!("checkpoint {src} does not exist");

@@ -143,11 +143,8 @@ fn wrap_angle(a: f64) -> f64 {
 
 impl Controller for AntController {
     fn act(&mut self, env: &MazeEnv, action: &mut [f32]) {
-        let xy = env.xy();
-        let target = self.follower.target(xy, env.goal());
-        let (dx, dy) = (target[0] - xy[0], target[1] - xy[1]);
-        let n = (dx * dx + dy * dy).sqrt().max(1e-9);
-        self.walk(env, [dx / n, dy / n], action);
+        let dir = self.follower.direction(env.xy(), env.goal());
+        self.walk(env, dir, action);
     }
 }
 

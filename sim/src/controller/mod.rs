@@ -2,12 +2,17 @@
 //! low-level controller (PD for the point mass, a gait for the ant) follows them.
 
 pub mod ant;
+pub mod dagger;
+pub mod neural;
 pub mod point;
 pub mod tune;
 pub mod waypoints;
 
-use crate::env::{MazeEnv, Robot};
+use crate::env::{EnvModel, MazeEnv, Robot};
 use anyhow::Result;
+use neural::{NeuralController, NeuralPolicy};
+use std::path::Path;
+use std::sync::Arc;
 
 /// A closed-loop policy over a running environment.
 pub trait Controller: Send {
@@ -23,7 +28,51 @@ pub fn scripted_for(env: &MazeEnv) -> Result<Box<dyn Controller>> {
     })
 }
 
-/// Result of running the scripted controller from the configured start to the configured goal.
+/// Which behaviour policy drives the robot: the scripted one, or a trained neural policy.
+#[derive(Clone, Debug)]
+pub enum Behaviour {
+    Scripted,
+    Neural(Arc<NeuralPolicy>),
+}
+
+impl Behaviour {
+    /// The scripted controller, or the neural policy in `path` checked against the environment.
+    pub fn load(policy: Option<&Path>, model: &EnvModel) -> Result<Self> {
+        let Some(path) = policy else {
+            return Ok(Behaviour::Scripted);
+        };
+        let p = NeuralPolicy::load(path)?;
+        p.check_env(model, &path.display().to_string())?;
+        Ok(Behaviour::Neural(Arc::new(p)))
+    }
+
+    /// A controller for one environment.
+    pub fn controller(&self, env: &MazeEnv) -> Result<Box<dyn Controller>> {
+        match self {
+            Behaviour::Scripted => scripted_for(env),
+            Behaviour::Neural(p) => Ok(Box::new(NeuralController::new(p.clone(), env))),
+        }
+    }
+
+    /// What ran, for logs, `--json` output and dataset metadata.
+    pub fn describe(&self, robot: Robot) -> String {
+        match (self, robot) {
+            (Behaviour::Scripted, Robot::Ant) => "scripted ant gait".into(),
+            (Behaviour::Scripted, Robot::Point) => "scripted point-mass PD".into(),
+            (Behaviour::Neural(p), _) => p.describe(),
+        }
+    }
+
+    /// SHA-256 of the neural policy's file, if one runs.
+    pub fn sha256(&self) -> Option<&str> {
+        match self {
+            Behaviour::Scripted => None,
+            Behaviour::Neural(p) => Some(&p.sha256),
+        }
+    }
+}
+
+/// Result of running a behaviour policy from the configured start to the configured goal.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct TrialResult {
     pub seed: u64,
@@ -33,9 +82,9 @@ pub struct TrialResult {
     pub final_distance: f64,
 }
 
-/// Run `trials` seeded episodes of the scripted controller (seeds `seed0..seed0+trials`) in
-/// parallel, each stopping at first success or the episode limit.
-pub fn evaluate_scripted(model: &std::sync::Arc<crate::env::EnvModel>, trials: usize, seed0: u64) -> Result<Vec<TrialResult>> {
+/// Run `trials` seeded episodes of `behaviour` (seeds `seed0..seed0+trials`) in parallel, each
+/// stopping at first success or the episode limit.
+pub fn evaluate(model: &Arc<EnvModel>, behaviour: &Behaviour, trials: usize, seed0: u64) -> Result<Vec<TrialResult>> {
     use rayon::prelude::*;
     (0..trials as u64)
         .into_par_iter()
@@ -43,12 +92,16 @@ pub fn evaluate_scripted(model: &std::sync::Arc<crate::env::EnvModel>, trials: u
             let mut env = MazeEnv::new(model.clone());
             let seed = seed0 + k;
             env.reset(seed);
-            let mut ctl = scripted_for(&env)?;
+            let mut ctl = behaviour.controller(&env)?;
             let mut action = vec![0.0f32; env.act_dim()];
             let mut steps_to_goal = None;
             loop {
                 ctl.act(&env, &mut action);
-                let out = env.step(&action)?;
+                let out = match env.step(&action) {
+                    Ok(o) => o,
+                    // A diverged simulation is a failed trial, not a failed evaluation.
+                    Err(_) => break,
+                };
                 if out.success {
                     steps_to_goal = Some(env.steps());
                     break;

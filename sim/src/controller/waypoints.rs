@@ -44,6 +44,14 @@ impl WaypointFollower {
         }
         self.maze.cell_to_xy(path[1])
     }
+
+    /// Unit vector from `xy` towards `target(xy, goal)`: what both ant controllers steer by.
+    pub fn direction(&self, xy: [f64; 2], goal: [f64; 2]) -> [f64; 2] {
+        let t = self.target(xy, goal);
+        let (dx, dy) = (t[0] - xy[0], t[1] - xy[1]);
+        let n = (dx * dx + dy * dy).sqrt().max(1e-9);
+        [dx / n, dy / n]
+    }
 }
 
 #[cfg(test)]

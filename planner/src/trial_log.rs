@@ -1,0 +1,220 @@
+//! An evaluation's trial log, `trials.jsonl` (one `TrialRecord` a line, written as each trial
+//! ends), and the settings those trials depend on, `eval.json`, so a stopped evaluation can go on
+//! where it stopped: same seeds, same batches, the finished trials kept.
+
+use crate::cem::CemConfig;
+use crate::eval::{Method, TrialRecord};
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeSet;
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Everything a trial's outcome depends on except the trial count (which a resumed run may
+/// raise, to run 300 trials in parts).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalSettings {
+    pub env: String,
+    pub success_radius: f64,
+    pub seed: u64,
+    pub batch_envs: usize,
+    pub goal: Option<[f64; 2]>,
+    pub methods: Vec<Method>,
+    pub cem: CemConfig,
+    /// SHA-256 of the SALT and behaviour-cloning checkpoints evaluated.
+    pub checkpoint_sha256: Option<String>,
+    pub bc_checkpoint_sha256: Option<String>,
+}
+
+pub struct TrialLog {
+    path: PathBuf,
+    file: File,
+}
+
+impl TrialLog {
+    /// Open `dir/trials.jsonl` for a run with `settings`. Fresh (`resume` false): the folder
+    /// must hold no earlier trials, which are never overwritten. Resumed: the settings must be
+    /// those of `dir/eval.json`, and the finished trials are returned. A torn last line (a
+    /// crash mid-write) is cut off; damage elsewhere is an error naming the line.
+    pub fn open(dir: &Path, settings: &EvalSettings, resume: bool) -> Result<(TrialLog, Vec<TrialRecord>)> {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let path = dir.join("trials.jsonl");
+        let settings_path = dir.join("eval.json");
+        let mut done = Vec::new();
+        if resume {
+            let text = std::fs::read_to_string(&settings_path)
+                .with_context(|| format!("--resume: cannot read {} (was this folder made by salt eval?)", settings_path.display()))?;
+            let stored: EvalSettings =
+                serde_json::from_str(&text).with_context(|| format!("{}: not valid evaluation settings", settings_path.display()))?;
+            check_same(&stored, settings, &settings_path)?;
+            if path.exists() {
+                done = read_records(&path, settings)?;
+            }
+        } else if path.exists() && std::fs::metadata(&path).map(|m| m.len() > 0).unwrap_or(false) {
+            bail!("{} holds the trials of an earlier evaluation: pass --resume to continue it, or choose another --out", path.display());
+        } else {
+            let json = serde_json::to_string_pretty(settings)?;
+            std::fs::write(&settings_path, json).with_context(|| format!("cannot write {}", settings_path.display()))?;
+        }
+        let file = OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
+        Ok((TrialLog { path, file }, done))
+    }
+
+    /// Append one finished trial (its path is not kept), flushed to the file at once.
+    pub fn append(&mut self, r: &TrialRecord) -> Result<()> {
+        let mut r = r.clone();
+        r.path.clear();
+        let line = serde_json::to_string(&r)? + "\n";
+        self.file.write_all(line.as_bytes()).with_context(|| format!("cannot write {}", self.path.display()))
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+/// Trials already recorded for `method`.
+pub fn finished(records: &[TrialRecord], method: Method) -> BTreeSet<usize> {
+    records.iter().filter(|r| r.method == method).map(|r| r.trial).collect()
+}
+
+fn check_same(stored: &EvalSettings, now: &EvalSettings, src: &Path) -> Result<()> {
+    if stored == now {
+        return Ok(());
+    }
+    let (a, b) = (serde_json::to_value(stored)?, serde_json::to_value(now)?);
+    let differ: Vec<String> = match (a.as_object(), b.as_object()) {
+        (Some(a), Some(b)) => a
+            .iter()
+            .filter(|(k, v)| b.get(*k) != Some(v))
+            .map(|(k, v)| format!("{k}: {v} then, {} now", b.get(k).cloned().unwrap_or_default()))
+            .collect(),
+        _ => vec![],
+    };
+    bail!("--resume: {} was made with other settings ({}); rerun with those, or choose another --out", src.display(), differ.join("; "))
+}
+
+fn read_records(path: &Path, settings: &EvalSettings) -> Result<Vec<TrialRecord>> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut records: Vec<TrialRecord> = Vec::new();
+    let mut seen = BTreeSet::new();
+    let mut good_len = 0usize;
+    let mut offset = 0usize;
+    let lines: Vec<&[u8]> = bytes.split_inclusive(|&b| b == b'\n').collect();
+    for (i, line) in lines.iter().enumerate() {
+        let complete = line.ends_with(b"\n");
+        let parsed = std::str::from_utf8(line).ok().and_then(|s| serde_json::from_str::<TrialRecord>(s.trim_end()).ok());
+        match parsed {
+            Some(r) if complete => {
+                if !settings.methods.contains(&r.method) {
+                    bail!("{} line {}: a trial of method {:?}, which this evaluation does not run", path.display(), i + 1, r.method);
+                }
+                if r.seed != settings.seed + r.trial as u64 {
+                    bail!("{} line {}: trial {} has seed {}, expected {}", path.display(), i + 1, r.trial, r.seed, settings.seed + r.trial as u64);
+                }
+                if !seen.insert((r.method as u8, r.trial)) {
+                    bail!("{} line {}: trial {} of {:?} is recorded twice", path.display(), i + 1, r.trial, r.method);
+                }
+                records.push(r);
+                offset += line.len();
+                good_len = offset;
+            }
+            // Only the last line can be torn by a crash; it is dropped and run again.
+            _ if i + 1 == lines.len() => {
+                eprintln!("{}: dropping a torn last line ({} bytes); its trial runs again", path.display(), line.len());
+            }
+            _ => bail!("{} line {}: not a trial record; the log is damaged", path.display(), i + 1),
+        }
+    }
+    if good_len < bytes.len() {
+        let f = OpenOptions::new().write(true).open(path).with_context(|| format!("cannot open {}", path.display()))?;
+        f.set_len(good_len as u64).with_context(|| format!("cannot truncate {}", path.display()))?;
+    }
+    Ok(records)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn settings() -> EvalSettings {
+        EvalSettings {
+            env: "pointmaze-umaze".into(),
+            success_radius: 0.5,
+            seed: 10,
+            batch_envs: 2,
+            goal: None,
+            methods: vec![Method::Salt, Method::Lowlevel],
+            cem: CemConfig::default(),
+            checkpoint_sha256: Some("ab".into()),
+            bc_checkpoint_sha256: None,
+        }
+    }
+
+    fn rec(trial: usize, method: Method) -> TrialRecord {
+        TrialRecord {
+            trial,
+            seed: 10 + trial as u64,
+            method,
+            success: trial % 2 == 0,
+            steps: 5,
+            final_distance: 1.5,
+            goal: [1.0, 2.0],
+            decisions: 1,
+            plan_check: None,
+            decision_log: vec![],
+            path: vec![[0.0, 0.0]],
+        }
+    }
+
+    #[test]
+    fn a_log_resumes_with_its_trials_and_refuses_to_be_overwritten() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut log, done) = TrialLog::open(dir.path(), &settings(), false).unwrap();
+        assert!(done.is_empty());
+        for t in 0..3 {
+            log.append(&rec(t, Method::Salt)).unwrap();
+        }
+        log.append(&rec(0, Method::Lowlevel)).unwrap();
+        drop(log);
+        let e = TrialLog::open(dir.path(), &settings(), false).err().unwrap().to_string();
+        assert!(e.contains("--resume") && e.contains("trials.jsonl"), "{e}");
+        let (_, done) = TrialLog::open(dir.path(), &settings(), true).unwrap();
+        let mut expect = rec(1, Method::Salt);
+        expect.path.clear();
+        assert_eq!(done.len(), 4);
+        assert_eq!(done[1], expect);
+        assert_eq!(finished(&done, Method::Salt), BTreeSet::from([0, 1, 2]));
+        assert_eq!(finished(&done, Method::Lowlevel), BTreeSet::from([0]));
+        // Other settings are refused, naming what differs.
+        let other = EvalSettings { seed: 11, ..settings() };
+        let e = TrialLog::open(dir.path(), &other, true).err().unwrap().to_string();
+        assert!(e.contains("seed: 10 then, 11 now"), "{e}");
+    }
+
+    #[test]
+    fn a_torn_last_line_is_dropped_and_damage_elsewhere_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut log, _) = TrialLog::open(dir.path(), &settings(), false).unwrap();
+        log.append(&rec(0, Method::Salt)).unwrap();
+        log.append(&rec(1, Method::Salt)).unwrap();
+        drop(log);
+        let path = dir.path().join("trials.jsonl");
+        let mut text = std::fs::read_to_string(&path).unwrap();
+        let intact = text.len();
+        text.push_str("{\"trial\": 2, \"se");
+        std::fs::write(&path, &text).unwrap();
+        let (mut log, done) = TrialLog::open(dir.path(), &settings(), true).unwrap();
+        assert_eq!(done.len(), 2);
+        assert_eq!(std::fs::metadata(&path).unwrap().len() as usize, intact, "the torn line is cut off");
+        log.append(&rec(2, Method::Salt)).unwrap();
+        drop(log);
+        assert_eq!(TrialLog::open(dir.path(), &settings(), true).unwrap().1.len(), 3);
+        // A damaged line in the middle is not silently dropped with what follows it.
+        let text = std::fs::read_to_string(&path).unwrap().replacen("\"trial\":1", "\"trial\":x", 1);
+        std::fs::write(&path, text).unwrap();
+        let e = TrialLog::open(dir.path(), &settings(), true).err().unwrap().to_string();
+        assert!(e.contains("line 2"), "{e}");
+    }
+}
