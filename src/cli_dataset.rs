@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 
 #[derive(Subcommand)]
 pub enum DatasetCommand {
-    /// Generate a dataset with a behaviour policy (the scripted one, or --policy).
+    /// Generate a dataset with a behaviour policy (--behaviour scripted|neural, --policy FILE).
     Generate(GenerateArgs),
     /// Print the shape and statistics of a dataset file.
     Info {
@@ -41,7 +41,12 @@ pub struct GenerateArgs {
     /// Gaussian noise on the controller's actions.
     #[arg(long, default_value_t = 0.1)]
     pub action_noise: f32,
-    /// A neural behaviour policy (`salt controller train-ant-policy`) instead of the scripted one.
+    /// `scripted` (the hand-built gait or PD controller) or `neural` (the ant's MLP policy);
+    /// default: neural for the ant, scripted for the point mass.
+    #[arg(long)]
+    pub behaviour: Option<salt_sim::controller::BehaviourKind>,
+    /// A neural behaviour policy file (`salt controller train-ant-policy`); default: the one
+    /// built in (models/ant-behaviour.safetensors).
     #[arg(long)]
     pub policy: Option<PathBuf>,
     #[arg(long)]
@@ -101,7 +106,7 @@ pub fn generate(a: &GenerateArgs) -> Result<Dataset> {
     if !(a.action_noise.is_finite() && (0.0..=2.0).contains(&a.action_noise)) {
         bail!("--action-noise must be in [0, 2], got {}", a.action_noise);
     }
-    let behaviour = Behaviour::load(a.policy.as_deref(), &model)?;
+    let behaviour = Behaviour::choose(a.behaviour, a.policy.as_deref(), &model)?;
     eprintln!("behaviour policy: {}", behaviour.describe(model.config.robot));
     let opts = GenerateOptions { kind: a.kind, episodes, workers, seed: a.seed, action_noise: a.action_noise, behaviour };
     let pb = progress::bar((episodes * model.config.max_episode_steps) as u64, "transitions");

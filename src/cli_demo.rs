@@ -42,6 +42,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         workers: None,
         seed: 0,
         action_noise: 0.1,
+        behaviour: None,
         policy: None,
         out: data.clone(),
     })?;

@@ -71,10 +71,14 @@ pub struct BcArgs {
     pub lr: f32,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Goals to condition on: `commanded` (the behaviour's goal, `infos/goal`) or `hindsight`
+    /// (a later position of the same episode, as GCSL and RvS-G relabel).
+    #[arg(long, default_value = "commanded")]
+    pub goals: salt_learner::bc::BcGoals,
 }
 
 pub fn train_bc_cmd(a: BcArgs) -> Result<()> {
-    let opts = salt_learner::bc::BcOptions { hidden: a.hidden, steps: a.steps, batch: a.batch, lr: a.lr, seed: a.seed };
+    let opts = salt_learner::bc::BcOptions { hidden: a.hidden, steps: a.steps, batch: a.batch, lr: a.lr, seed: a.seed, goals: a.goals };
     let t = std::time::Instant::now();
     let (ck, first, last) = salt_learner::bc::train_bc(&a.dataset, &opts)?;
     ck.save(&a.out)?;

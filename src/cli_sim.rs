@@ -37,8 +37,8 @@ pub struct SimBenchArgs {
 
 #[derive(Subcommand)]
 pub enum ControllerCommand {
-    /// Success rate of a behaviour policy (scripted, or neural with --policy) from the start to
-    /// the goal cell.
+    /// Success rate of a behaviour policy (--behaviour scripted|neural, --policy FILE) from the
+    /// start to the goal cell.
     Eval(ControllerEvalArgs),
     /// Tune the ant gait by CEM in an open arena and write the parameters.
     TuneAnt(TuneArgs),
@@ -92,7 +92,12 @@ pub struct ControllerEvalArgs {
     /// Override the environment's success radius.
     #[arg(long)]
     pub success_radius: Option<f64>,
-    /// A neural behaviour policy (`salt controller train-ant-policy`); default: the scripted one.
+    /// `scripted` (the hand-built gait or PD controller) or `neural` (the ant's MLP policy);
+    /// default: neural for the ant, scripted for the point mass.
+    #[arg(long)]
+    pub behaviour: Option<salt_sim::controller::BehaviourKind>,
+    /// A neural behaviour policy file (`salt controller train-ant-policy`); default: the one
+    /// built in (models/ant-behaviour.safetensors).
     #[arg(long)]
     pub policy: Option<PathBuf>,
     #[arg(long)]
@@ -166,7 +171,7 @@ pub fn controller(cmd: ControllerCommand) -> Result<()> {
             }
             let radius = cfg.success_radius;
             let model = EnvModel::new(cfg)?;
-            let behaviour = Behaviour::load(a.policy.as_deref(), &model)?;
+            let behaviour = Behaviour::choose(a.behaviour, a.policy.as_deref(), &model)?;
             let results = controller::evaluate(&model, &behaviour, a.trials, a.seed)?;
             let ok: Vec<_> = results.iter().filter_map(|r| r.steps_to_goal).collect();
             let mean_steps = ok.iter().sum::<usize>() as f64 / ok.len().max(1) as f64;

@@ -336,8 +336,15 @@ fn controller_eval_names_the_behaviour_policy_that_ran() {
     assert!(v["behaviour"].as_str().unwrap().starts_with("neural MLP"), "{out}");
     assert_eq!(v["policy_sha256"].as_str().unwrap().len(), 64, "{out}");
     assert_eq!(v["success_rate"], 1.0, "{out}");
-    let (ok, out, err) = salt(&["controller", "eval", "--env", "antmaze-umaze", "--trials", "1", "--json"]);
+    let (ok, out, err) = salt(&["controller", "eval", "--env", "antmaze-umaze", "--behaviour", "scripted", "--trials", "1", "--json"]);
     assert!(ok && out.contains("scripted ant gait"), "{out}{err}");
+    // The ant's default is the built-in copy of the shipped policy: the same weights.
+    let (ok, out, err) = salt(&["controller", "eval", "--env", "antmaze-umaze", "--trials", "1", "--json"]);
+    assert!(ok, "{err}");
+    let builtin: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(builtin["policy_sha256"], v["policy_sha256"], "{out}");
+    let (ok, _, err) = salt(&["controller", "eval", "--env", "antmaze-umaze", "--behaviour", "scripted", "--policy", shipped, "--trials", "1"]);
+    assert!(!ok && err.contains("--behaviour scripted"), "{err}");
     let dir = tempfile::tempdir().unwrap();
     let bad = dir.path().join("bad.safetensors");
     std::fs::write(&bad, b"garbage").unwrap();

@@ -11,6 +11,30 @@ use salt_shared::salt::Normalizer;
 use salt_shared::Dataset;
 use std::path::Path;
 
+/// Which goal a transition is trained towards.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BcGoals {
+    /// The goal the behaviour policy was steering for (`infos/goal`; the episode's last
+    /// position where the file has none).
+    #[default]
+    Commanded,
+    /// Hindsight relabelling (GCSL, RvS-G): the position of a uniformly drawn later state of the
+    /// same episode, a goal the recorded actions did reach.
+    Hindsight,
+}
+
+impl std::str::FromStr for BcGoals {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "commanded" => Ok(BcGoals::Commanded),
+            "hindsight" => Ok(BcGoals::Hindsight),
+            _ => bail!("unknown goal source '{s}' (known: commanded, hindsight)"),
+        }
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct BcOptions {
     pub hidden: usize,
@@ -18,11 +42,34 @@ pub struct BcOptions {
     pub batch: usize,
     pub lr: f32,
     pub seed: u64,
+    pub goals: BcGoals,
+}
+
+impl BcOptions {
+    fn validate(&self) -> Result<()> {
+        if !(1..=8192).contains(&self.hidden) {
+            bail!("--hidden must be 1 to 8192, got {}", self.hidden);
+        }
+        if !(1..=65536).contains(&self.batch) {
+            bail!("--batch must be 1 to 65536, got {}", self.batch);
+        }
+        if self.steps == 0 {
+            bail!("--steps must be at least 1");
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0 && self.lr < 1.0) {
+            bail!("--lr must be in (0, 1), got {}", self.lr);
+        }
+        Ok(())
+    }
 }
 
 /// Returns the checkpoint and the mean action log-likelihood of the first and last 10% of steps.
 pub fn train_bc(dataset: &Path, opts: &BcOptions) -> Result<(BcCheckpoint, f64, f64)> {
+    opts.validate()?;
     let (ds, _) = Dataset::read(dataset)?;
+    if ds.is_empty() {
+        bail!("{}: the dataset holds no transitions", dataset.display());
+    }
     if ds.obs_dim < 2 {
         bail!("{}: observations need at least x, y", dataset.display());
     }
@@ -52,10 +99,18 @@ pub fn train_bc(dataset: &Path, opts: &BcOptions) -> Result<(BcCheckpoint, f64, 
         for r in 0..b {
             let i = rng.random_range(0..ds.len());
             norm.obs(ds.observation(i), &mut input[r * (o + 2)..r * (o + 2) + o]);
-            let g = ds.goal(i).unwrap_or_else(|| {
-                let f = ds.observation(end_of[i] - 1);
-                [f[0], f[1]]
-            });
+            let g = match (opts.goals, ds.goal(i)) {
+                (BcGoals::Commanded, Some(g)) => g,
+                (BcGoals::Hindsight, _) => {
+                    let j = rng.random_range(i..end_of[i]);
+                    let f = ds.observation(j);
+                    [f[0], f[1]]
+                }
+                (BcGoals::Commanded, None) => {
+                    let f = ds.observation(end_of[i] - 1);
+                    [f[0], f[1]]
+                }
+            };
             norm.goal(&g, &mut input[r * (o + 2) + o..(r + 1) * (o + 2)]);
             target[r * a..(r + 1) * a].copy_from_slice(ds.action(i));
         }

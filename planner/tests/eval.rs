@@ -213,9 +213,18 @@ fn behaviour_cloning_trains_saves_and_evaluates() {
     .unwrap();
     let data = dir.path().join("pm.hdf5");
     ds.write_d4rl(&data).unwrap();
-    let opts = salt_learner::bc::BcOptions { hidden: 32, steps: 300, batch: 64, lr: 3e-3, seed: 0 };
+    let opts = salt_learner::bc::BcOptions { hidden: 32, steps: 300, batch: 64, lr: 3e-3, seed: 0, goals: Default::default() };
     let (ck, first, last) = salt_learner::bc::train_bc(&data, &opts).unwrap();
     assert!(last > first + 0.5, "action log-likelihood should rise: {first} -> {last}");
+    // Hindsight goals (later positions of the same episode) train too, and differ from the
+    // commanded ones.
+    let hindsight = salt_learner::bc::BcOptions { goals: salt_learner::bc::BcGoals::Hindsight, ..opts.clone() };
+    let (hk, hf, hl) = salt_learner::bc::train_bc(&data, &hindsight).unwrap();
+    assert!(hl > hf + 0.5 && hk.params != ck.params, "hindsight: {hf} -> {hl}");
+    for bad in [salt_learner::bc::BcOptions { hidden: 0, ..opts.clone() }, salt_learner::bc::BcOptions { lr: f32::NAN, ..opts.clone() }] {
+        let e = salt_learner::bc::train_bc(&data, &bad).unwrap_err().to_string();
+        assert!(e.contains("--hidden") || e.contains("--lr"), "{e}");
+    }
     let path = dir.path().join("bc.safetensors");
     ck.save(&path).unwrap();
     let back = salt_shared::salt::bc::BcCheckpoint::load(&path).unwrap();

@@ -68,3 +68,20 @@ fn the_shipped_behaviour_policy_reaches_the_goal_and_names_itself_in_datasets() 
     let (ds, _) = generate(&small, &scripted, |_| {}).unwrap();
     assert_eq!((ds.metadata("behaviour"), ds.metadata("behaviour_sha256")), (Some("scripted ant gait"), None));
 }
+
+#[test]
+fn the_built_in_policy_is_the_shipped_file_and_defaults_follow_the_robot() {
+    use salt_sim::controller::{BehaviourKind, DEFAULT_ANT_BEHAVIOUR};
+    let built_in = NeuralPolicy::shipped().unwrap();
+    let file = NeuralPolicy::load(Path::new(SHIPPED)).unwrap();
+    assert_eq!((built_in.sha256.clone(), built_in.params.clone()), (file.sha256, file.params));
+    let ant = EnvModel::new(EnvConfig::preset("antmaze-medium").unwrap()).unwrap();
+    let point = EnvModel::new(EnvConfig::preset("pointmaze-medium").unwrap()).unwrap();
+    let chosen = Behaviour::choose(None, None, &ant).unwrap();
+    assert_eq!(matches!(chosen, Behaviour::Neural(_)), DEFAULT_ANT_BEHAVIOUR == BehaviourKind::Neural);
+    assert!(matches!(Behaviour::choose(None, None, &point).unwrap(), Behaviour::Scripted));
+    assert!(matches!(Behaviour::choose(Some(BehaviourKind::Scripted), None, &ant).unwrap(), Behaviour::Scripted));
+    let e = Behaviour::choose(Some(BehaviourKind::Neural), None, &point).unwrap_err().to_string();
+    assert!(e.contains("built-in") && e.contains("ant"), "{e}");
+    assert!("gait".parse::<BehaviourKind>().is_err());
+}

@@ -65,8 +65,15 @@ pub fn read_safetensors(path: &Path) -> Result<(HashMap<String, String>, HashMap
         bail!("checkpoint {src} does not exist");
     }
     let buf = std::fs::read(path).with_context(|| format!("cannot read checkpoint {src}"))?;
-    let (_, meta) = SafeTensors::read_metadata(&buf).map_err(|e| anyhow!("checkpoint {src}: not a safetensors file ({e})"))?;
-    let st = SafeTensors::deserialize(&buf).map_err(|e| anyhow!("checkpoint {src}: corrupt or truncated safetensors data ({e})"))?;
+    parse_safetensors(&buf, &src.to_string())
+}
+
+/// `read_safetensors` on bytes already in memory (weights built into the binary); `src` names
+/// them in errors.
+#[allow(clippy::type_complexity)]
+pub fn parse_safetensors(buf: &[u8], src: &str) -> Result<(HashMap<String, String>, HashMap<String, (Vec<usize>, Vec<u8>)>)> {
+    let (_, meta) = SafeTensors::read_metadata(buf).map_err(|e| anyhow!("checkpoint {src}: not a safetensors file ({e})"))?;
+    let st = SafeTensors::deserialize(buf).map_err(|e| anyhow!("checkpoint {src}: corrupt or truncated safetensors data ({e})"))?;
     let mut tensors = HashMap::new();
     for (name, t) in st.tensors() {
         if t.dtype() != Dtype::F32 {

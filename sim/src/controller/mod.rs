@@ -35,15 +35,62 @@ pub enum Behaviour {
     Neural(Arc<NeuralPolicy>),
 }
 
+/// Which kind of behaviour policy a command asks for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BehaviourKind {
+    Scripted,
+    Neural,
+}
+
+impl std::str::FromStr for BehaviourKind {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "scripted" => Ok(BehaviourKind::Scripted),
+            "neural" => Ok(BehaviourKind::Neural),
+            _ => anyhow::bail!("unknown behaviour '{s}' (known: scripted, neural)"),
+        }
+    }
+}
+
+/// The ant's behaviour when none is named: the one whose data measured better on the
+/// learnability gates (docs/behaviour-policy.md).
+pub const DEFAULT_ANT_BEHAVIOUR: BehaviourKind = BehaviourKind::Neural;
+
 impl Behaviour {
+    /// The behaviour a command asked for: `policy` is a neural policy file (the built-in one if
+    /// neural is asked for without a file); with neither, the default for the robot.
+    pub fn choose(kind: Option<BehaviourKind>, policy: Option<&Path>, model: &EnvModel) -> Result<Self> {
+        let default = match model.config.robot {
+            Robot::Ant => DEFAULT_ANT_BEHAVIOUR,
+            Robot::Point => BehaviourKind::Scripted,
+        };
+        let kind = kind.unwrap_or(if policy.is_some() { BehaviourKind::Neural } else { default });
+        let policy = match (kind, policy) {
+            (BehaviourKind::Scripted, Some(p)) => {
+                anyhow::bail!("--policy {} is a neural policy, but --behaviour scripted was asked for", p.display())
+            }
+            (BehaviourKind::Scripted, None) => return Ok(Behaviour::Scripted),
+            (BehaviourKind::Neural, Some(path)) => {
+                let p = NeuralPolicy::load(path)?;
+                p.check_env(model, &path.display().to_string())?;
+                p
+            }
+            (BehaviourKind::Neural, None) => {
+                let p = NeuralPolicy::shipped()?;
+                p.check_env(model, "the built-in behaviour policy")?;
+                p
+            }
+        };
+        Ok(Behaviour::Neural(Arc::new(policy)))
+    }
+
     /// The scripted controller, or the neural policy in `path` checked against the environment.
     pub fn load(policy: Option<&Path>, model: &EnvModel) -> Result<Self> {
-        let Some(path) = policy else {
-            return Ok(Behaviour::Scripted);
-        };
-        let p = NeuralPolicy::load(path)?;
-        p.check_env(model, &path.display().to_string())?;
-        Ok(Behaviour::Neural(Arc::new(p)))
+        match policy {
+            Some(_) => Self::choose(Some(BehaviourKind::Neural), policy, model),
+            None => Ok(Behaviour::Scripted),
+        }
     }
 
     /// A controller for one environment.

@@ -10,13 +10,14 @@ use crate::env::{EnvModel, MazeEnv, Robot};
 use anyhow::{bail, Context, Result};
 use salt_shared::nn::mlp::{Mlp, MlpCache};
 use salt_shared::nn::params::ParamLayout;
-use salt_shared::salt::checkpoint::{floats, read_safetensors, write_safetensors};
+use salt_shared::salt::checkpoint::{floats, parse_safetensors, write_safetensors};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
 use std::sync::Arc;
 
 const FORMAT: &str = "salt-behaviour-v1";
+const SHIPPED: &[u8] = include_bytes!("../../../models/ant-behaviour.safetensors");
 /// The torso's x, y lead the observation; the policy does not see them.
 pub const SKIPPED_OBS: usize = 2;
 /// Largest width and depth a file may declare (a corrupt header must not allocate terabytes).
@@ -155,9 +156,24 @@ impl NeuralPolicy {
 
     pub fn load(path: &Path) -> Result<Self> {
         let src = path.display().to_string();
+        if !path.exists() {
+            bail!("behaviour policy {src} does not exist");
+        }
         let bytes = std::fs::read(path).with_context(|| format!("cannot read behaviour policy {src}"))?;
-        let sha256 = salt_shared::sha256_hex(&bytes);
-        let (meta, tensors) = read_safetensors(path)?;
+        Self::from_bytes(&bytes, &src)
+    }
+
+    /// The policy shipped in `models/ant-behaviour.safetensors`, built into the binary so that
+    /// dataset generation needs no file next to it.
+    pub fn shipped() -> Result<Self> {
+        Self::from_bytes(SHIPPED, "models/ant-behaviour.safetensors (built in)")
+    }
+
+    /// A policy from the bytes of a safetensors file; `src` names it in errors.
+    pub fn from_bytes(bytes: &[u8], src: &str) -> Result<Self> {
+        let src = src.to_string();
+        let sha256 = salt_shared::sha256_hex(bytes);
+        let (meta, tensors) = parse_safetensors(bytes, &src)?;
         if meta.get("format").map(String::as_str) != Some(FORMAT) {
             bail!("{src}: not a behaviour policy (no 'format: {FORMAT}' metadata)");
         }
