@@ -184,7 +184,7 @@ impl BatchPolicy for SaltPolicy<'_> {
         if let Some(filter) = self.filter.as_mut() {
             filter.observe(&self.agent.model, self.agent.params(), self.agent.packed(), &self.obs_norm, &self.prev);
         }
-        let decide = t % self.agent.model.cfg.segment_len == 0;
+        let decide = t.is_multiple_of(self.agent.model.cfg.segment_len);
         if decide {
             let s0 = match &self.filter {
                 Some(f) => f.state().0.to_vec(),

@@ -157,7 +157,7 @@ mod tests {
             trial,
             seed: 10 + trial as u64,
             method,
-            success: trial % 2 == 0,
+            success: trial.is_multiple_of(2),
             steps: 5,
             final_distance: 1.5,
             goal: [1.0, 2.0],

@@ -136,7 +136,7 @@ mod tests {
             worker: w,
             incarnation: 0,
             episode: t,
-            success: t % 2 == 0,
+            success: t.is_multiple_of(2),
             episode_return: 0.0,
             steps: 10,
             final_distance: t as f64,

@@ -28,7 +28,7 @@ fn dagger_iterations_lower_the_held_out_action_error() {
         seed: 4,
     };
     let mut seen = 0;
-    let (policy, reports) = dagger::train(&[model.clone()], &opts, |_| seen += 1).unwrap();
+    let (policy, reports) = dagger::train(std::slice::from_ref(&model), &opts, |_| seen += 1).unwrap();
     assert_eq!((seen, reports.len()), (3, 3));
     // Each iteration's rollouts add states; beta halves after the expert-only first one.
     assert_eq!(reports.iter().map(|r| r.beta).collect::<Vec<_>>(), vec![1.0, 0.5, 0.25]);

@@ -16,12 +16,9 @@ fn ant_observation_is_qpos15_then_qvel14_and_action_is_8() {
     assert_eq!((e.obs_dim(), e.act_dim()), (29, 8));
     assert_eq!(obs.len(), 29);
     assert_eq!((e.qpos().len(), e.qvel().len()), (15, 14));
-    for i in 0..15 {
-        assert_eq!(obs[i], e.qpos()[i] as f32);
-    }
-    for i in 0..14 {
-        assert_eq!(obs[15 + i], e.qvel()[i] as f32);
-    }
+    let qpos: Vec<f32> = e.qpos().iter().map(|&q| q as f32).collect();
+    let qvel: Vec<f32> = e.qvel().iter().map(|&v| v as f32).collect();
+    assert_eq!((&obs[..15], &obs[15..]), (&qpos[..], &qvel[..]));
     assert_eq!([obs[0], obs[1]], [e.xy()[0] as f32, e.xy()[1] as f32]);
     // Torso starts near z = 0.75 with noise of at most 0.1 on every qpos entry.
     assert!((obs[2] - 0.75).abs() <= 0.1 + 1e-6);

@@ -72,6 +72,8 @@ fn detected_tier() -> SimdTier {
     SimdTier::Baseline
 }
 
+// The coefficients are those of the fit, digits kept as printed.
+#[allow(clippy::excessive_precision)]
 #[inline(always)]
 pub fn tanh_fast(x: f32) -> f32 {
     // Odd/even minimax polynomials p(x)/q(x) on [-7.9, 7.9]; tanh is +-1 to f32 precision beyond.
@@ -158,6 +160,7 @@ dispatch! {
 /// sin and cos of `x` in [-pi, pi] by odd/even Taylor polynomials to degree 11/12 (error ~1e-6
 /// at the ends of the range); branch-free.
 #[inline(always)]
+#[allow(clippy::excessive_precision)]
 fn sincos_fast(x: f32) -> (f32, f32) {
     let x2 = x * x;
     let mut s = -2.505_210_8e-8; // -1/11!
@@ -178,7 +181,7 @@ fn sincos_fast(x: f32) -> (f32, f32) {
 
 #[inline(always)]
 fn box_muller_impl(bits: &[u32], out: &mut [f32]) {
-    debug_assert!(out.len() % 2 == 0 && bits.len() == out.len());
+    debug_assert!(out.len().is_multiple_of(2) && bits.len() == out.len());
     // Pairs of 24-bit uniforms: u1 in (0, 1], u2 in [0, 1) -> two independent N(0, 1) values.
     for (o, b) in out.chunks_exact_mut(2).zip(bits.chunks_exact(2)) {
         let u1 = ((b[0] >> 8) as f32 + 1.0) * (1.0 / 16_777_216.0);

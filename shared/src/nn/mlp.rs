@@ -163,6 +163,7 @@ impl GaussianHead {
     }
 
     /// `dmean`, `dstd`: gradients w.r.t. the head's outputs. `dstd` is overwritten (scratch).
+    #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
         p: &[f32],

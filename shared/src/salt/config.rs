@@ -242,10 +242,10 @@ impl SaltConfig {
         if m.policy_hidden == Some(0) {
             bail!("'policy_hidden' must be positive");
         }
-        if !(m.min_std > 0.0) {
+        if !(m.min_std.is_finite() && m.min_std > 0.0) {
             bail!("'min_std' must be positive");
         }
-        if !(m.state_kl_weight >= 0.0) {
+        if !(m.state_kl_weight.is_finite() && m.state_kl_weight >= 0.0) {
             bail!("'state_kl_weight' must be >= 0");
         }
         if !(0.0..1.0).contains(&self.train.val_fraction) {

@@ -334,6 +334,7 @@ impl SaltModel {
     /// Forward pass (ELBO terms summed over the shard, not averaged) and, per `pass`, the backward
     /// pass into `grads` (same layout as `params`, accumulated). Gradients are of
     /// `loss_scale * (-ELBO sum)`; pass `1 / total_batch` to get the gradient of the mean loss.
+    #[allow(clippy::too_many_arguments)]
     pub fn elbo_shard(
         &self,
         params: &[f32],
