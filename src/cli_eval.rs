@@ -144,6 +144,13 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         execute: a.execute,
         ..CemConfig::default()
     };
+    cem.validate("salt eval")?;
+    if !(1..=1_000_000).contains(&a.trials) || !(1..=1024).contains(&a.batch_envs) {
+        anyhow::bail!("--trials must be 1 to 1000000 and --batch-envs 1 to 1024, got {} and {}", a.trials, a.batch_envs);
+    }
+    if !(a.success_radius.is_finite() && a.success_radius > 0.0) {
+        anyhow::bail!("--success-radius must be a positive distance, got {}", a.success_radius);
+    }
     let settings = EvalSettings {
         env: env.name.clone(),
         success_radius: env.success_radius,

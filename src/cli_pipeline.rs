@@ -114,6 +114,9 @@ fn say(pb: &ProgressBar, msg: &str) {
 }
 
 pub fn up(a: UpArgs) -> Result<()> {
+    if let Some(s) = a.seconds.filter(|s| !(s.is_finite() && *s > 0.0)) {
+        bail!("--seconds must be a positive, finite duration, got {s}");
+    }
     let stop = stop_flag()?;
     let mut sup = Supervisor::start(&a.config)?;
     let dir = sup.dir();
@@ -314,6 +317,9 @@ pub fn stats_table(run: &str, s: &ReplayStats) -> String {
 }
 
 pub fn stats(a: StatsArgs) -> Result<()> {
+    if !(a.wait.is_finite() && (0.0..=3600.0).contains(&a.wait)) {
+        bail!("--wait must be 0 to 3600 seconds, got {}", a.wait);
+    }
     match read_stats(&a.run, Duration::from_secs_f64(a.wait))? {
         Some(s) if a.json => println!("{}", stats_json(&a.run, &s)),
         Some(s) => print!("{}", stats_table(&a.run, &s)),

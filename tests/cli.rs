@@ -290,6 +290,19 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     }
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p("eval/summary.json")).unwrap()).unwrap();
     assert!(summary.as_array().unwrap().iter().all(|m| m["trials"] == 4), "{summary}");
+    // Planner settings out of range are refused before anything runs.
+    for (flag, value) in [
+        ("--horizon", "0"),
+        ("--elite-fraction", "2"),
+        ("--elite-fraction", "NaN"),
+        ("--population", "100000000"),
+        ("--threads", "100000"),
+        ("--trials", "0"),
+    ] {
+        let (ok, _, err) = salt(&["eval", "--checkpoint", &ck, "--env", "pointmaze-medium", flag, value, "--out", &p("eval-bad")]);
+        let field = flag.trim_start_matches("--").replace('-', "_");
+        assert!(!ok && !err.contains("panicked") && (err.contains(&field) || err.contains(flag) || err.contains("threads")), "{flag} {value}: {err}");
+    }
 
     // Splice: the policy of a checkpoint trained 10 steps further, the rest of the first one.
     let (ok, _, err) = salt(&[
@@ -354,4 +367,24 @@ fn controller_eval_names_the_behaviour_policy_that_ran() {
     assert!(!ok && err.contains("drives the ant"), "{err}");
     let (ok, _, err) = salt(&["controller", "eval", "--env", "antmaze-umaze", "--trials", "0"]);
     assert!(!ok && err.contains("--trials"), "{err}");
+}
+
+/// Values out of range are refused with a message naming the flag, never a panic or a hang.
+#[test]
+fn out_of_range_command_line_values_are_errors_not_panics() {
+    let cases: [(&[&str], &str); 9] = [
+        (&["stats", "--run", "none", "--wait=-1"], "--wait"),
+        (&["stats", "--run", "none", "--wait=nan"], "--wait"),
+        (&["stats", "--run", "none", "--wait=1e300"], "--wait"),
+        (&["up", "--config", "config/online-pointmaze-medium.toml", "--seconds=nan"], "--seconds"),
+        (&["up", "--config", "config/online-pointmaze-medium.toml", "--seconds=-1"], "--seconds"),
+        (&["train-bc", "--dataset", "none.hdf5", "--hidden", "0"], "--hidden"),
+        (&["dataset", "generate", "--env", "pointmaze-umaze", "--action-noise", "nan", "--out", "/tmp/x.hdf5"], "--action-noise"),
+        (&["controller", "eval", "--env", "antmaze-umaze", "--success-radius=-1"], "--success-radius"),
+        (&["controller", "eval", "--env", "antmaze-umaze", "--behaviour", "gait"], "unknown behaviour"),
+    ];
+    for (args, expect) in cases {
+        let (ok, out, err) = salt(args);
+        assert!(!ok && err.contains(expect) && !err.contains("panicked"), "{args:?}: {out}{err}");
+    }
 }

@@ -22,7 +22,7 @@ pub struct Agent {
 
 impl Agent {
     pub fn new(ck: Checkpoint, threads: usize) -> Result<Self> {
-        let threads = salt_shared::threads_or_all_cores(threads);
+        let threads = salt_shared::checked_threads(threads)?;
         let model = SaltModel::new(&ck.config.model);
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
         let packed = packed_matrices(&model.layout, &ck.params);

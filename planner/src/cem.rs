@@ -72,7 +72,37 @@ impl Default for CemConfig {
     }
 }
 
+/// Largest population, iteration count and plan length accepted: beyond these one decision
+/// would take hours or allocate more memory than a machine has.
+pub const MAX_POPULATION: usize = 100_000;
+pub const MAX_ITERATIONS: usize = 10_000;
+pub const MAX_HORIZON: usize = 1_000;
+
 impl CemConfig {
+    /// Every field in its range; `src` names where the values came from.
+    pub fn validate(&self, src: &str) -> anyhow::Result<()> {
+        let bad = |what: String| anyhow::anyhow!("{src}: {what}");
+        if !(2..=MAX_POPULATION).contains(&self.population) {
+            return Err(bad(format!("population must be 2 to {MAX_POPULATION}, got {}", self.population)));
+        }
+        if !(1..=MAX_ITERATIONS).contains(&self.iterations) {
+            return Err(bad(format!("iterations must be 1 to {MAX_ITERATIONS}, got {}", self.iterations)));
+        }
+        if !(1..=MAX_HORIZON).contains(&self.horizon) {
+            return Err(bad(format!("horizon must be 1 to {MAX_HORIZON}, got {}", self.horizon)));
+        }
+        if !(self.elite_fraction.is_finite() && self.elite_fraction > 0.0 && self.elite_fraction <= 1.0) {
+            return Err(bad(format!("elite_fraction must be in (0, 1], got {}", self.elite_fraction)));
+        }
+        if !(self.min_std.is_finite() && self.min_std >= 0.0) {
+            return Err(bad(format!("min_std must be finite and >= 0, got {}", self.min_std)));
+        }
+        if self.max_skill_rms.is_some_and(|r| !(r.is_finite() && r > 0.0)) {
+            return Err(bad(format!("max_skill_rms must be finite and > 0, got {:?}", self.max_skill_rms)));
+        }
+        Ok(())
+    }
+
     pub fn elites(&self) -> usize {
         ((self.population as f64 * self.elite_fraction).round() as usize).clamp(1, self.population)
     }
@@ -215,4 +245,28 @@ pub fn shifted(mean: &[f32], dim: usize) -> Vec<f32> {
     let mut m = mean[dim..].to_vec();
     m.extend(std::iter::repeat_n(0.0, dim));
     m
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn out_of_range_settings_are_refused_by_name() {
+        assert!(CemConfig::default().validate("x").is_ok());
+        let cases = [
+            (CemConfig { population: 1, ..CemConfig::default() }, "population"),
+            (CemConfig { population: 100_000_000, ..CemConfig::default() }, "population"),
+            (CemConfig { horizon: 0, ..CemConfig::default() }, "horizon"),
+            (CemConfig { horizon: 1_000_000_000, ..CemConfig::default() }, "horizon"),
+            (CemConfig { iterations: 0, ..CemConfig::default() }, "iterations"),
+            (CemConfig { elite_fraction: 2.0, ..CemConfig::default() }, "elite_fraction"),
+            (CemConfig { elite_fraction: f64::NAN, ..CemConfig::default() }, "elite_fraction"),
+            (CemConfig { max_skill_rms: Some(f32::NAN), ..CemConfig::default() }, "max_skill_rms"),
+        ];
+        for (cfg, field) in cases {
+            let e = cfg.validate("run.toml [planner]").unwrap_err().to_string();
+            assert!(e.starts_with("run.toml [planner]: ") && e.contains(field), "{e}");
+        }
+    }
 }

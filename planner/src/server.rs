@@ -65,15 +65,11 @@ impl PlannerSection {
         }
     }
     pub fn validate(&self, src: &str) -> Result<()> {
-        if self.iterations == 0
-            || self.population < 2
-            || self.horizon == 0
-            || self.max_batch == 0
-            || !(0.0..=1.0).contains(&self.elite_fraction)
-            || self.max_skill_rms.is_some_and(|r| !r.is_finite() || r <= 0.0)
-        {
-            bail!("{src}: [planner] needs iterations >= 1, population >= 2, horizon >= 1, max_batch >= 1, elite_fraction in [0, 1] and max_skill_rms > 0");
+        self.cem().validate(&format!("{src}: [planner]"))?;
+        if !(1..=4096).contains(&self.max_batch) {
+            bail!("{src}: [planner] max_batch must be 1 to 4096, got {}", self.max_batch);
         }
+        salt_shared::checked_threads(self.threads).map_err(|e| anyhow::anyhow!("{src}: [planner] threads: {e}"))?;
         Ok(())
     }
 }

@@ -21,6 +21,19 @@ pub fn threads_or_all_cores(threads: usize) -> usize {
     }
 }
 
+/// Thread pools larger than this many times the cores only add contention; a larger request is
+/// a typo, not a plan.
+pub const MAX_THREADS_PER_CORE: usize = 4;
+
+/// A requested thread count (0: all cores), refused past `MAX_THREADS_PER_CORE` times the cores.
+pub fn checked_threads(threads: usize) -> anyhow::Result<usize> {
+    let cores = threads_or_all_cores(0);
+    if threads > MAX_THREADS_PER_CORE * cores {
+        anyhow::bail!("{threads} threads is more than {MAX_THREADS_PER_CORE} per core on this machine's {cores} cores");
+    }
+    Ok(threads_or_all_cores(threads))
+}
+
 /// SHA-256 of a file's bytes, as lowercase hex: names the exact weights a dataset or an
 /// evaluation came from.
 pub fn sha256_hex(bytes: &[u8]) -> String {
