@@ -181,7 +181,7 @@ mod tests {
         assert_eq!(PlannerSection::default().cem(), CemConfig { iterations: 100, ..CemConfig::default() });
         for bad in [0.0, -1.0, f32::NAN] {
             let err = PlannerSection { max_skill_rms: Some(bad), ..PlannerSection::default() }.validate("run.toml").unwrap_err().to_string();
-            assert!(err.contains("run.toml") && err.contains("max_skill_rms > 0"), "{err}");
+            assert!(err.contains("run.toml: [planner]") && err.contains("max_skill_rms must be finite and > 0"), "{err}");
         }
     }
 }
