@@ -4,7 +4,9 @@
 //! acknowledges it, so a SIGKILLed learner restarts with every acknowledged chunk. A checkpoint
 //! compacts the log into `replay.snapshot` (written aside and renamed), then empties the log; a
 //! crash between the two only leaves records that the snapshot already has, which the (worker,
-//! incarnation, seq) keys drop on replay. A torn last record (killed mid-write) is cut off.
+//! incarnation, seq) keys drop on replay. A last record cut short (killed mid-write) is cut off.
+//! Damage anywhere else loses only the records it touches: the scan resumes at the next valid
+//! record, the damaged file is moved aside (`<name>.damaged`), and a clean snapshot is written.
 
 use anyhow::{bail, Context, Result};
 use rand::Rng;
@@ -83,6 +85,8 @@ pub struct Replay {
     dir: PathBuf,
     log: File,
     scratch: Vec<u8>,
+    /// What was repaired when the replay was opened (None: its files were intact).
+    pub recovery: Option<Recovery>,
 }
 
 fn put_u32(b: &mut Vec<u8>, v: u32) {
@@ -179,26 +183,93 @@ fn frame(out: &mut Vec<u8>, kind: u32, body: &[u8]) {
 /// (kind, body) of each record.
 type Records = Vec<(u32, Vec<u8>)>;
 
-/// Records of a file, the byte length of its valid prefix, and whether anything follows it (a
-/// torn tail is not an error).
-fn read_records(path: &Path) -> Result<(Records, u64, bool)> {
+/// What a scan of a record file found: the intact records, the damaged byte ranges skipped
+/// between or after them, and where a record cut short by the end of the file (a crash
+/// mid-write) starts.
+#[derive(Debug, Default)]
+struct Scan {
+    records: Records,
+    damage: Vec<(u64, u64)>,
+    torn_at: Option<u64>,
+}
+
+/// Damage found and repaired when a replay was opened.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Recovery {
+    /// Per damaged file: (its path, where it was moved, the damaged (offset, length) ranges,
+    /// the intact records kept from it).
+    pub files: Vec<(PathBuf, PathBuf, Vec<(u64, u64)>, usize)>,
+}
+
+/// (kind, frame length) of a valid record starting at `off`.
+fn frame_at(buf: &[u8], off: usize) -> Option<(u32, usize)> {
+    let head = buf.get(off..off + 16)?;
+    let word = |i: usize| u32::from_le_bytes(head[i..i + 4].try_into().expect("4 bytes"));
+    let (kind, len) = (word(4), word(8) as usize);
+    if word(0) != MAGIC {
+        return None;
+    }
+    let body = buf.get(off + 16..(off + 16).checked_add(len)?)?;
+    (crc32fast::hash(body) == word(12)).then_some((kind, 16 + len))
+}
+
+/// Every intact record of a file. Past a damaged record the scan goes on at the next offset
+/// where a valid record starts, so damage loses only the records it touches.
+fn scan_records(path: &Path) -> Result<Scan> {
     let mut buf = Vec::new();
     File::open(path)
         .with_context(|| format!("cannot open {}", path.display()))?
         .read_to_end(&mut buf)
         .with_context(|| format!("cannot read {}", path.display()))?;
-    let mut out = Vec::new();
+    let mut scan = Scan::default();
     let mut off = 0usize;
-    while off + 16 <= buf.len() {
-        let word = |i: usize| u32::from_le_bytes(buf[off + i..off + i + 4].try_into().unwrap());
-        let (magic, kind, len, crc) = (word(0), word(4), word(8) as usize, word(12));
-        if magic != MAGIC || off + 16 + len > buf.len() || crc32fast::hash(&buf[off + 16..off + 16 + len]) != crc {
-            return Ok((out, off as u64, true));
+    while off < buf.len() {
+        if let Some((kind, n)) = frame_at(&buf, off) {
+            scan.records.push((kind, buf[off + 16..off + n].to_vec()));
+            off += n;
+            continue;
         }
-        out.push((kind, buf[off + 16..off + 16 + len].to_vec()));
-        off += 16 + len;
+        match (off + 1..buf.len()).find(|&o| frame_at(&buf, o).is_some()) {
+            Some(next) => {
+                scan.damage.push((off as u64, (next - off) as u64));
+                off = next;
+            }
+            None => {
+                // A header cut short, or a record whose length runs past the end: the write of
+                // the last record was interrupted. Anything else is damage.
+                let declared = buf.get(off + 8..off + 12).map(|b| u32::from_le_bytes(b.try_into().expect("4 bytes")) as usize);
+                let magic_ok = buf.get(off..off + 4).is_some_and(|b| u32::from_le_bytes(b.try_into().expect("4 bytes")) == MAGIC);
+                let cut_short = buf.len() - off < 16 || (magic_ok && declared.is_some_and(|n| off + 16 + n > buf.len()));
+                if cut_short {
+                    scan.torn_at = Some(off as u64);
+                } else {
+                    scan.damage.push((off as u64, (buf.len() - off) as u64));
+                }
+                break;
+            }
+        }
     }
-    Ok((out, off as u64, off != buf.len()))
+    Ok(scan)
+}
+
+/// A free name beside `path` for its damaged copy: `<name>.damaged`, `.damaged.2`, ...
+fn aside(path: &Path) -> PathBuf {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let mut k = 1;
+    loop {
+        let suffix = if k == 1 { String::new() } else { format!(".{k}") };
+        let p = path.with_file_name(format!("{name}.damaged{suffix}"));
+        if !p.exists() {
+            return p;
+        }
+        k += 1;
+    }
+}
+
+fn describe(damage: &[(u64, u64)]) -> String {
+    let shown: Vec<String> = damage.iter().take(5).map(|(o, n)| format!("{n} bytes at {o}")).collect();
+    let more = if damage.len() > 5 { format!(" and {} more ranges", damage.len() - 5) } else { String::new() };
+    shown.join(", ") + &more
 }
 
 impl Replay {
@@ -219,29 +290,54 @@ impl Replay {
             dir: dir.to_path_buf(),
             log,
             scratch: Vec::new(),
+            recovery: None,
         };
         let snap = dir.join("replay.snapshot");
+        let mut damaged: Vec<(PathBuf, Vec<(u64, u64)>, usize)> = Vec::new();
         if snap.exists() {
-            let (records, _, torn) = read_records(&snap)?;
-            if torn {
-                bail!(
-                    "replay snapshot {} is corrupt (it is written aside and renamed, so this is not a crash): move it away to start the buffer empty",
-                    snap.display()
-                );
-            }
-            for (kind, body) in records {
+            let scan = scan_records(&snap)?;
+            // A snapshot is written aside and renamed, so even a cut-short end is damage.
+            let mut damage = scan.damage.clone();
+            damage.extend(scan.torn_at.map(|o| (o, std::fs::metadata(&snap).map_or(0, |m| m.len()) - o)));
+            let kept = scan.records.len();
+            for (kind, body) in scan.records {
                 r.apply(kind, &body).with_context(|| format!("replay snapshot {}", snap.display()))?;
             }
+            if !damage.is_empty() {
+                damaged.push((snap.clone(), damage, kept));
+            }
         }
-        let (records, valid, torn) = read_records(&log_path)?;
-        for (kind, body) in records {
+        let scan = scan_records(&log_path)?;
+        let kept = scan.records.len();
+        for (kind, body) in scan.records {
             r.apply(kind, &body).with_context(|| format!("replay log {}", log_path.display()))?;
         }
-        if torn {
-            eprintln!("learner: {} ends in a torn record (a crash mid-write); keeping its first {valid} bytes", log_path.display());
+        if !scan.damage.is_empty() {
+            damaged.push((log_path.clone(), scan.damage.clone(), kept));
+        } else if let Some(valid) = scan.torn_at {
+            eprintln!("learner: {} ends in a record cut short (a crash mid-write); keeping its first {valid} bytes", log_path.display());
             r.log.set_len(valid).with_context(|| format!("cannot truncate {}", log_path.display()))?;
         }
+        if !damaged.is_empty() {
+            r.recovery = Some(r.repair(damaged)?);
+        }
         Ok(r)
+    }
+
+    /// Move each damaged file aside (never rewritten in place), then write what was recovered
+    /// as a clean snapshot with an empty log.
+    fn repair(&mut self, damaged: Vec<(PathBuf, Vec<(u64, u64)>, usize)>) -> Result<Recovery> {
+        let mut rec = Recovery::default();
+        for (path, damage, kept) in damaged {
+            let to = aside(&path);
+            std::fs::rename(&path, &to).with_context(|| format!("cannot move damaged {} to {}", path.display(), to.display()))?;
+            eprintln!("learner: {} is damaged ({}); kept its {kept} intact records; moved it to {}", path.display(), describe(&damage), to.display());
+            rec.files.push((path, to, damage, kept));
+        }
+        let log_path = self.dir.join("replay.log");
+        self.log = OpenOptions::new().create(true).append(true).open(&log_path).with_context(|| format!("cannot open {}", log_path.display()))?;
+        self.compact()?;
+        Ok(rec)
     }
 
     fn apply(&mut self, kind: u32, body: &[u8]) -> Result<()> {
@@ -484,7 +580,7 @@ mod tests {
     }
 
     #[test]
-    fn torn_tail_is_cut_and_corrupt_snapshot_is_an_error() {
+    fn a_cut_short_tail_is_cut_and_a_garbage_snapshot_is_moved_aside() {
         let dir = tempfile::tempdir().unwrap();
         {
             let mut r = Replay::open(dir.path(), 10).unwrap();
@@ -496,12 +592,103 @@ mod tests {
         let f = OpenOptions::new().write(true).open(&log).unwrap();
         f.set_len(len - 7).unwrap();
         let mut r = Replay::open(dir.path(), 10).unwrap();
-        assert_eq!(r.stored(), 1, "the torn second record is dropped");
+        assert_eq!(r.stored(), 1, "the cut-short second record is dropped");
+        assert_eq!(r.recovery, None, "a crash mid-write is not damage");
         r.insert(header(1, 1, false), &data(1)).unwrap();
         drop(r);
         assert_eq!(Replay::open(dir.path(), 10).unwrap().stored(), 2, "appending after the cut is readable");
         std::fs::write(dir.path().join("replay.snapshot"), b"garbage that is long enough to be a header").unwrap();
-        let e = Replay::open(dir.path(), 10).err().unwrap();
-        assert!(format!("{e:#}").contains("replay.snapshot"), "{e:#}");
+        let r = Replay::open(dir.path(), 10).unwrap();
+        assert_eq!(r.stored(), 2, "the log's records survive a garbage snapshot");
+        let rec = r.recovery.clone().unwrap();
+        assert_eq!(rec.files.len(), 1);
+        assert_eq!(rec.files[0].1, dir.path().join("replay.snapshot.damaged"));
+        assert_eq!(std::fs::read(&rec.files[0].1).unwrap(), b"garbage that is long enough to be a header", "moved, not rewritten");
+        drop(r);
+        let r = Replay::open(dir.path(), 10).unwrap();
+        assert_eq!((r.stored(), r.recovery.clone()), (2, None), "the repaired files are clean");
+    }
+
+    /// Byte offsets of each record a fresh replay writes for `n` chunks (one frame each).
+    fn log_of(dir: &Path, n: u64) -> Vec<(ChunkKey, std::ops::Range<usize>)> {
+        let mut r = Replay::open(dir, 1000).unwrap();
+        let log = dir.join("replay.log");
+        let mut spans = Vec::new();
+        for s in 0..n {
+            let start = std::fs::metadata(&log).unwrap().len() as usize;
+            let h = header(1 + (s % 3) as u32, s, s % 4 == 3);
+            r.insert(h.clone(), &data(s)).unwrap();
+            spans.push(((h.worker, h.incarnation, h.seq), start..std::fs::metadata(&log).unwrap().len() as usize));
+        }
+        spans
+    }
+
+    #[test]
+    fn a_flipped_byte_mid_log_loses_only_its_record() {
+        let dir = tempfile::tempdir().unwrap();
+        let spans = log_of(dir.path(), 20);
+        let log = dir.path().join("replay.log");
+        let mut bytes = std::fs::read(&log).unwrap();
+        let hit = spans[7].1.start + 40;
+        bytes[hit] ^= 0xFF;
+        std::fs::write(&log, &bytes).unwrap();
+        let r = Replay::open(dir.path(), 1000).unwrap();
+        assert_eq!(r.len(), 19);
+        let has = |k: ChunkKey| r.chunks.iter().any(|c| c.key() == k);
+        assert!(!has(spans[7].0) && has(spans[8].0) && has(spans[19].0));
+        let rec = r.recovery.clone().unwrap();
+        assert_eq!(rec.files[0].2, vec![(spans[7].1.start as u64, spans[7].1.len() as u64)]);
+        assert_eq!(std::fs::read(&rec.files[0].1).unwrap(), bytes, "the damaged log is kept as it was");
+        assert_eq!(std::fs::metadata(&log).unwrap().len(), 0, "its intact records now live in the snapshot");
+        drop(r);
+        assert_eq!(Replay::open(dir.path(), 1000).unwrap().len(), 19);
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::test_runner::Config { cases: 48, ..Default::default() })]
+
+        /// Random damage to a log, or to a snapshot: opening never panics or fails, and every
+        /// record whose bytes the damage did not touch is recovered.
+        #[test]
+        fn damage_loses_only_the_records_it_touches(
+            n in 2u64..24,
+            at in 0.0f64..1.0,
+            width in 1usize..300,
+            seed in proptest::prelude::any::<u64>(),
+            snapshot in proptest::prelude::any::<bool>(),
+        ) {
+            let dir = tempfile::tempdir().unwrap();
+            let mut spans = log_of(dir.path(), n);
+            let mut file = dir.path().join("replay.log");
+            if snapshot {
+                // The same records as a snapshot: chunk frames in order, then the meta frame.
+                let mut r = Replay::open(dir.path(), 1000).unwrap();
+                r.compact().unwrap();
+                drop(r);
+                file = dir.path().join("replay.snapshot");
+                let mut off = 0;
+                for (_, span) in spans.iter_mut() {
+                    let len = span.len();
+                    *span = off..off + len;
+                    off += len;
+                }
+            }
+            let mut bytes = std::fs::read(&file).unwrap();
+            let start = ((bytes.len() as f64 * at) as usize).min(bytes.len() - 1);
+            let end = (start + width).min(bytes.len());
+            let mut x = seed | 1;
+            for b in &mut bytes[start..end] {
+                x ^= x << 13; x ^= x >> 7; x ^= x << 17;
+                *b ^= (x as u8) | 1;
+            }
+            std::fs::write(&file, &bytes).unwrap();
+            let r = Replay::open(dir.path(), 1000).unwrap();
+            for (key, span) in &spans {
+                if span.end <= start || span.start >= end {
+                    let kept = r.chunks.iter().any(|c| c.key() == *key && c.data == data(key.2));
+                    proptest::prop_assert!(kept, "record {:?} at {:?} lost to damage {}..{}", key, span, start, end);
+                }
+            }
+        }
     }
 }
