@@ -193,12 +193,22 @@ struct Scan {
     torn_at: Option<u64>,
 }
 
+/// A damaged replay file found when a replay was opened.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DamagedFile {
+    pub path: PathBuf,
+    /// Where the damaged file was moved (empty until it has been).
+    pub moved_to: PathBuf,
+    /// Damaged (offset, length) byte ranges.
+    pub damage: Vec<(u64, u64)>,
+    /// Intact records kept from it.
+    pub kept: usize,
+}
+
 /// Damage found and repaired when a replay was opened.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Recovery {
-    /// Per damaged file: (its path, where it was moved, the damaged (offset, length) ranges,
-    /// the intact records kept from it).
-    pub files: Vec<(PathBuf, PathBuf, Vec<(u64, u64)>, usize)>,
+    pub files: Vec<DamagedFile>,
 }
 
 /// (kind, frame length) of a valid record starting at `off`.
@@ -293,7 +303,7 @@ impl Replay {
             recovery: None,
         };
         let snap = dir.join("replay.snapshot");
-        let mut damaged: Vec<(PathBuf, Vec<(u64, u64)>, usize)> = Vec::new();
+        let mut damaged: Vec<DamagedFile> = Vec::new();
         if snap.exists() {
             let scan = scan_records(&snap)?;
             // A snapshot is written aside and renamed, so even a cut-short end is damage.
@@ -304,7 +314,7 @@ impl Replay {
                 r.apply(kind, &body).with_context(|| format!("replay snapshot {}", snap.display()))?;
             }
             if !damage.is_empty() {
-                damaged.push((snap.clone(), damage, kept));
+                damaged.push(DamagedFile { path: snap.clone(), moved_to: PathBuf::new(), damage, kept });
             }
         }
         let scan = scan_records(&log_path)?;
@@ -313,7 +323,7 @@ impl Replay {
             r.apply(kind, &body).with_context(|| format!("replay log {}", log_path.display()))?;
         }
         if !scan.damage.is_empty() {
-            damaged.push((log_path.clone(), scan.damage.clone(), kept));
+            damaged.push(DamagedFile { path: log_path.clone(), moved_to: PathBuf::new(), damage: scan.damage.clone(), kept });
         } else if let Some(valid) = scan.torn_at {
             eprintln!("learner: {} ends in a record cut short (a crash mid-write); keeping its first {valid} bytes", log_path.display());
             r.log.set_len(valid).with_context(|| format!("cannot truncate {}", log_path.display()))?;
@@ -326,13 +336,19 @@ impl Replay {
 
     /// Move each damaged file aside (never rewritten in place), then write what was recovered
     /// as a clean snapshot with an empty log.
-    fn repair(&mut self, damaged: Vec<(PathBuf, Vec<(u64, u64)>, usize)>) -> Result<Recovery> {
+    fn repair(&mut self, damaged: Vec<DamagedFile>) -> Result<Recovery> {
         let mut rec = Recovery::default();
-        for (path, damage, kept) in damaged {
-            let to = aside(&path);
-            std::fs::rename(&path, &to).with_context(|| format!("cannot move damaged {} to {}", path.display(), to.display()))?;
-            eprintln!("learner: {} is damaged ({}); kept its {kept} intact records; moved it to {}", path.display(), describe(&damage), to.display());
-            rec.files.push((path, to, damage, kept));
+        for mut f in damaged {
+            f.moved_to = aside(&f.path);
+            std::fs::rename(&f.path, &f.moved_to).with_context(|| format!("cannot move damaged {} to {}", f.path.display(), f.moved_to.display()))?;
+            eprintln!(
+                "learner: {} is damaged ({}); kept its {} intact records; moved it to {}",
+                f.path.display(),
+                describe(&f.damage),
+                f.kept,
+                f.moved_to.display()
+            );
+            rec.files.push(f);
         }
         let log_path = self.dir.join("replay.log");
         self.log = OpenOptions::new().create(true).append(true).open(&log_path).with_context(|| format!("cannot open {}", log_path.display()))?;
@@ -602,8 +618,8 @@ mod tests {
         assert_eq!(r.stored(), 2, "the log's records survive a garbage snapshot");
         let rec = r.recovery.clone().unwrap();
         assert_eq!(rec.files.len(), 1);
-        assert_eq!(rec.files[0].1, dir.path().join("replay.snapshot.damaged"));
-        assert_eq!(std::fs::read(&rec.files[0].1).unwrap(), b"garbage that is long enough to be a header", "moved, not rewritten");
+        assert_eq!(rec.files[0].moved_to, dir.path().join("replay.snapshot.damaged"));
+        assert_eq!(std::fs::read(&rec.files[0].moved_to).unwrap(), b"garbage that is long enough to be a header", "moved, not rewritten");
         drop(r);
         let r = Replay::open(dir.path(), 10).unwrap();
         assert_eq!((r.stored(), r.recovery.clone()), (2, None), "the repaired files are clean");
@@ -617,7 +633,7 @@ mod tests {
         for s in 0..n {
             let start = std::fs::metadata(&log).unwrap().len() as usize;
             let h = header(1 + (s % 3) as u32, s, s % 4 == 3);
-            r.insert(h.clone(), &data(s)).unwrap();
+            r.insert(h, &data(s)).unwrap();
             spans.push(((h.worker, h.incarnation, h.seq), start..std::fs::metadata(&log).unwrap().len() as usize));
         }
         spans
@@ -637,8 +653,9 @@ mod tests {
         let has = |k: ChunkKey| r.chunks.iter().any(|c| c.key() == k);
         assert!(!has(spans[7].0) && has(spans[8].0) && has(spans[19].0));
         let rec = r.recovery.clone().unwrap();
-        assert_eq!(rec.files[0].2, vec![(spans[7].1.start as u64, spans[7].1.len() as u64)]);
-        assert_eq!(std::fs::read(&rec.files[0].1).unwrap(), bytes, "the damaged log is kept as it was");
+        assert_eq!(rec.files[0].damage, vec![(spans[7].1.start as u64, spans[7].1.len() as u64)]);
+        assert_eq!(rec.files[0].kept, 19);
+        assert_eq!(std::fs::read(&rec.files[0].moved_to).unwrap(), bytes, "the damaged log is kept as it was");
         assert_eq!(std::fs::metadata(&log).unwrap().len(), 0, "its intact records now live in the snapshot");
         drop(r);
         assert_eq!(Replay::open(dir.path(), 1000).unwrap().len(), 19);
