@@ -6,7 +6,7 @@
 //! crash between the two only leaves records that the snapshot already has, which the (worker,
 //! incarnation, seq) keys drop on replay. A last record cut short (killed mid-write) is cut off.
 //! Damage anywhere else loses only the records it touches: the scan resumes at the next valid
-//! record, the damaged file is moved aside (`<name>.damaged`), and a clean snapshot is written.
+//! record, the damaged file is kept aside (`<name>.damaged`), and a clean snapshot is written.
 
 use anyhow::{bail, Context, Result};
 use rand::Rng;
@@ -334,15 +334,22 @@ impl Replay {
         Ok(r)
     }
 
-    /// Move each damaged file aside (never rewritten in place), then write what was recovered
+    /// Keep each damaged file aside (its bytes never rewritten), then write what was recovered
     /// as a clean snapshot with an empty log.
+    ///
+    /// The order keeps a crash at any point safe: the damaged files are first linked under
+    /// their new names (the original bytes stay where they were), then the clean snapshot is
+    /// renamed into place, and only then is an empty log renamed over the old one. A restart
+    /// before the end finds the damaged files where they were and repairs again.
     fn repair(&mut self, damaged: Vec<DamagedFile>) -> Result<Recovery> {
         let mut rec = Recovery::default();
         for mut f in damaged {
             f.moved_to = aside(&f.path);
-            std::fs::rename(&f.path, &f.moved_to).with_context(|| format!("cannot move damaged {} to {}", f.path.display(), f.moved_to.display()))?;
+            std::fs::hard_link(&f.path, &f.moved_to)
+                .or_else(|_| std::fs::copy(&f.path, &f.moved_to).map(|_| ()))
+                .with_context(|| format!("cannot keep damaged {} as {}", f.path.display(), f.moved_to.display()))?;
             eprintln!(
-                "learner: {} is damaged ({}); kept its {} intact records; moved it to {}",
+                "learner: {} is damaged ({}); kept its {} intact records; the damaged file is kept as {}",
                 f.path.display(),
                 describe(&f.damage),
                 f.kept,
@@ -350,9 +357,12 @@ impl Replay {
             );
             rec.files.push(f);
         }
+        self.write_snapshot()?;
         let log_path = self.dir.join("replay.log");
-        self.log = OpenOptions::new().create(true).append(true).open(&log_path).with_context(|| format!("cannot open {}", log_path.display()))?;
-        self.compact()?;
+        let fresh = self.dir.join("replay.log.partial");
+        File::create(&fresh).and_then(|f| f.sync_all()).with_context(|| format!("cannot create {}", fresh.display()))?;
+        std::fs::rename(&fresh, &log_path).with_context(|| format!("cannot move {} to {}", fresh.display(), log_path.display()))?;
+        self.log = OpenOptions::new().append(true).open(&log_path).with_context(|| format!("cannot open {}", log_path.display()))?;
         Ok(rec)
     }
 
@@ -445,6 +455,13 @@ impl Replay {
 
     /// Rewrite the buffer as a snapshot and empty the log (at checkpoints).
     pub fn compact(&mut self) -> Result<()> {
+        self.write_snapshot()?;
+        self.log.set_len(0).with_context(|| format!("cannot empty {}", self.dir.join("replay.log").display()))?;
+        Ok(())
+    }
+
+    /// The whole buffer as `replay.snapshot`, written aside and renamed into place.
+    fn write_snapshot(&self) -> Result<()> {
         let snap = self.dir.join("replay.snapshot");
         let tmp = self.dir.join("replay.snapshot.partial");
         let mut out = Vec::new();
@@ -486,7 +503,6 @@ impl Replay {
         let mut f = File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
         f.write_all(&out).and_then(|_| f.sync_all()).with_context(|| format!("cannot write {}", tmp.display()))?;
         std::fs::rename(&tmp, &snap).with_context(|| format!("cannot move {} to {}", tmp.display(), snap.display()))?;
-        self.log.set_len(0).with_context(|| format!("cannot empty {}", self.dir.join("replay.log").display()))?;
         Ok(())
     }
 
@@ -619,7 +635,7 @@ mod tests {
         let rec = r.recovery.clone().unwrap();
         assert_eq!(rec.files.len(), 1);
         assert_eq!(rec.files[0].moved_to, dir.path().join("replay.snapshot.damaged"));
-        assert_eq!(std::fs::read(&rec.files[0].moved_to).unwrap(), b"garbage that is long enough to be a header", "moved, not rewritten");
+        assert_eq!(std::fs::read(&rec.files[0].moved_to).unwrap(), b"garbage that is long enough to be a header", "kept as it was");
         drop(r);
         let r = Replay::open(dir.path(), 10).unwrap();
         assert_eq!((r.stored(), r.recovery.clone()), (2, None), "the repaired files are clean");
