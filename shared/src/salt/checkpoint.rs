@@ -133,6 +133,15 @@ impl Checkpoint {
         let state: TrainState = serde_json::from_str(info.get("state").map(String::as_str).unwrap_or("{}"))
             .with_context(|| format!("checkpoint {src}: invalid training state"))?;
         let model = SaltModel::new(&config.model);
+        // The file must hold every tensor the config implies, at its shape, before the buffers
+        // for them are allocated: a header that declares huge sizes fails here.
+        for e in &model.layout.entries {
+            match tensors.get(&e.name) {
+                Some((s, _)) if *s == e.shape => {}
+                Some((s, _)) => bail!("checkpoint {src}: tensor '{}' has shape {s:?}, the config implies {:?}", e.name, e.shape),
+                None => bail!("checkpoint {src}: missing tensor '{}'", e.name),
+            }
+        }
         let get = |name: &str, shape: &[usize]| -> Result<Vec<f32>> {
             match tensors.get(name) {
                 Some((s, b)) if s == shape => Ok(floats(b)),
@@ -171,6 +180,23 @@ impl Checkpoint {
                 None => ScoreMetric::Euclidean,
             },
         };
+        let finite = |what: &str, v: &[f32]| match v.iter().position(|x| !x.is_finite()) {
+            Some(i) => Err(anyhow!("checkpoint {src}: {what}[{i}] is {} (NaN or infinite)", v[i])),
+            None => Ok(()),
+        };
+        finite("norm.obs_mean", &norm.obs_mean)?;
+        finite("norm.goal_mean", &norm.goal_mean)?;
+        for (what, v) in [("norm.obs_std", &norm.obs_std[..]), ("norm.goal_std", &norm.goal_std[..]), ("norm.score_scale", &[norm.score_scale][..])] {
+            if let Some(i) = v.iter().position(|x| !(x.is_finite() && *x > 0.0)) {
+                bail!("checkpoint {src}: {what}[{i}] is {}, a scale must be finite and positive", v[i]);
+            }
+        }
+        if let Some(a) = &adam {
+            finite("adam.m", &a.m)?;
+            if let Some(i) = a.v.iter().position(|x| !(x.is_finite() && *x >= 0.0)) {
+                bail!("checkpoint {src}: adam.v[{i}] is {}, a second moment must be finite and >= 0", a.v[i]);
+            }
+        }
         Ok(Checkpoint { config, norm, params, adam, state })
     }
 
@@ -246,6 +272,62 @@ mod tests {
             score_metric: ScoreMetric::Euclidean,
         };
         Checkpoint { config, norm, params: model.layout.init(seed), adam: None, state: TrainState::default() }
+    }
+
+    #[test]
+    fn non_finite_normalisation_moments_and_huge_sizes_are_refused_by_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ck.safetensors");
+        let mut ck = checkpoint(2);
+        ck.save(&path).unwrap();
+        assert!(Checkpoint::load(&path).is_ok());
+        for (what, edit) in [
+            ("norm.obs_mean[1]", Box::new(|c: &mut Checkpoint| c.norm.obs_mean[1] = f32::NAN) as Box<dyn Fn(&mut Checkpoint)>),
+            ("norm.obs_std[0]", Box::new(|c: &mut Checkpoint| c.norm.obs_std[0] = 0.0)),
+            ("norm.score_scale[0]", Box::new(|c: &mut Checkpoint| c.norm.score_scale = f32::INFINITY)),
+            (
+                "adam.m[3]",
+                Box::new(|c: &mut Checkpoint| {
+                    let mut a = Adam::new(c.params.len(), 2);
+                    a.m[3] = f32::NAN;
+                    c.adam = Some(a);
+                }),
+            ),
+        ] {
+            let mut bad = checkpoint(2);
+            edit(&mut bad);
+            bad.save(&path).unwrap();
+            let e = format!("{:#}", Checkpoint::load(&path).unwrap_err());
+            assert!(e.contains("ck.safetensors") && e.contains(what), "{what}: {e}");
+        }
+        // A header declaring absurd sizes is refused before any allocation.
+        ck.config.model.hidden = 1 << 40;
+        let (_, tensors) = read_safetensors(&{
+            checkpoint(2).save(&path).unwrap();
+            path.clone()
+        })
+        .unwrap();
+        let owned: Vec<(String, Vec<usize>, Vec<f32>)> = tensors.into_iter().map(|(n, (s, b))| (n, s, floats(&b))).collect();
+        let views: Vec<(String, Vec<usize>, &[f32])> = owned.iter().map(|(n, s, v)| (n.clone(), s.clone(), &v[..])).collect();
+        let state = serde_json::to_string(&TrainState::default()).unwrap();
+        let meta = HashMap::from([
+            ("format".to_string(), "salt-checkpoint-v1".to_string()),
+            ("config".to_string(), serde_json::to_string(&ck.config).unwrap()),
+            ("state".to_string(), state.clone()),
+        ]);
+        write_safetensors(&path, &views, meta).unwrap();
+        let e = Checkpoint::load(&path).unwrap_err();
+        assert!(format!("{e:#}").contains("'hidden'"), "{e:#}");
+        ck.config.model.hidden = 512;
+        let state = serde_json::to_string(&TrainState::default()).unwrap();
+        let meta = HashMap::from([
+            ("format".to_string(), "salt-checkpoint-v1".to_string()),
+            ("config".to_string(), serde_json::to_string(&ck.config).unwrap()),
+            ("state".to_string(), state.clone()),
+        ]);
+        write_safetensors(&path, &views, meta).unwrap();
+        let e = Checkpoint::load(&path).unwrap_err().to_string();
+        assert!(e.contains("the config implies"), "{e}");
     }
 
     #[test]

@@ -147,6 +147,9 @@ pub struct SaltConfig {
 
 pub const PRESETS: [&str; 3] = ["paper", "small", "tiny"];
 
+/// Widest layer a config may ask for.
+pub const MAX_WIDTH: usize = 8192;
+
 impl SaltConfig {
     /// `paper`: the appendix's hyper-parameters. `small`: CPU-friendly runs. `tiny`: tests.
     pub fn preset(name: &str) -> Result<Self> {
@@ -241,6 +244,24 @@ impl SaltConfig {
         }
         if m.policy_hidden == Some(0) {
             bail!("'policy_hidden' must be positive");
+        }
+        // Upper bounds: a corrupt or mistyped size must be refused before anything is allocated.
+        for (name, v, max) in [
+            ("obs_dim", m.obs_dim, 1 << 16),
+            ("act_dim", m.act_dim, 1 << 16),
+            ("goal_dim", m.goal_dim, 1 << 16),
+            ("hidden", m.hidden, MAX_WIDTH),
+            ("state_dim", m.state_dim, 1 << 16),
+            ("skill_dim", m.skill_dim, MAX_WIDTH),
+            ("policy_hidden", m.policy_hidden.unwrap_or(1), MAX_WIDTH),
+            ("segment_len", m.segment_len, 10_000),
+            ("segments", m.segments, 10_000),
+            ("gru_layers", m.gru_layers, 64),
+            ("batch_size", self.train.batch_size, 1 << 16),
+        ] {
+            if v > max {
+                bail!("'{name}' = {v} is larger than {max}");
+            }
         }
         if !(m.min_std.is_finite() && m.min_std > 0.0) {
             bail!("'min_std' must be positive");
