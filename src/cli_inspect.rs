@@ -66,8 +66,10 @@ pub fn inspect_cmd(a: InspectArgs) -> Result<()> {
         Some(env) => {
             env.check_model_dims(m.obs_dim, m.act_dim, &a.checkpoint.display().to_string())?;
             let mut agent = Agent::new(ck, 0)?;
+            let env = EnvModel::new(env)?;
+            let behaviour = salt_sim::controller::Behaviour::of_dataset(&ds, &env);
             Some(
-                replay_skills(&mut agent, &EnvModel::new(env)?, &ds, &windows, a.replay_windows)
+                replay_skills(&mut agent, &env, &ds, &windows, a.replay_windows, behaviour.as_ref())
                     .map_err(|e| e.context(format!("{src}: skill replay")))?,
             )
         }
@@ -97,6 +99,9 @@ pub fn inspect_cmd(a: InspectArgs) -> Result<()> {
             println!("  distance the data moved (m):                                {}", list(&r.data_displacement_m));
             println!("  policy with the posterior skills, off the data by (m):      {}", list(&r.policy_error_m));
             println!("  recorded actions replayed, off the data by (m):             {}", list(&r.replay_error_m));
+            if let (Some(e), Some(b)) = (&r.behaviour_error_m, &r.behaviour) {
+                println!("  the data's behaviour ({b}), noise-free, off by (m): {}", list(e));
+            }
             println!("  direction cosine, policy vs data over the window:           {:.3}", r.direction_cosine);
         }
         None => println!("skill replay: skipped (no environment; pass --env)"),

@@ -209,6 +209,11 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     assert_eq!(floats("policy_error_m").len(), 4, "one entry per segment: {out}");
     assert!(floats("data_displacement_m").iter().all(|&d| d > 0.0), "{out}");
     assert!(floats("replay_error_m").iter().all(|&e| e < 1e-3), "recorded actions drift: {out}");
+    // The data's own behaviour policy, run without its action noise, is the floor for any
+    // imitator: it is known here (the scripted point-mass controller) and ends off the noisy data.
+    assert_eq!(r["behaviour"], "scripted point-mass PD", "{out}");
+    let floor = floats("behaviour_error_m");
+    assert!(floor.len() == 4 && floor.iter().all(|&e| e.is_finite() && e > 0.0), "{out}");
     let (ok, out, err) = salt(&["inspect", "--checkpoint", &ck, "--dataset", &p("pm.hdf5"), "--env", "none"]);
     assert!(ok && out.contains("skill replay: skipped"), "{out}{err}");
 

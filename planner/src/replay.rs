@@ -12,6 +12,7 @@ use anyhow::{bail, Result};
 use salt_shared::dataset::Dataset;
 use salt_shared::salt::diagnose::posterior_means_pass;
 use salt_shared::salt::Windows;
+use salt_sim::controller::Behaviour;
 use salt_sim::env::{step_parallel, EnvModel, MazeEnv};
 use serde::Serialize;
 use std::sync::Arc;
@@ -26,19 +27,36 @@ pub struct SkillReplay {
     pub policy_error_m: Vec<f64>,
     /// The same for the recorded actions replayed open loop (the simulator's floor).
     pub replay_error_m: Vec<f64>,
+    /// The same for the behaviour policy that made the data, run without its action noise
+    /// towards the recorded goals: how far a perfect imitator of its mean action ends from the
+    /// noisy data (None: the dataset's behaviour is not known here).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub behaviour_error_m: Option<Vec<f64>>,
+    /// What made the data, when known.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub behaviour: Option<String>,
     /// Mean cosine between the policy's and the data's displacement over the whole window.
     pub direction_cosine: f64,
 }
 
 /// Which source of actions drives the simulator.
 #[derive(Clone, Copy)]
-enum Driver {
+enum Driver<'a> {
     Policy,
     Recorded,
+    Behaviour(&'a Behaviour),
 }
 
 /// Replay up to `max_windows` validation windows of `ds` in environments built from `env`.
-pub fn replay_skills(agent: &mut Agent, env: &Arc<EnvModel>, ds: &Dataset, windows: &Windows, max_windows: usize) -> Result<SkillReplay> {
+/// `behaviour`, if given, is the policy that made the data (see `behaviour_error_m`).
+pub fn replay_skills(
+    agent: &mut Agent,
+    env: &Arc<EnvModel>,
+    ds: &Dataset,
+    windows: &Windows,
+    max_windows: usize,
+    behaviour: Option<&Behaviour>,
+) -> Result<SkillReplay> {
     let cfg = &agent.model.cfg;
     let (k, hh, o, a, zd, t) = (cfg.segments, cfg.segment_len, cfg.obs_dim, cfg.act_dim, cfg.skill_dim, cfg.window());
     let starts: Vec<usize> = windows.val.iter().copied().take(max_windows).collect();
@@ -79,9 +97,27 @@ pub fn replay_skills(agent: &mut Agent, env: &Arc<EnvModel>, ds: &Dataset, windo
         let n = envs.len();
         let mut ends = vec![Vec::with_capacity(k); n];
         let (mut obs_norm, mut act) = (vec![0.0f32; n * o], vec![0.0f32; n * a]);
+        let mut controllers = match driver {
+            Driver::Behaviour(b) => envs.iter().map(|e| b.controller(e)).collect::<Result<Vec<_>>>()?,
+            _ => Vec::new(),
+        };
         for ti in 0..t {
             let actions: Vec<Vec<f32>> = match driver {
                 Driver::Recorded => starts.iter().map(|&s| ds.actions[(s + ti) * a..(s + ti + 1) * a].to_vec()).collect(),
+                Driver::Behaviour(_) => envs
+                    .iter_mut()
+                    .zip(controllers.iter_mut())
+                    .zip(&starts)
+                    .map(|((e, c), &s)| {
+                        // The goal the data was steering for at this step (it changes on arrival).
+                        if let Some(g) = ds.goal(s + ti) {
+                            e.set_goal([g[0] as f64, g[1] as f64]);
+                        }
+                        let mut out = vec![0.0f32; a];
+                        c.act(e, &mut out);
+                        out
+                    })
+                    .collect(),
                 Driver::Policy => {
                     for (i, e) in envs.iter().enumerate() {
                         agent.ck.norm.obs(&e.observation(), &mut obs_norm[i * o..(i + 1) * o]);
@@ -101,6 +137,7 @@ pub fn replay_skills(agent: &mut Agent, env: &Arc<EnvModel>, ds: &Dataset, windo
     };
     let policy = run(Driver::Policy, agent)?;
     let recorded = run(Driver::Recorded, agent)?;
+    let by_behaviour = behaviour.map(|b| run(Driver::Behaviour(b), agent)).transpose()?;
     let dist = |p: [f64; 2], q: [f64; 2]| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt();
     let n = starts.len() as f64;
     let mean_over = |f: &dyn Fn(usize, usize) -> f64| -> Vec<f64> { (0..k).map(|ki| (0..starts.len()).map(|i| f(i, ki)).sum::<f64>() / n).collect() };
@@ -116,5 +153,14 @@ pub fn replay_skills(agent: &mut Agent, env: &Arc<EnvModel>, ds: &Dataset, windo
         })
         .sum::<f64>()
         / n;
-    Ok(SkillReplay { windows: starts.len(), data_displacement_m, policy_error_m, replay_error_m, direction_cosine })
+    let behaviour_error_m = by_behaviour.map(|b| mean_over(&|i, ki| dist(b[i][ki], xy(starts[i] + (ki + 1) * hh))));
+    Ok(SkillReplay {
+        windows: starts.len(),
+        data_displacement_m,
+        policy_error_m,
+        replay_error_m,
+        behaviour_error_m,
+        behaviour: behaviour.map(|b| b.describe(env.config.robot)),
+        direction_cosine,
+    })
 }

@@ -101,6 +101,21 @@ impl Behaviour {
         }
     }
 
+    /// The behaviour that made a dataset, where its metadata names one this build has: the
+    /// scripted controller, or the built-in neural policy (matched by the weights' hash).
+    pub fn of_dataset(ds: &salt_shared::Dataset, model: &EnvModel) -> Option<Self> {
+        let scripted = Behaviour::Scripted.describe(model.config.robot);
+        match (ds.metadata("behaviour"), ds.metadata("behaviour_sha256")) {
+            (_, Some(hash)) => {
+                NeuralPolicy::shipped().ok().filter(|p| p.sha256 == hash && p.check_env(model, "").is_ok()).map(|p| Behaviour::Neural(Arc::new(p)))
+            }
+            (Some(b), None) if b == scripted => Some(Behaviour::Scripted),
+            // Files from before the behaviour was recorded were made by the scripted controller.
+            (None, None) if ds.metadata("generator").is_some_and(|g| g.contains("scripted waypoint controller")) => Some(Behaviour::Scripted),
+            _ => None,
+        }
+    }
+
     /// What ran, for logs, `--json` output and dataset metadata.
     pub fn describe(&self, robot: Robot) -> String {
         match (self, robot) {
