@@ -218,14 +218,13 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     assert!(ok && out.contains("skill replay: skipped"), "{out}{err}");
 
     // Evaluation writes the per-method summary and, with --log-decisions, every decision.
-    let (ok, out, err) = salt(&[
+    let eval_dir = p("eval");
+    let eval_args = [
         "eval",
         "--checkpoint",
         &ck,
         "--env",
         "pointmaze-medium",
-        "--trials",
-        "2",
         "--iterations",
         "2",
         "--batch-envs",
@@ -234,8 +233,11 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
         "0",
         "--log-decisions",
         "--out",
-        &p("eval"),
-    ]);
+        &eval_dir,
+    ];
+    let with = |extra: &[&'static str]| -> Vec<String> { eval_args.iter().chain(extra).map(|s| s.to_string()).collect() };
+    let salt_owned = |v: Vec<String>| salt(&v.iter().map(String::as_str).collect::<Vec<_>>());
+    let (ok, out, err) = salt_owned(with(&["--trials", "2"]));
     assert!(ok && out.contains("score model over"), "{out}{err}");
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p("eval/summary.json")).unwrap()).unwrap();
     let methods: Vec<&str> = summary.as_array().unwrap().iter().map(|m| m["method"].as_str().unwrap()).collect();
@@ -256,25 +258,6 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     }
     // The finished trials are never overwritten; --resume goes on from them with the same seeds,
     // and refuses other settings.
-    let eval_dir = p("eval");
-    let eval_args = [
-        "eval",
-        "--checkpoint",
-        &ck,
-        "--env",
-        "pointmaze-medium",
-        "--iterations",
-        "2",
-        "--batch-envs",
-        "2",
-        "--plot-rollouts",
-        "0",
-        "--log-decisions",
-        "--out",
-        &eval_dir,
-    ];
-    let with = |extra: &[&'static str]| -> Vec<String> { eval_args.iter().chain(extra).map(|s| s.to_string()).collect() };
-    let salt_owned = |v: Vec<String>| salt(&v.iter().map(String::as_str).collect::<Vec<_>>());
     let (ok, _, err) = salt_owned(with(&["--trials", "2"]));
     assert!(!ok && err.contains("--resume") && err.contains("trials.jsonl"), "{err}");
     let (ok, _, err) = salt_owned(with(&["--trials", "4", "--resume", "--seed", "5"]));

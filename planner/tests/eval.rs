@@ -55,25 +55,27 @@ fn small_checkpoint(dir: &std::path::Path) -> std::path::PathBuf {
     small_checkpoint_with(dir, true)
 }
 
-fn small_checkpoint_with(dir: &std::path::Path, state_abstraction: bool) -> std::path::PathBuf {
+/// 12 episodes of 150 steps of the scripted controller in pointmaze-umaze, written into `dir`.
+fn pointmaze_data(dir: &std::path::Path) -> std::path::PathBuf {
     let mut env = EnvConfig::preset("pointmaze-umaze").unwrap();
     env.max_episode_steps = 150;
     let model = EnvModel::new(env).unwrap();
-    let (ds, _) = generate(
-        &model,
-        &GenerateOptions {
-            kind: DatasetKind::Diverse,
-            episodes: 12,
-            workers: 2,
-            seed: 3,
-            action_noise: 0.1,
-            behaviour: salt_sim::controller::Behaviour::Scripted,
-        },
-        |_| {},
-    )
-    .unwrap();
+    let opts = GenerateOptions {
+        kind: DatasetKind::Diverse,
+        episodes: 12,
+        workers: 2,
+        seed: 3,
+        action_noise: 0.1,
+        behaviour: salt_sim::controller::Behaviour::Scripted,
+    };
+    let (ds, _) = generate(&model, &opts, |_| {}).unwrap();
     let data = dir.join("pm.hdf5");
     ds.write_d4rl(&data).unwrap();
+    data
+}
+
+fn small_checkpoint_with(dir: &std::path::Path, state_abstraction: bool) -> std::path::PathBuf {
+    let data = pointmaze_data(dir);
     let mut cfg = SaltConfig::preset("tiny").unwrap();
     cfg.train.epochs = 1;
     cfg.train.steps_per_epoch = 10;
@@ -197,22 +199,7 @@ fn behaviour_cloning_trains_saves_and_evaluates() {
     let dir = tempfile::tempdir().unwrap();
     let mut env = EnvConfig::preset("pointmaze-umaze").unwrap();
     env.max_episode_steps = 150;
-    let model = EnvModel::new(env.clone()).unwrap();
-    let (ds, _) = generate(
-        &model,
-        &GenerateOptions {
-            kind: DatasetKind::Diverse,
-            episodes: 12,
-            workers: 2,
-            seed: 3,
-            action_noise: 0.1,
-            behaviour: salt_sim::controller::Behaviour::Scripted,
-        },
-        |_| {},
-    )
-    .unwrap();
-    let data = dir.path().join("pm.hdf5");
-    ds.write_d4rl(&data).unwrap();
+    let data = pointmaze_data(dir.path());
     let opts = salt_learner::bc::BcOptions { hidden: 32, steps: 300, batch: 64, lr: 3e-3, seed: 0, goals: Default::default() };
     let (ck, first, last) = salt_learner::bc::train_bc(&data, &opts).unwrap();
     assert!(last > first + 0.5, "action log-likelihood should rise: {first} -> {last}");

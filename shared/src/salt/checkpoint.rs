@@ -309,24 +309,20 @@ mod tests {
         .unwrap();
         let owned: Vec<(String, Vec<usize>, Vec<f32>)> = tensors.into_iter().map(|(n, (s, b))| (n, s, floats(&b))).collect();
         let views: Vec<(String, Vec<usize>, &[f32])> = owned.iter().map(|(n, s, v)| (n.clone(), s.clone(), &v[..])).collect();
-        let state = serde_json::to_string(&TrainState::default()).unwrap();
-        let meta = HashMap::from([
-            ("format".to_string(), "salt-checkpoint-v1".to_string()),
-            ("config".to_string(), serde_json::to_string(&ck.config).unwrap()),
-            ("state".to_string(), state.clone()),
-        ]);
-        write_safetensors(&path, &views, meta).unwrap();
-        let e = Checkpoint::load(&path).unwrap_err();
-        assert!(format!("{e:#}").contains("'hidden'"), "{e:#}");
+        // The tiny model's tensors under a header that declares another config.
+        let load_with = |config: &SaltConfig| {
+            let meta = HashMap::from([
+                ("format".to_string(), "salt-checkpoint-v1".to_string()),
+                ("config".to_string(), serde_json::to_string(config).unwrap()),
+                ("state".to_string(), serde_json::to_string(&TrainState::default()).unwrap()),
+            ]);
+            write_safetensors(&path, &views, meta).unwrap();
+            format!("{:#}", Checkpoint::load(&path).unwrap_err())
+        };
+        let e = load_with(&ck.config);
+        assert!(e.contains("'hidden'"), "{e}");
         ck.config.model.hidden = 512;
-        let state = serde_json::to_string(&TrainState::default()).unwrap();
-        let meta = HashMap::from([
-            ("format".to_string(), "salt-checkpoint-v1".to_string()),
-            ("config".to_string(), serde_json::to_string(&ck.config).unwrap()),
-            ("state".to_string(), state.clone()),
-        ]);
-        write_safetensors(&path, &views, meta).unwrap();
-        let e = Checkpoint::load(&path).unwrap_err().to_string();
+        let e = load_with(&ck.config);
         assert!(e.contains("the config implies"), "{e}");
     }
 
