@@ -99,7 +99,12 @@ pub fn process(c: ProcessCommand) -> Result<()> {
 
 fn describe(e: &Event) -> String {
     match e {
-        Event::Restarted { role, incarnation, status } => format!("supervisor: {role} exited ({status}); restarted it (incarnation {incarnation})"),
+        Event::Restarted { role, incarnation, status, delay } if delay.is_zero() => {
+            format!("supervisor: {role} exited ({status}); restarted it (incarnation {incarnation})")
+        }
+        Event::Restarted { role, incarnation, status, delay } => {
+            format!("supervisor: {role} exited ({status}) again; restarting it in {:.2} s (incarnation {incarnation})", delay.as_secs_f64())
+        }
         Event::Attached { ids } => format!("supervisor: attached worker(s) {ids:?}"),
     }
 }

@@ -47,8 +47,58 @@ struct Proc {
 /// Something the supervisor did that the display should mention.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Event {
-    Restarted { role: String, incarnation: u32, status: String },
-    Attached { ids: Vec<u32> },
+    /// A role exited; its next incarnation starts after `delay`.
+    Restarted {
+        role: String,
+        incarnation: u32,
+        status: String,
+        delay: Duration,
+    },
+    Attached {
+        ids: Vec<u32>,
+    },
+}
+
+/// Restarts of one role allowed within `RESTART_WINDOW`; the next exit stops the run.
+pub const RESTART_BUDGET: usize = 5;
+pub const RESTART_WINDOW: Duration = Duration::from_secs(60);
+/// The second restart within the window waits this long, each later one twice as long.
+const FIRST_BACKOFF: Duration = Duration::from_millis(250);
+const MAX_BACKOFF: Duration = Duration::from_secs(8);
+
+/// When to restart a role that exited, or that it has failed too often: the first restart is
+/// at once (a killed process comes back within a poll), later ones back off exponentially, and
+/// past the budget the run stops instead of looping.
+#[derive(Debug, Default)]
+pub struct RestartPolicy {
+    recent: BTreeMap<String, std::collections::VecDeque<Instant>>,
+}
+
+impl RestartPolicy {
+    /// The delay before `role`'s next start, or `Err(exits)` if it has exited more than the
+    /// budget allows within the window.
+    pub fn on_exit(&mut self, role: &str, now: Instant) -> std::result::Result<Duration, usize> {
+        let times = self.recent.entry(role.to_string()).or_default();
+        while times.front().is_some_and(|t| now.duration_since(*t) > RESTART_WINDOW) {
+            times.pop_front();
+        }
+        if times.len() >= RESTART_BUDGET {
+            return Err(times.len() + 1);
+        }
+        let delay = match times.len() {
+            0 => Duration::ZERO,
+            n => (FIRST_BACKOFF * 2u32.pow(n as u32 - 1)).min(MAX_BACKOFF),
+        };
+        times.push_back(now);
+        Ok(delay)
+    }
+}
+
+/// The last lines of a role's log, for the message that stops a run.
+fn log_tail(path: &Path, lines: usize) -> String {
+    let text = std::fs::read(path).map(|b| String::from_utf8_lossy(&b).into_owned()).unwrap_or_default();
+    let all: Vec<&str> = text.lines().collect();
+    all[all.len().saturating_sub(lines)..].join("\n")
 }
 
 pub struct Supervisor {
@@ -66,6 +116,9 @@ pub struct Supervisor {
     /// Latest telemetry per (role, id).
     pub telemetry: BTreeMap<(u32, u32), Telemetry>,
     pub restarts: u64,
+    restart_policy: RestartPolicy,
+    /// Roles waiting out their back-off: when to start them, and their next incarnation.
+    pending: Vec<(Instant, Role, u32)>,
     /// How many times `salt up` has started this run folder before: workers number their
     /// chunks from `session << 40`, so a resumed run's chunks never collide with stored ones.
     session: u64,
@@ -139,6 +192,8 @@ impl Supervisor {
             stats: None,
             telemetry: BTreeMap::new(),
             restarts: 0,
+            restart_policy: RestartPolicy::default(),
+            pending: Vec::new(),
             session,
             run,
         };
@@ -227,14 +282,33 @@ impl Supervisor {
                 dead.push((i, status));
             }
         }
+        let now = Instant::now();
         for (i, status) in dead.into_iter().rev() {
             let p = self.procs.remove(i);
             // What a killed process left in shared memory would block its ports' slots.
             self.svc.clean_dead_nodes();
+            let label = p.role.label();
+            let delay = match self.restart_policy.on_exit(&label, now) {
+                Ok(d) => d,
+                Err(exits) => {
+                    let log = self.dir().join("logs").join(format!("{label}.log"));
+                    bail!(
+                        "{label} exited {exits} times within {} s (last: {status}); stopping the run instead of restarting it again. The end of {}:\n{}",
+                        RESTART_WINDOW.as_secs(),
+                        log.display(),
+                        log_tail(&log, 12)
+                    );
+                }
+            };
             let incarnation = p.incarnation + 1;
-            self.spawn(p.role, incarnation)?;
+            self.pending.push((now + delay, p.role, incarnation));
             self.restarts += 1;
-            events.push(Event::Restarted { role: p.role.label(), incarnation, status: status.to_string() });
+            events.push(Event::Restarted { role: label, incarnation, status: status.to_string(), delay });
+        }
+        let (due, waiting): (Vec<_>, Vec<_>) = self.pending.drain(..).partition(|(at, _, _)| *at <= now);
+        self.pending = waiting;
+        for (_, role, incarnation) in due {
+            self.spawn(role, incarnation)?;
         }
         while let Some(req) = self.control_server.receive().map_err(ipc_error("control requests"))? {
             let r = *req.payload();
@@ -309,5 +383,24 @@ impl Drop for Supervisor {
         if !self.procs.is_empty() {
             self.shutdown(Duration::from_secs(10));
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn restarts_back_off_and_stop_past_the_budget() {
+        let mut p = RestartPolicy::default();
+        let t0 = Instant::now();
+        let delays: Vec<Duration> = (0..RESTART_BUDGET).map(|i| p.on_exit("learner", t0 + Duration::from_secs(i as u64)).unwrap()).collect();
+        assert_eq!(delays[0], Duration::ZERO, "a killed role comes back at once");
+        assert!(delays.windows(2).all(|w| w[1] > w[0]), "{delays:?}");
+        assert_eq!(p.on_exit("learner", t0 + Duration::from_secs(10)), Err(RESTART_BUDGET + 1));
+        // Other roles keep their own budget, and exits older than the window are forgotten.
+        assert_eq!(p.on_exit("planner", t0), Ok(Duration::ZERO));
+        let later = t0 + RESTART_WINDOW + Duration::from_secs(20);
+        assert_eq!(p.on_exit("learner", later), Ok(Duration::ZERO));
     }
 }

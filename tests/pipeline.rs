@@ -273,3 +273,42 @@ fn bad_run_files_fail_before_anything_starts() {
     let (ok, _, err) = salt(&["stats", "--run", &format!("absent-{}", std::process::id()), "--wait", "0.5"]);
     assert!(!ok && err.contains("no statistics"), "{err}");
 }
+
+/// A role that keeps dying is restarted with growing delays, then stops the run: `salt up` exits
+/// non-zero and shows why, instead of restarting it for ever.
+#[test]
+fn a_role_that_keeps_dying_stops_the_run_loudly() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, ck) = offline_artifacts(dir.path());
+    let run = format!("test-dying-{}", std::process::id());
+    let run_file = write_run_file(dir.path(), &run, &data, &ck);
+    let log = std::fs::File::create(dir.path().join("up.log")).unwrap();
+    let child = Command::new(env!("CARGO_BIN_EXE_salt"))
+        .args(["up", "--config", run_file.to_str().unwrap(), "--episodes", "0", "--seconds", "120"])
+        .stdout(Stdio::null())
+        .stderr(log)
+        .spawn()
+        .unwrap();
+    let mut up = Up(child);
+    let t0 = Instant::now();
+    while !std::fs::read_to_string(dir.path().join("run/processes.json")).is_ok_and(|t| t.contains("planner")) {
+        assert!(t0.elapsed() < Duration::from_secs(60), "the run did not start");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // The budget's restarts come back, later ones after a back-off.
+    let took: Vec<Duration> = (0..5).map(|_| kill_and_await_restart(dir.path(), "planner")).collect();
+    assert!(took[0] < Duration::from_secs(1) && took[4] > took[1], "{took:?}");
+    let (pid, _) = process(dir.path(), "planner");
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
+    let t1 = Instant::now();
+    let status = loop {
+        if let Some(s) = up.0.try_wait().unwrap() {
+            break s;
+        }
+        assert!(t1.elapsed() < Duration::from_secs(30), "salt up did not stop after the sixth exit");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let log = std::fs::read_to_string(dir.path().join("up.log")).unwrap();
+    assert!(!status.success(), "salt up exited with {status}: {log}");
+    assert!(log.contains("planner exited 6 times within 60 s") && log.contains("planner.log"), "{log}");
+}
