@@ -185,3 +185,22 @@ fn bad_dataset_files_get_clear_errors() {
     let e = format!("{:#}", Dataset::read(&nan).unwrap_err());
     assert!(e.contains("nan.hdf5") && e.contains("non-finite"), "{e}");
 }
+
+/// Written arrays carry HDF5's Fletcher-32 checksums: one flipped byte of the data is an error
+/// naming the file, not a silently different value.
+#[test]
+fn a_flipped_data_byte_is_detected_on_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut ds = small_generated("pointmaze-umaze", 2);
+    let marker = 12345.678f32;
+    ds.observations[7] = marker;
+    let path = dir.path().join("pm.hdf5");
+    ds.write_d4rl(&path).unwrap();
+    assert_eq!(Dataset::read(&path).unwrap().0.observations[7], marker);
+    let mut bytes = std::fs::read(&path).unwrap();
+    let at = bytes.windows(4).position(|w| w == marker.to_le_bytes()).expect("the marker is stored as written");
+    bytes[at] ^= 0x01;
+    std::fs::write(&path, &bytes).unwrap();
+    let e = format!("{:#}", Dataset::read(&path).unwrap_err());
+    assert!(e.contains("pm.hdf5"), "{e}");
+}

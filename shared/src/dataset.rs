@@ -12,6 +12,9 @@ use std::ops::Range;
 use std::path::Path;
 
 /// All transitions of a dataset, row-major, in D4RL's flat layout.
+
+/// Chunk size (KiB) of written arrays; each chunk carries a Fletcher-32 checksum.
+const CHUNK_KB: usize = 256;
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Dataset {
     pub obs_dim: usize,
@@ -127,7 +130,7 @@ impl Dataset {
         Ok(())
     }
 
-    /// Write in D4RL's layout. The file is written beside the target and renamed into place, so an
+    /// Write in D4RL's layout (checksummed: see `CHUNK_KB`). The file is written beside the target and renamed into place, so an
     /// interrupted write never leaves a truncated dataset under the final name.
     pub fn write_d4rl(&self, path: &Path) -> Result<()> {
         self.validate(&path.display().to_string())?;
@@ -135,16 +138,18 @@ impl Dataset {
         {
             let file = hdf5::File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
             let n = self.len();
+            // Every array is chunked with HDF5's Fletcher-32 checksum filter, so a flipped byte in
+            // the data is an error on read rather than a silently wrong value.
             let put2 = |g: &hdf5::Group, name: &str, data: &[f32], w: usize| -> Result<()> {
                 let view = ArrayView2::from_shape((n, w), data)?;
-                g.new_dataset_builder().with_data(&view).create(name)?;
+                g.new_dataset_builder().with_data(&view).chunk_min_kb(CHUNK_KB).fletcher32().create(name)?;
                 Ok(())
             };
             put2(&file, "observations", &self.observations, self.obs_dim)?;
             put2(&file, "actions", &self.actions, self.act_dim)?;
-            file.new_dataset_builder().with_data(&ArrayView1::from(&self.rewards)).create("rewards")?;
-            file.new_dataset_builder().with_data(&ArrayView1::from(&self.terminals)).create("terminals")?;
-            file.new_dataset_builder().with_data(&ArrayView1::from(&self.timeouts)).create("timeouts")?;
+            file.new_dataset_builder().with_data(&ArrayView1::from(&self.rewards)).chunk_min_kb(CHUNK_KB).fletcher32().create("rewards")?;
+            file.new_dataset_builder().with_data(&ArrayView1::from(&self.terminals)).chunk_min_kb(CHUNK_KB).fletcher32().create("terminals")?;
+            file.new_dataset_builder().with_data(&ArrayView1::from(&self.timeouts)).chunk_min_kb(CHUNK_KB).fletcher32().create("timeouts")?;
             let infos = file.create_group("infos")?;
             if self.has_goals() {
                 put2(&infos, "goal", &self.goals, 2)?;
