@@ -11,10 +11,10 @@ use std::collections::BTreeMap;
 use std::ops::Range;
 use std::path::Path;
 
-/// All transitions of a dataset, row-major, in D4RL's flat layout.
-
 /// Chunk size (KiB) of written arrays; each chunk carries a Fletcher-32 checksum.
 const CHUNK_KB: usize = 256;
+
+/// All transitions of a dataset, row-major, in D4RL's flat layout.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Dataset {
     pub obs_dim: usize,
