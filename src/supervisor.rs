@@ -138,7 +138,8 @@ pub fn check_run_file(path: &Path) -> Result<RunSection> {
     }
     let planner: salt_planner::server::PlannerSection = salt_shared::run::section(path, "planner")?;
     planner.validate(&src)?;
-    let _: salt_sim::worker::WorkerSection = salt_shared::run::section(path, "worker")?;
+    let worker: salt_sim::worker::WorkerSection = salt_shared::run::section(path, "worker")?;
+    worker.validate(&path.display().to_string())?;
     let setup = salt_learner::online::prepare(path, &SECTIONS)?;
     let env = salt_sim::EnvConfig::resolve(&run.env).with_context(|| format!("{src}: [run] env"))?;
     let m = &setup.ck.config.model;

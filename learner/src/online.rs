@@ -81,6 +81,15 @@ impl LearnerSection {
         if self.replay_capacity == 0 || self.checkpoint_every == 0 {
             bail!("{src}: [learner] replay_capacity and checkpoint_every must be positive");
         }
+        if self.replay_capacity > 10_000_000 || self.batch_size > 1 << 16 || self.em_steps_per_episode > 100_000 {
+            bail!("{src}: [learner] replay_capacity (at most 10000000), batch_size (at most 65536) or em_steps_per_episode (at most 100000) is out of range");
+        }
+        for (name, v) in [("lr_e", self.lr_e), ("lr_m", self.lr_m)] {
+            if !(0.0..1.0).contains(&v) {
+                bail!("{src}: [learner] {name} must be in [0, 1), got {v}");
+            }
+        }
+        salt_shared::checked_threads(self.threads).map_err(|e| anyhow!("{src}: [learner] threads: {e}"))?;
         if self.matmul == MatmulPrecision::Bf16 {
             amx::check_available().map_err(|e| anyhow!("{src}: [learner] matmul = \"bf16\": {e}"))?;
         }
@@ -422,6 +431,20 @@ mod tests {
         }
         let err = toml::from_str::<LearnerSection>("matmul = \"fp8\"").unwrap_err().to_string();
         assert!(err.contains("fp8") && err.contains("bf16"), "{err}");
+    }
+
+    #[test]
+    fn learner_sections_out_of_range_are_refused() {
+        assert!(LearnerSection::default().validate("run.toml").is_ok());
+        for bad in [
+            LearnerSection { batch_size: 1_000_000_000, ..Default::default() },
+            LearnerSection { lr_e: f32::NAN, ..Default::default() },
+            LearnerSection { threads: 1_000_000, ..Default::default() },
+            LearnerSection { replay_capacity: usize::MAX, ..Default::default() },
+        ] {
+            let e = bad.validate("run.toml").unwrap_err().to_string();
+            assert!(e.starts_with("run.toml: [learner]"), "{e}");
+        }
     }
 
     #[test]

@@ -123,7 +123,7 @@ impl EnvConfig {
         let mut merged = base;
         merged.extend(table);
         let cfg: EnvConfig = merged.try_into().with_context(|| format!("{}: invalid environment config", path.display()))?;
-        cfg.maze_grid().with_context(|| path.display().to_string())?;
+        cfg.validate().with_context(|| path.display().to_string())?;
         Ok(cfg)
     }
 
@@ -134,6 +134,32 @@ impl EnvConfig {
         } else {
             Self::preset(name_or_path)
         }
+    }
+
+    /// The numbers in range: a negative time step or radius, or no frames per step, would give
+    /// a simulation that diverges or an episode that never succeeds.
+    pub fn validate(&self) -> Result<()> {
+        let n = &self.name;
+        if !(self.timestep.is_finite() && self.timestep > 0.0 && self.timestep <= 1.0) {
+            bail!("environment '{n}': timestep must be in (0, 1] seconds, got {}", self.timestep);
+        }
+        if !(1..=1000).contains(&self.frame_skip) || !(1..=1_000_000).contains(&self.max_episode_steps) {
+            bail!("environment '{n}': frame_skip must be 1 to 1000 and max_episode_steps 1 to 1000000");
+        }
+        for (what, v) in [("success_radius", self.success_radius), ("scale", self.scale)] {
+            if !(v.is_finite() && v > 0.0) {
+                bail!("environment '{n}': {what} must be positive, got {v}");
+            }
+        }
+        for (what, v) in [("start_xy_noise", self.start_xy_noise), ("qpos_noise", self.qpos_noise), ("qvel_noise", self.qvel_noise)] {
+            if !(v.is_finite() && v >= 0.0) {
+                bail!("environment '{n}': {what} must be finite and >= 0, got {v}");
+            }
+        }
+        if self.velocity_clip.is_some_and(|c| !(c.is_finite() && c > 0.0)) || self.goal_noise.iter().flatten().any(|x| !x.is_finite()) {
+            bail!("environment '{n}': velocity_clip must be positive and goal_noise finite");
+        }
+        self.maze_grid().map(|_| ())
     }
 
     pub fn maze_grid(&self) -> Result<Maze> {
@@ -257,6 +283,7 @@ pub struct EnvModel {
 
 impl EnvModel {
     pub fn new(config: EnvConfig) -> Result<Arc<Self>> {
+        config.validate()?;
         let maze = config.maze_grid()?;
         let (model, source) = match &config.model_file {
             Some(path) => {

@@ -33,6 +33,21 @@ pub struct WorkerSection {
     pub request_timeout_s: f64,
 }
 
+impl WorkerSection {
+    /// Every field in range; `src` names the run file.
+    pub fn validate(&self, src: &str) -> anyhow::Result<()> {
+        for (name, v) in [("resend_after_s", self.resend_after_s), ("request_timeout_s", self.request_timeout_s)] {
+            if !(v.is_finite() && v > 0.0 && v <= 3600.0) {
+                anyhow::bail!("{src}: [worker] {name} must be a time in (0, 3600] seconds, got {v}");
+            }
+        }
+        if self.chunk_stride == 0 || self.max_unacked == 0 || self.episode_steps > 1_000_000 {
+            anyhow::bail!("{src}: [worker] chunk_stride and max_unacked must be positive and episode_steps at most 1000000");
+        }
+        Ok(())
+    }
+}
+
 impl Default for WorkerSection {
     fn default() -> Self {
         WorkerSection { episode_steps: 0, chunk_stride: 10, resend_after_s: 5.0, max_unacked: 8192, request_timeout_s: 60.0 }
@@ -66,6 +81,7 @@ pub fn run_worker(
 ) -> Result<()> {
     let run = run_section(run_file, known_sections)?;
     let cfg: WorkerSection = section(run_file, "worker")?;
+    cfg.validate(&run_file.display().to_string())?;
     if envs == 0 || envs > MAX_ENVS_PER_WORKER {
         bail!("a worker runs 1 to {MAX_ENVS_PER_WORKER} environments, not {envs}");
     }
@@ -369,4 +385,19 @@ fn settle_acks(
     tel.chunks_unacked = unacked.len() as u64;
     tel.ipc_us += t0.elapsed().as_micros() as u64;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn worker_sections_out_of_range_are_refused() {
+        assert!(WorkerSection::default().validate("run.toml").is_ok());
+        for bad in [-1.0, f64::NAN, 0.0, 1e300] {
+            let e = WorkerSection { resend_after_s: bad, ..Default::default() }.validate("run.toml").unwrap_err().to_string();
+            assert!(e.contains("run.toml: [worker] resend_after_s"), "{e}");
+        }
+        assert!(WorkerSection { chunk_stride: 0, ..Default::default() }.validate("run.toml").is_err());
+    }
 }

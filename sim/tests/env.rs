@@ -227,6 +227,19 @@ fn configs_from_toml_override_presets_and_reject_mistakes() {
     let err = format!("{:#}", EnvConfig::from_toml_file(&wall).unwrap_err());
     assert!(err.contains("wall.toml") && err.contains("start_cell"), "{err}");
 
+    // Numbers out of range are refused by name: they would diverge or never end an episode.
+    for (line, field) in [
+        ("timestep = -0.01", "timestep"),
+        ("frame_skip = 0", "frame_skip"),
+        ("success_radius = -1.0", "success_radius"),
+        ("qvel_noise = nan", "qvel_noise"),
+    ] {
+        let bad = dir.path().join("range.toml");
+        std::fs::write(&bad, format!("preset = \"antmaze-medium\"\n{line}\n")).unwrap();
+        let err = format!("{:#}", EnvConfig::from_toml_file(&bad).unwrap_err());
+        assert!(err.contains("range.toml") && err.contains(field), "{line}: {err}");
+    }
+
     let broken = dir.path().join("broken.toml");
     std::fs::write(&broken, "preset = \"antmaze-medium\n").unwrap();
     let err = format!("{:#}", EnvConfig::from_toml_file(&broken).unwrap_err());
