@@ -285,7 +285,11 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
                 let batch = mixed_batch(&offline, &replay, batch_size, cfg.online_fraction, &mut rng);
                 let st = trainer.em_step(&batch, cfg.lr_e, cfg.lr_m, clip, &frozen);
                 if !st.m_terms.is_finite() || trainer.params.iter().any(|p| !p.is_finite()) {
-                    bail!("online EM diverged at step {em_steps}; the last good checkpoint is {}", online_checkpoint(&dir).display());
+                    let ck = online_checkpoint(&dir);
+                    if ck.exists() {
+                        bail!("online EM diverged at step {em_steps}; the last good checkpoint is {}", ck.display());
+                    }
+                    bail!("online EM diverged at step {em_steps}, before any online checkpoint was written");
                 }
                 last_loss = st.m_terms.loss() as f32;
                 em_steps += 1;

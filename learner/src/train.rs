@@ -167,9 +167,15 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
                 || trainer.params.iter().any(|p| !p.is_finite())
             {
                 pb.abandon();
+                // Name a checkpoint only if one was written.
+                let last_good = if ck_path.exists() {
+                    format!("The last good checkpoint is {} (epoch {})", ck_path.display(), epoch - 1)
+                } else {
+                    "No checkpoint had been written yet".to_string()
+                };
                 bail!(
-                    "training diverged at epoch {epoch}, step {} (loss {:.4e}, gradient norms E {:.3e} / M {:.3e}); stopped without writing it. The last good checkpoint is {} (epoch {}). Try a lower learning rate or tighter grad_clip.",
-                    trainer.step, st.m_terms.loss(), st.e_grad_norm, st.m_grad_norm, ck_path.display(), epoch - 1
+                    "training diverged at epoch {epoch}, step {} (loss {:.4e}, gradient norms E {:.3e} / M {:.3e}); stopped without writing it. {last_good}. Try a lower learning rate or tighter grad_clip.",
+                    trainer.step, st.m_terms.loss(), st.e_grad_norm, st.m_grad_norm
                 );
             }
             acc.add_scaled(&st.m_terms, 1.0 / steps_per_epoch as f64);
