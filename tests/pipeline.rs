@@ -134,20 +134,25 @@ impl Drop for Up {
     }
 }
 
+/// `salt up` on `run_file` for at most `seconds`, its stderr in `dir/up.log`.
+fn start_up(dir: &Path, run_file: &Path, seconds: u32) -> Up {
+    let log = std::fs::File::create(dir.join("up.log")).unwrap();
+    let child = Command::new(env!("CARGO_BIN_EXE_salt"))
+        .args(["up", "--config", run_file.to_str().unwrap(), "--episodes", "0", "--seconds", &seconds.to_string()])
+        .stdout(Stdio::null())
+        .stderr(log)
+        .spawn()
+        .unwrap();
+    Up(child)
+}
+
 #[test]
 fn supervised_pipeline_attaches_workers_publishes_weights_and_survives_kills() {
     let dir = tempfile::tempdir().unwrap();
     let (data, ck) = offline_artifacts(dir.path());
     let run = format!("test-{}", std::process::id());
     let run_file = write_run_file(dir.path(), &run, &data, &ck);
-    let log = std::fs::File::create(dir.path().join("up.log")).unwrap();
-    let child = Command::new(env!("CARGO_BIN_EXE_salt"))
-        .args(["up", "--config", run_file.to_str().unwrap(), "--episodes", "0", "--seconds", "300"])
-        .stdout(Stdio::null())
-        .stderr(log)
-        .spawn()
-        .unwrap();
-    let mut up = Up(child);
+    let mut up = start_up(dir.path(), &run_file, 300);
 
     // Both initial workers deliver chunks, and weights from EM steps come back.
     wait_for(&run, 90, "chunks from workers 0 and 1", |s| worker(s, 0).is_some() && worker(s, 1).is_some() && s["em_steps"].as_u64() > Some(0));
@@ -282,14 +287,7 @@ fn a_role_that_keeps_dying_stops_the_run_loudly() {
     let (data, ck) = offline_artifacts(dir.path());
     let run = format!("test-dying-{}", std::process::id());
     let run_file = write_run_file(dir.path(), &run, &data, &ck);
-    let log = std::fs::File::create(dir.path().join("up.log")).unwrap();
-    let child = Command::new(env!("CARGO_BIN_EXE_salt"))
-        .args(["up", "--config", run_file.to_str().unwrap(), "--episodes", "0", "--seconds", "120"])
-        .stdout(Stdio::null())
-        .stderr(log)
-        .spawn()
-        .unwrap();
-    let mut up = Up(child);
+    let mut up = start_up(dir.path(), &run_file, 120);
     let t0 = Instant::now();
     while !std::fs::read_to_string(dir.path().join("run/processes.json")).is_ok_and(|t| t.contains("planner")) {
         assert!(t0.elapsed() < Duration::from_secs(60), "the run did not start");

@@ -43,14 +43,14 @@ fn dagger_iterations_lower_the_held_out_action_error() {
     assert_eq!(back.params, policy.params);
     // The point mass has no neural policy.
     let point = EnvModel::new(EnvConfig::preset("pointmaze-umaze").unwrap()).unwrap();
-    let e = Behaviour::load(Some(&path), &point).unwrap_err().to_string();
+    let e = Behaviour::choose(None, Some(&path), &point).unwrap_err().to_string();
     assert!(e.contains("pi.safetensors") && e.contains("ant"), "{e}");
 }
 
 #[test]
 fn the_shipped_behaviour_policy_reaches_the_goal_and_names_itself_in_datasets() {
     let model = EnvModel::new(EnvConfig::preset("antmaze-umaze").unwrap()).unwrap();
-    let behaviour = Behaviour::load(Some(Path::new(SHIPPED)), &model).unwrap();
+    let behaviour = Behaviour::choose(None, Some(Path::new(SHIPPED)), &model).unwrap();
     let Behaviour::Neural(p) = &behaviour else { panic!("a neural policy") };
     assert_eq!((p.cfg.obs_dim, p.cfg.act_dim), (29, 8));
     assert_eq!(p.layout.len(), p.params.len());

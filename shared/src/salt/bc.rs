@@ -1,7 +1,7 @@
 //! The behaviour-cloning baseline: a plain MLP policy pi(a | o, g) with a Gaussian head, trained on
 //! the same data and normalisation, saved as safetensors (`format: salt-bc-v1`).
 
-use super::checkpoint::{floats, read_safetensors, write_safetensors};
+use super::checkpoint::{read_safetensors, tensor_of_shape, write_safetensors};
 use super::data::Normalizer;
 use crate::nn::mlp::{GaussianMlp, GaussianMlpCache};
 use crate::nn::params::ParamLayout;
@@ -80,13 +80,7 @@ impl BcCheckpoint {
         let cfg: BcConfig =
             serde_json::from_str(meta.get("config").map(String::as_str).unwrap_or("")).with_context(|| format!("{src}: invalid config"))?;
         let model = BcModel::new(&cfg);
-        let get = |name: &str, shape: &[usize]| -> Result<Vec<f32>> {
-            match tensors.get(name) {
-                Some((s, b)) if s == shape => Ok(floats(b)),
-                Some((s, _)) => bail!("{src}: tensor '{name}' has shape {s:?}, expected {shape:?}"),
-                None => bail!("{src}: missing tensor '{name}'"),
-            }
-        };
+        let get = |name: &str, shape: &[usize]| tensor_of_shape(&tensors, name, shape, &src);
         let mut params = vec![0.0; model.layout.len()];
         for e in &model.layout.entries {
             params[e.range()].copy_from_slice(&get(&e.name, &e.shape)?);

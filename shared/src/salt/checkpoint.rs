@@ -84,6 +84,16 @@ pub fn parse_safetensors(buf: &[u8], src: &str) -> Result<(HashMap<String, Strin
     Ok((meta.metadata().clone().unwrap_or_default(), tensors))
 }
 
+/// The f32 values of tensor `name`, which must have `shape`; errors name `src`.
+#[allow(clippy::type_complexity)]
+pub fn tensor_of_shape(tensors: &HashMap<String, (Vec<usize>, Vec<u8>)>, name: &str, shape: &[usize], src: &str) -> Result<Vec<f32>> {
+    match tensors.get(name) {
+        Some((s, b)) if s == shape => Ok(floats(b)),
+        Some((s, _)) => bail!("{src}: tensor '{name}' has shape {s:?}, expected {shape:?}"),
+        None => bail!("{src}: missing tensor '{name}'"),
+    }
+}
+
 impl Checkpoint {
     pub fn save(&self, path: &Path) -> Result<()> {
         let model = SaltModel::new(&self.config.model);

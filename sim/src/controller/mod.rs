@@ -85,14 +85,6 @@ impl Behaviour {
         Ok(Behaviour::Neural(Arc::new(policy)))
     }
 
-    /// The scripted controller, or the neural policy in `path` checked against the environment.
-    pub fn load(policy: Option<&Path>, model: &EnvModel) -> Result<Self> {
-        match policy {
-            Some(_) => Self::choose(Some(BehaviourKind::Neural), policy, model),
-            None => Ok(Behaviour::Scripted),
-        }
-    }
-
     /// A controller for one environment.
     pub fn controller(&self, env: &MazeEnv) -> Result<Box<dyn Controller>> {
         match self {

@@ -10,7 +10,7 @@ use crate::env::{EnvModel, MazeEnv, Robot};
 use anyhow::{bail, Context, Result};
 use salt_shared::nn::mlp::{Mlp, MlpCache};
 use salt_shared::nn::params::ParamLayout;
-use salt_shared::salt::checkpoint::{floats, parse_safetensors, write_safetensors};
+use salt_shared::salt::checkpoint::{parse_safetensors, tensor_of_shape, write_safetensors};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
@@ -185,13 +185,7 @@ impl NeuralPolicy {
             None => HashMap::new(),
         };
         let (layout, net) = Self::network(&cfg);
-        let get = |name: &str, shape: &[usize]| -> Result<Vec<f32>> {
-            match tensors.get(name) {
-                Some((s, b)) if s == shape => Ok(floats(b)),
-                Some((s, _)) => bail!("{src}: tensor '{name}' has shape {s:?}, expected {shape:?}"),
-                None => bail!("{src}: missing tensor '{name}'"),
-            }
-        };
+        let get = |name: &str, shape: &[usize]| tensor_of_shape(&tensors, name, shape, &src);
         let mut params = vec![0.0; layout.len()];
         for e in &layout.entries {
             params[e.range()].copy_from_slice(&get(&e.name, &e.shape)?);
@@ -224,6 +218,7 @@ impl NeuralPolicy {
 pub struct NeuralController {
     policy: Arc<NeuralPolicy>,
     follower: WaypointFollower,
+    obs: Vec<f32>,
     input: Vec<f32>,
     cache: MlpCache,
 }
@@ -231,15 +226,16 @@ pub struct NeuralController {
 impl NeuralController {
     pub fn new(policy: Arc<NeuralPolicy>, env: &MazeEnv) -> Self {
         let follower = WaypointFollower::new(env.maze().clone(), policy.cfg.clearance);
-        let input = vec![0.0; policy.cfg.input_dim()];
-        NeuralController { policy, follower, input, cache: MlpCache::default() }
+        let (obs, input) = (vec![0.0; policy.cfg.obs_dim], vec![0.0; policy.cfg.input_dim()]);
+        NeuralController { policy, follower, obs, input, cache: MlpCache::default() }
     }
 }
 
 impl Controller for NeuralController {
     fn act(&mut self, env: &MazeEnv, action: &mut [f32]) {
         let dir = self.follower.direction(env.xy(), env.goal());
-        self.policy.write_input(&env.observation(), dir, &mut self.input);
+        env.write_observation(&mut self.obs);
+        self.policy.write_input(&self.obs, dir, &mut self.input);
         self.policy.act_rows(&self.input, 1, &mut self.cache, action);
     }
 }
