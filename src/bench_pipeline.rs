@@ -96,7 +96,9 @@ fn measure(dir: &Path, a: &PipelineBenchArgs, workers: usize, data: &Path, ck: &
     settle(&mut sup, a.seconds)?;
     let (w1, p1, secs) = (sup.worker_totals(), sup.planner_telemetry().unwrap_or_default(), t0.elapsed().as_secs_f64());
     let stats = sup.stats;
-    sup.shutdown(Duration::from_secs(20));
+    for problem in sup.shutdown(Duration::from_secs(20)) {
+        eprintln!("supervisor: {problem}");
+    }
     let w = w1.since(&w0);
     let p = p1.since(&p0);
     if w.env_steps == 0 {

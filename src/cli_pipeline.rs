@@ -106,6 +106,12 @@ fn describe(e: &Event) -> String {
             format!("supervisor: {role} exited ({status}) again; restarting it in {:.2} s (incarnation {incarnation})", delay.as_secs_f64())
         }
         Event::Attached { ids } => format!("supervisor: attached worker(s) {ids:?}"),
+        Event::Stalled { role, silent, kill_in } => format!(
+            "supervisor: {role} has sent nothing for {:.0} s (stopped or hung?); it is restarted if still silent in {:.0} s",
+            silent.as_secs_f64(),
+            kill_in.as_secs_f64()
+        ),
+        Event::StallKilled { role, silent } => format!("supervisor: {role} stayed silent for {:.0} s; killed it to restart it", silent.as_secs_f64()),
     }
 }
 
@@ -198,7 +204,8 @@ pub fn up(a: UpArgs) -> Result<()> {
     })();
     pb.finish_and_clear();
     eprintln!("supervisor: shutting down (the learner writes its checkpoint and replay snapshot)");
-    sup.shutdown(Duration::from_secs(20));
+    let unclean = sup.shutdown(Duration::from_secs(20));
+    // Taken after the learner's last update, so it counts every chunk it stored.
     if let Some(s) = sup.stats {
         eprintln!("{}", stats_table(&sup.run.name, &s));
     }
@@ -207,7 +214,12 @@ pub fn up(a: UpArgs) -> Result<()> {
         Err(e) => eprintln!("no learning curve: {e:#}"),
     }
     eprintln!("online checkpoint: {}", salt_learner::online::online_checkpoint(&dir).display());
-    result
+    result?;
+    if !unclean.is_empty() {
+        // A worker that could not deliver its finished episodes says so in its log and exits 1.
+        bail!("the run did not stop cleanly; data may be lost:\n  {}", unclean.join("\n  "));
+    }
+    Ok(())
 }
 
 pub fn attach_worker(a: AttachArgs) -> Result<()> {

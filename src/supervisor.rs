@@ -19,7 +19,37 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 /// The sections a run file may have.
-pub const SECTIONS: [&str; 3] = ["worker", "planner", "learner"];
+pub const SECTIONS: [&str; 4] = ["worker", "planner", "learner", "supervisor"];
+
+/// `[supervisor]`: how the supervisor watches its roles.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SupervisorSection {
+    /// A role that has sent no statistics or telemetry for this long is reported as stalled
+    /// (a stopped or hung process; workers and the planner report every second, the learner
+    /// four times a second, and all of them while they wait).
+    pub stall_after_s: f64,
+    /// A stalled role still silent this much later is killed, and so restarted (within the
+    /// restart budget).
+    pub stall_restart_after_s: f64,
+}
+
+impl Default for SupervisorSection {
+    fn default() -> Self {
+        SupervisorSection { stall_after_s: 120.0, stall_restart_after_s: 120.0 }
+    }
+}
+
+impl SupervisorSection {
+    pub fn validate(&self, src: &str) -> Result<()> {
+        for (name, v) in [("stall_after_s", self.stall_after_s), ("stall_restart_after_s", self.stall_restart_after_s)] {
+            if !(v.is_finite() && v > 0.0 && v <= 86_400.0) {
+                bail!("{src}: [supervisor] {name} must be a time in (0, 86400] seconds, got {v}");
+            }
+        }
+        Ok(())
+    }
+}
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Role {
@@ -56,6 +86,17 @@ pub enum Event {
     },
     Attached {
         ids: Vec<u32>,
+    },
+    /// A role has been silent for `silent`; it is killed (and restarted) after `kill_in` more.
+    Stalled {
+        role: String,
+        silent: Duration,
+        kill_in: Duration,
+    },
+    /// A stalled role stayed silent and was killed.
+    StallKilled {
+        role: String,
+        silent: Duration,
     },
 }
 
@@ -117,6 +158,11 @@ pub struct Supervisor {
     pub telemetry: BTreeMap<(u32, u32), Telemetry>,
     pub restarts: u64,
     restart_policy: RestartPolicy,
+    /// `[worker] flush_s`: how long stopping workers may wait for their last acknowledgements.
+    worker_flush: Duration,
+    watch: SupervisorSection,
+    /// When each role (by label) last reported, and whether its silence was already reported.
+    last_heard: BTreeMap<String, (Instant, bool)>,
     /// Roles waiting out their back-off: when to start them, and their next incarnation.
     pending: Vec<(Instant, Role, u32)>,
     /// How many times `salt up` has started this run folder before: workers number their
@@ -139,7 +185,8 @@ pub fn check_run_file(path: &Path) -> Result<RunSection> {
     let planner: salt_planner::server::PlannerSection = salt_shared::run::section(path, "planner")?;
     planner.validate(&src)?;
     let worker: salt_sim::worker::WorkerSection = salt_shared::run::section(path, "worker")?;
-    worker.validate(&path.display().to_string())?;
+    worker.validate(&src)?;
+    salt_shared::run::section::<SupervisorSection>(path, "supervisor")?.validate(&src)?;
     let setup = salt_learner::online::prepare(path, &SECTIONS)?;
     let env = salt_sim::EnvConfig::resolve(&run.env).with_context(|| format!("{src}: [run] env"))?;
     let m = &setup.ck.config.model;
@@ -155,6 +202,9 @@ impl Supervisor {
     /// Check the run file, refuse a run name that is already up, and start the processes.
     pub fn start(config: &Path) -> Result<Self> {
         let run = check_run_file(config)?;
+        let worker: salt_sim::worker::WorkerSection = salt_shared::run::section(config, "worker")?;
+        let worker_flush = Duration::from_secs_f64(worker.flush_s);
+        let watch: SupervisorSection = salt_shared::run::section(config, "supervisor")?;
         let svc = RunServices::open(&run.name, "supervisor")?;
         // Leftovers of a crashed earlier run with this name must not look alive.
         svc.clean_dead_nodes();
@@ -194,6 +244,9 @@ impl Supervisor {
             telemetry: BTreeMap::new(),
             restarts: 0,
             restart_policy: RestartPolicy::default(),
+            worker_flush,
+            watch,
+            last_heard: BTreeMap::new(),
             pending: Vec::new(),
             session,
             run,
@@ -236,6 +289,8 @@ impl Supervisor {
             });
         }
         let child = cmd.spawn().with_context(|| format!("cannot start {}", role.label()))?;
+        // A new process gets the full stall time to load and report.
+        self.last_heard.insert(role.label(), (Instant::now(), false));
         self.procs.push(Proc { role, incarnation, child });
         self.write_process_table()
     }
@@ -327,14 +382,49 @@ impl Supervisor {
             }
             let _ = req.send_copy(resp);
         }
+        self.read_reports()?;
+        self.watch_for_stalls(now, &mut events);
+        Ok(events)
+    }
+
+    /// Report roles that have gone silent, and kill those that stay silent: the restart path
+    /// then replaces them like any role that died.
+    fn watch_for_stalls(&mut self, now: Instant, events: &mut Vec<Event>) {
+        let stall = Duration::from_secs_f64(self.watch.stall_after_s);
+        let kill_in = Duration::from_secs_f64(self.watch.stall_restart_after_s);
+        for p in &mut self.procs {
+            let role = p.role.label();
+            let Some((heard, reported)) = self.last_heard.get_mut(&role) else { continue };
+            let silent = now.saturating_duration_since(*heard);
+            if silent > stall + kill_in {
+                let _ = p.child.kill();
+                *heard = now;
+                *reported = false;
+                events.push(Event::StallKilled { role, silent });
+            } else if silent > stall && !*reported {
+                *reported = true;
+                events.push(Event::Stalled { role, silent, kill_in });
+            }
+        }
+    }
+
+    /// Take the newest replay statistics and every telemetry sample that came in.
+    fn read_reports(&mut self) -> Result<()> {
+        let now = Instant::now();
         while let Some(s) = self.stats_sub.receive().map_err(ipc_error("replay stats"))? {
             self.stats = Some(*s.payload());
+            self.last_heard.insert(Role::Learner.label(), (now, false));
         }
         while let Some(t) = self.telemetry_sub.receive().map_err(ipc_error("telemetry"))? {
             let t = *t.payload();
             self.telemetry.insert((t.role, t.id), t);
+            let role = if t.role == ROLE_PLANNER { Role::Planner.label() } else { format!("worker-{}", t.id) };
+            // Only the running incarnation counts (a dead one's last sample may still arrive).
+            if self.procs.iter().any(|p| p.role.label() == role && p.child.id() == t.pid) {
+                self.last_heard.insert(role, (now, false));
+            }
         }
-        Ok(events)
+        Ok(())
     }
 
     /// Sum of the workers' telemetry counters.
@@ -350,39 +440,54 @@ impl Supervisor {
         self.telemetry.values().filter(|t| t.role == ROLE_PLANNER).max_by_key(|t| t.requests).copied()
     }
 
-    /// Stop the children in order: sim workers first (they wait for the acknowledgement of their
-    /// last chunks while the learner still runs), then the planner, then the learner (which
-    /// writes its checkpoint and replay snapshot). Each gets SIGTERM and up to `grace`, then
-    /// SIGKILL; finally shared-memory leftovers are cleaned.
-    pub fn shutdown(&mut self, grace: Duration) {
+    /// Stop the children in order: sim workers first (they wait up to `[worker] flush_s` for the
+    /// acknowledgement of their last chunks while the learner still runs), then the planner, then
+    /// the learner (which writes its checkpoint and replay snapshot and publishes its last
+    /// statistics, read here before its samples are cleaned away). Each gets SIGTERM and up to
+    /// `grace` (workers: their flush time on top), then SIGKILL; finally shared-memory leftovers
+    /// are cleaned. Returns the roles that did not stop cleanly, with why.
+    pub fn shutdown(&mut self, grace: Duration) -> Vec<String> {
+        let mut unclean = vec![];
         let stages: [fn(&Role) -> bool; 3] = [|r| matches!(r, Role::Worker { .. }), |r| *r == Role::Planner, |r| *r == Role::Learner];
-        for in_stage in stages {
+        for (i, in_stage) in stages.into_iter().enumerate() {
             let (mut stage, rest): (Vec<Proc>, Vec<Proc>) = self.procs.drain(..).partition(|p| in_stage(&p.role));
             self.procs = rest;
             for p in &stage {
                 // SAFETY: kill(2) on our own child's pid.
                 unsafe { libc::kill(p.child.id() as i32, libc::SIGTERM) };
             }
+            let limit = if i == 0 { grace + self.worker_flush } else { grace };
             let t0 = Instant::now();
-            while t0.elapsed() < grace && stage.iter_mut().any(|p| matches!(p.child.try_wait(), Ok(None))) {
+            while t0.elapsed() < limit && stage.iter_mut().any(|p| matches!(p.child.try_wait(), Ok(None))) {
+                let _ = self.read_reports();
                 std::thread::sleep(Duration::from_millis(20));
             }
             for p in &mut stage {
-                if matches!(p.child.try_wait(), Ok(None)) {
-                    eprintln!("supervisor: {} did not stop within {grace:?}; killing it", p.role.label());
-                    let _ = p.child.kill();
-                    let _ = p.child.wait();
+                let label = p.role.label();
+                match p.child.try_wait() {
+                    Ok(Some(status)) if status.success() => {}
+                    Ok(Some(status)) => unclean.push(format!("{label} stopped with {status} (see logs/{label}.log)")),
+                    _ => {
+                        eprintln!("supervisor: {label} did not stop within {limit:?}; killing it");
+                        let _ = p.child.kill();
+                        let _ = p.child.wait();
+                        unclean.push(format!("{label} did not stop within {limit:?} and was killed"));
+                    }
                 }
             }
+            let _ = self.read_reports();
         }
         self.svc.clean_dead_nodes();
+        unclean
     }
 }
 
 impl Drop for Supervisor {
     fn drop(&mut self) {
         if !self.procs.is_empty() {
-            self.shutdown(Duration::from_secs(10));
+            for problem in self.shutdown(Duration::from_secs(10)) {
+                eprintln!("supervisor: {problem}");
+            }
         }
     }
 }
@@ -390,6 +495,15 @@ impl Drop for Supervisor {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn supervisor_sections_out_of_range_are_refused() {
+        assert!(SupervisorSection::default().validate("run.toml").is_ok());
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            let e = SupervisorSection { stall_after_s: bad, ..Default::default() }.validate("run.toml").unwrap_err().to_string();
+            assert!(e.contains("run.toml: [supervisor] stall_after_s"), "{e}");
+        }
+    }
 
     #[test]
     fn restarts_back_off_and_stop_past_the_budget() {

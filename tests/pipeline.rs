@@ -310,3 +310,80 @@ fn a_role_that_keeps_dying_stops_the_run_loudly() {
     assert!(!status.success(), "salt up exited with {status}: {log}");
     assert!(log.contains("planner exited 6 times within 60 s") && log.contains("planner.log"), "{log}");
 }
+
+/// One worker with 16 environments makes bursts of thousands of chunks at every episode end, far
+/// beyond the learner's 256-slot buffer. Flow control delivers all of them: after a normal stop,
+/// every finished episode's chunks are stored, nothing waits unacknowledged, resends stay rare,
+/// and the final summary is the learner's last word.
+#[test]
+fn sixteen_environments_per_worker_lose_no_chunk_at_shutdown() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, ck) = offline_artifacts(dir.path());
+    let run = format!("test-burst-{}", std::process::id());
+    let run_file = write_run_file(dir.path(), &run, &data, &ck);
+    let text = std::fs::read_to_string(&run_file).unwrap();
+    let text = text
+        .replace("workers = 2\nenvs_per_worker = 1", "workers = 1\nenvs_per_worker = 16")
+        .replace("episode_steps = 60\nresend_after_s = 2.0", "episode_steps = 300\nchunk_stride = 2\nresend_after_s = 2.0\nflush_s = 30.0");
+    std::fs::write(&run_file, text).unwrap();
+    let mut up = start_up(dir.path(), &run_file, 300);
+    wait_for(&run, 120, "two finished rounds of 16 episodes", |s| s["episodes"].as_u64() >= Some(32));
+    unsafe { libc::kill(up.0.id() as i32, libc::SIGTERM) };
+    let status = up.0.wait().unwrap();
+    let log = std::fs::read_to_string(dir.path().join("up.log")).unwrap();
+    let worker_log = std::fs::read_to_string(dir.path().join("run/logs/worker-0.log")).unwrap();
+    assert!(status.success(), "salt up exited with {status}: {log}\n{worker_log}");
+
+    let window = salt_shared::salt::Checkpoint::load(&ck).unwrap().config.model.window();
+    let per_episode = (300 - window) / 2 + 1;
+    let records = salt_shared::run::read_episode_records(&dir.path().join("run")).unwrap();
+    assert!(records.len() >= 32 && records.len().is_multiple_of(16), "{} episode records", records.len());
+    let stored: u64 = log
+        .split(" stored ever")
+        .next()
+        .and_then(|head| head.rsplit(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no final summary in {log}"));
+    eprintln!("stored {stored}, {} records, {per_episode} chunks per episode", records.len());
+    assert!(per_episode * 16 > 256, "each round's burst must exceed the learner's buffer");
+    assert_eq!(stored, (records.len() * per_episode) as u64, "every finished episode's chunks are stored: {log}");
+    let line = worker_log.lines().rfind(|l| l.contains("stopped after")).unwrap_or_else(|| panic!("{worker_log}"));
+    assert!(line.ends_with(" 0 unacknowledged"), "{line}");
+    let resent: u64 = line.split(" resent").next().and_then(|h| h.rsplit(' ').next()).and_then(|n| n.parse().ok()).unwrap();
+    assert!(resent * 20 < stored, "resends stay rare: {line}");
+}
+
+/// A worker held by SIGSTOP sends nothing: the supervisor reports it as stalled, then kills it
+/// once it stays silent, and its replacement goes on.
+#[test]
+fn a_stopped_worker_is_reported_then_restarted() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, ck) = offline_artifacts(dir.path());
+    let run = format!("test-stall-{}", std::process::id());
+    let run_file = write_run_file(dir.path(), &run, &data, &ck);
+    let text = std::fs::read_to_string(&run_file).unwrap() + "\n[supervisor]\nstall_after_s = 3.0\nstall_restart_after_s = 3.0\n";
+    std::fs::write(&run_file, text).unwrap();
+    let mut up = start_up(dir.path(), &run_file, 300);
+    wait_for(&run, 90, "chunks from worker 0", |s| worker(s, 0).is_some());
+    let (pid, inc) = process(dir.path(), "worker-0");
+    let t0 = Instant::now();
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGSTOP) }, 0);
+    let log_path = dir.path().join("up.log");
+    while !std::fs::read_to_string(&log_path).unwrap().contains("worker-0 stayed silent") {
+        assert!(t0.elapsed() < Duration::from_secs(30), "no stall handling: {}", std::fs::read_to_string(&log_path).unwrap());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    let reported = log.find("worker-0 has sent nothing for").unwrap_or_else(|| panic!("not reported as stalled first: {log}"));
+    assert!(reported < log.find("worker-0 stayed silent").unwrap(), "{log}");
+    assert!(!log.contains("planner has sent nothing") && !log.contains("learner has sent nothing"), "only the stopped role is stalled: {log}");
+    while process(dir.path(), "worker-0").1 != inc + 1 {
+        assert!(t0.elapsed() < Duration::from_secs(40), "worker-0 was not restarted");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(t0.elapsed() >= Duration::from_secs(6), "killed before both timeouts passed ({:?})", t0.elapsed());
+    let c0 = worker(&stats(&run).unwrap(), 0).unwrap()["chunks"].as_u64().unwrap();
+    wait_for(&run, 60, "chunks from the replacement", |s| worker(s, 0).is_some_and(|w| w["chunks"].as_u64() > Some(c0)));
+    unsafe { libc::kill(up.0.id() as i32, libc::SIGTERM) };
+    assert!(up.0.wait().unwrap().success(), "{}", std::fs::read_to_string(&log_path).unwrap());
+}

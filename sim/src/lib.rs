@@ -4,6 +4,7 @@
 pub mod env;
 pub use salt_shared::maze;
 pub mod mjcf;
+pub mod outbox;
 pub mod worker;
 
 pub use env::{EnvConfig, EnvModel, MazeEnv, Robot, StepOutcome};

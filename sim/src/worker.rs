@@ -4,15 +4,15 @@
 //! and receives a skill; it runs pi_theta for H steps; at the end of an episode it publishes the
 //! trajectory as overlapping K*H-step chunks, keeping each until the learner acknowledges it.
 
+use crate::outbox::Outbox;
 use crate::{EnvConfig, EnvModel, MazeEnv};
 use anyhow::{bail, Context, Result};
-use salt_shared::ipc::services::{ipc_error, receive_weights};
+use salt_shared::ipc::services::{ipc_error, receive_weights, CHUNK_CREDIT};
 use salt_shared::ipc::{unix_us, ChunkHeader, RunServices, SkillRequestHeader, Telemetry, MAX_ENVS_PER_WORKER, ROLE_WORKER};
 use salt_shared::nn::params::packed_matrices;
 use salt_shared::run::{episodes_dir, run_section, section, EpisodeRecord};
 use salt_shared::salt::{Checkpoint, PolicyActor, SaltModel, StateFilter};
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -27,8 +27,11 @@ pub struct WorkerSection {
     pub chunk_stride: usize,
     /// Publish an unacknowledged chunk again after this long.
     pub resend_after_s: f64,
-    /// Chunks kept for resending at most; beyond that the oldest are dropped (and counted).
+    /// A new episode starts only while at most this many chunks are unacknowledged: the worker
+    /// waits for the learner instead of piling up (or dropping) chunks.
     pub max_unacked: usize,
+    /// At shutdown, wait this long at most for the acknowledgement of every chunk.
+    pub flush_s: f64,
     /// Ask the planner again if a skill has not come after this long (the planner may have died).
     pub request_timeout_s: f64,
 }
@@ -36,7 +39,7 @@ pub struct WorkerSection {
 impl WorkerSection {
     /// Every field in range; `src` names the run file.
     pub fn validate(&self, src: &str) -> anyhow::Result<()> {
-        for (name, v) in [("resend_after_s", self.resend_after_s), ("request_timeout_s", self.request_timeout_s)] {
+        for (name, v) in [("resend_after_s", self.resend_after_s), ("request_timeout_s", self.request_timeout_s), ("flush_s", self.flush_s)] {
             if !(v.is_finite() && v > 0.0 && v <= 3600.0) {
                 anyhow::bail!("{src}: [worker] {name} must be a time in (0, 3600] seconds, got {v}");
             }
@@ -50,14 +53,8 @@ impl WorkerSection {
 
 impl Default for WorkerSection {
     fn default() -> Self {
-        WorkerSection { episode_steps: 0, chunk_stride: 10, resend_after_s: 5.0, max_unacked: 8192, request_timeout_s: 60.0 }
+        WorkerSection { episode_steps: 0, chunk_stride: 10, resend_after_s: 5.0, max_unacked: 8192, flush_s: 10.0, request_timeout_s: 60.0 }
     }
-}
-
-struct Unacked {
-    header: ChunkHeader,
-    data: Vec<f32>,
-    sent: Instant,
 }
 
 /// Adds the time spent in a closure to a counter (µs).
@@ -122,7 +119,7 @@ pub fn run_worker(
     let acks = svc.acks()?.subscriber_builder().create().map_err(ipc_error("ack subscriber"))?;
     let weights_service = svc.weights()?;
     let weights = weights_service.subscriber_builder().create().map_err(ipc_error("weights subscriber"))?;
-    let telemetry = svc.telemetry()?.publisher_builder().create().map_err(ipc_error("telemetry publisher"))?;
+    let mut heartbeat = Heartbeat { publisher: svc.telemetry()?.publisher_builder().create().map_err(ipc_error("telemetry publisher"))?, last: None };
     eprintln!("worker {worker}[{incarnation}]: {envs} x {} for run '{}', {steps}-step episodes", run.env, run.name);
 
     let episodes_folder = episodes_dir(&run.dir());
@@ -138,18 +135,29 @@ pub fn run_worker(
     let mut actor = PolicyActor::default();
     let mut tel = Telemetry { role: ROLE_WORKER, id: worker, pid: std::process::id(), envs: envs as u32, ..Default::default() };
     let mut planner_version = 0u64;
-    let mut unacked: BTreeMap<u64, Unacked> = BTreeMap::new();
+    let mut outbox = Outbox::new(CHUNK_CREDIT);
+    let resend_after = Duration::from_secs_f64(cfg.resend_after_s);
     let mut seq = session << 40;
     let (mut obs, mut obs_norm, mut goals_norm, mut prev, mut actions) =
         (vec![0f32; envs * o], vec![0f32; envs * o], vec![0f32; envs * 2], vec![0f32; envs * a], vec![0f32; envs * a]);
     let mut skills = vec![0f32; envs * zd];
     let mut traj_obs: Vec<Vec<f32>> = vec![Vec::with_capacity((steps + 1) * o); envs];
     let mut traj_act: Vec<Vec<f32>> = vec![Vec::with_capacity(steps * a); envs];
-    let mut last_tel = Instant::now();
     let timeout = Duration::from_secs_f64(cfg.request_timeout_s);
 
     let mut episode = 0u64;
     'episodes: while !stop.load(Ordering::Relaxed) {
+        // Back-pressure: a learner slower than the workers makes them wait, never drop.
+        let waited = Instant::now();
+        while outbox.len() > cfg.max_unacked && !stop.load(Ordering::Relaxed) {
+            pump_outbox(&acks, &chunks, &chunk_notifier, &mut outbox, worker, incarnation, resend_after, &mut tel)?;
+            heartbeat.beat(&tel);
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        tel.outbox_wait_us += waited.elapsed().as_micros() as u64;
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
         let (mut returns, mut success) = (vec![0f32; envs], vec![false; envs]);
         for (e, env) in envs_v.iter_mut().enumerate() {
             env.reset(
@@ -231,6 +239,8 @@ pub fn run_worker(
                             // Block until the planner signals this worker, at most 100 ms.
                             let mut ours = false;
                             timed(&mut tel.wait_us, || resp_listener.timed_wait(|_| ours = true, Duration::from_millis(100))).ok();
+                            // Waiting is not a stall: keep reporting while the planner works.
+                            heartbeat.beat(&tel);
                             // After a quiet second: is there still a planner? If not, ask its successor.
                             if !ours
                                 && ((asked.elapsed() > Duration::from_secs(1) && !timed(&mut tel.ipc_us, || p.is_connected()))
@@ -261,11 +271,9 @@ pub fn run_worker(
             }
             prev.copy_from_slice(&actions);
             tel.env_steps += envs as u64;
-            if last_tel.elapsed() >= Duration::from_secs(1) {
-                let snapshot = tel;
-                let _ = timed(&mut tel.ipc_us, || telemetry.send_copy(snapshot));
-                last_tel = Instant::now();
-            }
+            // The outbox drains while the next episode runs, at the pace of the learner's acks.
+            pump_outbox(&acks, &chunks, &chunk_notifier, &mut outbox, worker, incarnation, resend_after, &mut tel)?;
+            heartbeat.beat(&tel);
         }
         // The episode as overlapping chunks; the last chunk of each carries its summary.
         for e in 0..envs {
@@ -295,12 +303,10 @@ pub fn run_worker(
                     _pad: 0,
                 };
                 seq += 1;
-                timed(&mut tel.ipc_us, || publish_chunk(&chunks, &header, &data))?;
-                tel.chunks_sent += 1;
-                unacked.insert(header.seq, Unacked { header, data, sent: Instant::now() });
+                outbox.push(header, data);
             }
         }
-        timed(&mut tel.ipc_us, || chunk_notifier.notify()).map_err(ipc_error("notify learner"))?;
+        pump_outbox(&acks, &chunks, &chunk_notifier, &mut outbox, worker, incarnation, resend_after, &mut tel)?;
         for (e, env) in envs_v.iter().enumerate() {
             let record = EpisodeRecord {
                 unix_ms: unix_us() / 1000,
@@ -317,24 +323,49 @@ pub fn run_worker(
         }
         tel.episodes += envs as u64;
         episode += 1;
-        settle_acks(&acks, &chunks, &chunk_notifier, &mut unacked, worker, incarnation, &cfg, &mut tel)?;
     }
-    // Give the learner a moment to acknowledge what is outstanding, resending it at once.
+    // Every finished episode's chunks must reach the learner, which still runs (the supervisor
+    // stops workers first); what does not arrive in time is an error, not a silent loss.
     let t0 = Instant::now();
-    let flush = WorkerSection { resend_after_s: 0.5, ..cfg.clone() };
-    while !unacked.is_empty() && t0.elapsed() < Duration::from_secs(3) {
-        settle_acks(&acks, &chunks, &chunk_notifier, &mut unacked, worker, incarnation, &flush, &mut tel)?;
-        std::thread::sleep(Duration::from_millis(20));
+    let flush_resend = resend_after.min(Duration::from_millis(500));
+    while !outbox.is_empty() && t0.elapsed() < Duration::from_secs_f64(cfg.flush_s) {
+        pump_outbox(&acks, &chunks, &chunk_notifier, &mut outbox, worker, incarnation, flush_resend, &mut tel)?;
+        heartbeat.beat(&tel);
+        std::thread::sleep(Duration::from_millis(2));
     }
-    let _ = telemetry.send_copy(tel);
+    heartbeat.last = None;
+    heartbeat.beat(&tel);
     eprintln!(
         "worker {worker}[{incarnation}]: stopped after {} episodes; {} chunks sent, {} resent, {} unacknowledged",
         tel.episodes,
         tel.chunks_sent,
         tel.chunks_resent,
-        unacked.len()
+        outbox.len()
     );
+    if !outbox.is_empty() {
+        bail!(
+            "{} chunks of finished episodes were not acknowledged within [worker] flush_s = {} s of stopping: they are lost",
+            outbox.len(),
+            cfg.flush_s
+        );
+    }
     Ok(())
+}
+
+/// The worker's telemetry, sent at most once a second: the supervisor takes a worker that has
+/// been silent for long as stalled.
+struct Heartbeat {
+    publisher: iceoryx2::port::publisher::Publisher<salt_shared::ipc::Svc, Telemetry, ()>,
+    last: Option<Instant>,
+}
+
+impl Heartbeat {
+    fn beat(&mut self, tel: &Telemetry) {
+        if self.last.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) {
+            let _ = self.publisher.send_copy(*tel);
+            self.last = Some(Instant::now());
+        }
+    }
 }
 
 type ChunkPublisher = iceoryx2::port::publisher::Publisher<salt_shared::ipc::Svc, [f32], ChunkHeader>;
@@ -349,40 +380,32 @@ fn publish_chunk(chunks: &ChunkPublisher, header: &ChunkHeader, data: &[f32]) ->
     Ok(())
 }
 
-/// Forget acknowledged chunks, resend overdue ones, drop the oldest beyond `max_unacked`.
+/// Take the learner's acknowledgements, then resend overdue chunks and publish waiting ones
+/// within the worker's credit, waking the learner if anything went out.
 #[allow(clippy::too_many_arguments)]
-fn settle_acks(
+fn pump_outbox(
     acks: &AckSubscriber,
     chunks: &ChunkPublisher,
     notifier: &Notifier,
-    unacked: &mut BTreeMap<u64, Unacked>,
+    outbox: &mut Outbox,
     worker: u32,
     incarnation: u32,
-    cfg: &WorkerSection,
+    resend_after: Duration,
     tel: &mut Telemetry,
 ) -> Result<()> {
     let t0 = Instant::now();
     while let Some(ack) = acks.receive().map_err(ipc_error("receiving acks"))? {
         if ack.worker == worker && ack.incarnation == incarnation {
-            unacked.remove(&ack.seq);
+            outbox.acknowledge(ack.seq);
         }
     }
-    let overdue = Duration::from_secs_f64(cfg.resend_after_s);
-    let mut resent = false;
-    for u in unacked.values_mut().filter(|u| u.sent.elapsed() > overdue) {
-        publish_chunk(chunks, &u.header, &u.data)?;
-        u.sent = Instant::now();
-        tel.chunks_resent += 1;
-        resent = true;
+    let p = outbox.pump(t0, resend_after, |h, d| publish_chunk(chunks, h, d))?;
+    if p.published() {
+        notifier.notify().map_err(ipc_error("notify learner"))?;
     }
-    if resent {
-        let _ = notifier.notify();
-    }
-    while unacked.len() > cfg.max_unacked {
-        unacked.pop_first();
-        tel.chunks_dropped += 1;
-    }
-    tel.chunks_unacked = unacked.len() as u64;
+    tel.chunks_sent += p.sent as u64;
+    tel.chunks_resent += p.resent as u64;
+    tel.chunks_unacked = outbox.len() as u64;
     tel.ipc_us += t0.elapsed().as_micros() as u64;
     Ok(())
 }

@@ -205,7 +205,8 @@ pub struct Telemetry {
     pub chunks_sent: u64,
     pub chunks_resent: u64,
     pub chunks_unacked: u64,
-    pub chunks_dropped: u64,
+    /// Worker: time spent waiting for acknowledgements before starting an episode (its outbox was full).
+    pub outbox_wait_us: u64,
 }
 
 impl Telemetry {
@@ -224,7 +225,7 @@ impl Telemetry {
             &mut self.chunks_sent,
             &mut self.chunks_resent,
             &mut self.chunks_unacked,
-            &mut self.chunks_dropped,
+            &mut self.outbox_wait_us,
         ]
     }
 

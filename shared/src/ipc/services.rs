@@ -25,6 +25,9 @@ const PORTS: usize = MAX_WORKERS + 4;
 const NODES: usize = 2 * MAX_WORKERS + 8;
 /// Chunks a subscriber buffers: enough for an EM burst of the learner at full collection speed.
 pub const CHUNK_BUFFER: usize = 256;
+/// Chunks one worker may have in flight (published, not yet acknowledged): the credits of the
+/// most workers a run allows fill the learner's buffer exactly, so it never overflows.
+pub const CHUNK_CREDIT: usize = CHUNK_BUFFER / MAX_WORKERS;
 pub const ACK_BUFFER: usize = 1024;
 
 /// A run name is part of every service name and of the run folder: keep it plain.
