@@ -60,6 +60,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         dataset: data.clone(),
         out: run.clone(),
         resume: None,
+        checkpoint_minutes: 10.0,
         epochs: Some(a.epochs),
         steps_per_epoch: Some(a.steps_per_epoch),
         threads: None,

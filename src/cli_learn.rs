@@ -1,7 +1,7 @@
 //! `salt train` and `salt bench learner`.
 
 use crate::plot;
-use anyhow::Result;
+use anyhow::{bail, Result};
 use clap::Args;
 use salt_learner::{bench, train, TrainOptions};
 use salt_shared::nn::amx::MatmulPrecision;
@@ -17,9 +17,14 @@ pub struct TrainArgs {
     pub dataset: PathBuf,
     #[arg(long, default_value = "runs/train")]
     pub out: PathBuf,
-    /// Resume from a checkpoint (weights, Adam state, normalisation, epoch counter).
+    /// Resume from a checkpoint (weights, Adam state, normalisation, epoch counter; within an
+    /// epoch, the steps already done).
     #[arg(long)]
     pub resume: Option<PathBuf>,
+    /// Also write the checkpoint within an epoch this often (minutes). SIGINT or SIGTERM writes
+    /// it at once and stops.
+    #[arg(long, default_value_t = 10.0)]
+    pub checkpoint_minutes: f64,
     #[arg(long)]
     pub epochs: Option<usize>,
     #[arg(long)]
@@ -142,8 +147,24 @@ pub fn train_cmd(a: TrainArgs) -> Result<()> {
     if let Some(t) = a.score_target {
         config.train.score_target = Some(t);
     }
-    let opts = TrainOptions { config, dataset: a.dataset, out_dir: a.out.clone(), resume: a.resume, val_batches: a.val_batches, progress: true };
+    if !(a.checkpoint_minutes.is_finite() && a.checkpoint_minutes > 0.0 && a.checkpoint_minutes <= 1e6) {
+        bail!("--checkpoint-minutes must be a positive number of minutes, got {}", a.checkpoint_minutes);
+    }
+    let stop = crate::cli_pipeline::stop_flag()?;
+    let opts = TrainOptions {
+        config,
+        dataset: a.dataset,
+        out_dir: a.out.clone(),
+        resume: a.resume,
+        val_batches: a.val_batches,
+        progress: true,
+        checkpoint_every: Some(std::time::Duration::from_secs_f64(a.checkpoint_minutes * 60.0)),
+        stop: Some(stop),
+    };
     let s = train(&opts)?;
+    if let Some(at) = &s.interrupted {
+        bail!("stopped by a signal at {at}; {} holds where it stopped: go on with --resume {}", s.checkpoint.display(), s.checkpoint.display());
+    }
     eprintln!(
         "{} parameters, {} training / {} validation windows, {} matmuls",
         s.num_params, s.train_windows, s.val_windows, opts.config.train.matmul

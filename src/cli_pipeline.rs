@@ -80,12 +80,16 @@ pub struct WorkerArgs {
     pub session: u64,
 }
 
-/// A flag set by SIGINT or SIGTERM.
-fn stop_flag() -> Result<Arc<AtomicBool>> {
+/// A flag set by SIGINT or SIGTERM (one per process: the handler is installed once).
+pub fn stop_flag() -> Result<Arc<AtomicBool>> {
+    static FLAG: std::sync::OnceLock<Arc<AtomicBool>> = std::sync::OnceLock::new();
+    if let Some(f) = FLAG.get() {
+        return Ok(f.clone());
+    }
     let stop = Arc::new(AtomicBool::new(false));
     let s = stop.clone();
     ctrlc::set_handler(move || s.store(true, Ordering::Relaxed)).map_err(|e| anyhow!("cannot install the signal handler: {e}"))?;
-    Ok(stop)
+    Ok(FLAG.get_or_init(|| stop).clone())
 }
 
 pub fn process(c: ProcessCommand) -> Result<()> {

@@ -191,6 +191,13 @@ pub fn check_run_file(path: &Path) -> Result<RunSection> {
     let env = salt_sim::EnvConfig::resolve(&run.env).with_context(|| format!("{src}: [run] env"))?;
     let m = &setup.ck.config.model;
     env.check_model_dims(m.obs_dim, m.act_dim, &run.checkpoint.display().to_string()).with_context(|| src.clone())?;
+    // Compile the environment's MJCF once here: a broken model file stops the run before any
+    // worker is started (and restarted) on it.
+    let steps = if worker.episode_steps > 0 { worker.episode_steps } else { env.max_episode_steps };
+    salt_sim::EnvModel::new(env).with_context(|| format!("{src}: [run] env = \"{}\"", run.env))?;
+    if steps < m.window() {
+        bail!("{src}: episodes of {steps} steps are shorter than one K*H = {} step chunk; raise [worker] episode_steps", m.window());
+    }
     if !m.state_abstraction {
         bail!("{src}: checkpoint {} is the raw-state variant; online finetuning runs a SALT checkpoint", run.checkpoint.display());
     }

@@ -387,3 +387,51 @@ fn a_stopped_worker_is_reported_then_restarted() {
     unsafe { libc::kill(up.0.id() as i32, libc::SIGTERM) };
     assert!(up.0.wait().unwrap().success(), "{}", std::fs::read_to_string(&log_path).unwrap());
 }
+
+/// Inputs that would make a role fail at every start (and so be restarted until the budget runs
+/// out) are refused by `salt up` before anything starts: a garbage MJCF, and episodes shorter
+/// than one chunk.
+#[test]
+fn inputs_that_fail_every_start_are_refused_before_anything_starts() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, ck) = offline_artifacts(dir.path());
+    let run = format!("test-prestart-{}", std::process::id());
+    let run_file = write_run_file(dir.path(), &run, &data, &ck);
+    let good = std::fs::read_to_string(&run_file).unwrap();
+    let up = || salt(&["up", "--config", run_file.to_str().unwrap(), "--seconds", "30"]);
+
+    let xml = dir.path().join("garbage.xml");
+    std::fs::write(&xml, "<mujoco><worldbody><body").unwrap();
+    let env = dir.path().join("env.toml");
+    std::fs::write(&env, format!("preset = \"pointmaze-medium\"\nmodel_file = \"{}\"\n", xml.display())).unwrap();
+    std::fs::write(&run_file, good.replace("env = \"pointmaze-medium\"", &format!("env = \"{}\"", env.display()))).unwrap();
+    let (ok, _, err) = up();
+    assert!(!ok && err.contains("garbage.xml"), "{err}");
+
+    std::fs::write(&run_file, good.replace("episode_steps = 60", "episode_steps = 3")).unwrap();
+    let (ok, _, err) = up();
+    assert!(!ok && err.contains("shorter than one K*H"), "{err}");
+    // Nothing was started: no process table, no logs.
+    assert!(!dir.path().join("run/processes.json").exists());
+}
+
+/// A resumed run whose replay files were deleted says so in the learner's log instead of going
+/// on silently with an empty buffer.
+#[test]
+fn deleted_replay_files_are_reported_on_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, ck) = offline_artifacts(dir.path());
+    let run = format!("test-deleted-{}", std::process::id());
+    let run_file = write_run_file(dir.path(), &run, &data, &ck);
+    let mut up = start_up(dir.path(), &run_file, 300);
+    wait_for(&run, 90, "a few episodes", |s| s["episodes"].as_u64() >= Some(4));
+    unsafe { libc::kill(up.0.id() as i32, libc::SIGTERM) };
+    assert!(up.0.wait().unwrap().success());
+    for f in ["replay.log", "replay.snapshot"] {
+        let _ = std::fs::remove_file(dir.path().join("run").join(f));
+    }
+    let _up = start_up(dir.path(), &run_file, 300);
+    wait_for(&run, 60, "the resumed learner", |s| s["learner_incarnation"] == 0);
+    let log = std::fs::read_to_string(dir.path().join("run/logs/learner.log")).unwrap();
+    assert!(log.contains("WARNING") && log.contains("collected episodes but the replay files"), "{log}");
+}

@@ -131,6 +131,9 @@ pub struct LearnerSetup {
     pub ck: Checkpoint,
     pub resumed: bool,
     pub ds: Dataset,
+    /// The dataset's K*H-step windows (cut here, so that a dataset too short for one fails the
+    /// pre-start checks instead of every learner start).
+    pub windows: Windows,
 }
 
 pub fn prepare(run_file: &Path, known_sections: &[&str]) -> Result<LearnerSetup> {
@@ -154,19 +157,29 @@ pub fn prepare(run_file: &Path, known_sections: &[&str]) -> Result<LearnerSetup>
             m.act_dim
         );
     }
-    Ok(LearnerSetup { run, cfg, ck, resumed, ds })
+    let windows = Windows::cut(&ds, m, ck.config.train.window_stride, 0.0, run.seed, &run.dataset.display().to_string())?;
+    Ok(LearnerSetup { run, cfg, ck, resumed, ds, windows })
 }
 
 pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, stop: &AtomicBool) -> Result<()> {
-    let LearnerSetup { run, cfg, ck, resumed, ds } = prepare(run_file, known_sections)?;
+    let LearnerSetup { run, cfg, ck, resumed, ds, windows } = prepare(run_file, known_sections)?;
     let dir = run.dir();
     let mcfg = ck.config.model.clone();
     let model = SaltModel::new(&mcfg);
     let n_params = model.num_params();
     let window = mcfg.window();
     check_shm(shm_estimate_bytes(&mcfg, n_params))?;
-    let windows = Windows::cut(&ds, &mcfg, ck.config.train.window_stride, 0.0, run.seed, &run.dataset.display().to_string())?;
     let mut replay = Replay::open(&dir, cfg.replay_capacity)?;
+    let collected: u64 = ck.state.info.get("online_episodes").and_then(|s| s.parse().ok()).unwrap_or(0);
+    if resumed && replay.episodes < collected {
+        // Deleted or older replay files: training goes on, but not silently on less data.
+        eprintln!(
+            "learner[{incarnation}]: WARNING: {} records {collected} collected episodes but the replay files in {} hold {}; the missing ones are lost",
+            online_checkpoint(&dir).display(),
+            dir.display(),
+            replay.episodes
+        );
+    }
     eprintln!(
         "learner[{incarnation}]: {} from {}, replay {} chunks ({} stored ever, {} episodes)",
         if resumed { "resumed" } else { "starting" },

@@ -1,5 +1,6 @@
 //! Offline training: windows from the dataset, EM steps, per-epoch validation, metrics to
-//! JSONL/CSV, checkpoints every epoch, resume, and a NaN/inf guard that stops cleanly.
+//! JSONL/CSV, checkpoints every epoch and every few minutes within one, resume (mid-epoch
+//! too), a stop on SIGINT/SIGTERM that checkpoints first, and a NaN/inf guard that stops cleanly.
 
 use anyhow::{anyhow, bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -11,6 +12,8 @@ use salt_shared::Dataset;
 use serde::Serialize;
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 #[derive(Clone, Debug)]
 pub struct TrainOptions {
@@ -21,6 +24,22 @@ pub struct TrainOptions {
     /// Validation batches per epoch (each of `batch_size` windows).
     pub val_batches: usize,
     pub progress: bool,
+    /// Also checkpoint within an epoch this often (an epoch of the paper preset takes half an
+    /// hour on two cores), so a killed run loses at most this much.
+    pub checkpoint_every: Option<std::time::Duration>,
+    /// Set by a signal: checkpoint after the current step and return.
+    pub stop: Option<Arc<AtomicBool>>,
+}
+
+/// Where a checkpoint written inside an epoch left off (`info["epoch_progress"]`): the steps of
+/// epoch `state.epoch + 1` already done and the sums of its metrics so far.
+#[derive(Clone, Debug, Default, Serialize, serde::Deserialize)]
+struct EpochProgress {
+    steps_done: usize,
+    acc: ElboTerms,
+    e_grad_norm: f32,
+    m_grad_norm: f32,
+    seconds: f64,
 }
 
 /// One row of `metrics.jsonl` / `metrics.csv`.
@@ -46,6 +65,8 @@ pub struct TrainSummary {
     pub train_windows: usize,
     pub val_windows: usize,
     pub num_params: usize,
+    /// Stopped by a signal before the last epoch (the checkpoint holds where it stopped).
+    pub interrupted: Option<String>,
 }
 
 fn bar(total: u64, show: bool) -> ProgressBar {
@@ -130,11 +151,15 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         let n = opts.val_batches.max(1);
         (0..n).map(|i| (0..tc.batch_size).map(|j| pool[(i * tc.batch_size + j) * 7919 % pool.len()]).collect()).collect()
     };
-    let save = |trainer: &Trainer, epoch: usize| -> Result<()> {
+    // `epoch`: the epochs completed; `progress`: how far into the next one.
+    let save = |trainer: &Trainer, epoch: usize, progress: Option<&EpochProgress>| -> Result<()> {
         let mut info = std::collections::HashMap::new();
         info.insert("dataset".into(), src.clone());
         if let Some(env) = ds.metadata("env") {
             info.insert("env".into(), env.to_string());
+        }
+        if let Some(p) = progress {
+            info.insert("epoch_progress".into(), serde_json::to_string(p)?);
         }
         Checkpoint {
             config: config.clone(),
@@ -147,15 +172,28 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     };
     // The learning-rate schedule runs over every step of every epoch, resumed runs included.
     let total_steps = tc.epochs * steps_per_epoch;
+    let mut resume_progress: EpochProgress = match resumed.as_ref().and_then(|ck| ck.state.info.get("epoch_progress")) {
+        Some(text) => {
+            serde_json::from_str(text).with_context(|| format!("checkpoint {}: 'epoch_progress'", opts.resume.as_ref().unwrap().display()))?
+        }
+        None => EpochProgress::default(),
+    };
+    resume_progress.steps_done = resume_progress.steps_done.min(steps_per_epoch);
     let mut epochs = Vec::new();
+    let mut last_save = std::time::Instant::now();
     for epoch in start_epoch + 1..=tc.epochs {
-        let t0 = std::time::Instant::now();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(tc.seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9));
+        // A run stopped within this epoch goes on where it stopped: the same batches follow.
+        let p = std::mem::take(&mut resume_progress);
+        for _ in 0..p.steps_done {
+            windows.sample(&mut rng, tc.batch_size);
+        }
+        let t0 = std::time::Instant::now() - std::time::Duration::from_secs_f64(p.seconds);
         let pb = bar(steps_per_epoch as u64, opts.progress);
         pb.set_message(format!("epoch {epoch}/{}", tc.epochs));
-        let mut acc = ElboTerms::default();
-        let (mut en, mut mn) = (0.0f32, 0.0f32);
-        for _ in 0..steps_per_epoch {
+        pb.set_position(p.steps_done as u64);
+        let (mut acc, mut en, mut mn) = (p.acc, p.e_grad_norm, p.m_grad_norm);
+        for i in p.steps_done..steps_per_epoch {
             let starts = windows.sample(&mut rng, tc.batch_size);
             let batch = windows.batch(&ds, &norm, &config.model, &starts);
             let scale = tc.lr_scale(trainer.step as usize, total_steps);
@@ -182,6 +220,26 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             en += st.e_grad_norm / steps_per_epoch as f32;
             mn += st.m_grad_norm / steps_per_epoch as f32;
             pb.inc(1);
+            let stop = opts.stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed));
+            let due = opts.checkpoint_every.is_some_and(|every| last_save.elapsed() >= every);
+            if (stop || due) && i + 1 < steps_per_epoch {
+                let progress = EpochProgress { steps_done: i + 1, acc, e_grad_norm: en, m_grad_norm: mn, seconds: t0.elapsed().as_secs_f64() };
+                save(&trainer, epoch - 1, Some(&progress))?;
+                last_save = std::time::Instant::now();
+                if stop {
+                    pb.abandon();
+                    return Ok(TrainSummary {
+                        epochs,
+                        checkpoint: ck_path.clone(),
+                        metrics_jsonl: jsonl,
+                        metrics_csv: csv,
+                        train_windows: windows.train.len(),
+                        val_windows: windows.val.len(),
+                        num_params,
+                        interrupted: Some(format!("epoch {epoch}, step {} of {steps_per_epoch}", i + 1)),
+                    });
+                }
+            }
         }
         pb.finish_and_clear();
         let mut val = ElboTerms::default();
@@ -189,7 +247,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             let batch = windows.batch(&ds, &norm, &config.model, starts);
             val.add_scaled(&trainer.evaluate(&batch, 12345 + i as u64), 1.0 / val_sets.len() as f64);
         }
-        save(&trainer, epoch)?;
+        save(&trainer, epoch, None)?;
+        last_save = std::time::Instant::now();
         let m = EpochMetrics {
             epoch,
             steps: trainer.step,
@@ -247,5 +306,6 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         train_windows: windows.train.len(),
         val_windows: windows.val.len(),
         num_params,
+        interrupted: None,
     })
 }

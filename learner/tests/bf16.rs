@@ -19,7 +19,16 @@ fn bf16_products_train_like_f32_or_fail_clearly() {
     let run = |m: MatmulPrecision, name: &str| {
         let mut config = tiny(4, 40);
         config.train.matmul = m;
-        train(&TrainOptions { config, dataset: data.clone(), out_dir: dir.path().join(name), resume: None, val_batches: 2, progress: false })
+        train(&TrainOptions {
+            config,
+            dataset: data.clone(),
+            out_dir: dir.path().join(name),
+            resume: None,
+            val_batches: 2,
+            progress: false,
+            checkpoint_every: None,
+            stop: None,
+        })
     };
     if set_matmul_precision(MatmulPrecision::Bf16).is_err() {
         let err = format!("{:#}", run(MatmulPrecision::Bf16, "bf16").unwrap_err());

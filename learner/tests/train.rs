@@ -24,8 +24,17 @@ fn learns_on(env: &str, episodes: usize, steps: usize) {
     let dir = tempfile::tempdir().unwrap();
     let data = dataset(env, episodes, steps, dir.path());
     let out = dir.path().join("run");
-    let s = train(&TrainOptions { config: tiny(4, 40), dataset: data.clone(), out_dir: out.clone(), resume: None, val_batches: 2, progress: false })
-        .unwrap();
+    let s = train(&TrainOptions {
+        config: tiny(4, 40),
+        dataset: data.clone(),
+        out_dir: out.clone(),
+        resume: None,
+        val_batches: 2,
+        progress: false,
+        checkpoint_every: None,
+        stop: None,
+    })
+    .unwrap();
     let first = &s.epochs[0];
     let last = s.epochs.last().unwrap();
     assert!(last.val_loss < first.val_loss, "{env}: validation loss did not fall: {} -> {}", first.val_loss, last.val_loss);
@@ -62,8 +71,17 @@ fn checkpoints_round_trip_and_training_resumes() {
     let dir = tempfile::tempdir().unwrap();
     let data = dataset("pointmaze-umaze", 8, 120, dir.path());
     let out = dir.path().join("run");
-    let s = train(&TrainOptions { config: tiny(2, 5), dataset: data.clone(), out_dir: out.clone(), resume: None, val_batches: 1, progress: false })
-        .unwrap();
+    let s = train(&TrainOptions {
+        config: tiny(2, 5),
+        dataset: data.clone(),
+        out_dir: out.clone(),
+        resume: None,
+        val_batches: 1,
+        progress: false,
+        checkpoint_every: None,
+        stop: None,
+    })
+    .unwrap();
     let ck = Checkpoint::load(&s.checkpoint).unwrap();
     assert_eq!(ck.state.epoch, 2);
     assert_eq!(ck.state.step, 10);
@@ -74,14 +92,61 @@ fn checkpoints_round_trip_and_training_resumes() {
     ck.save(&again).unwrap();
     assert_eq!(Checkpoint::load(&again).unwrap(), ck);
     // Resume for two more epochs: counters continue, metrics are appended.
-    let s2 =
-        train(&TrainOptions { config: tiny(4, 5), dataset: data, out_dir: out, resume: Some(s.checkpoint.clone()), val_batches: 1, progress: false })
-            .unwrap();
+    let s2 = train(&TrainOptions {
+        config: tiny(4, 5),
+        dataset: data,
+        out_dir: out,
+        resume: Some(s.checkpoint.clone()),
+        val_batches: 1,
+        progress: false,
+        checkpoint_every: None,
+        stop: None,
+    })
+    .unwrap();
     assert_eq!(s2.epochs.iter().map(|e| e.epoch).collect::<Vec<_>>(), vec![3, 4]);
     let ck2 = Checkpoint::load(&s2.checkpoint).unwrap();
     assert_eq!((ck2.state.epoch, ck2.state.step), (4, 20));
     assert_ne!(ck2.params, ck.params);
     assert_eq!(std::fs::read_to_string(&s2.metrics_jsonl).unwrap().lines().count(), 4);
+}
+
+/// A run stopped by a signal within an epoch checkpoints where it stopped, and resuming
+/// gives bit for bit the weights of the run that was never stopped (the same batches and the
+/// same noise follow). Checkpoints written every step on the way change nothing either.
+#[test]
+fn a_run_stopped_mid_epoch_resumes_to_the_same_weights() {
+    use std::sync::{atomic::AtomicBool, Arc};
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset("pointmaze-umaze", 8, 120, dir.path());
+    let opts = |out: &str, resume: Option<std::path::PathBuf>, every: Option<std::time::Duration>, stop: Option<Arc<AtomicBool>>| TrainOptions {
+        config: tiny(2, 6),
+        dataset: data.clone(),
+        out_dir: dir.path().join(out),
+        resume,
+        val_batches: 1,
+        progress: false,
+        checkpoint_every: every,
+        stop,
+    };
+    let whole = train(&opts("whole", None, None, None)).unwrap();
+    let reference = Checkpoint::load(&whole.checkpoint).unwrap();
+
+    let stopped = train(&opts("parts", None, None, Some(Arc::new(AtomicBool::new(true))))).unwrap();
+    assert_eq!(stopped.interrupted.as_deref(), Some("epoch 1, step 1 of 6"));
+    assert!(stopped.epochs.is_empty());
+    let mid = Checkpoint::load(&stopped.checkpoint).unwrap();
+    assert_eq!((mid.state.epoch, mid.state.step), (0, 1));
+    assert!(mid.state.info["epoch_progress"].contains("\"steps_done\":1"), "{:?}", mid.state.info);
+    let resumed = train(&opts("parts", Some(stopped.checkpoint.clone()), Some(std::time::Duration::ZERO), None)).unwrap();
+    assert!(resumed.interrupted.is_none());
+    assert_eq!(resumed.epochs.iter().map(|e| e.epoch).collect::<Vec<_>>(), vec![1, 2]);
+    let done = Checkpoint::load(&resumed.checkpoint).unwrap();
+    assert_eq!((done.state.epoch, done.state.step), (2, 12));
+    assert!(!done.state.info.contains_key("epoch_progress"), "an epoch-end checkpoint carries no progress");
+    assert!(done.params == reference.params, "resumed weights differ from the uninterrupted run's");
+    // The resumed epoch's metrics cover its steps before the stop too.
+    let (a, b) = (&whole.epochs[0], &resumed.epochs[0]);
+    assert!((a.train_loss - b.train_loss).abs() <= 1e-9 * a.train_loss.abs(), "{} vs {}", a.train_loss, b.train_loss);
 }
 
 #[test]
@@ -90,7 +155,17 @@ fn divergence_stops_training_and_keeps_the_last_good_checkpoint() {
     let data = dataset("pointmaze-umaze", 8, 120, dir.path());
     let out = dir.path().join("run");
     let mut cfg = tiny(1, 3);
-    train(&TrainOptions { config: cfg.clone(), dataset: data.clone(), out_dir: out.clone(), resume: None, val_batches: 1, progress: false }).unwrap();
+    train(&TrainOptions {
+        config: cfg.clone(),
+        dataset: data.clone(),
+        out_dir: out.clone(),
+        resume: None,
+        val_batches: 1,
+        progress: false,
+        checkpoint_every: None,
+        stop: None,
+    })
+    .unwrap();
     let good = Checkpoint::load(&out.join("checkpoint.safetensors")).unwrap();
     cfg.train.epochs = 3;
     cfg.train.lr_e = 1e30;
@@ -103,6 +178,8 @@ fn divergence_stops_training_and_keeps_the_last_good_checkpoint() {
         resume: Some(out.join("checkpoint.safetensors")),
         val_batches: 1,
         progress: false,
+        checkpoint_every: None,
+        stop: None,
     })
     .unwrap_err()
     .to_string();
@@ -119,25 +196,50 @@ fn bad_inputs_name_the_file_and_the_problem() {
     // Dataset dimensions that do not fit the config.
     let mut cfg = tiny(1, 1);
     cfg.model.obs_dim = 29;
-    let err =
-        train(&TrainOptions { config: cfg, dataset: data.clone(), out_dir: dir.path().join("x"), resume: None, val_batches: 1, progress: false })
-            .unwrap_err()
-            .to_string();
+    let err = train(&TrainOptions {
+        config: cfg,
+        dataset: data.clone(),
+        out_dir: dir.path().join("x"),
+        resume: None,
+        val_batches: 1,
+        progress: false,
+        checkpoint_every: None,
+        stop: None,
+    })
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("pointmaze-umaze.hdf5") && err.contains("obs_dim = 4") && err.contains("obs_dim = 29"), "{err}");
     // Episodes too short for a window.
     let short = dataset("antmaze-umaze", 2, 30, dir.path());
-    let err =
-        train(&TrainOptions { config: tiny(1, 1), dataset: short, out_dir: dir.path().join("y"), resume: None, val_batches: 1, progress: false })
-            .unwrap_err()
-            .to_string();
+    let err = train(&TrainOptions {
+        config: tiny(1, 1),
+        dataset: short,
+        out_dir: dir.path().join("y"),
+        resume: None,
+        val_batches: 1,
+        progress: false,
+        checkpoint_every: None,
+        stop: None,
+    })
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("antmaze-umaze.hdf5") && err.contains("41 steps"), "{err}");
     // Foreign and truncated checkpoints.
     let foreign = dir.path().join("foreign.safetensors");
     std::fs::write(&foreign, b"definitely not safetensors").unwrap();
     let err = format!("{:#}", Checkpoint::load(&foreign).unwrap_err());
     assert!(err.contains("foreign.safetensors") && err.contains("not a safetensors file"), "{err}");
-    let s = train(&TrainOptions { config: tiny(1, 1), dataset: data, out_dir: dir.path().join("z"), resume: None, val_batches: 1, progress: false })
-        .unwrap();
+    let s = train(&TrainOptions {
+        config: tiny(1, 1),
+        dataset: data,
+        out_dir: dir.path().join("z"),
+        resume: None,
+        val_batches: 1,
+        progress: false,
+        checkpoint_every: None,
+        stop: None,
+    })
+    .unwrap();
     let bytes = std::fs::read(&s.checkpoint).unwrap();
     let cut = dir.path().join("truncated.safetensors");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
@@ -173,7 +275,17 @@ fn maze_score_targets_follow_the_corridors_and_persist_in_checkpoints() {
     let out = dir.path().join("run");
     let mut cfg = tiny(1, 3);
     cfg.train.score_target = Some(ScoreTarget::Maze);
-    let s = train(&TrainOptions { config: cfg, dataset: data.clone(), out_dir: out.clone(), resume: None, val_batches: 1, progress: false }).unwrap();
+    let s = train(&TrainOptions {
+        config: cfg,
+        dataset: data.clone(),
+        out_dir: out.clone(),
+        resume: None,
+        val_batches: 1,
+        progress: false,
+        checkpoint_every: None,
+        stop: None,
+    })
+    .unwrap();
     let ck = Checkpoint::load(&s.checkpoint).unwrap();
     let ScoreMetric::Maze(geo) = &ck.norm.score_metric else { panic!("checkpoint lost the maze metric: {:?}", ck.norm.score_metric) };
     // pointmaze-umaze: cells (1,1) and (3,1) are 2 m apart across the U's wall, about 4.5 m round it.
@@ -190,8 +302,17 @@ fn maze_score_targets_follow_the_corridors_and_persist_in_checkpoints() {
     let plain = w.batch(&ds, &straight, &ck.config.model, &w.train[..8]);
     assert!(batch.score.iter().zip(&plain.score).all(|(m, e)| m <= &(e + 1e-6)), "a maze distance is never shorter than the straight one");
     // Resuming without naming a target keeps the checkpoint's.
-    let s2 = train(&TrainOptions { config: tiny(2, 3), dataset: data, out_dir: out, resume: Some(s.checkpoint), val_batches: 1, progress: false })
-        .unwrap();
+    let s2 = train(&TrainOptions {
+        config: tiny(2, 3),
+        dataset: data,
+        out_dir: out,
+        resume: Some(s.checkpoint),
+        val_batches: 1,
+        progress: false,
+        checkpoint_every: None,
+        stop: None,
+    })
+    .unwrap();
     assert_eq!(Checkpoint::load(&s2.checkpoint).unwrap().norm.score_metric, ck.norm.score_metric);
     // A dataset without its maze layout cannot give maze targets.
     let mut bare = ds.clone();
