@@ -1,102 +1,16 @@
 #!/usr/bin/env python3
-"""The SALT model of salt-shared in PyTorch, for `salt bench learner`: same networks, sizes, ELBO
-and EM procedure (one encoder forward per step; M: encoders held fixed, backward through the
+"""The SALT model (bench/salt_torch.py, the one PyTorch definition) timed for `salt bench learner`:
+same networks, sizes, ELBO and EM procedure (one encoder forward per step; M: encoders held fixed, backward through the
 generative networks, Adam on them; then E: the generative networks rerun, full backward, Adam on
 the encoders). Prints one JSON object; with --serve, one per stdin line after {"ready": true}
 (paired rounds). Not part of the tests."""
 import argparse, json, math, statistics, sys, time
 
 import torch
-import torch.nn as nn
-import torch.nn.functional as F
 
-PRESETS = {  # hidden, state_dim, skill_dim, gru_layers, batch
-    "paper": (256, 32, 256, 4, 100),
-    "small": (64, 16, 32, 2, 64),
-    "tiny": (16, 4, 6, 1, 8),
-}
-H, K, OBS, ACT, GOAL, MIN_STD = 10, 4, 29, 8, 2, 1e-3
+from salt_torch import PRESETS, Salt, elbo, model_config
 
-
-class Head(nn.Module):
-    def __init__(self, i, o):
-        super().__init__()
-        self.mean, self.std = nn.Linear(i, o), nn.Linear(i, o)
-
-    def forward(self, x):
-        return self.mean(x), F.softplus(self.std(x)) + MIN_STD
-
-
-class GaussMlp(nn.Module):
-    def __init__(self, i, h, o):
-        super().__init__()
-        self.trunk = nn.Sequential(nn.Linear(i, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU())
-        self.head = Head(h, o)
-
-    def forward(self, x):
-        return self.head(self.trunk(x))
-
-
-def embed(o, h):
-    return nn.Sequential(nn.Linear(o, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU())
-
-
-def loglik(x, m, s):
-    return (-0.5 * ((x - m) / s) ** 2 - s.log() - 0.5 * math.log(2 * math.pi)).sum()
-
-
-def kl(mq, sq, mp, sp):
-    return ((sp / sq).log() + (sq ** 2 + (mq - mp) ** 2) / (2 * sp ** 2) - 0.5).sum()
-
-
-class Salt(nn.Module):
-    def __init__(self, h, s, z, layers):
-        super().__init__()
-        self.se_embed, self.se_gru, self.se_head = embed(OBS, h), nn.GRU(h + ACT, h, layers), Head(h, s)
-        self.sk_embed = embed(OBS, h)
-        self.sk_gru = nn.GRU(h + ACT, h, layers, bidirectional=True)
-        self.sk_state, self.sk_head = nn.Linear(s, h), Head(3 * h, z)
-        self.prior, self.dyn = GaussMlp(s, h, z), GaussMlp(s + z, h, s)
-        self.dec, self.obs_dec = GaussMlp(s + z, h, OBS), GaussMlp(s, h, OBS)
-        self.score, self.policy = GaussMlp(s + z + GOAL, h, 1), GaussMlp(OBS + z, h, ACT)
-        self.encoders = [self.se_embed, self.se_gru, self.se_head, self.sk_embed, self.sk_gru, self.sk_state, self.sk_head]
-        self.generative = [self.prior, self.dyn, self.dec, self.obs_dec, self.score, self.policy]
-
-    def encode(self, obs, act):
-        # obs [T+1, B, o], act [T, B, a] (time-major, as nn.GRU wants)
-        t1, b, _ = obs.shape
-        prev_a = torch.cat([torch.zeros(1, b, ACT), act], 0)
-        out, _ = self.se_gru(torch.cat([self.se_embed(obs), prev_a], -1))
-        ms, ss = self.se_head(out[::H])  # boundaries 0, H, ..., KH: [K+1, B, S]
-        s = ms + ss * torch.randn_like(ms)
-        seg_o = obs[:-1].reshape(K, H, b, OBS).permute(1, 0, 2, 3).reshape(H, K * b, OBS)
-        seg_a = act.reshape(K, H, b, ACT).permute(1, 0, 2, 3).reshape(H, K * b, ACT)
-        out, _ = self.sk_gru(torch.cat([self.sk_embed(seg_o), seg_a], -1))
-        hid = out.shape[-1] // 2
-        summary = torch.cat([out[-1, :, :hid], out[0, :, hid:], self.sk_state(s[:K].reshape(K * b, -1))], -1)
-        mz, sz = self.sk_head(summary)
-        z = mz + sz * torch.randn_like(mz)
-        return ms, ss, s, mz, sz, z
-
-    def elbo(self, obs, act, goal, score, enc):
-        ms, ss, s, mz, sz, z = enc
-        t1, b, _ = obs.shape
-        sk = s[:K].reshape(K * b, -1)
-        mp, sp = self.prior(sk)
-        md, sd = self.dyn(torch.cat([sk, z], -1))
-        alpha = (torch.arange(H, dtype=torch.float32) + 1) / H
-        s0, s1 = s[:K].unsqueeze(1), s[1:].unsqueeze(1)  # [K,1,B,S]
-        interp = s0 + alpha.view(1, H, 1, 1) * (s1 - s0)
-        zz = z.view(K, 1, b, -1).expand(K, H, b, z.shape[-1])
-        mo, so = self.dec(torch.cat([interp, zz], -1).reshape(K * H * b, -1))
-        m0, s0_ = self.obs_dec(s[0])
-        msc, ssc = self.score(torch.cat([sk, z, goal.repeat(K, 1)], -1))
-        mpol, spol = self.policy(torch.cat([obs[:-1].reshape(K * H * b, OBS), zz.reshape(K * H * b, -1)], -1))
-        terms = (loglik(obs[0], m0, s0_) + loglik(obs[1:].reshape(-1, OBS), mo, so)
-                 + loglik(score.t().reshape(-1, 1), msc, ssc) + loglik(act.reshape(-1, ACT), mpol, spol)
-                 - kl(ms[0], ss[0], torch.zeros_like(ms[0]), torch.ones_like(ss[0]))
-                 - kl(ms[1:].reshape(K * b, -1), ss[1:].reshape(K * b, -1), md, sd) - kl(mz, sz, mp, sp))
-        return -terms / b
+BATCH = {"paper": 100, "small": 64, "tiny": 8}  # the presets' batch sizes
 
 
 def params(mods):
@@ -117,28 +31,30 @@ def main():
         torch.backends.mkldnn.matmul.fp32_precision = "bf16"
         torch.backends.mkldnn.rnn.fp32_precision = "bf16"
     torch.manual_seed(0)
-    h, s, z, layers, b = PRESETS[a.preset]
-    m = Salt(h, s, z, layers)
-    opt_e = torch.optim.Adam(params(m.encoders), lr=5e-5)
-    opt_m = torch.optim.Adam(params(m.generative), lr=5e-5)
+    c, b = model_config(a.preset), BATCH[a.preset]
+    m = Salt(c)
+    t = c["segments"] * c["segment_len"]
+    opt_e = torch.optim.Adam(params(m.encoders()), lr=5e-5)
+    opt_m = torch.optim.Adam(params(m.generative()), lr=5e-5)
     opt_all = torch.optim.Adam(m.parameters(), lr=5e-5)
-    obs, act = torch.randn(K * H + 1, b, OBS), torch.rand(K * H, b, ACT) * 2 - 1
-    goal, score = torch.randn(b, GOAL), -torch.rand(b, K)
+    obs, act = torch.randn(b, t + 1, c["obs_dim"]), torch.rand(b, t, c["act_dim"]) * 2 - 1
+    goal, score = torch.randn(b, c["goal_dim"]), -torch.rand(b, c["segments"])
+    loss = lambda enc: -elbo(m.elbo_terms(obs, act, goal, score, encoded=enc))
 
     def em_step():
         # The M-step, then the E-step on the same encoder forward (as salt-shared's em_step): the
         # M-step's loss sees the posterior samples detached, the E-step's the live graph.
-        enc = m.encode(obs, act)
+        enc = m.encode(obs.transpose(0, 1), act.transpose(0, 1))
         opt_m.zero_grad(set_to_none=False)
-        m.elbo(obs, act, goal, score, [e.detach() for e in enc]).backward()
+        loss([tuple(None if e is None else e.detach() for e in part) for part in enc]).backward()
         opt_m.step()
         opt_e.zero_grad(set_to_none=False)
-        m.elbo(obs, act, goal, score, enc).backward()
+        loss(enc).backward()
         opt_e.step()
 
     def full_pass():
         opt_all.zero_grad(set_to_none=False)
-        m.elbo(obs, act, goal, score, m.encode(obs, act)).backward()
+        loss(None).backward()
         opt_all.step()
 
     def timed(f):
