@@ -9,7 +9,9 @@ ELBO terms follow `shared/src/salt/model.rs`; `elbo_terms(..., noise=False)` is 
 
 Command line (the tests in `tests/torch_interop.rs` drive it):
   salt_torch.py manifest                        the parameter layout of every preset, as JSON
-  salt_torch.py terms --checkpoint CK --batch B  ELBO terms on a batch file, as JSON
+  salt_torch.py terms --checkpoint CK --batch B [--grads OUT]  ELBO terms on a batch file, as
+      JSON (posterior means); with --grads, also the gradient of the mean -ELBO w.r.t. every
+      tensor, written as safetensors under the tensors' names
   salt_torch.py roundtrip --checkpoint CK --out OUT   load into PyTorch and write back
 """
 import argparse
@@ -294,6 +296,7 @@ def main():
     t = sub.add_parser("terms")
     t.add_argument("--checkpoint", required=True)
     t.add_argument("--batch", required=True, help="safetensors with obs [B,T+1,o], act [B,T,a], goal [B,g], score [B,K]")
+    t.add_argument("--grads", help="also write d(-ELBO)/d(tensor) here")
     r = sub.add_parser("roundtrip")
     r.add_argument("--checkpoint", required=True)
     r.add_argument("--out", required=True)
@@ -305,8 +308,11 @@ def main():
     elif a.cmd == "terms":
         model = load_checkpoint(a.checkpoint)
         _, batch = read_safetensors(a.batch)
-        with torch.no_grad():
-            terms = model.elbo_terms(batch["obs"], batch["act"], batch["goal"], batch["score"], noise=False)
+        terms = model.elbo_terms(batch["obs"], batch["act"], batch["goal"], batch["score"], noise=False)
+        if a.grads:
+            model.zero_grad()
+            (-elbo(terms)).backward()
+            write_safetensors(a.grads, {n: p.grad if p.grad is not None else torch.zeros_like(p) for n, p in model.named_parameters()}, {})
         print(json.dumps({n: float(v) for n, v in terms.items()}))
     elif a.cmd == "roundtrip":
         save_checkpoint(load_checkpoint(a.checkpoint), a.out)

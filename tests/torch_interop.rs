@@ -5,8 +5,9 @@
 //!   manifest's model configs are our presets'. A renamed or reshaped tensor on either side fails.
 //! - Where torch is importable (`cargo test --test torch_interop -- --ignored`, which `.ci/run`
 //!   runs when it finds torch and reports as skipped otherwise): a checkpoint loaded into PyTorch
-//!   gives our ELBO terms on one batch, and written back it is the same checkpoint, on which
-//!   `salt eval` makes the same plans.
+//!   gives our ELBO terms on one batch and our gradient of every tensor (the reference gradients,
+//!   as llm.c's `test_gpt2` checks its engine against PyTorch's), and written back it is the
+//!   same checkpoint, on which `salt eval` makes the same plans.
 
 use salt_shared::salt::checkpoint::write_safetensors;
 use salt_shared::salt::{Batch, Checkpoint, ElboTerms, ModelConfig, Normalizer, Pass, SaltConfig, SaltModel, Workspace};
@@ -121,14 +122,35 @@ fn random_batch(cfg: &ModelConfig, b: usize) -> Batch {
     batch
 }
 
-/// Our terms with every posterior replaced by its mean, per window.
-fn our_terms(ck: &Checkpoint, batch: &Batch) -> ElboTerms {
+/// Our terms with every posterior replaced by its mean, per window, and the gradient of the
+/// mean -ELBO there.
+fn our_terms(ck: &Checkpoint, batch: &Batch) -> (ElboTerms, Vec<f32>) {
     let model = SaltModel::new(&ck.config.model);
     let mut grads = vec![0.0; model.num_params()];
-    let sums = model.elbo_shard(&ck.params, batch, 0, Pass::PosteriorMeans, 1.0, &mut grads, &mut Workspace::default());
+    let scale = 1.0 / batch.size as f32;
+    let sums = model.elbo_shard(&ck.params, batch, 0, Pass::FullAtMeans, scale, &mut grads, &mut Workspace::default());
     let mut t = ElboTerms::default();
     t.add_scaled(&sums, 1.0 / batch.size as f64);
-    t
+    (t, grads)
+}
+
+/// The largest difference of a gradient entry from PyTorch's, relative to the largest entry of
+/// its tensor (the scale that entry's rounding lives on), over all tensors; with its tensor.
+fn compare_grads(model: &SaltModel, ours: &[f32], theirs: &Path) -> (f64, String) {
+    let (_, tensors) = salt_shared::salt::checkpoint::read_safetensors(theirs).unwrap();
+    let mut worst = (0.0f64, String::new());
+    for e in &model.layout.entries {
+        let (shape, bytes) = tensors.get(&e.name).unwrap_or_else(|| panic!("PyTorch wrote no gradient for {}", e.name));
+        assert_eq!(shape, &e.shape, "{}", e.name);
+        let g: Vec<f32> = bytes.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect();
+        let mine = &ours[e.range()];
+        let scale = g.iter().chain(mine).fold(1e-6f32, |m, x| m.max(x.abs())) as f64;
+        let d = g.iter().zip(mine).map(|(a, b)| (a - b).abs() as f64).fold(0.0, f64::max) / scale;
+        if d > worst.0 {
+            worst = (d, e.name.clone());
+        }
+    }
+    worst
 }
 
 fn write_batch(cfg: &ModelConfig, batch: &Batch, path: &Path) {
@@ -169,12 +191,18 @@ fn pytorch_gives_our_elbo_terms_and_writes_back_the_same_checkpoint() {
         let batch = random_batch(&cfg.model, b);
         let batch_path = dir.path().join(format!("{preset}-{raw}-batch.safetensors"));
         write_batch(&cfg.model, &batch, &batch_path);
+        let grads_path = dir.path().join(format!("{preset}-{raw}-grads.safetensors"));
+        let (ck_arg, batch_arg, grads_arg) = (ck_path.to_str().unwrap(), batch_path.to_str().unwrap(), grads_path.to_str().unwrap());
         let theirs: Value =
-            serde_json::from_str(&salt_torch(&["terms", "--checkpoint", ck_path.to_str().unwrap(), "--batch", batch_path.to_str().unwrap()]))
-                .unwrap();
-        let ours = our_terms(&ck, &batch);
+            serde_json::from_str(&salt_torch(&["terms", "--checkpoint", ck_arg, "--batch", batch_arg, "--grads", grads_arg])).unwrap();
+        let (ours, grads) = our_terms(&ck, &batch);
         let worst = compare_terms(&ours, &theirs, 2e-5, &what);
-        eprintln!("{what}: -ELBO {:.4} ours, largest absolute difference of a term {worst:.3e}", ours.loss());
+        let (worst_grad, tensor) = compare_grads(&SaltModel::new(&cfg.model), &grads, &grads_path);
+        eprintln!(
+            "{what}: -ELBO {:.4} ours; largest absolute difference of a term {worst:.3e}, of a gradient entry {worst_grad:.2e} of its tensor's largest ({tensor})",
+            ours.loss()
+        );
+        assert!(worst_grad < 1e-4, "{what}: gradients of {tensor} differ from PyTorch's by {worst_grad:.2e} of their scale");
 
         let back = dir.path().join(format!("{preset}-{raw}-back.safetensors"));
         salt_torch(&["roundtrip", "--checkpoint", ck_path.to_str().unwrap(), "--out", back.to_str().unwrap()]);

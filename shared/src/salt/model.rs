@@ -235,6 +235,9 @@ pub enum Pass {
     /// Gradients of everything, of the whole ELBO (a joint step; the E-step with
     /// `SkillEStep::Elbo`).
     Full,
+    /// `Full` with every posterior at its mean (no sampling noise): deterministic, so another
+    /// implementation can reproduce the gradients (the PyTorch reference test).
+    FullAtMeans,
     /// The E-step of eq. (4): like `Full`, except that the skill encoder's gradient is that of
     /// the policy term and the skill KL alone; the state encoder still gets the whole ELBO's.
     Expectation,
@@ -297,9 +300,9 @@ impl Pass {
     }
 }
 
-/// Reparameterisation noise: standard normal, or zero for `Pass::PosteriorMeans`.
+/// Reparameterisation noise: standard normal, or zero at the posterior means.
 fn sample_noise(eps: &mut [f32], pass: Pass, rng: &mut impl rand::Rng) {
-    if pass == Pass::PosteriorMeans {
+    if matches!(pass, Pass::PosteriorMeans | Pass::FullAtMeans) {
         eps.fill(0.0);
     } else {
         eps.iter_mut().for_each(|e| *e = StandardNormal.sample(rng));
@@ -526,7 +529,7 @@ impl SaltModel {
         let kl_state = loss_scale * c.state_kl_weight;
         let want_grad = !pass.forward_only();
         // Encoder gradients are wanted (an E-step or a joint step).
-        let full = matches!(pass, Pass::Full | Pass::Expectation);
+        let full = matches!(pass, Pass::Full | Pass::FullAtMeans | Pass::Expectation);
         // Eq. (4): the z-gradients of the decoders, score and dynamics go to d_z_elbo, which
         // reaches S through the skill encoder's state embedding but not the skill encoder.
         let eq4 = pass == Pass::Expectation;
