@@ -13,6 +13,8 @@ Command line (the tests in `tests/torch_interop.rs` drive it):
       JSON (posterior means); with --grads, also the gradient of the mean -ELBO w.r.t. every
       tensor, written as safetensors under the tensors' names
   salt_torch.py roundtrip --checkpoint CK --out OUT   load into PyTorch and write back
+  salt_torch.py fixture --out FILE               the reference fixture of tests/torch_reference.rs:
+      a `tiny` model's parameters, one batch, its ELBO terms and gradients (posterior means)
 """
 import argparse
 import ctypes
@@ -289,6 +291,27 @@ def manifest():
     return out
 
 
+def fixture(path, seed=0):
+    """A `tiny` model (antmaze dimensions) with PyTorch's initialisation, one random batch, and
+    PyTorch's ELBO terms and gradients on it at the posterior means: what our engine must
+    reproduce without torch (`tests/torch_reference.rs`)."""
+    torch.manual_seed(seed)
+    c = model_config("tiny")
+    model = Salt(c)
+    b, t, k = 4, c["segments"] * c["segment_len"], c["segments"]
+    batch = {"obs": torch.randn(b, t + 1, c["obs_dim"]), "act": torch.rand(b, t, c["act_dim"]) * 2 - 1,
+             "goal": torch.randn(b, c["goal_dim"]), "score": -3 * torch.rand(b, k)}
+    terms = model.elbo_terms(batch["obs"], batch["act"], batch["goal"], batch["score"], noise=False)
+    (-elbo(terms)).backward()
+    tensors = {f"batch.{n}": v for n, v in batch.items()}
+    for n, p in model.named_parameters():
+        tensors[f"param.{n}"] = p
+        tensors[f"grad.{n}"] = p.grad if p.grad is not None else torch.zeros_like(p)
+    meta = {"config": json.dumps(c), "terms": json.dumps({n: float(v) for n, v in terms.items()}),
+            "torch": torch.__version__, "seed": str(seed)}
+    write_safetensors(path, tensors, meta)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -300,6 +323,8 @@ def main():
     r = sub.add_parser("roundtrip")
     r.add_argument("--checkpoint", required=True)
     r.add_argument("--out", required=True)
+    f = sub.add_parser("fixture")
+    f.add_argument("--out", required=True)
     a = ap.parse_args()
     torch.set_num_threads(1)
     if a.cmd == "manifest":
@@ -316,6 +341,8 @@ def main():
         print(json.dumps({n: float(v) for n, v in terms.items()}))
     elif a.cmd == "roundtrip":
         save_checkpoint(load_checkpoint(a.checkpoint), a.out)
+    elif a.cmd == "fixture":
+        fixture(a.out)
 
 
 if __name__ == "__main__":

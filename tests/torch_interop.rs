@@ -1,5 +1,7 @@
 //! The PyTorch definition of the model (`bench/salt_torch.py`) against ours.
 //!
+//! - Always: our forward terms and gradients on `tests/fixtures/tiny_reference.safetensors`, a
+//!   fixture PyTorch wrote once (a `tiny` model, one batch, its ELBO terms and gradients).
 //! - Always: every preset's parameter layout (SALT and raw-state) equals the manifest that the
 //!   PyTorch definition wrote (`bench/salt_layout.json`), names, shapes, dtypes and order, and the
 //!   manifest's model configs are our presets'. A renamed or reshaped tensor on either side fails.
@@ -70,6 +72,56 @@ fn every_preset_has_the_layout_of_the_pytorch_definition() {
     assert!(problems.len() == 1 && problems[0].contains("paper: tensor 40") && problems[0].contains("weight_renamed"), "{problems:?}");
 }
 
+/// The reference fixture (`python3 bench/salt_torch.py fixture --out tests/fixtures/tiny_reference.safetensors`,
+/// written once with torch): a `tiny` model with PyTorch's initialisation, one batch, and
+/// PyTorch's ELBO terms and gradients at the posterior means. Our engine must reproduce them;
+/// no torch needed. Returns the worst gradient difference (relative to its tensor's scale).
+fn check_against_fixture(perturb: Option<(&str, usize, f32)>) -> Result<f64, String> {
+    let path = repo().join("tests/fixtures/tiny_reference.safetensors");
+    let (meta, t) = salt_shared::salt::checkpoint::read_safetensors(&path).unwrap();
+    let mc: ModelConfig = serde_json::from_str(&meta["config"]).unwrap();
+    assert_eq!(mc, bound("tiny", 29, 8, false).model, "the fixture is of the tiny preset");
+    let model = SaltModel::new(&mc);
+    let mut params = vec![0.0; model.num_params()];
+    for e in &model.layout.entries {
+        params[e.range()].copy_from_slice(&tensor(&t, &format!("param.{}", e.name), &e.shape));
+    }
+    let (b, w) = (t["batch.goal"].0[0], mc.window());
+    let batch = Batch {
+        size: b,
+        obs: tensor(&t, "batch.obs", &[b, w + 1, mc.obs_dim]),
+        act: tensor(&t, "batch.act", &[b, w, mc.act_dim]),
+        goal: tensor(&t, "batch.goal", &[b, mc.goal_dim]),
+        score: tensor(&t, "batch.score", &[b, mc.segments]),
+    };
+    let mut grads = vec![0.0; model.num_params()];
+    let sums = model.elbo_shard(&params, &batch, 0, Pass::FullAtMeans, 1.0 / b as f32, &mut grads, &mut Workspace::default());
+    if let Some((name, i, by)) = perturb {
+        let e = model.layout.entries.iter().find(|e| e.name == name).unwrap();
+        grads[e.offset + i] += by;
+    }
+    let mut ours = ElboTerms::default();
+    ours.add_scaled(&sums, 1.0 / b as f64);
+    let terms: Value = serde_json::from_str(&meta["terms"]).unwrap();
+    compare_terms(&ours, &terms, 1e-5, "fixture");
+    let (worst, name) = compare_grads(&model, &grads, &t, "grad.");
+    if worst < 1e-4 {
+        Ok(worst)
+    } else {
+        Err(format!("the gradient of {name} differs from PyTorch's by {worst:.2e} of its scale"))
+    }
+}
+
+#[test]
+fn our_engine_reproduces_pytorchs_terms_and_gradients_on_the_fixture() {
+    let worst = check_against_fixture(None).unwrap();
+    eprintln!("largest gradient difference from PyTorch's: {worst:.2e} of its tensor's scale");
+    // One gradient entry off by 1e-3 is caught, by name.
+    let e = check_against_fixture(Some(("dynamics.net.trunk.0.weight", 5, 1e-3))).unwrap_err();
+    eprintln!("perturbed: {e}");
+    assert!(e.contains("dynamics.net.trunk.0.weight"), "{e}");
+}
+
 fn python_has_torch() -> bool {
     Command::new("python3").args(["-c", "import torch"]).output().is_ok_and(|o| o.status.success())
 }
@@ -134,15 +186,22 @@ fn our_terms(ck: &Checkpoint, batch: &Batch) -> (ElboTerms, Vec<f32>) {
     (t, grads)
 }
 
-/// The largest difference of a gradient entry from PyTorch's, relative to the largest entry of
-/// its tensor (the scale that entry's rounding lives on), over all tensors; with its tensor.
-fn compare_grads(model: &SaltModel, ours: &[f32], theirs: &Path) -> (f64, String) {
-    let (_, tensors) = salt_shared::salt::checkpoint::read_safetensors(theirs).unwrap();
+type Tensors = std::collections::HashMap<String, (Vec<usize>, Vec<u8>)>;
+
+/// Tensor `name` of a safetensors file's tensors, which must have `shape`.
+fn tensor(tensors: &Tensors, name: &str, shape: &[usize]) -> Vec<f32> {
+    let (have, bytes) = tensors.get(name).unwrap_or_else(|| panic!("no tensor {name}"));
+    assert_eq!(have, shape, "{name}");
+    bytes.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect()
+}
+
+/// The largest difference of a gradient entry from PyTorch's (tensor `prefix + name`), relative
+/// to the largest entry of its tensor (the scale that entry's rounding lives on), over all
+/// tensors; with its tensor.
+fn compare_grads(model: &SaltModel, ours: &[f32], theirs: &Tensors, prefix: &str) -> (f64, String) {
     let mut worst = (0.0f64, String::new());
     for e in &model.layout.entries {
-        let (shape, bytes) = tensors.get(&e.name).unwrap_or_else(|| panic!("PyTorch wrote no gradient for {}", e.name));
-        assert_eq!(shape, &e.shape, "{}", e.name);
-        let g: Vec<f32> = bytes.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect();
+        let g = tensor(theirs, &format!("{prefix}{}", e.name), &e.shape);
         let mine = &ours[e.range()];
         let scale = g.iter().chain(mine).fold(1e-6f32, |m, x| m.max(x.abs())) as f64;
         let d = g.iter().zip(mine).map(|(a, b)| (a - b).abs() as f64).fold(0.0, f64::max) / scale;
@@ -197,7 +256,8 @@ fn pytorch_gives_our_elbo_terms_and_writes_back_the_same_checkpoint() {
             serde_json::from_str(&salt_torch(&["terms", "--checkpoint", ck_arg, "--batch", batch_arg, "--grads", grads_arg])).unwrap();
         let (ours, grads) = our_terms(&ck, &batch);
         let worst = compare_terms(&ours, &theirs, 2e-5, &what);
-        let (worst_grad, tensor) = compare_grads(&SaltModel::new(&cfg.model), &grads, &grads_path);
+        let (_, theirs_grads) = salt_shared::salt::checkpoint::read_safetensors(&grads_path).unwrap();
+        let (worst_grad, tensor) = compare_grads(&SaltModel::new(&cfg.model), &grads, &theirs_grads, "");
         eprintln!(
             "{what}: -ELBO {:.4} ours; largest absolute difference of a term {worst:.3e}, of a gradient entry {worst_grad:.2e} of its tensor's largest ({tensor})",
             ours.loss()
