@@ -9,32 +9,48 @@ use salt_shared::Dataset;
 mod common;
 use common::{dataset, tiny};
 
-/// Where the CPU has AMX-BF16: the loss falls about as far as with f32 products, and one model
-/// evaluated both ways gives nearly the same ELBO. Elsewhere: asking for it fails, naming the
-/// setting and the missing tiles.
+fn train_with(m: MatmulPrecision, data: &std::path::Path, out: std::path::PathBuf) -> anyhow::Result<salt_learner::TrainSummary> {
+    let mut config = tiny(4, 40);
+    config.train.matmul = m;
+    train(&TrainOptions {
+        config,
+        dataset: data.to_path_buf(),
+        out_dir: out,
+        resume: None,
+        val_batches: 2,
+        progress: false,
+        checkpoint_every: None,
+        stop: None,
+    })
+}
+
+/// Where the CPU has no AMX-BF16 tiles, asking for bf16 products fails, naming the setting and
+/// the missing tiles; where it has them (as /proc/cpuinfo says), the switch is accepted.
 #[test]
-fn bf16_products_train_like_f32_or_fail_clearly() {
-    let dir = tempfile::tempdir().unwrap();
-    let data = dataset("pointmaze-medium", 24, 200, dir.path());
-    let run = |m: MatmulPrecision, name: &str| {
-        let mut config = tiny(4, 40);
-        config.train.matmul = m;
-        train(&TrainOptions {
-            config,
-            dataset: data.clone(),
-            out_dir: dir.path().join(name),
-            resume: None,
-            val_batches: 2,
-            progress: false,
-            checkpoint_every: None,
-            stop: None,
-        })
-    };
-    if set_matmul_precision(MatmulPrecision::Bf16).is_err() {
-        let err = format!("{:#}", run(MatmulPrecision::Bf16, "bf16").unwrap_err());
-        assert!(err.contains("[train] matmul = \"bf16\"") && err.contains("AMX"), "{err}");
+fn bf16_is_refused_by_name_without_amx_and_accepted_with_it() {
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let has_amx = cpuinfo.split_whitespace().any(|w| w == "amx_bf16");
+    if has_amx {
+        set_matmul_precision(MatmulPrecision::Bf16).expect("/proc/cpuinfo lists amx_bf16");
+        set_matmul_precision(MatmulPrecision::F32).unwrap();
         return;
     }
+    assert!(set_matmul_precision(MatmulPrecision::Bf16).is_err());
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset("pointmaze-medium", 4, 200, dir.path());
+    let err = format!("{:#}", train_with(MatmulPrecision::Bf16, &data, dir.path().join("bf16")).unwrap_err());
+    assert!(err.contains("[train] matmul = \"bf16\"") && err.contains("AMX"), "{err}");
+}
+
+/// Where the CPU has AMX-BF16: the loss falls about as far as with f32 products, and one model
+/// evaluated both ways gives nearly the same ELBO.
+#[test]
+#[ignore = "needs AMX-BF16 tiles: .ci/run runs the amx_ tests where /proc/cpuinfo lists amx_bf16"]
+fn amx_bf16_products_train_like_f32() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset("pointmaze-medium", 24, 200, dir.path());
+    set_matmul_precision(MatmulPrecision::Bf16).expect("this test needs AMX-BF16 tiles");
+    let run = |m: MatmulPrecision, name: &str| train_with(m, &data, dir.path().join(name));
     set_matmul_precision(MatmulPrecision::F32).unwrap();
     let f32_run = run(MatmulPrecision::F32, "f32").unwrap();
     let bf16_run = run(MatmulPrecision::Bf16, "bf16").unwrap();

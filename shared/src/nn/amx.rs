@@ -632,13 +632,11 @@ mod tests {
     /// Every transpose combination, shapes that are not multiples of the tiles, k longer than
     /// one chunk, alpha and beta: against the f64 product of the rounded inputs.
     #[test]
-    fn tile_products_match_the_rounded_reference() {
+    #[ignore = "needs AMX-BF16 tiles: .ci/run runs the amx_ tests where /proc/cpuinfo lists amx_bf16"]
+    fn amx_tile_products_match_the_rounded_reference() {
         // The products are called directly: the process-wide switch stays f32 for the tests
         // running beside this one.
-        if imp::request_permission().is_err() {
-            eprintln!("no AMX-BF16 on this machine: skipped");
-            return;
-        }
+        imp::request_permission().expect("this test needs AMX-BF16 tiles");
         for &(m, n, k) in &[(37, 45, 19), (70, 33, 600), (5, 96, 64), (64, 20, 1100), (40, 520, 1100)] {
             let a = randn(m * k, 1, 1.0);
             let b = randn(k * n, 2, 1.0);

@@ -319,6 +319,19 @@ dispatch! {
 mod tests {
     use super::*;
 
+    /// `.ci/run` runs the kernel tests again with `SALT_SIMD=avx2` and `SALT_SIMD=baseline`: the
+    /// cap must really select those kernels there, or those runs would test the widest tier again.
+    #[test]
+    fn the_simd_cap_selects_the_tier() {
+        let want = match std::env::var("SALT_SIMD").as_deref() {
+            Ok("baseline") => SimdTier::Baseline,
+            Ok("avx2") => SimdTier::Avx2.max(detected_tier()),
+            _ => detected_tier(),
+        };
+        eprintln!("kernels: {:?} (detected {:?})", simd_tier(), detected_tier());
+        assert_eq!(simd_tier(), want);
+    }
+
     #[test]
     fn fast_tanh_and_sigmoid_match_libm() {
         let (mut et, mut es) = (0.0f32, 0.0f32);
