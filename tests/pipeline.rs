@@ -99,6 +99,22 @@ fn wait_for(run: &str, secs: u64, what: &str, pred: impl Fn(&Value) -> bool) -> 
     panic!("timed out waiting for {what}; last stats: {last:?}");
 }
 
+/// A temporary folder with a dataset, a tiny checkpoint and a run file for run `test-NAME-PID`.
+struct Setup {
+    dir: tempfile::TempDir,
+    run: String,
+    run_file: PathBuf,
+    ck: PathBuf,
+}
+
+fn setup(name: &str) -> Setup {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, ck) = offline_artifacts(dir.path());
+    let run = format!("test-{name}-{}", std::process::id());
+    let run_file = write_run_file(dir.path(), &run, &data, &ck);
+    Setup { dir, run, run_file, ck }
+}
+
 fn worker(s: &Value, id: u64) -> Option<&Value> {
     s["workers"].as_array()?.iter().find(|w| w["worker"] == id)
 }
@@ -148,10 +164,7 @@ fn start_up(dir: &Path, run_file: &Path, seconds: u32) -> Up {
 
 #[test]
 fn supervised_pipeline_attaches_workers_publishes_weights_and_survives_kills() {
-    let dir = tempfile::tempdir().unwrap();
-    let (data, ck) = offline_artifacts(dir.path());
-    let run = format!("test-{}", std::process::id());
-    let run_file = write_run_file(dir.path(), &run, &data, &ck);
+    let Setup { dir, run, run_file, .. } = setup("main");
     let mut up = start_up(dir.path(), &run_file, 300);
 
     // Both initial workers deliver chunks, and weights from EM steps come back.
@@ -283,10 +296,7 @@ fn bad_run_files_fail_before_anything_starts() {
 /// non-zero and shows why, instead of restarting it for ever.
 #[test]
 fn a_role_that_keeps_dying_stops_the_run_loudly() {
-    let dir = tempfile::tempdir().unwrap();
-    let (data, ck) = offline_artifacts(dir.path());
-    let run = format!("test-dying-{}", std::process::id());
-    let run_file = write_run_file(dir.path(), &run, &data, &ck);
+    let Setup { dir, run_file, .. } = setup("dying");
     let mut up = start_up(dir.path(), &run_file, 120);
     let t0 = Instant::now();
     while !std::fs::read_to_string(dir.path().join("run/processes.json")).is_ok_and(|t| t.contains("planner")) {
@@ -317,10 +327,7 @@ fn a_role_that_keeps_dying_stops_the_run_loudly() {
 /// and the final summary is the learner's last word.
 #[test]
 fn sixteen_environments_per_worker_lose_no_chunk_at_shutdown() {
-    let dir = tempfile::tempdir().unwrap();
-    let (data, ck) = offline_artifacts(dir.path());
-    let run = format!("test-burst-{}", std::process::id());
-    let run_file = write_run_file(dir.path(), &run, &data, &ck);
+    let Setup { dir, run, run_file, ck, .. } = setup("burst");
     let text = std::fs::read_to_string(&run_file).unwrap();
     let text = text
         .replace("workers = 2\nenvs_per_worker = 1", "workers = 1\nenvs_per_worker = 16")
@@ -357,10 +364,7 @@ fn sixteen_environments_per_worker_lose_no_chunk_at_shutdown() {
 /// once it stays silent, and its replacement goes on.
 #[test]
 fn a_stopped_worker_is_reported_then_restarted() {
-    let dir = tempfile::tempdir().unwrap();
-    let (data, ck) = offline_artifacts(dir.path());
-    let run = format!("test-stall-{}", std::process::id());
-    let run_file = write_run_file(dir.path(), &run, &data, &ck);
+    let Setup { dir, run, run_file, .. } = setup("stall");
     let text = std::fs::read_to_string(&run_file).unwrap() + "\n[supervisor]\nstall_after_s = 3.0\nstall_restart_after_s = 3.0\n";
     std::fs::write(&run_file, text).unwrap();
     let mut up = start_up(dir.path(), &run_file, 300);
@@ -393,10 +397,7 @@ fn a_stopped_worker_is_reported_then_restarted() {
 /// than one chunk.
 #[test]
 fn inputs_that_fail_every_start_are_refused_before_anything_starts() {
-    let dir = tempfile::tempdir().unwrap();
-    let (data, ck) = offline_artifacts(dir.path());
-    let run = format!("test-prestart-{}", std::process::id());
-    let run_file = write_run_file(dir.path(), &run, &data, &ck);
+    let Setup { dir, run_file, .. } = setup("prestart");
     let good = std::fs::read_to_string(&run_file).unwrap();
     let up = || salt(&["up", "--config", run_file.to_str().unwrap(), "--seconds", "30"]);
 
@@ -419,10 +420,7 @@ fn inputs_that_fail_every_start_are_refused_before_anything_starts() {
 /// on silently with an empty buffer.
 #[test]
 fn deleted_replay_files_are_reported_on_resume() {
-    let dir = tempfile::tempdir().unwrap();
-    let (data, ck) = offline_artifacts(dir.path());
-    let run = format!("test-deleted-{}", std::process::id());
-    let run_file = write_run_file(dir.path(), &run, &data, &ck);
+    let Setup { dir, run, run_file, .. } = setup("deleted");
     let mut up = start_up(dir.path(), &run_file, 300);
     wait_for(&run, 90, "a few episodes", |s| s["episodes"].as_u64() >= Some(4));
     unsafe { libc::kill(up.0.id() as i32, libc::SIGTERM) };

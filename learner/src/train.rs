@@ -31,6 +31,14 @@ pub struct TrainOptions {
     pub stop: Option<Arc<AtomicBool>>,
 }
 
+impl TrainOptions {
+    /// Quiet training of `config` on `dataset` into `out_dir`: no resume, 4 validation batches,
+    /// no progress bar, checkpoints at epoch ends only, no stop flag.
+    pub fn new(config: SaltConfig, dataset: PathBuf, out_dir: PathBuf) -> Self {
+        TrainOptions { config, dataset, out_dir, resume: None, val_batches: 4, progress: false, checkpoint_every: None, stop: None }
+    }
+}
+
 /// Where a checkpoint written inside an epoch left off (`info["epoch_progress"]`): the steps of
 /// epoch `state.epoch + 1` already done and the sums of its metrics so far.
 #[derive(Clone, Debug, Default, Serialize, serde::Deserialize)]

@@ -24,17 +24,7 @@ fn learns_on(env: &str, episodes: usize, steps: usize) {
     let dir = tempfile::tempdir().unwrap();
     let data = dataset(env, episodes, steps, dir.path());
     let out = dir.path().join("run");
-    let s = train(&TrainOptions {
-        config: tiny(4, 40),
-        dataset: data.clone(),
-        out_dir: out.clone(),
-        resume: None,
-        val_batches: 2,
-        progress: false,
-        checkpoint_every: None,
-        stop: None,
-    })
-    .unwrap();
+    let s = train(&TrainOptions { val_batches: 2, ..TrainOptions::new(tiny(4, 40), data.clone(), out.clone()) }).unwrap();
     let first = &s.epochs[0];
     let last = s.epochs.last().unwrap();
     assert!(last.val_loss < first.val_loss, "{env}: validation loss did not fall: {} -> {}", first.val_loss, last.val_loss);
@@ -71,17 +61,7 @@ fn checkpoints_round_trip_and_training_resumes() {
     let dir = tempfile::tempdir().unwrap();
     let data = dataset("pointmaze-umaze", 8, 120, dir.path());
     let out = dir.path().join("run");
-    let s = train(&TrainOptions {
-        config: tiny(2, 5),
-        dataset: data.clone(),
-        out_dir: out.clone(),
-        resume: None,
-        val_batches: 1,
-        progress: false,
-        checkpoint_every: None,
-        stop: None,
-    })
-    .unwrap();
+    let s = train(&TrainOptions { val_batches: 1, ..TrainOptions::new(tiny(2, 5), data.clone(), out.clone()) }).unwrap();
     let ck = Checkpoint::load(&s.checkpoint).unwrap();
     assert_eq!(ck.state.epoch, 2);
     assert_eq!(ck.state.step, 10);
@@ -92,17 +72,7 @@ fn checkpoints_round_trip_and_training_resumes() {
     ck.save(&again).unwrap();
     assert_eq!(Checkpoint::load(&again).unwrap(), ck);
     // Resume for two more epochs: counters continue, metrics are appended.
-    let s2 = train(&TrainOptions {
-        config: tiny(4, 5),
-        dataset: data,
-        out_dir: out,
-        resume: Some(s.checkpoint.clone()),
-        val_batches: 1,
-        progress: false,
-        checkpoint_every: None,
-        stop: None,
-    })
-    .unwrap();
+    let s2 = train(&TrainOptions { resume: Some(s.checkpoint.clone()), val_batches: 1, ..TrainOptions::new(tiny(4, 5), data, out) }).unwrap();
     assert_eq!(s2.epochs.iter().map(|e| e.epoch).collect::<Vec<_>>(), vec![3, 4]);
     let ck2 = Checkpoint::load(&s2.checkpoint).unwrap();
     assert_eq!((ck2.state.epoch, ck2.state.step), (4, 20));
@@ -155,34 +125,15 @@ fn divergence_stops_training_and_keeps_the_last_good_checkpoint() {
     let data = dataset("pointmaze-umaze", 8, 120, dir.path());
     let out = dir.path().join("run");
     let mut cfg = tiny(1, 3);
-    train(&TrainOptions {
-        config: cfg.clone(),
-        dataset: data.clone(),
-        out_dir: out.clone(),
-        resume: None,
-        val_batches: 1,
-        progress: false,
-        checkpoint_every: None,
-        stop: None,
-    })
-    .unwrap();
+    train(&TrainOptions { val_batches: 1, ..TrainOptions::new(cfg.clone(), data.clone(), out.clone()) }).unwrap();
     let good = Checkpoint::load(&out.join("checkpoint.safetensors")).unwrap();
     cfg.train.epochs = 3;
     cfg.train.lr_e = 1e30;
     cfg.train.lr_m = 1e30;
     cfg.train.grad_clip = 0.0;
-    let err = train(&TrainOptions {
-        config: cfg,
-        dataset: data,
-        out_dir: out.clone(),
-        resume: Some(out.join("checkpoint.safetensors")),
-        val_batches: 1,
-        progress: false,
-        checkpoint_every: None,
-        stop: None,
-    })
-    .unwrap_err()
-    .to_string();
+    let err = train(&TrainOptions { resume: Some(out.join("checkpoint.safetensors")), val_batches: 1, ..TrainOptions::new(cfg, data, out.clone()) })
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("diverged") && err.contains("last good checkpoint"), "{err}");
     let after = Checkpoint::load(&out.join("checkpoint.safetensors")).unwrap();
     assert!(after.params.iter().all(|p| p.is_finite()));
@@ -196,50 +147,18 @@ fn bad_inputs_name_the_file_and_the_problem() {
     // Dataset dimensions that do not fit the config.
     let mut cfg = tiny(1, 1);
     cfg.model.obs_dim = 29;
-    let err = train(&TrainOptions {
-        config: cfg,
-        dataset: data.clone(),
-        out_dir: dir.path().join("x"),
-        resume: None,
-        val_batches: 1,
-        progress: false,
-        checkpoint_every: None,
-        stop: None,
-    })
-    .unwrap_err()
-    .to_string();
+    let err = train(&TrainOptions { val_batches: 1, ..TrainOptions::new(cfg, data.clone(), dir.path().join("x")) }).unwrap_err().to_string();
     assert!(err.contains("pointmaze-umaze.hdf5") && err.contains("obs_dim = 4") && err.contains("obs_dim = 29"), "{err}");
     // Episodes too short for a window.
     let short = dataset("antmaze-umaze", 2, 30, dir.path());
-    let err = train(&TrainOptions {
-        config: tiny(1, 1),
-        dataset: short,
-        out_dir: dir.path().join("y"),
-        resume: None,
-        val_batches: 1,
-        progress: false,
-        checkpoint_every: None,
-        stop: None,
-    })
-    .unwrap_err()
-    .to_string();
+    let err = train(&TrainOptions { val_batches: 1, ..TrainOptions::new(tiny(1, 1), short, dir.path().join("y")) }).unwrap_err().to_string();
     assert!(err.contains("antmaze-umaze.hdf5") && err.contains("41 steps"), "{err}");
     // Foreign and truncated checkpoints.
     let foreign = dir.path().join("foreign.safetensors");
     std::fs::write(&foreign, b"definitely not safetensors").unwrap();
     let err = format!("{:#}", Checkpoint::load(&foreign).unwrap_err());
     assert!(err.contains("foreign.safetensors") && err.contains("not a safetensors file"), "{err}");
-    let s = train(&TrainOptions {
-        config: tiny(1, 1),
-        dataset: data,
-        out_dir: dir.path().join("z"),
-        resume: None,
-        val_batches: 1,
-        progress: false,
-        checkpoint_every: None,
-        stop: None,
-    })
-    .unwrap();
+    let s = train(&TrainOptions { val_batches: 1, ..TrainOptions::new(tiny(1, 1), data, dir.path().join("z")) }).unwrap();
     let bytes = std::fs::read(&s.checkpoint).unwrap();
     let cut = dir.path().join("truncated.safetensors");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
@@ -275,17 +194,7 @@ fn maze_score_targets_follow_the_corridors_and_persist_in_checkpoints() {
     let out = dir.path().join("run");
     let mut cfg = tiny(1, 3);
     cfg.train.score_target = Some(ScoreTarget::Maze);
-    let s = train(&TrainOptions {
-        config: cfg,
-        dataset: data.clone(),
-        out_dir: out.clone(),
-        resume: None,
-        val_batches: 1,
-        progress: false,
-        checkpoint_every: None,
-        stop: None,
-    })
-    .unwrap();
+    let s = train(&TrainOptions { val_batches: 1, ..TrainOptions::new(cfg, data.clone(), out.clone()) }).unwrap();
     let ck = Checkpoint::load(&s.checkpoint).unwrap();
     let ScoreMetric::Maze(geo) = &ck.norm.score_metric else { panic!("checkpoint lost the maze metric: {:?}", ck.norm.score_metric) };
     // pointmaze-umaze: cells (1,1) and (3,1) are 2 m apart across the U's wall, about 4.5 m round it.
@@ -302,17 +211,7 @@ fn maze_score_targets_follow_the_corridors_and_persist_in_checkpoints() {
     let plain = w.batch(&ds, &straight, &ck.config.model, &w.train[..8]);
     assert!(batch.score.iter().zip(&plain.score).all(|(m, e)| m <= &(e + 1e-6)), "a maze distance is never shorter than the straight one");
     // Resuming without naming a target keeps the checkpoint's.
-    let s2 = train(&TrainOptions {
-        config: tiny(2, 3),
-        dataset: data,
-        out_dir: out,
-        resume: Some(s.checkpoint),
-        val_batches: 1,
-        progress: false,
-        checkpoint_every: None,
-        stop: None,
-    })
-    .unwrap();
+    let s2 = train(&TrainOptions { resume: Some(s.checkpoint), val_batches: 1, ..TrainOptions::new(tiny(2, 3), data, out) }).unwrap();
     assert_eq!(Checkpoint::load(&s2.checkpoint).unwrap().norm.score_metric, ck.norm.score_metric);
     // A dataset without its maze layout cannot give maze targets.
     let mut bare = ds.clone();

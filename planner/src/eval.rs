@@ -8,7 +8,7 @@ use anyhow::{bail, Result};
 use rand::SeedableRng;
 use salt_shared::nn::mlp::GaussianMlpCache;
 use salt_shared::salt::bc::{BcCheckpoint, BcModel};
-use salt_shared::salt::StateFilter;
+use salt_shared::salt::{MpcActor, SkillSource, Stepped};
 use salt_sim::{env::step_parallel, EnvConfig, EnvModel, MazeEnv};
 use serde::{Deserialize, Serialize};
 
@@ -113,58 +113,74 @@ impl PlanCheck {
 
 /// SALT's MPC (or its low-level policy without planning) on a loaded checkpoint.
 pub struct SaltPolicy<'a> {
-    agent: &'a mut Agent,
-    method: Method,
-    cem: CemConfig,
-    filter: Option<StateFilter>,
-    prev: Vec<f32>,
-    obs_norm: Vec<f32>,
-    goals_norm: Vec<f32>,
-    skills: Vec<Vec<f32>>,
-    warm: Option<Vec<Vec<f32>>>,
+    skills: LocalSkills<'a>,
+    actor: Option<MpcActor>,
     /// Per episode: its decisions, the last one's outcome filled in at the next.
     log: Vec<Vec<Decision>>,
     done: Vec<bool>,
 }
 
+/// Skills decided in this process: CEM on the agent's model (`Method::Salt`, warm-started from
+/// the last plans if the config says so), or drawn from the prior (`Method::LowLevel`).
+struct LocalSkills<'a> {
+    agent: &'a mut Agent,
+    method: Method,
+    cem: CemConfig,
+    warm: Option<Vec<Vec<f32>>>,
+    /// The trials' seeds this step, and the RMS of each executed plan's first whitened skill.
+    seeds: Vec<u64>,
+    eps_rms: Vec<Option<f64>>,
+}
+
+impl SkillSource for LocalSkills<'_> {
+    fn decide(&mut self, t: usize, states: &[f32], goals: &[f32], skills: &mut [f32]) -> Result<bool> {
+        // Per trial and time step, so a trial's plans do not depend on its batch.
+        let seeds: Vec<u64> = self.seeds.iter().map(|s| s.wrapping_mul(1_000_003).wrapping_add(t as u64)).collect();
+        let (zd, sd) = (self.agent.model.cfg.skill_dim, self.agent.model.cfg.state_dim);
+        self.eps_rms = vec![None; seeds.len()];
+        let chosen: Vec<Vec<f32>> = match self.method {
+            Method::Salt => {
+                let (z, plans): (Vec<Vec<f32>>, Vec<Plan>) = self.agent.plan(&self.cem, states, goals, &seeds, self.warm.as_deref());
+                for (e, p) in self.eps_rms.iter_mut().zip(&plans) {
+                    *e = Some(rms(&p.executed(self.cem.execute)[..zd]) as f64);
+                }
+                self.warm = Some(plans.into_iter().map(|p| p.mean).collect());
+                z
+            }
+            _ => (0..seeds.len())
+                .map(|i| {
+                    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[i] ^ 0x10_1e7);
+                    self.agent.prior_skills(&states[i * sd..(i + 1) * sd], &mut rng).remove(0)
+                })
+                .collect(),
+        };
+        for (i, z) in chosen.iter().enumerate() {
+            skills[i * zd..(i + 1) * zd].copy_from_slice(z);
+        }
+        Ok(true)
+    }
+}
+
 impl<'a> SaltPolicy<'a> {
     pub fn new(agent: &'a mut Agent, method: Method, cem: CemConfig) -> Self {
         assert!(method != Method::Bc, "behaviour cloning is BcPolicy");
-        SaltPolicy {
-            agent,
-            method,
-            cem,
-            filter: None,
-            prev: vec![],
-            obs_norm: vec![],
-            goals_norm: vec![],
-            skills: vec![],
-            warm: None,
-            log: vec![],
-            done: vec![],
-        }
+        SaltPolicy { skills: LocalSkills { agent, method, cem, warm: None, seeds: vec![], eps_rms: vec![] }, actor: None, log: vec![], done: vec![] }
     }
 }
 
 impl BatchPolicy for SaltPolicy<'_> {
     fn method(&self) -> Method {
-        self.method
+        self.skills.method
     }
     fn obs_dim(&self) -> usize {
-        self.agent.model.cfg.obs_dim
+        self.skills.agent.model.cfg.obs_dim
     }
     fn act_dim(&self) -> usize {
-        self.agent.model.cfg.act_dim
+        self.skills.agent.model.cfg.act_dim
     }
     fn begin(&mut self, n: usize) {
-        let c = &self.agent.model.cfg;
-        // The raw-state variant plans from the normalised observation itself.
-        self.filter = self.agent.model.state_encoder.is_some().then(|| StateFilter::new(&self.agent.model, n));
-        self.prev = vec![0.0; n * c.act_dim];
-        self.obs_norm = vec![0.0; n * c.obs_dim];
-        self.goals_norm = vec![0.0; n * 2];
-        self.skills = vec![vec![0.0; c.skill_dim]; n];
-        self.warm = None;
+        self.actor = Some(MpcActor::new(&self.skills.agent.ck, n));
+        self.skills.warm = None;
         self.log = vec![Vec::new(); n];
         self.done = vec![false; n];
     }
@@ -175,62 +191,32 @@ impl BatchPolicy for SaltPolicy<'_> {
         &self.log[i]
     }
     fn act(&mut self, t: usize, obs: &[f32], goals: &[f32], trial_seeds: &[u64], actions: &mut [f32]) -> bool {
-        let (o, n) = (self.obs_dim(), trial_seeds.len());
-        let norm = &self.agent.ck.norm;
-        for i in 0..n {
-            norm.obs(&obs[i * o..(i + 1) * o], &mut self.obs_norm[i * o..(i + 1) * o]);
-            norm.goal(&goals[i * 2..(i + 1) * 2], &mut self.goals_norm[i * 2..(i + 1) * 2]);
-        }
-        if let Some(filter) = self.filter.as_mut() {
-            filter.observe(&self.agent.model, self.agent.params(), self.agent.packed(), &self.obs_norm, &self.prev);
-        }
-        let decide = t.is_multiple_of(self.agent.model.cfg.segment_len);
-        if decide {
-            let s0 = match &self.filter {
-                Some(f) => f.state().0.to_vec(),
-                None => self.obs_norm.clone(),
-            };
-            // Per trial and time step, so a trial's plans do not depend on its batch.
-            let seeds: Vec<u64> = trial_seeds.iter().map(|s| s.wrapping_mul(1_000_003).wrapping_add(t as u64)).collect();
+        let actor = self.actor.as_mut().expect("begin() before act()");
+        let c = &actor.model.cfg;
+        let (o, g, sd, zd, n) = (c.obs_dim, c.goal_dim, c.state_dim, c.skill_dim, trial_seeds.len());
+        if t.is_multiple_of(c.segment_len) {
             // The skill that ends here: compare its predicted distance with where the agent is,
             // measured as the score model was taught to (straight or through the maze).
-            let norm = &self.agent.ck.norm;
+            let norm = &self.skills.agent.ck.norm;
             for i in (0..n).filter(|&i| !self.done[i]) {
                 if let Some(last) = self.log[i].last_mut() {
-                    last.realised_distance = Some(norm.distance(&obs[i * o..i * o + 2], &goals[i * 2..i * 2 + 2]) as f64);
+                    last.realised_distance = Some(norm.distance(&obs[i * o..i * o + 2], &goals[i * g..i * g + 2]) as f64);
                 }
-            }
-            let zd = self.agent.model.cfg.skill_dim;
-            let mut eps_rms = vec![None; n];
-            self.skills = match self.method {
-                Method::Salt => {
-                    let (z, plans): (Vec<Vec<f32>>, Vec<Plan>) = self.agent.plan(&self.cem, &s0, &self.goals_norm, &seeds, self.warm.as_deref());
-                    for (e, p) in eps_rms.iter_mut().zip(&plans) {
-                        *e = Some(rms(&p.executed(self.cem.execute)[..zd]) as f64);
-                    }
-                    self.warm = Some(plans.into_iter().map(|p| p.mean).collect());
-                    z
-                }
-                _ => {
-                    let sd = self.agent.model.cfg.state_dim;
-                    (0..n)
-                        .map(|i| {
-                            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[i] ^ 0x10_1e7);
-                            self.agent.prior_skills(&s0[i * sd..(i + 1) * sd], &mut rng).remove(0)
-                        })
-                        .collect()
-                }
-            };
-            let predicted = self.agent.predicted_distances(&s0, &self.skills, &self.goals_norm);
-            for i in (0..n).filter(|&i| !self.done[i]) {
-                let xy = [obs[i * o], obs[i * o + 1]];
-                self.log[i].push(Decision { t, xy, predicted_distance: predicted[i], realised_distance: None, skill_eps_rms: eps_rms[i] });
             }
         }
-        self.agent.act(&self.obs_norm, &self.skills, actions);
-        let m = self.prev.len();
-        self.prev.copy_from_slice(&actions[..m]);
-        decide
+        self.skills.seeds = trial_seeds.to_vec();
+        let stepped = actor.step(t, obs, goals, &mut self.skills, actions).expect("local skill sources do not fail");
+        if stepped != Stepped::Decided {
+            return false;
+        }
+        let skills: Vec<Vec<f32>> = actor.skills().chunks(zd).map(<[f32]>::to_vec).collect();
+        let predicted = self.skills.agent.predicted_distances(&actor.states()[..n * sd], &skills, actor.goals_norm());
+        for i in (0..n).filter(|&i| !self.done[i]) {
+            let xy = [obs[i * o], obs[i * o + 1]];
+            let skill_eps_rms = self.skills.eps_rms[i];
+            self.log[i].push(Decision { t, xy, predicted_distance: predicted[i], realised_distance: None, skill_eps_rms });
+        }
+        true
     }
 }
 

@@ -80,7 +80,7 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     cfg.validate(&run_file.display().to_string())?;
     let cem = cfg.cem();
     let mut agent = Agent::new(Checkpoint::load(&run.checkpoint)?, cfg.threads)?;
-    let (sd, zd) = (agent.model.cfg.state_dim, agent.model.cfg.skill_dim);
+    let (sd, gd, zd) = (agent.model.cfg.state_dim, agent.model.cfg.goal_dim, agent.model.cfg.skill_dim);
 
     let svc = RunServices::open(&run.name, &format!("planner-{incarnation}"))?;
     let skill = svc.skill()?;
@@ -109,12 +109,12 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
         }
         while batch.len() < cfg.max_batch {
             match server.receive().map_err(ipc_error("receiving skill requests"))? {
-                Some(req) if req.payload().len() == sd + 2 => batch.push(req),
+                Some(req) if req.payload().len() == sd + gd => batch.push(req),
                 Some(req) => eprintln!(
                     "planner: dropped a request of {} floats from worker {} (expected {})",
                     req.payload().len(),
                     req.user_header().worker,
-                    sd + 2
+                    sd + gd
                 ),
                 None => break,
             }

@@ -82,18 +82,7 @@ fn small_checkpoint_with(dir: &std::path::Path, state_abstraction: bool) -> std:
     cfg.train.threads = 2;
     cfg.model.state_abstraction = state_abstraction;
     let out = dir.join(if state_abstraction { "run" } else { "run-raw" });
-    train(&TrainOptions {
-        config: cfg,
-        dataset: data,
-        out_dir: out,
-        resume: None,
-        val_batches: 1,
-        progress: false,
-        checkpoint_every: None,
-        stop: None,
-    })
-    .unwrap()
-    .checkpoint
+    train(&TrainOptions { val_batches: 1, ..TrainOptions::new(cfg, data, out) }).unwrap().checkpoint
 }
 
 #[test]

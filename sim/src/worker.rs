@@ -9,9 +9,8 @@ use crate::{EnvConfig, EnvModel, MazeEnv};
 use anyhow::{bail, Context, Result};
 use salt_shared::ipc::services::{ipc_error, receive_weights, CHUNK_CREDIT};
 use salt_shared::ipc::{unix_us, ChunkHeader, RunServices, SkillRequestHeader, Telemetry, MAX_ENVS_PER_WORKER, ROLE_WORKER};
-use salt_shared::nn::params::packed_matrices;
 use salt_shared::run::{episodes_dir, run_section, section, EpisodeRecord};
-use salt_shared::salt::{Checkpoint, PolicyActor, SaltModel, StateFilter};
+use salt_shared::salt::{Checkpoint, MpcActor, SaltModel, SkillSource, Stepped};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::Path;
@@ -93,21 +92,21 @@ pub fn run_worker(
             run.checkpoint.display()
         );
     }
-    let (o, a, sd, zd, hh) = (c.obs_dim, c.act_dim, c.state_dim, c.skill_dim, c.segment_len);
+    let (o, a, sd, gd, hh) = (c.obs_dim, c.act_dim, c.state_dim, c.goal_dim, c.segment_len);
+    if gd != 2 {
+        bail!("checkpoint {}: goal_dim = {gd}, but the maze environments' goals are 2-D positions", run.checkpoint.display());
+    }
     let window = c.window();
     let steps = if cfg.episode_steps > 0 { cfg.episode_steps } else { env_model.config.max_episode_steps };
     if steps < window {
         bail!("{}: [worker] episode_steps {steps} is shorter than one K*H = {window} step chunk", run_file.display());
     }
     let chunk_floats = c.chunk_floats();
-    let mut params = ck.params.clone();
-    let mut packed = packed_matrices(&model.layout, &params);
-    let norm = ck.norm.clone();
 
     let svc = RunServices::open(&run.name, &format!("worker-{worker}-{incarnation}"))?;
     let skill = svc.skill()?;
     let client =
-        skill.client_builder().initial_max_slice_len(sd + 2).max_active_requests(MAX_ENVS_PER_WORKER).create().map_err(ipc_error("skill client"))?;
+        skill.client_builder().initial_max_slice_len(sd + gd).max_active_requests(MAX_ENVS_PER_WORKER).create().map_err(ipc_error("skill client"))?;
     let req_event = svc.event("skill-requests")?;
     let req_notifier = req_event.notifier_builder().create().map_err(ipc_error("request notifier"))?;
     let resp_event = svc.event(&salt_shared::ipc::services::response_event_name(worker))?;
@@ -131,16 +130,14 @@ pub fn run_worker(
         .open(&episodes_path)
         .with_context(|| format!("cannot open {}", episodes_path.display()))?;
     let mut envs_v: Vec<MazeEnv> = (0..envs).map(|_| MazeEnv::new(env_model.clone())).collect();
-    let mut filter = StateFilter::new(&model, envs);
-    let mut actor = PolicyActor::default();
+    let mut mpc = MpcActor::new(&ck, envs);
+    let n_params = ck.params.len();
     let mut tel = Telemetry { role: ROLE_WORKER, id: worker, pid: std::process::id(), envs: envs as u32, ..Default::default() };
     let mut planner_version = 0u64;
     let mut outbox = Outbox::new(CHUNK_CREDIT);
     let resend_after = Duration::from_secs_f64(cfg.resend_after_s);
     let mut seq = session << 40;
-    let (mut obs, mut obs_norm, mut goals_norm, mut prev, mut actions) =
-        (vec![0f32; envs * o], vec![0f32; envs * o], vec![0f32; envs * 2], vec![0f32; envs * a], vec![0f32; envs * a]);
-    let mut skills = vec![0f32; envs * zd];
+    let (mut obs, mut goals, mut actions) = (vec![0f32; envs * o], vec![0f32; envs * gd], vec![0f32; envs * a]);
     let mut traj_obs: Vec<Vec<f32>> = vec![Vec::with_capacity((steps + 1) * o); envs];
     let mut traj_act: Vec<Vec<f32>> = vec![Vec::with_capacity(steps * a); envs];
     let timeout = Duration::from_secs_f64(cfg.request_timeout_s);
@@ -167,98 +164,50 @@ pub fn run_worker(
                     ^ ((incarnation as u64) << 32)
                     ^ (episode * MAX_ENVS_PER_WORKER as u64 + e as u64),
             );
-            filter.reset(e, c.hidden);
+            mpc.reset(e);
             traj_obs[e].clear();
             traj_act[e].clear();
         }
-        prev.fill(0.0);
         for t in 0..=steps {
             for (e, env) in envs_v.iter().enumerate() {
                 env.write_observation(&mut obs[e * o..(e + 1) * o]);
                 traj_obs[e].extend_from_slice(&obs[e * o..(e + 1) * o]);
                 let g = env.goal();
-                norm.obs(&obs[e * o..(e + 1) * o], &mut obs_norm[e * o..(e + 1) * o]);
-                norm.goal(&[g[0] as f32, g[1] as f32], &mut goals_norm[e * 2..(e + 1) * 2]);
+                goals[e * gd..(e + 1) * gd].copy_from_slice(&[g[0] as f32, g[1] as f32]);
             }
             if t == steps {
                 break;
             }
-            timed(&mut tel.policy_us, || filter.observe(&model, &params, &packed, &obs_norm, &prev));
             if t % hh == 0 {
                 // New weights are picked up at decision points, so a skill and its policy match.
-                let n_params = params.len();
-                let fresh =
-                    timed(&mut tel.ipc_us, || receive_weights(&weights, n_params, &format!("worker {worker}"), |w| params.copy_from_slice(w)))?;
+                let fresh = timed(&mut tel.ipc_us, || receive_weights(&weights, n_params, &format!("worker {worker}"), |w| mpc.set_params(w)))?;
                 if let Some(v) = fresh {
-                    packed = packed_matrices(&model.layout, &params);
                     tel.weights_version = v;
                 }
-                let state = filter.state().0.to_vec();
-                tel.decisions += 1;
-                let mut todo: Vec<usize> = (0..envs).collect();
-                while !todo.is_empty() {
-                    if stop.load(Ordering::Relaxed) {
-                        break 'episodes;
-                    }
-                    let mut pending = Vec::with_capacity(todo.len());
-                    for &e in &todo {
-                        let sent = timed(&mut tel.ipc_us, || -> Result<_> {
-                            let mut req = client.loan_slice_uninit(sd + 2).map_err(ipc_error("cannot loan a skill request"))?;
-                            *req.user_header_mut() = SkillRequestHeader {
-                                worker,
-                                env_slot: e as u32,
-                                seed: run.seed ^ ((worker as u64) << 48) ^ (episode << 20) ^ ((t as u64) << 4) ^ e as u64,
-                            };
-                            let req = req.write_from_fn(|i| if i < sd { state[e * sd + i] } else { goals_norm[e * 2 + i - sd] });
-                            req.send().map_err(ipc_error("cannot send a skill request"))
-                        })?;
-                        pending.push((e, sent));
-                    }
-                    tel.requests += todo.len() as u64;
-                    timed(&mut tel.ipc_us, || req_notifier.notify()).map_err(ipc_error("notify planner"))?;
-                    let asked = Instant::now();
-                    let mut missing = Vec::new();
-                    // Planning takes milliseconds: wait for the planner's signal before polling.
-                    timed(&mut tel.wait_us, || resp_listener.timed_wait(|_| {}, Duration::from_millis(100))).ok();
-                    for (e, p) in pending {
-                        loop {
-                            let got = timed(&mut tel.ipc_us, || -> Result<bool> {
-                                match p.receive().map_err(ipc_error("receiving a skill"))? {
-                                    Some(resp) if resp.payload().len() == zd => {
-                                        skills[e * zd..(e + 1) * zd].copy_from_slice(resp.payload());
-                                        planner_version = resp.user_header().weights_version;
-                                        Ok(true)
-                                    }
-                                    Some(resp) => bail!("the planner answered with a skill of {} floats, the model's are {zd}", resp.payload().len()),
-                                    None => Ok(false),
-                                }
-                            })?;
-                            if got {
-                                break;
-                            }
-                            // Block until the planner signals this worker, at most 100 ms.
-                            let mut ours = false;
-                            timed(&mut tel.wait_us, || resp_listener.timed_wait(|_| ours = true, Duration::from_millis(100))).ok();
-                            // Waiting is not a stall: keep reporting while the planner works.
-                            heartbeat.beat(&tel);
-                            // After a quiet second: is there still a planner? If not, ask its successor.
-                            if !ours
-                                && ((asked.elapsed() > Duration::from_secs(1) && !timed(&mut tel.ipc_us, || p.is_connected()))
-                                    || asked.elapsed() > timeout
-                                    || stop.load(Ordering::Relaxed))
-                            {
-                                missing.push(e);
-                                break;
-                            }
-                        }
-                    }
-                    if !missing.is_empty() {
-                        timed(&mut tel.wait_us, || std::thread::sleep(Duration::from_millis(50)));
-                    }
-                    todo = missing;
-                }
             }
-            timed(&mut tel.policy_us, || actor.act(&model, &params, &packed, &obs_norm, &skills, &mut actions));
+            let (t0, waited) = (Instant::now(), tel.wait_us + tel.ipc_us);
+            let mut planner = PlannerSkills {
+                client: &client,
+                notifier: &req_notifier,
+                listener: &resp_listener,
+                worker,
+                goal_dim: gd,
+                request_seed: run.seed ^ ((worker as u64) << 48) ^ (episode << 20),
+                timeout,
+                stop,
+                tel: &mut tel,
+                heartbeat: &mut heartbeat,
+                planner_version: &mut planner_version,
+            };
+            let stepped = mpc.step(t, &obs, &goals, &mut planner, &mut actions)?;
+            // Filter and policy time: the step's, less what the planner took.
+            let spent = t0.elapsed().as_micros() as u64;
+            tel.policy_us += spent.saturating_sub(tel.wait_us + tel.ipc_us - waited);
+            match stepped {
+                Stepped::Stopped => break 'episodes,
+                Stepped::Decided => tel.decisions += 1,
+                Stepped::Acted => {}
+            }
             for e in 0..envs {
                 traj_act[e].extend_from_slice(&actions[e * a..(e + 1) * a]);
             }
@@ -269,7 +218,6 @@ pub fn run_worker(
                 returns[e] += r.reward;
                 success[e] |= r.success;
             }
-            prev.copy_from_slice(&actions);
             tel.env_steps += envs as u64;
             // The outbox drains while the next episode runs, at the pace of the learner's acks.
             pump_outbox(&acks, &chunks, &chunk_notifier, &mut outbox, worker, incarnation, resend_after, &mut tel)?;
@@ -350,6 +298,96 @@ pub fn run_worker(
         );
     }
     Ok(())
+}
+
+type SkillClient = iceoryx2::port::client::Client<salt_shared::ipc::Svc, [f32], SkillRequestHeader, [f32], salt_shared::ipc::SkillResponseHeader>;
+type Listener = iceoryx2::port::listener::Listener<salt_shared::ipc::Svc>;
+
+/// Skills from the planner service: one request per environment, answered in one batch. A
+/// request the planner has not answered after a quiet second while it is gone (it died), or
+/// after `timeout`, is asked again, of its successor.
+struct PlannerSkills<'a> {
+    client: &'a SkillClient,
+    notifier: &'a Notifier,
+    listener: &'a Listener,
+    worker: u32,
+    goal_dim: usize,
+    /// Seeds the planner's CEM per (worker, episode); the step and environment are mixed in.
+    request_seed: u64,
+    timeout: Duration,
+    stop: &'a AtomicBool,
+    tel: &'a mut Telemetry,
+    heartbeat: &'a mut Heartbeat,
+    planner_version: &'a mut u64,
+}
+
+impl SkillSource for PlannerSkills<'_> {
+    fn decide(&mut self, t: usize, states: &[f32], goals: &[f32], skills: &mut [f32]) -> Result<bool> {
+        let tel = &mut *self.tel;
+        let gd = self.goal_dim;
+        let envs = goals.len() / gd;
+        let (sd, zd) = (states.len() / envs, skills.len() / envs);
+        let mut todo: Vec<usize> = (0..envs).collect();
+        while !todo.is_empty() {
+            if self.stop.load(Ordering::Relaxed) {
+                return Ok(false);
+            }
+            let mut pending = Vec::with_capacity(todo.len());
+            for &e in &todo {
+                let sent = timed(&mut tel.ipc_us, || -> Result<_> {
+                    let mut req = self.client.loan_slice_uninit(sd + gd).map_err(ipc_error("cannot loan a skill request"))?;
+                    *req.user_header_mut() =
+                        SkillRequestHeader { worker: self.worker, env_slot: e as u32, seed: self.request_seed ^ ((t as u64) << 4) ^ e as u64 };
+                    let req = req.write_from_fn(|i| if i < sd { states[e * sd + i] } else { goals[e * gd + i - sd] });
+                    req.send().map_err(ipc_error("cannot send a skill request"))
+                })?;
+                pending.push((e, sent));
+            }
+            tel.requests += todo.len() as u64;
+            timed(&mut tel.ipc_us, || self.notifier.notify()).map_err(ipc_error("notify planner"))?;
+            let asked = Instant::now();
+            let mut missing = Vec::new();
+            // Planning takes milliseconds: wait for the planner's signal before polling.
+            timed(&mut tel.wait_us, || self.listener.timed_wait(|_| {}, Duration::from_millis(100))).ok();
+            for (e, p) in pending {
+                loop {
+                    let got = timed(&mut tel.ipc_us, || -> Result<bool> {
+                        match p.receive().map_err(ipc_error("receiving a skill"))? {
+                            Some(resp) if resp.payload().len() == zd => {
+                                skills[e * zd..(e + 1) * zd].copy_from_slice(resp.payload());
+                                *self.planner_version = resp.user_header().weights_version;
+                                Ok(true)
+                            }
+                            Some(resp) => bail!("the planner answered with a skill of {} floats, the model's are {zd}", resp.payload().len()),
+                            None => Ok(false),
+                        }
+                    })?;
+                    if got {
+                        break;
+                    }
+                    // Block until the planner signals this worker, at most 100 ms.
+                    let mut ours = false;
+                    timed(&mut tel.wait_us, || self.listener.timed_wait(|_| ours = true, Duration::from_millis(100))).ok();
+                    // Waiting is not a stall: keep reporting while the planner works.
+                    self.heartbeat.beat(tel);
+                    // After a quiet second: is there still a planner? If not, ask its successor.
+                    if !ours
+                        && ((asked.elapsed() > Duration::from_secs(1) && !timed(&mut tel.ipc_us, || p.is_connected()))
+                            || asked.elapsed() > self.timeout
+                            || self.stop.load(Ordering::Relaxed))
+                    {
+                        missing.push(e);
+                        break;
+                    }
+                }
+            }
+            if !missing.is_empty() {
+                timed(&mut tel.wait_us, || std::thread::sleep(Duration::from_millis(50)));
+            }
+            todo = missing;
+        }
+        Ok(true)
+    }
 }
 
 /// The worker's telemetry, sent at most once a second: the supervisor takes a worker that has

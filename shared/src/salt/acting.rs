@@ -1,9 +1,14 @@
-//! The skill-conditioned low-level policy at run time, shared by the evaluation harness and the sim
-//! workers: policy means for a batch of (normalised observation, skill) pairs, clipped to the
-//! action box, through preallocated buffers.
+//! Acting with a SALT model at run time, shared by the evaluation harness and the sim workers:
+//! the skill-conditioned low-level policy (`PolicyActor`) and the MPC loop around it
+//! (`MpcActor`: normalise, filter S_k, decide every H steps, act), with the decision itself
+//! behind `SkillSource` (local CEM in `salt eval`, the planner service in a sim worker).
 
+use super::checkpoint::Checkpoint;
+use super::data::Normalizer;
+use super::filter::StateFilter;
 use super::model::SaltModel;
 use crate::nn::mlp::GaussianMlpCache;
+use crate::nn::params::packed_matrices;
 
 #[derive(Default)]
 pub struct PolicyActor {
@@ -29,5 +34,132 @@ impl PolicyActor {
         for (dst, m) in actions.iter_mut().zip(&self.cache.head.mean[..n * a]) {
             *dst = m.clamp(-1.0, 1.0);
         }
+    }
+}
+
+/// Where the skills come from at a decision.
+pub trait SkillSource {
+    /// `t`: the step; `states`: S_k per environment, `[n][state]` (the filter's posterior mean,
+    /// or the normalised observation in the raw-state variant); `goals`: normalised,
+    /// `[n][goal]`. Writes `[n][skill]` into `skills`; returns false if there are none because
+    /// the run is stopping.
+    fn decide(&mut self, t: usize, states: &[f32], goals: &[f32], skills: &mut [f32]) -> anyhow::Result<bool>;
+}
+
+/// What one `MpcActor::step` did.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stepped {
+    /// Actions written with the current skills.
+    Acted,
+    /// A decision was made (new skills), then actions written.
+    Decided,
+    /// The skill source had nothing (the run is stopping): no actions.
+    Stopped,
+}
+
+/// SALT's MPC over `n` environments stepped together: every step it normalises the
+/// observations, advances the abstract-state filter with (o_t, a_{t-1}), asks its skill source
+/// for new skills every H steps, and acts with the low-level policy. It holds its own copy of
+/// the weights (replaced by `set_params` when new ones are published).
+pub struct MpcActor {
+    pub model: SaltModel,
+    params: Vec<f32>,
+    packed: Vec<f32>,
+    norm: Normalizer,
+    n: usize,
+    /// None in the raw-state variant, which decides from the normalised observation itself.
+    filter: Option<StateFilter>,
+    prev: Vec<f32>,
+    obs_norm: Vec<f32>,
+    goals_norm: Vec<f32>,
+    states: Vec<f32>,
+    skills: Vec<f32>,
+    policy: PolicyActor,
+}
+
+impl MpcActor {
+    pub fn new(ck: &Checkpoint, n: usize) -> Self {
+        let model = SaltModel::new(&ck.config.model);
+        let c = model.cfg.clone();
+        let filter = model.state_encoder.is_some().then(|| StateFilter::new(&model, n));
+        MpcActor {
+            packed: packed_matrices(&model.layout, &ck.params),
+            params: ck.params.clone(),
+            norm: ck.norm.clone(),
+            n,
+            filter,
+            prev: vec![0.0; n * c.act_dim],
+            obs_norm: vec![0.0; n * c.obs_dim],
+            goals_norm: vec![0.0; n * c.goal_dim],
+            states: vec![0.0; n * c.state_dim],
+            skills: vec![0.0; n * c.skill_dim],
+            policy: PolicyActor::default(),
+            model,
+        }
+    }
+
+    /// New weights (same layout); taken between steps, so a skill and the policy acting on it
+    /// come from one version when the caller swaps them at a decision step.
+    pub fn set_params(&mut self, params: &[f32]) {
+        assert_eq!(params.len(), self.params.len(), "weights of another layout");
+        self.params.copy_from_slice(params);
+        self.packed = packed_matrices(&self.model.layout, &self.params);
+    }
+
+    pub fn params(&self) -> &[f32] {
+        &self.params
+    }
+
+    /// Environment `env` starts a new episode: its history is forgotten.
+    pub fn reset(&mut self, env: usize) {
+        if let Some(f) = self.filter.as_mut() {
+            f.reset(env, self.model.cfg.hidden);
+        }
+        let a = self.model.cfg.act_dim;
+        self.prev[env * a..(env + 1) * a].fill(0.0);
+    }
+
+    /// One step of every environment. `obs`: raw `[n][obs]`; `goals`: raw `[n][goal]`; writes
+    /// `[n][act]` into `actions` unless the source stopped.
+    pub fn step(&mut self, t: usize, obs: &[f32], goals: &[f32], source: &mut dyn SkillSource, actions: &mut [f32]) -> anyhow::Result<Stepped> {
+        let c = &self.model.cfg;
+        let (o, g, sd) = (c.obs_dim, c.goal_dim, c.state_dim);
+        for i in 0..self.n {
+            self.norm.obs(&obs[i * o..(i + 1) * o], &mut self.obs_norm[i * o..(i + 1) * o]);
+            self.norm.goal(&goals[i * g..(i + 1) * g], &mut self.goals_norm[i * g..(i + 1) * g]);
+        }
+        if let Some(f) = self.filter.as_mut() {
+            f.observe(&self.model, &self.params, &self.packed, &self.obs_norm, &self.prev);
+        }
+        let decide = t.is_multiple_of(c.segment_len);
+        if decide {
+            match &self.filter {
+                Some(f) => self.states.copy_from_slice(f.state().0),
+                // The raw-state variant: S_k is the normalised observation.
+                None => (0..self.n).for_each(|i| self.states[i * sd..(i + 1) * sd].copy_from_slice(&self.obs_norm[i * o..(i + 1) * o])),
+            }
+            if !source.decide(t, &self.states, &self.goals_norm, &mut self.skills)? {
+                return Ok(Stepped::Stopped);
+            }
+        }
+        let m = self.prev.len();
+        self.policy.act(&self.model, &self.params, &self.packed, &self.obs_norm, &self.skills, &mut actions[..m]);
+        self.prev.copy_from_slice(&actions[..m]);
+        Ok(if decide { Stepped::Decided } else { Stepped::Acted })
+    }
+
+    /// S_k per environment at the last decision, `[n][state]`.
+    pub fn states(&self) -> &[f32] {
+        &self.states
+    }
+
+    /// The skills in use, `[n][skill]`.
+    pub fn skills(&self) -> &[f32] {
+        &self.skills
+    }
+
+    /// The normalised goals of the last step, `[n][goal]`.
+    pub fn goals_norm(&self) -> &[f32] {
+        &self.goals_norm
     }
 }
