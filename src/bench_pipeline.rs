@@ -4,10 +4,10 @@
 //! pipeline overhead (time in IPC calls and copies over MuJoCo stepping time). Then chunk and
 //! weight transfers over iceoryx2 against a plain Unix-socket copy of the same bytes.
 
-use crate::supervisor::Supervisor;
 use anyhow::{anyhow, Context, Result};
 use clap::Args;
 use iceoryx2::prelude::*;
+use salt_pipeline::Supervisor;
 use salt_shared::ipc::services::ipc_error;
 use salt_shared::ipc::RunServices;
 use salt_shared::salt::{Checkpoint, Normalizer, SaltConfig, SaltModel};

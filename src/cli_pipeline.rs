@@ -1,14 +1,13 @@
 //! `salt up`, `salt attach-worker`, `salt stats` and the hidden `salt process ...` entry points of
 //! the learner, planner and sim-worker processes the supervisor launches.
 
-use crate::supervisor::{Event, Supervisor, SECTIONS};
 use anyhow::{anyhow, bail, Result};
 use clap::{Args, Subcommand};
 use iceoryx2::prelude::PortFactory;
 use indicatif::{ProgressBar, ProgressStyle};
+use salt_pipeline::{Event, Finished, Supervisor, Until, SECTIONS};
 use salt_shared::ipc::services::ipc_error;
 use salt_shared::ipc::{AttachRequest, ReplayStats, RunServices, ATTACH_OK, ATTACH_TOO_MANY_ENVS, MAX_WORKERS};
-use std::io::Write;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -155,57 +154,37 @@ pub fn up(a: UpArgs) -> Result<()> {
         .expect("static template")
         .progress_chars("=> "),
     );
-    let curve_path = dir.join("online_progress.jsonl");
-    let mut curve = std::fs::OpenOptions::new().create(true).append(true).open(&curve_path)?;
-    let (mut last_row, mut last_steps, mut last_t) = (Instant::now(), 0u64, Instant::now());
-    let mut steps_per_s = 0.0;
-    let t0 = Instant::now();
-    let result = (|| -> Result<()> {
-        loop {
-            if stop.load(Ordering::Relaxed) {
-                say(&pb, "supervisor: stopping (Ctrl-C or SIGTERM)");
-                return Ok(());
-            }
-            for e in sup.poll()? {
-                say(&pb, &describe(&e));
-            }
-            let totals = sup.worker_totals();
-            if last_t.elapsed() >= Duration::from_secs(2) {
-                steps_per_s = totals.env_steps.saturating_sub(last_steps) as f64 / last_t.elapsed().as_secs_f64();
-                last_steps = totals.env_steps;
-                last_t = Instant::now();
-            }
-            if let Some(s) = sup.stats {
-                pb.set_position(s.episodes.min(budget.max(1)));
-                pb.set_message(format!(
-                    "{:.0} steps/s | success {:.0}% (last {}), final distance {} | replay {}/{} | EM {} | v{} | {} workers | {} restarts",
-                    steps_per_s,
-                    100.0 * s.recent_success_rate,
-                    s.recent_episodes,
-                    final_distance_text(&s),
-                    s.size,
-                    s.capacity,
-                    s.em_steps,
-                    s.weights_version,
-                    sup.workers(),
-                    sup.restarts
-                ));
-                if last_row.elapsed() >= Duration::from_secs(1) {
-                    let row = serde_json::json!({"seconds": t0.elapsed().as_secs_f64(), "episodes": s.episodes, "env_steps": s.env_steps, "em_steps": s.em_steps,
-                        "recent_success_rate": s.recent_success_rate, "recent_episodes": s.recent_episodes, "recent_mean_final_distance": s.recent_final_distance(), "loss": s.last_loss, "replay_size": s.size, "weights_version": s.weights_version, "restarts": sup.restarts});
-                    writeln!(curve, "{row}")?;
-                    last_row = Instant::now();
-                }
-                if budget > 0 && s.episodes >= budget {
-                    return Ok(());
-                }
-            }
-            if a.seconds.is_some_and(|s| t0.elapsed().as_secs_f64() >= s) {
-                return Ok(());
-            }
-            std::thread::sleep(Duration::from_millis(100));
+    let (mut last_steps, mut last_t, mut steps_per_s) = (0u64, Instant::now(), 0.0);
+    let until = Until { episodes: budget, seconds: a.seconds };
+    let result = sup.run_until(until, &stop, |sup, events| {
+        for e in events {
+            say(&pb, &describe(e));
         }
-    })();
+        let totals = sup.worker_totals();
+        if last_t.elapsed() >= Duration::from_secs(2) {
+            steps_per_s = totals.env_steps.saturating_sub(last_steps) as f64 / last_t.elapsed().as_secs_f64();
+            (last_steps, last_t) = (totals.env_steps, Instant::now());
+        }
+        if let Some(s) = sup.stats {
+            pb.set_position(s.episodes.min(budget.max(1)));
+            pb.set_message(format!(
+                "{:.0} steps/s | success {:.0}% (last {}), final distance {} | replay {}/{} | EM {} | v{} | {} workers | {} restarts",
+                steps_per_s,
+                100.0 * s.recent_success_rate,
+                s.recent_episodes,
+                final_distance_text(&s),
+                s.size,
+                s.capacity,
+                s.em_steps,
+                s.weights_version,
+                sup.workers(),
+                sup.restarts
+            ));
+        }
+    });
+    if let Ok(Finished::Stopped) = result {
+        say(&pb, "supervisor: stopping (Ctrl-C or SIGTERM)");
+    }
     pb.finish_and_clear();
     eprintln!("supervisor: shutting down (the learner writes its checkpoint and replay snapshot)");
     let unclean = sup.shutdown(Duration::from_secs(20));

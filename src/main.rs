@@ -13,7 +13,6 @@ mod cli_splice;
 mod paired;
 mod plot;
 mod progress;
-mod supervisor;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;

@@ -425,6 +425,10 @@ fn deleted_replay_files_are_reported_on_resume() {
     wait_for(&run, 90, "a few episodes", |s| s["episodes"].as_u64() >= Some(4));
     unsafe { libc::kill(up.0.id() as i32, libc::SIGTERM) };
     assert!(up.0.wait().unwrap().success());
+    // The supervisor logged the run's progress, a row about every second.
+    let rows = std::fs::read_to_string(dir.path().join("run/online_progress.jsonl")).unwrap();
+    let last: Value = serde_json::from_str(rows.lines().last().expect("progress rows")).unwrap();
+    assert!(last["episodes"].as_u64() > Some(0) && last["seconds"].as_f64() > Some(0.0), "{last}");
     for f in ["replay.log", "replay.snapshot"] {
         let _ = std::fs::remove_file(dir.path().join("run").join(f));
     }

@@ -16,6 +16,7 @@ use std::collections::BTreeMap;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 /// The sections a run file may have.
@@ -100,6 +101,22 @@ pub enum Event {
     },
 }
 
+/// When `Supervisor::run_until` returns: after this many collected episodes (0: no limit) or
+/// this many seconds (None: no limit).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Until {
+    pub episodes: u64,
+    pub seconds: Option<f64>,
+}
+
+/// Why `run_until` returned.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Finished {
+    Episodes,
+    Time,
+    Stopped,
+}
+
 /// Restarts of one role allowed within `RESTART_WINDOW`; the next exit stops the run.
 pub const RESTART_BUDGET: usize = 5;
 pub const RESTART_WINDOW: Duration = Duration::from_secs(60);
@@ -161,6 +178,7 @@ pub struct Supervisor {
     /// `[worker] flush_s`: how long stopping workers may wait for their last acknowledgements.
     worker_flush: Duration,
     watch: SupervisorSection,
+    progress: crate::ProgressLog,
     /// When each role (by label) last reported, and whether its silence was already reported.
     last_heard: BTreeMap<String, (Instant, bool)>,
     /// Roles waiting out their back-off: when to start them, and their next incarnation.
@@ -253,6 +271,7 @@ impl Supervisor {
             restart_policy: RestartPolicy::default(),
             worker_flush,
             watch,
+            progress: crate::ProgressLog::open(&dir)?,
             last_heard: BTreeMap::new(),
             pending: Vec::new(),
             session,
@@ -390,8 +409,32 @@ impl Supervisor {
             let _ = req.send_copy(resp);
         }
         self.read_reports()?;
+        if let Some(s) = self.stats {
+            self.progress.record(&s, self.restarts)?;
+        }
         self.watch_for_stalls(now, &mut events);
         Ok(events)
+    }
+
+    /// Supervise until `until` says the run is done or `stop` is set (SIGINT/SIGTERM), polling
+    /// ten times a second; `tick` sees the supervisor and what happened after each poll (the
+    /// display). Does not shut down: call `shutdown` after.
+    pub fn run_until(&mut self, until: Until, stop: &AtomicBool, mut tick: impl FnMut(&Supervisor, &[Event])) -> Result<Finished> {
+        let t0 = Instant::now();
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                return Ok(Finished::Stopped);
+            }
+            let events = self.poll()?;
+            tick(self, &events);
+            if until.episodes > 0 && self.stats.is_some_and(|s| s.episodes >= until.episodes) {
+                return Ok(Finished::Episodes);
+            }
+            if until.seconds.is_some_and(|s| t0.elapsed().as_secs_f64() >= s) {
+                return Ok(Finished::Time);
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
     }
 
     /// Report roles that have gone silent, and kill those that stay silent: the restart path

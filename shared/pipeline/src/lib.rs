@@ -1,0 +1,10 @@
+//! The online pipeline's supervision, apart from the command line: the supervisor of a run (it
+//! checks the run file before anything starts, launches the learner, the planner and the sim
+//! workers as child processes, restarts them within a budget, notices stalls, serves attach
+//! requests, and stops them in order), and the run's progress log.
+
+pub mod progress;
+pub mod supervisor;
+
+pub use progress::ProgressLog;
+pub use supervisor::{check_run_file, Event, Finished, RestartPolicy, Role, Supervisor, SupervisorSection, Until, SECTIONS};
