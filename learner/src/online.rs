@@ -9,7 +9,7 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use rand::SeedableRng;
 use salt_shared::dataset::Dataset;
 use salt_shared::ipc::services::{check_shm, ipc_error, shm_estimate_bytes, CHUNK_BUFFER};
-use salt_shared::ipc::{unix_us, ChunkAck, ReplayStats, RunServices, WeightsHeader, MAX_WORKERS};
+use salt_shared::ipc::{unix_us, ChunkAck, ChunkHeader, ReplayStats, RunServices, Svc, WeightsHeader, MAX_WORKERS};
 use salt_shared::nn::amx::{self, MatmulPrecision};
 use salt_shared::run::{run_section, section, RunSection};
 use salt_shared::salt::checkpoint::TrainState;
@@ -161,15 +161,165 @@ pub fn prepare(run_file: &Path, known_sections: &[&str]) -> Result<LearnerSetup>
     Ok(LearnerSetup { run, cfg, ck, resumed, ds, windows })
 }
 
+type ChunkSubscriber = iceoryx2::port::subscriber::Subscriber<Svc, [f32], ChunkHeader>;
+type AckPublisher = iceoryx2::port::publisher::Publisher<Svc, ChunkAck, ()>;
+type WeightsPublisher = iceoryx2::port::publisher::Publisher<Svc, [f32], WeightsHeader>;
+type StatsPublisher = iceoryx2::port::publisher::Publisher<Svc, ReplayStats, ()>;
+
+/// The learner's state and ports; `run_learner` drives its steps: `drain` (store and acknowledge
+/// chunks), `update` (the EM steps of one collected episode), `publish` (weights), `snapshot`
+/// and `checkpoint`.
+struct OnlineLearner<'a> {
+    incarnation: u32,
+    dir: PathBuf,
+    cfg: LearnerSection,
+    /// The checkpoint the run started (or resumed) from: config, normalisation, training state.
+    base: &'a Checkpoint,
+    window: usize,
+    trainer: Trainer,
+    frozen: Vec<Range<usize>>,
+    batch_size: usize,
+    replay: Replay,
+    offline: Offline<'a>,
+    rng: rand_chacha::ChaCha8Rng,
+    chunks: ChunkSubscriber,
+    acks: AckPublisher,
+    weights: WeightsPublisher,
+    stats_pub: StatsPublisher,
+    /// Weights versions only grow, over restarts too (the version file keeps the last).
+    version: u64,
+    em_steps: u64,
+    publish_us: Vec<f32>,
+    pending_episodes: usize,
+    last_stats: Instant,
+    last_loss: f32,
+    since_checkpoint: u64,
+    snapshot_bucket: u64,
+    rejected: u64,
+    skipped_updates: u64,
+}
+
+impl OnlineLearner<'_> {
+    /// Store, then acknowledge, every chunk waiting in the subscriber.
+    fn drain(&mut self) -> Result<()> {
+        let m = &self.base.config.model;
+        while let Some(sample) = self.chunks.receive().map_err(ipc_error("receiving chunks"))? {
+            let h = *sample.user_header();
+            if h.len as usize != self.window
+                || h.obs_dim as usize != m.obs_dim
+                || h.act_dim as usize != m.act_dim
+                || sample.payload().len() != h.payload_len()
+            {
+                self.rejected += 1;
+                eprintln!(
+                    "learner: dropped a malformed chunk from worker {} (len {}, dims {}x{}, {} floats)",
+                    h.worker,
+                    h.len,
+                    h.obs_dim,
+                    h.act_dim,
+                    sample.payload().len()
+                );
+                continue;
+            }
+            if self.replay.insert(h, sample.payload())? == Insert::Stored && h.episode_end != 0 {
+                self.pending_episodes += 1;
+            }
+            let _ = self.acks.send_copy(ChunkAck { worker: h.worker, incarnation: h.incarnation, seq: h.seq });
+        }
+        Ok(())
+    }
+
+    /// The EM steps owed to one collected episode, draining chunks between steps. Episodes
+    /// beyond `max_update_backlog` get none (counted as skipped).
+    fn update(&mut self, stop: &AtomicBool) -> Result<()> {
+        if self.pending_episodes > self.cfg.max_update_backlog {
+            self.skipped_updates += (self.pending_episodes - self.cfg.max_update_backlog) as u64;
+            self.pending_episodes = self.cfg.max_update_backlog;
+        }
+        self.pending_episodes -= 1;
+        let clip = self.base.config.train.grad_clip;
+        for _ in 0..self.cfg.em_steps_per_episode {
+            if stop.load(Ordering::Relaxed) {
+                break;
+            }
+            let batch = mixed_batch(&self.offline, &self.replay, self.batch_size, self.cfg.online_fraction, &mut self.rng);
+            let st = self.trainer.em_step(&batch, self.cfg.lr_e, self.cfg.lr_m, clip, &self.frozen);
+            if st.diverged(&self.trainer.params) {
+                return Err(st.divergence_error(&format!("online EM step {}", self.em_steps), &online_checkpoint(&self.dir)));
+            }
+            self.last_loss = st.m_terms.loss() as f32;
+            self.em_steps += 1;
+            self.drain()?;
+            self.send_stats(false);
+        }
+        Ok(())
+    }
+
+    fn publish(&mut self) -> Result<()> {
+        self.version += 1;
+        let t0 = Instant::now();
+        let params = &self.trainer.params;
+        let mut sample = self.weights.loan_slice_uninit(params.len()).map_err(ipc_error("cannot loan a weights sample"))?;
+        *sample.user_header_mut() =
+            WeightsHeader { version: self.version, num_params: params.len() as u64, published_unix_us: unix_us(), em_steps: self.em_steps };
+        sample.write_from_slice(params).send().map_err(ipc_error("cannot publish weights"))?;
+        self.publish_us.push(t0.elapsed().as_secs_f32() * 1e6);
+        let path = version_file(&self.dir);
+        std::fs::write(&path, self.version.to_string()).with_context(|| format!("cannot write {}", path.display()))
+    }
+
+    fn checkpoint_of(&self, with_adam: bool) -> Checkpoint {
+        let ck = self.base;
+        let mut state = TrainState { epoch: ck.state.epoch, step: self.trainer.step, adam_steps: vec![], info: ck.state.info.clone() };
+        state.info.insert("online_em_steps".into(), self.em_steps.to_string());
+        state.info.insert("weights_version".into(), self.version.to_string());
+        state.info.insert("online_episodes".into(), self.replay.episodes.to_string());
+        Checkpoint {
+            config: ck.config.clone(),
+            norm: ck.norm.clone(),
+            params: self.trainer.params.clone(),
+            adam: with_adam.then(|| self.trainer.adam.clone()),
+            state,
+        }
+    }
+
+    /// The online checkpoint (weights and Adam moments), then the replay compacted.
+    fn checkpoint(&mut self) -> Result<()> {
+        self.checkpoint_of(true).save(&online_checkpoint(&self.dir))?;
+        self.since_checkpoint = 0;
+        self.replay.compact()
+    }
+
+    /// A weights-only snapshot (for evaluation) each `snapshot_every` collected episodes.
+    fn snapshot(&mut self) -> Result<()> {
+        if let Some(bucket) = self.replay.episodes.checked_div(self.cfg.snapshot_every).filter(|&b| b > self.snapshot_bucket) {
+            self.snapshot_bucket = bucket;
+            let path = snapshot_path(&self.dir, self.replay.episodes);
+            std::fs::create_dir_all(path.parent().expect("snapshot paths have a folder"))
+                .with_context(|| format!("cannot create {}", path.display()))?;
+            self.checkpoint_of(false).save(&path)?;
+        }
+        Ok(())
+    }
+
+    /// The replay statistics, at most four times a second unless `now`.
+    fn send_stats(&mut self, now: bool) {
+        if now || self.last_stats.elapsed() >= Duration::from_millis(250) {
+            let s =
+                stats(&self.replay, &self.cfg, self.incarnation, self.em_steps, self.version, self.last_loss, &self.publish_us, self.skipped_updates);
+            let _ = self.stats_pub.send_copy(s);
+            self.last_stats = Instant::now();
+        }
+    }
+}
+
 pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, stop: &AtomicBool) -> Result<()> {
     let LearnerSetup { run, cfg, ck, resumed, ds, windows } = prepare(run_file, known_sections)?;
     let dir = run.dir();
     let mcfg = ck.config.model.clone();
-    let model = SaltModel::new(&mcfg);
-    let n_params = model.num_params();
-    let window = mcfg.window();
+    let n_params = SaltModel::new(&mcfg).num_params();
     check_shm(shm_estimate_bytes(&mcfg, n_params))?;
-    let mut replay = Replay::open(&dir, cfg.replay_capacity)?;
+    let replay = Replay::open(&dir, cfg.replay_capacity)?;
     let collected: u64 = ck.state.info.get("online_episodes").and_then(|s| s.parse().ok()).unwrap_or(0);
     if resumed && replay.episodes < collected {
         // Deleted or older replay files: training goes on, but not silently on less data.
@@ -191,7 +341,7 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
 
     let svc = RunServices::open(&run.name, &format!("learner-{incarnation}"))?;
     let chunk_service = svc.chunks()?;
-    let subscriber = chunk_service.subscriber_builder().buffer_size(CHUNK_BUFFER).create().map_err(ipc_error("chunk subscriber"))?;
+    let chunks = chunk_service.subscriber_builder().buffer_size(CHUNK_BUFFER).create().map_err(ipc_error("chunk subscriber"))?;
     let chunk_event = svc.event("chunks")?;
     let listener = chunk_event.listener_builder().create().map_err(ipc_error("chunk listener"))?;
     let acks = svc.acks()?.publisher_builder().create().map_err(ipc_error("ack publisher"))?;
@@ -201,143 +351,61 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     let stats_pub = svc.stats()?.publisher_builder().create().map_err(ipc_error("stats publisher"))?;
 
     amx::set_matmul_precision(cfg.matmul).map_err(anyhow::Error::msg)?;
-    let mut trainer = Trainer::new(model, ck.params.clone(), cfg.threads, ck.config.train.seed ^ 0x0_1e4)?;
-    trainer.step = ck.state.step;
-    if let Some(a) = ck.adam.clone() {
-        trainer.adam = a;
-    }
+    let trainer = Trainer::resume(&ck, cfg.threads, ck.config.train.seed ^ 0x0_1e4)?;
     let frozen = cfg.frozen_blocks(&trainer.model);
-    let batch_size = if cfg.batch_size > 0 { cfg.batch_size } else { ck.config.train.batch_size };
-    let clip = ck.config.train.grad_clip;
-    // Versions only grow, over restarts too: the file records the last one published.
-    let mut version = std::fs::read_to_string(version_file(&dir)).ok().and_then(|s| s.trim().parse::<u64>().ok()).unwrap_or(0);
-    let mut em_steps: u64 = ck.state.info.get("online_em_steps").and_then(|s| s.parse().ok()).unwrap_or(0);
-    let mut publish_us: Vec<f32> = Vec::new();
-    let publish = |params: &[f32], em_steps: u64, version: &mut u64, publish_us: &mut Vec<f32>| -> Result<()> {
-        *version += 1;
-        let t0 = Instant::now();
-        let mut sample = weights.loan_slice_uninit(params.len()).map_err(ipc_error("cannot loan a weights sample"))?;
-        *sample.user_header_mut() = WeightsHeader { version: *version, num_params: params.len() as u64, published_unix_us: unix_us(), em_steps };
-        let sample = sample.write_from_slice(params);
-        sample.send().map_err(ipc_error("cannot publish weights"))?;
-        publish_us.push(t0.elapsed().as_secs_f32() * 1e6);
-        std::fs::write(version_file(&dir), version.to_string()).with_context(|| format!("cannot write {}", version_file(&dir).display()))?;
-        Ok(())
+    let mut l = OnlineLearner {
+        incarnation,
+        window: mcfg.window(),
+        batch_size: if cfg.batch_size > 0 { cfg.batch_size } else { ck.config.train.batch_size },
+        frozen,
+        trainer,
+        version: std::fs::read_to_string(version_file(&dir)).ok().and_then(|s| s.trim().parse::<u64>().ok()).unwrap_or(0),
+        em_steps: ck.state.info.get("online_em_steps").and_then(|s| s.parse().ok()).unwrap_or(0),
+        rng: rand_chacha::ChaCha8Rng::seed_from_u64(run.seed ^ (incarnation as u64) << 32 ^ replay.stored()),
+        snapshot_bucket: replay.episodes.checked_div(cfg.snapshot_every).unwrap_or(0),
+        offline: Offline { ds: &ds, windows: &windows, norm: &ck.norm, cfg: &mcfg },
+        replay,
+        chunks,
+        acks,
+        weights,
+        stats_pub,
+        publish_us: Vec::new(),
+        pending_episodes: 0,
+        last_stats: Instant::now() - Duration::from_secs(1),
+        last_loss: f32::NAN,
+        since_checkpoint: 0,
+        rejected: 0,
+        skipped_updates: 0,
+        base: &ck,
+        dir,
+        cfg,
     };
-    publish(&trainer.params, em_steps, &mut version, &mut publish_us)?;
-
-    let checkpoint = |trainer: &Trainer, replay: &Replay, em_steps: u64, version: u64, with_adam: bool| -> Checkpoint {
-        let mut state = TrainState { epoch: ck.state.epoch, step: trainer.step, adam_steps: vec![], info: ck.state.info.clone() };
-        state.info.insert("online_em_steps".into(), em_steps.to_string());
-        state.info.insert("weights_version".into(), version.to_string());
-        state.info.insert("online_episodes".into(), replay.episodes.to_string());
-        Checkpoint {
-            config: ck.config.clone(),
-            norm: ck.norm.clone(),
-            params: trainer.params.clone(),
-            adam: with_adam.then(|| trainer.adam.clone()),
-            state,
-        }
-    };
-    let save = |trainer: &Trainer, replay: &mut Replay, em_steps: u64, version: u64| -> Result<()> {
-        checkpoint(trainer, replay, em_steps, version, true).save(&online_checkpoint(&dir))?;
-        replay.compact()
-    };
-    // Snapshots hold the weights only (no Adam moments): they are for evaluation.
-    let mut snapshot_bucket = replay.episodes.checked_div(cfg.snapshot_every).unwrap_or(0);
-
-    let offline = Offline { ds: &ds, windows: &windows, norm: &ck.norm, cfg: &mcfg };
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(run.seed ^ (incarnation as u64) << 32 ^ replay.stored());
-    let mut pending_episodes = 0usize;
-    let mut last_stats = Instant::now() - Duration::from_secs(1);
-    let mut last_loss = f32::NAN;
-    let mut since_checkpoint = 0u64;
-    let mut rejected = 0u64;
-    let mut skipped_updates = 0u64;
-    // Store, then acknowledge, every chunk waiting in the subscriber.
-    let mut drain = |replay: &mut Replay, pending: &mut usize| -> Result<()> {
-        while let Some(sample) = subscriber.receive().map_err(ipc_error("receiving chunks"))? {
-            let h = *sample.user_header();
-            if h.len as usize != window
-                || h.obs_dim as usize != mcfg.obs_dim
-                || h.act_dim as usize != mcfg.act_dim
-                || sample.payload().len() != h.payload_len()
-            {
-                rejected += 1;
-                eprintln!(
-                    "learner: dropped a malformed chunk from worker {} (len {}, dims {}x{}, {} floats)",
-                    h.worker,
-                    h.len,
-                    h.obs_dim,
-                    h.act_dim,
-                    sample.payload().len()
-                );
-                continue;
-            }
-            if replay.insert(h, sample.payload())? == Insert::Stored && h.episode_end != 0 {
-                *pending += 1;
-            }
-            let _ = acks.send_copy(ChunkAck { worker: h.worker, incarnation: h.incarnation, seq: h.seq });
-        }
-        Ok(())
-    };
-
+    l.publish()?;
     while !stop.load(Ordering::Relaxed) {
         let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
         // A subscriber that connected since the last publish (a new or restarted planner or
         // worker) gets the latest weights from the history only when the publisher looks.
-        let _ = weights.update_connections();
-        drain(&mut replay, &mut pending_episodes)?;
-        while pending_episodes > 0 && !stop.load(Ordering::Relaxed) {
-            if pending_episodes > cfg.max_update_backlog {
-                skipped_updates += (pending_episodes - cfg.max_update_backlog) as u64;
-                pending_episodes = cfg.max_update_backlog;
-            }
-            pending_episodes -= 1;
-            for _ in 0..cfg.em_steps_per_episode {
-                let batch = mixed_batch(&offline, &replay, batch_size, cfg.online_fraction, &mut rng);
-                let st = trainer.em_step(&batch, cfg.lr_e, cfg.lr_m, clip, &frozen);
-                if !st.m_terms.is_finite() || trainer.params.iter().any(|p| !p.is_finite()) {
-                    let ck = online_checkpoint(&dir);
-                    if ck.exists() {
-                        bail!("online EM diverged at step {em_steps}; the last good checkpoint is {}", ck.display());
-                    }
-                    bail!("online EM diverged at step {em_steps}, before any online checkpoint was written");
-                }
-                last_loss = st.m_terms.loss() as f32;
-                em_steps += 1;
-                drain(&mut replay, &mut pending_episodes)?;
-                if last_stats.elapsed() >= Duration::from_millis(250) {
-                    let _ = stats_pub.send_copy(stats(&replay, &cfg, incarnation, em_steps, version, last_loss, &publish_us, skipped_updates));
-                    last_stats = Instant::now();
-                }
-            }
-            publish(&trainer.params, em_steps, &mut version, &mut publish_us)?;
-            if let Some(bucket) = replay.episodes.checked_div(cfg.snapshot_every).filter(|&b| b > snapshot_bucket) {
-                snapshot_bucket = bucket;
-                let path = snapshot_path(&dir, replay.episodes);
-                std::fs::create_dir_all(path.parent().expect("snapshot paths have a folder"))
-                    .with_context(|| format!("cannot create {}", path.display()))?;
-                checkpoint(&trainer, &replay, em_steps, version, false).save(&path)?;
-            }
-            since_checkpoint += 1;
-            if since_checkpoint >= cfg.checkpoint_every {
-                save(&trainer, &mut replay, em_steps, version)?;
-                since_checkpoint = 0;
+        let _ = l.weights.update_connections();
+        l.drain()?;
+        while l.pending_episodes > 0 && !stop.load(Ordering::Relaxed) {
+            l.update(stop)?;
+            l.publish()?;
+            l.snapshot()?;
+            l.since_checkpoint += 1;
+            if l.since_checkpoint >= l.cfg.checkpoint_every {
+                l.checkpoint()?;
             }
         }
-        if last_stats.elapsed() >= Duration::from_millis(250) {
-            let s = stats(&replay, &cfg, incarnation, em_steps, version, last_loss, &publish_us, skipped_updates);
-            let _ = stats_pub.send_copy(s);
-            last_stats = Instant::now();
-        }
+        l.send_stats(false);
     }
-    save(&trainer, &mut replay, em_steps, version)?;
-    let _ = stats_pub.send_copy(stats(&replay, &cfg, incarnation, em_steps, version, last_loss, &publish_us, skipped_updates));
+    l.checkpoint()?;
+    l.send_stats(true);
     eprintln!(
-        "learner[{incarnation}]: stopped after {em_steps} EM steps; {} chunks stored, {rejected} rejected; checkpoint {}",
-        replay.stored(),
-        online_checkpoint(&dir).display()
+        "learner[{incarnation}]: stopped after {} EM steps; {} chunks stored, {} rejected; checkpoint {}",
+        l.em_steps,
+        l.replay.stored(),
+        l.rejected,
+        online_checkpoint(&l.dir).display()
     );
     Ok(())
 }

@@ -125,15 +125,13 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
     }
     let model = SaltModel::new(&config.model);
     let num_params = model.num_params();
-    let (params, start_epoch, step) = match &resumed {
-        Some(ck) => (ck.params.clone(), ck.state.epoch, ck.state.step),
-        None => (model.layout.init(tc.seed), 0, 0),
+    let (mut trainer, start_epoch) = match &resumed {
+        Some(ck) => (Trainer::resume(ck, tc.threads, tc.seed)?, ck.state.epoch),
+        None => {
+            let params = model.layout.init(tc.seed);
+            (Trainer::new(model, params, tc.threads, tc.seed)?, 0)
+        }
     };
-    let mut trainer = Trainer::new(model, params, tc.threads, tc.seed)?;
-    trainer.step = step;
-    if let Some(a) = resumed.as_ref().and_then(|c| c.adam.clone()) {
-        trainer.adam = a;
-    }
     std::fs::create_dir_all(&opts.out_dir).with_context(|| format!("cannot create {}", opts.out_dir.display()))?;
     let ck_path = opts.out_dir.join("checkpoint.safetensors");
     let jsonl = opts.out_dir.join("metrics.jsonl");
@@ -206,23 +204,9 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             let batch = windows.batch(&ds, &norm, &config.model, &starts);
             let scale = tc.lr_scale(trainer.step as usize, total_steps);
             let st = trainer.em_step(&batch, tc.lr_e * scale, tc.lr_m * scale, tc.grad_clip, &[]);
-            if !st.e_terms.is_finite()
-                || !st.m_terms.is_finite()
-                || !st.e_grad_norm.is_finite()
-                || !st.m_grad_norm.is_finite()
-                || trainer.params.iter().any(|p| !p.is_finite())
-            {
+            if st.diverged(&trainer.params) {
                 pb.abandon();
-                // Name a checkpoint only if one was written.
-                let last_good = if ck_path.exists() {
-                    format!("The last good checkpoint is {} (epoch {})", ck_path.display(), epoch - 1)
-                } else {
-                    "No checkpoint had been written yet".to_string()
-                };
-                bail!(
-                    "training diverged at epoch {epoch}, step {} (loss {:.4e}, gradient norms E {:.3e} / M {:.3e}); stopped without writing it. {last_good}. Try a lower learning rate or tighter grad_clip.",
-                    trainer.step, st.m_terms.loss(), st.e_grad_norm, st.m_grad_norm
-                );
+                return Err(st.divergence_error(&format!("epoch {epoch}, step {}", trainer.step), &ck_path));
             }
             acc.add_scaled(&st.m_terms, 1.0 / steps_per_epoch as f64);
             en += st.e_grad_norm / steps_per_epoch as f32;

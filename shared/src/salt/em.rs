@@ -30,6 +30,34 @@ pub struct EmStats {
     pub m_grad_norm: f32,
 }
 
+impl EmStats {
+    /// A step whose losses, gradient norms or resulting parameters are not finite: training
+    /// must stop (the parameters are no longer usable).
+    pub fn diverged(&self, params: &[f32]) -> bool {
+        !self.e_terms.is_finite()
+            || !self.m_terms.is_finite()
+            || !self.e_grad_norm.is_finite()
+            || !self.m_grad_norm.is_finite()
+            || params.iter().any(|p| !p.is_finite())
+    }
+
+    /// The error that stops a diverged run: `at` says where (epoch and step, or the online step),
+    /// `checkpoint` is named as the last good one only if it exists.
+    pub fn divergence_error(&self, at: &str, checkpoint: &std::path::Path) -> anyhow::Error {
+        let last_good = if checkpoint.exists() {
+            format!("The last good checkpoint is {}.", checkpoint.display())
+        } else {
+            "No checkpoint had been written yet.".to_string()
+        };
+        anyhow::anyhow!(
+            "training diverged at {at} (loss {:.4e}, gradient norms E {:.3e} / M {:.3e}); stopped without writing it. {last_good} Try a lower learning rate or tighter grad_clip.",
+            self.m_terms.loss(),
+            self.e_grad_norm,
+            self.m_grad_norm
+        )
+    }
+}
+
 pub struct Trainer {
     pub model: SaltModel,
     pub params: Vec<f32>,
@@ -62,6 +90,17 @@ impl Trainer {
             pool,
             model,
         })
+    }
+
+    /// A trainer that goes on from a checkpoint: its weights, step counter and Adam moments
+    /// (fresh moments if it has none, as online snapshots).
+    pub fn resume(ck: &super::Checkpoint, threads: usize, seed: u64) -> Result<Self> {
+        let mut t = Trainer::new(SaltModel::new(&ck.config.model), ck.params.clone(), threads, seed)?;
+        t.step = ck.state.step;
+        if let Some(a) = &ck.adam {
+            t.adam = a.clone();
+        }
+        Ok(t)
     }
 
     pub fn threads(&self) -> usize {
