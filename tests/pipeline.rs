@@ -385,7 +385,8 @@ fn a_stopped_worker_is_reported_then_restarted() {
         assert!(t0.elapsed() < Duration::from_secs(40), "worker-0 was not restarted");
         std::thread::sleep(Duration::from_millis(50));
     }
-    assert!(t0.elapsed() >= Duration::from_secs(6), "killed before both timeouts passed ({:?})", t0.elapsed());
+    // Silence counts from the worker's last report, at most about a second before the stop.
+    assert!(t0.elapsed() >= Duration::from_millis(4500), "killed before both timeouts passed ({:?})", t0.elapsed());
     let c0 = worker(&stats(&run).unwrap(), 0).unwrap()["chunks"].as_u64().unwrap();
     wait_for(&run, 60, "chunks from the replacement", |s| worker(s, 0).is_some_and(|w| w["chunks"].as_u64() > Some(c0)));
     unsafe { libc::kill(up.0.id() as i32, libc::SIGTERM) };

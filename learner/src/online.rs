@@ -7,6 +7,7 @@ use crate::replay::{Insert, Replay};
 use anyhow::{anyhow, bail, Context, Result};
 use iceoryx2::port::update_connections::UpdateConnections;
 use rand::SeedableRng;
+use salt_shared::bench_stats::median;
 use salt_shared::dataset::Dataset;
 use salt_shared::ipc::services::{check_shm, ipc_error, shm_estimate_bytes, CHUNK_BUFFER};
 use salt_shared::ipc::{unix_us, ChunkAck, ChunkHeader, ReplayStats, RunServices, Svc, WeightsHeader, MAX_WORKERS};
@@ -442,15 +443,6 @@ fn mean_finite(v: impl Iterator<Item = f32>) -> f32 {
     }
 }
 
-fn median(v: &[f32]) -> f32 {
-    if v.is_empty() {
-        return 0.0;
-    }
-    let mut s = v.to_vec();
-    s.sort_by(f32::total_cmp);
-    s[s.len() / 2]
-}
-
 #[allow(clippy::too_many_arguments)]
 fn stats(
     replay: &Replay,
@@ -481,7 +473,7 @@ fn stats(
         recent_mean_final_distance: mean_finite(replay.recent.iter().map(|e| e.final_distance)),
         last_loss,
         learner_incarnation: incarnation,
-        weights_publish_us: median(publish_us),
+        weights_publish_us: if publish_us.is_empty() { 0.0 } else { median(publish_us.iter().map(|&u| u as f64).collect()) as f32 },
         skipped_updates,
         ..Default::default()
     };

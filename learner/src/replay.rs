@@ -48,8 +48,10 @@ impl StoredChunk {
     }
 }
 
+/// What the replay keeps of a recent finished episode, for the statistics (the sim workers'
+/// full records are `salt_shared::run::EpisodeRecord`).
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct EpisodeRecord {
+pub struct RecentEpisode {
     pub worker: u32,
     pub episode: u64,
     pub ret: f32,
@@ -81,7 +83,7 @@ pub struct Replay {
     pub episodes: u64,
     pub env_steps: u64,
     pub duplicates: u64,
-    pub recent: VecDeque<EpisodeRecord>,
+    pub recent: VecDeque<RecentEpisode>,
     dir: PathBuf,
     log: File,
     scratch: Vec<u8>,
@@ -392,7 +394,7 @@ impl Replay {
                 for _ in 0..c.u64()? {
                     let (worker, episode, ret, success, steps) = (c.u32()?, c.u64()?, c.f32()?, c.u32()? != 0, c.u32()?);
                     let final_distance = if kind == KIND_META { c.f32()? } else { f32::NAN };
-                    self.recent.push_back(EpisodeRecord { worker, episode, ret, success, steps, final_distance });
+                    self.recent.push_back(RecentEpisode { worker, episode, ret, success, steps, final_distance });
                 }
             }
             k => bail!("unknown record kind {k}"),
@@ -413,7 +415,7 @@ impl Replay {
         if h.episode_end != 0 {
             self.episodes += 1;
             self.env_steps += h.episode_steps as u64;
-            self.recent.push_back(EpisodeRecord {
+            self.recent.push_back(RecentEpisode {
                 worker: h.worker,
                 episode: h.episode,
                 ret: h.episode_return,

@@ -1,4 +1,5 @@
-//! Summaries of benchmark rounds, shared by the `salt bench` commands.
+//! Medians and paired ratios: the summaries of benchmark rounds (`salt bench`), and the
+//! learner's median weights-publish time.
 
 /// The median (the mean of the middle two for an even count); NaN for no values.
 pub fn median(mut v: Vec<f64>) -> f64 {

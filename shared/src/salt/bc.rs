@@ -56,15 +56,7 @@ impl BcCheckpoint {
         let model = BcModel::new(&self.cfg);
         let mut tensors: Vec<(String, Vec<usize>, &[f32])> =
             model.layout.entries.iter().map(|e| (e.name.clone(), e.shape.clone(), &self.params[e.range()])).collect();
-        let n = &self.norm;
-        let scale = [n.score_scale];
-        for (name, v) in [
-            ("norm.obs_mean", &n.obs_mean[..]),
-            ("norm.obs_std", &n.obs_std[..]),
-            ("norm.goal_mean", &n.goal_mean[..]),
-            ("norm.goal_std", &n.goal_std[..]),
-            ("norm.score_scale", &scale[..]),
-        ] {
+        for (name, v) in self.norm.tensors() {
             tensors.push((name.to_string(), vec![v.len()], v));
         }
         let meta = HashMap::from([("format".to_string(), "salt-bc-v1".to_string()), ("config".to_string(), serde_json::to_string(&self.cfg)?)]);
@@ -85,15 +77,7 @@ impl BcCheckpoint {
         for e in &model.layout.entries {
             params[e.range()].copy_from_slice(&get(&e.name, &e.shape)?);
         }
-        let g = cfg.goal_dim;
-        let norm = Normalizer {
-            obs_mean: get("norm.obs_mean", &[cfg.obs_dim])?,
-            obs_std: get("norm.obs_std", &[cfg.obs_dim])?,
-            goal_mean: get("norm.goal_mean", &[g])?,
-            goal_std: get("norm.goal_std", &[g])?,
-            score_scale: get("norm.score_scale", &[1])?[0],
-            score_metric: Default::default(),
-        };
+        let norm = Normalizer::from_tensors(get, cfg.obs_dim, cfg.goal_dim, Default::default(), &src)?;
         Ok(BcCheckpoint { cfg, norm, params })
     }
 }

@@ -110,15 +110,7 @@ impl Checkpoint {
                 tensors.push((adam_v[i].clone(), e.shape.clone(), &adam.v[e.range()]));
             }
         }
-        let n = &self.norm;
-        let scale = [n.score_scale];
-        for (name, v) in [
-            ("norm.obs_mean", &n.obs_mean[..]),
-            ("norm.obs_std", &n.obs_std[..]),
-            ("norm.goal_mean", &n.goal_mean[..]),
-            ("norm.goal_std", &n.goal_std[..]),
-            ("norm.score_scale", &scale[..]),
-        ] {
+        for (name, v) in self.norm.tensors() {
             tensors.push((name.to_string(), vec![v.len()], v));
         }
         let mut meta = HashMap::new();
@@ -178,31 +170,16 @@ impl Checkpoint {
             bail!("checkpoint {src}: parameter {i} is not finite");
         }
         let (o, g) = (config.model.obs_dim, config.model.goal_dim.min(config.model.obs_dim));
-        let norm = Normalizer {
-            obs_mean: get("norm.obs_mean", &[o])?,
-            obs_std: get("norm.obs_std", &[o])?,
-            goal_mean: get("norm.goal_mean", &[g])?,
-            goal_std: get("norm.goal_std", &[g])?,
-            score_scale: get("norm.score_scale", &[1])?[0],
-            // Checkpoints from before the maze metric have none: theirs was the straight distance.
-            score_metric: match info.get("score_metric") {
-                Some(text) => serde_json::from_str(text).with_context(|| format!("checkpoint {src}: invalid score_metric"))?,
-                None => ScoreMetric::Euclidean,
-            },
+        // Checkpoints from before the maze metric have none: theirs was the straight distance.
+        let metric = match info.get("score_metric") {
+            Some(text) => serde_json::from_str(text).with_context(|| format!("checkpoint {src}: invalid score_metric"))?,
+            None => ScoreMetric::Euclidean,
         };
-        let finite = |what: &str, v: &[f32]| match v.iter().position(|x| !x.is_finite()) {
-            Some(i) => Err(anyhow!("checkpoint {src}: {what}[{i}] is {} (NaN or infinite)", v[i])),
-            None => Ok(()),
-        };
-        finite("norm.obs_mean", &norm.obs_mean)?;
-        finite("norm.goal_mean", &norm.goal_mean)?;
-        for (what, v) in [("norm.obs_std", &norm.obs_std[..]), ("norm.goal_std", &norm.goal_std[..]), ("norm.score_scale", &[norm.score_scale][..])] {
-            if let Some(i) = v.iter().position(|x| !(x.is_finite() && *x > 0.0)) {
-                bail!("checkpoint {src}: {what}[{i}] is {}, a scale must be finite and positive", v[i]);
-            }
-        }
+        let norm = Normalizer::from_tensors(get, o, g, metric, &src.to_string())?;
         if let Some(a) = &adam {
-            finite("adam.m", &a.m)?;
+            if let Some(i) = a.m.iter().position(|x| !x.is_finite()) {
+                bail!("checkpoint {src}: adam.m[{i}] is {} (NaN or infinite)", a.m[i]);
+            }
             if let Some(i) = a.v.iter().position(|x| !(x.is_finite() && *x >= 0.0)) {
                 bail!("checkpoint {src}: adam.v[{i}] is {}, a second moment must be finite and >= 0", a.v[i]);
             }

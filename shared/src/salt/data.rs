@@ -87,6 +87,47 @@ impl Normalizer {
             score_metric: ScoreMetric::Euclidean,
         }
     }
+    /// The tensors a checkpoint stores the normalisation as (`norm.*`), with their values.
+    pub fn tensors(&self) -> [(&'static str, &[f32]); 5] {
+        [
+            ("norm.obs_mean", &self.obs_mean),
+            ("norm.obs_std", &self.obs_std),
+            ("norm.goal_mean", &self.goal_mean),
+            ("norm.goal_std", &self.goal_std),
+            ("norm.score_scale", std::slice::from_ref(&self.score_scale)),
+        ]
+    }
+
+    /// The normalisation read back from a checkpoint's tensors (`get(name, shape)`), checked:
+    /// means finite, scales finite and positive. Errors name `src`.
+    pub fn from_tensors(
+        get: impl Fn(&str, &[usize]) -> Result<Vec<f32>>,
+        obs_dim: usize,
+        goal_dim: usize,
+        score_metric: ScoreMetric,
+        src: &str,
+    ) -> Result<Self> {
+        let norm = Normalizer {
+            obs_mean: get("norm.obs_mean", &[obs_dim])?,
+            obs_std: get("norm.obs_std", &[obs_dim])?,
+            goal_mean: get("norm.goal_mean", &[goal_dim])?,
+            goal_std: get("norm.goal_std", &[goal_dim])?,
+            score_scale: get("norm.score_scale", &[1])?[0],
+            score_metric,
+        };
+        for (what, v) in [("norm.obs_mean", &norm.obs_mean[..]), ("norm.goal_mean", &norm.goal_mean[..])] {
+            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                bail!("checkpoint {src}: {what}[{i}] is {} (NaN or infinite)", v[i]);
+            }
+        }
+        for (what, v) in [("norm.obs_std", &norm.obs_std[..]), ("norm.goal_std", &norm.goal_std[..]), ("norm.score_scale", &[norm.score_scale][..])] {
+            if let Some(i) = v.iter().position(|x| !(x.is_finite() && *x > 0.0)) {
+                bail!("checkpoint {src}: {what}[{i}] is {}, a scale must be finite and positive", v[i]);
+            }
+        }
+        Ok(norm)
+    }
+
     pub fn obs(&self, raw: &[f32], out: &mut [f32]) {
         for (i, (o, r)) in out.iter_mut().zip(raw).enumerate() {
             *o = (r - self.obs_mean[i]) / self.obs_std[i];

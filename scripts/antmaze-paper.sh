@@ -1,0 +1,91 @@
+#!/usr/bin/env bash
+# The paper-scale AntMaze protocol (docs/behaviour-policy.md) as one resumable job: the neural
+# behaviour policy's dataset, the `paper` preset for 50 epochs, the 300-trial evaluation with the
+# paper's CEM (population 100, elite 0.5, 100 iterations, L = 10, radius 1.0) beside the low-level
+# policy and BC baselines on the same seeds, then online finetuning and its evaluation. Every step
+# skips what is done and resumes what was stopped (training from its checkpoint, evaluations from
+# their trials.jsonl), so the script can be started again after any stop.
+#
+#   bash scripts/antmaze-paper.sh                 # everything, in $SALT_RUNS (default ~/salt-runs)
+#   PRESET=tiny EPOCHS=1 TRIALS=2 EPISODES=20 BC_STEPS=200 ONLINE_EPISODES=4 SALT_RUNS=/tmp/smoke \
+#       bash scripts/antmaze-paper.sh                                                  # a smoke run
+set -euo pipefail
+cd "$(dirname "$0")/.."
+RUNS=${SALT_RUNS:-$HOME/salt-runs}
+SALT=${SALT:-$PWD/target/release/salt}
+PRESET=${PRESET:-paper}
+EPOCHS=${EPOCHS:-50}
+TRIALS=${TRIALS:-300}
+ONLINE_EPISODES=${ONLINE_EPISODES:-500}
+BC_STEPS=${BC_STEPS:-100000}
+# Dataset episodes (default: D4RL's million transitions).
+EPISODES=${EPISODES:+--episodes $EPISODES}
+DATA=$RUNS/data/antmaze-medium-diverse-neural.hdf5
+OUT=$RUNS/$PRESET/antmaze-neural-$PRESET
+CK=$OUT/checkpoint.safetensors
+mkdir -p "$RUNS/data" "$OUT"
+
+step() { echo "== $(date -u +%FT%TZ) $*"; }
+
+# `--resume` only where an earlier run of the same step left its state.
+resume_if() { [ -e "$1" ] && echo "--resume $2"; true; }
+
+step "dataset"
+# shellcheck disable=SC2086
+[ -f "$DATA" ] || "$SALT" dataset generate --env antmaze-medium --kind diverse --out "$DATA" $EPISODES
+
+step "train $PRESET for $EPOCHS epochs"
+# shellcheck disable=SC2046
+"$SALT" train --config "$PRESET" --dataset "$DATA" --out "$OUT" --epochs "$EPOCHS" --checkpoint-minutes 10 $(resume_if "$CK" "$CK")
+
+evaluate() { # name, then salt eval's own flags
+    local name=$1
+    shift
+    # shellcheck disable=SC2046
+    "$SALT" eval --env antmaze-medium --success-radius 1.0 --trials "$TRIALS" --out "$OUT/$name" "$@" $(resume_if "$OUT/$name/eval.json" "")
+}
+
+step "evaluate SALT and the low-level policy offline"
+evaluate eval-offline --checkpoint "$CK" --method salt,lowlevel
+
+step "BC baseline (the learnability gate's recipe)"
+BC=$RUNS/bc/bc-neural-h512-$BC_STEPS.safetensors
+mkdir -p "$RUNS/bc"
+[ -f "$BC" ] || "$SALT" train-bc --dataset "$DATA" --out "$BC" --hidden 512 --steps "$BC_STEPS"
+evaluate eval-bc --bc-checkpoint "$BC" --method bc
+
+step "online finetuning for $ONLINE_EPISODES episodes"
+RUN_FILE=$OUT/online.toml
+cat > "$RUN_FILE" <<EOF
+# Written by scripts/antmaze-paper.sh: the paper's CEM, the score model frozen.
+[run]
+name = "antmaze-online-$PRESET"
+checkpoint = "$CK"
+dataset = "$DATA"
+env = "antmaze-medium"
+dir = "$OUT/online"
+workers = 1
+envs_per_worker = 2
+
+[planner]
+iterations = 100
+population = 100
+elite_fraction = 0.5
+horizon = 10
+
+[learner]
+em_steps_per_episode = 10
+online_fraction = 0.2
+freeze_score = true
+checkpoint_every = 10
+snapshot_every = 500
+EOF
+ONLINE_CK=$OUT/online/online.safetensors
+# A finished run is not started again: its learner would write a new checkpoint at the stop,
+# and the evaluation of the old one could not be resumed.
+collected=$( (cat "$OUT"/online/episodes/*.jsonl 2>/dev/null || true) | wc -l)
+[ "$collected" -ge "$ONLINE_EPISODES" ] || "$SALT" up --config "$RUN_FILE" --episodes "$ONLINE_EPISODES"
+
+step "evaluate SALT after online finetuning"
+evaluate eval-online --checkpoint "$ONLINE_CK" --method salt
+step "done: results in $OUT/eval-*/summary.json"
