@@ -9,8 +9,15 @@
 #   bash scripts/antmaze-paper.sh                 # everything, in $SALT_RUNS (default ~/salt-runs)
 #   PRESET=tiny EPOCHS=1 TRIALS=2 EPISODES=20 BC_STEPS=200 ONLINE_EPISODES=4 SALT_RUNS=/tmp/smoke \
 #       bash scripts/antmaze-paper.sh                                                  # a smoke run
+#   LOW_PRIORITY=1 setsid nohup bash scripts/antmaze-paper.sh > run.log 2>&1 &       # in the background
 set -euo pipefail
 cd "$(dirname "$0")/.."
+if [ "${LOW_PRIORITY:-0}" = 1 ]; then
+    # Builds and tests in other sessions come first. `nice` alone does not do that where the
+    # kernel shares CPU time between sessions (autogroups): lower this session's group as well.
+    renice -n 19 $$ > /dev/null
+    echo 19 > /proc/self/autogroup 2> /dev/null || echo "cannot lower this session's autogroup; only nice applies"
+fi
 RUNS=${SALT_RUNS:-$HOME/salt-runs}
 SALT=${SALT:-$PWD/target/release/salt}
 PRESET=${PRESET:-paper}
