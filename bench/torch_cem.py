@@ -11,7 +11,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-PRESETS = {"paper": (256, 32, 256), "small": (64, 16, 32), "tiny": (16, 4, 6)}
+from salt_torch import PRESETS  # hidden, state_dim, skill_dim, gru_layers
 
 
 def mlp(i, h, o):
@@ -28,7 +28,7 @@ def main():
     ap.add_argument("--serve", action="store_true")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    h, s, z = PRESETS[a.preset]
+    h, s, z, _ = PRESETS[a.preset]
     prior_trunk = nn.Sequential(nn.Linear(s, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU())
     prior_mean, prior_std = nn.Linear(h, z), nn.Linear(h, z)
     dyn, score = mlp(s + z, h, s), mlp(s + z + 2, h, 1)

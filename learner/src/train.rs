@@ -185,6 +185,9 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         None => EpochProgress::default(),
     };
     resume_progress.steps_done = resume_progress.steps_done.min(steps_per_epoch);
+    if !(resume_progress.seconds.is_finite() && resume_progress.seconds >= 0.0) {
+        bail!("checkpoint {}: 'epoch_progress' has {} seconds", opts.resume.as_ref().unwrap().display(), resume_progress.seconds);
+    }
     let mut epochs = Vec::new();
     let mut last_save = std::time::Instant::now();
     for epoch in start_epoch + 1..=tc.epochs {
@@ -194,7 +197,9 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         for _ in 0..p.steps_done {
             windows.sample(&mut rng, tc.batch_size);
         }
-        let t0 = std::time::Instant::now() - std::time::Duration::from_secs_f64(p.seconds);
+        // The epoch's time so far: before the stop, plus since (an Instant cannot be moved back
+        // before the machine's boot, which may be more recent than the epoch's start).
+        let (t0, seconds_before) = (std::time::Instant::now(), p.seconds);
         let pb = bar(steps_per_epoch as u64, opts.progress);
         pb.set_message(format!("epoch {epoch}/{}", tc.epochs));
         pb.set_position(p.steps_done as u64);
@@ -215,7 +220,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
             let stop = opts.stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed));
             let due = opts.checkpoint_every.is_some_and(|every| last_save.elapsed() >= every);
             if (stop || due) && i + 1 < steps_per_epoch {
-                let progress = EpochProgress { steps_done: i + 1, acc, e_grad_norm: en, m_grad_norm: mn, seconds: t0.elapsed().as_secs_f64() };
+                let progress =
+                    EpochProgress { steps_done: i + 1, acc, e_grad_norm: en, m_grad_norm: mn, seconds: seconds_before + t0.elapsed().as_secs_f64() };
                 save(&trainer, epoch - 1, Some(&progress))?;
                 last_save = std::time::Instant::now();
                 if stop {
@@ -244,7 +250,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
         let m = EpochMetrics {
             epoch,
             steps: trainer.step,
-            seconds: t0.elapsed().as_secs_f64(),
+            seconds: seconds_before + t0.elapsed().as_secs_f64(),
             train_loss: acc.loss(),
             train: acc,
             val_loss: val.loss(),

@@ -107,6 +107,13 @@ fn a_run_stopped_mid_epoch_resumes_to_the_same_weights() {
     let mid = Checkpoint::load(&stopped.checkpoint).unwrap();
     assert_eq!((mid.state.epoch, mid.state.step), (0, 1));
     assert!(mid.state.info["epoch_progress"].contains("\"steps_done\":1"), "{:?}", mid.state.info);
+    // A damaged progress record is an error naming it, not a panic.
+    let mut bad = mid.clone();
+    bad.state.info.insert("epoch_progress".into(), bad.state.info["epoch_progress"].replace("\"seconds\":", "\"seconds\":-1e30,\"x\":"));
+    let bad_path = dir.path().join("bad.safetensors");
+    bad.save(&bad_path).unwrap();
+    let e = train(&opts("bad", Some(bad_path), None, None)).expect_err("a negative epoch time is refused").to_string();
+    assert!(e.contains("epoch_progress") && e.contains("seconds"), "{e}");
     let resumed = train(&opts("parts", Some(stopped.checkpoint.clone()), Some(std::time::Duration::ZERO), None)).unwrap();
     assert!(resumed.interrupted.is_none());
     assert_eq!(resumed.epochs.iter().map(|e| e.epoch).collect::<Vec<_>>(), vec![1, 2]);

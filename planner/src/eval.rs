@@ -204,7 +204,8 @@ impl BatchPolicy for SaltPolicy<'_> {
                 }
             }
         }
-        self.skills.seeds = trial_seeds.to_vec();
+        self.skills.seeds.clear();
+        self.skills.seeds.extend_from_slice(trial_seeds);
         let stepped = actor.step(t, obs, goals, &mut self.skills, actions).expect("local skill sources do not fail");
         if stepped != Stepped::Decided {
             return false;

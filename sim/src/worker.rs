@@ -281,8 +281,7 @@ pub fn run_worker(
         heartbeat.beat(&tel);
         std::thread::sleep(Duration::from_millis(2));
     }
-    heartbeat.last = None;
-    heartbeat.beat(&tel);
+    heartbeat.send_now(&tel);
     eprintln!(
         "worker {worker}[{incarnation}]: stopped after {} episodes; {} chunks sent, {} resent, {} unacknowledged",
         tel.episodes,
@@ -400,9 +399,13 @@ struct Heartbeat {
 impl Heartbeat {
     fn beat(&mut self, tel: &Telemetry) {
         if self.last.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) {
-            let _ = self.publisher.send_copy(*tel);
-            self.last = Some(Instant::now());
+            self.send_now(tel);
         }
+    }
+
+    fn send_now(&mut self, tel: &Telemetry) {
+        let _ = self.publisher.send_copy(*tel);
+        self.last = Some(Instant::now());
     }
 }
 

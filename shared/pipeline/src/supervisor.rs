@@ -468,10 +468,9 @@ impl Supervisor {
         while let Some(t) = self.telemetry_sub.receive().map_err(ipc_error("telemetry"))? {
             let t = *t.payload();
             self.telemetry.insert((t.role, t.id), t);
-            let role = if t.role == ROLE_PLANNER { Role::Planner.label() } else { format!("worker-{}", t.id) };
-            // Only the running incarnation counts (a dead one's last sample may still arrive).
-            if self.procs.iter().any(|p| p.role.label() == role && p.child.id() == t.pid) {
-                self.last_heard.insert(role, (now, false));
+            // By pid: only the running incarnation counts (a dead one's last sample may still arrive).
+            if let Some(p) = self.procs.iter().find(|p| p.child.id() == t.pid) {
+                self.last_heard.insert(p.role.label(), (now, false));
             }
         }
         Ok(())
