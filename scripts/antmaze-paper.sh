@@ -9,6 +9,7 @@
 #   bash scripts/antmaze-paper.sh                 # everything, in $SALT_RUNS (default ~/salt-runs)
 #   PRESET=tiny EPOCHS=1 TRIALS=2 EPISODES=20 BC_STEPS=200 ONLINE_EPISODES=4 SALT_RUNS=/tmp/smoke \
 #       bash scripts/antmaze-paper.sh                                                  # a smoke run
+#   MATMUL=f32 bash scripts/antmaze-paper.sh      # f32 products even where AMX is there
 #   LOW_PRIORITY=1 setsid nohup bash scripts/antmaze-paper.sh > run.log 2>&1 &       # in the background
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -25,6 +26,11 @@ EPOCHS=${EPOCHS:-50}
 TRIALS=${TRIALS:-300}
 ONLINE_EPISODES=${ONLINE_EPISODES:-500}
 BC_STEPS=${BC_STEPS:-100000}
+# bf16 products with f32 sums where the CPU has AMX tiles (about 2x faster here), f32 elsewhere;
+# a run may change between the two at a resume (only the bit-for-bit replay is lost).
+if [ -z "${MATMUL:-}" ]; then
+    if grep -qw amx_bf16 /proc/cpuinfo; then MATMUL=bf16; else MATMUL=f32; fi
+fi
 # Dataset episodes (default: D4RL's million transitions).
 EPISODES=${EPISODES:+--episodes $EPISODES}
 DATA=$RUNS/data/antmaze-medium-diverse-neural.hdf5
@@ -43,7 +49,7 @@ step "dataset"
 
 step "train $PRESET for $EPOCHS epochs"
 # shellcheck disable=SC2046
-"$SALT" train --config "$PRESET" --dataset "$DATA" --out "$OUT" --epochs "$EPOCHS" --checkpoint-minutes 10 $(resume_if "$CK" "$CK")
+"$SALT" train --config "$PRESET" --dataset "$DATA" --out "$OUT" --epochs "$EPOCHS" --matmul "$MATMUL" --checkpoint-minutes 10 $(resume_if "$CK" "$CK")
 
 evaluate() { # name, then salt eval's own flags
     local name=$1
