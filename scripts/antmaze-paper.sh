@@ -11,6 +11,11 @@
 #       bash scripts/antmaze-paper.sh                                                  # a smoke run
 #   MATMUL=f32 bash scripts/antmaze-paper.sh      # f32 products even where AMX is there
 #   LOW_PRIORITY=1 setsid nohup bash scripts/antmaze-paper.sh > run.log 2>&1 &       # in the background
+#
+# To carry the training to another machine, commit its exported checkpoint; a run there starts
+# from it when it has no checkpoint of its own:
+#   salt export --checkpoint ~/salt-runs/paper/antmaze-neural-paper/checkpoint.safetensors \
+#       --out models/in-progress/antmaze-neural-paper.safetensors
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ "${LOW_PRIORITY:-0}" = 1 ]; then
@@ -37,6 +42,13 @@ DATA=$RUNS/data/antmaze-medium-diverse-neural.hdf5
 OUT=$RUNS/$PRESET/antmaze-neural-$PRESET
 CK=$OUT/checkpoint.safetensors
 mkdir -p "$RUNS/data" "$OUT"
+# A run carried over from another machine: the exported checkpoint committed to the repository
+# (`salt export`: weights, normalisation, epoch and step; Adam's moments start afresh).
+CARRIED=${CARRIED:-$PWD/models/in-progress/antmaze-neural-$PRESET.safetensors}
+if [ ! -e "$CK" ] && [ -f "$CARRIED" ]; then
+    echo "resuming from the carried checkpoint $CARRIED"
+    cp "$CARRIED" "$CK"
+fi
 
 step() { echo "== $(date -u +%FT%TZ) $*"; }
 

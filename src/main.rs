@@ -2,6 +2,7 @@
 //! controllers) and the supervisor of the online pipeline (`up`, `attach-worker`, `stats`).
 
 mod bench_pipeline;
+mod cli_checkpoint;
 mod cli_dataset;
 mod cli_demo;
 mod cli_eval;
@@ -9,7 +10,6 @@ mod cli_inspect;
 mod cli_learn;
 mod cli_pipeline;
 mod cli_sim;
-mod cli_splice;
 mod paired;
 mod plot;
 mod progress;
@@ -41,7 +41,9 @@ enum Command {
     /// What a checkpoint knows: position in its abstract states, score-model accuracy on posterior and imagined states.
     Inspect(cli_inspect::InspectArgs),
     /// A checkpoint with the named networks taken from another one (ablations).
-    Splice(cli_splice::SpliceArgs),
+    Splice(cli_checkpoint::SpliceArgs),
+    /// A checkpoint without its Adam moments (weights, normalisation, training state): for shipping, or resuming elsewhere.
+    Export(cli_checkpoint::ExportArgs),
     /// Evaluate a checkpoint with MPC (CEM planning) and the low-level-policy baseline.
     Eval(cli_eval::EvalArgs),
     /// Benchmarks.
@@ -70,7 +72,8 @@ fn main() -> ExitCode {
         Command::Train(a) => cli_learn::train_cmd(a),
         Command::TrainBc(a) => cli_learn::train_bc_cmd(a),
         Command::Eval(a) => cli_eval::eval_cmd(a),
-        Command::Splice(a) => cli_splice::splice_cmd(a),
+        Command::Splice(a) => cli_checkpoint::splice_cmd(a),
+        Command::Export(a) => cli_checkpoint::export_cmd(a),
         Command::Inspect(a) => cli_inspect::inspect_cmd(a),
         Command::Bench(c) => cli_sim::bench(c),
         Command::Controller(c) => cli_sim::controller(c),

@@ -148,9 +148,13 @@ fn shipped_config_files_parse() {
             }
             // Every run file collects with the paper's CEM except the one that names its planner.
             if name.contains("best-of-n") {
-                assert_eq!((p.iterations, p.population, p.execute), (1, 300, salt_planner::Execute::Best), "{name} collects with random shooting");
+                assert_eq!(
+                    (p.cem.iterations, p.cem.population, p.cem.execute),
+                    (1, 300, salt_planner::Execute::Best),
+                    "{name} collects with random shooting"
+                );
             } else if name.contains("antmaze") {
-                assert_eq!((p.iterations, p.execute), (100, salt_planner::Execute::Mean), "{name} collects with the paper's CEM");
+                assert_eq!((p.cem.iterations, p.cem.execute), (100, salt_planner::Execute::Mean), "{name} collects with the paper's CEM");
             }
             if name == "online-antmaze-medium.toml" {
                 assert_eq!((l.lr_e, l.lr_m, l.freeze_policy), (1e-6, 1e-6, false), "{name} is the paper's run");
@@ -293,23 +297,27 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     }
 
     // Splice: the policy of a checkpoint trained 10 steps further, the rest of the first one.
-    let (ok, _, err) = salt(&[
-        "train",
-        "--config",
-        "tiny",
-        "--dataset",
-        &p("pm.hdf5"),
-        "--resume",
-        &ck,
-        "--out",
-        &p("train2"),
-        "--epochs",
-        "2",
-        "--steps-per-epoch",
-        "10",
-        "--val-batches",
-        "1",
-    ]);
+    // One more epoch of 10 steps from a checkpoint.
+    let resume = |from: &str, out: &str| {
+        salt(&[
+            "train",
+            "--config",
+            "tiny",
+            "--dataset",
+            &p("pm.hdf5"),
+            "--resume",
+            from,
+            "--out",
+            &p(out),
+            "--epochs",
+            "2",
+            "--steps-per-epoch",
+            "10",
+            "--val-batches",
+            "1",
+        ])
+    };
+    let (ok, _, err) = resume(&ck, "train2");
     assert!(ok, "{err}");
     let (ok, _, err) =
         salt(&["splice", "--base", &ck, "--donor", &p("train2/checkpoint.safetensors"), "--nets", "policy", "--out", &p("spliced.safetensors")]);
@@ -326,6 +334,26 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     assert!(ok, "{err}");
     let (ok, _, err) = salt(&["inspect", "--checkpoint", &ck, "--dataset", &p("am.hdf5")]);
     assert!(!ok && err.contains("am.hdf5") && err.contains("29/8"), "{err}");
+
+    // An exported checkpoint holds the same weights without the Adam moments, and training
+    // resumes from it at its epoch.
+    let (ok, out, err) = salt(&["export", "--checkpoint", &ck, "--out", &p("exported.safetensors")]);
+    assert!(ok && out.contains("sha256"), "{out}{err}");
+    let exported = load(&p("exported.safetensors"));
+    assert!(exported.adam.is_none() && base.adam.is_some());
+    assert_eq!((&exported.params, &exported.norm, exported.state.epoch), (&base.params, &base.norm, base.state.epoch));
+    let size = |f: &str| std::fs::metadata(f).unwrap().len();
+    assert!(size(&p("exported.safetensors")) * 2 < size(&ck), "the moments are two thirds of a checkpoint");
+    let (ok, _, err) = salt(&["export", "--checkpoint", &ck, "--out", &ck]);
+    assert!(!ok && err.contains("is --checkpoint itself"), "{err}");
+    let (ok, _, err) = salt(&["export", "--checkpoint", &p("pm.hdf5"), "--out", &p("y.safetensors")]);
+    assert!(!ok && err.contains("pm.hdf5"), "{err}");
+    let (ok, _, err) = resume(&p("exported.safetensors"), "resumed");
+    assert!(ok, "{err}");
+    let resumed = load(&p("resumed/checkpoint.safetensors"));
+    assert_eq!(resumed.state.epoch, 2);
+    assert!(resumed.adam.is_some(), "a resumed run saves its new moments");
+    assert_ne!(resumed.params, exported.params);
 }
 
 #[test]

@@ -438,3 +438,34 @@ fn deleted_replay_files_are_reported_on_resume() {
     let log = std::fs::read_to_string(dir.path().join("run/logs/learner.log")).unwrap();
     assert!(log.contains("WARNING") && log.contains("collected episodes but the replay files"), "{log}");
 }
+
+#[test]
+fn the_pipeline_benchmark_measures_the_real_pipeline() {
+    // Bounded: 1 s of warm-up and 2 s measured per worker count, a tiny model, 2 CEM iterations.
+    let (ok, out, err) = salt(&[
+        "bench",
+        "pipeline",
+        "--workers",
+        "1,2",
+        "--env",
+        "pointmaze-medium",
+        "--preset",
+        "tiny",
+        "--iterations",
+        "2",
+        "--seconds",
+        "2",
+        "--warmup",
+        "1",
+        "--no-transfer",
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let rows: Vec<Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(rows.iter().map(|r| r["workers"].as_u64().unwrap()).collect::<Vec<_>>(), [1, 2], "{out}");
+    for r in &rows {
+        assert!(r["env_steps_per_s"].as_f64().unwrap() > 10.0, "{r}");
+        assert!(r["planner_ms_per_request"].as_f64().unwrap() > 0.0, "{r}");
+        assert!(r["sim_us_per_step"].as_f64().unwrap() > 0.0, "{r}");
+    }
+}

@@ -3,69 +3,66 @@
 //! weights the learner publishes.
 
 use crate::agent::Agent;
-use crate::cem::{CemConfig, Execute};
+use crate::cem::CemConfig;
 use anyhow::{bail, Result};
+use salt_shared::config_file::overlay_defaults;
 use salt_shared::ipc::services::{ipc_error, receive_weights, response_event_name};
 use salt_shared::ipc::{RunServices, SkillResponseHeader, Telemetry, ROLE_PLANNER};
 use salt_shared::run::{run_section, section};
 use salt_shared::salt::Checkpoint;
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+/// `[planner]`: every `CemConfig` key (missing ones keep the paper's values), and how the
+/// service runs the CEM.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(try_from = "PlannerKeys")]
 pub struct PlannerSection {
-    /// CEM iterations per decision (100 when collecting, per the paper).
-    pub iterations: usize,
-    pub population: usize,
-    pub elite_fraction: f64,
-    /// Skills per planned sequence.
-    pub horizon: usize,
-    pub min_std: f32,
-    /// Trust region on the whitened skills (`CemConfig::max_skill_rms`); absent: none.
-    pub max_skill_rms: Option<f32>,
-    /// `mean` (the paper) or `best` (`CemConfig::execute`).
-    pub execute: Execute,
+    pub cem: CemConfig,
     /// CEM threads (0: all cores).
     pub threads: usize,
     /// Most requests planned in one call.
     pub max_batch: usize,
 }
 
+/// The section as written: the service's own keys, and the rest for `CemConfig`, which refuses
+/// keys it does not know.
+#[derive(Deserialize)]
+struct PlannerKeys {
+    #[serde(default = "one_thread")]
+    threads: usize,
+    #[serde(default = "max_batch")]
+    max_batch: usize,
+    #[serde(flatten)]
+    cem: toml::Table,
+}
+
+fn one_thread() -> usize {
+    1
+}
+fn max_batch() -> usize {
+    64
+}
+
+impl TryFrom<PlannerKeys> for PlannerSection {
+    type Error = String;
+    fn try_from(k: PlannerKeys) -> Result<Self, String> {
+        let cem = overlay_defaults(k.cem).map_err(|e| format!("{e} (and the service's own: threads, max_batch)"))?;
+        Ok(PlannerSection { cem, threads: k.threads, max_batch: k.max_batch })
+    }
+}
+
 impl Default for PlannerSection {
     fn default() -> Self {
-        let c = CemConfig::default();
-        PlannerSection {
-            iterations: c.iterations,
-            population: c.population,
-            elite_fraction: c.elite_fraction,
-            horizon: c.horizon,
-            min_std: c.min_std,
-            max_skill_rms: c.max_skill_rms,
-            execute: c.execute,
-            threads: 1,
-            max_batch: 64,
-        }
+        PlannerSection { cem: CemConfig::default(), threads: one_thread(), max_batch: max_batch() }
     }
 }
 
 impl PlannerSection {
-    pub fn cem(&self) -> CemConfig {
-        CemConfig {
-            population: self.population,
-            elite_fraction: self.elite_fraction,
-            iterations: self.iterations,
-            horizon: self.horizon,
-            min_std: self.min_std,
-            warm_start: false,
-            max_skill_rms: self.max_skill_rms,
-            execute: self.execute,
-        }
-    }
     pub fn validate(&self, src: &str) -> Result<()> {
-        self.cem().validate(&format!("{src}: [planner]"))?;
+        self.cem.validate(&format!("{src}: [planner]"))?;
         if !(1..=4096).contains(&self.max_batch) {
             bail!("{src}: [planner] max_batch must be 1 to 4096, got {}", self.max_batch);
         }
@@ -78,7 +75,7 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     let run = run_section(run_file, known_sections)?;
     let cfg: PlannerSection = section(run_file, "planner")?;
     cfg.validate(&run_file.display().to_string())?;
-    let cem = cfg.cem();
+    let cem = &cfg.cem;
     let mut agent = Agent::new(Checkpoint::load(&run.checkpoint)?, cfg.threads)?;
     let (sd, gd, zd) = (agent.model.cfg.state_dim, agent.model.cfg.goal_dim, agent.model.cfg.skill_dim);
 
@@ -129,7 +126,7 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
                 seeds.push(req.user_header().seed);
             }
             let t0 = Instant::now();
-            let (skills, plans) = agent.plan(&cem, &s0, &goals, &seeds, None);
+            let (skills, plans) = agent.plan(cem, &s0, &goals, &seeds, None);
             let compute_us = t0.elapsed().as_micros() as u32;
             tel.plan_us += compute_us as u64;
             tel.batches += 1;
@@ -172,15 +169,33 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::cem::Execute;
+
+    fn parse(text: &str) -> Result<PlannerSection, toml::de::Error> {
+        toml::from_str(text)
+    }
 
     #[test]
-    fn the_planner_section_carries_and_checks_the_trust_region() {
-        let ok = PlannerSection { max_skill_rms: Some(1.2), ..PlannerSection::default() };
+    fn the_planner_section_reads_the_cem_keys_and_its_own() {
+        assert_eq!(parse("").unwrap(), PlannerSection::default());
+        assert_eq!(PlannerSection::default().cem, CemConfig::default());
+        let p = parse("iterations = 7\nexecute = \"best\"\nmax_skill_rms = 1.2\nthreads = 2\nmax_batch = 8\n").unwrap();
+        assert_eq!((p.cem.iterations, p.cem.execute, p.cem.max_skill_rms, p.threads, p.max_batch), (7, Execute::Best, Some(1.2), 2, 8));
+        assert_eq!(p.cem.population, CemConfig::default().population);
+        let e = parse("iteratons = 7\n").unwrap_err().to_string();
+        assert!(e.contains("unknown field `iteratons`") && e.contains("threads, max_batch"), "{e}");
+        assert!(parse("threads = \"two\"\n").is_err());
+    }
+
+    #[test]
+    fn the_planner_section_checks_the_trust_region() {
+        let mut ok = PlannerSection::default();
+        ok.cem.max_skill_rms = Some(1.2);
         ok.validate("run.toml").unwrap();
-        assert_eq!(ok.cem().max_skill_rms, Some(1.2));
-        assert_eq!(PlannerSection::default().cem(), CemConfig { iterations: 100, ..CemConfig::default() });
         for bad in [0.0, -1.0, f32::NAN] {
-            let err = PlannerSection { max_skill_rms: Some(bad), ..PlannerSection::default() }.validate("run.toml").unwrap_err().to_string();
+            let mut p = PlannerSection::default();
+            p.cem.max_skill_rms = Some(bad);
+            let err = p.validate("run.toml").unwrap_err().to_string();
             assert!(err.contains("run.toml: [planner]") && err.contains("max_skill_rms must be finite and > 0"), "{err}");
         }
     }

@@ -2,6 +2,7 @@
 //! messages that cross process boundaries and the services they travel on, and the run file.
 
 pub mod bench_stats;
+pub mod config_file;
 pub mod dataset;
 pub mod geodesic;
 pub mod ipc;

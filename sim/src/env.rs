@@ -5,12 +5,13 @@
 
 use crate::maze::{Cell, CellFrame, Maze, LARGE, MEDIUM, UMAZE};
 use crate::mjcf::{self, AntParams, PointParams, ANT_ACTUATOR_ORDER, ANT_JOINTS, POINT_JOINTS};
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{anyhow, bail, Result};
 use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::MjtObjBase;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
+use salt_shared::config_file;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -113,27 +114,12 @@ impl EnvConfig {
 
     /// Load a TOML environment file; it may name a `preset` and override any field.
     pub fn from_toml_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read environment config {}", path.display()))?;
-        let mut table: toml::Table = text.parse().with_context(|| format!("{}: not valid TOML", path.display()))?;
-        let base = match table.remove("preset") {
-            Some(toml::Value::String(p)) => toml::Table::try_from(EnvConfig::preset(&p).with_context(|| path.display().to_string())?)?,
-            Some(_) => bail!("{}: 'preset' must be a string", path.display()),
-            None => toml::Table::new(),
-        };
-        let mut merged = base;
-        merged.extend(table);
-        let cfg: EnvConfig = merged.try_into().with_context(|| format!("{}: invalid environment config", path.display()))?;
-        cfg.validate().with_context(|| path.display().to_string())?;
-        Ok(cfg)
+        config_file::from_toml_file(path)
     }
 
     /// A preset name or a path to a TOML file.
     pub fn resolve(name_or_path: &str) -> Result<Self> {
-        if name_or_path.ends_with(".toml") {
-            Self::from_toml_file(Path::new(name_or_path))
-        } else {
-            Self::preset(name_or_path)
-        }
+        config_file::resolve(name_or_path)
     }
 
     /// The numbers in range: a negative time step or radius, or no frames per step, would give
@@ -198,6 +184,16 @@ impl EnvConfig {
             );
         }
         Ok(())
+    }
+}
+
+impl config_file::PresetConfig for EnvConfig {
+    const WHAT: &'static str = "environment config";
+    fn preset(name: &str) -> Result<Self> {
+        EnvConfig::preset(name)
+    }
+    fn validate(&self) -> Result<()> {
+        EnvConfig::validate(self)
     }
 }
 

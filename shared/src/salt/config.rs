@@ -1,6 +1,7 @@
 //! Model and training configuration: presets (`paper`, `small`, `tiny`) and TOML files.
 
-use anyhow::{bail, Context, Result};
+use crate::config_file;
+use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -197,33 +198,12 @@ impl SaltConfig {
     /// A TOML file; `preset = "..."` at the top level starts from a preset, then every table
     /// entry overrides it. Unknown keys and missing keys are errors naming the file.
     pub fn from_toml_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read config {}", path.display()))?;
-        let mut table: toml::Table = text.parse().with_context(|| format!("{}: not valid TOML", path.display()))?;
-        let mut merged = match table.remove("preset") {
-            Some(toml::Value::String(p)) => toml::Table::try_from(Self::preset(&p).with_context(|| path.display().to_string())?)?,
-            Some(_) => bail!("{}: 'preset' must be a string", path.display()),
-            None => toml::Table::new(),
-        };
-        for (k, v) in table {
-            match (merged.get_mut(&k), v) {
-                (Some(toml::Value::Table(base)), toml::Value::Table(over)) => base.extend(over),
-                (_, v) => {
-                    merged.insert(k, v);
-                }
-            }
-        }
-        let cfg: SaltConfig = merged.try_into().with_context(|| format!("{}: invalid SALT config", path.display()))?;
-        cfg.validate().with_context(|| path.display().to_string())?;
-        Ok(cfg)
+        config_file::from_toml_file(path)
     }
 
     /// A preset name or a `.toml` path.
     pub fn resolve(name_or_path: &str) -> Result<Self> {
-        if name_or_path.ends_with(".toml") {
-            Self::from_toml_file(Path::new(name_or_path))
-        } else {
-            Self::preset(name_or_path)
-        }
+        config_file::resolve(name_or_path)
     }
 
     pub fn validate(&self) -> Result<()> {
@@ -309,6 +289,16 @@ impl ModelConfig {
     pub fn chunk_floats(&self) -> usize {
         let t = self.window();
         (t + 1) * self.obs_dim + t * self.act_dim
+    }
+}
+
+impl config_file::PresetConfig for SaltConfig {
+    const WHAT: &'static str = "SALT config";
+    fn preset(name: &str) -> Result<Self> {
+        SaltConfig::preset(name)
+    }
+    fn validate(&self) -> Result<()> {
+        SaltConfig::validate(self)
     }
 }
 
