@@ -3,17 +3,14 @@
 
 use crate::plot::{self, MazePlot, Trajectory};
 use crate::progress;
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::Args;
+use indicatif::ProgressBar;
 use plotters::style::RGBColor;
-use salt_planner::{
-    bench as pbench, evaluate, trial_log, Agent, BatchPolicy, BcPolicy, CemConfig, EvalOptions, EvalSettings, Execute, Method, MethodSummary,
-    SaltPolicy, TrialLog, TrialRecord,
-};
-use salt_shared::salt::bc::BcCheckpoint;
-use salt_shared::salt::Checkpoint;
+use salt_planner::eval_run::{EvalObserver, EvalRun};
+use salt_planner::{bench as pbench, CemConfig, Execute, Method, MethodSummary, TrialRecord};
 use salt_sim::EnvConfig;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(Args)]
 pub struct EvalArgs {
@@ -96,6 +93,48 @@ pub struct PlannerBenchArgs {
     pub json: bool,
 }
 
+/// The printed side of a run: a progress bar per method, then its table row.
+struct Table {
+    bar: Option<ProgressBar>,
+}
+
+impl EvalObserver for Table {
+    fn resumed(&mut self, log: &Path, earlier_trials: usize) {
+        eprintln!("resuming {}: {earlier_trials} trials already recorded", log.display());
+    }
+    fn method_started(&mut self, method: Method, pending_trials: usize) {
+        self.bar = Some(progress::bar(pending_trials as u64, &format!("{method:?}")));
+    }
+    fn trial_finished(&mut self, _record: &TrialRecord) {
+        if let Some(b) = &self.bar {
+            b.inc(1);
+        }
+    }
+    fn method_finished(&mut self, m: &MethodSummary) {
+        if let Some(b) = self.bar.take() {
+            b.finish_and_clear();
+        }
+        println!(
+            "{:<10} {:>7} {:>8.1}% {:>7.1}-{:>5.1}% {:>11.0} {:>9.2} +- {:.2}",
+            format!("{:?}", m.method).to_lowercase(),
+            m.trials,
+            100.0 * m.success_rate,
+            100.0 * m.ci_low,
+            100.0 * m.ci_high,
+            m.mean_steps,
+            m.mean_final_distance,
+            m.final_distance_se
+        );
+        if let Some(c) = &m.plan_check {
+            let eps = c.skill_eps_rms.map(|e| format!(", executed eps RMS {e:.2}")).unwrap_or_default();
+            println!(
+                "{:<10} score model over {} executed skills: predicted {:.2} m to go, realised {:.2} m (mean |error| {:.2} m){eps}",
+                "", c.decisions, c.predicted_distance, c.realised_distance, c.abs_error
+            );
+        }
+    }
+}
+
 fn parse_goal(s: &str) -> Result<[f64; 2]> {
     let parts: Vec<&str> = s.split(',').collect();
     let bad = || anyhow::anyhow!("--goal must be 'x,y', got '{s}'");
@@ -124,15 +163,6 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     if methods.is_empty() {
         anyhow::bail!("nothing to evaluate: give --checkpoint (salt, lowlevel) and/or --bc-checkpoint (bc)");
     }
-    let mut agent = match &a.checkpoint {
-        Some(path) => {
-            let agent = Agent::new(Checkpoint::load(path)?, a.threads)?;
-            agent.check_env(&env, &path.display().to_string())?;
-            Some(agent)
-        }
-        None => None,
-    };
-    let bc = a.bc_checkpoint.as_ref().map(|p| BcCheckpoint::load(p)).transpose()?;
     let goal = a.goal.as_deref().map(parse_goal).transpose()?;
     let cem = CemConfig {
         population: a.population,
@@ -151,81 +181,25 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     if !(a.success_radius.is_finite() && a.success_radius > 0.0) {
         anyhow::bail!("--success-radius must be a positive distance, got {}", a.success_radius);
     }
-    let settings = EvalSettings {
-        env: env.name.clone(),
-        success_radius: env.success_radius,
+    let run = EvalRun {
+        env: env.clone(),
+        methods,
+        checkpoint: a.checkpoint.clone(),
+        bc_checkpoint: a.bc_checkpoint.clone(),
+        cem,
+        trials: a.trials,
         seed: a.seed,
         batch_envs: a.batch_envs,
         goal,
-        methods: methods.clone(),
-        cem: cem.clone(),
-        checkpoint_sha256: a.checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
-        bc_checkpoint_sha256: a.bc_checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
+        log_decisions: a.log_decisions,
+        threads: a.threads,
+        out: a.out.clone(),
+        resume: a.resume,
     };
-    let (mut log, earlier) = TrialLog::open(&a.out, &settings, a.resume)?;
-    if a.resume {
-        eprintln!("resuming {}: {} trials already recorded", log.path().display(), earlier.len());
-    }
-    let mut all: Vec<TrialRecord> = Vec::new();
-    let mut summaries: Vec<MethodSummary> = Vec::new();
     println!("{:<10} {:>7} {:>9} {:>16} {:>11} {:>15}", "method", "trials", "success", "95% CI", "mean steps", "mean distance +- SE");
-    for method in methods {
-        let skip = trial_log::finished(&earlier, method);
-        let opts = EvalOptions {
-            env: env.clone(),
-            trials: a.trials,
-            seed: a.seed,
-            batch_envs: a.batch_envs,
-            goal,
-            keep_paths: true,
-            keep_decisions: a.log_decisions,
-            skip,
-        };
-        let mut policy: Box<dyn BatchPolicy + '_> = match method {
-            Method::Bc => Box::new(BcPolicy::new(bc.clone().ok_or_else(|| anyhow::anyhow!("method bc needs --bc-checkpoint"))?)),
-            m => Box::new(SaltPolicy::new(agent.as_mut().ok_or_else(|| anyhow::anyhow!("method {m:?} needs --checkpoint"))?, m, cem.clone())),
-        };
-        let pending = (0..a.trials).filter(|i| !opts.skip.contains(i)).count();
-        let pb = progress::bar(pending as u64, &format!("{method:?}"));
-        let mut write_error = None;
-        let fresh = evaluate(policy.as_mut(), &opts, |r| {
-            if let Err(e) = log.append(r) {
-                write_error.get_or_insert(e);
-            }
-            pb.inc(1);
-        })?;
-        pb.finish_and_clear();
-        if let Some(e) = write_error {
-            return Err(e);
-        }
-        let mut recs: Vec<TrialRecord> = earlier.iter().filter(|r| r.method == method && r.trial < a.trials).cloned().chain(fresh).collect();
-        recs.sort_by_key(|r| r.trial);
-        let m = MethodSummary::of(method, &recs);
-        println!(
-            "{:<10} {:>7} {:>8.1}% {:>7.1}-{:>5.1}% {:>11.0} {:>9.2} +- {:.2}",
-            format!("{method:?}").to_lowercase(),
-            m.trials,
-            100.0 * m.success_rate,
-            100.0 * m.ci_low,
-            100.0 * m.ci_high,
-            m.mean_steps,
-            m.mean_final_distance,
-            m.final_distance_se
-        );
-        if let Some(c) = m.plan_check {
-            let eps = c.skill_eps_rms.map(|e| format!(", executed eps RMS {e:.2}")).unwrap_or_default();
-            println!(
-                "{:<10} score model over {} executed skills: predicted {:.2} m to go, realised {:.2} m (mean |error| {:.2} m){eps}",
-                "", c.decisions, c.predicted_distance, c.realised_distance, c.abs_error
-            );
-        }
-        summaries.push(m);
-        all.extend(recs);
-    }
-    let jsonl = log.path().to_path_buf();
-    let summary = a.out.join("summary.json");
-    std::fs::write(&summary, serde_json::to_string_pretty(&summaries)?).with_context(|| format!("cannot write {}", summary.display()))?;
-    eprintln!("per-trial results in {}, per-method summary in {}", jsonl.display(), summary.display());
+    let outcome = run.run(&mut Table { bar: None })?;
+    eprintln!("per-trial results in {}, per-method summary in {}", outcome.trials_path.display(), outcome.summary_path.display());
+    let all = outcome.records;
     if a.plot_rollouts > 0 {
         let maze = env.maze_grid()?;
         let mut trajectories = vec![];
@@ -266,7 +240,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
 pub fn bench_planner(a: PlannerBenchArgs) -> Result<()> {
     let threads = salt_shared::threads_or_all_cores(a.threads);
     let args = ["--preset".to_string(), a.preset.clone(), "--threads".into(), threads.to_string(), "--iterations".into(), a.iterations.to_string()];
-    let mut torch = crate::paired::PairedScript::start(&a.python, "bench/torch_cem.py", &args);
+    let mut torch = salt_shared::paired_script::PairedScript::start(&a.python, "bench/torch_cem.py", &args);
     let r = pbench::bench(&a.preset, threads, a.iterations, a.repeats, || torch.as_mut()?.round()?["ms_per_iteration"].as_f64())?;
     if a.json {
         println!("{}", serde_json::to_string(&r)?);

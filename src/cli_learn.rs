@@ -183,7 +183,7 @@ pub fn train_cmd(a: TrainArgs) -> Result<()> {
 pub fn bench_learner(a: LearnerBenchArgs) -> Result<()> {
     let threads = salt_shared::threads_or_all_cores(a.threads);
     let args = ["--preset".to_string(), a.preset.clone(), "--threads".into(), threads.to_string(), "--matmul".into(), a.matmul.to_string()];
-    let mut torch = crate::paired::PairedScript::start(&a.python, "bench/torch_salt.py", &args);
+    let mut torch = salt_shared::paired_script::PairedScript::start(&a.python, "bench/torch_salt.py", &args);
     if torch.is_none() && !a.json {
         eprintln!("(PyTorch comparison skipped: {} bench/torch_salt.py did not start; is torch installed?)", a.python);
     }

@@ -10,7 +10,6 @@ mod cli_inspect;
 mod cli_learn;
 mod cli_pipeline;
 mod cli_sim;
-mod paired;
 mod plot;
 mod progress;
 

@@ -5,6 +5,7 @@ pub mod agent;
 pub mod bench;
 pub mod cem;
 pub mod eval;
+pub mod eval_run;
 pub mod replay;
 pub mod rollout;
 pub mod server;

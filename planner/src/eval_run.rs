@@ -1,0 +1,122 @@
+//! One `salt eval` run, apart from its command line: the checkpoints loaded and checked against
+//! the environment, each method's trials run (a resumed run skips the trials its
+//! `trials.jsonl` holds, with the same seeds), every trial appended to the log as it finishes,
+//! one summary per method, and `summary.json` written.
+
+use crate::agent::Agent;
+use crate::cem::CemConfig;
+use crate::eval::{evaluate, BatchPolicy, BcPolicy, EvalOptions, Method, MethodSummary, SaltPolicy, TrialRecord};
+use crate::trial_log::{self, EvalSettings, TrialLog};
+use anyhow::{anyhow, Context, Result};
+use salt_shared::salt::bc::BcCheckpoint;
+use salt_shared::salt::Checkpoint;
+use salt_sim::EnvConfig;
+use std::path::{Path, PathBuf};
+
+/// What to evaluate, and where its records go.
+#[derive(Clone, Debug)]
+pub struct EvalRun {
+    pub env: EnvConfig,
+    pub methods: Vec<Method>,
+    /// The SALT checkpoint (methods `salt` and `lowlevel`).
+    pub checkpoint: Option<PathBuf>,
+    /// The behaviour-cloning checkpoint (method `bc`).
+    pub bc_checkpoint: Option<PathBuf>,
+    pub cem: CemConfig,
+    pub trials: usize,
+    pub seed: u64,
+    pub batch_envs: usize,
+    pub goal: Option<[f64; 2]>,
+    /// Keep each trial's planning decisions in its record.
+    pub log_decisions: bool,
+    /// CEM threads (0: all cores).
+    pub threads: usize,
+    /// The run folder: `eval.json` (settings), `trials.jsonl`, `summary.json`.
+    pub out: PathBuf,
+    /// Go on from the folder's `trials.jsonl` instead of refusing a folder that has one.
+    pub resume: bool,
+}
+
+/// What a caller sees while the run goes on (a progress bar, a table row per method).
+pub trait EvalObserver {
+    fn resumed(&mut self, _log: &Path, _earlier_trials: usize) {}
+    fn method_started(&mut self, _method: Method, _pending_trials: usize) {}
+    fn trial_finished(&mut self, _record: &TrialRecord) {}
+    fn method_finished(&mut self, _summary: &MethodSummary) {}
+}
+
+/// A run's results: every method's records (earlier and new, by trial) and where they lie.
+pub struct EvalOutcome {
+    pub summaries: Vec<MethodSummary>,
+    pub records: Vec<TrialRecord>,
+    pub trials_path: PathBuf,
+    pub summary_path: PathBuf,
+}
+
+impl EvalRun {
+    pub fn run(&self, observer: &mut dyn EvalObserver) -> Result<EvalOutcome> {
+        let mut agent = match &self.checkpoint {
+            Some(path) => {
+                let agent = Agent::new(Checkpoint::load(path)?, self.threads)?;
+                agent.check_env(&self.env, &path.display().to_string())?;
+                Some(agent)
+            }
+            None => None,
+        };
+        let bc = self.bc_checkpoint.as_deref().map(BcCheckpoint::load).transpose()?;
+        let settings = EvalSettings {
+            env: self.env.name.clone(),
+            success_radius: self.env.success_radius,
+            seed: self.seed,
+            batch_envs: self.batch_envs,
+            goal: self.goal,
+            methods: self.methods.clone(),
+            cem: self.cem.clone(),
+            checkpoint_sha256: self.checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
+            bc_checkpoint_sha256: self.bc_checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
+        };
+        let (mut log, earlier) = TrialLog::open(&self.out, &settings, self.resume)?;
+        if self.resume {
+            observer.resumed(log.path(), earlier.len());
+        }
+        let (mut summaries, mut records) = (Vec::new(), Vec::new());
+        for &method in &self.methods {
+            let opts = EvalOptions {
+                env: self.env.clone(),
+                trials: self.trials,
+                seed: self.seed,
+                batch_envs: self.batch_envs,
+                goal: self.goal,
+                keep_paths: true,
+                keep_decisions: self.log_decisions,
+                skip: trial_log::finished(&earlier, method),
+            };
+            let mut policy: Box<dyn BatchPolicy + '_> = match method {
+                Method::Bc => Box::new(BcPolicy::new(bc.clone().ok_or_else(|| anyhow!("method bc needs --bc-checkpoint"))?)),
+                m => Box::new(SaltPolicy::new(agent.as_mut().ok_or_else(|| anyhow!("method {m:?} needs --checkpoint"))?, m, self.cem.clone())),
+            };
+            observer.method_started(method, (0..self.trials).filter(|i| !opts.skip.contains(i)).count());
+            // A failed append stops nothing mid-batch; it is the run's error once the batch is in.
+            let mut write_error = None;
+            let fresh = evaluate(policy.as_mut(), &opts, |r| {
+                if let Err(e) = log.append(r) {
+                    write_error.get_or_insert(e);
+                }
+                observer.trial_finished(r);
+            })?;
+            if let Some(e) = write_error {
+                return Err(e);
+            }
+            let mut recs: Vec<TrialRecord> = earlier.iter().filter(|r| r.method == method && r.trial < self.trials).cloned().chain(fresh).collect();
+            recs.sort_by_key(|r| r.trial);
+            let summary = MethodSummary::of(method, &recs);
+            observer.method_finished(&summary);
+            summaries.push(summary);
+            records.extend(recs);
+        }
+        let summary_path = self.out.join("summary.json");
+        std::fs::write(&summary_path, serde_json::to_string_pretty(&summaries)?)
+            .with_context(|| format!("cannot write {}", summary_path.display()))?;
+        Ok(EvalOutcome { summaries, records, trials_path: log.path().to_path_buf(), summary_path })
+    }
+}
