@@ -1,13 +1,8 @@
 //! `salt inspect`: what a trained checkpoint knows (see `salt_shared::salt::diagnose`).
 
-use anyhow::{bail, Context, Result};
+use anyhow::Result;
 use clap::Args;
-use salt_planner::replay::replay_skills;
-use salt_planner::Agent;
-use salt_shared::dataset::Dataset;
-use salt_shared::salt::diagnose::diagnose;
-use salt_shared::salt::{Checkpoint, SaltModel, Windows};
-use salt_sim::{EnvConfig, EnvModel};
+use salt_planner::inspect::{inspect, InspectOptions};
 use std::path::PathBuf;
 
 #[derive(Args)]
@@ -31,54 +26,12 @@ pub struct InspectArgs {
 }
 
 /// The environment a dataset was generated in, from its metadata, unless `--env` names one.
-fn replay_env(flag: Option<&str>, ds: &Dataset, src: &str) -> Result<Option<EnvConfig>> {
-    match flag {
-        Some("none") => Ok(None),
-        Some(name) => EnvConfig::resolve(name).map(Some),
-        None => match (ds.metadata.get("env_config"), ds.metadata.get("env")) {
-            (Some(json), _) => serde_json::from_str(json).map(Some).with_context(|| format!("{src}: invalid 'env_config' attribute")),
-            (None, Some(name)) => EnvConfig::resolve(name).map(Some),
-            (None, None) => Ok(None),
-        },
-    }
-}
-
 pub fn inspect_cmd(a: InspectArgs) -> Result<()> {
-    let ck = Checkpoint::load(&a.checkpoint)?;
-    let (ds, _) = Dataset::read(&a.dataset)?;
-    let src = a.dataset.display().to_string();
-    let m = &ck.config.model;
-    if (ds.obs_dim, ds.act_dim) != (m.obs_dim, m.act_dim) {
-        bail!(
-            "{src}: observations/actions have {}/{} dims but checkpoint {} was trained on {}/{}",
-            ds.obs_dim,
-            ds.act_dim,
-            a.checkpoint.display(),
-            m.obs_dim,
-            m.act_dim
-        );
-    }
-    let tc = &ck.config.train;
-    let windows = Windows::cut(&ds, m, tc.window_stride, tc.val_fraction, tc.seed, &src)?;
-    let model = SaltModel::new(m);
-    let d = diagnose(&model, &ck.params, &ck.norm, &ds, &windows, a.windows).map_err(|e| e.context(format!("{src}: validation split")))?;
-    let replay = match replay_env(a.env.as_deref(), &ds, &src)? {
-        Some(env) => {
-            env.check_model_dims(m.obs_dim, m.act_dim, &a.checkpoint.display().to_string())?;
-            let mut agent = Agent::new(ck, 0)?;
-            let env = EnvModel::new(env)?;
-            let behaviour = salt_sim::controller::Behaviour::of_dataset(&ds, &env);
-            Some(
-                replay_skills(&mut agent, &env, &ds, &windows, a.replay_windows, behaviour.as_ref())
-                    .map_err(|e| e.context(format!("{src}: skill replay")))?,
-            )
-        }
-        None => None,
-    };
+    let opts = InspectOptions { windows: a.windows, env: a.env.as_deref(), replay_windows: a.replay_windows };
+    let r = inspect(&a.checkpoint, &a.dataset, &opts)?;
+    let (d, replay, src) = (&r.diagnosis, &r.skill_replay, a.dataset.display());
     if a.json {
-        let mut v = serde_json::to_value(&d)?;
-        v["skill_replay"] = serde_json::to_value(&replay)?;
-        println!("{v}");
+        println!("{}", serde_json::to_string(&r)?);
         return Ok(());
     }
     let list = |v: &[f64]| v.iter().map(|x| format!("{x:.3}")).collect::<Vec<_>>().join(" ");

@@ -6,6 +6,7 @@ pub mod bench;
 pub mod cem;
 pub mod eval;
 pub mod eval_run;
+pub mod inspect;
 pub mod replay;
 pub mod rollout;
 pub mod server;
