@@ -3,11 +3,9 @@
 
 use anyhow::{anyhow, bail, Result};
 use clap::{Args, Subcommand};
-use iceoryx2::prelude::PortFactory;
 use indicatif::{ProgressBar, ProgressStyle};
 use salt_pipeline::{Event, Finished, Supervisor, Until, SECTIONS};
-use salt_shared::ipc::services::ipc_error;
-use salt_shared::ipc::{AttachRequest, ReplayStats, RunServices, ATTACH_OK, ATTACH_TOO_MANY_ENVS, MAX_WORKERS};
+use salt_shared::ipc::ReplayStats;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -206,54 +204,9 @@ pub fn up(a: UpArgs) -> Result<()> {
 }
 
 pub fn attach_worker(a: AttachArgs) -> Result<()> {
-    let svc = RunServices::open(&a.run, &format!("attach-{}", std::process::id()))?;
-    let control = svc.control()?;
-    if control.dynamic_config().number_of_servers() == 0 {
-        bail!("no run '{}' is up on this host (start it with `salt up --config ...`)", a.run);
-    }
-    if a.workers == 0 || a.workers as usize > MAX_WORKERS {
-        bail!("--workers must be 1 to {MAX_WORKERS}");
-    }
-    let client = control.client_builder().create().map_err(ipc_error("control client"))?;
-    let pending = client.send_copy(AttachRequest { workers: a.workers, envs_per_worker: a.envs }).map_err(ipc_error("cannot ask the supervisor"))?;
-    let t0 = Instant::now();
-    while t0.elapsed() < Duration::from_secs(10) {
-        if let Some(resp) = pending.receive().map_err(ipc_error("waiting for the supervisor"))? {
-            let r = *resp.payload();
-            return match r.error {
-                ATTACH_OK => {
-                    println!("attached worker(s) {:?} to run '{}' ({} env(s) each)", &r.ids[..r.count as usize], a.run, a.envs);
-                    Ok(())
-                }
-                ATTACH_TOO_MANY_ENVS => bail!("the supervisor refused: a worker runs 1 to {} environments", salt_shared::ipc::MAX_ENVS_PER_WORKER),
-                _ => bail!("the supervisor refused: run '{}' would exceed the {MAX_WORKERS} workers its services allow", a.run),
-            };
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    bail!("the supervisor of run '{}' did not answer within 10 s", a.run)
-}
-
-/// The latest replay statistics of a running pipeline (`None` if none arrived within `wait`).
-pub fn read_stats(run: &str, wait: Duration) -> Result<Option<ReplayStats>> {
-    let svc = RunServices::open(run, &format!("stats-{}", std::process::id()))?;
-    let service = svc.stats()?;
-    let sub = service.subscriber_builder().create().map_err(ipc_error("stats subscriber"))?;
-    let t0 = Instant::now();
-    let mut latest = None;
-    while t0.elapsed() < wait {
-        while let Some(s) = sub.receive().map_err(ipc_error("receiving stats"))? {
-            latest = Some(*s.payload());
-        }
-        if latest.is_some() {
-            break;
-        }
-        if service.dynamic_config().number_of_publishers() == 0 && t0.elapsed() > Duration::from_millis(500) {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    Ok(latest)
+    let ids = salt_pipeline::client::attach_workers(&a.run, a.workers, a.envs)?;
+    println!("attached worker(s) {ids:?} to run '{}' ({} env(s) each)", a.run, a.envs);
+    Ok(())
 }
 
 pub fn stats_json(run: &str, s: &ReplayStats) -> serde_json::Value {
@@ -320,7 +273,7 @@ pub fn stats(a: StatsArgs) -> Result<()> {
     if !(a.wait.is_finite() && (0.0..=3600.0).contains(&a.wait)) {
         bail!("--wait must be 0 to 3600 seconds, got {}", a.wait);
     }
-    match read_stats(&a.run, Duration::from_secs_f64(a.wait))? {
+    match salt_pipeline::client::read_stats(&a.run, Duration::from_secs_f64(a.wait))? {
         Some(s) if a.json => println!("{}", stats_json(&a.run, &s)),
         Some(s) => print!("{}", stats_table(&a.run, &s)),
         None => bail!("no statistics from run '{}' within {:.1} s: is it up (`salt up`)?", a.run, a.wait),

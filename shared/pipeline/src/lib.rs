@@ -1,10 +1,11 @@
 //! The online pipeline's supervision, apart from the command line: the supervisor of a run (it
 //! checks the run file before anything starts, launches the learner, the planner and the sim
 //! workers as child processes, restarts them within a budget, notices stalls, serves attach
-//! requests, and stops them in order), the run's progress log, and the benchmark of the whole
-//! pipeline (`salt bench pipeline`).
+//! requests, and stops them in order), the run's progress log, the clients of a running run
+//! (attach, stats), and the benchmark of the whole pipeline (`salt bench pipeline`).
 
 pub mod bench;
+pub mod client;
 pub mod progress;
 pub mod supervisor;
 
