@@ -497,15 +497,20 @@ impl Supervisor {
     /// are cleaned. Returns the roles that did not stop cleanly, with why.
     pub fn shutdown(&mut self, grace: Duration) -> Vec<String> {
         let mut unclean = vec![];
-        let stages: [fn(&Role) -> bool; 3] = [|r| matches!(r, Role::Worker { .. }), |r| *r == Role::Planner, |r| *r == Role::Learner];
-        for (i, in_stage) in stages.into_iter().enumerate() {
+        // Each stage: which roles, and the time they get on top of `grace`.
+        let stages: [(RoleFilter, Duration); 3] = [
+            (|r| matches!(r, Role::Worker { .. }), self.worker_flush),
+            (|r| *r == Role::Planner, Duration::ZERO),
+            (|r| *r == Role::Learner, Duration::ZERO),
+        ];
+        for (in_stage, extra) in stages {
             let (mut stage, rest): (Vec<Proc>, Vec<Proc>) = self.procs.drain(..).partition(|p| in_stage(&p.role));
             self.procs = rest;
             for p in &stage {
                 // SAFETY: kill(2) on our own child's pid.
                 unsafe { libc::kill(p.child.id() as i32, libc::SIGTERM) };
             }
-            let limit = if i == 0 { grace + self.worker_flush } else { grace };
+            let limit = grace + extra;
             let t0 = Instant::now();
             while t0.elapsed() < limit && stage.iter_mut().any(|p| matches!(p.child.try_wait(), Ok(None))) {
                 let _ = self.read_reports();
@@ -530,6 +535,9 @@ impl Supervisor {
         unclean
     }
 }
+
+/// Which roles one step of an ordered stop takes.
+type RoleFilter = fn(&Role) -> bool;
 
 impl Drop for Supervisor {
     fn drop(&mut self) {
