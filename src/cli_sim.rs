@@ -33,6 +33,10 @@ pub struct SimBenchArgs {
     /// Print one JSON object per measurement instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// Also time Gymnasium-Robotics' environment of the same name, one round after each of ours
+    /// on one thread (bench/gym_sim.py), if this python can import gymnasium_robotics.
+    #[arg(long, default_value = "python3")]
+    pub python: String,
 }
 
 #[derive(Subcommand)]
@@ -132,23 +136,32 @@ pub fn bench(cmd: BenchCommand) -> Result<()> {
         thread_counts.push(cores);
     }
     if !a.json {
-        println!("{:<18} {:>7} {:>14} {:>14} {:>16} {:>10}", "env", "threads", "env steps/s", "per thread", "raw mj_step/s", "overhead");
+        println!(
+            "{:<18} {:>7} {:>14} {:>14} {:>16} {:>10} {:>16} {:>8}",
+            "env", "threads", "env steps/s", "per thread", "raw mj_step/s", "overhead", "Gymnasium st/s", "ratio"
+        );
     }
     for name in &envs {
         let model = EnvModel::new(EnvConfig::resolve(name)?)?;
+        let args = ["--env".to_string(), name.clone(), "--steps".into(), a.steps.to_string()];
+        let mut gym = salt_shared::paired_script::PairedScript::start(&a.python, "bench/gym_sim.py", &args);
         for &t in &thread_counts {
-            let r = bench::bench(&model, t, a.steps, a.repeats)?;
+            // Gymnasium steps one environment in one process: paired with our one-thread rounds.
+            let r = bench::bench(&model, t, a.steps, a.repeats, || gym.as_mut().filter(|_| t == 1)?.round()?["env_steps_per_s"].as_f64())?;
             if a.json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
+                let opt = |v: Option<f64>, digits: usize| v.map_or("-".to_string(), |x| format!("{x:.digits$}"));
                 println!(
-                    "{:<18} {:>7} {:>14.0} {:>14.0} {:>16.0} {:>9.1}%",
+                    "{:<18} {:>7} {:>14.0} {:>14.0} {:>16.0} {:>9.1}% {:>16} {:>8}",
                     r.env,
                     r.threads,
                     r.env_steps_per_s,
                     r.env_steps_per_s_per_thread,
                     r.raw_mj_steps_per_s,
-                    100.0 * r.overhead_fraction
+                    100.0 * r.overhead_fraction,
+                    opt(r.gymnasium_env_steps_per_s, 0),
+                    opt(r.gymnasium_ratio, 2)
                 );
             }
         }

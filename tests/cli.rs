@@ -32,7 +32,8 @@ fn generate_info_and_plot() {
 
 #[test]
 fn bench_sim_json_has_the_documented_fields() {
-    let (ok, out, err) = salt(&["bench", "sim", "--env", "pointmaze-medium", "--steps", "500", "--repeats", "1", "--json"]);
+    let (ok, out, err) =
+        salt(&["bench", "sim", "--env", "pointmaze-medium", "--steps", "500", "--repeats", "1", "--python", "/nonexistent/python", "--json"]);
     assert!(ok, "{err}");
     for line in out.lines() {
         let v: serde_json::Value = serde_json::from_str(line).unwrap();
@@ -43,14 +44,14 @@ fn bench_sim_json_has_the_documented_fields() {
     }
 }
 
-/// The planner and learner benchmarks pair each of their rounds with one round of a process kept
+/// The planner, learner and sim benchmarks pair each of their rounds with one round of a process kept
 /// alive for the run: here a stand-in for the PyTorch script that reports fixed times.
 #[test]
 fn benchmarks_pair_their_rounds_with_the_other_side() {
     use std::os::unix::fs::PermissionsExt;
     let dir = tempfile::tempdir().unwrap();
     let fake = dir.path().join("fake-python");
-    std::fs::write(&fake, "#!/bin/sh\necho '{\"ready\": true}'\nwhile read line; do echo '{\"ms_per_iteration\": 1000.0, \"ms_per_step\": 100000.0, \"ms_per_full_pass\": 50000.0}'; done\n").unwrap();
+    std::fs::write(&fake, "#!/bin/sh\necho '{\"ready\": true}'\nwhile read line; do echo '{\"ms_per_iteration\": 1000.0, \"ms_per_step\": 100000.0, \"ms_per_full_pass\": 50000.0, \"env_steps_per_s\": 1000.0}'; done\n").unwrap();
     std::fs::set_permissions(&fake, std::fs::Permissions::from_mode(0o755)).unwrap();
     let fake = fake.to_str().unwrap();
     let (ok, out, err) =
@@ -75,6 +76,23 @@ fn benchmarks_pair_their_rounds_with_the_other_side() {
     // Two rounds: the ratio is the mean of the two per-round ratios.
     let per: Vec<f64> = v["rounds"].as_array().unwrap().iter().map(|r| r["ms_per_step"].as_f64().unwrap() / 100000.0).collect();
     assert!((v["ratio_step"].as_f64().unwrap() - (per[0] + per[1]) / 2.0).abs() < 1e-9, "{out}");
+
+    // The sim benchmark pairs its one-thread rounds only (Gymnasium steps one environment).
+    let (ok, out, err) = salt(&["bench", "sim", "--env", "pointmaze-medium", "--steps", "300", "--repeats", "2", "--python", fake, "--json"]);
+    assert!(ok, "{err}");
+    for line in out.lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        if v["threads"].as_u64() == Some(1) {
+            assert_eq!(v["gymnasium_env_steps_per_s"].as_f64(), Some(1000.0), "{line}");
+            let want = 1000.0 / v["env_steps_per_s"].as_f64().unwrap();
+            assert!(
+                (v["gymnasium_ratio"].as_f64().unwrap() / want - 1.0).abs() < 0.5,
+                "the median of per-round ratios, near the ratio of medians: {line}"
+            );
+        } else {
+            assert!(v["gymnasium_ratio"].is_null(), "{line}");
+        }
+    }
 
     // Without the other side: its fields are null.
     let (ok, out, err) =

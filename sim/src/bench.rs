@@ -1,11 +1,13 @@
-//! `salt bench sim`: environment steps per second against raw `mj_step` of the same model.
+//! `salt bench sim`: environment steps per second against raw `mj_step` of the same model, and
+//! (paired round by round, where the caller supplies them) against Gymnasium-Robotics' maze
+//! environments.
 
 use crate::env::{EnvModel, MazeEnv};
 use anyhow::Result;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use salt_shared::bench_stats::median;
+use salt_shared::bench_stats::{median, median_of_present, paired_ratio};
 use serde::Serialize;
 use std::sync::Arc;
 use std::time::Instant;
@@ -22,6 +24,10 @@ pub struct SimBench {
     pub frame_skip: usize,
     /// Extra time of the environment wrapper relative to the raw stepping it performs.
     pub overhead_fraction: f64,
+    /// The other side's env steps/s (median of its rounds), where one was paired.
+    pub gymnasium_env_steps_per_s: Option<f64>,
+    /// Our time per env step over Gymnasium's, median of the per-round ratios (below 1: faster).
+    pub gymnasium_ratio: Option<f64>,
 }
 
 fn random_actions(n: usize, act_dim: usize, seed: u64) -> Vec<f32> {
@@ -73,16 +79,20 @@ fn time_pair(model: &Arc<EnvModel>, actions: &[f32], steps: usize, seed: u64) ->
 }
 
 /// Medians over `repeats` of `threads` envs stepping `steps` each (env and raw interleaved).
-pub fn bench(model: &Arc<EnvModel>, threads: usize, steps: usize, repeats: usize) -> Result<SimBench> {
+/// `after_round` runs once after each of our rounds and returns the other side's env steps/s for
+/// one round of its own (None: nothing to pair with).
+pub fn bench(model: &Arc<EnvModel>, threads: usize, steps: usize, repeats: usize, mut after_round: impl FnMut() -> Option<f64>) -> Result<SimBench> {
     let actions = random_actions(4096, model.act_dim(), 1);
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
-    let (mut env_t, mut raw_t) = (vec![], vec![]);
+    let (mut env_t, mut raw_t, mut paired) = (vec![], vec![], vec![]);
     for r in 0..repeats.max(1) {
         let seed = 100 * r as u64;
         let times: Vec<(f64, f64)> =
             pool.install(|| (0..threads).into_par_iter().map(|k| time_pair(model, &actions, steps, seed + k as u64)).collect::<Result<_>>())?;
         env_t.push(times.iter().map(|t| t.0).fold(0.0, f64::max));
         raw_t.push(times.iter().map(|t| t.1).fold(0.0, f64::max));
+        let ours = env_t[r] / (threads * steps) as f64;
+        paired.push((ours, after_round().map(|rate| 1.0 / rate)));
     }
     let ratio = median(env_t.iter().zip(&raw_t).map(|(e, r)| e / r).collect());
     let (te, tr) = (median(env_t), median(raw_t));
@@ -96,5 +106,7 @@ pub fn bench(model: &Arc<EnvModel>, threads: usize, steps: usize, repeats: usize
         raw_mj_steps_per_s: total * skip as f64 / tr,
         frame_skip: skip,
         overhead_fraction: ratio - 1.0,
+        gymnasium_env_steps_per_s: median_of_present(paired.iter().map(|p| p.1.map(|t| 1.0 / t))),
+        gymnasium_ratio: paired_ratio(paired),
     })
 }
