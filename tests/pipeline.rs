@@ -191,6 +191,11 @@ fn supervised_pipeline_attaches_workers_publishes_weights_and_survives_kills() {
     assert!(d > 0.0 && d < 20.0, "{s}");
     let (ok, table, _) = salt(&["stats", "--run", &run]);
     assert!(ok && table.contains("worker weights") && table.contains("mean final distance"), "{table}");
+    // From another iceoryx2 domain (another "host") the run is not there.
+    let other =
+        Command::new(env!("CARGO_BIN_EXE_salt")).args(["stats", "--run", &run, "--wait", "1"]).env("SALT_IPC_DOMAIN", "elsewhere").output().unwrap();
+    let err = String::from_utf8_lossy(&other.stderr);
+    assert!(!other.status.success() && err.contains("no statistics from run"), "another domain saw the run: {err}");
 
     // A sim worker dies: noticed and replaced within a second; its replacement contributes.
     let before = stats(&run).unwrap();

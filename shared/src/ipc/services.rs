@@ -43,6 +43,38 @@ pub fn ipc_error<E: std::fmt::Debug>(what: impl std::fmt::Display) -> impl FnOnc
     move |e| anyhow!("{what}: {e:?}")
 }
 
+/// The environment variable that names this process's iceoryx2 domain: processes of different
+/// domains on one machine share no service, as if on different hosts (the two "hosts" of the
+/// bridge tests). The supervisor's children inherit it. Unset: the default domain.
+pub const DOMAIN_VAR: &str = "SALT_IPC_DOMAIN";
+
+/// The domain named by `SALT_IPC_DOMAIN`, checked (None where it is unset or empty).
+pub fn domain_from_env() -> Result<Option<String>> {
+    match std::env::var(DOMAIN_VAR) {
+        Ok(d) if d.is_empty() => Ok(None),
+        Ok(d) => check_domain(&d).map(|_| Some(d)),
+        Err(std::env::VarError::NotPresent) => Ok(None),
+        Err(e) => bail!("{DOMAIN_VAR}: {e}"),
+    }
+}
+
+/// A domain becomes part of file names: keep it plain.
+pub fn check_domain(d: &str) -> Result<()> {
+    if d.is_empty() || d.len() > 32 || !d.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') {
+        bail!("{DOMAIN_VAR}='{d}' must be 1-32 characters of A-Z, a-z, 0-9 and '_'");
+    }
+    Ok(())
+}
+
+/// iceoryx2's configuration for a domain: every file it creates (shared memory, service and node
+/// records) carries the domain in its prefix, so domains cannot find each other's.
+fn domain_config(domain: &str) -> Result<Config> {
+    let mut cfg = Config::default();
+    let prefix = format!("iox2_salt_{domain}_");
+    cfg.global.prefix = FileName::new(prefix.as_bytes()).map_err(ipc_error(format!("iceoryx2 prefix for domain '{domain}'")))?;
+    Ok(cfg)
+}
+
 /// A process's handle on one run's services.
 pub struct RunServices {
     pub node: Node<Svc>,
@@ -50,19 +82,28 @@ pub struct RunServices {
 }
 
 impl RunServices {
-    /// `role` names the node (shown by iceoryx2's tools).
+    /// `role` names the node (shown by iceoryx2's tools); the domain is `SALT_IPC_DOMAIN`'s.
     pub fn open(run: &str, role: &str) -> Result<Self> {
+        Self::open_in(run, role, domain_from_env()?.as_deref())
+    }
+
+    /// The same in a named domain (None: the default one).
+    pub fn open_in(run: &str, role: &str, domain: Option<&str>) -> Result<Self> {
         check_run_name(run)?;
         // iceoryx2 warns on stderr that it found no config file and uses its defaults: we set
         // every limit where services are created, so the defaults are what we want.
         set_log_level(LogLevel::Error);
         let name: NodeName = format!("salt-{run}-{role}").as_str().try_into().map_err(ipc_error(format!("node name for {role}")))?;
         // Signals are ours to handle (the supervisor forwards them; workers flush on SIGTERM).
-        let node = NodeBuilder::new()
-            .name(&name)
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<Svc>()
-            .map_err(ipc_error(format!("cannot create the iceoryx2 node for {role} of run '{run}'")))?;
+        let mut builder = NodeBuilder::new().name(&name).signal_handling_mode(SignalHandlingMode::Disabled);
+        if let Some(d) = domain {
+            check_domain(d)?;
+        }
+        let cfg = domain.map(domain_config).transpose()?;
+        if let Some(cfg) = &cfg {
+            builder = builder.config(cfg);
+        }
+        let node = builder.create::<Svc>().map_err(ipc_error(format!("cannot create the iceoryx2 node for {role} of run '{run}'")))?;
         Ok(RunServices { node, run: run.to_string() })
     }
 
@@ -258,6 +299,23 @@ pub fn check_shm(need: u64) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn two_domains_share_no_service() {
+        let run = format!("domains-{}", std::process::id());
+        let a = RunServices::open_in(&run, "a", Some("test_a")).unwrap();
+        let b = RunServices::open_in(&run, "b", Some("test_b")).unwrap();
+        let a2 = RunServices::open_in(&run, "a2", Some("test_a")).unwrap();
+        let service = a.telemetry().unwrap();
+        let _publisher = service.publisher_builder().create().unwrap();
+        let publishers = |svc: &RunServices| svc.telemetry().unwrap().dynamic_config().number_of_publishers();
+        assert_eq!(publishers(&a2), 1, "the same domain sees the publisher");
+        assert_eq!(publishers(&b), 0, "another domain has a service of its own");
+        for bad in ["a-b", "x y", "", "../up", &"d".repeat(33)] {
+            let e = RunServices::open_in(&run, "c", Some(bad)).err().expect("refused").to_string();
+            assert!(e.contains("SALT_IPC_DOMAIN") && e.contains("must be"), "{bad:?}: {e}");
+        }
+    }
 
     #[test]
     fn too_little_shared_memory_is_a_clear_error() {
