@@ -1,8 +1,11 @@
 //! Every message that crosses a process boundary, defined once. All are `#[repr(C)]` plain data
 //! with an explicit iceoryx2 type name, so every process agrees on their identity (the name plus
 //! size and alignment). Variable-length data (chunks, weights, states, skills) travels as `[f32]`
-//! slice payloads; these structs are their user headers.
+//! slice payloads; these structs are their user headers. The ones a bridge carries between hosts
+//! are also `bytemuck::Pod` (no padding, every bit pattern valid), so their bytes are their wire
+//! form (`salt_bridge::wire`).
 
+use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::ZeroCopySend;
 
 /// At most this many sim workers per run: the services' port limits are sized from it.
@@ -12,7 +15,7 @@ pub const MAX_ENVS_PER_WORKER: usize = 16;
 
 /// Skill request (worker -> planner). Payload: the abstract state S_k (`state_dim` floats, the
 /// filter's posterior mean: the summary of the observation history) then the normalised goal.
-#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend, Pod, Zeroable)]
 #[type_name("salt::SkillRequestHeader")]
 #[repr(C)]
 pub struct SkillRequestHeader {
@@ -23,7 +26,7 @@ pub struct SkillRequestHeader {
 }
 
 /// Skill response (planner -> worker). Payload: the first skill z_0 of the plan (`skill_dim`).
-#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend, Pod, Zeroable)]
 #[type_name("salt::SkillResponseHeader")]
 #[repr(C)]
 pub struct SkillResponseHeader {
@@ -39,7 +42,7 @@ pub struct SkillResponseHeader {
 
 /// A trajectory chunk (worker -> learner): `len + 1` observations then `len` actions, raw
 /// (unnormalised), as one `[f32]` payload. Chunks of an episode overlap by `len - stride` steps.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("salt::ChunkHeader")]
 #[repr(C)]
 pub struct ChunkHeader {
@@ -72,7 +75,7 @@ impl ChunkHeader {
 }
 
 /// The learner has stored a chunk durably (appended to the replay log): the worker may forget it.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("salt::ChunkAck")]
 #[repr(C)]
 pub struct ChunkAck {
@@ -82,7 +85,7 @@ pub struct ChunkAck {
 }
 
 /// Header of a weights sample (learner -> planner, workers). Payload: the flat parameter buffer.
-#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend, Pod, Zeroable)]
 #[type_name("salt::WeightsHeader")]
 #[repr(C)]
 pub struct WeightsHeader {
@@ -177,7 +180,7 @@ pub const ROLE_PLANNER: u32 = 2;
 
 /// Cumulative counters a worker or the planner publishes about once a second (-> supervisor,
 /// `salt bench pipeline`). Times are in microseconds.
-#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend, Pod, Zeroable)]
 #[type_name("salt::Telemetry")]
 #[repr(C)]
 pub struct Telemetry {

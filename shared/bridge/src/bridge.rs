@@ -1,0 +1,480 @@
+//! One run's services on this host joined to the same run's on another host over Zenoh. The
+//! main host runs the learner and the planner; a remote host runs only sim workers. Each service
+//! crosses in one direction only, so nothing a bridge imports is exported again:
+//!
+//! | service | direction | on the main host | on the remote host |
+//! |---|---|---|---|
+//! | chunks | remote -> main | published to the learner | taken from the workers |
+//! | acknowledgements | main -> remote | taken from the learner | published to the workers |
+//! | weights | main -> remote | taken from the learner, the latest kept for late joiners | published (history 1) |
+//! | telemetry | remote -> main | published to the supervisor | taken from the workers |
+//! | skill requests | remote -> main -> remote | asked of the planner for the remote worker | served to the workers |
+//!
+//! Key expressions are `salt/<run>/<service>`. A message for another run or with a payload
+//! length this run's model does not have is dropped and counted. Nothing here needs to be
+//! reliable on its own: a chunk stays in its worker's outbox until its acknowledgement comes back
+//! through both bridges, and a skill request that gets no answer is asked again by its worker.
+
+use crate::wire::{decode, encode, WireError};
+use anyhow::{anyhow, Result};
+use bytemuck::Pod;
+use salt_shared::ipc::services::{ipc_error, response_event_name, EventService};
+use salt_shared::ipc::{
+    ChunkAck, ChunkHeader, RunServices, SkillRequestHeader, SkillResponseHeader, Svc, Telemetry, WeightsHeader, MAX_ENVS_PER_WORKER, MAX_WORKERS,
+};
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+use zenoh::qos::CongestionControl;
+use zenoh::Wait;
+
+/// Which end of the bridge this host is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Side {
+    /// The host of the learner and the planner.
+    Main,
+    /// A host of sim workers only.
+    Remote,
+}
+
+/// Payload lengths of this run's model: messages of other lengths are dropped and counted.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Dims {
+    pub chunk_floats: usize,
+    pub num_params: usize,
+    /// A skill request: the abstract state and the goal.
+    pub request_floats: usize,
+    pub skill_floats: usize,
+}
+
+/// What a bridge has carried and dropped since it started.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct BridgeCounters {
+    pub chunks: u64,
+    pub acks: u64,
+    pub weights: u64,
+    pub telemetry: u64,
+    pub skill_requests: u64,
+    pub skill_replies: u64,
+    /// Skill requests that got no answer in time (their workers ask again).
+    pub skill_timeouts: u64,
+    pub dropped_foreign_run: u64,
+    pub dropped_malformed: u64,
+}
+
+pub struct BridgeOptions {
+    pub run: String,
+    pub side: Side,
+    pub dims: Dims,
+    /// Where to listen or connect, and how peers authenticate.
+    pub zenoh: zenoh::Config,
+    /// The iceoryx2 domain of this host's processes (None: the default one).
+    pub domain: Option<String>,
+    /// How long a skill request may wait for the other side's answer.
+    pub skill_timeout: Duration,
+}
+
+fn zerr(what: &str) -> impl FnOnce(zenoh::Error) -> anyhow::Error + '_ {
+    move |e| anyhow!("{what}: {e}")
+}
+
+/// Run the bridge until `stop` is set; `report` sees the counters about once a second.
+pub fn run(opts: &BridgeOptions, stop: &AtomicBool, mut report: impl FnMut(&BridgeCounters)) -> Result<BridgeCounters> {
+    let session = zenoh::open(opts.zenoh.clone()).wait().map_err(zerr("cannot open the Zenoh session"))?;
+    let svc = RunServices::open_in(&opts.run, &format!("bridge-{}", std::process::id()), opts.domain.as_deref())?;
+    let mut bridge = match opts.side {
+        Side::Main => Bridge::Main(Box::new(MainBridge::new(opts, &svc, &session)?)),
+        Side::Remote => Bridge::Remote(Box::new(RemoteBridge::new(opts, &svc, &session)?)),
+    };
+    let mut counters = BridgeCounters::default();
+    let mut last_report = Instant::now();
+    while !stop.load(Ordering::Relaxed) {
+        let moved = match &mut bridge {
+            Bridge::Main(b) => b.pump(opts, &mut counters)?,
+            Bridge::Remote(b) => b.pump(opts, &svc, &session, &mut counters)?,
+        };
+        if last_report.elapsed() >= Duration::from_secs(1) {
+            report(&counters);
+            last_report = Instant::now();
+        }
+        // Idle: a short sleep keeps the loop off the CPU; a planning decision takes far longer.
+        if moved == 0 {
+            std::thread::sleep(Duration::from_micros(200));
+        }
+    }
+    report(&counters);
+    Ok(counters)
+}
+
+enum Bridge<'a> {
+    Main(Box<MainBridge<'a>>),
+    Remote(Box<RemoteBridge<'a>>),
+}
+
+type SkillClient = iceoryx2::port::client::Client<Svc, [f32], SkillRequestHeader, [f32], SkillResponseHeader>;
+type FifoSubscriber = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+
+/// The run name a key expression `salt/<run>/<service>` names.
+fn run_of(key: &str) -> Option<&str> {
+    key.split('/').nth(1)
+}
+
+/// A message from Zenoh for this run, decoded; None (and counted) when it is not.
+fn take<H: Pod>(sample: &zenoh::sample::Sample, run: &str, expected: Option<usize>, counters: &mut BridgeCounters) -> Option<(H, Vec<f32>)> {
+    if run_of(sample.key_expr().as_str()) != Some(run) {
+        counters.dropped_foreign_run += 1;
+        return None;
+    }
+    match decode::<H>(&sample.payload().to_bytes(), expected) {
+        Ok(m) => Some(m),
+        Err(WireError::Malformed { .. } | WireError::WrongLength { .. }) => {
+            counters.dropped_malformed += 1;
+            None
+        }
+    }
+}
+
+fn publisher<'a>(session: &'a zenoh::Session, key: String) -> Result<zenoh::pubsub::Publisher<'a>> {
+    session.declare_publisher(key).congestion_control(CongestionControl::Block).wait().map_err(zerr("cannot declare a Zenoh publisher"))
+}
+
+fn subscriber(session: &zenoh::Session, key: String) -> Result<FifoSubscriber> {
+    session.declare_subscriber(key).wait().map_err(zerr("cannot declare a Zenoh subscriber"))
+}
+
+/// The main host's end: imports chunks and telemetry, exports acknowledgements and weights,
+/// and asks the local planner on behalf of remote workers.
+struct MainBridge<'a> {
+    chunks_in: FifoSubscriber,
+    chunk_pub: iceoryx2::port::publisher::Publisher<Svc, [f32], ChunkHeader>,
+    chunk_notifier: iceoryx2::port::notifier::Notifier<Svc>,
+    _chunk_event: EventService,
+    acks: iceoryx2::port::subscriber::Subscriber<Svc, ChunkAck, ()>,
+    acks_out: zenoh::pubsub::Publisher<'a>,
+    weights: iceoryx2::port::subscriber::Subscriber<Svc, [f32], WeightsHeader>,
+    weights_out: zenoh::pubsub::Publisher<'a>,
+    /// The newest weights as sent, for a remote bridge that joins later.
+    latest_weights: Option<Vec<u8>>,
+    weights_queries: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+    telemetry_in: FifoSubscriber,
+    telemetry_pub: iceoryx2::port::publisher::Publisher<Svc, Telemetry, ()>,
+    skill_queries: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+    skill_service: salt_shared::ipc::services::SkillService,
+    /// One client per remote worker: a client may have only so many requests open.
+    clients: HashMap<u32, SkillClient>,
+    request_notifier: iceoryx2::port::notifier::Notifier<Svc>,
+    _request_event: EventService,
+    pending: Vec<PendingSkill>,
+}
+
+struct PendingSkill {
+    query: zenoh::query::Query,
+    response: iceoryx2::pending_response::PendingResponse<Svc, [f32], SkillRequestHeader, [f32], SkillResponseHeader>,
+    asked: Instant,
+}
+
+impl<'a> MainBridge<'a> {
+    fn new(opts: &BridgeOptions, svc: &RunServices, session: &'a zenoh::Session) -> Result<Self> {
+        let run = &opts.run;
+        let chunk_event = svc.event("chunks")?;
+        let request_event = svc.event("skill-requests")?;
+        Ok(MainBridge {
+            chunks_in: subscriber(session, "salt/*/chunks".into())?,
+            chunk_pub: svc
+                .chunks()?
+                .publisher_builder()
+                .initial_max_slice_len(opts.dims.chunk_floats)
+                .create()
+                .map_err(ipc_error("bridge chunk publisher"))?,
+            chunk_notifier: chunk_event.notifier_builder().create().map_err(ipc_error("bridge chunk notifier"))?,
+            _chunk_event: chunk_event,
+            acks: svc.acks()?.subscriber_builder().create().map_err(ipc_error("bridge ack subscriber"))?,
+            acks_out: publisher(session, format!("salt/{run}/acks"))?,
+            weights: svc.weights()?.subscriber_builder().create().map_err(ipc_error("bridge weights subscriber"))?,
+            weights_out: publisher(session, format!("salt/{run}/weights"))?,
+            latest_weights: None,
+            weights_queries: session.declare_queryable(format!("salt/{run}/weights")).wait().map_err(zerr("cannot declare the weights queryable"))?,
+            telemetry_in: subscriber(session, "salt/*/telemetry".into())?,
+            telemetry_pub: svc.telemetry()?.publisher_builder().create().map_err(ipc_error("bridge telemetry publisher"))?,
+            skill_queries: session.declare_queryable("salt/*/skill").wait().map_err(zerr("cannot declare the skill queryable"))?,
+            skill_service: svc.skill()?,
+            clients: HashMap::new(),
+            request_notifier: request_event.notifier_builder().create().map_err(ipc_error("bridge request notifier"))?,
+            _request_event: request_event,
+            pending: Vec::new(),
+        })
+    }
+
+    fn pump(&mut self, opts: &BridgeOptions, c: &mut BridgeCounters) -> Result<usize> {
+        let (run, dims) = (opts.run.as_str(), opts.dims);
+        let mut moved = 0;
+        let mut new_chunks = false;
+        while let Some(sample) = self.chunks_in.try_recv().map_err(zerr("receiving chunks"))? {
+            moved += 1;
+            if let Some((h, data)) = take::<ChunkHeader>(&sample, run, Some(dims.chunk_floats), c) {
+                let mut s = self.chunk_pub.loan_slice_uninit(data.len()).map_err(ipc_error("cannot loan a chunk sample"))?;
+                *s.user_header_mut() = h;
+                s.write_from_slice(&data).send().map_err(ipc_error("cannot publish a bridged chunk"))?;
+                c.chunks += 1;
+                new_chunks = true;
+            }
+        }
+        if new_chunks {
+            let _ = self.chunk_notifier.notify();
+        }
+        while let Some(ack) = self.acks.receive().map_err(ipc_error("receiving acknowledgements"))? {
+            moved += 1;
+            self.acks_out.put(encode(ack.payload(), &[])).wait().map_err(zerr("sending an acknowledgement"))?;
+            c.acks += 1;
+        }
+        if let Some(w) = self.weights.receive().map_err(ipc_error("receiving weights"))? {
+            moved += 1;
+            if w.payload().len() == dims.num_params {
+                let bytes = encode(w.user_header(), w.payload());
+                self.weights_out.put(bytes.clone()).wait().map_err(zerr("sending weights"))?;
+                self.latest_weights = Some(bytes);
+                c.weights += 1;
+            }
+        }
+        while let Some(q) = self.weights_queries.try_recv().map_err(zerr("receiving weight queries"))? {
+            moved += 1;
+            if let Some(w) = &self.latest_weights {
+                let _ = q.reply(q.key_expr().clone(), w.clone()).wait();
+            }
+        }
+        while let Some(sample) = self.telemetry_in.try_recv().map_err(zerr("receiving telemetry"))? {
+            moved += 1;
+            if let Some((t, _)) = take::<Telemetry>(&sample, run, Some(0), c) {
+                let _ = self.telemetry_pub.send_copy(t);
+                c.telemetry += 1;
+            }
+        }
+        let mut asked = false;
+        while let Some(query) = self.skill_queries.try_recv().map_err(zerr("receiving skill requests"))? {
+            moved += 1;
+            if run_of(query.key_expr().as_str()) != Some(run) {
+                c.dropped_foreign_run += 1;
+                continue;
+            }
+            let Some(Ok((h, state))) = query.payload().map(|p| decode::<SkillRequestHeader>(&p.to_bytes(), Some(dims.request_floats))) else {
+                c.dropped_malformed += 1;
+                continue;
+            };
+            if h.worker as usize >= 1 << 20 || self.clients.len() >= MAX_WORKERS && !self.clients.contains_key(&h.worker) {
+                c.dropped_malformed += 1;
+                continue;
+            }
+            if let std::collections::hash_map::Entry::Vacant(slot) = self.clients.entry(h.worker) {
+                let client = self
+                    .skill_service
+                    .client_builder()
+                    .initial_max_slice_len(dims.request_floats)
+                    .max_active_requests(MAX_ENVS_PER_WORKER)
+                    .create()
+                    .map_err(ipc_error("bridge skill client"))?;
+                slot.insert(client);
+            }
+            let client = &self.clients[&h.worker];
+            // A full client (its worker asked again before the old answers came) drops the request: the worker re-asks.
+            let Ok(mut req) = client.loan_slice_uninit(state.len()) else {
+                c.skill_timeouts += 1;
+                continue;
+            };
+            *req.user_header_mut() = h;
+            let response = req.write_from_slice(&state).send().map_err(ipc_error("cannot send a bridged skill request"))?;
+            self.pending.push(PendingSkill { query, response, asked: Instant::now() });
+            c.skill_requests += 1;
+            asked = true;
+        }
+        if asked {
+            let _ = self.request_notifier.notify();
+        }
+        let timeout = opts.skill_timeout;
+        let mut i = 0;
+        while i < self.pending.len() {
+            let p = &self.pending[i];
+            match p.response.receive().map_err(ipc_error("receiving a skill"))? {
+                Some(resp) => {
+                    moved += 1;
+                    if resp.payload().len() == dims.skill_floats {
+                        let _ = p.query.reply(p.query.key_expr().clone(), encode(resp.user_header(), resp.payload())).wait();
+                        c.skill_replies += 1;
+                    } else {
+                        c.dropped_malformed += 1;
+                    }
+                    drop(resp);
+                    self.pending.swap_remove(i);
+                }
+                None if p.asked.elapsed() > timeout => {
+                    c.skill_timeouts += 1;
+                    self.pending.swap_remove(i);
+                }
+                None => i += 1,
+            }
+        }
+        Ok(moved)
+    }
+}
+
+/// A remote host's end: exports chunks and telemetry, imports acknowledgements and weights,
+/// and serves the workers' skill requests by asking the main host.
+struct RemoteBridge<'a> {
+    chunks: iceoryx2::port::subscriber::Subscriber<Svc, [f32], ChunkHeader>,
+    chunks_out: zenoh::pubsub::Publisher<'a>,
+    acks_in: FifoSubscriber,
+    ack_pub: iceoryx2::port::publisher::Publisher<Svc, ChunkAck, ()>,
+    weights_in: FifoSubscriber,
+    weights_pub: iceoryx2::port::publisher::Publisher<Svc, [f32], WeightsHeader>,
+    /// The main host's latest weights, asked for once at start (a late joiner's history).
+    weights_asked: Option<zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>>,
+    weights_version: u64,
+    telemetry: iceoryx2::port::subscriber::Subscriber<Svc, Telemetry, ()>,
+    telemetry_out: zenoh::pubsub::Publisher<'a>,
+    skill_server: iceoryx2::port::server::Server<Svc, [f32], SkillRequestHeader, [f32], SkillResponseHeader>,
+    /// Wake-up services of the workers answered, as the planner keeps them.
+    notifiers: HashMap<u32, (iceoryx2::port::notifier::Notifier<Svc>, EventService)>,
+    pending: Vec<RemoteSkill>,
+}
+
+struct RemoteSkill {
+    request: iceoryx2::active_request::ActiveRequest<Svc, [f32], SkillRequestHeader, [f32], SkillResponseHeader>,
+    replies: zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>,
+    asked: Instant,
+}
+
+impl<'a> RemoteBridge<'a> {
+    fn new(opts: &BridgeOptions, svc: &RunServices, session: &'a zenoh::Session) -> Result<Self> {
+        let run = &opts.run;
+        let weights_asked =
+            session.get(format!("salt/{run}/weights")).timeout(opts.skill_timeout).wait().map_err(zerr("cannot ask for the current weights"))?;
+        Ok(RemoteBridge {
+            chunks: svc.chunks()?.subscriber_builder().create().map_err(ipc_error("bridge chunk subscriber"))?,
+            chunks_out: publisher(session, format!("salt/{run}/chunks"))?,
+            acks_in: subscriber(session, "salt/*/acks".into())?,
+            ack_pub: svc.acks()?.publisher_builder().create().map_err(ipc_error("bridge ack publisher"))?,
+            weights_in: subscriber(session, "salt/*/weights".into())?,
+            weights_pub: svc
+                .weights()?
+                .publisher_builder()
+                .initial_max_slice_len(opts.dims.num_params)
+                .create()
+                .map_err(ipc_error("bridge weights publisher"))?,
+            weights_asked: Some(weights_asked),
+            weights_version: 0,
+            telemetry: svc.telemetry()?.subscriber_builder().create().map_err(ipc_error("bridge telemetry subscriber"))?,
+            telemetry_out: publisher(session, format!("salt/{run}/telemetry"))?,
+            skill_server: svc
+                .skill()?
+                .server_builder()
+                .initial_max_slice_len(opts.dims.skill_floats)
+                .create()
+                .map_err(ipc_error("bridge skill server"))?,
+            notifiers: HashMap::new(),
+            pending: Vec::new(),
+        })
+    }
+
+    /// Weights newer than the ones published here go to the workers.
+    fn publish_weights(&mut self, h: WeightsHeader, w: &[f32], c: &mut BridgeCounters) -> Result<()> {
+        if h.version <= self.weights_version && self.weights_version > 0 {
+            return Ok(());
+        }
+        let mut s = self.weights_pub.loan_slice_uninit(w.len()).map_err(ipc_error("cannot loan a weights sample"))?;
+        *s.user_header_mut() = h;
+        s.write_from_slice(w).send().map_err(ipc_error("cannot publish bridged weights"))?;
+        self.weights_version = h.version;
+        c.weights += 1;
+        Ok(())
+    }
+
+    fn pump(&mut self, opts: &BridgeOptions, svc: &RunServices, session: &zenoh::Session, c: &mut BridgeCounters) -> Result<usize> {
+        let (run, dims) = (opts.run.as_str(), opts.dims);
+        let mut moved = 0;
+        while let Some(s) = self.chunks.receive().map_err(ipc_error("receiving chunks"))? {
+            moved += 1;
+            self.chunks_out.put(encode(s.user_header(), s.payload())).wait().map_err(zerr("sending a chunk"))?;
+            c.chunks += 1;
+        }
+        while let Some(sample) = self.acks_in.try_recv().map_err(zerr("receiving acknowledgements"))? {
+            moved += 1;
+            if let Some((ack, _)) = take::<ChunkAck>(&sample, run, Some(0), c) {
+                let _ = self.ack_pub.send_copy(ack);
+                c.acks += 1;
+            }
+        }
+        let mut newest: Option<(WeightsHeader, Vec<f32>)> = None;
+        if let Some(asked) = &self.weights_asked {
+            match asked.try_recv() {
+                Ok(Some(reply)) => {
+                    if let Ok(sample) = reply.result() {
+                        newest = take::<WeightsHeader>(sample, run, Some(dims.num_params), c);
+                    }
+                }
+                Ok(None) => {}
+                Err(_) => self.weights_asked = None, // the query is over
+            }
+        }
+        while let Some(sample) = self.weights_in.try_recv().map_err(zerr("receiving weights"))? {
+            moved += 1;
+            if let Some(w) = take::<WeightsHeader>(&sample, run, Some(dims.num_params), c) {
+                newest = Some(w);
+            }
+        }
+        if let Some((h, w)) = newest {
+            self.publish_weights(h, &w, c)?;
+        }
+        while let Some(t) = self.telemetry.receive().map_err(ipc_error("receiving telemetry"))? {
+            moved += 1;
+            self.telemetry_out.put(encode(t.payload(), &[])).wait().map_err(zerr("sending telemetry"))?;
+            c.telemetry += 1;
+        }
+        while let Some(request) = self.skill_server.receive().map_err(ipc_error("receiving skill requests"))? {
+            moved += 1;
+            if request.payload().len() != dims.request_floats {
+                c.dropped_malformed += 1;
+                continue;
+            }
+            let replies = session
+                .get(format!("salt/{run}/skill"))
+                .payload(encode(request.user_header(), request.payload()))
+                .timeout(opts.skill_timeout)
+                .wait()
+                .map_err(zerr("cannot forward a skill request"))?;
+            self.pending.push(RemoteSkill { request, replies, asked: Instant::now() });
+            c.skill_requests += 1;
+        }
+        let mut i = 0;
+        while i < self.pending.len() {
+            let p = &self.pending[i];
+            let answer = match p.replies.try_recv() {
+                Ok(Some(reply)) => Some(reply.result().ok().map(|s| decode::<SkillResponseHeader>(&s.payload().to_bytes(), Some(dims.skill_floats)))),
+                Ok(None) if p.asked.elapsed() <= opts.skill_timeout => None,
+                _ => Some(None), // no answer in time, or the query ended without one
+            };
+            let Some(answer) = answer else {
+                i += 1;
+                continue;
+            };
+            moved += 1;
+            let p = self.pending.swap_remove(i);
+            match answer {
+                Some(Ok((h, z))) => {
+                    let worker = p.request.user_header().worker;
+                    if let Ok(mut resp) = p.request.loan_slice_uninit(z.len()) {
+                        *resp.user_header_mut() = h;
+                        let _ = resp.write_from_slice(&z).send();
+                    }
+                    if let std::collections::hash_map::Entry::Vacant(slot) = self.notifiers.entry(worker) {
+                        let service = svc.event(&response_event_name(worker))?;
+                        slot.insert((service.notifier_builder().create().map_err(ipc_error("bridge response notifier"))?, service));
+                    }
+                    let _ = self.notifiers[&worker].0.notify();
+                    c.skill_replies += 1;
+                }
+                Some(Err(_)) => c.dropped_malformed += 1,
+                None => c.skill_timeouts += 1,
+            }
+        }
+        Ok(moved)
+    }
+}
