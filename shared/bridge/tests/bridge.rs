@@ -3,8 +3,10 @@
 //! stand-in sim worker in the remote one; they use the run's real services and message types.
 
 use salt_bridge::bridge::{run, BridgeCounters, BridgeOptions, Dims, Side};
+use salt_bridge::BridgeSection;
 use salt_shared::ipc::services::{response_event_name, ACK_BUFFER};
 use salt_shared::ipc::{ChunkAck, ChunkHeader, RunServices, SkillRequestHeader, SkillResponseHeader, WeightsHeader};
+use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -15,16 +17,17 @@ fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
-fn zenoh_config(listen: Option<u16>, connect: Option<u16>) -> zenoh::Config {
-    let mut c = zenoh::Config::default();
-    c.insert_json5("mode", r#""peer""#).unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
-    c.insert_json5("listen/endpoints", &listen.map_or("[]".into(), |p| format!(r#"["tcp/127.0.0.1:{p}"]"#))).unwrap();
-    c.insert_json5("connect/endpoints", &connect.map_or("[]".into(), |p| format!(r#"["tcp/127.0.0.1:{p}"]"#))).unwrap();
-    c
+/// A `[bridge]` section listening on `port`, with a credentials file of its own.
+fn section(dir: &Path, port: u16, secret: &str) -> BridgeSection {
+    use std::os::unix::fs::PermissionsExt;
+    let credentials = dir.join(format!("{secret}.credentials"));
+    std::fs::write(&credentials, format!("salt:{secret}\n")).unwrap();
+    std::fs::set_permissions(&credentials, std::fs::Permissions::from_mode(0o600)).unwrap();
+    BridgeSection { listen: format!("tcp/127.0.0.1:{port}"), credentials, skill_timeout_s: 2.0 }
 }
 
-fn start_bridge(run_name: &str, side: Side, domain: &str, zenoh: zenoh::Config, stop: Arc<AtomicBool>) -> std::thread::JoinHandle<BridgeCounters> {
+fn start_bridge(run_name: &str, side: Side, domain: &str, section: &BridgeSection, stop: Arc<AtomicBool>) -> std::thread::JoinHandle<BridgeCounters> {
+    let zenoh = section.zenoh_config(side, Some(&section.listen)).unwrap();
     let opts = BridgeOptions { run: run_name.into(), side, dims: DIMS, zenoh, domain: Some(domain.into()), skill_timeout: Duration::from_secs(2) };
     std::thread::spawn(move || run(&opts, &stop, |_| {}).unwrap())
 }
@@ -34,8 +37,9 @@ fn a_remote_workers_chunks_skills_acks_and_weights_cross_two_bridges() {
     let run_name = format!("bridge{}", std::process::id());
     let (main_domain, remote_domain) = (format!("m{}", std::process::id()), format!("r{}", std::process::id()));
     let stop = Arc::new(AtomicBool::new(false));
-    let port = free_port();
-    let main_bridge = start_bridge(&run_name, Side::Main, &main_domain, zenoh_config(Some(port), None), stop.clone());
+    let dir = tempfile::tempdir().unwrap();
+    let bridge = section(dir.path(), free_port(), "s3cret");
+    let main_bridge = start_bridge(&run_name, Side::Main, &main_domain, &bridge, stop.clone());
 
     // The main host: a learner that acknowledges every chunk and publishes weights, and a
     // planner that answers each request with (state[0] + 1, 7).
@@ -76,7 +80,7 @@ fn a_remote_workers_chunks_skills_acks_and_weights_cross_two_bridges() {
     };
     // Joins after the main host has published weights: it must be given the current ones.
     std::thread::sleep(Duration::from_millis(500));
-    let remote_bridge = start_bridge(&run_name, Side::Remote, &remote_domain, zenoh_config(None, Some(port)), stop.clone());
+    let remote_bridge = start_bridge(&run_name, Side::Remote, &remote_domain, &bridge, stop.clone());
 
     // The remote host: a worker with nothing but the bridge on its side.
     let svc = RunServices::open_in(&run_name, "worker-7", Some(&remote_domain)).unwrap();
@@ -150,4 +154,33 @@ fn a_remote_workers_chunks_skills_acks_and_weights_cross_two_bridges() {
     main_host.join().unwrap();
     assert!(m.chunks >= n && r.chunks >= n && m.acks >= n && r.acks >= n, "{m:?} {r:?}");
     assert_eq!((m.dropped_foreign_run, m.dropped_malformed, r.dropped_foreign_run, r.dropped_malformed), (0, 0, 0, 0), "{m:?} {r:?}");
+}
+
+#[test]
+fn a_peer_without_the_credentials_is_refused() {
+    let run_name = format!("auth{}", std::process::id());
+    let stop = Arc::new(AtomicBool::new(false));
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let main_side = section(dir.path(), port, "right");
+    let main_bridge = start_bridge(&run_name, Side::Main, &format!("am{}", std::process::id()), &main_side, stop.clone());
+    let intruder = section(dir.path(), port, "wrong");
+    let remote_domain = format!("ar{}", std::process::id());
+    let remote_bridge = start_bridge(&run_name, Side::Remote, &remote_domain, &intruder, stop.clone());
+    // The intruder's worker publishes chunks for 2 s: none may reach the main host.
+    let svc = RunServices::open_in(&run_name, "worker-1", Some(&remote_domain)).unwrap();
+    let chunk_pub = svc.chunks().unwrap().publisher_builder().initial_max_slice_len(DIMS.chunk_floats).create().unwrap();
+    let t0 = Instant::now();
+    let mut seq = 0;
+    while t0.elapsed() < Duration::from_secs(2) {
+        let mut s = chunk_pub.loan_slice_uninit(DIMS.chunk_floats).unwrap();
+        *s.user_header_mut() = ChunkHeader { worker: 1, seq, len: 1, ..Default::default() };
+        s.write_from_slice(&[0.0; 6]).send().unwrap();
+        seq += 1;
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    stop.store(true, Ordering::Relaxed);
+    let (m, r) = (main_bridge.join().unwrap(), remote_bridge.join().unwrap());
+    assert!(r.chunks > 0, "the intruder's bridge took its worker's chunks: {r:?}");
+    assert_eq!(m.chunks, 0, "chunks crossed without the credentials: {m:?}");
 }
