@@ -531,6 +531,11 @@ impl Supervisor {
             }
             let _ = self.read_reports();
         }
+        if let Some(s) = self.stats {
+            if let Err(e) = self.progress.finish(&s, self.restarts) {
+                unclean.push(format!("the progress log: {e:#}"));
+            }
+        }
         self.svc.clean_dead_nodes();
         unclean
     }
