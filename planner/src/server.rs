@@ -6,7 +6,7 @@ use crate::agent::Agent;
 use crate::cem::CemConfig;
 use anyhow::{bail, Result};
 use salt_shared::config_file::overlay_defaults;
-use salt_shared::ipc::services::{ipc_error, receive_weights, response_event_name};
+use salt_shared::ipc::services::{ipc_error, receive_weights, ResponseNotifiers};
 use salt_shared::ipc::{RunServices, SkillResponseHeader, Telemetry, ROLE_PLANNER};
 use salt_shared::run::{run_section, section};
 use salt_shared::salt::Checkpoint;
@@ -85,7 +85,7 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     let requests_event = svc.event("skill-requests")?;
     let listener = requests_event.listener_builder().create().map_err(ipc_error("request listener"))?;
     // One wake-up service per worker, so a response wakes only the worker it is for.
-    let mut notifiers = std::collections::HashMap::new();
+    let mut notifiers = ResponseNotifiers::default();
     let weights_service = svc.weights()?;
     let weights = weights_service.subscriber_builder().create().map_err(ipc_error("weights subscriber"))?;
     let telemetry = svc.telemetry()?.publisher_builder().create().map_err(ipc_error("telemetry publisher"))?;
@@ -150,11 +150,7 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
                 let _ = resp.write_from_slice(z).send();
             }
             for worker in answered {
-                if let std::collections::hash_map::Entry::Vacant(slot) = notifiers.entry(worker) {
-                    let service = svc.event(&response_event_name(worker))?;
-                    slot.insert((service.notifier_builder().create().map_err(ipc_error("response notifier"))?, service));
-                }
-                let _ = notifiers[&worker].0.notify();
+                notifiers.notify(&svc, worker)?;
             }
         }
         if last_tel.elapsed() >= Duration::from_secs(1) {

@@ -18,7 +18,7 @@
 use crate::wire::{decode, encode, WireError};
 use anyhow::{anyhow, Result};
 use bytemuck::Pod;
-use salt_shared::ipc::services::{ipc_error, response_event_name, EventService};
+use salt_shared::ipc::services::{ipc_error, EventService, ResponseNotifiers};
 use salt_shared::ipc::{
     ChunkAck, ChunkHeader, RunServices, SkillRequestHeader, SkillResponseHeader, Svc, Telemetry, WeightsHeader, MAX_ENVS_PER_WORKER, MAX_WORKERS,
 };
@@ -332,7 +332,7 @@ struct RemoteBridge<'a> {
     telemetry_out: zenoh::pubsub::Publisher<'a>,
     skill_server: iceoryx2::port::server::Server<Svc, [f32], SkillRequestHeader, [f32], SkillResponseHeader>,
     /// Wake-up services of the workers answered, as the planner keeps them.
-    notifiers: HashMap<u32, (iceoryx2::port::notifier::Notifier<Svc>, EventService)>,
+    notifiers: ResponseNotifiers,
     pending: Vec<RemoteSkill>,
 }
 
@@ -369,7 +369,7 @@ impl<'a> RemoteBridge<'a> {
                 .initial_max_slice_len(opts.dims.skill_floats)
                 .create()
                 .map_err(ipc_error("bridge skill server"))?,
-            notifiers: HashMap::new(),
+            notifiers: ResponseNotifiers::default(),
             pending: Vec::new(),
         })
     }
@@ -464,11 +464,7 @@ impl<'a> RemoteBridge<'a> {
                         *resp.user_header_mut() = h;
                         let _ = resp.write_from_slice(&z).send();
                     }
-                    if let std::collections::hash_map::Entry::Vacant(slot) = self.notifiers.entry(worker) {
-                        let service = svc.event(&response_event_name(worker))?;
-                        slot.insert((service.notifier_builder().create().map_err(ipc_error("bridge response notifier"))?, service));
-                    }
-                    let _ = self.notifiers[&worker].0.notify();
+                    self.notifiers.notify(svc, worker)?;
                     c.skill_replies += 1;
                 }
                 Some(Err(_)) => c.dropped_malformed += 1,

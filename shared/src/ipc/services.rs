@@ -261,6 +261,25 @@ pub fn response_event_name(worker: u32) -> String {
     format!("skill-responses-{worker}")
 }
 
+/// The wake-up signals of the workers a skill server answers, one per worker, opened the first
+/// time that worker is answered (the planner and a remote bridge serve skills alike).
+#[derive(Default)]
+pub struct ResponseNotifiers {
+    by_worker: std::collections::HashMap<u32, (iceoryx2::port::notifier::Notifier<Svc>, EventService)>,
+}
+
+impl ResponseNotifiers {
+    /// Wake `worker`: its answer is there. A worker that died meanwhile is no error.
+    pub fn notify(&mut self, svc: &RunServices, worker: u32) -> Result<()> {
+        if let std::collections::hash_map::Entry::Vacant(slot) = self.by_worker.entry(worker) {
+            let service = svc.event(&response_event_name(worker))?;
+            slot.insert((service.notifier_builder().create().map_err(ipc_error("response notifier"))?, service));
+        }
+        let _ = self.by_worker[&worker].0.notify();
+        Ok(())
+    }
+}
+
 /// Bytes free in the shared-memory file system (a too-small /dev/shm shows up as SIGBUS later).
 pub fn shm_free_bytes() -> Result<u64> {
     let path = std::ffi::CString::new("/dev/shm").unwrap();
