@@ -5,7 +5,7 @@ use anyhow::{anyhow, bail, Result};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use salt_pipeline::{Event, Finished, Supervisor, Until, SECTIONS};
-use salt_shared::ipc::ReplayStats;
+use salt_shared::ipc::{host_name_str, ReplayStats, RunStatus};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -35,6 +35,17 @@ pub struct AttachArgs {
     /// Workers to add.
     #[arg(long, default_value_t = 1)]
     pub workers: u32,
+    /// Run the workers on this host for a run on another one: the main host's bridge endpoint
+    /// (`tcp/ADDR:PORT`, its [bridge] listen). Needs --config. Runs until Ctrl-C or --seconds.
+    #[arg(long, requires = "config")]
+    pub connect: Option<String>,
+    /// With --connect: this host's copy of the run file (its [run] checkpoint and env, [worker],
+    /// and [bridge] credentials, all as paths on this host).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// With --connect: stop after this many seconds.
+    #[arg(long, requires = "connect")]
+    pub seconds: Option<f64>,
 }
 
 #[derive(Args)]
@@ -54,6 +65,24 @@ pub enum ProcessCommand {
     Learner(ProcArgs),
     Planner(ProcArgs),
     Worker(WorkerArgs),
+    Bridge(BridgeArgs),
+}
+
+#[derive(Args)]
+pub struct BridgeArgs {
+    #[command(flatten)]
+    pub common: ProcArgs,
+    #[arg(long, value_enum)]
+    pub side: BridgeSide,
+    /// The main host's endpoint (remote side).
+    #[arg(long)]
+    pub connect: Option<String>,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum BridgeSide {
+    Main,
+    Remote,
 }
 
 #[derive(Args)]
@@ -95,6 +124,13 @@ pub fn process(c: ProcessCommand) -> Result<()> {
         ProcessCommand::Learner(a) => salt_learner::online::run_learner(&a.config, &SECTIONS, a.incarnation, &stop),
         ProcessCommand::Planner(a) => salt_planner::server::run_planner(&a.config, &SECTIONS, a.incarnation, &stop),
         ProcessCommand::Worker(a) => salt_sim::worker::run_worker(&a.common.config, &SECTIONS, a.id, a.common.incarnation, a.session, a.envs, &stop),
+        ProcessCommand::Bridge(a) => {
+            let side = match a.side {
+                BridgeSide::Main => salt_bridge::Side::Main,
+                BridgeSide::Remote => salt_bridge::Side::Remote,
+            };
+            salt_bridge::process::run_bridge(&a.common.config, &SECTIONS, side, a.connect.as_deref(), a.common.incarnation, &stop)
+        }
     }
 }
 
@@ -107,6 +143,7 @@ fn describe(e: &Event) -> String {
             format!("supervisor: {role} exited ({status}) again; restarting it in {:.2} s (incarnation {incarnation})", delay.as_secs_f64())
         }
         Event::Attached { ids } => format!("supervisor: attached worker(s) {ids:?}"),
+        Event::AttachedRemote { ids, host } => format!("supervisor: host '{host}' attached worker(s) {ids:?} through the bridge"),
         Event::Stalled { role, silent, kill_in } => format!(
             "supervisor: {role} has sent nothing for {:.0} s (stopped or hung?); it is restarted if still silent in {:.0} s",
             silent.as_secs_f64(),
@@ -188,7 +225,7 @@ pub fn up(a: UpArgs) -> Result<()> {
     let unclean = sup.shutdown(Duration::from_secs(20));
     // Taken after the learner's last update, so it counts every chunk it stored.
     if let Some(s) = sup.stats {
-        eprintln!("{}", stats_table(&sup.run.name, &s));
+        eprintln!("{}", stats_table(&sup.run.name, &s, Some(&sup.status())));
     }
     match crate::plot::online_curve(&dir, &dir.join("online_curve.png")) {
         Ok(()) => eprintln!("wrote {}", dir.join("online_curve.png").display()),
@@ -204,16 +241,97 @@ pub fn up(a: UpArgs) -> Result<()> {
 }
 
 pub fn attach_worker(a: AttachArgs) -> Result<()> {
+    if let (Some(connect), Some(config)) = (&a.connect, &a.config) {
+        return join_run(&a, connect, config);
+    }
     let ids = salt_pipeline::client::attach_workers(&a.run, a.workers, a.envs)?;
     println!("attached worker(s) {ids:?} to run '{}' ({} env(s) each)", a.run, a.envs);
     Ok(())
 }
 
-pub fn stats_json(run: &str, s: &ReplayStats) -> serde_json::Value {
+/// `salt attach-worker --connect`: this host's bridge and workers for a run on another host,
+/// supervised here until Ctrl-C or `--seconds`.
+fn join_run(a: &AttachArgs, connect: &str, config: &std::path::Path) -> Result<()> {
+    if let Some(s) = a.seconds.filter(|s| !(s.is_finite() && *s > 0.0)) {
+        bail!("--seconds must be a positive, finite duration, got {s}");
+    }
+    let run = salt_shared::run::run_section(config, &SECTIONS)?;
+    if run.name != a.run {
+        bail!("{}: [run] name is '{}', not the --run '{}' to join", config.display(), run.name, a.run);
+    }
+    let stop = stop_flag()?;
+    let mut sup = Supervisor::join(config, connect, a.workers, a.envs)?;
+    let dir = sup.dir();
+    eprintln!(
+        "run '{}' at {connect}: {} sim worker(s) x {} env(s) on this host, through this host's bridge; logs in {}/logs",
+        a.run,
+        a.workers,
+        a.envs,
+        dir.display()
+    );
+    let pb = ProgressBar::new_spinner();
+    pb.set_style(ProgressStyle::with_template("{elapsed_precise} {spinner} {msg}").expect("static template"));
+    let (mut last_steps, mut last_t, mut steps_per_s) = (0u64, Instant::now(), 0.0);
+    let until = Until { episodes: 0, seconds: a.seconds };
+    let result = sup.run_until(until, &stop, |sup, events| {
+        for e in events {
+            say(&pb, &describe(e));
+        }
+        let totals = sup.worker_totals();
+        if last_t.elapsed() >= Duration::from_secs(2) {
+            steps_per_s = totals.env_steps.saturating_sub(last_steps) as f64 / last_t.elapsed().as_secs_f64();
+            (last_steps, last_t) = (totals.env_steps, Instant::now());
+        }
+        let b = sup.bridge.unwrap_or_default();
+        pb.set_message(format!(
+            "{steps_per_s:.0} steps/s | {} episodes | bridge: {} chunks out, {} acknowledged, {} skills ({} timed out), weights v{} | {} workers | {} restarts",
+            totals.episodes,
+            b.chunks,
+            b.acks,
+            b.skill_replies,
+            b.skill_timeouts,
+            totals.weights_version,
+            sup.workers(),
+            sup.restarts
+        ));
+    });
+    if let Ok(Finished::Stopped) = result {
+        say(&pb, "supervisor: stopping (Ctrl-C or SIGTERM)");
+    }
+    pb.finish_and_clear();
+    eprintln!("supervisor: shutting down (workers wait for the acknowledgement of their last chunks)");
+    let unclean = sup.shutdown(Duration::from_secs(20));
+    result?;
+    if !unclean.is_empty() {
+        bail!("this host's part of the run did not stop cleanly; unacknowledged chunks may be lost:\n  {}", unclean.join("\n  "));
+    }
+    Ok(())
+}
+
+/// Where a worker runs, as `salt stats` names it.
+fn host_of(status: Option<&RunStatus>, worker: u32) -> String {
+    let Some(st) = status else { return "?".into() };
+    let n = st.workers as usize;
+    match st.worker_ids[..n].iter().position(|&id| id == worker) {
+        Some(i) => match host_name_str(&st.worker_hosts[i]) {
+            h if h.is_empty() => "main".into(),
+            h => h,
+        },
+        None => "?".into(),
+    }
+}
+
+pub fn stats_json(run: &str, s: &ReplayStats, status: Option<&RunStatus>) -> serde_json::Value {
     let n = s.workers as usize;
     let workers: Vec<serde_json::Value> = (0..n)
-        .map(|i| serde_json::json!({"worker": s.worker_ids[i], "chunks": s.worker_chunks[i], "worker_weights_version": s.worker_weights_version[i], "planner_weights_version": s.planner_weights_version[i]}))
+        .map(|i| serde_json::json!({"worker": s.worker_ids[i], "host": host_of(status, s.worker_ids[i]), "chunks": s.worker_chunks[i], "worker_weights_version": s.worker_weights_version[i], "planner_weights_version": s.planner_weights_version[i]}))
         .collect();
+    let bridge = status.filter(|st| st.bridge_up == 1).map(|st| {
+        let b = st.bridge;
+        serde_json::json!({"chunks": b.chunks, "acks": b.acks, "weights": b.weights, "telemetry": b.telemetry, "skill_requests": b.skill_requests,
+            "skill_replies": b.skill_replies, "skill_timeouts": b.skill_timeouts, "attaches": b.attaches, "attaches_refused": b.attaches_refused,
+            "refused_peers": b.refused_peers, "dropped_foreign_run": b.dropped_foreign_run, "dropped_malformed": b.dropped_malformed})
+    });
     serde_json::json!({
         "run": run, "size": s.size, "capacity": s.capacity, "chunks_stored": s.chunks_stored, "duplicates_dropped": s.duplicates_dropped,
         "episodes": s.episodes, "oldest_episode": s.oldest_episode, "newest_episode": s.newest_episode, "env_steps": s.env_steps,
@@ -221,6 +339,7 @@ pub fn stats_json(run: &str, s: &ReplayStats) -> serde_json::Value {
         "recent_episodes": s.recent_episodes, "recent_success_rate": s.recent_success_rate, "recent_mean_return": s.recent_mean_return,
         "recent_mean_final_distance": s.recent_final_distance(),
         "last_loss": s.last_loss, "skipped_updates": s.skipped_updates, "learner_incarnation": s.learner_incarnation, "weights_publish_us": s.weights_publish_us, "workers": workers,
+        "restarts": status.map(|st| st.restarts), "bridge": bridge,
     })
 }
 
@@ -228,13 +347,13 @@ fn final_distance_text(s: &ReplayStats) -> String {
     s.recent_final_distance().map_or("n/a".into(), |d| format!("{d:.2} m"))
 }
 
-pub fn stats_table(run: &str, s: &ReplayStats) -> String {
+pub fn stats_table(run: &str, s: &ReplayStats, status: Option<&RunStatus>) -> String {
     let mut t = format!(
         "run '{run}': replay {}/{} chunks ({:.1}% full), {} stored ever, {} duplicates dropped\n\
          episodes {} (oldest in buffer: {}, newest: {}), {} env steps, {} EM steps, weights v{} (publish {:.0} us)\n\
          batches: {:.0}% offline / {:.0}% online; last loss {}; {} episodes without EM steps (learner behind); learner incarnation {}\n\
          recent {} episodes: success {:.1}%, mean return {:.2}, mean final distance {}\n\
-         worker   chunks   worker weights   planner weights\n",
+         worker  host                 chunks   worker weights   planner weights\n",
         s.size,
         s.capacity,
         100.0 * s.size as f64 / s.capacity.max(1) as f64,
@@ -259,11 +378,29 @@ pub fn stats_table(run: &str, s: &ReplayStats) -> String {
     );
     for i in 0..s.workers as usize {
         t += &format!(
-            "{:>6} {:>8} {:>16} {:>17}\n",
+            "{:>6}  {:<18} {:>8} {:>16} {:>17}\n",
             s.worker_ids[i],
+            host_of(status, s.worker_ids[i]),
             s.worker_chunks[i],
             format!("v{}", s.worker_weights_version[i]),
             format!("v{}", s.planner_weights_version[i])
+        );
+    }
+    if let Some(b) = status.filter(|st| st.bridge_up == 1).map(|st| st.bridge) {
+        t += &format!(
+            "bridge: {} chunks in, {} acknowledgements out, {} weights versions out, {} skill requests ({} answered, {} timed out); \
+             {} hosts attached, {} refused (other binary or model), {} peers refused (credentials); dropped {} of other runs, {} malformed\n",
+            b.chunks,
+            b.acks,
+            b.weights,
+            b.skill_requests,
+            b.skill_replies,
+            b.skill_timeouts,
+            b.attaches,
+            b.attaches_refused,
+            b.refused_peers,
+            b.dropped_foreign_run,
+            b.dropped_malformed
         );
     }
     t
@@ -274,8 +411,8 @@ pub fn stats(a: StatsArgs) -> Result<()> {
         bail!("--wait must be 0 to 3600 seconds, got {}", a.wait);
     }
     match salt_pipeline::client::read_stats(&a.run, Duration::from_secs_f64(a.wait))? {
-        Some(s) if a.json => println!("{}", stats_json(&a.run, &s)),
-        Some(s) => print!("{}", stats_table(&a.run, &s)),
+        Some((s, st)) if a.json => println!("{}", stats_json(&a.run, &s, st.as_ref())),
+        Some((s, st)) => print!("{}", stats_table(&a.run, &s, st.as_ref())),
         None => bail!("no statistics from run '{}' within {:.1} s: is it up (`salt up`)?", a.run, a.wait),
     }
     Ok(())

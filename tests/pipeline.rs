@@ -10,7 +10,16 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 fn salt(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_salt")).args(args).output().expect("run salt");
+    salt_in(None, args)
+}
+
+/// `salt` in an iceoryx2 domain of its own (a "host"; None: the default one).
+fn salt_in(domain: Option<&str>, args: &[&str]) -> (bool, String, String) {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_salt"));
+    if let Some(d) = domain {
+        cmd.env("SALT_IPC_DOMAIN", d);
+    }
+    let out = cmd.args(args).output().expect("run salt");
     (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
 }
 
@@ -79,16 +88,24 @@ batch_size = 8
 }
 
 fn stats(run: &str) -> Option<Value> {
-    let (ok, out, _) = salt(&["stats", "--run", run, "--json", "--wait", "3"]);
+    stats_in(None, run)
+}
+
+fn stats_in(domain: Option<&str>, run: &str) -> Option<Value> {
+    let (ok, out, _) = salt_in(domain, &["stats", "--run", run, "--json", "--wait", "3"]);
     ok.then(|| serde_json::from_str(&out).expect("stats --json prints one JSON object"))
 }
 
 /// Poll `salt stats` until `pred` holds; panics with the last statistics after `secs`.
 fn wait_for(run: &str, secs: u64, what: &str, pred: impl Fn(&Value) -> bool) -> Value {
+    wait_for_in(None, run, secs, what, pred)
+}
+
+fn wait_for_in(domain: Option<&str>, run: &str, secs: u64, what: &str, pred: impl Fn(&Value) -> bool) -> Value {
     let t0 = Instant::now();
     let mut last = None;
     while t0.elapsed() < Duration::from_secs(secs) {
-        if let Some(s) = stats(run) {
+        if let Some(s) = stats_in(domain, run) {
             if pred(&s) {
                 return s;
             }
@@ -152,14 +169,17 @@ impl Drop for Up {
 
 /// `salt up` on `run_file` for at most `seconds`, its stderr in `dir/up.log`.
 fn start_up(dir: &Path, run_file: &Path, seconds: u32) -> Up {
-    let log = std::fs::File::create(dir.join("up.log")).unwrap();
-    let child = Command::new(env!("CARGO_BIN_EXE_salt"))
-        .args(["up", "--config", run_file.to_str().unwrap(), "--episodes", "0", "--seconds", &seconds.to_string()])
-        .stdout(Stdio::null())
-        .stderr(log)
-        .spawn()
-        .unwrap();
-    Up(child)
+    start_in(None, dir, "up.log", &["up", "--config", run_file.to_str().unwrap(), "--episodes", "0", "--seconds", &seconds.to_string()])
+}
+
+/// A long-running `salt` command in `domain`, its stderr in `dir/log`.
+fn start_in(domain: Option<&str>, dir: &Path, log: &str, args: &[&str]) -> Up {
+    let log = std::fs::File::create(dir.join(log)).unwrap();
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_salt"));
+    if let Some(d) = domain {
+        cmd.env("SALT_IPC_DOMAIN", d);
+    }
+    Up(cmd.args(args).stdout(Stdio::null()).stderr(log).spawn().unwrap())
 }
 
 #[test]
@@ -473,4 +493,106 @@ fn the_pipeline_benchmark_measures_the_real_pipeline() {
         assert!(r["planner_ms_per_request"].as_f64().unwrap() > 0.0, "{r}");
         assert!(r["sim_us_per_step"].as_f64().unwrap() > 0.0, "{r}");
     }
+}
+
+/// The run file with a `[bridge]` on a free loopback port, and a credentials file `secret`.
+fn add_bridge(dir: &Path, run_file: &Path, secret: &str) -> String {
+    use std::os::unix::fs::PermissionsExt;
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let credentials = dir.join(format!("{secret}.credentials"));
+    std::fs::write(&credentials, format!("salt:{secret}\n")).unwrap();
+    std::fs::set_permissions(&credentials, std::fs::Permissions::from_mode(0o600)).unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let text =
+        std::fs::read_to_string(run_file).unwrap() + &format!("\n[bridge]\nlisten = \"{endpoint}\"\ncredentials = \"{}\"\n", credentials.display());
+    std::fs::write(run_file, text).unwrap();
+    endpoint
+}
+
+/// Two "hosts" on this machine (two iceoryx2 domains that share nothing), joined only by the
+/// bridges of a real run over Zenoh on 127.0.0.1: `salt up` with a `[bridge]` on one, `salt
+/// attach-worker --connect` on the other. The remote worker's chunks are stored and its weights
+/// advance. SIGKILL of either bridge (restarted by its supervisor) and a 30 s partition (the remote
+/// bridge held by SIGSTOP) lose nothing: after a clean stop, the learner has stored exactly the
+/// chunks the remote worker sent, each once. A binary other than the main host's is refused.
+#[test]
+fn a_remote_hosts_worker_loses_no_chunk_across_bridge_kills_and_a_partition() {
+    let Setup { dir, run, run_file, .. } = setup("hosts");
+    let pid = std::process::id();
+    let (main_host, remote_host) = (format!("main{pid}"), format!("remote{pid}"));
+    let (main, remote) = (Some(main_host.as_str()), Some(remote_host.as_str()));
+    let text = std::fs::read_to_string(&run_file).unwrap().replace("workers = 2", "workers = 1");
+    std::fs::write(&run_file, text).unwrap();
+    let endpoint = add_bridge(dir.path(), &run_file, "s3cret");
+    // The remote host's copy of the run file: its own run folder.
+    let remote_dir = dir.path().join("remote-host");
+    std::fs::create_dir_all(&remote_dir).unwrap();
+    let remote_file = remote_dir.join("run.toml");
+    let text = std::fs::read_to_string(&run_file).unwrap();
+    std::fs::write(&remote_file, text.replace(&dir.path().join("run").display().to_string(), &remote_dir.join("run").display().to_string())).unwrap();
+
+    let mut up = start_in(main, dir.path(), "up.log", &["up", "--config", run_file.to_str().unwrap(), "--episodes", "0", "--seconds", "400"]);
+    wait_for_in(main, &run, 90, "chunks from the main host's worker", |s| worker(s, 0).is_some());
+    // Another build of salt (here: the same file with a byte added) is refused by the main host.
+    let other = dir.path().join("salt-other");
+    let mut bytes = std::fs::read(env!("CARGO_BIN_EXE_salt")).unwrap();
+    bytes.push(0);
+    std::fs::write(&other, bytes).unwrap();
+    std::fs::set_permissions(&other, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    let out = Command::new(&other)
+        .args(["attach-worker", "--run", &run, "--connect", &endpoint, "--config", remote_file.to_str().unwrap(), "--seconds", "5"])
+        .env("SALT_IPC_DOMAIN", &remote_host)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("another salt binary"), "{err}");
+
+    let mut attached = start_in(
+        remote,
+        dir.path(),
+        "attach.log",
+        &["attach-worker", "--run", &run, "--connect", &endpoint, "--config", remote_file.to_str().unwrap(), "--workers", "1", "--seconds", "300"],
+    );
+    let remote_chunks = |s: &Value| worker(s, 1).and_then(|w| w["chunks"].as_u64()).unwrap_or(0);
+    // (The bridge's counters reach `salt stats` within about two seconds.)
+    let s = wait_for_in(main, &run, 90, "chunks and weights at the remote worker, counted by the bridge", |s| {
+        worker(s, 1).is_some_and(|w| w["chunks"].as_u64() > Some(0) && w["worker_weights_version"].as_u64() >= Some(2))
+            && s["bridge"]["chunks"].as_u64() > Some(0)
+    });
+    let host = worker(&s, 1).unwrap()["host"].as_str().unwrap().to_string();
+    assert!(host.ends_with(&remote_host), "stats name the remote worker's host: {s}");
+    assert_eq!(worker(&s, 0).unwrap()["host"], "main", "{s}");
+    assert!(s["bridge"]["attaches"] == 1 && s["bridge"]["attaches_refused"] == 1, "{s}");
+
+    // Either bridge dies: its supervisor restarts it, and the remote worker's chunks flow again.
+    for (host_dir, domain) in [(dir.path().to_path_buf(), main), (remote_dir.clone(), remote)] {
+        let before = remote_chunks(&stats_in(main, &run).unwrap());
+        let took = kill_and_await_restart(&host_dir, "bridge");
+        assert!(took < Duration::from_secs(2), "bridge restart in {domain:?} took {took:?}");
+        wait_for_in(main, &run, 60, "remote chunks after a bridge restart", |s| remote_chunks(s) > before + 10);
+    }
+
+    // A partition: the remote bridge stopped for 30 s. The worker waits; then everything resumes.
+    let (bridge_pid, _) = process(&remote_dir, "bridge");
+    assert_eq!(unsafe { libc::kill(bridge_pid, libc::SIGSTOP) }, 0);
+    std::thread::sleep(Duration::from_secs(30));
+    let during = remote_chunks(&stats_in(main, &run).unwrap());
+    assert_eq!(unsafe { libc::kill(bridge_pid, libc::SIGCONT) }, 0);
+    wait_for_in(main, &run, 90, "remote chunks after the partition", |s| remote_chunks(s) > during + 10);
+
+    // A clean stop of the remote host: its worker waits for its last acknowledgements.
+    unsafe { libc::kill(attached.0.id() as i32, libc::SIGTERM) };
+    let status = attached.0.wait().unwrap();
+    let log = std::fs::read_to_string(dir.path().join("attach.log")).unwrap();
+    assert!(status.success(), "attach-worker exited with {status}: {log}");
+    let worker_log = std::fs::read_to_string(remote_dir.join("run/logs/worker-1.log")).unwrap();
+    let line = worker_log.lines().rfind(|l| l.contains("stopped after")).unwrap_or_else(|| panic!("{worker_log}"));
+    assert!(line.ends_with(" 0 unacknowledged"), "{line}");
+    let sent: u64 = line.split(" chunks sent").next().and_then(|h| h.rsplit(' ').next()).and_then(|n| n.parse().ok()).unwrap();
+    let s = stats_in(main, &run).unwrap();
+    assert_eq!(remote_chunks(&s), sent, "the learner stored each chunk the remote worker sent exactly once: {line}\n{s}");
+    let bridge_log = std::fs::read_to_string(remote_dir.join("run/logs/bridge.log")).unwrap();
+    assert!(bridge_log.contains("bridge[1]"), "the remote bridge's second incarnation ran: {bridge_log}");
+    unsafe { libc::kill(up.0.id() as i32, libc::SIGTERM) };
+    assert!(up.0.wait().unwrap().success(), "{}", std::fs::read_to_string(dir.path().join("up.log")).unwrap());
 }

@@ -58,6 +58,14 @@ pub fn section<T: DeserializeOwned>(path: &Path, name: &str) -> Result<T> {
     value.try_into().with_context(|| format!("{}: section [{name}]", path.display()))
 }
 
+/// A section a run file may leave out: None where it is absent.
+pub fn optional_section<T: DeserializeOwned>(path: &Path, name: &str) -> Result<Option<T>> {
+    if !read_table(path)?.contains_key(name) {
+        return Ok(None);
+    }
+    section(path, name).map(Some)
+}
+
 /// `[run]`, checked: a plain name, and only known top-level sections.
 pub fn run_section(path: &Path, known_sections: &[&str]) -> Result<RunSection> {
     let table = read_table(path)?;

@@ -15,12 +15,14 @@
 //! reliable on its own: a chunk stays in its worker's outbox until its acknowledgement comes back
 //! through both bridges, and a skill request that gets no answer is asked again by its worker.
 
+use crate::attach::{AttachAnswer, AttachAsk, ATTACH_NO_SUPERVISOR};
 use crate::wire::{decode, encode, WireError};
 use anyhow::{anyhow, Result};
 use bytemuck::Pod;
 use salt_shared::ipc::services::{ipc_error, EventService, ResponseNotifiers};
 use salt_shared::ipc::{
-    ChunkAck, ChunkHeader, RunServices, SkillRequestHeader, SkillResponseHeader, Svc, Telemetry, WeightsHeader, MAX_ENVS_PER_WORKER, MAX_WORKERS,
+    host_name_str, AttachRequest, AttachResponse, BridgeCounters, ChunkAck, ChunkHeader, RunServices, SkillRequestHeader, SkillResponseHeader, Svc,
+    Telemetry, WeightsHeader, BRIDGE_MAIN, BRIDGE_REMOTE, MAX_ENVS_PER_WORKER, MAX_WORKERS,
 };
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -45,21 +47,21 @@ pub struct Dims {
     /// A skill request: the abstract state and the goal.
     pub request_floats: usize,
     pub skill_floats: usize,
+    pub obs_dim: usize,
+    pub act_dim: usize,
 }
 
-/// What a bridge has carried and dropped since it started.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct BridgeCounters {
-    pub chunks: u64,
-    pub acks: u64,
-    pub weights: u64,
-    pub telemetry: u64,
-    pub skill_requests: u64,
-    pub skill_replies: u64,
-    /// Skill requests that got no answer in time (their workers ask again).
-    pub skill_timeouts: u64,
-    pub dropped_foreign_run: u64,
-    pub dropped_malformed: u64,
+impl Dims {
+    pub fn of(m: &salt_shared::salt::ModelConfig) -> Self {
+        Dims {
+            chunk_floats: m.chunk_floats(),
+            num_params: salt_shared::salt::SaltModel::new(m).num_params(),
+            request_floats: m.state_dim + m.goal_dim,
+            skill_floats: m.skill_dim,
+            obs_dim: m.obs_dim,
+            act_dim: m.act_dim,
+        }
+    }
 }
 
 pub struct BridgeOptions {
@@ -72,6 +74,10 @@ pub struct BridgeOptions {
     pub domain: Option<String>,
     /// How long a skill request may wait for the other side's answer.
     pub skill_timeout: Duration,
+    /// SHA-256 of this host's `salt` executable: a remote host that runs another is refused.
+    pub binary: [u8; 32],
+    /// The main host sends at most one weights version per this interval.
+    pub weights_every: Duration,
 }
 
 fn zerr(what: &str) -> impl FnOnce(zenoh::Error) -> anyhow::Error + '_ {
@@ -86,13 +92,18 @@ pub fn run(opts: &BridgeOptions, stop: &AtomicBool, mut report: impl FnMut(&Brid
         Side::Main => Bridge::Main(Box::new(MainBridge::new(opts, &svc, &session)?)),
         Side::Remote => Bridge::Remote(Box::new(RemoteBridge::new(opts, &svc, &session)?)),
     };
-    let mut counters = BridgeCounters::default();
+    let side = match opts.side {
+        Side::Main => BRIDGE_MAIN,
+        Side::Remote => BRIDGE_REMOTE,
+    };
+    let mut counters = BridgeCounters { pid: std::process::id(), side, ..Default::default() };
     let mut last_report = Instant::now();
     while !stop.load(Ordering::Relaxed) {
         let moved = match &mut bridge {
             Bridge::Main(b) => b.pump(opts, &mut counters)?,
             Bridge::Remote(b) => b.pump(opts, &svc, &session, &mut counters)?,
         };
+        counters.refused_peers = crate::refusals::refused_peers();
         if last_report.elapsed() >= Duration::from_secs(1) {
             report(&counters);
             last_report = Instant::now();
@@ -113,6 +124,11 @@ enum Bridge<'a> {
 
 type SkillClient = iceoryx2::port::client::Client<Svc, [f32], SkillRequestHeader, [f32], SkillResponseHeader>;
 type FifoSubscriber = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+
+/// Whether the session has a link to another bridge.
+pub fn has_peer(session: &zenoh::Session) -> bool {
+    session.info().peers_zid().wait().next().is_some()
+}
 
 /// The run name a key expression `salt/<run>/<service>` names.
 fn run_of(key: &str) -> Option<&str> {
@@ -155,6 +171,9 @@ struct MainBridge<'a> {
     weights_out: zenoh::pubsub::Publisher<'a>,
     /// The newest weights as sent, for a remote bridge that joins later.
     latest_weights: Option<Vec<u8>>,
+    weights_sent: Option<Instant>,
+    /// Workers whose chunks came through this bridge: their acknowledgements go back.
+    remote_workers: std::collections::HashSet<u32>,
     weights_queries: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
     telemetry_in: FifoSubscriber,
     telemetry_pub: iceoryx2::port::publisher::Publisher<Svc, Telemetry, ()>,
@@ -165,7 +184,23 @@ struct MainBridge<'a> {
     request_notifier: iceoryx2::port::notifier::Notifier<Svc>,
     _request_event: EventService,
     pending: Vec<PendingSkill>,
+    attach_queries: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+    control: ControlClient,
+    attaching: Vec<PendingAttach>,
 }
+
+type ControlClient = iceoryx2::port::client::Client<Svc, AttachRequest, (), AttachResponse, ()>;
+
+/// A remote host's attach request, passed on to the supervisor.
+struct PendingAttach {
+    query: zenoh::query::Query,
+    response: iceoryx2::pending_response::PendingResponse<Svc, AttachRequest, (), AttachResponse, ()>,
+    asked: Instant,
+    host: String,
+}
+
+/// How long the supervisor may take to reserve worker ids.
+const ATTACH_TIMEOUT: Duration = Duration::from_secs(5);
 
 struct PendingSkill {
     query: zenoh::query::Query,
@@ -193,6 +228,8 @@ impl<'a> MainBridge<'a> {
             weights: svc.weights()?.subscriber_builder().create().map_err(ipc_error("bridge weights subscriber"))?,
             weights_out: publisher(session, format!("salt/{run}/weights"))?,
             latest_weights: None,
+            weights_sent: None,
+            remote_workers: Default::default(),
             weights_queries: session.declare_queryable(format!("salt/{run}/weights")).wait().map_err(zerr("cannot declare the weights queryable"))?,
             telemetry_in: subscriber(session, "salt/*/telemetry".into())?,
             telemetry_pub: svc.telemetry()?.publisher_builder().create().map_err(ipc_error("bridge telemetry publisher"))?,
@@ -202,12 +239,72 @@ impl<'a> MainBridge<'a> {
             request_notifier: request_event.notifier_builder().create().map_err(ipc_error("bridge request notifier"))?,
             _request_event: request_event,
             pending: Vec::new(),
+            attach_queries: session.declare_queryable("salt/*/attach").wait().map_err(zerr("cannot declare the attach queryable"))?,
+            control: svc.control()?.client_builder().create().map_err(ipc_error("bridge control client"))?,
+            attaching: Vec::new(),
         })
+    }
+
+    /// Attach requests from other hosts: refused here for another binary or model, otherwise
+    /// the supervisor reserves the ids and the answer goes back when it comes.
+    fn pump_attaches(&mut self, opts: &BridgeOptions, c: &mut BridgeCounters) -> Result<usize> {
+        let mut moved = 0;
+        while let Some(query) = self.attach_queries.try_recv().map_err(zerr("receiving attach requests"))? {
+            moved += 1;
+            if run_of(query.key_expr().as_str()) != Some(opts.run.as_str()) {
+                c.dropped_foreign_run += 1;
+                continue;
+            }
+            let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+            if bytes.len() != size_of::<AttachAsk>() {
+                c.dropped_malformed += 1;
+                continue;
+            }
+            let ask: AttachAsk = bytemuck::pod_read_unaligned(&bytes);
+            if let Some(refusal) = ask.refusal(&opts.binary, opts.dims) {
+                let why = refusal.result(&ask, &opts.run).err().map(|e| e.to_string()).unwrap_or_default();
+                eprintln!("bridge: refused workers of host '{}': {why}", host_name_str(&ask.host));
+                let _ = query.reply(query.key_expr().clone(), bytemuck::bytes_of(&refusal).to_vec()).wait();
+                c.attaches_refused += 1;
+                continue;
+            }
+            let request = AttachRequest { workers: ask.workers, envs_per_worker: ask.envs_per_worker, reserve_only: 1, _pad: 0, host: ask.host };
+            match self.control.send_copy(request) {
+                Ok(response) => self.attaching.push(PendingAttach { query, response, asked: Instant::now(), host: host_name_str(&ask.host) }),
+                Err(_) => {
+                    let answer = AttachAnswer { error: ATTACH_NO_SUPERVISOR, ..Default::default() };
+                    let _ = query.reply(query.key_expr().clone(), bytemuck::bytes_of(&answer).to_vec()).wait();
+                }
+            }
+        }
+        let mut i = 0;
+        while i < self.attaching.len() {
+            let p = &self.attaching[i];
+            let answer = match p.response.receive().map_err(ipc_error("receiving the supervisor's answer"))? {
+                Some(r) => {
+                    let r = *r.payload();
+                    AttachAnswer { error: r.error, count: r.count, ids: r.ids, session: r.session, ..Default::default() }
+                }
+                None if p.asked.elapsed() > ATTACH_TIMEOUT => AttachAnswer { error: ATTACH_NO_SUPERVISOR, ..Default::default() },
+                None => {
+                    i += 1;
+                    continue;
+                }
+            };
+            moved += 1;
+            let p = self.attaching.swap_remove(i);
+            if answer.error == salt_shared::ipc::ATTACH_OK {
+                eprintln!("bridge: host '{}' attached worker(s) {:?}", p.host, &answer.ids[..answer.count as usize]);
+                c.attaches += 1;
+            }
+            let _ = p.query.reply(p.query.key_expr().clone(), bytemuck::bytes_of(&answer).to_vec()).wait();
+        }
+        Ok(moved)
     }
 
     fn pump(&mut self, opts: &BridgeOptions, c: &mut BridgeCounters) -> Result<usize> {
         let (run, dims) = (opts.run.as_str(), opts.dims);
-        let mut moved = 0;
+        let mut moved = self.pump_attaches(opts, c)?;
         let mut new_chunks = false;
         while let Some(sample) = self.chunks_in.try_recv().map_err(zerr("receiving chunks"))? {
             moved += 1;
@@ -215,6 +312,7 @@ impl<'a> MainBridge<'a> {
                 let mut s = self.chunk_pub.loan_slice_uninit(data.len()).map_err(ipc_error("cannot loan a chunk sample"))?;
                 *s.user_header_mut() = h;
                 s.write_from_slice(&data).send().map_err(ipc_error("cannot publish a bridged chunk"))?;
+                self.remote_workers.insert(h.worker);
                 c.chunks += 1;
                 new_chunks = true;
             }
@@ -224,16 +322,23 @@ impl<'a> MainBridge<'a> {
         }
         while let Some(ack) = self.acks.receive().map_err(ipc_error("receiving acknowledgements"))? {
             moved += 1;
-            self.acks_out.put(encode(ack.payload(), &[])).wait().map_err(zerr("sending an acknowledgement"))?;
-            c.acks += 1;
+            // Only the workers on other hosts need theirs.
+            if self.remote_workers.contains(&ack.payload().worker) {
+                self.acks_out.put(encode(ack.payload(), &[])).wait().map_err(zerr("sending an acknowledgement"))?;
+                c.acks += 1;
+            }
         }
-        if let Some(w) = self.weights.receive().map_err(ipc_error("receiving weights"))? {
-            moved += 1;
-            if w.payload().len() == dims.num_params {
-                let bytes = encode(w.user_header(), w.payload());
-                self.weights_out.put(bytes.clone()).wait().map_err(zerr("sending weights"))?;
-                self.latest_weights = Some(bytes);
-                c.weights += 1;
+        // At most one version per `weights_every` crosses (the service keeps only the newest).
+        if self.weights_sent.is_none_or(|t| t.elapsed() >= opts.weights_every) {
+            if let Some(w) = self.weights.receive().map_err(ipc_error("receiving weights"))? {
+                moved += 1;
+                if w.payload().len() == dims.num_params {
+                    let bytes = encode(w.user_header(), w.payload());
+                    self.weights_out.put(bytes.clone()).wait().map_err(zerr("sending weights"))?;
+                    self.latest_weights = Some(bytes);
+                    self.weights_sent = Some(Instant::now());
+                    c.weights += 1;
+                }
             }
         }
         while let Some(q) = self.weights_queries.try_recv().map_err(zerr("receiving weight queries"))? {
@@ -325,9 +430,13 @@ struct RemoteBridge<'a> {
     ack_pub: iceoryx2::port::publisher::Publisher<Svc, ChunkAck, ()>,
     weights_in: FifoSubscriber,
     weights_pub: iceoryx2::port::publisher::Publisher<Svc, [f32], WeightsHeader>,
-    /// The main host's latest weights, asked for once at start (a late joiner's history).
+    /// The main host's latest weights, asked for whenever the link to it comes up (a late
+    /// joiner's history, and what was published while the link was down).
     weights_asked: Option<zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>>,
     weights_version: u64,
+    /// Whether the main host was linked at the last look, and when that was.
+    linked: bool,
+    linked_checked: Instant,
     telemetry: iceoryx2::port::subscriber::Subscriber<Svc, Telemetry, ()>,
     telemetry_out: zenoh::pubsub::Publisher<'a>,
     skill_server: iceoryx2::port::server::Server<Svc, [f32], SkillRequestHeader, [f32], SkillResponseHeader>,
@@ -345,8 +454,6 @@ struct RemoteSkill {
 impl<'a> RemoteBridge<'a> {
     fn new(opts: &BridgeOptions, svc: &RunServices, session: &'a zenoh::Session) -> Result<Self> {
         let run = &opts.run;
-        let weights_asked =
-            session.get(format!("salt/{run}/weights")).timeout(opts.skill_timeout).wait().map_err(zerr("cannot ask for the current weights"))?;
         Ok(RemoteBridge {
             chunks: svc.chunks()?.subscriber_builder().create().map_err(ipc_error("bridge chunk subscriber"))?,
             chunks_out: publisher(session, format!("salt/{run}/chunks"))?,
@@ -359,8 +466,10 @@ impl<'a> RemoteBridge<'a> {
                 .initial_max_slice_len(opts.dims.num_params)
                 .create()
                 .map_err(ipc_error("bridge weights publisher"))?,
-            weights_asked: Some(weights_asked),
+            weights_asked: None,
             weights_version: 0,
+            linked: false,
+            linked_checked: Instant::now() - Duration::from_secs(1),
             telemetry: svc.telemetry()?.subscriber_builder().create().map_err(ipc_error("bridge telemetry subscriber"))?,
             telemetry_out: publisher(session, format!("salt/{run}/telemetry"))?,
             skill_server: svc
@@ -403,6 +512,14 @@ impl<'a> RemoteBridge<'a> {
             }
         }
         let mut newest: Option<(WeightsHeader, Vec<f32>)> = None;
+        if self.linked_checked.elapsed() > Duration::from_millis(100) {
+            let linked = has_peer(session);
+            if linked && !self.linked {
+                let asked = session.get(format!("salt/{run}/weights")).timeout(opts.skill_timeout).wait();
+                self.weights_asked = Some(asked.map_err(zerr("cannot ask for the current weights"))?);
+            }
+            (self.linked, self.linked_checked) = (linked, Instant::now());
+        }
         if let Some(asked) = &self.weights_asked {
             match asked.try_recv() {
                 Ok(Some(reply)) => {
@@ -425,7 +542,9 @@ impl<'a> RemoteBridge<'a> {
         }
         while let Some(t) = self.telemetry.receive().map_err(ipc_error("receiving telemetry"))? {
             moved += 1;
-            self.telemetry_out.put(encode(t.payload(), &[])).wait().map_err(zerr("sending telemetry"))?;
+            // A pid means nothing on the main host (it could even be one of its own children's).
+            let t = Telemetry { pid: 0, ..*t.payload() };
+            self.telemetry_out.put(encode(&t, &[])).wait().map_err(zerr("sending telemetry"))?;
             c.telemetry += 1;
         }
         while let Some(request) = self.skill_server.receive().map_err(ipc_error("receiving skill requests"))? {

@@ -21,6 +21,10 @@ pub struct BridgeSection {
     /// How long a skill request may wait for the main host's answer (seconds).
     #[serde(default = "skill_timeout_s")]
     pub skill_timeout_s: f64,
+    /// The main host sends the remote hosts at most one weights version per this many seconds
+    /// (the paper model's weights are 28 MB; on one host every version is shared for free).
+    #[serde(default = "weights_every_s")]
+    pub weights_every_s: f64,
 }
 
 fn loopback() -> String {
@@ -28,6 +32,9 @@ fn loopback() -> String {
 }
 fn skill_timeout_s() -> f64 {
     5.0
+}
+fn weights_every_s() -> f64 {
+    1.0
 }
 
 /// A Zenoh endpoint this project accepts: TCP to a host and port.
@@ -69,6 +76,9 @@ impl BridgeSection {
         read_credentials(&self.credentials).with_context(|| format!("{src}: [bridge] credentials"))?;
         if !(self.skill_timeout_s.is_finite() && self.skill_timeout_s > 0.0 && self.skill_timeout_s <= 600.0) {
             bail!("{src}: [bridge] skill_timeout_s must be in (0, 600] seconds, got {}", self.skill_timeout_s);
+        }
+        if !(self.weights_every_s.is_finite() && (0.0..=3600.0).contains(&self.weights_every_s)) {
+            bail!("{src}: [bridge] weights_every_s must be in [0, 3600] seconds, got {}", self.weights_every_s);
         }
         Ok(())
     }

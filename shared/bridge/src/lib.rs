@@ -1,10 +1,15 @@
-//! A run's iceoryx2 services carried between hosts over Zenoh: the bridge role (`bridge`), its
-//! run-file section and authenticated Zenoh configuration (`config`), and the bytes its messages
-//! travel as (`wire`).
+//! A run's iceoryx2 services carried between hosts over Zenoh: the bridge itself (`bridge`), the
+//! bridge role of a run (`process`), joining a run from another host (`attach`), the run file's
+//! section and authenticated Zenoh configuration (`config`), refused peers logged (`refusals`),
+//! and the bytes its messages travel as (`wire`).
 
+pub mod attach;
 pub mod bridge;
 pub mod config;
+pub mod process;
+pub mod refusals;
 pub mod wire;
 
-pub use bridge::{BridgeCounters, BridgeOptions, Dims, Side};
+pub use bridge::{BridgeOptions, Dims, Side};
 pub use config::BridgeSection;
+pub use salt_shared::ipc::BridgeCounters;

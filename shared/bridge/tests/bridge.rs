@@ -2,7 +2,8 @@
 //! bridges over Zenoh on 127.0.0.1. A stand-in learner and planner live in the main domain, a
 //! stand-in sim worker in the remote one; they use the run's real services and message types.
 
-use salt_bridge::bridge::{run, BridgeCounters, BridgeOptions, Dims, Side};
+use salt_bridge::bridge::{run, BridgeOptions, Dims, Side};
+use salt_bridge::BridgeCounters;
 use salt_bridge::BridgeSection;
 use salt_shared::ipc::services::{response_event_name, ACK_BUFFER};
 use salt_shared::ipc::{ChunkAck, ChunkHeader, RunServices, SkillRequestHeader, SkillResponseHeader, WeightsHeader};
@@ -11,7 +12,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-const DIMS: Dims = Dims { chunk_floats: 6, num_params: 5, request_floats: 3, skill_floats: 2 };
+const DIMS: Dims = Dims { chunk_floats: 6, num_params: 5, request_floats: 3, skill_floats: 2, obs_dim: 1, act_dim: 1 };
 
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
@@ -23,12 +24,21 @@ fn section(dir: &Path, port: u16, secret: &str) -> BridgeSection {
     let credentials = dir.join(format!("{secret}.credentials"));
     std::fs::write(&credentials, format!("salt:{secret}\n")).unwrap();
     std::fs::set_permissions(&credentials, std::fs::Permissions::from_mode(0o600)).unwrap();
-    BridgeSection { listen: format!("tcp/127.0.0.1:{port}"), credentials, skill_timeout_s: 2.0 }
+    BridgeSection { listen: format!("tcp/127.0.0.1:{port}"), credentials, skill_timeout_s: 2.0, weights_every_s: 0.0 }
 }
 
 fn start_bridge(run_name: &str, side: Side, domain: &str, section: &BridgeSection, stop: Arc<AtomicBool>) -> std::thread::JoinHandle<BridgeCounters> {
     let zenoh = section.zenoh_config(side, Some(&section.listen)).unwrap();
-    let opts = BridgeOptions { run: run_name.into(), side, dims: DIMS, zenoh, domain: Some(domain.into()), skill_timeout: Duration::from_secs(2) };
+    let opts = BridgeOptions {
+        run: run_name.into(),
+        side,
+        dims: DIMS,
+        zenoh,
+        domain: Some(domain.into()),
+        skill_timeout: Duration::from_secs(2),
+        binary: [0; 32],
+        weights_every: Duration::ZERO,
+    };
     std::thread::spawn(move || run(&opts, &stop, |_| {}).unwrap())
 }
 
@@ -158,6 +168,7 @@ fn a_remote_workers_chunks_skills_acks_and_weights_cross_two_bridges() {
 
 #[test]
 fn a_peer_without_the_credentials_is_refused() {
+    salt_bridge::refusals::log_refusals();
     let run_name = format!("auth{}", std::process::id());
     let stop = Arc::new(AtomicBool::new(false));
     let dir = tempfile::tempdir().unwrap();
@@ -183,4 +194,5 @@ fn a_peer_without_the_credentials_is_refused() {
     let (m, r) = (main_bridge.join().unwrap(), remote_bridge.join().unwrap());
     assert!(r.chunks > 0, "the intruder's bridge took its worker's chunks: {r:?}");
     assert_eq!(m.chunks, 0, "chunks crossed without the credentials: {m:?}");
+    assert!(m.refused_peers > 0, "the main host's bridge counted (and logged) the refusal: {m:?}");
 }

@@ -5,12 +5,15 @@
 //! and telemetry for the live display, `salt stats` and `salt bench pipeline`.
 
 use anyhow::{bail, Context, Result};
+use salt_bridge::attach::AttachAsk;
+use salt_bridge::{Dims, Side};
 use salt_shared::ipc::services::{check_shm, ipc_error, shm_estimate_bytes};
 use salt_shared::ipc::{
-    AttachResponse, ReplayStats, RunServices, Telemetry, ATTACH_OK, ATTACH_TOO_MANY_ENVS, ATTACH_TOO_MANY_WORKERS, MAX_ENVS_PER_WORKER, MAX_WORKERS,
-    ROLE_PLANNER, ROLE_WORKER,
+    host_name_bytes, host_name_str, AttachRequest, AttachResponse, BridgeCounters, ReplayStats, RunServices, RunStatus, Telemetry, ATTACH_NOT_MAIN,
+    ATTACH_OK, ATTACH_TOO_MANY_ENVS, ATTACH_TOO_MANY_WORKERS, MAX_ENVS_PER_WORKER, MAX_WORKERS, ROLE_PLANNER, ROLE_WORKER,
 };
 use salt_shared::run::RunSection;
+use salt_shared::salt::ModelConfig;
 use salt_shared::salt::SaltModel;
 use std::collections::BTreeMap;
 use std::os::unix::process::CommandExt;
@@ -20,7 +23,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 /// The sections a run file may have.
-pub const SECTIONS: [&str; 4] = ["worker", "planner", "learner", "supervisor"];
+pub const SECTIONS: [&str; 5] = ["worker", "planner", "learner", "supervisor", "bridge"];
 
 /// `[supervisor]`: how the supervisor watches its roles.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -56,6 +59,7 @@ impl SupervisorSection {
 pub enum Role {
     Learner,
     Planner,
+    Bridge,
     Worker { id: u32, envs: u32 },
 }
 
@@ -64,6 +68,7 @@ impl Role {
         match self {
             Role::Learner => "learner".into(),
             Role::Planner => "planner".into(),
+            Role::Bridge => "bridge".into(),
             Role::Worker { id, .. } => format!("worker-{id}"),
         }
     }
@@ -87,6 +92,11 @@ pub enum Event {
     },
     Attached {
         ids: Vec<u32>,
+    },
+    /// Ids reserved for workers on another host, asked through the bridge.
+    AttachedRemote {
+        ids: Vec<u32>,
+        host: String,
     },
     /// A role has been silent for `silent`; it is killed (and restarted) after `kill_in` more.
     Stalled {
@@ -116,6 +126,9 @@ pub enum Finished {
     Time,
     Stopped,
 }
+
+/// How long joining a run from another host may take to reach the main host's bridge and be answered.
+const JOIN_TIMEOUT: Duration = Duration::from_secs(20);
 
 /// Restarts of one role allowed within `RESTART_WINDOW`; the next exit stops the run.
 pub const RESTART_BUDGET: usize = 5;
@@ -159,8 +172,20 @@ fn log_tail(path: &Path, lines: usize) -> String {
     all[all.len().saturating_sub(lines)..].join("\n")
 }
 
+/// Which part of a run a supervisor runs.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Part {
+    /// The learner, the planner and sim workers, and a bridge to other hosts where the run file
+    /// has a `[bridge]` section (`salt up`).
+    Main { bridge: bool },
+    /// Sim workers on another host, joined to the main host by a bridge that connects to
+    /// `connect` (`salt attach-worker --connect`).
+    Remote { connect: String },
+}
+
 pub struct Supervisor {
     pub run: RunSection,
+    pub part: Part,
     /// The run file as the children read it (a copy inside the run folder).
     pub run_file: PathBuf,
     exe: PathBuf,
@@ -170,7 +195,14 @@ pub struct Supervisor {
     control_server: iceoryx2::port::server::Server<salt_shared::ipc::Svc, salt_shared::ipc::AttachRequest, (), AttachResponse, ()>,
     stats_sub: iceoryx2::port::subscriber::Subscriber<salt_shared::ipc::Svc, ReplayStats, ()>,
     telemetry_sub: iceoryx2::port::subscriber::Subscriber<salt_shared::ipc::Svc, Telemetry, ()>,
+    bridge_sub: iceoryx2::port::subscriber::Subscriber<salt_shared::ipc::Svc, BridgeCounters, ()>,
+    status_pub: iceoryx2::port::publisher::Publisher<salt_shared::ipc::Svc, RunStatus, ()>,
+    last_status: Option<Instant>,
     pub stats: Option<ReplayStats>,
+    /// The latest counters of this host's bridge.
+    pub bridge: Option<BridgeCounters>,
+    /// Workers running on other hosts (ids reserved through the bridge), by id: their host.
+    pub remote_workers: BTreeMap<u32, String>,
     /// Latest telemetry per (role, id).
     pub telemetry: BTreeMap<(u32, u32), Telemetry>,
     pub restarts: u64,
@@ -202,12 +234,32 @@ pub fn check_run_file(path: &Path) -> Result<RunSection> {
     }
     let planner: salt_planner::server::PlannerSection = salt_shared::run::section(path, "planner")?;
     planner.validate(&src)?;
+    let setup = salt_learner::online::prepare(path, &SECTIONS)?;
+    check_worker_side(path, &run, &setup.ck.config.model)?;
+    if salt_shared::run::optional_section::<toml::Value>(path, "bridge")?.is_some() {
+        salt_bridge::process::bridge_section(path)?;
+    }
+    Ok(run)
+}
+
+/// What another host needs to run sim workers for a run: the run file's `[run]`, `[worker]` and
+/// `[bridge]`, and a checkpoint that fits the environment (the dataset stays on the main host).
+pub fn check_remote_run_file(path: &Path) -> Result<(RunSection, ModelConfig)> {
+    let run = salt_shared::run::run_section(path, &SECTIONS)?;
+    salt_bridge::process::bridge_section(path)?;
+    let ck = salt_shared::salt::Checkpoint::load(&run.checkpoint)?;
+    check_worker_side(path, &run, &ck.config.model)?;
+    Ok((run, ck.config.model))
+}
+
+/// The checks of sim workers and their supervision: sections, the environment against the
+/// model, the MJCF, and shared memory.
+fn check_worker_side(path: &Path, run: &RunSection, m: &ModelConfig) -> Result<()> {
+    let src = path.display().to_string();
     let worker: salt_sim::worker::WorkerSection = salt_shared::run::section(path, "worker")?;
     worker.validate(&src)?;
     salt_shared::run::section::<SupervisorSection>(path, "supervisor")?.validate(&src)?;
-    let setup = salt_learner::online::prepare(path, &SECTIONS)?;
     let env = salt_sim::EnvConfig::resolve(&run.env).with_context(|| format!("{src}: [run] env"))?;
-    let m = &setup.ck.config.model;
     env.check_model_dims(m.obs_dim, m.act_dim, &run.checkpoint.display().to_string()).with_context(|| src.clone())?;
     // Compile the environment's MJCF once here: a broken model file stops the run before any
     // worker is started (and restarted) on it.
@@ -219,14 +271,61 @@ pub fn check_run_file(path: &Path) -> Result<RunSection> {
     if !m.state_abstraction {
         bail!("{src}: checkpoint {} is the raw-state variant; online finetuning runs a SALT checkpoint", run.checkpoint.display());
     }
-    check_shm(shm_estimate_bytes(m, SaltModel::new(m).num_params()))?;
-    Ok(run)
+    check_shm(shm_estimate_bytes(m, SaltModel::new(m).num_params()))
 }
 
 impl Supervisor {
     /// Check the run file, refuse a run name that is already up, and start the processes.
     pub fn start(config: &Path) -> Result<Self> {
         let run = check_run_file(config)?;
+        let bridge = salt_shared::run::optional_section::<toml::Value>(config, "bridge")?.is_some();
+        let mut s = Self::open(config, run, Part::Main { bridge })?;
+        let sessions = s.dir().join("sessions");
+        s.session = match std::fs::read_to_string(&sessions) {
+            Ok(t) => t.trim().parse().with_context(|| format!("{}: not a number", sessions.display()))?,
+            Err(_) => 0,
+        };
+        std::fs::write(&sessions, (s.session + 1).to_string()).with_context(|| format!("cannot write {}", sessions.display()))?;
+        s.spawn(Role::Learner, 0)?;
+        s.spawn(Role::Planner, 0)?;
+        if bridge {
+            s.spawn(Role::Bridge, 0)?;
+        }
+        for _ in 0..s.run.workers {
+            let envs = s.run.envs_per_worker as u32;
+            s.add_worker(envs)?;
+        }
+        Ok(s)
+    }
+
+    /// On another host: check the run file, ask the main host's bridge at `connect` for `workers`
+    /// worker ids (it refuses another binary or model), then start this host's bridge and the
+    /// workers under those ids.
+    pub fn join(config: &Path, connect: &str, workers: u32, envs: u32) -> Result<Self> {
+        salt_bridge::config::check_endpoint(connect, "--connect")?;
+        if workers == 0 || workers as usize > MAX_WORKERS {
+            bail!("--workers must be 1 to {MAX_WORKERS}, got {workers}");
+        }
+        if envs == 0 || envs as usize > MAX_ENVS_PER_WORKER {
+            bail!("--envs must be 1 to {MAX_ENVS_PER_WORKER}, got {envs}");
+        }
+        let (run, model) = check_remote_run_file(config)?;
+        let section = salt_bridge::process::bridge_section(config)?;
+        let mut s = Self::open(config, run, Part::Remote { connect: connect.to_string() })?;
+        let host = salt_bridge::attach::host_label();
+        let ask = AttachAsk::new(workers, envs, salt_bridge::attach::binary_id()?, &host, Dims::of(&model));
+        let zenoh = section.zenoh_config(Side::Remote, Some(connect))?;
+        let (ids, session) = salt_bridge::attach::ask(zenoh, &s.run.name, &ask, connect, JOIN_TIMEOUT)?;
+        s.session = session;
+        s.spawn(Role::Bridge, 0)?;
+        for id in ids {
+            s.spawn(Role::Worker { id, envs }, 0)?;
+        }
+        Ok(s)
+    }
+
+    /// The services and the run folder, with this host's claim on the run name.
+    fn open(config: &Path, run: RunSection, part: Part) -> Result<Self> {
         let worker: salt_sim::worker::WorkerSection = salt_shared::run::section(config, "worker")?;
         let worker_flush = Duration::from_secs_f64(worker.flush_s);
         let watch: SupervisorSection = salt_shared::run::section(config, "supervisor")?;
@@ -243,6 +342,8 @@ impl Supervisor {
         let control_server = control.server_builder().create().map_err(ipc_error("control server"))?;
         let stats_sub = svc.stats()?.subscriber_builder().create().map_err(ipc_error("stats subscriber"))?;
         let telemetry_sub = svc.telemetry()?.subscriber_builder().create().map_err(ipc_error("telemetry subscriber"))?;
+        let bridge_sub = svc.bridge_reports()?.subscriber_builder().create().map_err(ipc_error("bridge report subscriber"))?;
+        let status_pub = svc.status()?.publisher_builder().create().map_err(ipc_error("status publisher"))?;
         let dir = run.dir();
         std::fs::create_dir_all(dir.join("logs")).with_context(|| format!("cannot create {}", dir.join("logs").display()))?;
         let run_file = dir.join("run.toml");
@@ -250,13 +351,7 @@ impl Supervisor {
             std::fs::copy(config, &run_file).with_context(|| format!("cannot copy {} to {}", config.display(), run_file.display()))?;
         }
         let exe = std::env::current_exe().context("cannot find the salt executable")?;
-        let sessions = dir.join("sessions");
-        let session: u64 = match std::fs::read_to_string(&sessions) {
-            Ok(t) => t.trim().parse().with_context(|| format!("{}: not a number", sessions.display()))?,
-            Err(_) => 0,
-        };
-        std::fs::write(&sessions, (session + 1).to_string()).with_context(|| format!("cannot write {}", sessions.display()))?;
-        let mut s = Supervisor {
+        Ok(Supervisor {
             run_file,
             exe,
             procs: vec![],
@@ -265,7 +360,12 @@ impl Supervisor {
             control_server,
             stats_sub,
             telemetry_sub,
+            bridge_sub,
+            status_pub,
+            last_status: None,
             stats: None,
+            bridge: None,
+            remote_workers: BTreeMap::new(),
             telemetry: BTreeMap::new(),
             restarts: 0,
             restart_policy: RestartPolicy::default(),
@@ -274,16 +374,10 @@ impl Supervisor {
             progress: crate::ProgressLog::open(&dir)?,
             last_heard: BTreeMap::new(),
             pending: Vec::new(),
-            session,
+            session: 0,
+            part,
             run,
-        };
-        s.spawn(Role::Learner, 0)?;
-        s.spawn(Role::Planner, 0)?;
-        for _ in 0..s.run.workers {
-            let envs = s.run.envs_per_worker as u32;
-            s.add_worker(envs)?;
-        }
-        Ok(s)
+        })
     }
 
     pub fn dir(&self) -> PathBuf {
@@ -296,6 +390,10 @@ impl Supervisor {
         match role {
             Role::Learner => cmd.arg("learner"),
             Role::Planner => cmd.arg("planner"),
+            Role::Bridge => match &self.part {
+                Part::Main { .. } => cmd.args(["bridge", "--side", "main"]),
+                Part::Remote { connect } => cmd.args(["bridge", "--side", "remote", "--connect", connect]),
+            },
             Role::Worker { id, envs } => {
                 cmd.args(["worker", "--id", &id.to_string(), "--envs", &envs.to_string(), "--session", &self.session.to_string()])
             }
@@ -394,18 +492,7 @@ impl Supervisor {
         }
         while let Some(req) = self.control_server.receive().map_err(ipc_error("control requests"))? {
             let r = *req.payload();
-            let mut resp = AttachResponse::default();
-            if self.next_worker as usize + r.workers as usize > MAX_WORKERS {
-                resp.error = ATTACH_TOO_MANY_WORKERS;
-            } else if r.envs_per_worker == 0 || r.envs_per_worker as usize > MAX_ENVS_PER_WORKER {
-                resp.error = ATTACH_TOO_MANY_ENVS;
-            } else {
-                let ids = self.attach(r.workers, r.envs_per_worker)?;
-                resp.count = ids.len() as u32;
-                resp.ids[..ids.len()].copy_from_slice(&ids);
-                resp.error = ATTACH_OK;
-                events.push(Event::Attached { ids });
-            }
+            let resp = self.answer_attach(&r, &mut events)?;
             let _ = req.send_copy(resp);
         }
         self.read_reports()?;
@@ -413,7 +500,67 @@ impl Supervisor {
             self.progress.record(&s, self.restarts)?;
         }
         self.watch_for_stalls(now, &mut events);
+        if self.last_status.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) {
+            let _ = self.status_pub.send_copy(self.status());
+            self.last_status = Some(now);
+        }
         Ok(events)
+    }
+
+    /// An attach request, served: workers started here, or (`reserve_only`, from another host
+    /// through the bridge) ids reserved for workers there.
+    fn answer_attach(&mut self, r: &AttachRequest, events: &mut Vec<Event>) -> Result<AttachResponse> {
+        let mut resp = AttachResponse { session: self.session, ..Default::default() };
+        if matches!(self.part, Part::Remote { .. }) {
+            resp.error = ATTACH_NOT_MAIN;
+        } else if r.workers == 0 || self.next_worker as usize + r.workers as usize > MAX_WORKERS {
+            resp.error = ATTACH_TOO_MANY_WORKERS;
+        } else if r.envs_per_worker == 0 || r.envs_per_worker as usize > MAX_ENVS_PER_WORKER {
+            resp.error = ATTACH_TOO_MANY_ENVS;
+        } else {
+            let ids: Vec<u32> = if r.reserve_only == 1 {
+                let host = host_name_str(&r.host);
+                let ids: Vec<u32> = (self.next_worker..self.next_worker + r.workers).collect();
+                self.next_worker += r.workers;
+                for &id in &ids {
+                    self.remote_workers.insert(id, host.clone());
+                }
+                events.push(Event::AttachedRemote { ids: ids.clone(), host });
+                ids
+            } else {
+                let ids = self.attach(r.workers, r.envs_per_worker)?;
+                events.push(Event::Attached { ids: ids.clone() });
+                ids
+            };
+            resp.count = ids.len() as u32;
+            resp.ids[..ids.len()].copy_from_slice(&ids);
+            resp.error = ATTACH_OK;
+        }
+        Ok(resp)
+    }
+
+    /// What `salt stats` shows beside the learner's statistics.
+    pub fn status(&self) -> RunStatus {
+        let mut st = RunStatus { supervisor_pid: std::process::id(), restarts: self.restarts, ..Default::default() };
+        let local = self.procs.iter().filter_map(|p| match p.role {
+            Role::Worker { id, .. } => Some((id, String::new())),
+            _ => None,
+        });
+        let pending = self.pending.iter().filter_map(|(_, r, _)| match r {
+            Role::Worker { id, .. } => Some((*id, String::new())),
+            _ => None,
+        });
+        let all: BTreeMap<u32, String> = local.chain(pending).chain(self.remote_workers.clone()).collect();
+        for (i, (id, host)) in all.iter().take(MAX_WORKERS).enumerate() {
+            st.worker_ids[i] = *id;
+            st.worker_hosts[i] = host_name_bytes(host);
+            st.workers = i as u32 + 1;
+        }
+        if let Some(b) = self.bridge {
+            st.bridge_up = 1;
+            st.bridge = b;
+        }
+        st
     }
 
     /// Supervise until `until` says the run is done or `stop` is set (SIGINT/SIGTERM), polling
@@ -465,6 +612,13 @@ impl Supervisor {
             self.stats = Some(*s.payload());
             self.last_heard.insert(Role::Learner.label(), (now, false));
         }
+        while let Some(b) = self.bridge_sub.receive().map_err(ipc_error("bridge reports"))? {
+            let b = *b.payload();
+            if let Some(p) = self.procs.iter().find(|p| p.child.id() == b.pid) {
+                self.last_heard.insert(p.role.label(), (now, false));
+                self.bridge = Some(b);
+            }
+        }
         while let Some(t) = self.telemetry_sub.receive().map_err(ipc_error("telemetry"))? {
             let t = *t.payload();
             self.telemetry.insert((t.role, t.id), t);
@@ -498,8 +652,9 @@ impl Supervisor {
     pub fn shutdown(&mut self, grace: Duration) -> Vec<String> {
         let mut unclean = vec![];
         // Each stage: which roles, and the time they get on top of `grace`.
-        let stages: [(RoleFilter, Duration); 3] = [
+        let stages: [(RoleFilter, Duration); 4] = [
             (|r| matches!(r, Role::Worker { .. }), self.worker_flush),
+            (|r| *r == Role::Bridge, Duration::ZERO),
             (|r| *r == Role::Planner, Duration::ZERO),
             (|r| *r == Role::Learner, Duration::ZERO),
         ];

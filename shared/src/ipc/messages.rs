@@ -177,6 +177,7 @@ impl Default for ReplayStats {
 /// Which process a telemetry sample comes from.
 pub const ROLE_WORKER: u32 = 1;
 pub const ROLE_PLANNER: u32 = 2;
+pub const ROLE_BRIDGE: u32 = 3;
 
 /// Cumulative counters a worker or the planner publishes about once a second (-> supervisor,
 /// `salt bench pipeline`). Times are in microseconds.
@@ -250,17 +251,43 @@ impl Telemetry {
     }
 }
 
-/// `salt attach-worker` -> supervisor.
+/// Bytes of a host's name in the messages that carry one (longer names are cut).
+pub const HOST_NAME_BYTES: usize = 32;
+
+/// A host name as message bytes: at most `HOST_NAME_BYTES`, zero-padded.
+pub fn host_name_bytes(name: &str) -> [u8; HOST_NAME_BYTES] {
+    let mut b = [0u8; HOST_NAME_BYTES];
+    let mut n = name.len().min(HOST_NAME_BYTES);
+    while !name.is_char_boundary(n) {
+        n -= 1;
+    }
+    b[..n].copy_from_slice(&name.as_bytes()[..n]);
+    b
+}
+
+/// The host name in message bytes (empty: this host).
+pub fn host_name_str(b: &[u8; HOST_NAME_BYTES]) -> String {
+    let end = b.iter().position(|&c| c == 0).unwrap_or(HOST_NAME_BYTES);
+    String::from_utf8_lossy(&b[..end]).into_owned()
+}
+
+/// `salt attach-worker` -> supervisor. `reserve_only` = 1: the workers run on another host
+/// (asked through the bridge); the supervisor only gives them ids and this session's number.
 #[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
 #[type_name("salt::AttachRequest")]
 #[repr(C)]
 pub struct AttachRequest {
     pub workers: u32,
     pub envs_per_worker: u32,
+    pub reserve_only: u32,
+    pub _pad: u32,
+    /// The host the workers run on (zero: the supervisor's own).
+    pub host: [u8; HOST_NAME_BYTES],
 }
 
 /// Supervisor -> `salt attach-worker`: the ids given to the new workers (`count` of them), or
-/// `error` != 0 with nothing started.
+/// `error` != 0 with nothing started. `session`: the run folder's session, which numbers the
+/// workers' chunks.
 #[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
 #[type_name("salt::AttachResponse")]
 #[repr(C)]
@@ -268,8 +295,74 @@ pub struct AttachResponse {
     pub count: u32,
     pub error: u32,
     pub ids: [u32; MAX_WORKERS],
+    pub session: u64,
 }
 
 pub const ATTACH_OK: u32 = 0;
 pub const ATTACH_TOO_MANY_WORKERS: u32 = 1;
 pub const ATTACH_TOO_MANY_ENVS: u32 = 2;
+/// This host's part of the run has no learner: workers are attached on the main host.
+pub const ATTACH_NOT_MAIN: u32 = 3;
+
+/// Which end of a bridge (`BridgeCounters::side`).
+pub const BRIDGE_MAIN: u32 = 1;
+pub const BRIDGE_REMOTE: u32 = 2;
+
+/// What a bridge has carried and dropped since it started (bridge -> supervisor, about once a
+/// second; the supervisor passes the main host's on in `RunStatus`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend, Pod, Zeroable)]
+#[type_name("salt::BridgeCounters")]
+#[repr(C)]
+pub struct BridgeCounters {
+    pub pid: u32,
+    pub side: u32,
+    pub chunks: u64,
+    pub acks: u64,
+    pub weights: u64,
+    pub telemetry: u64,
+    pub skill_requests: u64,
+    pub skill_replies: u64,
+    /// Skill requests that got no answer in time (their workers ask again).
+    pub skill_timeouts: u64,
+    /// Workers attached from other hosts through this bridge (main host), or attach
+    /// requests refused (binary or model mismatch).
+    pub attaches: u64,
+    pub attaches_refused: u64,
+    /// Peers whose connection was refused for want of the credentials.
+    pub refused_peers: u64,
+    pub dropped_foreign_run: u64,
+    pub dropped_malformed: u64,
+}
+
+/// The supervisor's view of its run (supervisor -> `salt stats`, about once a second): where
+/// each worker runs, and the main host's bridge.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("salt::RunStatus")]
+#[repr(C)]
+pub struct RunStatus {
+    pub supervisor_pid: u32,
+    /// Workers with ids; hosts of each (zero: the supervisor's host).
+    pub workers: u32,
+    pub worker_ids: [u32; MAX_WORKERS],
+    pub worker_hosts: [[u8; HOST_NAME_BYTES]; MAX_WORKERS],
+    pub restarts: u64,
+    /// 1 when the run has a bridge; its latest counters.
+    pub bridge_up: u32,
+    pub _pad: u32,
+    pub bridge: BridgeCounters,
+}
+
+impl Default for RunStatus {
+    fn default() -> Self {
+        RunStatus {
+            supervisor_pid: 0,
+            workers: 0,
+            worker_ids: [0; MAX_WORKERS],
+            worker_hosts: [[0; HOST_NAME_BYTES]; MAX_WORKERS],
+            restarts: 0,
+            bridge_up: 0,
+            _pad: 0,
+            bridge: BridgeCounters::default(),
+        }
+    }
+}

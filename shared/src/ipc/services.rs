@@ -16,6 +16,8 @@ pub type WeightsService = publish_subscribe::PortFactory<Svc, [f32], WeightsHead
 pub type AckService = publish_subscribe::PortFactory<Svc, ChunkAck, ()>;
 pub type StatsService = publish_subscribe::PortFactory<Svc, ReplayStats, ()>;
 pub type TelemetryService = publish_subscribe::PortFactory<Svc, Telemetry, ()>;
+pub type StatusService = publish_subscribe::PortFactory<Svc, RunStatus, ()>;
+pub type BridgeReportService = publish_subscribe::PortFactory<Svc, BridgeCounters, ()>;
 pub type ControlService = request_response::PortFactory<Svc, AttachRequest, (), AttachResponse, ()>;
 pub type EventService = event::PortFactory<Svc>;
 
@@ -206,6 +208,36 @@ impl RunServices {
             .enable_safe_overflow(true)
             .open_or_create()
             .map_err(ipc_error(self.what("telemetry")))
+    }
+
+    /// The supervisor's `RunStatus` (history 1: `salt stats` gets the latest at once).
+    pub fn status(&self) -> Result<StatusService> {
+        self.node
+            .service_builder(&self.name("status")?)
+            .publish_subscribe::<RunStatus>()
+            .max_publishers(2)
+            .max_subscribers(8)
+            .max_nodes(NODES)
+            .subscriber_max_buffer_size(1)
+            .history_size(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(ipc_error(self.what("status")))
+    }
+
+    /// Each bridge's counters, about once a second (-> supervisor).
+    pub fn bridge_reports(&self) -> Result<BridgeReportService> {
+        self.node
+            .service_builder(&self.name("bridge-reports")?)
+            .publish_subscribe::<BridgeCounters>()
+            .max_publishers(4)
+            .max_subscribers(4)
+            .max_nodes(NODES)
+            .subscriber_max_buffer_size(8)
+            .history_size(0)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(ipc_error(self.what("bridge-reports")))
     }
 
     pub fn control(&self) -> Result<ControlService> {
