@@ -31,6 +31,11 @@ pub struct PipelineBenchArgs {
     /// One JSON object per worker count (the last line is the largest count).
     #[arg(long)]
     pub json: bool,
+    /// Local workers against the same workers on another "host" (an iceoryx2 domain of its
+    /// own, joined by the run's bridges over Zenoh on 127.0.0.1), one after the other; with
+    /// --json one row per mode ("mode": "local" or "bridged").
+    #[arg(long)]
+    pub remote: bool,
 }
 
 pub fn bench_pipeline(a: PipelineBenchArgs) -> Result<()> {
@@ -44,6 +49,9 @@ pub fn bench_pipeline(a: PipelineBenchArgs) -> Result<()> {
         warmup: a.warmup,
         transfer: !a.no_transfer,
     };
+    if a.remote {
+        return bench_remote(&a, &b);
+    }
     let say = |w: usize| eprintln!("measuring {w} worker(s) x {} env(s) of {} for {:.0} s ...", a.envs_per_worker, a.env, a.seconds);
     if let (Some(&w), false) = (a.workers.first(), a.json) {
         say(w);
@@ -91,6 +99,51 @@ pub fn bench_pipeline(a: PipelineBenchArgs) -> Result<()> {
                 t.unix_socket_gb_per_s,
                 t.speedup
             );
+        }
+    }
+    Ok(())
+}
+
+fn bench_remote(a: &PipelineBenchArgs, b: &PipelineBench) -> Result<()> {
+    if !a.json {
+        eprintln!(
+            "measuring local and bridged workers ({:?} x {} env(s) of {}, {} CEM iterations) for {:.0} s each, then the chunk throughput ...",
+            a.workers, a.envs_per_worker, a.env, a.iterations, a.seconds
+        );
+    }
+    let rows = salt_pipeline::bench_remote::run(b, |r| {
+        if a.json {
+            println!("{}", serde_json::to_string(r).expect("a row serialises"));
+        } else {
+            eprintln!("measured {} x {}", r.workers, r.mode);
+        }
+    })?;
+    if !a.json {
+        println!(
+            "{:>8} {:>7} {:>12} {:>14} {:>11} {:>17} {:>16}",
+            "mode", "workers", "env steps/s", "skill RTT us", "chunks/s", "bridge CPU/wall", "bridge us/step"
+        );
+        for r in &rows {
+            println!(
+                "{:>8} {:>7} {:>12.0} {:>14.0} {:>11.0} {:>17} {:>16}",
+                r.mode,
+                r.workers,
+                r.env_steps_per_s,
+                r.skill_rtt_us,
+                r.chunks_per_s,
+                r.bridge_cpu_fraction.map_or("-".into(), |f| format!("{:.1}%", 100.0 * f)),
+                r.bridge_cpu_us_per_env_step.map_or("-".into(), |u| format!("{u:.1}"))
+            );
+        }
+        for pair in rows.chunks(2) {
+            if let [l, r] = pair {
+                println!(
+                    "{} worker(s): bridged/local env steps/s {:.2}x, chunks/s {:.2}x",
+                    l.workers,
+                    r.env_steps_per_s / l.env_steps_per_s,
+                    r.chunks_per_s / l.chunks_per_s
+                );
+            }
         }
     }
     Ok(())

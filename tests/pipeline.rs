@@ -596,3 +596,37 @@ fn a_remote_hosts_worker_loses_no_chunk_across_bridge_kills_and_a_partition() {
     unsafe { libc::kill(up.0.id() as i32, libc::SIGTERM) };
     assert!(up.0.wait().unwrap().success(), "{}", std::fs::read_to_string(dir.path().join("up.log")).unwrap());
 }
+
+#[test]
+fn the_remote_benchmark_measures_local_and_bridged_workers() {
+    // Bounded: 1 s of warm-up and 2 s measured per mode, a tiny model, 2 CEM iterations.
+    let (ok, out, err) = salt(&[
+        "bench",
+        "pipeline",
+        "--remote",
+        "--workers",
+        "1",
+        "--env",
+        "pointmaze-medium",
+        "--preset",
+        "tiny",
+        "--iterations",
+        "2",
+        "--seconds",
+        "2",
+        "--warmup",
+        "1",
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let rows: Vec<Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(rows.iter().map(|r| r["mode"].as_str().unwrap()).collect::<Vec<_>>(), ["local", "bridged"], "{out}");
+    for r in &rows {
+        for key in ["env_steps_per_s", "skill_rtt_us", "chunks_per_s"] {
+            assert!(r[key].as_f64().is_some_and(|v| v > 0.0), "{key}: {r}");
+        }
+    }
+    assert!(rows[0].get("bridge_cpu_fraction").is_none(), "{}", rows[0]);
+    let cpu = rows[1]["bridge_cpu_fraction"].as_f64().unwrap();
+    assert!(cpu > 0.0 && cpu < 2.0, "two bridges use between none and both cores: {}", rows[1]);
+}

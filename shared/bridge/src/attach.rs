@@ -131,20 +131,25 @@ pub fn ask(zenoh: zenoh::Config, run: &str, ask: &AttachAsk, connect: &str, time
         }
         std::thread::sleep(Duration::from_millis(50));
     }
-    let replies = session
-        .get(format!("salt/{run}/attach"))
-        .payload(bytemuck::bytes_of(ask).to_vec())
-        .timeout(timeout)
-        .wait()
-        .map_err(|e| anyhow!("cannot ask {connect} to attach: {e}"))?;
-    while let Ok(reply) = replies.recv() {
-        let Ok(sample) = reply.result() else { continue };
-        let bytes = sample.payload().to_bytes();
-        if bytes.len() != size_of::<AttachAnswer>() {
-            bail!("the main host's bridge at {connect} answered with {} bytes, not an attach answer: another version of salt?", bytes.len());
+    // A bridge whose link just came up may not have told us of its queryable yet: a query that
+    // ends with no reply is asked again until the timeout.
+    while t0.elapsed() < timeout {
+        let replies = session
+            .get(format!("salt/{run}/attach"))
+            .payload(bytemuck::bytes_of(ask).to_vec())
+            .timeout(timeout.saturating_sub(t0.elapsed()))
+            .wait()
+            .map_err(|e| anyhow!("cannot ask {connect} to attach: {e}"))?;
+        while let Ok(reply) = replies.recv() {
+            let Ok(sample) = reply.result() else { continue };
+            let bytes = sample.payload().to_bytes();
+            if bytes.len() != size_of::<AttachAnswer>() {
+                bail!("the main host's bridge at {connect} answered with {} bytes, not an attach answer: another version of salt?", bytes.len());
+            }
+            let answer: AttachAnswer = bytemuck::pod_read_unaligned(&bytes);
+            return answer.result(ask, run);
         }
-        let answer: AttachAnswer = bytemuck::pod_read_unaligned(&bytes);
-        return answer.result(ask, run);
+        std::thread::sleep(Duration::from_millis(200));
     }
     bail!(
         "the main host at {connect} is reachable but no bridge of run '{run}' answered within {:.0} s: is that the run's name there?",

@@ -100,7 +100,7 @@ pub fn run(b: &PipelineBench, mut row: impl FnMut(&PipelineRow)) -> Result<(Vec<
 }
 
 /// A dataset and a freshly initialised checkpoint for the bench run.
-fn artifacts(dir: &Path, env: &EnvConfig, preset: &str) -> Result<(PathBuf, PathBuf, usize)> {
+pub(crate) fn artifacts(dir: &Path, env: &EnvConfig, preset: &str) -> Result<(PathBuf, PathBuf, usize)> {
     let model = EnvModel::new(env.clone())?;
     let opts = GenerateOptions {
         kind: DatasetKind::Diverse,

@@ -226,8 +226,11 @@ pub struct Supervisor {
 pub fn check_run_file(path: &Path) -> Result<RunSection> {
     let src = path.display().to_string();
     let run = salt_shared::run::run_section(path, &SECTIONS)?;
-    if run.workers == 0 || run.workers > MAX_WORKERS {
-        bail!("{src}: [run] workers = {} but a run's services allow 1 to {MAX_WORKERS} sim workers", run.workers);
+    let bridged = salt_shared::run::optional_section::<toml::Value>(path, "bridge")?.is_some();
+    // With a bridge, every worker may be on other hosts.
+    let fewest = if bridged { 0 } else { 1 };
+    if run.workers < fewest || run.workers > MAX_WORKERS {
+        bail!("{src}: [run] workers = {} but a run's services allow {fewest} to {MAX_WORKERS} sim workers on this host", run.workers);
     }
     if run.envs_per_worker == 0 || run.envs_per_worker > MAX_ENVS_PER_WORKER {
         bail!("{src}: [run] envs_per_worker = {} but a worker runs 1 to {MAX_ENVS_PER_WORKER}", run.envs_per_worker);
@@ -236,7 +239,7 @@ pub fn check_run_file(path: &Path) -> Result<RunSection> {
     planner.validate(&src)?;
     let setup = salt_learner::online::prepare(path, &SECTIONS)?;
     check_worker_side(path, &run, &setup.ck.config.model)?;
-    if salt_shared::run::optional_section::<toml::Value>(path, "bridge")?.is_some() {
+    if bridged {
         salt_bridge::process::bridge_section(path)?;
     }
     Ok(run)
@@ -436,6 +439,11 @@ impl Supervisor {
         self.next_worker += 1;
         self.spawn(Role::Worker { id, envs }, 0)?;
         Ok(id)
+    }
+
+    /// The running bridge's process id, if this part has one.
+    pub fn bridge_pid(&self) -> Option<u32> {
+        self.procs.iter().find(|p| p.role == Role::Bridge).map(|p| p.child.id())
     }
 
     pub fn workers(&self) -> usize {
