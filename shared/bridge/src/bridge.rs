@@ -98,6 +98,7 @@ pub fn run(opts: &BridgeOptions, stop: &AtomicBool, mut report: impl FnMut(&Brid
     };
     let mut counters = BridgeCounters { pid: std::process::id(), side, ..Default::default() };
     let mut last_report = Instant::now();
+    let mut idle_rounds = 0u32;
     while !stop.load(Ordering::Relaxed) {
         let moved = match &mut bridge {
             Bridge::Main(b) => b.pump(opts, &mut counters)?,
@@ -108,9 +109,14 @@ pub fn run(opts: &BridgeOptions, stop: &AtomicBool, mut report: impl FnMut(&Brid
             report(&counters);
             last_report = Instant::now();
         }
-        // Idle: a short sleep keeps the loop off the CPU; a planning decision takes far longer.
+        // Idle: a sleep keeps the loop off the CPU, which the planner and the workers share
+        // with it. Short while messages keep coming, longer (at most 1 ms a hop, against a
+        // planning decision's hundreds) once a few hundred rounds found nothing.
         if moved == 0 {
-            std::thread::sleep(Duration::from_micros(200));
+            idle_rounds = idle_rounds.saturating_add(1);
+            std::thread::sleep(Duration::from_micros(if idle_rounds > 200 { 1000 } else { 100 }));
+        } else {
+            idle_rounds = 0;
         }
     }
     report(&counters);
@@ -170,7 +176,7 @@ struct MainBridge<'a> {
     weights: iceoryx2::port::subscriber::Subscriber<Svc, [f32], WeightsHeader>,
     weights_out: zenoh::pubsub::Publisher<'a>,
     /// The newest weights as sent, for a remote bridge that joins later.
-    latest_weights: Option<Vec<u8>>,
+    latest_weights: Option<zenoh::bytes::ZBytes>,
     weights_sent: Option<Instant>,
     /// Workers whose chunks came through this bridge: their acknowledgements go back.
     remote_workers: std::collections::HashSet<u32>,
@@ -333,7 +339,8 @@ impl<'a> MainBridge<'a> {
             if let Some(w) = self.weights.receive().map_err(ipc_error("receiving weights"))? {
                 moved += 1;
                 if w.payload().len() == dims.num_params {
-                    let bytes = encode(w.user_header(), w.payload());
+                    // One copy of the 28 MB: the bytes are shared by the put and the kept version.
+                    let bytes = zenoh::bytes::ZBytes::from(encode(w.user_header(), w.payload()));
                     self.weights_out.put(bytes.clone()).wait().map_err(zerr("sending weights"))?;
                     self.latest_weights = Some(bytes);
                     self.weights_sent = Some(Instant::now());

@@ -41,7 +41,9 @@ pub fn decode<H: Pod>(bytes: &[u8], expected: Option<usize>) -> Result<(H, Vec<f
         return Err(WireError::WrongLength { floats, expected });
     }
     let header: H = bytemuck::pod_read_unaligned(&bytes[..h]);
-    let payload = bytes[h..].chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+    // One copy into aligned floats (the bytes may sit at any address).
+    let mut payload = vec![0f32; floats];
+    bytemuck::cast_slice_mut::<f32, u8>(&mut payload).copy_from_slice(&bytes[h..]);
     Ok((header, payload))
 }
 
