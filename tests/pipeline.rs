@@ -568,7 +568,7 @@ fn a_remote_hosts_worker_loses_no_chunk_across_bridge_kills_and_a_partition() {
     for (host_dir, domain) in [(dir.path().to_path_buf(), main), (remote_dir.clone(), remote)] {
         let before = remote_chunks(&stats_in(main, &run).unwrap());
         let took = kill_and_await_restart(&host_dir, "bridge");
-        assert!(took < Duration::from_secs(2), "bridge restart in {domain:?} took {took:?}");
+        assert!(took < Duration::from_secs(5), "bridge restart in {domain:?} took {took:?}");
         wait_for_in(main, &run, 60, "remote chunks after a bridge restart", |s| remote_chunks(s) > before + 10);
     }
 

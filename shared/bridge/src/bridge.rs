@@ -7,6 +7,8 @@
 //! | chunks | remote -> main | published to the learner | taken from the workers |
 //! | acknowledgements | main -> remote | taken from the learner | published to the workers |
 //! | weights | main -> remote | taken from the learner, the latest kept for late joiners | published (history 1) |
+//!
+//! (The weights cross on a thread of their own: `crate::weights`.)
 //! | telemetry | remote -> main | published to the supervisor | taken from the workers |
 //! | skill requests | remote -> main -> remote | asked of the planner for the remote worker | served to the workers |
 //!
@@ -22,10 +24,11 @@ use bytemuck::Pod;
 use salt_shared::ipc::services::{ipc_error, EventService, ResponseNotifiers};
 use salt_shared::ipc::{
     host_name_str, AttachRequest, AttachResponse, BridgeCounters, ChunkAck, ChunkHeader, RunServices, SkillRequestHeader, SkillResponseHeader, Svc,
-    Telemetry, WeightsHeader, BRIDGE_MAIN, BRIDGE_REMOTE, MAX_ENVS_PER_WORKER, MAX_WORKERS,
+    Telemetry, BRIDGE_MAIN, BRIDGE_REMOTE, MAX_ENVS_PER_WORKER, MAX_WORKERS,
 };
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Mutex;
 use std::time::{Duration, Instant};
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
@@ -80,33 +83,71 @@ pub struct BridgeOptions {
     pub weights_every: Duration,
 }
 
-fn zerr(what: &str) -> impl FnOnce(zenoh::Error) -> anyhow::Error + '_ {
+pub(crate) fn zerr(what: &str) -> impl FnOnce(zenoh::Error) -> anyhow::Error + '_ {
     move |e| anyhow!("{what}: {e}")
 }
 
 /// Run the bridge until `stop` is set; `report` sees the counters about once a second.
 pub fn run(opts: &BridgeOptions, stop: &AtomicBool, mut report: impl FnMut(&BridgeCounters)) -> Result<BridgeCounters> {
     let session = zenoh::open(opts.zenoh.clone()).wait().map_err(zerr("cannot open the Zenoh session"))?;
-    let svc = RunServices::open_in(&opts.run, &format!("bridge-{}", std::process::id()), opts.domain.as_deref())?;
-    let mut bridge = match opts.side {
-        Side::Main => Bridge::Main(Box::new(MainBridge::new(opts, &svc, &session)?)),
-        Side::Remote => Bridge::Remote(Box::new(RemoteBridge::new(opts, &svc, &session)?)),
-    };
     let side = match opts.side {
         Side::Main => BRIDGE_MAIN,
         Side::Remote => BRIDGE_REMOTE,
     };
+    // The weights (28 MB a version at the paper's sizes) cross on a thread of their own, so that
+    // copying and sending them never holds up a skill reply or an acknowledgement.
+    let (weights, done) = (Mutex::new(BridgeCounters::default()), AtomicBool::new(false));
+    std::thread::scope(|scope| {
+        let thread = scope.spawn(|| {
+            let r = crate::weights::run(opts, &session, stop, &done, &weights);
+            done.store(true, Ordering::Relaxed);
+            r
+        });
+        let result = pump_all(opts, &session, stop, &done, &weights, side, &mut report);
+        done.store(true, Ordering::Relaxed);
+        let crossed = thread.join().map_err(|_| anyhow!("the bridge's weights thread panicked"))?;
+        crossed?;
+        result
+    })
+}
+
+/// This side's counters with the weights thread's.
+fn with_weights(own: &BridgeCounters, weights: &Mutex<BridgeCounters>) -> BridgeCounters {
+    let w = *weights.lock().unwrap_or_else(|e| e.into_inner());
+    BridgeCounters {
+        weights: w.weights,
+        dropped_foreign_run: own.dropped_foreign_run + w.dropped_foreign_run,
+        dropped_malformed: own.dropped_malformed + w.dropped_malformed,
+        ..*own
+    }
+}
+
+/// Everything but the weights, until `stop` (or the weights thread ended: `done`).
+fn pump_all(
+    opts: &BridgeOptions,
+    session: &zenoh::Session,
+    stop: &AtomicBool,
+    done: &AtomicBool,
+    weights: &Mutex<BridgeCounters>,
+    side: u32,
+    report: &mut impl FnMut(&BridgeCounters),
+) -> Result<BridgeCounters> {
+    let svc = RunServices::open_in(&opts.run, &format!("bridge-{}", std::process::id()), opts.domain.as_deref())?;
+    let mut bridge = match opts.side {
+        Side::Main => Bridge::Main(Box::new(MainBridge::new(opts, &svc, session)?)),
+        Side::Remote => Bridge::Remote(Box::new(RemoteBridge::new(opts, &svc, session)?)),
+    };
     let mut counters = BridgeCounters { pid: std::process::id(), side, ..Default::default() };
     let mut last_report = Instant::now();
     let mut idle_rounds = 0u32;
-    while !stop.load(Ordering::Relaxed) {
+    while !stop.load(Ordering::Relaxed) && !done.load(Ordering::Relaxed) {
         let moved = match &mut bridge {
             Bridge::Main(b) => b.pump(opts, &mut counters)?,
-            Bridge::Remote(b) => b.pump(opts, &svc, &session, &mut counters)?,
+            Bridge::Remote(b) => b.pump(opts, &svc, session, &mut counters)?,
         };
         counters.refused_peers = crate::refusals::refused_peers();
         if last_report.elapsed() >= Duration::from_secs(1) {
-            report(&counters);
+            report(&with_weights(&counters, weights));
             last_report = Instant::now();
         }
         // Idle: a sleep keeps the loop off the CPU, which the planner and the workers share
@@ -119,8 +160,9 @@ pub fn run(opts: &BridgeOptions, stop: &AtomicBool, mut report: impl FnMut(&Brid
             idle_rounds = 0;
         }
     }
-    report(&counters);
-    Ok(counters)
+    let last = with_weights(&counters, weights);
+    report(&last);
+    Ok(last)
 }
 
 enum Bridge<'a> {
@@ -129,7 +171,7 @@ enum Bridge<'a> {
 }
 
 type SkillClient = iceoryx2::port::client::Client<Svc, [f32], SkillRequestHeader, [f32], SkillResponseHeader>;
-type FifoSubscriber = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+pub(crate) type FifoSubscriber = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
 
 /// Whether the session has a link to another bridge.
 pub fn has_peer(session: &zenoh::Session) -> bool {
@@ -142,7 +184,12 @@ fn run_of(key: &str) -> Option<&str> {
 }
 
 /// A message from Zenoh for this run, decoded; None (and counted) when it is not.
-fn take<H: Pod>(sample: &zenoh::sample::Sample, run: &str, expected: Option<usize>, counters: &mut BridgeCounters) -> Option<(H, Vec<f32>)> {
+pub(crate) fn take<H: Pod>(
+    sample: &zenoh::sample::Sample,
+    run: &str,
+    expected: Option<usize>,
+    counters: &mut BridgeCounters,
+) -> Option<(H, Vec<f32>)> {
     if run_of(sample.key_expr().as_str()) != Some(run) {
         counters.dropped_foreign_run += 1;
         return None;
@@ -156,11 +203,21 @@ fn take<H: Pod>(sample: &zenoh::sample::Sample, run: &str, expected: Option<usiz
     }
 }
 
-fn publisher<'a>(session: &'a zenoh::Session, key: String) -> Result<zenoh::pubsub::Publisher<'a>> {
-    session.declare_publisher(key).congestion_control(CongestionControl::Block).wait().map_err(zerr("cannot declare a Zenoh publisher"))
+pub(crate) fn publisher<'a>(session: &'a zenoh::Session, key: String) -> Result<zenoh::pubsub::Publisher<'a>> {
+    publisher_at(session, key, zenoh::qos::Priority::default())
 }
 
-fn subscriber(session: &zenoh::Session, key: String) -> Result<FifoSubscriber> {
+/// A publisher that waits for the link rather than drop (nothing is lost on the way), at `priority`.
+pub(crate) fn publisher_at<'a>(session: &'a zenoh::Session, key: String, priority: zenoh::qos::Priority) -> Result<zenoh::pubsub::Publisher<'a>> {
+    session
+        .declare_publisher(key)
+        .congestion_control(CongestionControl::Block)
+        .priority(priority)
+        .wait()
+        .map_err(zerr("cannot declare a Zenoh publisher"))
+}
+
+pub(crate) fn subscriber(session: &zenoh::Session, key: String) -> Result<FifoSubscriber> {
     session.declare_subscriber(key).wait().map_err(zerr("cannot declare a Zenoh subscriber"))
 }
 
@@ -173,14 +230,8 @@ struct MainBridge<'a> {
     _chunk_event: EventService,
     acks: iceoryx2::port::subscriber::Subscriber<Svc, ChunkAck, ()>,
     acks_out: zenoh::pubsub::Publisher<'a>,
-    weights: iceoryx2::port::subscriber::Subscriber<Svc, [f32], WeightsHeader>,
-    weights_out: zenoh::pubsub::Publisher<'a>,
-    /// The newest weights as sent, for a remote bridge that joins later.
-    latest_weights: Option<zenoh::bytes::ZBytes>,
-    weights_sent: Option<Instant>,
     /// Workers whose chunks came through this bridge: their acknowledgements go back.
     remote_workers: std::collections::HashSet<u32>,
-    weights_queries: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
     telemetry_in: FifoSubscriber,
     telemetry_pub: iceoryx2::port::publisher::Publisher<Svc, Telemetry, ()>,
     skill_queries: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
@@ -231,12 +282,7 @@ impl<'a> MainBridge<'a> {
             _chunk_event: chunk_event,
             acks: svc.acks()?.subscriber_builder().create().map_err(ipc_error("bridge ack subscriber"))?,
             acks_out: publisher(session, format!("salt/{run}/acks"))?,
-            weights: svc.weights()?.subscriber_builder().create().map_err(ipc_error("bridge weights subscriber"))?,
-            weights_out: publisher(session, format!("salt/{run}/weights"))?,
-            latest_weights: None,
-            weights_sent: None,
             remote_workers: Default::default(),
-            weights_queries: session.declare_queryable(format!("salt/{run}/weights")).wait().map_err(zerr("cannot declare the weights queryable"))?,
             telemetry_in: subscriber(session, "salt/*/telemetry".into())?,
             telemetry_pub: svc.telemetry()?.publisher_builder().create().map_err(ipc_error("bridge telemetry publisher"))?,
             skill_queries: session.declare_queryable("salt/*/skill").wait().map_err(zerr("cannot declare the skill queryable"))?,
@@ -334,26 +380,6 @@ impl<'a> MainBridge<'a> {
                 c.acks += 1;
             }
         }
-        // At most one version per `weights_every` crosses (the service keeps only the newest).
-        if self.weights_sent.is_none_or(|t| t.elapsed() >= opts.weights_every) {
-            if let Some(w) = self.weights.receive().map_err(ipc_error("receiving weights"))? {
-                moved += 1;
-                if w.payload().len() == dims.num_params {
-                    // One copy of the 28 MB: the bytes are shared by the put and the kept version.
-                    let bytes = zenoh::bytes::ZBytes::from(encode(w.user_header(), w.payload()));
-                    self.weights_out.put(bytes.clone()).wait().map_err(zerr("sending weights"))?;
-                    self.latest_weights = Some(bytes);
-                    self.weights_sent = Some(Instant::now());
-                    c.weights += 1;
-                }
-            }
-        }
-        while let Some(q) = self.weights_queries.try_recv().map_err(zerr("receiving weight queries"))? {
-            moved += 1;
-            if let Some(w) = &self.latest_weights {
-                let _ = q.reply(q.key_expr().clone(), w.clone()).wait();
-            }
-        }
         while let Some(sample) = self.telemetry_in.try_recv().map_err(zerr("receiving telemetry"))? {
             moved += 1;
             if let Some((t, _)) = take::<Telemetry>(&sample, run, Some(0), c) {
@@ -435,15 +461,6 @@ struct RemoteBridge<'a> {
     chunks_out: zenoh::pubsub::Publisher<'a>,
     acks_in: FifoSubscriber,
     ack_pub: iceoryx2::port::publisher::Publisher<Svc, ChunkAck, ()>,
-    weights_in: FifoSubscriber,
-    weights_pub: iceoryx2::port::publisher::Publisher<Svc, [f32], WeightsHeader>,
-    /// The main host's latest weights, asked for whenever the link to it comes up (a late
-    /// joiner's history, and what was published while the link was down).
-    weights_asked: Option<zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>>,
-    weights_version: u64,
-    /// Whether the main host was linked at the last look, and when that was.
-    linked: bool,
-    linked_checked: Instant,
     telemetry: iceoryx2::port::subscriber::Subscriber<Svc, Telemetry, ()>,
     telemetry_out: zenoh::pubsub::Publisher<'a>,
     skill_server: iceoryx2::port::server::Server<Svc, [f32], SkillRequestHeader, [f32], SkillResponseHeader>,
@@ -466,17 +483,6 @@ impl<'a> RemoteBridge<'a> {
             chunks_out: publisher(session, format!("salt/{run}/chunks"))?,
             acks_in: subscriber(session, "salt/*/acks".into())?,
             ack_pub: svc.acks()?.publisher_builder().create().map_err(ipc_error("bridge ack publisher"))?,
-            weights_in: subscriber(session, "salt/*/weights".into())?,
-            weights_pub: svc
-                .weights()?
-                .publisher_builder()
-                .initial_max_slice_len(opts.dims.num_params)
-                .create()
-                .map_err(ipc_error("bridge weights publisher"))?,
-            weights_asked: None,
-            weights_version: 0,
-            linked: false,
-            linked_checked: Instant::now() - Duration::from_secs(1),
             telemetry: svc.telemetry()?.subscriber_builder().create().map_err(ipc_error("bridge telemetry subscriber"))?,
             telemetry_out: publisher(session, format!("salt/{run}/telemetry"))?,
             skill_server: svc
@@ -488,19 +494,6 @@ impl<'a> RemoteBridge<'a> {
             notifiers: ResponseNotifiers::default(),
             pending: Vec::new(),
         })
-    }
-
-    /// Weights newer than the ones published here go to the workers.
-    fn publish_weights(&mut self, h: WeightsHeader, w: &[f32], c: &mut BridgeCounters) -> Result<()> {
-        if h.version <= self.weights_version && self.weights_version > 0 {
-            return Ok(());
-        }
-        let mut s = self.weights_pub.loan_slice_uninit(w.len()).map_err(ipc_error("cannot loan a weights sample"))?;
-        *s.user_header_mut() = h;
-        s.write_from_slice(w).send().map_err(ipc_error("cannot publish bridged weights"))?;
-        self.weights_version = h.version;
-        c.weights += 1;
-        Ok(())
     }
 
     fn pump(&mut self, opts: &BridgeOptions, svc: &RunServices, session: &zenoh::Session, c: &mut BridgeCounters) -> Result<usize> {
@@ -517,35 +510,6 @@ impl<'a> RemoteBridge<'a> {
                 let _ = self.ack_pub.send_copy(ack);
                 c.acks += 1;
             }
-        }
-        let mut newest: Option<(WeightsHeader, Vec<f32>)> = None;
-        if self.linked_checked.elapsed() > Duration::from_millis(100) {
-            let linked = has_peer(session);
-            if linked && !self.linked {
-                let asked = session.get(format!("salt/{run}/weights")).timeout(opts.skill_timeout).wait();
-                self.weights_asked = Some(asked.map_err(zerr("cannot ask for the current weights"))?);
-            }
-            (self.linked, self.linked_checked) = (linked, Instant::now());
-        }
-        if let Some(asked) = &self.weights_asked {
-            match asked.try_recv() {
-                Ok(Some(reply)) => {
-                    if let Ok(sample) = reply.result() {
-                        newest = take::<WeightsHeader>(sample, run, Some(dims.num_params), c);
-                    }
-                }
-                Ok(None) => {}
-                Err(_) => self.weights_asked = None, // the query is over
-            }
-        }
-        while let Some(sample) = self.weights_in.try_recv().map_err(zerr("receiving weights"))? {
-            moved += 1;
-            if let Some(w) = take::<WeightsHeader>(&sample, run, Some(dims.num_params), c) {
-                newest = Some(w);
-            }
-        }
-        if let Some((h, w)) = newest {
-            self.publish_weights(h, &w, c)?;
         }
         while let Some(t) = self.telemetry.receive().map_err(ipc_error("receiving telemetry"))? {
             moved += 1;

@@ -1,13 +1,15 @@
 //! A run's iceoryx2 services carried between hosts over Zenoh: the bridge itself (`bridge`), the
 //! bridge role of a run (`process`), joining a run from another host (`attach`), the run file's
 //! section and authenticated Zenoh configuration (`config`), refused peers logged (`refusals`),
-//! and the bytes its messages travel as (`wire`).
+//! the weights' crossing on a thread of its own (`weights`), and the bytes its messages travel as
+//! (`wire`).
 
 pub mod attach;
 pub mod bridge;
 pub mod config;
 pub mod process;
 pub mod refusals;
+mod weights;
 pub mod wire;
 
 pub use bridge::{BridgeOptions, Dims, Side};
