@@ -120,16 +120,17 @@ fn bench_remote(a: &PipelineBenchArgs, b: &PipelineBench) -> Result<()> {
     })?;
     if !a.json {
         println!(
-            "{:>8} {:>7} {:>12} {:>14} {:>11} {:>17} {:>16}",
-            "mode", "workers", "env steps/s", "skill RTT us", "chunks/s", "bridge CPU/wall", "bridge us/step"
+            "{:>8} {:>7} {:>12} {:>14} {:>17} {:>11} {:>17} {:>16}",
+            "mode", "workers", "env steps/s", "skill RTT us", "of it CEM us", "chunks/s", "bridge CPU/wall", "bridge us/step"
         );
         for r in &rows {
             println!(
-                "{:>8} {:>7} {:>12.0} {:>14.0} {:>11.0} {:>17} {:>16}",
+                "{:>8} {:>7} {:>12.0} {:>14.0} {:>17.0} {:>11.0} {:>17} {:>16}",
                 r.mode,
                 r.workers,
                 r.env_steps_per_s,
                 r.skill_rtt_us,
+                r.planner_compute_us_per_batch,
                 r.chunks_per_s,
                 r.bridge_cpu_fraction.map_or("-".into(), |f| format!("{:.1}%", 100.0 * f)),
                 r.bridge_cpu_us_per_env_step.map_or("-".into(), |u| format!("{u:.1}"))

@@ -29,6 +29,9 @@ pub struct RemoteRow {
     pub env_steps_per_s: f64,
     /// Request to response, as the workers see it, per planning decision.
     pub skill_rtt_us: f64,
+    /// The planner's CEM compute per batch: the part of the round trip that is not transport
+    /// (on a machine shared by every role, it grows with whatever else runs).
+    pub planner_compute_us_per_batch: f64,
     /// Chunks stored and acknowledged per second (`chunk_floats` each), from a sender keeping
     /// `chunk_window` chunks in flight.
     pub chunks_per_s: f64,
@@ -219,10 +222,11 @@ fn measure(
         }
         settle(&mut main, &mut remote, 0.2)?;
     }
-    let (w0, c0, t0): (Telemetry, _, _) = (main.worker_totals(), bridge_cpu(&main, &remote)?, Instant::now());
+    let planner = |main: &Supervisor| main.planner_telemetry().unwrap_or_default();
+    let (w0, p0, c0, t0): (Telemetry, _, _, _) = (main.worker_totals(), planner(&main), bridge_cpu(&main, &remote)?, Instant::now());
     settle(&mut main, &mut remote, b.seconds)?;
-    let (w1, c1, secs) = (main.worker_totals(), bridge_cpu(&main, &remote)?, t0.elapsed().as_secs_f64());
-    let w = w1.since(&w0);
+    let (w1, p1, c1, secs) = (main.worker_totals(), planner(&main), bridge_cpu(&main, &remote)?, t0.elapsed().as_secs_f64());
+    let (w, p) = (w1.since(&w0), p1.since(&p0));
     if w.env_steps == 0 {
         bail!("no env steps in {secs:.0} s with {workers} {mode} worker(s): see the logs in {}", dir.join(&name).join("logs").display());
     }
@@ -244,6 +248,7 @@ fn measure(
         seconds: secs,
         env_steps_per_s: w.env_steps as f64 / secs,
         skill_rtt_us: w.wait_us as f64 / w.decisions.max(1) as f64,
+        planner_compute_us_per_batch: p.plan_us as f64 / p.batches.max(1) as f64,
         chunks_per_s,
         chunk_floats: model.chunk_floats(),
         chunk_window: CHUNK_BUFFER,
