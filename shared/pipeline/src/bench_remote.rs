@@ -3,7 +3,8 @@
 //! 127.0.0.1), one after the other in one invocation, each in a real run (supervisor, learner,
 //! planner, bridges). Per mode: env steps/s and the skill round trip a worker sees, from the
 //! workers' telemetry; chunk throughput, as chunks the learner acknowledges per second from a
-//! sender that keeps the learner's buffer full; and, bridged, the CPU both bridges use.
+//! sender that keeps the learner's buffer full (the workers held meanwhile); and, bridged, the
+//! CPU both bridges use.
 
 use crate::bench::{artifacts, PipelineBench};
 use crate::Supervisor;
@@ -95,6 +96,24 @@ fn run_file(
     Ok(path)
 }
 
+/// The pids of the roles `which` picks, from a supervisor's process table in its run folder.
+fn pids(run_dir: &Path, which: impl Fn(&str) -> bool) -> Vec<u32> {
+    let Some(table) = std::fs::read_to_string(run_dir.join("processes.json")).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+    else {
+        return vec![];
+    };
+    let rows = table["processes"].as_array().cloned().unwrap_or_default();
+    rows.iter().filter(|p| p["role"].as_str().is_some_and(&which)).filter_map(|p| p["pid"].as_u64().map(|p| p as u32)).collect()
+}
+
+/// Send `signal` to each pid.
+fn signal_all(pids: &[u32], signal: i32) {
+    for &pid in pids {
+        // SAFETY: kill(2) on a pid of this bench's own run.
+        unsafe { libc::kill(pid as i32, signal) };
+    }
+}
+
 /// CPU seconds a process has used (user and system), from /proc.
 fn cpu_seconds(pid: u32) -> Result<f64> {
     let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).with_context(|| format!("cannot read /proc/{pid}/stat"))?;
@@ -135,8 +154,7 @@ impl RemoteHost {
 
     /// The remote bridge's pid, from the remote supervisor's process table.
     fn bridge_pid(&self) -> Option<u32> {
-        let table: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(self.dir.join("processes.json")).ok()?).ok()?;
-        table["processes"].as_array()?.iter().find(|p| p["role"] == "bridge")?["pid"].as_u64().map(|p| p as u32)
+        pids(&self.dir, |role| role == "bridge").first().copied()
     }
 
     fn check_alive(&mut self) -> Result<()> {
@@ -230,8 +248,15 @@ fn measure(
     if w.env_steps == 0 {
         bail!("no env steps in {secs:.0} s with {workers} {mode} worker(s): see the logs in {}", dir.join(&name).join("logs").display());
     }
-    // Throughput: a sender on the workers' host, through the bridges where there are any.
-    let chunks_per_s = chunk_flood(&name, remote.as_ref().map(|r| r.domain.as_str()), model, &mut main)?;
+    // Throughput: a sender on the workers' host, through the bridges where there are any, with
+    // the workers held (SIGSTOP) meanwhile, so that it measures the transport and the learner,
+    // not how much of the two cores the planner leaves them.
+    let workers_dir = remote.as_ref().map_or(main.dir(), |r| r.dir.clone());
+    let held = pids(&workers_dir, |role| role.starts_with("worker-"));
+    signal_all(&held, libc::SIGSTOP);
+    let flood = chunk_flood(&name, remote.as_ref().map(|r| r.domain.as_str()), model, &mut main);
+    signal_all(&held, libc::SIGCONT);
+    let chunks_per_s = flood?;
     if let Some(r) = remote {
         r.stop()?;
     }
@@ -305,17 +330,23 @@ fn chunk_flood(run: &str, domain: Option<&str>, m: &salt_shared::salt::ModelConf
         if sent {
             let _ = wake.notify();
         }
+        let mut got = false;
         while let Some(a) = acks.receive().map_err(ipc_error("flood acks"))? {
             let a = *a.payload();
             if a.worker == FLOOD_WORKER && in_flight.remove(&a.seq).is_some() {
                 acked.insert(a.seq);
+                got = true;
             }
         }
         if last_poll.elapsed() > Duration::from_millis(100) {
             main.poll()?;
             last_poll = Instant::now();
         }
-        std::thread::yield_now();
+        // Nothing to do: wait a little rather than spin, as the CPU is the bridges' and the
+        // learner's too (on one machine both "hosts" share it).
+        if !sent && !got {
+            std::thread::sleep(Duration::from_micros(50));
+        }
     }
     Ok(FLOOD_CHUNKS as f64 / t0.elapsed().as_secs_f64())
 }
