@@ -162,6 +162,35 @@ fn say(pb: &ProgressBar, msg: &str) {
     }
 }
 
+/// Supervise until `until` or a stop, printing the supervisor's events above the bar and
+/// `status` (given the workers' env steps/s over the last two seconds) on it.
+fn supervise(
+    sup: &mut Supervisor,
+    until: Until,
+    stop: &AtomicBool,
+    pb: &ProgressBar,
+    mut status: impl FnMut(&Supervisor, f64) -> Option<String>,
+) -> Result<Finished> {
+    let (mut last_steps, mut last_t, mut steps_per_s) = (0u64, Instant::now(), 0.0);
+    let result = sup.run_until(until, stop, |sup, events| {
+        for e in events {
+            say(pb, &describe(e));
+        }
+        let steps = sup.worker_totals().env_steps;
+        if last_t.elapsed() >= Duration::from_secs(2) {
+            steps_per_s = steps.saturating_sub(last_steps) as f64 / last_t.elapsed().as_secs_f64();
+            (last_steps, last_t) = (steps, Instant::now());
+        }
+        if let Some(msg) = status(sup, steps_per_s) {
+            pb.set_message(msg);
+        }
+    });
+    if let Ok(Finished::Stopped) = result {
+        say(pb, "supervisor: stopping (Ctrl-C or SIGTERM)");
+    }
+    result
+}
+
 pub fn up(a: UpArgs) -> Result<()> {
     if let Some(s) = a.seconds.filter(|s| !(s.is_finite() && *s > 0.0)) {
         bail!("--seconds must be a positive, finite duration, got {s}");
@@ -189,37 +218,24 @@ pub fn up(a: UpArgs) -> Result<()> {
         .expect("static template")
         .progress_chars("=> "),
     );
-    let (mut last_steps, mut last_t, mut steps_per_s) = (0u64, Instant::now(), 0.0);
     let until = Until { episodes: budget, seconds: a.seconds };
-    let result = sup.run_until(until, &stop, |sup, events| {
-        for e in events {
-            say(&pb, &describe(e));
-        }
-        let totals = sup.worker_totals();
-        if last_t.elapsed() >= Duration::from_secs(2) {
-            steps_per_s = totals.env_steps.saturating_sub(last_steps) as f64 / last_t.elapsed().as_secs_f64();
-            (last_steps, last_t) = (totals.env_steps, Instant::now());
-        }
-        if let Some(s) = sup.stats {
-            pb.set_position(s.episodes.min(budget.max(1)));
-            pb.set_message(format!(
-                "{:.0} steps/s | success {:.0}% (last {}), final distance {} | replay {}/{} | EM {} | v{} | {} workers | {} restarts",
-                steps_per_s,
-                100.0 * s.recent_success_rate,
-                s.recent_episodes,
-                final_distance_text(&s),
-                s.size,
-                s.capacity,
-                s.em_steps,
-                s.weights_version,
-                sup.workers(),
-                sup.restarts
-            ));
-        }
+    let result = supervise(&mut sup, until, &stop, &pb, |sup, steps_per_s| {
+        let s = sup.stats?;
+        pb.set_position(s.episodes.min(budget.max(1)));
+        Some(format!(
+            "{:.0} steps/s | success {:.0}% (last {}), final distance {} | replay {}/{} | EM {} | v{} | {} workers | {} restarts",
+            steps_per_s,
+            100.0 * s.recent_success_rate,
+            s.recent_episodes,
+            final_distance_text(&s),
+            s.size,
+            s.capacity,
+            s.em_steps,
+            s.weights_version,
+            sup.workers(),
+            sup.restarts
+        ))
     });
-    if let Ok(Finished::Stopped) = result {
-        say(&pb, "supervisor: stopping (Ctrl-C or SIGTERM)");
-    }
     pb.finish_and_clear();
     eprintln!("supervisor: shutting down (the learner writes its checkpoint and replay snapshot)");
     let unclean = sup.shutdown(Duration::from_secs(20));
@@ -271,19 +287,10 @@ fn join_run(a: &AttachArgs, connect: &str, config: &std::path::Path) -> Result<(
     );
     let pb = ProgressBar::new_spinner();
     pb.set_style(ProgressStyle::with_template("{elapsed_precise} {spinner} {msg}").expect("static template"));
-    let (mut last_steps, mut last_t, mut steps_per_s) = (0u64, Instant::now(), 0.0);
     let until = Until { episodes: 0, seconds: a.seconds };
-    let result = sup.run_until(until, &stop, |sup, events| {
-        for e in events {
-            say(&pb, &describe(e));
-        }
-        let totals = sup.worker_totals();
-        if last_t.elapsed() >= Duration::from_secs(2) {
-            steps_per_s = totals.env_steps.saturating_sub(last_steps) as f64 / last_t.elapsed().as_secs_f64();
-            (last_steps, last_t) = (totals.env_steps, Instant::now());
-        }
-        let b = sup.bridge.unwrap_or_default();
-        pb.set_message(format!(
+    let result = supervise(&mut sup, until, &stop, &pb, |sup, steps_per_s| {
+        let (totals, b) = (sup.worker_totals(), sup.bridge.unwrap_or_default());
+        Some(format!(
             "{steps_per_s:.0} steps/s | {} episodes | bridge: {} chunks out, {} acknowledged, {} skills ({} timed out), weights v{} | {} workers | {} restarts",
             totals.episodes,
             b.chunks,
@@ -293,11 +300,8 @@ fn join_run(a: &AttachArgs, connect: &str, config: &std::path::Path) -> Result<(
             totals.weights_version,
             sup.workers(),
             sup.restarts
-        ));
+        ))
     });
-    if let Ok(Finished::Stopped) = result {
-        say(&pb, "supervisor: stopping (Ctrl-C or SIGTERM)");
-    }
     pb.finish_and_clear();
     eprintln!("supervisor: shutting down (workers wait for the acknowledgement of their last chunks)");
     let unclean = sup.shutdown(Duration::from_secs(20));

@@ -117,6 +117,29 @@ impl RunServices {
         format!("cannot open service '{service}' of run '{}'", self.run)
     }
 
+    /// A pub-sub service of plain messages (no payload slice): its port limits, the samples a
+    /// subscriber buffers, and the history a new subscriber gets.
+    fn plain<T: std::fmt::Debug + ZeroCopySend + 'static>(
+        &self,
+        service: &str,
+        publishers: usize,
+        subscribers: usize,
+        buffer: usize,
+        history: usize,
+    ) -> Result<publish_subscribe::PortFactory<Svc, T, ()>> {
+        self.node
+            .service_builder(&self.name(service)?)
+            .publish_subscribe::<T>()
+            .max_publishers(publishers)
+            .max_subscribers(subscribers)
+            .max_nodes(NODES)
+            .subscriber_max_buffer_size(buffer)
+            .history_size(history)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(ipc_error(self.what(service)))
+    }
+
     pub fn skill(&self) -> Result<SkillService> {
         self.node
             .service_builder(&self.name("skill")?)
@@ -151,17 +174,7 @@ impl RunServices {
     }
 
     pub fn acks(&self) -> Result<AckService> {
-        self.node
-            .service_builder(&self.name("acks")?)
-            .publish_subscribe::<ChunkAck>()
-            .max_publishers(2)
-            .max_subscribers(PORTS)
-            .max_nodes(NODES)
-            .subscriber_max_buffer_size(ACK_BUFFER)
-            .history_size(0)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(ipc_error(self.what("acks")))
+        self.plain("acks", 2, PORTS, ACK_BUFFER, 0)
     }
 
     /// The latest weights stay in the service (history 1): a process that starts or restarts
@@ -183,61 +196,21 @@ impl RunServices {
     }
 
     pub fn stats(&self) -> Result<StatsService> {
-        self.node
-            .service_builder(&self.name("replay-stats")?)
-            .publish_subscribe::<ReplayStats>()
-            .max_publishers(2)
-            .max_subscribers(8)
-            .max_nodes(NODES)
-            .subscriber_max_buffer_size(1)
-            .history_size(1)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(ipc_error(self.what("replay-stats")))
+        self.plain("replay-stats", 2, 8, 1, 1)
     }
 
     pub fn telemetry(&self) -> Result<TelemetryService> {
-        self.node
-            .service_builder(&self.name("telemetry")?)
-            .publish_subscribe::<Telemetry>()
-            .max_publishers(PORTS)
-            .max_subscribers(4)
-            .max_nodes(NODES)
-            .subscriber_max_buffer_size(64)
-            .history_size(0)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(ipc_error(self.what("telemetry")))
+        self.plain("telemetry", PORTS, 4, 64, 0)
     }
 
     /// The supervisor's `RunStatus` (history 1: `salt stats` gets the latest at once).
     pub fn status(&self) -> Result<StatusService> {
-        self.node
-            .service_builder(&self.name("status")?)
-            .publish_subscribe::<RunStatus>()
-            .max_publishers(2)
-            .max_subscribers(8)
-            .max_nodes(NODES)
-            .subscriber_max_buffer_size(1)
-            .history_size(1)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(ipc_error(self.what("status")))
+        self.plain("status", 2, 8, 1, 1)
     }
 
     /// Each bridge's counters, about once a second (-> supervisor).
     pub fn bridge_reports(&self) -> Result<BridgeReportService> {
-        self.node
-            .service_builder(&self.name("bridge-reports")?)
-            .publish_subscribe::<BridgeCounters>()
-            .max_publishers(4)
-            .max_subscribers(4)
-            .max_nodes(NODES)
-            .subscriber_max_buffer_size(8)
-            .history_size(0)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(ipc_error(self.what("bridge-reports")))
+        self.plain("bridge-reports", 4, 4, 8, 0)
     }
 
     pub fn control(&self) -> Result<ControlService> {
