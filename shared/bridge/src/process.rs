@@ -24,12 +24,12 @@ pub fn bridge_section(run_file: &Path) -> Result<BridgeSection> {
 }
 
 /// The options of this host's bridge for the run file (`connect`: the main host's endpoint, on
-/// a remote host).
-pub fn options(run_file: &Path, known_sections: &[&str], side: Side, connect: Option<&str>) -> Result<BridgeOptions> {
+/// a remote host), with the section they came from.
+pub fn options(run_file: &Path, known_sections: &[&str], side: Side, connect: Option<&str>) -> Result<(BridgeOptions, BridgeSection)> {
     let run = run_section(run_file, known_sections)?;
     let section = bridge_section(run_file)?;
     let ck = salt_shared::salt::Checkpoint::load(&run.checkpoint)?;
-    Ok(BridgeOptions {
+    let opts = BridgeOptions {
         run: run.name,
         side,
         dims: Dims::of(&ck.config.model),
@@ -38,16 +38,16 @@ pub fn options(run_file: &Path, known_sections: &[&str], side: Side, connect: Op
         skill_timeout: Duration::from_secs_f64(section.skill_timeout_s),
         binary: crate::attach::binary_id()?,
         weights_every: Duration::from_secs_f64(section.weights_every_s),
-    })
+    };
+    Ok((opts, section))
 }
 
 /// Run this host's bridge until `stop`.
 pub fn run_bridge(run_file: &Path, known_sections: &[&str], side: Side, connect: Option<&str>, incarnation: u32, stop: &AtomicBool) -> Result<()> {
     crate::refusals::log_refusals();
-    let opts = options(run_file, known_sections, side, connect)?;
+    let (opts, section) = options(run_file, known_sections, side, connect)?;
     let svc = RunServices::open(&opts.run, &format!("bridge-{incarnation}"))?;
     let reports = svc.bridge_reports()?.publisher_builder().create().map_err(ipc_error("bridge report publisher"))?;
-    let section = bridge_section(run_file)?;
     match side {
         Side::Main => eprintln!("bridge[{incarnation}] of run '{}': listening on {} for remote hosts", opts.run, section.listen),
         Side::Remote => eprintln!("bridge[{incarnation}] of run '{}': connecting to {}", opts.run, connect.unwrap_or("?")),
