@@ -26,8 +26,12 @@ def main():
     ap.add_argument("--horizon", type=int, default=10)
     ap.add_argument("--iterations", type=int, default=100)
     ap.add_argument("--serve", action="store_true")
+    ap.add_argument("--matmul", choices=["f32", "bf16"], default="f32",
+                    help="bf16: oneDNN rounds the inputs of fp32 matmuls to bf16 (AMX), sums in fp32")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
+    if a.matmul == "bf16":
+        torch.backends.mkldnn.matmul.fp32_precision = "bf16"
     h, s, z, _ = PRESETS[a.preset]
     prior_trunk = nn.Sequential(nn.Linear(s, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU())
     prior_mean, prior_std = nn.Linear(h, z), nn.Linear(h, z)

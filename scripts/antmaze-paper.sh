@@ -31,8 +31,10 @@ EPOCHS=${EPOCHS:-50}
 TRIALS=${TRIALS:-300}
 ONLINE_EPISODES=${ONLINE_EPISODES:-500}
 BC_STEPS=${BC_STEPS:-100000}
-# bf16 products with f32 sums where the CPU has AMX tiles (about 2x faster here), f32 elsewhere;
-# a run may change between the two at a resume (only the bit-for-bit replay is lost).
+# bf16 products with f32 sums where the CPU has AMX tiles, f32 elsewhere: in training (about 2x
+# faster EM steps here; a run may change between the two at a resume, only the bit-for-bit
+# replay is lost) and in the planner (about 2x faster decisions; an evaluation resumes only with
+# the precision it started with).
 if [ -z "${MATMUL:-}" ]; then
     if grep -qw amx_bf16 /proc/cpuinfo; then MATMUL=bf16; else MATMUL=f32; fi
 fi
@@ -71,7 +73,7 @@ evaluate() { # name, then salt eval's own flags
 }
 
 step "evaluate SALT and the low-level policy offline"
-evaluate eval-offline --checkpoint "$CK" --method salt,lowlevel
+evaluate eval-offline --checkpoint "$CK" --method salt,lowlevel --matmul "$MATMUL"
 
 step "BC baseline (the learnability gate's recipe)"
 BC=$RUNS/bc/bc-neural-h512-$BC_STEPS.safetensors
@@ -93,6 +95,7 @@ workers = 1
 envs_per_worker = 2
 
 [planner]
+matmul = "$MATMUL"
 iterations = 100
 population = 100
 elite_fraction = 0.5
@@ -112,5 +115,5 @@ collected=$( (cat "$OUT"/online/episodes/*.jsonl 2>/dev/null || true) | wc -l)
 [ "$collected" -ge "$ONLINE_EPISODES" ] || "$SALT" up --config "$RUN_FILE" --episodes "$ONLINE_EPISODES"
 
 step "evaluate SALT after online finetuning"
-evaluate eval-online --checkpoint "$ONLINE_CK" --method salt
+evaluate eval-online --checkpoint "$ONLINE_CK" --method salt --matmul "$MATMUL"
 step "done: results in $OUT/eval-*/summary.json"

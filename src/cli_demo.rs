@@ -107,6 +107,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         batch_envs: 10,
         goal: None,
         threads: 0,
+        matmul: salt_shared::nn::amx::MatmulPrecision::F32,
         out: eval_dir,
         plot_rollouts: 3,
         resume: false,

@@ -9,6 +9,7 @@ use indicatif::ProgressBar;
 use plotters::style::RGBColor;
 use salt_planner::eval_run::{EvalObserver, EvalRun};
 use salt_planner::{bench as pbench, CemConfig, Execute, Method, MethodSummary, TrialRecord};
+use salt_shared::nn::amx::MatmulPrecision;
 use salt_sim::EnvConfig;
 use std::path::{Path, PathBuf};
 
@@ -65,6 +66,10 @@ pub struct EvalArgs {
     pub goal: Option<String>,
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// The planner's products: f32, or bf16 inputs with f32 sums on AMX tiles (about 2x faster
+    /// decisions where the CPU has them; an error elsewhere).
+    #[arg(long, default_value = "f32")]
+    pub matmul: MatmulPrecision,
     #[arg(long, default_value = "runs/eval")]
     pub out: PathBuf,
     /// Rollouts per method drawn in the Fig. 2-style plot (0: no plot).
@@ -89,6 +94,10 @@ pub struct PlannerBenchArgs {
     pub repeats: usize,
     #[arg(long, default_value = "python3")]
     pub python: String,
+    /// Our products and PyTorch's in f32, or with bf16 inputs on AMX tiles (then our f32
+    /// decision is timed in each round too).
+    #[arg(long, default_value = "f32")]
+    pub matmul: MatmulPrecision,
     #[arg(long)]
     pub json: bool,
 }
@@ -187,6 +196,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         checkpoint: a.checkpoint.clone(),
         bc_checkpoint: a.bc_checkpoint.clone(),
         cem,
+        matmul: a.matmul,
         trials: a.trials,
         seed: a.seed,
         batch_envs: a.batch_envs,
@@ -239,14 +249,26 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
 
 pub fn bench_planner(a: PlannerBenchArgs) -> Result<()> {
     let threads = salt_shared::threads_or_all_cores(a.threads);
-    let args = ["--preset".to_string(), a.preset.clone(), "--threads".into(), threads.to_string(), "--iterations".into(), a.iterations.to_string()];
+    let args = [
+        "--preset".to_string(),
+        a.preset.clone(),
+        "--threads".into(),
+        threads.to_string(),
+        "--iterations".into(),
+        a.iterations.to_string(),
+        "--matmul".into(),
+        a.matmul.to_string(),
+    ];
     let mut torch = salt_shared::paired_script::PairedScript::start(&a.python, "bench/torch_cem.py", &args);
-    let r = pbench::bench(&a.preset, threads, a.iterations, a.repeats, || torch.as_mut()?.round()?["ms_per_iteration"].as_f64())?;
+    let r = pbench::bench(&a.preset, threads, a.iterations, a.repeats, a.matmul, || torch.as_mut()?.round()?["ms_per_iteration"].as_f64())?;
     if a.json {
         println!("{}", serde_json::to_string(&r)?);
     } else {
-        println!("preset {}: population {}, horizon {}, {} threads", r.preset, r.population, r.horizon, r.threads);
+        println!("preset {}: population {}, horizon {}, {} threads, {} products", r.preset, r.population, r.horizon, r.threads, r.matmul);
         println!("  CEM iteration: {:7.2} ms  {:6.1} GFLOP/s", r.ms_per_iteration, r.gflops);
+        if let (Some(f), Some(ratio)) = (r.f32_ms_per_iteration, r.bf16_over_f32) {
+            println!("  the same in f32: {f:.2} ms; bf16 / f32 {ratio:.2} (median of {} paired rounds)", r.rounds.len());
+        }
         println!("  decision ({} iterations): {:7.1} ms", r.iterations, r.ms_per_decision);
         match (r.torch_ms_per_iteration, r.ratio) {
             (Some(t), Some(ratio)) => {

@@ -2,8 +2,9 @@
 //! skill-conditioned policy.
 
 use crate::cem::{optimise, shifted, CemConfig, CemWorkspace, Plan};
-use crate::rollout::{first_skills, SaltObjective};
+use crate::rollout::{first_skills, RolloutTiles, SaltObjective};
 use anyhow::Result;
+use salt_shared::nn::amx::MatmulPrecision;
 use salt_shared::nn::mlp::GaussianMlpCache;
 use salt_shared::nn::params::packed_matrices;
 use salt_shared::salt::{Checkpoint, PolicyActor, SaltModel};
@@ -14,6 +15,8 @@ pub struct Agent {
     pub ck: Checkpoint,
     /// `ck.params` with every matrix transposed, for the few-row products of acting and planning.
     packed: Vec<f32>,
+    /// The rollout networks in AMX tiles where planning runs bf16 products (`use_matmul`).
+    tiles: Option<RolloutTiles>,
     pool: rayon::ThreadPool,
     cem_ws: CemWorkspace,
     actor: PolicyActor,
@@ -26,7 +29,25 @@ impl Agent {
         let model = SaltModel::new(&ck.config.model);
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
         let packed = packed_matrices(&model.layout, &ck.params);
-        Ok(Agent { model, ck, packed, pool, cem_ws: CemWorkspace::default(), actor: PolicyActor::default(), skills_flat: Vec::new() })
+        Ok(Agent { model, ck, packed, tiles: None, pool, cem_ws: CemWorkspace::default(), actor: PolicyActor::default(), skills_flat: Vec::new() })
+    }
+
+    /// The precision of the planner's products: f32 (the default), or bf16 inputs with f32 sums
+    /// on AMX tiles (an error where the CPU has none). Acting and the plan's first skill stay f32.
+    pub fn use_matmul(&mut self, precision: MatmulPrecision) -> Result<()> {
+        self.tiles = match precision {
+            MatmulPrecision::F32 => None,
+            MatmulPrecision::Bf16 => Some(RolloutTiles::new(&self.model, &self.ck.params)?),
+        };
+        Ok(())
+    }
+
+    pub fn matmul(&self) -> MatmulPrecision {
+        if self.tiles.is_some() {
+            MatmulPrecision::Bf16
+        } else {
+            MatmulPrecision::F32
+        }
     }
 
     /// The checkpoint must have been trained for this environment's observation/action sizes.
@@ -47,7 +68,16 @@ impl Agent {
     /// Plan for several problems at once (one seed each); returns the first skill of each plan
     /// and the plans.
     pub fn plan(&mut self, cfg: &CemConfig, s0: &[f32], goals_norm: &[f32], seeds: &[u64], warm: Option<&[Vec<f32>]>) -> (Vec<Vec<f32>>, Vec<Plan>) {
-        let mut obj = SaltObjective::new(&self.model, &self.ck.params, &self.packed, s0.to_vec(), goals_norm.to_vec(), cfg.horizon, &self.pool);
+        let mut obj = SaltObjective::new(
+            &self.model,
+            &self.ck.params,
+            &self.packed,
+            self.tiles.as_ref(),
+            s0.to_vec(),
+            goals_norm.to_vec(),
+            cfg.horizon,
+            &self.pool,
+        );
         let init: Option<Vec<Vec<f32>>> =
             if cfg.warm_start { warm.map(|w| w.iter().map(|m| shifted(m, self.model.cfg.skill_dim)).collect()) } else { None };
         // Sampling and refitting run on the same pool as the rollout: two pools on two cores
@@ -71,6 +101,10 @@ impl Agent {
         assert_eq!(params.len(), self.ck.params.len(), "weights of another layout");
         self.ck.params.copy_from_slice(params);
         self.packed = packed_matrices(&self.model.layout, &self.ck.params);
+        if self.tiles.is_some() {
+            // AMX was granted when the tiles were first made, so repacking cannot fail.
+            self.tiles = RolloutTiles::new(&self.model, &self.ck.params).ok();
+        }
     }
 
     /// The score model's distance to the goal (metres) after one skill from each start state:

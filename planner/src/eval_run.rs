@@ -8,6 +8,7 @@ use crate::cem::CemConfig;
 use crate::eval::{evaluate, BatchPolicy, BcPolicy, EvalOptions, Method, MethodSummary, SaltPolicy, TrialRecord};
 use crate::trial_log::{self, EvalSettings, TrialLog};
 use anyhow::{anyhow, Context, Result};
+use salt_shared::nn::amx::MatmulPrecision;
 use salt_shared::salt::bc::BcCheckpoint;
 use salt_shared::salt::Checkpoint;
 use salt_sim::EnvConfig;
@@ -23,6 +24,8 @@ pub struct EvalRun {
     /// The behaviour-cloning checkpoint (method `bc`).
     pub bc_checkpoint: Option<PathBuf>,
     pub cem: CemConfig,
+    /// The planner's products: f32, or bf16 on AMX tiles.
+    pub matmul: MatmulPrecision,
     pub trials: usize,
     pub seed: u64,
     pub batch_envs: usize,
@@ -57,8 +60,9 @@ impl EvalRun {
     pub fn run(&self, observer: &mut dyn EvalObserver) -> Result<EvalOutcome> {
         let mut agent = match &self.checkpoint {
             Some(path) => {
-                let agent = Agent::new(Checkpoint::load(path)?, self.threads)?;
+                let mut agent = Agent::new(Checkpoint::load(path)?, self.threads)?;
                 agent.check_env(&self.env, &path.display().to_string())?;
+                agent.use_matmul(self.matmul).map_err(|e| anyhow!("--matmul {}: {e:#}", self.matmul))?;
                 Some(agent)
             }
             None => None,
@@ -72,6 +76,7 @@ impl EvalRun {
             goal: self.goal,
             methods: self.methods.clone(),
             cem: self.cem.clone(),
+            matmul: self.matmul,
             checkpoint_sha256: self.checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
             bc_checkpoint_sha256: self.bc_checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
         };

@@ -1,12 +1,32 @@
 //! The SALT planning objective: candidate normalised skill sequences are mapped through the skill
 //! prior, rolled out through the abstract dynamics (means) and scored by the goal-conditioned
 //! segment score model, summed over the horizon. Rows are split across threads; every buffer is
-//! allocated once.
+//! allocated once. With `RolloutTiles` the large products run in bf16 on AMX tiles (f32 sums).
 
 use crate::cem::Objective;
+use anyhow::{anyhow, Result};
 use rayon::prelude::*;
-use salt_shared::nn::mlp::GaussianMlpCache;
+use salt_shared::nn::amx;
+use salt_shared::nn::mlp::{GaussianMlpCache, GaussianMlpTiles};
 use salt_shared::salt::SaltModel;
+
+/// The three rollout networks' weights rounded into AMX tiles, once per weights version: the
+/// planner's products then take bf16 inputs with f32 sums, as training's `--matmul bf16` does.
+#[derive(Clone, Debug)]
+pub struct RolloutTiles {
+    prior: GaussianMlpTiles,
+    dynamics: GaussianMlpTiles,
+    score: GaussianMlpTiles,
+}
+
+impl RolloutTiles {
+    /// Fails, naming the missing tiles, on a CPU or kernel without AMX-BF16.
+    pub fn new(model: &SaltModel, params: &[f32]) -> Result<Self> {
+        amx::check_available().map_err(|e| anyhow!("bf16 planning: {e}"))?;
+        let tiles = |n: &salt_shared::salt::model::Net| n.mlp.tiles(&params[n.block.clone()]);
+        Ok(RolloutTiles { prior: tiles(&model.prior), dynamics: tiles(&model.dynamics), score: tiles(&model.score) })
+    }
+}
 
 #[derive(Default)]
 struct ChunkWs {
@@ -24,6 +44,8 @@ pub struct SaltObjective<'a> {
     pub params: &'a [f32],
     /// The same parameters with every matrix packed (`params::packed_matrices`).
     pub packed: &'a [f32],
+    /// The same in AMX tiles, for bf16 products (`None`: f32).
+    pub tiles: Option<&'a RolloutTiles>,
     /// Start states `[problems][state]` and normalised goals `[problems][goal]`.
     pub s0: Vec<f32>,
     pub goals: Vec<f32>,
@@ -33,17 +55,19 @@ pub struct SaltObjective<'a> {
 }
 
 impl<'a> SaltObjective<'a> {
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         model: &'a SaltModel,
         params: &'a [f32],
         packed: &'a [f32],
+        tiles: Option<&'a RolloutTiles>,
         s0: Vec<f32>,
         goals: Vec<f32>,
         horizon: usize,
         pool: &'a rayon::ThreadPool,
     ) -> Self {
         let chunks = (0..pool.current_num_threads()).map(|_| ChunkWs::default()).collect();
-        SaltObjective { model, params, packed, s0, goals, horizon, chunks, pool }
+        SaltObjective { model, params, packed, tiles, s0, goals, horizon, chunks, pool }
     }
 
     /// Multiply-add FLOPs of evaluating `rows` candidates of `problems` problems (one CEM
@@ -63,6 +87,7 @@ fn rollout(
     model: &SaltModel,
     params: &[f32],
     packed: &[f32],
+    tiles: Option<&RolloutTiles>,
     s0: &[f32],
     goals: &[f32],
     horizon: usize,
@@ -89,6 +114,7 @@ fn rollout(
     }
     let (pp, pd, ps) = (&params[model.prior.block.clone()], &params[model.dynamics.block.clone()], &params[model.score.block.clone()]);
     let (tp, td, ts) = (&packed[model.prior.block.clone()], &packed[model.dynamics.block.clone()], &packed[model.score.block.clone()]);
+    let (bp, bd, bs) = (tiles.map(|t| &t.prior), tiles.map(|t| &t.dynamics), tiles.map(|t| &t.score));
     // At the first step every candidate of a problem starts from the same S_0: the prior runs
     // once per problem of this chunk, not once per row.
     let first_problem = first_row / pop;
@@ -102,9 +128,9 @@ fn rollout(
             }
         };
         if l == 0 {
-            model.prior.mlp.infer(pp, tp, &s0[first_problem * sd..(first_problem + chunk_problems) * sd], sd, chunk_problems, &mut w.prior);
+            model.prior.mlp.infer_tiled(pp, tp, bp, &s0[first_problem * sd..(first_problem + chunk_problems) * sd], sd, chunk_problems, &mut w.prior);
         } else {
-            model.prior.mlp.infer(pp, tp, &w.s, sd, rows, &mut w.prior);
+            model.prior.mlp.infer_tiled(pp, tp, bp, &w.s, sd, rows, &mut w.prior);
         }
         for r in 0..rows {
             let e = &eps[(r * horizon + l) * zd..(r * horizon + l + 1) * zd];
@@ -116,13 +142,13 @@ fn rollout(
                 *z = m + s * e;
             }
         }
-        model.score.mlp.infer_mean(ps, ts, &w.szg, width, rows, &mut w.score);
+        model.score.mlp.infer_mean_tiled(ps, ts, bs, &w.szg, width, rows, &mut w.score);
         for (s, u) in scores.iter_mut().zip(&w.score.head.mean) {
             *s += u;
         }
         // The state after the last skill is never scored.
         if l + 1 < horizon {
-            model.dynamics.mlp.infer_mean(pd, td, &w.szg, width, rows, &mut w.dynamics);
+            model.dynamics.mlp.infer_mean_tiled(pd, td, bd, &w.szg, width, rows, &mut w.dynamics);
             w.s.copy_from_slice(&w.dynamics.head.mean[..rows * sd]);
         }
     }
@@ -133,10 +159,24 @@ impl Objective for SaltObjective<'_> {
         let rows = scores.len();
         let per = rows.div_ceil(self.chunks.len());
         let width = self.horizon * self.model.cfg.skill_dim;
-        let (model, params, packed, s0, goals, horizon) = (self.model, self.params, self.packed, &self.s0, &self.goals, self.horizon);
+        let (model, params, packed, tiles, s0, goals, horizon) =
+            (self.model, self.params, self.packed, self.tiles, &self.s0, &self.goals, self.horizon);
         self.pool.install(|| {
             scores.par_chunks_mut(per).zip(self.chunks.par_iter_mut()).enumerate().for_each(|(i, (sc, w))| {
-                rollout(model, params, packed, s0, goals, horizon, i * per, population, &eps[i * per * width..(i * per + sc.len()) * width], sc, w)
+                rollout(
+                    model,
+                    params,
+                    packed,
+                    tiles,
+                    s0,
+                    goals,
+                    horizon,
+                    i * per,
+                    population,
+                    &eps[i * per * width..(i * per + sc.len()) * width],
+                    sc,
+                    w,
+                )
             });
         });
     }
@@ -178,7 +218,7 @@ mod tests {
         let goals: Vec<f32> = (0..problems * gd).map(|i| 1.0 - i as f32 * 0.6).collect();
         let eps: Vec<f32> = (0..problems * pop * horizon * zd).map(|i| (i as f32 * 0.71).cos()).collect();
         let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
-        let mut obj = SaltObjective::new(&model, &params, &packed, s0.clone(), goals.clone(), horizon, &pool);
+        let mut obj = SaltObjective::new(&model, &params, &packed, None, s0.clone(), goals.clone(), horizon, &pool);
         let mut scores = vec![0.0; problems * pop];
         obj.evaluate(&eps, pop, &mut scores);
         let block = |n: &salt_shared::salt::model::Net| &params[n.block.clone()];

@@ -8,6 +8,7 @@ use anyhow::{bail, Result};
 use salt_shared::config_file::overlay_defaults;
 use salt_shared::ipc::services::{ipc_error, receive_weights, ResponseNotifiers};
 use salt_shared::ipc::{RunServices, SkillResponseHeader, Telemetry, ROLE_PLANNER};
+use salt_shared::nn::amx::MatmulPrecision;
 use salt_shared::run::{run_section, section};
 use salt_shared::salt::Checkpoint;
 use serde::Deserialize;
@@ -25,6 +26,8 @@ pub struct PlannerSection {
     pub threads: usize,
     /// Most requests planned in one call.
     pub max_batch: usize,
+    /// The planner's products: `f32`, or `bf16` inputs with f32 sums on AMX tiles.
+    pub matmul: MatmulPrecision,
 }
 
 /// The section as written: the service's own keys, and the rest for `CemConfig`, which refuses
@@ -35,6 +38,8 @@ struct PlannerKeys {
     threads: usize,
     #[serde(default = "max_batch")]
     max_batch: usize,
+    #[serde(default)]
+    matmul: MatmulPrecision,
     #[serde(flatten)]
     cem: toml::Table,
 }
@@ -49,14 +54,14 @@ fn max_batch() -> usize {
 impl TryFrom<PlannerKeys> for PlannerSection {
     type Error = String;
     fn try_from(k: PlannerKeys) -> Result<Self, String> {
-        let cem = overlay_defaults(k.cem).map_err(|e| format!("{e} (and the service's own: threads, max_batch)"))?;
-        Ok(PlannerSection { cem, threads: k.threads, max_batch: k.max_batch })
+        let cem = overlay_defaults(k.cem).map_err(|e| format!("{e} (and the service's own: threads, max_batch, matmul)"))?;
+        Ok(PlannerSection { cem, threads: k.threads, max_batch: k.max_batch, matmul: k.matmul })
     }
 }
 
 impl Default for PlannerSection {
     fn default() -> Self {
-        PlannerSection { cem: CemConfig::default(), threads: one_thread(), max_batch: max_batch() }
+        PlannerSection { cem: CemConfig::default(), threads: one_thread(), max_batch: max_batch(), matmul: MatmulPrecision::F32 }
     }
 }
 
@@ -77,6 +82,7 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     cfg.validate(&run_file.display().to_string())?;
     let cem = &cfg.cem;
     let mut agent = Agent::new(Checkpoint::load(&run.checkpoint)?, cfg.threads)?;
+    agent.use_matmul(cfg.matmul).map_err(|e| anyhow::anyhow!("{}: [planner] matmul = \"{}\": {e:#}", run_file.display(), cfg.matmul))?;
     let (sd, gd, zd) = (agent.model.cfg.state_dim, agent.model.cfg.goal_dim, agent.model.cfg.skill_dim);
 
     let svc = RunServices::open(&run.name, &format!("planner-{incarnation}"))?;
@@ -179,8 +185,11 @@ mod tests {
         assert_eq!((p.cem.iterations, p.cem.execute, p.cem.max_skill_rms, p.threads, p.max_batch), (7, Execute::Best, Some(1.2), 2, 8));
         assert_eq!(p.cem.population, CemConfig::default().population);
         let e = parse("iteratons = 7\n").unwrap_err().to_string();
-        assert!(e.contains("unknown field `iteratons`") && e.contains("threads, max_batch"), "{e}");
+        assert!(e.contains("unknown field `iteratons`") && e.contains("threads, max_batch, matmul"), "{e}");
         assert!(parse("threads = \"two\"\n").is_err());
+        assert_eq!(parse("matmul = \"bf16\"\n").unwrap().matmul, MatmulPrecision::Bf16);
+        let e = parse("matmul = \"fp16\"\n").unwrap_err().to_string();
+        assert!(e.contains("matmul"), "{e}");
     }
 
     #[test]

@@ -5,6 +5,7 @@
 use crate::cem::CemConfig;
 use crate::eval::{Method, TrialRecord};
 use anyhow::{bail, Context, Result};
+use salt_shared::nn::amx::MatmulPrecision;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeSet;
 use std::fs::{File, OpenOptions};
@@ -22,6 +23,9 @@ pub struct EvalSettings {
     pub goal: Option<[f64; 2]>,
     pub methods: Vec<Method>,
     pub cem: CemConfig,
+    /// The planner's products (absent in runs from before bf16 planning: f32).
+    #[serde(default)]
+    pub matmul: MatmulPrecision,
     /// SHA-256 of the SALT and behaviour-cloning checkpoints evaluated.
     pub checkpoint_sha256: Option<String>,
     pub bc_checkpoint_sha256: Option<String>,
@@ -147,6 +151,7 @@ mod tests {
             goal: None,
             methods: vec![Method::Salt, Method::Lowlevel],
             cem: CemConfig::default(),
+            matmul: MatmulPrecision::F32,
             checkpoint_sha256: Some("ab".into()),
             bc_checkpoint_sha256: None,
         }
@@ -191,6 +196,16 @@ mod tests {
         let other = EvalSettings { seed: 11, ..settings() };
         let e = TrialLog::open(dir.path(), &other, true).err().unwrap().to_string();
         assert!(e.contains("seed: 10 then, 11 now"), "{e}");
+        // A folder from before bf16 planning (no `matmul` in its eval.json) resumes as f32,
+        // and a bf16 resumption of it is refused by name.
+        let json = dir.path().join("eval.json");
+        let mut stored: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        stored.as_object_mut().unwrap().remove("matmul").unwrap();
+        std::fs::write(&json, stored.to_string()).unwrap();
+        assert_eq!(TrialLog::open(dir.path(), &settings(), true).unwrap().1.len(), 4);
+        let bf16 = EvalSettings { matmul: MatmulPrecision::Bf16, ..settings() };
+        let e = TrialLog::open(dir.path(), &bf16, true).err().unwrap().to_string();
+        assert!(e.contains("matmul: \"f32\" then, \"bf16\" now"), "{e}");
     }
 
     #[test]

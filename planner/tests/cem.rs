@@ -152,7 +152,7 @@ fn same_seed_same_plan_and_batched_equals_one_by_one() {
     let goals = randn(3 * 2, 2, 1.0);
     let seeds = [11u64, 12, 13];
     let run = |s: Vec<f32>, g: Vec<f32>, seeds: &[u64]| {
-        let mut obj = SaltObjective::new(&model, &params, &packed, s, g, cfg.horizon, &pool);
+        let mut obj = SaltObjective::new(&model, &params, &packed, None, s, g, cfg.horizon, &pool);
         optimise(&cfg, &mut obj, seeds, None, &mut CemWorkspace::default())
     };
     let batched = run(s0.clone(), goals.clone(), &seeds);

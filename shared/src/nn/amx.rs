@@ -6,7 +6,9 @@
 //! mantissa bits) on the way into the tiles; sums, activations, gradients, Adam state and the
 //! weights themselves stay f32. Off by default: `set_matmul_precision(MatmulPrecision::Bf16)`
 //! switches every training-time product (`ops::sgemm` and the GRU's per-step products) for the
-//! whole process. Inference on pre-packed weights (planner, filter) always runs in f32.
+//! whole process. Inference is switched per caller instead: the planner's rollout can hold its
+//! networks' weights in tiles (`Linear::tiles`, `salt eval --matmul bf16`); the state filter and
+//! the policy always run in f32.
 //!
 //! Layouts (`op(A)`: m x k, `op(B)`: k x n):
 //! - A is rounded into bf16 tiles of 16 rows x 32 values of k (1 KiB each, rows 64 bytes apart),

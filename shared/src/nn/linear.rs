@@ -1,5 +1,6 @@
 //! Linear layer `y = x W^T + b` (PyTorch layout: W is out x in) and its backward pass.
 
+use super::amx::{self, PackedB};
 use super::kernels::add_colsum;
 use super::ops::sgemm;
 use super::packed::matmul_bias;
@@ -43,6 +44,30 @@ impl Linear {
     #[allow(clippy::too_many_arguments)]
     pub fn infer(&self, p: &[f32], packed: &[f32], x: &[f32], ldx: usize, rows: usize, relu: bool, y: &mut [f32]) {
         matmul_bias(rows, self.inp, self.out, x, ldx, &packed[self.w.clone()], &p[self.b.clone()], relu, y, self.out);
+    }
+
+    /// This layer's weight rounded into AMX tiles for `infer_tiled` (bf16 products, f32 sums),
+    /// or `None` where the tiles do not pay: measured at the planner's shapes on one Sapphire
+    /// Rapids core (`examples/infer_shapes.rs`), 50 rows of k = 256 into n = 256 took 0.42x the
+    /// f32 panels' time and n = 32 0.78x, but k = 32 took 1.6x and n = 1 1.3x.
+    pub fn tiles(&self, p: &[f32]) -> Option<PackedB> {
+        (self.inp >= 64 && self.out >= 32).then(|| {
+            let mut b = PackedB::default();
+            b.pack(self.inp, self.out, &p[self.w.clone()], true);
+            b
+        })
+    }
+
+    /// `infer`, with the product on `tiles` (from `tiles`, AMX permission granted) where given.
+    #[allow(clippy::too_many_arguments)]
+    pub fn infer_tiled(&self, p: &[f32], packed: &[f32], tiles: Option<&PackedB>, x: &[f32], ldx: usize, rows: usize, relu: bool, y: &mut [f32]) {
+        let Some(b) = tiles else {
+            return self.infer(p, packed, x, ldx, rows, relu, y);
+        };
+        amx::matmul_rows(rows, x, ldx, b, Some(&p[self.b.clone()]), y, self.out);
+        if relu {
+            y[..rows * self.out].iter_mut().for_each(|v| *v = v.max(0.0));
+        }
     }
 
     /// Accumulate dW, db into `g` (same block layout as `p`); write (or add) dx if requested.

@@ -1,6 +1,7 @@
 //! Multi-layer perceptrons with ReLU between layers, and the Gaussian head (linear mean, softplus
 //! standard deviation with a floor) that most SALT networks end in.
 
+use super::amx::PackedB;
 use super::kernels::{relu_backward, sigmoid_fast, softplus_floor};
 use super::linear::Linear;
 use super::ops::ensure;
@@ -59,6 +60,17 @@ impl Mlp {
     /// Inference on packed weights (see `Linear::infer`): the input (rows `ldx` apart) is read in
     /// place, not cached, so `backward` cannot follow; the output is `cache.output()`.
     pub fn infer(&self, p: &[f32], packed: &[f32], x: &[f32], ldx: usize, rows: usize, c: &mut MlpCache) {
+        self.infer_tiled(p, packed, None, x, ldx, rows, c)
+    }
+
+    /// Each layer's weight in AMX tiles where they pay (`Linear::tiles`), for `infer_tiled`.
+    pub fn tiles(&self, p: &[f32]) -> Vec<Option<PackedB>> {
+        self.layers.iter().map(|l| l.tiles(p)).collect()
+    }
+
+    /// `infer`, with the products of the layers that `tiles` (from `tiles`) holds in bf16.
+    #[allow(clippy::too_many_arguments)]
+    pub fn infer_tiled(&self, p: &[f32], packed: &[f32], tiles: Option<&[Option<PackedB>]>, x: &[f32], ldx: usize, rows: usize, c: &mut MlpCache) {
         c.rows = rows;
         c.acts.resize_with(self.layers.len() + 1, Vec::new);
         c.acts[0].clear();
@@ -67,7 +79,7 @@ impl Mlp {
             let y = &mut rest[0];
             ensure(y, rows * l.out);
             let (input, ld) = if i == 0 { (x, ldx) } else { (&done[i][..], l.inp) };
-            l.infer(p, packed, input, ld, rows, self.relu_after(i), y);
+            l.infer_tiled(p, packed, layer_tiles(tiles, i), input, ld, rows, self.relu_after(i), y);
         }
     }
 
@@ -148,9 +160,15 @@ impl GaussianHead {
 
     /// Inference on packed weights (see `Linear::infer`).
     pub fn infer(&self, p: &[f32], packed: &[f32], x: &[f32], rows: usize, c: &mut GaussianCache) {
+        self.infer_tiled(p, packed, None, x, rows, c)
+    }
+
+    /// `infer`, with the mean's and the standard deviation's products on AMX tiles where
+    /// `tiles` holds them.
+    pub fn infer_tiled(&self, p: &[f32], packed: &[f32], tiles: Option<&GaussianMlpTiles>, x: &[f32], rows: usize, c: &mut GaussianCache) {
         self.resize(rows, c);
-        self.mean.infer(p, packed, x, self.mean.inp, rows, false, &mut c.mean);
-        self.std.infer(p, packed, x, self.std.inp, rows, false, &mut c.std_pre);
+        self.mean.infer_tiled(p, packed, tiles.and_then(|t| t.mean.as_ref()), x, self.mean.inp, rows, false, &mut c.mean);
+        self.std.infer_tiled(p, packed, tiles.and_then(|t| t.std.as_ref()), x, self.std.inp, rows, false, &mut c.std_pre);
         softplus_floor(&c.std_pre, self.min_std, &mut c.std);
     }
 
@@ -203,6 +221,20 @@ pub struct GaussianMlp {
     pub head: GaussianHead,
 }
 
+/// A `GaussianMlp`'s weights rounded once per weights version into AMX tiles (`None`: that
+/// layer stays f32; see `Linear::tiles`).
+#[derive(Clone, Debug, Default)]
+pub struct GaussianMlpTiles {
+    pub trunk: Vec<Option<PackedB>>,
+    pub mean: Option<PackedB>,
+    pub std: Option<PackedB>,
+}
+
+/// Layer `i`'s tiles, if there are tiles and that layer has them.
+fn layer_tiles(tiles: Option<&[Option<PackedB>]>, i: usize) -> Option<&PackedB> {
+    tiles.and_then(|t| t.get(i)).and_then(Option::as_ref)
+}
+
 #[derive(Clone, Debug, Default)]
 pub struct GaussianMlpCache {
     pub trunk: MlpCache,
@@ -236,17 +268,52 @@ impl GaussianMlp {
 
     /// Inference on packed weights (see `Linear::infer`); input rows `ldx` apart.
     pub fn infer(&self, p: &[f32], packed: &[f32], x: &[f32], ldx: usize, rows: usize, c: &mut GaussianMlpCache) {
-        self.trunk.infer(p, packed, x, ldx, rows, &mut c.trunk);
-        self.head.infer(p, packed, c.trunk.output(), rows, &mut c.head);
+        self.infer_tiled(p, packed, None, x, ldx, rows, c)
     }
 
     /// Inference of the mean head only (planning rolls out means), into `c.head.mean`.
     pub fn infer_mean(&self, p: &[f32], packed: &[f32], x: &[f32], ldx: usize, rows: usize, c: &mut GaussianMlpCache) {
-        self.trunk.infer(p, packed, x, ldx, rows, &mut c.trunk);
+        self.infer_mean_tiled(p, packed, None, x, ldx, rows, c)
+    }
+
+    /// Every weight in AMX tiles where they pay, for the `_tiled` inference (bf16 products).
+    pub fn tiles(&self, p: &[f32]) -> GaussianMlpTiles {
+        GaussianMlpTiles { trunk: self.trunk.tiles(p), mean: self.head.mean.tiles(p), std: self.head.std.tiles(p) }
+    }
+
+    /// `infer`, with the products `tiles` holds in bf16 on AMX tiles.
+    #[allow(clippy::too_many_arguments)]
+    pub fn infer_tiled(
+        &self,
+        p: &[f32],
+        packed: &[f32],
+        tiles: Option<&GaussianMlpTiles>,
+        x: &[f32],
+        ldx: usize,
+        rows: usize,
+        c: &mut GaussianMlpCache,
+    ) {
+        self.trunk.infer_tiled(p, packed, tiles.map(|t| &t.trunk[..]), x, ldx, rows, &mut c.trunk);
+        self.head.infer_tiled(p, packed, tiles, c.trunk.output(), rows, &mut c.head);
+    }
+
+    /// `infer_mean`, with the products `tiles` holds in bf16 on AMX tiles.
+    #[allow(clippy::too_many_arguments)]
+    pub fn infer_mean_tiled(
+        &self,
+        p: &[f32],
+        packed: &[f32],
+        tiles: Option<&GaussianMlpTiles>,
+        x: &[f32],
+        ldx: usize,
+        rows: usize,
+        c: &mut GaussianMlpCache,
+    ) {
+        self.trunk.infer_tiled(p, packed, tiles.map(|t| &t.trunk[..]), x, ldx, rows, &mut c.trunk);
         ensure(&mut c.head.mean, rows * self.out_dim());
         c.head.rows = rows;
         let h = self.trunk.out_dim();
-        self.head.mean.infer(p, packed, c.trunk.output(), h, rows, false, &mut c.head.mean);
+        self.head.mean.infer_tiled(p, packed, tiles.and_then(|t| t.mean.as_ref()), c.trunk.output(), h, rows, false, &mut c.head.mean);
     }
 
     /// Gradients of the distribution parameters in; `dstd` is used as scratch.
