@@ -72,6 +72,10 @@ impl PlannerSection {
             bail!("{src}: [planner] max_batch must be 1 to 4096, got {}", self.max_batch);
         }
         salt_shared::checked_threads(self.threads).map_err(|e| anyhow::anyhow!("{src}: [planner] threads: {e}"))?;
+        // Refused before anything starts, not by a planner that then keeps failing.
+        if self.matmul == MatmulPrecision::Bf16 {
+            salt_shared::nn::amx::check_available().map_err(|e| anyhow::anyhow!("{src}: [planner] matmul = \"bf16\": {e}"))?;
+        }
         Ok(())
     }
 }
@@ -187,7 +191,16 @@ mod tests {
         let e = parse("iteratons = 7\n").unwrap_err().to_string();
         assert!(e.contains("unknown field `iteratons`") && e.contains("threads, max_batch, matmul"), "{e}");
         assert!(parse("threads = \"two\"\n").is_err());
-        assert_eq!(parse("matmul = \"bf16\"\n").unwrap().matmul, MatmulPrecision::Bf16);
+        let bf16 = parse("matmul = \"bf16\"\n").unwrap();
+        assert_eq!(bf16.matmul, MatmulPrecision::Bf16);
+        // Accepted where the CPU has AMX tiles; refused by name before the run starts elsewhere.
+        match (salt_shared::nn::amx::check_available(), bf16.validate("run.toml")) {
+            (Ok(()), r) => r.unwrap(),
+            (Err(_), r) => {
+                let e = r.unwrap_err().to_string();
+                assert!(e.contains("run.toml: [planner] matmul = \"bf16\"") && e.contains("AMX"), "{e}");
+            }
+        }
         let e = parse("matmul = \"fp16\"\n").unwrap_err().to_string();
         assert!(e.contains("matmul"), "{e}");
     }
