@@ -422,3 +422,59 @@ fn out_of_range_command_line_values_are_errors_not_panics() {
         assert!(!ok && err.contains(expect) && !err.contains("panicked"), "{args:?}: {out}{err}");
     }
 }
+
+/// The SALT models in `models/`: each is a weights-only checkpoint of at most 32 MiB, laid out as
+/// its preset (every tensor of `SaltModel::new` on the preset, with the environment's sizes, and
+/// nothing else), and `salt eval` plays an episode with it on a fresh clone.
+#[test]
+fn shipped_salt_models_fit_their_preset_and_play_an_episode() {
+    use salt_shared::salt::{Checkpoint, SaltConfig, SaltModel};
+    // (file, preset, environment); the paper run's finished models join this list.
+    let shipped = [("models/in-progress/antmaze-neural-paper.safetensors", "paper", "antmaze-medium")];
+    let dir = tempfile::tempdir().unwrap();
+    for (file, preset, env) in shipped {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(file);
+        let bytes = std::fs::metadata(&path).unwrap_or_else(|e| panic!("{file}: {e}")).len();
+        assert!(bytes <= 32 << 20, "{file}: {bytes} bytes, over 32 MiB");
+        let ck = Checkpoint::load(&path).unwrap();
+        assert!(ck.adam.is_none(), "{file}: ships Adam moments");
+        let mut want = SaltConfig::preset(preset).unwrap().model;
+        let sizes = salt_sim::EnvConfig::resolve(env).unwrap();
+        (want.obs_dim, want.act_dim) = (sizes.obs_dim(), sizes.act_dim());
+        let have = &ck.config.model;
+        assert_eq!(
+            (have.hidden, have.state_dim, have.skill_dim, have.gru_layers, have.segment_len, have.obs_dim, have.act_dim),
+            (want.hidden, want.state_dim, want.skill_dim, want.gru_layers, want.segment_len, want.obs_dim, want.act_dim),
+            "{file}: not the {preset} preset for {env}"
+        );
+        let layout = SaltModel::new(&want).layout;
+        let shapes = |l: &salt_shared::nn::params::ParamLayout| l.entries.iter().map(|e| (e.name.clone(), e.shape.clone())).collect::<Vec<_>>();
+        assert_eq!(shapes(&SaltModel::new(have).layout), shapes(&layout), "{file}: tensors other than the {preset} preset's");
+        assert_eq!(ck.params.len(), layout.len());
+        assert!(ck.params.iter().all(|p| p.is_finite()), "{file}: non-finite weights");
+        let out = dir.path().join(preset);
+        let (ok, stdout, err) = salt(&[
+            "eval",
+            "--checkpoint",
+            path.to_str().unwrap(),
+            "--env",
+            env,
+            "--trials",
+            "1",
+            "--iterations",
+            "2",
+            "--batch-envs",
+            "1",
+            "--plot-rollouts",
+            "0",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(ok, "{file}: {err}");
+        let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+        for m in summary.as_array().unwrap() {
+            assert_eq!(m["trials"], 1, "{stdout}");
+            assert!(m["mean_steps"].as_f64().unwrap() > 0.0 && m["mean_final_distance"].as_f64().unwrap().is_finite(), "{stdout}");
+        }
+    }
+}
