@@ -2,7 +2,8 @@
 # The paper-scale AntMaze protocol (docs/behaviour-policy.md) as one resumable job: the neural
 # behaviour policy's dataset, the `paper` preset for 50 epochs, the 300-trial evaluation with the
 # paper's CEM (population 100, elite 0.5, 100 iterations, L = 10, radius 1.0) beside the low-level
-# policy and BC baselines on the same seeds, then online finetuning and its evaluation. Every step
+# policy and BC baselines on the same seeds, then online finetuning and its evaluation, then the
+# raw-state planning baseline (trained as long, evaluated on the same seeds). Every step
 # skips what is done and resumes what was stopped (training from its checkpoint, evaluations from
 # their trials.jsonl), so the script can be started again after any stop.
 #
@@ -116,4 +117,14 @@ collected=$( (cat "$OUT"/online/episodes/*.jsonl 2>/dev/null || true) | wc -l)
 
 step "evaluate SALT after online finetuning"
 evaluate eval-online --checkpoint "$ONLINE_CK" --method salt --matmul "$MATMUL"
+
+step "raw-state planning baseline (OPOSM-like): $PRESET without state abstraction, $EPOCHS epochs"
+# The same networks, windows and epochs, with S_k = the normalised o_{kH}: what planning gains or
+# loses from learning the abstract states.
+RAW=$RUNS/$PRESET/antmaze-neural-$PRESET-raw
+RAW_CK=$RAW/checkpoint.safetensors
+mkdir -p "$RAW"
+# shellcheck disable=SC2046
+"$SALT" train --config "$PRESET" --raw-state --dataset "$DATA" --out "$RAW" --epochs "$EPOCHS" --matmul "$MATMUL" --checkpoint-minutes 10 $(resume_if "$RAW_CK" "$RAW_CK")
+evaluate eval-raw-state --checkpoint "$RAW_CK" --method salt --matmul "$MATMUL"
 step "done: results in $OUT/eval-*/summary.json"
