@@ -96,6 +96,9 @@ workers = 1
 envs_per_worker = 2
 
 [planner]
+# Planning is most of the run's work (100 CEM iterations per skill); the learner's 10 EM steps an
+# episode are a tenth of it, so the planner takes both cores.
+threads = 2
 matmul = "$MATMUL"
 iterations = 100
 population = 100

@@ -100,8 +100,13 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     let weights = weights_service.subscriber_builder().create().map_err(ipc_error("weights subscriber"))?;
     let telemetry = svc.telemetry()?.publisher_builder().create().map_err(ipc_error("telemetry publisher"))?;
     eprintln!(
-        "planner[{incarnation}]: serving run '{}' ({} CEM iterations, population {}, horizon {})",
-        run.name, cem.iterations, cem.population, cem.horizon
+        "planner[{incarnation}]: serving run '{}' ({} CEM iterations, population {}, horizon {}, {} thread(s), {} products)",
+        run.name,
+        cem.iterations,
+        cem.population,
+        cem.horizon,
+        salt_shared::threads_or_all_cores(cfg.threads),
+        agent.matmul()
     );
 
     let mut tel = Telemetry { role: ROLE_PLANNER, id: incarnation, pid: std::process::id(), ..Default::default() };
