@@ -30,8 +30,10 @@ pub struct EvalArgs {
     /// Success radius (1.0 as the SALT paper; 0.5 as D4RL).
     #[arg(long, default_value_t = 1.0)]
     pub success_radius: f64,
-    /// Comma-separated: salt (CEM planning), lowlevel (prior skills, no planning), bc; default:
-    /// salt,lowlevel with --checkpoint, plus bc with --bc-checkpoint.
+    /// Comma-separated: salt (CEM planning), lowlevel (prior skills, no planning), bc, oracle
+    /// (the low-level policy executing the skills the behaviour policy's data would have: a
+    /// perfect planner's result with this policy); default: salt,lowlevel with --checkpoint,
+    /// plus bc with --bc-checkpoint.
     #[arg(long)]
     pub method: Option<String>,
     #[arg(long, default_value_t = 100)]
@@ -166,7 +168,8 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             "salt" => Ok(Method::Salt),
             "lowlevel" => Ok(Method::Lowlevel),
             "bc" => Ok(Method::Bc),
-            other => Err(anyhow::anyhow!("unknown method '{other}' (salt, lowlevel, bc)")),
+            "oracle" => Ok(Method::Oracle),
+            other => Err(anyhow::anyhow!("unknown method '{other}' (salt, lowlevel, bc, oracle)")),
         })
         .collect::<Result<_>>()?;
     if methods.is_empty() {
@@ -223,6 +226,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             (Method::Salt, RGBColor(214, 39, 40), salt_label.as_str()),
             (Method::Lowlevel, RGBColor(31, 119, 180), "low-level policy"),
             (Method::Bc, RGBColor(44, 160, 44), "behaviour cloning"),
+            (Method::Oracle, RGBColor(148, 103, 189), "low-level policy, the data's skills"),
         ] {
             // Trials recorded before a resume kept no path.
             for r in all.iter().filter(|r| r.method == method && !r.path.is_empty()).take(a.plot_rollouts) {

@@ -4,6 +4,7 @@
 
 use crate::agent::Agent;
 use crate::cem::{rms, CemConfig, Plan};
+use crate::oracle::OracleSkills;
 use anyhow::{bail, Result};
 use rand::SeedableRng;
 use salt_shared::nn::mlp::GaussianMlpCache;
@@ -21,6 +22,10 @@ pub enum Method {
     Lowlevel,
     /// Behaviour cloning: an MLP policy pi(a | o, g).
     Bc,
+    /// No planning: every H steps the skill the data would have taken (the behaviour policy
+    /// run ahead without noise, read by the skill encoder; `oracle.rs`), executed by SALT's
+    /// low-level policy. What a perfect planner could get from this policy.
+    Oracle,
 }
 
 /// Acts for a batch of environments that step together.
@@ -33,6 +38,11 @@ pub trait BatchPolicy {
     /// Actions for step `t` from raw observations `[n][obs]` and goals `[n][2]`; `trial_seeds`
     /// seed any randomness per trial. Returns true if the policy made a (re)planning decision.
     fn act(&mut self, t: usize, obs: &[f32], goals: &[f32], trial_seeds: &[u64], actions: &mut [f32]) -> bool;
+    /// Before `act` at step `t`: the environments themselves, for a policy that looks ahead in
+    /// copies of them (`Method::Oracle`).
+    fn look_ahead(&mut self, _t: usize, _envs: &[MazeEnv]) -> Result<()> {
+        Ok(())
+    }
     /// Episode `i` of the batch has ended (reached the goal); its later steps are not its own.
     fn finished(&mut self, _i: usize) {}
     /// How the model's predictions for episode `i`'s executed skills turned out (model-based
@@ -121,10 +131,12 @@ pub struct SaltPolicy<'a> {
 }
 
 /// Skills decided in this process: CEM on the agent's model (`Method::Salt`, warm-started from
-/// the last plans if the config says so), or drawn from the prior (`Method::LowLevel`).
+/// the last plans if the config says so), drawn from the prior (`Method::LowLevel`), or the
+/// data's (`Method::Oracle`, looked up ahead of the decision).
 struct LocalSkills<'a> {
     agent: &'a mut Agent,
     method: Method,
+    oracle: Option<OracleSkills>,
     cem: CemConfig,
     warm: Option<Vec<Vec<f32>>>,
     /// The trials' seeds this step, and the RMS of each executed plan's first whitened skill.
@@ -147,6 +159,10 @@ impl SkillSource for LocalSkills<'_> {
                 self.warm = Some(plans.into_iter().map(|p| p.mean).collect());
                 z
             }
+            Method::Oracle => {
+                let oracle = self.oracle.as_ref().expect("the oracle method has its skills");
+                oracle.skills.chunks(zd).map(<[f32]>::to_vec).collect()
+            }
             _ => (0..seeds.len())
                 .map(|i| {
                     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[i] ^ 0x10_1e7);
@@ -163,8 +179,22 @@ impl SkillSource for LocalSkills<'_> {
 
 impl<'a> SaltPolicy<'a> {
     pub fn new(agent: &'a mut Agent, method: Method, cem: CemConfig) -> Self {
-        assert!(method != Method::Bc, "behaviour cloning is BcPolicy");
-        SaltPolicy { skills: LocalSkills { agent, method, cem, warm: None, seeds: vec![], eps_rms: vec![] }, actor: None, log: vec![], done: vec![] }
+        assert!(!matches!(method, Method::Bc | Method::Oracle), "behaviour cloning is BcPolicy, the oracle SaltPolicy::oracle");
+        Self::with(agent, method, cem, None)
+    }
+
+    /// `Method::Oracle`: the policy executes the skills `oracle` reads off the behaviour policy.
+    pub fn oracle(agent: &'a mut Agent, oracle: OracleSkills) -> Self {
+        Self::with(agent, Method::Oracle, CemConfig::default(), Some(oracle))
+    }
+
+    fn with(agent: &'a mut Agent, method: Method, cem: CemConfig, oracle: Option<OracleSkills>) -> Self {
+        SaltPolicy {
+            skills: LocalSkills { agent, method, oracle, cem, warm: None, seeds: vec![], eps_rms: vec![] },
+            actor: None,
+            log: vec![],
+            done: vec![],
+        }
     }
 }
 
@@ -183,6 +213,13 @@ impl BatchPolicy for SaltPolicy<'_> {
         self.skills.warm = None;
         self.log = vec![Vec::new(); n];
         self.done = vec![false; n];
+    }
+    fn look_ahead(&mut self, t: usize, envs: &[MazeEnv]) -> Result<()> {
+        let s = &mut self.skills;
+        match s.oracle.as_mut() {
+            Some(o) if t.is_multiple_of(s.agent.model.cfg.segment_len) => o.look_ahead(s.agent, envs),
+            _ => Ok(()),
+        }
     }
     fn finished(&mut self, i: usize) {
         self.done[i] = true;
@@ -404,6 +441,7 @@ pub fn evaluate(policy: &mut dyn BatchPolicy, opts: &EvalOptions, mut on_trial: 
                     paths[i].push([xy[0] as f32, xy[1] as f32]);
                 }
             }
+            policy.look_ahead(t, &envs)?;
             decisions += policy.act(t, &obs, &goals, &seeds, &mut actions) as usize;
             let acts: Vec<Vec<f32>> = (0..n).map(|i| if done[i].is_some() { vec![0.0; a] } else { actions[i * a..(i + 1) * a].to_vec() }).collect();
             let outcomes = step_parallel(&mut envs, &acts)?;

@@ -6,12 +6,14 @@
 use crate::agent::Agent;
 use crate::cem::CemConfig;
 use crate::eval::{evaluate, BatchPolicy, BcPolicy, EvalOptions, Method, MethodSummary, SaltPolicy, TrialRecord};
+use crate::oracle::OracleSkills;
 use crate::trial_log::{self, EvalSettings, TrialLog};
 use anyhow::{anyhow, Context, Result};
 use salt_shared::nn::amx::MatmulPrecision;
 use salt_shared::salt::bc::BcCheckpoint;
 use salt_shared::salt::Checkpoint;
-use salt_sim::EnvConfig;
+use salt_sim::controller::Behaviour;
+use salt_sim::{EnvConfig, EnvModel};
 use std::path::{Path, PathBuf};
 
 /// What to evaluate, and where its records go.
@@ -98,6 +100,12 @@ impl EvalRun {
             };
             let mut policy: Box<dyn BatchPolicy + '_> = match method {
                 Method::Bc => Box::new(BcPolicy::new(bc.clone().ok_or_else(|| anyhow!("method bc needs --bc-checkpoint"))?)),
+                Method::Oracle => {
+                    let env = EnvModel::new(self.env.clone())?;
+                    // The robot's default behaviour: the one the shipped datasets are made by.
+                    let oracle = OracleSkills::new(Behaviour::choose(None, None, &env)?, env);
+                    Box::new(SaltPolicy::oracle(agent.as_mut().ok_or_else(|| anyhow!("method oracle needs --checkpoint"))?, oracle))
+                }
                 m => Box::new(SaltPolicy::new(agent.as_mut().ok_or_else(|| anyhow!("method {m:?} needs --checkpoint"))?, m, self.cem.clone())),
             };
             observer.method_started(method, (0..self.trials).filter(|i| !opts.skip.contains(i)).count());

@@ -251,3 +251,46 @@ fn raw_state_variant_trains_and_plans_from_observations() {
     .unwrap();
     assert!(recs.iter().all(|r| r.decisions == 3 && r.final_distance.is_finite()));
 }
+
+/// The oracle's skill for an environment is the encoder's reading of the behaviour policy's
+/// window from that environment's state: the same alone as in a batch, different for another
+/// state, and read without moving the agent. Evaluated, it acts like the other model-based
+/// methods (decisions checked against what happened, no planned eps).
+#[test]
+fn the_oracle_reads_the_behaviour_policys_skills_without_moving_the_agent() {
+    use salt_planner::oracle::OracleSkills;
+    use salt_sim::controller::Behaviour;
+    use salt_sim::MazeEnv;
+    let dir = tempfile::tempdir().unwrap();
+    let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
+    let mut agent = Agent::new(ck, 1).unwrap();
+    let mut config = EnvConfig::preset("pointmaze-umaze").unwrap();
+    config.max_episode_steps = 60;
+    let env = EnvModel::new(config.clone()).unwrap();
+    let mut envs: Vec<MazeEnv> = (0..2).map(|_| MazeEnv::new(env.clone())).collect();
+    envs[0].reset(1);
+    envs[1].reset(2);
+    let before: Vec<Vec<f64>> = envs.iter().map(|e| e.qpos().to_vec()).collect();
+    let mut oracle = OracleSkills::new(Behaviour::Scripted, env.clone());
+    oracle.look_ahead(&agent, &envs).unwrap();
+    let both = oracle.skills.clone();
+    let zd = agent.model.cfg.skill_dim;
+    assert_eq!(both.len(), 2 * zd);
+    assert_eq!(envs.iter().map(|e| e.qpos().to_vec()).collect::<Vec<_>>(), before, "looking ahead moved the agent");
+    for i in 0..2 {
+        oracle.look_ahead(&agent, &envs[i..i + 1]).unwrap();
+        let diff = oracle.skills.iter().zip(&both[i * zd..(i + 1) * zd]).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(diff < 1e-4, "environment {i}: alone and batched differ by {diff}");
+    }
+    assert_ne!(both[..zd], both[zd..], "two states, one skill");
+    let opts =
+        EvalOptions { env: config, trials: 2, seed: 3, batch_envs: 2, goal: None, keep_paths: true, keep_decisions: true, skip: Default::default() };
+    let mut policy = SaltPolicy::oracle(&mut agent, oracle);
+    let records = evaluate(&mut policy, &opts, |_| {}).unwrap();
+    for r in &records {
+        assert_eq!(r.method, Method::Oracle);
+        assert!(r.decision_log.len() >= 2 && r.final_distance.is_finite(), "{r:?}");
+        let c = r.plan_check.expect("the oracle's skills are checked as planned ones are");
+        assert!(c.skill_eps_rms.is_none() && c.realised_distance >= 0.0, "{c:?}");
+    }
+}
