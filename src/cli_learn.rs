@@ -97,6 +97,68 @@ pub fn train_bc_cmd(a: BcArgs) -> Result<()> {
 }
 
 #[derive(Args)]
+pub struct FitPolicyArgs {
+    /// A trained SALT checkpoint (its encoders read the skills; only its policy changes).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// The dataset it was trained on (its own training and validation windows are used).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 5000)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f32,
+    /// Time steps per Adam step (the EM step's 100 windows of 40 steps are 4,000).
+    #[arg(long, default_value_t = 4000)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 1024)]
+    pub val_windows: usize,
+    /// Validation measurements printed along the way (the first before any step).
+    #[arg(long, default_value_t = 11)]
+    pub measurements: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Print the measurements as one JSON array at the end instead of lines.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn fit_policy_cmd(a: FitPolicyArgs) -> Result<()> {
+    if a.out.canonicalize().ok().is_some_and(|o| a.checkpoint.canonicalize().ok() == Some(o)) {
+        anyhow::bail!("--out {} is --checkpoint itself: fit-policy writes a second file", a.out.display());
+    }
+    let opts = salt_learner::policy_fit::PolicyFitOptions {
+        steps: a.steps,
+        lr: a.lr,
+        batch: a.batch,
+        val_windows: a.val_windows,
+        measurements: a.measurements,
+        seed: a.seed,
+    };
+    opts.validate()?;
+    let ck = salt_shared::salt::Checkpoint::load(&a.checkpoint)?;
+    let (ds, _) = salt_shared::Dataset::read(&a.dataset)?;
+    let t = std::time::Instant::now();
+    if !a.json {
+        eprintln!("reading the skills of {}'s windows with {}'s encoders", a.dataset.display(), a.checkpoint.display());
+        println!("{:>8} {:>15} {:>12} {:>9}", "step", "val action MSE", "val log-lik", "time (s)");
+    }
+    let (fitted, curve) = salt_learner::policy_fit::fit_policy(&ck, &ds, &a.dataset.display().to_string(), &opts, |m| {
+        if !a.json {
+            println!("{:>8} {:>15.5} {:>12.3} {:>9.1}", m.step, m.val_action_mse, m.val_log_lik, t.elapsed().as_secs_f64());
+        }
+    })?;
+    fitted.save(&a.out)?;
+    if a.json {
+        println!("{}", serde_json::to_string(&curve)?);
+    }
+    eprintln!("wrote {} (the policy fitted, every other tensor as in {})", a.out.display(), a.checkpoint.display());
+    Ok(())
+}
+
+#[derive(Args)]
 pub struct LearnerBenchArgs {
     #[arg(long, default_value = "paper")]
     pub preset: String,

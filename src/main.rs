@@ -37,6 +37,8 @@ enum Command {
     Train(cli_learn::TrainArgs),
     /// Train the behaviour-cloning baseline (an MLP policy on the same data).
     TrainBc(cli_learn::BcArgs),
+    /// Fit a checkpoint's low-level policy to the skills its encoders read off the data (the M-step's policy term, run on).
+    FitPolicy(cli_learn::FitPolicyArgs),
     /// What a checkpoint knows: position in its abstract states, score-model accuracy on posterior and imagined states.
     Inspect(cli_inspect::InspectArgs),
     /// A checkpoint with the named networks taken from another one (ablations).
@@ -70,6 +72,7 @@ fn main() -> ExitCode {
         Command::Plot(c) => cli_dataset::plot(c),
         Command::Train(a) => cli_learn::train_cmd(a),
         Command::TrainBc(a) => cli_learn::train_bc_cmd(a),
+        Command::FitPolicy(a) => cli_learn::fit_policy_cmd(a),
         Command::Eval(a) => cli_eval::eval_cmd(a),
         Command::Splice(a) => cli_checkpoint::splice_cmd(a),
         Command::Export(a) => cli_checkpoint::export_cmd(a),

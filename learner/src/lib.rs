@@ -3,6 +3,7 @@
 pub mod bc;
 pub mod bench;
 pub mod online;
+pub mod policy_fit;
 pub mod replay;
 pub mod train;
 

@@ -226,3 +226,37 @@ fn maze_score_targets_follow_the_corridors_and_persist_in_checkpoints() {
     let err = ScoreMetric::for_dataset(ScoreTarget::Maze, &bare, "bare.hdf5").unwrap_err().to_string();
     assert!(err.contains("bare.hdf5") && err.contains("env_config"), "{err}");
 }
+
+/// `salt fit-policy`: the policy explains the held-out actions better after fitting (by its own
+/// measurements and by the trainer's evaluation), and no other tensor moves.
+#[test]
+fn fitting_the_policy_improves_it_and_changes_nothing_else() {
+    use salt_learner::policy_fit::{fit_policy, PolicyFitOptions};
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset("pointmaze-medium", 24, 200, dir.path());
+    let s = train(&TrainOptions { val_batches: 1, ..TrainOptions::new(tiny(2, 40), data.clone(), dir.path().join("run")) }).unwrap();
+    let ck = Checkpoint::load(&s.checkpoint).unwrap();
+    let (ds, _) = Dataset::read(&data).unwrap();
+    let opts = PolicyFitOptions { steps: 300, lr: 1e-3, batch: 512, val_windows: 64, measurements: 4, seed: 0 };
+    let mut seen = vec![];
+    let (fitted, curve) = fit_policy(&ck, &ds, "pm.hdf5", &opts, |m| seen.push(m.step)).unwrap();
+    assert_eq!(seen, curve.iter().map(|m| m.step).collect::<Vec<_>>());
+    assert_eq!((curve.len(), curve[0].step, curve[3].step), (4, 0, 300));
+    let (first, last) = (curve[0], curve[3]);
+    // The objective is the log-likelihood (the tiny model's mean action is near the data's
+    // noise floor already, so its MSE barely moves).
+    assert!(last.val_log_lik > first.val_log_lik + 0.1, "{curve:?}");
+    let (ll_before, _) = policy_fit(&ck, &ck.params, &data);
+    let (ll_after, _) = policy_fit(&ck, &fitted.params, &data);
+    assert!(ll_after > ll_before, "the trainer's evaluation: policy log-likelihood {ll_before:.3} -> {ll_after:.3}");
+    let policy = SaltModel::new(&ck.config.model).policy.block;
+    let moved: Vec<usize> = (0..ck.params.len()).filter(|&i| ck.params[i] != fitted.params[i]).collect();
+    assert!(!moved.is_empty() && moved.iter().all(|i| policy.contains(i)), "tensors outside the policy moved");
+    assert!(fitted.adam.is_none() && fitted.norm == ck.norm && fitted.config == ck.config);
+    // Another robot's data, and options out of range, are refused by name.
+    let (ant, _) = Dataset::read(&dataset("antmaze-umaze", 2, 60, dir.path())).unwrap();
+    let e = fit_policy(&ck, &ant, "am.hdf5", &opts, |_| {}).unwrap_err().to_string();
+    assert!(e.contains("am.hdf5") && e.contains("dims"), "{e}");
+    let e = fit_policy(&ck, &ds, "pm.hdf5", &PolicyFitOptions { lr: f32::NAN, ..opts.clone() }, |_| {}).unwrap_err().to_string();
+    assert!(e.contains("--lr"), "{e}");
+}

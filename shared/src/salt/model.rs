@@ -318,6 +318,10 @@ impl Workspace {
     pub fn skills(&self) -> &[f32] {
         &self.z
     }
+    /// The skill posterior's standard deviations, laid out as `skills`.
+    pub fn skill_stds(&self) -> &[f32] {
+        &self.sk_head.std
+    }
     /// The segment decoder's predicted means of o_1..o_T, time-major rows `(t - 1) * B + b`.
     pub fn reconstructions(&self) -> &[f32] {
         &self.decoder.head.mean

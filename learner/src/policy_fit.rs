@@ -1,0 +1,197 @@
+//! `salt fit-policy`: the low-level policy fitted to the skills a trained model's encoder reads
+//! off the data, everything else of the checkpoint unchanged.
+//!
+//! The objective is the M-step's policy term, log pi(a_t | o_t, z_k), with z_k drawn from the
+//! skill encoder's posterior for the window's segment k (at the posterior mean of the abstract
+//! state), over the checkpoint's own training windows (its split, stride and seed); the
+//! validation windows measure it at the posterior means, as `--method oracle` executes them. Why: in EM the policy moves
+//! with the model's learning rate (the paper's 5e-5) and only as far as the epochs allow, while
+//! `salt eval --method oracle` measures whether it can carry out the data's skills at all. With
+//! the encoders frozen the skills are computed once, and the policy alone trains in seconds per
+//! thousand steps.
+
+use anyhow::{bail, Result};
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
+use salt_shared::dataset::Dataset;
+use salt_shared::nn::adam::Adam;
+use salt_shared::nn::dist::gaussian_log_lik;
+use salt_shared::nn::mlp::GaussianMlpCache;
+use salt_shared::salt::diagnose::posterior_means_pass;
+use salt_shared::salt::{Checkpoint, SaltModel, Windows};
+
+#[derive(Clone, Debug)]
+pub struct PolicyFitOptions {
+    pub steps: usize,
+    pub lr: f32,
+    /// Rows (time steps) per Adam step; the EM step's batch of 100 windows of 40 steps is 4,000.
+    pub batch: usize,
+    /// Validation windows measured (at most; the checkpoint's split has more).
+    pub val_windows: usize,
+    /// Measurements along the way (the first before any step, the last after all).
+    pub measurements: usize,
+    pub seed: u64,
+}
+
+impl PolicyFitOptions {
+    pub fn validate(&self) -> Result<()> {
+        if !(1..=10_000_000).contains(&self.steps) || !(1..=1 << 20).contains(&self.batch) {
+            bail!("--steps must be 1 to 10000000 and --batch 1 to 1048576, got {} and {}", self.steps, self.batch);
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0 && self.lr < 1.0) {
+            bail!("--lr must be in (0, 1), got {}", self.lr);
+        }
+        if !(1..=1_000_000).contains(&self.val_windows) || !(2..=1000).contains(&self.measurements) {
+            bail!("--val-windows must be 1 to 1000000 and --measurements 2 to 1000");
+        }
+        Ok(())
+    }
+}
+
+/// The policy on the validation windows after `step` Adam steps.
+#[derive(Clone, Copy, Debug, serde::Serialize)]
+pub struct PolicyMeasurement {
+    pub step: usize,
+    /// Mean squared error of the mean action, per action entry (the training metrics'
+    /// `val_action_mse`).
+    pub val_action_mse: f64,
+    /// Log-likelihood of the recorded action, per time step.
+    pub val_log_lik: f64,
+}
+
+/// Windows and the skill posteriors of their segments (means and standard deviations,
+/// `[window][segment][skill]`).
+struct SkilledWindows {
+    starts: Vec<usize>,
+    means: Vec<f32>,
+    stds: Vec<f32>,
+}
+
+fn read_skills(model: &SaltModel, ck: &Checkpoint, ds: &Dataset, windows: &Windows, starts: &[usize]) -> SkilledWindows {
+    let (k, zd) = (model.cfg.segments, model.cfg.skill_dim);
+    let (mut means, mut stds) = (Vec::with_capacity(starts.len() * k * zd), Vec::with_capacity(starts.len() * k * zd));
+    posterior_means_pass(model, &ck.params, &ck.norm, ds, windows, starts, |batch, w| {
+        let (b, z, s) = (batch.size, w.skills(), w.skill_stds());
+        for bi in 0..b {
+            for ki in 0..k {
+                let r = (ki * b + bi) * zd..(ki * b + bi + 1) * zd;
+                means.extend_from_slice(&z[r.clone()]);
+                stds.extend_from_slice(&s[r]);
+            }
+        }
+    });
+    SkilledWindows { starts: starts.to_vec(), means, stds }
+}
+
+/// Fit `ck`'s policy on `ds` (the dataset it was trained on); `on_measure` sees each
+/// measurement as it is made. Returns the checkpoint with the fitted policy (without Adam
+/// moments: the rest of the model was not trained here) and the measurements.
+pub fn fit_policy(
+    ck: &Checkpoint,
+    ds: &Dataset,
+    source: &str,
+    opts: &PolicyFitOptions,
+    mut on_measure: impl FnMut(&PolicyMeasurement),
+) -> Result<(Checkpoint, Vec<PolicyMeasurement>)> {
+    opts.validate()?;
+    let cfg = &ck.config.model;
+    if ds.obs_dim != cfg.obs_dim || ds.act_dim != cfg.act_dim {
+        bail!(
+            "{source}: observations of {} and actions of {} dims, the checkpoint's model takes {} and {}",
+            ds.obs_dim,
+            ds.act_dim,
+            cfg.obs_dim,
+            cfg.act_dim
+        );
+    }
+    let tc = &ck.config.train;
+    let windows = Windows::cut(ds, cfg, tc.window_stride, tc.val_fraction, tc.seed, source)?;
+    if windows.val.is_empty() {
+        bail!("{source}: the checkpoint's split leaves no validation windows to measure the policy on");
+    }
+    let model = SaltModel::new(cfg);
+    let train = read_skills(&model, ck, ds, &windows, &windows.train);
+    let val_starts: Vec<usize> = windows.val.iter().copied().take(opts.val_windows).collect();
+    let val = read_skills(&model, ck, ds, &windows, &val_starts);
+    let (o, a, zd, hh, t) = (cfg.obs_dim, cfg.act_dim, cfg.skill_dim, cfg.segment_len, cfg.window());
+    let (k, pw) = (cfg.segments, cfg.obs_dim + cfg.skill_dim);
+    let block = model.policy.block.clone();
+    let mut params = ck.params.clone();
+    let mut adam = Adam::new(block.len(), 1);
+    let mut grads = vec![0.0f32; block.len()];
+    let mut cache = GaussianMlpCache::default();
+    // Row r of a batch: window `w`, step `ti` (skill of segment ti / H), the skill drawn with
+    // `noise` (the M-step's reparameterised sample) or at its mean (None).
+    let fill =
+        |set: &SkilledWindows, rows: &[(usize, usize)], noise: Option<&mut rand_chacha::ChaCha8Rng>, input: &mut Vec<f32>, target: &mut Vec<f32>| {
+            input.resize(rows.len() * pw, 0.0);
+            target.resize(rows.len() * a, 0.0);
+            let mut noise = noise;
+            for (r, &(w, ti)) in rows.iter().enumerate() {
+                let i = set.starts[w] + ti;
+                ck.norm.obs(ds.observation(i), &mut input[r * pw..r * pw + o]);
+                let z = (w * k + ti / hh) * zd;
+                let dst = &mut input[r * pw + o..(r + 1) * pw];
+                match noise.as_deref_mut() {
+                    Some(rng) => {
+                        for ((d, &m), &s) in dst.iter_mut().zip(&set.means[z..z + zd]).zip(&set.stds[z..z + zd]) {
+                            *d = m + s * rng.sample::<f32, _>(StandardNormal);
+                        }
+                    }
+                    None => dst.copy_from_slice(&set.means[z..z + zd]),
+                }
+                target[r * a..(r + 1) * a].copy_from_slice(ds.action(i));
+            }
+        };
+    let (mut input, mut target) = (Vec::new(), Vec::new());
+    let (mut dm, mut dstd) = (Vec::new(), Vec::new());
+    let val_rows: Vec<(usize, usize)> = (0..val.starts.len()).flat_map(|w| (0..t).map(move |ti| (w, ti))).collect();
+    let measure = |params: &[f32], step: usize| -> PolicyMeasurement {
+        let (mut se, mut ll, mut n) = (0.0f64, 0.0f64, 0usize);
+        let (mut vin, mut vt) = (Vec::new(), Vec::new());
+        let mut c = GaussianMlpCache::default();
+        for rows in val_rows.chunks(4096) {
+            fill(&val, rows, None, &mut vin, &mut vt);
+            model.policy.mlp.forward(&params[block.clone()], &vin, rows.len(), &mut c);
+            let (mut g1, mut g2) = (vec![0.0f32; rows.len() * a], vec![0.0f32; rows.len() * a]);
+            ll += gaussian_log_lik(&vt, &c.head.mean, &c.head.std, 0.0, &mut g1, &mut g2);
+            se += vt.iter().zip(&c.head.mean).map(|(x, m)| ((x - m) as f64).powi(2)).sum::<f64>();
+            n += rows.len();
+        }
+        PolicyMeasurement { step, val_action_mse: se / (n * a) as f64, val_log_lik: ll / n as f64 }
+    };
+    let every = opts.steps.div_ceil(opts.measurements - 1).max(1);
+    let mut curve = vec![measure(&params, 0)];
+    on_measure(&curve[0]);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed);
+    let mut noise = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5ca1e);
+    let mut rows = vec![(0usize, 0usize); opts.batch];
+    for step in 1..=opts.steps {
+        for r in rows.iter_mut() {
+            *r = (rng.random_range(0..train.starts.len()), rng.random_range(0..t));
+        }
+        fill(&train, &rows, Some(&mut noise), &mut input, &mut target);
+        let p = &params[block.clone()];
+        model.policy.mlp.forward(p, &input, opts.batch, &mut cache);
+        dm.clear();
+        dm.resize(opts.batch * a, 0.0);
+        dstd.clear();
+        dstd.resize(opts.batch * a, 0.0);
+        let ll = gaussian_log_lik(&target, &cache.head.mean, &cache.head.std, -1.0 / opts.batch as f32, &mut dm, &mut dstd);
+        if !ll.is_finite() {
+            bail!("fitting the policy diverged at step {step}; lower --lr");
+        }
+        grads.fill(0.0);
+        model.policy.mlp.backward(p, &mut grads, &mut cache, &dm, &mut dstd, None);
+        adam.step(0, 0..block.len(), &mut params[block.clone()], &grads, opts.lr);
+        if step % every == 0 || step == opts.steps {
+            let m = measure(&params, step);
+            on_measure(&m);
+            curve.push(m);
+        }
+    }
+    let mut out = ck.clone();
+    out.params = params;
+    out.adam = None;
+    Ok((out, curve))
+}
