@@ -76,6 +76,9 @@ evaluate() { # name, then salt eval's own flags
 step "evaluate SALT and the low-level policy offline"
 evaluate eval-offline --checkpoint "$CK" --method salt,lowlevel --matmul "$MATMUL"
 
+step "the low-level policy with the data's skills (what a perfect planner could get from it)"
+evaluate eval-oracle --checkpoint "$CK" --method oracle
+
 step "BC baseline (the learnability gate's recipe)"
 BC=$RUNS/bc/bc-neural-h512-$BC_STEPS.safetensors
 mkdir -p "$RUNS/bc"
