@@ -39,6 +39,10 @@ pub fn inspect_cmd(a: InspectArgs) -> Result<()> {
     println!("position from the boundary state (linear probe R^2, k = 0..K):  {}", list(&d.position_r2));
     println!("position from imagined states (dynamics from S_0, same probe):  {}", list(&d.imagined_position_r2));
     println!("position from the skills z_k (linear probe R^2, pooled over k): {:.3}", d.skill_position_r2);
+    println!(
+        "skill signal to noise (variance of posterior means across segments / posterior variance, mean over dims): {:.3}",
+        d.skill_signal_to_noise
+    );
     println!("position as the segment decoder reconstructs it (R^2):         {:.3}", d.decoded_position_r2);
     println!("score model R^2, posterior states and skills:                 {:.3}", d.score_r2_posterior);
     println!(

@@ -220,7 +220,8 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["position_r2"].as_array().unwrap().len(), 5, "K + 1 boundaries: {out}");
     assert!(v["windows"].as_u64().unwrap() >= 8);
-    for k in ["score_r2_posterior", "score_r2_imagined", "score_mae_imagined_m", "skill_position_r2", "decoded_position_r2"] {
+    for k in ["score_r2_posterior", "score_r2_imagined", "score_mae_imagined_m", "skill_position_r2", "decoded_position_r2", "skill_signal_to_noise"]
+    {
         assert!(v[k].as_f64().is_some(), "missing {k} in {out}");
     }
     // The skill replay runs in the environment the dataset records. The recorded actions,

@@ -26,6 +26,11 @@ pub struct Diagnosis {
     /// decoders through the skills (the skill encoder sees the segment's observations), so the
     /// states, the prior and the dynamics need not carry it, and planning cannot use it.
     pub skill_position_r2: f64,
+    /// How much a skill sample says about its segment: over the skill's dimensions, the mean of
+    /// the variance of the posterior means across segments over the mean posterior variance.
+    /// Below 1, the low-level policy (which trains on samples) sees more posterior noise than
+    /// difference between segments in an average dimension.
+    pub skill_signal_to_noise: f64,
     /// R^2 of the segment decoder's reconstruction of the (normalised) position, o_1..o_T: whether
     /// the model knows the position at all, in whatever form its latents hold it.
     pub decoded_position_r2: f64,
@@ -111,9 +116,19 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
     let (mut sc_post, mut sc_imag, mut sc_target) = (vec![], vec![], vec![]);
     let (mut dyn_c, mut score_c) = (GaussianMlpCache::default(), GaussianMlpCache::default());
     let (pd, ps) = (&params[model.dynamics.block.clone()], &params[model.score.block.clone()]);
+    // Per skill dimension: sum and sum of squares of the posterior means, sum of the variances.
+    let (mut z_sum, mut z_sq, mut z_var, mut z_n) = (vec![0.0f64; zd], vec![0.0f64; zd], vec![0.0f64; zd], 0usize);
     posterior_means_pass(model, params, norm, ds, windows, &starts, |batch, w| {
         let b = batch.size;
         let (s, z) = (w.boundary_states(), w.skills());
+        for (m, sd) in z.chunks(zd).zip(w.skill_stds().chunks(zd)).take(k * b) {
+            for d in 0..zd {
+                z_sum[d] += m[d] as f64;
+                z_sq[d] += (m[d] as f64).powi(2);
+                z_var[d] += (sd[d] as f64).powi(2);
+            }
+            z_n += 1;
+        }
         let (pred, target) = w.scores();
         let rec = w.reconstructions();
         for t in 1..=c.window() {
@@ -161,8 +176,11 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
     let decoded_position_r2 =
         (0..2).map(|d| r2(&dec_xy.iter().map(|p| p[d]).collect::<Vec<_>>(), &true_xy.iter().map(|p| p[d]).collect::<Vec<_>>())).sum::<f64>() / 2.0;
     let mae = sc_imag.iter().zip(&sc_target).map(|(p, t)| (p - t).abs()).sum::<f64>() / sc_target.len() as f64;
+    let n = z_n.max(1) as f64;
+    let skill_signal_to_noise = (0..zd).map(|d| (z_sq[d] / n - (z_sum[d] / n).powi(2)) / (z_var[d] / n).max(1e-12)).sum::<f64>() / zd as f64;
     Ok(Diagnosis {
         windows: starts.len(),
+        skill_signal_to_noise,
         position_r2,
         imagined_position_r2,
         skill_position_r2,
@@ -233,5 +251,7 @@ mod tests {
         assert!(d.position_r2.iter().all(|&r| r > 0.9999), "{:?}", d.position_r2);
         // An untrained score model knows nothing about the distance to the goal.
         assert!(d.score_r2_posterior < 0.5, "{}", d.score_r2_posterior);
+        // Its skill posteriors differ between windows, by less than their own noise.
+        assert!(d.skill_signal_to_noise > 0.0 && d.skill_signal_to_noise < 1.0, "{}", d.skill_signal_to_noise);
     }
 }
