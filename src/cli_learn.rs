@@ -120,6 +120,9 @@ pub struct FitPolicyArgs {
     pub measurements: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Train a new policy of this width (two hidden layers) from a fresh initialisation instead.
+    #[arg(long)]
+    pub policy_hidden: Option<usize>,
     /// Print the measurements as one JSON array at the end instead of lines.
     #[arg(long)]
     pub json: bool,
@@ -136,6 +139,7 @@ pub fn fit_policy_cmd(a: FitPolicyArgs) -> Result<()> {
         val_windows: a.val_windows,
         measurements: a.measurements,
         seed: a.seed,
+        policy_hidden: a.policy_hidden,
     };
     opts.validate()?;
     let ck = salt_shared::salt::Checkpoint::load(&a.checkpoint)?;

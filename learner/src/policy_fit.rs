@@ -31,6 +31,9 @@ pub struct PolicyFitOptions {
     /// Measurements along the way (the first before any step, the last after all).
     pub measurements: usize,
     pub seed: u64,
+    /// A new policy of this width (two hidden layers), trained from a fresh initialisation,
+    /// instead of the checkpoint's own policy trained on.
+    pub policy_hidden: Option<usize>,
 }
 
 impl PolicyFitOptions {
@@ -43,6 +46,9 @@ impl PolicyFitOptions {
         }
         if !(1..=1_000_000).contains(&self.val_windows) || !(2..=1000).contains(&self.measurements) {
             bail!("--val-windows must be 1 to 1000000 and --measurements 2 to 1000");
+        }
+        if self.policy_hidden.is_some_and(|w| !(1..=salt_shared::salt::config::MAX_WIDTH).contains(&w)) {
+            bail!("--policy-hidden must be 1 to {}", salt_shared::salt::config::MAX_WIDTH);
         }
         Ok(())
     }
@@ -109,14 +115,29 @@ pub fn fit_policy(
     if windows.val.is_empty() {
         bail!("{source}: the checkpoint's split leaves no validation windows to measure the policy on");
     }
-    let model = SaltModel::new(cfg);
-    let train = read_skills(&model, ck, ds, &windows, &windows.train);
+    let encoders = SaltModel::new(cfg);
+    let train = read_skills(&encoders, ck, ds, &windows, &windows.train);
     let val_starts: Vec<usize> = windows.val.iter().copied().take(opts.val_windows).collect();
-    let val = read_skills(&model, ck, ds, &windows, &val_starts);
+    let val = read_skills(&encoders, ck, ds, &windows, &val_starts);
+    // With a new width, every tensor but the policy's is carried over by name.
+    let mut out = ck.clone();
+    out.adam = None;
+    if let Some(width) = opts.policy_hidden {
+        out.config.model.policy_hidden = Some(width);
+        let wider = SaltModel::new(&out.config.model);
+        let mut params = wider.layout.init(opts.seed);
+        for e in wider.layout.entries.iter().filter(|e| !e.name.starts_with("policy.")) {
+            let old = encoders.layout.find(&e.name).expect("only the policy's tensors differ");
+            params[e.range()].copy_from_slice(&ck.params[old.range()]);
+        }
+        out.params = params;
+    }
+    let model = SaltModel::new(&out.config.model);
+    let cfg = &out.config.model;
     let (o, a, zd, hh, t) = (cfg.obs_dim, cfg.act_dim, cfg.skill_dim, cfg.segment_len, cfg.window());
     let (k, pw) = (cfg.segments, cfg.obs_dim + cfg.skill_dim);
     let block = model.policy.block.clone();
-    let mut params = ck.params.clone();
+    let mut params = out.params.clone();
     let mut adam = Adam::new(block.len(), 1);
     let mut grads = vec![0.0f32; block.len()];
     let mut cache = GaussianMlpCache::default();
@@ -190,8 +211,6 @@ pub fn fit_policy(
             curve.push(m);
         }
     }
-    let mut out = ck.clone();
     out.params = params;
-    out.adam = None;
     Ok((out, curve))
 }

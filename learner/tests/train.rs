@@ -237,7 +237,7 @@ fn fitting_the_policy_improves_it_and_changes_nothing_else() {
     let s = train(&TrainOptions { val_batches: 1, ..TrainOptions::new(tiny(2, 40), data.clone(), dir.path().join("run")) }).unwrap();
     let ck = Checkpoint::load(&s.checkpoint).unwrap();
     let (ds, _) = Dataset::read(&data).unwrap();
-    let opts = PolicyFitOptions { steps: 300, lr: 1e-3, batch: 512, val_windows: 64, measurements: 4, seed: 0 };
+    let opts = PolicyFitOptions { steps: 300, lr: 1e-3, batch: 512, val_windows: 64, measurements: 4, seed: 0, policy_hidden: None };
     let mut seen = vec![];
     let (fitted, curve) = fit_policy(&ck, &ds, "pm.hdf5", &opts, |m| seen.push(m.step)).unwrap();
     assert_eq!(seen, curve.iter().map(|m| m.step).collect::<Vec<_>>());
@@ -259,4 +259,17 @@ fn fitting_the_policy_improves_it_and_changes_nothing_else() {
     assert!(e.contains("am.hdf5") && e.contains("dims"), "{e}");
     let e = fit_policy(&ck, &ds, "pm.hdf5", &PolicyFitOptions { lr: f32::NAN, ..opts.clone() }, |_| {}).unwrap_err().to_string();
     assert!(e.contains("--lr"), "{e}");
+    // A new, wider policy: every other tensor carried over, the config says the width, and the
+    // file loads as a model of that layout.
+    let (wide, curve) = fit_policy(&ck, &ds, "pm.hdf5", &PolicyFitOptions { policy_hidden: Some(48), ..opts.clone() }, |_| {}).unwrap();
+    assert_eq!(wide.config.model.policy_hidden, Some(48));
+    let (narrow, wider) = (SaltModel::new(&ck.config.model).layout, SaltModel::new(&wide.config.model).layout);
+    assert_eq!(wide.params.len(), wider.len());
+    for e in narrow.entries.iter().filter(|e| !e.name.starts_with("policy.")) {
+        assert_eq!(&wide.params[wider.find(&e.name).unwrap().range()], &ck.params[e.range()], "{}", e.name);
+    }
+    assert!(curve[3].val_log_lik > curve[0].val_log_lik, "{curve:?}");
+    let path = dir.path().join("wide.safetensors");
+    wide.save(&path).unwrap();
+    assert_eq!(Checkpoint::load(&path).unwrap().config.model.policy_hidden, Some(48));
 }
