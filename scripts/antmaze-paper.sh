@@ -8,7 +8,7 @@
 # their trials.jsonl), so the script can be started again after any stop.
 #
 #   bash scripts/antmaze-paper.sh                 # everything, in $SALT_RUNS (default ~/salt-runs)
-#   PRESET=tiny EPOCHS=1 TRIALS=2 EPISODES=20 BC_STEPS=200 ONLINE_EPISODES=4 SALT_RUNS=/tmp/smoke \
+#   PRESET=tiny EPOCHS=1 TRIALS=2 EPISODES=20 BC_STEPS=200 ONLINE_EPISODES=4 FIT_STEPS=50 SALT_RUNS=/tmp/smoke \
 #       bash scripts/antmaze-paper.sh                                                  # a smoke run
 #   MATMUL=f32 bash scripts/antmaze-paper.sh      # f32 products even where AMX is there
 #   LOW_PRIORITY=1 setsid nohup bash scripts/antmaze-paper.sh > run.log 2>&1 &       # in the background
@@ -78,6 +78,14 @@ evaluate eval-offline --checkpoint "$CK" --method salt,lowlevel --matmul "$MATMU
 
 step "the low-level policy with the data's skills (what a perfect planner could get from it)"
 evaluate eval-oracle --checkpoint "$CK" --method oracle
+
+step "a 2x512 policy fitted to the trained encoders' skills, evaluated the same way"
+# The paper gives the policy as "a 2-layer MLP" without a width; the preset's 256 carried out
+# the data's skills to 1 goal in 50 after epoch 18, a 512-wide one fitted on the same skills to
+# 12 (docs/behaviour-policy.md). Reported beside the preset's rows, not instead of them.
+P512=$OUT/policy-512.safetensors
+[ -f "$P512" ] || "$SALT" fit-policy --checkpoint "$CK" --dataset "$DATA" --out "$P512" --steps "${FIT_STEPS:-10000}" --lr 1e-3 --policy-hidden 512
+evaluate eval-offline-p512 --checkpoint "$P512" --method salt,oracle --matmul "$MATMUL"
 
 step "BC baseline (the learnability gate's recipe)"
 BC=$RUNS/bc/bc-neural-h512-$BC_STEPS.safetensors
