@@ -35,10 +35,7 @@ impl Agent {
     /// The precision of the planner's products: f32 (the default), or bf16 inputs with f32 sums
     /// on AMX tiles (an error where the CPU has none). Acting and the plan's first skill stay f32.
     pub fn use_matmul(&mut self, precision: MatmulPrecision) -> Result<()> {
-        self.tiles = match precision {
-            MatmulPrecision::F32 => None,
-            MatmulPrecision::Bf16 => Some(RolloutTiles::new(&self.model, &self.ck.params)?),
-        };
+        self.tiles = RolloutTiles::for_precision(&self.model, &self.ck.params, precision)?;
         Ok(())
     }
 
@@ -102,8 +99,8 @@ impl Agent {
         self.ck.params.copy_from_slice(params);
         self.packed = packed_matrices(&self.model.layout, &self.ck.params);
         if self.tiles.is_some() {
-            // AMX was granted when the tiles were first made, so repacking cannot fail.
-            self.tiles = RolloutTiles::new(&self.model, &self.ck.params).ok();
+            // AMX was granted when the tiles were first made.
+            self.tiles = Some(RolloutTiles::repack(&self.model, &self.ck.params));
         }
     }
 

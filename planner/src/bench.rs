@@ -59,10 +59,7 @@ pub fn bench(
     let s0 = randn(cfg.model.state_dim, 1, 1.0);
     let goal = randn(2, 2, 1.0);
     let packed = salt_shared::nn::params::packed_matrices(&model.layout, &params);
-    let tiles = match matmul {
-        MatmulPrecision::F32 => None,
-        MatmulPrecision::Bf16 => Some(RolloutTiles::new(&model, &params)?),
-    };
+    let tiles = RolloutTiles::for_precision(&model, &params, matmul)?;
     let mut obj = SaltObjective::new(&model, &params, &packed, tiles.as_ref(), s0.clone(), goal.clone(), cem.horizon, &pool);
     let mut obj_f32 = tiles.as_ref().map(|_| SaltObjective::new(&model, &params, &packed, None, s0, goal, cem.horizon, &pool));
     let flops = obj.flops(cem.population, 1);

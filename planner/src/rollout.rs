@@ -6,7 +6,7 @@
 use crate::cem::Objective;
 use anyhow::{anyhow, Result};
 use rayon::prelude::*;
-use salt_shared::nn::amx;
+use salt_shared::nn::amx::{self, MatmulPrecision};
 use salt_shared::nn::mlp::{GaussianMlpCache, GaussianMlpTiles};
 use salt_shared::salt::SaltModel;
 
@@ -23,8 +23,22 @@ impl RolloutTiles {
     /// Fails, naming the missing tiles, on a CPU or kernel without AMX-BF16.
     pub fn new(model: &SaltModel, params: &[f32]) -> Result<Self> {
         amx::check_available().map_err(|e| anyhow!("bf16 planning: {e}"))?;
+        Ok(Self::repack(model, params))
+    }
+
+    /// The tiles a planner of this precision needs: none for f32 (an error where bf16 is asked
+    /// for and the CPU has no AMX-BF16).
+    pub fn for_precision(model: &SaltModel, params: &[f32], precision: MatmulPrecision) -> Result<Option<Self>> {
+        match precision {
+            MatmulPrecision::F32 => Ok(None),
+            MatmulPrecision::Bf16 => Self::new(model, params).map(Some),
+        }
+    }
+
+    /// New weights into tiles, where `new` has already found AMX in this process.
+    pub(crate) fn repack(model: &SaltModel, params: &[f32]) -> Self {
         let tiles = |n: &salt_shared::salt::model::Net| n.mlp.tiles(&params[n.block.clone()]);
-        Ok(RolloutTiles { prior: tiles(&model.prior), dynamics: tiles(&model.dynamics), score: tiles(&model.score) })
+        RolloutTiles { prior: tiles(&model.prior), dynamics: tiles(&model.dynamics), score: tiles(&model.score) }
     }
 }
 
