@@ -11,95 +11,134 @@
 #   PRESET=tiny EPOCHS=1 TRIALS=2 EPISODES=20 BC_STEPS=200 ONLINE_EPISODES=4 FIT_STEPS=50 SALT_RUNS=/tmp/smoke \
 #       bash scripts/antmaze-paper.sh                                                  # a smoke run
 #   MATMUL=f32 bash scripts/antmaze-paper.sh      # f32 products even where AMX is there
-#   LOW_PRIORITY=1 setsid nohup bash scripts/antmaze-paper.sh > run.log 2>&1 &       # in the background
+#   LOW_PRIORITY=1 setsid nohup bash scripts/antmaze-paper.sh >> ~/salt-runs/paper.log 2>&1 &   # in the background
 #
 # To carry the training to another machine, commit its exported checkpoint; a run there starts
 # from it when it has no checkpoint of its own:
 #   salt export --checkpoint ~/salt-runs/paper/antmaze-neural-paper/checkpoint.safetensors \
 #       --out models/in-progress/antmaze-neural-paper.safetensors
 set -euo pipefail
-cd "$(dirname "$0")/.."
-if [ "${LOW_PRIORITY:-0}" = 1 ]; then
-    # Builds and tests in other sessions come first. `nice` alone does not do that where the
-    # kernel shares CPU time between sessions (autogroups): lower this session's group as well.
-    renice -n 19 $$ > /dev/null
-    echo 19 > /proc/self/autogroup 2> /dev/null || echo "cannot lower this session's autogroup; only nice applies"
-fi
-RUNS=${SALT_RUNS:-$HOME/salt-runs}
-SALT=${SALT:-$PWD/target/release/salt}
-PRESET=${PRESET:-paper}
-EPOCHS=${EPOCHS:-50}
-TRIALS=${TRIALS:-300}
-ONLINE_EPISODES=${ONLINE_EPISODES:-500}
-BC_STEPS=${BC_STEPS:-100000}
-# bf16 products with f32 sums where the CPU has AMX tiles, f32 elsewhere: in training (about 2x
-# faster EM steps here; a run may change between the two at a resume, only the bit-for-bit
-# replay is lost) and in the planner (about 2x faster decisions; an evaluation resumes only with
-# the precision it started with).
-if [ -z "${MATMUL:-}" ]; then
-    if grep -qw amx_bf16 /proc/cpuinfo; then MATMUL=bf16; else MATMUL=f32; fi
-fi
-# Dataset episodes (default: D4RL's million transitions).
-EPISODES=${EPISODES:+--episodes $EPISODES}
-DATA=$RUNS/data/antmaze-medium-diverse-neural.hdf5
-OUT=$RUNS/$PRESET/antmaze-neural-$PRESET
-CK=$OUT/checkpoint.safetensors
-mkdir -p "$RUNS/data" "$OUT"
-# A run carried over from another machine: the exported checkpoint committed to the repository
-# (`salt export`: weights, normalisation, epoch and step; Adam's moments start afresh).
-CARRIED=${CARRIED:-$PWD/models/in-progress/antmaze-neural-$PRESET.safetensors}
-if [ ! -e "$CK" ] && [ -f "$CARRIED" ]; then
-    echo "resuming from the carried checkpoint $CARRIED"
-    cp "$CARRIED" "$CK"
-fi
+# The whole job is one function, read in full before it starts: bash reads a script as it runs,
+# so without it an edit of this file (a checkout, a pull) would change a running job midway.
+main() {
+    cd "$(dirname "$0")/.."
+    if [ "${LOW_PRIORITY:-0}" = 1 ]; then
+        # Builds and tests in other sessions come first. `nice` alone does not do that where the
+        # kernel shares CPU time between sessions (autogroups): lower this session's group as well.
+        renice -n 19 $$ > /dev/null
+        echo 19 > /proc/self/autogroup 2> /dev/null || echo "cannot lower this session's autogroup; only nice applies"
+    fi
+    RUNS=${SALT_RUNS:-$HOME/salt-runs}
+    mkdir -p "$RUNS"
+    if [ -z "${SALT:-}" ]; then
+        # A copy of the binary, so that a rebuild in the checkout does not change the program
+        # between one step of the job and the next.
+        cp target/release/salt "$RUNS/salt-bin"
+        git rev-parse --short HEAD > "$RUNS/salt-bin.commit" 2> /dev/null || true
+        SALT=$RUNS/salt-bin
+        echo "salt binary: a copy of commit $(cat "$RUNS/salt-bin.commit" 2> /dev/null || echo "(unknown)") in $SALT"
+    fi
+    PRESET=${PRESET:-paper}
+    EPOCHS=${EPOCHS:-50}
+    TRIALS=${TRIALS:-300}
+    ONLINE_EPISODES=${ONLINE_EPISODES:-500}
+    BC_STEPS=${BC_STEPS:-100000}
+    # bf16 products with f32 sums where the CPU has AMX tiles, f32 elsewhere: in training (about 2x
+    # faster EM steps here; a run may change between the two at a resume, only the bit-for-bit
+    # replay is lost) and in the planner (about 2x faster decisions; an evaluation resumes only with
+    # the precision it started with).
+    if [ -z "${MATMUL:-}" ]; then
+        if grep -qw amx_bf16 /proc/cpuinfo; then MATMUL=bf16; else MATMUL=f32; fi
+    fi
+    # Dataset episodes (default: D4RL's million transitions).
+    EPISODES=${EPISODES:+--episodes $EPISODES}
+    DATA=$RUNS/data/antmaze-medium-diverse-neural.hdf5
+    OUT=$RUNS/$PRESET/antmaze-neural-$PRESET
+    CK=$OUT/checkpoint.safetensors
+    mkdir -p "$RUNS/data" "$OUT"
+    # A run carried over from another machine: the exported checkpoint committed to the repository
+    # (`salt export`: weights, normalisation, epoch and step; Adam's moments start afresh).
+    CARRIED=${CARRIED:-$PWD/models/in-progress/antmaze-neural-$PRESET.safetensors}
+    if [ ! -e "$CK" ] && [ -f "$CARRIED" ]; then
+        echo "resuming from the carried checkpoint $CARRIED"
+        cp "$CARRIED" "$CK"
+    fi
 
-step() { echo "== $(date -u +%FT%TZ) $*"; }
+    step() { echo "== $(date -u +%FT%TZ) $*"; }
 
-# `--resume` only where an earlier run of the same step left its state.
-resume_if() { [ -e "$1" ] && echo "--resume $2"; true; }
+    # `--resume` only where an earlier run of the same step left its state.
+    resume_if() { [ -e "$1" ] && echo "--resume $2"; true; }
 
-step "dataset"
-# shellcheck disable=SC2086
-[ -f "$DATA" ] || "$SALT" dataset generate --env antmaze-medium --kind diverse --out "$DATA" $EPISODES
+    step "dataset"
+    # shellcheck disable=SC2086
+    [ -f "$DATA" ] || "$SALT" dataset generate --env antmaze-medium --kind diverse --out "$DATA" $EPISODES
 
-step "train $PRESET for $EPOCHS epochs"
-# shellcheck disable=SC2046
-"$SALT" train --config "$PRESET" --dataset "$DATA" --out "$OUT" --epochs "$EPOCHS" --matmul "$MATMUL" --checkpoint-minutes 10 $(resume_if "$CK" "$CK")
+    # Where the repository ships the offline model, it is this run's result: nothing to train.
+    shipped() { [ "$PRESET" = paper ] && [ -f "$PWD/models/$1" ]; }
 
-evaluate() { # name, then salt eval's own flags
-    local name=$1
-    shift
+    step "train $PRESET for $EPOCHS epochs"
     # shellcheck disable=SC2046
-    "$SALT" eval --env antmaze-medium --success-radius 1.0 --trials "$TRIALS" --out "$OUT/$name" "$@" $(resume_if "$OUT/$name/eval.json" "")
-}
+    shipped antmaze-medium-offline.safetensors || "$SALT" train --config "$PRESET" --dataset "$DATA" --out "$OUT" --epochs "$EPOCHS" --matmul "$MATMUL" --checkpoint-minutes 10 $(resume_if "$CK" "$CK")
 
-step "evaluate SALT and the low-level policy offline"
-evaluate eval-offline --checkpoint "$CK" --method salt,lowlevel --matmul "$MATMUL"
+    # Evaluations carried over from another machine: a folder of results/antmaze-paper/ (its
+    # eval.json and trials.jsonl, committed) goes on where it stopped when the model it
+    # evaluated is this one (the same SHA-256), as it is for the committed models.
+    CARRIED_RESULTS=$PWD/results/antmaze-paper
+    evaluate() { # name, --checkpoint or --bc-checkpoint, the model, then salt eval's own flags
+        local name=$1 flag=$2 model=$3
+        shift 3
+        local carried=$CARRIED_RESULTS/$name
+        if [ ! -e "$OUT/$name/eval.json" ] && [ -f "$carried/eval.json" ] \
+            && grep -q "$(sha256sum "$model" | cut -d' ' -f1)" "$carried/eval.json"; then
+            echo "resuming $name from the carried trials in $carried"
+            mkdir -p "$OUT/$name"
+            cp "$carried/eval.json" "$carried/trials.jsonl" "$OUT/$name/"
+        fi
+        # shellcheck disable=SC2046
+        "$SALT" eval --env antmaze-medium --success-radius 1.0 --trials "$TRIALS" --out "$OUT/$name" "$flag" "$model" "$@" $(resume_if "$OUT/$name/eval.json" "")
+    }
 
-step "the low-level policy with the data's skills (what a perfect planner could get from it)"
-evaluate eval-oracle --checkpoint "$CK" --method oracle
+    # A model the repository ships (models/NAME) where it is there, else the one this run
+    # made: `shipped_or NAME FILE COMMAND...` leaves FILE in place either way.
+    shipped_or() {
+        local name=$1 file=$2
+        shift 2
+        [ -f "$file" ] && return
+        if shipped "$name"; then cp "$PWD/models/$name" "$file"; else "$@"; fi
+    }
 
-step "a 2x512 policy fitted to the trained encoders' skills, evaluated the same way"
-# The paper gives the policy as "a 2-layer MLP" without a width; the preset's 256 carried out
-# the data's skills to 1 goal in 50 after epoch 18, a 512-wide one fitted on the same skills to
-# 12 (docs/behaviour-policy.md). Reported beside the preset's rows, not instead of them.
-P512=$OUT/policy-512.safetensors
-[ -f "$P512" ] || "$SALT" fit-policy --checkpoint "$CK" --dataset "$DATA" --out "$P512" --steps "${FIT_STEPS:-10000}" --lr 1e-3 --policy-hidden 512
-evaluate eval-offline-p512 --checkpoint "$P512" --method salt,oracle --matmul "$MATMUL"
+    # The offline model as shipped: weights and normalisation only. The evaluations and the
+    # online run start from this file, so that they can be carried between machines by its hash.
+    OFFLINE=$OUT/offline.safetensors
+    shipped_or antmaze-medium-offline.safetensors "$OFFLINE" "$SALT" export --checkpoint "$CK" --out "$OFFLINE"
 
-step "BC baseline (the learnability gate's recipe)"
-BC=$RUNS/bc/bc-neural-h512-$BC_STEPS.safetensors
-mkdir -p "$RUNS/bc"
-[ -f "$BC" ] || "$SALT" train-bc --dataset "$DATA" --out "$BC" --hidden 512 --steps "$BC_STEPS"
-evaluate eval-bc --bc-checkpoint "$BC" --method bc
+    step "evaluate SALT and the low-level policy offline"
+    evaluate eval-offline --checkpoint "$OFFLINE" --method salt,lowlevel --matmul "$MATMUL"
 
-step "online finetuning for $ONLINE_EPISODES episodes"
-RUN_FILE=$OUT/online.toml
-cat > "$RUN_FILE" <<EOF
+    step "the low-level policy with the data's skills (what a perfect planner could get from it)"
+    evaluate eval-oracle --checkpoint "$OFFLINE" --method oracle
+
+    step "a 2x512 policy fitted to the trained encoders' skills, evaluated the same way"
+    # The paper gives the policy as "a 2-layer MLP" without a width; the preset's 256 carried out
+    # the data's skills to 1 goal in 50 after epoch 18, a 512-wide one fitted on the same skills to
+    # 12 (docs/behaviour-policy.md). Reported beside the preset's rows, not instead of them.
+    P512=$OUT/policy-512.safetensors
+    [ -f "$P512" ] || "$SALT" fit-policy --checkpoint "$OFFLINE" --dataset "$DATA" --out "$P512" --steps "${FIT_STEPS:-10000}" --lr 1e-3 --policy-hidden 512
+    evaluate eval-offline-p512 --checkpoint "$P512" --method salt,oracle --matmul "$MATMUL"
+
+    step "BC baseline (the learnability gate's recipe)"
+    BC=$RUNS/bc/bc-neural-h512-$BC_STEPS.safetensors
+    mkdir -p "$RUNS/bc"
+    shipped_or antmaze-medium-bc.safetensors "$BC" "$SALT" train-bc --dataset "$DATA" --out "$BC" --hidden 512 --steps "$BC_STEPS"
+    evaluate eval-bc --bc-checkpoint "$BC" --method bc
+
+    step "online finetuning for $ONLINE_EPISODES episodes"
+    RUN_FILE=$OUT/online.toml
+    cat > "$RUN_FILE" <<EOF
 # Written by scripts/antmaze-paper.sh: the paper's CEM, the score model frozen.
 [run]
 name = "antmaze-online-$PRESET"
-checkpoint = "$CK"
+checkpoint = "$OFFLINE"
 dataset = "$DATA"
 env = "antmaze-medium"
 dir = "$OUT/online"
@@ -123,22 +162,28 @@ freeze_score = true
 checkpoint_every = 10
 snapshot_every = 500
 EOF
-ONLINE_CK=$OUT/online/online.safetensors
-# A finished run is not started again: its learner would write a new checkpoint at the stop,
-# and the evaluation of the old one could not be resumed.
-collected=$( (cat "$OUT"/online/episodes/*.jsonl 2>/dev/null || true) | wc -l)
-[ "$collected" -ge "$ONLINE_EPISODES" ] || "$SALT" up --config "$RUN_FILE" --episodes "$ONLINE_EPISODES"
+    ONLINE_CK=$OUT/online/online.safetensors
+    # A finished run is not started again: its learner would write a new checkpoint at the stop,
+    # and the evaluation of the old one could not be resumed.
+    collected=$( (cat "$OUT"/online/episodes/*.jsonl 2>/dev/null || true) | wc -l)
+    [ "$collected" -ge "$ONLINE_EPISODES" ] || shipped antmaze-medium-online.safetensors || "$SALT" up --config "$RUN_FILE" --episodes "$ONLINE_EPISODES"
 
-step "evaluate SALT after online finetuning"
-evaluate eval-online --checkpoint "$ONLINE_CK" --method salt --matmul "$MATMUL"
+    ONLINE=$OUT/online.safetensors
+    shipped_or antmaze-medium-online.safetensors "$ONLINE" "$SALT" export --checkpoint "$ONLINE_CK" --out "$ONLINE"
 
-step "raw-state planning baseline (OPOSM-like): $PRESET without state abstraction, $EPOCHS epochs"
-# The same networks, windows and epochs, with S_k = the normalised o_{kH}: what planning gains or
-# loses from learning the abstract states.
-RAW=$RUNS/$PRESET/antmaze-neural-$PRESET-raw
-RAW_CK=$RAW/checkpoint.safetensors
-mkdir -p "$RAW"
-# shellcheck disable=SC2046
-"$SALT" train --config "$PRESET" --raw-state --dataset "$DATA" --out "$RAW" --epochs "$EPOCHS" --matmul "$MATMUL" --checkpoint-minutes 10 $(resume_if "$RAW_CK" "$RAW_CK")
-evaluate eval-raw-state --checkpoint "$RAW_CK" --method salt --matmul "$MATMUL"
-step "done: results in $OUT/eval-*/summary.json"
+    step "evaluate SALT after online finetuning"
+    evaluate eval-online --checkpoint "$ONLINE" --method salt --matmul "$MATMUL"
+
+    step "raw-state planning baseline (OPOSM-like): $PRESET without state abstraction, $EPOCHS epochs"
+    # The same networks, windows and epochs, with S_k = the normalised o_{kH}: what planning gains or
+    # loses from learning the abstract states.
+    RAW=$RUNS/$PRESET/antmaze-neural-$PRESET-raw
+    RAW_CK=$RAW/checkpoint.safetensors
+    mkdir -p "$RAW"
+    # shellcheck disable=SC2046
+    "$SALT" train --config "$PRESET" --raw-state --dataset "$DATA" --out "$RAW" --epochs "$EPOCHS" --matmul "$MATMUL" --checkpoint-minutes 10 $(resume_if "$RAW_CK" "$RAW_CK")
+    evaluate eval-raw-state --checkpoint "$RAW_CK" --method salt --matmul "$MATMUL"
+    step "done: results in $OUT/eval-*/summary.json"
+}
+main "$@"
+exit

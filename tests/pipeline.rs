@@ -405,7 +405,9 @@ fn a_stopped_worker_is_reported_then_restarted() {
     let log = std::fs::read_to_string(&log_path).unwrap();
     let reported = log.find("worker-0 has sent nothing for").unwrap_or_else(|| panic!("not reported as stalled first: {log}"));
     assert!(reported < log.find("worker-0 stayed silent").unwrap(), "{log}");
-    assert!(!log.contains("planner has sent nothing") && !log.contains("learner has sent nothing"), "only the stopped role is stalled: {log}");
+    // Only the stopped role is killed. (On a loaded machine the learner may go quiet for the
+    // test's short 3 s and be reported; that report is true, so only a kill would be wrong.)
+    assert!(!log.contains("planner stayed silent") && !log.contains("learner stayed silent"), "only the stopped role is killed: {log}");
     while process(dir.path(), "worker-0").1 != inc + 1 {
         assert!(t0.elapsed() < Duration::from_secs(40), "worker-0 was not restarted");
         std::thread::sleep(Duration::from_millis(50));
