@@ -8,7 +8,7 @@
 # their trials.jsonl), so the script can be started again after any stop.
 #
 #   bash scripts/antmaze-paper.sh                 # everything, in $SALT_RUNS (default ~/salt-runs)
-#   PRESET=tiny EPOCHS=1 TRIALS=2 EPISODES=20 BC_STEPS=200 ONLINE_EPISODES=4 FIT_STEPS=50 SALT_RUNS=/tmp/smoke \
+#   PRESET=tiny EPOCHS=1 TRIALS=2 DIAG_TRIALS=2 EPISODES=20 BC_STEPS=200 ONLINE_EPISODES=4 FIT_STEPS=50 SALT_RUNS=/tmp/smoke \
 #       bash scripts/antmaze-paper.sh                                                  # a smoke run
 #   MATMUL=f32 bash scripts/antmaze-paper.sh      # f32 products even where AMX is there
 #   LOW_PRIORITY=1 setsid nohup bash scripts/antmaze-paper.sh >> ~/salt-runs/paper.log 2>&1 &   # in the background
@@ -95,7 +95,7 @@ main() {
             cp "$carried/eval.json" "$carried/trials.jsonl" "$OUT/$name/"
         fi
         # shellcheck disable=SC2046
-        "$SALT" eval --env antmaze-medium --success-radius 1.0 --trials "$TRIALS" --out "$OUT/$name" "$flag" "$model" "$@" $(resume_if "$OUT/$name/eval.json" "")
+        "$SALT" eval --env antmaze-medium --success-radius 1.0 --trials "${EVAL_TRIALS:-$TRIALS}" --out "$OUT/$name" "$flag" "$model" "$@" $(resume_if "$OUT/$name/eval.json" "")
     }
 
     # A model the repository ships (models/NAME) where it is there, else the one this run
@@ -124,7 +124,9 @@ main() {
     # 12 (docs/behaviour-policy.md). Reported beside the preset's rows, not instead of them.
     P512=$OUT/policy-512.safetensors
     [ -f "$P512" ] || "$SALT" fit-policy --checkpoint "$OFFLINE" --dataset "$DATA" --out "$P512" --steps "${FIT_STEPS:-10000}" --lr 1e-3 --policy-hidden 512
-    evaluate eval-offline-p512 --checkpoint "$P512" --method salt,oracle --matmul "$MATMUL"
+    # A diagnosis beside the table, not a row of it: 100 trials (DIAG_TRIALS) where the table's
+    # rows have 300, since 300 trials of CEM cost about 4 hours on two cores.
+    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-offline-p512 --checkpoint "$P512" --method salt,oracle --matmul "$MATMUL"
 
     step "BC baseline (the learnability gate's recipe)"
     BC=$RUNS/bc/bc-neural-h512-$BC_STEPS.safetensors
