@@ -212,8 +212,13 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
         "10",
         "--val-batches",
         "1",
+        "--checkpoint-minutes",
+        "0.000001",
     ]);
     assert!(ok, "{err}");
+    // A run in the background has no progress bar in its log: each checkpoint within an epoch
+    // writes a line instead.
+    assert!(err.contains("epoch 1: step 1 of 10, ") && err.contains(" s per step, checkpoint written"), "{err}");
     let ck = p("train/checkpoint.safetensors");
     let (ok, out, err) = salt(&["inspect", "--checkpoint", &ck, "--dataset", &p("pm.hdf5"), "--json"]);
     assert!(ok, "{err}");

@@ -224,6 +224,11 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
                     EpochProgress { steps_done: i + 1, acc, e_grad_norm: en, m_grad_norm: mn, seconds: seconds_before + t0.elapsed().as_secs_f64() };
                 save(&trainer, epoch - 1, Some(&progress))?;
                 last_save = std::time::Instant::now();
+                if opts.progress {
+                    // A run in the background writes no bar into its log: this line says it moves.
+                    let per_step = t0.elapsed().as_secs_f64() / (i + 1 - p.steps_done) as f64;
+                    pb.suspend(|| eprintln!("epoch {epoch}: step {} of {steps_per_epoch}, {per_step:.2} s per step, checkpoint written", i + 1));
+                }
                 if stop {
                     pb.abandon();
                     return Ok(TrainSummary {
