@@ -56,13 +56,17 @@ main() {
     OUT=$RUNS/$PRESET/antmaze-neural-$PRESET
     CK=$OUT/checkpoint.safetensors
     mkdir -p "$RUNS/data" "$OUT"
-    # A run carried over from another machine: the exported checkpoint committed to the repository
-    # (`salt export`: weights, normalisation, epoch and step; Adam's moments start afresh).
-    CARRIED=${CARRIED:-$PWD/models/in-progress/antmaze-neural-$PRESET.safetensors}
-    if [ ! -e "$CK" ] && [ -f "$CARRIED" ]; then
-        echo "resuming from the carried checkpoint $CARRIED"
-        cp "$CARRIED" "$CK"
-    fi
+    # A training carried over from another machine: the exported checkpoint committed to the
+    # repository (`salt export`: weights, normalisation, epoch and step; Adam's moments start
+    # afresh), used where the run has no checkpoint of its own. `carry_in CHECKPOINT CARRIED`.
+    carry_in() {
+        if [ ! -e "$1" ] && [ -f "$2" ]; then
+            echo "resuming from the carried checkpoint $2"
+            mkdir -p "$(dirname "$1")"
+            cp "$2" "$1"
+        fi
+    }
+    carry_in "$CK" "${CARRIED:-$PWD/models/in-progress/antmaze-neural-$PRESET.safetensors}"
 
     step() { echo "== $(date -u +%FT%TZ) $*"; }
 
@@ -181,10 +185,13 @@ EOF
     # loses from learning the abstract states.
     RAW=$RUNS/$PRESET/antmaze-neural-$PRESET-raw
     RAW_CK=$RAW/checkpoint.safetensors
-    mkdir -p "$RAW"
+    carry_in "$RAW_CK" "$PWD/models/in-progress/antmaze-neural-$PRESET-raw.safetensors"
     # shellcheck disable=SC2046
-    "$SALT" train --config "$PRESET" --raw-state --dataset "$DATA" --out "$RAW" --epochs "$EPOCHS" --matmul "$MATMUL" --checkpoint-minutes 10 $(resume_if "$RAW_CK" "$RAW_CK")
-    evaluate eval-raw-state --checkpoint "$RAW_CK" --method salt --matmul "$MATMUL"
+    shipped antmaze-medium-raw-state.safetensors \
+        || "$SALT" train --config "$PRESET" --raw-state --dataset "$DATA" --out "$RAW" --epochs "$EPOCHS" --matmul "$MATMUL" --checkpoint-minutes 10 $(resume_if "$RAW_CK" "$RAW_CK")
+    RAW_MODEL=$RAW/raw-state.safetensors
+    shipped_or antmaze-medium-raw-state.safetensors "$RAW_MODEL" "$SALT" export --checkpoint "$RAW_CK" --out "$RAW_MODEL"
+    evaluate eval-raw-state --checkpoint "$RAW_MODEL" --method salt --matmul "$MATMUL"
     step "done: results in $OUT/eval-*/summary.json"
 }
 main "$@"
