@@ -30,6 +30,8 @@ main() {
     fi
     RUNS=${SALT_RUNS:-$HOME/salt-runs}
     mkdir -p "$RUNS"
+    # Where scripts/carry-out.sh finds the job to stop it.
+    ps -o pgid= $$ > "$RUNS/job.pgid"
     if [ -z "${SALT:-}" ]; then
         # A copy of the binary, so that a rebuild in the checkout does not change the program
         # between one step of the job and the next.
@@ -169,10 +171,23 @@ checkpoint_every = 10
 snapshot_every = 500
 EOF
     ONLINE_CK=$OUT/online/online.safetensors
+    # An online run carried over from another machine (scripts/carry-out.sh): its exported
+    # weights, replay and episode records; the learner resumes from them with fresh Adam moments.
+    if [ ! -e "$ONLINE_CK" ] && [ -f "$CARRIED_RESULTS/online/online.safetensors" ]; then
+        echo "resuming the online run from $CARRIED_RESULTS/online"
+        mkdir -p "$OUT/online"
+        cp -r "$CARRIED_RESULTS/online/." "$OUT/online/"
+    fi
     # A finished run is not started again: its learner would write a new checkpoint at the stop,
     # and the evaluation of the old one could not be resumed.
     collected=$( (cat "$OUT"/online/episodes/*.jsonl 2>/dev/null || true) | wc -l)
     [ "$collected" -ge "$ONLINE_EPISODES" ] || shipped antmaze-medium-online.safetensors || "$SALT" up --config "$RUN_FILE" --episodes "$ONLINE_EPISODES"
+    # `salt up` also ends cleanly when it is stopped by a signal: only a full run goes on.
+    collected=$( (cat "$OUT"/online/episodes/*.jsonl 2>/dev/null || true) | wc -l)
+    if [ "$collected" -lt "$ONLINE_EPISODES" ] && ! shipped antmaze-medium-online.safetensors; then
+        echo "the online run stopped after $collected of $ONLINE_EPISODES episodes: start this script again to go on"
+        exit 1
+    fi
 
     ONLINE=$OUT/online.safetensors
     shipped_or antmaze-medium-online.safetensors "$ONLINE" "$SALT" export --checkpoint "$ONLINE_CK" --out "$ONLINE"

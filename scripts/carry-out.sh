@@ -1,0 +1,93 @@
+#!/usr/bin/env bash
+# Stop scripts/antmaze-paper.sh where it is and put its state into the checkout, so that the run
+# goes on from there on another machine: the job picks up each piece again when it starts.
+#   - a finished step's model -> models/antmaze-medium-{offline,online,bc,raw-state}.safetensors
+#   - an unfinished training -> models/in-progress/antmaze-neural-<preset>[-raw].safetensors
+#     (`salt export`: weights, normalisation, epoch and step; Adam's moments start afresh)
+#   - each evaluation's eval.json, trials.jsonl and summary.json -> results/antmaze-paper/<name>/
+#   - an unfinished online run -> results/antmaze-paper/online/ (its weights exported, its replay
+#     and episode records)
+# It commits nothing: `git status` lists what it wrote.
+#
+#   bash scripts/carry-out.sh            # the job in $SALT_RUNS (default ~/salt-runs)
+#   KEEP_RUNNING=1 bash scripts/carry-out.sh   # copy what is there without stopping the job
+set -euo pipefail
+cd "$(dirname "$0")/.."
+RUNS=${SALT_RUNS:-$HOME/salt-runs}
+PRESET=${PRESET:-paper}
+SALT=${SALT:-$RUNS/salt-bin}
+OUT=$RUNS/$PRESET/antmaze-neural-$PRESET
+RAW=$OUT-raw
+CARRIED=results/antmaze-paper
+[ -x "$SALT" ] || { echo "carry-out: no salt binary at $SALT (set SALT)" >&2; exit 1; }
+[ -d "$OUT" ] || { echo "carry-out: no run in $OUT" >&2; exit 1; }
+
+# Stop the job: SIGTERM to its process group. Training writes its checkpoint at the signal,
+# `salt up` stops its roles in order, and an evaluation keeps every finished trial.
+if [ "${KEEP_RUNNING:-0}" != 1 ] && [ -f "$RUNS/job.pgid" ]; then
+    pgid=$(tr -d ' ' < "$RUNS/job.pgid")
+    if pgrep -g "$pgid" > /dev/null; then
+        echo "stopping the job (process group $pgid)"
+        kill -TERM -- "-$pgid"
+        for _ in $(seq 180); do
+            pgrep -g "$pgid" > /dev/null || break
+            sleep 1
+        done
+        if pgrep -g "$pgid" > /dev/null; then
+            echo "carry-out: the job's processes are still there after 180 s; nothing copied" >&2
+            exit 1
+        fi
+    fi
+fi
+
+ship() { # file, name under models/ (the paper preset's names: other presets are not shipped)
+    if [ "$PRESET" != paper ]; then
+        [ -f "$1" ] && echo "not shipped: $1 (preset $PRESET)"
+        return 0
+    fi
+    if [ -f "$1" ] && ! cmp -s "$1" "models/$2"; then
+        cp "$1" "models/$2"
+        echo "models/$2 <- $1"
+    fi
+}
+
+# A training: its finished model where the job exported one, else its state so far.
+carry_training() { # run folder, finished model, shipped name, in-progress name
+    local in_progress=models/in-progress/$4.safetensors
+    if [ -f "$2" ]; then
+        ship "$2" "$3"
+        rm -f "$in_progress"
+    elif [ -f "$1/checkpoint.safetensors" ]; then
+        mkdir -p models/in-progress
+        "$SALT" export --checkpoint "$1/checkpoint.safetensors" --out "$in_progress"
+    fi
+}
+carry_training "$OUT" "$OUT/offline.safetensors" antmaze-medium-offline.safetensors "antmaze-neural-$PRESET"
+carry_training "$RAW" "$RAW/raw-state.safetensors" antmaze-medium-raw-state.safetensors "antmaze-neural-$PRESET-raw"
+ship "$RUNS/bc/bc-neural-h512-100000.safetensors" antmaze-medium-bc.safetensors
+
+# The online run: finished (the job exported its model), or its state so far.
+if [ -f "$OUT/online.safetensors" ]; then
+    ship "$OUT/online.safetensors" antmaze-medium-online.safetensors
+    rm -rf "$CARRIED/online"
+elif [ -f "$OUT/online/online.safetensors" ]; then
+    rm -rf "$CARRIED/online"
+    mkdir -p "$CARRIED/online"
+    "$SALT" export --checkpoint "$OUT/online/online.safetensors" --out "$CARRIED/online/online.safetensors"
+    for f in replay.snapshot replay.log sessions weights_version online_progress.jsonl episodes; do
+        [ -e "$OUT/online/$f" ] && cp -r "$OUT/online/$f" "$CARRIED/online/"
+    done
+    echo "$CARRIED/online <- $OUT/online ($( (cat "$OUT"/online/episodes/*.jsonl 2> /dev/null || true) | wc -l) episodes)"
+fi
+
+# The evaluations, finished or not.
+for d in "$OUT"/eval-*/; do
+    [ -f "$d/eval.json" ] || continue
+    name=$(basename "$d")
+    mkdir -p "$CARRIED/$name"
+    for f in eval.json trials.jsonl summary.json; do
+        [ -f "$d/$f" ] && cp "$d/$f" "$CARRIED/$name/"
+    done
+    echo "$CARRIED/$name <- $d ($(wc -l < "$d/trials.jsonl" 2> /dev/null || echo 0) trial records)"
+done
+git status --short models results 2> /dev/null || true
