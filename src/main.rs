@@ -9,6 +9,7 @@ mod cli_eval;
 mod cli_inspect;
 mod cli_learn;
 mod cli_pipeline;
+mod cli_results;
 mod cli_sim;
 mod plot;
 mod progress;
@@ -47,6 +48,8 @@ enum Command {
     Export(cli_checkpoint::ExportArgs),
     /// Evaluate a checkpoint with MPC (CEM planning) and the low-level-policy baseline.
     Eval(cli_eval::EvalArgs),
+    /// Evaluation folders side by side: a markdown table (or JSON) and a chart of success rates.
+    Results(cli_results::ResultsArgs),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(cli_sim::BenchCommand),
@@ -74,6 +77,7 @@ fn main() -> ExitCode {
         Command::TrainBc(a) => cli_learn::train_bc_cmd(a),
         Command::FitPolicy(a) => cli_learn::fit_policy_cmd(a),
         Command::Eval(a) => cli_eval::eval_cmd(a),
+        Command::Results(a) => cli_results::results_cmd(a),
         Command::Splice(a) => cli_checkpoint::splice_cmd(a),
         Command::Export(a) => cli_checkpoint::export_cmd(a),
         Command::Inspect(a) => cli_inspect::inspect_cmd(a),

@@ -484,3 +484,70 @@ fn shipped_salt_models_fit_their_preset_and_play_an_episode() {
         }
     }
 }
+
+#[test]
+fn results_reports_evaluation_folders_even_while_they_are_written() {
+    use salt_planner::{CemConfig, EvalSettings, Method, TrialLog, TrialRecord};
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("eval-offline");
+    let settings = EvalSettings {
+        env: "antmaze-medium".into(),
+        success_radius: 1.0,
+        seed: 0,
+        batch_envs: 4,
+        goal: None,
+        methods: vec![Method::Salt, Method::Lowlevel],
+        cem: CemConfig::default(),
+        matmul: Default::default(),
+        checkpoint_sha256: Some("ab".repeat(32)),
+        bc_checkpoint_sha256: None,
+    };
+    let (mut log, _) = TrialLog::open(&run, &settings, false).unwrap();
+    for trial in 0..4 {
+        for (method, success) in [(Method::Salt, trial != 2), (Method::Lowlevel, false)] {
+            let distance = if success { 0.5 } else { 10.0 + trial as f64 };
+            let steps = if success { 300 } else { 1000 };
+            let r = TrialRecord {
+                trial,
+                seed: trial as u64,
+                method,
+                success,
+                steps,
+                final_distance: distance,
+                goal: [20.0, 20.0],
+                decisions: 30,
+                plan_check: None,
+                decision_log: vec![],
+                path: vec![],
+            };
+            log.append(&r).unwrap();
+        }
+    }
+    drop(log);
+    // An evaluation still writing its next record: the torn line is skipped and left in place.
+    let trials = run.join("trials.jsonl");
+    let mut text = std::fs::read_to_string(&trials).unwrap();
+    text.push_str("{\"trial\":4,\"se");
+    std::fs::write(&trials, &text).unwrap();
+
+    let (ok, out, err) = salt(&["results", run.to_str().unwrap(), "--json"]);
+    assert!(ok, "{err}");
+    let rows: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let salt_row = &rows[0];
+    assert_eq!((salt_row["method"].as_str(), salt_row["trials"].as_u64(), salt_row["successes"].as_u64()), (Some("salt"), Some(4), Some(3)), "{out}");
+    assert!(salt_row["ci_low"].as_f64().unwrap() < 0.75 && salt_row["ci_high"].as_f64().unwrap() > 0.75, "{out}");
+    assert!(salt_row["planner"].as_str().unwrap().contains("CEM 100x100"), "{out}");
+    assert_eq!((rows[1]["method"].as_str(), rows[1]["successes"].as_u64(), rows[1]["planner"].is_null()), (Some("lowlevel"), Some(0), true), "{out}");
+    assert_eq!(std::fs::read_to_string(&trials).unwrap(), text, "results changes no trial log");
+
+    let png = dir.path().join("results.png");
+    let (ok, out, err) = salt(&["results", run.to_str().unwrap(), "--plot", png.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(out.contains("| eval-offline | salt | 4 | 75.0% |") && out.contains("| eval-offline | lowlevel | 4 | 0.0% |"), "{out}");
+    assert!(std::fs::metadata(&png).unwrap().len() > 1000);
+
+    let (ok, _, err) = salt(&["results", dir.path().join("missing").to_str().unwrap()]);
+    assert!(!ok && err.contains("missing") && err.contains("eval.json"), "{err}");
+    let (ok, _, err) = salt(&["results", run.to_str().unwrap(), "--plot", dir.path().join("r.gif").to_str().unwrap()]);
+    assert!(!ok && err.contains(".png or .svg"), "{err}");
+}

@@ -99,8 +99,38 @@ fn check_same(stored: &EvalSettings, now: &EvalSettings, src: &Path) -> Result<(
     bail!("--resume: {} was made with other settings ({}); rerun with those, or choose another --out", src.display(), differ.join("; "))
 }
 
+/// An evaluation folder's settings and finished trials, read without changing anything: an
+/// evaluation still running may be appending, so a torn last line is skipped, not cut off.
+pub fn read_folder(dir: &Path) -> Result<(EvalSettings, Vec<TrialRecord>)> {
+    let settings_path = dir.join("eval.json");
+    let text = std::fs::read_to_string(&settings_path)
+        .with_context(|| format!("cannot read {} (is {} a folder made by salt eval?)", settings_path.display(), dir.display()))?;
+    let settings: EvalSettings =
+        serde_json::from_str(&text).with_context(|| format!("{}: not valid evaluation settings", settings_path.display()))?;
+    let path = dir.join("trials.jsonl");
+    let records = if path.exists() {
+        let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+        parse_records(&bytes, &path, &settings)?.0
+    } else {
+        Vec::new()
+    };
+    Ok((settings, records))
+}
+
 fn read_records(path: &Path, settings: &EvalSettings) -> Result<Vec<TrialRecord>> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let (records, good_len) = parse_records(&bytes, path, settings)?;
+    if good_len < bytes.len() {
+        eprintln!("{}: dropping a torn last line ({} bytes); its trial runs again", path.display(), bytes.len() - good_len);
+        let f = OpenOptions::new().write(true).open(path).with_context(|| format!("cannot open {}", path.display()))?;
+        f.set_len(good_len as u64).with_context(|| format!("cannot truncate {}", path.display()))?;
+    }
+    Ok(records)
+}
+
+/// The complete records of a trial log, checked against its settings, and the length of the
+/// log they fill (short of the whole when the last line is torn).
+fn parse_records(bytes: &[u8], path: &Path, settings: &EvalSettings) -> Result<(Vec<TrialRecord>, usize)> {
     let mut records: Vec<TrialRecord> = Vec::new();
     let mut seen = BTreeSet::new();
     let mut good_len = 0usize;
@@ -124,18 +154,12 @@ fn read_records(path: &Path, settings: &EvalSettings) -> Result<Vec<TrialRecord>
                 offset += line.len();
                 good_len = offset;
             }
-            // Only the last line can be torn by a crash; it is dropped and run again.
-            _ if i + 1 == lines.len() => {
-                eprintln!("{}: dropping a torn last line ({} bytes); its trial runs again", path.display(), line.len());
-            }
+            // Only the last line can be torn by a crash (or still being written).
+            _ if i + 1 == lines.len() => {}
             _ => bail!("{} line {}: not a trial record; the log is damaged", path.display(), i + 1),
         }
     }
-    if good_len < bytes.len() {
-        let f = OpenOptions::new().write(true).open(path).with_context(|| format!("cannot open {}", path.display()))?;
-        f.set_len(good_len as u64).with_context(|| format!("cannot truncate {}", path.display()))?;
-    }
-    Ok(records)
+    Ok((records, good_len))
 }
 
 #[cfg(test)]
@@ -220,6 +244,11 @@ mod tests {
         let intact = text.len();
         text.push_str("{\"trial\": 2, \"se");
         std::fs::write(&path, &text).unwrap();
+        // Reading a folder (an evaluation may still be writing it) skips the torn line and
+        // changes nothing.
+        let (stored, read) = read_folder(dir.path()).unwrap();
+        assert_eq!((stored, read.len()), (settings(), 2));
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), text, "read_folder leaves the log as it is");
         let (mut log, done) = TrialLog::open(dir.path(), &settings(), true).unwrap();
         assert_eq!(done.len(), 2);
         assert_eq!(std::fs::metadata(&path).unwrap().len() as usize, intact, "the torn line is cut off");
@@ -231,5 +260,9 @@ mod tests {
         std::fs::write(&path, text).unwrap();
         let e = TrialLog::open(dir.path(), &settings(), true).err().unwrap().to_string();
         assert!(e.contains("line 2"), "{e}");
+        let e = read_folder(dir.path()).err().unwrap().to_string();
+        assert!(e.contains("line 2"), "{e}");
+        let e = read_folder(&dir.path().join("nothing")).err().unwrap().to_string();
+        assert!(e.contains("eval.json") && e.contains("salt eval"), "{e}");
     }
 }

@@ -1,0 +1,161 @@
+//! `salt results`: evaluation folders side by side, as a markdown table (or JSON) and a bar chart
+//! of success rates with their 95% intervals. It reads each folder's `eval.json` and
+//! `trials.jsonl` without changing them, so it can report an evaluation that is still running.
+
+use crate::plot::palette;
+use anyhow::{anyhow, bail, Context, Result};
+use clap::Args;
+use plotters::prelude::*;
+use salt_planner::trial_log::read_folder;
+use salt_planner::{EvalSettings, MethodSummary};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+#[derive(Args)]
+pub struct ResultsArgs {
+    /// Evaluation folders (`salt eval --out`), finished or still running.
+    #[arg(required = true)]
+    pub dirs: Vec<PathBuf>,
+    /// Print JSON instead of the markdown table.
+    #[arg(long)]
+    pub json: bool,
+    /// Also draw the success rates with their 95% intervals (.png or .svg).
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+}
+
+/// One method of one evaluation folder.
+#[derive(Serialize)]
+pub struct ResultRow {
+    pub folder: String,
+    pub env: String,
+    pub success_radius: f64,
+    /// "population x iterations, elite, horizon, precision" for planning methods.
+    pub planner: Option<String>,
+    pub checkpoint_sha256: Option<String>,
+    #[serde(flatten)]
+    pub summary: MethodSummary,
+}
+
+pub fn rows(dirs: &[PathBuf]) -> Result<Vec<ResultRow>> {
+    let mut out = Vec::new();
+    for dir in dirs {
+        let (settings, records) = read_folder(dir)?;
+        for &method in &settings.methods {
+            let recs: Vec<_> = records.iter().filter(|r| r.method == method).cloned().collect();
+            out.push(row(dir, &settings, MethodSummary::of(method, &recs)));
+        }
+    }
+    Ok(out)
+}
+
+fn row(dir: &Path, s: &EvalSettings, summary: MethodSummary) -> ResultRow {
+    let plans = summary.method == salt_planner::Method::Salt;
+    let c = &s.cem;
+    ResultRow {
+        folder: dir.file_name().map_or_else(|| dir.display().to_string(), |n| n.to_string_lossy().into_owned()),
+        env: s.env.clone(),
+        success_radius: s.success_radius,
+        planner: plans.then(|| format!("CEM {}x{}, elite {}, L {}, {}", c.population, c.iterations, c.elite_fraction, c.horizon, s.matmul)),
+        checkpoint_sha256: if summary.method == salt_planner::Method::Bc { s.bc_checkpoint_sha256.clone() } else { s.checkpoint_sha256.clone() },
+        summary,
+    }
+}
+
+pub fn results_cmd(a: ResultsArgs) -> Result<()> {
+    let rows = rows(&a.dirs)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+    } else {
+        print!("{}", markdown(&rows));
+    }
+    if let Some(out) = &a.plot {
+        plot(&rows, out)?;
+        eprintln!("wrote {}", out.display());
+    }
+    Ok(())
+}
+
+pub fn markdown(rows: &[ResultRow]) -> String {
+    let mut s =
+        String::from("| evaluation | method | trials | success | 95% CI | mean final distance (m) | env, radius | planner | model sha256 |\n");
+    s.push_str("|---|---|---|---|---|---|---|---|---|\n");
+    for r in rows {
+        let m = &r.summary;
+        s.push_str(&format!(
+            "| {} | {} | {} | {:.1}% | {:.1}-{:.1}% | {:.2} +- {:.2} | {}, {:?} | {} | {} |\n",
+            r.folder,
+            method_name(m.method),
+            m.trials,
+            100.0 * m.success_rate,
+            100.0 * m.ci_low,
+            100.0 * m.ci_high,
+            m.mean_final_distance,
+            m.final_distance_se,
+            r.env,
+            r.success_radius,
+            r.planner.as_deref().unwrap_or("-"),
+            r.checkpoint_sha256.as_deref().map_or("-", |h| &h[..h.len().min(12)]),
+        ));
+    }
+    s
+}
+
+/// The method as `salt eval --method` names it.
+fn method_name(m: salt_planner::Method) -> String {
+    serde_json::to_value(m).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default()
+}
+
+/// Horizontal bars: each row's success rate, with its 95% Wilson interval as a whisker.
+fn plot(rows: &[ResultRow], out: &Path) -> Result<()> {
+    if rows.is_empty() {
+        bail!("no evaluations to plot");
+    }
+    let size = (900, 120 + 48 * rows.len() as u32);
+    match out.extension().and_then(|e| e.to_str()) {
+        Some("svg") => draw(&SVGBackend::new(out, size).into_drawing_area(), rows),
+        Some("png") => draw(&BitMapBackend::new(out, size).into_drawing_area(), rows),
+        _ => Err(anyhow!("{}: plot output must end in .png or .svg", out.display())),
+    }
+    .with_context(|| format!("cannot render {}", out.display()))
+}
+
+fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, rows: &[ResultRow]) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow!("{e:?}");
+    root.fill(&WHITE).map_err(err)?;
+    let n = rows.len() as f64;
+    // The top row first; labels sit right of each whisker, so the x axis leaves room for them.
+    let mut chart = ChartBuilder::on(root)
+        .caption("success rate (95% Wilson interval)", ("sans-serif", 20))
+        .margin(16)
+        .x_label_area_size(36)
+        .y_label_area_size(10)
+        .build_cartesian_2d(0.0f64..140.0, -0.5f64..n - 0.5)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .disable_y_mesh()
+        .y_labels(0)
+        .x_labels(8)
+        .x_label_formatter(&|x| if *x <= 100.0 { format!("{x:.0}%") } else { String::new() })
+        .draw()
+        .map_err(err)?;
+    for (i, r) in rows.iter().enumerate() {
+        let y = n - 1.0 - i as f64;
+        let m = &r.summary;
+        let (p, lo, hi) = (100.0 * m.success_rate, 100.0 * m.ci_low, 100.0 * m.ci_high);
+        let color = palette(i);
+        chart.draw_series([Rectangle::new([(0.0, y - 0.3), (p, y + 0.3)], color.mix(0.7).filled())]).map_err(err)?;
+        chart.draw_series([PathElement::new(vec![(lo, y), (hi, y)], BLACK.stroke_width(2))]).map_err(err)?;
+        for x in [lo, hi] {
+            chart.draw_series([PathElement::new(vec![(x, y - 0.15), (x, y + 0.15)], BLACK.stroke_width(2))]).map_err(err)?;
+        }
+        let label = format!("{} {}: {}/{} ({p:.1}%)", r.folder, method_name(m.method), m.successes, m.trials);
+        chart.draw_series([Text::new(label, (hi + 2.0, y + 0.12), ("sans-serif", 15))]).map_err(err)?;
+    }
+    root.present().map_err(err)?;
+    Ok(())
+}
