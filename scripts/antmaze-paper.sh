@@ -13,10 +13,9 @@
 #   MATMUL=f32 bash scripts/antmaze-paper.sh      # f32 products even where AMX is there
 #   LOW_PRIORITY=1 setsid nohup bash scripts/antmaze-paper.sh >> ~/salt-runs/paper.log 2>&1 &   # in the background
 #
-# To carry the training to another machine, commit its exported checkpoint; a run there starts
-# from it when it has no checkpoint of its own:
-#   salt export --checkpoint ~/salt-runs/paper/antmaze-neural-paper/checkpoint.safetensors \
-#       --out models/in-progress/antmaze-neural-paper.safetensors
+# To carry the job to another machine: `bash scripts/carry-out.sh` stops it and writes its state
+# into the checkout (models/in-progress/, results/antmaze-paper/, finished models under models/);
+# commit that, and this script on the other machine goes on from it.
 set -euo pipefail
 # The whole job is one function, read in full before it starts: bash reads a script as it runs,
 # so without it an edit of this file (a checkout, a pull) would change a running job midway.
