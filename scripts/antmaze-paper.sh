@@ -179,12 +179,11 @@ EOF
     fi
     # A finished run is not started again: its learner would write a new checkpoint at the stop,
     # and the evaluation of the old one could not be resumed.
-    collected=$( (cat "$OUT"/online/episodes/*.jsonl 2>/dev/null || true) | wc -l)
-    [ "$collected" -ge "$ONLINE_EPISODES" ] || shipped antmaze-medium-online.safetensors || "$SALT" up --config "$RUN_FILE" --episodes "$ONLINE_EPISODES"
+    collected() { (cat "$OUT"/online/episodes/*.jsonl 2> /dev/null || true) | wc -l; }
+    [ "$(collected)" -ge "$ONLINE_EPISODES" ] || shipped antmaze-medium-online.safetensors || "$SALT" up --config "$RUN_FILE" --episodes "$ONLINE_EPISODES"
     # `salt up` also ends cleanly when it is stopped by a signal: only a full run goes on.
-    collected=$( (cat "$OUT"/online/episodes/*.jsonl 2>/dev/null || true) | wc -l)
-    if [ "$collected" -lt "$ONLINE_EPISODES" ] && ! shipped antmaze-medium-online.safetensors; then
-        echo "the online run stopped after $collected of $ONLINE_EPISODES episodes: start this script again to go on"
+    if [ "$(collected)" -lt "$ONLINE_EPISODES" ] && ! shipped antmaze-medium-online.safetensors; then
+        echo "the online run stopped after $(collected) of $ONLINE_EPISODES episodes: start this script again to go on"
         exit 1
     fi
 

@@ -127,7 +127,7 @@ impl EvalObserver for Table {
         }
         println!(
             "{:<10} {:>7} {:>8.1}% {:>7.1}-{:>5.1}% {:>11.0} {:>9.2} +- {:.2}",
-            format!("{:?}", m.method).to_lowercase(),
+            m.method.to_string(),
             m.trials,
             100.0 * m.success_rate,
             100.0 * m.ci_low,

@@ -2,8 +2,8 @@
 //! of success rates with their 95% intervals. It reads each folder's `eval.json` and
 //! `trials.jsonl` without changing them, so it can report an evaluation that is still running.
 
-use crate::plot::palette;
-use anyhow::{anyhow, bail, Context, Result};
+use crate::plot::{palette, render_png_or_svg};
+use anyhow::{anyhow, bail, Result};
 use clap::Args;
 use plotters::prelude::*;
 use salt_planner::trial_log::read_folder;
@@ -85,7 +85,7 @@ pub fn markdown(rows: &[ResultRow]) -> String {
         s.push_str(&format!(
             "| {} | {} | {} | {:.1}% | {:.1}-{:.1}% | {:.2} +- {:.2} | {}, {:?} | {} | {} |\n",
             r.folder,
-            method_name(m.method),
+            m.method,
             m.trials,
             100.0 * m.success_rate,
             100.0 * m.ci_low,
@@ -101,23 +101,12 @@ pub fn markdown(rows: &[ResultRow]) -> String {
     s
 }
 
-/// The method as `salt eval --method` names it.
-fn method_name(m: salt_planner::Method) -> String {
-    serde_json::to_value(m).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default()
-}
-
 /// Horizontal bars: each row's success rate, with its 95% Wilson interval as a whisker.
 fn plot(rows: &[ResultRow], out: &Path) -> Result<()> {
     if rows.is_empty() {
         bail!("no evaluations to plot");
     }
-    let size = (900, 120 + 48 * rows.len() as u32);
-    match out.extension().and_then(|e| e.to_str()) {
-        Some("svg") => draw(&SVGBackend::new(out, size).into_drawing_area(), rows),
-        Some("png") => draw(&BitMapBackend::new(out, size).into_drawing_area(), rows),
-        _ => Err(anyhow!("{}: plot output must end in .png or .svg", out.display())),
-    }
-    .with_context(|| format!("cannot render {}", out.display()))
+    render_png_or_svg(out, (900, 120 + 48 * rows.len() as u32), |a| draw(a, rows), |a| draw(a, rows))
 }
 
 fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, rows: &[ResultRow]) -> Result<()>
@@ -153,7 +142,7 @@ where
         for x in [lo, hi] {
             chart.draw_series([PathElement::new(vec![(x, y - 0.15), (x, y + 0.15)], BLACK.stroke_width(2))]).map_err(err)?;
         }
-        let label = format!("{} {}: {}/{} ({p:.1}%)", r.folder, method_name(m.method), m.successes, m.trials);
+        let label = format!("{} {}: {}/{} ({p:.1}%)", r.folder, m.method, m.successes, m.trials);
         chart.draw_series([Text::new(label, (hi + 2.0, y + 0.12), ("sans-serif", 15))]).map_err(err)?;
     }
     root.present().map_err(err)?;

@@ -25,13 +25,23 @@ pub struct MazePlot<'a> {
 
 /// Render to PNG or SVG, chosen by the file extension.
 pub fn render(plot: &MazePlot, out: &Path) -> Result<()> {
+    render_png_or_svg(out, (900, 900), |a| draw(a, plot), |a| draw(a, plot))
+}
+
+/// Draw into `out` with the backend its extension names (`svg` or `png`, anything else an
+/// error), creating its folder. The one drawing function is passed once per backend.
+pub fn render_png_or_svg(
+    out: &Path,
+    size: (u32, u32),
+    svg: impl FnOnce(&DrawingArea<SVGBackend, Shift>) -> Result<()>,
+    png: impl FnOnce(&DrawingArea<BitMapBackend, Shift>) -> Result<()>,
+) -> Result<()> {
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
-    let size = (900, 900);
     match out.extension().and_then(|e| e.to_str()) {
-        Some("svg") => draw(&SVGBackend::new(out, size).into_drawing_area(), plot),
-        Some("png") => draw(&BitMapBackend::new(out, size).into_drawing_area(), plot),
+        Some("svg") => svg(&SVGBackend::new(out, size).into_drawing_area()),
+        Some("png") => png(&BitMapBackend::new(out, size).into_drawing_area()),
         _ => Err(anyhow!("{}: plot output must end in .png or .svg", out.display())),
     }
     .with_context(|| format!("cannot render {}", out.display()))

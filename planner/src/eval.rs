@@ -28,6 +28,18 @@ pub enum Method {
     Oracle,
 }
 
+/// The method as `salt eval --method` and `trials.jsonl` name it.
+impl std::fmt::Display for Method {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Method::Salt => "salt",
+            Method::Lowlevel => "lowlevel",
+            Method::Bc => "bc",
+            Method::Oracle => "oracle",
+        })
+    }
+}
+
 /// Acts for a batch of environments that step together.
 pub trait BatchPolicy {
     fn method(&self) -> Method;
@@ -485,6 +497,13 @@ mod tests {
     }
 
     /// Decisions without an outcome do not count; episodes are pooled by their decision counts.
+    #[test]
+    fn methods_print_as_trials_jsonl_names_them() {
+        for m in [Method::Salt, Method::Lowlevel, Method::Bc, Method::Oracle] {
+            assert_eq!(serde_json::to_value(m).unwrap(), serde_json::Value::String(m.to_string()));
+        }
+    }
+
     #[test]
     fn plan_checks_average_over_checked_decisions() {
         let a = PlanCheck::of(&[decision(2.0, Some(3.0), Some(1.0)), decision(1.0, None, Some(9.0))]).unwrap();

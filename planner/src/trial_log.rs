@@ -47,10 +47,7 @@ impl TrialLog {
         let settings_path = dir.join("eval.json");
         let mut done = Vec::new();
         if resume {
-            let text = std::fs::read_to_string(&settings_path)
-                .with_context(|| format!("--resume: cannot read {} (was this folder made by salt eval?)", settings_path.display()))?;
-            let stored: EvalSettings =
-                serde_json::from_str(&text).with_context(|| format!("{}: not valid evaluation settings", settings_path.display()))?;
+            let stored = read_settings(dir).context("--resume")?;
             check_same(&stored, settings, &settings_path)?;
             if path.exists() {
                 done = read_records(&path, settings)?;
@@ -102,11 +99,7 @@ fn check_same(stored: &EvalSettings, now: &EvalSettings, src: &Path) -> Result<(
 /// An evaluation folder's settings and finished trials, read without changing anything: an
 /// evaluation still running may be appending, so a torn last line is skipped, not cut off.
 pub fn read_folder(dir: &Path) -> Result<(EvalSettings, Vec<TrialRecord>)> {
-    let settings_path = dir.join("eval.json");
-    let text = std::fs::read_to_string(&settings_path)
-        .with_context(|| format!("cannot read {} (is {} a folder made by salt eval?)", settings_path.display(), dir.display()))?;
-    let settings: EvalSettings =
-        serde_json::from_str(&text).with_context(|| format!("{}: not valid evaluation settings", settings_path.display()))?;
+    let settings = read_settings(dir)?;
     let path = dir.join("trials.jsonl");
     let records = if path.exists() {
         let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
@@ -115,6 +108,14 @@ pub fn read_folder(dir: &Path) -> Result<(EvalSettings, Vec<TrialRecord>)> {
         Vec::new()
     };
     Ok((settings, records))
+}
+
+/// A folder's `eval.json`.
+fn read_settings(dir: &Path) -> Result<EvalSettings> {
+    let path = dir.join("eval.json");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {} (is {} a folder made by salt eval?)", path.display(), dir.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not valid evaluation settings", path.display()))
 }
 
 fn read_records(path: &Path, settings: &EvalSettings) -> Result<Vec<TrialRecord>> {
