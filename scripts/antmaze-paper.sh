@@ -123,15 +123,34 @@ main() {
     step "the low-level policy with the data's skills (what a perfect planner could get from it)"
     evaluate eval-oracle --checkpoint "$OFFLINE" --method oracle
 
-    step "a 2x512 policy fitted to the trained encoders' skills, evaluated the same way"
-    # The paper gives the policy as "a 2-layer MLP" without a width; the preset's 256 carried out
-    # the data's skills to 1 goal in 50 after epoch 18, a 512-wide one fitted on the same skills to
-    # 12 (docs/behaviour-policy.md). Reported beside the preset's rows, not instead of them.
-    P512=$OUT/policy-512.safetensors
-    [ -f "$P512" ] || "$SALT" fit-policy --checkpoint "$OFFLINE" --dataset "$DATA" --out "$P512" --steps "${FIT_STEPS:-10000}" --lr 1e-3 --policy-hidden 512
+    # Policies fitted to the trained encoders' skills (`fit_policy WIDTH`: $OUT/policy-WIDTH.safetensors).
+    # The paper gives the policy as "a 2-layer MLP" without a width. After epoch 18 the preset's
+    # EM-trained 2x256 policy carried out the data's skills to 1 goal in 50, a 2x256 fitted on
+    # the same skills to 5 and a 2x512 to 12 (docs/behaviour-policy.md): the fits tell the policy's
+    # training from its width. Reported beside the preset's rows, not instead of them. A fit
+    # carried from another machine (scripts/carry-out.sh) is used where it was fitted to this
+    # offline model (the SHA-256 beside it): one made again here would read another dataset's
+    # skills, and its carried evaluations could not go on.
+    fit_policy() {
+        local file=$OUT/policy-$1.safetensors carried=$CARRIED_RESULTS/fitted/policy-$1.safetensors
+        [ -f "$file" ] && return
+        if [ -f "$carried" ] && [ "$(cat "$carried.offline-sha256" 2> /dev/null)" = "$(sha256sum "$OFFLINE" | cut -d' ' -f1)" ]; then
+            echo "the 2x$1 policy fitted on another machine: $carried"
+            cp "$carried" "$file"
+        else
+            "$SALT" fit-policy --checkpoint "$OFFLINE" --dataset "$DATA" --out "$file" --steps "${FIT_STEPS:-10000}" --lr 1e-3 --policy-hidden "$1"
+        fi
+    }
+    step "policies fitted to the trained encoders' skills, with the data's skills"
+    fit_policy 256
+    evaluate eval-oracle-p256 --checkpoint "$OUT/policy-256.safetensors" --method oracle
+    fit_policy 512
+    evaluate eval-oracle-p512 --checkpoint "$OUT/policy-512.safetensors" --method oracle
+
+    step "SALT with the fitted 2x512 policy"
     # A diagnosis beside the table, not a row of it: 100 trials (DIAG_TRIALS) where the table's
     # rows have 300, since 300 trials of CEM cost about 4 hours on two cores.
-    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-offline-p512 --checkpoint "$P512" --method salt,oracle --matmul "$MATMUL"
+    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-offline-p512 --checkpoint "$OUT/policy-512.safetensors" --method salt --matmul "$MATMUL"
 
     step "BC baseline (the learnability gate's recipe)"
     BC=$RUNS/bc/bc-neural-h512-$BC_STEPS.safetensors

@@ -7,6 +7,7 @@
 #   - each evaluation's eval.json, trials.jsonl and summary.json -> results/antmaze-paper/<name>/
 #   - an unfinished online run -> results/antmaze-paper/online/ (its weights exported, its replay
 #     and episode records)
+#   - the policies fitted to the offline model's skills -> results/antmaze-paper/fitted/
 # It commits nothing: `git status` lists what it wrote.
 #
 #   bash scripts/carry-out.sh            # the job in $SALT_RUNS (default ~/salt-runs)
@@ -79,6 +80,19 @@ elif [ -f "$OUT/online/online.safetensors" ]; then
     done
     echo "$CARRIED/online <- $OUT/online ($( (cat "$OUT"/online/episodes/*.jsonl 2> /dev/null || true) | wc -l) episodes)"
 fi
+
+# The policies fitted to the offline model's skills, with that model's hash: a fit made again
+# on another machine would read another dataset's skills, and its evaluations could not go on.
+for f in "$OUT"/policy-*.safetensors; do
+    { [ -f "$f" ] && [ -f "$OUT/offline.safetensors" ]; } || continue
+    mkdir -p "$CARRIED/fitted"
+    dest=$CARRIED/fitted/$(basename "$f")
+    if ! cmp -s "$f" "$dest"; then
+        cp "$f" "$dest"
+        echo "$dest <- $f"
+    fi
+    sha256sum "$OUT/offline.safetensors" | cut -d' ' -f1 > "$dest.offline-sha256"
+done
 
 # The evaluations, finished or not.
 for d in "$OUT"/eval-*/; do
