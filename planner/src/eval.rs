@@ -496,7 +496,6 @@ mod tests {
         Decision { t: 0, xy: [0.0, 0.0], predicted_distance: predicted, realised_distance: realised, skill_eps_rms: eps }
     }
 
-    /// Decisions without an outcome do not count; episodes are pooled by their decision counts.
     #[test]
     fn methods_print_as_trials_jsonl_names_them() {
         for m in [Method::Salt, Method::Lowlevel, Method::Bc, Method::Oracle] {
@@ -504,6 +503,7 @@ mod tests {
         }
     }
 
+    /// Decisions without an outcome do not count; episodes are pooled by their decision counts.
     #[test]
     fn plan_checks_average_over_checked_decisions() {
         let a = PlanCheck::of(&[decision(2.0, Some(3.0), Some(1.0)), decision(1.0, None, Some(9.0))]).unwrap();
