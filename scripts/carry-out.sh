@@ -83,16 +83,19 @@ fi
 
 # The policies fitted to the offline model's skills, with that model's hash: a fit made again
 # on another machine would read another dataset's skills, and its evaluations could not go on.
-for f in "$OUT"/policy-*.safetensors; do
-    { [ -f "$f" ] && [ -f "$OUT/offline.safetensors" ]; } || continue
-    mkdir -p "$CARRIED/fitted"
-    dest=$CARRIED/fitted/$(basename "$f")
-    if ! cmp -s "$f" "$dest"; then
-        cp "$f" "$dest"
-        echo "$dest <- $f"
-    fi
-    sha256sum "$OUT/offline.safetensors" | cut -d' ' -f1 > "$dest.offline-sha256"
-done
+if [ -f "$OUT/offline.safetensors" ]; then
+    offline_sha=$(sha256sum "$OUT/offline.safetensors" | cut -d' ' -f1)
+    for f in "$OUT"/policy-*.safetensors; do
+        [ -f "$f" ] || continue
+        mkdir -p "$CARRIED/fitted"
+        dest=$CARRIED/fitted/$(basename "$f")
+        if ! cmp -s "$f" "$dest"; then
+            cp "$f" "$dest"
+            echo "$dest <- $f"
+        fi
+        echo "$offline_sha" > "$dest.offline-sha256"
+    done
+fi
 
 # The evaluations, finished or not.
 for d in "$OUT"/eval-*/; do
