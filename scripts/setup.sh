@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One-time machine set-up for the SALT workspace. Safe to run any number of times.
-#  - Debian packages: HDF5 (datasets), fontconfig/freetype + a font (plots), pkg-config.
+#  - Debian packages: HDF5 (datasets), fontconfig/freetype + a font (plots), pkg-config, procps
+#    (ps and pgrep, which the paper run's job scripts use to find and stop their job).
 #  - MuJoCo 3.17.0 shared library, taken from the PyPI wheel mujoco==3.17.0 and checked by sha256,
 #    into third_party/mujoco (ignored by git). .cargo/config.toml and each crate's build.rs point
 #    the linker and the run path at it, so `cargo build` / `cargo test` need no exported variables.
@@ -11,7 +12,7 @@ cd "$root"
 MUJOCO_VERSION=3.17.0
 MUJOCO_SO_SHA256=23496b023ee80fb61ab71167e94bc649f9941710fde96b18bb8204fb332523ad
 MUJOCO_DIR="$root/third_party/mujoco"
-APT_PACKAGES=(libhdf5-dev pkg-config libfontconfig1-dev libfreetype6-dev fonts-dejavu-core unzip)
+APT_PACKAGES=(libhdf5-dev pkg-config libfontconfig1-dev libfreetype6-dev fonts-dejavu-core unzip procps)
 
 log() { printf '[setup] %s\n' "$*"; }
 
