@@ -1,11 +1,12 @@
-//! `scripts/carry-out.sh`, which carries the paper run between machines: it must stop the job and
-//! put every piece of its state into the checkout, or a machine that does not come back takes
-//! hours of training and evaluation with it.
+//! The paper run's job scripts, which carry it between machines: `scripts/carry-out.sh` must stop
+//! the job and put every piece of its state into the checkout, and `scripts/antmaze-paper.sh`
+//! must go on from each piece, or a machine that does not come back takes hours of training and
+//! evaluation with it.
 
 use salt_shared::nn::adam::Adam;
 use salt_shared::salt::{Checkpoint, Normalizer, SaltConfig, SaltModel, ScoreMetric};
 use std::os::unix::process::CommandExt;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
@@ -42,28 +43,48 @@ impl Drop for JobGroup {
     }
 }
 
-/// Runs the checkout's copy of carry-out.sh on the job in `runs`, as the paper preset.
-fn carry_out(checkout: &Path, runs: &Path) -> String {
-    let out = Command::new("bash")
-        .arg(checkout.join("scripts/carry-out.sh"))
-        .env("SALT", env!("CARGO_BIN_EXE_salt"))
-        .env("SALT_RUNS", runs)
-        .env_remove("PRESET")
-        .env_remove("KEEP_RUNNING")
-        .output()
-        .expect("run bash");
+/// A scratch checkout holding a copy of `script`: the scripts write into the checkout they sit in.
+fn scratch_checkout(dir: &Path, script: &str) -> PathBuf {
+    let checkout = dir.join("checkout");
+    std::fs::create_dir_all(checkout.join("scripts")).unwrap();
+    std::fs::copy(Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts").join(script), checkout.join("scripts").join(script)).unwrap();
+    checkout
+}
+
+/// Runs the checkout's copy of `script` on the job in `runs` with the `salt` binary `salt`, as the
+/// paper preset with the defaults except `env`; its stdout.
+fn run_script(checkout: &Path, script: &str, runs: &Path, salt: &Path, env: &[(&str, &str)]) -> String {
+    let mut cmd = Command::new("bash");
+    cmd.arg(checkout.join("scripts").join(script)).env("SALT", salt).env("SALT_RUNS", runs);
+    for var in [
+        "PRESET",
+        "EPOCHS",
+        "TRIALS",
+        "DIAG_TRIALS",
+        "EPISODES",
+        "BC_STEPS",
+        "ONLINE_EPISODES",
+        "FIT_STEPS",
+        "KEEP_RUNNING",
+        "LOW_PRIORITY",
+        "CARRIED",
+    ] {
+        cmd.env_remove(var);
+    }
+    let out = cmd.envs(env.iter().copied()).output().expect("run bash");
     let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    assert!(out.status.success(), "carry-out.sh failed:\n{stdout}\n{stderr}");
+    assert!(out.status.success(), "{script} failed:\n{stdout}\n{stderr}");
     stdout.into_owned()
+}
+
+fn carry_out(checkout: &Path, runs: &Path) -> String {
+    run_script(checkout, "carry-out.sh", runs, Path::new(env!("CARGO_BIN_EXE_salt")), &[])
 }
 
 #[test]
 fn carry_out_stops_the_job_and_puts_its_state_into_the_checkout() {
     let dir = tempfile::tempdir().unwrap();
-    // The script writes into the checkout it sits in: a copy of it in a scratch checkout.
-    let checkout = dir.path().join("checkout");
-    std::fs::create_dir_all(checkout.join("scripts")).unwrap();
-    std::fs::copy(Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/carry-out.sh"), checkout.join("scripts/carry-out.sh")).unwrap();
+    let checkout = scratch_checkout(dir.path(), "carry-out.sh");
     let runs = dir.path().join("runs");
     let run = runs.join("paper/antmaze-neural-paper");
     std::fs::create_dir_all(run.join("eval-offline")).unwrap();
@@ -118,4 +139,106 @@ fn carry_out_stops_the_job_and_puts_its_state_into_the_checkout() {
     assert!(fitted.join("policy-512.safetensors").is_file(), "{said}");
     let hash = std::fs::read_to_string(fitted.join("policy-512.safetensors.offline-sha256")).unwrap();
     assert_eq!(hash.trim(), salt_shared::sha256_hex(&std::fs::read(&offline).unwrap()));
+}
+
+/// A stand-in for the `salt` binary: it records each call in $CALLS, and writes the files the job
+/// reads next (a training's checkpoint where it has none, an export's copy, an evaluation's
+/// eval.json naming its model's hash, an online run's episodes up to --episodes).
+const SALT_STAND_IN: &str = r#"#!/usr/bin/env bash
+set -euo pipefail
+echo "$*" >> "$CALLS"
+cmd=$1
+shift
+out="" model="" episodes=0 config=""
+while [ $# -gt 0 ]; do
+    case $1 in
+        --out) out=$2 ;;
+        --checkpoint | --bc-checkpoint) model=$2 ;;
+        --episodes) episodes=$2 ;;
+        --config) config=$2 ;;
+    esac
+    shift
+done
+case $cmd in
+    dataset) mkdir -p "$(dirname "$out")" && echo data > "$out" ;;
+    train) mkdir -p "$out" && { [ -f "$out/checkpoint.safetensors" ] || echo "trained here" > "$out/checkpoint.safetensors"; } ;;
+    export) cp "$model" "$out" ;;
+    eval)
+        mkdir -p "$out"
+        [ -f "$out/eval.json" ] || sha256sum "$model" > "$out/eval.json"
+        echo '{"trial":"here"}' >> "$out/trials.jsonl" ;;
+    fit-policy | train-bc) echo "made here" > "$out" ;;
+    up)
+        dir=$(sed -n 's/^dir = "\(.*\)"$/\1/p' "$config")
+        mkdir -p "$dir/episodes"
+        echo "online here" > "$dir/online.safetensors"
+        have=$( (cat "$dir"/episodes/*.jsonl 2> /dev/null || true) | wc -l)
+        for _ in $(seq $((episodes - have))); do echo '{}' >> "$dir/episodes/here.jsonl"; done ;;
+esac
+"#;
+
+#[test]
+fn the_job_goes_on_from_each_piece_carried_into_the_checkout() {
+    let dir = tempfile::tempdir().unwrap();
+    let checkout = scratch_checkout(dir.path(), "antmaze-paper.sh");
+    let salt = dir.path().join("salt");
+    std::fs::write(&salt, SALT_STAND_IN).unwrap();
+    std::fs::set_permissions(&salt, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    let write = |rel: &str, text: &str| {
+        let path = checkout.join(rel);
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(path, text).unwrap();
+    };
+    // What carry-out.sh left on the machine that stopped: the training's state, so the offline
+    // model exported from it has this hash...
+    write("models/in-progress/antmaze-neural-paper.safetensors", "carried state");
+    let offline_sha = salt_shared::sha256_hex(b"carried state");
+    // ...an evaluation of that model part-way, and one of another model,
+    write("results/antmaze-paper/eval-offline/eval.json", &format!("{{\"checkpoint_sha256\":\"{offline_sha}\"}}"));
+    write("results/antmaze-paper/eval-offline/trials.jsonl", "{\"trial\":\"carried\"}\n");
+    write("results/antmaze-paper/eval-oracle/eval.json", &format!("{{\"checkpoint_sha256\":\"{}\"}}", "0".repeat(64)));
+    write("results/antmaze-paper/eval-oracle/trials.jsonl", "{\"trial\":\"carried\"}\n");
+    // ...a policy fitted to that model and one fitted to another,
+    write("results/antmaze-paper/fitted/policy-512.safetensors", "fitted there");
+    write("results/antmaze-paper/fitted/policy-512.safetensors.offline-sha256", &format!("{offline_sha}\n"));
+    write("results/antmaze-paper/fitted/policy-256.safetensors", "fitted there");
+    write("results/antmaze-paper/fitted/policy-256.safetensors.offline-sha256", &format!("{}\n", "1".repeat(64)));
+    // ...and an online run 2 episodes in.
+    write("results/antmaze-paper/online/online.safetensors", "online there");
+    write("results/antmaze-paper/online/episodes/there.jsonl", "{}\n{}\n");
+
+    let runs = dir.path().join("runs");
+    let calls_file = dir.path().join("calls");
+    let calls_path = calls_file.to_str().unwrap();
+    let said = run_script(&checkout, "antmaze-paper.sh", &runs, &salt, &[("CALLS", calls_path), ("ONLINE_EPISODES", "3"), ("MATMUL", "f32")]);
+    let calls = std::fs::read_to_string(&calls_file).unwrap();
+    let call = |prefix: &str| calls.lines().filter(|l| l.starts_with(prefix)).collect::<Vec<_>>();
+    let context = format!("{said}\ncalls:\n{calls}");
+    let run = runs.join("paper/antmaze-neural-paper");
+    let read = |p: PathBuf| std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}\n{context}", p.display()));
+
+    // The training goes on from the carried state.
+    let ck = run.join("checkpoint.safetensors");
+    assert_eq!(read(ck.clone()), "carried state", "{context}");
+    let train = call("train --config paper");
+    assert!(train[0].ends_with(&format!("--resume {}", ck.display())), "{context}");
+    // The evaluation of this model goes on from its carried trials; the other model's trials
+    // are not mixed in.
+    let evals = call("eval ");
+    let eval_of = |name: &str| *evals.iter().find(|l| l.contains(&format!("/{name} "))).unwrap_or_else(|| panic!("no {name}\n{context}"));
+    assert!(eval_of("eval-offline").ends_with("--resume"), "{context}");
+    assert!(read(run.join("eval-offline/trials.jsonl")).starts_with("{\"trial\":\"carried\"}\n"), "{context}");
+    assert!(!eval_of("eval-oracle").contains("--resume"), "{context}");
+    assert!(!read(run.join("eval-oracle/trials.jsonl")).contains("carried"), "{context}");
+    // The fit of this model is used, the other fitted again.
+    assert_eq!(read(run.join("policy-512.safetensors")), "fitted there", "{context}");
+    let fits = call("fit-policy");
+    assert!(fits.len() == 1 && fits[0].contains("--policy-hidden 256"), "{context}");
+    // The online run goes on from its 2 episodes to 3.
+    assert!(said.contains("resuming the online run from"), "{context}");
+    assert_eq!(read(run.join("online/episodes/there.jsonl")), "{}\n{}\n", "{context}");
+    assert_eq!(read(run.join("online/episodes/here.jsonl")), "{}\n", "{context}");
+    // The raw-state baseline has nothing carried: it starts afresh, and the job ends.
+    assert!(!call("train --config paper --raw-state")[0].contains("--resume"), "{context}");
+    assert!(said.contains("done: results in"), "{context}");
 }
