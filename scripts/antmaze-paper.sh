@@ -59,15 +59,23 @@ main() {
     mkdir -p "$RUNS/data" "$OUT"
     # A training carried over from another machine: the exported checkpoint committed to the
     # repository (`salt export`: weights, normalisation, epoch and step; Adam's moments start
-    # afresh), used where the run has no checkpoint of its own. `carry_in CHECKPOINT CARRIED`.
+    # afresh), used where the run has no checkpoint of its own, and the metrics of its epochs so
+    # far, which the resumed training appends to. `carry_in CHECKPOINT CARRIED NAME`, NAME the
+    # folder of results/antmaze-paper/training/ that scripts/carry-out.sh wrote the metrics to.
     carry_in() {
         if [ ! -e "$1" ] && [ -f "$2" ]; then
             echo "resuming from the carried checkpoint $2"
-            mkdir -p "$(dirname "$1")"
+            local run metrics=$PWD/results/antmaze-paper/training/$3
+            run=$(dirname "$1")
+            mkdir -p "$run"
             cp "$2" "$1"
+            for f in metrics.jsonl metrics.csv; do
+                [ -f "$metrics/$f" ] && [ ! -e "$run/$f" ] && cp "$metrics/$f" "$run/"
+            done
         fi
+        true
     }
-    carry_in "$CK" "${CARRIED:-$PWD/models/in-progress/antmaze-neural-$PRESET.safetensors}"
+    carry_in "$CK" "${CARRIED:-$PWD/models/in-progress/antmaze-neural-$PRESET.safetensors}" "antmaze-neural-$PRESET"
 
     step() { echo "== $(date -u +%FT%TZ) $*"; }
 
@@ -217,7 +225,7 @@ EOF
     # loses from learning the abstract states.
     RAW=$RUNS/$PRESET/antmaze-neural-$PRESET-raw
     RAW_CK=$RAW/checkpoint.safetensors
-    carry_in "$RAW_CK" "$PWD/models/in-progress/antmaze-neural-$PRESET-raw.safetensors"
+    carry_in "$RAW_CK" "$PWD/models/in-progress/antmaze-neural-$PRESET-raw.safetensors" "antmaze-neural-$PRESET-raw"
     # shellcheck disable=SC2046
     shipped antmaze-medium-raw-state.safetensors \
         || "$SALT" train --config "$PRESET" --raw-state --dataset "$DATA" --out "$RAW" --epochs "$EPOCHS" --matmul "$MATMUL" --checkpoint-minutes 10 $(resume_if "$RAW_CK" "$RAW_CK")

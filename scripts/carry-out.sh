@@ -4,6 +4,7 @@
 #   - a finished step's model -> models/antmaze-medium-{offline,online,bc,raw-state}.safetensors
 #   - an unfinished training -> models/in-progress/antmaze-neural-<preset>[-raw].safetensors
 #     (`salt export`: weights, normalisation, epoch and step; Adam's moments start afresh)
+#   - each training's metrics.jsonl and metrics.csv -> results/antmaze-paper/training/<name>/
 #   - each evaluation's eval.json, trials.jsonl and summary.json -> results/antmaze-paper/<name>/
 #   - an unfinished online run -> results/antmaze-paper/online/ (its weights exported, its replay
 #     and episode records)
@@ -52,7 +53,8 @@ ship() { # file, name under models/ (the paper preset's names: other presets are
     fi
 }
 
-# A training: its finished model where the job exported one, else its state so far.
+# A training: its finished model where the job exported one, else its state so far; and its
+# metrics per epoch either way (the learning curve of a run that moved between machines).
 carry_training() { # run folder, finished model, shipped name, in-progress name
     local in_progress=models/in-progress/$4.safetensors
     if [ -f "$2" ]; then
@@ -62,6 +64,12 @@ carry_training() { # run folder, finished model, shipped name, in-progress name
         mkdir -p models/in-progress
         "$SALT" export --checkpoint "$1/checkpoint.safetensors" --out "$in_progress"
     fi
+    for f in metrics.jsonl metrics.csv; do
+        if [ -f "$1/$f" ]; then
+            mkdir -p "$CARRIED/training/$4"
+            cp "$1/$f" "$CARRIED/training/$4/"
+        fi
+    done
 }
 carry_training "$OUT" "$OUT/offline.safetensors" antmaze-medium-offline.safetensors "antmaze-neural-$PRESET"
 carry_training "$RAW" "$RAW/raw-state.safetensors" antmaze-medium-raw-state.safetensors "antmaze-neural-$PRESET-raw"

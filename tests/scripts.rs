@@ -95,6 +95,8 @@ fn carry_out_stops_the_job_and_puts_its_state_into_the_checkout() {
     let trials = "{\"trial\":0}\n{\"trial\":1}\n";
     std::fs::write(run.join("eval-offline/eval.json"), "{}").unwrap();
     std::fs::write(run.join("eval-offline/trials.jsonl"), trials).unwrap();
+    let metrics = "{\"epoch\":11}\n{\"epoch\":12}\n";
+    std::fs::write(run.join("metrics.jsonl"), metrics).unwrap();
     let mut job = Command::new("sleep").arg("600").process_group(0).spawn().unwrap();
     let group = JobGroup(job.id());
     std::fs::write(runs.join("job.pgid"), format!("{}\n", group.0)).unwrap();
@@ -117,6 +119,8 @@ fn carry_out_stops_the_job_and_puts_its_state_into_the_checkout() {
     let carried_eval = checkout.join("results/antmaze-paper/eval-offline");
     assert_eq!(std::fs::read_to_string(carried_eval.join("trials.jsonl")).unwrap(), trials);
     assert!(carried_eval.join("eval.json").is_file());
+    let carried_metrics = checkout.join("results/antmaze-paper/training/antmaze-neural-paper/metrics.jsonl");
+    assert_eq!(std::fs::read_to_string(carried_metrics).unwrap(), metrics, "{said}");
     assert!(!checkout.join("models/antmaze-medium-offline.safetensors").exists(), "shipped an unfinished training");
 
     // Training finished: the offline model ships in place of the state so far, and a policy
@@ -192,6 +196,7 @@ fn the_job_goes_on_from_each_piece_carried_into_the_checkout() {
     // What carry-out.sh left on the machine that stopped: the training's state, so the offline
     // model exported from it has this hash...
     write("models/in-progress/antmaze-neural-paper.safetensors", "carried state");
+    write("results/antmaze-paper/training/antmaze-neural-paper/metrics.jsonl", "{\"epoch\":1}\n");
     let offline_sha = salt_shared::sha256_hex(b"carried state");
     // ...an evaluation of that model part-way, and one of another model,
     write("results/antmaze-paper/eval-offline/eval.json", &format!("{{\"checkpoint_sha256\":\"{offline_sha}\"}}"));
@@ -217,9 +222,10 @@ fn the_job_goes_on_from_each_piece_carried_into_the_checkout() {
     let run = runs.join("paper/antmaze-neural-paper");
     let read = |p: PathBuf| std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}\n{context}", p.display()));
 
-    // The training goes on from the carried state.
+    // The training goes on from the carried state, its metrics with it.
     let ck = run.join("checkpoint.safetensors");
     assert_eq!(read(ck.clone()), "carried state", "{context}");
+    assert_eq!(read(run.join("metrics.jsonl")), "{\"epoch\":1}\n", "{context}");
     let train = call("train --config paper");
     assert!(train[0].ends_with(&format!("--resume {}", ck.display())), "{context}");
     // The evaluation of this model goes on from its carried trials; the other model's trials
