@@ -58,15 +58,18 @@ pub enum PlotCommand {
     /// Draw the maze, and the trajectories of a dataset if given.
     Maze(MazePlotArgs),
     /// Draw an online run's curve (success rate, loss) from its folder, also while it runs.
-    Online(OnlinePlotArgs),
+    Online(CurvePlotArgs),
+    /// Draw a training's learning curve from its `--out` folder (metrics.jsonl), also while it
+    /// runs.
+    Training(CurvePlotArgs),
 }
 
 #[derive(Args)]
-pub struct OnlinePlotArgs {
-    /// The run folder (`[run] dir`, default `runs/<name>`).
+pub struct CurvePlotArgs {
+    /// The run's folder: an online run's `[run] dir` (default `runs/<name>`), a training's `--out`.
     #[arg(long)]
     pub run_dir: PathBuf,
-    /// Default: `<run_dir>/online_curve.png`.
+    /// Default: `<run_dir>/online_curve.png`, `<run_dir>/learning_curve.png`.
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
@@ -177,6 +180,12 @@ pub fn plot(cmd: PlotCommand) -> Result<()> {
         PlotCommand::Online(o) => {
             let out = o.out.unwrap_or_else(|| o.run_dir.join("online_curve.png"));
             crate::plot::online_curve(&o.run_dir, &out)?;
+            eprintln!("wrote {}", out.display());
+            return Ok(());
+        }
+        PlotCommand::Training(t) => {
+            let out = t.out.unwrap_or_else(|| t.run_dir.join("learning_curve.png"));
+            crate::plot::learning_curve(&t.run_dir.join("metrics.jsonl"), &out, true)?;
             eprintln!("wrote {}", out.display());
             return Ok(());
         }

@@ -235,7 +235,7 @@ pub fn train_cmd(a: TrainArgs) -> Result<()> {
         "{} parameters, {} training / {} validation windows, {} matmuls",
         s.num_params, s.train_windows, s.val_windows, opts.config.train.matmul
     );
-    plot::learning_curve(&s.metrics_jsonl, &a.out.join("learning_curve.png"))?;
+    plot::learning_curve(&s.metrics_jsonl, &a.out.join("learning_curve.png"), false)?;
     eprintln!(
         "wrote {}, {}, {} and {}",
         s.checkpoint.display(),

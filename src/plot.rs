@@ -124,9 +124,13 @@ pub fn palette(i: usize) -> RGBColor {
 }
 
 /// Learning curves from `metrics.jsonl`: training and validation loss per epoch, and the policy
-/// log-likelihood, in two panels.
-pub fn learning_curve(jsonl: &Path, out: &Path) -> Result<()> {
-    let rows = read_jsonl(jsonl, false)?;
+/// log-likelihood, in two panels. `while_written`: the training may still be appending, so a
+/// torn line is skipped.
+pub fn learning_curve(jsonl: &Path, out: &Path, while_written: bool) -> Result<()> {
+    let rows = read_jsonl(jsonl, while_written)?;
+    if rows.is_empty() {
+        bail!("{}: no finished epoch yet", jsonl.display());
+    }
     let series = |f: &dyn Fn(&serde_json::Value) -> Option<f64>| -> Vec<(f64, f64)> {
         rows.iter().filter_map(|r| Some((r["epoch"].as_f64()?, f(r)?))).collect()
     };

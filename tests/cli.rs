@@ -219,6 +219,12 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     // A run in the background has no progress bar in its log: each checkpoint within an epoch
     // writes a line instead.
     assert!(err.contains("epoch 1: step 1 of 10, ") && err.contains(" s per step, checkpoint written"), "{err}");
+    // The learning curve drawn again from the run's folder, as for a training still running.
+    let (ok, _, err) = salt(&["plot", "training", "--run-dir", &p("train"), "--out", &p("curve.png")]);
+    assert!(ok, "{err}");
+    assert!(std::fs::metadata(p("curve.png")).unwrap().len() > 1000);
+    let (ok, _, err) = salt(&["plot", "training", "--run-dir", &p("pm.hdf5")]);
+    assert!(!ok && err.contains("metrics.jsonl"), "{err}");
     let ck = p("train/checkpoint.safetensors");
     let (ok, out, err) = salt(&["inspect", "--checkpoint", &ck, "--dataset", &p("pm.hdf5"), "--json"]);
     assert!(ok, "{err}");
