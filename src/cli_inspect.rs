@@ -49,6 +49,11 @@ pub fn inspect_cmd(a: InspectArgs) -> Result<()> {
         "score model R^2, imagined states (as in planning):            {:.3} (mean abs error {:.2} m)",
         d.score_r2_imagined, d.score_mae_imagined_m
     );
+    println!("the data's skills in the prior's whitened space (RMS of (z - mu(S)) / sigma(S); prior draws: 1): {:.3}", d.skill_prior_eps_rms);
+    println!(
+        "score model's predicted gain over the data's skill from the same state: a prior draw {:+.2} m, the prior's mean {:+.2} m",
+        d.score_gain_prior_draw_m, d.score_gain_prior_mean_m
+    );
     match replay {
         Some(r) => {
             let list = |v: &[f64]| v.iter().map(|x| format!("{x:.2}")).collect::<Vec<_>>().join(" ");
@@ -60,6 +65,12 @@ pub fn inspect_cmd(a: InspectArgs) -> Result<()> {
                 println!("  the data's behaviour ({b}), noise-free, off by (m): {}", list(e));
             }
             println!("  direction cosine, policy vs data over the window:           {:.3}", r.direction_cosine);
+            println!("  distance the policy moved with the posterior skills (m):     {}", list(&r.policy_displacement_m));
+            println!("  distance the policy moved with skills drawn from the prior (m): {}", list(&r.prior_draw_displacement_m));
+            println!(
+                "  score model's error on the distance to the goal after segment 1: {:.2} m with the posterior skill, {:.2} m with the prior draw",
+                r.score_error_posterior_m, r.score_error_prior_draw_m
+            );
         }
         None => println!("skill replay: skipped (no environment; pass --env)"),
     }

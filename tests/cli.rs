@@ -231,8 +231,17 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["position_r2"].as_array().unwrap().len(), 5, "K + 1 boundaries: {out}");
     assert!(v["windows"].as_u64().unwrap() >= 8);
-    for k in ["score_r2_posterior", "score_r2_imagined", "score_mae_imagined_m", "skill_position_r2", "decoded_position_r2", "skill_signal_to_noise"]
-    {
+    for k in [
+        "score_r2_posterior",
+        "score_r2_imagined",
+        "score_mae_imagined_m",
+        "skill_position_r2",
+        "decoded_position_r2",
+        "skill_signal_to_noise",
+        "skill_prior_eps_rms",
+        "score_gain_prior_draw_m",
+        "score_gain_prior_mean_m",
+    ] {
         assert!(v[k].as_f64().is_some(), "missing {k} in {out}");
     }
     // The skill replay runs in the environment the dataset records. The recorded actions,
@@ -241,6 +250,12 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     let r = &v["skill_replay"];
     let floats = |k: &str| r[k].as_array().unwrap_or_else(|| panic!("missing {k} in {out}")).iter().map(|x| x.as_f64().unwrap()).collect::<Vec<_>>();
     assert_eq!(floats("policy_error_m").len(), 4, "one entry per segment: {out}");
+    for k in ["policy_displacement_m", "prior_draw_displacement_m"] {
+        assert!(floats(k).len() == 4 && floats(k).iter().all(|&d| d.is_finite() && d >= 0.0), "{k}: {out}");
+    }
+    for k in ["score_error_posterior_m", "score_error_prior_draw_m"] {
+        assert!(r[k].as_f64().is_some_and(|e| e.is_finite() && e >= 0.0), "{k}: {out}");
+    }
     assert!(floats("data_displacement_m").iter().all(|&d| d > 0.0), "{out}");
     assert!(floats("replay_error_m").iter().all(|&e| e < 1e-3), "recorded actions drift: {out}");
     // The data's own behaviour policy, run without its action noise, is the floor for any

@@ -5,11 +5,16 @@
 //! skill-conditioned policy then acts (closed loop, mean actions) for the K*H steps, skill k
 //! during segment k. Where the policy executes its skills, the agent ends each segment where the
 //! data did. The recorded actions replayed open loop from the same state give the floor (the
-//! simulator's own sensitivity). Planning can only work as well as this replay does.
+//! simulator's own sensitivity). Planning can only work as well as this replay does. The policy
+//! is also run with skills drawn from the prior, as a planner proposes them: how far it walks
+//! with those against how far it walks with the data's.
 
 use crate::agent::Agent;
 use anyhow::{bail, Result};
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
 use salt_shared::dataset::Dataset;
+use salt_shared::nn::mlp::GaussianMlpCache;
 use salt_shared::salt::diagnose::posterior_means_pass;
 use salt_shared::salt::Windows;
 use salt_sim::controller::Behaviour;
@@ -37,12 +42,29 @@ pub struct SkillReplay {
     pub behaviour: Option<String>,
     /// Mean cosine between the policy's and the data's displacement over the whole window.
     pub direction_cosine: f64,
+    /// Mean distance (m) the policy moved the agent from the window's first position by the end
+    /// of segment k, with the posterior skills (compare `data_displacement_m`).
+    pub policy_displacement_m: Vec<f64>,
+    /// The same with skills drawn from the prior at the segments' posterior boundary states,
+    /// z_k ~ p(z | S_k), as a planner searching the prior proposes them: where the policy walks
+    /// with the data's skills but not with these, the prior proposes skills the policy never
+    /// learnt to carry out.
+    pub prior_draw_displacement_m: Vec<f64>,
+    /// Mean absolute error (m) of the score model's distance to the goal at the end of the first
+    /// segment, predicted from the posterior S_0 and the window's goal, against where the policy
+    /// ended it: with the posterior skill z_0, and with the prior draw. The planner trusts this
+    /// prediction for every skill it proposes.
+    pub score_error_posterior_m: f64,
+    pub score_error_prior_draw_m: f64,
 }
+
+/// Skills per segment and window, `[k][window]`, each in the layout `Agent::act` takes.
+type SegmentSkills = Vec<Vec<Vec<f32>>>;
 
 /// Which source of actions drives the simulator.
 #[derive(Clone, Copy)]
 enum Driver<'a> {
-    Policy,
+    Policy(&'a SegmentSkills),
     Recorded,
     Behaviour(&'a Behaviour),
 }
@@ -76,13 +98,37 @@ pub fn replay_skills(
             bail!("the dataset holds neither the simulator state (qpos {nq}, qvel {nv}) nor observations that are it")
         }
     };
-    // Posterior skill means per segment, `[k][window]`, in the layout `Agent::act` takes.
-    let mut skills: Vec<Vec<Vec<f32>>> = vec![Vec::with_capacity(starts.len()); k];
-    posterior_means_pass(&agent.model, &agent.ck.params, &agent.ck.norm, ds, windows, &starts, |batch, w| {
-        let (b, z) = (batch.size, w.skills());
-        for (ki, seg) in skills.iter_mut().enumerate() {
+    // Posterior skill means per segment, and one draw from the prior at each segment's posterior
+    // boundary state (seeded: the same draws every run).
+    let mut skills: SegmentSkills = vec![Vec::with_capacity(starts.len()); k];
+    let mut prior_draws: SegmentSkills = vec![Vec::with_capacity(starts.len()); k];
+    let (model, params) = (&agent.model, &agent.ck.params);
+    // A copy: the runs below borrow the agent mutably.
+    let (sd, gd, norm) = (cfg.state_dim, cfg.goal_dim, &agent.ck.norm.clone());
+    let (prior_params, score_params) = (&params[model.prior.block.clone()], &params[model.score.block.clone()]);
+    let (mut prior_c, mut score_c, mut rng) = (GaussianMlpCache::default(), GaussianMlpCache::default(), rand_chacha::ChaCha8Rng::seed_from_u64(0));
+    // Per window: the window's goal (raw), and the first segment's predicted score (normalised)
+    // with the posterior skill and with the prior draw.
+    let (mut goals, mut predicted_posterior, mut predicted_prior) = (vec![], vec![], vec![]);
+    posterior_means_pass(model, params, norm, ds, windows, &starts, |batch, w| {
+        let (b, z, s) = (batch.size, w.skills(), w.boundary_states());
+        for (ki, (seg, draws)) in skills.iter_mut().zip(prior_draws.iter_mut()).enumerate() {
             seg.extend((0..b).map(|bi| z[(ki * b + bi) * zd..(ki * b + bi + 1) * zd].to_vec()));
+            model.prior.mlp.forward(prior_params, &s[ki * b * sd..(ki + 1) * b * sd], b, &mut prior_c);
+            let (mu, sigma) = (&prior_c.head.mean, &prior_c.head.std);
+            draws.extend((0..b).map(|bi| (bi * zd..(bi + 1) * zd).map(|j| mu[j] + sigma[j] * rng.sample::<f32, _>(StandardNormal)).collect()));
         }
+        let first = prior_draws[0].len() - b;
+        // Segment 0's rows of states and skills come first; `skills`: `[b][zd]`.
+        let mut score = |skills: &[f32]| -> Vec<f32> {
+            let row = |bi: usize| s[bi * sd..(bi + 1) * sd].iter().chain(&skills[bi * zd..(bi + 1) * zd]).chain(&batch.goal[bi * gd..(bi + 1) * gd]);
+            let rows: Vec<f32> = (0..b).flat_map(row).copied().collect();
+            model.score.mlp.forward(score_params, &rows, b, &mut score_c);
+            score_c.head.mean.clone()
+        };
+        predicted_posterior.extend(score(&z[..b * zd]));
+        predicted_prior.extend(score(&prior_draws[0][first..].concat()));
+        goals.extend((0..b).map(|bi| (0..gd).map(|j| batch.goal[bi * gd + j] * norm.goal_std[j] + norm.goal_mean[j]).collect::<Vec<f32>>()));
     });
     let xy = |s: usize| -> [f64; 2] {
         let ob = ds.observation(s);
@@ -118,7 +164,7 @@ pub fn replay_skills(
                         out
                     })
                     .collect(),
-                Driver::Policy => {
+                Driver::Policy(skills) => {
                     for (i, e) in envs.iter().enumerate() {
                         agent.ck.norm.obs(&e.observation(), &mut obs_norm[i * o..(i + 1) * o]);
                     }
@@ -135,7 +181,8 @@ pub fn replay_skills(
         }
         Ok(ends)
     };
-    let policy = run(Driver::Policy, agent)?;
+    let policy = run(Driver::Policy(&skills), agent)?;
+    let with_prior_draws = run(Driver::Policy(&prior_draws), agent)?;
     let recorded = run(Driver::Recorded, agent)?;
     let by_behaviour = behaviour.map(|b| run(Driver::Behaviour(b), agent)).transpose()?;
     let dist = |p: [f64; 2], q: [f64; 2]| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt();
@@ -144,6 +191,14 @@ pub fn replay_skills(
     let data_displacement_m = mean_over(&|i, ki| dist(xy(starts[i] + (ki + 1) * hh), xy(starts[i])));
     let policy_error_m = mean_over(&|i, ki| dist(policy[i][ki], xy(starts[i] + (ki + 1) * hh)));
     let replay_error_m = mean_over(&|i, ki| dist(recorded[i][ki], xy(starts[i] + (ki + 1) * hh)));
+    let policy_displacement_m = mean_over(&|i, ki| dist(policy[i][ki], xy(starts[i])));
+    let prior_draw_displacement_m = mean_over(&|i, ki| dist(with_prior_draws[i][ki], xy(starts[i])));
+    let score_error_m = |predicted: &[f32], ends: &[Vec<[f64; 2]>]| -> f64 {
+        let error = |i: usize| (predicted[i] - norm.score(&[ends[i][0][0] as f32, ends[i][0][1] as f32], &goals[i])).abs() as f64;
+        (0..starts.len()).map(error).sum::<f64>() / n * norm.score_scale as f64
+    };
+    let score_error_posterior_m = score_error_m(&predicted_posterior, &policy);
+    let score_error_prior_draw_m = score_error_m(&predicted_prior, &with_prior_draws);
     let direction_cosine = (0..starts.len())
         .map(|i| {
             let (s0, d, p) = (xy(starts[i]), xy(starts[i] + t), policy[i][k - 1]);
@@ -162,5 +217,9 @@ pub fn replay_skills(
         behaviour_error_m,
         behaviour: behaviour.map(|b| b.describe(env.config.robot)),
         direction_cosine,
+        policy_displacement_m,
+        prior_draw_displacement_m,
+        score_error_posterior_m,
+        score_error_prior_draw_m,
     })
 }

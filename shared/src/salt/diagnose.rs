@@ -9,6 +9,8 @@ use crate::dataset::Dataset;
 use crate::nn::mlp::GaussianMlpCache;
 use anyhow::{bail, Result};
 use nalgebra::{DMatrix, DVector};
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
 use serde::Serialize;
 
 #[derive(Clone, Debug, Serialize)]
@@ -40,6 +42,18 @@ pub struct Diagnosis {
     pub score_r2_imagined: f64,
     /// Mean absolute error of the imagined scores, in metres of distance to the goal.
     pub score_mae_imagined_m: f64,
+    /// The posterior skills in the prior's whitened coordinates, eps = (z_k - mu(S_k)) /
+    /// sigma(S_k) at the posterior boundary state, as the planner searches them: their RMS over
+    /// segments and dimensions. Draws from the prior have 1.
+    pub skill_prior_eps_rms: f64,
+    /// How much closer to the goal the score model predicts a skill drawn from the prior at S_k
+    /// to end than the data's own skill z_k from the same state (metres, mean over segments).
+    /// Near zero where the prior's draws are skills like the data's; large and positive where the
+    /// score model rates skills the data never had above those it had: there a planner that
+    /// searches the prior finds predicted progress that the policy does not make.
+    pub score_gain_prior_draw_m: f64,
+    /// The same for the prior's mean skill mu(S_k) (eps = 0).
+    pub score_gain_prior_mean_m: f64,
 }
 
 /// R^2 of predictions `pred` for targets `y` (1 - SSE / SST).
@@ -114,8 +128,17 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
     let mut skills: Vec<Vec<f64>> = vec![];
     let (mut dec_xy, mut true_xy): (Vec<[f64; 2]>, Vec<[f64; 2]>) = (vec![], vec![]);
     let (mut sc_post, mut sc_imag, mut sc_target) = (vec![], vec![], vec![]);
-    let (mut dyn_c, mut score_c) = (GaussianMlpCache::default(), GaussianMlpCache::default());
-    let (pd, ps) = (&params[model.dynamics.block.clone()], &params[model.score.block.clone()]);
+    let (mut dyn_c, mut score_c, mut prior_c) = (GaussianMlpCache::default(), GaussianMlpCache::default(), GaussianMlpCache::default());
+    let (pd, ps, pp) = (&params[model.dynamics.block.clone()], &params[model.score.block.clone()], &params[model.prior.block.clone()]);
+    // The posterior skills against the prior at their own boundary states: whitened squares,
+    // and the score of a prior draw and of the prior's mean less the data skill's (normalised).
+    let (mut eps_sq, mut gain_draw, mut gain_mean, mut prior_n) = (0.0f64, 0.0f64, 0.0f64, 0usize);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let mut score_of = |state: &[f32], skill: &[f32], goal: &[f32]| -> f64 {
+        let szg: Vec<f32> = state.iter().chain(skill).chain(goal).copied().collect();
+        model.score.mlp.forward(ps, &szg, 1, &mut score_c);
+        score_c.head.mean[0] as f64
+    };
     // Per skill dimension: sum and sum of squares of the posterior means, sum of the variances.
     let (mut z_sum, mut z_sq, mut z_var, mut z_n) = (vec![0.0f64; zd], vec![0.0f64; zd], vec![0.0f64; zd], 0usize);
     posterior_means_pass(model, params, norm, ds, windows, &starts, |batch, w| {
@@ -145,18 +168,29 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
                 let t = bi * (c.window() + 1) + ki * hh;
                 pos[ki].push(batch.obs[t * o..t * o + 2].iter().map(|&v| v as f64).collect::<Vec<_>>());
             }
+            let goal = &batch.goal[bi * gd..(bi + 1) * gd];
+            for ki in 0..k {
+                let (sk, zk) = (&s[(ki * b + bi) * sd..(ki * b + bi + 1) * sd], &z[(ki * b + bi) * zd..(ki * b + bi + 1) * zd]);
+                model.prior.mlp.forward(pp, sk, 1, &mut prior_c);
+                let (mu, sigma) = (&prior_c.head.mean, &prior_c.head.std);
+                eps_sq += zk.iter().zip(mu).zip(sigma).map(|((&z, &m), &sg)| ((z - m) as f64 / sg as f64).powi(2)).sum::<f64>();
+                let draw: Vec<f32> = mu.iter().zip(sigma).map(|(&m, &sg)| m + sg * rng.sample::<f32, _>(StandardNormal)).collect();
+                let data = score_of(sk, zk, goal);
+                gain_draw += score_of(sk, &draw, goal) - data;
+                gain_mean += score_of(sk, mu, goal) - data;
+                prior_n += 1;
+            }
             // Imagine S_1..S_K from S_0 with the posterior skills, scoring each step on the way.
             let mut cur: Vec<f32> = s[bi * sd..(bi + 1) * sd].to_vec();
             imag[0].push(cur.iter().map(|&v| v as f64).collect());
             for ki in 0..k {
                 let zk = &z[(ki * b + bi) * zd..(ki * b + bi + 1) * zd];
                 skills.push(zk.iter().map(|&v| v as f64).collect());
-                let szg: Vec<f32> = cur.iter().chain(zk).chain(&batch.goal[bi * gd..(bi + 1) * gd]).copied().collect();
-                model.score.mlp.forward(ps, &szg, 1, &mut score_c);
-                sc_imag.push(score_c.head.mean[0] as f64);
+                sc_imag.push(score_of(&cur, zk, goal));
                 sc_post.push(pred[ki * b + bi] as f64);
                 sc_target.push(target[ki * b + bi] as f64);
-                model.dynamics.mlp.forward(pd, &szg[..sd + zd], 1, &mut dyn_c);
+                let sz: Vec<f32> = cur.iter().chain(zk).copied().collect();
+                model.dynamics.mlp.forward(pd, &sz, 1, &mut dyn_c);
                 cur.copy_from_slice(&dyn_c.head.mean[..sd]);
                 imag[ki + 1].push(cur.iter().map(|&v| v as f64).collect());
             }
@@ -188,6 +222,9 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
         score_r2_posterior: r2(&sc_post, &sc_target),
         score_r2_imagined: r2(&sc_imag, &sc_target),
         score_mae_imagined_m: mae * norm.score_scale as f64,
+        skill_prior_eps_rms: (eps_sq / (prior_n.max(1) * zd) as f64).sqrt(),
+        score_gain_prior_draw_m: gain_draw / prior_n.max(1) as f64 * norm.score_scale as f64,
+        score_gain_prior_mean_m: gain_mean / prior_n.max(1) as f64 * norm.score_scale as f64,
     })
 }
 
@@ -253,5 +290,44 @@ mod tests {
         assert!(d.score_r2_posterior < 0.5, "{}", d.score_r2_posterior);
         // Its skill posteriors differ between windows, by less than their own noise.
         assert!(d.skill_signal_to_noise > 0.0 && d.skill_signal_to_noise < 1.0, "{}", d.skill_signal_to_noise);
+    }
+
+    /// The prior measures move with the networks they read: a wider prior puts the data's skills
+    /// nearer its centre in whitened terms, and a score model blind to the skill rates every
+    /// skill alike.
+    #[test]
+    fn prior_measures_follow_the_prior_and_the_score_model() {
+        let ds = walks(40, 60);
+        let mut cfg = SaltConfig::preset("tiny").unwrap();
+        cfg.bind_data_dims(4, 2, "walks").unwrap();
+        let model = SaltModel::new(&cfg.model);
+        let params = model.layout.init(1);
+        let norm = Normalizer::fit(&ds, 2);
+        let windows = Windows::cut(&ds, &cfg.model, 5, 0.5, 0, "walks").unwrap();
+        let measure = |p: &[f32]| diagnose(&model, p, &norm, &ds, &windows, 256).unwrap();
+        let d = measure(&params);
+        assert!(d.skill_prior_eps_rms.is_finite() && d.skill_prior_eps_rms > 0.0, "{}", d.skill_prior_eps_rms);
+        assert!(d.score_gain_prior_draw_m.is_finite() && d.score_gain_prior_draw_m != 0.0, "{}", d.score_gain_prior_draw_m);
+
+        let mut wide = params.clone();
+        let std_bias = &model.prior.mlp.head.std.b;
+        wide[model.prior.block.start + std_bias.start..model.prior.block.start + std_bias.end].iter_mut().for_each(|b| *b += 3.0);
+        let w = measure(&wide);
+        assert!(w.skill_prior_eps_rms < 0.5 * d.skill_prior_eps_rms, "{} then {}", d.skill_prior_eps_rms, w.skill_prior_eps_rms);
+
+        let mut blind = params.clone();
+        let first = &model.score.mlp.trunk.layers[0];
+        let (sd, zd) = (cfg.model.state_dim, cfg.model.skill_dim);
+        for row in 0..first.out {
+            let at = model.score.block.start + first.w.start + row * first.inp;
+            blind[at + sd..at + sd + zd].iter_mut().for_each(|x| *x = 0.0);
+        }
+        let b = measure(&blind);
+        assert!(
+            b.score_gain_prior_draw_m.abs() < 1e-6 && b.score_gain_prior_mean_m.abs() < 1e-6,
+            "{} {}",
+            b.score_gain_prior_draw_m,
+            b.score_gain_prior_mean_m
+        );
     }
 }
