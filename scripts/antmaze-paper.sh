@@ -125,6 +125,16 @@ main() {
     OFFLINE=$OUT/offline.safetensors
     shipped_or antmaze-medium-offline.safetensors "$OFFLINE" "$SALT" export --checkpoint "$CK" --out "$OFFLINE"
 
+    # What the model knows (`salt inspect`: probes, the score model on the data's skills and on
+    # the prior's, the skill replay), beside its evaluations: `inspect_model NAME MODEL`.
+    inspect_model() {
+        [ -f "$OUT/inspect-$1.json" ] && return
+        "$SALT" inspect --checkpoint "$2" --dataset "$DATA" --json > "$OUT/inspect-$1.json.partial"
+        mv "$OUT/inspect-$1.json.partial" "$OUT/inspect-$1.json"
+    }
+    step "what the offline model knows"
+    inspect_model offline "$OFFLINE"
+
     step "evaluate SALT and the low-level policy offline"
     evaluate eval-offline --checkpoint "$OFFLINE" --method salt,lowlevel --matmul "$MATMUL"
 
@@ -217,6 +227,7 @@ EOF
     ONLINE=$OUT/online.safetensors
     shipped_or antmaze-medium-online.safetensors "$ONLINE" "$SALT" export --checkpoint "$ONLINE_CK" --out "$ONLINE"
 
+    inspect_model online "$ONLINE"
     step "evaluate SALT after online finetuning"
     evaluate eval-online --checkpoint "$ONLINE" --method salt --matmul "$MATMUL"
 
@@ -231,6 +242,7 @@ EOF
         || "$SALT" train --config "$PRESET" --raw-state --dataset "$DATA" --out "$RAW" --epochs "$EPOCHS" --matmul "$MATMUL" --checkpoint-minutes 10 $(resume_if "$RAW_CK" "$RAW_CK")
     RAW_MODEL=$RAW/raw-state.safetensors
     shipped_or antmaze-medium-raw-state.safetensors "$RAW_MODEL" "$SALT" export --checkpoint "$RAW_CK" --out "$RAW_MODEL"
+    inspect_model raw-state "$RAW_MODEL"
     evaluate eval-raw-state --checkpoint "$RAW_MODEL" --method salt --matmul "$MATMUL"
     step "done: results in $OUT/eval-*/summary.json"
 }

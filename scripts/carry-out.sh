@@ -5,6 +5,7 @@
 #   - an unfinished training -> models/in-progress/antmaze-neural-<preset>[-raw].safetensors
 #     (`salt export`: weights, normalisation, epoch and step; Adam's moments start afresh)
 #   - each training's metrics.jsonl and metrics.csv -> results/antmaze-paper/training/<name>/
+#   - what each exported model knows (salt inspect --json) -> results/antmaze-paper/inspect-<name>.json
 #   - each evaluation's eval.json, trials.jsonl and summary.json -> results/antmaze-paper/<name>/
 #   - an unfinished online run -> results/antmaze-paper/online/ (its weights exported, its replay
 #     and episode records)
@@ -104,6 +105,14 @@ if [ -f "$OUT/offline.safetensors" ]; then
         echo "$offline_sha" > "$dest.offline-sha256"
     done
 fi
+
+# What each exported model knows (`salt inspect --json`).
+for f in "$OUT"/inspect-*.json; do
+    [ -f "$f" ] || continue
+    mkdir -p "$CARRIED"
+    cp "$f" "$CARRIED/"
+    echo "$CARRIED/$(basename "$f") <- $f"
+done
 
 # The evaluations, finished or not.
 for d in "$OUT"/eval-*/; do

@@ -97,6 +97,7 @@ fn carry_out_stops_the_job_and_puts_its_state_into_the_checkout() {
     std::fs::write(run.join("eval-offline/trials.jsonl"), trials).unwrap();
     let metrics = "{\"epoch\":11}\n{\"epoch\":12}\n";
     std::fs::write(run.join("metrics.jsonl"), metrics).unwrap();
+    std::fs::write(run.join("inspect-offline.json"), "{}").unwrap();
     let mut job = Command::new("sleep").arg("600").process_group(0).spawn().unwrap();
     let group = JobGroup(job.id());
     std::fs::write(runs.join("job.pgid"), format!("{}\n", group.0)).unwrap();
@@ -121,6 +122,7 @@ fn carry_out_stops_the_job_and_puts_its_state_into_the_checkout() {
     assert!(carried_eval.join("eval.json").is_file());
     let carried_metrics = checkout.join("results/antmaze-paper/training/antmaze-neural-paper/metrics.jsonl");
     assert_eq!(std::fs::read_to_string(carried_metrics).unwrap(), metrics, "{said}");
+    assert!(checkout.join("results/antmaze-paper/inspect-offline.json").is_file(), "{said}");
     assert!(!checkout.join("models/antmaze-medium-offline.safetensors").exists(), "shipped an unfinished training");
 
     // Training finished: the offline model ships in place of the state so far, and a policy
@@ -172,6 +174,7 @@ case $cmd in
         [ -f "$out/eval.json" ] || sha256sum "$model" > "$out/eval.json"
         echo '{"trial":"here"}' >> "$out/trials.jsonl" ;;
     fit-policy | train-bc) echo "made here" > "$out" ;;
+    inspect) echo "{\"of\":\"$model\"}" ;;
     up)
         dir=$(sed -n 's/^dir = "\(.*\)"$/\1/p' "$config")
         mkdir -p "$dir/episodes"
@@ -244,6 +247,11 @@ fn the_job_goes_on_from_each_piece_carried_into_the_checkout() {
     assert!(said.contains("resuming the online run from"), "{context}");
     assert_eq!(read(run.join("online/episodes/there.jsonl")), "{}\n{}\n", "{context}");
     assert_eq!(read(run.join("online/episodes/here.jsonl")), "{}\n", "{context}");
+    // What each exported model knows, beside its evaluations.
+    let raw_state = runs.join("paper/antmaze-neural-paper-raw/raw-state.safetensors");
+    for (name, model) in [("offline", run.join("offline.safetensors")), ("online", run.join("online.safetensors")), ("raw-state", raw_state)] {
+        assert!(read(run.join(format!("inspect-{name}.json"))).contains(&format!("{}\"", model.display())), "{name}: {context}");
+    }
     // The raw-state baseline has nothing carried: it starts afresh, and the job ends.
     assert!(!call("train --config paper --raw-state")[0].contains("--resume"), "{context}");
     assert!(said.contains("done: results in"), "{context}");
