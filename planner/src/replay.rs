@@ -11,11 +11,10 @@
 
 use crate::agent::Agent;
 use anyhow::{bail, Result};
-use rand::{Rng, SeedableRng};
-use rand_distr::StandardNormal;
+use rand::SeedableRng;
 use salt_shared::dataset::Dataset;
 use salt_shared::nn::mlp::GaussianMlpCache;
-use salt_shared::salt::diagnose::posterior_means_pass;
+use salt_shared::salt::diagnose::{gaussian_draw, posterior_means_pass};
 use salt_shared::salt::Windows;
 use salt_sim::controller::Behaviour;
 use salt_sim::env::{step_parallel, EnvModel, MazeEnv};
@@ -116,7 +115,7 @@ pub fn replay_skills(
             seg.extend((0..b).map(|bi| z[(ki * b + bi) * zd..(ki * b + bi + 1) * zd].to_vec()));
             model.prior.mlp.forward(prior_params, &s[ki * b * sd..(ki + 1) * b * sd], b, &mut prior_c);
             let (mu, sigma) = (&prior_c.head.mean, &prior_c.head.std);
-            draws.extend((0..b).map(|bi| (bi * zd..(bi + 1) * zd).map(|j| mu[j] + sigma[j] * rng.sample::<f32, _>(StandardNormal)).collect()));
+            draws.extend((0..b).map(|bi| gaussian_draw(&mu[bi * zd..(bi + 1) * zd], &sigma[bi * zd..(bi + 1) * zd], &mut rng)));
         }
         let first = prior_draws[0].len() - b;
         // Segment 0's rows of states and skills come first; `skills`: `[b][zd]`.

@@ -56,6 +56,11 @@ pub struct Diagnosis {
     pub score_gain_prior_mean_m: f64,
 }
 
+/// A draw from the diagonal Gaussian (`mu`, `sigma`): a skill as the prior proposes it.
+pub fn gaussian_draw(mu: &[f32], sigma: &[f32], rng: &mut impl Rng) -> Vec<f32> {
+    mu.iter().zip(sigma).map(|(&m, &sg)| m + sg * rng.sample::<f32, _>(StandardNormal)).collect()
+}
+
 /// R^2 of predictions `pred` for targets `y` (1 - SSE / SST).
 fn r2(pred: &[f64], y: &[f64]) -> f64 {
     let mean = y.iter().sum::<f64>() / y.len().max(1) as f64;
@@ -174,7 +179,7 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
                 model.prior.mlp.forward(pp, sk, 1, &mut prior_c);
                 let (mu, sigma) = (&prior_c.head.mean, &prior_c.head.std);
                 eps_sq += zk.iter().zip(mu).zip(sigma).map(|((&z, &m), &sg)| ((z - m) as f64 / sg as f64).powi(2)).sum::<f64>();
-                let draw: Vec<f32> = mu.iter().zip(sigma).map(|(&m, &sg)| m + sg * rng.sample::<f32, _>(StandardNormal)).collect();
+                let draw = gaussian_draw(mu, sigma, &mut rng);
                 let data = score_of(sk, zk, goal);
                 gain_draw += score_of(sk, &draw, goal) - data;
                 gain_mean += score_of(sk, mu, goal) - data;
