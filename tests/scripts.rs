@@ -4,7 +4,7 @@
 //! evaluation with it.
 
 use salt_shared::nn::adam::Adam;
-use salt_shared::salt::{Checkpoint, Normalizer, SaltConfig, SaltModel, ScoreMetric};
+use salt_shared::salt::{Checkpoint, Normalizer, SaltConfig, SaltModel};
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -16,14 +16,7 @@ fn training_checkpoint(path: &Path) -> Checkpoint {
     (config.model.obs_dim, config.model.act_dim) = (4, 2);
     let model = SaltModel::new(&config.model);
     let params = model.layout.init(7);
-    let norm = Normalizer {
-        obs_mean: vec![0.0; 4],
-        obs_std: vec![1.0; 4],
-        goal_mean: vec![0.0; 2],
-        goal_std: vec![1.0; 2],
-        score_scale: 1.0,
-        score_metric: ScoreMetric::Euclidean,
-    };
+    let norm = Normalizer::identity(4, 2);
     let adam = Some(Adam::new(params.len(), 2));
     let mut ck = Checkpoint { config, norm, params, adam, state: Default::default() };
     ck.state.epoch = 12;

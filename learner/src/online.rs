@@ -540,14 +540,7 @@ mod tests {
         ds.terminals = vec![false; n];
         ds.timeouts = (0..n).map(|i| i == n - 1).collect();
         let windows = Windows::cut(&ds, &m, 10, 0.0, 0, "test").unwrap();
-        let norm = Normalizer {
-            obs_mean: vec![0.0; 4],
-            obs_std: vec![1.0; 4],
-            goal_mean: vec![0.0; 2],
-            goal_std: vec![1.0; 2],
-            score_scale: 1.0,
-            score_metric: Default::default(),
-        };
+        let norm = Normalizer::identity(4, 2);
         let dir = tempfile::tempdir().unwrap();
         let mut replay = Replay::open(dir.path(), 10).unwrap();
         let off = Offline { ds: &ds, windows: &windows, norm: &norm, cfg: &m };

@@ -250,14 +250,7 @@ mod tests {
         config.model.obs_dim = 4;
         config.model.act_dim = 2;
         let model = SaltModel::new(&config.model);
-        let norm = Normalizer {
-            obs_mean: vec![0.0; 4],
-            obs_std: vec![1.0; 4],
-            goal_mean: vec![0.0; 2],
-            goal_std: vec![1.0; 2],
-            score_scale: 1.0,
-            score_metric: ScoreMetric::Euclidean,
-        };
+        let norm = Normalizer::identity(4, 2);
         Checkpoint { config, norm, params: model.layout.init(seed), adam: None, state: TrainState::default() }
     }
 

@@ -72,6 +72,19 @@ impl ScoreMetric {
 }
 
 impl Normalizer {
+    /// The normalisation that changes nothing (zero means, unit deviations and score scale), the
+    /// straight-line score: for data already on the model's scale.
+    pub fn identity(obs_dim: usize, goal_dim: usize) -> Self {
+        Normalizer {
+            obs_mean: vec![0.0; obs_dim],
+            obs_std: vec![1.0; obs_dim],
+            goal_mean: vec![0.0; goal_dim],
+            goal_std: vec![1.0; goal_dim],
+            score_scale: 1.0,
+            score_metric: ScoreMetric::Euclidean,
+        }
+    }
+
     pub fn fit(ds: &Dataset, goal_dim: usize) -> Self {
         let (obs_mean, obs_std) = column_stats(&ds.observations, ds.obs_dim);
         let obs_std: Vec<f32> = obs_std.iter().map(|s| s.max(1e-3)).collect();
