@@ -8,6 +8,8 @@ use salt_shared::salt::{Checkpoint, Normalizer, SaltConfig, SaltModel};
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// A `tiny` checkpoint with Adam's moments, as training writes it.
@@ -25,14 +27,20 @@ fn training_checkpoint(path: &Path) -> Checkpoint {
     ck
 }
 
-/// The stand-in job's process group, killed when the test ends however it ends.
-struct JobGroup(u32);
+/// The stand-in job's process group, killed when the test ends however it ends, unless its
+/// leader has been reaped (its id may then belong to another process).
+struct JobGroup {
+    pgid: u32,
+    reaped: Arc<AtomicBool>,
+}
 
 impl Drop for JobGroup {
     fn drop(&mut self) {
-        // The system call, not /usr/bin/kill: procps's kill, given "-KILL -PGID", killed far
-        // more than the group on a Debian machine.
-        unsafe { libc::kill(-(self.0 as libc::pid_t), libc::SIGKILL) };
+        if !self.reaped.load(Ordering::SeqCst) {
+            // The system call, not /usr/bin/kill: procps's kill, given "-KILL -PGID", killed
+            // far more than the group on a Debian machine.
+            unsafe { libc::kill(-(self.pgid as libc::pid_t), libc::SIGKILL) };
+        }
     }
 }
 
@@ -92,11 +100,16 @@ fn carry_out_stops_the_job_and_puts_its_state_into_the_checkout() {
     std::fs::write(run.join("metrics.jsonl"), metrics).unwrap();
     std::fs::write(run.join("inspect-offline.json"), "{}").unwrap();
     let mut job = Command::new("sleep").arg("600").process_group(0).spawn().unwrap();
-    let group = JobGroup(job.id());
-    std::fs::write(runs.join("job.pgid"), format!("{}\n", group.0)).unwrap();
+    let group = JobGroup { pgid: job.id(), reaped: Arc::new(AtomicBool::new(false)) };
+    std::fs::write(runs.join("job.pgid"), format!("{}\n", group.pgid)).unwrap();
     // Reaped as soon as it ends: the script waits until no process of the group is left, and a
     // zombie still counts.
-    let job = std::thread::spawn(move || job.wait());
+    let reaped = group.reaped.clone();
+    let job = std::thread::spawn(move || {
+        let status = job.wait();
+        reaped.store(true, Ordering::SeqCst);
+        status
+    });
 
     let said = carry_out(&checkout, &runs);
     // The waiting thread returns a moment after the script has seen the group empty.
