@@ -13,8 +13,7 @@ use crate::agent::Agent;
 use anyhow::{bail, Result};
 use rand::SeedableRng;
 use salt_shared::dataset::Dataset;
-use salt_shared::nn::mlp::GaussianMlpCache;
-use salt_shared::salt::diagnose::{gaussian_draw, posterior_means_pass};
+use salt_shared::salt::diagnose::posterior_means_pass;
 use salt_shared::salt::Windows;
 use salt_sim::controller::Behaviour;
 use salt_sim::env::{step_parallel, EnvModel, MazeEnv};
@@ -101,32 +100,23 @@ pub fn replay_skills(
     // boundary state (seeded: the same draws every run).
     let mut skills: SegmentSkills = vec![Vec::with_capacity(starts.len()); k];
     let mut prior_draws: SegmentSkills = vec![Vec::with_capacity(starts.len()); k];
-    let (model, params) = (&agent.model, &agent.ck.params);
     // A copy: the runs below borrow the agent mutably.
     let (sd, gd, norm) = (cfg.state_dim, cfg.goal_dim, &agent.ck.norm.clone());
-    let (prior_params, score_params) = (&params[model.prior.block.clone()], &params[model.score.block.clone()]);
-    let (mut prior_c, mut score_c, mut rng) = (GaussianMlpCache::default(), GaussianMlpCache::default(), rand_chacha::ChaCha8Rng::seed_from_u64(0));
-    // Per window: the window's goal (raw), and the first segment's predicted score (normalised)
-    // with the posterior skill and with the prior draw.
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    // Per window: the window's goal (raw), and the score model's distance to it after the first
+    // segment (metres) with the posterior skill and with the prior draw.
     let (mut goals, mut predicted_posterior, mut predicted_prior) = (vec![], vec![], vec![]);
-    posterior_means_pass(model, params, norm, ds, windows, &starts, |batch, w| {
+    posterior_means_pass(&agent.model, &agent.ck.params, norm, ds, windows, &starts, |batch, w| {
         let (b, z, s) = (batch.size, w.skills(), w.boundary_states());
         for (ki, (seg, draws)) in skills.iter_mut().zip(prior_draws.iter_mut()).enumerate() {
             seg.extend((0..b).map(|bi| z[(ki * b + bi) * zd..(ki * b + bi + 1) * zd].to_vec()));
-            model.prior.mlp.forward(prior_params, &s[ki * b * sd..(ki + 1) * b * sd], b, &mut prior_c);
-            let (mu, sigma) = (&prior_c.head.mean, &prior_c.head.std);
-            draws.extend((0..b).map(|bi| gaussian_draw(&mu[bi * zd..(bi + 1) * zd], &sigma[bi * zd..(bi + 1) * zd], &mut rng)));
+            draws.extend(agent.prior_skills(&s[ki * b * sd..(ki + 1) * b * sd], &mut rng));
         }
-        let first = prior_draws[0].len() - b;
-        // Segment 0's rows of states and skills come first; `skills`: `[b][zd]`.
-        let mut score = |skills: &[f32]| -> Vec<f32> {
-            let row = |bi: usize| s[bi * sd..(bi + 1) * sd].iter().chain(&skills[bi * zd..(bi + 1) * zd]).chain(&batch.goal[bi * gd..(bi + 1) * gd]);
-            let rows: Vec<f32> = (0..b).flat_map(row).copied().collect();
-            model.score.mlp.forward(score_params, &rows, b, &mut score_c);
-            score_c.head.mean.clone()
-        };
-        predicted_posterior.extend(score(&z[..b * zd]));
-        predicted_prior.extend(score(&prior_draws[0][first..].concat()));
+        // Segment 0's states, and this batch's skills for it, come first.
+        let first = skills[0].len() - b;
+        let (s0, goals_norm) = (&s[..b * sd], &batch.goal[..b * gd]);
+        predicted_posterior.extend(agent.predicted_distances(s0, &skills[0][first..], goals_norm));
+        predicted_prior.extend(agent.predicted_distances(s0, &prior_draws[0][first..], goals_norm));
         goals.extend((0..b).map(|bi| (0..gd).map(|j| batch.goal[bi * gd + j] * norm.goal_std[j] + norm.goal_mean[j]).collect::<Vec<f32>>()));
     });
     let xy = |s: usize| -> [f64; 2] {
@@ -192,9 +182,9 @@ pub fn replay_skills(
     let replay_error_m = mean_over(&|i, ki| dist(recorded[i][ki], xy(starts[i] + (ki + 1) * hh)));
     let policy_displacement_m = mean_over(&|i, ki| dist(policy[i][ki], xy(starts[i])));
     let prior_draw_displacement_m = mean_over(&|i, ki| dist(with_prior_draws[i][ki], xy(starts[i])));
-    let score_error_m = |predicted: &[f32], ends: &[Vec<[f64; 2]>]| -> f64 {
-        let error = |i: usize| (predicted[i] - norm.score(&[ends[i][0][0] as f32, ends[i][0][1] as f32], &goals[i])).abs() as f64;
-        (0..starts.len()).map(error).sum::<f64>() / n * norm.score_scale as f64
+    let score_error_m = |predicted: &[f64], ends: &[Vec<[f64; 2]>]| -> f64 {
+        let error = |i: usize| (predicted[i] - norm.distance(&[ends[i][0][0] as f32, ends[i][0][1] as f32], &goals[i]) as f64).abs();
+        (0..starts.len()).map(error).sum::<f64>() / n
     };
     let score_error_posterior_m = score_error_m(&predicted_posterior, &policy);
     let score_error_prior_draw_m = score_error_m(&predicted_prior, &with_prior_draws);

@@ -57,7 +57,7 @@ pub struct Diagnosis {
 }
 
 /// A draw from the diagonal Gaussian (`mu`, `sigma`): a skill as the prior proposes it.
-pub fn gaussian_draw(mu: &[f32], sigma: &[f32], rng: &mut impl Rng) -> Vec<f32> {
+fn gaussian_draw(mu: &[f32], sigma: &[f32], rng: &mut impl Rng) -> Vec<f32> {
     mu.iter().zip(sigma).map(|(&m, &sg)| m + sg * rng.sample::<f32, _>(StandardNormal)).collect()
 }
 
