@@ -180,7 +180,8 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
                 let (mu, sigma) = (&prior_c.head.mean, &prior_c.head.std);
                 eps_sq += zk.iter().zip(mu).zip(sigma).map(|((&z, &m), &sg)| ((z - m) as f64 / sg as f64).powi(2)).sum::<f64>();
                 let draw = gaussian_draw(mu, sigma, &mut rng);
-                let data = score_of(sk, zk, goal);
+                // The data skill's own score, as the pass computed it.
+                let data = pred[ki * b + bi] as f64;
                 gain_draw += score_of(sk, &draw, goal) - data;
                 gain_mean += score_of(sk, mu, goal) - data;
                 prior_n += 1;
