@@ -103,6 +103,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         warm_start: false,
         max_skill_rms: None,
         execute: salt_planner::Execute::Mean,
+        candidates: 8,
         log_decisions: false,
         batch_envs: 10,
         goal: None,

@@ -32,8 +32,10 @@ pub struct EvalArgs {
     pub success_radius: f64,
     /// Comma-separated: salt (CEM planning), lowlevel (prior skills, no planning), bc, oracle
     /// (the low-level policy executing the skills the behaviour policy's data would have: a
-    /// perfect planner's result with this policy); default: salt,lowlevel with --checkpoint,
-    /// plus bc with --bc-checkpoint.
+    /// perfect planner's result with this policy), choice (the model's pick among the skills
+    /// of --candidates look-aheads of the behaviour policy, the goal's among them: how well the
+    /// model ranks the data's skills); default: salt,lowlevel with --checkpoint, plus bc with
+    /// --bc-checkpoint.
     #[arg(long)]
     pub method: Option<String>,
     #[arg(long, default_value_t = 100)]
@@ -56,6 +58,10 @@ pub struct EvalArgs {
     /// candidate of the last iteration (`best`; with `--iterations 1`: random shooting).
     #[arg(long, default_value = "mean")]
     pub execute: Execute,
+    /// Look-aheads per decision for the choice method: towards the goal and towards
+    /// candidates - 1 random free cells (2 to 64).
+    #[arg(long, default_value_t = 8)]
+    pub candidates: usize,
     /// Write every planning decision of each trial (position, predicted and realised distance)
     /// into trials.jsonl.
     #[arg(long)]
@@ -142,6 +148,9 @@ impl EvalObserver for Table {
                 "{:<10} score model over {} executed skills: predicted {:.2} m to go, realised {:.2} m (mean |error| {:.2} m){eps}",
                 "", c.decisions, c.predicted_distance, c.realised_distance, c.abs_error
             );
+            if let Some(rate) = c.goal_skills_rate {
+                println!("{:<10} the model picked the goal's look-ahead in {:.1}% of its choices", "", 100.0 * rate);
+            }
         }
     }
 }
@@ -169,7 +178,8 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             "lowlevel" => Ok(Method::Lowlevel),
             "bc" => Ok(Method::Bc),
             "oracle" => Ok(Method::Oracle),
-            other => Err(anyhow::anyhow!("unknown method '{other}' (salt, lowlevel, bc, oracle)")),
+            "choice" => Ok(Method::Choice),
+            other => Err(anyhow::anyhow!("unknown method '{other}' (salt, lowlevel, bc, oracle, choice)")),
         })
         .collect::<Result<_>>()?;
     if methods.is_empty() {
@@ -190,6 +200,9 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     if !(1..=1_000_000).contains(&a.trials) || !(1..=1024).contains(&a.batch_envs) {
         anyhow::bail!("--trials must be 1 to 1000000 and --batch-envs 1 to 1024, got {} and {}", a.trials, a.batch_envs);
     }
+    if !(2..=64).contains(&a.candidates) {
+        anyhow::bail!("--candidates must be 2 to 64 (the goal's look-ahead and at least one other), got {}", a.candidates);
+    }
     if !(a.success_radius.is_finite() && a.success_radius > 0.0) {
         anyhow::bail!("--success-radius must be a positive distance, got {}", a.success_radius);
     }
@@ -199,6 +212,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         checkpoint: a.checkpoint.clone(),
         bc_checkpoint: a.bc_checkpoint.clone(),
         cem,
+        candidates: a.candidates,
         matmul: a.matmul,
         trials: a.trials,
         seed: a.seed,
@@ -227,6 +241,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             (Method::Lowlevel, RGBColor(31, 119, 180), "low-level policy"),
             (Method::Bc, RGBColor(44, 160, 44), "behaviour cloning"),
             (Method::Oracle, RGBColor(148, 103, 189), "low-level policy, the data's skills"),
+            (Method::Choice, RGBColor(255, 127, 14), "low-level policy, the model's pick of the data's skills"),
         ] {
             // Trials recorded before a resume kept no path.
             for r in all.iter().filter(|r| r.method == method && !r.path.is_empty()).take(a.plot_rollouts) {

@@ -519,6 +519,7 @@ fn results_reports_evaluation_folders_even_while_they_are_written() {
         goal: None,
         methods: vec![Method::Salt, Method::Lowlevel],
         cem: CemConfig::default(),
+        candidates: None,
         matmul: Default::default(),
         checkpoint_sha256: Some("ab".repeat(32)),
         bc_checkpoint_sha256: None,

@@ -5,6 +5,7 @@
 use crate::agent::Agent;
 use crate::cem::{rms, CemConfig, Plan};
 use crate::oracle::OracleSkills;
+use crate::rollout::sequence_scores;
 use anyhow::{bail, Result};
 use rand::SeedableRng;
 use salt_shared::nn::mlp::GaussianMlpCache;
@@ -26,6 +27,12 @@ pub enum Method {
     /// run ahead without noise, read by the skill encoder; `oracle.rs`), executed by SALT's
     /// low-level policy. What a perfect planner could get from this policy.
     Oracle,
+    /// No generative search: every H steps the behaviour policy is run ahead towards the goal
+    /// and towards random free cells, and SALT's model (dynamics and score) picks the skill
+    /// sequence it scores highest among those the data would have; the low-level policy executes
+    /// its first skill. Between a random pick and the oracle: how well the model ranks the
+    /// data's skills, apart from the skills a search proposes.
+    Choice,
 }
 
 /// The method as `salt eval --method` and `trials.jsonl` name it.
@@ -36,6 +43,7 @@ impl std::fmt::Display for Method {
             Method::Lowlevel => "lowlevel",
             Method::Bc => "bc",
             Method::Oracle => "oracle",
+            Method::Choice => "choice",
         })
     }
 }
@@ -51,8 +59,8 @@ pub trait BatchPolicy {
     /// seed any randomness per trial. Returns true if the policy made a (re)planning decision.
     fn act(&mut self, t: usize, obs: &[f32], goals: &[f32], trial_seeds: &[u64], actions: &mut [f32]) -> bool;
     /// Before `act` at step `t`: the environments themselves, for a policy that looks ahead in
-    /// copies of them (`Method::Oracle`).
-    fn look_ahead(&mut self, _t: usize, _envs: &[MazeEnv]) -> Result<()> {
+    /// copies of them (`Method::Oracle`, `Method::Choice`).
+    fn look_ahead(&mut self, _t: usize, _envs: &[MazeEnv], _trial_seeds: &[u64]) -> Result<()> {
         Ok(())
     }
     /// Episode `i` of the batch has ended (reached the goal); its later steps are not its own.
@@ -81,6 +89,10 @@ pub struct Decision {
     /// RMS of the executed normalised skill eps_0 (planned skills only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub skill_eps_rms: Option<f64>,
+    /// Whether the model's choice among the data's skills was the goal's look-ahead
+    /// (`Method::Choice` only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chose_goal_skills: Option<bool>,
 }
 
 /// The score model's prediction for each executed skill against the outcome: the distance to the
@@ -96,6 +108,10 @@ pub struct PlanCheck {
     /// RMS of the executed normalised skills eps_0 (planned skills only; about 1 for prior draws).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub skill_eps_rms: Option<f64>,
+    /// The fraction of choices that took the goal's look-ahead (`Method::Choice` only; a
+    /// random pick among C candidates takes it 1/C of the time).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal_skills_rate: Option<f64>,
 }
 
 impl PlanCheck {
@@ -105,12 +121,15 @@ impl PlanCheck {
         let n = checked.len();
         let mean = |f: &dyn Fn(&Decision, f64) -> f64| checked.iter().map(|&(d, r)| f(d, r)).sum::<f64>() / n as f64;
         let eps: Vec<f64> = checked.iter().filter_map(|(d, _)| d.skill_eps_rms).collect();
+        let goal_picks: Vec<f64> = checked.iter().filter_map(|(d, _)| d.chose_goal_skills.map(|b| b as u8 as f64)).collect();
+        let average = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
         (n > 0).then(|| PlanCheck {
             decisions: n,
             predicted_distance: mean(&|d, _| d.predicted_distance),
             realised_distance: mean(&|_, r| r),
             abs_error: mean(&|d, r| (r - d.predicted_distance).abs()),
-            skill_eps_rms: (!eps.is_empty()).then(|| eps.iter().sum::<f64>() / eps.len() as f64),
+            skill_eps_rms: average(&eps),
+            goal_skills_rate: average(&goal_picks),
         })
     }
 
@@ -129,6 +148,7 @@ impl PlanCheck {
             realised_distance: weighted(&|c| Some(c.realised_distance)).unwrap_or(0.0),
             abs_error: weighted(&|c| Some(c.abs_error)).unwrap_or(0.0),
             skill_eps_rms: weighted(&|c| c.skill_eps_rms),
+            goal_skills_rate: weighted(&|c| c.goal_skills_rate),
         })
     }
 }
@@ -144,24 +164,28 @@ pub struct SaltPolicy<'a> {
 
 /// Skills decided in this process: CEM on the agent's model (`Method::Salt`, warm-started from
 /// the last plans if the config says so), drawn from the prior (`Method::LowLevel`), or the
-/// data's (`Method::Oracle`, looked up ahead of the decision).
+/// data's (`Method::Oracle`, `Method::Choice`: looked up ahead of the decision).
 struct LocalSkills<'a> {
     agent: &'a mut Agent,
     method: Method,
     oracle: Option<OracleSkills>,
     cem: CemConfig,
     warm: Option<Vec<Vec<f32>>>,
-    /// The trials' seeds this step, and the RMS of each executed plan's first whitened skill.
+    /// The trials' seeds this step, the RMS of each executed plan's first whitened skill, and
+    /// whether each choice among the data's skills was the goal's.
     seeds: Vec<u64>,
     eps_rms: Vec<Option<f64>>,
+    goal_picks: Vec<Option<bool>>,
 }
 
 impl SkillSource for LocalSkills<'_> {
     fn decide(&mut self, t: usize, states: &[f32], goals: &[f32], skills: &mut [f32]) -> Result<bool> {
         // Per trial and time step, so a trial's plans do not depend on its batch.
         let seeds: Vec<u64> = self.seeds.iter().map(|s| s.wrapping_mul(1_000_003).wrapping_add(t as u64)).collect();
-        let (zd, sd) = (self.agent.model.cfg.skill_dim, self.agent.model.cfg.state_dim);
+        let c = &self.agent.model.cfg;
+        let (zd, sd, gd, k) = (c.skill_dim, c.state_dim, c.goal_dim, c.segments);
         self.eps_rms = vec![None; seeds.len()];
+        self.goal_picks = vec![None; seeds.len()];
         let chosen: Vec<Vec<f32>> = match self.method {
             Method::Salt => {
                 let (z, plans): (Vec<Vec<f32>>, Vec<Plan>) = self.agent.plan(&self.cem, states, goals, &seeds, self.warm.as_deref());
@@ -171,9 +195,29 @@ impl SkillSource for LocalSkills<'_> {
                 self.warm = Some(plans.into_iter().map(|p| p.mean).collect());
                 z
             }
-            Method::Oracle => {
-                let oracle = self.oracle.as_ref().expect("the oracle method has its skills");
-                oracle.skills.chunks(zd).map(<[f32]>::to_vec).collect()
+            Method::Oracle | Method::Choice => {
+                let oracle = self.oracle.as_ref().expect("the data's skills were looked up");
+                (0..seeds.len())
+                    .map(|i| {
+                        let sequences = oracle.sequences(i, k, zd);
+                        let pick = if self.method == Method::Choice {
+                            let scores = sequence_scores(
+                                &self.agent.model,
+                                self.agent.params(),
+                                &states[i * sd..(i + 1) * sd],
+                                &goals[i * gd..(i + 1) * gd],
+                                sequences,
+                                k,
+                            );
+                            let (best, goal_only) = best_candidate(&scores);
+                            self.goal_picks[i] = Some(goal_only);
+                            best
+                        } else {
+                            0
+                        };
+                        sequences[pick * k * zd..pick * k * zd + zd].to_vec()
+                    })
+                    .collect()
             }
             _ => (0..seeds.len())
                 .map(|i| {
@@ -189,20 +233,32 @@ impl SkillSource for LocalSkills<'_> {
     }
 }
 
+/// The highest-scoring candidate (the first of equal ones), and whether it is the goal's (the
+/// first) alone: a model that cannot tell the candidates apart is not credited with the goal's.
+fn best_candidate(scores: &[f32]) -> (usize, bool) {
+    let best = (0..scores.len()).fold(0, |b, j| if scores[j] > scores[b] { j } else { b });
+    (best, best == 0 && scores.iter().skip(1).all(|&s| s < scores[0]))
+}
+
 impl<'a> SaltPolicy<'a> {
     pub fn new(agent: &'a mut Agent, method: Method, cem: CemConfig) -> Self {
-        assert!(!matches!(method, Method::Bc | Method::Oracle), "behaviour cloning is BcPolicy, the oracle SaltPolicy::oracle");
+        assert!(
+            !matches!(method, Method::Bc | Method::Oracle | Method::Choice),
+            "behaviour cloning is BcPolicy, the oracle and the choice SaltPolicy::data_skills"
+        );
         Self::with(agent, method, cem, None)
     }
 
-    /// `Method::Oracle`: the policy executes the skills `oracle` reads off the behaviour policy.
-    pub fn oracle(agent: &'a mut Agent, oracle: OracleSkills) -> Self {
-        Self::with(agent, Method::Oracle, CemConfig::default(), Some(oracle))
+    /// The policy executes skills `look_ahead` reads off the behaviour policy: the goal's
+    /// (`Method::Oracle`), or the model's pick among its candidates (`Method::Choice`).
+    pub fn data_skills(agent: &'a mut Agent, method: Method, look_ahead: OracleSkills) -> Self {
+        assert!(matches!(method, Method::Oracle | Method::Choice), "{method} does not execute the data's skills");
+        Self::with(agent, method, CemConfig::default(), Some(look_ahead))
     }
 
     fn with(agent: &'a mut Agent, method: Method, cem: CemConfig, oracle: Option<OracleSkills>) -> Self {
         SaltPolicy {
-            skills: LocalSkills { agent, method, oracle, cem, warm: None, seeds: vec![], eps_rms: vec![] },
+            skills: LocalSkills { agent, method, oracle, cem, warm: None, seeds: vec![], eps_rms: vec![], goal_picks: vec![] },
             actor: None,
             log: vec![],
             done: vec![],
@@ -226,10 +282,10 @@ impl BatchPolicy for SaltPolicy<'_> {
         self.log = vec![Vec::new(); n];
         self.done = vec![false; n];
     }
-    fn look_ahead(&mut self, t: usize, envs: &[MazeEnv]) -> Result<()> {
+    fn look_ahead(&mut self, t: usize, envs: &[MazeEnv], trial_seeds: &[u64]) -> Result<()> {
         let s = &mut self.skills;
         match s.oracle.as_mut() {
-            Some(o) if t.is_multiple_of(s.agent.model.cfg.segment_len) => o.look_ahead(s.agent, envs),
+            Some(o) if t.is_multiple_of(s.agent.model.cfg.segment_len) => o.look_ahead(s.agent, envs, trial_seeds, t),
             _ => Ok(()),
         }
     }
@@ -263,8 +319,8 @@ impl BatchPolicy for SaltPolicy<'_> {
         let predicted = self.skills.agent.predicted_distances(&actor.states()[..n * sd], &skills, actor.goals_norm());
         for i in (0..n).filter(|&i| !self.done[i]) {
             let xy = [obs[i * o], obs[i * o + 1]];
-            let skill_eps_rms = self.skills.eps_rms[i];
-            self.log[i].push(Decision { t, xy, predicted_distance: predicted[i], realised_distance: None, skill_eps_rms });
+            let (skill_eps_rms, chose_goal_skills) = (self.skills.eps_rms[i], self.skills.goal_picks[i]);
+            self.log[i].push(Decision { t, xy, predicted_distance: predicted[i], realised_distance: None, skill_eps_rms, chose_goal_skills });
         }
         true
     }
@@ -453,7 +509,7 @@ pub fn evaluate(policy: &mut dyn BatchPolicy, opts: &EvalOptions, mut on_trial: 
                     paths[i].push([xy[0] as f32, xy[1] as f32]);
                 }
             }
-            policy.look_ahead(t, &envs)?;
+            policy.look_ahead(t, &envs, &seeds)?;
             decisions += policy.act(t, &obs, &goals, &seeds, &mut actions) as usize;
             let acts: Vec<Vec<f32>> = (0..n).map(|i| if done[i].is_some() { vec![0.0; a] } else { actions[i * a..(i + 1) * a].to_vec() }).collect();
             let outcomes = step_parallel(&mut envs, &acts)?;
@@ -493,21 +549,39 @@ mod tests {
     use super::*;
 
     fn decision(predicted: f64, realised: Option<f64>, eps: Option<f64>) -> Decision {
-        Decision { t: 0, xy: [0.0, 0.0], predicted_distance: predicted, realised_distance: realised, skill_eps_rms: eps }
+        Decision { t: 0, xy: [0.0, 0.0], predicted_distance: predicted, realised_distance: realised, skill_eps_rms: eps, chose_goal_skills: None }
     }
 
     #[test]
     fn methods_print_as_trials_jsonl_names_them() {
-        for m in [Method::Salt, Method::Lowlevel, Method::Bc, Method::Oracle] {
+        for m in [Method::Salt, Method::Lowlevel, Method::Bc, Method::Oracle, Method::Choice] {
             assert_eq!(serde_json::to_value(m).unwrap(), serde_json::Value::String(m.to_string()));
         }
+    }
+
+    #[test]
+    fn the_choice_takes_the_best_candidate_and_credits_the_goals_only_when_it_alone_is_best() {
+        assert_eq!(best_candidate(&[-3.0, -1.0, -2.0]), (1, false));
+        assert_eq!(best_candidate(&[-1.0, -3.0, -2.0]), (0, true));
+        assert_eq!(best_candidate(&[-1.0, -2.0, -1.0]), (0, false), "a tie with the goal's is no pick of it");
+        assert_eq!(best_candidate(&[-2.0, -1.0, -1.0]), (1, false));
     }
 
     /// Decisions without an outcome do not count; episodes are pooled by their decision counts.
     #[test]
     fn plan_checks_average_over_checked_decisions() {
         let a = PlanCheck::of(&[decision(2.0, Some(3.0), Some(1.0)), decision(1.0, None, Some(9.0))]).unwrap();
-        assert_eq!(a, PlanCheck { decisions: 1, predicted_distance: 2.0, realised_distance: 3.0, abs_error: 1.0, skill_eps_rms: Some(1.0) });
+        assert_eq!(
+            a,
+            PlanCheck {
+                decisions: 1,
+                predicted_distance: 2.0,
+                realised_distance: 3.0,
+                abs_error: 1.0,
+                skill_eps_rms: Some(1.0),
+                goal_skills_rate: None
+            }
+        );
         let b = PlanCheck::of(&[decision(4.0, Some(2.0), Some(2.0)); 3]).unwrap();
         let p = PlanCheck::pooled([a, b]).unwrap();
         assert_eq!(p.decisions, 4);
@@ -533,6 +607,13 @@ mod tests {
         // Sample sd of (0.5, 2.5, 3.5) is sqrt(7/3); SE = sd / sqrt(3).
         assert!((s.final_distance_se - (7.0f64 / 9.0).sqrt()).abs() < 1e-12);
         assert!(s.ci_low < 1.0 / 3.0 && s.ci_high > 1.0 / 3.0 && s.plan_check.unwrap().decisions == 9);
+        // The choice's goal picks: a rate over the checked decisions, pooled by decision counts.
+        let pick = |b| Decision { chose_goal_skills: Some(b), ..decision(1.0, Some(1.0), None) };
+        let c = PlanCheck::of(&[pick(true), pick(false), pick(false), Decision { realised_distance: None, ..pick(true) }]).unwrap();
+        assert!((c.goal_skills_rate.unwrap() - 1.0 / 3.0).abs() < 1e-12, "{c:?}");
+        let one = PlanCheck::of(&[pick(true)]).unwrap();
+        assert!((PlanCheck::pooled([c, one]).unwrap().goal_skills_rate.unwrap() - 0.5).abs() < 1e-12);
+        assert_eq!(a.goal_skills_rate, None, "CEM's decisions make no choice among the data's skills");
         // Prior-skill decisions carry no eps RMS.
         assert_eq!(PlanCheck::of(&[decision(1.0, Some(1.5), None)]).unwrap().skill_eps_rms, None);
     }

@@ -26,6 +26,8 @@ pub struct EvalRun {
     /// The behaviour-cloning checkpoint (method `bc`).
     pub bc_checkpoint: Option<PathBuf>,
     pub cem: CemConfig,
+    /// Look-aheads per decision for `Method::Choice`: the goal's and random cells'.
+    pub candidates: usize,
     /// The planner's products: f32, or bf16 on AMX tiles.
     pub matmul: MatmulPrecision,
     pub trials: usize,
@@ -78,6 +80,7 @@ impl EvalRun {
             goal: self.goal,
             methods: self.methods.clone(),
             cem: self.cem.clone(),
+            candidates: self.methods.contains(&Method::Choice).then_some(self.candidates),
             matmul: self.matmul,
             checkpoint_sha256: self.checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
             bc_checkpoint_sha256: self.bc_checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
@@ -100,11 +103,13 @@ impl EvalRun {
             };
             let mut policy: Box<dyn BatchPolicy + '_> = match method {
                 Method::Bc => Box::new(BcPolicy::new(bc.clone().ok_or_else(|| anyhow!("method bc needs --bc-checkpoint"))?)),
-                Method::Oracle => {
+                Method::Oracle | Method::Choice => {
                     let env = EnvModel::new(self.env.clone())?;
+                    let candidates = if method == Method::Choice { self.candidates } else { 1 };
                     // The robot's default behaviour: the one the shipped datasets are made by.
-                    let oracle = OracleSkills::new(Behaviour::choose(None, None, &env)?, env);
-                    Box::new(SaltPolicy::oracle(agent.as_mut().ok_or_else(|| anyhow!("method oracle needs --checkpoint"))?, oracle))
+                    let look_ahead = OracleSkills::with_candidates(Behaviour::choose(None, None, &env)?, env, candidates);
+                    let agent = agent.as_mut().ok_or_else(|| anyhow!("method {method} needs --checkpoint"))?;
+                    Box::new(SaltPolicy::data_skills(agent, method, look_ahead))
                 }
                 m => Box::new(SaltPolicy::new(agent.as_mut().ok_or_else(|| anyhow!("method {m:?} needs --checkpoint"))?, m, self.cem.clone())),
             };

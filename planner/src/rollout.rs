@@ -211,6 +211,36 @@ pub fn first_skills(model: &SaltModel, params: &[f32], s0: &[f32], eps0: &[Vec<f
     (0..n).map(|p| (0..zd).map(|d| cache.head.mean[p * zd + d] + cache.head.std[p * zd + d] * eps0[p][d]).collect()).collect()
 }
 
+/// The planner's objective for skill sequences given as skills (not whitened): from one start
+/// state `s0` and normalised goal, the score model summed over the `horizon` skills of each
+/// `[sequence][segment][skill]` row, the dynamics (means) carrying S forward, as `rollout` does.
+pub fn sequence_scores(model: &SaltModel, params: &[f32], s0: &[f32], goal: &[f32], sequences: &[f32], horizon: usize) -> Vec<f32> {
+    let (sd, zd, gd) = (model.cfg.state_dim, model.cfg.skill_dim, model.cfg.goal_dim);
+    let rows = sequences.len() / (horizon * zd);
+    let width = sd + zd + gd;
+    let mut szg = vec![0.0f32; rows * width];
+    let mut s: Vec<f32> = s0.repeat(rows);
+    let mut scores = vec![0.0f32; rows];
+    let (mut score_c, mut dyn_c) = (GaussianMlpCache::default(), GaussianMlpCache::default());
+    let (pd, ps) = (&params[model.dynamics.block.clone()], &params[model.score.block.clone()]);
+    for l in 0..horizon {
+        for r in 0..rows {
+            let row = &mut szg[r * width..(r + 1) * width];
+            row[..sd].copy_from_slice(&s[r * sd..(r + 1) * sd]);
+            row[sd..sd + zd].copy_from_slice(&sequences[(r * horizon + l) * zd..(r * horizon + l + 1) * zd]);
+            row[sd + zd..].copy_from_slice(&goal[..gd]);
+        }
+        model.score.mlp.forward(ps, &szg, rows, &mut score_c);
+        scores.iter_mut().zip(&score_c.head.mean).for_each(|(total, u)| *total += u);
+        if l + 1 < horizon {
+            let sz: Vec<f32> = szg.chunks(width).flat_map(|row| row[..sd + zd].iter().copied()).collect();
+            model.dynamics.mlp.forward(pd, &sz, rows, &mut dyn_c);
+            s.copy_from_slice(&dyn_c.head.mean[..rows * sd]);
+        }
+    }
+    scores
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -240,11 +270,13 @@ mod tests {
             let p = r / pop;
             let mut s = s0[p * sd..(p + 1) * sd].to_vec();
             let mut total = 0.0;
+            let mut sequence = vec![];
             for l in 0..horizon {
                 let mut c = GaussianMlpCache::default();
                 model.prior.mlp.forward(block(&model.prior), &s, 1, &mut c);
                 let e = &eps[(r * horizon + l) * zd..(r * horizon + l + 1) * zd];
                 let z: Vec<f32> = (0..zd).map(|d| c.head.mean[d] + c.head.std[d] * e[d]).collect();
+                sequence.extend_from_slice(&z);
                 let szg: Vec<f32> = s.iter().chain(&z).chain(&goals[p * gd..(p + 1) * gd]).copied().collect();
                 model.score.mlp.forward(block(&model.score), &szg, 1, &mut c);
                 total += c.head.mean[0];
@@ -252,6 +284,12 @@ mod tests {
                 s = c.head.mean[..sd].to_vec();
             }
             assert!((scores[r] - total).abs() < 1e-4 * (1.0 + total.abs()), "row {r}: {} vs {total}", scores[r]);
+            // The same sequence given as skills, with a second, different one beside it.
+            let other: Vec<f32> = sequence.iter().map(|z| -z).collect();
+            let both =
+                sequence_scores(&model, &params, &s0[p * sd..(p + 1) * sd], &goals[p * gd..(p + 1) * gd], &[sequence, other].concat(), horizon);
+            assert!((both[0] - total).abs() < 1e-4 * (1.0 + total.abs()), "row {r} as skills: {} vs {total}", both[0]);
+            assert!((both[1] - both[0]).abs() > 1e-6, "row {r}: another sequence, the same score");
         }
     }
 }

@@ -23,6 +23,9 @@ pub struct EvalSettings {
     pub goal: Option<[f64; 2]>,
     pub methods: Vec<Method>,
     pub cem: CemConfig,
+    /// Look-aheads per decision of `Method::Choice` (absent where it is not evaluated).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub candidates: Option<usize>,
     /// The planner's products (absent in runs from before bf16 planning: f32).
     #[serde(default)]
     pub matmul: MatmulPrecision,
@@ -176,6 +179,7 @@ mod tests {
             goal: None,
             methods: vec![Method::Salt, Method::Lowlevel],
             cem: CemConfig::default(),
+            candidates: None,
             matmul: MatmulPrecision::F32,
             checkpoint_sha256: Some("ab".into()),
             bc_checkpoint_sha256: None,

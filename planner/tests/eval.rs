@@ -272,25 +272,82 @@ fn the_oracle_reads_the_behaviour_policys_skills_without_moving_the_agent() {
     envs[1].reset(2);
     let before: Vec<Vec<f64>> = envs.iter().map(|e| e.qpos().to_vec()).collect();
     let mut oracle = OracleSkills::new(Behaviour::Scripted, env.clone());
-    oracle.look_ahead(&agent, &envs).unwrap();
-    let both = oracle.skills.clone();
-    let zd = agent.model.cfg.skill_dim;
-    assert_eq!(both.len(), 2 * zd);
+    oracle.look_ahead(&agent, &envs, &[7, 8], 0).unwrap();
+    let (zd, k) = (agent.model.cfg.skill_dim, agent.model.cfg.segments);
+    let both: Vec<f32> = (0..2).flat_map(|i| oracle.sequences(i, k, zd).to_vec()).collect();
+    assert_eq!(both.len(), 2 * k * zd);
     assert_eq!(envs.iter().map(|e| e.qpos().to_vec()).collect::<Vec<_>>(), before, "looking ahead moved the agent");
     for i in 0..2 {
-        oracle.look_ahead(&agent, &envs[i..i + 1]).unwrap();
-        let diff = oracle.skills.iter().zip(&both[i * zd..(i + 1) * zd]).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        oracle.look_ahead(&agent, &envs[i..i + 1], &[7 + i as u64], 0).unwrap();
+        let diff = max_diff(oracle.sequences(0, k, zd), &both[i * k * zd..(i + 1) * k * zd]);
         assert!(diff < 1e-4, "environment {i}: alone and batched differ by {diff}");
     }
-    assert_ne!(both[..zd], both[zd..], "two states, one skill");
-    let opts =
-        EvalOptions { env: config, trials: 2, seed: 3, batch_envs: 2, goal: None, keep_paths: true, keep_decisions: true, skip: Default::default() };
-    let mut policy = SaltPolicy::oracle(&mut agent, oracle);
+    assert_ne!(both[..zd], both[k * zd..k * zd + zd], "two states, one skill");
+    let opts = EvalOptions {
+        env: config.clone(),
+        trials: 2,
+        seed: 3,
+        batch_envs: 2,
+        goal: None,
+        keep_paths: true,
+        keep_decisions: true,
+        skip: Default::default(),
+    };
+    let mut policy = SaltPolicy::data_skills(&mut agent, Method::Oracle, oracle);
     let records = evaluate(&mut policy, &opts, |_| {}).unwrap();
     for r in &records {
         assert_eq!(r.method, Method::Oracle);
         assert!(r.decision_log.len() >= 2 && r.final_distance.is_finite(), "{r:?}");
         let c = r.plan_check.expect("the oracle's skills are checked as planned ones are");
-        assert!(c.skill_eps_rms.is_none() && c.realised_distance >= 0.0, "{c:?}");
+        assert!(c.skill_eps_rms.is_none() && c.goal_skills_rate.is_none() && c.realised_distance >= 0.0, "{c:?}");
+    }
+}
+
+fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max)
+}
+
+/// The choice's first look-ahead is the oracle's (towards the goal); the others head for random
+/// cells, the same ones for the same trial seed and step, and lead elsewhere. Evaluated, every
+/// decision records whether the model picked the goal's, and a trial's rate lies between 0 and 1.
+#[test]
+fn the_choice_looks_ahead_towards_the_goal_and_random_cells() {
+    use salt_planner::oracle::OracleSkills;
+    use salt_sim::controller::Behaviour;
+    use salt_sim::MazeEnv;
+    let dir = tempfile::tempdir().unwrap();
+    let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
+    let mut agent = Agent::new(ck, 1).unwrap();
+    let mut config = EnvConfig::preset("pointmaze-umaze").unwrap();
+    config.max_episode_steps = 40;
+    let env = EnvModel::new(config.clone()).unwrap();
+    let mut envs: Vec<MazeEnv> = (0..2).map(|_| MazeEnv::new(env.clone())).collect();
+    envs[0].reset(1);
+    envs[1].reset(2);
+    let (zd, k, c) = (agent.model.cfg.skill_dim, agent.model.cfg.segments, 6);
+    let mut oracle = OracleSkills::new(Behaviour::Scripted, env.clone());
+    oracle.look_ahead(&agent, &envs, &[7, 8], 10).unwrap();
+    let mut choice = OracleSkills::with_candidates(Behaviour::Scripted, env.clone(), c);
+    choice.look_ahead(&agent, &envs, &[7, 8], 10).unwrap();
+    let first: Vec<Vec<f32>> = (0..2).map(|i| choice.sequences(i, k, zd).to_vec()).collect();
+    for (i, seqs) in first.iter().enumerate() {
+        assert_eq!(seqs.len(), c * k * zd);
+        let diff = max_diff(&seqs[..k * zd], oracle.sequences(i, k, zd));
+        assert!(diff < 1e-4, "environment {i}: the first candidate is not the oracle's ({diff})");
+        let elsewhere = (1..c).filter(|j| max_diff(&seqs[j * k * zd..(j + 1) * k * zd], &seqs[..k * zd]) > 1e-3).count();
+        assert!(elsewhere >= 1, "environment {i}: every random cell's look-ahead is the goal's");
+    }
+    choice.look_ahead(&agent, &envs, &[7, 8], 10).unwrap();
+    assert_eq!((0..2).map(|i| choice.sequences(i, k, zd).to_vec()).collect::<Vec<_>>(), first, "the same seeds and step, other cells");
+    let opts =
+        EvalOptions { env: config, trials: 2, seed: 3, batch_envs: 2, goal: None, keep_paths: false, keep_decisions: true, skip: Default::default() };
+    let mut policy = SaltPolicy::data_skills(&mut agent, Method::Choice, choice);
+    let records = evaluate(&mut policy, &opts, |_| {}).unwrap();
+    for r in &records {
+        assert_eq!(r.method, Method::Choice);
+        assert!(r.decision_log.iter().all(|d| d.chose_goal_skills.is_some()), "{r:?}");
+        let rate = r.plan_check.and_then(|c| c.goal_skills_rate).expect("the choice's decisions are checked");
+        assert!((0.0..=1.0).contains(&rate));
     }
 }
