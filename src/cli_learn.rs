@@ -128,10 +128,58 @@ pub struct FitPolicyArgs {
     pub json: bool,
 }
 
-pub fn fit_policy_cmd(a: FitPolicyArgs) -> Result<()> {
-    if a.out.canonicalize().ok().is_some_and(|o| a.checkpoint.canonicalize().ok() == Some(o)) {
-        anyhow::bail!("--out {} is --checkpoint itself: fit-policy writes a second file", a.out.display());
+/// What both fits do around their own loop: refuse to write over the checkpoint read, load it
+/// and the dataset, print a header and a row per measurement (or one JSON array at the end),
+/// save the fitted checkpoint.
+struct FitRun<'a> {
+    checkpoint: &'a std::path::Path,
+    dataset: &'a std::path::Path,
+    out: &'a std::path::Path,
+    json: bool,
+    command: &'a str,
+    /// What the encoders read, and what the fit changed (for the progress lines).
+    reads: &'a str,
+    changes: &'a str,
+    header: String,
+}
+
+impl FitRun<'_> {
+    fn run<M: serde::Serialize>(
+        &self,
+        fit: impl FnOnce(
+            &salt_shared::salt::Checkpoint,
+            &salt_shared::Dataset,
+            &str,
+            &mut dyn FnMut(&M),
+        ) -> Result<(salt_shared::salt::Checkpoint, Vec<M>)>,
+        row: impl Fn(&M, f64) -> String,
+    ) -> Result<()> {
+        if self.out.canonicalize().ok().is_some_and(|o| self.checkpoint.canonicalize().ok() == Some(o)) {
+            anyhow::bail!("--out {} is --checkpoint itself: {} writes a second file", self.out.display(), self.command);
+        }
+        let ck = salt_shared::salt::Checkpoint::load(self.checkpoint)?;
+        let (ds, _) = salt_shared::Dataset::read(self.dataset)?;
+        let t = std::time::Instant::now();
+        if !self.json {
+            eprintln!("reading the {} of {}'s windows with {}'s encoders", self.reads, self.dataset.display(), self.checkpoint.display());
+            println!("{}", self.header);
+        }
+        let json = self.json;
+        let (fitted, curve) = fit(&ck, &ds, &self.dataset.display().to_string(), &mut |m| {
+            if !json {
+                println!("{}", row(m, t.elapsed().as_secs_f64()));
+            }
+        })?;
+        fitted.save(self.out)?;
+        if self.json {
+            println!("{}", serde_json::to_string(&curve)?);
+        }
+        eprintln!("wrote {} ({}, every other tensor as in {})", self.out.display(), self.changes, self.checkpoint.display());
+        Ok(())
     }
+}
+
+pub fn fit_policy_cmd(a: FitPolicyArgs) -> Result<()> {
     let opts = salt_learner::policy_fit::PolicyFitOptions {
         steps: a.steps,
         lr: a.lr,
@@ -142,24 +190,84 @@ pub fn fit_policy_cmd(a: FitPolicyArgs) -> Result<()> {
         policy_hidden: a.policy_hidden,
     };
     opts.validate()?;
-    let ck = salt_shared::salt::Checkpoint::load(&a.checkpoint)?;
-    let (ds, _) = salt_shared::Dataset::read(&a.dataset)?;
-    let t = std::time::Instant::now();
-    if !a.json {
-        eprintln!("reading the skills of {}'s windows with {}'s encoders", a.dataset.display(), a.checkpoint.display());
-        println!("{:>8} {:>15} {:>12} {:>9}", "step", "val action MSE", "val log-lik", "time (s)");
+    FitRun {
+        checkpoint: &a.checkpoint,
+        dataset: &a.dataset,
+        out: &a.out,
+        json: a.json,
+        command: "fit-policy",
+        reads: "skills",
+        changes: "the policy fitted",
+        header: format!("{:>8} {:>15} {:>12} {:>9}", "step", "val action MSE", "val log-lik", "time (s)"),
     }
-    let (fitted, curve) = salt_learner::policy_fit::fit_policy(&ck, &ds, &a.dataset.display().to_string(), &opts, |m| {
-        if !a.json {
-            println!("{:>8} {:>15.5} {:>12.3} {:>9.1}", m.step, m.val_action_mse, m.val_log_lik, t.elapsed().as_secs_f64());
-        }
-    })?;
-    fitted.save(&a.out)?;
-    if a.json {
-        println!("{}", serde_json::to_string(&curve)?);
+    .run(
+        |ck, ds, src, on| salt_learner::policy_fit::fit_policy(ck, ds, src, &opts, on),
+        |m, secs| format!("{:>8} {:>15.5} {:>12.3} {:>9.1}", m.step, m.val_action_mse, m.val_log_lik, secs),
+    )
+}
+
+#[derive(Args)]
+pub struct FitScoreArgs {
+    /// A trained SALT checkpoint (its encoders read the states and skills; only its score model
+    /// changes).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// The dataset it was trained on (its own training and validation windows are used; goals
+    /// are drawn from its positions).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 20000)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f32,
+    /// Segments per Adam step (the EM step's 100 windows have 400).
+    #[arg(long, default_value_t = 1024)]
+    pub batch: usize,
+    /// Training windows whose posteriors are read, at most.
+    #[arg(long, default_value_t = 20000)]
+    pub windows: usize,
+    #[arg(long, default_value_t = 1024)]
+    pub val_windows: usize,
+    /// Validation measurements printed along the way (the first before any step).
+    #[arg(long, default_value_t = 11)]
+    pub measurements: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Print the measurements as one JSON array at the end instead of lines.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn fit_score_cmd(a: FitScoreArgs) -> Result<()> {
+    let opts = salt_learner::score_fit::ScoreFitOptions {
+        steps: a.steps,
+        lr: a.lr,
+        batch: a.batch,
+        windows: a.windows,
+        val_windows: a.val_windows,
+        measurements: a.measurements,
+        seed: a.seed,
+    };
+    opts.validate()?;
+    FitRun {
+        checkpoint: &a.checkpoint,
+        dataset: &a.dataset,
+        out: &a.out,
+        json: a.json,
+        command: "fit-score",
+        reads: "states and skills",
+        changes: "the score model refitted",
+        header: format!(
+            "{:>8} {:>24} {:>22} {:>20} {:>9}",
+            "step", "MAE, goals from data (m)", "log-lik, those goals", "MAE, own goals (m)", "time (s)"
+        ),
     }
-    eprintln!("wrote {} (the policy fitted, every other tensor as in {})", a.out.display(), a.checkpoint.display());
-    Ok(())
+    .run(
+        |ck, ds, src, on| salt_learner::score_fit::fit_score(ck, ds, src, &opts, on),
+        |m, secs| format!("{:>8} {:>24.3} {:>22.3} {:>20.3} {:>9.1}", m.step, m.relabelled_mae_m, m.relabelled_log_lik, m.own_goal_mae_m, secs),
+    )
 }
 
 #[derive(Args)]

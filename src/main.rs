@@ -40,6 +40,8 @@ enum Command {
     TrainBc(cli_learn::BcArgs),
     /// Fit a checkpoint's low-level policy to the skills its encoders read off the data (the M-step's policy term, run on).
     FitPolicy(cli_learn::FitPolicyArgs),
+    /// Refit a checkpoint's segment score model with goals drawn from the data (relabelled), so that it ranks skills leading towards and away from a goal.
+    FitScore(cli_learn::FitScoreArgs),
     /// What a checkpoint knows: position in its abstract states, score-model accuracy on posterior and imagined states.
     Inspect(cli_inspect::InspectArgs),
     /// A checkpoint with the named networks taken from another one (ablations).
@@ -76,6 +78,7 @@ fn main() -> ExitCode {
         Command::Train(a) => cli_learn::train_cmd(a),
         Command::TrainBc(a) => cli_learn::train_bc_cmd(a),
         Command::FitPolicy(a) => cli_learn::fit_policy_cmd(a),
+        Command::FitScore(a) => cli_learn::fit_score_cmd(a),
         Command::Eval(a) => cli_eval::eval_cmd(a),
         Command::Results(a) => cli_results::results_cmd(a),
         Command::Splice(a) => cli_checkpoint::splice_cmd(a),

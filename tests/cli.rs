@@ -433,7 +433,7 @@ fn controller_eval_names_the_behaviour_policy_that_ran() {
 /// Values out of range are refused with a message naming the flag, never a panic or a hang.
 #[test]
 fn out_of_range_command_line_values_are_errors_not_panics() {
-    let cases: [(&[&str], &str); 9] = [
+    let cases: [(&[&str], &str); 12] = [
         (&["stats", "--run", "none", "--wait=-1"], "--wait"),
         (&["stats", "--run", "none", "--wait=nan"], "--wait"),
         (&["stats", "--run", "none", "--wait=1e300"], "--wait"),
@@ -443,6 +443,9 @@ fn out_of_range_command_line_values_are_errors_not_panics() {
         (&["dataset", "generate", "--env", "pointmaze-umaze", "--action-noise", "nan", "--out", "/tmp/x.hdf5"], "--action-noise"),
         (&["controller", "eval", "--env", "antmaze-umaze", "--success-radius=-1"], "--success-radius"),
         (&["controller", "eval", "--env", "antmaze-umaze", "--behaviour", "gait"], "unknown behaviour"),
+        (&["fit-score", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--windows", "0"], "--windows"),
+        (&["fit-score", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--lr", "nan"], "--lr"),
+        (&["eval", "--checkpoint", "none", "--method", "choice", "--candidates", "1"], "--candidates"),
     ];
     for (args, expect) in cases {
         let (ok, out, err) = salt(args);

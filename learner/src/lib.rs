@@ -2,9 +2,11 @@
 
 pub mod bc;
 pub mod bench;
+pub mod fit;
 pub mod online;
 pub mod policy_fit;
 pub mod replay;
+pub mod score_fit;
 pub mod train;
 
 pub use train::{train, EpochMetrics, TrainOptions, TrainSummary};

@@ -10,6 +10,7 @@
 //! the encoders frozen the skills are computed once, and the policy alone trains in seconds per
 //! thousand steps.
 
+use crate::fit::{check_schedule, checkpoint_windows, read_posteriors, Posteriors};
 use anyhow::{bail, Result};
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
@@ -17,8 +18,7 @@ use salt_shared::dataset::Dataset;
 use salt_shared::nn::adam::Adam;
 use salt_shared::nn::dist::gaussian_log_lik;
 use salt_shared::nn::mlp::GaussianMlpCache;
-use salt_shared::salt::diagnose::posterior_means_pass;
-use salt_shared::salt::{Checkpoint, SaltModel, Windows};
+use salt_shared::salt::{Checkpoint, SaltModel};
 
 #[derive(Clone, Debug)]
 pub struct PolicyFitOptions {
@@ -38,15 +38,7 @@ pub struct PolicyFitOptions {
 
 impl PolicyFitOptions {
     pub fn validate(&self) -> Result<()> {
-        if !(1..=10_000_000).contains(&self.steps) || !(1..=1 << 20).contains(&self.batch) {
-            bail!("--steps must be 1 to 10000000 and --batch 1 to 1048576, got {} and {}", self.steps, self.batch);
-        }
-        if !(self.lr.is_finite() && self.lr > 0.0 && self.lr < 1.0) {
-            bail!("--lr must be in (0, 1), got {}", self.lr);
-        }
-        if !(1..=1_000_000).contains(&self.val_windows) || !(2..=1000).contains(&self.measurements) {
-            bail!("--val-windows must be 1 to 1000000 and --measurements 2 to 1000");
-        }
+        check_schedule(self.steps, self.batch, self.lr, self.val_windows, self.measurements)?;
         if self.policy_hidden.is_some_and(|w| !(1..=salt_shared::salt::config::MAX_WIDTH).contains(&w)) {
             bail!("--policy-hidden must be 1 to {}", salt_shared::salt::config::MAX_WIDTH);
         }
@@ -65,30 +57,6 @@ pub struct PolicyMeasurement {
     pub val_log_lik: f64,
 }
 
-/// Windows and the skill posteriors of their segments (means and standard deviations,
-/// `[window][segment][skill]`).
-struct SkilledWindows {
-    starts: Vec<usize>,
-    means: Vec<f32>,
-    stds: Vec<f32>,
-}
-
-fn read_skills(model: &SaltModel, ck: &Checkpoint, ds: &Dataset, windows: &Windows, starts: &[usize]) -> SkilledWindows {
-    let (k, zd) = (model.cfg.segments, model.cfg.skill_dim);
-    let (mut means, mut stds) = (Vec::with_capacity(starts.len() * k * zd), Vec::with_capacity(starts.len() * k * zd));
-    posterior_means_pass(model, &ck.params, &ck.norm, ds, windows, starts, |batch, w| {
-        let (b, z, s) = (batch.size, w.skills(), w.skill_stds());
-        for bi in 0..b {
-            for ki in 0..k {
-                let r = (ki * b + bi) * zd..(ki * b + bi + 1) * zd;
-                means.extend_from_slice(&z[r.clone()]);
-                stds.extend_from_slice(&s[r]);
-            }
-        }
-    });
-    SkilledWindows { starts: starts.to_vec(), means, stds }
-}
-
 /// Fit `ck`'s policy on `ds` (the dataset it was trained on); `on_measure` sees each
 /// measurement as it is made. Returns the checkpoint with the fitted policy (without Adam
 /// moments: the rest of the model was not trained here) and the measurements.
@@ -100,25 +68,12 @@ pub fn fit_policy(
     mut on_measure: impl FnMut(&PolicyMeasurement),
 ) -> Result<(Checkpoint, Vec<PolicyMeasurement>)> {
     opts.validate()?;
+    let windows = checkpoint_windows(ck, ds, source)?;
     let cfg = &ck.config.model;
-    if ds.obs_dim != cfg.obs_dim || ds.act_dim != cfg.act_dim {
-        bail!(
-            "{source}: observations of {} and actions of {} dims, the checkpoint's model takes {} and {}",
-            ds.obs_dim,
-            ds.act_dim,
-            cfg.obs_dim,
-            cfg.act_dim
-        );
-    }
-    let tc = &ck.config.train;
-    let windows = Windows::cut(ds, cfg, tc.window_stride, tc.val_fraction, tc.seed, source)?;
-    if windows.val.is_empty() {
-        bail!("{source}: the checkpoint's split leaves no validation windows to measure the policy on");
-    }
     let encoders = SaltModel::new(cfg);
-    let train = read_skills(&encoders, ck, ds, &windows, &windows.train);
+    let train = read_posteriors(&encoders, ck, ds, &windows, &windows.train);
     let val_starts: Vec<usize> = windows.val.iter().copied().take(opts.val_windows).collect();
-    let val = read_skills(&encoders, ck, ds, &windows, &val_starts);
+    let val = read_posteriors(&encoders, ck, ds, &windows, &val_starts);
     // With a new width, every tensor but the policy's is carried over by name.
     let mut out = ck.clone();
     out.adam = None;
@@ -144,7 +99,7 @@ pub fn fit_policy(
     // Row r of a batch: window `w`, step `ti` (skill of segment ti / H), the skill drawn with
     // `noise` (the M-step's reparameterised sample) or at its mean (None).
     let fill =
-        |set: &SkilledWindows, rows: &[(usize, usize)], noise: Option<&mut rand_chacha::ChaCha8Rng>, input: &mut Vec<f32>, target: &mut Vec<f32>| {
+        |set: &Posteriors, rows: &[(usize, usize)], noise: Option<&mut rand_chacha::ChaCha8Rng>, input: &mut Vec<f32>, target: &mut Vec<f32>| {
             input.resize(rows.len() * pw, 0.0);
             target.resize(rows.len() * a, 0.0);
             let mut noise = noise;
@@ -155,11 +110,11 @@ pub fn fit_policy(
                 let dst = &mut input[r * pw + o..(r + 1) * pw];
                 match noise.as_deref_mut() {
                     Some(rng) => {
-                        for ((d, &m), &s) in dst.iter_mut().zip(&set.means[z..z + zd]).zip(&set.stds[z..z + zd]) {
+                        for ((d, &m), &s) in dst.iter_mut().zip(&set.skill_means[z..z + zd]).zip(&set.skill_stds[z..z + zd]) {
                             *d = m + s * rng.sample::<f32, _>(StandardNormal);
                         }
                     }
-                    None => dst.copy_from_slice(&set.means[z..z + zd]),
+                    None => dst.copy_from_slice(&set.skill_means[z..z + zd]),
                 }
                 target[r * a..(r + 1) * a].copy_from_slice(ds.action(i));
             }

@@ -273,3 +273,35 @@ fn fitting_the_policy_improves_it_and_changes_nothing_else() {
     wide.save(&path).unwrap();
     assert_eq!(Checkpoint::load(&path).unwrap().config.model.policy_hidden, Some(48));
 }
+
+/// `salt fit-score`: with goals drawn from the data, the score model's distance error on held-out
+/// segments falls, and no other tensor moves.
+#[test]
+fn fitting_the_score_with_relabelled_goals_improves_it_and_changes_nothing_else() {
+    use salt_learner::score_fit::{fit_score, ScoreFitOptions};
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset("pointmaze-medium", 24, 200, dir.path());
+    let s = train(&TrainOptions { val_batches: 1, ..TrainOptions::new(tiny(2, 40), data.clone(), dir.path().join("run")) }).unwrap();
+    let ck = Checkpoint::load(&s.checkpoint).unwrap();
+    let (ds, _) = Dataset::read(&data).unwrap();
+    let opts = ScoreFitOptions { steps: 400, lr: 3e-3, batch: 256, windows: 1000, val_windows: 64, measurements: 3, seed: 0 };
+    let mut seen = vec![];
+    let (fitted, curve) = fit_score(&ck, &ds, "pm.hdf5", &opts, |m| seen.push(m.step)).unwrap();
+    assert_eq!(seen, vec![0, 200, 400]);
+    let (first, last) = (curve[0], curve[2]);
+    assert!(last.relabelled_mae_m < 0.8 * first.relabelled_mae_m, "{curve:?}");
+    assert!(last.relabelled_log_lik > first.relabelled_log_lik, "{curve:?}");
+    assert!(first.own_goal_mae_m.is_finite() && last.own_goal_mae_m.is_finite());
+    let score = SaltModel::new(&ck.config.model).score.block;
+    let moved: Vec<usize> = (0..ck.params.len()).filter(|&i| ck.params[i] != fitted.params[i]).collect();
+    assert!(!moved.is_empty() && moved.iter().all(|i| score.contains(i)), "tensors outside the score model moved");
+    assert!(fitted.adam.is_none() && fitted.norm == ck.norm && fitted.config == ck.config);
+    // Another robot's data, and options out of range, are refused by name.
+    let (ant, _) = Dataset::read(&dataset("antmaze-umaze", 2, 60, dir.path())).unwrap();
+    let e = fit_score(&ck, &ant, "am.hdf5", &opts, |_| {}).unwrap_err().to_string();
+    assert!(e.contains("am.hdf5") && e.contains("dims"), "{e}");
+    let e = fit_score(&ck, &ds, "pm.hdf5", &ScoreFitOptions { windows: 0, ..opts.clone() }, |_| {}).unwrap_err().to_string();
+    assert!(e.contains("--windows"), "{e}");
+    let e = fit_score(&ck, &ds, "pm.hdf5", &ScoreFitOptions { lr: -1.0, ..opts.clone() }, |_| {}).unwrap_err().to_string();
+    assert!(e.contains("--lr"), "{e}");
+}

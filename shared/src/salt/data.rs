@@ -211,14 +211,19 @@ impl Windows {
         batch
     }
 
-    /// Write the window starting at `s` into row `bi` of `batch`.
-    pub fn fill_row(&self, ds: &Dataset, norm: &Normalizer, cfg: &ModelConfig, s: usize, batch: &mut Batch, bi: usize) {
-        let (t, o, a, g) = (cfg.window(), cfg.obs_dim, cfg.act_dim, cfg.goal_dim);
-        // The goal the data was collected for; without goals, the episode's final position.
-        let goal: Vec<f32> = match ds.goal(s) {
+    /// The goal of the window starting at `s`: the one the data was collected for; without
+    /// goals, the episode's final position (its first `g` entries).
+    pub fn goal(&self, ds: &Dataset, s: usize, g: usize) -> Vec<f32> {
+        match ds.goal(s) {
             Some(gv) => gv[..g].to_vec(),
             None => ds.observation(self.episode_end(s) - 1)[..g].to_vec(),
-        };
+        }
+    }
+
+    /// Write the window starting at `s` into row `bi` of `batch`.
+    pub fn fill_row(&self, ds: &Dataset, norm: &Normalizer, cfg: &ModelConfig, s: usize, batch: &mut Batch, bi: usize) {
+        let (t, o, a) = (cfg.window(), cfg.obs_dim, cfg.act_dim);
+        let goal = self.goal(ds, s, cfg.goal_dim);
         fill_window(norm, cfg, &ds.observations[s * o..(s + t + 1) * o], &ds.actions[s * a..(s + t) * a], &goal, batch, bi);
     }
 

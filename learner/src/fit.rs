@@ -1,0 +1,79 @@
+//! What the fits of one network on a trained model's frozen encoders share (`salt fit-policy`,
+//! `salt fit-score`): the schedule's checks, the checkpoint's own windows of the dataset, and
+//! the encoders' posteriors of those windows, read once.
+
+use anyhow::{bail, Result};
+use salt_shared::dataset::Dataset;
+use salt_shared::salt::diagnose::posterior_means_pass;
+use salt_shared::salt::{Checkpoint, SaltModel, Windows};
+
+/// The checks every fit's schedule passes: Adam steps, rows per step, learning rate,
+/// validation windows and measurements along the way.
+pub fn check_schedule(steps: usize, batch: usize, lr: f32, val_windows: usize, measurements: usize) -> Result<()> {
+    if !(1..=10_000_000).contains(&steps) || !(1..=1 << 20).contains(&batch) {
+        bail!("--steps must be 1 to 10000000 and --batch 1 to 1048576, got {steps} and {batch}");
+    }
+    if !(lr.is_finite() && lr > 0.0 && lr < 1.0) {
+        bail!("--lr must be in (0, 1), got {lr}");
+    }
+    if !(1..=1_000_000).contains(&val_windows) || !(2..=1000).contains(&measurements) {
+        bail!("--val-windows must be 1 to 1000000 and --measurements 2 to 1000");
+    }
+    Ok(())
+}
+
+/// The checkpoint's own training and validation windows of `ds` (its split, stride and seed),
+/// after checking that the dataset fits its model.
+pub fn checkpoint_windows(ck: &Checkpoint, ds: &Dataset, source: &str) -> Result<Windows> {
+    let cfg = &ck.config.model;
+    if ds.obs_dim != cfg.obs_dim || ds.act_dim != cfg.act_dim {
+        bail!(
+            "{source}: observations of {} and actions of {} dims, the checkpoint's model takes {} and {}",
+            ds.obs_dim,
+            ds.act_dim,
+            cfg.obs_dim,
+            cfg.act_dim
+        );
+    }
+    let tc = &ck.config.train;
+    let windows = Windows::cut(ds, cfg, tc.window_stride, tc.val_fraction, tc.seed, source)?;
+    if windows.val.is_empty() {
+        bail!("{source}: the checkpoint's split leaves no validation windows to measure the fit on");
+    }
+    Ok(windows)
+}
+
+/// Windows and their encoders' posteriors: the boundary states' means
+/// (`[window][segment 0..=K][state]`) and the skills' means and standard deviations
+/// (`[window][segment][skill]`).
+pub struct Posteriors {
+    pub starts: Vec<usize>,
+    pub states: Vec<f32>,
+    pub skill_means: Vec<f32>,
+    pub skill_stds: Vec<f32>,
+}
+
+pub fn read_posteriors(model: &SaltModel, ck: &Checkpoint, ds: &Dataset, windows: &Windows, starts: &[usize]) -> Posteriors {
+    let (k, zd, sd) = (model.cfg.segments, model.cfg.skill_dim, model.cfg.state_dim);
+    let mut p = Posteriors {
+        starts: starts.to_vec(),
+        states: Vec::with_capacity(starts.len() * (k + 1) * sd),
+        skill_means: Vec::with_capacity(starts.len() * k * zd),
+        skill_stds: Vec::with_capacity(starts.len() * k * zd),
+    };
+    posterior_means_pass(model, &ck.params, &ck.norm, ds, windows, starts, |batch, w| {
+        // The workspace lays both out `[segment][window][..]`.
+        let (b, s, z, zs) = (batch.size, w.boundary_states(), w.skills(), w.skill_stds());
+        for bi in 0..b {
+            for ki in 0..=k {
+                p.states.extend_from_slice(&s[(ki * b + bi) * sd..(ki * b + bi + 1) * sd]);
+            }
+            for ki in 0..k {
+                let r = (ki * b + bi) * zd..(ki * b + bi + 1) * zd;
+                p.skill_means.extend_from_slice(&z[r.clone()]);
+                p.skill_stds.extend_from_slice(&zs[r]);
+            }
+        }
+    });
+    p
+}

@@ -1,0 +1,184 @@
+//! `salt fit-score`: the segment score model refitted with relabelled goals, every other tensor
+//! of the checkpoint unchanged.
+//!
+//! Why: the ELBO's score term sees each window with the goal its data was collected for, and the
+//! behaviour policy always heads for that goal. So the score model never sees a skill that leads
+//! away from the goal it is asked about, and nothing teaches it to rank skills, which is all a
+//! planner asks of it (`salt eval --method choice` measures that ranking). Here each row's goal
+//! is a position drawn from the dataset, and its target the negative distance (the checkpoint's
+//! score metric) from where the segment ended to that goal: every skill is seen leading towards
+//! some goals and away from others. The inputs are the ELBO's: the boundary state S_k (its
+//! posterior mean, as the planner's filter gives it), the skill z_k drawn from its posterior,
+//! and the goal. With the encoders frozen their posteriors are read once.
+
+use crate::fit::{check_schedule, checkpoint_windows, read_posteriors, Posteriors};
+use anyhow::{bail, Result};
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
+use salt_shared::dataset::Dataset;
+use salt_shared::nn::adam::Adam;
+use salt_shared::nn::dist::gaussian_log_lik;
+use salt_shared::nn::mlp::GaussianMlpCache;
+use salt_shared::salt::{Checkpoint, SaltModel};
+
+#[derive(Clone, Debug)]
+pub struct ScoreFitOptions {
+    pub steps: usize,
+    pub lr: f32,
+    /// Rows (segments) per Adam step; the EM step's batch of 100 windows has 400.
+    pub batch: usize,
+    /// Training windows whose posteriors are read (at most; the first of the checkpoint's).
+    pub windows: usize,
+    /// Validation windows measured (at most).
+    pub val_windows: usize,
+    /// Measurements along the way (the first before any step, the last after all).
+    pub measurements: usize,
+    pub seed: u64,
+}
+
+impl ScoreFitOptions {
+    pub fn validate(&self) -> Result<()> {
+        check_schedule(self.steps, self.batch, self.lr, self.val_windows, self.measurements)?;
+        if !(1..=10_000_000).contains(&self.windows) {
+            bail!("--windows must be 1 to 10000000, got {}", self.windows);
+        }
+        Ok(())
+    }
+}
+
+/// The score model on the validation segments after `step` Adam steps.
+#[derive(Clone, Copy, Debug, serde::Serialize)]
+pub struct ScoreMeasurement {
+    pub step: usize,
+    /// Mean absolute error of the predicted distance (metres) with goals drawn from the data,
+    /// the same draw at every measurement.
+    pub relabelled_mae_m: f64,
+    /// Log-likelihood of the target per segment, with those goals.
+    pub relabelled_log_lik: f64,
+    /// Mean absolute error with each window's own goal (the ELBO's rows).
+    pub own_goal_mae_m: f64,
+}
+
+/// One row: window, segment, raw goal.
+type Row = (usize, usize, [f32; 2]);
+
+/// Refit `ck`'s score model on `ds` (the dataset it was trained on); `on_measure` sees each
+/// measurement as it is made. Returns the checkpoint with the refitted score model (without
+/// Adam moments) and the measurements.
+pub fn fit_score(
+    ck: &Checkpoint,
+    ds: &Dataset,
+    source: &str,
+    opts: &ScoreFitOptions,
+    mut on_measure: impl FnMut(&ScoreMeasurement),
+) -> Result<(Checkpoint, Vec<ScoreMeasurement>)> {
+    opts.validate()?;
+    let windows = checkpoint_windows(ck, ds, source)?;
+    let model = SaltModel::new(&ck.config.model);
+    let cfg = &model.cfg;
+    if cfg.goal_dim != 2 {
+        bail!("{source}: goals drawn from the data's positions are 2-D (x, y); the checkpoint's model has goal_dim {}", cfg.goal_dim);
+    }
+    let train_starts: Vec<usize> = windows.train.iter().copied().take(opts.windows).collect();
+    let train = read_posteriors(&model, ck, ds, &windows, &train_starts);
+    let val_starts: Vec<usize> = windows.val.iter().copied().take(opts.val_windows).collect();
+    let val = read_posteriors(&model, ck, ds, &windows, &val_starts);
+    let (k, sd, zd) = (cfg.segments, cfg.state_dim, cfg.skill_dim);
+    let width = sd + zd + 2;
+    let norm = &ck.norm;
+    let position = |i: usize| -> [f32; 2] {
+        let o = ds.observation(i);
+        [o[0], o[1]]
+    };
+    let drawn_goal = |rng: &mut rand_chacha::ChaCha8Rng| position(rng.random_range(0..ds.len()));
+    // Row r: the segment's boundary state, its skill (drawn with `noise`, or at its mean), the
+    // goal; the target is the normalised score at the segment's end.
+    let fill = |set: &Posteriors, rows: &[Row], noise: Option<&mut rand_chacha::ChaCha8Rng>, input: &mut Vec<f32>, target: &mut Vec<f32>| {
+        input.resize(rows.len() * width, 0.0);
+        target.resize(rows.len(), 0.0);
+        let mut noise = noise;
+        for (r, &(w, ki, goal)) in rows.iter().enumerate() {
+            let dst = &mut input[r * width..(r + 1) * width];
+            dst[..sd].copy_from_slice(&set.states[(w * (k + 1) + ki) * sd..(w * (k + 1) + ki + 1) * sd]);
+            let z = (w * k + ki) * zd;
+            let (means, stds) = (&set.skill_means[z..z + zd], &set.skill_stds[z..z + zd]);
+            match noise.as_deref_mut() {
+                Some(rng) => {
+                    for ((d, &m), &s) in dst[sd..sd + zd].iter_mut().zip(means).zip(stds) {
+                        *d = m + s * rng.sample::<f32, _>(StandardNormal);
+                    }
+                }
+                None => dst[sd..sd + zd].copy_from_slice(means),
+            }
+            norm.goal(&goal, &mut dst[sd + zd..]);
+            target[r] = norm.score(&position(set.starts[w] + (ki + 1) * cfg.segment_len), &goal);
+        }
+    };
+    let mut val_rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed ^ 0x9a1);
+    let val_segments: Vec<(usize, usize)> = (0..val.starts.len()).flat_map(|w| (0..k).map(move |ki| (w, ki))).collect();
+    let val_relabelled: Vec<Row> = val_segments.iter().map(|&(w, ki)| (w, ki, drawn_goal(&mut val_rng))).collect();
+    let val_own: Vec<Row> = val_segments
+        .iter()
+        .map(|&(w, ki)| {
+            let g = windows.goal(ds, val.starts[w], 2);
+            (w, ki, [g[0], g[1]])
+        })
+        .collect();
+    let block = model.score.block.clone();
+    let scale = norm.score_scale as f64;
+    // Mean absolute error (metres) and log-likelihood per row of the score model on `rows`.
+    let errors = |params: &[f32], rows: &[Row]| -> (f64, f64) {
+        let (mut input, mut target, mut c) = (Vec::new(), Vec::new(), GaussianMlpCache::default());
+        let (mut abs, mut ll) = (0.0f64, 0.0f64);
+        for chunk in rows.chunks(4096) {
+            fill(&val, chunk, None, &mut input, &mut target);
+            model.score.mlp.forward(&params[block.clone()], &input, chunk.len(), &mut c);
+            abs += target.iter().zip(&c.head.mean).map(|(t, m)| ((t - m) as f64).abs()).sum::<f64>();
+            let (mut g1, mut g2) = (vec![0.0f32; chunk.len()], vec![0.0f32; chunk.len()]);
+            ll += gaussian_log_lik(&target, &c.head.mean, &c.head.std, 0.0, &mut g1, &mut g2);
+        }
+        (abs * scale / rows.len() as f64, ll / rows.len() as f64)
+    };
+    let measure = |params: &[f32], step: usize| -> ScoreMeasurement {
+        let (relabelled_mae_m, relabelled_log_lik) = errors(params, &val_relabelled);
+        ScoreMeasurement { step, relabelled_mae_m, relabelled_log_lik, own_goal_mae_m: errors(params, &val_own).0 }
+    };
+    let mut params = ck.params.clone();
+    let every = opts.steps.div_ceil(opts.measurements - 1).max(1);
+    let mut curve = vec![measure(&params, 0)];
+    on_measure(&curve[0]);
+    let mut adam = Adam::new(block.len(), 1);
+    let (mut grads, mut cache) = (vec![0.0f32; block.len()], GaussianMlpCache::default());
+    let (mut input, mut target, mut dm, mut dstd) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed);
+    let mut noise = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5ca1e);
+    let mut rows: Vec<Row> = vec![(0, 0, [0.0; 2]); opts.batch];
+    for step in 1..=opts.steps {
+        for r in rows.iter_mut() {
+            *r = (rng.random_range(0..train.starts.len()), rng.random_range(0..k), drawn_goal(&mut rng));
+        }
+        fill(&train, &rows, Some(&mut noise), &mut input, &mut target);
+        let p = &params[block.clone()];
+        model.score.mlp.forward(p, &input, opts.batch, &mut cache);
+        dm.clear();
+        dm.resize(opts.batch, 0.0);
+        dstd.clear();
+        dstd.resize(opts.batch, 0.0);
+        let ll = gaussian_log_lik(&target, &cache.head.mean, &cache.head.std, -1.0 / opts.batch as f32, &mut dm, &mut dstd);
+        if !ll.is_finite() {
+            bail!("fitting the score model diverged at step {step}; lower --lr");
+        }
+        grads.fill(0.0);
+        model.score.mlp.backward(p, &mut grads, &mut cache, &dm, &mut dstd, None);
+        adam.step(0, 0..block.len(), &mut params[block.clone()], &grads, opts.lr);
+        if step % every == 0 || step == opts.steps {
+            let m = measure(&params, step);
+            on_measure(&m);
+            curve.push(m);
+        }
+    }
+    let mut out = ck.clone();
+    out.adam = None;
+    out.params = params;
+    Ok((out, curve))
+}
