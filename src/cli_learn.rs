@@ -235,6 +235,10 @@ pub struct FitScoreArgs {
     pub measurements: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// The distance the targets measure: `euclidean` (the paper's) or `maze` (through the
+    /// maze's free space); default: the checkpoint's own.
+    #[arg(long)]
+    pub score_target: Option<ScoreTarget>,
     /// Print the measurements as one JSON array at the end instead of lines.
     #[arg(long)]
     pub json: bool,
@@ -249,6 +253,7 @@ pub fn fit_score_cmd(a: FitScoreArgs) -> Result<()> {
         val_windows: a.val_windows,
         measurements: a.measurements,
         seed: a.seed,
+        score_target: a.score_target,
     };
     opts.validate()?;
     FitRun {

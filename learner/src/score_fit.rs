@@ -9,7 +9,9 @@
 //! score metric) from where the segment ended to that goal: every skill is seen leading towards
 //! some goals and away from others. The inputs are the ELBO's: the boundary state S_k (its
 //! posterior mean, as the planner's filter gives it), the skill z_k drawn from its posterior,
-//! and the goal. With the encoders frozen their posteriors are read once.
+//! and the goal. With the encoders frozen their posteriors are read once. The distance may also
+//! change, from the straight one to the one through the maze's free space (`--score-target
+//! maze`), which a skill that walks round a wall towards the goal shortens.
 
 use crate::fit::{check_schedule, checkpoint_windows, read_posteriors, Posteriors};
 use anyhow::{bail, Result};
@@ -19,7 +21,7 @@ use salt_shared::dataset::Dataset;
 use salt_shared::nn::adam::Adam;
 use salt_shared::nn::dist::gaussian_log_lik;
 use salt_shared::nn::mlp::GaussianMlpCache;
-use salt_shared::salt::{Checkpoint, SaltModel};
+use salt_shared::salt::{Checkpoint, SaltModel, ScoreMetric, ScoreTarget};
 
 #[derive(Clone, Debug)]
 pub struct ScoreFitOptions {
@@ -34,6 +36,9 @@ pub struct ScoreFitOptions {
     /// Measurements along the way (the first before any step, the last after all).
     pub measurements: usize,
     pub seed: u64,
+    /// The distance the new targets measure (None: the checkpoint's own); the refitted
+    /// checkpoint records it, so the planner's checks measure the same.
+    pub score_target: Option<ScoreTarget>,
 }
 
 impl ScoreFitOptions {
@@ -85,7 +90,11 @@ pub fn fit_score(
     let val = read_posteriors(&model, ck, ds, &windows, &val_starts);
     let (k, sd, zd) = (cfg.segments, cfg.state_dim, cfg.skill_dim);
     let width = sd + zd + 2;
-    let norm = &ck.norm;
+    let mut norm = ck.norm.clone();
+    if let Some(target) = opts.score_target {
+        norm.score_metric = ScoreMetric::for_dataset(target, ds, source)?;
+    }
+    let norm = &norm;
     let position = |i: usize| -> [f32; 2] {
         let o = ds.observation(i);
         [o[0], o[1]]
@@ -180,5 +189,6 @@ pub fn fit_score(
     let mut out = ck.clone();
     out.adam = None;
     out.params = params;
+    out.norm = norm.clone();
     Ok((out, curve))
 }
