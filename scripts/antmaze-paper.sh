@@ -141,23 +141,43 @@ main() {
     step "the low-level policy with the data's skills (what a perfect planner could get from it)"
     evaluate eval-oracle --checkpoint "$OFFLINE" --method oracle
 
+    # Networks fitted on the trained encoders (`fitted NAME COMMAND...` leaves $OUT/NAME in place).
+    # A fit carried from another machine (scripts/carry-out.sh) is used where it was fitted to
+    # this offline model (the SHA-256 beside it): one made again here would read another
+    # dataset's windows, and its carried evaluations could not go on.
+    fitted() {
+        local name=$1 carried=$CARRIED_RESULTS/fitted/$1
+        shift
+        [ -f "$OUT/$name" ] && return
+        if [ -f "$carried" ] && [ "$(cat "$carried.offline-sha256" 2> /dev/null)" = "$(sha256sum "$OFFLINE" | cut -d' ' -f1)" ]; then
+            echo "$name, fitted on another machine: $carried"
+            cp "$carried" "$OUT/$name"
+        else
+            "$@"
+        fi
+    }
+
+    # The model's choice among the data's skills (`--method choice`): at every decision the
+    # behaviour policy is run ahead towards the goal and towards 7 random cells, and the model
+    # picks the sequence it scores highest. After epoch 35 the score model as the ELBO trained it
+    # (each window with the goal its data was collected for) picked the goal's look-ahead less
+    # often than chance, and refitted with goals drawn from the data's positions (`salt
+    # fit-score`) as often as the oracle reaches goals (docs/behaviour-policy.md). Diagnoses
+    # beside the table, not rows of it.
+    step "the model's choice among the data's skills, as trained and with the score refitted on relabelled goals"
+    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-choice --checkpoint "$OFFLINE" --method choice
+    fitted score-relabelled.safetensors "$SALT" fit-score --checkpoint "$OFFLINE" --dataset "$DATA" --out "$OUT/score-relabelled.safetensors"
+    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-choice-relabelled --checkpoint "$OUT/score-relabelled.safetensors" --method choice
+    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-offline-relabelled --checkpoint "$OUT/score-relabelled.safetensors" --method salt --matmul "$MATMUL"
+
     # Policies fitted to the trained encoders' skills (`fit_policy WIDTH`: $OUT/policy-WIDTH.safetensors).
     # The paper gives the policy as "a 2-layer MLP" without a width. After epoch 18 the preset's
     # EM-trained 2x256 policy carried out the data's skills to 1 goal in 50, a 2x256 fitted on
     # the same skills to 5 and a 2x512 to 12 (docs/behaviour-policy.md): the fits tell the policy's
-    # training from its width. Reported beside the preset's rows, not instead of them. A fit
-    # carried from another machine (scripts/carry-out.sh) is used where it was fitted to this
-    # offline model (the SHA-256 beside it): one made again here would read another dataset's
-    # skills, and its carried evaluations could not go on.
+    # training from its width. Reported beside the preset's rows, not instead of them.
     fit_policy() {
-        local file=$OUT/policy-$1.safetensors carried=$CARRIED_RESULTS/fitted/policy-$1.safetensors
-        [ -f "$file" ] && return
-        if [ -f "$carried" ] && [ "$(cat "$carried.offline-sha256" 2> /dev/null)" = "$(sha256sum "$OFFLINE" | cut -d' ' -f1)" ]; then
-            echo "the 2x$1 policy fitted on another machine: $carried"
-            cp "$carried" "$file"
-        else
-            "$SALT" fit-policy --checkpoint "$OFFLINE" --dataset "$DATA" --out "$file" --steps "${FIT_STEPS:-10000}" --lr 1e-3 --policy-hidden "$1"
-        fi
+        fitted "policy-$1.safetensors" "$SALT" fit-policy --checkpoint "$OFFLINE" --dataset "$DATA" --out "$OUT/policy-$1.safetensors" \
+            --steps "${FIT_STEPS:-10000}" --lr 1e-3 --policy-hidden "$1"
     }
     step "policies fitted to the trained encoders' skills, with the data's skills"
     fit_policy 256

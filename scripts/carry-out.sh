@@ -9,7 +9,7 @@
 #   - each evaluation's eval.json, trials.jsonl and summary.json -> results/antmaze-paper/<name>/
 #   - an unfinished online run -> results/antmaze-paper/online/ (its weights exported, its replay
 #     and episode records)
-#   - the policies fitted to the offline model's skills -> results/antmaze-paper/fitted/
+#   - the networks fitted on the offline model's encoders -> results/antmaze-paper/fitted/
 # It commits nothing: `git status` lists what it wrote.
 #
 #   bash scripts/carry-out.sh            # the job in $SALT_RUNS (default ~/salt-runs)
@@ -90,11 +90,12 @@ elif [ -f "$OUT/online/online.safetensors" ]; then
     echo "$CARRIED/online <- $OUT/online ($( (cat "$OUT"/online/episodes/*.jsonl 2> /dev/null || true) | wc -l) episodes)"
 fi
 
-# The policies fitted to the offline model's skills, with that model's hash: a fit made again
-# on another machine would read another dataset's skills, and its evaluations could not go on.
+# The networks fitted on the offline model's encoders (policies, the relabelled score model),
+# with that model's hash: a fit made again on another machine would read another dataset's
+# windows, and its evaluations could not go on.
 if [ -f "$OUT/offline.safetensors" ]; then
     offline_sha=$(sha256sum "$OUT/offline.safetensors" | cut -d' ' -f1)
-    for f in "$OUT"/policy-*.safetensors; do
+    for f in "$OUT"/policy-*.safetensors "$OUT"/score-*.safetensors; do
         [ -f "$f" ] || continue
         mkdir -p "$CARRIED/fitted"
         dest=$CARRIED/fitted/$(basename "$f")

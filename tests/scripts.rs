@@ -131,8 +131,8 @@ fn carry_out_stops_the_job_and_puts_its_state_into_the_checkout() {
     assert!(checkout.join("results/antmaze-paper/inspect-offline.json").is_file(), "{said}");
     assert!(!checkout.join("models/antmaze-medium-offline.safetensors").exists(), "shipped an unfinished training");
 
-    // Training finished: the offline model ships in place of the state so far, and a policy
-    // fitted to it travels with that model's hash.
+    // Training finished: the offline model ships in place of the state so far, and a policy and
+    // a score model fitted to it travel with that model's hash.
     let offline = run.join("offline.safetensors");
     let export = Command::new(env!("CARGO_BIN_EXE_salt"))
         .arg("export")
@@ -143,14 +143,18 @@ fn carry_out_stops_the_job_and_puts_its_state_into_the_checkout() {
         .status();
     assert!(export.unwrap().success(), "salt export failed");
     std::fs::copy(&in_progress, run.join("policy-512.safetensors")).unwrap();
+    std::fs::copy(&in_progress, run.join("score-relabelled.safetensors")).unwrap();
     let said = carry_out(&checkout, &runs);
     let shipped = checkout.join("models/antmaze-medium-offline.safetensors");
     assert_eq!(std::fs::read(&shipped).unwrap(), std::fs::read(&offline).unwrap(), "{said}");
     assert!(!in_progress.exists(), "the superseded in-progress state is still there:\n{said}");
     let fitted = checkout.join("results/antmaze-paper/fitted");
     assert!(fitted.join("policy-512.safetensors").is_file(), "{said}");
-    let hash = std::fs::read_to_string(fitted.join("policy-512.safetensors.offline-sha256")).unwrap();
-    assert_eq!(hash.trim(), salt_shared::sha256_hex(&std::fs::read(&offline).unwrap()));
+    for name in ["policy-512.safetensors", "score-relabelled.safetensors"] {
+        assert!(fitted.join(name).is_file(), "{name}: {said}");
+        let hash = std::fs::read_to_string(fitted.join(format!("{name}.offline-sha256"))).unwrap();
+        assert_eq!(hash.trim(), salt_shared::sha256_hex(&std::fs::read(&offline).unwrap()), "{name}");
+    }
 }
 
 /// A stand-in for the `salt` binary: it records each call in $CALLS, and writes the files the job
@@ -179,7 +183,7 @@ case $cmd in
         mkdir -p "$out"
         [ -f "$out/eval.json" ] || sha256sum "$model" > "$out/eval.json"
         echo '{"trial":"here"}' >> "$out/trials.jsonl" ;;
-    fit-policy | train-bc) echo "made here" > "$out" ;;
+    fit-policy | fit-score | train-bc) echo "made here" > "$out" ;;
     inspect) echo "{\"of\":\"$model\"}" ;;
     up)
         dir=$(sed -n 's/^dir = "\(.*\)"$/\1/p' "$config")
@@ -217,6 +221,8 @@ fn the_job_goes_on_from_each_piece_carried_into_the_checkout() {
     write("results/antmaze-paper/fitted/policy-512.safetensors.offline-sha256", &format!("{offline_sha}\n"));
     write("results/antmaze-paper/fitted/policy-256.safetensors", "fitted there");
     write("results/antmaze-paper/fitted/policy-256.safetensors.offline-sha256", &format!("{}\n", "1".repeat(64)));
+    write("results/antmaze-paper/fitted/score-relabelled.safetensors", "fitted there");
+    write("results/antmaze-paper/fitted/score-relabelled.safetensors.offline-sha256", &format!("{offline_sha}\n"));
     // ...and an online run 2 episodes in.
     write("results/antmaze-paper/online/online.safetensors", "online there");
     write("results/antmaze-paper/online/episodes/there.jsonl", "{}\n{}\n");
@@ -249,6 +255,12 @@ fn the_job_goes_on_from_each_piece_carried_into_the_checkout() {
     assert_eq!(read(run.join("policy-512.safetensors")), "fitted there", "{context}");
     let fits = call("fit-policy");
     assert!(fits.len() == 1 && fits[0].contains("--policy-hidden 256"), "{context}");
+    assert_eq!(read(run.join("score-relabelled.safetensors")), "fitted there", "{context}");
+    assert!(call("fit-score").is_empty(), "{context}");
+    // The choice diagnoses run on the offline model and on its relabelled score model.
+    assert!(eval_of("eval-choice").contains("--method choice") && eval_of("eval-choice").contains("offline.safetensors"), "{context}");
+    assert!(eval_of("eval-choice-relabelled").contains("score-relabelled.safetensors"), "{context}");
+    assert!(eval_of("eval-offline-relabelled").contains("--method salt"), "{context}");
     // The online run goes on from its 2 episodes to 3.
     assert!(said.contains("resuming the online run from"), "{context}");
     assert_eq!(read(run.join("online/episodes/there.jsonl")), "{}\n{}\n", "{context}");
