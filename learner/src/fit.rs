@@ -37,8 +37,12 @@ pub fn checkpoint_windows(ck: &Checkpoint, ds: &Dataset, source: &str) -> Result
     }
     let tc = &ck.config.train;
     let windows = Windows::cut(ds, cfg, tc.window_stride, tc.val_fraction, tc.seed, source)?;
-    if windows.val.is_empty() {
-        bail!("{source}: the checkpoint's split leaves no validation windows to measure the fit on");
+    if windows.val.is_empty() || windows.train.is_empty() {
+        bail!(
+            "{source}: the checkpoint's split leaves {} training and {} validation windows; a fit needs both",
+            windows.train.len(),
+            windows.val.len()
+        );
     }
     Ok(windows)
 }

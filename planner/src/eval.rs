@@ -168,7 +168,8 @@ pub struct SaltPolicy<'a> {
 struct LocalSkills<'a> {
     agent: &'a mut Agent,
     method: Method,
-    oracle: Option<OracleSkills>,
+    /// The behaviour policy's look-aheads (`Method::Oracle`, `Method::Choice`).
+    data_skills: Option<OracleSkills>,
     cem: CemConfig,
     warm: Option<Vec<Vec<f32>>>,
     /// The trials' seeds this step, the RMS of each executed plan's first whitened skill, and
@@ -196,10 +197,10 @@ impl SkillSource for LocalSkills<'_> {
                 z
             }
             Method::Oracle | Method::Choice => {
-                let oracle = self.oracle.as_ref().expect("the data's skills were looked up");
+                let looked_up = self.data_skills.as_ref().expect("the data's skills were looked up");
                 (0..seeds.len())
                     .map(|i| {
-                        let sequences = oracle.sequences(i, k, zd);
+                        let sequences = looked_up.sequences(i, k, zd);
                         let pick = if self.method == Method::Choice {
                             let scores = sequence_scores(
                                 &self.agent.model,
@@ -256,9 +257,9 @@ impl<'a> SaltPolicy<'a> {
         Self::with(agent, method, CemConfig::default(), Some(look_ahead))
     }
 
-    fn with(agent: &'a mut Agent, method: Method, cem: CemConfig, oracle: Option<OracleSkills>) -> Self {
+    fn with(agent: &'a mut Agent, method: Method, cem: CemConfig, data_skills: Option<OracleSkills>) -> Self {
         SaltPolicy {
-            skills: LocalSkills { agent, method, oracle, cem, warm: None, seeds: vec![], eps_rms: vec![], goal_picks: vec![] },
+            skills: LocalSkills { agent, method, data_skills, cem, warm: None, seeds: vec![], eps_rms: vec![], goal_picks: vec![] },
             actor: None,
             log: vec![],
             done: vec![],
@@ -284,7 +285,7 @@ impl BatchPolicy for SaltPolicy<'_> {
     }
     fn look_ahead(&mut self, t: usize, envs: &[MazeEnv], trial_seeds: &[u64]) -> Result<()> {
         let s = &mut self.skills;
-        match s.oracle.as_mut() {
+        match s.data_skills.as_mut() {
             Some(o) if t.is_multiple_of(s.agent.model.cfg.segment_len) => o.look_ahead(s.agent, envs, trial_seeds, t),
             _ => Ok(()),
         }
