@@ -161,13 +161,16 @@ main() {
     # behaviour policy is run ahead towards the goal and towards 7 random cells, and the model
     # picks the sequence it scores highest. After epoch 35 the score model as the ELBO trained it
     # (each window with the goal its data was collected for) picked the goal's look-ahead less
-    # often than chance, and refitted with goals drawn from the data's positions (`salt
-    # fit-score`) as often as the oracle reaches goals (docs/behaviour-policy.md). Diagnoses
-    # beside the table, not rows of it.
+    # often than chance (5 of 50 goals), and refitted with goals drawn from the data's positions
+    # (`salt fit-score`) the policy reached as many goals as with the oracle's skills (7), or 12
+    # with the distance through the maze as the target (docs/behaviour-policy.md). Diagnoses
+    # beside the table, not rows of it; the paper's CEM runs on the straight-line refit.
     step "the model's choice among the data's skills, as trained and with the score refitted on relabelled goals"
     EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-choice --checkpoint "$OFFLINE" --method choice
     fitted score-relabelled.safetensors "$SALT" fit-score --checkpoint "$OFFLINE" --dataset "$DATA" --out "$OUT/score-relabelled.safetensors"
     EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-choice-relabelled --checkpoint "$OUT/score-relabelled.safetensors" --method choice
+    fitted score-maze.safetensors "$SALT" fit-score --checkpoint "$OFFLINE" --dataset "$DATA" --score-target maze --out "$OUT/score-maze.safetensors"
+    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-choice-maze --checkpoint "$OUT/score-maze.safetensors" --method choice
     EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-offline-relabelled --checkpoint "$OUT/score-relabelled.safetensors" --method salt --matmul "$MATMUL"
 
     # Policies fitted to the trained encoders' skills (`fit_policy WIDTH`: $OUT/policy-WIDTH.safetensors).

@@ -256,10 +256,12 @@ fn the_job_goes_on_from_each_piece_carried_into_the_checkout() {
     let fits = call("fit-policy");
     assert!(fits.len() == 1 && fits[0].contains("--policy-hidden 256"), "{context}");
     assert_eq!(read(run.join("score-relabelled.safetensors")), "fitted there", "{context}");
-    assert!(call("fit-score").is_empty(), "{context}");
+    let rescored = call("fit-score");
+    assert!(rescored.len() == 1 && rescored[0].contains("--score-target maze"), "{context}");
     // The choice diagnoses run on the offline model and on its relabelled score model.
     assert!(eval_of("eval-choice").contains("--method choice") && eval_of("eval-choice").contains("offline.safetensors"), "{context}");
     assert!(eval_of("eval-choice-relabelled").contains("score-relabelled.safetensors"), "{context}");
+    assert!(eval_of("eval-choice-maze").contains("score-maze.safetensors"), "{context}");
     assert!(eval_of("eval-offline-relabelled").contains("--method salt"), "{context}");
     // The online run goes on from its 2 episodes to 3.
     assert!(said.contains("resuming the online run from"), "{context}");
