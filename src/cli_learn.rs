@@ -239,6 +239,10 @@ pub struct FitScoreArgs {
     /// maze's free space); default: the checkpoint's own.
     #[arg(long)]
     pub score_target: Option<ScoreTarget>,
+    /// The training rows' goals: `drawn` from the data's positions, or each window's `own` (the
+    /// ELBO's rows; the control that refits without relabelling).
+    #[arg(long, default_value = "drawn")]
+    pub goals: salt_learner::score_fit::FitGoals,
     /// Print the measurements as one JSON array at the end instead of lines.
     #[arg(long)]
     pub json: bool,
@@ -254,6 +258,7 @@ pub fn fit_score_cmd(a: FitScoreArgs) -> Result<()> {
         measurements: a.measurements,
         seed: a.seed,
         score_target: a.score_target,
+        goals: a.goals,
     };
     opts.validate()?;
     FitRun {

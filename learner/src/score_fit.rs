@@ -39,6 +39,30 @@ pub struct ScoreFitOptions {
     /// The distance the new targets measure (None: the checkpoint's own); the refitted
     /// checkpoint records it, so the planner's checks measure the same.
     pub score_target: Option<ScoreTarget>,
+    /// The training rows' goals: drawn from the data's positions (the refit's point), or each
+    /// window's own (the ELBO's rows: the control that refits without relabelling).
+    pub goals: FitGoals,
+}
+
+/// Where a refit's training goals come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum FitGoals {
+    /// A position drawn from the dataset for every row.
+    #[default]
+    Drawn,
+    /// The goal the window's data was collected for, as in the ELBO.
+    Own,
+}
+
+impl std::str::FromStr for FitGoals {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "drawn" => Ok(FitGoals::Drawn),
+            "own" => Ok(FitGoals::Own),
+            _ => Err(format!("'{s}': expected drawn or own")),
+        }
+    }
 }
 
 impl ScoreFitOptions {
@@ -126,13 +150,11 @@ pub fn fit_score(
     let mut val_rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed ^ 0x9a1);
     let val_segments: Vec<(usize, usize)> = (0..val.starts.len()).flat_map(|w| (0..k).map(move |ki| (w, ki))).collect();
     let val_relabelled: Vec<Row> = val_segments.iter().map(|&(w, ki)| (w, ki, drawn_goal(&mut val_rng))).collect();
-    let val_own: Vec<Row> = val_segments
-        .iter()
-        .map(|&(w, ki)| {
-            let g = windows.goal(ds, val.starts[w], 2);
-            (w, ki, [g[0], g[1]])
-        })
-        .collect();
+    let own_goal = |start: usize| -> [f32; 2] {
+        let g = windows.goal(ds, start, 2);
+        [g[0], g[1]]
+    };
+    let val_own: Vec<Row> = val_segments.iter().map(|&(w, ki)| (w, ki, own_goal(val.starts[w]))).collect();
     let block = model.score.block.clone();
     let scale = norm.score_scale as f64;
     // Mean absolute error (metres) and log-likelihood per row of the score model on `rows`.
@@ -164,7 +186,12 @@ pub fn fit_score(
     let mut rows: Vec<Row> = vec![(0, 0, [0.0; 2]); opts.batch];
     for step in 1..=opts.steps {
         for r in rows.iter_mut() {
-            *r = (rng.random_range(0..train.starts.len()), rng.random_range(0..k), drawn_goal(&mut rng));
+            let w = rng.random_range(0..train.starts.len());
+            let goal = match opts.goals {
+                FitGoals::Drawn => drawn_goal(&mut rng),
+                FitGoals::Own => own_goal(train.starts[w]),
+            };
+            *r = (w, rng.random_range(0..k), goal);
         }
         fill(&train, &rows, Some(&mut noise), &mut input, &mut target);
         let p = &params[block.clone()];

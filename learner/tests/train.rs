@@ -278,14 +278,24 @@ fn fitting_the_policy_improves_it_and_changes_nothing_else() {
 /// segments falls, and no other tensor moves.
 #[test]
 fn fitting_the_score_with_relabelled_goals_improves_it_and_changes_nothing_else() {
-    use salt_learner::score_fit::{fit_score, ScoreFitOptions};
+    use salt_learner::score_fit::{fit_score, FitGoals, ScoreFitOptions};
     use salt_shared::salt::ScoreTarget;
     let dir = tempfile::tempdir().unwrap();
     let data = dataset("pointmaze-medium", 24, 200, dir.path());
     let s = train(&TrainOptions { val_batches: 1, ..TrainOptions::new(tiny(2, 40), data.clone(), dir.path().join("run")) }).unwrap();
     let ck = Checkpoint::load(&s.checkpoint).unwrap();
     let (ds, _) = Dataset::read(&data).unwrap();
-    let opts = ScoreFitOptions { steps: 400, lr: 3e-3, batch: 256, windows: 1000, val_windows: 64, measurements: 3, seed: 0, score_target: None };
+    let opts = ScoreFitOptions {
+        steps: 400,
+        lr: 3e-3,
+        batch: 256,
+        windows: 1000,
+        val_windows: 64,
+        measurements: 3,
+        seed: 0,
+        score_target: None,
+        goals: FitGoals::Drawn,
+    };
     let mut seen = vec![];
     let (fitted, curve) = fit_score(&ck, &ds, "pm.hdf5", &opts, |m| seen.push(m.step)).unwrap();
     assert_eq!(seen, vec![0, 200, 400]);
@@ -305,6 +315,10 @@ fn fitting_the_score_with_relabelled_goals_improves_it_and_changes_nothing_else(
     assert!(e.contains("--windows"), "{e}");
     let e = fit_score(&ck, &ds, "pm.hdf5", &ScoreFitOptions { lr: -1.0, ..opts.clone() }, |_| {}).unwrap_err().to_string();
     assert!(e.contains("--lr"), "{e}");
+    // The control with the windows' own goals does not learn the drawn goals as the relabelled
+    // fit does.
+    let (_, own) = fit_score(&ck, &ds, "pm.hdf5", &ScoreFitOptions { goals: FitGoals::Own, ..opts.clone() }, |_| {}).unwrap();
+    assert!(own[2].relabelled_mae_m > last.relabelled_mae_m, "own goals fitted drawn ones as well: {own:?} vs {curve:?}");
     // Targets through the maze: the refitted checkpoint measures distances that way.
     let maze = ScoreFitOptions { score_target: Some(ScoreTarget::Maze), steps: 1, ..opts.clone() };
     let (through, _) = fit_score(&ck, &ds, "pm.hdf5", &maze, |_| {}).unwrap();
