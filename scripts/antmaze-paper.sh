@@ -159,12 +159,12 @@ main() {
 
     # The model's choice among the data's skills (`--method choice`): at every decision the
     # behaviour policy is run ahead towards the goal and towards 7 random cells, and the model
-    # picks the sequence it scores highest. After epoch 35 the score model as the ELBO trained it
-    # (each window with the goal its data was collected for) picked the goal's look-ahead less
-    # often than chance (5 of 50 goals), and refitted with goals drawn from the data's positions
-    # (`salt fit-score`) the policy reached as many goals as with the oracle's skills (7), or 12
-    # with the distance through the maze as the target (docs/behaviour-policy.md). Diagnoses
-    # beside the table, not rows of it; the paper's CEM runs on the straight-line refit.
+    # picks the sequence it scores highest. After epoch 35 the score model as EM trained it picked
+    # the goal's look-ahead less often than chance (5 of 50 goals); refitted (`salt fit-score`,
+    # 20,000 steps at lr 1e-3) it reached 7-12 of 50, as many as or more than the oracle's skills
+    # (7), whether with goals drawn from the data, with the windows' own goals, or with maze
+    # distances (docs/behaviour-policy.md). Diagnoses beside the table, not rows of it; the
+    # paper's CEM runs on the straight-line refit.
     step "the model's choice among the data's skills, as trained and with the score refitted on relabelled goals"
     EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-choice --checkpoint "$OFFLINE" --method choice
     fitted score-relabelled.safetensors "$SALT" fit-score --checkpoint "$OFFLINE" --dataset "$DATA" --out "$OUT/score-relabelled.safetensors"

@@ -1,13 +1,15 @@
 //! `salt fit-score`: the segment score model refitted with relabelled goals, every other tensor
 //! of the checkpoint unchanged.
 //!
-//! Why: the ELBO's score term sees each window with the goal its data was collected for, and the
-//! behaviour policy always heads for that goal. So the score model never sees a skill that leads
-//! away from the goal it is asked about, and nothing teaches it to rank skills, which is all a
-//! planner asks of it (`salt eval --method choice` measures that ranking). Here each row's goal
-//! is a position drawn from the dataset, and its target the negative distance (the checkpoint's
-//! score metric) from where the segment ended to that goal: every skill is seen leading towards
-//! some goals and away from others. The inputs are the ELBO's: the boundary state S_k (its
+//! Why: in EM the score model learns at the model's rate (the paper's 5e-5), and ranking skills
+//! is all a planner asks of it (`salt eval --method choice` measures that ranking). The ELBO's
+//! score term also sees each window only with the goal its data was collected for, which the
+//! behaviour policy always heads for; here each row's goal is by default a position drawn from
+//! the dataset (`--goals own` keeps the ELBO's), and its target the negative distance (the
+//! checkpoint's score metric) from where the segment ended to that goal, so that every skill is
+//! seen leading towards some goals and away from others. Measured on the AntMaze paper run, the
+//! fitting is what mattered: the refit on the windows' own goals ranked the data's skills as
+//! well (docs/behaviour-policy.md). The inputs are the ELBO's: the boundary state S_k (its
 //! posterior mean, as the planner's filter gives it), the skill z_k drawn from its posterior,
 //! and the goal. With the encoders frozen their posteriors are read once. The distance may also
 //! change, from the straight one to the one through the maze's free space (`--score-target
