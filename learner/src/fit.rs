@@ -1,10 +1,14 @@
 //! What the fits of one network on a trained model's frozen encoders share (`salt fit-policy`,
-//! `salt fit-score`): the schedule's checks, the checkpoint's own windows of the dataset, and
-//! the encoders' posteriors of those windows, read once.
+//! `salt fit-score`): the schedule's checks, the checkpoint's own windows of the dataset, the
+//! encoders' posteriors of those windows, read once, and the Adam loop itself.
 
 use anyhow::{bail, Result};
 use salt_shared::dataset::Dataset;
+use salt_shared::nn::adam::Adam;
+use salt_shared::nn::dist::gaussian_log_lik;
+use salt_shared::nn::mlp::GaussianMlpCache;
 use salt_shared::salt::diagnose::posterior_means_pass;
+use salt_shared::salt::model::Net;
 use salt_shared::salt::{Checkpoint, SaltModel, Windows};
 
 /// The checks every fit's schedule passes: Adam steps, rows per step, learning rate,
@@ -80,4 +84,53 @@ pub fn read_posteriors(model: &SaltModel, ck: &Checkpoint, ds: &Dataset, windows
         }
     });
     p
+}
+
+/// The loop both fits run: `steps` Adam steps (learning rate `lr`) that raise the Gaussian
+/// log-likelihood under `net` of the targets `batch` writes (it fills the input rows and their
+/// targets and returns the row count), only `net`'s block of `params` moving. `measure` runs
+/// before the first step, every `steps / (measurements - 1)` steps and after the last; each
+/// measurement goes to `on_measure` and into the returned curve. A non-finite log-likelihood
+/// stops the fit with an error naming `what` was fitted.
+#[allow(clippy::too_many_arguments)]
+pub fn fit_by_log_lik<M>(
+    net: &Net,
+    params: &mut [f32],
+    steps: usize,
+    measurements: usize,
+    lr: f32,
+    what: &str,
+    mut batch: impl FnMut(&mut Vec<f32>, &mut Vec<f32>) -> usize,
+    measure: impl Fn(&[f32], usize) -> M,
+    mut on_measure: impl FnMut(&M),
+) -> Result<Vec<M>> {
+    let block = net.block.clone();
+    let every = steps.div_ceil(measurements - 1).max(1);
+    let mut curve = vec![measure(params, 0)];
+    on_measure(&curve[0]);
+    let mut adam = Adam::new(block.len(), 1);
+    let (mut grads, mut cache) = (vec![0.0f32; block.len()], GaussianMlpCache::default());
+    let (mut input, mut target, mut dm, mut dstd) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for step in 1..=steps {
+        let rows = batch(&mut input, &mut target);
+        let p = &params[block.clone()];
+        net.mlp.forward(p, &input, rows, &mut cache);
+        dm.clear();
+        dm.resize(target.len(), 0.0);
+        dstd.clear();
+        dstd.resize(target.len(), 0.0);
+        let ll = gaussian_log_lik(&target, &cache.head.mean, &cache.head.std, -1.0 / rows as f32, &mut dm, &mut dstd);
+        if !ll.is_finite() {
+            bail!("fitting {what} diverged at step {step}; lower --lr");
+        }
+        grads.fill(0.0);
+        net.mlp.backward(p, &mut grads, &mut cache, &dm, &mut dstd, None);
+        adam.step(0, 0..block.len(), &mut params[block.clone()], &grads, lr);
+        if step % every == 0 || step == steps {
+            let m = measure(params, step);
+            on_measure(&m);
+            curve.push(m);
+        }
+    }
+    Ok(curve)
 }

@@ -10,12 +10,11 @@
 //! the encoders frozen the skills are computed once, and the policy alone trains in seconds per
 //! thousand steps.
 
-use crate::fit::{check_schedule, checkpoint_windows, read_posteriors, Posteriors};
+use crate::fit::{check_schedule, checkpoint_windows, fit_by_log_lik, read_posteriors, Posteriors};
 use anyhow::{bail, Result};
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 use salt_shared::dataset::Dataset;
-use salt_shared::nn::adam::Adam;
 use salt_shared::nn::dist::gaussian_log_lik;
 use salt_shared::nn::mlp::GaussianMlpCache;
 use salt_shared::salt::{Checkpoint, SaltModel};
@@ -65,7 +64,7 @@ pub fn fit_policy(
     ds: &Dataset,
     source: &str,
     opts: &PolicyFitOptions,
-    mut on_measure: impl FnMut(&PolicyMeasurement),
+    on_measure: impl FnMut(&PolicyMeasurement),
 ) -> Result<(Checkpoint, Vec<PolicyMeasurement>)> {
     opts.validate()?;
     let windows = checkpoint_windows(ck, ds, source)?;
@@ -93,9 +92,6 @@ pub fn fit_policy(
     let (k, pw) = (cfg.segments, cfg.obs_dim + cfg.skill_dim);
     let block = model.policy.block.clone();
     let mut params = out.params.clone();
-    let mut adam = Adam::new(block.len(), 1);
-    let mut grads = vec![0.0f32; block.len()];
-    let mut cache = GaussianMlpCache::default();
     // Row r of a batch: window `w`, step `ti` (skill of segment ti / H), the skill drawn with
     // `noise` (the M-step's reparameterised sample) or at its mean (None).
     let fill =
@@ -119,8 +115,6 @@ pub fn fit_policy(
                 target[r * a..(r + 1) * a].copy_from_slice(ds.action(i));
             }
         };
-    let (mut input, mut target) = (Vec::new(), Vec::new());
-    let (mut dm, mut dstd) = (Vec::new(), Vec::new());
     let val_rows: Vec<(usize, usize)> = (0..val.starts.len()).flat_map(|w| (0..t).map(move |ti| (w, ti))).collect();
     let measure = |params: &[f32], step: usize| -> PolicyMeasurement {
         let (mut se, mut ll, mut n) = (0.0f64, 0.0f64, 0usize);
@@ -136,36 +130,17 @@ pub fn fit_policy(
         }
         PolicyMeasurement { step, val_action_mse: se / (n * a) as f64, val_log_lik: ll / n as f64 }
     };
-    let every = opts.steps.div_ceil(opts.measurements - 1).max(1);
-    let mut curve = vec![measure(&params, 0)];
-    on_measure(&curve[0]);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed);
     let mut noise = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5ca1e);
     let mut rows = vec![(0usize, 0usize); opts.batch];
-    for step in 1..=opts.steps {
+    let batch = |input: &mut Vec<f32>, target: &mut Vec<f32>| {
         for r in rows.iter_mut() {
             *r = (rng.random_range(0..train.starts.len()), rng.random_range(0..t));
         }
-        fill(&train, &rows, Some(&mut noise), &mut input, &mut target);
-        let p = &params[block.clone()];
-        model.policy.mlp.forward(p, &input, opts.batch, &mut cache);
-        dm.clear();
-        dm.resize(opts.batch * a, 0.0);
-        dstd.clear();
-        dstd.resize(opts.batch * a, 0.0);
-        let ll = gaussian_log_lik(&target, &cache.head.mean, &cache.head.std, -1.0 / opts.batch as f32, &mut dm, &mut dstd);
-        if !ll.is_finite() {
-            bail!("fitting the policy diverged at step {step}; lower --lr");
-        }
-        grads.fill(0.0);
-        model.policy.mlp.backward(p, &mut grads, &mut cache, &dm, &mut dstd, None);
-        adam.step(0, 0..block.len(), &mut params[block.clone()], &grads, opts.lr);
-        if step % every == 0 || step == opts.steps {
-            let m = measure(&params, step);
-            on_measure(&m);
-            curve.push(m);
-        }
-    }
+        fill(&train, &rows, Some(&mut noise), input, target);
+        rows.len()
+    };
+    let curve = fit_by_log_lik(&model.policy, &mut params, opts.steps, opts.measurements, opts.lr, "the policy", batch, measure, on_measure)?;
     out.params = params;
     Ok((out, curve))
 }

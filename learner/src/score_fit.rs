@@ -15,12 +15,11 @@
 //! change, from the straight one to the one through the maze's free space (`--score-target
 //! maze`), which a skill that walks round a wall towards the goal shortens.
 
-use crate::fit::{check_schedule, checkpoint_windows, read_posteriors, Posteriors};
+use crate::fit::{check_schedule, checkpoint_windows, fit_by_log_lik, read_posteriors, Posteriors};
 use anyhow::{bail, Result};
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 use salt_shared::dataset::Dataset;
-use salt_shared::nn::adam::Adam;
 use salt_shared::nn::dist::gaussian_log_lik;
 use salt_shared::nn::mlp::GaussianMlpCache;
 use salt_shared::salt::{Checkpoint, SaltModel, ScoreMetric, ScoreTarget};
@@ -101,7 +100,7 @@ pub fn fit_score(
     ds: &Dataset,
     source: &str,
     opts: &ScoreFitOptions,
-    mut on_measure: impl FnMut(&ScoreMeasurement),
+    on_measure: impl FnMut(&ScoreMeasurement),
 ) -> Result<(Checkpoint, Vec<ScoreMeasurement>)> {
     opts.validate()?;
     let windows = checkpoint_windows(ck, ds, source)?;
@@ -177,16 +176,10 @@ pub fn fit_score(
         ScoreMeasurement { step, relabelled_mae_m, relabelled_log_lik, own_goal_mae_m: errors(params, &val_own).0 }
     };
     let mut params = ck.params.clone();
-    let every = opts.steps.div_ceil(opts.measurements - 1).max(1);
-    let mut curve = vec![measure(&params, 0)];
-    on_measure(&curve[0]);
-    let mut adam = Adam::new(block.len(), 1);
-    let (mut grads, mut cache) = (vec![0.0f32; block.len()], GaussianMlpCache::default());
-    let (mut input, mut target, mut dm, mut dstd) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed);
     let mut noise = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5ca1e);
     let mut rows: Vec<Row> = vec![(0, 0, [0.0; 2]); opts.batch];
-    for step in 1..=opts.steps {
+    let batch = |input: &mut Vec<f32>, target: &mut Vec<f32>| {
         for r in rows.iter_mut() {
             let w = rng.random_range(0..train.starts.len());
             let goal = match opts.goals {
@@ -195,26 +188,10 @@ pub fn fit_score(
             };
             *r = (w, rng.random_range(0..k), goal);
         }
-        fill(&train, &rows, Some(&mut noise), &mut input, &mut target);
-        let p = &params[block.clone()];
-        model.score.mlp.forward(p, &input, opts.batch, &mut cache);
-        dm.clear();
-        dm.resize(opts.batch, 0.0);
-        dstd.clear();
-        dstd.resize(opts.batch, 0.0);
-        let ll = gaussian_log_lik(&target, &cache.head.mean, &cache.head.std, -1.0 / opts.batch as f32, &mut dm, &mut dstd);
-        if !ll.is_finite() {
-            bail!("fitting the score model diverged at step {step}; lower --lr");
-        }
-        grads.fill(0.0);
-        model.score.mlp.backward(p, &mut grads, &mut cache, &dm, &mut dstd, None);
-        adam.step(0, 0..block.len(), &mut params[block.clone()], &grads, opts.lr);
-        if step % every == 0 || step == opts.steps {
-            let m = measure(&params, step);
-            on_measure(&m);
-            curve.push(m);
-        }
-    }
+        fill(&train, &rows, Some(&mut noise), input, target);
+        rows.len()
+    };
+    let curve = fit_by_log_lik(&model.score, &mut params, opts.steps, opts.measurements, opts.lr, "the score model", batch, measure, on_measure)?;
     let mut out = ck.clone();
     out.adam = None;
     out.params = params;
