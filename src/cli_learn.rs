@@ -96,23 +96,19 @@ pub fn train_bc_cmd(a: BcArgs) -> Result<()> {
     Ok(())
 }
 
+/// What every fit reads and writes, and how it reports.
 #[derive(Args)]
-pub struct FitPolicyArgs {
-    /// A trained SALT checkpoint (its encoders read the skills; only its policy changes).
+pub struct FitFiles {
+    /// A trained SALT checkpoint: its encoders read the windows, and only the fitted network
+    /// changes.
     #[arg(long)]
     pub checkpoint: PathBuf,
     /// The dataset it was trained on (its own training and validation windows are used).
     #[arg(long)]
     pub dataset: PathBuf,
+    /// The fitted checkpoint (never --checkpoint itself).
     #[arg(long)]
     pub out: PathBuf,
-    #[arg(long, default_value_t = 5000)]
-    pub steps: usize,
-    #[arg(long, default_value_t = 1e-3)]
-    pub lr: f32,
-    /// Time steps per Adam step (the EM step's 100 windows of 40 steps are 4,000).
-    #[arg(long, default_value_t = 4000)]
-    pub batch: usize,
     #[arg(long, default_value_t = 1024)]
     pub val_windows: usize,
     /// Validation measurements printed along the way (the first before any step).
@@ -120,22 +116,32 @@ pub struct FitPolicyArgs {
     pub measurements: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Train a new policy of this width (two hidden layers) from a fresh initialisation instead.
-    #[arg(long)]
-    pub policy_hidden: Option<usize>,
     /// Print the measurements as one JSON array at the end instead of lines.
     #[arg(long)]
     pub json: bool,
+}
+
+#[derive(Args)]
+pub struct FitPolicyArgs {
+    #[command(flatten)]
+    pub files: FitFiles,
+    #[arg(long, default_value_t = 5000)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f32,
+    /// Time steps per Adam step (the EM step's 100 windows of 40 steps are 4,000).
+    #[arg(long, default_value_t = 4000)]
+    pub batch: usize,
+    /// Train a new policy of this width (two hidden layers) from a fresh initialisation instead.
+    #[arg(long)]
+    pub policy_hidden: Option<usize>,
 }
 
 /// What both fits do around their own loop: refuse to write over the checkpoint read, load it
 /// and the dataset, print a header and a row per measurement (or one JSON array at the end),
 /// save the fitted checkpoint.
 struct FitRun<'a> {
-    checkpoint: &'a std::path::Path,
-    dataset: &'a std::path::Path,
-    out: &'a std::path::Path,
-    json: bool,
+    files: &'a FitFiles,
     command: &'a str,
     /// What the encoders read, and what the fit changed (for the progress lines).
     reads: &'a str,
@@ -154,27 +160,27 @@ impl FitRun<'_> {
         ) -> Result<(salt_shared::salt::Checkpoint, Vec<M>)>,
         row: impl Fn(&M, f64) -> String,
     ) -> Result<()> {
-        if self.out.canonicalize().ok().is_some_and(|o| self.checkpoint.canonicalize().ok() == Some(o)) {
-            anyhow::bail!("--out {} is --checkpoint itself: {} writes a second file", self.out.display(), self.command);
+        if self.files.out.canonicalize().ok().is_some_and(|o| self.files.checkpoint.canonicalize().ok() == Some(o)) {
+            anyhow::bail!("--out {} is --checkpoint itself: {} writes a second file", self.files.out.display(), self.command);
         }
-        let ck = salt_shared::salt::Checkpoint::load(self.checkpoint)?;
-        let (ds, _) = salt_shared::Dataset::read(self.dataset)?;
+        let ck = salt_shared::salt::Checkpoint::load(&self.files.checkpoint)?;
+        let (ds, _) = salt_shared::Dataset::read(&self.files.dataset)?;
         let t = std::time::Instant::now();
-        if !self.json {
-            eprintln!("reading the {} of {}'s windows with {}'s encoders", self.reads, self.dataset.display(), self.checkpoint.display());
+        if !self.files.json {
+            eprintln!("reading the {} of {}'s windows with {}'s encoders", self.reads, self.files.dataset.display(), self.files.checkpoint.display());
             println!("{}", self.header);
         }
-        let json = self.json;
-        let (fitted, curve) = fit(&ck, &ds, &self.dataset.display().to_string(), &mut |m| {
+        let json = self.files.json;
+        let (fitted, curve) = fit(&ck, &ds, &self.files.dataset.display().to_string(), &mut |m| {
             if !json {
                 println!("{}", row(m, t.elapsed().as_secs_f64()));
             }
         })?;
-        fitted.save(self.out)?;
-        if self.json {
+        fitted.save(&self.files.out)?;
+        if self.files.json {
             println!("{}", serde_json::to_string(&curve)?);
         }
-        eprintln!("wrote {} ({}, every other tensor as in {})", self.out.display(), self.changes, self.checkpoint.display());
+        eprintln!("wrote {} ({}, every other tensor as in {})", self.files.out.display(), self.changes, self.files.checkpoint.display());
         Ok(())
     }
 }
@@ -184,17 +190,14 @@ pub fn fit_policy_cmd(a: FitPolicyArgs) -> Result<()> {
         steps: a.steps,
         lr: a.lr,
         batch: a.batch,
-        val_windows: a.val_windows,
-        measurements: a.measurements,
-        seed: a.seed,
+        val_windows: a.files.val_windows,
+        measurements: a.files.measurements,
+        seed: a.files.seed,
         policy_hidden: a.policy_hidden,
     };
     opts.validate()?;
     FitRun {
-        checkpoint: &a.checkpoint,
-        dataset: &a.dataset,
-        out: &a.out,
-        json: a.json,
+        files: &a.files,
         command: "fit-policy",
         reads: "skills",
         changes: "the policy fitted",
@@ -208,16 +211,8 @@ pub fn fit_policy_cmd(a: FitPolicyArgs) -> Result<()> {
 
 #[derive(Args)]
 pub struct FitScoreArgs {
-    /// A trained SALT checkpoint (its encoders read the states and skills; only its score model
-    /// changes).
-    #[arg(long)]
-    pub checkpoint: PathBuf,
-    /// The dataset it was trained on (its own training and validation windows are used; goals
-    /// are drawn from its positions).
-    #[arg(long)]
-    pub dataset: PathBuf,
-    #[arg(long)]
-    pub out: PathBuf,
+    #[command(flatten)]
+    pub files: FitFiles,
     #[arg(long, default_value_t = 20000)]
     pub steps: usize,
     #[arg(long, default_value_t = 1e-3)]
@@ -228,13 +223,6 @@ pub struct FitScoreArgs {
     /// Training windows whose posteriors are read, at most.
     #[arg(long, default_value_t = 20000)]
     pub windows: usize,
-    #[arg(long, default_value_t = 1024)]
-    pub val_windows: usize,
-    /// Validation measurements printed along the way (the first before any step).
-    #[arg(long, default_value_t = 11)]
-    pub measurements: usize,
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
     /// The distance the targets measure: `euclidean` (the paper's) or `maze` (through the
     /// maze's free space); default: the checkpoint's own.
     #[arg(long)]
@@ -243,9 +231,6 @@ pub struct FitScoreArgs {
     /// ELBO's rows; the control that refits without relabelling).
     #[arg(long, default_value = "drawn")]
     pub goals: salt_learner::score_fit::FitGoals,
-    /// Print the measurements as one JSON array at the end instead of lines.
-    #[arg(long)]
-    pub json: bool,
 }
 
 pub fn fit_score_cmd(a: FitScoreArgs) -> Result<()> {
@@ -254,18 +239,15 @@ pub fn fit_score_cmd(a: FitScoreArgs) -> Result<()> {
         lr: a.lr,
         batch: a.batch,
         windows: a.windows,
-        val_windows: a.val_windows,
-        measurements: a.measurements,
-        seed: a.seed,
+        val_windows: a.files.val_windows,
+        measurements: a.files.measurements,
+        seed: a.files.seed,
         score_target: a.score_target,
         goals: a.goals,
     };
     opts.validate()?;
     FitRun {
-        checkpoint: &a.checkpoint,
-        dataset: &a.dataset,
-        out: &a.out,
-        json: a.json,
+        files: &a.files,
         command: "fit-score",
         reads: "states and skills",
         changes: "the score model refitted",
