@@ -24,6 +24,8 @@ pub struct OracleSkills {
     env: Arc<EnvModel>,
     /// Look-aheads per environment: the first towards the goal, the others towards random cells.
     candidates: usize,
+    /// The maze's free cells, where the random look-aheads head.
+    free: Vec<salt_shared::maze::Cell>,
     /// The skills read off each look-ahead, `[env][candidate][segment][skill]`.
     sequences: Vec<f32>,
     work: Workspace,
@@ -37,7 +39,8 @@ impl OracleSkills {
 
     /// `candidates` look-aheads per environment (at least 1): the goal's, then random cells'.
     pub fn with_candidates(behaviour: Behaviour, env: Arc<EnvModel>, candidates: usize) -> Self {
-        OracleSkills { behaviour, env, candidates: candidates.max(1), sequences: Vec::new(), work: Workspace::default() }
+        let free = env.maze.free_cells();
+        OracleSkills { behaviour, env, candidates: candidates.max(1), free, sequences: Vec::new(), work: Workspace::default() }
     }
 
     pub fn candidates(&self) -> usize {
@@ -53,11 +56,10 @@ impl OracleSkills {
         let n = envs.len();
         let mut batch = Batch::zeros(cfg, n * c);
         let (mut obs, mut act) = (vec![0.0f32; (window + 1) * o], vec![0.0f32; window * a]);
-        let free = self.env.maze.free_cells();
         for (i, real) in envs.iter().enumerate() {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[i].wrapping_mul(1_000_003).wrapping_add(t as u64) ^ 0xca9d);
             for j in 0..c {
-                let target = if j == 0 { real.goal() } else { self.env.maze.cell_to_xy(free[rng.random_range(0..free.len())]) };
+                let target = if j == 0 { real.goal() } else { self.env.maze.cell_to_xy(self.free[rng.random_range(0..self.free.len())]) };
                 let mut shadow = MazeEnv::new(self.env.clone());
                 shadow.set_state(real.qpos(), real.qvel())?;
                 shadow.set_goal(target);
