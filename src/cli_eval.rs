@@ -97,6 +97,10 @@ pub struct PlannerBenchArgs {
     pub threads: usize,
     #[arg(long, default_value_t = 100)]
     pub iterations: usize,
+    /// Environments planned together in one batched decision (`salt eval --batch-envs`, the
+    /// planner process's batch of waiting requests).
+    #[arg(long, default_value_t = 1)]
+    pub envs: usize,
     /// Timed decisions; with PyTorch each is paired with one PyTorch decision right after it.
     #[arg(long, default_value_t = 7)]
     pub repeats: usize,
@@ -267,6 +271,9 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
 }
 
 pub fn bench_planner(a: PlannerBenchArgs) -> Result<()> {
+    if !(1..=1024).contains(&a.envs) {
+        anyhow::bail!("--envs must be 1 to 1024, got {}", a.envs);
+    }
     let threads = salt_shared::threads_or_all_cores(a.threads);
     let args = [
         "--preset".to_string(),
@@ -275,20 +282,28 @@ pub fn bench_planner(a: PlannerBenchArgs) -> Result<()> {
         threads.to_string(),
         "--iterations".into(),
         a.iterations.to_string(),
+        "--envs".into(),
+        a.envs.to_string(),
         "--matmul".into(),
         a.matmul.to_string(),
     ];
     let mut torch = salt_shared::paired_script::PairedScript::start(&a.python, "bench/torch_cem.py", &args);
-    let r = pbench::bench(&a.preset, threads, a.iterations, a.repeats, a.matmul, || torch.as_mut()?.round()?["ms_per_iteration"].as_f64())?;
+    let r = pbench::bench(&a.preset, threads, a.iterations, a.envs, a.repeats, a.matmul, || torch.as_mut()?.round()?["ms_per_iteration"].as_f64())?;
     if a.json {
         println!("{}", serde_json::to_string(&r)?);
     } else {
-        println!("preset {}: population {}, horizon {}, {} threads, {} products", r.preset, r.population, r.horizon, r.threads, r.matmul);
+        println!(
+            "preset {}: population {}, horizon {}, {} environment(s) per decision, {} threads, {} products",
+            r.preset, r.population, r.horizon, r.envs, r.threads, r.matmul
+        );
         println!("  CEM iteration: {:7.2} ms  {:6.1} GFLOP/s", r.ms_per_iteration, r.gflops);
         if let (Some(f), Some(ratio)) = (r.f32_ms_per_iteration, r.bf16_over_f32) {
             println!("  the same in f32: {f:.2} ms; bf16 / f32 {ratio:.2} (median of {} paired rounds)", r.rounds.len());
         }
         println!("  decision ({} iterations): {:7.1} ms", r.iterations, r.ms_per_decision);
+        if r.envs > 1 {
+            println!("  per environment: {:7.1} ms", r.ms_per_env_decision);
+        }
         match (r.torch_ms_per_iteration, r.ratio) {
             (Some(t), Some(ratio)) => {
                 println!("  PyTorch iteration: {t:.2} ms; ratio {ratio:.2} (median of {} paired rounds)", r.rounds.len());

@@ -1,4 +1,6 @@
-//! `salt bench planner`: ms per CEM iteration and per full decision at the paper's settings.
+//! `salt bench planner`: ms per CEM iteration and per full decision at the paper's settings,
+//! for one environment's decision or several planned together in one batched call (as `salt
+//! eval --batch-envs` and the planner process do).
 //!
 //! The comparison with PyTorch is paired: the caller's `after_round` (which times one PyTorch
 //! decision in a process kept alive for the whole run) runs after each of our rounds, so both
@@ -22,11 +24,15 @@ pub struct PlannerBench {
     pub population: usize,
     pub horizon: usize,
     pub iterations: usize,
+    /// Environments planned together in each timed decision (each with its own S_0 and goal).
+    pub envs: usize,
     /// Precision of our products (PyTorch's runs at the same).
     pub matmul: MatmulPrecision,
-    /// Medians over the rounds.
+    /// Medians over the rounds, for the whole batch of `envs`.
     pub ms_per_iteration: f64,
     pub ms_per_decision: f64,
+    /// `ms_per_decision / envs`: what one environment's decision costs in such a batch.
+    pub ms_per_env_decision: f64,
     pub gflops: f64,
     pub torch_ms_per_iteration: Option<f64>,
     /// Median over the rounds of ours / PyTorch's time in the same round.
@@ -39,11 +45,14 @@ pub struct PlannerBench {
     pub bf16_over_f32: Option<f64>,
 }
 
-/// Time `rounds` decisions; after each, `after_round` may time the other side (ms per iteration).
+/// Time `rounds` decisions, each for `envs` environments together; after each, `after_round` may
+/// time the other side (ms per iteration).
+#[allow(clippy::too_many_arguments)]
 pub fn bench(
     preset: &str,
     threads: usize,
     iterations: usize,
+    envs: usize,
     rounds: usize,
     matmul: MatmulPrecision,
     mut after_round: impl FnMut() -> Option<f64>,
@@ -56,18 +65,21 @@ pub fn bench(
     let threads = salt_shared::threads_or_all_cores(threads);
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
     let cem = CemConfig { iterations, ..CemConfig::default() };
-    let s0 = randn(cfg.model.state_dim, 1, 1.0);
-    let goal = randn(2, 2, 1.0);
+    anyhow::ensure!(envs >= 1, "the planner benchmark needs at least one environment, got {envs}");
+    let s0 = randn(cfg.model.state_dim * envs, 1, 1.0);
+    let goal = randn(2 * envs, 2, 1.0);
+    let seeds: Vec<u64> = (0..envs as u64).collect();
     let packed = salt_shared::nn::params::packed_matrices(&model.layout, &params);
     let tiles = RolloutTiles::for_precision(&model, &params, matmul)?;
     let mut obj = SaltObjective::new(&model, &params, &packed, tiles.as_ref(), s0.clone(), goal.clone(), cem.horizon, &pool);
     let mut obj_f32 = tiles.as_ref().map(|_| SaltObjective::new(&model, &params, &packed, None, s0, goal, cem.horizon, &pool));
-    let flops = obj.flops(cem.population, 1);
+    let flops = obj.flops(cem.population * envs, envs);
     let mut ws = CemWorkspace::default();
     // As the agent does: sampling and refitting on the rollout's pool.
-    let mut decision_ms = |obj: &mut SaltObjective, cem: &CemConfig, seed: u64| {
+    let mut decision_ms = |obj: &mut SaltObjective, cem: &CemConfig, round: u64| {
+        let seeds: Vec<u64> = seeds.iter().map(|s| s + round * envs as u64).collect();
         let t = Instant::now();
-        pool.install(|| optimise(cem, obj, &[seed], None, &mut ws));
+        pool.install(|| optimise(cem, obj, &seeds, None, &mut ws));
         t.elapsed().as_secs_f64() * 1e3 / cem.iterations as f64
     };
     let warm_up = CemConfig { iterations: 2, ..cem.clone() };
@@ -90,9 +102,11 @@ pub fn bench(
         population: cem.population,
         horizon: cem.horizon,
         iterations,
+        envs,
         matmul,
         ms_per_iteration: ms_iter,
         ms_per_decision: ms_iter * iterations as f64,
+        ms_per_env_decision: ms_iter * iterations as f64 / envs as f64,
         gflops: flops / ms_iter / 1e6,
         torch_ms_per_iteration: median_of_present(timed.iter().map(|r| r.1)),
         ratio: paired_ratio(timed.iter().copied()),
@@ -100,4 +114,21 @@ pub fn bench(
         f32_ms_per_iteration: median_of_present(f32_rounds.iter().map(|r| r.1)),
         bf16_over_f32: paired_ratio(f32_rounds),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_batched_decision_is_timed_for_all_its_environments() {
+        let r = bench("tiny", 1, 2, 3, 1, MatmulPrecision::F32, || None).unwrap();
+        assert_eq!(r.envs, 3);
+        assert!(r.ms_per_decision > 0.0 && r.gflops > 0.0, "{r:?}");
+        assert!((r.ms_per_env_decision * 3.0 - r.ms_per_decision).abs() < 1e-9, "{r:?}");
+        let one = bench("tiny", 1, 2, 1, 1, MatmulPrecision::F32, || None).unwrap();
+        // Three environments' rollouts are three times the work of one.
+        assert!((r.gflops * r.ms_per_iteration / (one.gflops * one.ms_per_iteration) - 3.0).abs() < 1e-6, "{r:?} {one:?}");
+        assert!(bench("tiny", 1, 2, 0, 1, MatmulPrecision::F32, || None).unwrap_err().to_string().contains("at least one environment"));
+    }
 }
