@@ -141,6 +141,12 @@ main() {
     step "the low-level policy with the data's skills (what a perfect planner could get from it)"
     evaluate eval-oracle --checkpoint "$OFFLINE" --method oracle
 
+    step "BC baseline (the learnability gate's recipe)"
+    BC=$RUNS/bc/bc-neural-h512-$BC_STEPS.safetensors
+    mkdir -p "$RUNS/bc"
+    shipped_or antmaze-medium-bc.safetensors "$BC" "$SALT" train-bc --dataset "$DATA" --out "$BC" --hidden 512 --steps "$BC_STEPS"
+    evaluate eval-bc --bc-checkpoint "$BC" --method bc
+
     # Networks fitted on the trained encoders (`fitted NAME COMMAND...` leaves $OUT/NAME in place).
     # A fit carried from another machine (scripts/carry-out.sh) is used where it was fitted to
     # this offline model (the SHA-256 beside it): one made again here would read another
@@ -171,7 +177,6 @@ main() {
     EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-choice-relabelled --checkpoint "$OUT/score-relabelled.safetensors" --method choice
     fitted score-maze.safetensors "$SALT" fit-score --checkpoint "$OFFLINE" --dataset "$DATA" --score-target maze --out "$OUT/score-maze.safetensors"
     EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-choice-maze --checkpoint "$OUT/score-maze.safetensors" --method choice
-    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-offline-relabelled --checkpoint "$OUT/score-relabelled.safetensors" --method salt --matmul "$MATMUL"
 
     # Policies fitted to the trained encoders' skills (`fit_policy WIDTH`: $OUT/policy-WIDTH.safetensors).
     # The paper gives the policy as "a 2-layer MLP" without a width. After epoch 18 the preset's
@@ -187,17 +192,6 @@ main() {
     evaluate eval-oracle-p256 --checkpoint "$OUT/policy-256.safetensors" --method oracle
     fit_policy 512
     evaluate eval-oracle-p512 --checkpoint "$OUT/policy-512.safetensors" --method oracle
-
-    step "SALT with the fitted 2x512 policy"
-    # A diagnosis beside the table, not a row of it: 100 trials (DIAG_TRIALS) where the table's
-    # rows have 300, since 300 trials of CEM cost about 4 hours on two cores.
-    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-offline-p512 --checkpoint "$OUT/policy-512.safetensors" --method salt --matmul "$MATMUL"
-
-    step "BC baseline (the learnability gate's recipe)"
-    BC=$RUNS/bc/bc-neural-h512-$BC_STEPS.safetensors
-    mkdir -p "$RUNS/bc"
-    shipped_or antmaze-medium-bc.safetensors "$BC" "$SALT" train-bc --dataset "$DATA" --out "$BC" --hidden 512 --steps "$BC_STEPS"
-    evaluate eval-bc --bc-checkpoint "$BC" --method bc
 
     step "online finetuning for $ONLINE_EPISODES episodes"
     RUN_FILE=$OUT/online.toml
@@ -267,6 +261,13 @@ EOF
     shipped_or antmaze-medium-raw-state.safetensors "$RAW_MODEL" "$SALT" export --checkpoint "$RAW_CK" --out "$RAW_MODEL"
     inspect_model raw-state "$RAW_MODEL"
     evaluate eval-raw-state --checkpoint "$RAW_MODEL" --method salt --matmul "$MATMUL"
+    # Diagnoses with the paper's CEM, beside the table rather than rows of it, so they come after
+    # every row: at 100 trials (DIAG_TRIALS) each is about 2 hours of planning on two cores where
+    # the choice and oracle diagnoses above take tens of minutes
+    # (docs/benchmarks.md#planning-several-environments-together).
+    step "diagnoses with the paper's CEM: the refitted score model, and the fitted 2x512 policy"
+    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-offline-relabelled --checkpoint "$OUT/score-relabelled.safetensors" --method salt --matmul "$MATMUL"
+    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-offline-p512 --checkpoint "$OUT/policy-512.safetensors" --method salt --matmul "$MATMUL"
     step "done: results in $OUT/eval-*/summary.json"
 }
 main "$@"

@@ -263,6 +263,13 @@ fn the_job_goes_on_from_each_piece_carried_into_the_checkout() {
     assert!(eval_of("eval-choice-relabelled").contains("score-relabelled.safetensors"), "{context}");
     assert!(eval_of("eval-choice-maze").contains("score-maze.safetensors"), "{context}");
     assert!(eval_of("eval-offline-relabelled").contains("--method salt"), "{context}");
+    // The table's rows come first, BC right after the offline rows; the diagnoses with the
+    // paper's CEM (hours each) come after the last row.
+    let order = |name: &str| evals.iter().position(|l| l.contains(&format!("/{name} "))).unwrap();
+    assert!(order("eval-oracle") < order("eval-bc") && order("eval-bc") < order("eval-choice"), "{context}");
+    for diagnosis in ["eval-offline-relabelled", "eval-offline-p512"] {
+        assert!(order("eval-raw-state") < order(diagnosis), "{diagnosis}: {context}");
+    }
     // The online run goes on from its 2 episodes to 3.
     assert!(said.contains("resuming the online run from"), "{context}");
     assert_eq!(read(run.join("online/episodes/there.jsonl")), "{}\n{}\n", "{context}");
