@@ -453,52 +453,116 @@ fn out_of_range_command_line_values_are_errors_not_panics() {
     }
 }
 
-/// The SALT models in `models/`: each is a weights-only checkpoint of at most 32 MiB, laid out as
-/// its preset (every tensor of `SaltModel::new` on the preset, with the environment's sizes, and
-/// nothing else), and `salt eval` plays an episode with it on a fresh clone.
+/// What `models/` may ship, and what each is: every file there must be one of these, so that a
+/// newly shipped model cannot go untested.
+#[derive(Clone, Copy)]
+enum Shipped {
+    /// The ant's behaviour policy, checked by `controller_eval_names_the_behaviour_policy_that_ran`.
+    Behaviour,
+    /// A SALT checkpoint of `preset` for `env` (`raw_state`: the preset without state abstraction).
+    Salt { preset: &'static str, env: &'static str, raw_state: bool },
+    /// A goal-conditioned BC policy for `env`.
+    Bc { env: &'static str },
+}
+
+const SHIPPED: [(&str, Shipped); 6] = [
+    ("models/ant-behaviour.safetensors", Shipped::Behaviour),
+    ("models/in-progress/antmaze-neural-paper.safetensors", Shipped::Salt { preset: "paper", env: "antmaze-medium", raw_state: false }),
+    ("models/antmaze-medium-offline.safetensors", Shipped::Salt { preset: "paper", env: "antmaze-medium", raw_state: false }),
+    ("models/antmaze-medium-online.safetensors", Shipped::Salt { preset: "paper", env: "antmaze-medium", raw_state: false }),
+    ("models/antmaze-medium-raw-state.safetensors", Shipped::Salt { preset: "paper", env: "antmaze-medium", raw_state: true }),
+    ("models/antmaze-medium-bc.safetensors", Shipped::Bc { env: "antmaze-medium" }),
+];
+
 #[test]
-fn shipped_salt_models_fit_their_preset_and_play_an_episode() {
+fn every_file_under_models_is_a_known_shipped_model() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut pending = vec![root.join("models")];
+    let mut found = 0;
+    while let Some(dir) = pending.pop() {
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                pending.push(path);
+                continue;
+            }
+            let rel = path.strip_prefix(root).unwrap().to_str().unwrap().to_string();
+            assert!(SHIPPED.iter().any(|(f, _)| *f == rel), "{rel} ships without a test: add it to SHIPPED in tests/cli.rs");
+            found += 1;
+        }
+    }
+    assert!(found >= 2, "models/ should hold the behaviour policy and a SALT model, found {found} files");
+}
+
+/// The models in `models/`: each is a weights-only file of at most 32 MiB. A SALT checkpoint is
+/// laid out as its preset (every tensor of `SaltModel::new` on the preset, with the
+/// environment's sizes, and nothing else); `salt eval` plays an episode with each on a fresh
+/// clone.
+#[test]
+fn shipped_models_fit_their_preset_and_play_an_episode() {
     use salt_shared::salt::{Checkpoint, SaltConfig, SaltModel};
-    // (file, preset, environment); the paper run's finished models join this list.
-    let shipped = [("models/in-progress/antmaze-neural-paper.safetensors", "paper", "antmaze-medium")];
     let dir = tempfile::tempdir().unwrap();
-    for (file, preset, env) in shipped {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(file);
-        let bytes = std::fs::metadata(&path).unwrap_or_else(|e| panic!("{file}: {e}")).len();
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut salt_models = 0;
+    for (i, (file, kind)) in SHIPPED.iter().enumerate() {
+        let path = root.join(file);
+        if !path.exists() {
+            continue; // not shipped yet: the paper run's finished models join as they land
+        }
+        let bytes = std::fs::metadata(&path).unwrap().len();
         assert!(bytes <= 32 << 20, "{file}: {bytes} bytes, over 32 MiB");
-        let ck = Checkpoint::load(&path).unwrap();
-        assert!(ck.adam.is_none(), "{file}: ships Adam moments");
-        let mut want = SaltConfig::preset(preset).unwrap().model;
-        let sizes = salt_sim::EnvConfig::resolve(env).unwrap();
-        (want.obs_dim, want.act_dim) = (sizes.obs_dim(), sizes.act_dim());
-        let have = &ck.config.model;
-        assert_eq!(
-            (have.hidden, have.state_dim, have.skill_dim, have.gru_layers, have.segment_len, have.obs_dim, have.act_dim),
-            (want.hidden, want.state_dim, want.skill_dim, want.gru_layers, want.segment_len, want.obs_dim, want.act_dim),
-            "{file}: not the {preset} preset for {env}"
-        );
-        let layout = SaltModel::new(&want).layout;
-        let shapes = |l: &salt_shared::nn::params::ParamLayout| l.entries.iter().map(|e| (e.name.clone(), e.shape.clone())).collect::<Vec<_>>();
-        assert_eq!(shapes(&SaltModel::new(have).layout), shapes(&layout), "{file}: tensors other than the {preset} preset's");
-        assert_eq!(ck.params.len(), layout.len());
-        assert!(ck.params.iter().all(|p| p.is_finite()), "{file}: non-finite weights");
-        let out = dir.path().join(preset);
+        let (flag, env) = match *kind {
+            Shipped::Behaviour => continue,
+            Shipped::Bc { env } => ("--bc-checkpoint", env),
+            Shipped::Salt { preset, env, raw_state } => {
+                salt_models += 1;
+                let ck = Checkpoint::load(&path).unwrap();
+                assert!(ck.adam.is_none(), "{file}: ships Adam moments");
+                let mut want = SaltConfig::preset(preset).unwrap().model;
+                let sizes = salt_sim::EnvConfig::resolve(env).unwrap();
+                (want.obs_dim, want.act_dim) = (sizes.obs_dim(), sizes.act_dim());
+                if raw_state {
+                    (want.state_abstraction, want.state_dim) = (false, want.obs_dim);
+                }
+                let have = &ck.config.model;
+                assert_eq!(
+                    (
+                        have.hidden,
+                        have.state_dim,
+                        have.skill_dim,
+                        have.gru_layers,
+                        have.segment_len,
+                        have.obs_dim,
+                        have.act_dim,
+                        have.state_abstraction
+                    ),
+                    (
+                        want.hidden,
+                        want.state_dim,
+                        want.skill_dim,
+                        want.gru_layers,
+                        want.segment_len,
+                        want.obs_dim,
+                        want.act_dim,
+                        want.state_abstraction
+                    ),
+                    "{file}: not the {preset} preset for {env}"
+                );
+                let layout = SaltModel::new(&want).layout;
+                let shapes =
+                    |l: &salt_shared::nn::params::ParamLayout| l.entries.iter().map(|e| (e.name.clone(), e.shape.clone())).collect::<Vec<_>>();
+                assert_eq!(shapes(&SaltModel::new(have).layout), shapes(&layout), "{file}: tensors other than the {preset} preset's");
+                assert_eq!(ck.params.len(), layout.len());
+                assert!(ck.params.iter().all(|p| p.is_finite()), "{file}: non-finite weights");
+                ("--checkpoint", env)
+            }
+        };
+        let out = dir.path().join(i.to_string());
+        let method = if flag == "--bc-checkpoint" { "bc" } else { "salt,lowlevel" };
+        #[rustfmt::skip]
         let (ok, stdout, err) = salt(&[
-            "eval",
-            "--checkpoint",
-            path.to_str().unwrap(),
-            "--env",
-            env,
-            "--trials",
-            "1",
-            "--iterations",
-            "2",
-            "--batch-envs",
-            "1",
-            "--plot-rollouts",
-            "0",
-            "--out",
-            out.to_str().unwrap(),
+            "eval", flag, path.to_str().unwrap(), "--env", env, "--method", method, "--trials", "1", "--iterations", "2",
+            "--batch-envs", "1", "--plot-rollouts", "0", "--out", out.to_str().unwrap(),
         ]);
         assert!(ok, "{file}: {err}");
         let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
@@ -507,6 +571,7 @@ fn shipped_salt_models_fit_their_preset_and_play_an_episode() {
             assert!(m["mean_steps"].as_f64().unwrap() > 0.0 && m["mean_final_distance"].as_f64().unwrap().is_finite(), "{stdout}");
         }
     }
+    assert!(salt_models >= 1, "no SALT model under models/: the paper run's state or its finished models should be there");
 }
 
 #[test]
