@@ -465,11 +465,12 @@ enum Shipped {
     Bc { env: &'static str },
 }
 
-const SHIPPED: [(&str, Shipped); 6] = [
+const SHIPPED: [(&str, Shipped); 7] = [
     ("models/ant-behaviour.safetensors", Shipped::Behaviour),
     ("models/in-progress/antmaze-neural-paper.safetensors", Shipped::Salt { preset: "paper", env: "antmaze-medium", raw_state: false }),
     ("models/antmaze-medium-offline.safetensors", Shipped::Salt { preset: "paper", env: "antmaze-medium", raw_state: false }),
     ("models/antmaze-medium-online.safetensors", Shipped::Salt { preset: "paper", env: "antmaze-medium", raw_state: false }),
+    ("models/in-progress/antmaze-neural-paper-raw.safetensors", Shipped::Salt { preset: "paper", env: "antmaze-medium", raw_state: true }),
     ("models/antmaze-medium-raw-state.safetensors", Shipped::Salt { preset: "paper", env: "antmaze-medium", raw_state: true }),
     ("models/antmaze-medium-bc.safetensors", Shipped::Bc { env: "antmaze-medium" }),
 ];
