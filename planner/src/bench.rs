@@ -57,6 +57,7 @@ pub fn bench(
     matmul: MatmulPrecision,
     mut after_round: impl FnMut() -> Option<f64>,
 ) -> Result<PlannerBench> {
+    anyhow::ensure!(envs >= 1, "the planner benchmark needs at least one environment, got {envs}");
     let mut cfg = SaltConfig::resolve(preset)?;
     cfg.model.obs_dim = 29;
     cfg.model.act_dim = 8;
@@ -65,10 +66,8 @@ pub fn bench(
     let threads = salt_shared::threads_or_all_cores(threads);
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
     let cem = CemConfig { iterations, ..CemConfig::default() };
-    anyhow::ensure!(envs >= 1, "the planner benchmark needs at least one environment, got {envs}");
     let s0 = randn(cfg.model.state_dim * envs, 1, 1.0);
     let goal = randn(2 * envs, 2, 1.0);
-    let seeds: Vec<u64> = (0..envs as u64).collect();
     let packed = salt_shared::nn::params::packed_matrices(&model.layout, &params);
     let tiles = RolloutTiles::for_precision(&model, &params, matmul)?;
     let mut obj = SaltObjective::new(&model, &params, &packed, tiles.as_ref(), s0.clone(), goal.clone(), cem.horizon, &pool);
@@ -77,7 +76,7 @@ pub fn bench(
     let mut ws = CemWorkspace::default();
     // As the agent does: sampling and refitting on the rollout's pool.
     let mut decision_ms = |obj: &mut SaltObjective, cem: &CemConfig, round: u64| {
-        let seeds: Vec<u64> = seeds.iter().map(|s| s + round * envs as u64).collect();
+        let seeds: Vec<u64> = (0..envs as u64).map(|p| round * envs as u64 + p).collect();
         let t = Instant::now();
         pool.install(|| optimise(cem, obj, &seeds, None, &mut ws));
         t.elapsed().as_secs_f64() * 1e3 / cem.iterations as f64
