@@ -49,7 +49,10 @@ pub fn inspect_cmd(a: InspectArgs) -> Result<()> {
         "score model R^2, imagined states (as in planning):            {:.3} (mean abs error {:.2} m)",
         d.score_r2_imagined, d.score_mae_imagined_m
     );
-    println!("the data's skills in the prior's whitened space (RMS of (z - mu(S)) / sigma(S); prior draws: 1): {:.3}", d.skill_prior_eps_rms);
+    println!(
+        "the data's skills in the prior's whitened space (RMS of (z - mu(S)) / sigma(S); prior draws: 1): {:.3}, 90% of its squares in {} dimensions",
+        d.skill_prior_eps_rms, d.skill_prior_eps_dims_90
+    );
     println!(
         "score model's predicted gain over the data's skill from the same state: a prior draw {:+.2} m, the prior's mean {:+.2} m",
         d.score_gain_prior_draw_m, d.score_gain_prior_mean_m

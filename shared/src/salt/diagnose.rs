@@ -46,6 +46,10 @@ pub struct Diagnosis {
     /// sigma(S_k) at the posterior boundary state, as the planner searches them: their RMS over
     /// segments and dimensions. Draws from the prior have 1.
     pub skill_prior_eps_rms: f64,
+    /// How many of the skill's dimensions hold 90% of those whitened squares, summed over the
+    /// segments: near the skill dimension where the data's skills differ from the prior's mean
+    /// in every direction alike, a few where they differ in a few (the rest sit at the mean).
+    pub skill_prior_eps_dims_90: usize,
     /// How much closer to the goal the score model predicts a skill drawn from the prior at S_k
     /// to end than the data's own skill z_k from the same state (metres, mean over segments).
     /// Near zero where the prior's draws are skills like the data's; large and positive where the
@@ -54,6 +58,20 @@ pub struct Diagnosis {
     pub score_gain_prior_draw_m: f64,
     /// The same for the prior's mean skill mu(S_k) (eps = 0).
     pub score_gain_prior_mean_m: f64,
+}
+
+/// How many of the largest entries of `squares` it takes to reach `share` of their sum.
+fn dims_holding(squares: &[f64], share: f64) -> usize {
+    let mut sorted = squares.to_vec();
+    sorted.sort_by(|a, b| b.total_cmp(a));
+    let (total, mut sum) = (sorted.iter().sum::<f64>(), 0.0);
+    for (i, v) in sorted.iter().enumerate() {
+        sum += v;
+        if sum >= share * total {
+            return i + 1;
+        }
+    }
+    sorted.len()
 }
 
 /// A draw from the diagonal Gaussian (`mu`, `sigma`): a skill as the prior proposes it.
@@ -138,6 +156,7 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
     // The posterior skills against the prior at their own boundary states: whitened squares,
     // and the score of a prior draw and of the prior's mean less the data skill's (normalised).
     let (mut eps_sq, mut gain_draw, mut gain_mean, mut prior_n) = (0.0f64, 0.0f64, 0.0f64, 0usize);
+    let mut eps_sq_dim = vec![0.0f64; zd];
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let mut score_of = |state: &[f32], skill: &[f32], goal: &[f32]| -> f64 {
         let szg: Vec<f32> = state.iter().chain(skill).chain(goal).copied().collect();
@@ -178,7 +197,11 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
                 let (sk, zk) = (&s[(ki * b + bi) * sd..(ki * b + bi + 1) * sd], &z[(ki * b + bi) * zd..(ki * b + bi + 1) * zd]);
                 model.prior.mlp.forward(pp, sk, 1, &mut prior_c);
                 let (mu, sigma) = (&prior_c.head.mean, &prior_c.head.std);
-                eps_sq += zk.iter().zip(mu).zip(sigma).map(|((&z, &m), &sg)| ((z - m) as f64 / sg as f64).powi(2)).sum::<f64>();
+                for (d, ((&z, &m), &sg)) in zk.iter().zip(mu).zip(sigma).enumerate() {
+                    let e2 = ((z - m) as f64 / sg as f64).powi(2);
+                    eps_sq += e2;
+                    eps_sq_dim[d] += e2;
+                }
                 let draw = gaussian_draw(mu, sigma, &mut rng);
                 // The data skill's own score, as the pass computed it.
                 let data = pred[ki * b + bi] as f64;
@@ -229,6 +252,7 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
         score_r2_imagined: r2(&sc_imag, &sc_target),
         score_mae_imagined_m: mae * norm.score_scale as f64,
         skill_prior_eps_rms: (eps_sq / (prior_n.max(1) * zd) as f64).sqrt(),
+        skill_prior_eps_dims_90: dims_holding(&eps_sq_dim, 0.9),
         score_gain_prior_draw_m: gain_draw / prior_n.max(1) as f64 * norm.score_scale as f64,
         score_gain_prior_mean_m: gain_mean / prior_n.max(1) as f64 * norm.score_scale as f64,
     })
@@ -298,6 +322,13 @@ mod tests {
         assert!(d.skill_signal_to_noise > 0.0 && d.skill_signal_to_noise < 1.0, "{}", d.skill_signal_to_noise);
     }
 
+    #[test]
+    fn dims_holding_counts_the_largest_entries_up_to_the_share() {
+        assert_eq!(dims_holding(&[0.0, 9.0, 0.5, 0.5], 0.9), 1);
+        assert_eq!(dims_holding(&[1.0; 10], 0.9), 9);
+        assert_eq!(dims_holding(&[0.0, 0.0], 0.9), 1);
+    }
+
     /// The prior measures move with the networks they read: a wider prior puts the data's skills
     /// nearer its centre in whitened terms, and a score model blind to the skill rates every
     /// skill alike.
@@ -313,6 +344,7 @@ mod tests {
         let measure = |p: &[f32]| diagnose(&model, p, &norm, &ds, &windows, 256).unwrap();
         let d = measure(&params);
         assert!(d.skill_prior_eps_rms.is_finite() && d.skill_prior_eps_rms > 0.0, "{}", d.skill_prior_eps_rms);
+        assert!((1..=cfg.model.skill_dim).contains(&d.skill_prior_eps_dims_90), "{}", d.skill_prior_eps_dims_90);
         assert!(d.score_gain_prior_draw_m.is_finite() && d.score_gain_prior_draw_m != 0.0, "{}", d.score_gain_prior_draw_m);
 
         let mut wide = params.clone();
