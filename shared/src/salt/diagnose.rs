@@ -344,7 +344,12 @@ mod tests {
         let measure = |p: &[f32]| diagnose(&model, p, &norm, &ds, &windows, 256).unwrap();
         let d = measure(&params);
         assert!(d.skill_prior_eps_rms.is_finite() && d.skill_prior_eps_rms > 0.0, "{}", d.skill_prior_eps_rms);
-        assert!((1..=cfg.model.skill_dim).contains(&d.skill_prior_eps_dims_90), "{}", d.skill_prior_eps_dims_90);
+        assert!((2..=cfg.model.skill_dim).contains(&d.skill_prior_eps_dims_90), "{}", d.skill_prior_eps_dims_90);
+        // A prior whose mean is far off in one direction puts nearly all the squares there.
+        let mut off = params.clone();
+        let mean_bias = &model.prior.mlp.head.mean.b;
+        off[model.prior.block.start + mean_bias.start] += 100.0;
+        assert_eq!(measure(&off).skill_prior_eps_dims_90, 1);
         assert!(d.score_gain_prior_draw_m.is_finite() && d.score_gain_prior_draw_m != 0.0, "{}", d.score_gain_prior_draw_m);
 
         let mut wide = params.clone();
