@@ -6,7 +6,7 @@
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use salt_shared::salt::Checkpoint;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(Args)]
 pub struct SpliceArgs {
@@ -41,12 +41,19 @@ pub struct ExportArgs {
     pub out: PathBuf,
 }
 
+/// Refuse an `--out` that is the `--checkpoint` being read: `command` writes a second file, and
+/// writing over the one it reads would lose it.
+pub fn refuse_out_over_checkpoint(out: &Path, checkpoint: &Path, command: &str) -> Result<()> {
+    if out.canonicalize().ok().is_some_and(|o| checkpoint.canonicalize().ok() == Some(o)) {
+        bail!("--out {} is --checkpoint itself: {command} writes a second file", out.display());
+    }
+    Ok(())
+}
+
 /// `salt train --resume` of an exported file goes on from its epoch and step with fresh Adam
 /// moments; `salt eval`, `inspect` and `up` read it as they read any checkpoint.
 pub fn export_cmd(a: ExportArgs) -> Result<()> {
-    if a.out.canonicalize().ok().is_some_and(|o| a.checkpoint.canonicalize().ok() == Some(o)) {
-        bail!("--out {} is --checkpoint itself: export writes a second file", a.out.display());
-    }
+    refuse_out_over_checkpoint(&a.out, &a.checkpoint, "export")?;
     let mut ck = Checkpoint::load(&a.checkpoint)?;
     ck.adam = None;
     ck.save(&a.out)?;

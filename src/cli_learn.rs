@@ -160,9 +160,7 @@ impl FitRun<'_> {
         ) -> Result<(salt_shared::salt::Checkpoint, Vec<M>)>,
         row: impl Fn(&M, f64) -> String,
     ) -> Result<()> {
-        if self.files.out.canonicalize().ok().is_some_and(|o| self.files.checkpoint.canonicalize().ok() == Some(o)) {
-            anyhow::bail!("--out {} is --checkpoint itself: {} writes a second file", self.files.out.display(), self.command);
-        }
+        crate::cli_checkpoint::refuse_out_over_checkpoint(&self.files.out, &self.files.checkpoint, self.command)?;
         let ck = salt_shared::salt::Checkpoint::load(&self.files.checkpoint)?;
         let (ds, _) = salt_shared::Dataset::read(&self.files.dataset)?;
         let t = std::time::Instant::now();

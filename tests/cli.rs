@@ -513,9 +513,9 @@ fn shipped_models_fit_their_preset_and_play_an_episode() {
         }
         let bytes = std::fs::metadata(&path).unwrap().len();
         assert!(bytes <= 32 << 20, "{file}: {bytes} bytes, over 32 MiB");
-        let (flag, env) = match *kind {
+        let (flag, method, env) = match *kind {
             Shipped::Behaviour => continue,
-            Shipped::Bc { env } => ("--bc-checkpoint", env),
+            Shipped::Bc { env } => ("--bc-checkpoint", "bc", env),
             Shipped::Salt { preset, env, raw_state } => {
                 salt_models += 1;
                 let ck = Checkpoint::load(&path).unwrap();
@@ -556,11 +556,10 @@ fn shipped_models_fit_their_preset_and_play_an_episode() {
                 assert_eq!(shapes(&SaltModel::new(have).layout), shapes(&layout), "{file}: tensors other than the {preset} preset's");
                 assert_eq!(ck.params.len(), layout.len());
                 assert!(ck.params.iter().all(|p| p.is_finite()), "{file}: non-finite weights");
-                ("--checkpoint", env)
+                ("--checkpoint", "salt,lowlevel", env)
             }
         };
         let out = dir.path().join(i.to_string());
-        let method = if flag == "--bc-checkpoint" { "bc" } else { "salt,lowlevel" };
         #[rustfmt::skip]
         let (ok, stdout, err) = salt(&[
             "eval", flag, path.to_str().unwrap(), "--env", env, "--method", method, "--trials", "1", "--iterations", "2",

@@ -155,8 +155,9 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
     let (pd, ps, pp) = (&params[model.dynamics.block.clone()], &params[model.score.block.clone()], &params[model.prior.block.clone()]);
     // The posterior skills against the prior at their own boundary states: whitened squares,
     // and the score of a prior draw and of the prior's mean less the data skill's (normalised).
-    let (mut eps_sq, mut gain_draw, mut gain_mean, mut prior_n) = (0.0f64, 0.0f64, 0.0f64, 0usize);
-    let mut eps_sq_dim = vec![0.0f64; zd];
+    let (mut gain_draw, mut gain_mean, mut prior_n) = (0.0f64, 0.0f64, 0usize);
+    // Per skill dimension, summed over segments.
+    let mut eps_sq = vec![0.0f64; zd];
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let mut score_of = |state: &[f32], skill: &[f32], goal: &[f32]| -> f64 {
         let szg: Vec<f32> = state.iter().chain(skill).chain(goal).copied().collect();
@@ -197,10 +198,8 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
                 let (sk, zk) = (&s[(ki * b + bi) * sd..(ki * b + bi + 1) * sd], &z[(ki * b + bi) * zd..(ki * b + bi + 1) * zd]);
                 model.prior.mlp.forward(pp, sk, 1, &mut prior_c);
                 let (mu, sigma) = (&prior_c.head.mean, &prior_c.head.std);
-                for (d, ((&z, &m), &sg)) in zk.iter().zip(mu).zip(sigma).enumerate() {
-                    let e2 = ((z - m) as f64 / sg as f64).powi(2);
-                    eps_sq += e2;
-                    eps_sq_dim[d] += e2;
+                for (sum, ((&z, &m), &sg)) in eps_sq.iter_mut().zip(zk.iter().zip(mu).zip(sigma)) {
+                    *sum += ((z - m) as f64 / sg as f64).powi(2);
                 }
                 let draw = gaussian_draw(mu, sigma, &mut rng);
                 // The data skill's own score, as the pass computed it.
@@ -251,8 +250,8 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
         score_r2_posterior: r2(&sc_post, &sc_target),
         score_r2_imagined: r2(&sc_imag, &sc_target),
         score_mae_imagined_m: mae * norm.score_scale as f64,
-        skill_prior_eps_rms: (eps_sq / (prior_n.max(1) * zd) as f64).sqrt(),
-        skill_prior_eps_dims_90: dims_holding(&eps_sq_dim, 0.9),
+        skill_prior_eps_rms: (eps_sq.iter().sum::<f64>() / (prior_n.max(1) * zd) as f64).sqrt(),
+        skill_prior_eps_dims_90: dims_holding(&eps_sq, 0.9),
         score_gain_prior_draw_m: gain_draw / prior_n.max(1) as f64 * norm.score_scale as f64,
         score_gain_prior_mean_m: gain_mean / prior_n.max(1) as f64 * norm.score_scale as f64,
     })
