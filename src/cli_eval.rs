@@ -117,6 +117,9 @@ pub struct PlannerBenchArgs {
 /// The printed side of a run: a progress bar per method, then its table row.
 struct Table {
     bar: Option<ProgressBar>,
+    /// The header goes out with the first row, so that a run that fails to start (a missing
+    /// checkpoint, say) prints its error alone.
+    header_printed: bool,
 }
 
 impl EvalObserver for Table {
@@ -134,6 +137,9 @@ impl EvalObserver for Table {
     fn method_finished(&mut self, m: &MethodSummary) {
         if let Some(b) = self.bar.take() {
             b.finish_and_clear();
+        }
+        if !std::mem::replace(&mut self.header_printed, true) {
+            println!("{:<10} {:>7} {:>9} {:>16} {:>11} {:>15}", "method", "trials", "success", "95% CI", "mean steps", "mean distance +- SE");
         }
         println!(
             "{:<10} {:>7} {:>8.1}% {:>7.1}-{:>5.1}% {:>11.0} {:>9.2} +- {:.2}",
@@ -227,8 +233,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         out: a.out.clone(),
         resume: a.resume,
     };
-    println!("{:<10} {:>7} {:>9} {:>16} {:>11} {:>15}", "method", "trials", "success", "95% CI", "mean steps", "mean distance +- SE");
-    let outcome = run.run(&mut Table { bar: None })?;
+    let outcome = run.run(&mut Table { bar: None, header_printed: false })?;
     eprintln!("per-trial results in {}, per-method summary in {}", outcome.trials_path.display(), outcome.summary_path.display());
     let all = outcome.records;
     if a.plot_rollouts > 0 {

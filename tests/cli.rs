@@ -126,6 +126,12 @@ fn failures_name_the_file_and_exit_nonzero() {
 
     let (ok, _, err) = salt(&["dataset", "generate", "--env", "antmaze-giant", "--out", out.to_str().unwrap()]);
     assert!(!ok && err.contains("unknown environment 'antmaze-giant'"), "{err}");
+
+    // An evaluation that cannot start prints its error alone: no table header before it.
+    let ck = dir.path().join("nope.safetensors");
+    let (ok, stdout, err) = salt(&["eval", "--checkpoint", ck.to_str().unwrap(), "--env", "pointmaze-medium", "--trials", "1"]);
+    assert!(!ok && err.contains("nope.safetensors") && err.contains("does not exist"), "{err}");
+    assert!(stdout.trim().is_empty(), "nothing on stdout: {stdout}");
 }
 
 #[test]
