@@ -4,27 +4,18 @@ trial) compared field by field, the paths and timings aside. Exits 1 on the firs
 
     python3 scripts/same-trials.py runs/eval-before runs/eval-after
 """
-import json
 import sys
-from pathlib import Path
+
+import trial_records
 
 IGNORED = {"path", "decision_log"}
 
 
 def records(folder):
-    path = Path(folder) / "trials.jsonl"
-    try:
-        lines = path.read_text().splitlines()
-    except OSError as e:
-        sys.exit(f"cannot read {path}: {e}")
-    out = {}
-    for n, line in enumerate(lines, 1):
-        try:
-            r = json.loads(line)
-            out[(r["method"], r["trial"])] = {k: v for k, v in r.items() if k not in IGNORED}
-        except (ValueError, KeyError) as e:
-            sys.exit(f"{path}:{n}: not a trial record ({e})")
-    return out
+    return {
+        (r["method"], r["trial"]): {k: v for k, v in r.items() if k not in IGNORED}
+        for r in trial_records.read(folder, ["method", "trial"])
+    }
 
 
 def main():

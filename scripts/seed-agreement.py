@@ -10,25 +10,21 @@ one says the evaluations differ in earnest.
     python3 scripts/seed-agreement.py results/antmaze-paper/probes/oracle-ep3{6,7,9} ...
 """
 import argparse
-import json
 import pathlib
 import sys
+
+import trial_records
 
 
 def successes(folder: pathlib.Path, method: str) -> dict:
     path = folder / "trials.jsonl"
-    try:
-        lines = path.read_text().splitlines()
-    except OSError as e:
-        sys.exit(f"error: cannot read {path}: {e.strerror}")
     out = {}
-    for n, line in enumerate(lines, 1):
-        try:
-            r = json.loads(line)
-            if r["method"] == method:
+    for r in trial_records.read(folder, ["method", "seed", "success"]):
+        if r["method"] == method:
+            try:
                 out[int(r["seed"])] = bool(r["success"])
-        except (ValueError, KeyError, TypeError) as e:
-            sys.exit(f"error: {path} line {n}: not a trial record ({e})")
+            except (ValueError, TypeError) as e:
+                sys.exit(f"error: {path}: a trial's seed is not a number ({e})")
     if not out:
         sys.exit(f"error: {path}: no trials of method '{method}'")
     return out
