@@ -135,9 +135,6 @@ main() {
     step "what the offline model knows"
     inspect_model offline "$OFFLINE"
 
-    step "evaluate SALT and the low-level policy offline"
-    evaluate eval-offline --checkpoint "$OFFLINE" --method salt,lowlevel --matmul "$MATMUL"
-
     step "the low-level policy with the data's skills (what a perfect planner could get from it)"
     evaluate eval-oracle --checkpoint "$OFFLINE" --method oracle
 
@@ -146,6 +143,11 @@ main() {
     mkdir -p "$RUNS/bc"
     shipped_or antmaze-medium-bc.safetensors "$BC" "$SALT" train-bc --dataset "$DATA" --out "$BC" --hidden 512 --steps "$BC_STEPS"
     evaluate eval-bc --bc-checkpoint "$BC" --method bc
+
+    # The rows that need no planning come first (minutes each); SALT's 300 CEM trials take about
+    # 6 hours on 2 cores, and a stop in between carries them on from their trials.jsonl.
+    step "evaluate the low-level policy and SALT offline"
+    evaluate eval-offline --checkpoint "$OFFLINE" --method lowlevel,salt --matmul "$MATMUL"
 
     # Networks fitted on the trained encoders (`fitted NAME COMMAND...` leaves $OUT/NAME in place).
     # A fit carried from another machine (scripts/carry-out.sh) is used where it was fitted to

@@ -8,6 +8,7 @@ use salt_shared::Dataset;
 use salt_sim::collect::{self, DatasetKind, GenerateOptions};
 use salt_sim::controller::Behaviour;
 use salt_sim::{EnvConfig, EnvModel};
+use std::num::NonZeroUsize;
 use std::path::{Path, PathBuf};
 
 #[derive(Subcommand)]
@@ -30,12 +31,13 @@ pub struct GenerateArgs {
     /// diverse (random starts and goals) or play (fixed start, random goals).
     #[arg(long, default_value = "diverse")]
     pub kind: DatasetKind,
-    /// Episodes to generate; default: enough for 1e6 transitions, as D4RL.
+    /// Episodes to generate; default: enough for 1e6 transitions, as D4RL. At least 1, refused
+    /// as it is parsed, before the behaviour policy is loaded.
     #[arg(long)]
-    pub episodes: Option<usize>,
+    pub episodes: Option<NonZeroUsize>,
     /// Worker threads (default: all cores).
     #[arg(long)]
-    pub workers: Option<usize>,
+    pub workers: Option<NonZeroUsize>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Gaussian noise on the controller's actions.
@@ -98,8 +100,8 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
 pub fn generate(a: &GenerateArgs) -> Result<Dataset> {
     let cfg = EnvConfig::resolve(&a.env)?;
     let model = EnvModel::new(cfg)?;
-    let episodes = a.episodes.unwrap_or_else(|| collect::default_episodes(model.config.max_episode_steps));
-    let workers = a.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let episodes = a.episodes.map_or_else(|| collect::default_episodes(model.config.max_episode_steps), NonZeroUsize::get);
+    let workers = a.workers.map_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()), NonZeroUsize::get);
     if a.out.extension().and_then(|e| e.to_str()) != Some("hdf5") {
         bail!("{}: the output file must end in .hdf5", a.out.display());
     }

@@ -8,6 +8,7 @@ use crate::{cli_eval, cli_inspect, cli_learn, cli_pipeline};
 use anyhow::{Context, Result};
 use clap::Args;
 use salt_sim::collect::DatasetKind;
+use std::num::NonZeroUsize;
 use std::path::{Path, PathBuf};
 
 #[derive(Args)]
@@ -15,8 +16,8 @@ pub struct DemoArgs {
     #[arg(long, default_value = "pointmaze-medium")]
     pub env: String,
     /// Episodes of the demo dataset.
-    #[arg(long, default_value_t = 200)]
-    pub episodes: usize,
+    #[arg(long, default_value = "200")]
+    pub episodes: NonZeroUsize,
     #[arg(long, default_value_t = 5)]
     pub epochs: usize,
     #[arg(long, default_value_t = 200)]

@@ -345,6 +345,8 @@ pub fn train_cmd(a: TrainArgs) -> Result<()> {
 }
 
 pub fn bench_learner(a: LearnerBenchArgs) -> Result<()> {
+    // A bad preset is refused here, before PyTorch takes seconds to start.
+    SaltConfig::resolve(&a.preset)?;
     let threads = salt_shared::threads_or_all_cores(a.threads);
     let args = ["--preset".to_string(), a.preset.clone(), "--threads".into(), threads.to_string(), "--matmul".into(), a.matmul.to_string()];
     let mut torch = salt_shared::paired_script::PairedScript::start(&a.python, "bench/torch_salt.py", &args);

@@ -440,7 +440,7 @@ fn controller_eval_names_the_behaviour_policy_that_ran() {
 /// Values out of range are refused with a message naming the flag, never a panic or a hang.
 #[test]
 fn out_of_range_command_line_values_are_errors_not_panics() {
-    let cases: [(&[&str], &str); 12] = [
+    let cases: [(&[&str], &str); 15] = [
         (&["stats", "--run", "none", "--wait=-1"], "--wait"),
         (&["stats", "--run", "none", "--wait=nan"], "--wait"),
         (&["stats", "--run", "none", "--wait=1e300"], "--wait"),
@@ -453,10 +453,15 @@ fn out_of_range_command_line_values_are_errors_not_panics() {
         (&["fit-score", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--windows", "0"], "--windows"),
         (&["fit-score", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--lr", "nan"], "--lr"),
         (&["eval", "--checkpoint", "none", "--method", "choice", "--candidates", "1"], "--candidates"),
+        (&["dataset", "generate", "--env", "antmaze-umaze", "--episodes", "0", "--out", "/tmp/x.hdf5"], "--episodes"),
+        (&["dataset", "generate", "--env", "antmaze-umaze", "--workers", "0", "--out", "/tmp/x.hdf5"], "--workers"),
+        (&["bench", "learner", "--preset", "nope"], "nope"),
     ];
     for (args, expect) in cases {
         let (ok, out, err) = salt(args);
         assert!(!ok && err.contains(expect) && !err.contains("panicked"), "{args:?}: {out}{err}");
+        // Refused before any work starts: the behaviour policy is not loaded, PyTorch not started.
+        assert!(!err.contains("behaviour policy:") && !err.contains("PyTorch"), "{args:?}: {err}");
     }
 }
 
