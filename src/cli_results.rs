@@ -82,16 +82,25 @@ pub fn markdown(rows: &[ResultRow]) -> String {
     s.push_str("|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
         let m = &r.summary;
+        // A method that has not finished a trial yet (the next in a running evaluation) has no
+        // rate: a 0.0% there would read as a measured failure.
+        let measured = if m.trials == 0 {
+            "- | - | -".to_string()
+        } else {
+            format!(
+                "{:.1}% | {:.1}-{:.1}% | {:.2} +- {:.2}",
+                100.0 * m.success_rate,
+                100.0 * m.ci_low,
+                100.0 * m.ci_high,
+                m.mean_final_distance,
+                m.final_distance_se
+            )
+        };
         s.push_str(&format!(
-            "| {} | {} | {} | {:.1}% | {:.1}-{:.1}% | {:.2} +- {:.2} | {}, {:?} | {} | {} |\n",
+            "| {} | {} | {} | {measured} | {}, {:?} | {} | {} |\n",
             r.folder,
             m.method,
             m.trials,
-            100.0 * m.success_rate,
-            100.0 * m.ci_low,
-            100.0 * m.ci_high,
-            m.mean_final_distance,
-            m.final_distance_se,
             r.env,
             r.success_radius,
             r.planner.as_deref().unwrap_or("-"),
@@ -137,12 +146,16 @@ where
         let m = &r.summary;
         let (p, lo, hi) = (100.0 * m.success_rate, 100.0 * m.ci_low, 100.0 * m.ci_high);
         let color = palette(i);
-        chart.draw_series([Rectangle::new([(0.0, y - 0.3), (p, y + 0.3)], color.mix(0.7).filled())]).map_err(err)?;
-        chart.draw_series([PathElement::new(vec![(lo, y), (hi, y)], BLACK.stroke_width(2))]).map_err(err)?;
-        for x in [lo, hi] {
-            chart.draw_series([PathElement::new(vec![(x, y - 0.15), (x, y + 0.15)], BLACK.stroke_width(2))]).map_err(err)?;
-        }
-        let label = format!("{} {}: {}/{} ({p:.1}%)", r.folder, m.method, m.successes, m.trials);
+        let label = if m.trials == 0 {
+            format!("{} {}: no trial finished yet", r.folder, m.method)
+        } else {
+            chart.draw_series([Rectangle::new([(0.0, y - 0.3), (p, y + 0.3)], color.mix(0.7).filled())]).map_err(err)?;
+            chart.draw_series([PathElement::new(vec![(lo, y), (hi, y)], BLACK.stroke_width(2))]).map_err(err)?;
+            for x in [lo, hi] {
+                chart.draw_series([PathElement::new(vec![(x, y - 0.15), (x, y + 0.15)], BLACK.stroke_width(2))]).map_err(err)?;
+            }
+            format!("{} {}: {}/{} ({p:.1}%)", r.folder, m.method, m.successes, m.trials)
+        };
         chart.draw_series([Text::new(label, (hi + 2.0, y + 0.12), ("sans-serif", 15))]).map_err(err)?;
     }
     root.present().map_err(err)?;

@@ -642,10 +642,15 @@ fn results_reports_evaluation_folders_even_while_they_are_written() {
     assert_eq!((rows[1]["method"].as_str(), rows[1]["successes"].as_u64(), rows[1]["planner"].is_null()), (Some("lowlevel"), Some(0), true), "{out}");
     assert_eq!(std::fs::read_to_string(&trials).unwrap(), text, "results changes no trial log");
 
+    // An evaluation that has not finished its first trial: no rate, rather than a measured 0%.
+    let started = dir.path().join("eval-online");
+    TrialLog::open(&started, &EvalSettings { methods: vec![Method::Salt], ..settings.clone() }, false).unwrap();
+
     let png = dir.path().join("results.png");
-    let (ok, out, err) = salt(&["results", run.to_str().unwrap(), "--plot", png.to_str().unwrap()]);
+    let (ok, out, err) = salt(&["results", run.to_str().unwrap(), started.to_str().unwrap(), "--plot", png.to_str().unwrap()]);
     assert!(ok, "{err}");
     assert!(out.contains("| eval-offline | salt | 4 | 75.0% |") && out.contains("| eval-offline | lowlevel | 4 | 0.0% |"), "{out}");
+    assert!(out.contains("| eval-online | salt | 0 | - | - | - |"), "{out}");
     assert!(std::fs::metadata(&png).unwrap().len() > 1000);
 
     let (ok, _, err) = salt(&["results", dir.path().join("missing").to_str().unwrap()]);
