@@ -241,7 +241,10 @@ fn supervised_pipeline_attaches_workers_publishes_weights_and_survives_kills() {
         let (a, b) = (worker(&acked, w).unwrap()["chunks"].as_u64().unwrap(), worker(&after, w).unwrap()["chunks"].as_u64().unwrap());
         assert!(b >= a, "worker {w}: {a} acknowledged chunks before the kill, {b} after");
     }
-    assert!(after["weights_version"].as_u64() > acked["weights_version"].as_u64(), "versions keep growing over a learner restart");
+    assert!(
+        after["weights_version"].as_u64() > acked["weights_version"].as_u64(),
+        "versions keep growing over a learner restart: {acked} -> {after}"
+    );
     let n = after["chunks_stored"].as_u64().unwrap();
     wait_for(&run, 60, "new chunks stored by the restarted learner", |s| s["chunks_stored"].as_u64() > Some(n));
 

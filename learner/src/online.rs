@@ -124,6 +124,17 @@ fn version_file(dir: &Path) -> PathBuf {
     dir.join("weights_version")
 }
 
+/// The last weights version a run published (0 for a new run). A file that holds no number is
+/// an error naming it: counting again from 0 would give other weights the versions that the
+/// run's episode records and statistics already name.
+fn last_version(path: &Path) -> Result<u64> {
+    match std::fs::read_to_string(path) {
+        Ok(s) => s.trim().parse().map_err(|e| anyhow!("{}: not a weights version ({e}): {:?}", path.display(), s.trim())),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(0),
+        Err(e) => Err(anyhow!("cannot read {}: {e}", path.display())),
+    }
+}
+
 /// Everything the learner needs before it touches shared memory; also what `salt up` checks
 /// before starting anything.
 pub struct LearnerSetup {
@@ -265,8 +276,12 @@ impl OnlineLearner<'_> {
             WeightsHeader { version: self.version, num_params: params.len() as u64, published_unix_us: unix_us(), em_steps: self.em_steps };
         sample.write_from_slice(params).send().map_err(ipc_error("cannot publish weights"))?;
         self.publish_us.push(t0.elapsed().as_secs_f32() * 1e6);
+        // Beside it, then renamed: a kill between truncating the file and writing it would leave
+        // it empty, and the next incarnation would count the versions again from 0.
         let path = version_file(&self.dir);
-        std::fs::write(&path, self.version.to_string()).with_context(|| format!("cannot write {}", path.display()))
+        let tmp = path.with_extension("partial");
+        std::fs::write(&tmp, self.version.to_string()).with_context(|| format!("cannot write {}", tmp.display()))?;
+        std::fs::rename(&tmp, &path).with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))
     }
 
     fn checkpoint_of(&self, with_adam: bool) -> Checkpoint {
@@ -360,7 +375,7 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
         batch_size: if cfg.batch_size > 0 { cfg.batch_size } else { ck.config.train.batch_size },
         frozen,
         trainer,
-        version: std::fs::read_to_string(version_file(&dir)).ok().and_then(|s| s.trim().parse::<u64>().ok()).unwrap_or(0),
+        version: last_version(&version_file(&dir))?,
         em_steps: ck.state.info.get("online_em_steps").and_then(|s| s.parse().ok()).unwrap_or(0),
         rng: rand_chacha::ChaCha8Rng::seed_from_u64(run.seed ^ (incarnation as u64) << 32 ^ replay.stored()),
         snapshot_bucket: replay.episodes.checked_div(cfg.snapshot_every).unwrap_or(0),
@@ -492,6 +507,20 @@ mod tests {
     use super::*;
     use salt_shared::ipc::ChunkHeader;
     use salt_shared::salt::SaltConfig;
+
+    /// The versions a run has published: none yet is 0, a number is read back, and a file that
+    /// holds no number is an error that names it (not a silent restart from 0).
+    #[test]
+    fn last_version_reads_the_file_and_refuses_a_damaged_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = version_file(dir.path());
+        assert_eq!(last_version(&path).unwrap(), 0);
+        std::fs::write(&path, "41\n").unwrap();
+        assert_eq!(last_version(&path).unwrap(), 41);
+        std::fs::write(&path, "").unwrap();
+        let e = format!("{:#}", last_version(&path).unwrap_err());
+        assert!(e.contains("weights_version") && e.contains("not a weights version"), "{e}");
+    }
 
     /// `[learner] matmul`: f32 by default; bf16 passes the check only where AMX tiles exist,
     /// and an unknown precision is a parse error naming the key's values.
