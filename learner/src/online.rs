@@ -276,12 +276,9 @@ impl OnlineLearner<'_> {
             WeightsHeader { version: self.version, num_params: params.len() as u64, published_unix_us: unix_us(), em_steps: self.em_steps };
         sample.write_from_slice(params).send().map_err(ipc_error("cannot publish weights"))?;
         self.publish_us.push(t0.elapsed().as_secs_f32() * 1e6);
-        // Beside it, then renamed: a kill between truncating the file and writing it would leave
-        // it empty, and the next incarnation would count the versions again from 0.
-        let path = version_file(&self.dir);
-        let tmp = path.with_extension("partial");
-        std::fs::write(&tmp, self.version.to_string()).with_context(|| format!("cannot write {}", tmp.display()))?;
-        std::fs::rename(&tmp, &path).with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))
+        // Replaced whole: a kill between truncating the file and writing it would leave it
+        // empty, and the next incarnation would count the versions again from 0.
+        salt_shared::replace_file(&version_file(&self.dir), self.version.to_string())
     }
 
     fn checkpoint_of(&self, with_adam: bool) -> Checkpoint {

@@ -43,9 +43,37 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     format!("{:x}", Sha256::digest(bytes))
 }
 
+/// Replace the file at `path` with `contents`: written to `<path>.partial` and renamed over it,
+/// so a process killed midway leaves the old file whole rather than an empty or cut-short one.
+pub fn replace_file(path: &std::path::Path, contents: impl AsRef<[u8]>) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".partial");
+    let tmp = std::path::PathBuf::from(tmp);
+    std::fs::write(&tmp, contents).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))
+}
+
 /// SHA-256 of the file at `path` (an error names the file).
 pub fn file_sha256(path: &std::path::Path) -> anyhow::Result<String> {
     use anyhow::Context;
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
     Ok(sha256_hex(&bytes))
+}
+
+#[cfg(test)]
+mod tests {
+    /// The new contents replace the old, nothing is left beside them, and a file that cannot be
+    /// written is an error naming it.
+    #[test]
+    fn replace_file_replaces_whole_and_names_what_it_cannot_write() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("weights_version");
+        super::replace_file(&path, "7").unwrap();
+        super::replace_file(&path, "8").unwrap();
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "8");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1, "no .partial left beside it");
+        let e = format!("{:#}", super::replace_file(&dir.path().join("missing/x.json"), "{}").unwrap_err());
+        assert!(e.contains("missing/x.json.partial"), "{e}");
+    }
 }

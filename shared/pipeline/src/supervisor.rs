@@ -427,11 +427,8 @@ impl Supervisor {
     fn write_process_table(&self) -> Result<()> {
         let rows: Vec<serde_json::Value> =
             self.procs.iter().map(|p| serde_json::json!({"role": p.role.label(), "pid": p.child.id(), "incarnation": p.incarnation})).collect();
-        let path = self.dir().join("processes.json");
-        let tmp = path.with_extension("json.partial");
-        std::fs::write(&tmp, serde_json::to_string_pretty(&serde_json::json!({"supervisor": std::process::id(), "processes": rows}))?)
-            .and_then(|_| std::fs::rename(&tmp, &path))
-            .with_context(|| format!("cannot write {}", path.display()))
+        let table = serde_json::to_string_pretty(&serde_json::json!({"supervisor": std::process::id(), "processes": rows}))?;
+        salt_shared::replace_file(&self.dir().join("processes.json"), table)
     }
 
     fn add_worker(&mut self, envs: u32) -> Result<u32> {
