@@ -279,6 +279,8 @@ pub fn bench_planner(a: PlannerBenchArgs) -> Result<()> {
     if !(1..=1024).contains(&a.envs) {
         anyhow::bail!("--envs must be 1 to 1024, got {}", a.envs);
     }
+    // Resolved before PyTorch starts (seconds), so a bad preset is refused at once.
+    let config = salt_shared::salt::SaltConfig::resolve(&a.preset)?;
     let threads = salt_shared::threads_or_all_cores(a.threads);
     let args = [
         "--preset".to_string(),
@@ -293,7 +295,9 @@ pub fn bench_planner(a: PlannerBenchArgs) -> Result<()> {
         a.matmul.to_string(),
     ];
     let mut torch = salt_shared::paired_script::PairedScript::start(&a.python, "bench/torch_cem.py", &args);
-    let r = pbench::bench(&a.preset, threads, a.iterations, a.envs, a.repeats, a.matmul, || torch.as_mut()?.round()?["ms_per_iteration"].as_f64())?;
+    let r = pbench::bench(&a.preset, &config, threads, a.iterations, a.envs, a.repeats, a.matmul, || {
+        torch.as_mut()?.round()?["ms_per_iteration"].as_f64()
+    })?;
     if a.json {
         println!("{}", serde_json::to_string(&r)?);
     } else {

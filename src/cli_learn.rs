@@ -345,15 +345,15 @@ pub fn train_cmd(a: TrainArgs) -> Result<()> {
 }
 
 pub fn bench_learner(a: LearnerBenchArgs) -> Result<()> {
-    // A bad preset is refused here, before PyTorch takes seconds to start.
-    SaltConfig::resolve(&a.preset)?;
+    // Resolved before PyTorch starts (seconds), so a bad preset is refused at once.
+    let config = SaltConfig::resolve(&a.preset)?;
     let threads = salt_shared::threads_or_all_cores(a.threads);
     let args = ["--preset".to_string(), a.preset.clone(), "--threads".into(), threads.to_string(), "--matmul".into(), a.matmul.to_string()];
     let mut torch = salt_shared::paired_script::PairedScript::start(&a.python, "bench/torch_salt.py", &args);
     if torch.is_none() && !a.json {
         eprintln!("(PyTorch comparison skipped: {} bench/torch_salt.py did not start; is torch installed?)", a.python);
     }
-    let r = bench::bench(&a.preset, 29, 8, threads, a.repeats, a.matmul, || {
+    let r = bench::bench(&a.preset, &config, 29, 8, threads, a.repeats, a.matmul, || {
         let v = torch.as_mut()?.round()?;
         Some((v["ms_per_step"].as_f64()?, v["ms_per_full_pass"].as_f64()?))
     })?;

@@ -62,9 +62,11 @@ pub fn synthetic_batch(cfg: &SaltConfig, seed: u64) -> Batch {
 }
 
 /// `after_round` times the other side's EM step and joint pass (ms) after each of our rounds.
+/// `config` is the preset named `preset`, resolved by the caller before it starts the other side.
 #[allow(clippy::too_many_arguments)]
 pub fn bench(
     preset: &str,
+    config: &SaltConfig,
     obs_dim: usize,
     act_dim: usize,
     threads: usize,
@@ -73,7 +75,7 @@ pub fn bench(
     mut after_round: impl FnMut() -> Option<(f64, f64)>,
 ) -> Result<LearnerBench> {
     set_matmul_precision(matmul).map_err(anyhow::Error::msg)?;
-    let mut cfg = SaltConfig::resolve(preset)?;
+    let mut cfg = config.clone();
     cfg.model.obs_dim = obs_dim;
     cfg.model.act_dim = act_dim;
     let model = SaltModel::new(&cfg.model);

@@ -46,10 +46,12 @@ pub struct PlannerBench {
 }
 
 /// Time `rounds` decisions, each for `envs` environments together; after each, `after_round` may
-/// time the other side (ms per iteration).
+/// time the other side (ms per iteration). `config` is the preset named `preset`, resolved by the
+/// caller before it starts the other side.
 #[allow(clippy::too_many_arguments)]
 pub fn bench(
     preset: &str,
+    config: &SaltConfig,
     threads: usize,
     iterations: usize,
     envs: usize,
@@ -58,7 +60,7 @@ pub fn bench(
     mut after_round: impl FnMut() -> Option<f64>,
 ) -> Result<PlannerBench> {
     anyhow::ensure!(envs >= 1, "the planner benchmark needs at least one environment, got {envs}");
-    let mut cfg = SaltConfig::resolve(preset)?;
+    let mut cfg = config.clone();
     cfg.model.obs_dim = 29;
     cfg.model.act_dim = 8;
     let model = SaltModel::new(&cfg.model);
@@ -121,13 +123,14 @@ mod tests {
 
     #[test]
     fn a_batched_decision_is_timed_for_all_its_environments() {
-        let r = bench("tiny", 1, 2, 3, 1, MatmulPrecision::F32, || None).unwrap();
+        let tiny = SaltConfig::preset("tiny").unwrap();
+        let r = bench("tiny", &tiny, 1, 2, 3, 1, MatmulPrecision::F32, || None).unwrap();
         assert_eq!(r.envs, 3);
         assert!(r.ms_per_decision > 0.0 && r.gflops > 0.0, "{r:?}");
         assert!((r.ms_per_env_decision * 3.0 - r.ms_per_decision).abs() < 1e-9, "{r:?}");
-        let one = bench("tiny", 1, 2, 1, 1, MatmulPrecision::F32, || None).unwrap();
+        let one = bench("tiny", &tiny, 1, 2, 1, 1, MatmulPrecision::F32, || None).unwrap();
         // Three environments' rollouts are three times the work of one.
         assert!((r.gflops * r.ms_per_iteration / (one.gflops * one.ms_per_iteration) - 3.0).abs() < 1e-6, "{r:?} {one:?}");
-        assert!(bench("tiny", 1, 2, 0, 1, MatmulPrecision::F32, || None).unwrap_err().to_string().contains("at least one environment"));
+        assert!(bench("tiny", &tiny, 1, 2, 0, 1, MatmulPrecision::F32, || None).unwrap_err().to_string().contains("at least one environment"));
     }
 }
