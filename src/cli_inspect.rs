@@ -53,6 +53,7 @@ pub fn inspect_cmd(a: InspectArgs) -> Result<()> {
         "the data's skills in the prior's whitened space (RMS of (z - mu(S)) / sigma(S); prior draws: 1): {:.3}, 90% of its squares in {} dimensions",
         d.skill_prior_eps_rms, d.skill_prior_eps_dims_90
     );
+    println!("  the same for skills drawn from the posteriors, as training sees them:                  {:.3}", d.skill_prior_draw_eps_rms);
     println!(
         "score model's predicted gain over the data's skill from the same state: a prior draw {:+.2} m, the prior's mean {:+.2} m",
         d.score_gain_prior_draw_m, d.score_gain_prior_mean_m

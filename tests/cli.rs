@@ -245,6 +245,7 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
         "decoded_position_r2",
         "skill_signal_to_noise",
         "skill_prior_eps_rms",
+        "skill_prior_draw_eps_rms",
         "skill_prior_eps_dims_90",
         "score_gain_prior_draw_m",
         "score_gain_prior_mean_m",

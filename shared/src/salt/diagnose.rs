@@ -46,6 +46,12 @@ pub struct Diagnosis {
     /// sigma(S_k) at the posterior boundary state, as the planner searches them: their RMS over
     /// segments and dimensions. Draws from the prior have 1.
     pub skill_prior_eps_rms: f64,
+    /// The same for skills drawn from the posteriors (mean + sigma * noise), as the ELBO's
+    /// decoders, score model and policy see them in training: near 1 where the prior matches
+    /// the encoder's skills at the planner's boundary states. Where this is near 1 and the
+    /// means' RMS well below it, each posterior is nearly as wide as the prior, and a unit
+    /// Gaussian in the whitened space is the skills the model was trained on, noise included.
+    pub skill_prior_draw_eps_rms: f64,
     /// How many of the skill's dimensions hold 90% of those whitened squares, summed over the
     /// segments: near the skill dimension where the data's skills differ from the prior's mean
     /// in every direction alike, a few where they differ in a few (the rest sit at the mean).
@@ -158,7 +164,10 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
     let (mut gain_draw, mut gain_mean, mut prior_n) = (0.0f64, 0.0f64, 0usize);
     // Per skill dimension, summed over segments.
     let mut eps_sq = vec![0.0f64; zd];
+    let mut draw_sq = 0.0f64;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    // Its own stream, so that the prior's draws above stay those of earlier measurements.
+    let mut posterior_noise = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let mut score_of = |state: &[f32], skill: &[f32], goal: &[f32]| -> f64 {
         let szg: Vec<f32> = state.iter().chain(skill).chain(goal).copied().collect();
         model.score.mlp.forward(ps, &szg, 1, &mut score_c);
@@ -200,6 +209,11 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
                 let (mu, sigma) = (&prior_c.head.mean, &prior_c.head.std);
                 for (sum, ((&z, &m), &sg)) in eps_sq.iter_mut().zip(zk.iter().zip(mu).zip(sigma)) {
                     *sum += ((z - m) as f64 / sg as f64).powi(2);
+                }
+                let zs = &w.skill_stds()[(ki * b + bi) * zd..(ki * b + bi + 1) * zd];
+                for (((&z, &q), &m), &sg) in zk.iter().zip(zs).zip(mu).zip(sigma) {
+                    let draw = z + q * posterior_noise.sample::<f32, _>(StandardNormal);
+                    draw_sq += ((draw - m) as f64 / sg as f64).powi(2);
                 }
                 let draw = gaussian_draw(mu, sigma, &mut rng);
                 // The data skill's own score, as the pass computed it.
@@ -251,6 +265,7 @@ pub fn diagnose(model: &SaltModel, params: &[f32], norm: &Normalizer, ds: &Datas
         score_r2_imagined: r2(&sc_imag, &sc_target),
         score_mae_imagined_m: mae * norm.score_scale as f64,
         skill_prior_eps_rms: (eps_sq.iter().sum::<f64>() / (prior_n.max(1) * zd) as f64).sqrt(),
+        skill_prior_draw_eps_rms: (draw_sq / (prior_n.max(1) * zd) as f64).sqrt(),
         skill_prior_eps_dims_90: dims_holding(&eps_sq, 0.9),
         score_gain_prior_draw_m: gain_draw / prior_n.max(1) as f64 * norm.score_scale as f64,
         score_gain_prior_mean_m: gain_mean / prior_n.max(1) as f64 * norm.score_scale as f64,
@@ -356,6 +371,9 @@ mod tests {
         wide[model.prior.block.start + std_bias.start..model.prior.block.start + std_bias.end].iter_mut().for_each(|b| *b += 3.0);
         let w = measure(&wide);
         assert!(w.skill_prior_eps_rms < 0.5 * d.skill_prior_eps_rms, "{} then {}", d.skill_prior_eps_rms, w.skill_prior_eps_rms);
+        // Posterior draws lie farther out than their means, and nearer the centre of a wider prior.
+        assert!(d.skill_prior_draw_eps_rms > d.skill_prior_eps_rms, "{} vs {}", d.skill_prior_draw_eps_rms, d.skill_prior_eps_rms);
+        assert!(w.skill_prior_draw_eps_rms < 0.5 * d.skill_prior_draw_eps_rms, "{} then {}", d.skill_prior_draw_eps_rms, w.skill_prior_draw_eps_rms);
 
         let mut blind = params.clone();
         let first = &model.score.mlp.trunk.layers[0];
