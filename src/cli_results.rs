@@ -1,5 +1,6 @@
-//! `salt results`: evaluation folders side by side, as a markdown table (or JSON) and a bar chart
-//! of success rates with their 95% intervals. It reads each folder's `eval.json` and
+//! `salt results`: evaluation folders side by side, as a markdown table (or JSON), a bar chart
+//! of success rates with their 95% intervals, and a scatter of what the score model predicted for
+//! each trial's executed skills against what happened. It reads each folder's `eval.json` and
 //! `trials.jsonl` without changing them, so it can report an evaluation that is still running.
 
 use crate::plot::{palette, render_png_or_svg};
@@ -22,6 +23,11 @@ pub struct ResultsArgs {
     /// Also draw the success rates with their 95% intervals (.png or .svg).
     #[arg(long)]
     pub plot: Option<PathBuf>,
+    /// Also draw, per trial, the distance to the goal the score model predicted for the executed
+    /// skills against the distance the agent was at (.png or .svg): how far each method's choices
+    /// were what the model promised.
+    #[arg(long)]
+    pub plan_plot: Option<PathBuf>,
 }
 
 /// One method of one evaluation folder.
@@ -73,6 +79,88 @@ pub fn results_cmd(a: ResultsArgs) -> Result<()> {
         plot(&rows, out)?;
         eprintln!("wrote {}", out.display());
     }
+    if let Some(out) = &a.plan_plot {
+        plan_plot(&plan_points(&a.dirs)?, out)?;
+        eprintln!("wrote {}", out.display());
+    }
+    Ok(())
+}
+
+/// One method of one folder: its trials' (predicted, realised) mean distances to go.
+struct PlanPoints {
+    label: String,
+    points: Vec<(f64, f64)>,
+}
+
+fn plan_points(dirs: &[PathBuf]) -> Result<Vec<PlanPoints>> {
+    let mut out = Vec::new();
+    for dir in dirs {
+        let (settings, records) = read_folder(dir)?;
+        for &method in &settings.methods {
+            let points: Vec<(f64, f64)> = records
+                .iter()
+                .filter(|r| r.method == method)
+                .filter_map(|r| r.plan_check.map(|c| (c.predicted_distance, c.realised_distance)))
+                .collect();
+            if !points.is_empty() {
+                let folder = dir.file_name().map_or_else(|| dir.display().to_string(), |n| n.to_string_lossy().into_owned());
+                out.push(PlanPoints { label: format!("{folder} {method} ({} trials)", points.len()), points });
+            }
+        }
+    }
+    if out.is_empty() {
+        bail!(
+            "no trial in {} has a plan check (the score model's prediction for the executed skills, which SALT's methods record)",
+            dirs.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", ")
+        );
+    }
+    Ok(out)
+}
+
+/// A scatter per method over the diagonal: above it, the ant ended farther from the goal than
+/// the score model predicted for the skills it executed.
+fn plan_plot(sets: &[PlanPoints], out: &Path) -> Result<()> {
+    render_png_or_svg(out, (800, 720), |a| draw_plan(a, sets), |a| draw_plan(a, sets))
+}
+
+fn draw_plan<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, sets: &[PlanPoints]) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow!("{e:?}");
+    root.fill(&WHITE).map_err(err)?;
+    let top = sets.iter().flat_map(|s| s.points.iter().map(|&(p, r)| p.max(r))).fold(1.0f64, f64::max) * 1.05;
+    let bottom = sets.iter().flat_map(|s| s.points.iter().map(|&(p, r)| p.min(r))).fold(0.0f64, f64::min);
+    let mut chart = ChartBuilder::on(root)
+        .caption("score model's prediction against the outcome, per trial", ("sans-serif", 20))
+        .margin(16)
+        .x_label_area_size(44)
+        .y_label_area_size(56)
+        .build_cartesian_2d(bottom..top, bottom..top)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("predicted distance to the goal after the executed skills (m, mean)")
+        .y_desc("realised distance (m, mean)")
+        .draw()
+        .map_err(err)?;
+    chart.draw_series([PathElement::new(vec![(bottom, bottom), (top, top)], BLACK.mix(0.5).stroke_width(1))]).map_err(err)?;
+    for (i, set) in sets.iter().enumerate() {
+        let color = palette(i);
+        chart
+            .draw_series(set.points.iter().map(|&(p, r)| Circle::new((p, r), 3, color.mix(0.7).filled())))
+            .map_err(err)?
+            .label(set.label.as_str())
+            .legend(move |(x, y)| Circle::new((x + 8, y), 4, color.filled()));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(err)?;
     Ok(())
 }
 

@@ -620,7 +620,15 @@ fn results_reports_evaluation_folders_even_while_they_are_written() {
                 final_distance: distance,
                 goal: [20.0, 20.0],
                 decisions: 30,
-                plan_check: None,
+                // SALT's trials record what the score model predicted; the plan plot draws them.
+                plan_check: (method == Method::Salt).then(|| salt_planner::PlanCheck {
+                    decisions: 30,
+                    predicted_distance: 5.0 + trial as f64,
+                    realised_distance: distance,
+                    abs_error: (distance - 5.0 - trial as f64).abs(),
+                    skill_eps_rms: Some(1.0),
+                    goal_skills_rate: None,
+                }),
                 decision_log: vec![],
                 path: vec![],
             };
@@ -659,4 +667,13 @@ fn results_reports_evaluation_folders_even_while_they_are_written() {
     assert!(!ok && err.contains("missing") && err.contains("eval.json"), "{err}");
     let (ok, _, err) = salt(&["results", run.to_str().unwrap(), "--plot", dir.path().join("r.gif").to_str().unwrap()]);
     assert!(!ok && err.contains(".png or .svg"), "{err}");
+
+    // The plan plot: drawn from the trials that carry a plan check, refused where none does.
+    let svg = dir.path().join("plan.svg");
+    let (ok, _, err) = salt(&["results", run.to_str().unwrap(), started.to_str().unwrap(), "--plan-plot", svg.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let drawn = std::fs::read_to_string(&svg).unwrap();
+    assert!(drawn.contains("eval-offline salt (4 trials)") && !drawn.contains("lowlevel"), "the legend names the method with plan checks only");
+    let (ok, _, err) = salt(&["results", started.to_str().unwrap(), "--plan-plot", svg.to_str().unwrap()]);
+    assert!(!ok && err.contains("no trial") && err.contains("eval-online"), "{err}");
 }
