@@ -189,7 +189,8 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             "bc" => Ok(Method::Bc),
             "oracle" => Ok(Method::Oracle),
             "choice" => Ok(Method::Choice),
-            other => Err(anyhow::anyhow!("unknown method '{other}' (salt, lowlevel, bc, oracle, choice)")),
+            "proposal" => Ok(Method::Proposal),
+            other => Err(anyhow::anyhow!("unknown method '{other}' (salt, lowlevel, bc, oracle, choice, proposal)")),
         })
         .collect::<Result<_>>()?;
     if methods.is_empty() {
@@ -251,6 +252,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             (Method::Bc, RGBColor(44, 160, 44), "behaviour cloning"),
             (Method::Oracle, RGBColor(148, 103, 189), "low-level policy, the data's skills"),
             (Method::Choice, RGBColor(255, 127, 14), "low-level policy, the model's pick of the data's skills"),
+            (Method::Proposal, RGBColor(140, 86, 75), "low-level policy, the skill proposal's skills"),
         ] {
             // Trials recorded before a resume kept no path.
             for r in all.iter().filter(|r| r.method == method && !r.path.is_empty()).take(a.plot_rollouts) {

@@ -137,7 +137,7 @@ pub struct FitPolicyArgs {
     pub policy_hidden: Option<usize>,
 }
 
-/// What both fits do around their own loop: refuse to write over the checkpoint read, load it
+/// What every fit does around its own loop: refuse to write over the checkpoint read, load it
 /// and the dataset, print a header and a row per measurement (or one JSON array at the end),
 /// save the fitted checkpoint.
 struct FitRun<'a> {
@@ -257,6 +257,50 @@ pub fn fit_score_cmd(a: FitScoreArgs) -> Result<()> {
     .run(
         |ck, ds, src, on| salt_learner::score_fit::fit_score(ck, ds, src, &opts, on),
         |m, secs| format!("{:>8} {:>24.3} {:>22.3} {:>20.3} {:>9.1}", m.step, m.relabelled_mae_m, m.relabelled_log_lik, m.own_goal_mae_m, secs),
+    )
+}
+
+#[derive(Args)]
+pub struct FitProposalArgs {
+    #[command(flatten)]
+    pub files: FitFiles,
+    #[arg(long, default_value_t = 10000)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f32,
+    /// Segments per Adam step.
+    #[arg(long, default_value_t = 1024)]
+    pub batch: usize,
+    /// Training windows whose posteriors are read, at most.
+    #[arg(long, default_value_t = 40000)]
+    pub windows: usize,
+    /// Width of the proposal's two hidden layers.
+    #[arg(long, default_value_t = 512)]
+    pub hidden: usize,
+}
+
+pub fn fit_proposal_cmd(a: FitProposalArgs) -> Result<()> {
+    let opts = salt_learner::proposal_fit::ProposalFitOptions {
+        steps: a.steps,
+        lr: a.lr,
+        batch: a.batch,
+        windows: a.windows,
+        val_windows: a.files.val_windows,
+        measurements: a.files.measurements,
+        seed: a.files.seed,
+        hidden: a.hidden,
+    };
+    opts.validate()?;
+    FitRun {
+        files: &a.files,
+        command: "fit-proposal",
+        reads: "states and skills",
+        changes: "a skill proposal added",
+        header: format!("{:>8} {:>12} {:>24} {:>26} {:>9}", "step", "val log-lik", "whitened error RMS", "the prior mean's, as base", "time (s)"),
+    }
+    .run(
+        |ck, ds, src, on| salt_learner::proposal_fit::fit_proposal(ck, ds, src, &opts, on),
+        |m, secs| format!("{:>8} {:>12.2} {:>24.3} {:>26.3} {:>9.1}", m.step, m.val_log_lik, m.whitened_error_rms, m.prior_mean_error_rms, secs),
     )
 }
 

@@ -42,6 +42,8 @@ enum Command {
     FitPolicy(cli_learn::FitPolicyArgs),
     /// Refit a checkpoint's segment score model with goals drawn from the data (relabelled), so that it ranks skills leading towards and away from a goal.
     FitScore(cli_learn::FitScoreArgs),
+    /// Add a goal-conditioned skill proposal q(z | S, g) to a checkpoint, fitted to the skills its encoders read off the data with the goals the data was heading for (`salt eval --method proposal`; beyond the paper).
+    FitProposal(cli_learn::FitProposalArgs),
     /// What a checkpoint knows: position in its abstract states, score-model accuracy on posterior and imagined states.
     Inspect(cli_inspect::InspectArgs),
     /// A checkpoint with the named networks taken from another one (ablations).
@@ -79,6 +81,7 @@ fn main() -> ExitCode {
         Command::TrainBc(a) => cli_learn::train_bc_cmd(a),
         Command::FitPolicy(a) => cli_learn::fit_policy_cmd(a),
         Command::FitScore(a) => cli_learn::fit_score_cmd(a),
+        Command::FitProposal(a) => cli_learn::fit_proposal_cmd(a),
         Command::Eval(a) => cli_eval::eval_cmd(a),
         Command::Results(a) => cli_results::results_cmd(a),
         Command::Splice(a) => cli_checkpoint::splice_cmd(a),

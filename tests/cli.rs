@@ -407,6 +407,50 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     assert_eq!(resumed.state.epoch, 2);
     assert!(resumed.adam.is_some(), "a resumed run saves its new moments");
     assert_ne!(resumed.params, exported.params);
+
+    // A skill proposal added by fit-proposal, executed by --method proposal; a checkpoint
+    // without one is refused, by name, before any trial runs.
+    let (ok, out, err) = salt(&[
+        "fit-proposal",
+        "--checkpoint",
+        &ck,
+        "--dataset",
+        &p("pm.hdf5"),
+        "--out",
+        &p("proposal.safetensors"),
+        "--steps",
+        "20",
+        "--hidden",
+        "16",
+        "--measurements",
+        "2",
+    ]);
+    assert!(ok && out.contains("whitened error RMS"), "{out}{err}");
+    assert_eq!(load(&p("proposal.safetensors")).config.model.skill_proposal_hidden, Some(16));
+    let proposal_eval = |checkpoint: &str, out: &str| {
+        salt(&[
+            "eval",
+            "--checkpoint",
+            checkpoint,
+            "--env",
+            "pointmaze-medium",
+            "--trials",
+            "2",
+            "--batch-envs",
+            "2",
+            "--plot-rollouts",
+            "0",
+            "--method",
+            "proposal",
+            "--out",
+            out,
+        ])
+    };
+    let (ok, out, err) = proposal_eval(&p("proposal.safetensors"), &p("eval-proposal"));
+    assert!(ok && out.contains("proposal") && out.contains("score model over"), "{out}{err}");
+    let (ok, _, err) = proposal_eval(&ck, &p("eval-no-proposal"));
+    assert!(!ok && err.contains(&ck) && err.contains("fit-proposal"), "{err}");
+    assert!(!std::path::Path::new(&p("eval-no-proposal")).join("trials.jsonl").exists(), "refused before the trial log");
 }
 
 #[test]
@@ -441,7 +485,7 @@ fn controller_eval_names_the_behaviour_policy_that_ran() {
 /// Values out of range are refused with a message naming the flag, never a panic or a hang.
 #[test]
 fn out_of_range_command_line_values_are_errors_not_panics() {
-    let cases: [(&[&str], &str); 16] = [
+    let cases: [(&[&str], &str); 17] = [
         (&["stats", "--run", "none", "--wait=-1"], "--wait"),
         (&["stats", "--run", "none", "--wait=nan"], "--wait"),
         (&["stats", "--run", "none", "--wait=1e300"], "--wait"),
@@ -453,6 +497,7 @@ fn out_of_range_command_line_values_are_errors_not_panics() {
         (&["controller", "eval", "--env", "antmaze-umaze", "--behaviour", "gait"], "unknown behaviour"),
         (&["fit-score", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--windows", "0"], "--windows"),
         (&["fit-score", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--lr", "nan"], "--lr"),
+        (&["fit-proposal", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--hidden", "0"], "--hidden"),
         (&["eval", "--checkpoint", "none", "--method", "choice", "--candidates", "1"], "--candidates"),
         (&["dataset", "generate", "--env", "antmaze-umaze", "--episodes", "0", "--out", "/tmp/x.hdf5"], "--episodes"),
         (&["dataset", "generate", "--env", "antmaze-umaze", "--workers", "0", "--out", "/tmp/x.hdf5"], "--workers"),

@@ -1,6 +1,6 @@
 //! What the fits of one network on a trained model's frozen encoders share (`salt fit-policy`,
-//! `salt fit-score`): the schedule's checks, the checkpoint's own windows of the dataset, the
-//! encoders' posteriors of those windows, read once, and the Adam loop itself.
+//! `salt fit-score`, `salt fit-proposal`): the schedule's checks, the checkpoint's own windows of
+//! the dataset, the encoders' posteriors of those windows, read once, and the Adam loop itself.
 
 use anyhow::{bail, Result};
 use salt_shared::dataset::Dataset;
@@ -86,7 +86,7 @@ pub fn read_posteriors(model: &SaltModel, ck: &Checkpoint, ds: &Dataset, windows
     p
 }
 
-/// The loop both fits run: `steps` Adam steps (learning rate `lr`) that raise the Gaussian
+/// The loop every fit runs: `steps` Adam steps (learning rate `lr`) that raise the Gaussian
 /// log-likelihood under `net` of the targets `batch` writes (it fills the input rows and their
 /// targets and returns the row count), only `net`'s block of `params` moving. `measure` runs
 /// before the first step, every `steps / (measurements - 1)` steps and after the last; each

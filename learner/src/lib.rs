@@ -5,6 +5,7 @@ pub mod bench;
 pub mod fit;
 pub mod online;
 pub mod policy_fit;
+pub mod proposal_fit;
 pub mod replay;
 pub mod score_fit;
 pub mod train;

@@ -324,3 +324,44 @@ fn fitting_the_score_with_relabelled_goals_improves_it_and_changes_nothing_else(
     let (through, _) = fit_score(&ck, &ds, "pm.hdf5", &maze, |_| {}).unwrap();
     assert_eq!((ck.norm.score_metric.target(), through.norm.score_metric.target()), (ScoreTarget::Euclidean, ScoreTarget::Maze));
 }
+
+/// `salt fit-proposal`: a proposal network is added (every other tensor carried over as it
+/// was), and on held-out segments it lies nearer the encoder's skills than the prior's mean.
+#[test]
+fn fitting_a_proposal_adds_it_and_beats_the_prior_mean() {
+    use salt_learner::proposal_fit::{fit_proposal, ProposalFitOptions};
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset("pointmaze-medium", 24, 200, dir.path());
+    let s = train(&TrainOptions { val_batches: 1, ..TrainOptions::new(tiny(2, 40), data.clone(), dir.path().join("run")) }).unwrap();
+    let ck = Checkpoint::load(&s.checkpoint).unwrap();
+    let (ds, _) = Dataset::read(&data).unwrap();
+    let opts = ProposalFitOptions { steps: 400, lr: 3e-3, batch: 256, windows: 1000, val_windows: 64, measurements: 3, seed: 0, hidden: 32 };
+    let mut seen = vec![];
+    let (fitted, curve) = fit_proposal(&ck, &ds, "pm.hdf5", &opts, |m| seen.push(m.step)).unwrap();
+    assert_eq!(seen, vec![0, 200, 400]);
+    let (first, last) = (curve[0], curve[2]);
+    assert!(last.val_log_lik > first.val_log_lik, "{curve:?}");
+    assert!(last.whitened_error_rms < first.whitened_error_rms, "{curve:?}");
+    assert!(last.whitened_error_rms < last.prior_mean_error_rms, "{curve:?}");
+    assert_eq!(first.prior_mean_error_rms, last.prior_mean_error_rms, "the prior does not move");
+    // The layout gains the proposal's tensors; every other one is carried over by name.
+    assert_eq!(fitted.config.model.skill_proposal_hidden, Some(32));
+    let (before, after) = (SaltModel::new(&ck.config.model), SaltModel::new(&fitted.config.model));
+    assert!(before.proposal.is_none() && after.proposal.is_some());
+    assert_eq!(fitted.params.len(), after.layout.len());
+    for e in &before.layout.entries {
+        assert_eq!(&fitted.params[after.layout.find(&e.name).unwrap().range()], &ck.params[e.range()], "{}", e.name);
+    }
+    assert!(fitted.adam.is_none() && fitted.norm == ck.norm);
+    let path = dir.path().join("proposal.safetensors");
+    fitted.save(&path).unwrap();
+    assert_eq!(Checkpoint::load(&path).unwrap().config.model.skill_proposal_hidden, Some(32));
+    // Another robot's data, and options out of range, are refused by name.
+    let (ant, _) = Dataset::read(&dataset("antmaze-umaze", 2, 60, dir.path())).unwrap();
+    let e = fit_proposal(&ck, &ant, "am.hdf5", &opts, |_| {}).unwrap_err().to_string();
+    assert!(e.contains("am.hdf5") && e.contains("dims"), "{e}");
+    let e = fit_proposal(&ck, &ds, "pm.hdf5", &ProposalFitOptions { hidden: 0, ..opts.clone() }, |_| {}).unwrap_err().to_string();
+    assert!(e.contains("--hidden"), "{e}");
+    let e = fit_proposal(&ck, &ds, "pm.hdf5", &ProposalFitOptions { windows: 0, ..opts.clone() }, |_| {}).unwrap_err().to_string();
+    assert!(e.contains("--windows"), "{e}");
+}

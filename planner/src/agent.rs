@@ -119,6 +119,19 @@ impl Agent {
         cache.head.mean[..skills.len()].iter().map(|&u| -(u as f64) * self.ck.norm.score_scale as f64).collect()
     }
 
+    /// The skill proposal's mean skills mu_q(S, g) for each start state and normalised goal
+    /// (`Method::Proposal`); None where the checkpoint has no proposal.
+    pub fn proposal_skills(&self, s: &[f32], goals_norm: &[f32]) -> Option<Vec<Vec<f32>>> {
+        let proposal = self.model.proposal.as_ref()?;
+        let c = &self.model.cfg;
+        let (sd, gd, zd) = (c.state_dim, c.goal_dim, c.skill_dim);
+        let n = s.len() / sd;
+        let rows: Vec<f32> = (0..n).flat_map(|i| s[i * sd..(i + 1) * sd].iter().chain(&goals_norm[i * gd..(i + 1) * gd]).copied()).collect();
+        let mut cache = GaussianMlpCache::default();
+        proposal.mlp.forward(&self.ck.params[proposal.block.clone()], &rows, n, &mut cache);
+        Some(cache.head.mean[..n * zd].chunks(zd).map(<[f32]>::to_vec).collect())
+    }
+
     /// Skills sampled from the prior p(z | S) (the low-level-policy baseline).
     pub fn prior_skills(&self, s: &[f32], rng: &mut impl rand::Rng) -> Vec<Vec<f32>> {
         let zd = self.model.cfg.skill_dim;

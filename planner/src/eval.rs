@@ -33,6 +33,11 @@ pub enum Method {
     /// its first skill. Between a random pick and the oracle: how well the model ranks the
     /// data's skills, apart from the skills a search proposes.
     Choice,
+    /// No search: every H steps the mean skill of the checkpoint's goal-conditioned skill
+    /// proposal q(z | S_k, g) (`salt fit-proposal`), fitted to the skills the encoder reads off
+    /// the data with the goals the data was heading for: behaviour cloning in skill space, on
+    /// SALT's abstract states and low-level policy. Beyond the paper's protocol.
+    Proposal,
 }
 
 /// The method as `salt eval --method` and `trials.jsonl` name it.
@@ -44,6 +49,7 @@ impl std::fmt::Display for Method {
             Method::Bc => "bc",
             Method::Oracle => "oracle",
             Method::Choice => "choice",
+            Method::Proposal => "proposal",
         })
     }
 }
@@ -220,6 +226,7 @@ impl SkillSource for LocalSkills<'_> {
                     })
                     .collect()
             }
+            Method::Proposal => self.agent.proposal_skills(states, goals).expect("a proposal method is built only on a checkpoint with a proposal"),
             _ => (0..seeds.len())
                 .map(|i| {
                     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[i] ^ 0x10_1e7);

@@ -8,7 +8,7 @@ use crate::cem::CemConfig;
 use crate::eval::{evaluate, BatchPolicy, BcPolicy, EvalOptions, Method, MethodSummary, SaltPolicy, TrialRecord};
 use crate::oracle::OracleSkills;
 use crate::trial_log::{self, EvalSettings, TrialLog};
-use anyhow::{anyhow, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use salt_shared::nn::amx::MatmulPrecision;
 use salt_shared::salt::bc::BcCheckpoint;
 use salt_shared::salt::Checkpoint;
@@ -21,7 +21,7 @@ use std::path::{Path, PathBuf};
 pub struct EvalRun {
     pub env: EnvConfig,
     pub methods: Vec<Method>,
-    /// The SALT checkpoint (methods `salt` and `lowlevel`).
+    /// The SALT checkpoint (methods `salt`, `lowlevel`, `oracle`, `choice` and `proposal`).
     pub checkpoint: Option<PathBuf>,
     /// The behaviour-cloning checkpoint (method `bc`).
     pub bc_checkpoint: Option<PathBuf>,
@@ -67,6 +67,12 @@ impl EvalRun {
                 let mut agent = Agent::new(Checkpoint::load(path)?, self.threads)?;
                 agent.check_env(&self.env, &path.display().to_string())?;
                 agent.use_matmul(self.matmul).map_err(|e| anyhow!("--matmul {}: {e:#}", self.matmul))?;
+                if self.methods.contains(&Method::Proposal) && agent.model.proposal.is_none() {
+                    bail!(
+                        "{}: method proposal needs a checkpoint with a skill proposal (`salt fit-proposal` adds one); this one has none",
+                        path.display()
+                    );
+                }
                 Some(agent)
             }
             None => None,
@@ -111,7 +117,7 @@ impl EvalRun {
                     let agent = agent.as_mut().ok_or_else(|| anyhow!("method {method} needs --checkpoint"))?;
                     Box::new(SaltPolicy::data_skills(agent, method, look_ahead))
                 }
-                m => Box::new(SaltPolicy::new(agent.as_mut().ok_or_else(|| anyhow!("method {m:?} needs --checkpoint"))?, m, self.cem.clone())),
+                m => Box::new(SaltPolicy::new(agent.as_mut().ok_or_else(|| anyhow!("method {m} needs --checkpoint"))?, m, self.cem.clone())),
             };
             observer.method_started(method, (0..self.trials).filter(|i| !opts.skip.contains(i)).count());
             // A failed append stops nothing mid-batch; it is the run's error once the batch is in.

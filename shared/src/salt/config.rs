@@ -22,6 +22,11 @@ pub struct ModelConfig {
     /// next to the GRUs, so a small model can keep the paper's 256-wide policy.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub policy_hidden: Option<usize>,
+    /// Width of the goal-conditioned skill proposal q(z | S, g)'s two hidden layers, where the
+    /// checkpoint has one (`salt fit-proposal`; absent: none). It is not part of the ELBO: EM
+    /// neither trains nor needs it, and planning with `salt eval --method proposal` uses it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub skill_proposal_hidden: Option<usize>,
     /// |S|, abstract state size.
     pub state_dim: usize,
     /// |z|, skill size.
@@ -175,6 +180,7 @@ impl SaltConfig {
                 state_abstraction: true,
                 state_kl_weight: 1.0,
                 policy_hidden: None,
+                skill_proposal_hidden: None,
                 skill_e_step: SkillEStep::Elbo,
             },
             train: TrainConfig {
@@ -222,8 +228,8 @@ impl SaltConfig {
                 bail!("'{name}' must be positive");
             }
         }
-        if m.policy_hidden == Some(0) {
-            bail!("'policy_hidden' must be positive");
+        if m.policy_hidden == Some(0) || m.skill_proposal_hidden == Some(0) {
+            bail!("'policy_hidden' and 'skill_proposal_hidden' must be positive");
         }
         // Upper bounds: a corrupt or mistyped size must be refused before anything is allocated.
         for (name, v, max) in [
@@ -234,6 +240,7 @@ impl SaltConfig {
             ("state_dim", m.state_dim, 1 << 16),
             ("skill_dim", m.skill_dim, MAX_WIDTH),
             ("policy_hidden", m.policy_hidden.unwrap_or(1), MAX_WIDTH),
+            ("skill_proposal_hidden", m.skill_proposal_hidden.unwrap_or(1), MAX_WIDTH),
             ("segment_len", m.segment_len, 10_000),
             ("segments", m.segments, 10_000),
             ("gru_layers", m.gru_layers, 64),

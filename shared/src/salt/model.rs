@@ -62,6 +62,9 @@ pub struct SaltModel {
     pub obs_decoder: Net,
     pub score: Net,
     pub policy: Net,
+    /// The goal-conditioned skill proposal q(z | S, g) (`ModelConfig::skill_proposal_hidden`),
+    /// outside both groups: EM does not train it.
+    pub proposal: Option<Net>,
     /// E-step group (encoders) and M-step group (generative networks).
     pub encoder_params: Range<usize>,
     pub generative_params: Range<usize>,
@@ -116,6 +119,7 @@ impl SaltModel {
         let score = net(&mut layout, "score", s + z + g, h, 1, c.min_std);
         let policy = net(&mut layout, "policy", o + z, c.policy_width(), a, c.min_std);
         let generative_params = encoder_params.end..layout.len();
+        let proposal = c.skill_proposal_hidden.map(|w| net(&mut layout, "skill_proposal", s + g, w, z, c.min_std));
         SaltModel {
             cfg: c,
             layout,
@@ -127,6 +131,7 @@ impl SaltModel {
             obs_decoder,
             score,
             policy,
+            proposal,
             encoder_params,
             generative_params,
         }
