@@ -104,6 +104,8 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         warm_start: false,
         max_skill_rms: None,
         execute: salt_planner::Execute::Mean,
+        start: salt_planner::Start::Prior,
+        start_std: 1.0,
         candidates: 8,
         log_decisions: false,
         batch_envs: 10,

@@ -8,7 +8,7 @@ use clap::Args;
 use indicatif::ProgressBar;
 use plotters::style::RGBColor;
 use salt_planner::eval_run::{EvalObserver, EvalRun};
-use salt_planner::{bench as pbench, CemConfig, Execute, Method, MethodSummary, TrialRecord};
+use salt_planner::{bench as pbench, CemConfig, Execute, Method, MethodSummary, Start, TrialRecord};
 use salt_shared::nn::amx::MatmulPrecision;
 use salt_sim::EnvConfig;
 use std::path::{Path, PathBuf};
@@ -58,6 +58,13 @@ pub struct EvalArgs {
     /// candidate of the last iteration (`best`; with `--iterations 1`: random shooting).
     #[arg(long, default_value = "mean")]
     pub execute: Execute,
+    /// Where each decision's search starts: `prior` (eps = 0, the paper) or `proposal`, the
+    /// checkpoint's skill proposal rolled out through the dynamics (`salt fit-proposal`).
+    #[arg(long, default_value = "prior")]
+    pub start: Start,
+    /// The first iteration's sampling standard deviation in the whitened space (the paper: 1).
+    #[arg(long, default_value_t = 1.0)]
+    pub start_std: f32,
     /// Look-aheads per decision for the choice method: towards the goal and towards
     /// candidates - 1 random free cells (2 to 64).
     #[arg(long, default_value_t = 8)]
@@ -205,6 +212,8 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         warm_start: a.warm_start,
         max_skill_rms: a.max_skill_rms,
         execute: a.execute,
+        start: a.start,
+        start_std: a.start_std,
         ..CemConfig::default()
     };
     cem.validate("salt eval")?;
@@ -242,9 +251,10 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         let mut trajectories = vec![];
         // Name the planner that ran: with one iteration and the best candidate executed, CEM
         // is random shooting.
-        let salt_label = match (a.execute, a.iterations) {
-            (Execute::Best, 1) => format!("SALT (best of {} prior draws)", a.population),
-            _ => format!("SALT (CEM, {} iterations)", a.iterations),
+        let salt_label = match (a.execute, a.iterations, a.start) {
+            (Execute::Best, 1, Start::Prior) => format!("SALT (best of {} prior draws)", a.population),
+            (_, _, Start::Prior) => format!("SALT (CEM, {} iterations)", a.iterations),
+            (_, _, Start::Proposal) => format!("SALT (CEM from the skill proposal, {} iterations)", a.iterations),
         };
         for (method, color, label) in [
             (Method::Salt, RGBColor(214, 39, 40), salt_label.as_str()),

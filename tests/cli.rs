@@ -451,6 +451,20 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     let (ok, _, err) = proposal_eval(&ck, &p("eval-no-proposal"));
     assert!(!ok && err.contains(&ck) && err.contains("fit-proposal"), "{err}");
     assert!(!std::path::Path::new(&p("eval-no-proposal")).join("trials.jsonl").exists(), "refused before the trial log");
+    // CEM started from the proposal, likewise.
+    let cem_from_proposal = |checkpoint: &str, out: &str| {
+        let common = ["--env", "pointmaze-medium", "--trials", "1", "--plot-rollouts", "0", "--method", "salt", "--iterations", "2"];
+        let args: Vec<&str> = ["eval", "--checkpoint", checkpoint]
+            .into_iter()
+            .chain(common)
+            .chain(["--start", "proposal", "--start-std", "0.2", "--out", out])
+            .collect();
+        salt(&args)
+    };
+    let (ok, out, err) = cem_from_proposal(&p("proposal.safetensors"), &p("eval-cem-proposal"));
+    assert!(ok && out.contains("score model over"), "{out}{err}");
+    let (ok, _, err) = cem_from_proposal(&ck, &p("eval-cem-no-proposal"));
+    assert!(!ok && err.contains(&ck) && err.contains("fit-proposal"), "{err}");
 }
 
 #[test]

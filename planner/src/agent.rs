@@ -1,9 +1,9 @@
 //! A loaded SALT model for acting: checks against the environment, the batched planner and the
 //! skill-conditioned policy.
 
-use crate::cem::{optimise, shifted, CemConfig, CemWorkspace, Plan};
+use crate::cem::{optimise, shifted, CemConfig, CemWorkspace, Plan, Start};
 use crate::rollout::{first_skills, RolloutTiles, SaltObjective};
-use anyhow::Result;
+use anyhow::{bail, Result};
 use salt_shared::nn::amx::MatmulPrecision;
 use salt_shared::nn::mlp::GaussianMlpCache;
 use salt_shared::nn::params::packed_matrices;
@@ -62,6 +62,15 @@ impl Agent {
         &self.packed
     }
 
+    /// Whether this checkpoint can plan with `cfg`: a search that starts from the skill
+    /// proposal needs one (`source` names the checkpoint).
+    pub fn check_planner(&self, cfg: &CemConfig, source: &str) -> Result<()> {
+        if cfg.start == Start::Proposal && self.model.proposal.is_none() {
+            bail!("{source}: planning from the skill proposal needs a checkpoint with one (`salt fit-proposal` adds it); this one has none");
+        }
+        Ok(())
+    }
+
     /// Plan for several problems at once (one seed each); returns the first skill of each plan
     /// and the plans.
     pub fn plan(&mut self, cfg: &CemConfig, s0: &[f32], goals_norm: &[f32], seeds: &[u64], warm: Option<&[Vec<f32>]>) -> (Vec<Vec<f32>>, Vec<Plan>) {
@@ -75,8 +84,11 @@ impl Agent {
             cfg.horizon,
             &self.pool,
         );
-        let init: Option<Vec<Vec<f32>>> =
-            if cfg.warm_start { warm.map(|w| w.iter().map(|m| shifted(m, self.model.cfg.skill_dim)).collect()) } else { None };
+        let init: Option<Vec<Vec<f32>>> = match cfg.start {
+            Start::Proposal => Some(self.proposal_plans(s0, goals_norm, cfg.horizon).expect("check_planner() found a proposal")),
+            Start::Prior if cfg.warm_start => warm.map(|w| w.iter().map(|m| shifted(m, self.model.cfg.skill_dim)).collect()),
+            Start::Prior => None,
+        };
         // Sampling and refitting run on the same pool as the rollout: two pools on two cores
         // would leave one pool's spinning workers competing with the other's work.
         let ws = &mut self.cem_ws;
@@ -130,6 +142,33 @@ impl Agent {
         let mut cache = GaussianMlpCache::default();
         proposal.mlp.forward(&self.ck.params[proposal.block.clone()], &rows, n, &mut cache);
         Some(cache.head.mean[..n * zd].chunks(zd).map(<[f32]>::to_vec).collect())
+    }
+
+    /// For each problem, `horizon` skills of the proposal rolled out through the dynamics
+    /// (means) from its start state, each whitened by the prior at its state,
+    /// eps_l = (mu_q(S_l, g) - mu(S_l)) / sigma(S_l): `[problem][l * skill + d]`, a CEM start.
+    pub fn proposal_plans(&self, s0: &[f32], goals_norm: &[f32], horizon: usize) -> Option<Vec<Vec<f32>>> {
+        let c = &self.model.cfg;
+        let (sd, zd) = (c.state_dim, c.skill_dim);
+        let n = s0.len() / sd;
+        let mut plans = vec![Vec::with_capacity(horizon * zd); n];
+        let mut s = s0.to_vec();
+        let (mut prior_c, mut dyn_c) = (GaussianMlpCache::default(), GaussianMlpCache::default());
+        let (pp, pd) = (&self.ck.params[self.model.prior.block.clone()], &self.ck.params[self.model.dynamics.block.clone()]);
+        for _ in 0..horizon {
+            let z = self.proposal_skills(&s, goals_norm)?;
+            self.model.prior.mlp.forward(pp, &s, n, &mut prior_c);
+            let mut sz = Vec::with_capacity(n * (sd + zd));
+            for (i, (plan, zi)) in plans.iter_mut().zip(&z).enumerate() {
+                let (mu, sigma) = (&prior_c.head.mean[i * zd..(i + 1) * zd], &prior_c.head.std[i * zd..(i + 1) * zd]);
+                plan.extend(zi.iter().zip(mu).zip(sigma).map(|((z, m), s)| (z - m) / s));
+                sz.extend_from_slice(&s[i * sd..(i + 1) * sd]);
+                sz.extend_from_slice(zi);
+            }
+            self.model.dynamics.mlp.forward(pd, &sz, n, &mut dyn_c);
+            s.copy_from_slice(&dyn_c.head.mean[..n * sd]);
+        }
+        Some(plans)
     }
 
     /// Skills sampled from the prior p(z | S) (the low-level-policy baseline).

@@ -30,6 +30,40 @@ pub struct CemConfig {
     /// Which sequence's first skill MPC executes (the paper: the final mean).
     #[serde(default)]
     pub execute: Execute,
+    /// Where each decision's search starts (the paper: the prior, N(0, I) in the whitened space).
+    #[serde(default)]
+    pub start: Start,
+    /// The sampling standard deviation of the first iteration (the paper: 1, the prior's own).
+    #[serde(default = "unit")]
+    pub start_std: f32,
+}
+
+fn unit() -> f32 {
+    1.0
+}
+
+/// The first iteration's mean.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Start {
+    /// eps = 0: the prior's mean skill at every step (or the last plan, with `warm_start`).
+    #[default]
+    Prior,
+    /// The checkpoint's skill proposal q(z | S, g) rolled out through the dynamics, whitened
+    /// by the prior (`salt fit-proposal`; beyond the paper): the search starts among the skills
+    /// the data would take towards this goal instead of the prior's whole space.
+    Proposal,
+}
+
+impl std::str::FromStr for Start {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "prior" => Ok(Start::Prior),
+            "proposal" => Ok(Start::Proposal),
+            _ => Err(format!("'{s}': expected prior or proposal")),
+        }
+    }
 }
 
 /// The sequence a plan hands to MPC.
@@ -68,6 +102,8 @@ impl Default for CemConfig {
             warm_start: false,
             max_skill_rms: None,
             execute: Execute::Mean,
+            start: Start::Prior,
+            start_std: 1.0,
         }
     }
 }
@@ -96,6 +132,9 @@ impl CemConfig {
         }
         if !(self.min_std.is_finite() && self.min_std >= 0.0) {
             return Err(bad(format!("min_std must be finite and >= 0, got {}", self.min_std)));
+        }
+        if !(self.start_std.is_finite() && self.start_std > 0.0 && self.start_std <= 100.0) {
+            return Err(bad(format!("start_std must be in (0, 100], got {}", self.start_std)));
         }
         if self.max_skill_rms.is_some_and(|r| !(r.is_finite() && r > 0.0)) {
             return Err(bad(format!("max_skill_rms must be finite and > 0, got {:?}", self.max_skill_rms)));
@@ -176,7 +215,8 @@ pub struct CemWorkspace {
 
 /// Run CEM for all problems of `obj` together. Problem `p` draws its candidates from random
 /// streams seeded by `seeds[p]`, so a problem planned alone or in a batch gets the same plan.
-/// `init` optionally gives each problem's starting mean (warm start); otherwise N(0, I).
+/// `init` optionally gives each problem's starting mean (a warm start, or the proposal's plan);
+/// otherwise 0. The first iteration samples with standard deviation `cfg.start_std`.
 pub fn optimise(cfg: &CemConfig, obj: &mut dyn Objective, seeds: &[u64], init: Option<&[Vec<f32>]>, ws: &mut CemWorkspace) -> Vec<Plan> {
     let (np, pop, dim) = (obj.problems(), cfg.population, obj.dim());
     let width = cfg.horizon * dim;
@@ -185,7 +225,7 @@ pub fn optimise(cfg: &CemConfig, obj: &mut dyn Objective, seeds: &[u64], init: O
     let mut plans: Vec<Plan> = (0..np)
         .map(|p| Plan {
             mean: init.map(|m| m[p].clone()).unwrap_or_else(|| vec![0.0; width]),
-            std: vec![1.0; width],
+            std: vec![cfg.start_std; width],
             best: vec![0.0; width],
             best_score: f32::NEG_INFINITY,
         })
@@ -263,6 +303,8 @@ mod tests {
             (CemConfig { elite_fraction: 2.0, ..CemConfig::default() }, "elite_fraction"),
             (CemConfig { elite_fraction: f64::NAN, ..CemConfig::default() }, "elite_fraction"),
             (CemConfig { max_skill_rms: Some(f32::NAN), ..CemConfig::default() }, "max_skill_rms"),
+            (CemConfig { start_std: 0.0, ..CemConfig::default() }, "start_std"),
+            (CemConfig { start_std: f32::INFINITY, ..CemConfig::default() }, "start_std"),
         ];
         for (cfg, field) in cases {
             let e = cfg.validate("run.toml [planner]").unwrap_err().to_string();

@@ -67,6 +67,9 @@ impl EvalRun {
                 let mut agent = Agent::new(Checkpoint::load(path)?, self.threads)?;
                 agent.check_env(&self.env, &path.display().to_string())?;
                 agent.use_matmul(self.matmul).map_err(|e| anyhow!("--matmul {}: {e:#}", self.matmul))?;
+                if self.methods.contains(&Method::Salt) {
+                    agent.check_planner(&self.cem, &path.display().to_string())?;
+                }
                 if self.methods.contains(&Method::Proposal) && agent.model.proposal.is_none() {
                     bail!(
                         "{}: method proposal needs a checkpoint with a skill proposal (`salt fit-proposal` adds one); this one has none",

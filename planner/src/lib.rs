@@ -14,6 +14,6 @@ pub mod server;
 pub mod trial_log;
 
 pub use agent::Agent;
-pub use cem::{CemConfig, Execute};
+pub use cem::{CemConfig, Execute, Start};
 pub use eval::{evaluate, BatchPolicy, BcPolicy, Decision, EvalOptions, Method, MethodSummary, PlanCheck, SaltPolicy, TrialRecord};
 pub use trial_log::{EvalSettings, TrialLog};

@@ -87,6 +87,7 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     let cem = &cfg.cem;
     let mut agent = Agent::new(Checkpoint::load(&run.checkpoint)?, cfg.threads)?;
     agent.use_matmul(cfg.matmul).map_err(|e| anyhow::anyhow!("{}: [planner] matmul = \"{}\": {e:#}", run_file.display(), cfg.matmul))?;
+    agent.check_planner(cem, &run.checkpoint.display().to_string())?;
     let (sd, gd, zd) = (agent.model.cfg.state_dim, agent.model.cfg.goal_dim, agent.model.cfg.skill_dim);
 
     let svc = RunServices::open(&run.name, &format!("planner-{incarnation}"))?;

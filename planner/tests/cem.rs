@@ -166,3 +166,19 @@ fn same_seed_same_plan_and_batched_equals_one_by_one() {
         assert!((a.best_score - b.best_score).abs() < 1e-4);
     }
 }
+
+/// The first iteration samples with the configured spread around its start: with every
+/// candidate an elite, the refitted spread after one iteration is that of the draws.
+#[test]
+fn the_first_iteration_samples_with_the_start_spread() {
+    for start_std in [0.2f32, 1.0] {
+        let cfg = CemConfig { population: 4000, elite_fraction: 1.0, iterations: 1, horizon: 2, min_std: 1e-6, start_std, ..CemConfig::default() };
+        let mut obj = Quadratic { targets: vec![vec![0.0; 4]], dim: 2 };
+        let plan = &optimise(&cfg, &mut obj, &[7], Some(&[vec![0.5, -0.5, 1.0, 0.0]]), &mut CemWorkspace::default())[0];
+        for (s, m) in plan.std.iter().zip(&plan.mean) {
+            assert!((s - start_std).abs() < 0.05 * start_std, "spread {s}, asked {start_std}");
+            assert!(m.is_finite());
+        }
+        assert!((plan.mean[0] - 0.5).abs() < 0.05 * start_std.max(0.2), "mean {:?}", plan.mean);
+    }
+}

@@ -351,3 +351,42 @@ fn the_choice_looks_ahead_towards_the_goal_and_random_cells() {
         assert!((0.0..=1.0).contains(&rate));
     }
 }
+
+/// A search that starts from the skill proposal starts at its skills: the plan's first whitened
+/// skill maps back through the prior onto the proposal's skill at S_0, and later ones follow the
+/// dynamics. A checkpoint without a proposal is refused before any planning.
+#[test]
+fn a_search_from_the_proposal_starts_at_its_skills() {
+    use salt_learner::proposal_fit::{fit_proposal, ProposalFitOptions};
+    use salt_planner::rollout::first_skills;
+    use salt_planner::Start;
+    let dir = tempfile::tempdir().unwrap();
+    let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
+    let (ds, _) = salt_shared::Dataset::read(&dir.path().join("pm.hdf5")).unwrap();
+    let opts = ProposalFitOptions { steps: 50, lr: 1e-3, batch: 64, windows: 100, val_windows: 8, measurements: 2, seed: 0, hidden: 16 };
+    let (with_proposal, _) = fit_proposal(&ck, &ds, "pm.hdf5", &opts, |_| {}).unwrap();
+    let cem = CemConfig { population: 8, iterations: 2, horizon: 3, start: Start::Proposal, start_std: 0.2, ..CemConfig::default() };
+    let without = Agent::new(ck.clone(), 1).unwrap();
+    let e = without.check_planner(&cem, "plain.safetensors").unwrap_err().to_string();
+    assert!(e.contains("plain.safetensors") && e.contains("fit-proposal"), "{e}");
+    assert!(without.check_planner(&CemConfig::default(), "plain.safetensors").is_ok());
+
+    let mut agent = Agent::new(with_proposal, 1).unwrap();
+    agent.check_planner(&cem, "proposal.safetensors").unwrap();
+    let (sd, zd) = (agent.model.cfg.state_dim, agent.model.cfg.skill_dim);
+    let s0 = randn(2 * sd, 4, 1.0);
+    let goals = randn(4, 5, 1.0);
+    let plans = agent.proposal_plans(&s0, &goals, 3).unwrap();
+    assert!(plans.iter().all(|p| p.len() == 3 * zd));
+    let eps0: Vec<Vec<f32>> = plans.iter().map(|p| p[..zd].to_vec()).collect();
+    let back = first_skills(&agent.model, agent.params(), &s0, &eps0);
+    let want = agent.proposal_skills(&s0, &goals).unwrap();
+    for (b, w) in back.iter().flatten().zip(want.iter().flatten()) {
+        assert!((b - w).abs() < 1e-4, "{b} vs {w}");
+    }
+    assert_ne!(plans[0][..zd], plans[0][zd..2 * zd], "the later skills follow the imagined states");
+    // Planning from there runs, and with one problem per call gives the same plan as in a batch.
+    let (z, _) = agent.plan(&cem, &s0, &goals, &[1, 2], None);
+    let (z1, _) = agent.plan(&cem, &s0[..sd], &goals[..2], &[1], None);
+    assert_eq!(z[0], z1[0]);
+}
