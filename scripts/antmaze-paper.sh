@@ -180,6 +180,14 @@ main() {
     fitted score-maze.safetensors "$SALT" fit-score --checkpoint "$OFFLINE" --dataset "$DATA" --score-target maze --out "$OUT/score-maze.safetensors"
     EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-choice-maze --checkpoint "$OUT/score-maze.safetensors" --method choice
 
+    # Beyond the paper: a goal-conditioned skill proposal fitted to the encoder's skills
+    # (`salt fit-proposal`), its mean executed with no search: behaviour cloning in skill space,
+    # as cheap as the oracle. The search from it (`--start proposal`) runs with the diagnoses
+    # after the table.
+    step "a skill proposal fitted to the data's skills"
+    fitted proposal.safetensors "$SALT" fit-proposal --checkpoint "$OFFLINE" --dataset "$DATA" --out "$OUT/proposal.safetensors"
+    evaluate eval-proposal --checkpoint "$OUT/proposal.safetensors" --method proposal
+
     # Policies fitted to the trained encoders' skills (`fit_policy WIDTH`: $OUT/policy-WIDTH.safetensors).
     # The paper gives the policy as "a 2-layer MLP" without a width. After epoch 18 the preset's
     # EM-trained 2x256 policy carried out the data's skills to 1 goal in 50, a 2x256 fitted on
@@ -267,9 +275,10 @@ EOF
     # every row: at 100 trials (DIAG_TRIALS) each is about 2 hours of planning on two cores where
     # the choice and oracle diagnoses above take tens of minutes
     # (docs/benchmarks.md#planning-several-environments-together).
-    step "diagnoses with the paper's CEM: the refitted score model, and the fitted 2x512 policy"
+    step "diagnoses with the paper's CEM: the refitted score model, the fitted 2x512 policy, and the search from the skill proposal"
     EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-offline-relabelled --checkpoint "$OUT/score-relabelled.safetensors" --method salt --matmul "$MATMUL"
     EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-offline-p512 --checkpoint "$OUT/policy-512.safetensors" --method salt --matmul "$MATMUL"
+    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-offline-from-proposal --checkpoint "$OUT/proposal.safetensors" --method salt --start proposal --start-std 0.2 --matmul "$MATMUL"
     step "done: results in $OUT/eval-*/summary.json"
 }
 main "$@"

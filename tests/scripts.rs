@@ -183,7 +183,7 @@ case $cmd in
         mkdir -p "$out"
         [ -f "$out/eval.json" ] || sha256sum "$model" > "$out/eval.json"
         echo '{"trial":"here"}' >> "$out/trials.jsonl" ;;
-    fit-policy | fit-score | train-bc) echo "made here" > "$out" ;;
+    fit-policy | fit-score | fit-proposal | train-bc) echo "made here" > "$out" ;;
     inspect) echo "{\"of\":\"$model\"}" ;;
     up)
         dir=$(sed -n 's/^dir = "\(.*\)"$/\1/p' "$config")
@@ -263,11 +263,15 @@ fn the_job_goes_on_from_each_piece_carried_into_the_checkout() {
     assert!(eval_of("eval-choice-relabelled").contains("score-relabelled.safetensors"), "{context}");
     assert!(eval_of("eval-choice-maze").contains("score-maze.safetensors"), "{context}");
     assert!(eval_of("eval-offline-relabelled").contains("--method salt"), "{context}");
+    // The skill proposal is fitted on the offline model, executed alone, and searched from.
+    assert!(call("fit-proposal").len() == 1 && call("fit-proposal")[0].contains("offline.safetensors"), "{context}");
+    assert!(eval_of("eval-proposal").contains("--method proposal") && eval_of("eval-proposal").contains("proposal.safetensors"), "{context}");
+    assert!(eval_of("eval-offline-from-proposal").contains("--start proposal"), "{context}");
     // The table's rows come first, BC right after the offline rows; the diagnoses with the
     // paper's CEM (hours each) come after the last row.
     let order = |name: &str| evals.iter().position(|l| l.contains(&format!("/{name} "))).unwrap();
     assert!(order("eval-oracle") < order("eval-bc") && order("eval-bc") < order("eval-choice"), "{context}");
-    for diagnosis in ["eval-offline-relabelled", "eval-offline-p512"] {
+    for diagnosis in ["eval-offline-relabelled", "eval-offline-p512", "eval-offline-from-proposal"] {
         assert!(order("eval-raw-state") < order(diagnosis), "{diagnosis}: {context}");
     }
     // The online run goes on from its 2 episodes to 3.
