@@ -65,8 +65,16 @@ impl Agent {
     /// Whether this checkpoint can plan with `cfg`: a search that starts from the skill
     /// proposal needs one (`source` names the checkpoint).
     pub fn check_planner(&self, cfg: &CemConfig, source: &str) -> Result<()> {
-        if cfg.start == Start::Proposal && self.model.proposal.is_none() {
-            bail!("{source}: planning from the skill proposal needs a checkpoint with one (`salt fit-proposal` adds it); this one has none");
+        if cfg.start == Start::Proposal {
+            self.require_proposal(source, "planning from the skill proposal")?;
+        }
+        Ok(())
+    }
+
+    /// An error naming `source` and what needed it where the checkpoint has no skill proposal.
+    pub fn require_proposal(&self, source: &str, what: &str) -> Result<()> {
+        if self.model.proposal.is_none() {
+            bail!("{source}: {what} needs a checkpoint with a skill proposal (`salt fit-proposal` adds one); this one has none");
         }
         Ok(())
     }

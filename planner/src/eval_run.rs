@@ -8,7 +8,7 @@ use crate::cem::CemConfig;
 use crate::eval::{evaluate, BatchPolicy, BcPolicy, EvalOptions, Method, MethodSummary, SaltPolicy, TrialRecord};
 use crate::oracle::OracleSkills;
 use crate::trial_log::{self, EvalSettings, TrialLog};
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{anyhow, Context, Result};
 use salt_shared::nn::amx::MatmulPrecision;
 use salt_shared::salt::bc::BcCheckpoint;
 use salt_shared::salt::Checkpoint;
@@ -70,11 +70,8 @@ impl EvalRun {
                 if self.methods.contains(&Method::Salt) {
                     agent.check_planner(&self.cem, &path.display().to_string())?;
                 }
-                if self.methods.contains(&Method::Proposal) && agent.model.proposal.is_none() {
-                    bail!(
-                        "{}: method proposal needs a checkpoint with a skill proposal (`salt fit-proposal` adds one); this one has none",
-                        path.display()
-                    );
+                if self.methods.contains(&Method::Proposal) {
+                    agent.require_proposal(&path.display().to_string(), "method proposal")?;
                 }
                 Some(agent)
             }
