@@ -277,6 +277,11 @@ pub struct FitProposalArgs {
     /// Width of the proposal's two hidden layers.
     #[arg(long, default_value_t = 512)]
     pub hidden: usize,
+    /// What it reads besides the goal: `state`, the boundary state planning sees, or
+    /// `observation`, the observation there (the control for the state abstraction; executed
+    /// by `--method proposal` only).
+    #[arg(long, default_value = "state")]
+    pub input: salt_shared::salt::ProposalInput,
 }
 
 pub fn fit_proposal_cmd(a: FitProposalArgs) -> Result<()> {
@@ -289,6 +294,7 @@ pub fn fit_proposal_cmd(a: FitProposalArgs) -> Result<()> {
         measurements: a.files.measurements,
         seed: a.files.seed,
         hidden: a.hidden,
+        input: a.input,
     };
     opts.validate()?;
     FitRun {

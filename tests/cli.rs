@@ -465,6 +465,29 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     assert!(ok && out.contains("score model over"), "{out}{err}");
     let (ok, _, err) = cem_from_proposal(&ck, &p("eval-cem-no-proposal"));
     assert!(!ok && err.contains(&ck) && err.contains("fit-proposal"), "{err}");
+    // A proposal that reads the observation is executed alone, and refused as a CEM start.
+    let (ok, out, err) = salt(&[
+        "fit-proposal",
+        "--checkpoint",
+        &ck,
+        "--dataset",
+        &p("pm.hdf5"),
+        "--out",
+        &p("proposal-obs.safetensors"),
+        "--steps",
+        "20",
+        "--hidden",
+        "16",
+        "--measurements",
+        "2",
+        "--input",
+        "observation",
+    ]);
+    assert!(ok, "{out}{err}");
+    let (ok, out, err) = proposal_eval(&p("proposal-obs.safetensors"), &p("eval-proposal-obs"));
+    assert!(ok && out.contains("proposal"), "{out}{err}");
+    let (ok, _, err) = cem_from_proposal(&p("proposal-obs.safetensors"), &p("eval-cem-proposal-obs"));
+    assert!(!ok && err.contains("reads the observation"), "{err}");
 }
 
 #[test]

@@ -20,7 +20,7 @@ use rand::{Rng, SeedableRng};
 use salt_shared::dataset::Dataset;
 use salt_shared::nn::dist::gaussian_log_lik;
 use salt_shared::nn::mlp::GaussianMlpCache;
-use salt_shared::salt::{Checkpoint, SaltModel};
+use salt_shared::salt::{Checkpoint, ProposalInput, SaltModel};
 
 #[derive(Clone, Debug)]
 pub struct ProposalFitOptions {
@@ -37,6 +37,9 @@ pub struct ProposalFitOptions {
     pub seed: u64,
     /// Width of the proposal's two hidden layers.
     pub hidden: usize,
+    /// What it reads besides the goal: the boundary state (what planning sees) or the
+    /// observation there (what the state summarises: the control for the state abstraction).
+    pub input: ProposalInput,
 }
 
 impl ProposalFitOptions {
@@ -90,6 +93,7 @@ pub fn fit_proposal(
     let mut out = ck.clone();
     out.adam = None;
     out.config.model.skill_proposal_hidden = Some(opts.hidden);
+    out.config.model.skill_proposal_input = opts.input;
     let model = SaltModel::new(&out.config.model);
     let mut params = model.layout.init(opts.seed);
     for e in model.layout.entries.iter().filter(|e| !e.name.starts_with("skill_proposal.")) {
@@ -97,20 +101,27 @@ pub fn fit_proposal(
         params[e.range()].copy_from_slice(&ck.params[old.range()]);
     }
     let proposal = model.proposal.as_ref().expect("the layout was built with a proposal");
-    let width = sd + gd;
+    let (od, input_dim) = (cfg.obs_dim, out.config.model.proposal_input_dim());
+    let width = input_dim + gd;
     // The goal the data was heading for when the segment began (a diverse episode re-targets on
     // arrival, within a window too).
     let hh = cfg.segment_len;
     let own_goal = |set: &Posteriors, w: usize, ki: usize| -> Vec<f32> { windows.goal(ds, set.starts[w] + ki * hh, gd) };
-    // Row r: segment `(w, ki)`'s boundary state and its goal; the target its skill mean.
+    // Row r: segment `(w, ki)`'s boundary state (or observation) and its goal; the target its
+    // skill mean.
     let fill = |set: &Posteriors, rows: &[(usize, usize)], input: &mut Vec<f32>, target: &mut Vec<f32>| {
         input.resize(rows.len() * width, 0.0);
         target.resize(rows.len() * zd, 0.0);
         for (r, &(w, ki)) in rows.iter().enumerate() {
             let dst = &mut input[r * width..(r + 1) * width];
-            let s = (w * (k + 1) + ki) * sd;
-            dst[..sd].copy_from_slice(&set.states[s..s + sd]);
-            ck.norm.goal(&own_goal(set, w, ki), &mut dst[sd..]);
+            match opts.input {
+                ProposalInput::State => {
+                    let s = (w * (k + 1) + ki) * sd;
+                    dst[..sd].copy_from_slice(&set.states[s..s + sd]);
+                }
+                ProposalInput::Observation => ck.norm.obs(ds.observation(set.starts[w] + ki * hh), &mut dst[..od]),
+            }
+            ck.norm.goal(&own_goal(set, w, ki), &mut dst[input_dim..]);
             let z = (w * k + ki) * zd;
             target[r * zd..(r + 1) * zd].copy_from_slice(&set.skill_means[z..z + zd]);
         }
@@ -124,7 +135,8 @@ pub fn fit_proposal(
         for chunk in val_rows.chunks(4096) {
             fill(&val, chunk, &mut input, &mut target);
             proposal.mlp.forward(&params[block.clone()], &input, chunk.len(), &mut c);
-            let states: Vec<f32> = input.chunks(width).flat_map(|row| row[..sd].iter().copied()).collect();
+            let states: Vec<f32> =
+                chunk.iter().flat_map(|&(w, ki)| val.states[(w * (k + 1) + ki) * sd..(w * (k + 1) + ki + 1) * sd].iter().copied()).collect();
             model.prior.mlp.forward(&params[prior_block.clone()], &states, chunk.len(), &mut prior_c);
             let (mut g1, mut g2) = (vec![0.0f32; target.len()], vec![0.0f32; target.len()]);
             ll += gaussian_log_lik(&target, &c.head.mean, &c.head.std, 0.0, &mut g1, &mut g2);

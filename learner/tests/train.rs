@@ -330,12 +330,23 @@ fn fitting_the_score_with_relabelled_goals_improves_it_and_changes_nothing_else(
 #[test]
 fn fitting_a_proposal_adds_it_and_beats_the_prior_mean() {
     use salt_learner::proposal_fit::{fit_proposal, ProposalFitOptions};
+    use salt_shared::salt::ProposalInput;
     let dir = tempfile::tempdir().unwrap();
     let data = dataset("pointmaze-medium", 24, 200, dir.path());
     let s = train(&TrainOptions { val_batches: 1, ..TrainOptions::new(tiny(2, 40), data.clone(), dir.path().join("run")) }).unwrap();
     let ck = Checkpoint::load(&s.checkpoint).unwrap();
     let (ds, _) = Dataset::read(&data).unwrap();
-    let opts = ProposalFitOptions { steps: 400, lr: 3e-3, batch: 256, windows: 1000, val_windows: 64, measurements: 3, seed: 0, hidden: 32 };
+    let opts = ProposalFitOptions {
+        steps: 400,
+        lr: 3e-3,
+        batch: 256,
+        windows: 1000,
+        val_windows: 64,
+        measurements: 3,
+        seed: 0,
+        hidden: 32,
+        input: ProposalInput::State,
+    };
     let mut seen = vec![];
     let (fitted, curve) = fit_proposal(&ck, &ds, "pm.hdf5", &opts, |m| seen.push(m.step)).unwrap();
     assert_eq!(seen, vec![0, 200, 400]);
@@ -364,4 +375,12 @@ fn fitting_a_proposal_adds_it_and_beats_the_prior_mean() {
     assert!(e.contains("--hidden"), "{e}");
     let e = fit_proposal(&ck, &ds, "pm.hdf5", &ProposalFitOptions { windows: 0, ..opts.clone() }, |_| {}).unwrap_err().to_string();
     assert!(e.contains("--windows"), "{e}");
+    // Reading the observation instead: its input layer is the observation's width, and it
+    // learns too.
+    let (on_obs, curve) =
+        fit_proposal(&ck, &ds, "pm.hdf5", &ProposalFitOptions { input: ProposalInput::Observation, ..opts.clone() }, |_| {}).unwrap();
+    assert_eq!(on_obs.config.model.skill_proposal_input, ProposalInput::Observation);
+    let net = SaltModel::new(&on_obs.config.model).proposal.unwrap();
+    assert_eq!(net.mlp.trunk.layers[0].inp, ck.config.model.obs_dim + ck.config.model.goal_dim);
+    assert!(curve[2].val_log_lik > curve[0].val_log_lik && curve[2].whitened_error_rms < curve[0].whitened_error_rms, "{curve:?}");
 }

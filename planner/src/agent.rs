@@ -7,7 +7,7 @@ use anyhow::{bail, Result};
 use salt_shared::nn::amx::MatmulPrecision;
 use salt_shared::nn::mlp::GaussianMlpCache;
 use salt_shared::nn::params::packed_matrices;
-use salt_shared::salt::{Checkpoint, PolicyActor, SaltModel};
+use salt_shared::salt::{Checkpoint, PolicyActor, ProposalInput, SaltModel};
 use salt_sim::EnvConfig;
 
 pub struct Agent {
@@ -67,6 +67,11 @@ impl Agent {
     pub fn check_planner(&self, cfg: &CemConfig, source: &str) -> Result<()> {
         if cfg.start == Start::Proposal {
             self.require_proposal(source, "planning from the skill proposal")?;
+            // The plan's later skills come from imagined abstract states, which have no
+            // observation to read.
+            if self.model.cfg.skill_proposal_input != ProposalInput::State {
+                bail!("{source}: planning from the skill proposal needs one that reads the abstract state; this one reads the observation");
+            }
         }
         Ok(())
     }
@@ -139,14 +144,15 @@ impl Agent {
         cache.head.mean[..skills.len()].iter().map(|&u| -(u as f64) * self.ck.norm.score_scale as f64).collect()
     }
 
-    /// The skill proposal's mean skills mu_q(S, g) for each start state and normalised goal
+    /// The skill proposal's mean skills mu_q(x, g) for each input (the abstract state, or the
+    /// normalised observation: `ModelConfig::skill_proposal_input`) and normalised goal
     /// (`Method::Proposal`); None where the checkpoint has no proposal.
-    pub fn proposal_skills(&self, s: &[f32], goals_norm: &[f32]) -> Option<Vec<Vec<f32>>> {
+    pub fn proposal_skills(&self, inputs: &[f32], goals_norm: &[f32]) -> Option<Vec<Vec<f32>>> {
         let proposal = self.model.proposal.as_ref()?;
         let c = &self.model.cfg;
-        let (sd, gd, zd) = (c.state_dim, c.goal_dim, c.skill_dim);
-        let n = s.len() / sd;
-        let rows: Vec<f32> = (0..n).flat_map(|i| s[i * sd..(i + 1) * sd].iter().chain(&goals_norm[i * gd..(i + 1) * gd]).copied()).collect();
+        let (xd, gd, zd) = (c.proposal_input_dim(), c.goal_dim, c.skill_dim);
+        let n = inputs.len() / xd;
+        let rows: Vec<f32> = (0..n).flat_map(|i| inputs[i * xd..(i + 1) * xd].iter().chain(&goals_norm[i * gd..(i + 1) * gd]).copied()).collect();
         let mut cache = GaussianMlpCache::default();
         proposal.mlp.forward(&self.ck.params[proposal.block.clone()], &rows, n, &mut cache);
         Some(cache.head.mean[..n * zd].chunks(zd).map(<[f32]>::to_vec).collect())

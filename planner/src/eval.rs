@@ -10,7 +10,7 @@ use anyhow::{bail, Result};
 use rand::SeedableRng;
 use salt_shared::nn::mlp::GaussianMlpCache;
 use salt_shared::salt::bc::{BcCheckpoint, BcModel};
-use salt_shared::salt::{MpcActor, SkillSource, Stepped};
+use salt_shared::salt::{MpcActor, ProposalInput, SkillSource, Stepped};
 use salt_sim::{env::step_parallel, EnvConfig, EnvModel, MazeEnv};
 use serde::{Deserialize, Serialize};
 
@@ -183,6 +183,8 @@ struct LocalSkills<'a> {
     seeds: Vec<u64>,
     eps_rms: Vec<Option<f64>>,
     goal_picks: Vec<Option<bool>>,
+    /// This step's normalised observations, for a proposal that reads them.
+    obs_norm: Vec<f32>,
 }
 
 impl SkillSource for LocalSkills<'_> {
@@ -226,7 +228,13 @@ impl SkillSource for LocalSkills<'_> {
                     })
                     .collect()
             }
-            Method::Proposal => self.agent.proposal_skills(states, goals).expect("a proposal method is built only on a checkpoint with a proposal"),
+            Method::Proposal => {
+                let inputs = match c.skill_proposal_input {
+                    ProposalInput::State => states,
+                    ProposalInput::Observation => &self.obs_norm,
+                };
+                self.agent.proposal_skills(inputs, goals).expect("a proposal method is built only on a checkpoint with a proposal")
+            }
             _ => (0..seeds.len())
                 .map(|i| {
                     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[i] ^ 0x10_1e7);
@@ -266,7 +274,7 @@ impl<'a> SaltPolicy<'a> {
 
     fn with(agent: &'a mut Agent, method: Method, cem: CemConfig, data_skills: Option<OracleSkills>) -> Self {
         SaltPolicy {
-            skills: LocalSkills { agent, method, data_skills, cem, warm: None, seeds: vec![], eps_rms: vec![], goal_picks: vec![] },
+            skills: LocalSkills { agent, method, data_skills, cem, warm: None, seeds: vec![], eps_rms: vec![], goal_picks: vec![], obs_norm: vec![] },
             actor: None,
             log: vec![],
             done: vec![],
@@ -319,6 +327,13 @@ impl BatchPolicy for SaltPolicy<'_> {
         }
         self.skills.seeds.clear();
         self.skills.seeds.extend_from_slice(trial_seeds);
+        if self.skills.method == Method::Proposal && c.skill_proposal_input == ProposalInput::Observation {
+            let s = &mut self.skills;
+            s.obs_norm.resize(n * o, 0.0);
+            for i in 0..n {
+                s.agent.ck.norm.obs(&obs[i * o..(i + 1) * o], &mut s.obs_norm[i * o..(i + 1) * o]);
+            }
+        }
         let stepped = actor.step(t, obs, goals, &mut self.skills, actions).expect("local skill sources do not fail");
         if stepped != Stepped::Decided {
             return false;

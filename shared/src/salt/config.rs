@@ -27,6 +27,10 @@ pub struct ModelConfig {
     /// neither trains nor needs it, and planning with `salt eval --method proposal` uses it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub skill_proposal_hidden: Option<usize>,
+    /// What the skill proposal reads besides the goal: the abstract state S (the default, what
+    /// planning sees) or the observation (what the abstract state summarises).
+    #[serde(default, skip_serializing_if = "ProposalInput::is_state")]
+    pub skill_proposal_input: ProposalInput,
     /// |S|, abstract state size.
     pub state_dim: usize,
     /// |z|, skill size.
@@ -50,6 +54,32 @@ pub struct ModelConfig {
     /// What moves the skill encoder in the E-step (the state encoder always follows the ELBO).
     #[serde(default)]
     pub skill_e_step: SkillEStep,
+}
+
+/// The skill proposal's input besides the goal.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ProposalInput {
+    #[default]
+    State,
+    Observation,
+}
+
+impl ProposalInput {
+    fn is_state(&self) -> bool {
+        *self == ProposalInput::State
+    }
+}
+
+impl std::str::FromStr for ProposalInput {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "state" => Ok(ProposalInput::State),
+            "observation" => Ok(ProposalInput::Observation),
+            _ => Err(format!("'{s}': expected state or observation")),
+        }
+    }
 }
 
 /// The skill encoder's E-step target.
@@ -181,6 +211,7 @@ impl SaltConfig {
                 state_kl_weight: 1.0,
                 policy_hidden: None,
                 skill_proposal_hidden: None,
+                skill_proposal_input: ProposalInput::State,
                 skill_e_step: SkillEStep::Elbo,
             },
             train: TrainConfig {
@@ -285,6 +316,14 @@ impl ModelConfig {
     /// Width of the low-level policy's hidden layers.
     pub fn policy_width(&self) -> usize {
         self.policy_hidden.unwrap_or(self.hidden)
+    }
+
+    /// Floats of the skill proposal's input besides the goal.
+    pub fn proposal_input_dim(&self) -> usize {
+        match self.skill_proposal_input {
+            ProposalInput::State => self.state_dim,
+            ProposalInput::Observation => self.obs_dim,
+        }
     }
 
     /// Steps per training window, T = K * H (the window holds T + 1 observations).

@@ -15,7 +15,7 @@ mod gradcheck;
 
 pub use acting::{MpcActor, PolicyActor, SkillSource, Stepped};
 pub use checkpoint::Checkpoint;
-pub use config::{ModelConfig, SaltConfig, ScoreTarget, SkillEStep, TrainConfig};
+pub use config::{ModelConfig, ProposalInput, SaltConfig, ScoreTarget, SkillEStep, TrainConfig};
 pub use data::{Normalizer, ScoreMetric, Windows};
 pub use em::{EmStats, Trainer};
 pub use filter::StateFilter;

@@ -119,7 +119,7 @@ impl SaltModel {
         let score = net(&mut layout, "score", s + z + g, h, 1, c.min_std);
         let policy = net(&mut layout, "policy", o + z, c.policy_width(), a, c.min_std);
         let generative_params = encoder_params.end..layout.len();
-        let proposal = c.skill_proposal_hidden.map(|w| net(&mut layout, "skill_proposal", s + g, w, z, c.min_std));
+        let proposal = c.skill_proposal_hidden.map(|w| net(&mut layout, "skill_proposal", c.proposal_input_dim() + g, w, z, c.min_std));
         SaltModel {
             cfg: c,
             layout,
