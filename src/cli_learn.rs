@@ -121,6 +121,13 @@ pub struct FitFiles {
     pub json: bool,
 }
 
+impl FitFiles {
+    /// A fit's schedule: its own steps, rate, batch and windows, with these measurements.
+    fn schedule(&self, steps: usize, lr: f32, batch: usize, windows: usize) -> salt_learner::fit::FitSchedule {
+        salt_learner::fit::FitSchedule { steps, lr, batch, windows, val_windows: self.val_windows, measurements: self.measurements, seed: self.seed }
+    }
+}
+
 #[derive(Args)]
 pub struct FitPolicyArgs {
     #[command(flatten)]
@@ -233,13 +240,7 @@ pub struct FitScoreArgs {
 
 pub fn fit_score_cmd(a: FitScoreArgs) -> Result<()> {
     let opts = salt_learner::score_fit::ScoreFitOptions {
-        steps: a.steps,
-        lr: a.lr,
-        batch: a.batch,
-        windows: a.windows,
-        val_windows: a.files.val_windows,
-        measurements: a.files.measurements,
-        seed: a.files.seed,
+        schedule: a.files.schedule(a.steps, a.lr, a.batch, a.windows),
         score_target: a.score_target,
         goals: a.goals,
     };
@@ -286,13 +287,7 @@ pub struct FitProposalArgs {
 
 pub fn fit_proposal_cmd(a: FitProposalArgs) -> Result<()> {
     let opts = salt_learner::proposal_fit::ProposalFitOptions {
-        steps: a.steps,
-        lr: a.lr,
-        batch: a.batch,
-        windows: a.windows,
-        val_windows: a.files.val_windows,
-        measurements: a.files.measurements,
-        seed: a.files.seed,
+        schedule: a.files.schedule(a.steps, a.lr, a.batch, a.windows),
         hidden: a.hidden,
         input: a.input,
     };

@@ -26,6 +26,33 @@ pub fn check_schedule(steps: usize, batch: usize, lr: f32, val_windows: usize, m
     Ok(())
 }
 
+/// The schedule of a fit that reads a bounded number of training windows (`salt fit-score`,
+/// `salt fit-proposal`).
+#[derive(Clone, Debug)]
+pub struct FitSchedule {
+    pub steps: usize,
+    pub lr: f32,
+    /// Rows (segments) per Adam step; the EM step's batch of 100 windows has 400.
+    pub batch: usize,
+    /// Training windows whose posteriors are read (at most; the first of the checkpoint's).
+    pub windows: usize,
+    /// Validation windows measured (at most).
+    pub val_windows: usize,
+    /// Measurements along the way (the first before any step, the last after all).
+    pub measurements: usize,
+    pub seed: u64,
+}
+
+impl FitSchedule {
+    pub fn validate(&self) -> Result<()> {
+        check_schedule(self.steps, self.batch, self.lr, self.val_windows, self.measurements)?;
+        if !(1..=10_000_000).contains(&self.windows) {
+            bail!("--windows must be 1 to 10000000, got {}", self.windows);
+        }
+        Ok(())
+    }
+}
+
 /// The checkpoint's own training and validation windows of `ds` (its split, stride and seed),
 /// after checking that the dataset fits its model.
 pub fn checkpoint_windows(ck: &Checkpoint, ds: &Dataset, source: &str) -> Result<Windows> {

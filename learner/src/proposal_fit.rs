@@ -14,7 +14,7 @@
 //! data was heading for at the segment's start, normalised as the score model's; the target is
 //! z_k's posterior mean, the skill the oracle executes.
 
-use crate::fit::{check_schedule, checkpoint_windows, fit_by_log_lik, read_posteriors, Posteriors};
+use crate::fit::{checkpoint_windows, fit_by_log_lik, read_posteriors, FitSchedule, Posteriors};
 use anyhow::{bail, Result};
 use rand::{Rng, SeedableRng};
 use salt_shared::dataset::Dataset;
@@ -24,17 +24,7 @@ use salt_shared::salt::{Checkpoint, ProposalInput, SaltModel};
 
 #[derive(Clone, Debug)]
 pub struct ProposalFitOptions {
-    pub steps: usize,
-    pub lr: f32,
-    /// Rows (segments) per Adam step.
-    pub batch: usize,
-    /// Training windows whose posteriors are read (at most; the first of the checkpoint's).
-    pub windows: usize,
-    /// Validation windows measured (at most).
-    pub val_windows: usize,
-    /// Measurements along the way (the first before any step, the last after all).
-    pub measurements: usize,
-    pub seed: u64,
+    pub schedule: FitSchedule,
     /// Width of the proposal's two hidden layers.
     pub hidden: usize,
     /// What it reads besides the goal: the boundary state (what planning sees) or the
@@ -44,10 +34,7 @@ pub struct ProposalFitOptions {
 
 impl ProposalFitOptions {
     pub fn validate(&self) -> Result<()> {
-        check_schedule(self.steps, self.batch, self.lr, self.val_windows, self.measurements)?;
-        if !(1..=10_000_000).contains(&self.windows) {
-            bail!("--windows must be 1 to 10000000, got {}", self.windows);
-        }
+        self.schedule.validate()?;
         if !(1..=salt_shared::salt::config::MAX_WIDTH).contains(&self.hidden) {
             bail!("--hidden must be 1 to {}, got {}", salt_shared::salt::config::MAX_WIDTH, self.hidden);
         }
@@ -85,9 +72,9 @@ pub fn fit_proposal(
     let encoders = SaltModel::new(&ck.config.model);
     let cfg = &encoders.cfg;
     let (k, sd, zd, gd) = (cfg.segments, cfg.state_dim, cfg.skill_dim, cfg.goal_dim);
-    let train_starts: Vec<usize> = windows.train.iter().copied().take(opts.windows).collect();
+    let train_starts: Vec<usize> = windows.train.iter().copied().take(opts.schedule.windows).collect();
     let train = read_posteriors(&encoders, ck, ds, &windows, &train_starts);
-    let val_starts: Vec<usize> = windows.val.iter().copied().take(opts.val_windows).collect();
+    let val_starts: Vec<usize> = windows.val.iter().copied().take(opts.schedule.val_windows).collect();
     let val = read_posteriors(&encoders, ck, ds, &windows, &val_starts);
     // The new layout: every tensor but the proposal's carried over by name.
     let mut out = ck.clone();
@@ -95,7 +82,7 @@ pub fn fit_proposal(
     out.config.model.skill_proposal_hidden = Some(opts.hidden);
     out.config.model.skill_proposal_input = opts.input;
     let model = SaltModel::new(&out.config.model);
-    let mut params = model.layout.init(opts.seed);
+    let mut params = model.layout.init(opts.schedule.seed);
     for e in model.layout.entries.iter().filter(|e| !e.name.starts_with("skill_proposal.")) {
         let old = encoders.layout.find(&e.name).expect("only the proposal's tensors are new");
         params[e.range()].copy_from_slice(&ck.params[old.range()]);
@@ -154,8 +141,8 @@ pub fn fit_proposal(
             prior_mean_error_rms: (prior_sq / n).sqrt(),
         }
     };
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed);
-    let mut rows = vec![(0usize, 0usize); opts.batch];
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.schedule.seed);
+    let mut rows = vec![(0usize, 0usize); opts.schedule.batch];
     let batch = |input: &mut Vec<f32>, target: &mut Vec<f32>| {
         for r in rows.iter_mut() {
             *r = (rng.random_range(0..train.starts.len()), rng.random_range(0..k));
@@ -163,7 +150,17 @@ pub fn fit_proposal(
         fill(&train, &rows, input, target);
         rows.len()
     };
-    let curve = fit_by_log_lik(proposal, &mut params, opts.steps, opts.measurements, opts.lr, "the skill proposal", batch, measure, on_measure)?;
+    let curve = fit_by_log_lik(
+        proposal,
+        &mut params,
+        opts.schedule.steps,
+        opts.schedule.measurements,
+        opts.schedule.lr,
+        "the skill proposal",
+        batch,
+        measure,
+        on_measure,
+    )?;
     out.params = params;
     Ok((out, curve))
 }

@@ -15,7 +15,7 @@
 //! change, from the straight one to the one through the maze's free space (`--score-target
 //! maze`), which a skill that walks round a wall towards the goal shortens.
 
-use crate::fit::{check_schedule, checkpoint_windows, fit_by_log_lik, read_posteriors, Posteriors};
+use crate::fit::{checkpoint_windows, fit_by_log_lik, read_posteriors, FitSchedule, Posteriors};
 use anyhow::{bail, Result};
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
@@ -26,17 +26,7 @@ use salt_shared::salt::{Checkpoint, SaltModel, ScoreMetric, ScoreTarget};
 
 #[derive(Clone, Debug)]
 pub struct ScoreFitOptions {
-    pub steps: usize,
-    pub lr: f32,
-    /// Rows (segments) per Adam step; the EM step's batch of 100 windows has 400.
-    pub batch: usize,
-    /// Training windows whose posteriors are read (at most; the first of the checkpoint's).
-    pub windows: usize,
-    /// Validation windows measured (at most).
-    pub val_windows: usize,
-    /// Measurements along the way (the first before any step, the last after all).
-    pub measurements: usize,
-    pub seed: u64,
+    pub schedule: FitSchedule,
     /// The distance the new targets measure (None: the checkpoint's own); the refitted
     /// checkpoint records it, so the planner's checks measure the same.
     pub score_target: Option<ScoreTarget>,
@@ -68,11 +58,7 @@ impl std::str::FromStr for FitGoals {
 
 impl ScoreFitOptions {
     pub fn validate(&self) -> Result<()> {
-        check_schedule(self.steps, self.batch, self.lr, self.val_windows, self.measurements)?;
-        if !(1..=10_000_000).contains(&self.windows) {
-            bail!("--windows must be 1 to 10000000, got {}", self.windows);
-        }
-        Ok(())
+        self.schedule.validate()
     }
 }
 
@@ -109,9 +95,9 @@ pub fn fit_score(
     if cfg.goal_dim != 2 {
         bail!("{source}: goals drawn from the data's positions are 2-D (x, y); the checkpoint's model has goal_dim {}", cfg.goal_dim);
     }
-    let train_starts: Vec<usize> = windows.train.iter().copied().take(opts.windows).collect();
+    let train_starts: Vec<usize> = windows.train.iter().copied().take(opts.schedule.windows).collect();
     let train = read_posteriors(&model, ck, ds, &windows, &train_starts);
-    let val_starts: Vec<usize> = windows.val.iter().copied().take(opts.val_windows).collect();
+    let val_starts: Vec<usize> = windows.val.iter().copied().take(opts.schedule.val_windows).collect();
     let val = read_posteriors(&model, ck, ds, &windows, &val_starts);
     let (k, sd, zd) = (cfg.segments, cfg.state_dim, cfg.skill_dim);
     let width = sd + zd + 2;
@@ -148,7 +134,7 @@ pub fn fit_score(
             target[r] = norm.score(&position(set.starts[w] + (ki + 1) * cfg.segment_len), &goal);
         }
     };
-    let mut val_rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed ^ 0x9a1);
+    let mut val_rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.schedule.seed ^ 0x9a1);
     let val_segments: Vec<(usize, usize)> = (0..val.starts.len()).flat_map(|w| (0..k).map(move |ki| (w, ki))).collect();
     let val_relabelled: Vec<Row> = val_segments.iter().map(|&(w, ki)| (w, ki, drawn_goal(&mut val_rng))).collect();
     let own_goal = |start: usize| -> [f32; 2] {
@@ -176,9 +162,9 @@ pub fn fit_score(
         ScoreMeasurement { step, relabelled_mae_m, relabelled_log_lik, own_goal_mae_m: errors(params, &val_own).0 }
     };
     let mut params = ck.params.clone();
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed);
-    let mut noise = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5ca1e);
-    let mut rows: Vec<Row> = vec![(0, 0, [0.0; 2]); opts.batch];
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.schedule.seed);
+    let mut noise = rand_chacha::ChaCha8Rng::seed_from_u64(opts.schedule.seed ^ 0x5ca1e);
+    let mut rows: Vec<Row> = vec![(0, 0, [0.0; 2]); opts.schedule.batch];
     let batch = |input: &mut Vec<f32>, target: &mut Vec<f32>| {
         for r in rows.iter_mut() {
             let w = rng.random_range(0..train.starts.len());
@@ -191,7 +177,17 @@ pub fn fit_score(
         fill(&train, &rows, Some(&mut noise), input, target);
         rows.len()
     };
-    let curve = fit_by_log_lik(&model.score, &mut params, opts.steps, opts.measurements, opts.lr, "the score model", batch, measure, on_measure)?;
+    let curve = fit_by_log_lik(
+        &model.score,
+        &mut params,
+        opts.schedule.steps,
+        opts.schedule.measurements,
+        opts.schedule.lr,
+        "the score model",
+        batch,
+        measure,
+        on_measure,
+    )?;
     let mut out = ck.clone();
     out.adam = None;
     out.params = params;

@@ -278,6 +278,7 @@ fn fitting_the_policy_improves_it_and_changes_nothing_else() {
 /// segments falls, and no other tensor moves.
 #[test]
 fn fitting_the_score_with_relabelled_goals_improves_it_and_changes_nothing_else() {
+    use salt_learner::fit::FitSchedule;
     use salt_learner::score_fit::{fit_score, FitGoals, ScoreFitOptions};
     use salt_shared::salt::ScoreTarget;
     let dir = tempfile::tempdir().unwrap();
@@ -285,17 +286,8 @@ fn fitting_the_score_with_relabelled_goals_improves_it_and_changes_nothing_else(
     let s = train(&TrainOptions { val_batches: 1, ..TrainOptions::new(tiny(2, 40), data.clone(), dir.path().join("run")) }).unwrap();
     let ck = Checkpoint::load(&s.checkpoint).unwrap();
     let (ds, _) = Dataset::read(&data).unwrap();
-    let opts = ScoreFitOptions {
-        steps: 400,
-        lr: 3e-3,
-        batch: 256,
-        windows: 1000,
-        val_windows: 64,
-        measurements: 3,
-        seed: 0,
-        score_target: None,
-        goals: FitGoals::Drawn,
-    };
+    let schedule = FitSchedule { steps: 400, lr: 3e-3, batch: 256, windows: 1000, val_windows: 64, measurements: 3, seed: 0 };
+    let opts = ScoreFitOptions { schedule: schedule.clone(), score_target: None, goals: FitGoals::Drawn };
     let mut seen = vec![];
     let (fitted, curve) = fit_score(&ck, &ds, "pm.hdf5", &opts, |m| seen.push(m.step)).unwrap();
     assert_eq!(seen, vec![0, 200, 400]);
@@ -311,16 +303,20 @@ fn fitting_the_score_with_relabelled_goals_improves_it_and_changes_nothing_else(
     let (ant, _) = Dataset::read(&dataset("antmaze-umaze", 2, 60, dir.path())).unwrap();
     let e = fit_score(&ck, &ant, "am.hdf5", &opts, |_| {}).unwrap_err().to_string();
     assert!(e.contains("am.hdf5") && e.contains("dims"), "{e}");
-    let e = fit_score(&ck, &ds, "pm.hdf5", &ScoreFitOptions { windows: 0, ..opts.clone() }, |_| {}).unwrap_err().to_string();
+    let e = fit_score(&ck, &ds, "pm.hdf5", &ScoreFitOptions { schedule: FitSchedule { windows: 0, ..schedule.clone() }, ..opts.clone() }, |_| {})
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("--windows"), "{e}");
-    let e = fit_score(&ck, &ds, "pm.hdf5", &ScoreFitOptions { lr: -1.0, ..opts.clone() }, |_| {}).unwrap_err().to_string();
+    let e = fit_score(&ck, &ds, "pm.hdf5", &ScoreFitOptions { schedule: FitSchedule { lr: -1.0, ..schedule.clone() }, ..opts.clone() }, |_| {})
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("--lr"), "{e}");
     // The control with the windows' own goals does not learn the drawn goals as the relabelled
     // fit does.
     let (_, own) = fit_score(&ck, &ds, "pm.hdf5", &ScoreFitOptions { goals: FitGoals::Own, ..opts.clone() }, |_| {}).unwrap();
     assert!(own[2].relabelled_mae_m > last.relabelled_mae_m, "own goals fitted drawn ones as well: {own:?} vs {curve:?}");
     // Targets through the maze: the refitted checkpoint measures distances that way.
-    let maze = ScoreFitOptions { score_target: Some(ScoreTarget::Maze), steps: 1, ..opts.clone() };
+    let maze = ScoreFitOptions { score_target: Some(ScoreTarget::Maze), schedule: FitSchedule { steps: 1, ..schedule.clone() }, ..opts.clone() };
     let (through, _) = fit_score(&ck, &ds, "pm.hdf5", &maze, |_| {}).unwrap();
     assert_eq!((ck.norm.score_metric.target(), through.norm.score_metric.target()), (ScoreTarget::Euclidean, ScoreTarget::Maze));
 }
@@ -329,6 +325,7 @@ fn fitting_the_score_with_relabelled_goals_improves_it_and_changes_nothing_else(
 /// was), and on held-out segments it lies nearer the encoder's skills than the prior's mean.
 #[test]
 fn fitting_a_proposal_adds_it_and_beats_the_prior_mean() {
+    use salt_learner::fit::FitSchedule;
     use salt_learner::proposal_fit::{fit_proposal, ProposalFitOptions};
     use salt_shared::salt::ProposalInput;
     let dir = tempfile::tempdir().unwrap();
@@ -336,17 +333,8 @@ fn fitting_a_proposal_adds_it_and_beats_the_prior_mean() {
     let s = train(&TrainOptions { val_batches: 1, ..TrainOptions::new(tiny(2, 40), data.clone(), dir.path().join("run")) }).unwrap();
     let ck = Checkpoint::load(&s.checkpoint).unwrap();
     let (ds, _) = Dataset::read(&data).unwrap();
-    let opts = ProposalFitOptions {
-        steps: 400,
-        lr: 3e-3,
-        batch: 256,
-        windows: 1000,
-        val_windows: 64,
-        measurements: 3,
-        seed: 0,
-        hidden: 32,
-        input: ProposalInput::State,
-    };
+    let schedule = FitSchedule { steps: 400, lr: 3e-3, batch: 256, windows: 1000, val_windows: 64, measurements: 3, seed: 0 };
+    let opts = ProposalFitOptions { schedule: schedule.clone(), hidden: 32, input: ProposalInput::State };
     let mut seen = vec![];
     let (fitted, curve) = fit_proposal(&ck, &ds, "pm.hdf5", &opts, |m| seen.push(m.step)).unwrap();
     assert_eq!(seen, vec![0, 200, 400]);
@@ -373,7 +361,10 @@ fn fitting_a_proposal_adds_it_and_beats_the_prior_mean() {
     assert!(e.contains("am.hdf5") && e.contains("dims"), "{e}");
     let e = fit_proposal(&ck, &ds, "pm.hdf5", &ProposalFitOptions { hidden: 0, ..opts.clone() }, |_| {}).unwrap_err().to_string();
     assert!(e.contains("--hidden"), "{e}");
-    let e = fit_proposal(&ck, &ds, "pm.hdf5", &ProposalFitOptions { windows: 0, ..opts.clone() }, |_| {}).unwrap_err().to_string();
+    let e =
+        fit_proposal(&ck, &ds, "pm.hdf5", &ProposalFitOptions { schedule: FitSchedule { windows: 0, ..schedule.clone() }, ..opts.clone() }, |_| {})
+            .unwrap_err()
+            .to_string();
     assert!(e.contains("--windows"), "{e}");
     // Reading the observation instead: its input layer is the observation's width, and it
     // learns too.

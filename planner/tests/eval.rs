@@ -357,23 +357,15 @@ fn the_choice_looks_ahead_towards_the_goal_and_random_cells() {
 /// dynamics. A checkpoint without a proposal is refused before any planning.
 #[test]
 fn a_search_from_the_proposal_starts_at_its_skills() {
+    use salt_learner::fit::FitSchedule;
     use salt_learner::proposal_fit::{fit_proposal, ProposalFitOptions};
     use salt_planner::rollout::first_skills;
     use salt_planner::Start;
     let dir = tempfile::tempdir().unwrap();
     let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
     let (ds, _) = salt_shared::Dataset::read(&dir.path().join("pm.hdf5")).unwrap();
-    let opts = ProposalFitOptions {
-        steps: 50,
-        lr: 1e-3,
-        batch: 64,
-        windows: 100,
-        val_windows: 8,
-        measurements: 2,
-        seed: 0,
-        hidden: 16,
-        input: salt_shared::salt::ProposalInput::State,
-    };
+    let schedule = FitSchedule { steps: 50, lr: 1e-3, batch: 64, windows: 100, val_windows: 8, measurements: 2, seed: 0 };
+    let opts = ProposalFitOptions { schedule, hidden: 16, input: salt_shared::salt::ProposalInput::State };
     let (with_proposal, _) = fit_proposal(&ck, &ds, "pm.hdf5", &opts, |_| {}).unwrap();
     let cem = CemConfig { population: 8, iterations: 2, horizon: 3, start: Start::Proposal, start_std: 0.2, ..CemConfig::default() };
     let without = Agent::new(ck.clone(), 1).unwrap();
