@@ -410,21 +410,26 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
 
     // A skill proposal added by fit-proposal, executed by --method proposal; a checkpoint
     // without one is refused, by name, before any trial runs.
-    let (ok, out, err) = salt(&[
-        "fit-proposal",
-        "--checkpoint",
-        &ck,
-        "--dataset",
-        &p("pm.hdf5"),
-        "--out",
-        &p("proposal.safetensors"),
-        "--steps",
-        "20",
-        "--hidden",
-        "16",
-        "--measurements",
-        "2",
-    ]);
+    let fit_proposal = |out: &str, input: &str| {
+        salt(&[
+            "fit-proposal",
+            "--checkpoint",
+            &ck,
+            "--dataset",
+            &p("pm.hdf5"),
+            "--out",
+            out,
+            "--steps",
+            "20",
+            "--hidden",
+            "16",
+            "--measurements",
+            "2",
+            "--input",
+            input,
+        ])
+    };
+    let (ok, out, err) = fit_proposal(&p("proposal.safetensors"), "state");
     assert!(ok && out.contains("whitened error RMS"), "{out}{err}");
     assert_eq!(load(&p("proposal.safetensors")).config.model.skill_proposal_hidden, Some(16));
     let proposal_eval = |checkpoint: &str, out: &str| {
@@ -466,23 +471,7 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     let (ok, _, err) = cem_from_proposal(&ck, &p("eval-cem-no-proposal"));
     assert!(!ok && err.contains(&ck) && err.contains("fit-proposal"), "{err}");
     // A proposal that reads the observation is executed alone, and refused as a CEM start.
-    let (ok, out, err) = salt(&[
-        "fit-proposal",
-        "--checkpoint",
-        &ck,
-        "--dataset",
-        &p("pm.hdf5"),
-        "--out",
-        &p("proposal-obs.safetensors"),
-        "--steps",
-        "20",
-        "--hidden",
-        "16",
-        "--measurements",
-        "2",
-        "--input",
-        "observation",
-    ]);
+    let (ok, out, err) = fit_proposal(&p("proposal-obs.safetensors"), "observation");
     assert!(ok, "{out}{err}");
     let (ok, out, err) = proposal_eval(&p("proposal-obs.safetensors"), &p("eval-proposal-obs"));
     assert!(ok && out.contains("proposal"), "{out}{err}");

@@ -227,16 +227,23 @@ fn maze_score_targets_follow_the_corridors_and_persist_in_checkpoints() {
     assert!(err.contains("bare.hdf5") && err.contains("env_config"), "{err}");
 }
 
-/// `salt fit-policy`: the policy explains the held-out actions better after fitting (by its own
-/// measurements and by the trainer's evaluation), and no other tensor moves.
-#[test]
-fn fitting_the_policy_improves_it_and_changes_nothing_else() {
-    use salt_learner::policy_fit::{fit_policy, PolicyFitOptions};
+/// What every fit test starts from: a tiny model trained 40 steps on 24 pointmaze episodes (in
+/// the returned folder), its dataset's path, the checkpoint and the dataset.
+fn fitted_model_and_data() -> (tempfile::TempDir, std::path::PathBuf, Checkpoint, Dataset) {
     let dir = tempfile::tempdir().unwrap();
     let data = dataset("pointmaze-medium", 24, 200, dir.path());
     let s = train(&TrainOptions { val_batches: 1, ..TrainOptions::new(tiny(2, 40), data.clone(), dir.path().join("run")) }).unwrap();
     let ck = Checkpoint::load(&s.checkpoint).unwrap();
     let (ds, _) = Dataset::read(&data).unwrap();
+    (dir, data, ck, ds)
+}
+
+/// `salt fit-policy`: the policy explains the held-out actions better after fitting (by its own
+/// measurements and by the trainer's evaluation), and no other tensor moves.
+#[test]
+fn fitting_the_policy_improves_it_and_changes_nothing_else() {
+    use salt_learner::policy_fit::{fit_policy, PolicyFitOptions};
+    let (dir, data, ck, ds) = fitted_model_and_data();
     let opts = PolicyFitOptions { steps: 300, lr: 1e-3, batch: 512, val_windows: 64, measurements: 4, seed: 0, policy_hidden: None };
     let mut seen = vec![];
     let (fitted, curve) = fit_policy(&ck, &ds, "pm.hdf5", &opts, |m| seen.push(m.step)).unwrap();
@@ -281,11 +288,7 @@ fn fitting_the_score_with_relabelled_goals_improves_it_and_changes_nothing_else(
     use salt_learner::fit::FitSchedule;
     use salt_learner::score_fit::{fit_score, FitGoals, ScoreFitOptions};
     use salt_shared::salt::ScoreTarget;
-    let dir = tempfile::tempdir().unwrap();
-    let data = dataset("pointmaze-medium", 24, 200, dir.path());
-    let s = train(&TrainOptions { val_batches: 1, ..TrainOptions::new(tiny(2, 40), data.clone(), dir.path().join("run")) }).unwrap();
-    let ck = Checkpoint::load(&s.checkpoint).unwrap();
-    let (ds, _) = Dataset::read(&data).unwrap();
+    let (dir, _, ck, ds) = fitted_model_and_data();
     let schedule = FitSchedule { steps: 400, lr: 3e-3, batch: 256, windows: 1000, val_windows: 64, measurements: 3, seed: 0 };
     let opts = ScoreFitOptions { schedule: schedule.clone(), score_target: None, goals: FitGoals::Drawn };
     let mut seen = vec![];
@@ -328,11 +331,7 @@ fn fitting_a_proposal_adds_it_and_beats_the_prior_mean() {
     use salt_learner::fit::FitSchedule;
     use salt_learner::proposal_fit::{fit_proposal, ProposalFitOptions};
     use salt_shared::salt::ProposalInput;
-    let dir = tempfile::tempdir().unwrap();
-    let data = dataset("pointmaze-medium", 24, 200, dir.path());
-    let s = train(&TrainOptions { val_batches: 1, ..TrainOptions::new(tiny(2, 40), data.clone(), dir.path().join("run")) }).unwrap();
-    let ck = Checkpoint::load(&s.checkpoint).unwrap();
-    let (ds, _) = Dataset::read(&data).unwrap();
+    let (dir, _, ck, ds) = fitted_model_and_data();
     let schedule = FitSchedule { steps: 400, lr: 3e-3, batch: 256, windows: 1000, val_windows: 64, measurements: 3, seed: 0 };
     let opts = ProposalFitOptions { schedule: schedule.clone(), hidden: 32, input: ProposalInput::State };
     let mut seen = vec![];
