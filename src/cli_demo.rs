@@ -108,6 +108,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         start_std: 1.0,
         candidates: 8,
         log_decisions: false,
+        filter_window: None,
         batch_envs: 10,
         goal: None,
         threads: 0,

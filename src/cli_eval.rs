@@ -73,6 +73,11 @@ pub struct EvalArgs {
     /// into trials.jsonl.
     #[arg(long)]
     pub log_decisions: bool,
+    /// Cut the abstract-state filter's history every N steps, as training's encoder reads each
+    /// window from its start; default: the checkpoint's training window (K*H), 0: never (the
+    /// whole episode's history, as before this option).
+    #[arg(long)]
+    pub filter_window: Option<usize>,
     /// Environments run (and planned for) together.
     #[arg(long, default_value_t = 8)]
     pub batch_envs: usize,
@@ -217,6 +222,9 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         ..CemConfig::default()
     };
     cem.validate("salt eval")?;
+    if a.filter_window.is_some_and(|w| w > 1_000_000) {
+        anyhow::bail!("--filter-window must be 0 to 1000000 steps, got {:?}", a.filter_window);
+    }
     if !(1..=1_000_000).contains(&a.trials) || !(1..=1024).contains(&a.batch_envs) {
         anyhow::bail!("--trials must be 1 to 1000000 and --batch-envs 1 to 1024, got {} and {}", a.trials, a.batch_envs);
     }
@@ -239,6 +247,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         batch_envs: a.batch_envs,
         goal,
         log_decisions: a.log_decisions,
+        filter_window: a.filter_window,
         threads: a.threads,
         out: a.out.clone(),
         resume: a.resume,

@@ -166,6 +166,9 @@ pub struct SaltPolicy<'a> {
     /// Per episode: its decisions, the last one's outcome filled in at the next.
     log: Vec<Vec<Decision>>,
     done: Vec<bool>,
+    /// The abstract-state filter's history is cut every this many steps
+    /// (`MpcActor::cut_history_every`; None: the whole episode). Default: K*H.
+    filter_window: Option<usize>,
 }
 
 /// Skills decided in this process: CEM on the agent's model (`Method::Salt`, warm-started from
@@ -273,12 +276,20 @@ impl<'a> SaltPolicy<'a> {
     }
 
     fn with(agent: &'a mut Agent, method: Method, cem: CemConfig, data_skills: Option<OracleSkills>) -> Self {
+        let window = agent.model.cfg.window();
         SaltPolicy {
             skills: LocalSkills { agent, method, data_skills, cem, warm: None, seeds: vec![], eps_rms: vec![], goal_picks: vec![], obs_norm: vec![] },
             actor: None,
             log: vec![],
             done: vec![],
+            filter_window: Some(window),
         }
+    }
+
+    /// Cut the abstract-state filter's history every `window` steps (None: the whole episode).
+    pub fn with_filter_window(mut self, window: Option<usize>) -> Self {
+        self.filter_window = window;
+        self
     }
 }
 
@@ -293,7 +304,9 @@ impl BatchPolicy for SaltPolicy<'_> {
         self.skills.agent.model.cfg.act_dim
     }
     fn begin(&mut self, n: usize) {
-        self.actor = Some(MpcActor::new(&self.skills.agent.ck, n));
+        let mut actor = MpcActor::new(&self.skills.agent.ck, n);
+        actor.cut_history_every(self.filter_window);
+        self.actor = Some(actor);
         self.skills.warm = None;
         self.log = vec![Vec::new(); n];
         self.done = vec![false; n];

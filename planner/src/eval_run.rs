@@ -36,6 +36,9 @@ pub struct EvalRun {
     pub goal: Option<[f64; 2]>,
     /// Keep each trial's planning decisions in its record.
     pub log_decisions: bool,
+    /// Cut the abstract-state filter's history every this many steps: None for the checkpoint's
+    /// training window (K*H), 0 for never within an episode.
+    pub filter_window: Option<usize>,
     /// CEM threads (0: all cores).
     pub threads: usize,
     /// The run folder: `eval.json` (settings), `trials.jsonl`, `summary.json`.
@@ -78,6 +81,12 @@ impl EvalRun {
             None => None,
         };
         let bc = self.bc_checkpoint.as_deref().map(BcCheckpoint::load).transpose()?;
+        // The filter's window as it runs (None: the whole episode), recorded with the settings.
+        let filter_window = match (self.filter_window, &agent) {
+            (Some(0), _) | (None, None) => None,
+            (Some(w), _) => Some(w),
+            (None, Some(agent)) => Some(agent.model.cfg.window()),
+        };
         let settings = EvalSettings {
             env: self.env.name.clone(),
             success_radius: self.env.success_radius,
@@ -88,6 +97,7 @@ impl EvalRun {
             cem: self.cem.clone(),
             candidates: self.methods.contains(&Method::Choice).then_some(self.candidates),
             matmul: self.matmul,
+            filter_window,
             checkpoint_sha256: self.checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
             bc_checkpoint_sha256: self.bc_checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
         };
@@ -115,9 +125,12 @@ impl EvalRun {
                     // The robot's default behaviour: the one the shipped datasets are made by.
                     let look_ahead = OracleSkills::with_candidates(Behaviour::choose(None, None, &env)?, env, candidates);
                     let agent = agent.as_mut().ok_or_else(|| anyhow!("method {method} needs --checkpoint"))?;
-                    Box::new(SaltPolicy::data_skills(agent, method, look_ahead))
+                    Box::new(SaltPolicy::data_skills(agent, method, look_ahead).with_filter_window(filter_window))
                 }
-                m => Box::new(SaltPolicy::new(agent.as_mut().ok_or_else(|| anyhow!("method {m} needs --checkpoint"))?, m, self.cem.clone())),
+                m => Box::new(
+                    SaltPolicy::new(agent.as_mut().ok_or_else(|| anyhow!("method {m} needs --checkpoint"))?, m, self.cem.clone())
+                        .with_filter_window(filter_window),
+                ),
             };
             observer.method_started(method, (0..self.trials).filter(|i| !opts.skip.contains(i)).count());
             // A failed append stops nothing mid-batch; it is the run's error once the batch is in.

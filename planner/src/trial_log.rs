@@ -29,6 +29,9 @@ pub struct EvalSettings {
     /// The planner's products (absent in runs from before bf16 planning: f32).
     #[serde(default)]
     pub matmul: MatmulPrecision,
+    /// Steps after which the abstract-state filter's history is cut (absent: the whole episode).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub filter_window: Option<usize>,
     /// SHA-256 of the SALT and behaviour-cloning checkpoints evaluated.
     pub checkpoint_sha256: Option<String>,
     pub bc_checkpoint_sha256: Option<String>,

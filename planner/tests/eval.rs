@@ -392,3 +392,48 @@ fn a_search_from_the_proposal_starts_at_its_skills() {
     let (z1, _) = agent.plan(&cem, &s0[..sd], &goals[..2], &[1], None);
     assert_eq!(z[0], z1[0]);
 }
+
+/// With the filter's history cut every `w` steps, a decision's abstract state is the one a
+/// filter started at the cut reads: the same as a fresh actor fed the observations from there.
+/// By default the cut comes every training window.
+#[test]
+fn a_cut_history_reads_the_state_a_fresh_window_would() {
+    use salt_shared::salt::{MpcActor, SkillSource};
+    struct Zeros;
+    impl SkillSource for Zeros {
+        fn decide(&mut self, _t: usize, _states: &[f32], _goals: &[f32], skills: &mut [f32]) -> anyhow::Result<bool> {
+            skills.fill(0.0);
+            Ok(true)
+        }
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
+    let (o, a, n) = (ck.config.model.obs_dim, ck.config.model.act_dim, 2);
+    let obs = randn(50 * n * o, 3, 1.0);
+    let goals = vec![1.0f32; n * 2];
+    let mut actions = vec![0.0f32; n * a];
+    assert_eq!(ck.config.model.window(), 40);
+    let (mut cut, mut whole, mut fresh, mut default) = (MpcActor::new(&ck, n), MpcActor::new(&ck, n), MpcActor::new(&ck, n), MpcActor::new(&ck, n));
+    cut.cut_history_every(Some(20));
+    whole.cut_history_every(None);
+    for t in 0..50 {
+        let ob = &obs[t * n * o..(t + 1) * n * o];
+        cut.step(t, ob, &goals, &mut Zeros, &mut actions).unwrap();
+        whole.step(t, ob, &goals, &mut Zeros, &mut actions).unwrap();
+        default.step(t, ob, &goals, &mut Zeros, &mut actions).unwrap();
+        if t >= 20 && t < 40 {
+            fresh.step(t - 20, ob, &goals, &mut Zeros, &mut actions).unwrap();
+        }
+        if t == 10 {
+            assert_eq!(cut.states(), whole.states(), "before the cut both read the whole history");
+        }
+        if t == 30 {
+            assert_eq!(cut.states(), fresh.states(), "after the cut, the history from the cut only");
+            assert_ne!(cut.states(), whole.states(), "the whole history reads another state");
+            assert_eq!(default.states(), whole.states(), "the default cuts first at K*H = 40");
+        }
+        if t == 40 {
+            assert_ne!(default.states(), whole.states(), "the default cut at K*H = 40");
+        }
+    }
+}

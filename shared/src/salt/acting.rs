@@ -75,6 +75,9 @@ pub struct MpcActor {
     states: Vec<f32>,
     skills: Vec<f32>,
     policy: PolicyActor,
+    /// Cut the filter's history every this many steps (None: the whole episode); a training
+    /// window's K*H unless set otherwise.
+    filter_window: Option<usize>,
 }
 
 impl MpcActor {
@@ -94,8 +97,19 @@ impl MpcActor {
             states: vec![0.0; n * c.state_dim],
             skills: vec![0.0; n * c.skill_dim],
             policy: PolicyActor::default(),
+            filter_window: Some(c.window()),
             model,
         }
+    }
+
+    /// Forget the filter's history every `window` steps (None: never within an episode; the
+    /// default is K*H). Why: training reads each boundary state from a window's start, after at
+    /// most K*H + 1 observations, while an episode's filter would otherwise run its GRU over up
+    /// to a thousand, states it was never trained on; cut every K*H steps, a decision's S_k is
+    /// read from the history a training window would have. On AntMaze this moved the skill
+    /// proposal from 0 goals to some (docs/behaviour-policy.md).
+    pub fn cut_history_every(&mut self, window: Option<usize>) {
+        self.filter_window = window;
     }
 
     /// New weights (same layout); taken between steps, so a skill and the policy acting on it
@@ -122,6 +136,9 @@ impl MpcActor {
     /// One step of every environment. `obs`: raw `[n][obs]`; `goals`: raw `[n][goal]`; writes
     /// `[n][act]` into `actions` unless the source stopped.
     pub fn step(&mut self, t: usize, obs: &[f32], goals: &[f32], source: &mut dyn SkillSource, actions: &mut [f32]) -> anyhow::Result<Stepped> {
+        if self.filter_window.is_some_and(|w| t > 0 && t.is_multiple_of(w)) {
+            (0..self.n).for_each(|env| self.reset(env));
+        }
         let c = &self.model.cfg;
         let (o, g, sd) = (c.obs_dim, c.goal_dim, c.state_dim);
         for i in 0..self.n {
