@@ -674,6 +674,7 @@ fn results_reports_evaluation_folders_even_while_they_are_written() {
         cem: CemConfig::default(),
         candidates: None,
         matmul: Default::default(),
+        filter_window: Some(40),
         checkpoint_sha256: Some("ab".repeat(32)),
         bc_checkpoint_sha256: None,
     };

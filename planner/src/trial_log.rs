@@ -91,12 +91,15 @@ fn check_same(stored: &EvalSettings, now: &EvalSettings, src: &Path) -> Result<(
         return Ok(());
     }
     let (a, b) = (serde_json::to_value(stored)?, serde_json::to_value(now)?);
+    // Every key either side has: a setting left out of one of them (an optional one unset) differs too.
     let differ: Vec<String> = match (a.as_object(), b.as_object()) {
-        (Some(a), Some(b)) => a
-            .iter()
-            .filter(|(k, v)| b.get(*k) != Some(v))
-            .map(|(k, v)| format!("{k}: {v} then, {} now", b.get(k).cloned().unwrap_or_default()))
-            .collect(),
+        (Some(a), Some(b)) => {
+            let keys: BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+            keys.into_iter()
+                .filter(|k| a.get(*k) != b.get(*k))
+                .map(|k| format!("{k}: {} then, {} now", a.get(k).cloned().unwrap_or_default(), b.get(k).cloned().unwrap_or_default()))
+                .collect()
+        }
         _ => vec![],
     };
     bail!("--resume: {} was made with other settings ({}); rerun with those, or choose another --out", src.display(), differ.join("; "))
@@ -184,6 +187,7 @@ mod tests {
             cem: CemConfig::default(),
             candidates: None,
             matmul: MatmulPrecision::F32,
+            filter_window: None,
             checkpoint_sha256: Some("ab".into()),
             bc_checkpoint_sha256: None,
         }
@@ -238,6 +242,11 @@ mod tests {
         let bf16 = EvalSettings { matmul: MatmulPrecision::Bf16, ..settings() };
         let e = TrialLog::open(dir.path(), &bf16, true).err().unwrap().to_string();
         assert!(e.contains("matmul: \"f32\" then, \"bf16\" now"), "{e}");
+        // Such a folder's filter read whole episodes: a run with the training window's cut
+        // does not resume it.
+        let windowed = EvalSettings { filter_window: Some(40), ..settings() };
+        let e = TrialLog::open(dir.path(), &windowed, true).err().unwrap().to_string();
+        assert!(e.contains("filter_window: null then, 40 now"), "{e}");
     }
 
     #[test]
