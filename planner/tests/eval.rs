@@ -421,7 +421,7 @@ fn a_cut_history_reads_the_state_a_fresh_window_would() {
         cut.step(t, ob, &goals, &mut Zeros, &mut actions).unwrap();
         whole.step(t, ob, &goals, &mut Zeros, &mut actions).unwrap();
         default.step(t, ob, &goals, &mut Zeros, &mut actions).unwrap();
-        if t >= 20 && t < 40 {
+        if (20..40).contains(&t) {
             fresh.step(t - 20, ob, &goals, &mut Zeros, &mut actions).unwrap();
         }
         if t == 10 {
