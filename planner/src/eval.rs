@@ -10,7 +10,7 @@ use anyhow::{bail, Result};
 use rand::SeedableRng;
 use salt_shared::nn::mlp::GaussianMlpCache;
 use salt_shared::salt::bc::{BcCheckpoint, BcModel};
-use salt_shared::salt::{MpcActor, ProposalInput, SkillSource, Stepped};
+use salt_shared::salt::{DecisionInputs, MpcActor, ProposalInput, SkillSource, Stepped};
 use salt_sim::{env::step_parallel, EnvConfig, EnvModel, MazeEnv};
 use serde::{Deserialize, Serialize};
 
@@ -166,9 +166,9 @@ pub struct SaltPolicy<'a> {
     /// Per episode: its decisions, the last one's outcome filled in at the next.
     log: Vec<Vec<Decision>>,
     done: Vec<bool>,
-    /// The abstract-state filter's history is cut every this many steps
-    /// (`MpcActor::cut_history_every`; None: the whole episode). Default: K*H.
-    filter_window: Option<usize>,
+    /// Where set, the abstract-state filter's history is cut every this many steps
+    /// (`MpcActor::cut_history_every`); otherwise the actor's own default.
+    filter_window: Option<Option<usize>>,
 }
 
 /// Skills decided in this process: CEM on the agent's model (`Method::Salt`, warm-started from
@@ -186,12 +186,11 @@ struct LocalSkills<'a> {
     seeds: Vec<u64>,
     eps_rms: Vec<Option<f64>>,
     goal_picks: Vec<Option<bool>>,
-    /// This step's normalised observations, for a proposal that reads them.
-    obs_norm: Vec<f32>,
 }
 
 impl SkillSource for LocalSkills<'_> {
-    fn decide(&mut self, t: usize, states: &[f32], goals: &[f32], skills: &mut [f32]) -> Result<bool> {
+    fn decide(&mut self, t: usize, at: &DecisionInputs, skills: &mut [f32]) -> Result<bool> {
+        let (states, goals) = (at.states, at.goals);
         // Per trial and time step, so a trial's plans do not depend on its batch.
         let seeds: Vec<u64> = self.seeds.iter().map(|s| s.wrapping_mul(1_000_003).wrapping_add(t as u64)).collect();
         let c = &self.agent.model.cfg;
@@ -234,7 +233,7 @@ impl SkillSource for LocalSkills<'_> {
             Method::Proposal => {
                 let inputs = match c.skill_proposal_input {
                     ProposalInput::State => states,
-                    ProposalInput::Observation => &self.obs_norm,
+                    ProposalInput::Observation => at.obs,
                 };
                 self.agent.proposal_skills(inputs, goals).expect("a proposal method is built only on a checkpoint with a proposal")
             }
@@ -276,19 +275,18 @@ impl<'a> SaltPolicy<'a> {
     }
 
     fn with(agent: &'a mut Agent, method: Method, cem: CemConfig, data_skills: Option<OracleSkills>) -> Self {
-        let window = agent.model.cfg.window();
         SaltPolicy {
-            skills: LocalSkills { agent, method, data_skills, cem, warm: None, seeds: vec![], eps_rms: vec![], goal_picks: vec![], obs_norm: vec![] },
+            skills: LocalSkills { agent, method, data_skills, cem, warm: None, seeds: vec![], eps_rms: vec![], goal_picks: vec![] },
             actor: None,
             log: vec![],
             done: vec![],
-            filter_window: Some(window),
+            filter_window: None,
         }
     }
 
     /// Cut the abstract-state filter's history every `window` steps (None: the whole episode).
     pub fn with_filter_window(mut self, window: Option<usize>) -> Self {
-        self.filter_window = window;
+        self.filter_window = Some(window);
         self
     }
 }
@@ -305,7 +303,9 @@ impl BatchPolicy for SaltPolicy<'_> {
     }
     fn begin(&mut self, n: usize) {
         let mut actor = MpcActor::new(&self.skills.agent.ck, n);
-        actor.cut_history_every(self.filter_window);
+        if let Some(window) = self.filter_window {
+            actor.cut_history_every(window);
+        }
         self.actor = Some(actor);
         self.skills.warm = None;
         self.log = vec![Vec::new(); n];
@@ -340,13 +340,6 @@ impl BatchPolicy for SaltPolicy<'_> {
         }
         self.skills.seeds.clear();
         self.skills.seeds.extend_from_slice(trial_seeds);
-        if self.skills.method == Method::Proposal && c.skill_proposal_input == ProposalInput::Observation {
-            let s = &mut self.skills;
-            s.obs_norm.resize(n * o, 0.0);
-            for i in 0..n {
-                s.agent.ck.norm.obs(&obs[i * o..(i + 1) * o], &mut s.obs_norm[i * o..(i + 1) * o]);
-            }
-        }
         let stepped = actor.step(t, obs, goals, &mut self.skills, actions).expect("local skill sources do not fail");
         if stepped != Stepped::Decided {
             return false;

@@ -395,13 +395,17 @@ fn a_search_from_the_proposal_starts_at_its_skills() {
 
 /// With the filter's history cut every `w` steps, a decision's abstract state is the one a
 /// filter started at the cut reads: the same as a fresh actor fed the observations from there.
-/// By default the cut comes every training window.
+/// By default the cut comes every training window. A decision is handed the normalised
+/// observations beside the states.
 #[test]
 fn a_cut_history_reads_the_state_a_fresh_window_would() {
-    use salt_shared::salt::{MpcActor, SkillSource};
-    struct Zeros;
+    use salt_shared::salt::{DecisionInputs, MpcActor, SkillSource};
+    /// Decides zero skills, keeping the observations it was handed.
+    #[derive(Default)]
+    struct Zeros(Vec<f32>);
     impl SkillSource for Zeros {
-        fn decide(&mut self, _t: usize, _states: &[f32], _goals: &[f32], skills: &mut [f32]) -> anyhow::Result<bool> {
+        fn decide(&mut self, _t: usize, at: &DecisionInputs, skills: &mut [f32]) -> anyhow::Result<bool> {
+            self.0 = at.obs.to_vec();
             skills.fill(0.0);
             Ok(true)
         }
@@ -418,11 +422,17 @@ fn a_cut_history_reads_the_state_a_fresh_window_would() {
     whole.cut_history_every(None);
     for t in 0..50 {
         let ob = &obs[t * n * o..(t + 1) * n * o];
-        cut.step(t, ob, &goals, &mut Zeros, &mut actions).unwrap();
-        whole.step(t, ob, &goals, &mut Zeros, &mut actions).unwrap();
-        default.step(t, ob, &goals, &mut Zeros, &mut actions).unwrap();
+        cut.step(t, ob, &goals, &mut Zeros::default(), &mut actions).unwrap();
+        whole.step(t, ob, &goals, &mut Zeros::default(), &mut actions).unwrap();
+        let mut seen = Zeros::default();
+        default.step(t, ob, &goals, &mut seen, &mut actions).unwrap();
+        if t % 10 == 0 {
+            let mut want = vec![0.0f32; n * o];
+            (0..n).for_each(|i| ck.norm.obs(&ob[i * o..(i + 1) * o], &mut want[i * o..(i + 1) * o]));
+            assert_eq!(seen.0, want, "a decision reads this step's normalised observations");
+        }
         if (20..40).contains(&t) {
-            fresh.step(t - 20, ob, &goals, &mut Zeros, &mut actions).unwrap();
+            fresh.step(t - 20, ob, &goals, &mut Zeros::default(), &mut actions).unwrap();
         }
         if t == 10 {
             assert_eq!(cut.states(), whole.states(), "before the cut both read the whole history");

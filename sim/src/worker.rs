@@ -10,7 +10,7 @@ use anyhow::{bail, Context, Result};
 use salt_shared::ipc::services::{ipc_error, receive_weights, CHUNK_CREDIT};
 use salt_shared::ipc::{unix_us, ChunkHeader, RunServices, SkillRequestHeader, Telemetry, MAX_ENVS_PER_WORKER, ROLE_WORKER};
 use salt_shared::run::{episodes_dir, run_section, section, EpisodeRecord};
-use salt_shared::salt::{Checkpoint, MpcActor, SaltModel, SkillSource, Stepped};
+use salt_shared::salt::{Checkpoint, DecisionInputs, MpcActor, SaltModel, SkillSource, Stepped};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::Path;
@@ -321,7 +321,8 @@ struct PlannerSkills<'a> {
 }
 
 impl SkillSource for PlannerSkills<'_> {
-    fn decide(&mut self, t: usize, states: &[f32], goals: &[f32], skills: &mut [f32]) -> Result<bool> {
+    fn decide(&mut self, t: usize, at: &DecisionInputs, skills: &mut [f32]) -> Result<bool> {
+        let (states, goals) = (at.states, at.goals);
         let tel = &mut *self.tel;
         let gd = self.goal_dim;
         let envs = goals.len() / gd;

@@ -39,11 +39,18 @@ impl PolicyActor {
 
 /// Where the skills come from at a decision.
 pub trait SkillSource {
-    /// `t`: the step; `states`: S_k per environment, `[n][state]` (the filter's posterior mean,
-    /// or the normalised observation in the raw-state variant); `goals`: normalised,
-    /// `[n][goal]`. Writes `[n][skill]` into `skills`; returns false if there are none because
-    /// the run is stopping.
-    fn decide(&mut self, t: usize, states: &[f32], goals: &[f32], skills: &mut [f32]) -> anyhow::Result<bool>;
+    /// `t`: the step; `at.states`: S_k per environment, `[n][state]` (the filter's posterior
+    /// mean, or the normalised observation in the raw-state variant); `at.obs`, `at.goals`:
+    /// normalised, `[n][obs]`, `[n][goal]`. Writes `[n][skill]` into `skills`; returns false if
+    /// there are none because the run is stopping.
+    fn decide(&mut self, t: usize, at: &DecisionInputs, skills: &mut [f32]) -> anyhow::Result<bool>;
+}
+
+/// What a decision is made from, all per environment and normalised.
+pub struct DecisionInputs<'a> {
+    pub states: &'a [f32],
+    pub obs: &'a [f32],
+    pub goals: &'a [f32],
 }
 
 /// What one `MpcActor::step` did.
@@ -155,7 +162,8 @@ impl MpcActor {
                 // The raw-state variant: S_k is the normalised observation.
                 None => (0..self.n).for_each(|i| self.states[i * sd..(i + 1) * sd].copy_from_slice(&self.obs_norm[i * o..(i + 1) * o])),
             }
-            if !source.decide(t, &self.states, &self.goals_norm, &mut self.skills)? {
+            let at = DecisionInputs { states: &self.states, obs: &self.obs_norm, goals: &self.goals_norm };
+            if !source.decide(t, &at, &mut self.skills)? {
                 return Ok(Stepped::Stopped);
             }
         }

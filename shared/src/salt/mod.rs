@@ -13,7 +13,7 @@ pub mod model;
 #[cfg(test)]
 mod gradcheck;
 
-pub use acting::{MpcActor, PolicyActor, SkillSource, Stepped};
+pub use acting::{DecisionInputs, MpcActor, PolicyActor, SkillSource, Stepped};
 pub use checkpoint::Checkpoint;
 pub use config::{ModelConfig, ProposalInput, SaltConfig, ScoreTarget, SkillEStep, TrainConfig};
 pub use data::{Normalizer, ScoreMetric, Windows};
