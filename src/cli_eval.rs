@@ -173,6 +173,9 @@ impl EvalObserver for Table {
             if let Some(rate) = c.goal_skills_rate {
                 println!("{:<10} the model picked the goal's look-ahead in {:.1}% of its choices", "", 100.0 * rate);
             }
+            if let Some(rho) = c.choice_rank_correlation {
+                println!("{:<10} its scores ranked the look-aheads against their outcomes at a mean Spearman rho of {rho:.2}", "");
+            }
         }
     }
 }

@@ -700,6 +700,7 @@ fn results_reports_evaluation_folders_even_while_they_are_written() {
                     abs_error: (distance - 5.0 - trial as f64).abs(),
                     skill_eps_rms: Some(1.0),
                     goal_skills_rate: None,
+                    choice_rank_correlation: None,
                 }),
                 decision_log: vec![],
                 path: vec![],

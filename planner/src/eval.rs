@@ -99,6 +99,10 @@ pub struct Decision {
     /// (`Method::Choice` only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub chose_goal_skills: Option<bool>,
+    /// How the model's scores of the look-aheads ranked them against where they took the robot
+    /// (Spearman's rho; 1: the model orders them as their outcomes do; `Method::Choice` only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub choice_rank_correlation: Option<f64>,
 }
 
 /// The score model's prediction for each executed skill against the outcome: the distance to the
@@ -118,6 +122,10 @@ pub struct PlanCheck {
     /// random pick among C candidates takes it 1/C of the time).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub goal_skills_rate: Option<f64>,
+    /// The mean rank correlation between the model's scores of the look-aheads and their
+    /// outcomes (`Method::Choice` only; 0 for a model that cannot tell them apart).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub choice_rank_correlation: Option<f64>,
 }
 
 impl PlanCheck {
@@ -128,6 +136,7 @@ impl PlanCheck {
         let mean = |f: &dyn Fn(&Decision, f64) -> f64| checked.iter().map(|&(d, r)| f(d, r)).sum::<f64>() / n as f64;
         let eps: Vec<f64> = checked.iter().filter_map(|(d, _)| d.skill_eps_rms).collect();
         let goal_picks: Vec<f64> = checked.iter().filter_map(|(d, _)| d.chose_goal_skills.map(|b| b as u8 as f64)).collect();
+        let rank: Vec<f64> = checked.iter().filter_map(|(d, _)| d.choice_rank_correlation).collect();
         let average = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
         (n > 0).then(|| PlanCheck {
             decisions: n,
@@ -136,6 +145,7 @@ impl PlanCheck {
             abs_error: mean(&|d, r| (r - d.predicted_distance).abs()),
             skill_eps_rms: average(&eps),
             goal_skills_rate: average(&goal_picks),
+            choice_rank_correlation: average(&rank),
         })
     }
 
@@ -155,6 +165,7 @@ impl PlanCheck {
             abs_error: weighted(&|c| Some(c.abs_error)).unwrap_or(0.0),
             skill_eps_rms: weighted(&|c| c.skill_eps_rms),
             goal_skills_rate: weighted(&|c| c.goal_skills_rate),
+            choice_rank_correlation: weighted(&|c| c.choice_rank_correlation),
         })
     }
 }
@@ -186,6 +197,9 @@ struct LocalSkills<'a> {
     seeds: Vec<u64>,
     eps_rms: Vec<Option<f64>>,
     goal_picks: Vec<Option<bool>>,
+    /// Per environment at a choice: the rank correlation of the model's scores with the
+    /// look-aheads' outcomes.
+    rank_correlations: Vec<Option<f64>>,
 }
 
 impl SkillSource for LocalSkills<'_> {
@@ -197,6 +211,7 @@ impl SkillSource for LocalSkills<'_> {
         let (zd, sd, gd, k) = (c.skill_dim, c.state_dim, c.goal_dim, c.segments);
         self.eps_rms = vec![None; seeds.len()];
         self.goal_picks = vec![None; seeds.len()];
+        self.rank_correlations = vec![None; seeds.len()];
         let chosen: Vec<Vec<f32>> = match self.method {
             Method::Salt => {
                 let (z, plans): (Vec<Vec<f32>>, Vec<Plan>) = self.agent.plan(&self.cem, states, goals, &seeds, self.warm.as_deref());
@@ -222,6 +237,10 @@ impl SkillSource for LocalSkills<'_> {
                             );
                             let (best, goal_only) = best_candidate(&scores);
                             self.goal_picks[i] = Some(goal_only);
+                            // The realised counterpart of a sequence's score: minus its distances
+                            // to the goal summed over the segments.
+                            let realised: Vec<f32> = looked_up.outcomes(i, k).chunks(k).map(|d| -d.iter().sum::<f32>()).collect();
+                            self.rank_correlations[i] = rank_correlation(&scores, &realised);
                             best
                         } else {
                             0
@@ -251,6 +270,34 @@ impl SkillSource for LocalSkills<'_> {
     }
 }
 
+/// Spearman's rank correlation of `a` and `b` (ties share their mean rank); None where either
+/// is constant, as then no order is there to agree with.
+pub fn rank_correlation(a: &[f32], b: &[f32]) -> Option<f64> {
+    assert_eq!(a.len(), b.len(), "paired values");
+    let ranks = |v: &[f32]| {
+        let mut order: Vec<usize> = (0..v.len()).collect();
+        order.sort_by(|&i, &j| v[i].total_cmp(&v[j]));
+        let mut r = vec![0.0f64; v.len()];
+        let mut start = 0;
+        while start < order.len() {
+            let end = (start..order.len()).find(|&e| v[order[e]] != v[order[start]]).unwrap_or(order.len());
+            let mean = (start + end - 1) as f64 / 2.0;
+            order[start..end].iter().for_each(|&i| r[i] = mean);
+            start = end;
+        }
+        r
+    };
+    let (ra, rb) = (ranks(a), ranks(b));
+    let n = ra.len() as f64;
+    let centred = |r: &[f64]| -> Vec<f64> {
+        let m = r.iter().sum::<f64>() / n;
+        r.iter().map(|x| x - m).collect()
+    };
+    let (ca, cb) = (centred(&ra), centred(&rb));
+    let (saa, sbb) = (ca.iter().map(|x| x * x).sum::<f64>(), cb.iter().map(|x| x * x).sum::<f64>());
+    (saa > 0.0 && sbb > 0.0).then(|| ca.iter().zip(&cb).map(|(x, y)| x * y).sum::<f64>() / (saa * sbb).sqrt())
+}
+
 /// The highest-scoring candidate (the first of equal ones), and whether it is the goal's (the
 /// first) alone: a model that cannot tell the candidates apart is not credited with the goal's.
 fn best_candidate(scores: &[f32]) -> (usize, bool) {
@@ -276,7 +323,17 @@ impl<'a> SaltPolicy<'a> {
 
     fn with(agent: &'a mut Agent, method: Method, cem: CemConfig, data_skills: Option<OracleSkills>) -> Self {
         SaltPolicy {
-            skills: LocalSkills { agent, method, data_skills, cem, warm: None, seeds: vec![], eps_rms: vec![], goal_picks: vec![] },
+            skills: LocalSkills {
+                agent,
+                method,
+                data_skills,
+                cem,
+                warm: None,
+                seeds: vec![],
+                eps_rms: vec![],
+                goal_picks: vec![],
+                rank_correlations: vec![],
+            },
             actor: None,
             log: vec![],
             done: vec![],
@@ -348,8 +405,17 @@ impl BatchPolicy for SaltPolicy<'_> {
         let predicted = self.skills.agent.predicted_distances(&actor.states()[..n * sd], &skills, actor.goals_norm());
         for i in (0..n).filter(|&i| !self.done[i]) {
             let xy = [obs[i * o], obs[i * o + 1]];
-            let (skill_eps_rms, chose_goal_skills) = (self.skills.eps_rms[i], self.skills.goal_picks[i]);
-            self.log[i].push(Decision { t, xy, predicted_distance: predicted[i], realised_distance: None, skill_eps_rms, chose_goal_skills });
+            let s = &self.skills;
+            let (skill_eps_rms, chose_goal_skills, choice_rank_correlation) = (s.eps_rms[i], s.goal_picks[i], s.rank_correlations[i]);
+            self.log[i].push(Decision {
+                t,
+                xy,
+                predicted_distance: predicted[i],
+                realised_distance: None,
+                skill_eps_rms,
+                chose_goal_skills,
+                choice_rank_correlation,
+            });
         }
         true
     }
@@ -578,7 +644,15 @@ mod tests {
     use super::*;
 
     fn decision(predicted: f64, realised: Option<f64>, eps: Option<f64>) -> Decision {
-        Decision { t: 0, xy: [0.0, 0.0], predicted_distance: predicted, realised_distance: realised, skill_eps_rms: eps, chose_goal_skills: None }
+        Decision {
+            t: 0,
+            xy: [0.0, 0.0],
+            predicted_distance: predicted,
+            realised_distance: realised,
+            skill_eps_rms: eps,
+            chose_goal_skills: None,
+            choice_rank_correlation: None,
+        }
     }
 
     #[test]
@@ -586,6 +660,16 @@ mod tests {
         for m in [Method::Salt, Method::Lowlevel, Method::Bc, Method::Oracle, Method::Choice] {
             assert_eq!(serde_json::to_value(m).unwrap(), serde_json::Value::String(m.to_string()));
         }
+    }
+
+    #[test]
+    fn rank_correlation_follows_the_order_alone() {
+        let close = |r: Option<f64>, want: f64| assert!(r.is_some_and(|r| (r - want).abs() < 1e-12), "{r:?} against {want}");
+        close(rank_correlation(&[1.0, 2.0, 3.0], &[10.0, 40.0, 90.0]), 1.0);
+        close(rank_correlation(&[1.0, 2.0, 3.0], &[-1.0, -5.0, -7.0]), -1.0);
+        // Ties share their mean rank: (1.5, 1.5, 3) against (1, 2, 3), rho = 1.5 / sqrt(1.5 * 2).
+        close(rank_correlation(&[0.0, 0.0, 1.0], &[1.0, 2.0, 3.0]), 1.5 / 3f64.sqrt());
+        assert_eq!(rank_correlation(&[2.0, 2.0, 2.0], &[1.0, 2.0, 3.0]), None, "a model that scores all alike orders nothing");
     }
 
     #[test]
@@ -608,7 +692,8 @@ mod tests {
                 realised_distance: 3.0,
                 abs_error: 1.0,
                 skill_eps_rms: Some(1.0),
-                goal_skills_rate: None
+                goal_skills_rate: None,
+                choice_rank_correlation: None
             }
         );
         let b = PlanCheck::of(&[decision(4.0, Some(2.0), Some(2.0)); 3]).unwrap();
@@ -637,11 +722,13 @@ mod tests {
         assert!((s.final_distance_se - (7.0f64 / 9.0).sqrt()).abs() < 1e-12);
         assert!(s.ci_low < 1.0 / 3.0 && s.ci_high > 1.0 / 3.0 && s.plan_check.unwrap().decisions == 9);
         // The choice's goal picks: a rate over the checked decisions, pooled by decision counts.
-        let pick = |b| Decision { chose_goal_skills: Some(b), ..decision(1.0, Some(1.0), None) };
+        let pick = |b: bool| Decision { chose_goal_skills: Some(b), choice_rank_correlation: Some(b as u8 as f64), ..decision(1.0, Some(1.0), None) };
         let c = PlanCheck::of(&[pick(true), pick(false), pick(false), Decision { realised_distance: None, ..pick(true) }]).unwrap();
         assert!((c.goal_skills_rate.unwrap() - 1.0 / 3.0).abs() < 1e-12, "{c:?}");
         let one = PlanCheck::of(&[pick(true)]).unwrap();
         assert!((PlanCheck::pooled([c, one]).unwrap().goal_skills_rate.unwrap() - 0.5).abs() < 1e-12);
+        assert!((c.choice_rank_correlation.unwrap() - 1.0 / 3.0).abs() < 1e-12, "{c:?}");
+        assert!((PlanCheck::pooled([c, one]).unwrap().choice_rank_correlation.unwrap() - 0.5).abs() < 1e-12);
         assert_eq!(a.goal_skills_rate, None, "CEM's decisions make no choice among the data's skills");
         // Prior-skill decisions carry no eps RMS.
         assert_eq!(PlanCheck::of(&[decision(1.0, Some(1.5), None)]).unwrap().skill_eps_rms, None);

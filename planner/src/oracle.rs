@@ -28,6 +28,9 @@ pub struct OracleSkills {
     free: Vec<salt_shared::maze::Cell>,
     /// The skills read off each look-ahead, `[env][candidate][segment][skill]`.
     sequences: Vec<f32>,
+    /// Where each look-ahead took the robot: its distance to the trial's goal at each
+    /// segment's end, measured as the score model was taught to, `[env][candidate][segment]`.
+    outcomes: Vec<f32>,
     work: Workspace,
 }
 
@@ -40,7 +43,7 @@ impl OracleSkills {
     /// `candidates` look-aheads per environment (at least 1): the goal's, then random cells'.
     pub fn with_candidates(behaviour: Behaviour, env: Arc<EnvModel>, candidates: usize) -> Self {
         let free = env.maze.free_cells();
-        OracleSkills { behaviour, env, candidates: candidates.max(1), free, sequences: Vec::new(), work: Workspace::default() }
+        OracleSkills { behaviour, env, candidates: candidates.max(1), free, sequences: Vec::new(), outcomes: Vec::new(), work: Workspace::default() }
     }
 
     pub fn candidates(&self) -> usize {
@@ -53,7 +56,8 @@ impl OracleSkills {
     pub fn look_ahead(&mut self, agent: &Agent, envs: &[MazeEnv], seeds: &[u64], t: usize) -> Result<()> {
         let cfg = &agent.model.cfg;
         let (window, o, a, zd, k, c) = (cfg.window(), cfg.obs_dim, cfg.act_dim, cfg.skill_dim, cfg.segments, self.candidates);
-        let n = envs.len();
+        let (h, n) = (cfg.segment_len, envs.len());
+        self.outcomes.clear();
         let mut batch = Batch::zeros(cfg, n * c);
         let (mut obs, mut act) = (vec![0.0f32; (window + 1) * o], vec![0.0f32; window * a]);
         for (i, real) in envs.iter().enumerate() {
@@ -71,7 +75,9 @@ impl OracleSkills {
                 }
                 shadow.write_observation(&mut obs[window * o..]);
                 let g = real.goal();
-                fill_window(&agent.ck.norm, cfg, &obs, &act, &[g[0] as f32, g[1] as f32], &mut batch, i * c + j);
+                let goal = [g[0] as f32, g[1] as f32];
+                self.outcomes.extend((1..=k).map(|s| agent.ck.norm.distance(&obs[s * h * o..s * h * o + 2], &goal)));
+                fill_window(&agent.ck.norm, cfg, &obs, &act, &goal, &mut batch, i * c + j);
             }
         }
         agent.model.encode(&agent.ck.params, &batch, 0, Pass::PosteriorMeans, &mut self.work);
@@ -91,5 +97,12 @@ impl OracleSkills {
     pub fn sequences(&self, i: usize, segments: usize, skill_dim: usize) -> &[f32] {
         let per = self.candidates * segments * skill_dim;
         &self.sequences[i * per..(i + 1) * per]
+    }
+
+    /// Environment `i`'s look-aheads' distances to the goal at each segment's end,
+    /// `[candidate][segment]`, in the order of `sequences`.
+    pub fn outcomes(&self, i: usize, segments: usize) -> &[f32] {
+        let per = self.candidates * segments;
+        &self.outcomes[i * per..(i + 1) * per]
     }
 }

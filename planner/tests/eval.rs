@@ -309,8 +309,9 @@ fn max_diff(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// The choice's first look-ahead is the oracle's (towards the goal); the others head for random
-/// cells, the same ones for the same trial seed and step, and lead elsewhere. Evaluated, every
-/// decision records whether the model picked the goal's, and a trial's rate lies between 0 and 1.
+/// cells, the same ones for the same trial seed and step, and lead elsewhere, as their outcomes
+/// say. Evaluated, every decision records whether the model picked the goal's and how it ranked
+/// them; a trial's rate and rank correlation lie in their ranges.
 #[test]
 fn the_choice_looks_ahead_towards_the_goal_and_random_cells() {
     use salt_planner::oracle::OracleSkills;
@@ -340,6 +341,28 @@ fn the_choice_looks_ahead_towards_the_goal_and_random_cells() {
     }
     choice.look_ahead(&agent, &envs, &[7, 8], 10).unwrap();
     assert_eq!((0..2).map(|i| choice.sequences(i, k, zd).to_vec()).collect::<Vec<_>>(), first, "the same seeds and step, other cells");
+    // The look-aheads' outcomes are where they took the robot: the goal's, walked again here,
+    // is that far from the goal after each segment.
+    let h = agent.model.cfg.segment_len;
+    for (i, real) in envs.iter().enumerate() {
+        let d = choice.outcomes(i, k);
+        assert_eq!(d.len(), c * k);
+        assert!(d.iter().all(|x| x.is_finite() && *x >= 0.0), "{d:?}");
+        let mut shadow = MazeEnv::new(env.clone());
+        shadow.set_state(real.qpos(), real.qvel()).unwrap();
+        shadow.set_goal(real.goal());
+        let mut controller = Behaviour::Scripted.controller(&shadow).unwrap();
+        let mut a = vec![0.0f32; agent.model.cfg.act_dim];
+        for (s, recorded) in d[..k].iter().enumerate() {
+            for _ in 0..h {
+                controller.act(&shadow, &mut a);
+                shadow.step(&a).unwrap();
+            }
+            let (xy, g) = (shadow.xy(), real.goal());
+            let walked = ((xy[0] - g[0]).powi(2) + (xy[1] - g[1]).powi(2)).sqrt() as f32;
+            assert!((recorded - walked).abs() < 1e-4, "environment {i}, segment {s}: {recorded} recorded, {walked} walked");
+        }
+    }
     let opts =
         EvalOptions { env: config, trials: 2, seed: 3, batch_envs: 2, goal: None, keep_paths: false, keep_decisions: true, skip: Default::default() };
     let mut policy = SaltPolicy::data_skills(&mut agent, Method::Choice, choice);
@@ -349,6 +372,8 @@ fn the_choice_looks_ahead_towards_the_goal_and_random_cells() {
         assert!(r.decision_log.iter().all(|d| d.chose_goal_skills.is_some()), "{r:?}");
         let rate = r.plan_check.and_then(|c| c.goal_skills_rate).expect("the choice's decisions are checked");
         assert!((0.0..=1.0).contains(&rate));
+        let rho = r.plan_check.and_then(|c| c.choice_rank_correlation).expect("the choice's ranking is measured");
+        assert!((-1.0..=1.0).contains(&rho), "{rho}");
     }
 }
 
