@@ -176,6 +176,9 @@ impl EvalObserver for Table {
             if let Some(rho) = c.choice_rank_correlation {
                 println!("{:<10} its scores ranked the look-aheads against their outcomes at a mean Spearman rho of {rho:.2}", "");
             }
+            if let Some(rate) = c.goal_best_by_outcome_rate {
+                println!("{:<10} the goal's look-ahead had the best outcome by the score's own measure in {:.1}% of the choices", "", 100.0 * rate);
+            }
         }
     }
 }

@@ -701,6 +701,7 @@ fn results_reports_evaluation_folders_even_while_they_are_written() {
                     skill_eps_rms: Some(1.0),
                     goal_skills_rate: None,
                     choice_rank_correlation: None,
+                    goal_best_by_outcome_rate: None,
                 }),
                 decision_log: vec![],
                 path: vec![],

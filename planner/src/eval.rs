@@ -103,6 +103,11 @@ pub struct Decision {
     /// (Spearman's rho; 1: the model orders them as their outcomes do; `Method::Choice` only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub choice_rank_correlation: Option<f64>,
+    /// Whether the goal's look-ahead was the best by where the look-aheads took the robot,
+    /// measured as the score model's target (`Method::Choice` only): how often a perfect score
+    /// model would have picked it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal_best_by_outcome: Option<bool>,
 }
 
 /// The score model's prediction for each executed skill against the outcome: the distance to the
@@ -126,6 +131,11 @@ pub struct PlanCheck {
     /// outcomes (`Method::Choice` only; 0 for a model that cannot tell them apart).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub choice_rank_correlation: Option<f64>,
+    /// The fraction of choices where the goal's look-ahead was the best by its outcome, as the
+    /// score's target measures it (`Method::Choice` only): what a perfect score model's
+    /// `goal_skills_rate` would be.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal_best_by_outcome_rate: Option<f64>,
 }
 
 impl PlanCheck {
@@ -137,6 +147,7 @@ impl PlanCheck {
         let eps: Vec<f64> = checked.iter().filter_map(|(d, _)| d.skill_eps_rms).collect();
         let goal_picks: Vec<f64> = checked.iter().filter_map(|(d, _)| d.chose_goal_skills.map(|b| b as u8 as f64)).collect();
         let rank: Vec<f64> = checked.iter().filter_map(|(d, _)| d.choice_rank_correlation).collect();
+        let goal_best: Vec<f64> = checked.iter().filter_map(|(d, _)| d.goal_best_by_outcome.map(|b| b as u8 as f64)).collect();
         let average = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
         (n > 0).then(|| PlanCheck {
             decisions: n,
@@ -146,6 +157,7 @@ impl PlanCheck {
             skill_eps_rms: average(&eps),
             goal_skills_rate: average(&goal_picks),
             choice_rank_correlation: average(&rank),
+            goal_best_by_outcome_rate: average(&goal_best),
         })
     }
 
@@ -166,6 +178,7 @@ impl PlanCheck {
             skill_eps_rms: weighted(&|c| c.skill_eps_rms),
             goal_skills_rate: weighted(&|c| c.goal_skills_rate),
             choice_rank_correlation: weighted(&|c| c.choice_rank_correlation),
+            goal_best_by_outcome_rate: weighted(&|c| c.goal_best_by_outcome_rate),
         })
     }
 }
@@ -198,8 +211,9 @@ struct LocalSkills<'a> {
     eps_rms: Vec<Option<f64>>,
     goal_picks: Vec<Option<bool>>,
     /// Per environment at a choice: the rank correlation of the model's scores with the
-    /// look-aheads' outcomes.
+    /// look-aheads' outcomes, and whether the goal's had the best outcome.
     rank_correlations: Vec<Option<f64>>,
+    goal_best: Vec<Option<bool>>,
 }
 
 impl SkillSource for LocalSkills<'_> {
@@ -212,6 +226,7 @@ impl SkillSource for LocalSkills<'_> {
         self.eps_rms = vec![None; seeds.len()];
         self.goal_picks = vec![None; seeds.len()];
         self.rank_correlations = vec![None; seeds.len()];
+        self.goal_best = vec![None; seeds.len()];
         let chosen: Vec<Vec<f32>> = match self.method {
             Method::Salt => {
                 let (z, plans): (Vec<Vec<f32>>, Vec<Plan>) = self.agent.plan(&self.cem, states, goals, &seeds, self.warm.as_deref());
@@ -241,6 +256,7 @@ impl SkillSource for LocalSkills<'_> {
                             // to the goal summed over the segments.
                             let realised: Vec<f32> = looked_up.outcomes(i, k).chunks(k).map(|d| -d.iter().sum::<f32>()).collect();
                             self.rank_correlations[i] = rank_correlation(&scores, &realised);
+                            self.goal_best[i] = Some(best_candidate(&realised).1);
                             best
                         } else {
                             0
@@ -333,6 +349,7 @@ impl<'a> SaltPolicy<'a> {
                 eps_rms: vec![],
                 goal_picks: vec![],
                 rank_correlations: vec![],
+                goal_best: vec![],
             },
             actor: None,
             log: vec![],
@@ -406,7 +423,8 @@ impl BatchPolicy for SaltPolicy<'_> {
         for i in (0..n).filter(|&i| !self.done[i]) {
             let xy = [obs[i * o], obs[i * o + 1]];
             let s = &self.skills;
-            let (skill_eps_rms, chose_goal_skills, choice_rank_correlation) = (s.eps_rms[i], s.goal_picks[i], s.rank_correlations[i]);
+            let (skill_eps_rms, chose_goal_skills) = (s.eps_rms[i], s.goal_picks[i]);
+            let (choice_rank_correlation, goal_best_by_outcome) = (s.rank_correlations[i], s.goal_best[i]);
             self.log[i].push(Decision {
                 t,
                 xy,
@@ -415,6 +433,7 @@ impl BatchPolicy for SaltPolicy<'_> {
                 skill_eps_rms,
                 chose_goal_skills,
                 choice_rank_correlation,
+                goal_best_by_outcome,
             });
         }
         true
@@ -652,6 +671,7 @@ mod tests {
             skill_eps_rms: eps,
             chose_goal_skills: None,
             choice_rank_correlation: None,
+            goal_best_by_outcome: None,
         }
     }
 
@@ -693,7 +713,8 @@ mod tests {
                 abs_error: 1.0,
                 skill_eps_rms: Some(1.0),
                 goal_skills_rate: None,
-                choice_rank_correlation: None
+                choice_rank_correlation: None,
+                goal_best_by_outcome_rate: None
             }
         );
         let b = PlanCheck::of(&[decision(4.0, Some(2.0), Some(2.0)); 3]).unwrap();
@@ -722,13 +743,19 @@ mod tests {
         assert!((s.final_distance_se - (7.0f64 / 9.0).sqrt()).abs() < 1e-12);
         assert!(s.ci_low < 1.0 / 3.0 && s.ci_high > 1.0 / 3.0 && s.plan_check.unwrap().decisions == 9);
         // The choice's goal picks: a rate over the checked decisions, pooled by decision counts.
-        let pick = |b: bool| Decision { chose_goal_skills: Some(b), choice_rank_correlation: Some(b as u8 as f64), ..decision(1.0, Some(1.0), None) };
+        let pick = |b: bool| Decision {
+            chose_goal_skills: Some(b),
+            choice_rank_correlation: Some(b as u8 as f64),
+            goal_best_by_outcome: Some(!b),
+            ..decision(1.0, Some(1.0), None)
+        };
         let c = PlanCheck::of(&[pick(true), pick(false), pick(false), Decision { realised_distance: None, ..pick(true) }]).unwrap();
         assert!((c.goal_skills_rate.unwrap() - 1.0 / 3.0).abs() < 1e-12, "{c:?}");
         let one = PlanCheck::of(&[pick(true)]).unwrap();
         assert!((PlanCheck::pooled([c, one]).unwrap().goal_skills_rate.unwrap() - 0.5).abs() < 1e-12);
         assert!((c.choice_rank_correlation.unwrap() - 1.0 / 3.0).abs() < 1e-12, "{c:?}");
         assert!((PlanCheck::pooled([c, one]).unwrap().choice_rank_correlation.unwrap() - 0.5).abs() < 1e-12);
+        assert!((c.goal_best_by_outcome_rate.unwrap() - 2.0 / 3.0).abs() < 1e-12, "{c:?}");
         assert_eq!(a.goal_skills_rate, None, "CEM's decisions make no choice among the data's skills");
         // Prior-skill decisions carry no eps RMS.
         assert_eq!(PlanCheck::of(&[decision(1.0, Some(1.5), None)]).unwrap().skill_eps_rms, None);

@@ -374,6 +374,7 @@ fn the_choice_looks_ahead_towards_the_goal_and_random_cells() {
         assert!((0.0..=1.0).contains(&rate));
         let rho = r.plan_check.and_then(|c| c.choice_rank_correlation).expect("the choice's ranking is measured");
         assert!((-1.0..=1.0).contains(&rho), "{rho}");
+        assert!(r.decision_log.iter().all(|d| d.goal_best_by_outcome.is_some()), "{r:?}");
     }
 }
 
