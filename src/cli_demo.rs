@@ -107,6 +107,8 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         start: salt_planner::Start::Prior,
         start_std: 1.0,
         candidates: 8,
+        library: None,
+        library_windows: 40_000,
         log_decisions: false,
         filter_window: None,
         batch_envs: 10,

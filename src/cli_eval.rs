@@ -34,7 +34,9 @@ pub struct EvalArgs {
     /// (the low-level policy executing the skills the behaviour policy's data would have: a
     /// perfect planner's result with this policy), choice (the model's pick among the skills
     /// of --candidates look-aheads of the behaviour policy, the goal's among them: how well the
-    /// model ranks the data's skills); default: salt,lowlevel with --checkpoint, plus bc with
+    /// model ranks the data's skills), proposal (the checkpoint's skill proposal, no search),
+    /// library (the model's pick among the skills of the --library dataset's windows nearest
+    /// the agent's abstract state); default: salt,lowlevel with --checkpoint, plus bc with
     /// --bc-checkpoint.
     #[arg(long)]
     pub method: Option<String>,
@@ -66,9 +68,17 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 1.0)]
     pub start_std: f32,
     /// Look-aheads per decision for the choice method: towards the goal and towards
-    /// candidates - 1 random free cells (2 to 64).
+    /// candidates - 1 random free cells; for the library method, the windows nearest the
+    /// agent's abstract state whose skills are scored (2 to 64).
     #[arg(long, default_value_t = 8)]
     pub candidates: usize,
+    /// The library method's dataset (this environment's, HDF5): its training windows' skills,
+    /// as the checkpoint's encoders read them, are the candidates.
+    #[arg(long)]
+    pub library: Option<PathBuf>,
+    /// Training windows of --library read (at most, spread evenly over them).
+    #[arg(long, default_value_t = 40_000)]
+    pub library_windows: usize,
     /// Write every planning decision of each trial (position, predicted and realised distance)
     /// into trials.jsonl.
     #[arg(long)]
@@ -208,7 +218,8 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             "oracle" => Ok(Method::Oracle),
             "choice" => Ok(Method::Choice),
             "proposal" => Ok(Method::Proposal),
-            other => Err(anyhow::anyhow!("unknown method '{other}' (salt, lowlevel, bc, oracle, choice, proposal)")),
+            "library" => Ok(Method::Library),
+            other => Err(anyhow::anyhow!("unknown method '{other}' (salt, lowlevel, bc, oracle, choice, proposal, library)")),
         })
         .collect::<Result<_>>()?;
     if methods.is_empty() {
@@ -234,6 +245,12 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     if !(1..=1_000_000).contains(&a.trials) || !(1..=1024).contains(&a.batch_envs) {
         anyhow::bail!("--trials must be 1 to 1000000 and --batch-envs 1 to 1024, got {} and {}", a.trials, a.batch_envs);
     }
+    if !(1..=10_000_000).contains(&a.library_windows) {
+        anyhow::bail!("--library-windows must be 1 to 10000000, got {}", a.library_windows);
+    }
+    if methods.contains(&Method::Library) != a.library.is_some() {
+        anyhow::bail!("--library (a dataset) goes with --method library, and the library method needs it");
+    }
     if !(2..=64).contains(&a.candidates) {
         anyhow::bail!("--candidates must be 2 to 64 (the goal's look-ahead and at least one other), got {}", a.candidates);
     }
@@ -247,6 +264,8 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         bc_checkpoint: a.bc_checkpoint.clone(),
         cem,
         candidates: a.candidates,
+        library: a.library.clone(),
+        library_windows: a.library_windows,
         matmul: a.matmul,
         trials: a.trials,
         seed: a.seed,
@@ -278,6 +297,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             (Method::Oracle, RGBColor(148, 103, 189), "low-level policy, the data's skills"),
             (Method::Choice, RGBColor(255, 127, 14), "low-level policy, the model's pick of the data's skills"),
             (Method::Proposal, RGBColor(140, 86, 75), "low-level policy, the skill proposal's skills"),
+            (Method::Library, RGBColor(227, 119, 194), "low-level policy, the model's pick of the dataset's skills"),
         ] {
             // Trials recorded before a resume kept no path.
             for r in all.iter().filter(|r| r.method == method && !r.path.is_empty()).take(a.plot_rollouts) {

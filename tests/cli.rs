@@ -511,7 +511,7 @@ fn controller_eval_names_the_behaviour_policy_that_ran() {
 /// Values out of range are refused with a message naming the flag, never a panic or a hang.
 #[test]
 fn out_of_range_command_line_values_are_errors_not_panics() {
-    let cases: [(&[&str], &str); 17] = [
+    let cases: [(&[&str], &str); 20] = [
         (&["stats", "--run", "none", "--wait=-1"], "--wait"),
         (&["stats", "--run", "none", "--wait=nan"], "--wait"),
         (&["stats", "--run", "none", "--wait=1e300"], "--wait"),
@@ -525,6 +525,9 @@ fn out_of_range_command_line_values_are_errors_not_panics() {
         (&["fit-score", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--lr", "nan"], "--lr"),
         (&["fit-proposal", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--hidden", "0"], "--hidden"),
         (&["eval", "--checkpoint", "none", "--method", "choice", "--candidates", "1"], "--candidates"),
+        (&["eval", "--checkpoint", "none", "--method", "library"], "--library"),
+        (&["eval", "--checkpoint", "none", "--method", "salt", "--library", "none.hdf5"], "--method library"),
+        (&["eval", "--checkpoint", "none", "--method", "library", "--library", "none.hdf5", "--library-windows", "0"], "--library-windows"),
         (&["dataset", "generate", "--env", "antmaze-umaze", "--episodes", "0", "--out", "/tmp/x.hdf5"], "--episodes"),
         (&["dataset", "generate", "--env", "antmaze-umaze", "--workers", "0", "--out", "/tmp/x.hdf5"], "--workers"),
         (&["bench", "learner", "--preset", "nope"], "nope"),
@@ -673,6 +676,8 @@ fn results_reports_evaluation_folders_even_while_they_are_written() {
         methods: vec![Method::Salt, Method::Lowlevel],
         cem: CemConfig::default(),
         candidates: None,
+        library_sha256: None,
+        library_windows: None,
         matmul: Default::default(),
         filter_window: Some(40),
         checkpoint_sha256: Some("ab".repeat(32)),

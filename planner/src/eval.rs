@@ -4,6 +4,7 @@
 
 use crate::agent::Agent;
 use crate::cem::{rms, CemConfig, Plan};
+use crate::library::SkillLibrary;
 use crate::oracle::OracleSkills;
 use crate::rollout::sequence_scores;
 use anyhow::{bail, Result};
@@ -38,6 +39,12 @@ pub enum Method {
     /// the data with the goals the data was heading for: behaviour cloning in skill space, on
     /// SALT's abstract states and low-level policy. Beyond the paper's protocol.
     Proposal,
+    /// No generative search: every H steps the skill sequences of the dataset's windows whose
+    /// first abstract state lies nearest the agent's (`library.rs`) are scored by the model as
+    /// CEM scores a plan, and the low-level policy executes the best one's first skill. The
+    /// choice's ranking with candidates from the data instead of the simulator. Beyond the
+    /// paper's protocol.
+    Library,
 }
 
 /// The method as `salt eval --method` and `trials.jsonl` name it.
@@ -50,6 +57,7 @@ impl std::fmt::Display for Method {
             Method::Oracle => "oracle",
             Method::Choice => "choice",
             Method::Proposal => "proposal",
+            Method::Library => "library",
         })
     }
 }
@@ -203,6 +211,8 @@ struct LocalSkills<'a> {
     method: Method,
     /// The behaviour policy's look-aheads (`Method::Oracle`, `Method::Choice`).
     data_skills: Option<OracleSkills>,
+    /// The dataset's skills and how many of the nearest windows to score (`Method::Library`).
+    library: Option<(SkillLibrary, usize)>,
     cem: CemConfig,
     warm: Option<Vec<Vec<f32>>>,
     /// The trials' seeds this step, the RMS of each executed plan's first whitened skill, and
@@ -265,6 +275,18 @@ impl SkillSource for LocalSkills<'_> {
                     })
                     .collect()
             }
+            Method::Library => {
+                let (library, candidates) = self.library.as_ref().expect("the library method is built with a library");
+                (0..seeds.len())
+                    .map(|i| {
+                        let (s, g) = (&states[i * sd..(i + 1) * sd], &goals[i * gd..(i + 1) * gd]);
+                        let sequences = library.sequences(&library.nearest(s, *candidates));
+                        let scores = sequence_scores(&self.agent.model, self.agent.params(), s, g, &sequences, k);
+                        let best = best_candidate(&scores).0;
+                        sequences[best * k * zd..best * k * zd + zd].to_vec()
+                    })
+                    .collect()
+            }
             Method::Proposal => {
                 let inputs = match c.skill_proposal_input {
                     ProposalInput::State => states,
@@ -324,8 +346,8 @@ fn best_candidate(scores: &[f32]) -> (usize, bool) {
 impl<'a> SaltPolicy<'a> {
     pub fn new(agent: &'a mut Agent, method: Method, cem: CemConfig) -> Self {
         assert!(
-            !matches!(method, Method::Bc | Method::Oracle | Method::Choice),
-            "behaviour cloning is BcPolicy, the oracle and the choice SaltPolicy::data_skills"
+            !matches!(method, Method::Bc | Method::Oracle | Method::Choice | Method::Library),
+            "behaviour cloning is BcPolicy, the oracle and the choice SaltPolicy::data_skills, the library SaltPolicy::library"
         );
         Self::with(agent, method, cem, None)
     }
@@ -337,12 +359,21 @@ impl<'a> SaltPolicy<'a> {
         Self::with(agent, method, CemConfig::default(), Some(look_ahead))
     }
 
+    /// The policy executes the best-scored of the skill sequences of the `candidates` windows of
+    /// `library` nearest the agent's abstract state (`Method::Library`).
+    pub fn library(agent: &'a mut Agent, library: SkillLibrary, candidates: usize) -> Self {
+        let mut policy = Self::with(agent, Method::Library, CemConfig::default(), None);
+        policy.skills.library = Some((library, candidates.max(1)));
+        policy
+    }
+
     fn with(agent: &'a mut Agent, method: Method, cem: CemConfig, data_skills: Option<OracleSkills>) -> Self {
         SaltPolicy {
             skills: LocalSkills {
                 agent,
                 method,
                 data_skills,
+                library: None,
                 cem,
                 warm: None,
                 seeds: vec![],

@@ -6,9 +6,11 @@
 use crate::agent::Agent;
 use crate::cem::CemConfig;
 use crate::eval::{evaluate, BatchPolicy, BcPolicy, EvalOptions, Method, MethodSummary, SaltPolicy, TrialRecord};
+use crate::library::SkillLibrary;
 use crate::oracle::OracleSkills;
 use crate::trial_log::{self, EvalSettings, TrialLog};
 use anyhow::{anyhow, Context, Result};
+use salt_shared::dataset::Dataset;
 use salt_shared::nn::amx::MatmulPrecision;
 use salt_shared::salt::bc::BcCheckpoint;
 use salt_shared::salt::Checkpoint;
@@ -26,8 +28,13 @@ pub struct EvalRun {
     /// The behaviour-cloning checkpoint (method `bc`).
     pub bc_checkpoint: Option<PathBuf>,
     pub cem: CemConfig,
-    /// Look-aheads per decision for `Method::Choice`: the goal's and random cells'.
+    /// Look-aheads per decision for `Method::Choice` (the goal's and random cells'), or the
+    /// nearest windows scored per decision for `Method::Library`.
     pub candidates: usize,
+    /// The dataset whose windows' skills `Method::Library` chooses among, and how many of its
+    /// training windows are read (at most).
+    pub library: Option<PathBuf>,
+    pub library_windows: usize,
     /// The planner's products: f32, or bf16 on AMX tiles.
     pub matmul: MatmulPrecision,
     pub trials: usize,
@@ -95,7 +102,12 @@ impl EvalRun {
             goal: self.goal,
             methods: self.methods.clone(),
             cem: self.cem.clone(),
-            candidates: self.methods.contains(&Method::Choice).then_some(self.candidates),
+            candidates: self.methods.iter().any(|m| matches!(m, Method::Choice | Method::Library)).then_some(self.candidates),
+            library_sha256: match (&self.library, self.methods.contains(&Method::Library)) {
+                (Some(path), true) => Some(salt_shared::file_sha256(path)?),
+                _ => None,
+            },
+            library_windows: self.methods.contains(&Method::Library).then_some(self.library_windows),
             matmul: self.matmul,
             filter_window,
             checkpoint_sha256: self.checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
@@ -126,6 +138,14 @@ impl EvalRun {
                     let look_ahead = OracleSkills::with_candidates(Behaviour::choose(None, None, &env)?, env, candidates);
                     let agent = agent.as_mut().ok_or_else(|| anyhow!("method {method} needs --checkpoint"))?;
                     Box::new(SaltPolicy::data_skills(agent, method, look_ahead).with_filter_window(filter_window))
+                }
+                Method::Library => {
+                    let path = self.library.as_deref().ok_or_else(|| anyhow!("method library needs --library (a dataset of this environment)"))?;
+                    let agent = agent.as_mut().ok_or_else(|| anyhow!("method library needs --checkpoint"))?;
+                    let source = path.display().to_string();
+                    let (ds, _) = Dataset::read(path).with_context(|| format!("cannot read the skill library's dataset {source}"))?;
+                    let library = SkillLibrary::build(agent, &ds, &source, self.library_windows)?;
+                    Box::new(SaltPolicy::library(agent, library, self.candidates).with_filter_window(filter_window))
                 }
                 m => Box::new(
                     SaltPolicy::new(agent.as_mut().ok_or_else(|| anyhow!("method {m} needs --checkpoint"))?, m, self.cem.clone())

@@ -7,6 +7,7 @@ pub mod cem;
 pub mod eval;
 pub mod eval_run;
 pub mod inspect;
+pub mod library;
 pub mod oracle;
 pub mod replay;
 pub mod rollout;

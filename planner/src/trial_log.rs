@@ -23,9 +23,15 @@ pub struct EvalSettings {
     pub goal: Option<[f64; 2]>,
     pub methods: Vec<Method>,
     pub cem: CemConfig,
-    /// Look-aheads per decision of `Method::Choice` (absent where it is not evaluated).
+    /// Look-aheads per decision of `Method::Choice`, or windows scored per decision of
+    /// `Method::Library` (absent where neither is evaluated).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub candidates: Option<usize>,
+    /// SHA-256 of `Method::Library`'s dataset, and the windows read from it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub library_sha256: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub library_windows: Option<usize>,
     /// The planner's products (absent in runs from before bf16 planning: f32).
     #[serde(default)]
     pub matmul: MatmulPrecision,
@@ -186,6 +192,8 @@ mod tests {
             methods: vec![Method::Salt, Method::Lowlevel],
             cem: CemConfig::default(),
             candidates: None,
+            library_sha256: None,
+            library_windows: None,
             matmul: MatmulPrecision::F32,
             filter_window: None,
             checkpoint_sha256: Some("ab".into()),
