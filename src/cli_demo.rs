@@ -109,6 +109,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         candidates: 8,
         library: None,
         library_windows: 40_000,
+        library_match: Default::default(),
         log_decisions: false,
         filter_window: None,
         batch_envs: 10,

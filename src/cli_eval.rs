@@ -79,6 +79,10 @@ pub struct EvalArgs {
     /// Training windows of --library read (at most, spread evenly over them).
     #[arg(long, default_value_t = 40_000)]
     pub library_windows: usize,
+    /// What the library's windows are matched by: `state` (their first abstract state against
+    /// the agent's) or `observation` (their first observation against the agent's).
+    #[arg(long, default_value = "state")]
+    pub library_match: salt_shared::salt::ProposalInput,
     /// Write every planning decision of each trial (position, predicted and realised distance)
     /// into trials.jsonl.
     #[arg(long)]
@@ -266,6 +270,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         candidates: a.candidates,
         library: a.library.clone(),
         library_windows: a.library_windows,
+        library_match: a.library_match,
         matmul: a.matmul,
         trials: a.trials,
         seed: a.seed,

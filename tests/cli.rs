@@ -678,6 +678,7 @@ fn results_reports_evaluation_folders_even_while_they_are_written() {
         candidates: None,
         library_sha256: None,
         library_windows: None,
+        library_match: None,
         matmul: Default::default(),
         filter_window: Some(40),
         checkpoint_sha256: Some("ab".repeat(32)),

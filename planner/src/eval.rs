@@ -40,7 +40,7 @@ pub enum Method {
     /// SALT's abstract states and low-level policy. Beyond the paper's protocol.
     Proposal,
     /// No generative search: every H steps the skill sequences of the dataset's windows whose
-    /// first abstract state lies nearest the agent's (`library.rs`) are scored by the model as
+    /// first abstract state (or observation) lies nearest the agent's (`library.rs`) are scored by the model as
     /// CEM scores a plan, and the low-level policy executes the best one's first skill. The
     /// choice's ranking with candidates from the data instead of the simulator. Beyond the
     /// paper's protocol.
@@ -280,7 +280,11 @@ impl SkillSource for LocalSkills<'_> {
                 (0..seeds.len())
                     .map(|i| {
                         let (s, g) = (&states[i * sd..(i + 1) * sd], &goals[i * gd..(i + 1) * gd]);
-                        let sequences = library.sequences(&library.nearest(s, *candidates));
+                        let key = match library.key {
+                            ProposalInput::State => s,
+                            ProposalInput::Observation => &at.obs[i * c.obs_dim..(i + 1) * c.obs_dim],
+                        };
+                        let sequences = library.sequences(&library.nearest(key, *candidates));
                         let scores = sequence_scores(&self.agent.model, self.agent.params(), s, g, &sequences, k);
                         let best = best_candidate(&scores).0;
                         sequences[best * k * zd..best * k * zd + zd].to_vec()

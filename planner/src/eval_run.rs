@@ -13,7 +13,7 @@ use anyhow::{anyhow, Context, Result};
 use salt_shared::dataset::Dataset;
 use salt_shared::nn::amx::MatmulPrecision;
 use salt_shared::salt::bc::BcCheckpoint;
-use salt_shared::salt::Checkpoint;
+use salt_shared::salt::{Checkpoint, ProposalInput};
 use salt_sim::controller::Behaviour;
 use salt_sim::{EnvConfig, EnvModel};
 use std::path::{Path, PathBuf};
@@ -35,6 +35,8 @@ pub struct EvalRun {
     /// training windows are read (at most).
     pub library: Option<PathBuf>,
     pub library_windows: usize,
+    /// What the library's windows are matched by: S_0 or the first observation.
+    pub library_match: ProposalInput,
     /// The planner's products: f32, or bf16 on AMX tiles.
     pub matmul: MatmulPrecision,
     pub trials: usize,
@@ -108,6 +110,7 @@ impl EvalRun {
                 _ => None,
             },
             library_windows: self.methods.contains(&Method::Library).then_some(self.library_windows),
+            library_match: self.methods.contains(&Method::Library).then_some(self.library_match),
             matmul: self.matmul,
             filter_window,
             checkpoint_sha256: self.checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
@@ -144,7 +147,9 @@ impl EvalRun {
                     let agent = agent.as_mut().ok_or_else(|| anyhow!("method library needs --checkpoint"))?;
                     let source = path.display().to_string();
                     let (ds, _) = Dataset::read(path).with_context(|| format!("cannot read the skill library's dataset {source}"))?;
-                    let library = SkillLibrary::build(agent, &ds, &source, self.library_windows)?;
+                    eprintln!("reading the skills of up to {} training windows of {source} with the checkpoint's encoders", self.library_windows);
+                    let library = SkillLibrary::build(agent, &ds, &source, self.library_windows, self.library_match)?;
+                    eprintln!("skill library: {} windows, {} nearest scored per decision", library.len(), self.candidates);
                     Box::new(SaltPolicy::library(agent, library, self.candidates).with_filter_window(filter_window))
                 }
                 m => Box::new(

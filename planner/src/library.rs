@@ -1,8 +1,9 @@
 //! The data's skills as a planner's candidates (`salt eval --method library`; beyond the
 //! paper's protocol): the encoders read every training window of a dataset once, each window's
-//! first boundary state S_0 and its K skills (posterior means) are kept, and at a decision the
-//! windows whose S_0 lies nearest the agent's abstract state offer their skill sequences. The
-//! model scores each as CEM scores a plan, and the policy executes the best one's first skill.
+//! K skills (posterior means) are kept with its key, its first boundary state S_0 or its first
+//! normalised observation, and at a decision the windows whose key lies nearest the agent's
+//! offer their skill sequences. The model scores each as CEM scores a plan, and the policy
+//! executes the best one's first skill.
 //!
 //! Why: CEM searches skills made in the whitened space, where the score model can be exploited;
 //! among the skills the behaviour policy really takes (`Method::Choice`, which looks ahead in
@@ -13,44 +14,56 @@ use crate::agent::Agent;
 use anyhow::Result;
 use salt_learner::fit::{checkpoint_windows, read_posteriors};
 use salt_shared::dataset::Dataset;
+use salt_shared::salt::ProposalInput;
 
 pub struct SkillLibrary {
-    /// Each window's first boundary state, `[window][state]`.
-    states: Vec<f32>,
+    /// What the windows are matched by: their first abstract state S_0, or their first
+    /// normalised observation (the same choice as a skill proposal's input).
+    pub key: ProposalInput,
+    /// Each window's key, `[window][key]`.
+    keys: Vec<f32>,
     /// Each window's skills, `[window][segment][skill]`.
     sequences: Vec<f32>,
-    state_dim: usize,
+    key_dim: usize,
     /// Floats per window's sequence: K skills.
     width: usize,
 }
 
 impl SkillLibrary {
     /// At most `max_windows` of the checkpoint's training windows of `ds` (its own split and
-    /// stride, evenly spread over them), read by the agent's encoders. `source` names the
-    /// dataset in errors.
-    pub fn build(agent: &Agent, ds: &Dataset, source: &str, max_windows: usize) -> Result<Self> {
+    /// stride, evenly spread over them), read by the agent's encoders and keyed by `key`.
+    /// `source` names the dataset in errors.
+    pub fn build(agent: &Agent, ds: &Dataset, source: &str, max_windows: usize, key: ProposalInput) -> Result<Self> {
         let windows = checkpoint_windows(&agent.ck, ds, source)?;
         let every = windows.train.len().div_ceil(max_windows.max(1)).max(1);
         let starts: Vec<usize> = windows.train.iter().step_by(every).copied().collect();
         let p = read_posteriors(&agent.model, &agent.ck, ds, &windows, &starts);
         let c = &agent.model.cfg;
-        let (sd, k, zd) = (c.state_dim, c.segments, c.skill_dim);
-        let states = p.states.chunks(sd * (k + 1)).flat_map(|w| w[..sd].to_vec()).collect();
-        Ok(SkillLibrary { states, sequences: p.skill_means, state_dim: sd, width: k * zd })
+        let (sd, k, zd, o) = (c.state_dim, c.segments, c.skill_dim, c.obs_dim);
+        let (keys, key_dim) = match key {
+            ProposalInput::State => (p.states.chunks(sd * (k + 1)).flat_map(|w| w[..sd].to_vec()).collect(), sd),
+            ProposalInput::Observation => {
+                let mut keys = vec![0.0f32; starts.len() * o];
+                for (dst, &t) in keys.chunks_mut(o).zip(&starts) {
+                    agent.ck.norm.obs(&ds.observations[t * o..(t + 1) * o], dst);
+                }
+                (keys, o)
+            }
+        };
+        Ok(SkillLibrary { key, keys, sequences: p.skill_means, key_dim, width: k * zd })
     }
 
     pub fn len(&self) -> usize {
-        self.states.len() / self.state_dim
+        self.keys.len() / self.key_dim
     }
 
     pub fn is_empty(&self) -> bool {
-        self.states.is_empty()
+        self.keys.is_empty()
     }
 
-    /// The `n` windows whose first state lies nearest `s` (Euclidean), nearest first.
-    pub fn nearest(&self, s: &[f32], n: usize) -> Vec<usize> {
-        let sd = self.state_dim;
-        let d2: Vec<f32> = self.states.chunks(sd).map(|w| w.iter().zip(s).map(|(a, b)| (a - b) * (a - b)).sum()).collect();
+    /// The `n` windows whose key lies nearest `x` (Euclidean), nearest first.
+    pub fn nearest(&self, x: &[f32], n: usize) -> Vec<usize> {
+        let d2: Vec<f32> = self.keys.chunks(self.key_dim).map(|w| w.iter().zip(x).map(|(a, b)| (a - b) * (a - b)).sum()).collect();
         let mut idx: Vec<usize> = (0..d2.len()).collect();
         let n = n.min(idx.len());
         if n == 0 {
@@ -67,8 +80,8 @@ impl SkillLibrary {
         windows.iter().flat_map(|&w| self.sequences[w * self.width..(w + 1) * self.width].iter().copied()).collect()
     }
 
-    /// Window `w`'s first boundary state.
-    pub fn state(&self, w: usize) -> &[f32] {
-        &self.states[w * self.state_dim..(w + 1) * self.state_dim]
+    /// Window `w`'s key.
+    pub fn key_of(&self, w: usize) -> &[f32] {
+        &self.keys[w * self.key_dim..(w + 1) * self.key_dim]
     }
 }

@@ -32,6 +32,9 @@ pub struct EvalSettings {
     pub library_sha256: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub library_windows: Option<usize>,
+    /// What `Method::Library` matches its windows by.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub library_match: Option<salt_shared::salt::ProposalInput>,
     /// The planner's products (absent in runs from before bf16 planning: f32).
     #[serde(default)]
     pub matmul: MatmulPrecision,
@@ -194,6 +197,7 @@ mod tests {
             candidates: None,
             library_sha256: None,
             library_windows: None,
+            library_match: None,
             matmul: MatmulPrecision::F32,
             filter_window: None,
             checkpoint_sha256: Some("ab".into()),

@@ -378,25 +378,32 @@ fn the_choice_looks_ahead_towards_the_goal_and_random_cells() {
     }
 }
 
-/// The skill library keeps each training window's first state and skills as the encoders read
-/// them: a window's own state finds that window first, at most the windows asked for are read,
-/// and the library method runs trials from it and records its decisions.
+/// The skill library keeps each training window's skills as the encoders read them, keyed by
+/// its first abstract state or observation: a window's own key finds that window first, at most
+/// the windows asked for are read, and the library method runs trials from it and records its
+/// decisions.
 #[test]
 fn the_skill_library_finds_a_windows_own_skills_and_plans_with_them() {
     use salt_planner::library::SkillLibrary;
+    use salt_shared::salt::ProposalInput;
     let dir = tempfile::tempdir().unwrap();
     let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
     let (ds, _) = salt_shared::Dataset::read(&dir.path().join("pm.hdf5")).unwrap();
     let mut agent = Agent::new(ck, 1).unwrap();
     let (k, zd) = (agent.model.cfg.segments, agent.model.cfg.skill_dim);
-    let library = SkillLibrary::build(&agent, &ds, "pm.hdf5", 30).unwrap();
-    assert!((15..=30).contains(&library.len()), "{} windows for at most 30", library.len());
-    for w in [0, library.len() / 2, library.len() - 1] {
-        let near = library.nearest(library.state(w), 3);
-        assert_eq!(near.len(), 3);
-        assert_eq!(library.state(near[0]), library.state(w), "window {w}'s own state comes first");
-        assert_eq!(library.sequences(&near).len(), 3 * k * zd);
+    let (sd, o) = (agent.model.cfg.state_dim, agent.model.cfg.obs_dim);
+    for (key, dim) in [(ProposalInput::State, sd), (ProposalInput::Observation, o)] {
+        let library = SkillLibrary::build(&agent, &ds, "pm.hdf5", 30, key).unwrap();
+        assert!((15..=30).contains(&library.len()), "{} windows for at most 30", library.len());
+        for w in [0, library.len() / 2, library.len() - 1] {
+            assert_eq!(library.key_of(w).len(), dim);
+            let near = library.nearest(library.key_of(w), 3);
+            assert_eq!(near.len(), 3);
+            assert_eq!(library.key_of(near[0]), library.key_of(w), "{key:?}: window {w}'s own key comes first");
+            assert_eq!(library.sequences(&near).len(), 3 * k * zd);
+        }
     }
+    let library = SkillLibrary::build(&agent, &ds, "pm.hdf5", 30, ProposalInput::Observation).unwrap();
     let mut env = EnvConfig::preset("pointmaze-umaze").unwrap();
     env.max_episode_steps = 40;
     let opts = EvalOptions { env, trials: 2, seed: 3, batch_envs: 2, goal: None, keep_paths: false, keep_decisions: true, skip: Default::default() };
