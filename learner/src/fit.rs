@@ -79,8 +79,8 @@ pub fn checkpoint_windows(ck: &Checkpoint, ds: &Dataset, source: &str) -> Result
 }
 
 /// Windows and their encoders' posteriors: the boundary states' means
-/// (`[window][segment 0..=K][state]`) and the skills' means and standard deviations
-/// (`[window][segment][skill]`).
+/// (`[window][segment 0..=K][state]`) and the skills' means and, where asked for, standard
+/// deviations (`[window][segment][skill]`; empty otherwise).
 pub struct Posteriors {
     pub starts: Vec<usize>,
     pub states: Vec<f32>,
@@ -88,13 +88,23 @@ pub struct Posteriors {
     pub skill_stds: Vec<f32>,
 }
 
-pub fn read_posteriors(model: &SaltModel, ck: &Checkpoint, ds: &Dataset, windows: &Windows, starts: &[usize]) -> Posteriors {
+/// Which parts of the skills' posteriors a reader keeps: the standard deviations are as large
+/// as the means (about 118 MB for the AntMaze run's 28,800 windows), and only a fit that draws
+/// skills from the posteriors needs them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SkillParts {
+    Means,
+    MeansAndStds,
+}
+
+pub fn read_posteriors(model: &SaltModel, ck: &Checkpoint, ds: &Dataset, windows: &Windows, starts: &[usize], parts: SkillParts) -> Posteriors {
     let (k, zd, sd) = (model.cfg.segments, model.cfg.skill_dim, model.cfg.state_dim);
+    let keep_stds = parts == SkillParts::MeansAndStds;
     let mut p = Posteriors {
         starts: starts.to_vec(),
         states: Vec::with_capacity(starts.len() * (k + 1) * sd),
         skill_means: Vec::with_capacity(starts.len() * k * zd),
-        skill_stds: Vec::with_capacity(starts.len() * k * zd),
+        skill_stds: Vec::with_capacity(if keep_stds { starts.len() * k * zd } else { 0 }),
     };
     posterior_means_pass(model, &ck.params, &ck.norm, ds, windows, starts, |batch, w| {
         // The workspace lays both out `[segment][window][..]`.
@@ -106,7 +116,9 @@ pub fn read_posteriors(model: &SaltModel, ck: &Checkpoint, ds: &Dataset, windows
             for ki in 0..k {
                 let r = (ki * b + bi) * zd..(ki * b + bi + 1) * zd;
                 p.skill_means.extend_from_slice(&z[r.clone()]);
-                p.skill_stds.extend_from_slice(&zs[r]);
+                if keep_stds {
+                    p.skill_stds.extend_from_slice(&zs[r]);
+                }
             }
         }
     });

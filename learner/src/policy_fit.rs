@@ -10,7 +10,7 @@
 //! the encoders frozen the skills are computed once, and the policy alone trains in seconds per
 //! thousand steps.
 
-use crate::fit::{check_schedule, checkpoint_windows, fit_by_log_lik, read_posteriors, Posteriors};
+use crate::fit::{check_schedule, checkpoint_windows, fit_by_log_lik, read_posteriors, Posteriors, SkillParts};
 use anyhow::{bail, Result};
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
@@ -70,9 +70,9 @@ pub fn fit_policy(
     let windows = checkpoint_windows(ck, ds, source)?;
     let cfg = &ck.config.model;
     let encoders = SaltModel::new(cfg);
-    let train = read_posteriors(&encoders, ck, ds, &windows, &windows.train);
+    let train = read_posteriors(&encoders, ck, ds, &windows, &windows.train, SkillParts::MeansAndStds);
     let val_starts: Vec<usize> = windows.val.iter().copied().take(opts.val_windows).collect();
-    let val = read_posteriors(&encoders, ck, ds, &windows, &val_starts);
+    let val = read_posteriors(&encoders, ck, ds, &windows, &val_starts, SkillParts::Means);
     // With a new width, every tensor but the policy's is carried over by name.
     let mut out = ck.clone();
     out.adam = None;

@@ -14,7 +14,7 @@
 //! data was heading for at the segment's start, normalised as the score model's; the target is
 //! z_k's posterior mean, the skill the oracle executes.
 
-use crate::fit::{checkpoint_windows, fit_by_log_lik, read_posteriors, FitSchedule, Posteriors};
+use crate::fit::{checkpoint_windows, fit_by_log_lik, read_posteriors, FitSchedule, Posteriors, SkillParts};
 use anyhow::{bail, Result};
 use rand::{Rng, SeedableRng};
 use salt_shared::dataset::Dataset;
@@ -73,9 +73,9 @@ pub fn fit_proposal(
     let cfg = &encoders.cfg;
     let (k, sd, zd, gd) = (cfg.segments, cfg.state_dim, cfg.skill_dim, cfg.goal_dim);
     let train_starts: Vec<usize> = windows.train.iter().copied().take(opts.schedule.windows).collect();
-    let train = read_posteriors(&encoders, ck, ds, &windows, &train_starts);
+    let train = read_posteriors(&encoders, ck, ds, &windows, &train_starts, SkillParts::Means);
     let val_starts: Vec<usize> = windows.val.iter().copied().take(opts.schedule.val_windows).collect();
-    let val = read_posteriors(&encoders, ck, ds, &windows, &val_starts);
+    let val = read_posteriors(&encoders, ck, ds, &windows, &val_starts, SkillParts::Means);
     // The new layout: every tensor but the proposal's carried over by name.
     let mut out = ck.clone();
     out.adam = None;

@@ -15,7 +15,7 @@
 //! change, from the straight one to the one through the maze's free space (`--score-target
 //! maze`), which a skill that walks round a wall towards the goal shortens.
 
-use crate::fit::{checkpoint_windows, fit_by_log_lik, read_posteriors, FitSchedule, Posteriors};
+use crate::fit::{checkpoint_windows, fit_by_log_lik, read_posteriors, FitSchedule, Posteriors, SkillParts};
 use anyhow::{bail, Result};
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
@@ -96,9 +96,9 @@ pub fn fit_score(
         bail!("{source}: goals drawn from the data's positions are 2-D (x, y); the checkpoint's model has goal_dim {}", cfg.goal_dim);
     }
     let train_starts: Vec<usize> = windows.train.iter().copied().take(opts.schedule.windows).collect();
-    let train = read_posteriors(&model, ck, ds, &windows, &train_starts);
+    let train = read_posteriors(&model, ck, ds, &windows, &train_starts, SkillParts::MeansAndStds);
     let val_starts: Vec<usize> = windows.val.iter().copied().take(opts.schedule.val_windows).collect();
-    let val = read_posteriors(&model, ck, ds, &windows, &val_starts);
+    let val = read_posteriors(&model, ck, ds, &windows, &val_starts, SkillParts::MeansAndStds);
     let (k, sd, zd) = (cfg.segments, cfg.state_dim, cfg.skill_dim);
     let width = sd + zd + 2;
     let mut norm = ck.norm.clone();

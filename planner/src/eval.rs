@@ -100,21 +100,31 @@ pub struct Decision {
     pub predicted_distance: f64,
     /// The distance at the next decision; None for the episode's last decision.
     pub realised_distance: Option<f64>,
+    /// What the skill source measured about its pick (flattened: the same JSON keys as before).
+    #[serde(flatten)]
+    pub notes: DecisionNotes,
+}
+
+/// What a decision's skill source measured about the skill it picked, each only where the
+/// method measures it (None elsewhere).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct DecisionNotes {
     /// RMS of the executed normalised skill eps_0 (planned skills only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub skill_eps_rms: Option<f64>,
     /// Whether the model's choice among the data's skills was the goal's look-ahead
     /// (`Method::Choice` only).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub chose_goal_skills: Option<bool>,
     /// How the model's scores of the look-aheads ranked them against where they took the robot
     /// (Spearman's rho; 1: the model orders them as their outcomes do; `Method::Choice` only).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub choice_rank_correlation: Option<f64>,
     /// Whether the goal's look-ahead was the best by where the look-aheads took the robot,
     /// measured as the score model's target (`Method::Choice` only): how often a perfect score
     /// model would have picked it.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub goal_best_by_outcome: Option<bool>,
 }
 
@@ -152,20 +162,21 @@ impl PlanCheck {
         let checked: Vec<(&Decision, f64)> = decisions.iter().filter_map(|d| d.realised_distance.map(|r| (d, r))).collect();
         let n = checked.len();
         let mean = |f: &dyn Fn(&Decision, f64) -> f64| checked.iter().map(|&(d, r)| f(d, r)).sum::<f64>() / n as f64;
-        let eps: Vec<f64> = checked.iter().filter_map(|(d, _)| d.skill_eps_rms).collect();
-        let goal_picks: Vec<f64> = checked.iter().filter_map(|(d, _)| d.chose_goal_skills.map(|b| b as u8 as f64)).collect();
-        let rank: Vec<f64> = checked.iter().filter_map(|(d, _)| d.choice_rank_correlation).collect();
-        let goal_best: Vec<f64> = checked.iter().filter_map(|(d, _)| d.goal_best_by_outcome.map(|b| b as u8 as f64)).collect();
-        let average = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+        // The mean of a note over the decisions that carry it.
+        let average = |f: &dyn Fn(&DecisionNotes) -> Option<f64>| {
+            let v: Vec<f64> = checked.iter().filter_map(|(d, _)| f(&d.notes)).collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+        };
+        let rate = |b: Option<bool>| b.map(|b| b as u8 as f64);
         (n > 0).then(|| PlanCheck {
             decisions: n,
             predicted_distance: mean(&|d, _| d.predicted_distance),
             realised_distance: mean(&|_, r| r),
             abs_error: mean(&|d, r| (r - d.predicted_distance).abs()),
-            skill_eps_rms: average(&eps),
-            goal_skills_rate: average(&goal_picks),
-            choice_rank_correlation: average(&rank),
-            goal_best_by_outcome_rate: average(&goal_best),
+            skill_eps_rms: average(&|n| n.skill_eps_rms),
+            goal_skills_rate: average(&|n| rate(n.chose_goal_skills)),
+            choice_rank_correlation: average(&|n| n.choice_rank_correlation),
+            goal_best_by_outcome_rate: average(&|n| rate(n.goal_best_by_outcome)),
         })
     }
 
@@ -215,15 +226,10 @@ struct LocalSkills<'a> {
     library: Option<(SkillLibrary, usize)>,
     cem: CemConfig,
     warm: Option<Vec<Vec<f32>>>,
-    /// The trials' seeds this step, the RMS of each executed plan's first whitened skill, and
-    /// whether each choice among the data's skills was the goal's.
+    /// The trials' seeds this step.
     seeds: Vec<u64>,
-    eps_rms: Vec<Option<f64>>,
-    goal_picks: Vec<Option<bool>>,
-    /// Per environment at a choice: the rank correlation of the model's scores with the
-    /// look-aheads' outcomes, and whether the goal's had the best outcome.
-    rank_correlations: Vec<Option<f64>>,
-    goal_best: Vec<Option<bool>>,
+    /// Per environment, what this step's decision measured about its pick.
+    notes: Vec<DecisionNotes>,
 }
 
 impl SkillSource for LocalSkills<'_> {
@@ -233,15 +239,12 @@ impl SkillSource for LocalSkills<'_> {
         let seeds: Vec<u64> = self.seeds.iter().map(|s| s.wrapping_mul(1_000_003).wrapping_add(t as u64)).collect();
         let c = &self.agent.model.cfg;
         let (zd, sd, gd, k) = (c.skill_dim, c.state_dim, c.goal_dim, c.segments);
-        self.eps_rms = vec![None; seeds.len()];
-        self.goal_picks = vec![None; seeds.len()];
-        self.rank_correlations = vec![None; seeds.len()];
-        self.goal_best = vec![None; seeds.len()];
+        self.notes = vec![DecisionNotes::default(); seeds.len()];
         let chosen: Vec<Vec<f32>> = match self.method {
             Method::Salt => {
                 let (z, plans): (Vec<Vec<f32>>, Vec<Plan>) = self.agent.plan(&self.cem, states, goals, &seeds, self.warm.as_deref());
-                for (e, p) in self.eps_rms.iter_mut().zip(&plans) {
-                    *e = Some(rms(&p.executed(self.cem.execute)[..zd]) as f64);
+                for (n, p) in self.notes.iter_mut().zip(&plans) {
+                    n.skill_eps_rms = Some(rms(&p.executed(self.cem.execute)[..zd]) as f64);
                 }
                 self.warm = Some(plans.into_iter().map(|p| p.mean).collect());
                 z
@@ -251,27 +254,17 @@ impl SkillSource for LocalSkills<'_> {
                 (0..seeds.len())
                     .map(|i| {
                         let sequences = looked_up.sequences(i, k, zd);
-                        let pick = if self.method == Method::Choice {
-                            let scores = sequence_scores(
-                                &self.agent.model,
-                                self.agent.params(),
-                                &states[i * sd..(i + 1) * sd],
-                                &goals[i * gd..(i + 1) * gd],
-                                sequences,
-                                k,
-                            );
-                            let (best, goal_only) = best_candidate(&scores);
-                            self.goal_picks[i] = Some(goal_only);
-                            // The realised counterpart of a sequence's score: minus its distances
-                            // to the goal summed over the segments.
-                            let realised: Vec<f32> = looked_up.outcomes(i, k).chunks(k).map(|d| -d.iter().sum::<f32>()).collect();
-                            self.rank_correlations[i] = rank_correlation(&scores, &realised);
-                            self.goal_best[i] = Some(best_candidate(&realised).1);
-                            best
-                        } else {
-                            0
-                        };
-                        sequences[pick * k * zd..pick * k * zd + zd].to_vec()
+                        if self.method != Method::Choice {
+                            return sequences[..zd].to_vec();
+                        }
+                        let pick = pick_sequence(self.agent, &states[i * sd..(i + 1) * sd], &goals[i * gd..(i + 1) * gd], sequences);
+                        // The realised counterpart of a sequence's score: minus its distances to
+                        // the goal summed over the segments.
+                        let realised: Vec<f32> = looked_up.outcomes(i, k).chunks(k).map(|d| -d.iter().sum::<f32>()).collect();
+                        self.notes[i].chose_goal_skills = Some(pick.goal_only);
+                        self.notes[i].choice_rank_correlation = rank_correlation(&pick.scores, &realised);
+                        self.notes[i].goal_best_by_outcome = Some(best_candidate(&realised).1);
+                        pick.first_skill
                     })
                     .collect()
             }
@@ -284,10 +277,7 @@ impl SkillSource for LocalSkills<'_> {
                             ProposalInput::State => s,
                             ProposalInput::Observation => &at.obs[i * c.obs_dim..(i + 1) * c.obs_dim],
                         };
-                        let sequences = library.sequences(&library.nearest(key, *candidates));
-                        let scores = sequence_scores(&self.agent.model, self.agent.params(), s, g, &sequences, k);
-                        let best = best_candidate(&scores).0;
-                        sequences[best * k * zd..best * k * zd + zd].to_vec()
+                        pick_sequence(self.agent, s, g, &library.sequences(&library.nearest(key, *candidates))).first_skill
                     })
                     .collect()
             }
@@ -310,6 +300,27 @@ impl SkillSource for LocalSkills<'_> {
         }
         Ok(true)
     }
+}
+
+/// The model's pick among candidate skill sequences (`[candidate][segment][skill]`, the first
+/// the goal's where the candidates have one).
+struct SequencePick {
+    /// Each candidate's score, as CEM scores a plan.
+    scores: Vec<f32>,
+    /// Whether the pick is the first candidate alone (`best_candidate`).
+    goal_only: bool,
+    /// The picked sequence's first skill, the one executed.
+    first_skill: Vec<f32>,
+}
+
+/// Score `sequences` from abstract state `s` towards goal `g` with the agent's model and take
+/// the best.
+fn pick_sequence(agent: &Agent, s: &[f32], g: &[f32], sequences: &[f32]) -> SequencePick {
+    let (k, zd) = (agent.model.cfg.segments, agent.model.cfg.skill_dim);
+    let scores = sequence_scores(&agent.model, agent.params(), s, g, sequences, k);
+    let (best, goal_only) = best_candidate(&scores);
+    let first_skill = sequences[best * k * zd..best * k * zd + zd].to_vec();
+    SequencePick { scores, goal_only, first_skill }
 }
 
 /// Spearman's rank correlation of `a` and `b` (ties share their mean rank); None where either
@@ -373,19 +384,7 @@ impl<'a> SaltPolicy<'a> {
 
     fn with(agent: &'a mut Agent, method: Method, cem: CemConfig, data_skills: Option<OracleSkills>) -> Self {
         SaltPolicy {
-            skills: LocalSkills {
-                agent,
-                method,
-                data_skills,
-                library: None,
-                cem,
-                warm: None,
-                seeds: vec![],
-                eps_rms: vec![],
-                goal_picks: vec![],
-                rank_correlations: vec![],
-                goal_best: vec![],
-            },
+            skills: LocalSkills { agent, method, data_skills, library: None, cem, warm: None, seeds: vec![], notes: vec![] },
             actor: None,
             log: vec![],
             done: vec![],
@@ -457,19 +456,7 @@ impl BatchPolicy for SaltPolicy<'_> {
         let predicted = self.skills.agent.predicted_distances(&actor.states()[..n * sd], &skills, actor.goals_norm());
         for i in (0..n).filter(|&i| !self.done[i]) {
             let xy = [obs[i * o], obs[i * o + 1]];
-            let s = &self.skills;
-            let (skill_eps_rms, chose_goal_skills) = (s.eps_rms[i], s.goal_picks[i]);
-            let (choice_rank_correlation, goal_best_by_outcome) = (s.rank_correlations[i], s.goal_best[i]);
-            self.log[i].push(Decision {
-                t,
-                xy,
-                predicted_distance: predicted[i],
-                realised_distance: None,
-                skill_eps_rms,
-                chose_goal_skills,
-                choice_rank_correlation,
-                goal_best_by_outcome,
-            });
+            self.log[i].push(Decision { t, xy, predicted_distance: predicted[i], realised_distance: None, notes: self.skills.notes[i] });
         }
         true
     }
@@ -703,11 +690,32 @@ mod tests {
             xy: [0.0, 0.0],
             predicted_distance: predicted,
             realised_distance: realised,
-            skill_eps_rms: eps,
-            chose_goal_skills: None,
-            choice_rank_correlation: None,
-            goal_best_by_outcome: None,
+            notes: DecisionNotes { skill_eps_rms: eps, ..DecisionNotes::default() },
         }
+    }
+
+    /// A decision's notes sit beside its other keys in `trials.jsonl`, as they did before they
+    /// were grouped, so logs written earlier still resume; absent notes are left out.
+    #[test]
+    fn decision_notes_keep_their_json_keys() {
+        let d = Decision {
+            notes: DecisionNotes {
+                skill_eps_rms: Some(1.25),
+                chose_goal_skills: Some(true),
+                choice_rank_correlation: Some(0.5),
+                goal_best_by_outcome: None,
+            },
+            ..decision(2.0, Some(3.0), None)
+        };
+        let v = serde_json::to_value(d).unwrap();
+        assert_eq!(v["skill_eps_rms"], 1.25);
+        assert_eq!(v["chose_goal_skills"], true);
+        assert_eq!(v["choice_rank_correlation"], 0.5);
+        assert!(v.get("goal_best_by_outcome").is_none() && v.get("notes").is_none(), "{v}");
+        let earlier = r#"{"t":10,"xy":[1.0,2.0],"predicted_distance":4.0,"realised_distance":null,"skill_eps_rms":0.5}"#;
+        let back: Decision = serde_json::from_str(earlier).unwrap();
+        assert_eq!(back.notes, DecisionNotes { skill_eps_rms: Some(0.5), ..DecisionNotes::default() });
+        assert_eq!(serde_json::from_value::<Decision>(v).unwrap(), d);
     }
 
     #[test]
@@ -779,9 +787,12 @@ mod tests {
         assert!(s.ci_low < 1.0 / 3.0 && s.ci_high > 1.0 / 3.0 && s.plan_check.unwrap().decisions == 9);
         // The choice's goal picks: a rate over the checked decisions, pooled by decision counts.
         let pick = |b: bool| Decision {
-            chose_goal_skills: Some(b),
-            choice_rank_correlation: Some(b as u8 as f64),
-            goal_best_by_outcome: Some(!b),
+            notes: DecisionNotes {
+                chose_goal_skills: Some(b),
+                choice_rank_correlation: Some(b as u8 as f64),
+                goal_best_by_outcome: Some(!b),
+                ..DecisionNotes::default()
+            },
             ..decision(1.0, Some(1.0), None)
         };
         let c = PlanCheck::of(&[pick(true), pick(false), pick(false), Decision { realised_distance: None, ..pick(true) }]).unwrap();

@@ -16,5 +16,5 @@ pub mod trial_log;
 
 pub use agent::Agent;
 pub use cem::{CemConfig, Execute, Start};
-pub use eval::{evaluate, BatchPolicy, BcPolicy, Decision, EvalOptions, Method, MethodSummary, PlanCheck, SaltPolicy, TrialRecord};
+pub use eval::{evaluate, BatchPolicy, BcPolicy, Decision, DecisionNotes, EvalOptions, Method, MethodSummary, PlanCheck, SaltPolicy, TrialRecord};
 pub use trial_log::{EvalSettings, TrialLog};

@@ -12,7 +12,7 @@
 
 use crate::agent::Agent;
 use anyhow::Result;
-use salt_learner::fit::{checkpoint_windows, read_posteriors};
+use salt_learner::fit::{checkpoint_windows, read_posteriors, SkillParts};
 use salt_shared::dataset::Dataset;
 use salt_shared::salt::ProposalInput;
 
@@ -37,7 +37,7 @@ impl SkillLibrary {
         let windows = checkpoint_windows(&agent.ck, ds, source)?;
         let every = windows.train.len().div_ceil(max_windows.max(1)).max(1);
         let starts: Vec<usize> = windows.train.iter().step_by(every).copied().collect();
-        let p = read_posteriors(&agent.model, &agent.ck, ds, &windows, &starts);
+        let p = read_posteriors(&agent.model, &agent.ck, ds, &windows, &starts, SkillParts::Means);
         let c = &agent.model.cfg;
         let (sd, k, zd, o) = (c.state_dim, c.segments, c.skill_dim, c.obs_dim);
         let (keys, key_dim) = match key {

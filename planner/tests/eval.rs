@@ -369,12 +369,12 @@ fn the_choice_looks_ahead_towards_the_goal_and_random_cells() {
     let records = evaluate(&mut policy, &opts, |_| {}).unwrap();
     for r in &records {
         assert_eq!(r.method, Method::Choice);
-        assert!(r.decision_log.iter().all(|d| d.chose_goal_skills.is_some()), "{r:?}");
+        assert!(r.decision_log.iter().all(|d| d.notes.chose_goal_skills.is_some()), "{r:?}");
         let rate = r.plan_check.and_then(|c| c.goal_skills_rate).expect("the choice's decisions are checked");
         assert!((0.0..=1.0).contains(&rate));
         let rho = r.plan_check.and_then(|c| c.choice_rank_correlation).expect("the choice's ranking is measured");
         assert!((-1.0..=1.0).contains(&rho), "{rho}");
-        assert!(r.decision_log.iter().all(|d| d.goal_best_by_outcome.is_some()), "{r:?}");
+        assert!(r.decision_log.iter().all(|d| d.notes.goal_best_by_outcome.is_some()), "{r:?}");
     }
 }
 

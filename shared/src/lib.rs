@@ -54,15 +54,34 @@ pub fn replace_file(path: &std::path::Path, contents: impl AsRef<[u8]>) -> anyho
     std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))
 }
 
-/// SHA-256 of the file at `path` (an error names the file).
+/// SHA-256 of the file at `path` (an error names the file). Streamed: a dataset hashed before
+/// it is read (`salt eval --library`) is not held in memory twice.
 pub fn file_sha256(path: &std::path::Path) -> anyhow::Result<String> {
     use anyhow::Context;
-    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-    Ok(sha256_hex(&bytes))
+    use sha2::{Digest, Sha256};
+    let mut hasher = Sha256::new();
+    let mut file = std::fs::File::open(path).with_context(|| format!("cannot read {}", path.display()))?;
+    std::io::copy(&mut file, &mut hasher).with_context(|| format!("cannot read {}", path.display()))?;
+    Ok(format!("{:x}", hasher.finalize()))
 }
 
 #[cfg(test)]
 mod tests {
+    /// The streamed hash of a file is the hash of its bytes (the standard test vector), and a
+    /// missing file is an error naming it.
+    #[test]
+    fn file_sha256_streams_the_same_digest_and_names_a_missing_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("abc.bin");
+        std::fs::write(&path, "abc").unwrap();
+        let want = "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad";
+        assert_eq!(super::sha256_hex(b"abc"), want);
+        assert_eq!(super::file_sha256(&path).unwrap(), want);
+        let missing = dir.path().join("missing.hdf5");
+        let e = super::file_sha256(&missing).unwrap_err();
+        assert!(format!("{e:#}").contains("missing.hdf5"), "{e:#}");
+    }
+
     /// The new contents replace the old, nothing is left beside them, and a file that cannot be
     /// written is an error naming it.
     #[test]
