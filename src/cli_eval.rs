@@ -36,7 +36,8 @@ pub struct EvalArgs {
     /// of --candidates look-aheads of the behaviour policy, the goal's among them: how well the
     /// model ranks the data's skills), proposal (the checkpoint's skill proposal, no search),
     /// library (the model's pick among the skills of the --library dataset's windows nearest
-    /// the agent's abstract state); default: salt,lowlevel with --checkpoint, plus bc with
+    /// the agent's abstract state), subgoals (the model's pick among the skill proposal's
+    /// sequences towards the goal and --candidates - 1 random free cells); default: salt,lowlevel with --checkpoint, plus bc with
     /// --bc-checkpoint.
     #[arg(long)]
     pub method: Option<String>,
@@ -68,8 +69,9 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 1.0)]
     pub start_std: f32,
     /// Look-aheads per decision for the choice method: towards the goal and towards
-    /// candidates - 1 random free cells; for the library method, the windows nearest the
-    /// agent's abstract state whose skills are scored (2 to 64).
+    /// candidates - 1 random free cells; for the subgoals method, the proposal's sequences
+    /// towards the same; for the library method, the windows nearest the agent's abstract
+    /// state whose skills are scored (2 to 64).
     #[arg(long, default_value_t = 8)]
     pub candidates: usize,
     /// The library method's dataset (this environment's, HDF5): its training windows' skills,
@@ -223,7 +225,8 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             "choice" => Ok(Method::Choice),
             "proposal" => Ok(Method::Proposal),
             "library" => Ok(Method::Library),
-            other => Err(anyhow::anyhow!("unknown method '{other}' (salt, lowlevel, bc, oracle, choice, proposal, library)")),
+            "subgoals" => Ok(Method::Subgoals),
+            other => Err(anyhow::anyhow!("unknown method '{other}' (salt, lowlevel, bc, oracle, choice, proposal, library, subgoals)")),
         })
         .collect::<Result<_>>()?;
     if methods.is_empty() {
@@ -303,6 +306,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             (Method::Choice, RGBColor(255, 127, 14), "low-level policy, the model's pick of the data's skills"),
             (Method::Proposal, RGBColor(140, 86, 75), "low-level policy, the skill proposal's skills"),
             (Method::Library, RGBColor(227, 119, 194), "low-level policy, the model's pick of the dataset's skills"),
+            (Method::Subgoals, RGBColor(23, 190, 207), "low-level policy, the model's pick of the proposal's subgoal skills"),
         ] {
             // Trials recorded before a resume kept no path.
             for r in all.iter().filter(|r| r.method == method && !r.path.is_empty()).take(a.plot_rollouts) {

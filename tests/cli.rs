@@ -432,7 +432,7 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     let (ok, out, err) = fit_proposal(&p("proposal.safetensors"), "state");
     assert!(ok && out.contains("whitened error RMS"), "{out}{err}");
     assert_eq!(load(&p("proposal.safetensors")).config.model.skill_proposal_hidden, Some(16));
-    let proposal_eval = |checkpoint: &str, out: &str| {
+    let eval_method = |checkpoint: &str, out: &str, method: &str| {
         salt(&[
             "eval",
             "--checkpoint",
@@ -446,16 +446,22 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
             "--plot-rollouts",
             "0",
             "--method",
-            "proposal",
+            method,
             "--out",
             out,
         ])
     };
+    let proposal_eval = |checkpoint: &str, out: &str| eval_method(checkpoint, out, "proposal");
     let (ok, out, err) = proposal_eval(&p("proposal.safetensors"), &p("eval-proposal"));
     assert!(ok && out.contains("proposal") && out.contains("score model over"), "{out}{err}");
     let (ok, _, err) = proposal_eval(&ck, &p("eval-no-proposal"));
     assert!(!ok && err.contains(&ck) && err.contains("fit-proposal"), "{err}");
     assert!(!std::path::Path::new(&p("eval-no-proposal")).join("trials.jsonl").exists(), "refused before the trial log");
+    // The model's pick among the proposal's sequences towards the goal and other cells, likewise.
+    let (ok, out, err) = eval_method(&p("proposal.safetensors"), &p("eval-subgoals"), "subgoals");
+    assert!(ok && out.contains("subgoals") && out.contains("score model over"), "{out}{err}");
+    let (ok, _, err) = eval_method(&ck, &p("eval-subgoals-none"), "subgoals");
+    assert!(!ok && err.contains(&ck) && err.contains("fit-proposal"), "{err}");
     // CEM started from the proposal, likewise.
     let cem_from_proposal = |checkpoint: &str, out: &str| {
         let common = ["--env", "pointmaze-medium", "--trials", "1", "--plot-rollouts", "0", "--method", "salt", "--iterations", "2"];
@@ -476,6 +482,8 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     let (ok, out, err) = proposal_eval(&p("proposal-obs.safetensors"), &p("eval-proposal-obs"));
     assert!(ok && out.contains("proposal"), "{out}{err}");
     let (ok, _, err) = cem_from_proposal(&p("proposal-obs.safetensors"), &p("eval-cem-proposal-obs"));
+    assert!(!ok && err.contains("reads the observation"), "{err}");
+    let (ok, _, err) = eval_method(&p("proposal-obs.safetensors"), &p("eval-subgoals-obs"), "subgoals");
     assert!(!ok && err.contains("reads the observation"), "{err}");
 }
 

@@ -66,12 +66,18 @@ impl Agent {
     /// proposal needs one (`source` names the checkpoint).
     pub fn check_planner(&self, cfg: &CemConfig, source: &str) -> Result<()> {
         if cfg.start == Start::Proposal {
-            self.require_proposal(source, "planning from the skill proposal")?;
-            // The plan's later skills come from imagined abstract states, which have no
-            // observation to read.
-            if self.model.cfg.skill_proposal_input != ProposalInput::State {
-                bail!("{source}: planning from the skill proposal needs one that reads the abstract state; this one reads the observation");
-            }
+            self.require_rollable_proposal(source, "planning from the skill proposal")?;
+        }
+        Ok(())
+    }
+
+    /// An error naming `source` and what needed it where the checkpoint has no skill proposal
+    /// that can be rolled out through the dynamics: the later skills of a rollout come from
+    /// imagined abstract states, which have no observation to read.
+    pub fn require_rollable_proposal(&self, source: &str, what: &str) -> Result<()> {
+        self.require_proposal(source, what)?;
+        if self.model.cfg.skill_proposal_input != ProposalInput::State {
+            bail!("{source}: {what} needs a skill proposal that reads the abstract state; this one reads the observation");
         }
         Ok(())
     }
@@ -162,27 +168,55 @@ impl Agent {
     /// (means) from its start state, each whitened by the prior at its state,
     /// eps_l = (mu_q(S_l, g) - mu(S_l)) / sigma(S_l): `[problem][l * skill + d]`, a CEM start.
     pub fn proposal_plans(&self, s0: &[f32], goals_norm: &[f32], horizon: usize) -> Option<Vec<Vec<f32>>> {
-        let c = &self.model.cfg;
-        let (sd, zd) = (c.state_dim, c.skill_dim);
-        let n = s0.len() / sd;
+        let zd = self.model.cfg.skill_dim;
+        let n = s0.len() / self.model.cfg.state_dim;
         let mut plans = vec![Vec::with_capacity(horizon * zd); n];
-        let mut s = s0.to_vec();
-        let (mut prior_c, mut dyn_c) = (GaussianMlpCache::default(), GaussianMlpCache::default());
-        let (pp, pd) = (&self.ck.params[self.model.prior.block.clone()], &self.ck.params[self.model.dynamics.block.clone()]);
-        for _ in 0..horizon {
-            let z = self.proposal_skills(&s, goals_norm)?;
-            self.model.prior.mlp.forward(pp, &s, n, &mut prior_c);
-            let mut sz = Vec::with_capacity(n * (sd + zd));
-            for (i, (plan, zi)) in plans.iter_mut().zip(&z).enumerate() {
+        let mut prior_c = GaussianMlpCache::default();
+        let pp = &self.ck.params[self.model.prior.block.clone()];
+        self.proposal_rollout(s0, goals_norm, horizon, |s, z| {
+            self.model.prior.mlp.forward(pp, s, n, &mut prior_c);
+            for (i, (plan, zi)) in plans.iter_mut().zip(z).enumerate() {
                 let (mu, sigma) = (&prior_c.head.mean[i * zd..(i + 1) * zd], &prior_c.head.std[i * zd..(i + 1) * zd]);
                 plan.extend(zi.iter().zip(mu).zip(sigma).map(|((z, m), s)| (z - m) / s));
-                sz.extend_from_slice(&s[i * sd..(i + 1) * sd]);
-                sz.extend_from_slice(zi);
             }
+        })?;
+        Some(plans)
+    }
+
+    /// For each problem, `horizon` skills of the proposal rolled out through the dynamics
+    /// (means) from its start state, as skills: `[problem][segment][skill]` laid end to end,
+    /// the layout `rollout::sequence_scores` scores (`Method::Subgoals`).
+    pub fn proposal_sequences(&self, s0: &[f32], goals_norm: &[f32], horizon: usize) -> Option<Vec<f32>> {
+        let zd = self.model.cfg.skill_dim;
+        let n = s0.len() / self.model.cfg.state_dim;
+        let mut sequences = vec![0.0f32; n * horizon * zd];
+        let mut l = 0;
+        self.proposal_rollout(s0, goals_norm, horizon, |_, z| {
+            for (i, zi) in z.iter().enumerate() {
+                sequences[(i * horizon + l) * zd..(i * horizon + l + 1) * zd].copy_from_slice(zi);
+            }
+            l += 1;
+        })?;
+        Some(sequences)
+    }
+
+    /// The proposal's skill at each problem's state, then the dynamics' mean next state, for
+    /// `horizon` segments; `each` sees every segment's states and skills. None where the
+    /// checkpoint has no proposal.
+    fn proposal_rollout(&self, s0: &[f32], goals_norm: &[f32], horizon: usize, mut each: impl FnMut(&[f32], &[Vec<f32>])) -> Option<()> {
+        let sd = self.model.cfg.state_dim;
+        let n = s0.len() / sd;
+        let mut s = s0.to_vec();
+        let mut dyn_c = GaussianMlpCache::default();
+        let pd = &self.ck.params[self.model.dynamics.block.clone()];
+        for _ in 0..horizon {
+            let z = self.proposal_skills(&s, goals_norm)?;
+            each(&s, &z);
+            let sz: Vec<f32> = (0..n).flat_map(|i| s[i * sd..(i + 1) * sd].iter().chain(&z[i]).copied()).collect();
             self.model.dynamics.mlp.forward(pd, &sz, n, &mut dyn_c);
             s.copy_from_slice(&dyn_c.head.mean[..n * sd]);
         }
-        Some(plans)
+        Some(())
     }
 
     /// Skills sampled from the prior p(z | S) (the low-level-policy baseline).

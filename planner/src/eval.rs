@@ -8,7 +8,7 @@ use crate::library::SkillLibrary;
 use crate::oracle::OracleSkills;
 use crate::rollout::sequence_scores;
 use anyhow::{bail, Result};
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use salt_shared::nn::mlp::GaussianMlpCache;
 use salt_shared::salt::bc::{BcCheckpoint, BcModel};
 use salt_shared::salt::{DecisionInputs, MpcActor, ProposalInput, SkillSource, Stepped};
@@ -45,6 +45,12 @@ pub enum Method {
     /// choice's ranking with candidates from the data instead of the simulator. Beyond the
     /// paper's protocol.
     Library,
+    /// No generative search: every H steps the checkpoint's skill proposal is asked for the
+    /// skill sequence towards the goal and towards candidates - 1 random free cells, each rolled
+    /// out through the abstract dynamics; the model scores each towards the goal as CEM scores a
+    /// plan, and the low-level policy executes the best one's first skill. The choice's
+    /// candidates made by the model instead of the simulator. Beyond the paper's protocol.
+    Subgoals,
 }
 
 /// The method as `salt eval --method` and `trials.jsonl` name it.
@@ -58,6 +64,7 @@ impl std::fmt::Display for Method {
             Method::Choice => "choice",
             Method::Proposal => "proposal",
             Method::Library => "library",
+            Method::Subgoals => "subgoals",
         })
     }
 }
@@ -224,6 +231,8 @@ struct LocalSkills<'a> {
     data_skills: Option<OracleSkills>,
     /// The dataset's skills and how many of the nearest windows to score (`Method::Library`).
     library: Option<(SkillLibrary, usize)>,
+    /// Where the proposal is sent besides the goal (`Method::Subgoals`).
+    subgoals: Option<SubgoalCells>,
     cem: CemConfig,
     warm: Option<Vec<Vec<f32>>>,
     /// The trials' seeds this step.
@@ -281,6 +290,29 @@ impl SkillSource for LocalSkills<'_> {
                     })
                     .collect()
             }
+            Method::Subgoals => {
+                let sub = self.subgoals.as_ref().expect("the subgoals method is built with the maze's cells");
+                let mut cell = vec![0.0f32; gd];
+                (0..seeds.len())
+                    .map(|i| {
+                        let (s, g) = (&states[i * sd..(i + 1) * sd], &goals[i * gd..(i + 1) * gd]);
+                        // The goal first, then random free cells, drawn per trial and time step.
+                        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[i] ^ 0x5b_9a1);
+                        let mut targets = g.to_vec();
+                        for _ in 1..sub.candidates {
+                            self.agent.ck.norm.goal(&sub.cells[rng.random_range(0..sub.cells.len())], &mut cell);
+                            targets.extend_from_slice(&cell);
+                        }
+                        let sequences = self
+                            .agent
+                            .proposal_sequences(&s.repeat(sub.candidates), &targets, k)
+                            .expect("the subgoals method is built only on a checkpoint with a proposal");
+                        let pick = pick_sequence(self.agent, s, g, &sequences);
+                        self.notes[i].chose_goal_skills = Some(pick.goal_only);
+                        pick.first_skill
+                    })
+                    .collect()
+            }
             Method::Proposal => {
                 let inputs = match c.skill_proposal_input {
                     ProposalInput::State => states,
@@ -300,6 +332,13 @@ impl SkillSource for LocalSkills<'_> {
         }
         Ok(true)
     }
+}
+
+/// The maze's free cells (world x, y), where `Method::Subgoals` sends the proposal besides the
+/// goal, and how many candidates a decision scores (the goal's among them).
+struct SubgoalCells {
+    cells: Vec<[f32; 2]>,
+    candidates: usize,
 }
 
 /// The model's pick among candidate skill sequences (`[candidate][segment][skill]`, the first
@@ -361,8 +400,8 @@ fn best_candidate(scores: &[f32]) -> (usize, bool) {
 impl<'a> SaltPolicy<'a> {
     pub fn new(agent: &'a mut Agent, method: Method, cem: CemConfig) -> Self {
         assert!(
-            !matches!(method, Method::Bc | Method::Oracle | Method::Choice | Method::Library),
-            "behaviour cloning is BcPolicy, the oracle and the choice SaltPolicy::data_skills, the library SaltPolicy::library"
+            !matches!(method, Method::Bc | Method::Oracle | Method::Choice | Method::Library | Method::Subgoals),
+            "behaviour cloning is BcPolicy, the oracle and the choice SaltPolicy::data_skills, the library SaltPolicy::library, the subgoals SaltPolicy::subgoals"
         );
         Self::with(agent, method, cem, None)
     }
@@ -382,9 +421,19 @@ impl<'a> SaltPolicy<'a> {
         policy
     }
 
+    /// The policy executes the best-scored of the skill proposal's sequences towards the goal
+    /// and towards `candidates - 1` of the maze's free `cells` (world x, y; `Method::Subgoals`).
+    /// The checkpoint's proposal must read the abstract state (`Agent::require_rollable_proposal`).
+    pub fn subgoals(agent: &'a mut Agent, cells: Vec<[f32; 2]>, candidates: usize) -> Self {
+        assert!(!cells.is_empty(), "a maze has free cells");
+        let mut policy = Self::with(agent, Method::Subgoals, CemConfig::default(), None);
+        policy.skills.subgoals = Some(SubgoalCells { cells, candidates: candidates.max(1) });
+        policy
+    }
+
     fn with(agent: &'a mut Agent, method: Method, cem: CemConfig, data_skills: Option<OracleSkills>) -> Self {
         SaltPolicy {
-            skills: LocalSkills { agent, method, data_skills, library: None, cem, warm: None, seeds: vec![], notes: vec![] },
+            skills: LocalSkills { agent, method, data_skills, library: None, subgoals: None, cem, warm: None, seeds: vec![], notes: vec![] },
             actor: None,
             log: vec![],
             done: vec![],

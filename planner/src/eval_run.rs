@@ -85,6 +85,9 @@ impl EvalRun {
                 if self.methods.contains(&Method::Proposal) {
                     agent.require_proposal(&path.display().to_string(), "method proposal")?;
                 }
+                if self.methods.contains(&Method::Subgoals) {
+                    agent.require_rollable_proposal(&path.display().to_string(), "method subgoals")?;
+                }
                 Some(agent)
             }
             None => None,
@@ -104,7 +107,7 @@ impl EvalRun {
             goal: self.goal,
             methods: self.methods.clone(),
             cem: self.cem.clone(),
-            candidates: self.methods.iter().any(|m| matches!(m, Method::Choice | Method::Library)).then_some(self.candidates),
+            candidates: self.methods.iter().any(|m| matches!(m, Method::Choice | Method::Library | Method::Subgoals)).then_some(self.candidates),
             library_sha256: match (&self.library, self.methods.contains(&Method::Library)) {
                 (Some(path), true) => Some(salt_shared::file_sha256(path)?),
                 _ => None,
@@ -151,6 +154,12 @@ impl EvalRun {
                     let library = SkillLibrary::build(agent, &ds, &source, self.library_windows, self.library_match)?;
                     eprintln!("skill library: {} windows, {} nearest scored per decision", library.len(), self.candidates);
                     Box::new(SaltPolicy::library(agent, library, self.candidates).with_filter_window(filter_window))
+                }
+                Method::Subgoals => {
+                    let maze = self.env.maze_grid()?;
+                    let cells = maze.free_cells().into_iter().map(|c| maze.cell_to_xy(c).map(|v| v as f32)).collect();
+                    let agent = agent.as_mut().ok_or_else(|| anyhow!("method subgoals needs --checkpoint"))?;
+                    Box::new(SaltPolicy::subgoals(agent, cells, self.candidates).with_filter_window(filter_window))
                 }
                 m => Box::new(
                     SaltPolicy::new(agent.as_mut().ok_or_else(|| anyhow!("method {m} needs --checkpoint"))?, m, self.cem.clone())

@@ -457,6 +457,54 @@ fn a_search_from_the_proposal_starts_at_its_skills() {
     assert_eq!(z[0], z1[0]);
 }
 
+/// The subgoals method's candidates are the skill proposal's rollouts towards several targets:
+/// each sequence starts with the proposal's skill at S_0 for its target and goes on from the
+/// imagined states, laid out as the score reads them; trials run and record whether the goal's
+/// sequence was the pick. A proposal that reads the observation cannot be rolled out, and is
+/// refused.
+#[test]
+fn the_subgoals_method_scores_the_proposals_rollouts_towards_several_targets() {
+    use salt_learner::fit::FitSchedule;
+    use salt_learner::proposal_fit::{fit_proposal, ProposalFitOptions};
+    use salt_shared::salt::ProposalInput;
+    let dir = tempfile::tempdir().unwrap();
+    let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
+    let (ds, _) = salt_shared::Dataset::read(&dir.path().join("pm.hdf5")).unwrap();
+    let schedule = FitSchedule { steps: 50, lr: 1e-3, batch: 64, windows: 100, val_windows: 8, measurements: 2, seed: 0 };
+    let fit = |input| fit_proposal(&ck, &ds, "pm.hdf5", &ProposalFitOptions { schedule: schedule.clone(), hidden: 16, input }, |_| {}).unwrap().0;
+    let reads_obs = Agent::new(fit(ProposalInput::Observation), 1).unwrap();
+    let e = reads_obs.require_rollable_proposal("obs.safetensors", "method subgoals").unwrap_err().to_string();
+    assert!(e.contains("obs.safetensors") && e.contains("reads the observation"), "{e}");
+
+    let mut agent = Agent::new(fit(ProposalInput::State), 1).unwrap();
+    agent.require_rollable_proposal("proposal.safetensors", "method subgoals").unwrap();
+    let (sd, zd) = (agent.model.cfg.state_dim, agent.model.cfg.skill_dim);
+    let s0 = randn(sd, 4, 1.0).repeat(2);
+    let targets = randn(4, 5, 1.0);
+    let sequences = agent.proposal_sequences(&s0, &targets, 3).unwrap();
+    assert_eq!(sequences.len(), 2 * 3 * zd);
+    let first = agent.proposal_skills(&s0, &targets).unwrap();
+    assert_eq!(sequences[..zd], first[0][..]);
+    assert_eq!(sequences[3 * zd..4 * zd], first[1][..]);
+    assert_ne!(sequences[..zd], sequences[zd..2 * zd], "the later skills follow the imagined states");
+    assert_ne!(sequences[..zd], sequences[3 * zd..4 * zd], "each target has its own skills");
+
+    let mut env = EnvConfig::preset("pointmaze-umaze").unwrap();
+    env.max_episode_steps = 40;
+    let maze = env.maze_grid().unwrap();
+    let cells = maze.free_cells().into_iter().map(|c| maze.cell_to_xy(c).map(|v| v as f32)).collect();
+    let opts = EvalOptions { env, trials: 2, seed: 3, batch_envs: 2, goal: None, keep_paths: false, keep_decisions: true, skip: Default::default() };
+    let mut policy = SaltPolicy::subgoals(&mut agent, cells, 4);
+    let records = evaluate(&mut policy, &opts, |_| {}).unwrap();
+    for r in &records {
+        assert_eq!(r.method, Method::Subgoals);
+        assert_eq!(r.decision_log.len(), 4, "a decision every H steps: {r:?}");
+        assert!(r.decision_log.iter().all(|d| d.notes.chose_goal_skills.is_some()), "{r:?}");
+        let rate = r.plan_check.and_then(|c| c.goal_skills_rate).expect("the picks are checked");
+        assert!((0.0..=1.0).contains(&rate) && r.final_distance.is_finite());
+    }
+}
+
 /// With the filter's history cut every `w` steps, a decision's abstract state is the one a
 /// filter started at the cut reads: the same as a fresh actor fed the observations from there.
 /// By default the cut comes every training window. A decision is handed the normalised
