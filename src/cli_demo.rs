@@ -112,6 +112,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         library_match: Default::default(),
         log_decisions: false,
         filter_window: None,
+        skill_noise: None,
         batch_envs: 10,
         goal: None,
         threads: 0,

@@ -94,6 +94,11 @@ pub struct EvalArgs {
     /// whole episode's history, as before this option).
     #[arg(long)]
     pub filter_window: Option<usize>,
+    /// The oracle's skills moved by R prior standard deviations along a random direction each
+    /// decision (a skill at whitened RMS distance about R from the data's): how far from the
+    /// data's skills the policy still reaches goals (oracle only; default: none).
+    #[arg(long)]
+    pub skill_noise: Option<f32>,
     /// Environments run (and planned for) together.
     #[arg(long, default_value_t = 8)]
     pub batch_envs: usize,
@@ -246,6 +251,14 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         ..CemConfig::default()
     };
     cem.validate("salt eval")?;
+    if let Some(r) = a.skill_noise {
+        if !(r.is_finite() && (0.0..=10.0).contains(&r)) {
+            anyhow::bail!("--skill-noise must be 0 to 10 prior standard deviations, got {r}");
+        }
+        if methods.iter().any(|&m| m != Method::Oracle) {
+            anyhow::bail!("--skill-noise perturbs the oracle's skills: it goes with --method oracle alone");
+        }
+    }
     if a.filter_window.is_some_and(|w| w > 1_000_000) {
         anyhow::bail!("--filter-window must be 0 to 1000000 steps, got {:?}", a.filter_window);
     }
@@ -281,6 +294,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         goal,
         log_decisions: a.log_decisions,
         filter_window: a.filter_window,
+        skill_noise: a.skill_noise,
         threads: a.threads,
         out: a.out.clone(),
         resume: a.resume,

@@ -519,7 +519,7 @@ fn controller_eval_names_the_behaviour_policy_that_ran() {
 /// Values out of range are refused with a message naming the flag, never a panic or a hang.
 #[test]
 fn out_of_range_command_line_values_are_errors_not_panics() {
-    let cases: [(&[&str], &str); 20] = [
+    let cases: [(&[&str], &str); 22] = [
         (&["stats", "--run", "none", "--wait=-1"], "--wait"),
         (&["stats", "--run", "none", "--wait=nan"], "--wait"),
         (&["stats", "--run", "none", "--wait=1e300"], "--wait"),
@@ -533,6 +533,8 @@ fn out_of_range_command_line_values_are_errors_not_panics() {
         (&["fit-score", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--lr", "nan"], "--lr"),
         (&["fit-proposal", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--hidden", "0"], "--hidden"),
         (&["eval", "--checkpoint", "none", "--method", "choice", "--candidates", "1"], "--candidates"),
+        (&["eval", "--checkpoint", "none", "--method", "oracle", "--skill-noise", "nan"], "--skill-noise"),
+        (&["eval", "--checkpoint", "none", "--method", "salt", "--skill-noise", "0.1"], "--method oracle alone"),
         (&["eval", "--checkpoint", "none", "--method", "library"], "--library"),
         (&["eval", "--checkpoint", "none", "--method", "salt", "--library", "none.hdf5"], "--method library"),
         (&["eval", "--checkpoint", "none", "--method", "library", "--library", "none.hdf5", "--library-windows", "0"], "--library-windows"),
@@ -689,6 +691,7 @@ fn results_reports_evaluation_folders_even_while_they_are_written() {
         library_match: None,
         matmul: Default::default(),
         filter_window: Some(40),
+        skill_noise: None,
         checkpoint_sha256: Some("ab".repeat(32)),
         bc_checkpoint_sha256: None,
     };

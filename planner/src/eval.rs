@@ -6,7 +6,7 @@ use crate::agent::Agent;
 use crate::cem::{rms, CemConfig, Plan};
 use crate::library::SkillLibrary;
 use crate::oracle::OracleSkills;
-use crate::rollout::sequence_scores;
+use crate::rollout::{first_skills, sequence_scores};
 use anyhow::{bail, Result};
 use rand::{Rng, SeedableRng};
 use salt_shared::nn::mlp::GaussianMlpCache;
@@ -233,6 +233,8 @@ struct LocalSkills<'a> {
     library: Option<(SkillLibrary, usize)>,
     /// Where the proposal is sent besides the goal (`Method::Subgoals`).
     subgoals: Option<SubgoalCells>,
+    /// Prior standard deviations by which `Method::Oracle`'s skills are moved.
+    skill_noise: Option<f32>,
     cem: CemConfig,
     warm: Option<Vec<Vec<f32>>>,
     /// The trials' seeds this step.
@@ -264,7 +266,14 @@ impl SkillSource for LocalSkills<'_> {
                     .map(|i| {
                         let sequences = looked_up.sequences(i, k, zd);
                         if self.method != Method::Choice {
-                            return sequences[..zd].to_vec();
+                            let z = &sequences[..zd];
+                            return match self.skill_noise {
+                                Some(r) => {
+                                    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[i] ^ 0x0a_c1e);
+                                    perturbed(self.agent, &states[i * sd..(i + 1) * sd], z, r, &mut rng)
+                                }
+                                None => z.to_vec(),
+                            };
                         }
                         let pick = pick_sequence(self.agent, &states[i * sd..(i + 1) * sd], &goals[i * gd..(i + 1) * gd], sequences);
                         // The realised counterpart of a sequence's score: minus its distances to
@@ -339,6 +348,16 @@ impl SkillSource for LocalSkills<'_> {
 struct SubgoalCells {
     cells: Vec<[f32; 2]>,
     candidates: usize,
+}
+
+/// `z` moved by `r` prior standard deviations at state `s` along a standard normal draw, so
+/// that its whitened distance from `z` has an RMS of about `r` per dimension.
+pub fn perturbed(agent: &Agent, s: &[f32], z: &[f32], r: f32, rng: &mut impl Rng) -> Vec<f32> {
+    let zd = z.len();
+    let draw: Vec<f32> = (0..zd).map(|_| rng.sample::<f32, _>(rand_distr::StandardNormal)).collect();
+    let moved = first_skills(&agent.model, agent.params(), &s.repeat(2), &[vec![0.0; zd], draw]);
+    // first_skills gives mu + sigma * eps: the difference of the two is sigma * draw.
+    z.iter().zip(moved[1].iter().zip(&moved[0])).map(|(z, (m, mu))| z + r * (m - mu)).collect()
 }
 
 /// The model's pick among candidate skill sequences (`[candidate][segment][skill]`, the first
@@ -433,12 +452,31 @@ impl<'a> SaltPolicy<'a> {
 
     fn with(agent: &'a mut Agent, method: Method, cem: CemConfig, data_skills: Option<OracleSkills>) -> Self {
         SaltPolicy {
-            skills: LocalSkills { agent, method, data_skills, library: None, subgoals: None, cem, warm: None, seeds: vec![], notes: vec![] },
+            skills: LocalSkills {
+                agent,
+                method,
+                data_skills,
+                library: None,
+                subgoals: None,
+                skill_noise: None,
+                cem,
+                warm: None,
+                seeds: vec![],
+                notes: vec![],
+            },
             actor: None,
             log: vec![],
             done: vec![],
             filter_window: None,
         }
+    }
+
+    /// Move each of the oracle's skills by `r` prior standard deviations along a random
+    /// direction (`Method::Oracle` only): how far from the data's skills the policy still works.
+    pub fn with_skill_noise(mut self, r: f32) -> Self {
+        assert_eq!(self.skills.method, Method::Oracle, "only the oracle's skills are perturbed");
+        self.skills.skill_noise = Some(r);
+        self
     }
 
     /// Cut the abstract-state filter's history every `window` steps (None: the whole episode).

@@ -48,6 +48,8 @@ pub struct EvalRun {
     /// Cut the abstract-state filter's history every this many steps: None for the checkpoint's
     /// training window (K*H), 0 for never within an episode.
     pub filter_window: Option<usize>,
+    /// `Method::Oracle`'s skills moved by this many prior standard deviations each decision.
+    pub skill_noise: Option<f32>,
     /// CEM threads (0: all cores).
     pub threads: usize,
     /// The run folder: `eval.json` (settings), `trials.jsonl`, `summary.json`.
@@ -116,6 +118,7 @@ impl EvalRun {
             library_match: self.methods.contains(&Method::Library).then_some(self.library_match),
             matmul: self.matmul,
             filter_window,
+            skill_noise: self.skill_noise.filter(|_| self.methods.contains(&Method::Oracle)),
             checkpoint_sha256: self.checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
             bc_checkpoint_sha256: self.bc_checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
         };
@@ -143,7 +146,11 @@ impl EvalRun {
                     // The robot's default behaviour: the one the shipped datasets are made by.
                     let look_ahead = OracleSkills::with_candidates(Behaviour::choose(None, None, &env)?, env, candidates);
                     let agent = agent.as_mut().ok_or_else(|| anyhow!("method {method} needs --checkpoint"))?;
-                    Box::new(SaltPolicy::data_skills(agent, method, look_ahead).with_filter_window(filter_window))
+                    let policy = SaltPolicy::data_skills(agent, method, look_ahead).with_filter_window(filter_window);
+                    Box::new(match (method, self.skill_noise) {
+                        (Method::Oracle, Some(r)) => policy.with_skill_noise(r),
+                        _ => policy,
+                    })
                 }
                 Method::Library => {
                     let path = self.library.as_deref().ok_or_else(|| anyhow!("method library needs --library (a dataset of this environment)"))?;

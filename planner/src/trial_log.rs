@@ -41,6 +41,9 @@ pub struct EvalSettings {
     /// Steps after which the abstract-state filter's history is cut (absent: the whole episode).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub filter_window: Option<usize>,
+    /// Prior standard deviations by which `Method::Oracle`'s skills were moved (absent: none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub skill_noise: Option<f32>,
     /// SHA-256 of the SALT and behaviour-cloning checkpoints evaluated.
     pub checkpoint_sha256: Option<String>,
     pub bc_checkpoint_sha256: Option<String>,
@@ -200,6 +203,7 @@ mod tests {
             library_match: None,
             matmul: MatmulPrecision::F32,
             filter_window: None,
+            skill_noise: None,
             checkpoint_sha256: Some("ab".into()),
             bc_checkpoint_sha256: None,
         }

@@ -258,6 +258,7 @@ fn raw_state_variant_trains_and_plans_from_observations() {
 /// methods (decisions checked against what happened, no planned eps).
 #[test]
 fn the_oracle_reads_the_behaviour_policys_skills_without_moving_the_agent() {
+    use rand::SeedableRng;
     use salt_planner::oracle::OracleSkills;
     use salt_sim::controller::Behaviour;
     use salt_sim::MazeEnv;
@@ -293,14 +294,42 @@ fn the_oracle_reads_the_behaviour_policys_skills_without_moving_the_agent() {
         keep_decisions: true,
         skip: Default::default(),
     };
-    let mut policy = SaltPolicy::data_skills(&mut agent, Method::Oracle, oracle);
-    let records = evaluate(&mut policy, &opts, |_| {}).unwrap();
+    // A perturbed skill lies about r prior standard deviations from the skill, per dimension.
+    let s = randn(agent.model.cfg.state_dim, 9, 1.0);
+    let z = &both[..zd];
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    assert_eq!(salt_planner::eval::perturbed(&agent, &s, z, 0.0, &mut rng), z, "no noise, no move");
+    // The prior's standard deviations at s: the skill at eps = 1 less the one at eps = 0.
+    let sigma: Vec<f32> = {
+        let m = salt_planner::rollout::first_skills(&agent.model, agent.params(), &s.repeat(2), &[vec![0.0; zd], vec![1.0; zd]]);
+        m[1].iter().zip(&m[0]).map(|(a, b)| a - b).collect()
+    };
+    let whitened: Vec<f32> = (0..200)
+        .flat_map(|_| {
+            salt_planner::eval::perturbed(&agent, &s, z, 0.5, &mut rng).iter().zip(z).zip(&sigma).map(|((p, z), s)| (p - z) / s).collect::<Vec<_>>()
+        })
+        .collect();
+    let rms = (whitened.iter().map(|x| x * x).sum::<f32>() / whitened.len() as f32).sqrt();
+    assert!((rms - 0.5).abs() < 0.05, "whitened RMS {rms} for r = 0.5");
+
+    let evaluate_oracle = |agent: &mut Agent, noise: Option<f32>| {
+        let policy = SaltPolicy::data_skills(agent, Method::Oracle, OracleSkills::new(Behaviour::Scripted, env.clone()));
+        let mut policy = match noise {
+            Some(r) => policy.with_skill_noise(r),
+            None => policy,
+        };
+        evaluate(&mut policy, &opts, |_| {}).unwrap()
+    };
+    let records = evaluate_oracle(&mut agent, None);
     for r in &records {
         assert_eq!(r.method, Method::Oracle);
         assert!(r.decision_log.len() >= 2 && r.final_distance.is_finite(), "{r:?}");
         let c = r.plan_check.expect("the oracle's skills are checked as planned ones are");
         assert!(c.skill_eps_rms.is_none() && c.goal_skills_rate.is_none() && c.realised_distance >= 0.0, "{c:?}");
     }
+    let paths = |rs: &[salt_planner::TrialRecord]| rs.iter().map(|r| r.path.clone()).collect::<Vec<_>>();
+    assert_eq!(paths(&evaluate_oracle(&mut agent, Some(0.0))), paths(&records), "zero noise is the oracle");
+    assert_ne!(paths(&evaluate_oracle(&mut agent, Some(2.0))), paths(&records), "noise moves the skills the policy executes");
 }
 
 fn max_diff(a: &[f32], b: &[f32]) -> f32 {
