@@ -113,6 +113,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         log_decisions: false,
         filter_window: None,
         skill_noise: None,
+        compare_oracle: false,
         batch_envs: 10,
         goal: None,
         threads: 0,

@@ -99,6 +99,10 @@ pub struct EvalArgs {
     /// data's skills the policy still reaches goals (oracle only; default: none).
     #[arg(long)]
     pub skill_noise: Option<f32>,
+    /// Look the oracle's skill up at every decision of the proposal method and record how far
+    /// the proposal's skill lies from it in the whitened space (the trials are unchanged).
+    #[arg(long)]
+    pub compare_oracle: bool,
     /// Environments run (and planned for) together.
     #[arg(long, default_value_t = 8)]
     pub batch_envs: usize,
@@ -194,6 +198,9 @@ impl EvalObserver for Table {
             if let Some(rate) = c.goal_skills_rate {
                 println!("{:<10} the model picked the goal's look-ahead in {:.1}% of its choices", "", 100.0 * rate);
             }
+            if let Some(d) = c.oracle_distance {
+                println!("{:<10} the executed skills lay at a whitened RMS of {d:.3} from the oracle's for the same states", "");
+            }
             if let Some(rho) = c.choice_rank_correlation {
                 println!("{:<10} its scores ranked the look-aheads against their outcomes at a mean Spearman rho of {rho:.2}", "");
             }
@@ -259,6 +266,9 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             anyhow::bail!("--skill-noise perturbs the oracle's skills: it goes with --method oracle alone");
         }
     }
+    if a.compare_oracle && methods.iter().any(|&m| m != Method::Proposal) {
+        anyhow::bail!("--compare-oracle measures the proposal's skills: it goes with --method proposal alone");
+    }
     if a.filter_window.is_some_and(|w| w > 1_000_000) {
         anyhow::bail!("--filter-window must be 0 to 1000000 steps, got {:?}", a.filter_window);
     }
@@ -295,6 +305,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         log_decisions: a.log_decisions,
         filter_window: a.filter_window,
         skill_noise: a.skill_noise,
+        compare_oracle: a.compare_oracle,
         threads: a.threads,
         out: a.out.clone(),
         resume: a.resume,

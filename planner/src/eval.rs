@@ -133,6 +133,11 @@ pub struct DecisionNotes {
     /// model would have picked it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub goal_best_by_outcome: Option<bool>,
+    /// How far the executed skill lay from the oracle's for the same state: the RMS of their
+    /// difference over the prior's standard deviations (`Method::Proposal` with the oracle
+    /// looked up beside it only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub oracle_distance: Option<f64>,
 }
 
 /// The score model's prediction for each executed skill against the outcome: the distance to the
@@ -161,6 +166,10 @@ pub struct PlanCheck {
     /// `goal_skills_rate` would be.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub goal_best_by_outcome_rate: Option<f64>,
+    /// The mean whitened RMS distance of the executed skills from the oracle's for the same
+    /// states (`Method::Proposal` compared with the oracle only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub oracle_distance: Option<f64>,
 }
 
 impl PlanCheck {
@@ -184,6 +193,7 @@ impl PlanCheck {
             goal_skills_rate: average(&|n| rate(n.chose_goal_skills)),
             choice_rank_correlation: average(&|n| n.choice_rank_correlation),
             goal_best_by_outcome_rate: average(&|n| rate(n.goal_best_by_outcome)),
+            oracle_distance: average(&|n| n.oracle_distance),
         })
     }
 
@@ -205,6 +215,7 @@ impl PlanCheck {
             goal_skills_rate: weighted(&|c| c.goal_skills_rate),
             choice_rank_correlation: weighted(&|c| c.choice_rank_correlation),
             goal_best_by_outcome_rate: weighted(&|c| c.goal_best_by_outcome_rate),
+            oracle_distance: weighted(&|c| c.oracle_distance),
         })
     }
 }
@@ -327,7 +338,14 @@ impl SkillSource for LocalSkills<'_> {
                     ProposalInput::State => states,
                     ProposalInput::Observation => at.obs,
                 };
-                self.agent.proposal_skills(inputs, goals).expect("a proposal method is built only on a checkpoint with a proposal")
+                let z = self.agent.proposal_skills(inputs, goals).expect("a proposal method is built only on a checkpoint with a proposal");
+                if let Some(looked_up) = &self.data_skills {
+                    for (i, zi) in z.iter().enumerate() {
+                        let s = &states[i * sd..(i + 1) * sd];
+                        self.notes[i].oracle_distance = Some(whitened_distance(self.agent, s, zi, &looked_up.sequences(i, k, zd)[..zd]));
+                    }
+                }
+                z
             }
             _ => (0..seeds.len())
                 .map(|i| {
@@ -358,6 +376,15 @@ pub fn perturbed(agent: &Agent, s: &[f32], z: &[f32], r: f32, rng: &mut impl Rng
     let moved = first_skills(&agent.model, agent.params(), &s.repeat(2), &[vec![0.0; zd], draw]);
     // first_skills gives mu + sigma * eps: the difference of the two is sigma * draw.
     z.iter().zip(moved[1].iter().zip(&moved[0])).map(|(z, (m, mu))| z + r * (m - mu)).collect()
+}
+
+/// The RMS over dimensions of `(a - b) / sigma(s)`, sigma the prior's standard deviations at
+/// state `s`: how far apart two skills lie in the planner's whitened space.
+pub fn whitened_distance(agent: &Agent, s: &[f32], a: &[f32], b: &[f32]) -> f64 {
+    let zd = a.len();
+    let m = first_skills(&agent.model, agent.params(), &s.repeat(2), &[vec![0.0; zd], vec![1.0; zd]]);
+    let sum: f64 = a.iter().zip(b).zip(m[1].iter().zip(&m[0])).map(|((a, b), (hi, lo))| (((a - b) / (hi - lo)) as f64).powi(2)).sum();
+    (sum / zd as f64).sqrt()
 }
 
 /// The model's pick among candidate skill sequences (`[candidate][segment][skill]`, the first
@@ -469,6 +496,15 @@ impl<'a> SaltPolicy<'a> {
             done: vec![],
             filter_window: None,
         }
+    }
+
+    /// Look the oracle's skills up beside the proposal's (`Method::Proposal` only), to measure
+    /// how far the executed skills lie from them (`DecisionNotes::oracle_distance`); the
+    /// look-ahead does not move the agent, so the trials are the same.
+    pub fn compared_with_oracle(mut self, look_ahead: OracleSkills) -> Self {
+        assert_eq!(self.skills.method, Method::Proposal, "only the proposal is compared with the oracle");
+        self.skills.data_skills = Some(look_ahead);
+        self
     }
 
     /// Move each of the oracle's skills by `r` prior standard deviations along a random
@@ -791,6 +827,7 @@ mod tests {
                 chose_goal_skills: Some(true),
                 choice_rank_correlation: Some(0.5),
                 goal_best_by_outcome: None,
+                oracle_distance: None,
             },
             ..decision(2.0, Some(3.0), None)
         };
@@ -844,7 +881,8 @@ mod tests {
                 skill_eps_rms: Some(1.0),
                 goal_skills_rate: None,
                 choice_rank_correlation: None,
-                goal_best_by_outcome_rate: None
+                goal_best_by_outcome_rate: None,
+                oracle_distance: None
             }
         );
         let b = PlanCheck::of(&[decision(4.0, Some(2.0), Some(2.0)); 3]).unwrap();

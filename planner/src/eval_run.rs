@@ -50,6 +50,8 @@ pub struct EvalRun {
     pub filter_window: Option<usize>,
     /// `Method::Oracle`'s skills moved by this many prior standard deviations each decision.
     pub skill_noise: Option<f32>,
+    /// Look the oracle's skills up beside `Method::Proposal`'s, to measure their distance.
+    pub compare_oracle: bool,
     /// CEM threads (0: all cores).
     pub threads: usize,
     /// The run folder: `eval.json` (settings), `trials.jsonl`, `summary.json`.
@@ -119,6 +121,7 @@ impl EvalRun {
             matmul: self.matmul,
             filter_window,
             skill_noise: self.skill_noise.filter(|_| self.methods.contains(&Method::Oracle)),
+            compare_oracle: (self.compare_oracle && self.methods.contains(&Method::Proposal)).then_some(true),
             checkpoint_sha256: self.checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
             bc_checkpoint_sha256: self.bc_checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
         };
@@ -138,13 +141,16 @@ impl EvalRun {
                 keep_decisions: self.log_decisions,
                 skip: trial_log::finished(&earlier, method),
             };
+            // The behaviour policy that made the shipped datasets, run ahead in copies of the
+            // environment: the oracle's, the choice's and the proposal's comparison.
+            let look_ahead = |candidates: usize| -> Result<OracleSkills> {
+                let env = EnvModel::new(self.env.clone())?;
+                Ok(OracleSkills::with_candidates(Behaviour::choose(None, None, &env)?, env, candidates))
+            };
             let mut policy: Box<dyn BatchPolicy + '_> = match method {
                 Method::Bc => Box::new(BcPolicy::new(bc.clone().ok_or_else(|| anyhow!("method bc needs --bc-checkpoint"))?)),
                 Method::Oracle | Method::Choice => {
-                    let env = EnvModel::new(self.env.clone())?;
-                    let candidates = if method == Method::Choice { self.candidates } else { 1 };
-                    // The robot's default behaviour: the one the shipped datasets are made by.
-                    let look_ahead = OracleSkills::with_candidates(Behaviour::choose(None, None, &env)?, env, candidates);
+                    let look_ahead = look_ahead(if method == Method::Choice { self.candidates } else { 1 })?;
                     let agent = agent.as_mut().ok_or_else(|| anyhow!("method {method} needs --checkpoint"))?;
                     let policy = SaltPolicy::data_skills(agent, method, look_ahead).with_filter_window(filter_window);
                     Box::new(match (method, self.skill_noise) {
@@ -161,6 +167,11 @@ impl EvalRun {
                     let library = SkillLibrary::build(agent, &ds, &source, self.library_windows, self.library_match)?;
                     eprintln!("skill library: {} windows, {} nearest scored per decision", library.len(), self.candidates);
                     Box::new(SaltPolicy::library(agent, library, self.candidates).with_filter_window(filter_window))
+                }
+                Method::Proposal if self.compare_oracle => {
+                    let look_ahead = look_ahead(1)?;
+                    let agent = agent.as_mut().ok_or_else(|| anyhow!("method proposal needs --checkpoint"))?;
+                    Box::new(SaltPolicy::new(agent, method, self.cem.clone()).with_filter_window(filter_window).compared_with_oracle(look_ahead))
                 }
                 Method::Subgoals => {
                     let maze = self.env.maze_grid()?;

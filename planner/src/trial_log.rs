@@ -44,6 +44,9 @@ pub struct EvalSettings {
     /// Prior standard deviations by which `Method::Oracle`'s skills were moved (absent: none).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub skill_noise: Option<f32>,
+    /// Whether `Method::Proposal`'s skills were measured against the oracle's (absent: not).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub compare_oracle: Option<bool>,
     /// SHA-256 of the SALT and behaviour-cloning checkpoints evaluated.
     pub checkpoint_sha256: Option<String>,
     pub bc_checkpoint_sha256: Option<String>,
@@ -204,6 +207,7 @@ mod tests {
             matmul: MatmulPrecision::F32,
             filter_window: None,
             skill_noise: None,
+            compare_oracle: None,
             checkpoint_sha256: Some("ab".into()),
             bc_checkpoint_sha256: None,
         }

@@ -534,6 +534,48 @@ fn the_subgoals_method_scores_the_proposals_rollouts_towards_several_targets() {
     }
 }
 
+/// The proposal compared with the oracle runs the same trials as the proposal alone (the
+/// look-ahead does not move the agent) and records, for every decision, how far its skill lay
+/// from the oracle's in the whitened space: 0 for the same skill, r for one moved by r prior
+/// standard deviations in every dimension.
+#[test]
+fn the_proposal_compared_with_the_oracle_runs_the_same_trials() {
+    use salt_learner::fit::FitSchedule;
+    use salt_learner::proposal_fit::{fit_proposal, ProposalFitOptions};
+    use salt_planner::eval::whitened_distance;
+    use salt_planner::oracle::OracleSkills;
+    use salt_sim::controller::Behaviour;
+    let dir = tempfile::tempdir().unwrap();
+    let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
+    let (ds, _) = salt_shared::Dataset::read(&dir.path().join("pm.hdf5")).unwrap();
+    let schedule = FitSchedule { steps: 50, lr: 1e-3, batch: 64, windows: 100, val_windows: 8, measurements: 2, seed: 0 };
+    let opts = ProposalFitOptions { schedule, hidden: 16, input: salt_shared::salt::ProposalInput::State };
+    let mut agent = Agent::new(fit_proposal(&ck, &ds, "pm.hdf5", &opts, |_| {}).unwrap().0, 1).unwrap();
+    let (sd, zd) = (agent.model.cfg.state_dim, agent.model.cfg.skill_dim);
+    let s = randn(sd, 3, 1.0);
+    let a = randn(zd, 4, 1.0);
+    assert_eq!(whitened_distance(&agent, &s, &a, &a), 0.0);
+    let m = salt_planner::rollout::first_skills(&agent.model, agent.params(), &s.repeat(2), &[vec![0.0; zd], vec![1.0; zd]]);
+    let b: Vec<f32> = a.iter().zip(m[1].iter().zip(&m[0])).map(|(a, (hi, lo))| a + 0.7 * (hi - lo)).collect();
+    assert!((whitened_distance(&agent, &s, &a, &b) - 0.7).abs() < 1e-4);
+
+    let mut config = EnvConfig::preset("pointmaze-umaze").unwrap();
+    config.max_episode_steps = 40;
+    let env = EnvModel::new(config.clone()).unwrap();
+    let opts =
+        EvalOptions { env: config, trials: 2, seed: 3, batch_envs: 2, goal: None, keep_paths: true, keep_decisions: true, skip: Default::default() };
+    let alone = evaluate(&mut SaltPolicy::new(&mut agent, Method::Proposal, CemConfig::default()), &opts, |_| {}).unwrap();
+    let mut compared =
+        SaltPolicy::new(&mut agent, Method::Proposal, CemConfig::default()).compared_with_oracle(OracleSkills::new(Behaviour::Scripted, env));
+    let records = evaluate(&mut compared, &opts, |_| {}).unwrap();
+    for (r, a) in records.iter().zip(&alone) {
+        assert_eq!(r.path, a.path, "looking ahead moved the agent");
+        assert!(r.decision_log.iter().all(|d| d.notes.oracle_distance.is_some_and(|x| x.is_finite() && x > 0.0)), "{r:?}");
+        assert!(a.decision_log.iter().all(|d| d.notes.oracle_distance.is_none()));
+        assert!(r.plan_check.and_then(|c| c.oracle_distance).is_some());
+    }
+}
+
 /// With the filter's history cut every `w` steps, a decision's abstract state is the one a
 /// filter started at the cut reads: the same as a fresh actor fed the observations from there.
 /// By default the cut comes every training window. A decision is handed the normalised
