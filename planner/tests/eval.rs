@@ -445,21 +445,26 @@ fn the_skill_library_finds_a_windows_own_skills_and_plans_with_them() {
     }
 }
 
+/// `ck` with a small skill proposal reading `input` fitted on the dataset `small_checkpoint`
+/// left in `dir` (`salt fit-proposal`).
+fn with_small_proposal(dir: &std::path::Path, ck: &Checkpoint, input: salt_shared::salt::ProposalInput) -> Checkpoint {
+    use salt_learner::fit::FitSchedule;
+    use salt_learner::proposal_fit::{fit_proposal, ProposalFitOptions};
+    let (ds, _) = salt_shared::Dataset::read(&dir.join("pm.hdf5")).unwrap();
+    let schedule = FitSchedule { steps: 50, lr: 1e-3, batch: 64, windows: 100, val_windows: 8, measurements: 2, seed: 0 };
+    fit_proposal(ck, &ds, "pm.hdf5", &ProposalFitOptions { schedule, hidden: 16, input }, |_| {}).unwrap().0
+}
+
 /// A search that starts from the skill proposal starts at its skills: the plan's first whitened
 /// skill maps back through the prior onto the proposal's skill at S_0, and later ones follow the
 /// dynamics. A checkpoint without a proposal is refused before any planning.
 #[test]
 fn a_search_from_the_proposal_starts_at_its_skills() {
-    use salt_learner::fit::FitSchedule;
-    use salt_learner::proposal_fit::{fit_proposal, ProposalFitOptions};
     use salt_planner::rollout::first_skills;
     use salt_planner::Start;
     let dir = tempfile::tempdir().unwrap();
     let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
-    let (ds, _) = salt_shared::Dataset::read(&dir.path().join("pm.hdf5")).unwrap();
-    let schedule = FitSchedule { steps: 50, lr: 1e-3, batch: 64, windows: 100, val_windows: 8, measurements: 2, seed: 0 };
-    let opts = ProposalFitOptions { schedule, hidden: 16, input: salt_shared::salt::ProposalInput::State };
-    let (with_proposal, _) = fit_proposal(&ck, &ds, "pm.hdf5", &opts, |_| {}).unwrap();
+    let with_proposal = with_small_proposal(dir.path(), &ck, salt_shared::salt::ProposalInput::State);
     let cem = CemConfig { population: 8, iterations: 2, horizon: 3, start: Start::Proposal, start_std: 0.2, ..CemConfig::default() };
     let without = Agent::new(ck.clone(), 1).unwrap();
     let e = without.check_planner(&cem, "plain.safetensors").unwrap_err().to_string();
@@ -493,14 +498,10 @@ fn a_search_from_the_proposal_starts_at_its_skills() {
 /// refused.
 #[test]
 fn the_subgoals_method_scores_the_proposals_rollouts_towards_several_targets() {
-    use salt_learner::fit::FitSchedule;
-    use salt_learner::proposal_fit::{fit_proposal, ProposalFitOptions};
     use salt_shared::salt::ProposalInput;
     let dir = tempfile::tempdir().unwrap();
     let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
-    let (ds, _) = salt_shared::Dataset::read(&dir.path().join("pm.hdf5")).unwrap();
-    let schedule = FitSchedule { steps: 50, lr: 1e-3, batch: 64, windows: 100, val_windows: 8, measurements: 2, seed: 0 };
-    let fit = |input| fit_proposal(&ck, &ds, "pm.hdf5", &ProposalFitOptions { schedule: schedule.clone(), hidden: 16, input }, |_| {}).unwrap().0;
+    let fit = |input| with_small_proposal(dir.path(), &ck, input);
     let reads_obs = Agent::new(fit(ProposalInput::Observation), 1).unwrap();
     let e = reads_obs.require_rollable_proposal("obs.safetensors", "method subgoals").unwrap_err().to_string();
     assert!(e.contains("obs.safetensors") && e.contains("reads the observation"), "{e}");
@@ -540,17 +541,12 @@ fn the_subgoals_method_scores_the_proposals_rollouts_towards_several_targets() {
 /// standard deviations in every dimension.
 #[test]
 fn the_proposal_compared_with_the_oracle_runs_the_same_trials() {
-    use salt_learner::fit::FitSchedule;
-    use salt_learner::proposal_fit::{fit_proposal, ProposalFitOptions};
     use salt_planner::eval::whitened_distance;
     use salt_planner::oracle::OracleSkills;
     use salt_sim::controller::Behaviour;
     let dir = tempfile::tempdir().unwrap();
     let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
-    let (ds, _) = salt_shared::Dataset::read(&dir.path().join("pm.hdf5")).unwrap();
-    let schedule = FitSchedule { steps: 50, lr: 1e-3, batch: 64, windows: 100, val_windows: 8, measurements: 2, seed: 0 };
-    let opts = ProposalFitOptions { schedule, hidden: 16, input: salt_shared::salt::ProposalInput::State };
-    let mut agent = Agent::new(fit_proposal(&ck, &ds, "pm.hdf5", &opts, |_| {}).unwrap().0, 1).unwrap();
+    let mut agent = Agent::new(with_small_proposal(dir.path(), &ck, salt_shared::salt::ProposalInput::State), 1).unwrap();
     let (sd, zd) = (agent.model.cfg.state_dim, agent.model.cfg.skill_dim);
     let s = randn(sd, 3, 1.0);
     let a = randn(zd, 4, 1.0);
