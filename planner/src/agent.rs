@@ -219,6 +219,14 @@ impl Agent {
         Some(())
     }
 
+    /// The skill prior's standard deviations sigma(S) at one abstract state `s`: the scale of
+    /// the planner's whitened space there.
+    pub fn prior_std(&self, s: &[f32]) -> Vec<f32> {
+        let mut cache = GaussianMlpCache::default();
+        self.model.prior.mlp.forward(&self.ck.params[self.model.prior.block.clone()], s, 1, &mut cache);
+        cache.head.std[..self.model.cfg.skill_dim].to_vec()
+    }
+
     /// Skills sampled from the prior p(z | S) (the low-level-policy baseline).
     pub fn prior_skills(&self, s: &[f32], rng: &mut impl rand::Rng) -> Vec<Vec<f32>> {
         let zd = self.model.cfg.skill_dim;

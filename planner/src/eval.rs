@@ -6,7 +6,7 @@ use crate::agent::Agent;
 use crate::cem::{rms, CemConfig, Plan};
 use crate::library::SkillLibrary;
 use crate::oracle::OracleSkills;
-use crate::rollout::{first_skills, sequence_scores};
+use crate::rollout::sequence_scores;
 use anyhow::{bail, Result};
 use rand::{Rng, SeedableRng};
 use salt_shared::nn::mlp::GaussianMlpCache;
@@ -371,20 +371,16 @@ struct SubgoalCells {
 /// `z` moved by `r` prior standard deviations at state `s` along a standard normal draw, so
 /// that its whitened distance from `z` has an RMS of about `r` per dimension.
 pub fn perturbed(agent: &Agent, s: &[f32], z: &[f32], r: f32, rng: &mut impl Rng) -> Vec<f32> {
-    let zd = z.len();
-    let draw: Vec<f32> = (0..zd).map(|_| rng.sample::<f32, _>(rand_distr::StandardNormal)).collect();
-    let moved = first_skills(&agent.model, agent.params(), &s.repeat(2), &[vec![0.0; zd], draw]);
-    // first_skills gives mu + sigma * eps: the difference of the two is sigma * draw.
-    z.iter().zip(moved[1].iter().zip(&moved[0])).map(|(z, (m, mu))| z + r * (m - mu)).collect()
+    let sigma = agent.prior_std(s);
+    z.iter().zip(&sigma).map(|(z, sd)| z + r * sd * rng.sample::<f32, _>(rand_distr::StandardNormal)).collect()
 }
 
 /// The RMS over dimensions of `(a - b) / sigma(s)`, sigma the prior's standard deviations at
 /// state `s`: how far apart two skills lie in the planner's whitened space.
 pub fn whitened_distance(agent: &Agent, s: &[f32], a: &[f32], b: &[f32]) -> f64 {
-    let zd = a.len();
-    let m = first_skills(&agent.model, agent.params(), &s.repeat(2), &[vec![0.0; zd], vec![1.0; zd]]);
-    let sum: f64 = a.iter().zip(b).zip(m[1].iter().zip(&m[0])).map(|((a, b), (hi, lo))| (((a - b) / (hi - lo)) as f64).powi(2)).sum();
-    (sum / zd as f64).sqrt()
+    let sigma = agent.prior_std(s);
+    let sum: f64 = a.iter().zip(b).zip(&sigma).map(|((a, b), sd)| (((a - b) / sd) as f64).powi(2)).sum();
+    (sum / a.len() as f64).sqrt()
 }
 
 /// The model's pick among candidate skill sequences (`[candidate][segment][skill]`, the first
@@ -844,7 +840,7 @@ mod tests {
 
     #[test]
     fn methods_print_as_trials_jsonl_names_them() {
-        for m in [Method::Salt, Method::Lowlevel, Method::Bc, Method::Oracle, Method::Choice] {
+        for m in [Method::Salt, Method::Lowlevel, Method::Bc, Method::Oracle, Method::Choice, Method::Proposal, Method::Library, Method::Subgoals] {
             assert_eq!(serde_json::to_value(m).unwrap(), serde_json::Value::String(m.to_string()));
         }
     }

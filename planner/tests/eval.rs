@@ -299,11 +299,10 @@ fn the_oracle_reads_the_behaviour_policys_skills_without_moving_the_agent() {
     let z = &both[..zd];
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     assert_eq!(salt_planner::eval::perturbed(&agent, &s, z, 0.0, &mut rng), z, "no noise, no move");
-    // The prior's standard deviations at s: the skill at eps = 1 less the one at eps = 0.
-    let sigma: Vec<f32> = {
-        let m = salt_planner::rollout::first_skills(&agent.model, agent.params(), &s.repeat(2), &[vec![0.0; zd], vec![1.0; zd]]);
-        m[1].iter().zip(&m[0]).map(|(a, b)| a - b).collect()
-    };
+    // The prior's standard deviations at s, as the skill at eps = 1 less the one at eps = 0.
+    let m = salt_planner::rollout::first_skills(&agent.model, agent.params(), &s.repeat(2), &[vec![0.0; zd], vec![1.0; zd]]);
+    let sigma: Vec<f32> = m[1].iter().zip(&m[0]).map(|(a, b)| a - b).collect();
+    assert!(agent.prior_std(&s).iter().zip(&sigma).all(|(a, b)| (a - b).abs() < 1e-4 * b.abs().max(1.0)));
     let whitened: Vec<f32> = (0..200)
         .flat_map(|_| {
             salt_planner::eval::perturbed(&agent, &s, z, 0.5, &mut rng).iter().zip(z).zip(&sigma).map(|((p, z), s)| (p - z) / s).collect::<Vec<_>>()
