@@ -37,8 +37,8 @@ pub struct EvalArgs {
     /// model ranks the data's skills), proposal (the checkpoint's skill proposal, no search),
     /// library (the model's pick among the skills of the --library dataset's windows nearest
     /// the agent's abstract state), subgoals (the model's pick among the skill proposal's
-    /// sequences towards the goal and --candidates - 1 random free cells); default: salt,lowlevel with --checkpoint, plus bc with
-    /// --bc-checkpoint.
+    /// sequences towards the goal and --candidates - 1 random free cells); default:
+    /// salt,lowlevel with --checkpoint, plus bc with --bc-checkpoint.
     #[arg(long)]
     pub method: Option<String>,
     #[arg(long, default_value_t = 100)]

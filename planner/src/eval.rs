@@ -40,10 +40,10 @@ pub enum Method {
     /// SALT's abstract states and low-level policy. Beyond the paper's protocol.
     Proposal,
     /// No generative search: every H steps the skill sequences of the dataset's windows whose
-    /// first abstract state (or observation) lies nearest the agent's (`library.rs`) are scored by the model as
-    /// CEM scores a plan, and the low-level policy executes the best one's first skill. The
-    /// choice's ranking with candidates from the data instead of the simulator. Beyond the
-    /// paper's protocol.
+    /// first abstract state (or observation) lies nearest the agent's (`library.rs`) are scored
+    /// by the model as CEM scores a plan, and the low-level policy executes the best one's first
+    /// skill. The choice's ranking with candidates from the data instead of the simulator.
+    /// Beyond the paper's protocol.
     Library,
     /// No generative search: every H steps the checkpoint's skill proposal is asked for the
     /// skill sequence towards the goal and towards candidates - 1 random free cells, each rolled
