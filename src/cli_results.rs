@@ -203,48 +203,66 @@ fn plot(rows: &[ResultRow], out: &Path) -> Result<()> {
     if rows.is_empty() {
         bail!("no evaluations to plot");
     }
-    render_png_or_svg(out, (900, 120 + 48 * rows.len() as u32), |a| draw(a, rows), |a| draw(a, rows))
+    let labels: Vec<String> = rows.iter().map(bar_label).collect();
+    // Labels go in a column left of the bars, sized to the longest, so no bar or whisker (up
+    // to 100%) can push its label off the image.
+    let label_px = LABEL_CHAR_PX * labels.iter().map(|l| l.chars().count()).max().unwrap_or(0) as u32 + 16;
+    let size = (label_px + 640, 120 + 48 * rows.len() as u32);
+    render_png_or_svg(out, size, |a| draw(a, rows, &labels, label_px), |a| draw(a, rows, &labels, label_px))
 }
 
-fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, rows: &[ResultRow]) -> Result<()>
+/// Average width of a character of the 15-point label font, in pixels (generous, so that
+/// labels are not clipped).
+const LABEL_CHAR_PX: u32 = 8;
+
+fn bar_label(r: &ResultRow) -> String {
+    let m = &r.summary;
+    if m.trials == 0 {
+        format!("{} {}: no trial finished yet", r.folder, m.method)
+    } else {
+        format!("{} {}: {}/{} ({:.1}%)", r.folder, m.method, m.successes, m.trials, 100.0 * m.success_rate)
+    }
+}
+
+fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, rows: &[ResultRow], labels: &[String], label_px: u32) -> Result<()>
 where
     DB::ErrorType: 'static,
 {
     let err = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow!("{e:?}");
     root.fill(&WHITE).map_err(err)?;
-    let n = rows.len() as f64;
-    // The top row first; labels sit right of each whisker, so the x axis leaves room for them.
+    let n = rows.len();
+    // The y axis counts tenths of a row (an integer axis, so that it can carry one label per
+    // row): row i is centred at y = 10 (n - 1 - i), so the first row is on top.
+    let centre = |i: usize| 10 * (n - 1 - i) as i32;
+    let row_of = |y: i32| usize::try_from(y / 10).ok().and_then(|k| n.checked_sub(1 + k));
     let mut chart = ChartBuilder::on(root)
         .caption("success rate (95% Wilson interval)", ("sans-serif", 20))
         .margin(16)
         .x_label_area_size(36)
-        .y_label_area_size(10)
-        .build_cartesian_2d(0.0f64..140.0, -0.5f64..n - 0.5)
+        .y_label_area_size(label_px)
+        .build_cartesian_2d(0.0f64..100.0, (-5..10 * n as i32 - 5).with_key_points((0..n).map(centre).collect()))
         .map_err(err)?;
     chart
         .configure_mesh()
         .disable_y_mesh()
-        .y_labels(0)
-        .x_labels(8)
-        .x_label_formatter(&|x| if *x <= 100.0 { format!("{x:.0}%") } else { String::new() })
+        .x_labels(6)
+        .x_label_formatter(&|x| format!("{x:.0}%"))
+        .y_label_formatter(&|y| row_of(*y).map_or_else(String::new, |i| labels[i].clone()))
+        .y_label_style(("sans-serif", 15))
         .draw()
         .map_err(err)?;
     for (i, r) in rows.iter().enumerate() {
-        let y = n - 1.0 - i as f64;
         let m = &r.summary;
+        if m.trials == 0 {
+            continue;
+        }
+        let y = centre(i);
         let (p, lo, hi) = (100.0 * m.success_rate, 100.0 * m.ci_low, 100.0 * m.ci_high);
-        let color = palette(i);
-        let label = if m.trials == 0 {
-            format!("{} {}: no trial finished yet", r.folder, m.method)
-        } else {
-            chart.draw_series([Rectangle::new([(0.0, y - 0.3), (p, y + 0.3)], color.mix(0.7).filled())]).map_err(err)?;
-            chart.draw_series([PathElement::new(vec![(lo, y), (hi, y)], BLACK.stroke_width(2))]).map_err(err)?;
-            for x in [lo, hi] {
-                chart.draw_series([PathElement::new(vec![(x, y - 0.15), (x, y + 0.15)], BLACK.stroke_width(2))]).map_err(err)?;
-            }
-            format!("{} {}: {}/{} ({p:.1}%)", r.folder, m.method, m.successes, m.trials)
-        };
-        chart.draw_series([Text::new(label, (hi + 2.0, y + 0.12), ("sans-serif", 15))]).map_err(err)?;
+        chart.draw_series([Rectangle::new([(0.0, y - 3), (p, y + 3)], palette(i).mix(0.7).filled())]).map_err(err)?;
+        chart.draw_series([PathElement::new(vec![(lo, y), (hi, y)], BLACK.stroke_width(2))]).map_err(err)?;
+        for x in [lo, hi] {
+            chart.draw_series([PathElement::new(vec![(x, y - 2), (x, y + 2)], BLACK.stroke_width(2))]).map_err(err)?;
+        }
     }
     root.present().map_err(err)?;
     Ok(())

@@ -756,6 +756,26 @@ fn results_reports_evaluation_folders_even_while_they_are_written() {
     assert!(out.contains("| eval-offline | salt | 4 | 75.0% |") && out.contains("| eval-offline | lowlevel | 4 | 0.0% |"), "{out}");
     assert!(out.contains("| eval-online | salt | 0 | - | - | - |"), "{out}");
     assert!(std::fs::metadata(&png).unwrap().len() > 1000);
+    // Every bar's label is drawn, and inside the image, however long a folder name is.
+    let long = dir.path().join("eval-with-a-folder-name-long-enough-to-overflow-a-fixed-margin");
+    std::fs::rename(&run, &long).unwrap();
+    let bars = dir.path().join("results.svg");
+    let (ok, _, err) = salt(&["results", long.to_str().unwrap(), started.to_str().unwrap(), "--plot", bars.to_str().unwrap()]);
+    std::fs::rename(&long, &run).unwrap();
+    assert!(ok, "{err}");
+    let drawn = std::fs::read_to_string(&bars).unwrap();
+    let attr = |tag: &str, name: &str| -> f64 {
+        let start = tag.find(&format!("{name}=\"")).unwrap_or_else(|| panic!("no {name} in {tag}")) + name.len() + 2;
+        tag[start..].split('"').next().unwrap().parse().unwrap()
+    };
+    let width = attr(drawn.split("<svg").nth(1).unwrap(), "width");
+    for label in ["eval-with-a-folder-name-long-enough-to-overflow-a-fixed-margin salt: 3/4 (75.0%)", "eval-online salt: no trial finished yet"] {
+        let text = drawn.split("<text").find(|t| t.contains(label)).unwrap_or_else(|| panic!("no label {label:?} in the chart"));
+        // Labels end at x (text-anchor end); 0.6 em a character is wider than sans-serif's average.
+        let (x, em) = (attr(text, "x"), attr(text, "font-size"));
+        let left = x - 0.6 * em * label.chars().count() as f64;
+        assert!(text.contains("text-anchor=\"end\"") && left > 0.0 && x < width, "label {label:?} spans {left}..{x}, outside the chart's 0..{width}");
+    }
 
     let (ok, _, err) = salt(&["results", dir.path().join("missing").to_str().unwrap()]);
     assert!(!ok && err.contains("missing") && err.contains("eval.json"), "{err}");
