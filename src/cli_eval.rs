@@ -103,6 +103,17 @@ pub struct EvalArgs {
     /// the proposal's skill lies from it in the whitened space (the trials are unchanged).
     #[arg(long)]
     pub compare_oracle: bool,
+    /// A dataset of this environment (HDF5): CEM searches the leading --basis-dims principal
+    /// directions of its training windows' skills in the whitened space, starting from their
+    /// mean, instead of the whole space (salt only; beyond the paper).
+    #[arg(long)]
+    pub skill_basis: Option<PathBuf>,
+    /// Directions of --skill-basis searched (1 to the skill's size).
+    #[arg(long, default_value_t = 16)]
+    pub basis_dims: usize,
+    /// Training windows of --skill-basis read (at most, spread evenly over them).
+    #[arg(long, default_value_t = 10_000)]
+    pub basis_windows: usize,
     /// Environments run (and planned for) together.
     #[arg(long, default_value_t = 8)]
     pub batch_envs: usize,
@@ -269,6 +280,16 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     if a.compare_oracle && methods.iter().any(|&m| m != Method::Proposal) {
         anyhow::bail!("--compare-oracle measures the proposal's skills: it goes with --method proposal alone");
     }
+    if a.skill_basis.is_some() && methods.iter().any(|&m| m != Method::Salt) {
+        anyhow::bail!("--skill-basis shapes the planner's search: it goes with --method salt alone");
+    }
+    if !(1..=100_000).contains(&a.basis_windows) || !(1..=4096).contains(&a.basis_dims) {
+        anyhow::bail!(
+            "--basis-windows must be 1 to 100000 and --basis-dims 1 to 4096 (at most the skill's size), got {} and {}",
+            a.basis_windows,
+            a.basis_dims
+        );
+    }
     if a.filter_window.is_some_and(|w| w > 1_000_000) {
         anyhow::bail!("--filter-window must be 0 to 1000000 steps, got {:?}", a.filter_window);
     }
@@ -306,6 +327,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         filter_window: a.filter_window,
         skill_noise: a.skill_noise,
         compare_oracle: a.compare_oracle,
+        skill_basis: a.skill_basis.clone().map(|d| (d, a.basis_windows, a.basis_dims)),
         threads: a.threads,
         out: a.out.clone(),
         resume: a.resume,

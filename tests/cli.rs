@@ -519,7 +519,7 @@ fn controller_eval_names_the_behaviour_policy_that_ran() {
 /// Values out of range are refused with a message naming the flag, never a panic or a hang.
 #[test]
 fn out_of_range_command_line_values_are_errors_not_panics() {
-    let cases: [(&[&str], &str); 23] = [
+    let cases: [(&[&str], &str); 26] = [
         (&["stats", "--run", "none", "--wait=-1"], "--wait"),
         (&["stats", "--run", "none", "--wait=nan"], "--wait"),
         (&["stats", "--run", "none", "--wait=1e300"], "--wait"),
@@ -539,6 +539,9 @@ fn out_of_range_command_line_values_are_errors_not_panics() {
         (&["eval", "--checkpoint", "none", "--method", "library"], "--library"),
         (&["eval", "--checkpoint", "none", "--method", "salt", "--library", "none.hdf5"], "--method library"),
         (&["eval", "--checkpoint", "none", "--method", "library", "--library", "none.hdf5", "--library-windows", "0"], "--library-windows"),
+        (&["eval", "--checkpoint", "none", "--method", "lowlevel", "--skill-basis", "none.hdf5"], "--method salt alone"),
+        (&["eval", "--checkpoint", "none", "--method", "salt", "--skill-basis", "none.hdf5", "--basis-windows", "0"], "--basis-windows"),
+        (&["eval", "--checkpoint", "none", "--method", "salt", "--skill-basis", "none.hdf5", "--basis-dims", "0"], "--basis-dims"),
         (&["dataset", "generate", "--env", "antmaze-umaze", "--episodes", "0", "--out", "/tmp/x.hdf5"], "--episodes"),
         (&["dataset", "generate", "--env", "antmaze-umaze", "--workers", "0", "--out", "/tmp/x.hdf5"], "--workers"),
         (&["bench", "learner", "--preset", "nope"], "nope"),
@@ -694,6 +697,7 @@ fn results_reports_evaluation_folders_even_while_they_are_written() {
         filter_window: Some(40),
         skill_noise: None,
         compare_oracle: None,
+        skill_basis: None,
         checkpoint_sha256: Some("ab".repeat(32)),
         bc_checkpoint_sha256: None,
     };

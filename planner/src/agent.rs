@@ -3,6 +3,7 @@
 
 use crate::cem::{optimise, shifted, CemConfig, CemWorkspace, Plan, Start};
 use crate::rollout::{first_skills, RolloutTiles, SaltObjective};
+use crate::skill_basis::{InBasis, SkillBasis};
 use anyhow::{bail, Result};
 use salt_shared::nn::amx::MatmulPrecision;
 use salt_shared::nn::mlp::GaussianMlpCache;
@@ -21,6 +22,9 @@ pub struct Agent {
     cem_ws: CemWorkspace,
     actor: PolicyActor,
     skills_flat: Vec<f32>,
+    /// Where set, CEM searches the coordinates of these directions of the whitened skill
+    /// space rather than the whole space (`plan_in`).
+    skill_basis: Option<SkillBasis>,
 }
 
 impl Agent {
@@ -29,7 +33,17 @@ impl Agent {
         let model = SaltModel::new(&ck.config.model);
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
         let packed = packed_matrices(&model.layout, &ck.params);
-        Ok(Agent { model, ck, packed, tiles: None, pool, cem_ws: CemWorkspace::default(), actor: PolicyActor::default(), skills_flat: Vec::new() })
+        Ok(Agent {
+            model,
+            ck,
+            packed,
+            tiles: None,
+            pool,
+            cem_ws: CemWorkspace::default(),
+            actor: PolicyActor::default(),
+            skills_flat: Vec::new(),
+            skill_basis: None,
+        })
     }
 
     /// The precision of the planner's products: f32 (the default), or bf16 inputs with f32 sums
@@ -65,9 +79,22 @@ impl Agent {
     /// Whether this checkpoint can plan with `cfg`: a search that starts from the skill
     /// proposal needs one (`source` names the checkpoint).
     pub fn check_planner(&self, cfg: &CemConfig, source: &str) -> Result<()> {
+        if self.skill_basis.is_some() && (cfg.start != Start::Prior || cfg.warm_start || cfg.max_skill_rms.is_some()) {
+            bail!("{source}: a search in the skill basis starts from the data's mean skill: it goes without --start proposal, --warm-start and --max-skill-rms");
+        }
         if cfg.start == Start::Proposal {
             self.require_rollable_proposal(source, "planning from the skill proposal")?;
         }
+        Ok(())
+    }
+
+    /// Plan in the coordinates of `basis` from now on (`skill_basis`): each skill of a
+    /// candidate is the data's mean whitened skill plus a combination of the basis's axes.
+    pub fn plan_in(&mut self, basis: SkillBasis) -> Result<()> {
+        if basis.variances.len() != self.model.cfg.skill_dim {
+            bail!("the skill basis has {}-value skills; this checkpoint's have {}", basis.variances.len(), self.model.cfg.skill_dim);
+        }
+        self.skill_basis = Some(basis);
         Ok(())
     }
 
@@ -111,7 +138,16 @@ impl Agent {
         // Sampling and refitting run on the same pool as the rollout: two pools on two cores
         // would leave one pool's spinning workers competing with the other's work.
         let ws = &mut self.cem_ws;
-        let plans = self.pool.install(|| optimise(cfg, &mut obj, seeds, init.as_deref(), ws));
+        let plans = match &self.skill_basis {
+            // The plans in whitened skills, as callers read them; `std` stays per coordinate.
+            Some(basis) => self
+                .pool
+                .install(|| optimise(cfg, &mut InBasis::new(&mut obj, basis), seeds, None, ws))
+                .into_iter()
+                .map(|p| Plan { mean: basis.expand_sequence(&p.mean), best: basis.expand_sequence(&p.best), ..p })
+                .collect(),
+            None => self.pool.install(|| optimise(cfg, &mut obj, seeds, init.as_deref(), ws)),
+        };
         let zd = self.model.cfg.skill_dim;
         let eps0: Vec<Vec<f32>> = plans.iter().map(|p| p.executed(cfg.execute)[..zd].to_vec()).collect();
         (first_skills(&self.model, &self.ck.params, s0, &eps0), plans)

@@ -8,7 +8,8 @@ use crate::cem::CemConfig;
 use crate::eval::{evaluate, BatchPolicy, BcPolicy, EvalOptions, Method, MethodSummary, SaltPolicy, TrialRecord};
 use crate::library::SkillLibrary;
 use crate::oracle::OracleSkills;
-use crate::trial_log::{self, EvalSettings, TrialLog};
+use crate::skill_basis::SkillBasis;
+use crate::trial_log::{self, BasisSettings, EvalSettings, TrialLog};
 use anyhow::{anyhow, Context, Result};
 use salt_shared::dataset::Dataset;
 use salt_shared::nn::amx::MatmulPrecision;
@@ -52,6 +53,9 @@ pub struct EvalRun {
     pub skill_noise: Option<f32>,
     /// Look the oracle's skills up beside `Method::Proposal`'s, to measure their distance.
     pub compare_oracle: bool,
+    /// `Method::Salt` searches the leading directions of this dataset's whitened skills:
+    /// the dataset, the training windows read from it (at most), and the directions kept.
+    pub skill_basis: Option<(PathBuf, usize, usize)>,
     /// CEM threads (0: all cores).
     pub threads: usize,
     /// The run folder: `eval.json` (settings), `trials.jsonl`, `summary.json`.
@@ -83,6 +87,21 @@ impl EvalRun {
                 let mut agent = Agent::new(Checkpoint::load(path)?, self.threads)?;
                 agent.check_env(&self.env, &path.display().to_string())?;
                 agent.use_matmul(self.matmul).map_err(|e| anyhow!("--matmul {}: {e:#}", self.matmul))?;
+                if let (Some((data, windows, dims)), true) = (&self.skill_basis, self.methods.contains(&Method::Salt)) {
+                    let source = data.display().to_string();
+                    let (ds, _) = Dataset::read(data).with_context(|| format!("cannot read the skill basis's dataset {source}"))?;
+                    eprintln!("reading the skills of up to {windows} training windows of {source} with the checkpoint's encoders");
+                    let basis = SkillBasis::build(&agent, &ds, &source, *windows, *dims)?;
+                    let shares: Vec<String> =
+                        basis.variances.iter().take(4).map(|v| format!("{:.1}%", 100.0 * v / basis.variances.iter().sum::<f64>())).collect();
+                    eprintln!(
+                        "skill basis: the leading {dims} of {} whitened directions hold {:.1}% of the data's skill variance (the first four: {}); CEM searches their coordinates",
+                        basis.variances.len(),
+                        100.0 * basis.explained(),
+                        shares.join(", ")
+                    );
+                    agent.plan_in(basis)?;
+                }
                 if self.methods.contains(&Method::Salt) {
                     agent.check_planner(&self.cem, &path.display().to_string())?;
                 }
@@ -122,6 +141,12 @@ impl EvalRun {
             filter_window,
             skill_noise: self.skill_noise.filter(|_| self.methods.contains(&Method::Oracle)),
             compare_oracle: (self.compare_oracle && self.methods.contains(&Method::Proposal)).then_some(true),
+            skill_basis: match (&self.skill_basis, self.methods.contains(&Method::Salt)) {
+                (Some((data, windows, dims)), true) => {
+                    Some(BasisSettings { dataset_sha256: salt_shared::file_sha256(data)?, windows: *windows, dims: *dims })
+                }
+                _ => None,
+            },
             checkpoint_sha256: self.checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
             bc_checkpoint_sha256: self.bc_checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
         };

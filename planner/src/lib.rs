@@ -12,9 +12,10 @@ pub mod oracle;
 pub mod replay;
 pub mod rollout;
 pub mod server;
+pub mod skill_basis;
 pub mod trial_log;
 
 pub use agent::Agent;
 pub use cem::{CemConfig, Execute, Start};
 pub use eval::{evaluate, BatchPolicy, BcPolicy, Decision, DecisionNotes, EvalOptions, Method, MethodSummary, PlanCheck, SaltPolicy, TrialRecord};
-pub use trial_log::{EvalSettings, TrialLog};
+pub use trial_log::{BasisSettings, EvalSettings, TrialLog};

@@ -47,9 +47,22 @@ pub struct EvalSettings {
     /// Whether `Method::Proposal`'s skills were measured against the oracle's (absent: not).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub compare_oracle: Option<bool>,
+    /// The skill basis `Method::Salt` searched in (absent: the whole whitened space).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub skill_basis: Option<BasisSettings>,
     /// SHA-256 of the SALT and behaviour-cloning checkpoints evaluated.
     pub checkpoint_sha256: Option<String>,
     pub bc_checkpoint_sha256: Option<String>,
+}
+
+/// Where `salt eval --skill-basis` took its directions from: the dataset (by hash), the
+/// training windows read from it, and the directions kept.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BasisSettings {
+    pub dataset_sha256: String,
+    pub windows: usize,
+    pub dims: usize,
 }
 
 pub struct TrialLog {
@@ -208,6 +221,7 @@ mod tests {
             filter_window: None,
             skill_noise: None,
             compare_oracle: None,
+            skill_basis: None,
             checkpoint_sha256: Some("ab".into()),
             bc_checkpoint_sha256: None,
         }

@@ -444,6 +444,67 @@ fn the_skill_library_finds_a_windows_own_skills_and_plans_with_them() {
     }
 }
 
+/// A search in the data's skill basis plans whole whitened skills that lie in the basis's span
+/// (the data's mean plus its leading axes), executes the first of them, and is refused with
+/// the settings it cannot honour.
+#[test]
+fn a_search_in_the_skill_basis_plans_within_the_datas_directions() {
+    use salt_planner::cem::Start;
+    use salt_planner::skill_basis::SkillBasis;
+    let dir = tempfile::tempdir().unwrap();
+    let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
+    let (ds, _) = salt_shared::Dataset::read(&dir.path().join("pm.hdf5")).unwrap();
+    let mut agent = Agent::new(ck, 1).unwrap();
+    let (sd, zd, h) = (agent.model.cfg.state_dim, agent.model.cfg.skill_dim, 3);
+    let basis = SkillBasis::build(&agent, &ds, "pm.hdf5", 30, 2).unwrap();
+    assert_eq!((basis.dims(), basis.variances.len()), (2, zd));
+    assert!(basis.variances.windows(2).all(|v| v[0] >= v[1]) && basis.explained() > 0.0 && basis.explained() <= 1.0 + 1e-9);
+    let e = SkillBasis::build(&agent, &ds, "pm.hdf5", 30, zd + 1).unwrap_err().to_string();
+    assert!(e.contains("pm.hdf5") && e.contains(&format!("1 to {zd}")), "{e}");
+
+    let cem = CemConfig { population: 8, iterations: 3, horizon: h, ..CemConfig::default() };
+    let (s0, goals) = (randn(2 * sd, 4, 1.0), randn(4, 5, 1.0));
+    let (_, whole) = agent.plan(&cem, &s0, &goals, &[1, 2], None);
+    agent.plan_in(basis.clone()).unwrap();
+    agent.check_planner(&cem, "ck").unwrap();
+    let (z, plans) = agent.plan(&cem, &s0, &goals, &[1, 2], None);
+    assert_ne!(plans[0].mean, whole[0].mean, "the basis changes the search");
+    // Each planned skill minus the data's mean lies in the span of the two axes: its residual
+    // after least squares on them is zero.
+    let mean = basis.expand_sequence(&[0.0, 0.0]);
+    let axes: Vec<Vec<f32>> =
+        [[1.0, 0.0], [0.0, 1.0]].iter().map(|c| basis.expand_sequence(c).iter().zip(&mean).map(|(a, m)| a - m).collect()).collect();
+    for p in &plans {
+        assert_eq!((p.mean.len(), p.std.len()), (h * zd, h * 2), "skills for callers, spreads per coordinate");
+        for skill in p.mean.chunks(zd) {
+            let x: Vec<f64> = skill.iter().zip(&mean).map(|(e, m)| (e - m) as f64).collect();
+            let dot = |a: &[f32], b: &[f64]| a.iter().zip(b).map(|(a, b)| *a as f64 * b).sum::<f64>();
+            let (g00, g01, g11) = (
+                dot(&axes[0], &axes[0].iter().map(|&v| v as f64).collect::<Vec<_>>()),
+                dot(&axes[0], &axes[1].iter().map(|&v| v as f64).collect::<Vec<_>>()),
+                dot(&axes[1], &axes[1].iter().map(|&v| v as f64).collect::<Vec<_>>()),
+            );
+            let (b0, b1) = (dot(&axes[0], &x), dot(&axes[1], &x));
+            let det = g00 * g11 - g01 * g01;
+            let (c0, c1) = ((g11 * b0 - g01 * b1) / det, (g00 * b1 - g01 * b0) / det);
+            let residual: f64 = x.iter().enumerate().map(|(d, v)| (v - c0 * axes[0][d] as f64 - c1 * axes[1][d] as f64).powi(2)).sum::<f64>().sqrt();
+            let norm: f64 = x.iter().map(|v| v * v).sum::<f64>().sqrt();
+            assert!(residual < 1e-4 * (1.0 + norm), "a planned skill leaves the basis: residual {residual} of {norm}");
+        }
+    }
+    // The executed skill is the plan's first, mapped through the prior as ever.
+    let eps0: Vec<Vec<f32>> = plans.iter().map(|p| p.mean[..zd].to_vec()).collect();
+    assert_eq!(z, salt_planner::rollout::first_skills(&agent.model, agent.params(), &s0, &eps0));
+    for bad in [
+        CemConfig { warm_start: true, ..cem.clone() },
+        CemConfig { start: Start::Proposal, ..cem.clone() },
+        CemConfig { max_skill_rms: Some(1.0), ..cem.clone() },
+    ] {
+        let e = agent.check_planner(&bad, "ck").unwrap_err().to_string();
+        assert!(e.contains("skill basis"), "{e}");
+    }
+}
+
 /// `ck` with a small skill proposal reading `input` fitted on the dataset `small_checkpoint`
 /// left in `dir` (`salt fit-proposal`).
 fn with_small_proposal(dir: &std::path::Path, ck: &Checkpoint, input: salt_shared::salt::ProposalInput) -> Checkpoint {

@@ -1,0 +1,234 @@
+//! The data's skill directions (`salt eval --skill-basis`; beyond the paper's protocol): the
+//! principal axes of the dataset's skills (posterior means) in the planner's whitened space,
+//! eps = (z - mu(S)) / sigma(S), and CEM searching over the few leading ones.
+//!
+//! Why: the oracle's skills moved at random by the prior's own scale still reach most goals,
+//! while the proposal's far smaller error, and CEM's plans, do not: few of a skill's whitened
+//! directions matter to the policy. Where the data's skills vary is a candidate for those
+//! directions; a search restricted to them has fewer dimensions to find the score's errors in.
+
+use crate::agent::Agent;
+use crate::cem::Objective;
+use anyhow::{bail, Result};
+use salt_learner::fit::{checkpoint_windows, read_posteriors, SkillParts};
+use salt_shared::dataset::Dataset;
+use salt_shared::nn::mlp::GaussianMlpCache;
+
+/// The leading principal axes of whitened skills, each scaled by its standard deviation, so
+/// that a coordinate vector c ~ N(0, I) spreads as the data's skills do along them.
+#[derive(Clone, Debug)]
+pub struct SkillBasis {
+    /// The data's mean whitened skill, `[skill]`.
+    mean: Vec<f32>,
+    /// `[axis][skill]`: unit principal axes times their standard deviations, leading first.
+    axes: Vec<f32>,
+    /// Every axis's variance (the covariance's eigenvalues), largest first: `[skill]`.
+    pub variances: Vec<f64>,
+    skill_dim: usize,
+}
+
+impl SkillBasis {
+    /// The leading `dims` axes of the whitened skills of at most `max_windows` of the
+    /// checkpoint's training windows of `ds` (every segment's skill at its posterior boundary
+    /// state). `source` names the dataset in errors.
+    pub fn build(agent: &Agent, ds: &Dataset, source: &str, max_windows: usize, dims: usize) -> Result<Self> {
+        let windows = checkpoint_windows(&agent.ck, ds, source)?;
+        let every = windows.train.len().div_ceil(max_windows.max(1)).max(1);
+        let starts: Vec<usize> = windows.train.iter().step_by(every).copied().collect();
+        let p = read_posteriors(&agent.model, &agent.ck, ds, &windows, &starts, SkillParts::Means);
+        let c = &agent.model.cfg;
+        let (sd, k, zd) = (c.state_dim, c.segments, c.skill_dim);
+        // Segment j of a window starts at boundary state j of its K + 1.
+        let states: Vec<f32> = p.states.chunks(sd * (k + 1)).flat_map(|w| w[..k * sd].to_vec()).collect();
+        let n = states.len() / sd;
+        let mut prior = GaussianMlpCache::default();
+        agent.model.prior.mlp.forward(&agent.ck.params[agent.model.prior.block.clone()], &states, n, &mut prior);
+        let whitened: Vec<f32> = (0..n * zd).map(|i| (p.skill_means[i] - prior.head.mean[i]) / prior.head.std[i]).collect();
+        Self::fit(&whitened, zd, dims).map_err(|e| anyhow::anyhow!("{source}: {e}"))
+    }
+
+    /// Principal axes of the rows of `whitened` (`[sample][skill_dim]`), keeping `dims`.
+    pub fn fit(whitened: &[f32], skill_dim: usize, dims: usize) -> Result<Self> {
+        let n = whitened.len() / skill_dim.max(1);
+        if !(1..=skill_dim).contains(&dims) {
+            bail!("the skill basis keeps 1 to {skill_dim} directions (the skill's size), got {dims}");
+        }
+        if n < 2 || whitened.len() != n * skill_dim {
+            bail!("a skill basis needs at least 2 whole skills of {skill_dim} values, got {} values", whitened.len());
+        }
+        if whitened.iter().any(|x| !x.is_finite()) {
+            bail!("the whitened skills hold non-finite values: the checkpoint's encoders or prior give NaN on this data");
+        }
+        let mut mean = vec![0.0f64; skill_dim];
+        for row in whitened.chunks(skill_dim) {
+            mean.iter_mut().zip(row).for_each(|(m, &x)| *m += x as f64);
+        }
+        mean.iter_mut().for_each(|m| *m /= n as f64);
+        let centred = nalgebra::DMatrix::<f64>::from_fn(n, skill_dim, |r, c| whitened[r * skill_dim + c] as f64 - mean[c]);
+        let cov = centred.tr_mul(&centred) / (n - 1) as f64;
+        let eig = nalgebra::SymmetricEigen::new(cov);
+        let mut order: Vec<usize> = (0..skill_dim).collect();
+        order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+        let variances: Vec<f64> = order.iter().map(|&i| eig.eigenvalues[i].max(0.0)).collect();
+        let axes = order[..dims]
+            .iter()
+            .zip(&variances)
+            .flat_map(|(&i, v)| eig.eigenvectors.column(i).iter().map(|&x| (x * v.sqrt()) as f32).collect::<Vec<_>>())
+            .collect();
+        Ok(SkillBasis { mean: mean.iter().map(|&m| m as f32).collect(), axes, variances, skill_dim })
+    }
+
+    /// Directions kept.
+    pub fn dims(&self) -> usize {
+        self.axes.len() / self.skill_dim
+    }
+
+    /// The share of the whitened skills' variance the kept directions hold.
+    pub fn explained(&self) -> f64 {
+        let total: f64 = self.variances.iter().sum();
+        if total > 0.0 {
+            self.variances[..self.dims()].iter().sum::<f64>() / total
+        } else {
+            0.0
+        }
+    }
+
+    /// The whitened skill at coordinates `c` (`[dims]`): mean + sum_j c_j axis_j.
+    pub fn expand(&self, c: &[f32], eps: &mut [f32]) {
+        eps.copy_from_slice(&self.mean);
+        for (cj, axis) in c.iter().zip(self.axes.chunks(self.skill_dim)) {
+            eps.iter_mut().zip(axis).for_each(|(e, a)| *e += cj * a);
+        }
+    }
+
+    /// A sequence of coordinates (`[l][dims]`) as whitened skills (`[l][skill]`).
+    pub fn expand_sequence(&self, c: &[f32]) -> Vec<f32> {
+        let d = self.dims();
+        let mut eps = vec![0.0f32; c.len() / d * self.skill_dim];
+        for (cl, el) in c.chunks(d).zip(eps.chunks_mut(self.skill_dim)) {
+            self.expand(cl, el);
+        }
+        eps
+    }
+}
+
+/// An objective over whitened skill sequences searched through a basis's coordinates: CEM
+/// samples `dims` numbers a skill, and `inner` scores the whitened skills they make.
+pub struct InBasis<'a> {
+    pub inner: &'a mut dyn Objective,
+    pub basis: &'a SkillBasis,
+    eps: Vec<f32>,
+}
+
+impl<'a> InBasis<'a> {
+    pub fn new(inner: &'a mut dyn Objective, basis: &'a SkillBasis) -> Self {
+        InBasis { inner, basis, eps: Vec::new() }
+    }
+}
+
+impl Objective for InBasis<'_> {
+    fn evaluate(&mut self, c: &[f32], population: usize, scores: &mut [f32]) {
+        let (d, zd) = (self.basis.dims(), self.basis.skill_dim);
+        self.eps.resize(c.len() / d * zd, 0.0);
+        for (cl, el) in c.chunks(d).zip(self.eps.chunks_mut(zd)) {
+            self.basis.expand(cl, el);
+        }
+        self.inner.evaluate(&self.eps, population, scores);
+    }
+
+    fn dim(&self) -> usize {
+        self.basis.dims()
+    }
+
+    fn problems(&self) -> usize {
+        self.inner.problems()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// Samples that vary along two known directions (scales 3 and 1) and little elsewhere.
+    fn samples(n: usize, zd: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let mut u = vec![0.0f32; zd];
+        let mut v = vec![0.0f32; zd];
+        (u[0], u[1]) = (0.6, 0.8);
+        (v[0], v[1]) = (-0.8, 0.6);
+        let mut x = Vec::with_capacity(n * zd);
+        for _ in 0..n {
+            let (a, b): (f32, f32) = (rng.sample(rand_distr::StandardNormal), rng.sample(rand_distr::StandardNormal));
+            for d in 0..zd {
+                let small: f32 = rng.sample(rand_distr::StandardNormal);
+                x.push(0.5 + 3.0 * a * u[d] + b * v[d] + 0.01 * small);
+            }
+        }
+        (x, u, v)
+    }
+
+    #[test]
+    fn the_leading_axes_are_the_datas_directions_of_spread_at_their_scale() {
+        let zd = 6;
+        let (x, u, v) = samples(20_000, zd);
+        let basis = SkillBasis::fit(&x, zd, 2).unwrap();
+        assert_eq!(basis.dims(), 2);
+        assert!((basis.variances[0] - 9.0).abs() < 0.4 && (basis.variances[1] - 1.0).abs() < 0.05, "{:?}", basis.variances);
+        assert!(basis.explained() > 0.999, "{}", basis.explained());
+        for (axis, (dir, scale)) in basis.axes.chunks(zd).zip([(&u, 3.0f32), (&v, 1.0)]) {
+            let along: f32 = axis.iter().zip(dir.iter()).map(|(a, d)| a * d).sum();
+            assert!((along.abs() - scale).abs() < 0.1, "axis {axis:?} against {dir:?} x {scale}");
+        }
+        // c = 0 is the data's mean; a coordinate moves along its axis.
+        let mut eps = vec![0.0f32; zd];
+        basis.expand(&[0.0, 0.0], &mut eps);
+        assert!(eps.iter().all(|e| (e - 0.5).abs() < 0.05), "{eps:?}");
+        let seq = basis.expand_sequence(&[1.0, 0.0, 0.0, 1.0]);
+        assert_eq!(seq.len(), 2 * zd);
+        assert_eq!(&seq[..zd], &basis.axes[..zd].iter().zip(&basis.mean).map(|(a, m)| a + m).collect::<Vec<_>>()[..]);
+    }
+
+    #[test]
+    fn bad_inputs_are_refused_with_what_is_wrong() {
+        let (x, _, _) = samples(10, 4);
+        assert!(SkillBasis::fit(&x, 4, 0).unwrap_err().to_string().contains("1 to 4"));
+        assert!(SkillBasis::fit(&x, 4, 5).unwrap_err().to_string().contains("1 to 4"));
+        assert!(SkillBasis::fit(&x[..4], 4, 1).unwrap_err().to_string().contains("at least 2"));
+        assert!(SkillBasis::fit(&x[..7], 4, 1).unwrap_err().to_string().contains("whole skills"));
+        let mut nan = x.clone();
+        nan[3] = f32::NAN;
+        assert!(SkillBasis::fit(&nan, 4, 1).unwrap_err().to_string().contains("non-finite"));
+    }
+
+    /// An objective that records what it was asked to score.
+    struct Seen(Vec<f32>, usize);
+    impl Objective for Seen {
+        fn evaluate(&mut self, eps: &[f32], _population: usize, scores: &mut [f32]) {
+            self.0 = eps.to_vec();
+            scores.iter_mut().for_each(|s| *s = 0.0);
+        }
+        fn dim(&self) -> usize {
+            self.1
+        }
+        fn problems(&self) -> usize {
+            1
+        }
+    }
+
+    #[test]
+    fn the_search_in_a_basis_hands_whole_whitened_skills_to_the_objective() {
+        let zd = 6;
+        let (x, _, _) = samples(2_000, zd);
+        let basis = SkillBasis::fit(&x, zd, 2).unwrap();
+        let mut seen = Seen(vec![], zd);
+        let mut obj = InBasis::new(&mut seen, &basis);
+        assert_eq!((obj.dim(), obj.problems()), (2, 1));
+        // Two candidates of a 3-skill horizon: 2 x 3 x 2 coordinates.
+        let c: Vec<f32> = (0..12).map(|i| i as f32 * 0.1).collect();
+        let mut scores = vec![1.0; 2];
+        obj.evaluate(&c, 2, &mut scores);
+        assert_eq!(seen.0, basis.expand_sequence(&c));
+        assert_eq!(seen.0.len(), 2 * 3 * zd);
+    }
+}
