@@ -133,6 +133,7 @@ pub struct EvalArgs {
     pub plot_rollouts: usize,
     /// Go on with the evaluation in --out: its finished trials (trials.jsonl) are kept and the
     /// rest run with the same seeds. The settings must match its eval.json; --trials may grow.
+    /// A folder with nothing in it yet is started, so one command starts and resumes.
     #[arg(long)]
     pub resume: bool,
 }

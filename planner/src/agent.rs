@@ -79,8 +79,8 @@ impl Agent {
     /// Whether this checkpoint can plan with `cfg`: a search that starts from the skill
     /// proposal needs one (`source` names the checkpoint).
     pub fn check_planner(&self, cfg: &CemConfig, source: &str) -> Result<()> {
-        if self.skill_basis.is_some() && (cfg.start != Start::Prior || cfg.warm_start || cfg.max_skill_rms.is_some()) {
-            bail!("{source}: a search in the skill basis starts from the data's mean skill: it goes without --start proposal, --warm-start and --max-skill-rms");
+        if self.skill_basis.is_some() {
+            cfg.check_searchable_in_basis().map_err(|e| anyhow::anyhow!("{source}: {e}"))?;
         }
         if cfg.start == Start::Proposal {
             self.require_rollable_proposal(source, "planning from the skill proposal")?;

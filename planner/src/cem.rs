@@ -142,6 +142,17 @@ impl CemConfig {
         Ok(())
     }
 
+    /// A search in a skill basis (`skill_basis::InBasis`) starts from the data's mean skill in
+    /// the basis's coordinates: a start or trust region given in whitened skills has no meaning there.
+    pub fn check_searchable_in_basis(&self) -> anyhow::Result<()> {
+        if self.start != Start::Prior || self.warm_start || self.max_skill_rms.is_some() {
+            anyhow::bail!(
+                "a search in the skill basis starts from the data's mean skill: it goes without --start proposal, --warm-start and --max-skill-rms"
+            );
+        }
+        Ok(())
+    }
+
     pub fn elites(&self) -> usize {
         ((self.population as f64 * self.elite_fraction).round() as usize).clamp(1, self.population)
     }

@@ -87,23 +87,11 @@ impl EvalRun {
                 let mut agent = Agent::new(Checkpoint::load(path)?, self.threads)?;
                 agent.check_env(&self.env, &path.display().to_string())?;
                 agent.use_matmul(self.matmul).map_err(|e| anyhow!("--matmul {}: {e:#}", self.matmul))?;
-                if let (Some((data, windows, dims)), true) = (&self.skill_basis, self.methods.contains(&Method::Salt)) {
-                    let source = data.display().to_string();
-                    let (ds, _) = Dataset::read(data).with_context(|| format!("cannot read the skill basis's dataset {source}"))?;
-                    eprintln!("reading the skills of up to {windows} training windows of {source} with the checkpoint's encoders");
-                    let basis = SkillBasis::build(&agent, &ds, &source, *windows, *dims)?;
-                    let shares: Vec<String> =
-                        basis.variances.iter().take(4).map(|v| format!("{:.1}%", 100.0 * v / basis.variances.iter().sum::<f64>())).collect();
-                    eprintln!(
-                        "skill basis: the leading {dims} of {} whitened directions hold {:.1}% of the data's skill variance (the first four: {}); CEM searches their coordinates",
-                        basis.variances.len(),
-                        100.0 * basis.explained(),
-                        shares.join(", ")
-                    );
-                    agent.plan_in(basis)?;
-                }
                 if self.methods.contains(&Method::Salt) {
                     agent.check_planner(&self.cem, &path.display().to_string())?;
+                    if self.skill_basis.is_some() {
+                        self.cem.check_searchable_in_basis().map_err(|e| anyhow!("--skill-basis: {e}"))?;
+                    }
                 }
                 if self.methods.contains(&Method::Proposal) {
                     agent.require_proposal(&path.display().to_string(), "method proposal")?;
@@ -153,6 +141,23 @@ impl EvalRun {
         let (mut log, earlier) = TrialLog::open(&self.out, &settings, self.resume)?;
         if self.resume {
             observer.resumed(log.path(), earlier.len());
+        }
+        // Read after the log opens, so that settings a resumed folder refuses cost no reading.
+        if let (Some(agent), Some((data, windows, dims)), true) = (agent.as_mut(), &self.skill_basis, self.methods.contains(&Method::Salt)) {
+            let source = data.display().to_string();
+            let (ds, _) = Dataset::read(data).with_context(|| format!("cannot read the skill basis's dataset {source}"))?;
+            eprintln!("reading the skills of up to {windows} training windows of {source} with the checkpoint's encoders");
+            let basis = SkillBasis::build(agent, &ds, &source, *windows, *dims)?;
+            let shares: Vec<String> =
+                basis.variances.iter().take(4).map(|v| format!("{:.1}%", 100.0 * v / basis.variances.iter().sum::<f64>())).collect();
+            eprintln!(
+                "skill basis: the leading {dims} of {} whitened directions hold {:.1}% of the data's skill variance (the first four: {}); \
+                 CEM searches their coordinates",
+                basis.variances.len(),
+                100.0 * basis.explained(),
+                shares.join(", ")
+            );
+            agent.plan_in(basis)?;
         }
         let (mut summaries, mut records) = (Vec::new(), Vec::new());
         for &method in &self.methods {

@@ -80,13 +80,16 @@ impl TrialLog {
         let path = dir.join("trials.jsonl");
         let settings_path = dir.join("eval.json");
         let mut done = Vec::new();
-        if resume {
+        // A folder with nothing in it yet starts the evaluation, so one command both starts
+        // and resumes it.
+        let nothing_yet = !settings_path.exists() && !path.exists();
+        if resume && !nothing_yet {
             let stored = read_settings(dir).context("--resume")?;
             check_same(&stored, settings, &settings_path)?;
             if path.exists() {
                 done = read_records(&path, settings)?;
             }
-        } else if path.exists() && std::fs::metadata(&path).map(|m| m.len() > 0).unwrap_or(false) {
+        } else if !resume && path.exists() && std::fs::metadata(&path).map(|m| m.len() > 0).unwrap_or(false) {
             bail!("{} holds the trials of an earlier evaluation: pass --resume to continue it, or choose another --out", path.display());
         } else {
             let json = serde_json::to_string_pretty(settings)?;
@@ -281,6 +284,24 @@ mod tests {
         let windowed = EvalSettings { filter_window: Some(40), ..settings() };
         let e = TrialLog::open(dir.path(), &windowed, true).err().unwrap().to_string();
         assert!(e.contains("filter_window: null then, 40 now"), "{e}");
+    }
+
+    /// `--resume` on a folder that holds nothing yet starts the evaluation there (one command
+    /// starts and resumes), and then resumes it; trials without their settings are refused.
+    #[test]
+    fn resuming_a_folder_with_nothing_yet_starts_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let fresh = dir.path().join("new");
+        let (mut log, done) = TrialLog::open(&fresh, &settings(), true).unwrap();
+        assert!(done.is_empty() && fresh.join("eval.json").exists());
+        log.append(&rec(0, Method::Salt)).unwrap();
+        drop(log);
+        assert_eq!(TrialLog::open(&fresh, &settings(), true).unwrap().1.len(), 1);
+        let e = TrialLog::open(&fresh, &EvalSettings { seed: 11, ..settings() }, true).err().unwrap().to_string();
+        assert!(e.contains("seed"), "{e}");
+        std::fs::remove_file(fresh.join("eval.json")).unwrap();
+        let e = format!("{:#}", TrialLog::open(&fresh, &settings(), true).err().unwrap());
+        assert!(e.contains("eval.json") && e.contains("--resume"), "{e}");
     }
 
     #[test]
