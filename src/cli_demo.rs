@@ -117,6 +117,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         skill_basis: None,
         basis_dims: 16,
         basis_windows: 10_000,
+        oracle_part: None,
         batch_envs: 10,
         goal: None,
         threads: 0,

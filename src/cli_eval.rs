@@ -108,6 +108,11 @@ pub struct EvalArgs {
     /// mean, instead of the whole space (salt only; beyond the paper).
     #[arg(long)]
     pub skill_basis: Option<PathBuf>,
+    /// With --skill-basis and --method oracle: keep only the part of each of the oracle's
+    /// skills (whitened, about the data's mean) `within` the basis's directions or `outside`
+    /// them: whether the directions a search in the basis reaches hold what the policy needs.
+    #[arg(long)]
+    pub oracle_part: Option<salt_planner::skill_basis::BasisPart>,
     /// Directions of --skill-basis searched (1 to the skill's size).
     #[arg(long, default_value_t = 16)]
     pub basis_dims: usize,
@@ -281,8 +286,13 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     if a.compare_oracle && methods.iter().any(|&m| m != Method::Proposal) {
         anyhow::bail!("--compare-oracle measures the proposal's skills: it goes with --method proposal alone");
     }
-    if a.skill_basis.is_some() && methods.iter().any(|&m| m != Method::Salt) {
-        anyhow::bail!("--skill-basis shapes the planner's search: it goes with --method salt alone");
+    if a.oracle_part.is_some() && (a.skill_basis.is_none() || methods != [Method::Oracle] || a.skill_noise.is_some()) {
+        anyhow::bail!(
+            "--oracle-part cuts the oracle's skills by --skill-basis: it goes with --skill-basis and --method oracle alone, without --skill-noise"
+        );
+    }
+    if a.skill_basis.is_some() && a.oracle_part.is_none() && methods.iter().any(|&m| m != Method::Salt) {
+        anyhow::bail!("--skill-basis shapes the planner's search: it goes with --method salt alone (or with --method oracle and --oracle-part)");
     }
     if !(1..=100_000).contains(&a.basis_windows) || !(1..=4096).contains(&a.basis_dims) {
         anyhow::bail!(
@@ -329,6 +339,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         skill_noise: a.skill_noise,
         compare_oracle: a.compare_oracle,
         skill_basis: a.skill_basis.clone().map(|d| (d, a.basis_windows, a.basis_dims)),
+        oracle_part: a.oracle_part,
         threads: a.threads,
         out: a.out.clone(),
         resume: a.resume,

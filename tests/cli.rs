@@ -519,7 +519,7 @@ fn controller_eval_names_the_behaviour_policy_that_ran() {
 /// Values out of range are refused with a message naming the flag, never a panic or a hang.
 #[test]
 fn out_of_range_command_line_values_are_errors_not_panics() {
-    let cases: [(&[&str], &str); 26] = [
+    let cases: [(&[&str], &str); 28] = [
         (&["stats", "--run", "none", "--wait=-1"], "--wait"),
         (&["stats", "--run", "none", "--wait=nan"], "--wait"),
         (&["stats", "--run", "none", "--wait=1e300"], "--wait"),
@@ -542,6 +542,8 @@ fn out_of_range_command_line_values_are_errors_not_panics() {
         (&["eval", "--checkpoint", "none", "--method", "lowlevel", "--skill-basis", "none.hdf5"], "--method salt alone"),
         (&["eval", "--checkpoint", "none", "--method", "salt", "--skill-basis", "none.hdf5", "--basis-windows", "0"], "--basis-windows"),
         (&["eval", "--checkpoint", "none", "--method", "salt", "--skill-basis", "none.hdf5", "--basis-dims", "0"], "--basis-dims"),
+        (&["eval", "--checkpoint", "none", "--method", "oracle", "--oracle-part", "within"], "--skill-basis and --method oracle alone"),
+        (&["eval", "--checkpoint", "none", "--method", "oracle", "--skill-basis", "d.hdf5", "--oracle-part", "across"], "within or outside"),
         (&["dataset", "generate", "--env", "antmaze-umaze", "--episodes", "0", "--out", "/tmp/x.hdf5"], "--episodes"),
         (&["dataset", "generate", "--env", "antmaze-umaze", "--workers", "0", "--out", "/tmp/x.hdf5"], "--workers"),
         (&["bench", "learner", "--preset", "nope"], "nope"),

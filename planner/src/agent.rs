@@ -258,9 +258,15 @@ impl Agent {
     /// The skill prior's standard deviations sigma(S) at one abstract state `s`: the scale of
     /// the planner's whitened space there.
     pub fn prior_std(&self, s: &[f32]) -> Vec<f32> {
+        self.prior_at(s).1
+    }
+
+    /// The skill prior's means mu(S) and standard deviations sigma(S) at one abstract state.
+    pub fn prior_at(&self, s: &[f32]) -> (Vec<f32>, Vec<f32>) {
         let mut cache = GaussianMlpCache::default();
         self.model.prior.mlp.forward(&self.ck.params[self.model.prior.block.clone()], s, 1, &mut cache);
-        cache.head.std[..self.model.cfg.skill_dim].to_vec()
+        let zd = self.model.cfg.skill_dim;
+        (cache.head.mean[..zd].to_vec(), cache.head.std[..zd].to_vec())
     }
 
     /// Skills sampled from the prior p(z | S) (the low-level-policy baseline).

@@ -7,6 +7,7 @@ use crate::cem::{rms, CemConfig, Plan};
 use crate::library::SkillLibrary;
 use crate::oracle::OracleSkills;
 use crate::rollout::sequence_scores;
+use crate::skill_basis::{BasisPart, SkillBasis};
 use anyhow::{bail, Result};
 use rand::{Rng, SeedableRng};
 use salt_shared::nn::mlp::GaussianMlpCache;
@@ -244,8 +245,8 @@ struct LocalSkills<'a> {
     library: Option<(SkillLibrary, usize)>,
     /// Where the proposal is sent besides the goal (`Method::Subgoals`).
     subgoals: Option<SubgoalCells>,
-    /// Prior standard deviations by which `Method::Oracle`'s skills are moved.
-    skill_noise: Option<f32>,
+    /// How `Method::Oracle`'s skills are changed before the policy executes them.
+    oracle_edit: Option<OracleEdit>,
     cem: CemConfig,
     warm: Option<Vec<Vec<f32>>>,
     /// The trials' seeds this step.
@@ -278,11 +279,13 @@ impl SkillSource for LocalSkills<'_> {
                         let sequences = looked_up.sequences(i, k, zd);
                         if self.method != Method::Choice {
                             let z = &sequences[..zd];
-                            return match self.skill_noise {
-                                Some(r) => {
+                            let s = &states[i * sd..(i + 1) * sd];
+                            return match &self.oracle_edit {
+                                Some(OracleEdit::Noise(r)) => {
                                     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[i] ^ 0x0a_c1e);
-                                    perturbed(self.agent, &states[i * sd..(i + 1) * sd], z, r, &mut rng)
+                                    perturbed(self.agent, s, z, *r, &mut rng)
                                 }
+                                Some(OracleEdit::Part(basis, part)) => part_of_skill(self.agent, s, z, basis, *part),
                                 None => z.to_vec(),
                             };
                         }
@@ -366,6 +369,22 @@ impl SkillSource for LocalSkills<'_> {
 struct SubgoalCells {
     cells: Vec<[f32; 2]>,
     candidates: usize,
+}
+
+/// A change made to the oracle's skills, to measure what in them the policy needs.
+enum OracleEdit {
+    /// Moved by this many prior standard deviations along a random direction (`perturbed`).
+    Noise(f32),
+    /// Cut to one part about the data's mean (`part_of_skill`).
+    Part(SkillBasis, BasisPart),
+}
+
+/// `z`'s part in the whitened space at state `s`, along `basis`'s axes or across them
+/// (`SkillBasis::part_of`), as a skill again.
+pub fn part_of_skill(agent: &Agent, s: &[f32], z: &[f32], basis: &SkillBasis, part: BasisPart) -> Vec<f32> {
+    let (mu, sigma) = agent.prior_at(s);
+    let eps: Vec<f32> = z.iter().zip(&mu).zip(&sigma).map(|((z, m), sd)| (z - m) / sd).collect();
+    basis.part_of(&eps, part).iter().zip(&mu).zip(&sigma).map(|((e, m), sd)| m + sd * e).collect()
 }
 
 /// `z` moved by `r` prior standard deviations at state `s` along a standard normal draw, so
@@ -481,7 +500,7 @@ impl<'a> SaltPolicy<'a> {
                 data_skills,
                 library: None,
                 subgoals: None,
-                skill_noise: None,
+                oracle_edit: None,
                 cem,
                 warm: None,
                 seeds: vec![],
@@ -507,7 +526,16 @@ impl<'a> SaltPolicy<'a> {
     /// direction (`Method::Oracle` only): how far from the data's skills the policy still works.
     pub fn with_skill_noise(mut self, r: f32) -> Self {
         assert_eq!(self.skills.method, Method::Oracle, "only the oracle's skills are perturbed");
-        self.skills.skill_noise = Some(r);
+        self.skills.oracle_edit = Some(OracleEdit::Noise(r));
+        self
+    }
+
+    /// Keep only one part of each of the oracle's skills in the whitened space, about the
+    /// data's mean: along `basis`'s axes or across them (`Method::Oracle` only): whether the
+    /// directions a search in the basis can reach hold what the policy needs.
+    pub fn with_oracle_part(mut self, basis: SkillBasis, part: BasisPart) -> Self {
+        assert_eq!(self.skills.method, Method::Oracle, "only the oracle's skills are cut to a part");
+        self.skills.oracle_edit = Some(OracleEdit::Part(basis, part));
         self
     }
 

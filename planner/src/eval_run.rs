@@ -8,7 +8,7 @@ use crate::cem::CemConfig;
 use crate::eval::{evaluate, BatchPolicy, BcPolicy, EvalOptions, Method, MethodSummary, SaltPolicy, TrialRecord};
 use crate::library::SkillLibrary;
 use crate::oracle::OracleSkills;
-use crate::skill_basis::SkillBasis;
+use crate::skill_basis::{BasisPart, SkillBasis};
 use crate::trial_log::{self, BasisSettings, EvalSettings, TrialLog};
 use anyhow::{anyhow, Context, Result};
 use salt_shared::dataset::Dataset;
@@ -56,6 +56,8 @@ pub struct EvalRun {
     /// `Method::Salt` searches the leading directions of this dataset's whitened skills:
     /// the dataset, the training windows read from it (at most), and the directions kept.
     pub skill_basis: Option<(PathBuf, usize, usize)>,
+    /// `Method::Oracle`'s skills cut to this part of them about the basis (with `skill_basis`).
+    pub oracle_part: Option<BasisPart>,
     /// CEM threads (0: all cores).
     pub threads: usize,
     /// The run folder: `eval.json` (settings), `trials.jsonl`, `summary.json`.
@@ -81,6 +83,12 @@ pub struct EvalOutcome {
 }
 
 impl EvalRun {
+    /// Whether a method of this run reads the skill basis: the planner searching in it, or
+    /// the oracle cut by it.
+    fn uses_basis(&self) -> bool {
+        self.skill_basis.is_some() && (self.methods.contains(&Method::Salt) || (self.oracle_part.is_some() && self.methods.contains(&Method::Oracle)))
+    }
+
     pub fn run(&self, observer: &mut dyn EvalObserver) -> Result<EvalOutcome> {
         let mut agent = match &self.checkpoint {
             Some(path) => {
@@ -129,10 +137,13 @@ impl EvalRun {
             filter_window,
             skill_noise: self.skill_noise.filter(|_| self.methods.contains(&Method::Oracle)),
             compare_oracle: (self.compare_oracle && self.methods.contains(&Method::Proposal)).then_some(true),
-            skill_basis: match (&self.skill_basis, self.methods.contains(&Method::Salt)) {
-                (Some((data, windows, dims)), true) => {
-                    Some(BasisSettings { dataset_sha256: salt_shared::file_sha256(data)?, windows: *windows, dims: *dims })
-                }
+            skill_basis: match (&self.skill_basis, self.uses_basis()) {
+                (Some((data, windows, dims)), true) => Some(BasisSettings {
+                    dataset_sha256: salt_shared::file_sha256(data)?,
+                    windows: *windows,
+                    dims: *dims,
+                    oracle_part: self.oracle_part.filter(|_| self.methods.contains(&Method::Oracle)),
+                }),
                 _ => None,
             },
             checkpoint_sha256: self.checkpoint.as_deref().map(salt_shared::file_sha256).transpose()?,
@@ -143,7 +154,8 @@ impl EvalRun {
             observer.resumed(log.path(), earlier.len());
         }
         // Read after the log opens, so that settings a resumed folder refuses cost no reading.
-        if let (Some(agent), Some((data, windows, dims)), true) = (agent.as_mut(), &self.skill_basis, self.methods.contains(&Method::Salt)) {
+        let mut skill_basis = None;
+        if let (Some(agent), Some((data, windows, dims)), true) = (agent.as_mut(), &self.skill_basis, self.uses_basis()) {
             let source = data.display().to_string();
             let (ds, _) = Dataset::read(data).with_context(|| format!("cannot read the skill basis's dataset {source}"))?;
             eprintln!("reading the skills of up to {windows} training windows of {source} with the checkpoint's encoders");
@@ -152,12 +164,16 @@ impl EvalRun {
                 basis.variances.iter().take(4).map(|v| format!("{:.1}%", 100.0 * v / basis.variances.iter().sum::<f64>())).collect();
             eprintln!(
                 "skill basis: the leading {dims} of {} whitened directions hold {:.1}% of the data's skill variance (the first four: {}); \
-                 CEM searches their coordinates",
+                 {}",
                 basis.variances.len(),
                 100.0 * basis.explained(),
-                shares.join(", ")
+                shares.join(", "),
+                if self.methods.contains(&Method::Salt) { "CEM searches their coordinates" } else { "the oracle's skills are cut by them" }
             );
-            agent.plan_in(basis)?;
+            if self.methods.contains(&Method::Salt) {
+                agent.plan_in(basis.clone())?;
+            }
+            skill_basis = Some(basis);
         }
         let (mut summaries, mut records) = (Vec::new(), Vec::new());
         for &method in &self.methods {
@@ -183,8 +199,9 @@ impl EvalRun {
                     let look_ahead = look_ahead(if method == Method::Choice { self.candidates } else { 1 })?;
                     let agent = agent.as_mut().ok_or_else(|| anyhow!("method {method} needs --checkpoint"))?;
                     let policy = SaltPolicy::data_skills(agent, method, look_ahead).with_filter_window(filter_window);
-                    Box::new(match (method, self.skill_noise) {
-                        (Method::Oracle, Some(r)) => policy.with_skill_noise(r),
+                    Box::new(match (method, self.skill_noise, self.oracle_part, &skill_basis) {
+                        (Method::Oracle, Some(r), _, _) => policy.with_skill_noise(r),
+                        (Method::Oracle, None, Some(part), Some(basis)) => policy.with_oracle_part(basis.clone(), part),
                         _ => policy,
                     })
                 }

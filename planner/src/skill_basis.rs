@@ -14,14 +14,16 @@ use salt_learner::fit::{checkpoint_windows, read_posteriors, SkillParts};
 use salt_shared::dataset::Dataset;
 use salt_shared::nn::mlp::GaussianMlpCache;
 
-/// The leading principal axes of whitened skills, each scaled by its standard deviation, so
-/// that a coordinate vector c ~ N(0, I) spreads as the data's skills do along them.
+/// The leading principal axes of whitened skills. A coordinate c_j counts the j-th axis's
+/// standard deviations, so that c ~ N(0, I) spreads as the data's skills do along them.
 #[derive(Clone, Debug)]
 pub struct SkillBasis {
     /// The data's mean whitened skill, `[skill]`.
     mean: Vec<f32>,
-    /// `[axis][skill]`: unit principal axes times their standard deviations, leading first.
-    axes: Vec<f32>,
+    /// `[axis][skill]`: unit principal axes, leading first.
+    units: Vec<f32>,
+    /// Each kept axis's standard deviation.
+    stds: Vec<f32>,
     /// Every axis's variance (the covariance's eigenvalues), largest first: `[skill]`.
     pub variances: Vec<f64>,
     skill_dim: usize,
@@ -70,17 +72,14 @@ impl SkillBasis {
         let mut order: Vec<usize> = (0..skill_dim).collect();
         order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
         let variances: Vec<f64> = order.iter().map(|&i| eig.eigenvalues[i].max(0.0)).collect();
-        let axes = order[..dims]
-            .iter()
-            .zip(&variances)
-            .flat_map(|(&i, v)| eig.eigenvectors.column(i).iter().map(|&x| (x * v.sqrt()) as f32).collect::<Vec<_>>())
-            .collect();
-        Ok(SkillBasis { mean: mean.iter().map(|&m| m as f32).collect(), axes, variances, skill_dim })
+        let units = order[..dims].iter().flat_map(|&i| eig.eigenvectors.column(i).iter().map(|&x| x as f32).collect::<Vec<_>>()).collect();
+        let stds = variances[..dims].iter().map(|v| v.sqrt() as f32).collect();
+        Ok(SkillBasis { mean: mean.iter().map(|&m| m as f32).collect(), units, stds, variances, skill_dim })
     }
 
     /// Directions kept.
     pub fn dims(&self) -> usize {
-        self.axes.len() / self.skill_dim
+        self.stds.len()
     }
 
     /// The share of the whitened skills' variance the kept directions hold.
@@ -93,12 +92,28 @@ impl SkillBasis {
         }
     }
 
-    /// The whitened skill at coordinates `c` (`[dims]`): mean + sum_j c_j axis_j.
+    /// The whitened skill at coordinates `c` (`[dims]`): mean + sum_j c_j std_j axis_j.
     pub fn expand(&self, c: &[f32], eps: &mut [f32]) {
         eps.copy_from_slice(&self.mean);
-        for (cj, axis) in c.iter().zip(self.axes.chunks(self.skill_dim)) {
-            eps.iter_mut().zip(axis).for_each(|(e, a)| *e += cj * a);
+        for ((cj, sd), axis) in c.iter().zip(&self.stds).zip(self.units.chunks(self.skill_dim)) {
+            eps.iter_mut().zip(axis).for_each(|(e, a)| *e += cj * sd * a);
         }
+    }
+
+    /// The part of whitened skill `eps` that `part` keeps, about the data's mean: its
+    /// projection onto the kept axes (`Within`), or what is left of it (`Outside`).
+    pub fn part_of(&self, eps: &[f32], part: BasisPart) -> Vec<f32> {
+        let d: Vec<f32> = eps.iter().zip(&self.mean).map(|(e, m)| e - m).collect();
+        let mut within = vec![0.0f32; self.skill_dim];
+        for axis in self.units.chunks(self.skill_dim) {
+            let along: f32 = axis.iter().zip(&d).map(|(a, x)| a * x).sum();
+            within.iter_mut().zip(axis).for_each(|(w, a)| *w += along * a);
+        }
+        let kept = match part {
+            BasisPart::Within => within,
+            BasisPart::Outside => d.iter().zip(&within).map(|(x, w)| x - w).collect(),
+        };
+        kept.iter().zip(&self.mean).map(|(k, m)| k + m).collect()
     }
 
     /// A sequence of coordinates (`[l][dims]`) as whitened skills (`[l][skill]`).
@@ -109,6 +124,27 @@ impl SkillBasis {
             self.expand(cl, el);
         }
         eps
+    }
+}
+
+/// Which part of a skill, about the data's mean, `SkillBasis::part_of` keeps.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BasisPart {
+    /// Along the basis's axes only.
+    Within,
+    /// Across them: everything but the part along the axes.
+    Outside,
+}
+
+impl std::str::FromStr for BasisPart {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "within" => Ok(BasisPart::Within),
+            "outside" => Ok(BasisPart::Outside),
+            _ => Err(format!("'{s}': expected within or outside")),
+        }
     }
 }
 
@@ -176,9 +212,9 @@ mod tests {
         assert_eq!(basis.dims(), 2);
         assert!((basis.variances[0] - 9.0).abs() < 0.4 && (basis.variances[1] - 1.0).abs() < 0.05, "{:?}", basis.variances);
         assert!(basis.explained() > 0.999, "{}", basis.explained());
-        for (axis, (dir, scale)) in basis.axes.chunks(zd).zip([(&u, 3.0f32), (&v, 1.0)]) {
+        for ((axis, sd), (dir, scale)) in basis.units.chunks(zd).zip(&basis.stds).zip([(&u, 3.0f32), (&v, 1.0)]) {
             let along: f32 = axis.iter().zip(dir.iter()).map(|(a, d)| a * d).sum();
-            assert!((along.abs() - scale).abs() < 0.1, "axis {axis:?} against {dir:?} x {scale}");
+            assert!((along.abs() - 1.0).abs() < 0.01 && (sd - scale).abs() < 0.1, "axis {axis:?} x {sd} against {dir:?} x {scale}");
         }
         // c = 0 is the data's mean; a coordinate moves along its axis.
         let mut eps = vec![0.0f32; zd];
@@ -186,7 +222,25 @@ mod tests {
         assert!(eps.iter().all(|e| (e - 0.5).abs() < 0.05), "{eps:?}");
         let seq = basis.expand_sequence(&[1.0, 0.0, 0.0, 1.0]);
         assert_eq!(seq.len(), 2 * zd);
-        assert_eq!(&seq[..zd], &basis.axes[..zd].iter().zip(&basis.mean).map(|(a, m)| a + m).collect::<Vec<_>>()[..]);
+        let first: Vec<f32> = basis.units[..zd].iter().zip(&basis.mean).map(|(a, m)| a * basis.stds[0] + m).collect();
+        assert!(seq[..zd].iter().zip(&first).all(|(a, b)| (a - b).abs() < 1e-6), "{seq:?} against {first:?}");
+        // The two parts of a skill add up to it, and the part within lies along the axes.
+        let eps: Vec<f32> = (0..zd).map(|d| 0.3 * d as f32 - 0.2).collect();
+        let (within, outside) = (basis.part_of(&eps, BasisPart::Within), basis.part_of(&eps, BasisPart::Outside));
+        for d in 0..zd {
+            assert!((within[d] + outside[d] - basis.mean[d] - eps[d]).abs() < 1e-5, "{within:?} + {outside:?} against {eps:?}");
+        }
+        let c: Vec<f32> = basis
+            .units
+            .chunks(zd)
+            .zip(&basis.stds)
+            .map(|(a, sd)| a.iter().zip(&within).zip(&basis.mean).map(|((a, w), m)| a * (w - m)).sum::<f32>() / sd)
+            .collect();
+        let mut back = vec![0.0; zd];
+        basis.expand(&c, &mut back);
+        assert!(back.iter().zip(&within).all(|(a, b)| (a - b).abs() < 1e-5), "{back:?} against {within:?}");
+        let outside_along: f32 = basis.units[..zd].iter().zip(&outside).zip(&basis.mean).map(|((a, o), m)| a * (o - m)).sum();
+        assert!(outside_along.abs() < 1e-5, "the outside part has {outside_along} along the first axis");
     }
 
     #[test]

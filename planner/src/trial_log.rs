@@ -47,7 +47,8 @@ pub struct EvalSettings {
     /// Whether `Method::Proposal`'s skills were measured against the oracle's (absent: not).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub compare_oracle: Option<bool>,
-    /// The skill basis `Method::Salt` searched in (absent: the whole whitened space).
+    /// The skill basis `Method::Salt` searched in (absent: the whole whitened space), or the
+    /// one `Method::Oracle`'s skills were cut by.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub skill_basis: Option<BasisSettings>,
     /// SHA-256 of the SALT and behaviour-cloning checkpoints evaluated.
@@ -56,13 +57,16 @@ pub struct EvalSettings {
 }
 
 /// Where `salt eval --skill-basis` took its directions from: the dataset (by hash), the
-/// training windows read from it, and the directions kept.
+/// training windows read from it, and the directions kept; and, for the oracle, which part of
+/// its skills it kept.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BasisSettings {
     pub dataset_sha256: String,
     pub windows: usize,
     pub dims: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub oracle_part: Option<crate::skill_basis::BasisPart>,
 }
 
 pub struct TrialLog {

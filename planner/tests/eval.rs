@@ -505,6 +505,55 @@ fn a_search_in_the_skill_basis_plans_within_the_datas_directions() {
     }
 }
 
+/// The oracle's skills cut to a part about a basis: with every direction kept, the part within
+/// is the skill itself and the part outside is the data's mean skill; with fewer, the trials
+/// run and differ from the oracle's.
+#[test]
+fn the_oracles_skills_cut_by_the_skill_basis() {
+    use salt_planner::eval::part_of_skill;
+    use salt_planner::oracle::OracleSkills;
+    use salt_planner::skill_basis::{BasisPart, SkillBasis};
+    use salt_sim::controller::Behaviour;
+    let dir = tempfile::tempdir().unwrap();
+    let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
+    let (ds, _) = salt_shared::Dataset::read(&dir.path().join("pm.hdf5")).unwrap();
+    let mut agent = Agent::new(ck, 1).unwrap();
+    let (sd, zd) = (agent.model.cfg.state_dim, agent.model.cfg.skill_dim);
+    let whole = SkillBasis::build(&agent, &ds, "pm.hdf5", 30, zd).unwrap();
+    let (s, z) = (randn(sd, 8, 1.0), randn(zd, 9, 1.0));
+    let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(a, b)| (a - b).abs() < 1e-3 * (1.0 + b.abs()));
+    let within = part_of_skill(&agent, &s, &z, &whole, BasisPart::Within);
+    assert!(close(&within, &z), "{within:?} against {z:?}");
+    let mean = whole.expand_sequence(&vec![0.0; zd]);
+    let mean_skill = salt_planner::rollout::first_skills(&agent.model, agent.params(), &s, &[mean]).remove(0);
+    let outside = part_of_skill(&agent, &s, &z, &whole, BasisPart::Outside);
+    assert!(close(&outside, &mean_skill), "{outside:?} against {mean_skill:?}");
+
+    let mut env = EnvConfig::preset("pointmaze-umaze").unwrap();
+    env.max_episode_steps = 40;
+    let opts = EvalOptions {
+        env: env.clone(),
+        trials: 2,
+        seed: 3,
+        batch_envs: 2,
+        goal: None,
+        keep_paths: true,
+        keep_decisions: false,
+        skip: Default::default(),
+    };
+    let model = EnvModel::new(env).unwrap();
+    let paths = |rs: Vec<salt_planner::TrialRecord>| rs.into_iter().map(|r| r.path).collect::<Vec<_>>();
+    let plain = paths(
+        evaluate(&mut SaltPolicy::data_skills(&mut agent, Method::Oracle, OracleSkills::new(Behaviour::Scripted, model.clone())), &opts, |_| {})
+            .unwrap(),
+    );
+    let one = SkillBasis::build(&agent, &ds, "pm.hdf5", 30, 1).unwrap();
+    let mut cut_policy = SaltPolicy::data_skills(&mut agent, Method::Oracle, OracleSkills::new(Behaviour::Scripted, model.clone()))
+        .with_oracle_part(one, BasisPart::Outside);
+    let cut = paths(evaluate(&mut cut_policy, &opts, |_| {}).unwrap());
+    assert_ne!(cut, plain, "the cut skills move the agent otherwise");
+}
+
 /// `ck` with a small skill proposal reading `input` fitted on the dataset `small_checkpoint`
 /// left in `dir` (`salt fit-proposal`).
 fn with_small_proposal(dir: &std::path::Path, ck: &Checkpoint, input: salt_shared::salt::ProposalInput) -> Checkpoint {
