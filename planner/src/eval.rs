@@ -233,129 +233,151 @@ pub struct SaltPolicy<'a> {
     filter_window: Option<Option<usize>>,
 }
 
-/// Skills decided in this process: CEM on the agent's model (`Method::Salt`, warm-started from
-/// the last plans if the config says so), drawn from the prior (`Method::LowLevel`), or the
-/// data's (`Method::Oracle`, `Method::Choice`: looked up ahead of the decision).
+/// Skills decided in this process, by the method's own source (`Source`), and what each
+/// decision measured about its pick.
 struct LocalSkills<'a> {
     agent: &'a mut Agent,
-    method: Method,
-    /// The behaviour policy's look-aheads (`Method::Oracle`, `Method::Choice`).
-    data_skills: Option<OracleSkills>,
-    /// The dataset's skills and how many of the nearest windows to score (`Method::Library`).
-    library: Option<(SkillLibrary, usize)>,
-    /// Where the proposal is sent besides the goal (`Method::Subgoals`).
-    subgoals: Option<SubgoalCells>,
-    /// How `Method::Oracle`'s skills are changed before the policy executes them.
-    oracle_edit: Option<OracleEdit>,
-    cem: CemConfig,
-    warm: Option<Vec<Vec<f32>>>,
+    source: Source,
     /// The trials' seeds this step.
     seeds: Vec<u64>,
     /// Per environment, what this step's decision measured about its pick.
     notes: Vec<DecisionNotes>,
 }
 
+/// Where a method's skills come from, with what only that method needs.
+enum Source {
+    /// `Method::Salt`: CEM on the agent's model, warm-started from the last plans if `cem` says so.
+    Planned { cem: CemConfig, warm: Option<Vec<Vec<f32>>> },
+    /// `Method::Lowlevel`: a draw from the skill prior.
+    Prior,
+    /// `Method::Oracle`: the behaviour policy's skill towards the goal, looked up ahead of the
+    /// decision, changed by `edit` where set.
+    Oracle { look_ahead: OracleSkills, edit: Option<OracleEdit> },
+    /// `Method::Choice`: the model's pick among the look-aheads towards the goal and random cells.
+    Choice { look_ahead: OracleSkills },
+    /// `Method::Library`: the model's pick among the skills of the `candidates` windows nearest.
+    Library { library: SkillLibrary, candidates: usize },
+    /// `Method::Subgoals`: the model's pick among the proposal's sequences towards several cells.
+    Subgoals(SubgoalCells),
+    /// `Method::Proposal`: the proposal's skill, measured against the oracle's where `compare` is set.
+    Proposal { compare: Option<OracleSkills> },
+}
+
+impl Source {
+    fn method(&self) -> Method {
+        match self {
+            Source::Planned { .. } => Method::Salt,
+            Source::Prior => Method::Lowlevel,
+            Source::Oracle { .. } => Method::Oracle,
+            Source::Choice { .. } => Method::Choice,
+            Source::Library { .. } => Method::Library,
+            Source::Subgoals(_) => Method::Subgoals,
+            Source::Proposal { .. } => Method::Proposal,
+        }
+    }
+
+    /// The behaviour policy's look-ahead, where this source reads one.
+    fn look_ahead(&mut self) -> Option<&mut OracleSkills> {
+        match self {
+            Source::Oracle { look_ahead, .. } | Source::Choice { look_ahead } | Source::Proposal { compare: Some(look_ahead) } => Some(look_ahead),
+            _ => None,
+        }
+    }
+}
+
 impl SkillSource for LocalSkills<'_> {
     fn decide(&mut self, t: usize, at: &DecisionInputs, skills: &mut [f32]) -> Result<bool> {
-        let (states, goals) = (at.states, at.goals);
         // Per trial and time step, so a trial's plans do not depend on its batch.
         let seeds: Vec<u64> = self.seeds.iter().map(|s| s.wrapping_mul(1_000_003).wrapping_add(t as u64)).collect();
-        let c = &self.agent.model.cfg;
+        let n = seeds.len();
+        self.notes = vec![DecisionNotes::default(); n];
+        let (agent, notes) = (&mut *self.agent, &mut self.notes);
+        let c = &agent.model.cfg;
         let (zd, sd, gd, k) = (c.skill_dim, c.state_dim, c.goal_dim, c.segments);
-        self.notes = vec![DecisionNotes::default(); seeds.len()];
-        let chosen: Vec<Vec<f32>> = match self.method {
-            Method::Salt => {
-                let (z, plans): (Vec<Vec<f32>>, Vec<Plan>) = self.agent.plan(&self.cem, states, goals, &seeds, self.warm.as_deref());
-                for (n, p) in self.notes.iter_mut().zip(&plans) {
-                    n.skill_eps_rms = Some(rms(&p.executed(self.cem.execute)[..zd]) as f64);
+        let state = |i: usize| &at.states[i * sd..(i + 1) * sd];
+        let goal = |i: usize| &at.goals[i * gd..(i + 1) * gd];
+        let chosen: Vec<Vec<f32>> = match &mut self.source {
+            Source::Planned { cem, warm } => {
+                let (z, plans): (Vec<Vec<f32>>, Vec<Plan>) = agent.plan(cem, at.states, at.goals, &seeds, warm.as_deref());
+                for (note, p) in notes.iter_mut().zip(&plans) {
+                    note.skill_eps_rms = Some(rms(&p.executed(cem.execute)[..zd]) as f64);
                 }
-                self.warm = Some(plans.into_iter().map(|p| p.mean).collect());
+                *warm = Some(plans.into_iter().map(|p| p.mean).collect());
                 z
             }
-            Method::Oracle | Method::Choice => {
-                let looked_up = self.data_skills.as_ref().expect("the data's skills were looked up");
-                (0..seeds.len())
-                    .map(|i| {
-                        let sequences = looked_up.sequences(i, k, zd);
-                        if self.method != Method::Choice {
-                            let z = &sequences[..zd];
-                            let s = &states[i * sd..(i + 1) * sd];
-                            return match &self.oracle_edit {
-                                Some(OracleEdit::Noise(r)) => {
-                                    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[i] ^ 0x0a_c1e);
-                                    perturbed(self.agent, s, z, *r, &mut rng)
-                                }
-                                Some(OracleEdit::Part(basis, part)) => part_of_skill(self.agent, s, z, basis, *part),
-                                None => z.to_vec(),
-                            };
+            Source::Prior => (0..n)
+                .map(|i| {
+                    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[i] ^ 0x10_1e7);
+                    agent.prior_skills(state(i), &mut rng).remove(0)
+                })
+                .collect(),
+            Source::Oracle { look_ahead, edit } => (0..n)
+                .map(|i| {
+                    let z = &look_ahead.sequences(i, k, zd)[..zd];
+                    match edit {
+                        Some(OracleEdit::Noise(r)) => {
+                            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[i] ^ 0x0a_c1e);
+                            perturbed(agent, state(i), z, *r, &mut rng)
                         }
-                        let pick = pick_sequence(self.agent, &states[i * sd..(i + 1) * sd], &goals[i * gd..(i + 1) * gd], sequences);
-                        // The realised counterpart of a sequence's score: minus its distances to
-                        // the goal summed over the segments.
-                        let realised: Vec<f32> = looked_up.outcomes(i, k).chunks(k).map(|d| -d.iter().sum::<f32>()).collect();
-                        self.notes[i].chose_goal_skills = Some(pick.goal_only);
-                        self.notes[i].choice_rank_correlation = rank_correlation(&pick.scores, &realised);
-                        self.notes[i].goal_best_by_outcome = Some(best_candidate(&realised).1);
-                        pick.first_skill
-                    })
-                    .collect()
-            }
-            Method::Library => {
-                let (library, candidates) = self.library.as_ref().expect("the library method is built with a library");
-                (0..seeds.len())
-                    .map(|i| {
-                        let (s, g) = (&states[i * sd..(i + 1) * sd], &goals[i * gd..(i + 1) * gd]);
-                        let key = match library.key {
-                            ProposalInput::State => s,
-                            ProposalInput::Observation => &at.obs[i * c.obs_dim..(i + 1) * c.obs_dim],
-                        };
-                        pick_sequence(self.agent, s, g, &library.sequences(&library.nearest(key, *candidates))).first_skill
-                    })
-                    .collect()
-            }
-            Method::Subgoals => {
-                let sub = self.subgoals.as_ref().expect("the subgoals method is built with the maze's cells");
+                        Some(OracleEdit::Part(basis, part)) => part_of_skill(agent, state(i), z, basis, *part),
+                        None => z.to_vec(),
+                    }
+                })
+                .collect(),
+            Source::Choice { look_ahead } => (0..n)
+                .map(|i| {
+                    let pick = pick_sequence(agent, state(i), goal(i), look_ahead.sequences(i, k, zd));
+                    // The realised counterpart of a sequence's score: minus its distances to
+                    // the goal summed over the segments.
+                    let realised: Vec<f32> = look_ahead.outcomes(i, k).chunks(k).map(|d| -d.iter().sum::<f32>()).collect();
+                    notes[i].chose_goal_skills = Some(pick.goal_only);
+                    notes[i].choice_rank_correlation = rank_correlation(&pick.scores, &realised);
+                    notes[i].goal_best_by_outcome = Some(best_candidate(&realised).1);
+                    pick.first_skill
+                })
+                .collect(),
+            Source::Library { library, candidates } => (0..n)
+                .map(|i| {
+                    let key = match library.key {
+                        ProposalInput::State => state(i),
+                        ProposalInput::Observation => &at.obs[i * c.obs_dim..(i + 1) * c.obs_dim],
+                    };
+                    pick_sequence(agent, state(i), goal(i), &library.sequences(&library.nearest(key, *candidates))).first_skill
+                })
+                .collect(),
+            Source::Subgoals(sub) => {
                 let mut cell = vec![0.0f32; gd];
-                (0..seeds.len())
+                (0..n)
                     .map(|i| {
-                        let (s, g) = (&states[i * sd..(i + 1) * sd], &goals[i * gd..(i + 1) * gd]);
                         // The goal first, then random free cells, drawn per trial and time step.
                         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[i] ^ 0x5b_9a1);
-                        let mut targets = g.to_vec();
+                        let mut targets = goal(i).to_vec();
                         for _ in 1..sub.candidates {
-                            self.agent.ck.norm.goal(&sub.cells[rng.random_range(0..sub.cells.len())], &mut cell);
+                            agent.ck.norm.goal(&sub.cells[rng.random_range(0..sub.cells.len())], &mut cell);
                             targets.extend_from_slice(&cell);
                         }
-                        let sequences = self
-                            .agent
-                            .proposal_sequences(&s.repeat(sub.candidates), &targets, k)
+                        let sequences = agent
+                            .proposal_sequences(&state(i).repeat(sub.candidates), &targets, k)
                             .expect("the subgoals method is built only on a checkpoint with a proposal");
-                        let pick = pick_sequence(self.agent, s, g, &sequences);
-                        self.notes[i].chose_goal_skills = Some(pick.goal_only);
+                        let pick = pick_sequence(agent, state(i), goal(i), &sequences);
+                        notes[i].chose_goal_skills = Some(pick.goal_only);
                         pick.first_skill
                     })
                     .collect()
             }
-            Method::Proposal => {
+            Source::Proposal { compare } => {
                 let inputs = match c.skill_proposal_input {
-                    ProposalInput::State => states,
+                    ProposalInput::State => at.states,
                     ProposalInput::Observation => at.obs,
                 };
-                let z = self.agent.proposal_skills(inputs, goals).expect("a proposal method is built only on a checkpoint with a proposal");
-                if let Some(looked_up) = &self.data_skills {
+                let z = agent.proposal_skills(inputs, at.goals).expect("a proposal method is built only on a checkpoint with a proposal");
+                if let Some(looked_up) = compare {
                     for (i, zi) in z.iter().enumerate() {
-                        let s = &states[i * sd..(i + 1) * sd];
-                        self.notes[i].oracle_distance = Some(whitened_distance(self.agent, s, zi, &looked_up.sequences(i, k, zd)[..zd]));
+                        notes[i].oracle_distance = Some(whitened_distance(agent, state(i), zi, &looked_up.sequences(i, k, zd)[..zd]));
                     }
                 }
                 z
             }
-            _ => (0..seeds.len())
-                .map(|i| {
-                    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[i] ^ 0x10_1e7);
-                    self.agent.prior_skills(&states[i * sd..(i + 1) * sd], &mut rng).remove(0)
-                })
-                .collect(),
         };
         for (i, z) in chosen.iter().enumerate() {
             skills[i * zd..(i + 1) * zd].copy_from_slice(z);
@@ -459,27 +481,33 @@ fn best_candidate(scores: &[f32]) -> (usize, bool) {
 }
 
 impl<'a> SaltPolicy<'a> {
+    /// CEM planning (`Method::Salt`), prior draws (`Method::Lowlevel`) or the skill proposal
+    /// (`Method::Proposal`); the other methods have their own constructors.
     pub fn new(agent: &'a mut Agent, method: Method, cem: CemConfig) -> Self {
-        assert!(
-            !matches!(method, Method::Bc | Method::Oracle | Method::Choice | Method::Library | Method::Subgoals),
-            "behaviour cloning is BcPolicy, the oracle and the choice SaltPolicy::data_skills, the library SaltPolicy::library, the subgoals SaltPolicy::subgoals"
-        );
-        Self::with(agent, method, cem, None)
+        let source = match method {
+            Method::Salt => Source::Planned { cem, warm: None },
+            Method::Lowlevel => Source::Prior,
+            Method::Proposal => Source::Proposal { compare: None },
+            m => panic!("{m} is not planned: behaviour cloning is BcPolicy, the oracle and the choice SaltPolicy::data_skills, the library SaltPolicy::library, the subgoals SaltPolicy::subgoals"),
+        };
+        Self::with(agent, source)
     }
 
     /// The policy executes skills `look_ahead` reads off the behaviour policy: the goal's
     /// (`Method::Oracle`), or the model's pick among its candidates (`Method::Choice`).
     pub fn data_skills(agent: &'a mut Agent, method: Method, look_ahead: OracleSkills) -> Self {
-        assert!(matches!(method, Method::Oracle | Method::Choice), "{method} does not execute the data's skills");
-        Self::with(agent, method, CemConfig::default(), Some(look_ahead))
+        let source = match method {
+            Method::Oracle => Source::Oracle { look_ahead, edit: None },
+            Method::Choice => Source::Choice { look_ahead },
+            m => panic!("{m} does not execute the data's skills"),
+        };
+        Self::with(agent, source)
     }
 
     /// The policy executes the best-scored of the skill sequences of the `candidates` windows of
     /// `library` nearest the agent's abstract state (`Method::Library`).
     pub fn library(agent: &'a mut Agent, library: SkillLibrary, candidates: usize) -> Self {
-        let mut policy = Self::with(agent, Method::Library, CemConfig::default(), None);
-        policy.skills.library = Some((library, candidates.max(1)));
-        policy
+        Self::with(agent, Source::Library { library, candidates: candidates.max(1) })
     }
 
     /// The policy executes the best-scored of the skill proposal's sequences towards the goal
@@ -487,25 +515,12 @@ impl<'a> SaltPolicy<'a> {
     /// The checkpoint's proposal must read the abstract state (`Agent::require_rollable_proposal`).
     pub fn subgoals(agent: &'a mut Agent, cells: Vec<[f32; 2]>, candidates: usize) -> Self {
         assert!(!cells.is_empty(), "a maze has free cells");
-        let mut policy = Self::with(agent, Method::Subgoals, CemConfig::default(), None);
-        policy.skills.subgoals = Some(SubgoalCells { cells, candidates: candidates.max(1) });
-        policy
+        Self::with(agent, Source::Subgoals(SubgoalCells { cells, candidates: candidates.max(1) }))
     }
 
-    fn with(agent: &'a mut Agent, method: Method, cem: CemConfig, data_skills: Option<OracleSkills>) -> Self {
+    fn with(agent: &'a mut Agent, source: Source) -> Self {
         SaltPolicy {
-            skills: LocalSkills {
-                agent,
-                method,
-                data_skills,
-                library: None,
-                subgoals: None,
-                oracle_edit: None,
-                cem,
-                warm: None,
-                seeds: vec![],
-                notes: vec![],
-            },
+            skills: LocalSkills { agent, source, seeds: vec![], notes: vec![] },
             actor: None,
             log: vec![],
             done: vec![],
@@ -517,25 +532,31 @@ impl<'a> SaltPolicy<'a> {
     /// how far the executed skills lie from them (`DecisionNotes::oracle_distance`); the
     /// look-ahead does not move the agent, so the trials are the same.
     pub fn compared_with_oracle(mut self, look_ahead: OracleSkills) -> Self {
-        assert_eq!(self.skills.method, Method::Proposal, "only the proposal is compared with the oracle");
-        self.skills.data_skills = Some(look_ahead);
+        match &mut self.skills.source {
+            Source::Proposal { compare } => *compare = Some(look_ahead),
+            _ => panic!("only the proposal is compared with the oracle"),
+        }
         self
     }
 
     /// Move each of the oracle's skills by `r` prior standard deviations along a random
     /// direction (`Method::Oracle` only): how far from the data's skills the policy still works.
-    pub fn with_skill_noise(mut self, r: f32) -> Self {
-        assert_eq!(self.skills.method, Method::Oracle, "only the oracle's skills are perturbed");
-        self.skills.oracle_edit = Some(OracleEdit::Noise(r));
-        self
+    pub fn with_skill_noise(self, r: f32) -> Self {
+        self.with_oracle_edit(OracleEdit::Noise(r))
     }
 
     /// Keep only one part of each of the oracle's skills in the whitened space, about the
     /// data's mean: along `basis`'s axes or across them (`Method::Oracle` only): whether the
     /// directions a search in the basis can reach hold what the policy needs.
-    pub fn with_oracle_part(mut self, basis: SkillBasis, part: BasisPart) -> Self {
-        assert_eq!(self.skills.method, Method::Oracle, "only the oracle's skills are cut to a part");
-        self.skills.oracle_edit = Some(OracleEdit::Part(basis, part));
+    pub fn with_oracle_part(self, basis: SkillBasis, part: BasisPart) -> Self {
+        self.with_oracle_edit(OracleEdit::Part(basis, part))
+    }
+
+    fn with_oracle_edit(mut self, change: OracleEdit) -> Self {
+        match &mut self.skills.source {
+            Source::Oracle { edit, .. } => *edit = Some(change),
+            _ => panic!("only the oracle's skills are changed"),
+        }
         self
     }
 
@@ -548,7 +569,7 @@ impl<'a> SaltPolicy<'a> {
 
 impl BatchPolicy for SaltPolicy<'_> {
     fn method(&self) -> Method {
-        self.skills.method
+        self.skills.source.method()
     }
     fn obs_dim(&self) -> usize {
         self.skills.agent.model.cfg.obs_dim
@@ -562,13 +583,15 @@ impl BatchPolicy for SaltPolicy<'_> {
             actor.cut_history_every(window);
         }
         self.actor = Some(actor);
-        self.skills.warm = None;
+        if let Source::Planned { warm, .. } = &mut self.skills.source {
+            *warm = None;
+        }
         self.log = vec![Vec::new(); n];
         self.done = vec![false; n];
     }
     fn look_ahead(&mut self, t: usize, envs: &[MazeEnv], trial_seeds: &[u64]) -> Result<()> {
         let s = &mut self.skills;
-        match s.data_skills.as_mut() {
+        match s.source.look_ahead() {
             Some(o) if t.is_multiple_of(s.agent.model.cfg.segment_len) => o.look_ahead(s.agent, envs, trial_seeds, t),
             _ => Ok(()),
         }
