@@ -155,7 +155,12 @@ impl EvalRun {
         }
         // Read after the log opens, so that settings a resumed folder refuses cost no reading.
         let mut skill_basis = None;
-        if let (Some(agent), Some((data, windows, dims)), true) = (agent.as_mut(), &self.skill_basis, self.uses_basis()) {
+        // Not read at all where a resumed run has no trial left to run.
+        let pending = self.methods.iter().any(|&m| {
+            let done = trial_log::finished(&earlier, m);
+            (0..self.trials).any(|i| !done.contains(&i))
+        });
+        if let (Some(agent), Some((data, windows, dims)), true) = (agent.as_mut(), &self.skill_basis, self.uses_basis() && pending) {
             let source = data.display().to_string();
             let (ds, _) = Dataset::read(data).with_context(|| format!("cannot read the skill basis's dataset {source}"))?;
             eprintln!("reading the skills of up to {windows} training windows of {source} with the checkpoint's encoders");
