@@ -22,7 +22,9 @@ pub struct CemConfig {
     /// Start from the previous decision's mean shifted by one skill (off by default).
     pub warm_start: bool,
     /// Trust region in the whitened space: each candidate skill eps_k whose RMS exceeds this is
-    /// scaled back onto that sphere (None: unconstrained, as the paper). Prior draws have RMS
+    /// scaled back onto that sphere (None: unconstrained, as the paper). In a skill basis it
+    /// bounds the RMS of each skill's coordinates instead, counted in the data's standard
+    /// deviations along the basis's axes. Prior draws have RMS
     /// about 1 (+- 1/sqrt(2 dim)); skills far outside that are ones the model never saw, where a
     /// planner finds predicted progress that the policy does not deliver.
     #[serde(default)]
@@ -143,12 +145,11 @@ impl CemConfig {
     }
 
     /// A search in a skill basis (`skill_basis::InBasis`) starts from the data's mean skill in
-    /// the basis's coordinates: a start or trust region given in whitened skills has no meaning there.
+    /// the basis's coordinates: a start given in whitened skills has no meaning there. (There
+    /// `max_skill_rms` bounds each skill's coordinates, in the data's standard deviations.)
     pub fn check_searchable_in_basis(&self) -> anyhow::Result<()> {
-        if self.start != Start::Prior || self.warm_start || self.max_skill_rms.is_some() {
-            anyhow::bail!(
-                "a search in the skill basis starts from the data's mean skill: it goes without --start proposal, --warm-start and --max-skill-rms"
-            );
+        if self.start != Start::Prior || self.warm_start {
+            anyhow::bail!("a search in the skill basis starts from the data's mean skill: it goes without --start proposal and --warm-start");
         }
         Ok(())
     }

@@ -116,6 +116,16 @@ impl SkillBasis {
         kept.iter().zip(&self.mean).map(|(k, m)| k + m).collect()
     }
 
+    /// The coordinates of whitened skill `eps` (`[dims]`): its projection onto the kept axes,
+    /// about the data's mean, in their standard deviations (`expand`'s inverse within the span).
+    pub fn coordinates(&self, eps: &[f32]) -> Vec<f32> {
+        self.units
+            .chunks(self.skill_dim)
+            .zip(&self.stds)
+            .map(|(axis, sd)| axis.iter().zip(eps).zip(&self.mean).map(|((a, e), m)| a * (e - m)).sum::<f32>() / sd)
+            .collect()
+    }
+
     /// A sequence of coordinates (`[l][dims]`) as whitened skills (`[l][skill]`).
     pub fn expand_sequence(&self, c: &[f32]) -> Vec<f32> {
         let d = self.dims();

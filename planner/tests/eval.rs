@@ -469,39 +469,33 @@ fn a_search_in_the_skill_basis_plans_within_the_datas_directions() {
     agent.check_planner(&cem, "ck").unwrap();
     let (z, plans) = agent.plan(&cem, &s0, &goals, &[1, 2], None);
     assert_ne!(plans[0].mean, whole[0].mean, "the basis changes the search");
-    // Each planned skill minus the data's mean lies in the span of the two axes: its residual
-    // after least squares on them is zero.
-    let mean = basis.expand_sequence(&[0.0, 0.0]);
-    let axes: Vec<Vec<f32>> =
-        [[1.0, 0.0], [0.0, 1.0]].iter().map(|c| basis.expand_sequence(c).iter().zip(&mean).map(|(a, m)| a - m).collect()).collect();
+    // Each planned skill lies in the span of the data's mean and the two axes: what its
+    // coordinates rebuild is the skill itself.
     for p in &plans {
         assert_eq!((p.mean.len(), p.std.len()), (h * zd, h * 2), "skills for callers, spreads per coordinate");
         for skill in p.mean.chunks(zd) {
-            let x: Vec<f64> = skill.iter().zip(&mean).map(|(e, m)| (e - m) as f64).collect();
-            let dot = |a: &[f32], b: &[f64]| a.iter().zip(b).map(|(a, b)| *a as f64 * b).sum::<f64>();
-            let (g00, g01, g11) = (
-                dot(&axes[0], &axes[0].iter().map(|&v| v as f64).collect::<Vec<_>>()),
-                dot(&axes[0], &axes[1].iter().map(|&v| v as f64).collect::<Vec<_>>()),
-                dot(&axes[1], &axes[1].iter().map(|&v| v as f64).collect::<Vec<_>>()),
-            );
-            let (b0, b1) = (dot(&axes[0], &x), dot(&axes[1], &x));
-            let det = g00 * g11 - g01 * g01;
-            let (c0, c1) = ((g11 * b0 - g01 * b1) / det, (g00 * b1 - g01 * b0) / det);
-            let residual: f64 = x.iter().enumerate().map(|(d, v)| (v - c0 * axes[0][d] as f64 - c1 * axes[1][d] as f64).powi(2)).sum::<f64>().sqrt();
-            let norm: f64 = x.iter().map(|v| v * v).sum::<f64>().sqrt();
-            assert!(residual < 1e-4 * (1.0 + norm), "a planned skill leaves the basis: residual {residual} of {norm}");
+            let mut rebuilt = vec![0.0f32; zd];
+            basis.expand(&basis.coordinates(skill), &mut rebuilt);
+            let residual = skill.iter().zip(&rebuilt).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
+            assert!(residual < 1e-4 * (1.0 + salt_planner::cem::rms(skill) * zd as f32), "a planned skill leaves the basis by {residual}");
         }
     }
     // The executed skill is the plan's first, mapped through the prior as ever.
     let eps0: Vec<Vec<f32>> = plans.iter().map(|p| p.mean[..zd].to_vec()).collect();
     assert_eq!(z, salt_planner::rollout::first_skills(&agent.model, agent.params(), &s0, &eps0));
-    for bad in [
-        CemConfig { warm_start: true, ..cem.clone() },
-        CemConfig { start: Start::Proposal, ..cem.clone() },
-        CemConfig { max_skill_rms: Some(1.0), ..cem.clone() },
-    ] {
+    for bad in [CemConfig { warm_start: true, ..cem.clone() }, CemConfig { start: Start::Proposal, ..cem.clone() }] {
         let e = agent.check_planner(&bad, "ck").unwrap_err().to_string();
         assert!(e.contains("skill basis"), "{e}");
+    }
+    // A trust region bounds each planned skill's coordinates, in the data's standard deviations.
+    let bounded = CemConfig { max_skill_rms: Some(0.3), start_std: 3.0, ..cem.clone() };
+    agent.check_planner(&bounded, "ck").unwrap();
+    let (_, plans) = agent.plan(&bounded, &s0, &goals, &[1, 2], None);
+    for p in &plans {
+        for skill in p.mean.chunks(zd).chain(p.best.chunks(zd)) {
+            let c = salt_planner::cem::rms(&basis.coordinates(skill));
+            assert!(c <= 0.3 + 1e-4, "coordinates at RMS {c} for a bound of 0.3");
+        }
     }
 }
 
