@@ -12,9 +12,19 @@
 
 use crate::agent::Agent;
 use anyhow::Result;
-use salt_learner::fit::{checkpoint_windows, read_posteriors, SkillParts};
+use salt_learner::fit::{checkpoint_windows, read_posteriors, Posteriors, SkillParts};
 use salt_shared::dataset::Dataset;
 use salt_shared::salt::ProposalInput;
+
+/// The posterior skill means and boundary states of at most `max_windows` of the checkpoint's
+/// training windows of `ds` (its own split and stride, evenly spread over them), as the agent's
+/// encoders read them. `source` names the dataset in errors.
+pub fn training_window_skills(agent: &Agent, ds: &Dataset, source: &str, max_windows: usize) -> Result<Posteriors> {
+    let windows = checkpoint_windows(&agent.ck, ds, source)?;
+    let every = windows.train.len().div_ceil(max_windows.max(1)).max(1);
+    let starts: Vec<usize> = windows.train.iter().step_by(every).copied().collect();
+    Ok(read_posteriors(&agent.model, &agent.ck, ds, &windows, &starts, SkillParts::Means))
+}
 
 pub struct SkillLibrary {
     /// What the windows are matched by: their first abstract state S_0, or their first
@@ -34,17 +44,15 @@ impl SkillLibrary {
     /// stride, evenly spread over them), read by the agent's encoders and keyed by `key`.
     /// `source` names the dataset in errors.
     pub fn build(agent: &Agent, ds: &Dataset, source: &str, max_windows: usize, key: ProposalInput) -> Result<Self> {
-        let windows = checkpoint_windows(&agent.ck, ds, source)?;
-        let every = windows.train.len().div_ceil(max_windows.max(1)).max(1);
-        let starts: Vec<usize> = windows.train.iter().step_by(every).copied().collect();
-        let p = read_posteriors(&agent.model, &agent.ck, ds, &windows, &starts, SkillParts::Means);
+        let p = training_window_skills(agent, ds, source, max_windows)?;
+        let starts = &p.starts;
         let c = &agent.model.cfg;
         let (sd, k, zd, o) = (c.state_dim, c.segments, c.skill_dim, c.obs_dim);
         let (keys, key_dim) = match key {
             ProposalInput::State => (p.states.chunks(sd * (k + 1)).flat_map(|w| w[..sd].to_vec()).collect(), sd),
             ProposalInput::Observation => {
                 let mut keys = vec![0.0f32; starts.len() * o];
-                for (dst, &t) in keys.chunks_mut(o).zip(&starts) {
+                for (dst, &t) in keys.chunks_mut(o).zip(starts) {
                     agent.ck.norm.obs(&ds.observations[t * o..(t + 1) * o], dst);
                 }
                 (keys, o)

@@ -9,8 +9,8 @@
 
 use crate::agent::Agent;
 use crate::cem::Objective;
+use crate::library::training_window_skills;
 use anyhow::{bail, Result};
-use salt_learner::fit::{checkpoint_windows, read_posteriors, SkillParts};
 use salt_shared::dataset::Dataset;
 use salt_shared::nn::mlp::GaussianMlpCache;
 
@@ -34,10 +34,7 @@ impl SkillBasis {
     /// checkpoint's training windows of `ds` (every segment's skill at its posterior boundary
     /// state). `source` names the dataset in errors.
     pub fn build(agent: &Agent, ds: &Dataset, source: &str, max_windows: usize, dims: usize) -> Result<Self> {
-        let windows = checkpoint_windows(&agent.ck, ds, source)?;
-        let every = windows.train.len().div_ceil(max_windows.max(1)).max(1);
-        let starts: Vec<usize> = windows.train.iter().step_by(every).copied().collect();
-        let p = read_posteriors(&agent.model, &agent.ck, ds, &windows, &starts, SkillParts::Means);
+        let p = training_window_skills(agent, ds, source, max_windows)?;
         let c = &agent.model.cfg;
         let (sd, k, zd) = (c.state_dim, c.segments, c.skill_dim);
         // Segment j of a window starts at boundary state j of its K + 1.
