@@ -218,6 +218,9 @@ impl EvalObserver for Table {
             if let Some(d) = c.oracle_distance {
                 println!("{:<10} the executed skills lay at a whitened RMS of {d:.3} from the oracle's for the same states", "");
             }
+            if let Some(d) = c.oracle_basis_distance {
+                println!("{:<10} and within the skill basis, at an RMS of {d:.3} of the data's standard deviations along its axes", "");
+            }
             if let Some(rho) = c.choice_rank_correlation {
                 println!("{:<10} its scores ranked the look-aheads against their outcomes at a mean Spearman rho of {rho:.2}", "");
             }
@@ -291,8 +294,10 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             "--oracle-part cuts the oracle's skills by --skill-basis: it goes with --skill-basis and --method oracle alone, without --skill-noise"
         );
     }
-    if a.skill_basis.is_some() && a.oracle_part.is_none() && methods.iter().any(|&m| m != Method::Salt) {
-        anyhow::bail!("--skill-basis shapes the planner's search: it goes with --method salt alone (or with --method oracle and --oracle-part)");
+    if a.skill_basis.is_some() && a.oracle_part.is_none() && !a.compare_oracle && methods.iter().any(|&m| m != Method::Salt) {
+        anyhow::bail!(
+            "--skill-basis shapes the planner's search: it goes with --method salt alone (or with --method oracle and --oracle-part, or --method proposal and --compare-oracle)"
+        );
     }
     if !(1..=100_000).contains(&a.basis_windows) || !(1..=4096).contains(&a.basis_dims) {
         anyhow::bail!(

@@ -728,6 +728,7 @@ fn results_reports_evaluation_folders_even_while_they_are_written() {
                     choice_rank_correlation: None,
                     goal_best_by_outcome_rate: None,
                     oracle_distance: None,
+                    oracle_basis_distance: None,
                 }),
                 decision_log: vec![],
                 path: vec![],

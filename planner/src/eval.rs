@@ -139,6 +139,11 @@ pub struct DecisionNotes {
     /// looked up beside it only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub oracle_distance: Option<f64>,
+    /// The same within a skill basis: the RMS of the difference of the two skills'
+    /// coordinates, in the data's standard deviations along the basis's axes (with
+    /// `--skill-basis` only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub oracle_basis_distance: Option<f64>,
 }
 
 /// The score model's prediction for each executed skill against the outcome: the distance to the
@@ -171,6 +176,9 @@ pub struct PlanCheck {
     /// states (`Method::Proposal` compared with the oracle only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub oracle_distance: Option<f64>,
+    /// The same within the skill basis, in the data's standard deviations along its axes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub oracle_basis_distance: Option<f64>,
 }
 
 impl PlanCheck {
@@ -195,6 +203,7 @@ impl PlanCheck {
             choice_rank_correlation: average(&|n| n.choice_rank_correlation),
             goal_best_by_outcome_rate: average(&|n| rate(n.goal_best_by_outcome)),
             oracle_distance: average(&|n| n.oracle_distance),
+            oracle_basis_distance: average(&|n| n.oracle_basis_distance),
         })
     }
 
@@ -217,6 +226,7 @@ impl PlanCheck {
             choice_rank_correlation: weighted(&|c| c.choice_rank_correlation),
             goal_best_by_outcome_rate: weighted(&|c| c.goal_best_by_outcome_rate),
             oracle_distance: weighted(&|c| c.oracle_distance),
+            oracle_basis_distance: weighted(&|c| c.oracle_basis_distance),
         })
     }
 }
@@ -259,8 +269,9 @@ enum Source {
     Library { library: SkillLibrary, candidates: usize },
     /// `Method::Subgoals`: the model's pick among the proposal's sequences towards several cells.
     Subgoals(SubgoalCells),
-    /// `Method::Proposal`: the proposal's skill, measured against the oracle's where `compare` is set.
-    Proposal { compare: Option<OracleSkills> },
+    /// `Method::Proposal`: the proposal's skill, measured against the oracle's where `compare`
+    /// is set (and within a skill basis, where it has one).
+    Proposal { compare: Option<(OracleSkills, Option<SkillBasis>)> },
 }
 
 impl Source {
@@ -279,7 +290,9 @@ impl Source {
     /// The behaviour policy's look-ahead, where this source reads one.
     fn look_ahead(&mut self) -> Option<&mut OracleSkills> {
         match self {
-            Source::Oracle { look_ahead, .. } | Source::Choice { look_ahead } | Source::Proposal { compare: Some(look_ahead) } => Some(look_ahead),
+            Source::Oracle { look_ahead, .. } | Source::Choice { look_ahead } | Source::Proposal { compare: Some((look_ahead, _)) } => {
+                Some(look_ahead)
+            }
             _ => None,
         }
     }
@@ -371,9 +384,11 @@ impl SkillSource for LocalSkills<'_> {
                     ProposalInput::Observation => at.obs,
                 };
                 let z = agent.proposal_skills(inputs, at.goals).expect("a proposal method is built only on a checkpoint with a proposal");
-                if let Some(looked_up) = compare {
+                if let Some((looked_up, basis)) = compare {
                     for (i, zi) in z.iter().enumerate() {
-                        notes[i].oracle_distance = Some(whitened_distance(agent, state(i), zi, &looked_up.sequences(i, k, zd)[..zd]));
+                        let oracle = &looked_up.sequences(i, k, zd)[..zd];
+                        notes[i].oracle_distance = Some(whitened_distance(agent, state(i), zi, oracle));
+                        notes[i].oracle_basis_distance = basis.as_ref().map(|b| basis_distance(agent, state(i), zi, oracle, b));
                     }
                 }
                 z
@@ -422,6 +437,16 @@ pub fn whitened_distance(agent: &Agent, s: &[f32], a: &[f32], b: &[f32]) -> f64 
     let sigma = agent.prior_std(s);
     let sum: f64 = a.iter().zip(b).zip(&sigma).map(|((a, b), sd)| (((a - b) / sd) as f64).powi(2)).sum();
     (sum / a.len() as f64).sqrt()
+}
+
+/// The RMS of the difference of `a`'s and `b`'s coordinates in `basis` (whitened at state
+/// `s`): how far apart two skills lie along the directions the data's skills vary in, in the
+/// data's standard deviations.
+pub fn basis_distance(agent: &Agent, s: &[f32], a: &[f32], b: &[f32], basis: &SkillBasis) -> f64 {
+    let (mu, sigma) = agent.prior_at(s);
+    let coordinates = |z: &[f32]| basis.coordinates(&z.iter().zip(&mu).zip(&sigma).map(|((z, m), sd)| (z - m) / sd).collect::<Vec<_>>());
+    let (ca, cb) = (coordinates(a), coordinates(b));
+    (ca.iter().zip(&cb).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>() / ca.len() as f64).sqrt()
 }
 
 /// The model's pick among candidate skill sequences (`[candidate][segment][skill]`, the first
@@ -531,9 +556,10 @@ impl<'a> SaltPolicy<'a> {
     /// Look the oracle's skills up beside the proposal's (`Method::Proposal` only), to measure
     /// how far the executed skills lie from them (`DecisionNotes::oracle_distance`); the
     /// look-ahead does not move the agent, so the trials are the same.
-    pub fn compared_with_oracle(mut self, look_ahead: OracleSkills) -> Self {
+    /// With `basis`, the distance is also measured within it (`DecisionNotes::oracle_basis_distance`).
+    pub fn compared_with_oracle(mut self, look_ahead: OracleSkills, basis: Option<SkillBasis>) -> Self {
         match &mut self.skills.source {
-            Source::Proposal { compare } => *compare = Some(look_ahead),
+            Source::Proposal { compare } => *compare = Some((look_ahead, basis)),
             _ => panic!("only the proposal is compared with the oracle"),
         }
         self
@@ -875,6 +901,7 @@ mod tests {
                 choice_rank_correlation: Some(0.5),
                 goal_best_by_outcome: None,
                 oracle_distance: None,
+                oracle_basis_distance: None,
             },
             ..decision(2.0, Some(3.0), None)
         };
@@ -929,7 +956,8 @@ mod tests {
                 goal_skills_rate: None,
                 choice_rank_correlation: None,
                 goal_best_by_outcome_rate: None,
-                oracle_distance: None
+                oracle_distance: None,
+                oracle_basis_distance: None
             }
         );
         let b = PlanCheck::of(&[decision(4.0, Some(2.0), Some(2.0)); 3]).unwrap();

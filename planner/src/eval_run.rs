@@ -86,7 +86,10 @@ impl EvalRun {
     /// Whether a method of this run reads the skill basis: the planner searching in it, or
     /// the oracle cut by it.
     fn uses_basis(&self) -> bool {
-        self.skill_basis.is_some() && (self.methods.contains(&Method::Salt) || (self.oracle_part.is_some() && self.methods.contains(&Method::Oracle)))
+        self.skill_basis.is_some()
+            && (self.methods.contains(&Method::Salt)
+                || (self.oracle_part.is_some() && self.methods.contains(&Method::Oracle))
+                || (self.compare_oracle && self.methods.contains(&Method::Proposal)))
     }
 
     pub fn run(&self, observer: &mut dyn EvalObserver) -> Result<EvalOutcome> {
@@ -173,7 +176,11 @@ impl EvalRun {
                 basis.variances.len(),
                 100.0 * basis.explained(),
                 shares.join(", "),
-                if self.methods.contains(&Method::Salt) { "CEM searches their coordinates" } else { "the oracle's skills are cut by them" }
+                match self.methods[0] {
+                    Method::Salt => "CEM searches their coordinates",
+                    Method::Oracle => "the oracle's skills are cut by them",
+                    _ => "the proposal's distance from the oracle is measured along them",
+                }
             );
             if self.methods.contains(&Method::Salt) {
                 agent.plan_in(basis.clone())?;
@@ -223,7 +230,11 @@ impl EvalRun {
                 Method::Proposal if self.compare_oracle => {
                     let look_ahead = look_ahead(1)?;
                     let agent = agent.as_mut().ok_or_else(|| anyhow!("method proposal needs --checkpoint"))?;
-                    Box::new(SaltPolicy::new(agent, method, self.cem.clone()).with_filter_window(filter_window).compared_with_oracle(look_ahead))
+                    Box::new(
+                        SaltPolicy::new(agent, method, self.cem.clone())
+                            .with_filter_window(filter_window)
+                            .compared_with_oracle(look_ahead, skill_basis.clone()),
+                    )
                 }
                 Method::Subgoals => {
                     let maze = self.env.maze_grid()?;

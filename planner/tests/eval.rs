@@ -641,11 +641,13 @@ fn the_subgoals_method_scores_the_proposals_rollouts_towards_several_targets() {
 /// The proposal compared with the oracle runs the same trials as the proposal alone (the
 /// look-ahead does not move the agent) and records, for every decision, how far its skill lay
 /// from the oracle's in the whitened space: 0 for the same skill, r for one moved by r prior
-/// standard deviations in every dimension.
+/// standard deviations in every dimension; and, with a skill basis, within it: r for one moved
+/// by r of the data's standard deviations along every axis.
 #[test]
 fn the_proposal_compared_with_the_oracle_runs_the_same_trials() {
-    use salt_planner::eval::whitened_distance;
+    use salt_planner::eval::{basis_distance, whitened_distance};
     use salt_planner::oracle::OracleSkills;
+    use salt_planner::skill_basis::SkillBasis;
     use salt_sim::controller::Behaviour;
     let dir = tempfile::tempdir().unwrap();
     let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
@@ -657,6 +659,18 @@ fn the_proposal_compared_with_the_oracle_runs_the_same_trials() {
     let m = salt_planner::rollout::first_skills(&agent.model, agent.params(), &s.repeat(2), &[vec![0.0; zd], vec![1.0; zd]]);
     let b: Vec<f32> = a.iter().zip(m[1].iter().zip(&m[0])).map(|(a, (hi, lo))| a + 0.7 * (hi - lo)).collect();
     assert!((whitened_distance(&agent, &s, &a, &b) - 0.7).abs() < 1e-4);
+    let (ds, _) = salt_shared::Dataset::read(&dir.path().join("pm.hdf5")).unwrap();
+    let basis = SkillBasis::build(&agent, &ds, "pm.hdf5", 30, 3).unwrap();
+    assert_eq!(basis_distance(&agent, &s, &a, &a, &basis), 0.0);
+    // The skill at coordinates c + 0.5 in every axis, against the one at c.
+    let (mu, sigma) = agent.prior_at(&s);
+    let skill = |c: &[f32]| {
+        let mut eps = vec![0.0f32; zd];
+        basis.expand(c, &mut eps);
+        eps.iter().zip(&mu).zip(&sigma).map(|((e, m), sd)| m + sd * e).collect::<Vec<f32>>()
+    };
+    let d = basis_distance(&agent, &s, &skill(&[0.1, -0.2, 0.3]), &skill(&[0.6, 0.3, 0.8]), &basis);
+    assert!((d - 0.5).abs() < 1e-3, "{d}");
 
     let mut config = EnvConfig::preset("pointmaze-umaze").unwrap();
     config.max_episode_steps = 40;
@@ -664,14 +678,15 @@ fn the_proposal_compared_with_the_oracle_runs_the_same_trials() {
     let opts =
         EvalOptions { env: config, trials: 2, seed: 3, batch_envs: 2, goal: None, keep_paths: true, keep_decisions: true, skip: Default::default() };
     let alone = evaluate(&mut SaltPolicy::new(&mut agent, Method::Proposal, CemConfig::default()), &opts, |_| {}).unwrap();
-    let mut compared =
-        SaltPolicy::new(&mut agent, Method::Proposal, CemConfig::default()).compared_with_oracle(OracleSkills::new(Behaviour::Scripted, env));
+    let mut compared = SaltPolicy::new(&mut agent, Method::Proposal, CemConfig::default())
+        .compared_with_oracle(OracleSkills::new(Behaviour::Scripted, env), Some(basis));
     let records = evaluate(&mut compared, &opts, |_| {}).unwrap();
     for (r, a) in records.iter().zip(&alone) {
         assert_eq!(r.path, a.path, "looking ahead moved the agent");
         assert!(r.decision_log.iter().all(|d| d.notes.oracle_distance.is_some_and(|x| x.is_finite() && x > 0.0)), "{r:?}");
         assert!(a.decision_log.iter().all(|d| d.notes.oracle_distance.is_none()));
-        assert!(r.plan_check.and_then(|c| c.oracle_distance).is_some());
+        assert!(r.decision_log.iter().all(|d| d.notes.oracle_basis_distance.is_some_and(|x| x.is_finite() && x > 0.0)), "{r:?}");
+        assert!(r.plan_check.and_then(|c| c.oracle_distance).is_some() && r.plan_check.and_then(|c| c.oracle_basis_distance).is_some());
     }
 }
 
