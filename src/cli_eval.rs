@@ -105,7 +105,8 @@ pub struct EvalArgs {
     pub compare_oracle: bool,
     /// A dataset of this environment (HDF5): CEM searches the leading --basis-dims principal
     /// directions of its training windows' skills in the whitened space, starting from their
-    /// mean, instead of the whole space (salt only; beyond the paper).
+    /// mean, instead of the whole space (method salt; beyond the paper). With --oracle-part
+    /// it cuts the oracle's skills, with --compare-oracle it measures the proposal along them.
     #[arg(long)]
     pub skill_basis: Option<PathBuf>,
     /// With --skill-basis and --method oracle: keep only the part of each of the oracle's

@@ -77,7 +77,8 @@ impl Agent {
     }
 
     /// Whether this checkpoint can plan with `cfg`: a search that starts from the skill
-    /// proposal needs one (`source` names the checkpoint).
+    /// proposal needs one, and a search in a skill basis has no whitened start (`source`
+    /// names the checkpoint).
     pub fn check_planner(&self, cfg: &CemConfig, source: &str) -> Result<()> {
         if self.skill_basis.is_some() {
             cfg.check_searchable_in_basis().map_err(|e| anyhow::anyhow!("{source}: {e}"))?;

@@ -53,7 +53,8 @@ pub struct EvalRun {
     pub skill_noise: Option<f32>,
     /// Look the oracle's skills up beside `Method::Proposal`'s, to measure their distance.
     pub compare_oracle: bool,
-    /// `Method::Salt` searches the leading directions of this dataset's whitened skills:
+    /// `Method::Salt` searches the leading directions of this dataset's whitened skills (or the
+    /// oracle's skills are cut by them, or the proposal's distance is measured along them):
     /// the dataset, the training windows read from it (at most), and the directions kept.
     pub skill_basis: Option<(PathBuf, usize, usize)>,
     /// `Method::Oracle`'s skills cut to this part of them about the basis (with `skill_basis`).
@@ -156,9 +157,9 @@ impl EvalRun {
         if self.resume {
             observer.resumed(log.path(), earlier.len());
         }
-        // Read after the log opens, so that settings a resumed folder refuses cost no reading.
+        // The basis is read after the log opens, so that settings a resumed folder refuses cost
+        // no reading, and not at all where a resumed run has no trial left.
         let mut skill_basis = None;
-        // Not read at all where a resumed run has no trial left to run.
         let pending = self.methods.iter().any(|&m| {
             let done = trial_log::finished(&earlier, m);
             (0..self.trials).any(|i| !done.contains(&i))
@@ -176,10 +177,12 @@ impl EvalRun {
                 basis.variances.len(),
                 100.0 * basis.explained(),
                 shares.join(", "),
-                match self.methods[0] {
-                    Method::Salt => "CEM searches their coordinates",
-                    Method::Oracle => "the oracle's skills are cut by them",
-                    _ => "the proposal's distance from the oracle is measured along them",
+                if self.methods.contains(&Method::Salt) {
+                    "CEM searches their coordinates"
+                } else if self.methods.contains(&Method::Oracle) {
+                    "the oracle's skills are cut by them"
+                } else {
+                    "the proposal's distance from the oracle is measured along them"
                 }
             );
             if self.methods.contains(&Method::Salt) {
