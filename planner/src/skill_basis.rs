@@ -1,6 +1,7 @@
 //! The data's skill directions (`salt eval --skill-basis`; beyond the paper's protocol): the
 //! principal axes of the dataset's skills (posterior means) in the planner's whitened space,
-//! eps = (z - mu(S)) / sigma(S), and CEM searching over the few leading ones.
+//! eps = (z - mu(S)) / sigma(S); CEM searching over the few leading ones (`InBasis`), and a
+//! skill's part along them or across them (`part_of`), to cut the oracle's skills by.
 //!
 //! Why: the oracle's skills moved at random by the prior's own scale still reach most goals,
 //! while the proposal's far smaller error, and CEM's plans, do not: few of a skill's whitened
