@@ -126,12 +126,18 @@ impl SkillBasis {
 
     /// A sequence of coordinates (`[l][dims]`) as whitened skills (`[l][skill]`).
     pub fn expand_sequence(&self, c: &[f32]) -> Vec<f32> {
+        let mut eps = Vec::new();
+        self.expand_sequence_into(c, &mut eps);
+        eps
+    }
+
+    /// `expand_sequence` into `eps`, resized to fit, so that a search reuses one buffer.
+    pub fn expand_sequence_into(&self, c: &[f32], eps: &mut Vec<f32>) {
         let d = self.dims();
-        let mut eps = vec![0.0f32; c.len() / d * self.skill_dim];
+        eps.resize(c.len() / d * self.skill_dim, 0.0);
         for (cl, el) in c.chunks(d).zip(eps.chunks_mut(self.skill_dim)) {
             self.expand(cl, el);
         }
-        eps
     }
 }
 
@@ -172,11 +178,7 @@ impl<'a> InBasis<'a> {
 
 impl Objective for InBasis<'_> {
     fn evaluate(&mut self, c: &[f32], population: usize, scores: &mut [f32]) {
-        let (d, zd) = (self.basis.dims(), self.basis.skill_dim);
-        self.eps.resize(c.len() / d * zd, 0.0);
-        for (cl, el) in c.chunks(d).zip(self.eps.chunks_mut(zd)) {
-            self.basis.expand(cl, el);
-        }
+        self.basis.expand_sequence_into(c, &mut self.eps);
         self.inner.evaluate(&self.eps, population, scores);
     }
 
