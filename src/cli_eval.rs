@@ -96,7 +96,9 @@ pub struct EvalArgs {
     pub filter_window: Option<usize>,
     /// The oracle's skills moved by R prior standard deviations along a random direction each
     /// decision (a skill at whitened RMS distance about R from the data's): how far from the
-    /// data's skills the policy still reaches goals (oracle only; default: none).
+    /// data's skills the policy still reaches goals (oracle only; default: none). With
+    /// --skill-basis, moved by R of the data's standard deviations along each of its
+    /// directions instead, the rest of the skill kept.
     #[arg(long)]
     pub skill_noise: Option<f32>,
     /// Look the oracle's skill up at every decision of the proposal method and record how far
@@ -106,7 +108,8 @@ pub struct EvalArgs {
     /// A dataset of this environment (HDF5): CEM searches the leading --basis-dims principal
     /// directions of its training windows' skills in the whitened space, starting from their
     /// mean, instead of the whole space (method salt; beyond the paper). With --oracle-part
-    /// it cuts the oracle's skills, with --compare-oracle it measures the proposal along them.
+    /// it cuts the oracle's skills, with --skill-noise it moves them along its directions,
+    /// with --compare-oracle it measures the proposal along them.
     #[arg(long)]
     pub skill_basis: Option<PathBuf>,
     /// With --skill-basis and --method oracle: keep only the part of each of the oracle's
@@ -281,7 +284,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     cem.validate("salt eval")?;
     if let Some(r) = a.skill_noise {
         if !(r.is_finite() && (0.0..=10.0).contains(&r)) {
-            anyhow::bail!("--skill-noise must be 0 to 10 prior standard deviations, got {r}");
+            anyhow::bail!("--skill-noise must be 0 to 10 standard deviations, got {r}");
         }
         if methods.iter().any(|&m| m != Method::Oracle) {
             anyhow::bail!("--skill-noise perturbs the oracle's skills: it goes with --method oracle alone");
@@ -295,9 +298,10 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             "--oracle-part cuts the oracle's skills by --skill-basis: it goes with --skill-basis and --method oracle alone, without --skill-noise"
         );
     }
-    if a.skill_basis.is_some() && a.oracle_part.is_none() && !a.compare_oracle && methods.iter().any(|&m| m != Method::Salt) {
+    let edits_oracle = a.oracle_part.is_some() || a.skill_noise.is_some();
+    if a.skill_basis.is_some() && !edits_oracle && !a.compare_oracle && methods.iter().any(|&m| m != Method::Salt) {
         anyhow::bail!(
-            "--skill-basis shapes the planner's search: it goes with --method salt alone (or with --method oracle and --oracle-part, or --method proposal and --compare-oracle)"
+            "--skill-basis shapes the planner's search: it goes with --method salt alone (or with --method oracle and --oracle-part or --skill-noise, or --method proposal and --compare-oracle)"
         );
     }
     if !(1..=100_000).contains(&a.basis_windows) || !(1..=4096).contains(&a.basis_dims) {

@@ -519,7 +519,7 @@ fn controller_eval_names_the_behaviour_policy_that_ran() {
 /// Values out of range are refused with a message naming the flag, never a panic or a hang.
 #[test]
 fn out_of_range_command_line_values_are_errors_not_panics() {
-    let cases: [(&[&str], &str); 28] = [
+    let cases: [(&[&str], &str); 29] = [
         (&["stats", "--run", "none", "--wait=-1"], "--wait"),
         (&["stats", "--run", "none", "--wait=nan"], "--wait"),
         (&["stats", "--run", "none", "--wait=1e300"], "--wait"),
@@ -535,6 +535,7 @@ fn out_of_range_command_line_values_are_errors_not_panics() {
         (&["eval", "--checkpoint", "none", "--method", "choice", "--candidates", "1"], "--candidates"),
         (&["eval", "--checkpoint", "none", "--method", "oracle", "--skill-noise", "nan"], "--skill-noise"),
         (&["eval", "--checkpoint", "none", "--method", "salt", "--skill-noise", "0.1"], "--method oracle alone"),
+        (&["eval", "--checkpoint", "none", "--method", "lowlevel", "--skill-basis", "none.hdf5", "--skill-noise", "0.5"], "--method oracle alone"),
         (&["eval", "--checkpoint", "none", "--method", "salt", "--compare-oracle"], "--method proposal alone"),
         (&["eval", "--checkpoint", "none", "--method", "library"], "--library"),
         (&["eval", "--checkpoint", "none", "--method", "salt", "--library", "none.hdf5"], "--method library"),

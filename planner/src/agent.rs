@@ -2,7 +2,7 @@
 //! skill-conditioned policy.
 
 use crate::cem::{optimise, shifted, CemConfig, CemWorkspace, Plan, Start};
-use crate::rollout::{first_skills, RolloutTiles, SaltObjective};
+use crate::rollout::{first_skills, whiten, RolloutTiles, SaltObjective};
 use crate::skill_basis::{InBasis, SkillBasis};
 use anyhow::{bail, Result};
 use salt_shared::nn::amx::MatmulPrecision;
@@ -214,7 +214,7 @@ impl Agent {
             self.model.prior.mlp.forward(pp, s, n, &mut prior_c);
             for (i, (plan, zi)) in plans.iter_mut().zip(z).enumerate() {
                 let (mu, sigma) = (&prior_c.head.mean[i * zd..(i + 1) * zd], &prior_c.head.std[i * zd..(i + 1) * zd]);
-                plan.extend(zi.iter().zip(mu).zip(sigma).map(|((z, m), s)| (z - m) / s));
+                plan.extend(whiten(zi, mu, sigma));
             }
         })?;
         Some(plans)

@@ -6,7 +6,7 @@ use crate::agent::Agent;
 use crate::cem::{rms, CemConfig, Plan};
 use crate::library::SkillLibrary;
 use crate::oracle::OracleSkills;
-use crate::rollout::sequence_scores;
+use crate::rollout::{sequence_scores, unwhiten, whiten};
 use crate::skill_basis::{BasisPart, SkillBasis};
 use anyhow::{bail, Result};
 use rand::{Rng, SeedableRng};
@@ -332,6 +332,10 @@ impl SkillSource for LocalSkills<'_> {
                             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[i] ^ 0x0a_c1e);
                             perturbed(agent, state(i), z, *r, &mut rng)
                         }
+                        Some(OracleEdit::BasisNoise(basis, r)) => {
+                            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[i] ^ 0x0a_c1e);
+                            perturbed_in_basis(agent, state(i), z, basis, *r, &mut rng)
+                        }
                         Some(OracleEdit::Part(basis, part)) => part_of_skill(agent, state(i), z, basis, *part),
                         None => z.to_vec(),
                     }
@@ -412,6 +416,9 @@ struct SubgoalCells {
 enum OracleEdit {
     /// Moved by this many prior standard deviations along a random direction (`perturbed`).
     Noise(f32),
+    /// Moved by this many of the data's standard deviations along each of the basis's axes, at
+    /// random (`perturbed_in_basis`): its part across them kept.
+    BasisNoise(SkillBasis, f32),
     /// Cut to one part about the data's mean (`part_of_skill`).
     Part(SkillBasis, BasisPart),
 }
@@ -420,8 +427,7 @@ enum OracleEdit {
 /// (`SkillBasis::part_of`), as a skill again.
 pub fn part_of_skill(agent: &Agent, s: &[f32], z: &[f32], basis: &SkillBasis, part: BasisPart) -> Vec<f32> {
     let (mu, sigma) = agent.prior_at(s);
-    let eps: Vec<f32> = z.iter().zip(&mu).zip(&sigma).map(|((z, m), sd)| (z - m) / sd).collect();
-    basis.part_of(&eps, part).iter().zip(&mu).zip(&sigma).map(|((e, m), sd)| m + sd * e).collect()
+    unwhiten(&basis.part_of(&whiten(z, &mu, &sigma), part), &mu, &sigma)
 }
 
 /// `z` moved by `r` prior standard deviations at state `s` along a standard normal draw, so
@@ -431,12 +437,26 @@ pub fn perturbed(agent: &Agent, s: &[f32], z: &[f32], r: f32, rng: &mut impl Rng
     z.iter().zip(&sigma).map(|(z, sd)| z + r * sd * rng.sample::<f32, _>(rand_distr::StandardNormal)).collect()
 }
 
+/// `z` moved at state `s` by `r` times a standard normal draw along each of `basis`'s axes, in
+/// the data's standard deviations along them: its coordinates move by an RMS of about `r`, and
+/// its whitened part across the axes stays.
+pub fn perturbed_in_basis(agent: &Agent, s: &[f32], z: &[f32], basis: &SkillBasis, r: f32, rng: &mut impl Rng) -> Vec<f32> {
+    let (mu, sigma) = agent.prior_at(s);
+    let mut eps = whiten(z, &mu, &sigma);
+    let dc: Vec<f32> = (0..basis.dims()).map(|_| r * rng.sample::<f32, _>(rand_distr::StandardNormal)).collect();
+    basis.shift(&dc, &mut eps);
+    unwhiten(&eps, &mu, &sigma)
+}
+
 /// The RMS over dimensions of `(a - b) / sigma(s)`, sigma the prior's standard deviations at
 /// state `s`: how far apart two skills lie in the planner's whitened space.
 pub fn whitened_distance(agent: &Agent, s: &[f32], a: &[f32], b: &[f32]) -> f64 {
-    let sigma = agent.prior_std(s);
-    let sum: f64 = a.iter().zip(b).zip(&sigma).map(|((a, b), sd)| (((a - b) / sd) as f64).powi(2)).sum();
-    (sum / a.len() as f64).sqrt()
+    rms_f64(&whiten(a, b, &agent.prior_std(s)))
+}
+
+/// The RMS of `e`, summed in f64 (the distances are recorded in the trial log).
+fn rms_f64(e: &[f32]) -> f64 {
+    (e.iter().map(|&x| (x as f64).powi(2)).sum::<f64>() / e.len() as f64).sqrt()
 }
 
 /// The RMS of the difference of `a`'s and `b`'s coordinates in `basis` (whitened at state
@@ -444,9 +464,9 @@ pub fn whitened_distance(agent: &Agent, s: &[f32], a: &[f32], b: &[f32]) -> f64 
 /// data's standard deviations.
 pub fn basis_distance(agent: &Agent, s: &[f32], a: &[f32], b: &[f32], basis: &SkillBasis) -> f64 {
     let (mu, sigma) = agent.prior_at(s);
-    let coordinates = |z: &[f32]| basis.coordinates(&z.iter().zip(&mu).zip(&sigma).map(|((z, m), sd)| (z - m) / sd).collect::<Vec<_>>());
+    let coordinates = |z: &[f32]| basis.coordinates(&whiten(z, &mu, &sigma));
     let (ca, cb) = (coordinates(a), coordinates(b));
-    (ca.iter().zip(&cb).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>() / ca.len() as f64).sqrt()
+    rms_f64(&ca.iter().zip(&cb).map(|(x, y)| x - y).collect::<Vec<_>>())
 }
 
 /// The model's pick among candidate skill sequences (`[candidate][segment][skill]`, the first
@@ -569,6 +589,13 @@ impl<'a> SaltPolicy<'a> {
     /// direction (`Method::Oracle` only): how far from the data's skills the policy still works.
     pub fn with_skill_noise(self, r: f32) -> Self {
         self.with_oracle_edit(OracleEdit::Noise(r))
+    }
+
+    /// Move each of the oracle's skills by `r` of the data's standard deviations along each of
+    /// `basis`'s axes, at random (`Method::Oracle` only): how near the data's skill, in the
+    /// directions the policy reads, a generator of skills must come.
+    pub fn with_skill_noise_in_basis(self, basis: SkillBasis, r: f32) -> Self {
+        self.with_oracle_edit(OracleEdit::BasisNoise(basis, r))
     }
 
     /// Keep only one part of each of the oracle's skills in the whitened space, about the

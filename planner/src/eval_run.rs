@@ -49,7 +49,8 @@ pub struct EvalRun {
     /// Cut the abstract-state filter's history every this many steps: None for the checkpoint's
     /// training window (K*H), 0 for never within an episode.
     pub filter_window: Option<usize>,
-    /// `Method::Oracle`'s skills moved by this many prior standard deviations each decision.
+    /// `Method::Oracle`'s skills moved by this many prior standard deviations each decision
+    /// (with `skill_basis`: this many of the data's standard deviations along each of its axes).
     pub skill_noise: Option<f32>,
     /// Look the oracle's skills up beside `Method::Proposal`'s, to measure their distance.
     pub compare_oracle: bool,
@@ -84,12 +85,12 @@ pub struct EvalOutcome {
 }
 
 impl EvalRun {
-    /// Whether a method of this run reads the skill basis: the planner searching in it, or
-    /// the oracle cut by it.
+    /// Whether a method of this run reads the skill basis: the planner searching in it, the
+    /// oracle cut or moved by it, or the proposal measured along it.
     fn uses_basis(&self) -> bool {
         self.skill_basis.is_some()
             && (self.methods.contains(&Method::Salt)
-                || (self.oracle_part.is_some() && self.methods.contains(&Method::Oracle))
+                || ((self.oracle_part.is_some() || self.skill_noise.is_some()) && self.methods.contains(&Method::Oracle))
                 || (self.compare_oracle && self.methods.contains(&Method::Proposal)))
     }
 
@@ -215,7 +216,8 @@ impl EvalRun {
                     let agent = agent.as_mut().ok_or_else(|| anyhow!("method {method} needs --checkpoint"))?;
                     let policy = SaltPolicy::data_skills(agent, method, look_ahead).with_filter_window(filter_window);
                     Box::new(match (method, self.skill_noise, self.oracle_part, &skill_basis) {
-                        (Method::Oracle, Some(r), _, _) => policy.with_skill_noise(r),
+                        (Method::Oracle, Some(r), _, Some(basis)) => policy.with_skill_noise_in_basis(basis.clone(), r),
+                        (Method::Oracle, Some(r), _, None) => policy.with_skill_noise(r),
                         (Method::Oracle, None, Some(part), Some(basis)) => policy.with_oracle_part(basis.clone(), part),
                         _ => policy,
                     })

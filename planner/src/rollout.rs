@@ -202,13 +202,26 @@ impl Objective for SaltObjective<'_> {
     }
 }
 
+/// Skills in the prior's whitened space, the space CEM searches: (z - mu) / sigma elementwise,
+/// for one skill or several laid end to end with their states' prior means and deviations.
+pub fn whiten(z: &[f32], mu: &[f32], sigma: &[f32]) -> Vec<f32> {
+    debug_assert!(z.len() == mu.len() && z.len() == sigma.len());
+    z.iter().zip(mu).zip(sigma).map(|((z, m), sd)| (z - m) / sd).collect()
+}
+
+/// The inverse of `whiten`: mu + sigma * eps.
+pub fn unwhiten(eps: &[f32], mu: &[f32], sigma: &[f32]) -> Vec<f32> {
+    debug_assert!(eps.len() == mu.len() && eps.len() == sigma.len());
+    eps.iter().zip(mu).zip(sigma).map(|((e, m), sd)| m + sd * e).collect()
+}
+
 /// The skill to execute: z_0 = mu(S_0) + sigma(S_0) * eps_0 for each problem.
 pub fn first_skills(model: &SaltModel, params: &[f32], s0: &[f32], eps0: &[Vec<f32>]) -> Vec<Vec<f32>> {
     let (sd, zd) = (model.cfg.state_dim, model.cfg.skill_dim);
     let n = s0.len() / sd;
     let mut cache = GaussianMlpCache::default();
     model.prior.mlp.forward(&params[model.prior.block.clone()], s0, n, &mut cache);
-    (0..n).map(|p| (0..zd).map(|d| cache.head.mean[p * zd + d] + cache.head.std[p * zd + d] * eps0[p][d]).collect()).collect()
+    (0..n).map(|p| unwhiten(&eps0[p], &cache.head.mean[p * zd..(p + 1) * zd], &cache.head.std[p * zd..(p + 1) * zd])).collect()
 }
 
 /// The planner's objective for skill sequences given as skills (not whitened): from one start

@@ -11,6 +11,7 @@
 use crate::agent::Agent;
 use crate::cem::Objective;
 use crate::library::training_window_skills;
+use crate::rollout::whiten;
 use anyhow::{bail, Result};
 use salt_shared::dataset::Dataset;
 use salt_shared::nn::mlp::GaussianMlpCache;
@@ -43,7 +44,7 @@ impl SkillBasis {
         let n = states.len() / sd;
         let mut prior = GaussianMlpCache::default();
         agent.model.prior.mlp.forward(&agent.ck.params[agent.model.prior.block.clone()], &states, n, &mut prior);
-        let whitened: Vec<f32> = (0..n * zd).map(|i| (p.skill_means[i] - prior.head.mean[i]) / prior.head.std[i]).collect();
+        let whitened = whiten(&p.skill_means[..n * zd], &prior.head.mean[..n * zd], &prior.head.std[..n * zd]);
         Self::fit(&whitened, zd, dims).map_err(|e| anyhow::anyhow!("{source}: {e}"))
     }
 
@@ -93,7 +94,13 @@ impl SkillBasis {
     /// The whitened skill at coordinates `c` (`[dims]`): mean + sum_j c_j std_j axis_j.
     pub fn expand(&self, c: &[f32], eps: &mut [f32]) {
         eps.copy_from_slice(&self.mean);
-        for ((cj, sd), axis) in c.iter().zip(&self.stds).zip(self.units.chunks(self.skill_dim)) {
+        self.shift(c, eps);
+    }
+
+    /// Move whitened skill `eps` by `dc` (`[dims]`) along the kept axes, in their standard
+    /// deviations: eps + sum_j dc_j std_j axis_j. Its part across them stays.
+    pub fn shift(&self, dc: &[f32], eps: &mut [f32]) {
+        for ((cj, sd), axis) in dc.iter().zip(&self.stds).zip(self.units.chunks(self.skill_dim)) {
             eps.iter_mut().zip(axis).for_each(|(e, a)| *e += cj * sd * a);
         }
     }

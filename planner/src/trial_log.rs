@@ -41,14 +41,15 @@ pub struct EvalSettings {
     /// Steps after which the abstract-state filter's history is cut (absent: the whole episode).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub filter_window: Option<usize>,
-    /// Prior standard deviations by which `Method::Oracle`'s skills were moved (absent: none).
+    /// Prior standard deviations by which `Method::Oracle`'s skills were moved (absent: none);
+    /// with `skill_basis`, the data's standard deviations along each of its axes.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub skill_noise: Option<f32>,
     /// Whether `Method::Proposal`'s skills were measured against the oracle's (absent: not).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub compare_oracle: Option<bool>,
     /// The skill basis `Method::Salt` searched in (absent: the whole whitened space), or the
-    /// one `Method::Oracle`'s skills were cut by.
+    /// one `Method::Oracle`'s skills were cut or moved by.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub skill_basis: Option<BasisSettings>,
     /// SHA-256 of the SALT and behaviour-cloning checkpoints evaluated.

@@ -548,6 +548,73 @@ fn the_oracles_skills_cut_by_the_skill_basis() {
     assert_ne!(cut, plain, "the cut skills move the agent otherwise");
 }
 
+/// The oracle's skills moved along a basis: no noise leaves a skill as it is; noise moves its
+/// coordinates by about r of the data's standard deviations (RMS) and leaves its part across the
+/// basis as it was; evaluated, the moved skills take the agent elsewhere.
+#[test]
+fn the_oracles_skills_moved_along_the_skill_basis() {
+    use rand::SeedableRng;
+    use salt_planner::eval::{part_of_skill, perturbed_in_basis};
+    use salt_planner::oracle::OracleSkills;
+    use salt_planner::rollout::whiten;
+    use salt_planner::skill_basis::{BasisPart, SkillBasis};
+    use salt_sim::controller::Behaviour;
+    let dir = tempfile::tempdir().unwrap();
+    let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
+    let (ds, _) = salt_shared::Dataset::read(&dir.path().join("pm.hdf5")).unwrap();
+    let mut agent = Agent::new(ck, 1).unwrap();
+    let (sd, zd) = (agent.model.cfg.state_dim, agent.model.cfg.skill_dim);
+    let basis = SkillBasis::build(&agent, &ds, "pm.hdf5", 30, 2).unwrap();
+    let (s, z) = (randn(sd, 8, 1.0), randn(zd, 9, 1.0));
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    // Exact but for the rounding of whitening and back.
+    assert!(max_diff(&perturbed_in_basis(&agent, &s, &z, &basis, 0.0, &mut rng), &z) < 1e-5, "no noise, no move");
+    let (mu, sigma) = agent.prior_at(&s);
+    let (c, across) = (basis.coordinates(&whiten(&z, &mu, &sigma)), part_of_skill(&agent, &s, &z, &basis, BasisPart::Outside));
+    let mut moves = vec![];
+    for _ in 0..200 {
+        let moved = perturbed_in_basis(&agent, &s, &z, &basis, 0.5, &mut rng);
+        let cm = basis.coordinates(&whiten(&moved, &mu, &sigma));
+        moves.extend(cm.iter().zip(&c).map(|(a, b)| a - b));
+        let moved_across = part_of_skill(&agent, &s, &moved, &basis, BasisPart::Outside);
+        assert!(
+            max_diff(&moved_across, &across) < 1e-3 * (1.0 + across.iter().fold(0.0f32, |m, x| m.max(x.abs()))),
+            "the part across the basis moved"
+        );
+    }
+    let rms = (moves.iter().map(|x| x * x).sum::<f32>() / moves.len() as f32).sqrt();
+    assert!((rms - 0.5).abs() < 0.06, "coordinates moved at RMS {rms} for r = 0.5");
+
+    let mut env = EnvConfig::preset("pointmaze-umaze").unwrap();
+    env.max_episode_steps = 40;
+    let opts = EvalOptions {
+        env: env.clone(),
+        trials: 2,
+        seed: 3,
+        batch_envs: 2,
+        goal: None,
+        keep_paths: true,
+        keep_decisions: false,
+        skip: Default::default(),
+    };
+    let model = EnvModel::new(env).unwrap();
+    let paths = |rs: Vec<salt_planner::TrialRecord>| rs.into_iter().map(|r| r.path).collect::<Vec<_>>();
+    let mut run = |r: Option<f32>| {
+        let policy = SaltPolicy::data_skills(&mut agent, Method::Oracle, OracleSkills::new(Behaviour::Scripted, model.clone()));
+        let mut policy = match r {
+            Some(r) => policy.with_skill_noise_in_basis(basis.clone(), r),
+            None => policy,
+        };
+        paths(evaluate(&mut policy, &opts, |_| {}).unwrap())
+    };
+    let plain = run(None);
+    let close = |a: &[Vec<[f32; 2]>], b: &[Vec<[f32; 2]>]| {
+        a.iter().flatten().zip(b.iter().flatten()).all(|(p, q)| (p[0] - q[0]).abs() + (p[1] - q[1]).abs() < 1e-3)
+    };
+    assert!(close(&run(Some(0.0)), &plain), "zero noise is the oracle");
+    assert!(!close(&run(Some(3.0)), &plain), "noise along the basis moves the agent otherwise");
+}
+
 /// `ck` with a small skill proposal reading `input` fitted on the dataset `small_checkpoint`
 /// left in `dir` (`salt fit-proposal`).
 fn with_small_proposal(dir: &std::path::Path, ck: &Checkpoint, input: salt_shared::salt::ProposalInput) -> Checkpoint {
