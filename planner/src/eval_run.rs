@@ -161,10 +161,9 @@ impl EvalRun {
         // The basis is read after the log opens, so that settings a resumed folder refuses cost
         // no reading, and not at all where a resumed run has no trial left.
         let mut skill_basis = None;
-        let pending = self.methods.iter().any(|&m| {
-            let done = trial_log::finished(&earlier, m);
-            (0..self.trials).any(|i| !done.contains(&i))
-        });
+        // Each method's trials already recorded, skipped below.
+        let finished: Vec<_> = self.methods.iter().map(|&m| trial_log::finished(&earlier, m)).collect();
+        let pending = finished.iter().any(|done| (0..self.trials).any(|i| !done.contains(&i)));
         if let (Some(agent), Some((data, windows, dims)), true) = (agent.as_mut(), &self.skill_basis, self.uses_basis() && pending) {
             let source = data.display().to_string();
             let (ds, _) = Dataset::read(data).with_context(|| format!("cannot read the skill basis's dataset {source}"))?;
@@ -180,6 +179,8 @@ impl EvalRun {
                 shares.join(", "),
                 if self.methods.contains(&Method::Salt) {
                     "CEM searches their coordinates"
+                } else if self.methods.contains(&Method::Oracle) && self.skill_noise.is_some() {
+                    "the oracle's skills are moved along them"
                 } else if self.methods.contains(&Method::Oracle) {
                     "the oracle's skills are cut by them"
                 } else {
@@ -192,7 +193,7 @@ impl EvalRun {
             skill_basis = Some(basis);
         }
         let (mut summaries, mut records) = (Vec::new(), Vec::new());
-        for &method in &self.methods {
+        for (&method, skip) in self.methods.iter().zip(finished) {
             let opts = EvalOptions {
                 env: self.env.clone(),
                 trials: self.trials,
@@ -201,7 +202,7 @@ impl EvalRun {
                 goal: self.goal,
                 keep_paths: true,
                 keep_decisions: self.log_decisions,
-                skip: trial_log::finished(&earlier, method),
+                skip,
             };
             // The behaviour policy that made the shipped datasets, run ahead in copies of the
             // environment: the oracle's, the choice's and the proposal's comparison.
