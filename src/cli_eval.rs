@@ -223,7 +223,16 @@ impl EvalObserver for Table {
                 println!("{:<10} the executed skills lay at a whitened RMS of {d:.3} from the oracle's for the same states", "");
             }
             if let Some(d) = c.oracle_basis_distance {
-                println!("{:<10} and within the skill basis, at an RMS of {d:.3} of the data's standard deviations along its axes", "");
+                println!(
+                    "{:<10} within the skill basis, the executed skills lay at an RMS of {d:.3} of the data's standard deviations from the oracle's",
+                    ""
+                );
+            }
+            if let Some(b) = c.basis_error {
+                println!(
+                    "{:<10} their coordinates at RMS {:.3} (the oracle's {:.3}), at a mean cosine of {:.2} to the oracle's; successive errors at a mean cosine of {:.2}",
+                    "", b.executed_rms, b.oracle_rms, b.cosine, b.successive_error_cosine
+                );
             }
             if let Some(rho) = c.choice_rank_correlation {
                 println!("{:<10} its scores ranked the look-aheads against their outcomes at a mean Spearman rho of {rho:.2}", "");

@@ -730,6 +730,7 @@ fn results_reports_evaluation_folders_even_while_they_are_written() {
                     goal_best_by_outcome_rate: None,
                     oracle_distance: None,
                     oracle_basis_distance: None,
+                    basis_error: None,
                 }),
                 decision_log: vec![],
                 path: vec![],

@@ -99,7 +99,7 @@ pub trait BatchPolicy {
 }
 
 /// One planning decision and how its skill turned out.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Decision {
     pub t: usize,
     /// Where the agent was (world x, y).
@@ -115,7 +115,7 @@ pub struct Decision {
 
 /// What a decision's skill source measured about the skill it picked, each only where the
 /// method measures it (None elsewhere).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct DecisionNotes {
     /// RMS of the executed normalised skill eps_0 (planned skills only).
@@ -144,6 +144,54 @@ pub struct DecisionNotes {
     /// `--skill-basis` only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub oracle_basis_distance: Option<f64>,
+    /// The executed skill's and the oracle's coordinates in the skill basis, in the data's
+    /// standard deviations along its axes (the proposal compared with the oracle, or the
+    /// oracle's skills moved along the basis): how the executed skill errs, not only how far.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub basis_coordinates: Option<Vec<f32>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub oracle_basis_coordinates: Option<Vec<f32>>,
+}
+
+/// How the executed skills' coordinates in the skill basis err from the oracle's, over an
+/// episode's decisions (`DecisionNotes::basis_coordinates`): a generator that misses by as much
+/// as random noise can still fail where its error is shrunk towards the data's mean, or points
+/// the same way decision after decision.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct BasisError {
+    /// The RMS of the executed skills' coordinates and of the oracle's (the data's own: about 1).
+    pub executed_rms: f64,
+    pub oracle_rms: f64,
+    /// The mean cosine between the executed and the oracle's coordinates (1: the same direction).
+    pub cosine: f64,
+    /// The mean cosine between the errors (executed less oracle) of successive decisions: about 0
+    /// for errors drawn afresh each decision, near 1 for one that persists.
+    pub successive_error_cosine: f64,
+}
+
+impl BasisError {
+    fn of(pairs: &[(&[f32], &[f32])]) -> Option<BasisError> {
+        if pairs.is_empty() {
+            return None;
+        }
+        let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| *x as f64 * *y as f64).sum::<f64>();
+        let cos = |a: &[f32], b: &[f32]| dot(a, b) / (dot(a, a) * dot(b, b)).sqrt().max(1e-12);
+        let mean = |v: &mut dyn Iterator<Item = f64>| {
+            let (sum, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+            if n > 0 {
+                sum / n as f64
+            } else {
+                0.0
+            }
+        };
+        let errors: Vec<Vec<f32>> = pairs.iter().map(|(e, o)| e.iter().zip(*o).map(|(x, y)| x - y).collect()).collect();
+        Some(BasisError {
+            executed_rms: rms_f64(&pairs.iter().flat_map(|(e, _)| e.iter().copied()).collect::<Vec<_>>()),
+            oracle_rms: rms_f64(&pairs.iter().flat_map(|(_, o)| o.iter().copied()).collect::<Vec<_>>()),
+            cosine: mean(&mut pairs.iter().map(|(e, o)| cos(e, o))),
+            successive_error_cosine: mean(&mut errors.windows(2).map(|w| cos(&w[0], &w[1]))),
+        })
+    }
 }
 
 /// The score model's prediction for each executed skill against the outcome: the distance to the
@@ -179,6 +227,10 @@ pub struct PlanCheck {
     /// The same within the skill basis, in the data's standard deviations along its axes.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub oracle_basis_distance: Option<f64>,
+    /// How the executed skills err from the oracle's within the basis (where the decisions carry
+    /// both skills' coordinates).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub basis_error: Option<BasisError>,
 }
 
 impl PlanCheck {
@@ -204,6 +256,12 @@ impl PlanCheck {
             goal_best_by_outcome_rate: average(&|n| rate(n.goal_best_by_outcome)),
             oracle_distance: average(&|n| n.oracle_distance),
             oracle_basis_distance: average(&|n| n.oracle_basis_distance),
+            basis_error: BasisError::of(
+                &checked
+                    .iter()
+                    .filter_map(|(d, _)| Some((d.notes.basis_coordinates.as_deref()?, d.notes.oracle_basis_coordinates.as_deref()?)))
+                    .collect::<Vec<_>>(),
+            ),
         })
     }
 
@@ -227,6 +285,16 @@ impl PlanCheck {
             goal_best_by_outcome_rate: weighted(&|c| c.goal_best_by_outcome_rate),
             oracle_distance: weighted(&|c| c.oracle_distance),
             oracle_basis_distance: weighted(&|c| c.oracle_basis_distance),
+            basis_error: {
+                let part = |f: fn(&BasisError) -> f64| weighted(&|c| c.basis_error.as_ref().map(f));
+                part(|b| b.cosine).map(|cosine| BasisError {
+                    // RMS pooled as the root of the weighted mean square.
+                    executed_rms: part(|b| b.executed_rms.powi(2)).unwrap_or(0.0).sqrt(),
+                    oracle_rms: part(|b| b.oracle_rms.powi(2)).unwrap_or(0.0).sqrt(),
+                    cosine,
+                    successive_error_cosine: part(|b| b.successive_error_cosine).unwrap_or(0.0),
+                })
+            },
         })
     }
 }
@@ -334,7 +402,10 @@ impl SkillSource for LocalSkills<'_> {
                         }
                         Some(OracleEdit::BasisNoise(basis, r)) => {
                             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seeds[i] ^ 0x0a_c1e);
-                            perturbed_in_basis(agent, state(i), z, basis, *r, &mut rng)
+                            let moved = perturbed_in_basis(agent, state(i), z, basis, *r, &mut rng);
+                            // The control for the proposal's error: noise drawn afresh each decision.
+                            note_in_basis(&mut notes[i], agent, state(i), &moved, z, basis);
+                            moved
                         }
                         Some(OracleEdit::Part(basis, part)) => part_of_skill(agent, state(i), z, basis, *part),
                         None => z.to_vec(),
@@ -392,7 +463,9 @@ impl SkillSource for LocalSkills<'_> {
                     for (i, zi) in z.iter().enumerate() {
                         let oracle = &looked_up.sequences(i, k, zd)[..zd];
                         notes[i].oracle_distance = Some(whitened_distance(agent, state(i), zi, oracle));
-                        notes[i].oracle_basis_distance = basis.as_ref().map(|b| basis_distance(agent, state(i), zi, oracle, b));
+                        if let Some(b) = basis {
+                            note_in_basis(&mut notes[i], agent, state(i), zi, oracle, b);
+                        }
                     }
                 }
                 z
@@ -459,14 +532,30 @@ fn rms_f64(e: &[f32]) -> f64 {
     (e.iter().map(|&x| (x as f64).powi(2)).sum::<f64>() / e.len() as f64).sqrt()
 }
 
+/// The coordinates of skill `z` in `basis`, whitened at state `s` (`SkillBasis::coordinates`).
+pub fn basis_coordinates(agent: &Agent, s: &[f32], z: &[f32], basis: &SkillBasis) -> Vec<f32> {
+    let (mu, sigma) = agent.prior_at(s);
+    basis.coordinates(&whiten(z, &mu, &sigma))
+}
+
 /// The RMS of the difference of `a`'s and `b`'s coordinates in `basis` (whitened at state
 /// `s`): how far apart two skills lie along the directions the data's skills vary in, in the
 /// data's standard deviations.
 pub fn basis_distance(agent: &Agent, s: &[f32], a: &[f32], b: &[f32], basis: &SkillBasis) -> f64 {
-    let (mu, sigma) = agent.prior_at(s);
-    let coordinates = |z: &[f32]| basis.coordinates(&whiten(z, &mu, &sigma));
-    let (ca, cb) = (coordinates(a), coordinates(b));
-    rms_f64(&ca.iter().zip(&cb).map(|(x, y)| x - y).collect::<Vec<_>>())
+    coordinate_distance(&basis_coordinates(agent, s, a, basis), &basis_coordinates(agent, s, b, basis))
+}
+
+fn coordinate_distance(a: &[f32], b: &[f32]) -> f64 {
+    rms_f64(&a.iter().zip(b).map(|(x, y)| x - y).collect::<Vec<_>>())
+}
+
+/// Note the executed skill `z` against the oracle's within `basis` at state `s`: their
+/// distance and both skills' coordinates.
+fn note_in_basis(note: &mut DecisionNotes, agent: &Agent, s: &[f32], z: &[f32], oracle: &[f32], basis: &SkillBasis) {
+    let (executed, looked_up) = (basis_coordinates(agent, s, z, basis), basis_coordinates(agent, s, oracle, basis));
+    note.oracle_basis_distance = Some(coordinate_distance(&executed, &looked_up));
+    note.basis_coordinates = Some(executed);
+    note.oracle_basis_coordinates = Some(looked_up);
 }
 
 /// The model's pick among candidate skill sequences (`[candidate][segment][skill]`, the first
@@ -679,7 +768,7 @@ impl BatchPolicy for SaltPolicy<'_> {
         let predicted = self.skills.agent.predicted_distances(&actor.states()[..n * sd], &skills, actor.goals_norm());
         for i in (0..n).filter(|&i| !self.done[i]) {
             let xy = [obs[i * o], obs[i * o + 1]];
-            self.log[i].push(Decision { t, xy, predicted_distance: predicted[i], realised_distance: None, notes: self.skills.notes[i] });
+            self.log[i].push(Decision { t, xy, predicted_distance: predicted[i], realised_distance: None, notes: self.skills.notes[i].clone() });
         }
         true
     }
@@ -929,10 +1018,12 @@ mod tests {
                 goal_best_by_outcome: None,
                 oracle_distance: None,
                 oracle_basis_distance: None,
+                basis_coordinates: None,
+                oracle_basis_coordinates: None,
             },
             ..decision(2.0, Some(3.0), None)
         };
-        let v = serde_json::to_value(d).unwrap();
+        let v = serde_json::to_value(&d).unwrap();
         assert_eq!(v["skill_eps_rms"], 1.25);
         assert_eq!(v["chose_goal_skills"], true);
         assert_eq!(v["choice_rank_correlation"], 0.5);
@@ -968,6 +1059,40 @@ mod tests {
         assert_eq!(best_candidate(&[-2.0, -1.0, -1.0]), (1, false));
     }
 
+    /// The basis error's measures on known coordinates: an error that persists has successive
+    /// cosines of 1, one that flips each decision -1; a shrunk skill shows a smaller RMS at a
+    /// cosine of 1; episodes pool their mean squares, not their RMS.
+    #[test]
+    fn basis_errors_tell_a_shrunk_or_persistent_error_from_fresh_noise() {
+        let oracle = [[1.0f32, 0.0], [-1.0, 0.0], [0.0, 1.0]];
+        let shrunk: Vec<Vec<f32>> = oracle.iter().map(|o| o.iter().map(|x| 0.5 * x).collect()).collect();
+        let pairs: Vec<(&[f32], &[f32])> = shrunk.iter().map(|e| e.as_slice()).zip(oracle.iter().map(|o| o.as_slice())).collect();
+        let b = BasisError::of(&pairs).unwrap();
+        let near = |x: f64, want: f64| assert!((x - want).abs() < 1e-6, "{x} against {want}");
+        near(b.executed_rms, 0.5 / 2f64.sqrt());
+        near(b.oracle_rms, 1.0 / 2f64.sqrt());
+        near(b.cosine, 1.0);
+        // Errors -0.5 * oracle: (-0.5, 0), (0.5, 0), (0, -0.5), successive cosines -1 and 0.
+        near(b.successive_error_cosine, -0.5);
+        let biased: Vec<Vec<f32>> = oracle.iter().map(|o| vec![o[0] + 0.3, o[1] - 0.4]).collect();
+        let pairs: Vec<(&[f32], &[f32])> = biased.iter().map(|e| e.as_slice()).zip(oracle.iter().map(|o| o.as_slice())).collect();
+        near(BasisError::of(&pairs).unwrap().successive_error_cosine, 1.0);
+        assert_eq!(BasisError::of(&[]), None);
+
+        let with = |e: &[f32], o: &[f32]| Decision {
+            realised_distance: Some(1.0),
+            notes: DecisionNotes { basis_coordinates: Some(e.to_vec()), oracle_basis_coordinates: Some(o.to_vec()), ..DecisionNotes::default() },
+            ..decision(1.0, Some(1.0), None)
+        };
+        let one = PlanCheck::of(&[with(&[2.0, 0.0], &[1.0, 0.0])]).unwrap();
+        let three = PlanCheck::of(&[with(&[0.0, 0.0], &[1.0, 0.0]), with(&[0.0, 0.0], &[1.0, 0.0]), with(&[0.0, 0.0], &[1.0, 0.0])]).unwrap();
+        let pooled = PlanCheck::pooled([one, three]).unwrap().basis_error.unwrap();
+        // Mean squares per coordinate 2 and 0 over 1 and 3 decisions: sqrt(0.5).
+        near(pooled.executed_rms, 0.5f64.sqrt());
+        near(pooled.oracle_rms, 0.5f64.sqrt());
+        assert!(PlanCheck::of(&[decision(1.0, Some(1.0), None)]).unwrap().basis_error.is_none());
+    }
+
     /// Decisions without an outcome do not count; episodes are pooled by their decision counts.
     #[test]
     fn plan_checks_average_over_checked_decisions() {
@@ -984,10 +1109,11 @@ mod tests {
                 choice_rank_correlation: None,
                 goal_best_by_outcome_rate: None,
                 oracle_distance: None,
-                oracle_basis_distance: None
+                oracle_basis_distance: None,
+                basis_error: None
             }
         );
-        let b = PlanCheck::of(&[decision(4.0, Some(2.0), Some(2.0)); 3]).unwrap();
+        let b = PlanCheck::of(&vec![decision(4.0, Some(2.0), Some(2.0)); 3]).unwrap();
         let p = PlanCheck::pooled([a, b]).unwrap();
         assert_eq!(p.decisions, 4);
         assert!((p.predicted_distance - 3.5).abs() < 1e-12 && (p.realised_distance - 2.25).abs() < 1e-12 && (p.abs_error - 1.75).abs() < 1e-12);

@@ -594,19 +594,24 @@ fn the_oracles_skills_moved_along_the_skill_basis() {
         batch_envs: 2,
         goal: None,
         keep_paths: true,
-        keep_decisions: false,
+        keep_decisions: true,
         skip: Default::default(),
     };
     let model = EnvModel::new(env).unwrap();
-    let paths = |rs: Vec<salt_planner::TrialRecord>| rs.into_iter().map(|r| r.path).collect::<Vec<_>>();
-    let mut run = |r: Option<f32>| {
+    let mut evaluated = |r: Option<f32>| {
         let policy = SaltPolicy::data_skills(&mut agent, Method::Oracle, OracleSkills::new(Behaviour::Scripted, model.clone()));
         let mut policy = match r {
             Some(r) => policy.with_skill_noise_in_basis(basis.clone(), r),
             None => policy,
         };
-        paths(evaluate(&mut policy, &opts, |_| {}).unwrap())
+        evaluate(&mut policy, &opts, |_| {}).unwrap()
     };
+    // The moved skills are noted against the oracle's, as the proposal's are.
+    for rec in evaluated(Some(0.5)) {
+        assert!(rec.decision_log.iter().all(|d| d.notes.basis_coordinates.as_ref().is_some_and(|c| c.len() == 2)), "{rec:?}");
+        assert!(rec.plan_check.and_then(|c| c.basis_error).is_some_and(|b| b.oracle_rms > 0.0), "{rec:?}");
+    }
+    let mut run = |r: Option<f32>| evaluated(r).into_iter().map(|rec| rec.path).collect::<Vec<_>>();
     let plain = run(None);
     let close = |a: &[Vec<[f32; 2]>], b: &[Vec<[f32; 2]>]| {
         a.iter().flatten().zip(b.iter().flatten()).all(|(p, q)| (p[0] - q[0]).abs() + (p[1] - q[1]).abs() < 1e-3)
@@ -754,6 +759,15 @@ fn the_proposal_compared_with_the_oracle_runs_the_same_trials() {
         assert!(a.decision_log.iter().all(|d| d.notes.oracle_distance.is_none()));
         assert!(r.decision_log.iter().all(|d| d.notes.oracle_basis_distance.is_some_and(|x| x.is_finite() && x > 0.0)), "{r:?}");
         assert!(r.plan_check.and_then(|c| c.oracle_distance).is_some() && r.plan_check.and_then(|c| c.oracle_basis_distance).is_some());
+        // Both skills' coordinates, one per direction kept, and how they err.
+        for d in &r.decision_log {
+            let (e, o) = (d.notes.basis_coordinates.as_ref().unwrap(), d.notes.oracle_basis_coordinates.as_ref().unwrap());
+            assert!(e.len() == 3 && o.len() == 3, "{d:?}");
+            let d_from_coords = (e.iter().zip(o).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>() / 3.0).sqrt();
+            assert!((d_from_coords - d.notes.oracle_basis_distance.unwrap()).abs() < 1e-6);
+        }
+        let b = r.plan_check.and_then(|c| c.basis_error).expect("the basis error is summed up");
+        assert!(b.executed_rms > 0.0 && b.oracle_rms > 0.0 && b.cosine.abs() <= 1.0 && b.successive_error_cosine.abs() <= 1.0, "{b:?}");
     }
 }
 
