@@ -283,25 +283,136 @@ pub struct FitProposalArgs {
     /// by `--method proposal` only).
     #[arg(long, default_value = "state")]
     pub input: salt_shared::salt::ProposalInput,
+    #[command(flatten)]
+    pub dagger: DaggerArgs,
+}
+
+/// DAgger in skill space after the fit (beyond the paper): the proposal drives the robot in
+/// `--env`, the behaviour policy labels every state it decides at with its own skill there,
+/// and the proposal is fitted further on the data and all visited states.
+#[derive(Args)]
+pub struct DaggerArgs {
+    /// Rounds of rollouts and refits (0: the fit on the data alone).
+    #[arg(long, default_value_t = 0)]
+    pub dagger_rounds: usize,
+    /// Start the rounds from this checkpoint's proposal (an earlier `salt fit-proposal` of
+    /// --checkpoint with the same width and input) instead of fitting one on the data first.
+    #[arg(long)]
+    pub dagger_start: Option<PathBuf>,
+    /// Trials the proposal drives each round.
+    #[arg(long, default_value_t = 50)]
+    pub dagger_trials: usize,
+    /// The first round's first trial seed (far from `salt eval`'s, which start at 0).
+    #[arg(long, default_value_t = 1_000_000)]
+    pub dagger_seed: u64,
+    /// Adam steps per round, from the last round's proposal.
+    #[arg(long, default_value_t = 2000)]
+    pub dagger_steps: usize,
+    /// The share of each batch drawn from the visited states.
+    #[arg(long, default_value_t = 0.5)]
+    pub dagger_fraction: f32,
+    /// The environment the rollouts run in.
+    #[arg(long, default_value = "antmaze-medium")]
+    pub env: String,
+    /// Success radius of the rollouts (a trial ends there).
+    #[arg(long, default_value_t = 1.0)]
+    pub success_radius: f64,
+    /// Environments stepped together.
+    #[arg(long, default_value_t = 10)]
+    pub batch_envs: usize,
+    /// Cut the filter's history every N steps (default: the checkpoint's training window), as
+    /// `salt eval --filter-window`.
+    #[arg(long)]
+    pub filter_window: Option<usize>,
+}
+
+impl DaggerArgs {
+    /// The rounds' options, checked, or None for no rounds.
+    fn options(&self) -> Result<Option<salt_planner::proposal_dagger::DaggerOptions>> {
+        if self.dagger_rounds == 0 {
+            if self.dagger_start.is_some() {
+                bail!("--dagger-start goes with --dagger-rounds (at least 1)");
+            }
+            return Ok(None);
+        }
+        if !(self.success_radius.is_finite() && self.success_radius > 0.0) {
+            bail!("--success-radius must be a positive distance, got {}", self.success_radius);
+        }
+        let mut env = salt_sim::EnvConfig::resolve(&self.env)?;
+        env.success_radius = self.success_radius;
+        let opts = salt_planner::proposal_dagger::DaggerOptions {
+            env,
+            rounds: self.dagger_rounds,
+            trials: self.dagger_trials,
+            seed: self.dagger_seed,
+            batch_envs: self.batch_envs,
+            steps: self.dagger_steps,
+            fraction: self.dagger_fraction,
+            filter_window: self.filter_window,
+            threads: 0,
+        };
+        opts.validate()?;
+        Ok(Some(opts))
+    }
 }
 
 pub fn fit_proposal_cmd(a: FitProposalArgs) -> Result<()> {
+    use salt_learner::proposal_fit::ProposalFitter;
     let opts = salt_learner::proposal_fit::ProposalFitOptions {
         schedule: a.files.schedule(a.steps, a.lr, a.batch, a.windows),
         hidden: a.hidden,
         input: a.input,
     };
     opts.validate()?;
+    let dagger = a.dagger.options()?;
     FitRun {
         files: &a.files,
         command: "fit-proposal",
         reads: "states and skills",
         changes: "a skill proposal added",
-        header: format!("{:>8} {:>12} {:>24} {:>26} {:>9}", "step", "val log-lik", "whitened error RMS", "the prior mean's, as base", "time (s)"),
+        header: format!(
+            "{:>6} {:>8} {:>12} {:>24} {:>26} {:>9}",
+            "round", "step", "val log-lik", "whitened error RMS", "the prior mean's, as base", "time (s)"
+        ),
     }
     .run(
-        |ck, ds, src, on| salt_learner::proposal_fit::fit_proposal(ck, ds, src, &opts, on),
-        |m, secs| format!("{:>8} {:>12.2} {:>24.3} {:>26.3} {:>9.1}", m.step, m.val_log_lik, m.whitened_error_rms, m.prior_mean_error_rms, secs),
+        |ck, ds, src, on| {
+            let fitter = ProposalFitter::new(ck, ds, src, &opts)?;
+            let (fitted, mut curve) = match &a.dagger.dagger_start {
+                Some(path) => (fitter.proposal_of(ck, salt_shared::salt::Checkpoint::load(path)?, &path.display().to_string())?, vec![]),
+                None => fitter.fit(None, &mut *on)?,
+            };
+            let Some(d) = &dagger else { return Ok((fitted, curve)) };
+            let (fitted, _) = salt_planner::proposal_dagger::dagger(
+                &fitter,
+                fitted,
+                d,
+                |r| {
+                    let m = &r.rollouts;
+                    let off = m.plan_check.and_then(|c| c.oracle_distance).map(|d| format!(", its skills {d:.3} from the oracle's (whitened RMS)")).unwrap_or_default();
+                    eprintln!(
+                        "round {}: the proposal reached {}/{} goals ({:.1}%, 95% CI {:.1}-{:.1}%), {:.2} m from them on average{off}; {} states labelled ({} in all)",
+                        r.round,
+                        m.successes,
+                        m.trials,
+                        100.0 * m.success_rate,
+                        100.0 * m.ci_low,
+                        100.0 * m.ci_high,
+                        m.mean_final_distance,
+                        r.new_rows,
+                        r.rows
+                    );
+                },
+                |m| {
+                    curve.push(*m);
+                    on(m)
+                },
+            )?;
+            Ok((fitted, curve))
+        },
+        |m, secs| {
+            format!("{:>6} {:>8} {:>12.2} {:>24.3} {:>26.3} {:>9.1}", m.round, m.step, m.val_log_lik, m.whitened_error_rms, m.prior_mean_error_rms, secs)
+        },
     )
 }
 

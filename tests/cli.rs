@@ -519,7 +519,7 @@ fn controller_eval_names_the_behaviour_policy_that_ran() {
 /// Values out of range are refused with a message naming the flag, never a panic or a hang.
 #[test]
 fn out_of_range_command_line_values_are_errors_not_panics() {
-    let cases: [(&[&str], &str); 29] = [
+    let cases: [(&[&str], &str); 32] = [
         (&["stats", "--run", "none", "--wait=-1"], "--wait"),
         (&["stats", "--run", "none", "--wait=nan"], "--wait"),
         (&["stats", "--run", "none", "--wait=1e300"], "--wait"),
@@ -532,6 +532,12 @@ fn out_of_range_command_line_values_are_errors_not_panics() {
         (&["fit-score", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--windows", "0"], "--windows"),
         (&["fit-score", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--lr", "nan"], "--lr"),
         (&["fit-proposal", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--hidden", "0"], "--hidden"),
+        (
+            &["fit-proposal", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--dagger-rounds", "1", "--dagger-fraction", "0"],
+            "--dagger-fraction",
+        ),
+        (&["fit-proposal", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--dagger-rounds", "1", "--env", "nowhere"], "nowhere"),
+        (&["fit-proposal", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--dagger-start", "p.safetensors"], "--dagger-rounds"),
         (&["eval", "--checkpoint", "none", "--method", "choice", "--candidates", "1"], "--candidates"),
         (&["eval", "--checkpoint", "none", "--method", "oracle", "--skill-noise", "nan"], "--skill-noise"),
         (&["eval", "--checkpoint", "none", "--method", "salt", "--skill-noise", "0.1"], "--method oracle alone"),

@@ -13,6 +13,12 @@
 //! The inputs are S_k at its posterior mean (as the planner's filter gives it) and the goal the
 //! data was heading for at the segment's start, normalised as the score model's; the target is
 //! z_k's posterior mean, the skill the oracle executes.
+//!
+//! A deterministic map from (S, g) to a skill errs the same way at the nearby states it leads
+//! to, and the error adds up over an episode (docs/behaviour-policy.md). `ProposalFitter::fit`
+//! with a `DaggerRound` therefore also fits the proposal on states it visited itself, labelled
+//! with the oracle's skill there (`VisitedSkills`, collected by the planner's evaluation):
+//! DAgger in skill space.
 
 use crate::fit::{checkpoint_windows, fit_by_log_lik, read_posteriors, FitSchedule, Posteriors, SkillParts};
 use anyhow::{bail, Result};
@@ -20,7 +26,7 @@ use rand::{Rng, SeedableRng};
 use salt_shared::dataset::Dataset;
 use salt_shared::nn::dist::gaussian_log_lik;
 use salt_shared::nn::mlp::GaussianMlpCache;
-use salt_shared::salt::{Checkpoint, ProposalInput, SaltModel};
+use salt_shared::salt::{Checkpoint, ProposalInput, SaltModel, Windows};
 
 #[derive(Clone, Debug)]
 pub struct ProposalFitOptions {
@@ -42,9 +48,11 @@ impl ProposalFitOptions {
     }
 }
 
-/// The proposal on the validation segments after `step` Adam steps.
+/// The proposal on the validation segments after `step` Adam steps of DAgger round `round`
+/// (0: the fit on the data's windows alone).
 #[derive(Clone, Copy, Debug, serde::Serialize)]
 pub struct ProposalMeasurement {
+    pub round: usize,
     pub step: usize,
     /// Log-likelihood per segment of the encoder's skill (its posterior mean) under the proposal.
     pub val_log_lik: f64,
@@ -54,6 +62,241 @@ pub struct ProposalMeasurement {
     /// The same for the prior's mean, the skill the proposal should improve on (the data's
     /// skills' own `skill_prior_eps_rms`).
     pub prior_mean_error_rms: f64,
+}
+
+/// States the proposal visited, each labelled with the oracle's skill there: row i of `inputs`
+/// is what the proposal read (its input, then the normalised goal), row i of `skills` the label.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct VisitedSkills {
+    pub inputs: Vec<f32>,
+    pub skills: Vec<f32>,
+}
+
+impl VisitedSkills {
+    pub fn push(&mut self, input: &[f32], goal_norm: &[f32], skill: &[f32]) {
+        self.inputs.extend_from_slice(input);
+        self.inputs.extend_from_slice(goal_norm);
+        self.skills.extend_from_slice(skill);
+    }
+
+    pub fn extend(&mut self, other: &VisitedSkills) {
+        self.inputs.extend_from_slice(&other.inputs);
+        self.skills.extend_from_slice(&other.skills);
+    }
+
+    /// Rows, for a skill of `skill_dim` values.
+    pub fn rows(&self, skill_dim: usize) -> usize {
+        self.skills.len() / skill_dim.max(1)
+    }
+}
+
+/// One round of DAgger in skill space: the proposal fitted further from `start` (a fit of the
+/// same fitter) for `steps` Adam steps, `fraction` of every batch drawn from `visited`.
+pub struct DaggerRound<'a> {
+    pub number: usize,
+    pub start: &'a Checkpoint,
+    pub visited: &'a VisitedSkills,
+    pub fraction: f32,
+    pub steps: usize,
+}
+
+impl DaggerRound<'_> {
+    pub fn validate(&self) -> Result<()> {
+        if !(self.fraction.is_finite() && self.fraction > 0.0 && self.fraction <= 1.0) {
+            bail!("the share of each batch drawn from the visited states must be in (0, 1], got {}", self.fraction);
+        }
+        if self.visited.inputs.is_empty() {
+            bail!("a DAgger round needs visited states, and none were collected");
+        }
+        Ok(())
+    }
+}
+
+/// A checkpoint's encoders' reading of a dataset's windows, held for one or more fits of a skill
+/// proposal on it: the data's windows are read once however many DAgger rounds follow.
+pub struct ProposalFitter<'a> {
+    ck: &'a Checkpoint,
+    ds: &'a Dataset,
+    opts: ProposalFitOptions,
+    windows: Windows,
+    train: Posteriors,
+    val: Posteriors,
+    /// The layout with the proposal, and where its tensors lie in it.
+    model: SaltModel,
+}
+
+impl<'a> ProposalFitter<'a> {
+    /// Read the checkpoint's own training and validation windows of `ds` (the dataset `ck` was
+    /// trained on; `source` names it in errors) with its encoders.
+    pub fn new(ck: &'a Checkpoint, ds: &'a Dataset, source: &str, opts: &ProposalFitOptions) -> Result<Self> {
+        opts.validate()?;
+        let windows = checkpoint_windows(ck, ds, source)?;
+        let encoders = SaltModel::new(&ck.config.model);
+        let train_starts: Vec<usize> = windows.train.iter().copied().take(opts.schedule.windows).collect();
+        let train = read_posteriors(&encoders, ck, ds, &windows, &train_starts, SkillParts::Means);
+        let val_starts: Vec<usize> = windows.val.iter().copied().take(opts.schedule.val_windows).collect();
+        let val = read_posteriors(&encoders, ck, ds, &windows, &val_starts, SkillParts::Means);
+        let mut cfg = ck.config.model.clone();
+        cfg.skill_proposal_hidden = Some(opts.hidden);
+        cfg.skill_proposal_input = opts.input;
+        Ok(ProposalFitter { ck, ds, opts: opts.clone(), windows, train, val, model: SaltModel::new(&cfg) })
+    }
+
+    /// `other` as a start for this fitter's rounds: a checkpoint with a proposal of this fit's
+    /// width and input, every other tensor `ck`'s (an earlier fit of the same checkpoint);
+    /// `source` names it in errors.
+    pub fn proposal_of(&self, ck: &Checkpoint, other: Checkpoint, source: &str) -> Result<Checkpoint> {
+        if other.config.model != self.model.cfg || other.params.len() != self.model.layout.len() {
+            bail!(
+                "{source}: not a skill proposal of this fit's layout (width {}, reading the {:?}) on this checkpoint's model",
+                self.opts.hidden,
+                self.opts.input
+            );
+        }
+        let encoders = SaltModel::new(&ck.config.model);
+        for e in self.model.layout.entries.iter().filter(|e| !e.name.starts_with("skill_proposal.")) {
+            let old = encoders.layout.find(&e.name).expect("only the proposal's tensors are new");
+            if other.params[e.range()] != ck.params[old.range()] {
+                bail!("{source}: its {} differs from the checkpoint's: a proposal fitted on another model", e.name);
+            }
+        }
+        Ok(Checkpoint { adam: None, ..other })
+    }
+
+    /// The width of a proposal's input row: what it reads, then the goal.
+    pub fn input_width(&self) -> usize {
+        self.model.cfg.proposal_input_dim() + self.model.cfg.goal_dim
+    }
+
+    /// Row r: segment `(w, ki)` of `set`'s windows: its boundary state (or observation) and the
+    /// goal the data was heading for when the segment began (a diverse episode re-targets on
+    /// arrival, within a window too); the target its skill mean.
+    fn fill(&self, set: &Posteriors, rows: &[(usize, usize)], input: &mut Vec<f32>, target: &mut Vec<f32>) {
+        let c = &self.model.cfg;
+        let (k, sd, zd, gd, od) = (c.segments, c.state_dim, c.skill_dim, c.goal_dim, c.obs_dim);
+        let (input_dim, width) = (c.proposal_input_dim(), self.input_width());
+        input.resize(rows.len() * width, 0.0);
+        target.resize(rows.len() * zd, 0.0);
+        for (r, &(w, ki)) in rows.iter().enumerate() {
+            let dst = &mut input[r * width..(r + 1) * width];
+            let t = set.starts[w] + ki * c.segment_len;
+            match self.opts.input {
+                ProposalInput::State => {
+                    let s = (w * (k + 1) + ki) * sd;
+                    dst[..sd].copy_from_slice(&set.states[s..s + sd]);
+                }
+                ProposalInput::Observation => self.ck.norm.obs(self.ds.observation(t), &mut dst[..od]),
+            }
+            self.ck.norm.goal(&self.windows.goal(self.ds, t, gd), &mut dst[input_dim..]);
+            let z = (w * k + ki) * zd;
+            target[r * zd..(r + 1) * zd].copy_from_slice(&set.skill_means[z..z + zd]);
+        }
+    }
+
+    fn measure(&self, params: &[f32], round: usize, step: usize) -> ProposalMeasurement {
+        let c = &self.model.cfg;
+        let (k, sd, zd) = (c.segments, c.state_dim, c.skill_dim);
+        let proposal = self.model.proposal.as_ref().expect("the layout was built with a proposal");
+        let val_rows: Vec<(usize, usize)> = (0..self.val.starts.len()).flat_map(|w| (0..k).map(move |ki| (w, ki))).collect();
+        let (mut input, mut target) = (Vec::new(), Vec::new());
+        let (mut q, mut prior_c) = (GaussianMlpCache::default(), GaussianMlpCache::default());
+        let (mut ll, mut err_sq, mut prior_sq) = (0.0f64, 0.0f64, 0.0f64);
+        for chunk in val_rows.chunks(4096) {
+            self.fill(&self.val, chunk, &mut input, &mut target);
+            proposal.mlp.forward(&params[proposal.block.clone()], &input, chunk.len(), &mut q);
+            let states: Vec<f32> =
+                chunk.iter().flat_map(|&(w, ki)| self.val.states[(w * (k + 1) + ki) * sd..(w * (k + 1) + ki + 1) * sd].iter().copied()).collect();
+            self.model.prior.mlp.forward(&params[self.model.prior.block.clone()], &states, chunk.len(), &mut prior_c);
+            let (mut g1, mut g2) = (vec![0.0f32; target.len()], vec![0.0f32; target.len()]);
+            ll += gaussian_log_lik(&target, &q.head.mean, &q.head.std, 0.0, &mut g1, &mut g2);
+            for (i, &z) in target.iter().enumerate() {
+                let sigma = prior_c.head.std[i] as f64;
+                err_sq += ((q.head.mean[i] - z) as f64 / sigma).powi(2);
+                prior_sq += ((prior_c.head.mean[i] - z) as f64 / sigma).powi(2);
+            }
+        }
+        let n = (val_rows.len() * zd) as f64;
+        ProposalMeasurement {
+            round,
+            step,
+            val_log_lik: ll / val_rows.len() as f64,
+            whitened_error_rms: (err_sq / n).sqrt(),
+            prior_mean_error_rms: (prior_sq / n).sqrt(),
+        }
+    }
+
+    /// Fit a proposal of `opts.hidden` width: afresh on the data's windows, or with `round`
+    /// further from its start on the data's windows and the visited states together.
+    /// `on_measure` sees each measurement as it is made. Returns the checkpoint with the
+    /// proposal (without Adam moments; a proposal `ck` already has is replaced) and the
+    /// measurements.
+    pub fn fit(&self, round: Option<&DaggerRound>, on_measure: impl FnMut(&ProposalMeasurement)) -> Result<(Checkpoint, Vec<ProposalMeasurement>)> {
+        let c = &self.model.cfg;
+        let (k, zd, width) = (c.segments, c.skill_dim, self.input_width());
+        let mut out = self.ck.clone();
+        out.adam = None;
+        out.config.model = c.clone();
+        let mut params = match round {
+            Some(r) => {
+                r.validate()?;
+                if r.start.params.len() != self.model.layout.len() || r.start.config.model != *c {
+                    bail!("a DAgger round starts from a proposal of this fit's layout");
+                }
+                if r.visited.inputs.len() != r.visited.rows(zd) * width {
+                    bail!(
+                        "the visited states' rows are {} values wide with a skill of {zd}, the proposal reads {width}",
+                        r.visited.inputs.len() / r.visited.rows(zd).max(1)
+                    );
+                }
+                r.start.params.clone()
+            }
+            None => {
+                // The new layout: every tensor but the proposal's carried over by name.
+                let encoders = SaltModel::new(&self.ck.config.model);
+                let mut params = self.model.layout.init(self.opts.schedule.seed);
+                for e in self.model.layout.entries.iter().filter(|e| !e.name.starts_with("skill_proposal.")) {
+                    let old = encoders.layout.find(&e.name).expect("only the proposal's tensors are new");
+                    params[e.range()].copy_from_slice(&self.ck.params[old.range()]);
+                }
+                params
+            }
+        };
+        let number = round.map_or(0, |r| r.number);
+        let steps = round.map_or(self.opts.schedule.steps, |r| r.steps);
+        let proposal = self.model.proposal.as_ref().expect("the layout was built with a proposal");
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.opts.schedule.seed ^ number as u64);
+        let batch_rows = self.opts.schedule.batch;
+        // The visited states' share of each batch, at least one row where there is a round.
+        let from_visited = round.map_or(0, |r| ((r.fraction * batch_rows as f32).round() as usize).clamp(1, batch_rows));
+        let mut rows = vec![(0usize, 0usize); batch_rows - from_visited];
+        let batch = |input: &mut Vec<f32>, target: &mut Vec<f32>| {
+            for r in rows.iter_mut() {
+                *r = (rng.random_range(0..self.train.starts.len()), rng.random_range(0..k));
+            }
+            self.fill(&self.train, &rows, input, target);
+            if let Some(r) = round {
+                for _ in 0..from_visited {
+                    let i = rng.random_range(0..r.visited.rows(zd));
+                    input.extend_from_slice(&r.visited.inputs[i * width..(i + 1) * width]);
+                    target.extend_from_slice(&r.visited.skills[i * zd..(i + 1) * zd]);
+                }
+            }
+            batch_rows
+        };
+        let curve = fit_by_log_lik(
+            proposal,
+            &mut params,
+            steps,
+            self.opts.schedule.measurements,
+            self.opts.schedule.lr,
+            "the skill proposal",
+            batch,
+            |params: &[f32], step| self.measure(params, number, step),
+            on_measure,
+        )?;
+        out.params = params;
+        Ok((out, curve))
+    }
 }
 
 /// Add a proposal of `opts.hidden` width to `ck` and fit it on `ds` (the dataset `ck` was
@@ -67,100 +310,5 @@ pub fn fit_proposal(
     opts: &ProposalFitOptions,
     on_measure: impl FnMut(&ProposalMeasurement),
 ) -> Result<(Checkpoint, Vec<ProposalMeasurement>)> {
-    opts.validate()?;
-    let windows = checkpoint_windows(ck, ds, source)?;
-    let encoders = SaltModel::new(&ck.config.model);
-    let cfg = &encoders.cfg;
-    let (k, sd, zd, gd) = (cfg.segments, cfg.state_dim, cfg.skill_dim, cfg.goal_dim);
-    let train_starts: Vec<usize> = windows.train.iter().copied().take(opts.schedule.windows).collect();
-    let train = read_posteriors(&encoders, ck, ds, &windows, &train_starts, SkillParts::Means);
-    let val_starts: Vec<usize> = windows.val.iter().copied().take(opts.schedule.val_windows).collect();
-    let val = read_posteriors(&encoders, ck, ds, &windows, &val_starts, SkillParts::Means);
-    // The new layout: every tensor but the proposal's carried over by name.
-    let mut out = ck.clone();
-    out.adam = None;
-    out.config.model.skill_proposal_hidden = Some(opts.hidden);
-    out.config.model.skill_proposal_input = opts.input;
-    let model = SaltModel::new(&out.config.model);
-    let mut params = model.layout.init(opts.schedule.seed);
-    for e in model.layout.entries.iter().filter(|e| !e.name.starts_with("skill_proposal.")) {
-        let old = encoders.layout.find(&e.name).expect("only the proposal's tensors are new");
-        params[e.range()].copy_from_slice(&ck.params[old.range()]);
-    }
-    let proposal = model.proposal.as_ref().expect("the layout was built with a proposal");
-    let (od, input_dim) = (cfg.obs_dim, out.config.model.proposal_input_dim());
-    let width = input_dim + gd;
-    // The goal the data was heading for when the segment began (a diverse episode re-targets on
-    // arrival, within a window too).
-    let hh = cfg.segment_len;
-    let own_goal = |set: &Posteriors, w: usize, ki: usize| -> Vec<f32> { windows.goal(ds, set.starts[w] + ki * hh, gd) };
-    // Row r: segment `(w, ki)`'s boundary state (or observation) and its goal; the target its
-    // skill mean.
-    let fill = |set: &Posteriors, rows: &[(usize, usize)], input: &mut Vec<f32>, target: &mut Vec<f32>| {
-        input.resize(rows.len() * width, 0.0);
-        target.resize(rows.len() * zd, 0.0);
-        for (r, &(w, ki)) in rows.iter().enumerate() {
-            let dst = &mut input[r * width..(r + 1) * width];
-            match opts.input {
-                ProposalInput::State => {
-                    let s = (w * (k + 1) + ki) * sd;
-                    dst[..sd].copy_from_slice(&set.states[s..s + sd]);
-                }
-                ProposalInput::Observation => ck.norm.obs(ds.observation(set.starts[w] + ki * hh), &mut dst[..od]),
-            }
-            ck.norm.goal(&own_goal(set, w, ki), &mut dst[input_dim..]);
-            let z = (w * k + ki) * zd;
-            target[r * zd..(r + 1) * zd].copy_from_slice(&set.skill_means[z..z + zd]);
-        }
-    };
-    let val_rows: Vec<(usize, usize)> = (0..val.starts.len()).flat_map(|w| (0..k).map(move |ki| (w, ki))).collect();
-    let (block, prior_block) = (proposal.block.clone(), model.prior.block.clone());
-    let measure = |params: &[f32], step: usize| -> ProposalMeasurement {
-        let (mut input, mut target) = (Vec::new(), Vec::new());
-        let (mut c, mut prior_c) = (GaussianMlpCache::default(), GaussianMlpCache::default());
-        let (mut ll, mut err_sq, mut prior_sq) = (0.0f64, 0.0f64, 0.0f64);
-        for chunk in val_rows.chunks(4096) {
-            fill(&val, chunk, &mut input, &mut target);
-            proposal.mlp.forward(&params[block.clone()], &input, chunk.len(), &mut c);
-            let states: Vec<f32> =
-                chunk.iter().flat_map(|&(w, ki)| val.states[(w * (k + 1) + ki) * sd..(w * (k + 1) + ki + 1) * sd].iter().copied()).collect();
-            model.prior.mlp.forward(&params[prior_block.clone()], &states, chunk.len(), &mut prior_c);
-            let (mut g1, mut g2) = (vec![0.0f32; target.len()], vec![0.0f32; target.len()]);
-            ll += gaussian_log_lik(&target, &c.head.mean, &c.head.std, 0.0, &mut g1, &mut g2);
-            for (i, &z) in target.iter().enumerate() {
-                let sigma = prior_c.head.std[i] as f64;
-                err_sq += ((c.head.mean[i] - z) as f64 / sigma).powi(2);
-                prior_sq += ((prior_c.head.mean[i] - z) as f64 / sigma).powi(2);
-            }
-        }
-        let n = (val_rows.len() * zd) as f64;
-        ProposalMeasurement {
-            step,
-            val_log_lik: ll / val_rows.len() as f64,
-            whitened_error_rms: (err_sq / n).sqrt(),
-            prior_mean_error_rms: (prior_sq / n).sqrt(),
-        }
-    };
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.schedule.seed);
-    let mut rows = vec![(0usize, 0usize); opts.schedule.batch];
-    let batch = |input: &mut Vec<f32>, target: &mut Vec<f32>| {
-        for r in rows.iter_mut() {
-            *r = (rng.random_range(0..train.starts.len()), rng.random_range(0..k));
-        }
-        fill(&train, &rows, input, target);
-        rows.len()
-    };
-    let curve = fit_by_log_lik(
-        proposal,
-        &mut params,
-        opts.schedule.steps,
-        opts.schedule.measurements,
-        opts.schedule.lr,
-        "the skill proposal",
-        batch,
-        measure,
-        on_measure,
-    )?;
-    out.params = params;
-    Ok((out, curve))
+    ProposalFitter::new(ck, ds, source, opts)?.fit(None, on_measure)
 }

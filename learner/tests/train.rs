@@ -324,6 +324,68 @@ fn fitting_the_score_with_relabelled_goals_improves_it_and_changes_nothing_else(
     assert_eq!((ck.norm.score_metric.target(), through.norm.score_metric.target()), (ScoreTarget::Euclidean, ScoreTarget::Maze));
 }
 
+/// A DAgger round fits the proposal further from its start towards the visited states' labels:
+/// on a visited input it ends nearer its label than the start was; a round without rows, with
+/// rows of another width or with a share out of range is refused.
+#[test]
+fn a_dagger_round_fits_the_proposal_towards_the_visited_states() {
+    use salt_learner::fit::FitSchedule;
+    use salt_learner::proposal_fit::{DaggerRound, ProposalFitOptions, ProposalFitter, VisitedSkills};
+    use salt_shared::nn::mlp::GaussianMlpCache;
+    use salt_shared::salt::ProposalInput;
+    let (_dir, _, ck, ds) = fitted_model_and_data();
+    let schedule = FitSchedule { steps: 100, lr: 3e-3, batch: 128, windows: 500, val_windows: 32, measurements: 2, seed: 0 };
+    let fitter = ProposalFitter::new(&ck, &ds, "pm.hdf5", &ProposalFitOptions { schedule, hidden: 32, input: ProposalInput::State }).unwrap();
+    let (start, curve) = fitter.fit(None, |_| {}).unwrap();
+    assert!(curve.iter().all(|m| m.round == 0));
+    let c = &start.config.model;
+    let (sd, gd, zd) = (c.state_dim, c.goal_dim, c.skill_dim);
+    assert_eq!(fitter.input_width(), sd + gd);
+    // One visited state, labelled with a skill far from what the proposal gives there.
+    let (s, g) = (vec![0.3f32; sd], vec![-0.5f32; gd]);
+    let label = vec![2.0f32; zd];
+    let mut visited = VisitedSkills::default();
+    visited.push(&s, &g, &label);
+    assert_eq!(visited.rows(zd), 1);
+    let net = SaltModel::new(c).proposal.unwrap();
+    let off = |ck: &Checkpoint| {
+        let mut cache = GaussianMlpCache::default();
+        net.mlp.forward(&ck.params[net.block.clone()], &[s.clone(), g.clone()].concat(), 1, &mut cache);
+        cache.head.mean[..zd].iter().zip(&label).map(|(m, l)| (m - l).powi(2)).sum::<f32>().sqrt()
+    };
+    let round = DaggerRound { number: 1, start: &start, visited: &visited, fraction: 0.5, steps: 300 };
+    let (next, curve) = fitter.fit(Some(&round), |_| {}).unwrap();
+    assert!(curve.iter().all(|m| m.round == 1) && curve.last().unwrap().step == 300, "{curve:?}");
+    assert!(off(&next) < 0.75 * off(&start), "{} against {}", off(&next), off(&start));
+    // Only the proposal moved.
+    let model = SaltModel::new(c);
+    for e in model.layout.entries.iter().filter(|e| !e.name.starts_with("skill_proposal.")) {
+        assert_eq!(&next.params[e.range()], &start.params[e.range()], "{}", e.name);
+    }
+    let refused = |round: DaggerRound| fitter.fit(Some(&round), |_| {}).unwrap_err().to_string();
+    let none = VisitedSkills::default();
+    assert!(refused(DaggerRound { visited: &none, ..DaggerRound { number: 1, start: &start, visited: &visited, fraction: 0.25, steps: 10 } })
+        .contains("no"));
+    let e = refused(DaggerRound { number: 1, start: &start, visited: &visited, fraction: 0.0, steps: 10 });
+    assert!(e.contains("share"), "{e}");
+    let mut narrow = VisitedSkills::default();
+    narrow.push(&s[..sd - 1], &g, &label);
+    let e = refused(DaggerRound { number: 1, start: &start, visited: &narrow, fraction: 0.5, steps: 10 });
+    assert!(e.contains("wide"), "{e}");
+    let e = refused(DaggerRound { number: 1, start: &ck, visited: &visited, fraction: 0.5, steps: 10 });
+    assert!(e.contains("layout"), "{e}");
+    // A saved fit of the same checkpoint starts rounds; the checkpoint itself, or a proposal on
+    // other weights, does not.
+    assert_eq!(fitter.proposal_of(&ck, next.clone(), "next.safetensors").unwrap().params, next.params);
+    let e = fitter.proposal_of(&ck, ck.clone(), "plain.safetensors").unwrap_err().to_string();
+    assert!(e.contains("plain.safetensors") && e.contains("layout"), "{e}");
+    let mut other = next.clone();
+    let prior = model.layout.entries.iter().find(|e| e.name.starts_with("skill_prior.")).unwrap().range();
+    other.params[prior.start] += 1.0;
+    let e = fitter.proposal_of(&ck, other, "other.safetensors").unwrap_err().to_string();
+    assert!(e.contains("other.safetensors") && e.contains("another model"), "{e}");
+}
+
 /// `salt fit-proposal`: a proposal network is added (every other tensor carried over as it
 /// was), and on held-out segments it lies nearer the encoder's skills than the prior's mean.
 #[test]

@@ -10,6 +10,7 @@ use crate::rollout::{sequence_scores, unwhiten, whiten};
 use crate::skill_basis::{BasisPart, SkillBasis};
 use anyhow::{bail, Result};
 use rand::{Rng, SeedableRng};
+use salt_learner::proposal_fit::VisitedSkills;
 use salt_shared::nn::mlp::GaussianMlpCache;
 use salt_shared::salt::bc::{BcCheckpoint, BcModel};
 use salt_shared::salt::{DecisionInputs, MpcActor, ProposalInput, SkillSource, Stepped};
@@ -320,6 +321,17 @@ struct LocalSkills<'a> {
     seeds: Vec<u64>,
     /// Per environment, what this step's decision measured about its pick.
     notes: Vec<DecisionNotes>,
+    /// Per environment, whether its trial has ended (its decisions are not collected).
+    done: Vec<bool>,
+}
+
+/// The oracle looked up beside the proposal's decisions: the behaviour policy's look-ahead,
+/// the skill basis to measure the distance in, and the states visited with the oracle's skill
+/// there, where they are collected (`salt fit-proposal --dagger-rounds`).
+struct OracleComparison {
+    look_ahead: OracleSkills,
+    basis: Option<SkillBasis>,
+    visited: Option<VisitedSkills>,
 }
 
 /// Where a method's skills come from, with what only that method needs.
@@ -339,7 +351,7 @@ enum Source {
     Subgoals(SubgoalCells),
     /// `Method::Proposal`: the proposal's skill, measured against the oracle's where `compare`
     /// is set (and within a skill basis, where it has one).
-    Proposal { compare: Option<(OracleSkills, Option<SkillBasis>)> },
+    Proposal { compare: Option<OracleComparison> },
 }
 
 impl Source {
@@ -358,9 +370,9 @@ impl Source {
     /// The behaviour policy's look-ahead, where this source reads one.
     fn look_ahead(&mut self) -> Option<&mut OracleSkills> {
         match self {
-            Source::Oracle { look_ahead, .. } | Source::Choice { look_ahead } | Source::Proposal { compare: Some((look_ahead, _)) } => {
-                Some(look_ahead)
-            }
+            Source::Oracle { look_ahead, .. }
+            | Source::Choice { look_ahead }
+            | Source::Proposal { compare: Some(OracleComparison { look_ahead, .. }) } => Some(look_ahead),
             _ => None,
         }
     }
@@ -459,12 +471,16 @@ impl SkillSource for LocalSkills<'_> {
                     ProposalInput::Observation => at.obs,
                 };
                 let z = agent.proposal_skills(inputs, at.goals).expect("a proposal method is built only on a checkpoint with a proposal");
-                if let Some((looked_up, basis)) = compare {
+                if let Some(OracleComparison { look_ahead, basis, visited }) = compare {
+                    let xd = c.proposal_input_dim();
                     for (i, zi) in z.iter().enumerate() {
-                        let oracle = &looked_up.sequences(i, k, zd)[..zd];
+                        let oracle = &look_ahead.sequences(i, k, zd)[..zd];
                         notes[i].oracle_distance = Some(whitened_distance(agent, state(i), zi, oracle));
                         if let Some(b) = basis {
                             note_in_basis(&mut notes[i], agent, state(i), zi, oracle, b);
+                        }
+                        if let Some(v) = visited.as_mut().filter(|_| !self.done[i]) {
+                            v.push(&inputs[i * xd..(i + 1) * xd], goal(i), oracle);
                         }
                     }
                 }
@@ -654,7 +670,7 @@ impl<'a> SaltPolicy<'a> {
 
     fn with(agent: &'a mut Agent, source: Source) -> Self {
         SaltPolicy {
-            skills: LocalSkills { agent, source, seeds: vec![], notes: vec![] },
+            skills: LocalSkills { agent, source, seeds: vec![], notes: vec![], done: vec![] },
             actor: None,
             log: vec![],
             done: vec![],
@@ -668,10 +684,28 @@ impl<'a> SaltPolicy<'a> {
     /// With `basis`, the distance is also measured within it (`DecisionNotes::oracle_basis_distance`).
     pub fn compared_with_oracle(mut self, look_ahead: OracleSkills, basis: Option<SkillBasis>) -> Self {
         match &mut self.skills.source {
-            Source::Proposal { compare } => *compare = Some((look_ahead, basis)),
+            Source::Proposal { compare } => *compare = Some(OracleComparison { look_ahead, basis, visited: None }),
             _ => panic!("only the proposal is compared with the oracle"),
         }
         self
+    }
+
+    /// Keep every state the proposal decides at, with the oracle's skill there, until
+    /// `take_visited` (`compared_with_oracle` first): the rows of a DAgger round.
+    pub fn collecting_visited(mut self) -> Self {
+        match &mut self.skills.source {
+            Source::Proposal { compare: Some(c) } => c.visited = Some(VisitedSkills::default()),
+            _ => panic!("only the proposal compared with the oracle collects its visited states"),
+        }
+        self
+    }
+
+    /// The states collected since `collecting_visited` (or the last take), and empty from then on.
+    pub fn take_visited(&mut self) -> VisitedSkills {
+        match &mut self.skills.source {
+            Source::Proposal { compare: Some(OracleComparison { visited: Some(v), .. }) } => std::mem::take(v),
+            _ => VisitedSkills::default(),
+        }
     }
 
     /// Move each of the oracle's skills by `r` prior standard deviations along a random
@@ -760,6 +794,7 @@ impl BatchPolicy for SaltPolicy<'_> {
         }
         self.skills.seeds.clear();
         self.skills.seeds.extend_from_slice(trial_seeds);
+        self.skills.done.clone_from(&self.done);
         let stepped = actor.step(t, obs, goals, &mut self.skills, actions).expect("local skill sources do not fail");
         if stepped != Stepped::Decided {
             return false;

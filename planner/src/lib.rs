@@ -9,6 +9,7 @@ pub mod eval_run;
 pub mod inspect;
 pub mod library;
 pub mod oracle;
+pub mod proposal_dagger;
 pub mod replay;
 pub mod rollout;
 pub mod server;

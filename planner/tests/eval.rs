@@ -825,3 +825,64 @@ fn a_cut_history_reads_the_state_a_fresh_window_would() {
         }
     }
 }
+
+/// The proposal compared with the oracle collects every state it decides at while its trial
+/// runs, labelled with the oracle's skill there; DAgger rounds drive it, collect those states
+/// and fit it further on them.
+#[test]
+fn dagger_collects_the_proposals_states_with_the_oracles_skills_and_fits_on_them() {
+    use salt_learner::fit::FitSchedule;
+    use salt_learner::proposal_fit::{ProposalFitOptions, ProposalFitter};
+    use salt_planner::oracle::OracleSkills;
+    use salt_planner::proposal_dagger::{dagger, DaggerOptions};
+    use salt_sim::controller::Behaviour;
+    let dir = tempfile::tempdir().unwrap();
+    let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
+    let with_proposal = with_small_proposal(dir.path(), &ck, salt_shared::salt::ProposalInput::State);
+    let c = &ck.config.model;
+    let (sd, gd, zd) = (c.state_dim, c.goal_dim, c.skill_dim);
+    let mut config = EnvConfig::preset("pointmaze-umaze").unwrap();
+    config.max_episode_steps = 40;
+    let env = EnvModel::new(config.clone()).unwrap();
+    let opts = EvalOptions {
+        env: config.clone(),
+        trials: 2,
+        seed: 3,
+        batch_envs: 2,
+        goal: None,
+        keep_paths: false,
+        keep_decisions: true,
+        skip: Default::default(),
+    };
+    let mut agent = Agent::new(with_proposal, 1).unwrap();
+    let mut policy = SaltPolicy::new(&mut agent, Method::Proposal, CemConfig::default())
+        .compared_with_oracle(OracleSkills::new(Behaviour::Scripted, env), None)
+        .collecting_visited();
+    let records = evaluate(&mut policy, &opts, |_| {}).unwrap();
+    let visited = policy.take_visited();
+    let decisions: usize = records.iter().map(|r| r.decision_log.len()).sum();
+    assert!(decisions > 0);
+    assert_eq!(visited.rows(zd), decisions, "one row per decision of a running trial");
+    assert_eq!(visited.inputs.len(), decisions * (sd + gd));
+    assert!(visited.skills.iter().all(|x| x.is_finite()));
+    assert!(policy.take_visited().inputs.is_empty(), "taken once");
+
+    let (ds, _) = salt_shared::Dataset::read(&dir.path().join("pm.hdf5")).unwrap();
+    let schedule = FitSchedule { steps: 20, lr: 1e-3, batch: 64, windows: 100, val_windows: 8, measurements: 2, seed: 0 };
+    let fitter =
+        ProposalFitter::new(&ck, &ds, "pm.hdf5", &ProposalFitOptions { schedule, hidden: 16, input: salt_shared::salt::ProposalInput::State })
+            .unwrap();
+    let (start, _) = fitter.fit(None, |_| {}).unwrap();
+    let d = DaggerOptions { env: config, rounds: 2, trials: 2, seed: 100, batch_envs: 2, steps: 20, fraction: 0.5, filter_window: None, threads: 1 };
+    let mut rounds_measured = vec![];
+    let (last, reports) = dagger(&fitter, start.clone(), &d, |_| {}, |m| rounds_measured.push(m.round)).unwrap();
+    assert_eq!(reports.len(), 2);
+    assert!(reports.iter().all(|r| r.new_rows > 0 && r.rollouts.trials == 2), "{reports:?}");
+    assert_eq!((reports[0].rows, reports[1].rows), (reports[0].new_rows, reports[0].new_rows + reports[1].new_rows));
+    assert_eq!(rounds_measured, vec![1, 1, 2, 2], "each round's fit measured before and after");
+    assert_ne!(last.params, start.params, "the rounds fitted the proposal further");
+    let e = DaggerOptions { fraction: 0.0, ..d.clone() }.validate().unwrap_err().to_string();
+    assert!(e.contains("--dagger-fraction"), "{e}");
+    let e = DaggerOptions { filter_window: Some(0), ..d }.validate().unwrap_err().to_string();
+    assert!(e.contains("--filter-window"), "{e}");
+}
