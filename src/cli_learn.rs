@@ -299,6 +299,11 @@ pub struct DaggerArgs {
     /// --checkpoint with the same width and input) instead of fitting one on the data first.
     #[arg(long)]
     pub dagger_start: Option<PathBuf>,
+    /// Keep the labelled states here (safetensors), written after every round with the
+    /// proposal (--out): where the file exists, the run goes on from its states and round
+    /// count (with --dagger-start --out, from where a stopped run left off).
+    #[arg(long)]
+    pub dagger_visited: Option<PathBuf>,
     /// Trials the proposal drives each round.
     #[arg(long, default_value_t = 50)]
     pub dagger_trials: usize,
@@ -330,8 +335,8 @@ impl DaggerArgs {
     /// The rounds' options, checked, or None for no rounds.
     fn options(&self) -> Result<Option<salt_planner::proposal_dagger::DaggerOptions>> {
         if self.dagger_rounds == 0 {
-            if self.dagger_start.is_some() {
-                bail!("--dagger-start goes with --dagger-rounds (at least 1)");
+            if self.dagger_start.is_some() || self.dagger_visited.is_some() {
+                bail!("--dagger-start and --dagger-visited go with --dagger-rounds (at least 1)");
             }
             return Ok(None);
         }
@@ -357,7 +362,7 @@ impl DaggerArgs {
 }
 
 pub fn fit_proposal_cmd(a: FitProposalArgs) -> Result<()> {
-    use salt_learner::proposal_fit::ProposalFitter;
+    use salt_learner::proposal_fit::{ProposalFitter, VisitedSkills};
     let opts = salt_learner::proposal_fit::ProposalFitOptions {
         schedule: a.files.schedule(a.steps, a.lr, a.batch, a.windows),
         hidden: a.hidden,
@@ -383,9 +388,19 @@ pub fn fit_proposal_cmd(a: FitProposalArgs) -> Result<()> {
                 None => fitter.fit(None, &mut *on)?,
             };
             let Some(d) = &dagger else { return Ok((fitted, curve)) };
-            let (fitted, _) = salt_planner::proposal_dagger::dagger(
+            let (width, zd) = (fitter.input_width(), fitted.config.model.skill_dim);
+            let (visited, rounds_done) = match &a.dagger.dagger_visited {
+                Some(path) if path.exists() => {
+                    let (v, rounds) = VisitedSkills::load(path, width, zd)?;
+                    eprintln!("going on after round {rounds}: {} labelled states from {}", v.rows(zd), path.display());
+                    (v, rounds)
+                }
+                _ => (VisitedSkills::default(), 0),
+            };
+            let start = salt_planner::proposal_dagger::DaggerState { proposal: fitted, visited, rounds_done };
+            let (last, _) = salt_planner::proposal_dagger::dagger(
                 &fitter,
-                fitted,
+                start,
                 d,
                 |r| {
                     let m = &r.rollouts;
@@ -407,8 +422,15 @@ pub fn fit_proposal_cmd(a: FitProposalArgs) -> Result<()> {
                     curve.push(*m);
                     on(m)
                 },
+                |state| {
+                    state.proposal.save(&a.files.out)?;
+                    match &a.dagger.dagger_visited {
+                        Some(path) => state.visited.save(path, width, zd, state.rounds_done),
+                        None => Ok(()),
+                    }
+                },
             )?;
-            Ok((fitted, curve))
+            Ok((last.proposal, curve))
         },
         |m, secs| {
             format!("{:>6} {:>8} {:>12.2} {:>24.3} {:>26.3} {:>9.1}", m.round, m.step, m.val_log_lik, m.whitened_error_rms, m.prior_mean_error_rms, secs)

@@ -485,6 +485,44 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     assert!(!ok && err.contains("reads the observation"), "{err}");
     let (ok, _, err) = eval_method(&p("proposal-obs.safetensors"), &p("eval-subgoals-obs"), "subgoals");
     assert!(!ok && err.contains("reads the observation"), "{err}");
+    // DAgger rounds from the fitted proposal keep their labelled states and the proposal after
+    // every round; a second run goes on from them with the next round.
+    let dagger = |start: &str| {
+        salt(&[
+            "fit-proposal",
+            "--checkpoint",
+            &ck,
+            "--dataset",
+            &p("pm.hdf5"),
+            "--out",
+            &p("dagger.safetensors"),
+            "--hidden",
+            "16",
+            "--measurements",
+            "2",
+            "--dagger-rounds",
+            "1",
+            "--dagger-trials",
+            "2",
+            "--batch-envs",
+            "2",
+            "--dagger-steps",
+            "10",
+            "--env",
+            "pointmaze-medium",
+            "--dagger-start",
+            start,
+            "--dagger-visited",
+            &p("visited.safetensors"),
+        ])
+    };
+    let (ok, out, err) = dagger(&p("proposal.safetensors"));
+    assert!(ok && err.contains("round 1: the proposal reached") && out.lines().any(|l| l.trim_start().starts_with("1 ")), "{out}{err}");
+    assert!(std::path::Path::new(&p("visited.safetensors")).exists() && std::path::Path::new(&p("dagger.safetensors")).exists());
+    let (ok, out, err) = dagger(&p("dagger.safetensors"));
+    assert!(ok && err.contains("going on after round 1") && err.contains("round 2: the proposal reached"), "{out}{err}");
+    let (ok, _, err) = dagger(&ck);
+    assert!(!ok && err.contains(&ck) && err.contains("layout"), "{err}");
 }
 
 #[test]

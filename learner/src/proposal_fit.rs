@@ -21,12 +21,15 @@
 //! DAgger in skill space.
 
 use crate::fit::{checkpoint_windows, fit_by_log_lik, read_posteriors, FitSchedule, Posteriors, SkillParts};
-use anyhow::{bail, Result};
+use anyhow::{anyhow, bail, Result};
 use rand::{Rng, SeedableRng};
 use salt_shared::dataset::Dataset;
 use salt_shared::nn::dist::gaussian_log_lik;
 use salt_shared::nn::mlp::GaussianMlpCache;
+use salt_shared::salt::checkpoint::{read_safetensors, tensor_of_shape, write_safetensors};
 use salt_shared::salt::{Checkpoint, ProposalInput, SaltModel, Windows};
+use std::collections::HashMap;
+use std::path::Path;
 
 #[derive(Clone, Debug)]
 pub struct ProposalFitOptions {
@@ -88,7 +91,38 @@ impl VisitedSkills {
     pub fn rows(&self, skill_dim: usize) -> usize {
         self.skills.len() / skill_dim.max(1)
     }
+
+    /// Write the rows (inputs `width` wide, skills `skill_dim`) and the DAgger rounds they came
+    /// from to `path` (safetensors, via a temporary file), so that a stopped run goes on.
+    pub fn save(&self, path: &Path, width: usize, skill_dim: usize, rounds: usize) -> Result<()> {
+        let n = self.rows(skill_dim);
+        let meta = HashMap::from([("format".to_string(), VISITED_FORMAT.to_string()), ("rounds".to_string(), rounds.to_string())]);
+        write_safetensors(path, &[("inputs".into(), vec![n, width], &self.inputs), ("skills".into(), vec![n, skill_dim], &self.skills)], meta)
+    }
+
+    /// The rows `save` wrote to `path` and the rounds they came from, checked against the
+    /// widths this fit reads; errors name the file.
+    pub fn load(path: &Path, width: usize, skill_dim: usize) -> Result<(VisitedSkills, usize)> {
+        let src = path.display().to_string();
+        let (meta, tensors) = read_safetensors(path)?;
+        if meta.get("format").map(String::as_str) != Some(VISITED_FORMAT) {
+            bail!("{src}: not a file of visited states (`salt fit-proposal --dagger-visited`)");
+        }
+        let rounds: usize = meta.get("rounds").and_then(|r| r.parse().ok()).ok_or_else(|| anyhow!("{src}: no round count in its metadata"))?;
+        let n = tensors.get("skills").map_or(0, |(shape, _)| shape.first().copied().unwrap_or(0));
+        let visited = VisitedSkills {
+            inputs: tensor_of_shape(&tensors, "inputs", &[n, width], &src)?,
+            skills: tensor_of_shape(&tensors, "skills", &[n, skill_dim], &src)?,
+        };
+        if visited.inputs.iter().chain(&visited.skills).any(|x| !x.is_finite()) {
+            bail!("{src}: non-finite values among the visited states");
+        }
+        Ok((visited, rounds))
+    }
 }
+
+/// The `format` a file of visited states carries in its metadata.
+const VISITED_FORMAT: &str = "salt-visited-skills-1";
 
 /// One round of DAgger in skill space: the proposal fitted further from `start` (a fit of the
 /// same fitter) for `steps` Adam steps, `fraction` of every batch drawn from `visited`.

@@ -374,6 +374,17 @@ fn a_dagger_round_fits_the_proposal_towards_the_visited_states() {
     assert!(e.contains("wide"), "{e}");
     let e = refused(DaggerRound { number: 1, start: &ck, visited: &visited, fraction: 0.5, steps: 10 });
     assert!(e.contains("layout"), "{e}");
+    // The visited states survive a save and a load with their round count; a file of other
+    // widths, or another kind of file, is refused by name.
+    let path = _dir.path().join("visited.safetensors");
+    visited.save(&path, sd + gd, zd, 3).unwrap();
+    assert_eq!(VisitedSkills::load(&path, sd + gd, zd).unwrap(), (visited.clone(), 3));
+    let e = VisitedSkills::load(&path, sd + gd + 1, zd).unwrap_err().to_string();
+    assert!(e.contains("visited.safetensors") && e.contains("shape"), "{e}");
+    let ck_path = _dir.path().join("next.safetensors");
+    next.save(&ck_path).unwrap();
+    let e = VisitedSkills::load(&ck_path, sd + gd, zd).unwrap_err().to_string();
+    assert!(e.contains("next.safetensors") && e.contains("visited states"), "{e}");
     // A saved fit of the same checkpoint starts rounds; the checkpoint itself, or a proposal on
     // other weights, does not.
     assert_eq!(fitter.proposal_of(&ck, next.clone(), "next.safetensors").unwrap().params, next.params);

@@ -70,24 +70,35 @@ pub struct RoundReport {
     pub rows: usize,
 }
 
-/// Drive `proposal` (a fit of `fitter`) for `opts.rounds` rounds, fitting it further after each
-/// on everything visited so far. `on_round` sees each round's rollouts, `on_measure` each fit's
-/// measurements. Returns the last round's proposal and every round's report.
+/// Where a DAgger run stands: the proposal, every state labelled so far, and the rounds done
+/// (the next round takes the next block of seeds).
+#[derive(Clone, Debug)]
+pub struct DaggerState {
+    pub proposal: Checkpoint,
+    pub visited: VisitedSkills,
+    pub rounds_done: usize,
+}
+
+/// Run `opts.rounds` more rounds from `state` (its proposal a fit of `fitter`): each drives the
+/// proposal, labels the states it decided at, and fits it further on everything labelled so
+/// far. `on_round` sees each round's rollouts, `on_measure` each fit's measurements, and
+/// `after_round` the state after each round's fit (to keep it: a stop then loses at most one
+/// round). Returns the last state and this run's reports.
 pub fn dagger(
     fitter: &ProposalFitter,
-    mut proposal: Checkpoint,
+    mut state: DaggerState,
     opts: &DaggerOptions,
     mut on_round: impl FnMut(&RoundReport),
     mut on_measure: impl FnMut(&ProposalMeasurement),
-) -> Result<(Checkpoint, Vec<RoundReport>)> {
+    mut after_round: impl FnMut(&DaggerState) -> Result<()>,
+) -> Result<(DaggerState, Vec<RoundReport>)> {
     opts.validate()?;
     let env = EnvModel::new(opts.env.clone())?;
     let behaviour = Behaviour::choose(None, None, &env)?;
-    let mut visited = VisitedSkills::default();
     let mut reports = Vec::with_capacity(opts.rounds);
-    let zd = proposal.config.model.skill_dim;
-    for round in 1..=opts.rounds {
-        let mut agent = Agent::new(proposal.clone(), opts.threads)?;
+    let zd = state.proposal.config.model.skill_dim;
+    for round in state.rounds_done + 1..=state.rounds_done + opts.rounds {
+        let mut agent = Agent::new(state.proposal.clone(), opts.threads)?;
         agent.check_env(&opts.env, "the proposal being fitted")?;
         let look_ahead = OracleSkills::new(behaviour.clone(), env.clone());
         let window = opts.filter_window.unwrap_or(agent.model.cfg.window());
@@ -107,12 +118,15 @@ pub fn dagger(
         };
         let records = evaluate(&mut policy, &eval, |_| {})?;
         let new = policy.take_visited();
-        visited.extend(&new);
-        let report = RoundReport { round, rollouts: MethodSummary::of(Method::Proposal, &records), new_rows: new.rows(zd), rows: visited.rows(zd) };
+        state.visited.extend(&new);
+        let report =
+            RoundReport { round, rollouts: MethodSummary::of(Method::Proposal, &records), new_rows: new.rows(zd), rows: state.visited.rows(zd) };
         on_round(&report);
         reports.push(report);
-        let step = DaggerRound { number: round, start: &proposal, visited: &visited, fraction: opts.fraction, steps: opts.steps };
-        proposal = fitter.fit(Some(&step), &mut on_measure)?.0;
+        let step = DaggerRound { number: round, start: &state.proposal, visited: &state.visited, fraction: opts.fraction, steps: opts.steps };
+        state.proposal = fitter.fit(Some(&step), &mut on_measure)?.0;
+        state.rounds_done = round;
+        after_round(&state)?;
     }
-    Ok((proposal, reports))
+    Ok((state, reports))
 }

@@ -834,7 +834,7 @@ fn dagger_collects_the_proposals_states_with_the_oracles_skills_and_fits_on_them
     use salt_learner::fit::FitSchedule;
     use salt_learner::proposal_fit::{ProposalFitOptions, ProposalFitter};
     use salt_planner::oracle::OracleSkills;
-    use salt_planner::proposal_dagger::{dagger, DaggerOptions};
+    use salt_planner::proposal_dagger::{dagger, DaggerOptions, DaggerState};
     use salt_sim::controller::Behaviour;
     let dir = tempfile::tempdir().unwrap();
     let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
@@ -874,13 +874,32 @@ fn dagger_collects_the_proposals_states_with_the_oracles_skills_and_fits_on_them
             .unwrap();
     let (start, _) = fitter.fit(None, |_| {}).unwrap();
     let d = DaggerOptions { env: config, rounds: 2, trials: 2, seed: 100, batch_envs: 2, steps: 20, fraction: 0.5, filter_window: None, threads: 1 };
-    let mut rounds_measured = vec![];
-    let (last, reports) = dagger(&fitter, start.clone(), &d, |_| {}, |m| rounds_measured.push(m.round)).unwrap();
+    let (mut rounds_measured, mut kept) = (vec![], vec![]);
+    let fresh = DaggerState { proposal: start.clone(), visited: Default::default(), rounds_done: 0 };
+    let (last, reports) = dagger(
+        &fitter,
+        fresh,
+        &d,
+        |_| {},
+        |m| rounds_measured.push(m.round),
+        |s| {
+            kept.push(s.clone());
+            Ok(())
+        },
+    )
+    .unwrap();
     assert_eq!(reports.len(), 2);
     assert!(reports.iter().all(|r| r.new_rows > 0 && r.rollouts.trials == 2), "{reports:?}");
     assert_eq!((reports[0].rows, reports[1].rows), (reports[0].new_rows, reports[0].new_rows + reports[1].new_rows));
     assert_eq!(rounds_measured, vec![1, 1, 2, 2], "each round's fit measured before and after");
-    assert_ne!(last.params, start.params, "the rounds fitted the proposal further");
+    assert_ne!(last.proposal.params, start.params, "the rounds fitted the proposal further");
+    assert_eq!(last.rounds_done, 2);
+    assert_eq!(kept.iter().map(|s| s.rounds_done).collect::<Vec<_>>(), vec![1, 2], "the state is handed out after every round");
+    // Going on from the state after round 1 runs round 2 as the uninterrupted run did: the same
+    // seeds from the same proposal give the same rollouts and labels.
+    let (again, more) = dagger(&fitter, kept[0].clone(), &DaggerOptions { rounds: 1, ..d.clone() }, |_| {}, |_| {}, |_| Ok(())).unwrap();
+    assert_eq!((more.len(), more[0].round, more[0].new_rows), (1, 2, reports[1].new_rows));
+    assert_eq!(again.visited, last.visited);
     let e = DaggerOptions { fraction: 0.0, ..d.clone() }.validate().unwrap_err().to_string();
     assert!(e.contains("--dagger-fraction"), "{e}");
     let e = DaggerOptions { filter_window: Some(0), ..d }.validate().unwrap_err().to_string();
