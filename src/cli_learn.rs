@@ -292,7 +292,8 @@ pub struct FitProposalArgs {
 /// and the proposal is fitted further on the data and all visited states.
 #[derive(Args)]
 pub struct DaggerArgs {
-    /// Rounds of rollouts and refits (0: the fit on the data alone).
+    /// Rounds of rollouts and refits in all, those --dagger-visited holds included (0: the fit
+    /// on the data alone).
     #[arg(long, default_value_t = 0)]
     pub dagger_rounds: usize,
     /// Start the rounds from this checkpoint's proposal (an earlier `salt fit-proposal` of
@@ -398,7 +399,7 @@ pub fn fit_proposal_cmd(a: FitProposalArgs) -> Result<()> {
                 _ => (VisitedSkills::default(), 0),
             };
             let start = salt_planner::proposal_dagger::DaggerState { proposal: fitted, visited, rounds_done };
-            let (last, _) = salt_planner::proposal_dagger::dagger(
+            let (last, reports) = salt_planner::proposal_dagger::dagger(
                 &fitter,
                 start,
                 d,
@@ -430,6 +431,9 @@ pub fn fit_proposal_cmd(a: FitProposalArgs) -> Result<()> {
                     }
                 },
             )?;
+            if reports.is_empty() {
+                eprintln!("all {} rounds asked for were done already; {} is the last round's proposal", d.rounds, a.files.out.display());
+            }
             Ok((last.proposal, curve))
         },
         |m, secs| {

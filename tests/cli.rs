@@ -486,8 +486,8 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     let (ok, _, err) = eval_method(&p("proposal-obs.safetensors"), &p("eval-subgoals-obs"), "subgoals");
     assert!(!ok && err.contains("reads the observation"), "{err}");
     // DAgger rounds from the fitted proposal keep their labelled states and the proposal after
-    // every round; a second run goes on from them with the next round.
-    let dagger = |start: &str| {
+    // every round; a second run with more rounds in all goes on from them with the next round.
+    let dagger = |start: &str, rounds: &str| {
         salt(&[
             "fit-proposal",
             "--checkpoint",
@@ -501,7 +501,7 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
             "--measurements",
             "2",
             "--dagger-rounds",
-            "1",
+            rounds,
             "--dagger-trials",
             "2",
             "--batch-envs",
@@ -516,12 +516,12 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
             &p("visited.safetensors"),
         ])
     };
-    let (ok, out, err) = dagger(&p("proposal.safetensors"));
+    let (ok, out, err) = dagger(&p("proposal.safetensors"), "1");
     assert!(ok && err.contains("round 1: the proposal reached") && out.lines().any(|l| l.trim_start().starts_with("1 ")), "{out}{err}");
     assert!(std::path::Path::new(&p("visited.safetensors")).exists() && std::path::Path::new(&p("dagger.safetensors")).exists());
-    let (ok, out, err) = dagger(&p("dagger.safetensors"));
+    let (ok, out, err) = dagger(&p("dagger.safetensors"), "2");
     assert!(ok && err.contains("going on after round 1") && err.contains("round 2: the proposal reached"), "{out}{err}");
-    let (ok, _, err) = dagger(&ck);
+    let (ok, _, err) = dagger(&ck, "2");
     assert!(!ok && err.contains(&ck) && err.contains("layout"), "{err}");
 }
 

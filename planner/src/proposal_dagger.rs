@@ -22,6 +22,7 @@ use salt_sim::{EnvConfig, EnvModel};
 #[derive(Clone, Debug)]
 pub struct DaggerOptions {
     pub env: EnvConfig,
+    /// Rounds in all, those a resumed run has done included.
     pub rounds: usize,
     /// Trials the proposal drives each round.
     pub trials: usize,
@@ -79,7 +80,7 @@ pub struct DaggerState {
     pub rounds_done: usize,
 }
 
-/// Run `opts.rounds` more rounds from `state` (its proposal a fit of `fitter`): each drives the
+/// Run the rounds from `state` (its proposal a fit of `fitter`) up to `opts.rounds`: each drives the
 /// proposal, labels the states it decided at, and fits it further on everything labelled so
 /// far. `on_round` sees each round's rollouts, `on_measure` each fit's measurements, and
 /// `after_round` the state after each round's fit (to keep it: a stop then loses at most one
@@ -95,9 +96,9 @@ pub fn dagger(
     opts.validate()?;
     let env = EnvModel::new(opts.env.clone())?;
     let behaviour = Behaviour::choose(None, None, &env)?;
-    let mut reports = Vec::with_capacity(opts.rounds);
+    let mut reports = Vec::new();
     let zd = state.proposal.config.model.skill_dim;
-    for round in state.rounds_done + 1..=state.rounds_done + opts.rounds {
+    for round in state.rounds_done + 1..=opts.rounds {
         let mut agent = Agent::new(state.proposal.clone(), opts.threads)?;
         agent.check_env(&opts.env, "the proposal being fitted")?;
         let look_ahead = OracleSkills::new(behaviour.clone(), env.clone());

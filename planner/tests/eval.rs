@@ -897,9 +897,12 @@ fn dagger_collects_the_proposals_states_with_the_oracles_skills_and_fits_on_them
     assert_eq!(kept.iter().map(|s| s.rounds_done).collect::<Vec<_>>(), vec![1, 2], "the state is handed out after every round");
     // Going on from the state after round 1 runs round 2 as the uninterrupted run did: the same
     // seeds from the same proposal give the same rollouts and labels.
-    let (again, more) = dagger(&fitter, kept[0].clone(), &DaggerOptions { rounds: 1, ..d.clone() }, |_| {}, |_| {}, |_| Ok(())).unwrap();
+    let (again, more) = dagger(&fitter, kept[0].clone(), &d, |_| {}, |_| {}, |_| Ok(())).unwrap();
     assert_eq!((more.len(), more[0].round, more[0].new_rows), (1, 2, reports[1].new_rows));
     assert_eq!(again.visited, last.visited);
+    // A run whose rounds are all done does none.
+    let (done, none) = dagger(&fitter, last.clone(), &d, |_| {}, |_| {}, |_| Ok(())).unwrap();
+    assert!(none.is_empty() && done.proposal.params == last.proposal.params);
     let e = DaggerOptions { fraction: 0.0, ..d.clone() }.validate().unwrap_err().to_string();
     assert!(e.contains("--dagger-fraction"), "{e}");
     let e = DaggerOptions { filter_window: Some(0), ..d }.validate().unwrap_err().to_string();
