@@ -363,7 +363,7 @@ impl DaggerArgs {
 }
 
 pub fn fit_proposal_cmd(a: FitProposalArgs) -> Result<()> {
-    use salt_learner::proposal_fit::{ProposalFitter, VisitedSkills};
+    use salt_learner::proposal_fit::ProposalFitter;
     let opts = salt_learner::proposal_fit::ProposalFitOptions {
         schedule: a.files.schedule(a.steps, a.lr, a.batch, a.windows),
         hidden: a.hidden,
@@ -389,57 +389,72 @@ pub fn fit_proposal_cmd(a: FitProposalArgs) -> Result<()> {
                 None => fitter.fit(None, &mut *on)?,
             };
             let Some(d) = &dagger else { return Ok((fitted, curve)) };
-            let (width, zd) = (fitter.input_width(), fitted.config.model.skill_dim);
-            let (visited, rounds_done) = match &a.dagger.dagger_visited {
-                Some(path) if path.exists() => {
-                    let (v, rounds) = VisitedSkills::load(path, width, zd)?;
-                    eprintln!("going on after round {rounds}: {} labelled states from {}", v.rows(zd), path.display());
-                    (v, rounds)
-                }
-                _ => (VisitedSkills::default(), 0),
-            };
-            let start = salt_planner::proposal_dagger::DaggerState { proposal: fitted, visited, rounds_done };
-            let (last, reports) = salt_planner::proposal_dagger::dagger(
-                &fitter,
-                start,
-                d,
-                |r| {
-                    let m = &r.rollouts;
-                    let off = m.plan_check.and_then(|c| c.oracle_distance).map(|d| format!(", its skills {d:.3} from the oracle's (whitened RMS)")).unwrap_or_default();
-                    eprintln!(
-                        "round {}: the proposal reached {}/{} goals ({:.1}%, 95% CI {:.1}-{:.1}%), {:.2} m from them on average{off}; {} states labelled ({} in all)",
-                        r.round,
-                        m.successes,
-                        m.trials,
-                        100.0 * m.success_rate,
-                        100.0 * m.ci_low,
-                        100.0 * m.ci_high,
-                        m.mean_final_distance,
-                        r.new_rows,
-                        r.rows
-                    );
-                },
-                |m| {
-                    curve.push(*m);
-                    on(m)
-                },
-                |state| {
-                    state.proposal.save(&a.files.out)?;
-                    match &a.dagger.dagger_visited {
-                        Some(path) => state.visited.save(path, width, zd, state.rounds_done),
-                        None => Ok(()),
-                    }
-                },
-            )?;
-            if reports.is_empty() {
-                eprintln!("all {} rounds asked for were done already; {} is the last round's proposal", d.rounds, a.files.out.display());
-            }
-            Ok((last.proposal, curve))
+            let last = dagger_rounds(&fitter, fitted, d, &a.dagger, &a.files.out, &mut |m| {
+                curve.push(*m);
+                on(m)
+            })?;
+            Ok((last, curve))
         },
         |m, secs| {
-            format!("{:>6} {:>8} {:>12.2} {:>24.3} {:>26.3} {:>9.1}", m.round, m.step, m.val_log_lik, m.whitened_error_rms, m.prior_mean_error_rms, secs)
+            format!(
+                "{:>6} {:>8} {:>12.2} {:>24.3} {:>26.3} {:>9.1}",
+                m.round, m.step, m.val_log_lik, m.whitened_error_rms, m.prior_mean_error_rms, secs
+            )
         },
     )
+}
+
+/// The DAgger rounds after the fit: from `fitted` and the states `args.dagger_visited` holds
+/// (where it exists), each round's proposal written to `out` and its states back to the file.
+/// Returns the last round's proposal.
+fn dagger_rounds(
+    fitter: &salt_learner::proposal_fit::ProposalFitter,
+    fitted: salt_shared::salt::Checkpoint,
+    opts: &salt_planner::proposal_dagger::DaggerOptions,
+    args: &DaggerArgs,
+    out: &std::path::Path,
+    on_measure: &mut dyn FnMut(&salt_learner::proposal_fit::ProposalMeasurement),
+) -> Result<salt_shared::salt::Checkpoint> {
+    use salt_learner::proposal_fit::VisitedSkills;
+    use salt_planner::proposal_dagger::{dagger, DaggerState, RoundReport};
+    let (width, zd) = (fitter.input_width(), fitted.config.model.skill_dim);
+    let (visited, rounds_done) = match &args.dagger_visited {
+        Some(path) if path.exists() => {
+            let (v, rounds) = VisitedSkills::load(path, width, zd)?;
+            eprintln!("going on after round {rounds}: {} labelled states from {}", v.rows(zd), path.display());
+            (v, rounds)
+        }
+        _ => (VisitedSkills::default(), 0),
+    };
+    let round_line = |r: &RoundReport| {
+        let m = &r.rollouts;
+        let off =
+            m.plan_check.and_then(|c| c.oracle_distance).map(|d| format!(", its skills {d:.3} from the oracle's (whitened RMS)")).unwrap_or_default();
+        eprintln!(
+            "round {}: the proposal reached {}/{} goals ({:.1}%, 95% CI {:.1}-{:.1}%), {:.2} m from them on average{off}; {} states labelled ({} in all)",
+            r.round,
+            m.successes,
+            m.trials,
+            100.0 * m.success_rate,
+            100.0 * m.ci_low,
+            100.0 * m.ci_high,
+            m.mean_final_distance,
+            r.new_rows,
+            r.rows
+        );
+    };
+    let keep = |state: &DaggerState| -> Result<()> {
+        state.proposal.save(out)?;
+        match &args.dagger_visited {
+            Some(path) => state.visited.save(path, width, zd, state.rounds_done),
+            None => Ok(()),
+        }
+    };
+    let (last, reports) = dagger(fitter, DaggerState { proposal: fitted, visited, rounds_done }, opts, round_line, on_measure, keep)?;
+    if reports.is_empty() {
+        eprintln!("all {} rounds asked for were done already; {} is the last round's proposal", opts.rounds, out.display());
+    }
+    Ok(last.proposal)
 }
 
 #[derive(Args)]
