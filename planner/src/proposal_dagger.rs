@@ -36,6 +36,7 @@ pub struct DaggerOptions {
     pub fraction: f32,
     /// Cut the filter's history every this many steps (None: the checkpoint's training window).
     pub filter_window: Option<usize>,
+    /// Threads the rollouts' agent uses (0: all cores).
     pub threads: usize,
 }
 
