@@ -254,8 +254,7 @@ fn parse_goal(s: &str) -> Result<[f64; 2]> {
 }
 
 pub fn eval_cmd(a: EvalArgs) -> Result<()> {
-    let mut env = EnvConfig::resolve(&a.env)?;
-    env.success_radius = a.success_radius;
+    let env = EnvConfig::resolve_with_radius(&a.env, Some(a.success_radius))?;
     let default_methods =
         [a.checkpoint.as_ref().map(|_| "salt,lowlevel"), a.bc_checkpoint.as_ref().map(|_| "bc")].into_iter().flatten().collect::<Vec<_>>().join(",");
     let method_list = a.method.clone().unwrap_or(default_methods);
@@ -334,9 +333,6 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     }
     if !(2..=64).contains(&a.candidates) {
         anyhow::bail!("--candidates must be 2 to 64 (the goal's look-ahead and at least one other), got {}", a.candidates);
-    }
-    if !(a.success_radius.is_finite() && a.success_radius > 0.0) {
-        anyhow::bail!("--success-radius must be a positive distance, got {}", a.success_radius);
     }
     let run = EvalRun {
         env: env.clone(),

@@ -341,11 +341,7 @@ impl DaggerArgs {
             }
             return Ok(None);
         }
-        if !(self.success_radius.is_finite() && self.success_radius > 0.0) {
-            bail!("--success-radius must be a positive distance, got {}", self.success_radius);
-        }
-        let mut env = salt_sim::EnvConfig::resolve(&self.env)?;
-        env.success_radius = self.success_radius;
+        let env = salt_sim::EnvConfig::resolve_with_radius(&self.env, Some(self.success_radius))?;
         let opts = salt_planner::proposal_dagger::DaggerOptions {
             env,
             rounds: self.dagger_rounds,
@@ -385,7 +381,7 @@ pub fn fit_proposal_cmd(a: FitProposalArgs) -> Result<()> {
         |ck, ds, src, on| {
             let fitter = ProposalFitter::new(ck, ds, src, &opts)?;
             let (fitted, mut curve) = match &a.dagger.dagger_start {
-                Some(path) => (fitter.proposal_of(ck, salt_shared::salt::Checkpoint::load(path)?, &path.display().to_string())?, vec![]),
+                Some(path) => (fitter.proposal_of(salt_shared::salt::Checkpoint::load(path)?, &path.display().to_string())?, vec![]),
                 None => fitter.fit(None, &mut *on)?,
             };
             let Some(d) = &dagger else { return Ok((fitted, curve)) };

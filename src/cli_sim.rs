@@ -172,13 +172,7 @@ pub fn bench(cmd: BenchCommand) -> Result<()> {
 pub fn controller(cmd: ControllerCommand) -> Result<()> {
     match cmd {
         ControllerCommand::Eval(a) => {
-            let mut cfg = EnvConfig::resolve(&a.env)?;
-            if let Some(r) = a.success_radius {
-                if !(r.is_finite() && r > 0.0) {
-                    anyhow::bail!("--success-radius must be a positive distance, got {r}");
-                }
-                cfg.success_radius = r;
-            }
+            let cfg = EnvConfig::resolve_with_radius(&a.env, a.success_radius)?;
             if !(1..=100_000).contains(&a.trials) {
                 anyhow::bail!("--trials must be 1 to 100000, got {}", a.trials);
             }

@@ -155,8 +155,12 @@ pub struct ProposalFitter<'a> {
     windows: Windows,
     train: Posteriors,
     val: Posteriors,
+    /// The validation segments measured, `(window, segment)`.
+    val_rows: Vec<(usize, usize)>,
     /// The layout with the proposal, and where its tensors lie in it.
     model: SaltModel,
+    /// Every tensor but the proposal's: its name, its range in `model`'s layout and in `ck`'s.
+    carried: Vec<(String, std::ops::Range<usize>, std::ops::Range<usize>)>,
 }
 
 impl<'a> ProposalFitter<'a> {
@@ -173,13 +177,22 @@ impl<'a> ProposalFitter<'a> {
         let mut cfg = ck.config.model.clone();
         cfg.skill_proposal_hidden = Some(opts.hidden);
         cfg.skill_proposal_input = opts.input;
-        Ok(ProposalFitter { ck, ds, opts: opts.clone(), windows, train, val, model: SaltModel::new(&cfg) })
+        let model = SaltModel::new(&cfg);
+        let carried = model
+            .layout
+            .entries
+            .iter()
+            .filter(|e| !e.name.starts_with("skill_proposal."))
+            .map(|e| (e.name.clone(), e.range(), encoders.layout.find(&e.name).expect("only the proposal's tensors are new").range()))
+            .collect();
+        let val_rows = (0..val.starts.len()).flat_map(|w| (0..cfg.segments).map(move |ki| (w, ki))).collect();
+        Ok(ProposalFitter { ck, ds, opts: opts.clone(), windows, train, val, val_rows, model, carried })
     }
 
     /// `other` as a start for this fitter's rounds: a checkpoint with a proposal of this fit's
-    /// width and input, every other tensor `ck`'s (an earlier fit of the same checkpoint);
+    /// width and input, every other tensor the fitted checkpoint's (an earlier fit of it);
     /// `source` names it in errors.
-    pub fn proposal_of(&self, ck: &Checkpoint, other: Checkpoint, source: &str) -> Result<Checkpoint> {
+    pub fn proposal_of(&self, other: Checkpoint, source: &str) -> Result<Checkpoint> {
         if other.config.model != self.model.cfg || other.params.len() != self.model.layout.len() {
             bail!(
                 "{source}: not a skill proposal of this fit's layout (width {}, reading the {:?}) on this checkpoint's model",
@@ -187,11 +200,9 @@ impl<'a> ProposalFitter<'a> {
                 self.opts.input
             );
         }
-        let encoders = SaltModel::new(&ck.config.model);
-        for e in self.model.layout.entries.iter().filter(|e| !e.name.starts_with("skill_proposal.")) {
-            let old = encoders.layout.find(&e.name).expect("only the proposal's tensors are new");
-            if other.params[e.range()] != ck.params[old.range()] {
-                bail!("{source}: its {} differs from the checkpoint's: a proposal fitted on another model", e.name);
+        for (name, new, old) in &self.carried {
+            if other.params[new.clone()] != self.ck.params[old.clone()] {
+                bail!("{source}: its {name} differs from the checkpoint's: a proposal fitted on another model");
             }
         }
         Ok(Checkpoint { adam: None, ..other })
@@ -231,7 +242,7 @@ impl<'a> ProposalFitter<'a> {
         let c = &self.model.cfg;
         let (k, sd, zd) = (c.segments, c.state_dim, c.skill_dim);
         let proposal = self.model.proposal.as_ref().expect("the layout was built with a proposal");
-        let val_rows: Vec<(usize, usize)> = (0..self.val.starts.len()).flat_map(|w| (0..k).map(move |ki| (w, ki))).collect();
+        let val_rows = &self.val_rows;
         let (mut input, mut target) = (Vec::new(), Vec::new());
         let (mut q, mut prior_c) = (GaussianMlpCache::default(), GaussianMlpCache::default());
         let (mut ll, mut err_sq, mut prior_sq) = (0.0f64, 0.0f64, 0.0f64);
@@ -286,11 +297,9 @@ impl<'a> ProposalFitter<'a> {
             }
             None => {
                 // The new layout: every tensor but the proposal's carried over by name.
-                let encoders = SaltModel::new(&self.ck.config.model);
                 let mut params = self.model.layout.init(self.opts.schedule.seed);
-                for e in self.model.layout.entries.iter().filter(|e| !e.name.starts_with("skill_proposal.")) {
-                    let old = encoders.layout.find(&e.name).expect("only the proposal's tensors are new");
-                    params[e.range()].copy_from_slice(&self.ck.params[old.range()]);
+                for (_, new, old) in &self.carried {
+                    params[new.clone()].copy_from_slice(&self.ck.params[old.clone()]);
                 }
                 params
             }

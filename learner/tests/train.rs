@@ -387,13 +387,13 @@ fn a_dagger_round_fits_the_proposal_towards_the_visited_states() {
     assert!(e.contains("next.safetensors") && e.contains("visited states"), "{e}");
     // A saved fit of the same checkpoint starts rounds; the checkpoint itself, or a proposal on
     // other weights, does not.
-    assert_eq!(fitter.proposal_of(&ck, next.clone(), "next.safetensors").unwrap().params, next.params);
-    let e = fitter.proposal_of(&ck, ck.clone(), "plain.safetensors").unwrap_err().to_string();
+    assert_eq!(fitter.proposal_of(next.clone(), "next.safetensors").unwrap().params, next.params);
+    let e = fitter.proposal_of(ck.clone(), "plain.safetensors").unwrap_err().to_string();
     assert!(e.contains("plain.safetensors") && e.contains("layout"), "{e}");
     let mut other = next.clone();
     let prior = model.layout.entries.iter().find(|e| e.name.starts_with("skill_prior.")).unwrap().range();
     other.params[prior.start] += 1.0;
-    let e = fitter.proposal_of(&ck, other, "other.safetensors").unwrap_err().to_string();
+    let e = fitter.proposal_of(other, "other.safetensors").unwrap_err().to_string();
     assert!(e.contains("other.safetensors") && e.contains("another model"), "{e}");
 }
 

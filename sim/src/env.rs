@@ -122,6 +122,19 @@ impl EnvConfig {
         config_file::resolve(name_or_path)
     }
 
+    /// `resolve`, with the success radius a command line asked for (`--success-radius`, which
+    /// must be a positive distance) in place of the environment's own where one is given.
+    pub fn resolve_with_radius(name_or_path: &str, radius: Option<f64>) -> Result<Self> {
+        let mut env = Self::resolve(name_or_path)?;
+        if let Some(r) = radius {
+            if !(r.is_finite() && r > 0.0) {
+                bail!("--success-radius must be a positive distance, got {r}");
+            }
+            env.success_radius = r;
+        }
+        Ok(env)
+    }
+
     /// The numbers in range: a negative time step or radius, or no frames per step, would give
     /// a simulation that diverges or an episode that never succeeds.
     pub fn validate(&self) -> Result<()> {
