@@ -78,7 +78,7 @@ fn every_preset_has_the_layout_of_the_pytorch_definition() {
 /// no torch needed. Returns the worst gradient difference (relative to its tensor's scale).
 fn check_against_fixture(perturb: Option<(&str, usize, f32)>) -> Result<f64, String> {
     let path = repo().join("tests/fixtures/tiny_reference.safetensors");
-    let (meta, t) = salt_shared::salt::checkpoint::read_safetensors(&path).unwrap();
+    let (meta, t) = salt_shared::salt::checkpoint::read_safetensors(&path, "PyTorch fixture").unwrap();
     let mc: ModelConfig = serde_json::from_str(&meta["config"]).unwrap();
     assert_eq!(mc, bound("tiny", 29, 8, false).model, "the fixture is of the tiny preset");
     let model = SaltModel::new(&mc);
@@ -256,7 +256,7 @@ fn pytorch_gives_our_elbo_terms_and_writes_back_the_same_checkpoint() {
             serde_json::from_str(&salt_torch(&["terms", "--checkpoint", ck_arg, "--batch", batch_arg, "--grads", grads_arg])).unwrap();
         let (ours, grads) = our_terms(&ck, &batch);
         let worst = compare_terms(&ours, &theirs, 2e-5, &what);
-        let (_, theirs_grads) = salt_shared::salt::checkpoint::read_safetensors(&grads_path).unwrap();
+        let (_, theirs_grads) = salt_shared::salt::checkpoint::read_safetensors(&grads_path, "PyTorch gradients").unwrap();
         let (worst_grad, tensor) = compare_grads(&SaltModel::new(&cfg.model), &grads, &theirs_grads, "");
         eprintln!(
             "{what}: -ELBO {:.4} ours; largest absolute difference of a term {worst:.3e}, of a gradient entry {worst_grad:.2e} of its tensor's largest ({tensor})",

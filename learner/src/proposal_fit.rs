@@ -104,7 +104,7 @@ impl VisitedSkills {
     /// widths this fit reads; errors name the file.
     pub fn load(path: &Path, width: usize, skill_dim: usize) -> Result<(VisitedSkills, usize)> {
         let src = path.display().to_string();
-        let (meta, tensors) = read_safetensors(path)?;
+        let (meta, tensors) = read_safetensors(path, "visited-states file")?;
         if meta.get("format").map(String::as_str) != Some(VISITED_FORMAT) {
             bail!("{src}: not a file of visited states (`salt fit-proposal --dagger-visited`)");
         }

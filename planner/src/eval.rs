@@ -554,13 +554,8 @@ pub fn basis_coordinates(agent: &Agent, s: &[f32], z: &[f32], basis: &SkillBasis
     basis.coordinates(&whiten(z, &mu, &sigma))
 }
 
-/// The RMS of the difference of `a`'s and `b`'s coordinates in `basis` (whitened at state
-/// `s`): how far apart two skills lie along the directions the data's skills vary in, in the
-/// data's standard deviations.
-pub fn basis_distance(agent: &Agent, s: &[f32], a: &[f32], b: &[f32], basis: &SkillBasis) -> f64 {
-    coordinate_distance(&basis_coordinates(agent, s, a, basis), &basis_coordinates(agent, s, b, basis))
-}
-
+/// The RMS of the difference of two skills' coordinates in a basis: how far apart they lie
+/// along the directions the data's skills vary in, in the data's standard deviations.
 fn coordinate_distance(a: &[f32], b: &[f32]) -> f64 {
     rms_f64(&a.iter().zip(b).map(|(x, y)| x - y).collect::<Vec<_>>())
 }

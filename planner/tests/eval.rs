@@ -713,11 +713,11 @@ fn the_subgoals_method_scores_the_proposals_rollouts_towards_several_targets() {
 /// The proposal compared with the oracle runs the same trials as the proposal alone (the
 /// look-ahead does not move the agent) and records, for every decision, how far its skill lay
 /// from the oracle's in the whitened space: 0 for the same skill, r for one moved by r prior
-/// standard deviations in every dimension; and, with a skill basis, within it: r for one moved
-/// by r of the data's standard deviations along every axis.
+/// standard deviations in every dimension; and, with a skill basis, both skills' coordinates in
+/// it (a skill built at coordinates c reads back as c) and their distance.
 #[test]
 fn the_proposal_compared_with_the_oracle_runs_the_same_trials() {
-    use salt_planner::eval::{basis_distance, whitened_distance};
+    use salt_planner::eval::{basis_coordinates, whitened_distance};
     use salt_planner::oracle::OracleSkills;
     use salt_planner::skill_basis::SkillBasis;
     use salt_sim::controller::Behaviour;
@@ -733,16 +733,17 @@ fn the_proposal_compared_with_the_oracle_runs_the_same_trials() {
     assert!((whitened_distance(&agent, &s, &a, &b) - 0.7).abs() < 1e-4);
     let (ds, _) = salt_shared::Dataset::read(&dir.path().join("pm.hdf5")).unwrap();
     let basis = SkillBasis::build(&agent, &ds, "pm.hdf5", 30, 3).unwrap();
-    assert_eq!(basis_distance(&agent, &s, &a, &a, &basis), 0.0);
-    // The skill at coordinates c + 0.5 in every axis, against the one at c.
+    // The skill at coordinates c reads back as c.
     let (mu, sigma) = agent.prior_at(&s);
     let skill = |c: &[f32]| {
         let mut eps = vec![0.0f32; zd];
         basis.expand(c, &mut eps);
         eps.iter().zip(&mu).zip(&sigma).map(|((e, m), sd)| m + sd * e).collect::<Vec<f32>>()
     };
-    let d = basis_distance(&agent, &s, &skill(&[0.1, -0.2, 0.3]), &skill(&[0.6, 0.3, 0.8]), &basis);
-    assert!((d - 0.5).abs() < 1e-3, "{d}");
+    for c in [[0.1f32, -0.2, 0.3], [0.6, 0.3, 0.8]] {
+        let back = basis_coordinates(&agent, &s, &skill(&c), &basis);
+        assert!(back.iter().zip(&c).all(|(b, c)| (b - c).abs() < 1e-3), "{back:?} for {c:?}");
+    }
 
     let mut config = EnvConfig::preset("pointmaze-umaze").unwrap();
     config.max_episode_steps = 40;

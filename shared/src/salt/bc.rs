@@ -65,7 +65,7 @@ impl BcCheckpoint {
 
     pub fn load(path: &Path) -> Result<Self> {
         let src = path.display().to_string();
-        let (meta, tensors) = read_safetensors(path)?;
+        let (meta, tensors) = read_safetensors(path, "behaviour-cloning checkpoint")?;
         if meta.get("format").map(String::as_str) != Some("salt-bc-v1") {
             bail!("{src}: not a behaviour-cloning checkpoint (no 'format: salt-bc-v1' metadata)");
         }

@@ -57,27 +57,28 @@ pub fn write_safetensors(path: &Path, tensors: &[(String, Vec<usize>, &[f32])], 
 }
 
 /// Metadata and F32 tensors (shape, raw little-endian bytes) of a safetensors file, with errors
-/// that name the file for a missing, foreign, truncated or non-f32 file.
+/// that name the file, as `what` it was read (a checkpoint, a behaviour policy, ...), for a
+/// missing, foreign, truncated or non-f32 file.
 #[allow(clippy::type_complexity)]
-pub fn read_safetensors(path: &Path) -> Result<(HashMap<String, String>, HashMap<String, (Vec<usize>, Vec<u8>)>)> {
-    let src = path.display();
+pub fn read_safetensors(path: &Path, what: &str) -> Result<(HashMap<String, String>, HashMap<String, (Vec<usize>, Vec<u8>)>)> {
+    let src = format!("{what} {}", path.display());
     if !path.exists() {
-        bail!("checkpoint {src} does not exist");
+        bail!("{src} does not exist");
     }
-    let buf = std::fs::read(path).with_context(|| format!("cannot read checkpoint {src}"))?;
-    parse_safetensors(&buf, &src.to_string())
+    let buf = std::fs::read(path).with_context(|| format!("cannot read {src}"))?;
+    parse_safetensors(&buf, &src)
 }
 
 /// `read_safetensors` on bytes already in memory (weights built into the binary); `src` names
 /// them in errors.
 #[allow(clippy::type_complexity)]
 pub fn parse_safetensors(buf: &[u8], src: &str) -> Result<(HashMap<String, String>, HashMap<String, (Vec<usize>, Vec<u8>)>)> {
-    let (_, meta) = SafeTensors::read_metadata(buf).map_err(|e| anyhow!("checkpoint {src}: not a safetensors file ({e})"))?;
-    let st = SafeTensors::deserialize(buf).map_err(|e| anyhow!("checkpoint {src}: corrupt or truncated safetensors data ({e})"))?;
+    let (_, meta) = SafeTensors::read_metadata(buf).map_err(|e| anyhow!("{src}: not a safetensors file ({e})"))?;
+    let st = SafeTensors::deserialize(buf).map_err(|e| anyhow!("{src}: corrupt or truncated safetensors data ({e})"))?;
     let mut tensors = HashMap::new();
     for (name, t) in st.tensors() {
         if t.dtype() != Dtype::F32 {
-            bail!("checkpoint {src}: tensor '{name}' is {:?}, expected F32", t.dtype());
+            bail!("{src}: tensor '{name}' is {:?}, expected F32", t.dtype());
         }
         tensors.insert(name, (t.shape().to_vec(), t.data().to_vec()));
     }
@@ -125,7 +126,7 @@ impl Checkpoint {
 
     pub fn load(path: &Path) -> Result<Self> {
         let src = path.display();
-        let (info, tensors) = read_safetensors(path)?;
+        let (info, tensors) = read_safetensors(path, "checkpoint")?;
         if info.get("format").map(String::as_str) != Some("salt-checkpoint-v1") {
             bail!("checkpoint {src}: a safetensors file, but not a SALT checkpoint (no 'format: salt-checkpoint-v1' metadata)");
         }
@@ -282,10 +283,13 @@ mod tests {
         }
         // A header declaring absurd sizes is refused before any allocation.
         ck.config.model.hidden = 1 << 40;
-        let (_, tensors) = read_safetensors(&{
-            checkpoint(2).save(&path).unwrap();
-            path.clone()
-        })
+        let (_, tensors) = read_safetensors(
+            &{
+                checkpoint(2).save(&path).unwrap();
+                path.clone()
+            },
+            "checkpoint",
+        )
         .unwrap();
         let owned: Vec<(String, Vec<usize>, Vec<f32>)> = tensors.into_iter().map(|(n, (s, b))| (n, s, floats(&b))).collect();
         let views: Vec<(String, Vec<usize>, &[f32])> = owned.iter().map(|(n, s, v)| (n.clone(), s.clone(), &v[..])).collect();
