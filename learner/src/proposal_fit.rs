@@ -136,7 +136,7 @@ pub struct DaggerRound<'a> {
 
 impl DaggerRound<'_> {
     pub fn validate(&self) -> Result<()> {
-        if !(self.fraction.is_finite() && self.fraction > 0.0 && self.fraction <= 1.0) {
+        if !is_batch_share(self.fraction) {
             bail!("the share of each batch drawn from the visited states must be in (0, 1], got {}", self.fraction);
         }
         if self.visited.inputs.is_empty() {
@@ -144,6 +144,11 @@ impl DaggerRound<'_> {
         }
         Ok(())
     }
+}
+
+/// Whether `f` is a share of a batch a round can draw from the visited states: in (0, 1].
+pub fn is_batch_share(f: f32) -> bool {
+    f.is_finite() && f > 0.0 && f <= 1.0
 }
 
 /// A checkpoint's encoders' reading of a dataset's windows, held for one or more fits of a skill

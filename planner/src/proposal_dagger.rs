@@ -14,7 +14,7 @@ use crate::eval::{evaluate, EvalOptions, Method, MethodSummary, SaltPolicy};
 use crate::oracle::OracleSkills;
 use crate::CemConfig;
 use anyhow::{bail, Result};
-use salt_learner::proposal_fit::{DaggerRound, ProposalFitter, ProposalMeasurement, VisitedSkills};
+use salt_learner::proposal_fit::{is_batch_share, DaggerRound, ProposalFitter, ProposalMeasurement, VisitedSkills};
 use salt_shared::salt::Checkpoint;
 use salt_sim::controller::Behaviour;
 use salt_sim::{EnvConfig, EnvModel};
@@ -48,7 +48,7 @@ impl DaggerOptions {
         if !(1..=10_000_000).contains(&self.steps) {
             bail!("--dagger-steps must be 1 to 10000000, got {}", self.steps);
         }
-        if !(self.fraction.is_finite() && self.fraction > 0.0 && self.fraction <= 1.0) {
+        if !is_batch_share(self.fraction) {
             bail!("--dagger-fraction must be in (0, 1], got {}", self.fraction);
         }
         if !(1..=1024).contains(&self.batch_envs) {
