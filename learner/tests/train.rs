@@ -375,7 +375,7 @@ fn a_dagger_round_fits_the_proposal_towards_the_visited_states() {
     let e = refused(DaggerRound { number: 1, start: &ck, visited: &visited, fraction: 0.5, steps: 10 });
     assert!(e.contains("layout"), "{e}");
     // The visited states survive a save and a load with their round count; a file of other
-    // widths, or another kind of file, is refused by name.
+    // widths, another kind of file, or none, is refused by name.
     let path = _dir.path().join("visited.safetensors");
     visited.save(&path, sd + gd, zd, 3).unwrap();
     assert_eq!(VisitedSkills::load(&path, sd + gd, zd).unwrap(), (visited.clone(), 3));
@@ -385,6 +385,8 @@ fn a_dagger_round_fits_the_proposal_towards_the_visited_states() {
     next.save(&ck_path).unwrap();
     let e = VisitedSkills::load(&ck_path, sd + gd, zd).unwrap_err().to_string();
     assert!(e.contains("next.safetensors") && e.contains("visited states"), "{e}");
+    let e = VisitedSkills::load(&_dir.path().join("none.safetensors"), sd + gd, zd).unwrap_err().to_string();
+    assert!(e.contains("visited-states file") && e.contains("none.safetensors") && e.contains("does not exist"), "{e}");
     // A saved fit of the same checkpoint starts rounds; the checkpoint itself, or a proposal on
     // other weights, does not.
     assert_eq!(fitter.proposal_of(next.clone(), "next.safetensors").unwrap().params, next.params);
