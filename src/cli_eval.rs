@@ -101,15 +101,17 @@ pub struct EvalArgs {
     /// directions instead, the rest of the skill kept.
     #[arg(long)]
     pub skill_noise: Option<f32>,
-    /// Look the oracle's skill up at every decision of the proposal method and record how far
-    /// the proposal's skill lies from it in the whitened space (the trials are unchanged).
+    /// Look the oracle's skill up at every decision of the proposal, salt or lowlevel method and
+    /// record how far the executed skill lies from it in the whitened space (the trials are
+    /// unchanged). With --skill-basis, also within the basis, which then does not shape CEM's
+    /// search.
     #[arg(long)]
     pub compare_oracle: bool,
     /// A dataset of this environment (HDF5): CEM searches the leading --basis-dims principal
     /// directions of its training windows' skills in the whitened space, starting from their
     /// mean, instead of the whole space (method salt; beyond the paper). With --oracle-part
     /// it cuts the oracle's skills, with --skill-noise it moves them along its directions,
-    /// with --compare-oracle it measures the proposal along them.
+    /// with --compare-oracle it measures the executed skills along them.
     #[arg(long)]
     pub skill_basis: Option<PathBuf>,
     /// With --skill-basis and --method oracle: keep only the part of each of the oracle's
@@ -298,8 +300,8 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             anyhow::bail!("--skill-noise perturbs the oracle's skills: it goes with --method oracle alone");
         }
     }
-    if a.compare_oracle && methods.iter().any(|&m| m != Method::Proposal) {
-        anyhow::bail!("--compare-oracle measures the proposal's skills: it goes with --method proposal alone");
+    if a.compare_oracle && methods.iter().any(|m| !matches!(m, Method::Proposal | Method::Salt | Method::Lowlevel)) {
+        anyhow::bail!("--compare-oracle measures the executed skills against the oracle's: it goes with --method proposal, salt or lowlevel");
     }
     if a.oracle_part.is_some() && (a.skill_basis.is_none() || methods != [Method::Oracle] || a.skill_noise.is_some()) {
         anyhow::bail!(
@@ -309,7 +311,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     let edits_oracle = a.oracle_part.is_some() || a.skill_noise.is_some();
     if a.skill_basis.is_some() && !edits_oracle && !a.compare_oracle && methods.iter().any(|&m| m != Method::Salt) {
         anyhow::bail!(
-            "--skill-basis shapes the planner's search: it goes with --method salt alone (or with --method oracle and --oracle-part or --skill-noise, or --method proposal and --compare-oracle)"
+            "--skill-basis shapes the planner's search: it goes with --method salt alone (or with --method oracle and --oracle-part or --skill-noise, or with --compare-oracle)"
         );
     }
     if !(1..=100_000).contains(&a.basis_windows) || !(1..=4096).contains(&a.basis_dims) {

@@ -580,7 +580,7 @@ fn out_of_range_command_line_values_are_errors_not_panics() {
         (&["eval", "--checkpoint", "none", "--method", "oracle", "--skill-noise", "nan"], "--skill-noise"),
         (&["eval", "--checkpoint", "none", "--method", "salt", "--skill-noise", "0.1"], "--method oracle alone"),
         (&["eval", "--checkpoint", "none", "--method", "lowlevel", "--skill-basis", "none.hdf5", "--skill-noise", "0.5"], "--method oracle alone"),
-        (&["eval", "--checkpoint", "none", "--method", "salt", "--compare-oracle"], "--method proposal alone"),
+        (&["eval", "--checkpoint", "none", "--method", "oracle", "--compare-oracle"], "--method proposal, salt or lowlevel"),
         (&["eval", "--checkpoint", "none", "--method", "library"], "--library"),
         (&["eval", "--checkpoint", "none", "--method", "salt", "--library", "none.hdf5"], "--method library"),
         (&["eval", "--checkpoint", "none", "--method", "library", "--library", "none.hdf5", "--library-windows", "0"], "--library-windows"),

@@ -323,11 +323,14 @@ struct LocalSkills<'a> {
     notes: Vec<DecisionNotes>,
     /// Per environment, whether its trial has ended (its decisions are not collected).
     done: Vec<bool>,
+    /// The oracle looked up beside each decision, where the executed skills are measured
+    /// against it.
+    compare: Option<OracleComparison>,
 }
 
-/// The oracle looked up beside the proposal's decisions: the behaviour policy's look-ahead,
-/// the skill basis to measure the distance in, and the states visited with the oracle's skill
-/// there, where they are collected (`salt fit-proposal --dagger-rounds`).
+/// The oracle looked up beside a method's decisions: the behaviour policy's look-ahead, the
+/// skill basis to measure the distance in, and (the proposal's only) the states visited with
+/// the oracle's skill there, where they are collected (`salt fit-proposal --dagger-rounds`).
 struct OracleComparison {
     look_ahead: OracleSkills,
     basis: Option<SkillBasis>,
@@ -349,9 +352,8 @@ enum Source {
     Library { library: SkillLibrary, candidates: usize },
     /// `Method::Subgoals`: the model's pick among the proposal's sequences towards several cells.
     Subgoals(SubgoalCells),
-    /// `Method::Proposal`: the proposal's skill, measured against the oracle's where `compare`
-    /// is set (and within a skill basis, where it has one).
-    Proposal { compare: Option<OracleComparison> },
+    /// `Method::Proposal`: the proposal's skill.
+    Proposal,
 }
 
 impl Source {
@@ -363,16 +365,14 @@ impl Source {
             Source::Choice { .. } => Method::Choice,
             Source::Library { .. } => Method::Library,
             Source::Subgoals(_) => Method::Subgoals,
-            Source::Proposal { .. } => Method::Proposal,
+            Source::Proposal => Method::Proposal,
         }
     }
 
     /// The behaviour policy's look-ahead, where this source reads one.
     fn look_ahead(&mut self) -> Option<&mut OracleSkills> {
         match self {
-            Source::Oracle { look_ahead, .. }
-            | Source::Choice { look_ahead }
-            | Source::Proposal { compare: Some(OracleComparison { look_ahead, .. }) } => Some(look_ahead),
+            Source::Oracle { look_ahead, .. } | Source::Choice { look_ahead } => Some(look_ahead),
             _ => None,
         }
     }
@@ -387,6 +387,7 @@ impl SkillSource for LocalSkills<'_> {
         let (agent, notes) = (&mut *self.agent, &mut self.notes);
         let c = &agent.model.cfg;
         let (zd, sd, gd, k) = (c.skill_dim, c.state_dim, c.goal_dim, c.segments);
+        let (proposal_input, xd) = (c.skill_proposal_input, c.proposal_input_dim());
         let state = |i: usize| &at.states[i * sd..(i + 1) * sd];
         let goal = |i: usize| &at.goals[i * gd..(i + 1) * gd];
         let chosen: Vec<Vec<f32>> = match &mut self.source {
@@ -465,32 +466,34 @@ impl SkillSource for LocalSkills<'_> {
                     })
                     .collect()
             }
-            Source::Proposal { compare } => {
-                let inputs = match c.skill_proposal_input {
-                    ProposalInput::State => at.states,
-                    ProposalInput::Observation => at.obs,
-                };
-                let z = agent.proposal_skills(inputs, at.goals).expect("a proposal method is built only on a checkpoint with a proposal");
-                if let Some(OracleComparison { look_ahead, basis, visited }) = compare {
-                    let xd = c.proposal_input_dim();
-                    for (i, zi) in z.iter().enumerate() {
-                        let oracle = &look_ahead.sequences(i, k, zd)[..zd];
-                        notes[i].oracle_distance = Some(whitened_distance(agent, state(i), zi, oracle));
-                        if let Some(b) = basis {
-                            note_in_basis(&mut notes[i], agent, state(i), zi, oracle, b);
-                        }
-                        if let Some(v) = visited.as_mut().filter(|_| !self.done[i]) {
-                            v.push(&inputs[i * xd..(i + 1) * xd], goal(i), oracle);
-                        }
-                    }
-                }
-                z
-            }
+            Source::Proposal => agent
+                .proposal_skills(proposal_inputs(at, proposal_input), at.goals)
+                .expect("a proposal method is built only on a checkpoint with a proposal"),
         };
+        if let Some(OracleComparison { look_ahead, basis, visited }) = &mut self.compare {
+            for (i, zi) in chosen.iter().enumerate() {
+                let oracle = &look_ahead.sequences(i, k, zd)[..zd];
+                notes[i].oracle_distance = Some(whitened_distance(agent, state(i), zi, oracle));
+                if let Some(b) = basis {
+                    note_in_basis(&mut notes[i], agent, state(i), zi, oracle, b);
+                }
+                if let Some(v) = visited.as_mut().filter(|_| !self.done[i]) {
+                    v.push(&proposal_inputs(at, proposal_input)[i * xd..(i + 1) * xd], goal(i), oracle);
+                }
+            }
+        }
         for (i, z) in chosen.iter().enumerate() {
             skills[i * zd..(i + 1) * zd].copy_from_slice(z);
         }
         Ok(true)
+    }
+}
+
+/// What the skill proposal reads at a decision: the abstract states or the observations.
+fn proposal_inputs<'x>(at: &DecisionInputs<'x>, input: ProposalInput) -> &'x [f32] {
+    match input {
+        ProposalInput::State => at.states,
+        ProposalInput::Observation => at.obs,
     }
 }
 
@@ -632,7 +635,7 @@ impl<'a> SaltPolicy<'a> {
         let source = match method {
             Method::Salt => Source::Planned { cem, warm: None },
             Method::Lowlevel => Source::Prior,
-            Method::Proposal => Source::Proposal { compare: None },
+            Method::Proposal => Source::Proposal,
             m => panic!("{m} is not planned: behaviour cloning is BcPolicy, the oracle and the choice SaltPolicy::data_skills, the library SaltPolicy::library, the subgoals SaltPolicy::subgoals"),
         };
         Self::with(agent, source)
@@ -665,7 +668,7 @@ impl<'a> SaltPolicy<'a> {
 
     fn with(agent: &'a mut Agent, source: Source) -> Self {
         SaltPolicy {
-            skills: LocalSkills { agent, source, seeds: vec![], notes: vec![], done: vec![] },
+            skills: LocalSkills { agent, source, seeds: vec![], notes: vec![], done: vec![], compare: None },
             actor: None,
             log: vec![],
             done: vec![],
@@ -673,23 +676,25 @@ impl<'a> SaltPolicy<'a> {
         }
     }
 
-    /// Look the oracle's skills up beside the proposal's (`Method::Proposal` only), to measure
-    /// how far the executed skills lie from them (`DecisionNotes::oracle_distance`); the
+    /// Look the oracle's skills up beside the executed ones (the proposal's, CEM's or the
+    /// prior's), to measure how far they lie from them (`DecisionNotes::oracle_distance`); the
     /// look-ahead does not move the agent, so the trials are the same.
     /// With `basis`, the distance is also measured within it (`DecisionNotes::oracle_basis_distance`).
     pub fn compared_with_oracle(mut self, look_ahead: OracleSkills, basis: Option<SkillBasis>) -> Self {
-        match &mut self.skills.source {
-            Source::Proposal { compare } => *compare = Some(OracleComparison { look_ahead, basis, visited: None }),
-            _ => panic!("only the proposal is compared with the oracle"),
-        }
+        assert!(
+            matches!(self.skills.source, Source::Proposal | Source::Planned { .. } | Source::Prior),
+            "the oracle and the choice look the data's skills up themselves; {} is not compared",
+            self.skills.source.method()
+        );
+        self.skills.compare = Some(OracleComparison { look_ahead, basis, visited: None });
         self
     }
 
     /// Keep every state the proposal decides at, with the oracle's skill there, until
     /// `take_visited` (`compared_with_oracle` first): the rows of a DAgger round.
     pub fn collecting_visited(mut self) -> Self {
-        match &mut self.skills.source {
-            Source::Proposal { compare: Some(c) } => c.visited = Some(VisitedSkills::default()),
+        match (&self.skills.source, &mut self.skills.compare) {
+            (Source::Proposal, Some(c)) => c.visited = Some(VisitedSkills::default()),
             _ => panic!("only the proposal compared with the oracle collects its visited states"),
         }
         self
@@ -697,8 +702,8 @@ impl<'a> SaltPolicy<'a> {
 
     /// The states collected since `collecting_visited` (or the last take), and empty from then on.
     pub fn take_visited(&mut self) -> VisitedSkills {
-        match &mut self.skills.source {
-            Source::Proposal { compare: Some(OracleComparison { visited: Some(v), .. }) } => std::mem::take(v),
+        match &mut self.skills.compare {
+            Some(OracleComparison { visited: Some(v), .. }) => std::mem::take(v),
             _ => VisitedSkills::default(),
         }
     }
@@ -762,10 +767,15 @@ impl BatchPolicy for SaltPolicy<'_> {
     }
     fn look_ahead(&mut self, t: usize, envs: &[MazeEnv], trial_seeds: &[u64]) -> Result<()> {
         let s = &mut self.skills;
-        match s.source.look_ahead() {
-            Some(o) if t.is_multiple_of(s.agent.model.cfg.segment_len) => o.look_ahead(s.agent, envs, trial_seeds, t),
-            _ => Ok(()),
+        if !t.is_multiple_of(s.agent.model.cfg.segment_len) {
+            return Ok(());
         }
+        // The source's own look-ahead, or the comparison's beside it.
+        let look_ahead = match &mut s.compare {
+            Some(c) => Some(&mut c.look_ahead),
+            None => s.source.look_ahead(),
+        };
+        look_ahead.map_or(Ok(()), |o| o.look_ahead(s.agent, envs, trial_seeds, t))
     }
     fn finished(&mut self, i: usize) {
         self.done[i] = true;

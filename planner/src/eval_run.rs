@@ -91,7 +91,7 @@ impl EvalRun {
         self.skill_basis.is_some()
             && (self.methods.contains(&Method::Salt)
                 || ((self.oracle_part.is_some() || self.skill_noise.is_some()) && self.methods.contains(&Method::Oracle))
-                || (self.compare_oracle && self.methods.contains(&Method::Proposal)))
+                || self.compare_oracle)
     }
 
     pub fn run(&self, observer: &mut dyn EvalObserver) -> Result<EvalOutcome> {
@@ -141,7 +141,7 @@ impl EvalRun {
             matmul: self.matmul,
             filter_window,
             skill_noise: self.skill_noise.filter(|_| self.methods.contains(&Method::Oracle)),
-            compare_oracle: (self.compare_oracle && self.methods.contains(&Method::Proposal)).then_some(true),
+            compare_oracle: self.compare_oracle.then_some(true),
             skill_basis: match (&self.skill_basis, self.uses_basis()) {
                 (Some((data, windows, dims)), true) => Some(BasisSettings {
                     dataset_sha256: salt_shared::file_sha256(data)?,
@@ -177,7 +177,9 @@ impl EvalRun {
                 basis.variances.len(),
                 100.0 * basis.explained(),
                 shares.join(", "),
-                if self.methods.contains(&Method::Salt) {
+                if self.compare_oracle {
+                    "the executed skills' distance from the oracle's is measured along them"
+                } else if self.methods.contains(&Method::Salt) {
                     "CEM searches their coordinates"
                 } else if self.methods.contains(&Method::Oracle) && self.skill_noise.is_some() {
                     "the oracle's skills are moved along them"
@@ -187,7 +189,8 @@ impl EvalRun {
                     "the proposal's distance from the oracle is measured along them"
                 }
             );
-            if self.methods.contains(&Method::Salt) {
+            // Compared with the oracle, the basis measures the search and does not shape it.
+            if self.methods.contains(&Method::Salt) && !self.compare_oracle {
                 agent.plan_in(basis.clone())?;
             }
             skill_basis = Some(basis);
@@ -233,25 +236,17 @@ impl EvalRun {
                     eprintln!("skill library: {} windows, {} nearest scored per decision", library.len(), self.candidates);
                     Box::new(SaltPolicy::library(agent, library, self.candidates).with_filter_window(filter_window))
                 }
-                Method::Proposal if self.compare_oracle => {
-                    let look_ahead = look_ahead(1)?;
-                    let agent = agent.as_mut().ok_or_else(|| anyhow!("method proposal needs --checkpoint"))?;
-                    Box::new(
-                        SaltPolicy::new(agent, method, self.cem.clone())
-                            .with_filter_window(filter_window)
-                            .compared_with_oracle(look_ahead, skill_basis.clone()),
-                    )
-                }
                 Method::Subgoals => {
                     let maze = self.env.maze_grid()?;
                     let cells = maze.free_cells().into_iter().map(|c| maze.cell_to_xy(c).map(|v| v as f32)).collect();
                     let agent = agent.as_mut().ok_or_else(|| anyhow!("method subgoals needs --checkpoint"))?;
                     Box::new(SaltPolicy::subgoals(agent, cells, self.candidates).with_filter_window(filter_window))
                 }
-                m => Box::new(
-                    SaltPolicy::new(agent.as_mut().ok_or_else(|| anyhow!("method {m} needs --checkpoint"))?, m, self.cem.clone())
-                        .with_filter_window(filter_window),
-                ),
+                m => {
+                    let policy = SaltPolicy::new(agent.as_mut().ok_or_else(|| anyhow!("method {m} needs --checkpoint"))?, m, self.cem.clone())
+                        .with_filter_window(filter_window);
+                    Box::new(if self.compare_oracle { policy.compared_with_oracle(look_ahead(1)?, skill_basis.clone()) } else { policy })
+                }
             };
             observer.method_started(method, (0..self.trials).filter(|i| !opts.skip.contains(i)).count());
             // A failed append stops nothing mid-batch; it is the run's error once the batch is in.

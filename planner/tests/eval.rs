@@ -710,13 +710,13 @@ fn the_subgoals_method_scores_the_proposals_rollouts_towards_several_targets() {
     }
 }
 
-/// The proposal compared with the oracle runs the same trials as the proposal alone (the
+/// The proposal (and CEM) compared with the oracle runs the same trials as alone (the
 /// look-ahead does not move the agent) and records, for every decision, how far its skill lay
 /// from the oracle's in the whitened space: 0 for the same skill, r for one moved by r prior
 /// standard deviations in every dimension; and, with a skill basis, both skills' coordinates in
 /// it (a skill built at coordinates c reads back as c) and their distance.
 #[test]
-fn the_proposal_compared_with_the_oracle_runs_the_same_trials() {
+fn skills_compared_with_the_oracle_run_the_same_trials() {
     use salt_planner::eval::{basis_coordinates, whitened_distance};
     use salt_planner::oracle::OracleSkills;
     use salt_planner::skill_basis::SkillBasis;
@@ -747,28 +747,39 @@ fn the_proposal_compared_with_the_oracle_runs_the_same_trials() {
 
     let mut config = EnvConfig::preset("pointmaze-umaze").unwrap();
     config.max_episode_steps = 40;
-    let env = EnvModel::new(config.clone()).unwrap();
-    let opts =
-        EvalOptions { env: config, trials: 2, seed: 3, batch_envs: 2, goal: None, keep_paths: true, keep_decisions: true, skip: Default::default() };
-    let alone = evaluate(&mut SaltPolicy::new(&mut agent, Method::Proposal, CemConfig::default()), &opts, |_| {}).unwrap();
-    let mut compared = SaltPolicy::new(&mut agent, Method::Proposal, CemConfig::default())
-        .compared_with_oracle(OracleSkills::new(Behaviour::Scripted, env), Some(basis));
-    let records = evaluate(&mut compared, &opts, |_| {}).unwrap();
-    for (r, a) in records.iter().zip(&alone) {
-        assert_eq!(r.path, a.path, "looking ahead moved the agent");
-        assert!(r.decision_log.iter().all(|d| d.notes.oracle_distance.is_some_and(|x| x.is_finite() && x > 0.0)), "{r:?}");
-        assert!(a.decision_log.iter().all(|d| d.notes.oracle_distance.is_none()));
-        assert!(r.decision_log.iter().all(|d| d.notes.oracle_basis_distance.is_some_and(|x| x.is_finite() && x > 0.0)), "{r:?}");
-        assert!(r.plan_check.and_then(|c| c.oracle_distance).is_some() && r.plan_check.and_then(|c| c.oracle_basis_distance).is_some());
-        // Both skills' coordinates, one per direction kept, and how they err.
-        for d in &r.decision_log {
-            let (e, o) = (d.notes.basis_coordinates.as_ref().unwrap(), d.notes.oracle_basis_coordinates.as_ref().unwrap());
-            assert!(e.len() == 3 && o.len() == 3, "{d:?}");
-            let d_from_coords = (e.iter().zip(o).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>() / 3.0).sqrt();
-            assert!((d_from_coords - d.notes.oracle_basis_distance.unwrap()).abs() < 1e-6);
+    let opts = EvalOptions {
+        env: config.clone(),
+        trials: 2,
+        seed: 3,
+        batch_envs: 2,
+        goal: None,
+        keep_paths: true,
+        keep_decisions: true,
+        skip: Default::default(),
+    };
+    // The proposal's skills, and CEM's, measured the same way.
+    let cem = CemConfig { population: 16, iterations: 2, horizon: 3, ..CemConfig::default() };
+    for method in [Method::Proposal, Method::Salt] {
+        let alone = evaluate(&mut SaltPolicy::new(&mut agent, method, cem.clone()), &opts, |_| {}).unwrap();
+        let mut compared = SaltPolicy::new(&mut agent, method, cem.clone())
+            .compared_with_oracle(OracleSkills::new(Behaviour::Scripted, EnvModel::new(config.clone()).unwrap()), Some(basis.clone()));
+        let records = evaluate(&mut compared, &opts, |_| {}).unwrap();
+        for (r, a) in records.iter().zip(&alone) {
+            assert_eq!(r.path, a.path, "{method}: looking ahead moved the agent");
+            assert!(r.decision_log.iter().all(|d| d.notes.oracle_distance.is_some_and(|x| x.is_finite() && x > 0.0)), "{r:?}");
+            assert!(a.decision_log.iter().all(|d| d.notes.oracle_distance.is_none()));
+            assert!(r.decision_log.iter().all(|d| d.notes.oracle_basis_distance.is_some_and(|x| x.is_finite() && x > 0.0)), "{r:?}");
+            assert!(r.plan_check.and_then(|c| c.oracle_distance).is_some() && r.plan_check.and_then(|c| c.oracle_basis_distance).is_some());
+            // Both skills' coordinates, one per direction kept, and how they err.
+            for d in &r.decision_log {
+                let (e, o) = (d.notes.basis_coordinates.as_ref().unwrap(), d.notes.oracle_basis_coordinates.as_ref().unwrap());
+                assert!(e.len() == 3 && o.len() == 3, "{d:?}");
+                let d_from_coords = (e.iter().zip(o).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>() / 3.0).sqrt();
+                assert!((d_from_coords - d.notes.oracle_basis_distance.unwrap()).abs() < 1e-6);
+            }
+            let b = r.plan_check.and_then(|c| c.basis_error).expect("the basis error is summed up");
+            assert!(b.executed_rms > 0.0 && b.oracle_rms > 0.0 && b.cosine.abs() <= 1.0 && b.successive_error_cosine.abs() <= 1.0, "{b:?}");
         }
-        let b = r.plan_check.and_then(|c| c.basis_error).expect("the basis error is summed up");
-        assert!(b.executed_rms > 0.0 && b.oracle_rms > 0.0 && b.cosine.abs() <= 1.0 && b.successive_error_cosine.abs() <= 1.0, "{b:?}");
     }
 }
 
