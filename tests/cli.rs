@@ -476,6 +476,16 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     assert!(ok && out.contains("score model over"), "{out}{err}");
     let (ok, _, err) = cem_from_proposal(&ck, &p("eval-cem-no-proposal"));
     assert!(!ok && err.contains(&ck) && err.contains("fit-proposal"), "{err}");
+    // The same compared with the oracle within a skill basis, which then measures the search
+    // instead of shaping it: the start from the proposal stays allowed.
+    #[rustfmt::skip]
+    let compared = [
+        "eval", "--checkpoint", &p("proposal.safetensors"), "--env", "pointmaze-medium", "--trials", "1", "--plot-rollouts", "0",
+        "--method", "salt", "--iterations", "2", "--start", "proposal", "--start-std", "0.2", "--compare-oracle",
+        "--skill-basis", &p("pm.hdf5"), "--basis-dims", "2", "--basis-windows", "50", "--out", &p("eval-cem-compared"),
+    ];
+    let (ok, out, err) = salt(&compared);
+    assert!(ok && out.contains("from the oracle's") && out.contains("successive errors") && err.contains("measured along them"), "{out}{err}");
     // A proposal that reads the observation is executed alone, and refused as a CEM start.
     let (ok, out, err) = fit_proposal(&p("proposal-obs.safetensors"), "observation");
     assert!(ok, "{out}{err}");

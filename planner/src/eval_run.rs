@@ -87,6 +87,12 @@ pub struct EvalOutcome {
 impl EvalRun {
     /// Whether a method of this run reads the skill basis: the planner searching in it, the
     /// oracle cut or moved by it, or the proposal measured along it.
+    /// Whether CEM searches the skill basis's coordinates: compared with the oracle, the basis
+    /// measures the search and does not shape it.
+    fn searches_in_basis(&self) -> bool {
+        self.skill_basis.is_some() && self.methods.contains(&Method::Salt) && !self.compare_oracle
+    }
+
     fn uses_basis(&self) -> bool {
         self.skill_basis.is_some()
             && (self.methods.contains(&Method::Salt)
@@ -102,7 +108,7 @@ impl EvalRun {
                 agent.use_matmul(self.matmul).map_err(|e| anyhow!("--matmul {}: {e:#}", self.matmul))?;
                 if self.methods.contains(&Method::Salt) {
                     agent.check_planner(&self.cem, &path.display().to_string())?;
-                    if self.skill_basis.is_some() {
+                    if self.searches_in_basis() {
                         self.cem.check_searchable_in_basis().map_err(|e| anyhow!("--skill-basis: {e}"))?;
                     }
                 }
@@ -179,18 +185,15 @@ impl EvalRun {
                 shares.join(", "),
                 if self.compare_oracle {
                     "the executed skills' distance from the oracle's is measured along them"
-                } else if self.methods.contains(&Method::Salt) {
+                } else if self.searches_in_basis() {
                     "CEM searches their coordinates"
-                } else if self.methods.contains(&Method::Oracle) && self.skill_noise.is_some() {
+                } else if self.skill_noise.is_some() {
                     "the oracle's skills are moved along them"
-                } else if self.methods.contains(&Method::Oracle) {
-                    "the oracle's skills are cut by them"
                 } else {
-                    "the proposal's distance from the oracle is measured along them"
+                    "the oracle's skills are cut by them"
                 }
             );
-            // Compared with the oracle, the basis measures the search and does not shape it.
-            if self.methods.contains(&Method::Salt) && !self.compare_oracle {
+            if self.searches_in_basis() {
                 agent.plan_in(basis.clone())?;
             }
             skill_basis = Some(basis);
