@@ -9,6 +9,11 @@ use salt_shared::salt::{Checkpoint, SaltConfig, SaltModel};
 use salt_sim::collect::{generate, DatasetKind, GenerateOptions};
 use salt_sim::{EnvConfig, EnvModel};
 
+/// Two trials from seed 3 in one batch, their decisions kept, and their paths where `keep_paths`.
+fn two_trials(env: EnvConfig, keep_paths: bool) -> EvalOptions {
+    EvalOptions { env, trials: 2, seed: 3, batch_envs: 2, goal: None, keep_paths, keep_decisions: true, skip: Default::default() }
+}
+
 #[test]
 fn filtering_step_by_step_equals_the_training_encoder() {
     let mut cfg = SaltConfig::preset("tiny").unwrap().model;
@@ -284,16 +289,7 @@ fn the_oracle_reads_the_behaviour_policys_skills_without_moving_the_agent() {
         assert!(diff < 1e-4, "environment {i}: alone and batched differ by {diff}");
     }
     assert_ne!(both[..zd], both[k * zd..k * zd + zd], "two states, one skill");
-    let opts = EvalOptions {
-        env: config.clone(),
-        trials: 2,
-        seed: 3,
-        batch_envs: 2,
-        goal: None,
-        keep_paths: true,
-        keep_decisions: true,
-        skip: Default::default(),
-    };
+    let opts = two_trials(config.clone(), true);
     // A perturbed skill lies about r prior standard deviations from the skill, per dimension.
     let s = randn(agent.model.cfg.state_dim, 9, 1.0);
     let z = &both[..zd];
@@ -391,8 +387,7 @@ fn the_choice_looks_ahead_towards_the_goal_and_random_cells() {
             assert!((recorded - walked).abs() < 1e-4, "environment {i}, segment {s}: {recorded} recorded, {walked} walked");
         }
     }
-    let opts =
-        EvalOptions { env: config, trials: 2, seed: 3, batch_envs: 2, goal: None, keep_paths: false, keep_decisions: true, skip: Default::default() };
+    let opts = two_trials(config, false);
     let mut policy = SaltPolicy::data_skills(&mut agent, Method::Choice, choice);
     let records = evaluate(&mut policy, &opts, |_| {}).unwrap();
     for r in &records {
@@ -587,16 +582,7 @@ fn the_oracles_skills_moved_along_the_skill_basis() {
 
     let mut env = EnvConfig::preset("pointmaze-umaze").unwrap();
     env.max_episode_steps = 40;
-    let opts = EvalOptions {
-        env: env.clone(),
-        trials: 2,
-        seed: 3,
-        batch_envs: 2,
-        goal: None,
-        keep_paths: true,
-        keep_decisions: true,
-        skip: Default::default(),
-    };
+    let opts = two_trials(env.clone(), true);
     let model = EnvModel::new(env).unwrap();
     let mut evaluated = |r: Option<f32>| {
         let policy = SaltPolicy::data_skills(&mut agent, Method::Oracle, OracleSkills::new(Behaviour::Scripted, model.clone()));
@@ -747,16 +733,7 @@ fn skills_compared_with_the_oracle_run_the_same_trials() {
 
     let mut config = EnvConfig::preset("pointmaze-umaze").unwrap();
     config.max_episode_steps = 40;
-    let opts = EvalOptions {
-        env: config.clone(),
-        trials: 2,
-        seed: 3,
-        batch_envs: 2,
-        goal: None,
-        keep_paths: true,
-        keep_decisions: true,
-        skip: Default::default(),
-    };
+    let opts = two_trials(config.clone(), true);
     // The proposal's skills, and CEM's, measured the same way.
     let cem = CemConfig { population: 16, iterations: 2, horizon: 3, ..CemConfig::default() };
     for method in [Method::Proposal, Method::Salt] {
@@ -856,16 +833,7 @@ fn dagger_collects_the_proposals_states_with_the_oracles_skills_and_fits_on_them
     let mut config = EnvConfig::preset("pointmaze-umaze").unwrap();
     config.max_episode_steps = 40;
     let env = EnvModel::new(config.clone()).unwrap();
-    let opts = EvalOptions {
-        env: config.clone(),
-        trials: 2,
-        seed: 3,
-        batch_envs: 2,
-        goal: None,
-        keep_paths: false,
-        keep_decisions: true,
-        skip: Default::default(),
-    };
+    let opts = two_trials(config.clone(), false);
     let mut agent = Agent::new(with_proposal, 1).unwrap();
     let mut policy = SaltPolicy::new(&mut agent, Method::Proposal, CemConfig::default())
         .compared_with_oracle(OracleSkills::new(Behaviour::Scripted, env), None)
