@@ -300,9 +300,6 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             anyhow::bail!("--skill-noise perturbs the oracle's skills: it goes with --method oracle alone");
         }
     }
-    if a.compare_oracle && methods.iter().any(|m| !matches!(m, Method::Proposal | Method::Salt | Method::Lowlevel)) {
-        anyhow::bail!("--compare-oracle measures the executed skills against the oracle's: it goes with --method proposal, salt or lowlevel");
-    }
     if a.oracle_part.is_some() && (a.skill_basis.is_none() || methods != [Method::Oracle] || a.skill_noise.is_some()) {
         anyhow::bail!(
             "--oracle-part cuts the oracle's skills by --skill-basis: it goes with --skill-basis and --method oracle alone, without --skill-noise"

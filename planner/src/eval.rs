@@ -55,6 +55,15 @@ pub enum Method {
     Subgoals,
 }
 
+impl Method {
+    /// Whether the oracle's skill can be looked up beside this method's (`--compare-oracle`):
+    /// the methods whose skills come from the model's prior, its search or its proposal. The
+    /// oracle and the choice look the data's skills up themselves; BC has no skills.
+    pub fn compares_with_oracle(self) -> bool {
+        matches!(self, Method::Salt | Method::Lowlevel | Method::Proposal)
+    }
+}
+
 /// The method as `salt eval --method` and `trials.jsonl` name it.
 impl std::fmt::Display for Method {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -681,11 +690,8 @@ impl<'a> SaltPolicy<'a> {
     /// look-ahead does not move the agent, so the trials are the same.
     /// With `basis`, the distance is also measured within it (`DecisionNotes::oracle_basis_distance`).
     pub fn compared_with_oracle(mut self, look_ahead: OracleSkills, basis: Option<SkillBasis>) -> Self {
-        assert!(
-            matches!(self.skills.source, Source::Proposal | Source::Planned { .. } | Source::Prior),
-            "the oracle and the choice look the data's skills up themselves; {} is not compared",
-            self.skills.source.method()
-        );
+        let method = self.skills.source.method();
+        assert!(method.compares_with_oracle(), "{method} is not compared with the oracle (Method::compares_with_oracle)");
         self.skills.compare = Some(OracleComparison { look_ahead, basis, visited: None });
         self
     }

@@ -85,14 +85,14 @@ pub struct EvalOutcome {
 }
 
 impl EvalRun {
-    /// Whether a method of this run reads the skill basis: the planner searching in it, the
-    /// oracle cut or moved by it, or the proposal measured along it.
     /// Whether CEM searches the skill basis's coordinates: compared with the oracle, the basis
     /// measures the search and does not shape it.
     fn searches_in_basis(&self) -> bool {
         self.skill_basis.is_some() && self.methods.contains(&Method::Salt) && !self.compare_oracle
     }
 
+    /// Whether a method of this run reads the skill basis: the planner searching in it, the
+    /// oracle cut or moved by it, or the executed skills measured along it.
     fn uses_basis(&self) -> bool {
         self.skill_basis.is_some()
             && (self.methods.contains(&Method::Salt)
@@ -101,6 +101,12 @@ impl EvalRun {
     }
 
     pub fn run(&self, observer: &mut dyn EvalObserver) -> Result<EvalOutcome> {
+        // Before anything is read: the comparison is the skill source's, which only these methods have.
+        if let Some(m) = self.methods.iter().find(|m| self.compare_oracle && !m.compares_with_oracle()) {
+            anyhow::bail!(
+                "--compare-oracle measures the executed skills against the oracle's: it goes with --method proposal, salt or lowlevel, not {m}"
+            );
+        }
         let mut agent = match &self.checkpoint {
             Some(path) => {
                 let mut agent = Agent::new(Checkpoint::load(path)?, self.threads)?;
