@@ -57,7 +57,7 @@ pub fn write_safetensors(path: &Path, tensors: &[(String, Vec<usize>, &[f32])], 
 }
 
 /// Metadata and F32 tensors (shape, raw little-endian bytes) of a safetensors file, with errors
-/// that name the file, as `what` it was read (a checkpoint, a behaviour policy, ...), for a
+/// that name the file, as `what` it was read (a checkpoint, a visited-states file, ...), for a
 /// missing, foreign, truncated or non-f32 file.
 #[allow(clippy::type_complexity)]
 pub fn read_safetensors(path: &Path, what: &str) -> Result<(HashMap<String, String>, HashMap<String, (Vec<usize>, Vec<u8>)>)> {
