@@ -149,60 +149,6 @@ main() {
     step "evaluate the low-level policy and SALT offline"
     evaluate eval-offline --checkpoint "$OFFLINE" --method lowlevel,salt --matmul "$MATMUL"
 
-    # Networks fitted on the trained encoders (`fitted NAME COMMAND...` leaves $OUT/NAME in place).
-    # A fit carried from another machine (scripts/carry-out.sh) is used where it was fitted to
-    # this offline model (the SHA-256 beside it): one made again here would read another
-    # dataset's windows, and its carried evaluations could not go on.
-    fitted() {
-        local name=$1 carried=$CARRIED_RESULTS/fitted/$1
-        shift
-        [ -f "$OUT/$name" ] && return
-        if [ -f "$carried" ] && [ "$(cat "$carried.offline-sha256" 2> /dev/null)" = "$(sha256sum "$OFFLINE" | cut -d' ' -f1)" ]; then
-            echo "$name, fitted on another machine: $carried"
-            cp "$carried" "$OUT/$name"
-        else
-            "$@"
-        fi
-    }
-
-    # The model's choice among the data's skills (`--method choice`): at every decision the
-    # behaviour policy is run ahead towards the goal and towards 7 random cells, and the model
-    # picks the sequence it scores highest. After epoch 35 the score model as EM trained it picked
-    # the goal's look-ahead less often than chance (5 of 50 goals); refitted (`salt fit-score`,
-    # 20,000 steps at lr 1e-3) it reached 7-12 of 50, as many as or more than the oracle's skills
-    # (7), whether with goals drawn from the data, with the windows' own goals, or with maze
-    # distances (docs/behaviour-policy.md). Diagnoses beside the table, not rows of it; the
-    # paper's CEM runs on the straight-line refit.
-    step "the model's choice among the data's skills, as trained and with the score refitted on relabelled goals"
-    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-choice --checkpoint "$OFFLINE" --method choice
-    fitted score-relabelled.safetensors "$SALT" fit-score --checkpoint "$OFFLINE" --dataset "$DATA" --out "$OUT/score-relabelled.safetensors"
-    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-choice-relabelled --checkpoint "$OUT/score-relabelled.safetensors" --method choice
-    fitted score-maze.safetensors "$SALT" fit-score --checkpoint "$OFFLINE" --dataset "$DATA" --score-target maze --out "$OUT/score-maze.safetensors"
-    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-choice-maze --checkpoint "$OUT/score-maze.safetensors" --method choice
-
-    # Beyond the paper: a goal-conditioned skill proposal fitted to the encoder's skills
-    # (`salt fit-proposal`), its mean executed with no search: behaviour cloning in skill space,
-    # as cheap as the oracle. The search from it (`--start proposal`) runs with the diagnoses
-    # after the table.
-    step "a skill proposal fitted to the data's skills"
-    fitted proposal.safetensors "$SALT" fit-proposal --checkpoint "$OFFLINE" --dataset "$DATA" --out "$OUT/proposal.safetensors"
-    evaluate eval-proposal --checkpoint "$OUT/proposal.safetensors" --method proposal
-
-    # Policies fitted to the trained encoders' skills (`fit_policy WIDTH`: $OUT/policy-WIDTH.safetensors).
-    # The paper gives the policy as "a 2-layer MLP" without a width. After epoch 18 the preset's
-    # EM-trained 2x256 policy carried out the data's skills to 1 goal in 50, a 2x256 fitted on
-    # the same skills to 5 and a 2x512 to 12 (docs/behaviour-policy.md): the fits tell the policy's
-    # training from its width. Reported beside the preset's rows, not instead of them.
-    fit_policy() {
-        fitted "policy-$1.safetensors" "$SALT" fit-policy --checkpoint "$OFFLINE" --dataset "$DATA" --out "$OUT/policy-$1.safetensors" \
-            --steps "${FIT_STEPS:-10000}" --lr 1e-3 --policy-hidden "$1"
-    }
-    step "policies fitted to the trained encoders' skills, with the data's skills"
-    fit_policy 256
-    evaluate eval-oracle-p256 --checkpoint "$OUT/policy-256.safetensors" --method oracle
-    fit_policy 512
-    evaluate eval-oracle-p512 --checkpoint "$OUT/policy-512.safetensors" --method oracle
-
     step "online finetuning for $ONLINE_EPISODES episodes"
     RUN_FILE=$OUT/online.toml
     cat > "$RUN_FILE" <<EOF
@@ -271,6 +217,63 @@ EOF
     shipped_or antmaze-medium-raw-state.safetensors "$RAW_MODEL" "$SALT" export --checkpoint "$RAW_CK" --out "$RAW_MODEL"
     inspect_model raw-state "$RAW_MODEL"
     evaluate eval-raw-state --checkpoint "$RAW_MODEL" --method salt --matmul "$MATMUL"
+    # The diagnoses come after every row of the table: the rows the paper reports first, then
+    # what tells where the loss is. Online finetuning and raw-state training are most of the
+    # job's hours, so they are not kept waiting behind refits and their evaluations.
+    # Networks fitted on the trained encoders (`fitted NAME COMMAND...` leaves $OUT/NAME in place).
+    # A fit carried from another machine (scripts/carry-out.sh) is used where it was fitted to
+    # this offline model (the SHA-256 beside it): one made again here would read another
+    # dataset's windows, and its carried evaluations could not go on.
+    fitted() {
+        local name=$1 carried=$CARRIED_RESULTS/fitted/$1
+        shift
+        [ -f "$OUT/$name" ] && return
+        if [ -f "$carried" ] && [ "$(cat "$carried.offline-sha256" 2> /dev/null)" = "$(sha256sum "$OFFLINE" | cut -d' ' -f1)" ]; then
+            echo "$name, fitted on another machine: $carried"
+            cp "$carried" "$OUT/$name"
+        else
+            "$@"
+        fi
+    }
+
+    # The model's choice among the data's skills (`--method choice`): at every decision the
+    # behaviour policy is run ahead towards the goal and towards 7 random cells, and the model
+    # picks the sequence it scores highest. After epoch 35 the score model as EM trained it picked
+    # the goal's look-ahead less often than chance (5 of 50 goals); refitted (`salt fit-score`,
+    # 20,000 steps at lr 1e-3) it reached 7-12 of 50, as many as or more than the oracle's skills
+    # (7), whether with goals drawn from the data, with the windows' own goals, or with maze
+    # distances (docs/behaviour-policy.md). Diagnoses beside the table, not rows of it; the
+    # paper's CEM runs on the straight-line refit.
+    step "the model's choice among the data's skills, as trained and with the score refitted on relabelled goals"
+    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-choice --checkpoint "$OFFLINE" --method choice
+    fitted score-relabelled.safetensors "$SALT" fit-score --checkpoint "$OFFLINE" --dataset "$DATA" --out "$OUT/score-relabelled.safetensors"
+    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-choice-relabelled --checkpoint "$OUT/score-relabelled.safetensors" --method choice
+    fitted score-maze.safetensors "$SALT" fit-score --checkpoint "$OFFLINE" --dataset "$DATA" --score-target maze --out "$OUT/score-maze.safetensors"
+    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-choice-maze --checkpoint "$OUT/score-maze.safetensors" --method choice
+
+    # Beyond the paper: a goal-conditioned skill proposal fitted to the encoder's skills
+    # (`salt fit-proposal`), its mean executed with no search: behaviour cloning in skill space,
+    # as cheap as the oracle. The search from it (`--start proposal`) runs with the diagnoses
+    # after the table.
+    step "a skill proposal fitted to the data's skills"
+    fitted proposal.safetensors "$SALT" fit-proposal --checkpoint "$OFFLINE" --dataset "$DATA" --out "$OUT/proposal.safetensors"
+    evaluate eval-proposal --checkpoint "$OUT/proposal.safetensors" --method proposal
+
+    # Policies fitted to the trained encoders' skills (`fit_policy WIDTH`: $OUT/policy-WIDTH.safetensors).
+    # The paper gives the policy as "a 2-layer MLP" without a width. After epoch 18 the preset's
+    # EM-trained 2x256 policy carried out the data's skills to 1 goal in 50, a 2x256 fitted on
+    # the same skills to 5 and a 2x512 to 12 (docs/behaviour-policy.md): the fits tell the policy's
+    # training from its width. Reported beside the preset's rows, not instead of them.
+    fit_policy() {
+        fitted "policy-$1.safetensors" "$SALT" fit-policy --checkpoint "$OFFLINE" --dataset "$DATA" --out "$OUT/policy-$1.safetensors" \
+            --steps "${FIT_STEPS:-10000}" --lr 1e-3 --policy-hidden "$1"
+    }
+    step "policies fitted to the trained encoders' skills, with the data's skills"
+    fit_policy 256
+    evaluate eval-oracle-p256 --checkpoint "$OUT/policy-256.safetensors" --method oracle
+    fit_policy 512
+    evaluate eval-oracle-p512 --checkpoint "$OUT/policy-512.safetensors" --method oracle
+
     # Diagnoses with the paper's CEM, beside the table rather than rows of it, so they come after
     # every row: at 100 trials (DIAG_TRIALS) each is about 2 hours of planning on two cores where
     # the choice and oracle diagnoses above take tens of minutes
