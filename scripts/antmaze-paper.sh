@@ -10,7 +10,7 @@
 #   bash scripts/antmaze-paper.sh                 # everything, in $SALT_RUNS (default ~/salt-runs)
 #   PRESET=tiny EPOCHS=1 TRIALS=2 DIAG_TRIALS=2 EPISODES=20 BC_STEPS=200 ONLINE_EPISODES=4 FIT_STEPS=50 SALT_RUNS=/tmp/smoke \
 #       bash scripts/antmaze-paper.sh                                                  # a smoke run
-#   MATMUL=f32 bash scripts/antmaze-paper.sh      # f32 products even where AMX is there
+#   MATMUL=f32 bash scripts/antmaze-paper.sh      # f32 training and finetuning even where bf16 is there
 #   LOW_PRIORITY=1 setsid nohup bash scripts/antmaze-paper.sh >> ~/salt-runs/paper.log 2>&1 &   # in the background
 #
 # To carry the job to another machine: `bash scripts/carry-out.sh` stops it and writes its state
@@ -44,13 +44,16 @@ main() {
     TRIALS=${TRIALS:-300}
     ONLINE_EPISODES=${ONLINE_EPISODES:-500}
     BC_STEPS=${BC_STEPS:-100000}
-    # bf16 products with f32 sums where the CPU has AMX tiles, f32 elsewhere: in training (about 2x
-    # faster EM steps here; a run may change between the two at a resume, only the bit-for-bit
-    # replay is lost) and in the planner (about 2x faster decisions; an evaluation resumes only with
-    # the precision it started with).
+    # bf16 products with f32 sums where the CPU has AMX tiles or AVX512-BF16, f32 elsewhere: in
+    # training (about 2x faster EM steps on tiles, 1.2-2.5x faster products on AVX512-BF16; a run
+    # may change between the two at a resume, only the bit-for-bit replay is lost) and in online
+    # finetuning's planner and learner (about 2x and 1.3x faster decisions). The evaluations plan
+    # in f32 on every machine (EVAL_MATMUL): an evaluation resumes only with the precision it
+    # started with, and a row carried between machines must go on wherever it lands.
     if [ -z "${MATMUL:-}" ]; then
-        if grep -qw amx_bf16 /proc/cpuinfo; then MATMUL=bf16; else MATMUL=f32; fi
+        if grep -qw -e amx_bf16 -e avx512_bf16 /proc/cpuinfo; then MATMUL=bf16; else MATMUL=f32; fi
     fi
+    EVAL_MATMUL=${EVAL_MATMUL:-f32}
     # Dataset episodes (default: D4RL's million transitions).
     EPISODES=${EPISODES:+--episodes $EPISODES}
     DATA=$RUNS/data/antmaze-medium-diverse-neural.hdf5
@@ -147,7 +150,7 @@ main() {
     # The rows that need no planning come first (minutes each); SALT's 300 CEM trials take about
     # 6 hours on 2 cores, and a stop in between carries them on from their trials.jsonl.
     step "evaluate the low-level policy and SALT offline"
-    evaluate eval-offline --checkpoint "$OFFLINE" --method lowlevel,salt --matmul "$MATMUL"
+    evaluate eval-offline --checkpoint "$OFFLINE" --method lowlevel,salt --matmul "$EVAL_MATMUL"
 
     step "online finetuning for $ONLINE_EPISODES episodes"
     RUN_FILE=$OUT/online.toml
@@ -173,6 +176,7 @@ elite_fraction = 0.5
 horizon = 10
 
 [learner]
+matmul = "$MATMUL"
 em_steps_per_episode = 10
 online_fraction = 0.2
 freeze_score = true
@@ -202,7 +206,7 @@ EOF
 
     inspect_model online "$ONLINE"
     step "evaluate SALT after online finetuning"
-    evaluate eval-online --checkpoint "$ONLINE" --method salt --matmul "$MATMUL"
+    evaluate eval-online --checkpoint "$ONLINE" --method salt --matmul "$EVAL_MATMUL"
 
     step "raw-state planning baseline (OPOSM-like): $PRESET without state abstraction, $EPOCHS epochs"
     # The same networks, windows and epochs, with S_k = the normalised o_{kH}: what planning gains or
@@ -216,7 +220,7 @@ EOF
     RAW_MODEL=$RAW/raw-state.safetensors
     shipped_or antmaze-medium-raw-state.safetensors "$RAW_MODEL" "$SALT" export --checkpoint "$RAW_CK" --out "$RAW_MODEL"
     inspect_model raw-state "$RAW_MODEL"
-    evaluate eval-raw-state --checkpoint "$RAW_MODEL" --method salt --matmul "$MATMUL"
+    evaluate eval-raw-state --checkpoint "$RAW_MODEL" --method salt --matmul "$EVAL_MATMUL"
     # The diagnoses come after every row of the table: the rows the paper reports first, then
     # what tells where the loss is. Online finetuning and raw-state training are most of the
     # job's hours, so they are not kept waiting behind refits and their evaluations.
@@ -279,9 +283,9 @@ EOF
     # the choice and oracle diagnoses above take tens of minutes
     # (docs/benchmarks.md#planning-several-environments-together).
     step "diagnoses with the paper's CEM: the refitted score model, the fitted 2x512 policy, and the search from the skill proposal"
-    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-offline-relabelled --checkpoint "$OUT/score-relabelled.safetensors" --method salt --matmul "$MATMUL"
-    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-offline-p512 --checkpoint "$OUT/policy-512.safetensors" --method salt --matmul "$MATMUL"
-    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-offline-from-proposal --checkpoint "$OUT/proposal.safetensors" --method salt --start proposal --start-std 0.2 --matmul "$MATMUL"
+    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-offline-relabelled --checkpoint "$OUT/score-relabelled.safetensors" --method salt --matmul "$EVAL_MATMUL"
+    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-offline-p512 --checkpoint "$OUT/policy-512.safetensors" --method salt --matmul "$EVAL_MATMUL"
+    EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-offline-from-proposal --checkpoint "$OUT/proposal.safetensors" --method salt --start proposal --start-std 0.2 --matmul "$EVAL_MATMUL"
     step "done: results in $OUT/eval-*/summary.json"
 }
 main "$@"

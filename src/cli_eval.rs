@@ -134,7 +134,7 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
     /// The planner's products: f32, or bf16 inputs with f32 sums on AMX tiles (about 2x faster
-    /// decisions where the CPU has them; an error elsewhere).
+    /// decisions) or AVX512-BF16 (about 1.3x); an error where the CPU has neither.
     #[arg(long, default_value = "f32")]
     pub matmul: MatmulPrecision,
     #[arg(long, default_value = "runs/eval")]
@@ -166,7 +166,7 @@ pub struct PlannerBenchArgs {
     pub repeats: usize,
     #[arg(long, default_value = "python3")]
     pub python: String,
-    /// Our products and PyTorch's in f32, or with bf16 inputs on AMX tiles (then our f32
+    /// Our products and PyTorch's in f32, or with bf16 inputs on AMX tiles or AVX512-BF16 (then our f32
     /// decision is timed in each round too).
     #[arg(long, default_value = "f32")]
     pub matmul: MatmulPrecision,
@@ -431,8 +431,14 @@ pub fn bench_planner(a: PlannerBenchArgs) -> Result<()> {
         println!("{}", serde_json::to_string(&r)?);
     } else {
         println!(
-            "preset {}: population {}, horizon {}, {} environment(s) per decision, {} threads, {} products",
-            r.preset, r.population, r.horizon, r.envs, r.threads, r.matmul
+            "preset {}: population {}, horizon {}, {} environment(s) per decision, {} threads, {} products{}",
+            r.preset,
+            r.population,
+            r.horizon,
+            r.envs,
+            r.threads,
+            r.matmul,
+            r.bf16_engine.as_deref().map(|e| format!(" ({e})")).unwrap_or_default()
         );
         println!("  CEM iteration: {:7.2} ms  {:6.1} GFLOP/s", r.ms_per_iteration, r.gflops);
         if let (Some(f), Some(ratio)) = (r.f32_ms_per_iteration, r.bf16_over_f32) {

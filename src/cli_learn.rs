@@ -50,7 +50,7 @@ pub struct TrainArgs {
     #[arg(long)]
     pub policy_hidden: Option<usize>,
     /// Precision of the matrix products' inputs (overrides `[train] matmul`): f32, or bf16
-    /// with f32 sums on AMX tiles.
+    /// with f32 sums on AMX tiles or AVX512-BF16.
     #[arg(long)]
     pub matmul: Option<MatmulPrecision>,
     /// What the score targets measure (overrides `[train] score_target`): `euclidean`, the
@@ -465,7 +465,7 @@ pub struct LearnerBenchArgs {
     #[arg(long, default_value = "python3")]
     pub python: String,
     /// Precision of the matrix products' inputs, on both sides: f32, or bf16 with f32 sums (AMX
-    /// tiles here; PyTorch's `mkldnn` fp32_precision "bf16").
+    /// tiles or AVX512-BF16 here; PyTorch's `mkldnn` fp32_precision "bf16").
     #[arg(long, default_value = "f32")]
     pub matmul: MatmulPrecision,
     #[arg(long)]

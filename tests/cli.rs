@@ -155,7 +155,7 @@ fn shipped_config_files_parse() {
             let p: salt_planner::server::PlannerSection = salt_shared::run::section(&path, "planner").unwrap();
             p.validate(&name).unwrap();
             let l: salt_learner::online::LearnerSection = salt_shared::run::section(&path, "learner").unwrap();
-            // A run file that trains in bf16 is refused, by name, where the CPU has no AMX.
+            // A run file that trains in bf16 is refused, by name, where the CPU has no bf16 engine.
             match (l.matmul, salt_shared::nn::amx::check_available()) {
                 (salt_shared::nn::amx::MatmulPrecision::Bf16, Err(_)) => {
                     let e = format!("{:#}", l.validate(&name).unwrap_err());

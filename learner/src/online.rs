@@ -49,7 +49,8 @@ pub struct LearnerSection {
     /// Episodes whose EM steps may wait while the learner catches up; episodes beyond that get
     /// none (counted in the statistics), so the model never trails the data without bound.
     pub max_update_backlog: usize,
-    /// Inputs of the EM steps' matrix products: f32, or bf16 with f32 sums on AMX tiles.
+    /// Inputs of the EM steps' matrix products: f32, or bf16 with f32 sums on AMX tiles or
+    /// AVX512-BF16.
     pub matmul: MatmulPrecision,
 }
 
@@ -519,7 +520,7 @@ mod tests {
         assert!(e.contains("weights_version") && e.contains("not a weights version"), "{e}");
     }
 
-    /// `[learner] matmul`: f32 by default; bf16 passes the check only where AMX tiles exist,
+    /// `[learner] matmul`: f32 by default; bf16 passes the check only where a bf16 engine exists,
     /// and an unknown precision is a parse error naming the key's values.
     #[test]
     fn the_learner_precision_is_checked_before_the_run_starts() {

@@ -24,14 +24,15 @@ fn train_with(m: MatmulPrecision, data: &std::path::Path, out: std::path::PathBu
     })
 }
 
-/// Where the CPU has no AMX-BF16 tiles, asking for bf16 products fails, naming the setting and
-/// the missing tiles; where it has them (as /proc/cpuinfo says), the switch is accepted.
+/// Where the CPU has neither AMX-BF16 tiles nor AVX512-BF16, asking for bf16 products fails,
+/// naming the setting and what is missing; where it has either (as /proc/cpuinfo says), the
+/// switch is accepted.
 #[test]
-fn bf16_is_refused_by_name_without_amx_and_accepted_with_it() {
+fn bf16_is_refused_by_name_without_a_bf16_engine_and_accepted_with_one() {
     let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let has_amx = cpuinfo.split_whitespace().any(|w| w == "amx_bf16");
-    if has_amx {
-        set_matmul_precision(MatmulPrecision::Bf16).expect("/proc/cpuinfo lists amx_bf16");
+    let has_engine = cpuinfo.split_whitespace().any(|w| w == "amx_bf16" || w == "avx512_bf16");
+    if has_engine {
+        set_matmul_precision(MatmulPrecision::Bf16).expect("/proc/cpuinfo lists a bf16 engine");
         set_matmul_precision(MatmulPrecision::F32).unwrap();
         return;
     }
@@ -39,17 +40,17 @@ fn bf16_is_refused_by_name_without_amx_and_accepted_with_it() {
     let dir = tempfile::tempdir().unwrap();
     let data = dataset("pointmaze-medium", 4, 200, dir.path());
     let err = format!("{:#}", train_with(MatmulPrecision::Bf16, &data, dir.path().join("bf16")).unwrap_err());
-    assert!(err.contains("[train] matmul = \"bf16\"") && err.contains("AMX"), "{err}");
+    assert!(err.contains("[train] matmul = \"bf16\"") && err.contains("AVX512-BF16"), "{err}");
 }
 
-/// Where the CPU has AMX-BF16: the loss falls about as far as with f32 products, and one model
+/// Where the CPU has a bf16 engine: the loss falls about as far as with f32 products, and one model
 /// evaluated both ways gives nearly the same ELBO.
 #[test]
-#[ignore = "needs AMX-BF16 tiles: .ci/run runs the amx_ tests where /proc/cpuinfo lists amx_bf16"]
-fn amx_bf16_products_train_like_f32() {
+#[ignore = "needs AMX-BF16 or AVX512-BF16: .ci/run runs the bf16_engine_ tests where /proc/cpuinfo lists either"]
+fn bf16_engine_products_train_like_f32() {
     let dir = tempfile::tempdir().unwrap();
     let data = dataset("pointmaze-medium", 24, 200, dir.path());
-    set_matmul_precision(MatmulPrecision::Bf16).expect("this test needs AMX-BF16 tiles");
+    set_matmul_precision(MatmulPrecision::Bf16).expect("this test needs AMX-BF16 or AVX512-BF16");
     let run = |m: MatmulPrecision, name: &str| train_with(m, &data, dir.path().join(name));
     set_matmul_precision(MatmulPrecision::F32).unwrap();
     let f32_run = run(MatmulPrecision::F32, "f32").unwrap();

@@ -16,7 +16,7 @@ pub struct Agent {
     pub ck: Checkpoint,
     /// `ck.params` with every matrix transposed, for the few-row products of acting and planning.
     packed: Vec<f32>,
-    /// The rollout networks in AMX tiles where planning runs bf16 products (`use_matmul`).
+    /// The rollout networks in bf16 tiles where planning runs bf16 products (`use_matmul`).
     tiles: Option<RolloutTiles>,
     pool: rayon::ThreadPool,
     cem_ws: CemWorkspace,
@@ -47,7 +47,7 @@ impl Agent {
     }
 
     /// The precision of the planner's products: f32 (the default), or bf16 inputs with f32 sums
-    /// on AMX tiles (an error where the CPU has none). Acting and the plan's first skill stay f32.
+    /// on AMX tiles or AVX512-BF16 (an error where the CPU has neither). Acting and the plan's first skill stay f32.
     pub fn use_matmul(&mut self, precision: MatmulPrecision) -> Result<()> {
         self.tiles = RolloutTiles::for_precision(&self.model, &self.ck.params, precision)?;
         Ok(())
@@ -167,7 +167,7 @@ impl Agent {
         self.ck.params.copy_from_slice(params);
         self.packed = packed_matrices(&self.model.layout, &self.ck.params);
         if self.tiles.is_some() {
-            // AMX was granted when the tiles were first made.
+            // The bf16 engine was found when the tiles were first made.
             self.tiles = Some(RolloutTiles::repack(&self.model, &self.ck.params));
         }
     }

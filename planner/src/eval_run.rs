@@ -38,7 +38,7 @@ pub struct EvalRun {
     pub library_windows: usize,
     /// What the library's windows are matched by: S_0 or the first observation.
     pub library_match: ProposalInput,
-    /// The planner's products: f32, or bf16 on AMX tiles.
+    /// The planner's products: f32, or bf16 on AMX tiles or AVX512-BF16.
     pub matmul: MatmulPrecision,
     pub trials: usize,
     pub seed: u64,

@@ -1,7 +1,8 @@
 //! The SALT planning objective: candidate normalised skill sequences are mapped through the skill
 //! prior, rolled out through the abstract dynamics (means) and scored by the goal-conditioned
 //! segment score model, summed over the horizon. Rows are split across threads; every buffer is
-//! allocated once. With `RolloutTiles` the large products run in bf16 on AMX tiles (f32 sums).
+//! allocated once. With `RolloutTiles` the large products run in bf16 (f32 sums) on AMX tiles
+//! or AVX512-BF16 (`nn::amx::Engine`).
 
 use crate::cem::Objective;
 use anyhow::{anyhow, Result};
@@ -10,7 +11,7 @@ use salt_shared::nn::amx::{self, MatmulPrecision};
 use salt_shared::nn::mlp::{GaussianMlpCache, GaussianMlpTiles};
 use salt_shared::salt::SaltModel;
 
-/// The three rollout networks' weights rounded into AMX tiles, once per weights version: the
+/// The three rollout networks' weights rounded into bf16 tiles (both engines' layout), once per weights version: the
 /// planner's products then take bf16 inputs with f32 sums, as training's `--matmul bf16` does.
 #[derive(Clone, Debug)]
 pub struct RolloutTiles {
@@ -20,14 +21,14 @@ pub struct RolloutTiles {
 }
 
 impl RolloutTiles {
-    /// Fails, naming the missing tiles, on a CPU or kernel without AMX-BF16.
+    /// Fails, naming what is missing, on a CPU (or kernel) with neither AMX-BF16 nor AVX512-BF16.
     pub fn new(model: &SaltModel, params: &[f32]) -> Result<Self> {
         amx::check_available().map_err(|e| anyhow!("bf16 planning: {e}"))?;
         Ok(Self::repack(model, params))
     }
 
     /// The tiles a planner of this precision needs: none for f32 (an error where bf16 is asked
-    /// for and the CPU has no AMX-BF16).
+    /// for and the CPU has no bf16 engine).
     pub fn for_precision(model: &SaltModel, params: &[f32], precision: MatmulPrecision) -> Result<Option<Self>> {
         match precision {
             MatmulPrecision::F32 => Ok(None),
@@ -35,7 +36,7 @@ impl RolloutTiles {
         }
     }
 
-    /// New weights into tiles, where `new` has already found AMX in this process.
+    /// New weights into tiles, where `new` has already found a bf16 engine in this process.
     pub(crate) fn repack(model: &SaltModel, params: &[f32]) -> Self {
         let tiles = |n: &salt_shared::salt::model::Net| n.mlp.tiles(&params[n.block.clone()]);
         RolloutTiles { prior: tiles(&model.prior), dynamics: tiles(&model.dynamics), score: tiles(&model.score) }
@@ -58,7 +59,7 @@ pub struct SaltObjective<'a> {
     pub params: &'a [f32],
     /// The same parameters with every matrix packed (`params::packed_matrices`).
     pub packed: &'a [f32],
-    /// The same in AMX tiles, for bf16 products (`None`: f32).
+    /// The same in bf16 tiles, for bf16 products (`None`: f32).
     pub tiles: Option<&'a RolloutTiles>,
     /// Start states `[problems][state]` and normalised goals `[problems][goal]`.
     pub s0: Vec<f32>,

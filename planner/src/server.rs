@@ -26,7 +26,8 @@ pub struct PlannerSection {
     pub threads: usize,
     /// Most requests planned in one call.
     pub max_batch: usize,
-    /// The planner's products: `f32`, or `bf16` inputs with f32 sums on AMX tiles.
+    /// The planner's products: `f32`, or `bf16` inputs with f32 sums on AMX tiles
+    /// or AVX512-BF16.
     pub matmul: MatmulPrecision,
 }
 
@@ -199,7 +200,7 @@ mod tests {
         assert!(parse("threads = \"two\"\n").is_err());
         let bf16 = parse("matmul = \"bf16\"\n").unwrap();
         assert_eq!(bf16.matmul, MatmulPrecision::Bf16);
-        // Accepted where the CPU has AMX tiles; refused by name before the run starts elsewhere.
+        // Accepted where the CPU has a bf16 engine; refused by name before the run starts elsewhere.
         match (salt_shared::nn::amx::check_available(), bf16.validate("run.toml")) {
             (Ok(()), r) => r.unwrap(),
             (Err(_), r) => {

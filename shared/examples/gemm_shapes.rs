@@ -1,4 +1,5 @@
-//! GFLOP/s of `ops::sgemm` at the model's shapes on one thread; `-- bf16` runs them on AMX tiles.
+//! GFLOP/s of `ops::sgemm` at the model's shapes on one thread; `-- bf16` runs them in bf16
+//! (AMX tiles or AVX512-BF16, whichever `nn::amx::engine` finds).
 use salt_shared::nn::amx::{set_matmul_precision, MatmulPrecision};
 use salt_shared::nn::ops::sgemm;
 use std::time::Instant;

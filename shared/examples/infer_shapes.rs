@@ -1,5 +1,6 @@
 //! Few-row inference products at the planner's shapes: f32 panels (`packed::matmul_bias`)
-//! against bf16 on AMX tiles (`amx::matmul_rows`), one thread.
+//! against bf16 products (`amx::matmul_rows`: AMX tiles or AVX512-BF16, whichever
+//! `amx::engine` finds), one thread.
 use salt_shared::nn::amx::{matmul_rows, set_matmul_precision, MatmulPrecision, PackedB};
 use salt_shared::nn::packed::{matmul_bias, pack_transposed};
 use std::time::Instant;

@@ -1,8 +1,11 @@
-//! Optional bf16 matrix products on Intel AMX tiles, accumulating in f32 (the CPU counterpart of
-//! TF32 on GPUs, and of PyTorch's `torch.backends.mkldnn.matmul.fp32_precision = "bf16"`).
+//! Optional bf16 matrix products on Intel AMX tiles or AVX512-BF16 dot products, accumulating in
+//! f32 (the CPU counterpart of TF32 on GPUs, and of PyTorch's
+//! `torch.backends.mkldnn.matmul.fp32_precision = "bf16"`).
 //!
 //! Why: on CPUs with AMX-BF16 (Sapphire Rapids and later) one core multiplies bf16 tiles about
-//! four times faster than its AVX-512 FMA units multiply f32. Inputs are rounded to bf16 (8
+//! four times faster than its AVX-512 FMA units multiply f32. Without tiles, AVX512-BF16 (Zen 4,
+//! Cooper Lake) does twice the f32 FMA's products per instruction: measured on 2 Zen 4 cores,
+//! 1.2-2.5x faster training-time products and about 1.3x faster planning (`Engine`). Inputs are rounded to bf16 (8
 //! mantissa bits) on the way into the tiles; sums, activations, gradients, Adam state and the
 //! weights themselves stay f32. Off by default: `set_matmul_precision(MatmulPrecision::Bf16)`
 //! switches every training-time product (`ops::sgemm` and the GRU's per-step products) for the
@@ -17,7 +20,8 @@
 //!   conflicts that rows a power of two apart cause.
 //! - B is rounded into panels of 16 columns; panel `j` holds `kp / 2` rows of 16 (k, k+1) pairs
 //!   ("VNNI" layout), 64 bytes per row, panels one after another.
-//! - The kernel keeps a 32 x 32 block of C in four tiles and multiplies 32 values of k at a time;
+//! - The tile kernel keeps a 32 x 32 block of C in four tiles and multiplies 32 values of k at a
+//!   time (the dot-product kernel computes the same block from the same layouts);
 //!   it runs over 64 x 64 groups of C, so that each band of A and each panel pair of B is read
 //!   twice in a row. Full blocks of a plain product load and store C in place.
 
@@ -63,11 +67,37 @@ pub fn enabled() -> bool {
     BF16.load(Ordering::Relaxed)
 }
 
+/// What multiplies the bf16 inputs: both read the same packed layouts and sum in f32.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Engine {
+    /// AMX tiles (Sapphire Rapids and later), 32 x 32 blocks of C per tile instruction group.
+    Tiles,
+    /// AVX512-BF16 dot products (`vdpbf16ps`, Zen 4 and Cooper Lake, or an AMX CPU whose
+    /// kernel refuses tile state): 16 pairs of products a lane per instruction, twice the f32
+    /// FMA's work.
+    DotProducts,
+}
+
+impl std::fmt::Display for Engine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Engine::Tiles => "AMX tiles",
+            Engine::DotProducts => "AVX512-BF16 dot products",
+        })
+    }
+}
+
+/// The engine bf16 products run on here: AMX tiles where the CPU has them and the kernel grants
+/// their state, else AVX512-BF16, else an error that names what is missing.
+pub fn engine() -> Result<Engine, String> {
+    imp::engine()
+}
+
 /// Switch the precision of training-time products for the whole process. Asking for bf16 on a
-/// CPU (or kernel) without AMX-BF16 is an error, not a silent fallback.
+/// CPU (or kernel) with neither engine is an error, not a silent fallback.
 pub fn set_matmul_precision(p: MatmulPrecision) -> Result<(), String> {
     if p == MatmulPrecision::Bf16 {
-        imp::request_permission()?;
+        engine()?;
     }
     BF16.store(p == MatmulPrecision::Bf16, Ordering::Relaxed);
     Ok(())
@@ -92,9 +122,9 @@ impl Drop for PrecisionGuard {
     }
 }
 
-/// Whether bf16 products can run here (AMX-BF16 tiles granted by the kernel), without switching.
+/// Whether bf16 products can run here (either engine), without switching.
 pub fn check_available() -> Result<(), String> {
-    imp::request_permission()
+    engine().map(|_| ())
 }
 
 /// The current precision.
@@ -165,7 +195,7 @@ impl PackedB {
         self.np = round_up(n.max(1), BLOCK);
         ensure_len(&mut self.data, self.kp * self.np / 2);
         ensure_len(row, self.kp / 2);
-        // SAFETY: AMX CPUs have AVX-512 (checked with the tile permission).
+        // SAFETY: both engines' CPUs have AVX-512 (checked with the engine).
         unsafe { pack_b(k, n, b, b_t, self.kp, self.np, &mut self.data, row) }
     }
 
@@ -371,9 +401,10 @@ struct Direct {
     starts_sum: bool,
 }
 
-/// `result (m x b.n) = op(a) B`, finished into `c` by `f`: A packed here, B already packed.
+/// `result (m x b.n) = op(a) B` on `engine`, finished into `c` by `f`: A packed here, B already
+/// packed.
 #[allow(clippy::too_many_arguments)]
-fn product(s: &mut Scratch, m: usize, a: &[f32], lda: usize, a_t: bool, b: &PackedB, f: Finish, c: &mut [f32], ldc: usize) {
+fn product(s: &mut Scratch, engine: Engine, m: usize, a: &[f32], lda: usize, a_t: bool, b: &PackedB, f: Finish, c: &mut [f32], ldc: usize) {
     let (k, n, kp, np) = (b.k, b.n, b.kp, b.np);
     if m == 0 || n == 0 {
         return;
@@ -382,7 +413,7 @@ fn product(s: &mut Scratch, m: usize, a: &[f32], lda: usize, a_t: bool, b: &Pack
     assert!(c.len() >= (rows - 1) * ldc + cols && ldc >= cols, "bf16 product: result buffer too small");
     let mp = round_up(m, BLOCK);
     ensure_len(&mut s.a, mp * kp / 2);
-    // SAFETY: AMX CPUs have AVX-512 (checked with the tile permission).
+    // SAFETY: both engines' CPUs have AVX-512 (checked with the engine).
     unsafe { pack_a(m, k, a, lda, a_t, kp, &mut s.a, &mut s.block) };
     // Full 32 x 32 blocks of a plain product go straight between the tiles and `c`; only the
     // ragged edges (and scaled or transposed results) pass through `acc`.
@@ -395,7 +426,7 @@ fn product(s: &mut Scratch, m: usize, a: &[f32], lda: usize, a_t: bool, b: &Pack
     ensure_len(&mut s.acc, mp * np);
     let chunk = if b.bytes() <= B_IN_L2 { kp } else { K_CHUNK };
     for k0 in (0..kp).step_by(chunk) {
-        imp::product(&s.a, mp, kp, b, k0..(k0 + chunk).min(kp), &mut s.acc, full);
+        imp::product(engine, &s.a, m, mp, kp, b, k0..(k0 + chunk).min(kp), &mut s.acc, full);
     }
     // SAFETY: as above.
     unsafe {
@@ -409,9 +440,21 @@ fn product(s: &mut Scratch, m: usize, a: &[f32], lda: usize, a_t: bool, b: &Pack
     }
 }
 
-/// `c = alpha * op(a) * op(b) + beta * c`, the contract of `ops::sgemm`, in bf16 on AMX tiles.
+/// `c = alpha * op(a) * op(b) + beta * c`, the contract of `ops::sgemm`, in bf16 on this CPU's
+/// engine.
 #[allow(clippy::too_many_arguments)]
 pub fn gemm(m: usize, n: usize, k: usize, alpha: f32, a: &[f32], a_t: bool, b: &[f32], b_t: bool, beta: f32, c: &mut [f32]) {
+    gemm_on(running_engine(), m, n, k, alpha, a, a_t, b, b_t, beta, c)
+}
+
+/// The engine of a product that was switched on (or asked for) after `engine()` succeeded.
+fn running_engine() -> Engine {
+    // Without the engine the first bf16 instruction would kill the process.
+    engine().unwrap_or_else(|e| panic!("a bf16 product with no engine for it: {e}"))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn gemm_on(engine: Engine, m: usize, n: usize, k: usize, alpha: f32, a: &[f32], a_t: bool, b: &[f32], b_t: bool, beta: f32, c: &mut [f32]) {
     // A is the operand that may need a transposing pack. C^T = op(B)^T op(A)^T moves that work
     // to B's side where it is cheaper (B's pack only interleaves rows) or smaller.
     let swap = a_t && (b_t || n < m);
@@ -422,10 +465,10 @@ pub fn gemm(m: usize, n: usize, k: usize, alpha: f32, a: &[f32], a_t: bool, b: &
         if swap {
             // op(B)^T is `b` with the opposite flag; op(A)^T likewise.
             packed.pack_with(k, m, a, !a_t, &mut s.row);
-            product(s, n, b, if b_t { k } else { n }, !b_t, &packed, f, c, n);
+            product(s, engine, n, b, if b_t { k } else { n }, !b_t, &packed, f, c, n);
         } else {
             packed.pack_with(k, n, b, b_t, &mut s.row);
-            product(s, m, a, if a_t { m } else { k }, a_t, &packed, f, c, n);
+            product(s, engine, m, a, if a_t { m } else { k }, a_t, &packed, f, c, n);
         }
         s.b = packed;
     });
@@ -434,46 +477,64 @@ pub fn gemm(m: usize, n: usize, k: usize, alpha: f32, a: &[f32], a_t: bool, b: &
 /// `y[r][..n] = x[r][..k] . B + bias` (`bias` given) or `+= x[r][..k] . B` for `rows` rows
 /// (`x` rows `ldx` apart, `y` rows `ldy` apart), B packed once by `PackedB::pack`.
 pub fn matmul_rows(rows: usize, x: &[f32], ldx: usize, b: &PackedB, bias: Option<&[f32]>, y: &mut [f32], ldy: usize) {
+    matmul_rows_on(running_engine(), rows, x, ldx, b, bias, y, ldy)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn matmul_rows_on(engine: Engine, rows: usize, x: &[f32], ldx: usize, b: &PackedB, bias: Option<&[f32]>, y: &mut [f32], ldy: usize) {
     // With a bias the rows start from it, and the product adds to them in place.
     if let Some(bias) = bias {
         for r in 0..rows {
             y[r * ldy..r * ldy + b.n].copy_from_slice(&bias[..b.n]);
         }
     }
-    SCRATCH.with(|s| product(&mut s.borrow_mut(), rows, x, ldx, false, b, Finish::Add, y, ldy));
+    SCRATCH.with(|s| product(&mut s.borrow_mut(), engine, rows, x, ldx, false, b, Finish::Add, y, ldy));
 }
 
 #[cfg(target_arch = "x86_64")]
 mod imp {
-    use super::{Direct, PackedB, BLOCK, GROUP, TILE_K};
+    use super::{Direct, Engine, PackedB, BLOCK, GROUP, TILE_K};
     use std::arch::asm;
+    use std::arch::x86_64::*;
     use std::cell::Cell;
     use std::ops::Range;
     use std::sync::OnceLock;
 
     /// CPUID leaf 7: EDX bit 22 is AMX-BF16, bit 24 AMX-TILE; then ask Linux for the tile state
     /// (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`), which it grants per process.
-    pub fn request_permission() -> Result<(), String> {
-        static GRANTED: OnceLock<Result<(), String>> = OnceLock::new();
-        GRANTED
+    /// Without tiles, AVX512-BF16 (leaf 7 subleaf 1, EAX bit 5).
+    pub fn engine() -> Result<Engine, String> {
+        static FOUND: OnceLock<Result<Engine, String>> = OnceLock::new();
+        FOUND
             .get_or_init(|| {
-                let leaf = std::arch::x86_64::__cpuid_count(7, 0);
-                // The packing loops are compiled for AVX-512, which every AMX CPU has.
+                // The packing loops are compiled for AVX-512, which every CPU of either engine has.
                 let avx512 = is_x86_feature_detected!("avx512f")
                     && is_x86_feature_detected!("avx512bw")
                     && is_x86_feature_detected!("avx512vl")
                     && is_x86_feature_detected!("avx512dq");
-                if leaf.edx & (1 << 22) == 0 || leaf.edx & (1 << 24) == 0 || !avx512 {
-                    return Err("this CPU has no AMX-BF16 tiles; use matmul precision f32".into());
+                if !avx512 {
+                    return Err("this CPU has no AVX-512, so neither AMX-BF16 tiles nor AVX512-BF16; use matmul precision f32".into());
                 }
-                const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
-                const XFEATURE_XTILEDATA: libc::c_long = 18;
-                // SAFETY: a plain syscall with integer arguments.
-                let r = unsafe { libc::syscall(libc::SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA) };
-                if r != 0 {
-                    return Err(format!("the kernel refused AMX tile state ({}); use matmul precision f32", std::io::Error::last_os_error()));
+                let leaf = std::arch::x86_64::__cpuid_count(7, 0);
+                let refused = if leaf.edx & (1 << 22) != 0 && leaf.edx & (1 << 24) != 0 {
+                    const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
+                    const XFEATURE_XTILEDATA: libc::c_long = 18;
+                    // SAFETY: a plain syscall with integer arguments.
+                    let r = unsafe { libc::syscall(libc::SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA) };
+                    if r == 0 {
+                        return Ok(Engine::Tiles);
+                    }
+                    Some(std::io::Error::last_os_error())
+                } else {
+                    None
+                };
+                if is_x86_feature_detected!("avx512bf16") {
+                    return Ok(Engine::DotProducts);
                 }
-                Ok(())
+                Err(match refused {
+                    Some(e) => format!("the kernel refused AMX tile state ({e}) and this CPU has no AVX512-BF16; use matmul precision f32"),
+                    None => "this CPU has neither AMX-BF16 tiles nor AVX512-BF16; use matmul precision f32".into(),
+                })
             })
             .clone()
     }
@@ -502,14 +563,31 @@ mod imp {
     }
 
     /// `acc (mp x b.np) = A B` over the values `ks` of k (`+=` unless `ks` starts at 0), except
-    /// the blocks that `direct` sends to the caller's matrix: `a` is `mp x kp` bf16 in tiles.
-    pub fn product(a: &[u32], mp: usize, kp: usize, b: &PackedB, ks: Range<usize>, acc: &mut [f32], direct: Option<Direct>) {
+    /// the blocks that `direct` sends to the caller's matrix: `a` is `mp x kp` bf16 in tiles, of
+    /// which the first `m` rows are the product's (the dot products skip the padding's rows).
+    #[allow(clippy::too_many_arguments)]
+    pub fn product(
+        engine: Engine,
+        a: &[u32],
+        m: usize,
+        mp: usize,
+        kp: usize,
+        b: &PackedB,
+        ks: Range<usize>,
+        acc: &mut [f32],
+        direct: Option<Direct>,
+    ) {
         assert!(a.len() >= mp * kp / 2 && acc.len() >= mp * b.np && b.data.len() >= kp * b.np / 2 && kp == b.kp && ks.end <= kp);
-        // Without the kernel's permission the first tile instruction would kill the process.
-        if let Err(e) = request_permission() {
-            panic!("bf16 product without AMX: {e}");
+        // The caller's engine came from `engine()`, which found it here; a dot-product engine
+        // asked for on a CPU with tiles (the tests) also has AVX512-BF16 there.
+        let found = self::engine();
+        assert!(
+            found == Ok(engine) || (engine == Engine::DotProducts && is_x86_feature_detected!("avx512bf16")),
+            "bf16 product on {engine} where the CPU gives {found:?}"
+        );
+        if engine == Engine::Tiles {
+            configure_thread();
         }
-        configure_thread();
         let panel = kp * 8; // pairs per panel of 16 columns (and per band of 16 rows of A)
         let steps = ks.len() / TILE_K;
         for g0 in (0..mp).step_by(GROUP) {
@@ -526,16 +604,15 @@ mod imp {
                         // SAFETY: every tile load reads 1 KiB inside the packed buffers (sizes
                         // asserted above); the C block is inside `acc` or the caller's matrix.
                         unsafe {
-                            block_32x32(
+                            let (a, b0, b1) = (
                                 a.as_ptr().add((m0 / 16) * panel + (ks.start / 2) * 16),
-                                panel * 4,
                                 b.data.as_ptr().add((n0 / 16) * panel + (ks.start / 2) * 16),
                                 b.data.as_ptr().add((n0 / 16 + 1) * panel + (ks.start / 2) * 16),
-                                steps,
-                                c,
-                                ldc,
-                                zero,
-                            )
+                            );
+                            match engine {
+                                Engine::Tiles => block_32x32(a, panel * 4, b0, b1, steps, c, ldc, zero),
+                                Engine::DotProducts => dot_block_32x32(a, panel * 4, b0, b1, steps, c, ldc, zero, m - m0),
+                            }
                         };
                     }
                 }
@@ -599,15 +676,65 @@ mod imp {
             options(nostack),
         );
     }
+
+    /// `block_32x32`'s contract with AVX512-BF16 dot products instead of tiles. The tile layouts
+    /// serve as they are: row i of an A tile holds its 16 (k, k + 1) pairs, one 32-bit broadcast
+    /// each, and a row of a B panel is one vector of 16 columns' pairs. Eight rows of C by two
+    /// panels at a time keep 16 sums in registers; the other rows re-read B from L1. Groups of
+    /// rows past `rows` (the padding of m, whose results are dropped) are skipped.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn dot_block_32x32(
+        a: *const u32,
+        band: usize,
+        b0: *const u32,
+        b1: *const u32,
+        steps: usize,
+        c: *mut f32,
+        ldc: usize,
+        zero: bool,
+        rows: usize,
+    ) {
+        const ROWS: usize = 8;
+        for g in 0..rows.div_ceil(ROWS).min(BLOCK / ROWS) {
+            let a_band = if g < 2 { a } else { a.byte_add(band) };
+            let r0 = (g % 2) * ROWS;
+            let row = |i: usize| c.byte_add((g * ROWS + i) * ldc);
+            let mut acc = [[_mm512_setzero_ps(); 2]; ROWS];
+            if !zero {
+                for (i, sums) in acc.iter_mut().enumerate() {
+                    *sums = [_mm512_loadu_ps(row(i)), _mm512_loadu_ps(row(i).add(16))];
+                }
+            }
+            for step in 0..steps {
+                // One k-step of 32 values: 1 KiB of each band and panel (`block_32x32`'s stride).
+                let (at, p0, p1) = (a_band.add(step * 256), b0.add(step * 256), b1.add(step * 256));
+                for pair in 0..16 {
+                    let v0: __m512bh = std::mem::transmute(_mm512_loadu_si512(p0.add(pair * 16) as *const _));
+                    let v1: __m512bh = std::mem::transmute(_mm512_loadu_si512(p1.add(pair * 16) as *const _));
+                    for (i, sums) in acc.iter_mut().enumerate() {
+                        let x: __m512bh = std::mem::transmute(_mm512_set1_epi32(*at.add((r0 + i) * 16 + pair) as i32));
+                        sums[0] = _mm512_dpbf16_ps(sums[0], v0, x);
+                        sums[1] = _mm512_dpbf16_ps(sums[1], v1, x);
+                    }
+                }
+            }
+            for (i, sums) in acc.iter().enumerate() {
+                _mm512_storeu_ps(row(i), sums[0]);
+                _mm512_storeu_ps(row(i).add(16), sums[1]);
+            }
+        }
+    }
 }
 
 #[cfg(not(target_arch = "x86_64"))]
 mod imp {
-    use super::{Direct, PackedB};
-    pub fn request_permission() -> Result<(), String> {
-        Err("bf16 matmuls need AMX (x86_64); use matmul precision f32".into())
+    use super::{Direct, Engine, PackedB};
+    pub fn engine() -> Result<Engine, String> {
+        Err("bf16 matmuls need AMX or AVX512-BF16 (x86_64); use matmul precision f32".into())
     }
-    pub fn product(_: &[u32], _: usize, _: usize, _: &PackedB, _: std::ops::Range<usize>, _: &mut [f32], _: Option<Direct>) {
+    #[allow(clippy::too_many_arguments)]
+    pub fn product(_: Engine, _: &[u32], _: usize, _: usize, _: usize, _: &PackedB, _: std::ops::Range<usize>, _: &mut [f32], _: Option<Direct>) {
         unreachable!("bf16 products are never enabled off x86_64")
     }
 }
@@ -631,14 +758,40 @@ mod tests {
         assert_eq!(from_bf16(to_bf16(f32::INFINITY)), f32::INFINITY);
     }
 
-    /// Every transpose combination, shapes that are not multiples of the tiles, k longer than
-    /// one chunk, alpha and beta: against the f64 product of the rounded inputs.
     #[test]
     #[ignore = "needs AMX-BF16 tiles: .ci/run runs the amx_ tests where /proc/cpuinfo lists amx_bf16"]
     fn amx_tile_products_match_the_rounded_reference() {
-        // The products are called directly: the process-wide switch stays f32 for the tests
-        // running beside this one.
-        imp::request_permission().expect("this test needs AMX-BF16 tiles");
+        assert_eq!(engine(), Ok(Engine::Tiles), "this test needs AMX-BF16 tiles");
+        products_match_the_rounded_reference(Engine::Tiles);
+    }
+
+    #[test]
+    #[ignore = "needs AVX512-BF16: .ci/run runs the avx512bf16_ tests where /proc/cpuinfo lists avx512_bf16"]
+    fn avx512bf16_dot_products_match_the_rounded_reference() {
+        assert!(engine().is_ok() && is_x86_feature_detected!("avx512bf16"), "this test needs AVX512-BF16");
+        products_match_the_rounded_reference(Engine::DotProducts);
+    }
+
+    /// Where neither engine is there, bf16 is refused by name, never run.
+    #[test]
+    fn bf16_is_refused_by_name_without_an_engine() {
+        let cpu = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+        let listed = |flag: &str| cpu.split_whitespace().any(|w| w == flag);
+        match engine() {
+            Ok(Engine::Tiles) => assert!(listed("amx_bf16"), "tiles on a CPU whose /proc/cpuinfo lists no amx_bf16"),
+            Ok(Engine::DotProducts) => assert!(listed("avx512_bf16"), "dot products on a CPU whose /proc/cpuinfo lists no avx512_bf16"),
+            Err(e) => {
+                assert!(!listed("avx512_bf16"), "/proc/cpuinfo lists avx512_bf16, yet: {e}");
+                assert!(e.contains("f32") && set_matmul_precision(MatmulPrecision::Bf16).is_err(), "{e}");
+            }
+        }
+    }
+
+    /// Every transpose combination, shapes that are not multiples of the tiles, k longer than
+    /// one chunk, alpha and beta: against the f64 product of the rounded inputs. The products
+    /// are called directly on `engine`: the process-wide switch stays f32 for the tests running
+    /// beside this one.
+    fn products_match_the_rounded_reference(engine: Engine) {
         for &(m, n, k) in &[(37, 45, 19), (70, 33, 600), (5, 96, 64), (64, 20, 1100), (40, 520, 1100)] {
             let a = randn(m * k, 1, 1.0);
             let b = randn(k * n, 2, 1.0);
@@ -649,7 +802,7 @@ mod tests {
                     for (alpha, beta) in [(0.5f32, 2.0f32), (1.0, 0.0), (1.0, 1.0)] {
                         let mut c = randn(m * n, 3, 1.0);
                         let c0 = c.clone();
-                        gemm(m, n, k, alpha, &a, a_t, &b, b_t, beta, &mut c);
+                        gemm_on(engine, m, n, k, alpha, &a, a_t, &b, b_t, beta, &mut c);
                         for i in 0..m * n {
                             let w = alpha as f64 * want[i] + beta as f64 * c0[i] as f64;
                             assert!(
@@ -667,8 +820,8 @@ mod tests {
             let want = reference(m, n, k, &a, false, &b, false);
             let bias = randn(n, 4, 1.0);
             let mut y = vec![0.0; m * (n + 3)];
-            matmul_rows(m, &a, k, &packed, Some(&bias), &mut y, n + 3);
-            matmul_rows(m, &a, k, &packed, None, &mut y, n + 3);
+            matmul_rows_on(engine, m, &a, k, &packed, Some(&bias), &mut y, n + 3);
+            matmul_rows_on(engine, m, &a, k, &packed, None, &mut y, n + 3);
             for i in 0..m {
                 for j in 0..n {
                     let w = 2.0 * want[i * n + j] + bias[j] as f64;

@@ -46,7 +46,7 @@ impl Linear {
         matmul_bias(rows, self.inp, self.out, x, ldx, &packed[self.w.clone()], &p[self.b.clone()], relu, y, self.out);
     }
 
-    /// This layer's weight rounded into AMX tiles for `infer_tiled` (bf16 products, f32 sums),
+    /// This layer's weight rounded into bf16 tiles for `infer_tiled` (bf16 products, f32 sums),
     /// or `None` where the tiles do not pay: measured at the planner's shapes on one Sapphire
     /// Rapids core (`examples/infer_shapes.rs`), 50 rows of k = 256 into n = 256 took 0.42x the
     /// f32 panels' time and n = 32 0.78x, but k = 32 took 1.6x and n = 1 1.3x.
@@ -58,7 +58,7 @@ impl Linear {
         })
     }
 
-    /// `infer`, with the product on `tiles` (from `tiles`, AMX permission granted) where given.
+    /// `infer`, with the product on `tiles` (from `tiles`, a bf16 engine found) where given.
     #[allow(clippy::too_many_arguments)]
     pub fn infer_tiled(&self, p: &[f32], packed: &[f32], tiles: Option<&PackedB>, x: &[f32], ldx: usize, rows: usize, relu: bool, y: &mut [f32]) {
         let Some(b) = tiles else {

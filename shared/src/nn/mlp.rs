@@ -63,7 +63,7 @@ impl Mlp {
         self.infer_tiled(p, packed, None, x, ldx, rows, c)
     }
 
-    /// Each layer's weight in AMX tiles where they pay (`Linear::tiles`), for `infer_tiled`.
+    /// Each layer's weight in bf16 tiles where they pay (`Linear::tiles`), for `infer_tiled`.
     pub fn tiles(&self, p: &[f32]) -> Vec<Option<PackedB>> {
         self.layers.iter().map(|l| l.tiles(p)).collect()
     }
@@ -163,7 +163,7 @@ impl GaussianHead {
         self.infer_tiled(p, packed, None, x, rows, c)
     }
 
-    /// `infer`, with the mean's and the standard deviation's products on AMX tiles where
+    /// `infer`, with the mean's and the standard deviation's products in bf16 where
     /// `tiles` holds them.
     pub fn infer_tiled(&self, p: &[f32], packed: &[f32], tiles: Option<&GaussianMlpTiles>, x: &[f32], rows: usize, c: &mut GaussianCache) {
         self.resize(rows, c);
@@ -221,7 +221,7 @@ pub struct GaussianMlp {
     pub head: GaussianHead,
 }
 
-/// A `GaussianMlp`'s weights rounded once per weights version into AMX tiles (`None`: that
+/// A `GaussianMlp`'s weights rounded once per weights version into bf16 tiles (`None`: that
 /// layer stays f32; see `Linear::tiles`).
 #[derive(Clone, Debug, Default)]
 pub struct GaussianMlpTiles {
@@ -276,12 +276,12 @@ impl GaussianMlp {
         self.infer_mean_tiled(p, packed, None, x, ldx, rows, c)
     }
 
-    /// Every weight in AMX tiles where they pay, for the `_tiled` inference (bf16 products).
+    /// Every weight in bf16 tiles where they pay, for the `_tiled` inference (bf16 products).
     pub fn tiles(&self, p: &[f32]) -> GaussianMlpTiles {
         GaussianMlpTiles { trunk: self.trunk.tiles(p), mean: self.head.mean.tiles(p), std: self.head.std.tiles(p) }
     }
 
-    /// `infer`, with the products `tiles` holds in bf16 on AMX tiles.
+    /// `infer`, with the products `tiles` holds in bf16.
     #[allow(clippy::too_many_arguments)]
     pub fn infer_tiled(
         &self,
@@ -297,7 +297,7 @@ impl GaussianMlp {
         self.head.infer_tiled(p, packed, tiles, c.trunk.output(), rows, &mut c.head);
     }
 
-    /// `infer_mean`, with the products `tiles` holds in bf16 on AMX tiles.
+    /// `infer_mean`, with the products `tiles` holds in bf16.
     #[allow(clippy::too_many_arguments)]
     pub fn infer_mean_tiled(
         &self,

@@ -135,8 +135,8 @@ pub struct TrainConfig {
     /// step of the last epoch (1: constant, as in the paper).
     #[serde(default = "one")]
     pub lr_final_scale: f32,
-    /// Inputs of the matrix products: `f32`, or `bf16` with f32 sums on AMX tiles (about 1.7x
-    /// faster EM steps where the CPU has them; see `nn::amx`).
+    /// Inputs of the matrix products: `f32`, or `bf16` with f32 sums on AMX tiles or
+    /// AVX512-BF16 (about 1.7x faster EM steps where the CPU has tiles; see `nn::amx`).
     #[serde(default)]
     pub matmul: crate::nn::amx::MatmulPrecision,
     /// What the score targets measure: `euclidean` (the paper's straight distance to the goal) or
