@@ -431,14 +431,8 @@ pub fn bench_planner(a: PlannerBenchArgs) -> Result<()> {
         println!("{}", serde_json::to_string(&r)?);
     } else {
         println!(
-            "preset {}: population {}, horizon {}, {} environment(s) per decision, {} threads, {} products{}",
-            r.preset,
-            r.population,
-            r.horizon,
-            r.envs,
-            r.threads,
-            r.matmul,
-            r.bf16_engine.as_deref().map(|e| format!(" ({e})")).unwrap_or_default()
+            "preset {}: population {}, horizon {}, {} environment(s) per decision, {} threads, products: {}",
+            r.preset, r.population, r.horizon, r.envs, r.threads, r.products
         );
         println!("  CEM iteration: {:7.2} ms  {:6.1} GFLOP/s", r.ms_per_iteration, r.gflops);
         if let (Some(f), Some(ratio)) = (r.f32_ms_per_iteration, r.bf16_over_f32) {

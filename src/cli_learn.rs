@@ -523,8 +523,11 @@ pub fn train_cmd(a: TrainArgs) -> Result<()> {
         bail!("stopped by a signal at {at}; {} holds where it stopped: go on with --resume {}", s.checkpoint.display(), s.checkpoint.display());
     }
     eprintln!(
-        "{} parameters, {} training / {} validation windows, {} matmuls",
-        s.num_params, s.train_windows, s.val_windows, opts.config.train.matmul
+        "{} parameters, {} training / {} validation windows, products: {}",
+        s.num_params,
+        s.train_windows,
+        s.val_windows,
+        salt_shared::nn::amx::describe(opts.config.train.matmul)
     );
     plot::learning_curve(&s.metrics_jsonl, &a.out.join("learning_curve.png"), false)?;
     eprintln!(
@@ -554,8 +557,8 @@ pub fn bench_learner(a: LearnerBenchArgs) -> Result<()> {
         println!("{}", serde_json::to_string(&r)?);
     } else {
         println!(
-            "preset {} ({} parameters), B={} windows of T={}, {} threads, {} matmuls",
-            r.preset, r.params, r.batch, r.window, r.threads, r.matmul
+            "preset {} ({} parameters), B={} windows of T={}, {} threads, products: {}",
+            r.preset, r.params, r.batch, r.window, r.threads, r.products
         );
         println!("  EM step (M + E pass):    {:8.1} ms  {:6.1} GFLOP/s  ({:.1} GFLOP)", r.ms_per_step, r.gflops, r.gflop_per_step);
         println!("  joint fwd+bwd+Adam pass: {:8.1} ms  {:6.1} GFLOP/s", r.ms_per_full_pass, r.full_pass_gflops);

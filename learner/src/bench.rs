@@ -17,6 +17,8 @@ pub struct LearnerBench {
     pub threads: usize,
     /// Precision of the matrix products' inputs (f32, or bf16 with f32 sums).
     pub matmul: MatmulPrecision,
+    /// The precision with the engine that multiplied (`nn::amx::describe`).
+    pub products: String,
     pub batch: usize,
     pub window: usize,
     pub params: usize,
@@ -108,6 +110,7 @@ pub fn bench(
         preset: preset.to_string(),
         threads: tr.threads(),
         matmul,
+        products: salt_shared::nn::amx::describe(matmul),
         batch: b,
         window: cfg.model.window(),
         params: n,

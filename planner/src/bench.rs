@@ -43,8 +43,8 @@ pub struct PlannerBench {
     /// median of the per-round ratios bf16 / f32.
     pub f32_ms_per_iteration: Option<f64>,
     pub bf16_over_f32: Option<f64>,
-    /// With bf16: what multiplied (`nn::amx::Engine`: AMX tiles or AVX512-BF16 dot products).
-    pub bf16_engine: Option<String>,
+    /// The precision with the engine that multiplied (`nn::amx::describe`).
+    pub products: String,
 }
 
 /// Time `rounds` decisions, each for `envs` environments together; after each, `after_round` may
@@ -115,7 +115,7 @@ pub fn bench(
         ratio: paired_ratio(timed.iter().copied()),
         rounds: timed,
         f32_ms_per_iteration: median_of_present(f32_rounds.iter().map(|r| r.1)),
-        bf16_engine: tiles.as_ref().and_then(|_| salt_shared::nn::amx::engine().ok()).map(|e| e.to_string()),
+        products: salt_shared::nn::amx::describe(matmul),
         bf16_over_f32: paired_ratio(f32_rounds),
     })
 }

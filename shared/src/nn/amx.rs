@@ -94,6 +94,14 @@ pub fn engine() -> Result<Engine, String> {
     imp::engine()
 }
 
+/// What a report says ran: `f32`, or `bf16` with the engine that multiplied.
+pub fn describe(p: MatmulPrecision) -> String {
+    match (p, engine()) {
+        (MatmulPrecision::Bf16, Ok(e)) => format!("bf16 ({e})"),
+        _ => p.to_string(),
+    }
+}
+
 /// Switch the precision of training-time products for the whole process. Asking for bf16 on a
 /// CPU (or kernel) with neither engine is an error, not a silent fallback.
 pub fn set_matmul_precision(p: MatmulPrecision) -> Result<(), String> {
@@ -778,6 +786,10 @@ mod tests {
     fn bf16_is_refused_by_name_without_an_engine() {
         let cpu = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
         let listed = |flag: &str| cpu.split_whitespace().any(|w| w == flag);
+        assert_eq!(describe(MatmulPrecision::F32), "f32");
+        if let Ok(e) = engine() {
+            assert_eq!(describe(MatmulPrecision::Bf16), format!("bf16 ({e})"));
+        }
         match engine() {
             Ok(Engine::Tiles) => assert!(listed("amx_bf16"), "tiles on a CPU whose /proc/cpuinfo lists no amx_bf16"),
             Ok(Engine::DotProducts) => assert!(listed("avx512_bf16"), "dot products on a CPU whose /proc/cpuinfo lists no avx512_bf16"),
