@@ -230,7 +230,7 @@ fn the_job_goes_on_from_each_piece_carried_into_the_checkout() {
     let runs = dir.path().join("runs");
     let calls_file = dir.path().join("calls");
     let calls_path = calls_file.to_str().unwrap();
-    let said = run_script(&checkout, "antmaze-paper.sh", &runs, &salt, &[("CALLS", calls_path), ("ONLINE_EPISODES", "3"), ("MATMUL", "f32")]);
+    let said = run_script(&checkout, "antmaze-paper.sh", &runs, &salt, &[("CALLS", calls_path), ("ONLINE_EPISODES", "3"), ("MATMUL", "bf16")]);
     let calls = std::fs::read_to_string(&calls_file).unwrap();
     let call = |prefix: &str| calls.lines().filter(|l| l.starts_with(prefix)).collect::<Vec<_>>();
     let context = format!("{said}\ncalls:\n{calls}");
@@ -267,13 +267,24 @@ fn the_job_goes_on_from_each_piece_carried_into_the_checkout() {
     assert!(call("fit-proposal").len() == 1 && call("fit-proposal")[0].contains("offline.safetensors"), "{context}");
     assert!(eval_of("eval-proposal").contains("--method proposal") && eval_of("eval-proposal").contains("proposal.safetensors"), "{context}");
     assert!(eval_of("eval-offline-from-proposal").contains("--start proposal"), "{context}");
-    // The table's rows come first, BC right after the offline rows; the diagnoses with the
-    // paper's CEM (hours each) come after the last row.
+    // The table's rows come first, BC right after the oracle; every diagnosis comes after the
+    // last row, and no fit keeps online finetuning waiting.
     let order = |name: &str| evals.iter().position(|l| l.contains(&format!("/{name} "))).unwrap();
-    assert!(order("eval-oracle") < order("eval-bc") && order("eval-bc") < order("eval-choice"), "{context}");
-    for diagnosis in ["eval-offline-relabelled", "eval-offline-p512", "eval-offline-from-proposal"] {
+    assert!(order("eval-oracle") < order("eval-bc") && order("eval-bc") < order("eval-offline"), "{context}");
+    assert!(order("eval-offline") < order("eval-online") && order("eval-online") < order("eval-raw-state"), "{context}");
+    for diagnosis in
+        ["eval-choice", "eval-proposal", "eval-oracle-p512", "eval-offline-relabelled", "eval-offline-p512", "eval-offline-from-proposal"]
+    {
         assert!(order("eval-raw-state") < order(diagnosis), "{diagnosis}: {context}");
     }
+    let at = |prefix: &str| calls.lines().position(|l| l.starts_with(prefix)).unwrap_or_else(|| panic!("no {prefix}\n{context}"));
+    assert!(at("up ") < at("fit-score") && at("up ") < at("fit-policy") && at("up ") < at("fit-proposal"), "{context}");
+    // Training and online finetuning take the machine's bf16 products; every evaluation plans
+    // in f32, so that it resumes on any machine.
+    assert!(train[0].contains("--matmul bf16"), "{context}");
+    assert!(evals.iter().filter(|l| l.contains("--method salt") || l.contains("lowlevel")).all(|l| l.contains("--matmul f32")), "{context}");
+    let online_run = read(run.join("online.toml"));
+    assert_eq!(online_run.matches("matmul = \"bf16\"").count(), 2, "the planner's and the learner's: {online_run}");
     // The online run goes on from its 2 episodes to 3.
     assert!(said.contains("resuming the online run from"), "{context}");
     assert_eq!(read(run.join("online/episodes/there.jsonl")), "{}\n{}\n", "{context}");
