@@ -394,10 +394,16 @@ impl SkillSource for LocalSkills<'_> {
         let n = seeds.len();
         self.notes = vec![DecisionNotes::default(); n];
         let (agent, notes) = (&mut *self.agent, &mut self.notes);
-        let c = &agent.model.cfg;
+        // A copy, so that the closures below may read it while the agent plans.
+        let c = &agent.model.cfg.clone();
         let (zd, sd, gd, k) = (c.skill_dim, c.state_dim, c.goal_dim, c.segments);
-        let (proposal_input, xd) = (c.skill_proposal_input, c.proposal_input_dim());
+        let proposal_input = c.skill_proposal_input;
         let state = |i: usize| &at.states[i * sd..(i + 1) * sd];
+        // Row `i` of what a proposal or the library reads.
+        let input_row = |input: ProposalInput, i: usize| {
+            let w = c.input_dim(input);
+            &proposal_inputs(at, input)[i * w..(i + 1) * w]
+        };
         let goal = |i: usize| &at.goals[i * gd..(i + 1) * gd];
         let chosen: Vec<Vec<f32>> = match &mut self.source {
             Source::Planned { cem, warm } => {
@@ -448,11 +454,8 @@ impl SkillSource for LocalSkills<'_> {
                 .collect(),
             Source::Library { library, candidates } => (0..n)
                 .map(|i| {
-                    let key = match library.key {
-                        ProposalInput::State => state(i),
-                        ProposalInput::Observation => &at.obs[i * c.obs_dim..(i + 1) * c.obs_dim],
-                    };
-                    pick_sequence(agent, state(i), goal(i), &library.sequences(&library.nearest(key, *candidates))).first_skill
+                    let nearest = library.nearest(input_row(library.key, i), *candidates);
+                    pick_sequence(agent, state(i), goal(i), &library.sequences(&nearest)).first_skill
                 })
                 .collect(),
             Source::Subgoals(sub) => {
@@ -487,7 +490,7 @@ impl SkillSource for LocalSkills<'_> {
                     note_in_basis(&mut notes[i], agent, state(i), zi, oracle, b);
                 }
                 if let Some(v) = visited.as_mut().filter(|_| !self.done[i]) {
-                    v.push(&proposal_inputs(at, proposal_input)[i * xd..(i + 1) * xd], goal(i), oracle);
+                    v.push(input_row(proposal_input, i), goal(i), oracle);
                 }
             }
         }

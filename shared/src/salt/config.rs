@@ -320,7 +320,12 @@ impl ModelConfig {
 
     /// Floats of the skill proposal's input besides the goal.
     pub fn proposal_input_dim(&self) -> usize {
-        match self.skill_proposal_input {
+        self.input_dim(self.skill_proposal_input)
+    }
+
+    /// Width of what a skill proposal, or the skill library's key, reads.
+    pub fn input_dim(&self, input: ProposalInput) -> usize {
+        match input {
             ProposalInput::State => self.state_dim,
             ProposalInput::Observation => self.obs_dim,
         }
