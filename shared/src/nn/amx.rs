@@ -5,11 +5,10 @@
 //! Why: on CPUs with AMX-BF16 (Sapphire Rapids and later) one core multiplies bf16 tiles about
 //! four times faster than its AVX-512 FMA units multiply f32. Without tiles, AVX512-BF16 (Zen 4,
 //! Cooper Lake) does twice the f32 FMA's products per instruction: measured on 2 Zen 4 cores,
-//! 0.63x the f32 EM step's time and 0.69x the planner's (`Engine`,
-//! docs/benchmarks.md). Inputs are rounded to bf16 (8
-//! mantissa bits) on the way into the tiles; sums, activations, gradients, Adam state and the
-//! weights themselves stay f32. Off by default: `set_matmul_precision(MatmulPrecision::Bf16)`
-//! switches every training-time product (`ops::sgemm` and the GRU's per-step products) for the
+//! 0.63x the f32 EM step's time and 0.69x the planner's (`Engine`, docs/benchmarks.md).
+//! Inputs are rounded to bf16 (8 mantissa bits) on the way into the tiles; sums, activations,
+//! gradients, Adam state and the weights themselves stay f32. Off by default:
+//! `set_matmul_precision(MatmulPrecision::Bf16)` switches every training-time product (`ops::sgemm` and the GRU's per-step products) for the
 //! whole process. Inference is switched per caller instead: the planner's rollout can hold its
 //! networks' weights in tiles (`Linear::tiles`, `salt eval --matmul bf16`); the state filter and
 //! the policy always run in f32.
@@ -74,8 +73,8 @@ pub enum Engine {
     /// AMX tiles (Sapphire Rapids and later), 32 x 32 blocks of C per tile instruction group.
     Tiles,
     /// AVX512-BF16 dot products (`vdpbf16ps`, Zen 4 and Cooper Lake, or an AMX CPU whose
-    /// kernel refuses tile state): 16 pairs of products a lane per instruction, twice the f32
-    /// FMA's work.
+    /// kernel refuses tile state): a pair of products in each of 16 lanes per instruction,
+    /// twice the f32 FMA's work.
     DotProducts,
 }
 
