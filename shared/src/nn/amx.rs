@@ -2,13 +2,13 @@
 //! f32 (the CPU counterpart of TF32 on GPUs, and of PyTorch's
 //! `torch.backends.mkldnn.matmul.fp32_precision = "bf16"`).
 //!
-//! Why: on CPUs with AMX-BF16 (Sapphire Rapids and later) one core multiplies bf16 tiles about
-//! four times faster than its AVX-512 FMA units multiply f32. Without tiles, AVX512-BF16 (Zen 4,
-//! Cooper Lake) does twice the f32 FMA's products per instruction: measured on 2 Zen 4 cores,
-//! 0.63x the f32 EM step's time and 0.69x the planner's (`Engine`, docs/benchmarks.md).
-//! Inputs are rounded to bf16 (8 mantissa bits) on the way into the tiles; sums, activations,
-//! gradients, Adam state and the weights themselves stay f32. Off by default:
-//! `set_matmul_precision(MatmulPrecision::Bf16)` switches every training-time product (`ops::sgemm` and the GRU's per-step products) for the
+//! Why: on CPUs with AMX-BF16 (Sapphire Rapids and later) one core multiplies bf16 tiles about four
+//! times faster than its AVX-512 FMA units multiply f32. Without tiles, AVX512-BF16 (Zen 4, Cooper
+//! Lake) does twice the f32 FMA's products per instruction: measured on 2 Zen 4 cores, 0.63x the
+//! f32 EM step's time and 0.69x the planner's (`Engine`, docs/benchmarks.md). Inputs are rounded to
+//! bf16 (8 mantissa bits) on the way into the tiles; sums, activations, gradients, Adam state and
+//! the weights themselves stay f32. Off by default: `set_matmul_precision(MatmulPrecision::Bf16)`
+//! switches every training-time product (`ops::sgemm` and the GRU's per-step products) for the
 //! whole process. Inference is switched per caller instead: the planner's rollout can hold its
 //! networks' weights in tiles (`Linear::tiles`, `salt eval --matmul bf16`); the state filter and
 //! the policy always run in f32.
