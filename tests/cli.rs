@@ -558,6 +558,9 @@ fn controller_eval_names_the_behaviour_policy_that_ran() {
     std::fs::write(&bad, b"garbage").unwrap();
     let (ok, _, err) = salt(&["controller", "eval", "--env", "antmaze-umaze", "--policy", bad.to_str().unwrap(), "--trials", "1"]);
     assert!(!ok && err.contains("bad.safetensors"), "{err}");
+    let missing = dir.path().join("missing.safetensors");
+    let (ok, _, err) = salt(&["controller", "eval", "--env", "antmaze-umaze", "--policy", missing.to_str().unwrap(), "--trials", "1"]);
+    assert!(!ok && err.contains("behaviour policy") && err.contains("missing.safetensors does not exist"), "{err}");
     let (ok, _, err) = salt(&["controller", "eval", "--env", "pointmaze-umaze", "--policy", shipped, "--trials", "1"]);
     assert!(!ok && err.contains("drives the ant"), "{err}");
     let (ok, _, err) = salt(&["controller", "eval", "--env", "antmaze-umaze", "--trials", "0"]);

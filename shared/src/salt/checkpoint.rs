@@ -61,12 +61,20 @@ pub fn write_safetensors(path: &Path, tensors: &[(String, Vec<usize>, &[f32])], 
 /// missing, foreign, truncated or non-f32 file.
 #[allow(clippy::type_complexity)]
 pub fn read_safetensors(path: &Path, what: &str) -> Result<(HashMap<String, String>, HashMap<String, (Vec<usize>, Vec<u8>)>)> {
+    let (buf, src) = read_model_file(path, what)?;
+    parse_safetensors(&buf, &src)
+}
+
+/// The bytes of the file at `path`, read as `what`, and the name its errors go by ("checkpoint
+/// runs/x.safetensors"): for a reader that needs the bytes themselves (to hash them) before
+/// `parse_safetensors`. A missing or unreadable file is an error with that name.
+pub fn read_model_file(path: &Path, what: &str) -> Result<(Vec<u8>, String)> {
     let src = format!("{what} {}", path.display());
     if !path.exists() {
         bail!("{src} does not exist");
     }
     let buf = std::fs::read(path).with_context(|| format!("cannot read {src}"))?;
-    parse_safetensors(&buf, &src)
+    Ok((buf, src))
 }
 
 /// `read_safetensors` on bytes already in memory (weights built into the binary); `src` names

@@ -10,7 +10,7 @@ use crate::env::{EnvModel, MazeEnv, Robot};
 use anyhow::{bail, Context, Result};
 use salt_shared::nn::mlp::{Mlp, MlpCache};
 use salt_shared::nn::params::ParamLayout;
-use salt_shared::salt::checkpoint::{parse_safetensors, tensor_of_shape, write_safetensors};
+use salt_shared::salt::checkpoint::{parse_safetensors, read_model_file, tensor_of_shape, write_safetensors};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
@@ -155,11 +155,7 @@ impl NeuralPolicy {
     }
 
     pub fn load(path: &Path) -> Result<Self> {
-        let src = path.display().to_string();
-        if !path.exists() {
-            bail!("behaviour policy {src} does not exist");
-        }
-        let bytes = std::fs::read(path).with_context(|| format!("cannot read behaviour policy {src}"))?;
+        let (bytes, src) = read_model_file(path, "behaviour policy")?;
         Self::from_bytes(&bytes, &src)
     }
 
