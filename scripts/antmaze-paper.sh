@@ -45,11 +45,12 @@ main() {
     ONLINE_EPISODES=${ONLINE_EPISODES:-500}
     BC_STEPS=${BC_STEPS:-100000}
     # bf16 products with f32 sums where the CPU has AMX tiles or AVX512-BF16, f32 elsewhere: in
-    # training (about 2x faster EM steps on tiles, 1.2-2.5x faster products on AVX512-BF16; a run
-    # may change between the two at a resume, only the bit-for-bit replay is lost) and in online
-    # finetuning's planner and learner (about 2x and 1.3x faster decisions). The evaluations plan
-    # in f32 on every machine (EVAL_MATMUL): an evaluation resumes only with the precision it
-    # started with, and a row carried between machines must go on wherever it lands.
+    # training (EM steps in about half the time on tiles, 0.63x on AVX512-BF16; a run may change
+    # between the two at a resume, only the bit-for-bit replay is lost) and in online finetuning's
+    # planner and learner (decisions in about half the time on tiles, 0.62-0.72x on AVX512-BF16).
+    # The evaluations plan in f32 on every machine (EVAL_MATMUL): an evaluation resumes only with
+    # the precision it started with, and a row carried between machines must go on wherever it
+    # lands.
     if [ -z "${MATMUL:-}" ]; then
         if grep -qw -e amx_bf16 -e avx512_bf16 /proc/cpuinfo; then MATMUL=bf16; else MATMUL=f32; fi
     fi
