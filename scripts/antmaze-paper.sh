@@ -10,7 +10,7 @@
 #   bash scripts/antmaze-paper.sh                 # everything, in $SALT_RUNS (default ~/salt-runs)
 #   PRESET=tiny EPOCHS=1 TRIALS=2 DIAG_TRIALS=2 EPISODES=20 BC_STEPS=200 ONLINE_EPISODES=4 FIT_STEPS=50 SALT_RUNS=/tmp/smoke \
 #       bash scripts/antmaze-paper.sh                                                  # a smoke run
-#   MATMUL=f32 bash scripts/antmaze-paper.sh      # f32 training and finetuning even where bf16 is there
+#   MATMUL=f32 bash scripts/antmaze-paper.sh      # f32 products everywhere, even where bf16 is there
 #   LOW_PRIORITY=1 setsid nohup bash scripts/antmaze-paper.sh >> ~/salt-runs/paper.log 2>&1 &   # in the background
 #
 # To carry the job to another machine: `bash scripts/carry-out.sh` stops it and writes its state
@@ -48,13 +48,13 @@ main() {
     # training (EM steps in about half the time on tiles, 0.63x on AVX512-BF16; a run may change
     # between the two at a resume, only the bit-for-bit replay is lost) and in online finetuning's
     # planner and learner (decisions in about half the time on tiles, 0.62-0.72x on AVX512-BF16).
-    # The evaluations plan in f32 on every machine (EVAL_MATMUL): an evaluation resumes only with
-    # the precision it started with, and a row carried between machines must go on wherever it
-    # lands.
+    # The evaluations plan with the same products (EVAL_MATMUL): a row carried to a machine with
+    # other products goes on in that machine's, each trial recording its own, and `salt eval`
+    # and `salt results` count them (rows finished before this was so planned in f32).
     if [ -z "${MATMUL:-}" ]; then
         if grep -qw -e amx_bf16 -e avx512_bf16 /proc/cpuinfo; then MATMUL=bf16; else MATMUL=f32; fi
     fi
-    EVAL_MATMUL=${EVAL_MATMUL:-f32}
+    EVAL_MATMUL=${EVAL_MATMUL:-$MATMUL}
     # Dataset episodes (default: D4RL's million transitions).
     EPISODES=${EPISODES:+--episodes $EPISODES}
     DATA=$RUNS/data/antmaze-medium-diverse-neural.hdf5

@@ -212,6 +212,10 @@ impl EvalObserver for Table {
             m.mean_final_distance,
             m.final_distance_se
         );
+        // Said only where bf16 ran: f32 is the reference, and a row mixed across machines shows it.
+        if let (true, Some(products)) = (m.trials_by_matmul.contains_key(&MatmulPrecision::Bf16), m.products()) {
+            println!("{:<10} the model's products: {products}", "");
+        }
         if let Some(c) = &m.plan_check {
             let eps = c.skill_eps_rms.map(|e| format!(", executed eps RMS {e:.2}")).unwrap_or_default();
             println!(

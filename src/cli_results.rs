@@ -62,7 +62,11 @@ fn row(dir: &Path, s: &EvalSettings, summary: MethodSummary) -> ResultRow {
         folder: dir.file_name().map_or_else(|| dir.display().to_string(), |n| n.to_string_lossy().into_owned()),
         env: s.env.clone(),
         success_radius: s.success_radius,
-        planner: plans.then(|| format!("CEM {}x{}, elite {}, L {}, {}", c.population, c.iterations, c.elite_fraction, c.horizon, s.matmul)),
+        // The trials' own products: a resumed evaluation may mix them.
+        planner: plans.then(|| {
+            let products = summary.products().unwrap_or_else(|| s.matmul.to_string());
+            format!("CEM {}x{}, elite {}, L {}, {products}", c.population, c.iterations, c.elite_fraction, c.horizon)
+        }),
         checkpoint_sha256: if summary.method == salt_planner::Method::Bc { s.bc_checkpoint_sha256.clone() } else { s.checkpoint_sha256.clone() },
         summary,
     }

@@ -334,7 +334,24 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
         assert_eq!(s, [0, 1, 2, 3], "{m}");
     }
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p("eval/summary.json")).unwrap()).unwrap();
-    assert!(summary.as_array().unwrap().iter().all(|m| m["trials"] == 4), "{summary}");
+    assert!(summary.as_array().unwrap().iter().all(|m| m["trials"] == 4 && m["trials_by_matmul"] == serde_json::json!({"f32": 4})), "{summary}");
+    // It goes on in bf16 where this CPU has an engine, each trial recording its products;
+    // elsewhere bf16 is refused by name and the log is left as it was.
+    let bf16_engine = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default().split_whitespace().any(|w| w == "amx_bf16" || w == "avx512_bf16");
+    let (ok, out, err) = salt_owned(with(&["--trials", "6", "--resume", "--matmul", "bf16"]));
+    if bf16_engine {
+        assert!(
+            ok && err.contains("started with f32 products, goes on in bf16") && out.contains("the model's products: 4 f32, 2 bf16"),
+            "{out}{err}"
+        );
+        let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p("eval/summary.json")).unwrap()).unwrap();
+        assert!(summary.as_array().unwrap().iter().all(|m| m["trials_by_matmul"] == serde_json::json!({"f32": 4, "bf16": 2})), "{summary}");
+        let (ok, out, err) = salt(&["results", &eval_dir]);
+        assert!(ok && out.contains("4 f32, 2 bf16"), "{out}{err}");
+    } else {
+        assert!(!ok && err.contains("--matmul bf16") && err.contains("AVX512-BF16"), "{out}{err}");
+        assert_eq!(std::fs::read_to_string(p("eval/trials.jsonl")).unwrap(), resumed);
+    }
     // Planner settings out of range are refused before anything runs.
     for (flag, value) in [
         ("--horizon", "0"),
@@ -791,6 +808,13 @@ fn results_reports_evaluation_folders_even_while_they_are_written() {
                 }),
                 decision_log: vec![],
                 path: vec![],
+                // Resumed on a machine with a bf16 engine after two trials; the low-level
+                // policy's trials recorded without their products (read as eval.json's f32).
+                matmul: (method == Method::Salt).then_some(if trial < 2 {
+                    salt_shared::nn::amx::MatmulPrecision::F32
+                } else {
+                    salt_shared::nn::amx::MatmulPrecision::Bf16
+                }),
             };
             log.append(&r).unwrap();
         }
@@ -808,7 +832,11 @@ fn results_reports_evaluation_folders_even_while_they_are_written() {
     let salt_row = &rows[0];
     assert_eq!((salt_row["method"].as_str(), salt_row["trials"].as_u64(), salt_row["successes"].as_u64()), (Some("salt"), Some(4), Some(3)), "{out}");
     assert!(salt_row["ci_low"].as_f64().unwrap() < 0.75 && salt_row["ci_high"].as_f64().unwrap() > 0.75, "{out}");
-    assert!(salt_row["planner"].as_str().unwrap().contains("CEM 100x100"), "{out}");
+    assert!(
+        salt_row["planner"].as_str().unwrap().contains("CEM 100x100") && salt_row["planner"].as_str().unwrap().ends_with("2 f32, 2 bf16"),
+        "{out}"
+    );
+    assert_eq!(rows[1]["trials_by_matmul"], serde_json::json!({"f32": 4}), "{out}");
     assert_eq!((rows[1]["method"].as_str(), rows[1]["successes"].as_u64(), rows[1]["planner"].is_null()), (Some("lowlevel"), Some(0), true), "{out}");
     assert_eq!(std::fs::read_to_string(&trials).unwrap(), text, "results changes no trial log");
 

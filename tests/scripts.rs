@@ -279,10 +279,11 @@ fn the_job_goes_on_from_each_piece_carried_into_the_checkout() {
     }
     let at = |prefix: &str| calls.lines().position(|l| l.starts_with(prefix)).unwrap_or_else(|| panic!("no {prefix}\n{context}"));
     assert!(at("up ") < at("fit-score") && at("up ") < at("fit-policy") && at("up ") < at("fit-proposal"), "{context}");
-    // Training and online finetuning take the machine's bf16 products; every evaluation plans
-    // in f32, so that it resumes on any machine.
+    // Training, online finetuning and the evaluations take the machine's bf16 products (an
+    // evaluation resumed elsewhere records each trial's).
     assert!(train[0].contains("--matmul bf16"), "{context}");
-    assert!(evals.iter().filter(|l| l.contains("--method salt") || l.contains("lowlevel")).all(|l| l.contains("--matmul f32")), "{context}");
+    let planned: Vec<&&str> = evals.iter().filter(|l| l.contains("--method salt") || l.contains("lowlevel")).collect();
+    assert!(!planned.is_empty() && planned.iter().all(|l| l.contains("--matmul bf16")), "{context}");
     let online_run = read(run.join("online.toml"));
     assert_eq!(online_run.matches("matmul = \"bf16\"").count(), 2, "the planner's and the learner's: {online_run}");
     // The online run goes on from its 2 episodes to 3.

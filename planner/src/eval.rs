@@ -11,11 +11,13 @@ use crate::skill_basis::{BasisPart, SkillBasis};
 use anyhow::{bail, Result};
 use rand::{Rng, SeedableRng};
 use salt_learner::proposal_fit::VisitedSkills;
+use salt_shared::nn::amx::MatmulPrecision;
 use salt_shared::nn::mlp::GaussianMlpCache;
 use salt_shared::salt::bc::{BcCheckpoint, BcModel};
 use salt_shared::salt::{DecisionInputs, MpcActor, ProposalInput, SkillSource, Stepped};
 use salt_sim::{env::step_parallel, EnvConfig, EnvModel, MazeEnv};
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -105,6 +107,10 @@ pub trait BatchPolicy {
     /// Episode `i`'s decisions so far (model-based policies only).
     fn decisions(&self, _i: usize) -> &[Decision] {
         &[]
+    }
+    /// The products the SALT model's rollouts run in (None: a policy without the SALT model).
+    fn matmul(&self) -> Option<MatmulPrecision> {
+        None
     }
 }
 
@@ -756,6 +762,9 @@ impl BatchPolicy for SaltPolicy<'_> {
     fn method(&self) -> Method {
         self.skills.source.method()
     }
+    fn matmul(&self) -> Option<MatmulPrecision> {
+        Some(self.skills.agent.matmul())
+    }
     fn obs_dim(&self) -> usize {
         self.skills.agent.model.cfg.obs_dim
     }
@@ -896,6 +905,11 @@ pub struct TrialRecord {
     pub decision_log: Vec<Decision>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub path: Vec<[f32; 2]>,
+    /// The products this trial's model rollouts ran in: one evaluation may be resumed on
+    /// machines with and without bf16 engines. Absent in a log: the folder's `eval.json`
+    /// `matmul` (read so by `trial_log`), or a method without the SALT model.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub matmul: Option<MatmulPrecision>,
 }
 
 /// One method's results over its trials (`salt eval` prints it and writes `summary.json`).
@@ -914,6 +928,9 @@ pub struct MethodSummary {
     pub final_distance_se: f64,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub plan_check: Option<PlanCheck>,
+    /// Trials by the products their model ran in (empty for a method without the SALT model).
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub trials_by_matmul: BTreeMap<MatmulPrecision, usize>,
 }
 
 impl MethodSummary {
@@ -935,6 +952,22 @@ impl MethodSummary {
             mean_final_distance,
             final_distance_se: (var / n.max(1) as f64).sqrt(),
             plan_check: PlanCheck::pooled(recs.iter().filter_map(|r| r.plan_check)),
+            trials_by_matmul: recs.iter().filter_map(|r| r.matmul).fold(BTreeMap::new(), |mut by, m| {
+                *by.entry(m).or_insert(0) += 1;
+                by
+            }),
+        }
+    }
+}
+
+impl MethodSummary {
+    /// The products its trials' model rollouts ran in: "f32", "bf16", or the count of each
+    /// where resumed runs mixed them ("120 f32, 180 bf16"); None for a method without the model.
+    pub fn products(&self) -> Option<String> {
+        match self.trials_by_matmul.len() {
+            0 => None,
+            1 => self.trials_by_matmul.keys().next().map(|p| p.to_string()),
+            _ => Some(self.trials_by_matmul.iter().map(|(p, n)| format!("{n} {p}")).collect::<Vec<_>>().join(", ")),
         }
     }
 }
@@ -1033,6 +1066,7 @@ pub fn evaluate(policy: &mut dyn BatchPolicy, opts: &EvalOptions, mut on_trial: 
                 plan_check: policy.plan_check(i),
                 decision_log: if opts.keep_decisions { policy.decisions(i).to_vec() } else { Vec::new() },
                 path: std::mem::take(&mut paths[i]),
+                matmul: policy.matmul(),
             };
             on_trial(&rec);
             out.push(rec);
@@ -1180,9 +1214,14 @@ mod tests {
             plan_check: Some(b),
             decision_log: vec![],
             path: vec![],
+            matmul: Some(if success { MatmulPrecision::Bf16 } else { MatmulPrecision::F32 }),
         };
         let s = MethodSummary::of(Method::Salt, &[rec(true, 0.5), rec(false, 2.5), rec(false, 3.5)]);
         assert_eq!((s.trials, s.successes, s.mean_steps), (3, 1, 700.0 / 3.0));
+        assert_eq!(s.trials_by_matmul, BTreeMap::from([(MatmulPrecision::F32, 2), (MatmulPrecision::Bf16, 1)]));
+        assert_eq!(s.products().as_deref(), Some("2 f32, 1 bf16"));
+        assert_eq!(MethodSummary::of(Method::Salt, &[rec(false, 1.0)]).products().as_deref(), Some("f32"));
+        assert_eq!(MethodSummary::of(Method::Salt, &[TrialRecord { matmul: None, ..rec(false, 1.0) }]).products(), None);
         assert!((s.mean_final_distance - 6.5 / 3.0).abs() < 1e-12);
         // Sample sd of (0.5, 2.5, 3.5) is sqrt(7/3); SE = sd / sqrt(3).
         assert!((s.final_distance_se - (7.0f64 / 9.0).sqrt()).abs() < 1e-12);

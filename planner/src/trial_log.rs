@@ -35,7 +35,9 @@ pub struct EvalSettings {
     /// What `Method::Library` matches its windows by.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub library_match: Option<salt_shared::salt::ProposalInput>,
-    /// The planner's products (absent in runs from before bf16 planning: f32).
+    /// The products the evaluation started with (absent in runs from before bf16 planning:
+    /// f32). A resumed run may use others: each trial records its own (`TrialRecord::matmul`),
+    /// and trials recorded without it ran in these.
     #[serde(default)]
     pub matmul: MatmulPrecision,
     /// Steps after which the abstract-state filter's history is cut (absent: the whole episode).
@@ -78,8 +80,9 @@ pub struct TrialLog {
 impl TrialLog {
     /// Open `dir/trials.jsonl` for a run with `settings`. Fresh (`resume` false): the folder
     /// must hold no earlier trials, which are never overwritten. Resumed: the settings must be
-    /// those of `dir/eval.json`, and the finished trials are returned. A torn last line (a
-    /// crash mid-write) is cut off; damage elsewhere is an error naming the line.
+    /// those of `dir/eval.json`, but for the products (a machine without a bf16 engine goes on
+    /// in f32 from one with it, and the other way), and the finished trials are returned. A
+    /// torn last line (a crash mid-write) is cut off; damage elsewhere is an error naming the line.
     pub fn open(dir: &Path, settings: &EvalSettings, resume: bool) -> Result<(TrialLog, Vec<TrialRecord>)> {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
         let path = dir.join("trials.jsonl");
@@ -90,7 +93,15 @@ impl TrialLog {
         let nothing_yet = !settings_path.exists() && !path.exists();
         if resume && !nothing_yet {
             let stored = read_settings(dir).context("--resume")?;
-            check_same(&stored, settings, &settings_path)?;
+            check_same(&EvalSettings { matmul: settings.matmul, ..stored.clone() }, settings, &settings_path)?;
+            if stored.matmul != settings.matmul {
+                eprintln!(
+                    "{}: started with {} products, goes on in {}; each trial records its own, and the summary counts each",
+                    settings_path.display(),
+                    stored.matmul,
+                    settings.matmul
+                );
+            }
             if path.exists() {
                 done = read_records(&path, settings)?;
             }
@@ -175,7 +186,8 @@ fn read_records(path: &Path, settings: &EvalSettings) -> Result<Vec<TrialRecord>
 }
 
 /// The complete records of a trial log, checked against its settings, and the length of the
-/// log they fill (short of the whole when the last line is torn).
+/// log they fill (short of the whole when the last line is torn). A SALT-model trial recorded
+/// without its products ran in those the evaluation started with.
 fn parse_records(bytes: &[u8], path: &Path, settings: &EvalSettings) -> Result<(Vec<TrialRecord>, usize)> {
     let mut records: Vec<TrialRecord> = Vec::new();
     let mut seen = BTreeSet::new();
@@ -186,7 +198,10 @@ fn parse_records(bytes: &[u8], path: &Path, settings: &EvalSettings) -> Result<(
         let complete = line.ends_with(b"\n");
         let parsed = std::str::from_utf8(line).ok().and_then(|s| serde_json::from_str::<TrialRecord>(s.trim_end()).ok());
         match parsed {
-            Some(r) if complete => {
+            Some(mut r) if complete => {
+                if r.method != Method::Bc {
+                    r.matmul.get_or_insert(settings.matmul);
+                }
                 if !settings.methods.contains(&r.method) {
                     bail!("{} line {}: a trial of method {:?}, which this evaluation does not run", path.display(), i + 1, r.method);
                 }
@@ -248,6 +263,7 @@ mod tests {
             plan_check: None,
             decision_log: vec![],
             path: vec![[0.0, 0.0]],
+            matmul: Some(MatmulPrecision::F32),
         }
     }
 
@@ -274,16 +290,37 @@ mod tests {
         let other = EvalSettings { seed: 11, ..settings() };
         let e = TrialLog::open(dir.path(), &other, true).err().unwrap().to_string();
         assert!(e.contains("seed: 10 then, 11 now"), "{e}");
-        // A folder from before bf16 planning (no `matmul` in its eval.json) resumes as f32,
-        // and a bf16 resumption of it is refused by name.
+        // A folder from before bf16 planning (no `matmul` in its eval.json, nor in its trials)
+        // resumes as f32, and its SALT-model trials read as f32 ones.
         let json = dir.path().join("eval.json");
         let mut stored: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
         stored.as_object_mut().unwrap().remove("matmul").unwrap();
         std::fs::write(&json, stored.to_string()).unwrap();
-        assert_eq!(TrialLog::open(dir.path(), &settings(), true).unwrap().1.len(), 4);
+        let trials = dir.path().join("trials.jsonl");
+        let untagged = std::fs::read_to_string(&trials).unwrap().replace(",\"matmul\":\"f32\"", "");
+        assert!(!untagged.contains("matmul"), "{untagged}");
+        std::fs::write(&trials, untagged).unwrap();
+        let (_, done) = TrialLog::open(dir.path(), &settings(), true).unwrap();
+        assert_eq!(done.len(), 4);
+        assert!(done.iter().all(|r| r.matmul == Some(MatmulPrecision::F32)));
+        // It goes on in bf16 (a machine with a bf16 engine): the settings keep the start's
+        // products, and each trial its own.
         let bf16 = EvalSettings { matmul: MatmulPrecision::Bf16, ..settings() };
-        let e = TrialLog::open(dir.path(), &bf16, true).err().unwrap().to_string();
-        assert!(e.contains("matmul: \"f32\" then, \"bf16\" now"), "{e}");
+        let (mut log, done) = TrialLog::open(dir.path(), &bf16, true).unwrap();
+        assert_eq!(done.len(), 4);
+        log.append(&TrialRecord { matmul: Some(MatmulPrecision::Bf16), ..rec(3, Method::Salt) }).unwrap();
+        drop(log);
+        let (stored, done) = read_folder(dir.path()).unwrap();
+        assert_eq!(stored.matmul, MatmulPrecision::F32);
+        let by: Vec<_> = done.iter().map(|r| r.matmul.unwrap()).collect();
+        assert_eq!(by, [MatmulPrecision::F32, MatmulPrecision::F32, MatmulPrecision::F32, MatmulPrecision::F32, MatmulPrecision::Bf16]);
+        // Behaviour cloning runs no SALT model: its trials carry no products.
+        let bc = EvalSettings { methods: vec![Method::Bc], ..settings() };
+        let bc_dir = dir.path().join("bc");
+        let (mut log, _) = TrialLog::open(&bc_dir, &bc, false).unwrap();
+        log.append(&TrialRecord { matmul: None, ..rec(0, Method::Bc) }).unwrap();
+        drop(log);
+        assert_eq!(TrialLog::open(&bc_dir, &bc, true).unwrap().1[0].matmul, None);
         // Such a folder's filter read whole episodes: a run with the training window's cut
         // does not resume it.
         let windowed = EvalSettings { filter_window: Some(40), ..settings() };

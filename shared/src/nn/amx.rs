@@ -29,13 +29,13 @@ use std::ops::Range;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Precision of the inputs of training-time matrix products.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum MatmulPrecision {
     /// f32 inputs and sums (the reference; gradient checks run in it).
     #[default]
     F32,
-    /// Inputs rounded to bf16, f32 sums, on AMX tiles.
+    /// Inputs rounded to bf16, f32 sums, on AMX tiles or AVX512-BF16 dot products (`engine`).
     Bf16,
 }
 
