@@ -103,7 +103,8 @@ impl TrialLog {
                 );
             }
             if path.exists() {
-                done = read_records(&path, settings)?;
+                // The stored settings: a trial without its products ran in the start's.
+                done = read_records(&path, &stored)?;
             }
         } else if !resume && path.exists() && std::fs::metadata(&path).map(|m| m.len() > 0).unwrap_or(false) {
             bail!("{} holds the trials of an earlier evaluation: pass --resume to continue it, or choose another --out", path.display());
@@ -307,7 +308,7 @@ mod tests {
         // products, and each trial its own.
         let bf16 = EvalSettings { matmul: MatmulPrecision::Bf16, ..settings() };
         let (mut log, done) = TrialLog::open(dir.path(), &bf16, true).unwrap();
-        assert_eq!(done.len(), 4);
+        assert!(done.len() == 4 && done.iter().all(|r| r.matmul == Some(MatmulPrecision::F32)), "{done:?}");
         log.append(&TrialRecord { matmul: Some(MatmulPrecision::Bf16), ..rec(3, Method::Salt) }).unwrap();
         drop(log);
         let (stored, done) = read_folder(dir.path()).unwrap();
