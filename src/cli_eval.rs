@@ -134,7 +134,8 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
     /// The planner's products: f32, or bf16 inputs with f32 sums on AMX tiles (about 2x faster
-    /// decisions) or AVX512-BF16 (0.69x the time); an error where the CPU has neither.
+    /// decisions) or AVX512-BF16 (0.69x the time); an error where the CPU has neither. Each trial
+    /// records its own, so a resumed evaluation may go on in the other.
     #[arg(long, default_value = "f32")]
     pub matmul: MatmulPrecision,
     #[arg(long, default_value = "runs/eval")]
