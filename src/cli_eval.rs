@@ -12,6 +12,7 @@ use salt_planner::{bench as pbench, CemConfig, Execute, Method, MethodSummary, S
 use salt_shared::nn::amx::MatmulPrecision;
 use salt_sim::EnvConfig;
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 #[derive(Args)]
 pub struct EvalArgs {
@@ -175,12 +176,23 @@ pub struct PlannerBenchArgs {
     pub json: bool,
 }
 
-/// The printed side of a run: a progress bar per method, then its table row.
+/// The printed side of a run: a progress bar per method (in a log, a line now and then), then
+/// its table row.
 struct Table {
     bar: Option<ProgressBar>,
     /// The header goes out with the first row, so that a run that fails to start (a missing
     /// checkpoint, say) prints its error alone.
     header_printed: bool,
+    lines: progress::LogLines,
+    /// This run's trials of the method under way: finished, reaching the goal, final distances' sum.
+    method: Option<Method>,
+    done: (usize, usize, f64),
+}
+
+impl Table {
+    fn new() -> Self {
+        Table { bar: None, header_printed: false, lines: progress::LogLines::every(Duration::from_secs(300)), method: None, done: (0, 0, 0.0) }
+    }
 }
 
 impl EvalObserver for Table {
@@ -189,11 +201,24 @@ impl EvalObserver for Table {
     }
     fn method_started(&mut self, method: Method, pending_trials: usize) {
         self.bar = Some(progress::bar(pending_trials as u64, &format!("{method:?}")));
+        (self.method, self.done) = (Some(method), (0, 0, 0.0));
     }
-    fn trial_finished(&mut self, _record: &TrialRecord) {
-        if let Some(b) = &self.bar {
-            b.inc(1);
-        }
+    fn trial_finished(&mut self, record: &TrialRecord) {
+        let Some(b) = &self.bar else { return };
+        b.inc(1);
+        let (n, reached, distance) = &mut self.done;
+        (*n, *reached, *distance) = (*n + 1, *reached + record.success as usize, *distance + record.final_distance);
+        let (n, reached, distance) = self.done;
+        let method = self.method.map(|m| m.to_string()).unwrap_or_default();
+        self.lines.tick(b, || {
+            format!(
+                "{method}: {n} of {} trials run, {reached} reached the goal, {:.2} m from it on average; {} so far, about {} to go",
+                b.length().unwrap_or(0),
+                distance / n as f64,
+                progress::rough(b.elapsed()),
+                progress::rough(b.eta())
+            )
+        });
     }
     fn method_finished(&mut self, m: &MethodSummary) {
         if let Some(b) = self.bar.take() {
@@ -363,7 +388,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         out: a.out.clone(),
         resume: a.resume,
     };
-    let outcome = run.run(&mut Table { bar: None, header_printed: false })?;
+    let outcome = run.run(&mut Table::new())?;
     eprintln!("per-trial results in {}, per-method summary in {}", outcome.trials_path.display(), outcome.summary_path.display());
     let all = outcome.records;
     if a.plot_rollouts > 0 {

@@ -1,6 +1,7 @@
 //! `salt up`, `salt attach-worker`, `salt stats` and the hidden `salt process ...` entry points of
 //! the learner, planner and sim-worker processes the supervisor launches.
 
+use crate::progress;
 use anyhow::{anyhow, bail, Result};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -219,10 +220,11 @@ pub fn up(a: UpArgs) -> Result<()> {
         .progress_chars("=> "),
     );
     let until = Until { episodes: budget, seconds: a.seconds };
+    let mut lines = progress::LogLines::every(Duration::from_secs(300));
     let result = supervise(&mut sup, until, &stop, &pb, |sup, steps_per_s| {
         let s = sup.stats?;
         pb.set_position(s.episodes.min(budget.max(1)));
-        Some(format!(
+        let msg = format!(
             "{:.0} steps/s | success {:.0}% (last {}), final distance {} | replay {}/{} | EM {} | v{} | {} workers | {} restarts",
             steps_per_s,
             100.0 * s.recent_success_rate,
@@ -234,7 +236,10 @@ pub fn up(a: UpArgs) -> Result<()> {
             s.weights_version,
             sup.workers(),
             sup.restarts
-        ))
+        );
+        let budget_text = if budget > 0 { format!(" of {budget}") } else { String::new() };
+        lines.tick(&pb, || format!("{} episodes{budget_text} after {}: {msg}", s.episodes, progress::rough(pb.elapsed())));
+        Some(msg)
     });
     pb.finish_and_clear();
     eprintln!("supervisor: shutting down (the learner writes its checkpoint and replay snapshot)");

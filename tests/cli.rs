@@ -296,6 +296,8 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     let salt_owned = |v: Vec<String>| salt(&v.iter().map(String::as_str).collect::<Vec<_>>());
     let (ok, out, err) = salt_owned(with(&["--trials", "2"]));
     assert!(ok && out.contains("score model over"), "{out}{err}");
+    // Its stderr is no terminal: the bar's progress goes out as a line.
+    assert!(err.contains("salt: 1 of 2 trials run, ") && err.contains("about"), "{err}");
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p("eval/summary.json")).unwrap()).unwrap();
     let methods: Vec<&str> = summary.as_array().unwrap().iter().map(|m| m["method"].as_str().unwrap()).collect();
     assert_eq!(methods, ["salt", "lowlevel"], "{summary}");

@@ -460,6 +460,9 @@ fn deleted_replay_files_are_reported_on_resume() {
     let rows = std::fs::read_to_string(dir.path().join("run/online_progress.jsonl")).unwrap();
     let last: Value = serde_json::from_str(rows.lines().last().expect("progress rows")).unwrap();
     assert!(last["episodes"].as_u64() > Some(0) && last["seconds"].as_f64() > Some(0.0), "{last}");
+    // Its log, where no bar is drawn, has the bar's line in plain text.
+    let log = std::fs::read_to_string(dir.path().join("up.log")).unwrap();
+    assert!(log.lines().any(|l| l.contains(" episodes after ") && l.contains("steps/s | success")), "{log}");
     for f in ["replay.log", "replay.snapshot"] {
         let _ = std::fs::remove_file(dir.path().join("run").join(f));
     }
