@@ -155,6 +155,10 @@ pub struct EvalArgs {
 pub struct PlannerBenchArgs {
     #[arg(long, default_value = "paper")]
     pub preset: String,
+    /// Plan with this trained checkpoint's model and weights instead of the preset's initial
+    /// ones (then without PyTorch beside, whose side has the preset's).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
     #[arg(long, default_value_t = 100)]
@@ -453,15 +457,20 @@ pub fn bench_planner(a: PlannerBenchArgs) -> Result<()> {
         "--matmul".into(),
         a.matmul.to_string(),
     ];
-    let mut torch = salt_shared::paired_script::PairedScript::start(&a.python, "bench/torch_cem.py", &args);
-    let r = pbench::bench(&a.preset, &config, threads, a.iterations, a.envs, a.repeats, a.matmul, || {
-        torch.as_mut()?.round()?["ms_per_iteration"].as_f64()
-    })?;
+    let trained = a.checkpoint.as_deref().map(salt_shared::salt::Checkpoint::load).transpose()?;
+    let checkpoint_name = a.checkpoint.as_ref().map(|p| p.display().to_string()).unwrap_or_default();
+    let what = match &trained {
+        Some(checkpoint) => pbench::BenchModel::Trained { name: &checkpoint_name, checkpoint },
+        None => pbench::BenchModel::Preset { name: &a.preset, config: &config },
+    };
+    let mut torch = if trained.is_some() { None } else { salt_shared::paired_script::PairedScript::start(&a.python, "bench/torch_cem.py", &args) };
+    let r = pbench::bench(what, threads, a.iterations, a.envs, a.repeats, a.matmul, || torch.as_mut()?.round()?["ms_per_iteration"].as_f64())?;
     if a.json {
         println!("{}", serde_json::to_string(&r)?);
     } else {
         println!(
-            "preset {}: population {}, horizon {}, {} environment(s) per decision, {} threads, products: {}",
+            "{} {}: population {}, horizon {}, {} environment(s) per decision, {} threads, products: {}",
+            if a.checkpoint.is_some() { "checkpoint" } else { "preset" },
             r.preset, r.population, r.horizon, r.envs, r.threads, r.products
         );
         println!("  CEM iteration: {:7.2} ms  {:6.1} GFLOP/s", r.ms_per_iteration, r.gflops);

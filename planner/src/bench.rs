@@ -13,7 +13,7 @@ use anyhow::Result;
 use salt_shared::bench_stats::{median, median_of_present, paired_ratio};
 use salt_shared::nn::amx::MatmulPrecision;
 use salt_shared::nn::testdata::randn;
-use salt_shared::salt::{SaltConfig, SaltModel};
+use salt_shared::salt::{Checkpoint, SaltConfig, SaltModel};
 use serde::Serialize;
 use std::time::Instant;
 
@@ -47,13 +47,25 @@ pub struct PlannerBench {
     pub products: String,
 }
 
+/// What the benchmark plans with: a preset's model at its initial weights (the ant's sizes), or a
+/// trained checkpoint's.
+pub enum BenchModel<'a> {
+    /// `config` is the preset named `name`, resolved by the caller before it starts the other side.
+    Preset {
+        name: &'a str,
+        config: &'a SaltConfig,
+    },
+    Trained {
+        name: &'a str,
+        checkpoint: &'a Checkpoint,
+    },
+}
+
 /// Time `rounds` decisions, each for `envs` environments together; after each, `after_round` may
-/// time the other side (ms per iteration). `config` is the preset named `preset`, resolved by the
-/// caller before it starts the other side.
+/// time the other side (ms per iteration).
 #[allow(clippy::too_many_arguments)]
 pub fn bench(
-    preset: &str,
-    config: &SaltConfig,
+    what: BenchModel,
     threads: usize,
     iterations: usize,
     envs: usize,
@@ -62,15 +74,22 @@ pub fn bench(
     mut after_round: impl FnMut() -> Option<f64>,
 ) -> Result<PlannerBench> {
     anyhow::ensure!(envs >= 1, "the planner benchmark needs at least one environment, got {envs}");
-    let mut cfg = config.clone();
-    cfg.model.obs_dim = 29;
-    cfg.model.act_dim = 8;
-    let model = SaltModel::new(&cfg.model);
-    let params = model.layout.init(0);
+    let (preset, model, params) = match what {
+        BenchModel::Preset { name, config } => {
+            let mut cfg = config.model.clone();
+            cfg.obs_dim = 29;
+            cfg.act_dim = 8;
+            let model = SaltModel::new(&cfg);
+            let params = model.layout.init(0);
+            (name, model, params)
+        }
+        BenchModel::Trained { name, checkpoint } => (name, SaltModel::new(&checkpoint.config.model), checkpoint.params.clone()),
+    };
+    let cfg = &model.cfg;
     let threads = salt_shared::threads_or_all_cores(threads);
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
     let cem = CemConfig { iterations, ..CemConfig::default() };
-    let s0 = randn(cfg.model.state_dim * envs, 1, 1.0);
+    let s0 = randn(cfg.state_dim * envs, 1, 1.0);
     let goal = randn(2 * envs, 2, 1.0);
     let packed = salt_shared::nn::params::packed_matrices(&model.layout, &params);
     let tiles = RolloutTiles::for_precision(&model, &params, matmul)?;
@@ -127,13 +146,35 @@ mod tests {
     #[test]
     fn a_batched_decision_is_timed_for_all_its_environments() {
         let tiny = SaltConfig::preset("tiny").unwrap();
-        let r = bench("tiny", &tiny, 1, 2, 3, 1, MatmulPrecision::F32, || None).unwrap();
+        let preset = || BenchModel::Preset { name: "tiny", config: &tiny };
+        let r = bench(preset(), 1, 2, 3, 1, MatmulPrecision::F32, || None).unwrap();
         assert_eq!(r.envs, 3);
         assert!(r.ms_per_decision > 0.0 && r.gflops > 0.0, "{r:?}");
         assert!((r.ms_per_env_decision * 3.0 - r.ms_per_decision).abs() < 1e-9, "{r:?}");
-        let one = bench("tiny", &tiny, 1, 2, 1, 1, MatmulPrecision::F32, || None).unwrap();
+        let one = bench(preset(), 1, 2, 1, 1, MatmulPrecision::F32, || None).unwrap();
         // Three environments' rollouts are three times the work of one.
         assert!((r.gflops * r.ms_per_iteration / (one.gflops * one.ms_per_iteration) - 3.0).abs() < 1e-6, "{r:?} {one:?}");
-        assert!(bench("tiny", &tiny, 1, 2, 0, 1, MatmulPrecision::F32, || None).unwrap_err().to_string().contains("at least one environment"));
+        assert!(bench(preset(), 1, 2, 0, 1, MatmulPrecision::F32, || None).unwrap_err().to_string().contains("at least one environment"));
+    }
+
+    /// A trained checkpoint is planned with its own sizes and weights, not the preset's.
+    #[test]
+    fn a_checkpoint_is_benchmarked_with_its_own_model() {
+        let mut config = SaltConfig::preset("tiny").unwrap();
+        (config.model.obs_dim, config.model.act_dim, config.model.state_dim) = (5, 3, 2 * config.model.state_dim);
+        let model = SaltModel::new(&config.model);
+        let checkpoint = Checkpoint {
+            params: model.layout.init(9),
+            norm: salt_shared::salt::Normalizer::identity(5, 3),
+            config,
+            adam: None,
+            state: Default::default(),
+        };
+        let trained = bench(BenchModel::Trained { name: "mine", checkpoint: &checkpoint }, 1, 2, 1, 1, MatmulPrecision::F32, || None).unwrap();
+        let tiny = SaltConfig::preset("tiny").unwrap();
+        let preset = bench(BenchModel::Preset { name: "tiny", config: &tiny }, 1, 2, 1, 1, MatmulPrecision::F32, || None).unwrap();
+        assert_eq!(trained.preset, "mine");
+        let work = |r: &PlannerBench| r.gflops * r.ms_per_iteration;
+        assert!(work(&trained) > work(&preset) * 1.05, "twice the abstract state is more work: {trained:?} {preset:?}");
     }
 }
