@@ -471,7 +471,12 @@ pub fn bench_planner(a: PlannerBenchArgs) -> Result<()> {
         println!(
             "{} {}: population {}, horizon {}, {} environment(s) per decision, {} threads, products: {}",
             if a.checkpoint.is_some() { "checkpoint" } else { "preset" },
-            r.preset, r.population, r.horizon, r.envs, r.threads, r.products
+            r.preset,
+            r.population,
+            r.horizon,
+            r.envs,
+            r.threads,
+            r.products
         );
         println!("  CEM iteration: {:7.2} ms  {:6.1} GFLOP/s", r.ms_per_iteration, r.gflops);
         if let (Some(f), Some(ratio)) = (r.f32_ms_per_iteration, r.bf16_over_f32) {
