@@ -383,7 +383,14 @@ fn sixteen_environments_per_worker_lose_no_chunk_at_shutdown() {
     assert!(per_episode * 16 > 256, "each round's burst must exceed the learner's buffer");
     assert_eq!(stored, (records.len() * per_episode) as u64, "every finished episode's chunks are stored: {log}");
     let line = worker_log.lines().rfind(|l| l.contains("stopped after")).unwrap_or_else(|| panic!("{worker_log}"));
-    assert!(line.ends_with(" 0 unacknowledged"), "{line}");
+    assert!(line.contains(" 0 unacknowledged;"), "{line}");
+    // Where the rounds' time went, the worker's side and the planner's.
+    let waited: f64 = line.split(" ms waiting for skills").next().and_then(|h| h.rsplit(' ').next()).and_then(|n| n.parse().ok()).unwrap();
+    assert!(waited > 0.0 && line.contains("ms stepping MuJoCo") && line.contains("ms in the policy and filter"), "{line}");
+    let planner_log = std::fs::read_to_string(dir.path().join("run/logs/planner.log")).unwrap();
+    let planned = planner_log.lines().rfind(|l| l.contains("stopped after")).unwrap_or_else(|| panic!("{planner_log}"));
+    let per_batch: f64 = planned.split(" ms of planning a batch").next().and_then(|h| h.rsplit(' ').next()).and_then(|n| n.parse().ok()).unwrap();
+    assert!(per_batch > 0.0 && per_batch <= waited * 1.5 + 5.0, "the planner's compute is part of the worker's wait: {planned} / {line}");
     let resent: u64 = line.split(" resent").next().and_then(|h| h.rsplit(' ').next()).and_then(|n| n.parse().ok()).unwrap();
     assert!(resent * 20 < stored, "resends stay rare: {line}");
 }
@@ -595,7 +602,7 @@ fn a_remote_hosts_worker_loses_no_chunk_across_bridge_kills_and_a_partition() {
     assert!(status.success(), "attach-worker exited with {status}: {log}");
     let worker_log = std::fs::read_to_string(remote_dir.join("run/logs/worker-1.log")).unwrap();
     let line = worker_log.lines().rfind(|l| l.contains("stopped after")).unwrap_or_else(|| panic!("{worker_log}"));
-    assert!(line.ends_with(" 0 unacknowledged"), "{line}");
+    assert!(line.contains(" 0 unacknowledged;"), "{line}");
     let sent: u64 = line.split(" chunks sent").next().and_then(|h| h.rsplit(' ').next()).and_then(|n| n.parse().ok()).unwrap();
     let s = stats_in(main, &run).unwrap();
     assert_eq!(remote_chunks(&s), sent, "the learner stored each chunk the remote worker sent exactly once: {line}\n{s}");

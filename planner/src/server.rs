@@ -175,7 +175,12 @@ pub fn run_planner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
             last_tel = Instant::now();
         }
     }
-    eprintln!("planner[{incarnation}]: stopped after {} requests in {} batches", tel.requests, tel.batches);
+    eprintln!(
+        "planner[{incarnation}]: stopped after {} requests in {} batches, {:.2} ms of planning a batch on average",
+        tel.requests,
+        tel.batches,
+        tel.plan_us as f64 / 1e3 / tel.batches.max(1) as f64
+    );
     Ok(())
 }
 

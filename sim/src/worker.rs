@@ -282,12 +282,18 @@ pub fn run_worker(
         std::thread::sleep(Duration::from_millis(2));
     }
     heartbeat.send_now(&tel);
+    // Where a decision's time went: the planner's answer, or this worker's own stepping and policy.
+    let per_decision_ms = |us: u64| us as f64 / 1e3 / tel.decisions.max(1) as f64;
     eprintln!(
-        "worker {worker}[{incarnation}]: stopped after {} episodes; {} chunks sent, {} resent, {} unacknowledged",
+        "worker {worker}[{incarnation}]: stopped after {} episodes; {} chunks sent, {} resent, {} unacknowledged; \
+         each planning round (H steps of its environments): {:.2} ms waiting for skills, {:.2} ms stepping MuJoCo, {:.2} ms in the policy and filter",
         tel.episodes,
         tel.chunks_sent,
         tel.chunks_resent,
-        outbox.len()
+        outbox.len(),
+        per_decision_ms(tel.wait_us),
+        per_decision_ms(tel.sim_us),
+        per_decision_ms(tel.policy_us)
     );
     if !outbox.is_empty() {
         bail!(
