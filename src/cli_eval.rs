@@ -188,14 +188,20 @@ struct Table {
     /// checkpoint, say) prints its error alone.
     header_printed: bool,
     lines: progress::LogLines,
-    /// This run's trials of the method under way: finished, reaching the goal, final distances' sum.
-    method: Option<Method>,
-    done: (usize, usize, f64),
+    under_way: Option<MethodProgress>,
+}
+
+/// This run's trials of the method under way, for the log's lines.
+struct MethodProgress {
+    method: Method,
+    run: usize,
+    reached: usize,
+    distance_sum: f64,
 }
 
 impl Table {
     fn new() -> Self {
-        Table { bar: None, header_printed: false, lines: progress::LogLines::every(Duration::from_secs(300)), method: None, done: (0, 0, 0.0) }
+        Table { bar: None, header_printed: false, lines: progress::LogLines::every(Duration::from_secs(300)), under_way: None }
     }
 }
 
@@ -205,20 +211,22 @@ impl EvalObserver for Table {
     }
     fn method_started(&mut self, method: Method, pending_trials: usize) {
         self.bar = Some(progress::bar(pending_trials as u64, &format!("{method:?}")));
-        (self.method, self.done) = (Some(method), (0, 0, 0.0));
+        self.under_way = Some(MethodProgress { method, run: 0, reached: 0, distance_sum: 0.0 });
     }
     fn trial_finished(&mut self, record: &TrialRecord) {
-        let Some(b) = &self.bar else { return };
+        let (Some(b), Some(p)) = (&self.bar, &mut self.under_way) else { return };
         b.inc(1);
-        let (n, reached, distance) = &mut self.done;
-        (*n, *reached, *distance) = (*n + 1, *reached + record.success as usize, *distance + record.final_distance);
-        let (n, reached, distance) = self.done;
-        let method = self.method.map(|m| m.to_string()).unwrap_or_default();
+        p.run += 1;
+        p.reached += record.success as usize;
+        p.distance_sum += record.final_distance;
         self.lines.tick(b, || {
             format!(
-                "{method}: {n} of {} trials run, {reached} reached the goal, {:.2} m from it on average; {} so far, about {} to go",
+                "{}: {} of {} trials run, {} reached the goal, {:.2} m from it on average; {} so far, about {} to go",
+                p.method,
+                p.run,
                 b.length().unwrap_or(0),
-                distance / n as f64,
+                p.reached,
+                p.distance_sum / p.run as f64,
                 progress::rough(b.elapsed()),
                 progress::rough(b.eta())
             )

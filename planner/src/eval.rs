@@ -958,9 +958,7 @@ impl MethodSummary {
             }),
         }
     }
-}
 
-impl MethodSummary {
     /// The products its trials' model rollouts ran in: "f32", "bf16", or the count of each
     /// where resumed runs mixed them ("120 f32, 180 bf16"); None for a method without the model.
     pub fn products(&self) -> Option<String> {
