@@ -461,15 +461,22 @@ fn deleted_replay_files_are_reported_on_resume() {
     let Setup { dir, run, run_file, .. } = setup("deleted");
     let mut up = start_up(dir.path(), &run_file, 300);
     wait_for(&run, 90, "a few episodes", |s| s["episodes"].as_u64() >= Some(4));
+    // Its log, where no bar is drawn, has the bar's line in plain text, once the supervisor has
+    // the learner's statistics (which `salt stats` may read first).
+    let has_bar_line = |log: &str| log.lines().any(|l| l.contains(" episodes after ") && l.contains("steps/s | success"));
+    let up_log = dir.path().join("up.log");
+    let t0 = Instant::now();
+    while !has_bar_line(&std::fs::read_to_string(&up_log).unwrap_or_default()) && t0.elapsed() < Duration::from_secs(30) {
+        std::thread::sleep(Duration::from_millis(100));
+    }
     unsafe { libc::kill(up.0.id() as i32, libc::SIGTERM) };
     assert!(up.0.wait().unwrap().success());
     // The supervisor logged the run's progress, a row about every second.
     let rows = std::fs::read_to_string(dir.path().join("run/online_progress.jsonl")).unwrap();
     let last: Value = serde_json::from_str(rows.lines().last().expect("progress rows")).unwrap();
     assert!(last["episodes"].as_u64() > Some(0) && last["seconds"].as_f64() > Some(0.0), "{last}");
-    // Its log, where no bar is drawn, has the bar's line in plain text.
-    let log = std::fs::read_to_string(dir.path().join("up.log")).unwrap();
-    assert!(log.lines().any(|l| l.contains(" episodes after ") && l.contains("steps/s | success")), "{log}");
+    let log = std::fs::read_to_string(&up_log).unwrap();
+    assert!(has_bar_line(&log), "{log}");
     for f in ["replay.log", "replay.snapshot"] {
         let _ = std::fs::remove_file(dir.path().join("run").join(f));
     }
