@@ -5,14 +5,13 @@ use crate::plot::{self, MazePlot, Trajectory};
 use crate::progress;
 use anyhow::Result;
 use clap::Args;
-use indicatif::ProgressBar;
+use indicatif::{HumanDuration, ProgressBar};
 use plotters::style::RGBColor;
 use salt_planner::eval_run::{EvalObserver, EvalRun};
 use salt_planner::{bench as pbench, CemConfig, Execute, Method, MethodSummary, Start, TrialRecord};
 use salt_shared::nn::amx::MatmulPrecision;
 use salt_sim::EnvConfig;
 use std::path::{Path, PathBuf};
-use std::time::Duration;
 
 #[derive(Args)]
 pub struct EvalArgs {
@@ -201,7 +200,7 @@ struct MethodProgress {
 
 impl Table {
     fn new() -> Self {
-        Table { bar: None, header_printed: false, lines: progress::LogLines::every(Duration::from_secs(300)), under_way: None }
+        Table { bar: None, header_printed: false, lines: progress::LogLines::every(progress::LOG_EVERY), under_way: None }
     }
 }
 
@@ -227,8 +226,8 @@ impl EvalObserver for Table {
                 b.length().unwrap_or(0),
                 p.reached,
                 p.distance_sum / p.run as f64,
-                progress::rough(b.elapsed()),
-                progress::rough(b.eta())
+                HumanDuration(b.elapsed()),
+                HumanDuration(b.eta())
             )
         });
     }

@@ -4,7 +4,7 @@
 use crate::progress;
 use anyhow::{anyhow, bail, Result};
 use clap::{Args, Subcommand};
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::{HumanDuration, ProgressBar, ProgressStyle};
 use salt_pipeline::{Event, Finished, Supervisor, Until, SECTIONS};
 use salt_shared::ipc::{host_name_str, ReplayStats, RunStatus};
 use std::path::PathBuf;
@@ -220,7 +220,7 @@ pub fn up(a: UpArgs) -> Result<()> {
         .progress_chars("=> "),
     );
     let until = Until { episodes: budget, seconds: a.seconds };
-    let mut lines = progress::LogLines::every(Duration::from_secs(300));
+    let mut lines = progress::LogLines::every(progress::LOG_EVERY);
     let result = supervise(&mut sup, until, &stop, &pb, |sup, steps_per_s| {
         let s = sup.stats?;
         pb.set_position(s.episodes.min(budget.max(1)));
@@ -238,7 +238,7 @@ pub fn up(a: UpArgs) -> Result<()> {
             sup.restarts
         );
         let budget_text = if budget > 0 { format!(" of {budget}") } else { String::new() };
-        lines.tick(&pb, || format!("{} episodes{budget_text} after {}: {msg}", s.episodes, progress::rough(pb.elapsed())));
+        lines.tick(&pb, || format!("{} episodes{budget_text} after {}: {msg}", s.episodes, HumanDuration(pb.elapsed())));
         Some(msg)
     });
     pb.finish_and_clear();

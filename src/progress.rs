@@ -14,6 +14,9 @@ pub fn bar(total: u64, what: &str) -> ProgressBar {
     pb
 }
 
+/// How often a hidden bar's line goes into a log.
+pub const LOG_EVERY: Duration = Duration::from_secs(300);
+
 /// A bar's stand-in in a log: a line at most once per `every`, and only while the bar is hidden
 /// (on a terminal the bar says it).
 pub struct LogLines {
@@ -34,16 +37,6 @@ impl LogLines {
         }
         self.last = Some(Instant::now());
         eprintln!("{}", line());
-    }
-}
-
-/// A duration as a reader counts it: "45 s", "12 min", "3 h 05 min".
-pub fn rough(d: Duration) -> String {
-    let s = d.as_secs();
-    match s {
-        0..=99 => format!("{s} s"),
-        100..=5999 => format!("{} min", (s + 30) / 60),
-        _ => format!("{} h {:02} min", s / 3600, (s % 3600) / 60),
     }
 }
 
@@ -74,13 +67,6 @@ mod tests {
         let shown = ProgressBar::with_draw_target(Some(10), indicatif::ProgressDrawTarget::term_like(Box::new(NoTerm)));
         assert!(!shown.is_hidden());
         often.tick(&shown, || panic!("a visible bar says it itself"));
-    }
-
-    #[test]
-    fn durations_read_roughly() {
-        assert_eq!(rough(Duration::from_secs(45)), "45 s");
-        assert_eq!(rough(Duration::from_secs(719)), "12 min");
-        assert_eq!(rough(Duration::from_secs(3 * 3600 + 5 * 60 + 9)), "3 h 05 min");
     }
 
     /// A terminal that draws nowhere: a bar drawn to it is not hidden.
