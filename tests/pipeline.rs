@@ -4,6 +4,7 @@
 //! and at every worker. Then a sim worker, the planner and the learner are SIGKILLed in turn: the
 //! supervisor restarts each, the run goes on, and no chunk the learner acknowledged is lost.
 
+use salt_shared::ipc::services::CHUNK_CREDIT;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -261,12 +262,13 @@ fn supervised_pipeline_attaches_workers_publishes_weights_and_survives_kills() {
     assert!(!snaps.is_empty() && snaps.iter().all(|p| p.file_name().unwrap().to_string_lossy().starts_with("online-ep")), "{snaps:?}");
     let snap = salt_shared::salt::Checkpoint::load(&snaps[0]).unwrap();
     assert!(snap.adam.is_none() && snap.state.info.contains_key("online_episodes"));
-    // Every worker records its finished episodes (a killed one loses at most its last line).
+    // Every worker records the episodes the learner stored whole (checked against the learner's
+    // count below).
     let records = salt_shared::run::read_episode_records(&dir.path().join("run")).unwrap();
     let recorded: std::collections::BTreeSet<u32> = records.iter().map(|r| r.worker).collect();
     assert!(
-        records.len() as u64 + 4 >= e0 && recorded.len() >= 2,
-        "{} episode records from workers {recorded:?}, {e0} episodes counted",
+        records.len() as u64 >= e0.saturating_sub(2) && recorded.len() >= 2,
+        "{} episode records from workers {recorded:?}, {e0} episodes counted before the planner's kill",
         records.len()
     );
     assert!(records.iter().all(|r| r.final_distance.is_finite() && r.final_distance >= 0.0 && r.steps > 0), "{records:?}");
@@ -287,6 +289,18 @@ fn supervised_pipeline_attaches_workers_publishes_weights_and_survives_kills() {
         .unwrap();
     let _up2 = Up(child);
     let first = wait_for(&run, 60, "statistics of the resumed run", |s| s["learner_incarnation"] == 0);
+    // A record is written once the learner acknowledged its episode's every chunk, so the records
+    // never name an episode the replay lacks. The killed worker leaves stored episodes without a
+    // record: those of its chunks in flight (at most CHUNK_CREDIT), which the learner stored
+    // after the kill or acknowledged too late.
+    let learner_log = std::fs::read_to_string(dir.path().join("run/logs/learner.log")).unwrap();
+    let resumed = learner_log.lines().rfind(|l| l.contains("resumed from")).unwrap_or_else(|| panic!("{learner_log}"));
+    let stored_episodes: u64 = resumed.split(" episodes)").next().and_then(|h| h.rsplit(' ').next()).and_then(|n| n.parse().ok()).unwrap();
+    assert!(
+        records.len() as u64 <= stored_episodes && records.len() as u64 + CHUNK_CREDIT as u64 >= stored_episodes,
+        "{} episode records, {stored_episodes} episodes stored by the first session: {resumed}",
+        records.len()
+    );
     assert!(first["chunks_stored"].as_u64() >= after["chunks_stored"].as_u64(), "the resumed learner restored its replay: {first}");
     let (n0, d0) = (first["chunks_stored"].as_u64().unwrap(), first["duplicates_dropped"].as_u64().unwrap());
     let s = wait_for(&run, 60, "new chunks in the resumed run", |s| s["chunks_stored"].as_u64() >= Some(n0 + 30));

@@ -82,7 +82,8 @@ pub fn run_section(path: &Path, known_sections: &[&str]) -> Result<RunSection> {
     Ok(run)
 }
 
-/// One finished online episode, as a sim worker records it: one JSON line per episode in
+/// One finished online episode, as a sim worker records it once the learner has acknowledged
+/// the episode's every chunk (`salt_sim::episode_log`): one JSON line per episode in
 /// `<run dir>/episodes/worker-<id>.jsonl` (read by `salt plot online`). Success alone says little
 /// while it is rare; the final distance moves before it does.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

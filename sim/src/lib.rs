@@ -2,6 +2,7 @@
 //! generation of offline datasets in D4RL's layout.
 
 pub mod env;
+pub mod episode_log;
 pub use salt_shared::maze;
 pub mod mjcf;
 pub mod outbox;

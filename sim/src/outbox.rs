@@ -70,6 +70,14 @@ impl Outbox {
         self.in_flight.len()
     }
 
+    /// The lowest sequence number not yet acknowledged, waiting or in flight (chunks are pushed
+    /// in sequence order); `None` when everything is acknowledged.
+    pub fn oldest_unacked(&self) -> Option<u64> {
+        let in_flight = self.in_flight.keys().next().copied();
+        let waiting = self.waiting.front().map(|h| h.header.seq);
+        in_flight.into_iter().chain(waiting).min()
+    }
+
     /// Resend what is overdue, then publish waiting chunks while there is credit. `publish`
     /// sends one chunk; an error from it stops the pump and is returned (the chunk stays held).
     pub fn pump(&mut self, now: Instant, resend_after: Duration, mut publish: impl FnMut(&ChunkHeader, &[f32]) -> Result<()>) -> Result<Pumped> {
@@ -148,7 +156,7 @@ mod tests {
         assert_eq!(overflowed, 0);
         assert_eq!(resent, 0);
         assert_eq!(stored.len() as u64, workers as u64 * burst);
-        assert!(outboxes.iter().all(Outbox::is_empty));
+        assert!(outboxes.iter().all(|o| o.is_empty() && o.oldest_unacked().is_none()));
     }
 
     /// While nobody acknowledges (the learner is down), only the chunks in flight are resent,
@@ -178,9 +186,12 @@ mod tests {
         // 10 s of silence with a 1 s resend period: each of the 4 resent about 9 times.
         assert!((4 * 8..=4 * 10).contains(&total.resent), "{total:?}");
         assert_eq!(o.len(), 10);
-        for s in 0..4 {
+        assert_eq!(o.oldest_unacked(), Some(0));
+        // Acknowledgements out of order (resends cross): the oldest is the lowest one left.
+        for (s, oldest) in [(1, 0), (3, 0), (0, 2), (2, 4)] {
             assert!(o.acknowledge(s));
             assert!(!o.acknowledge(s), "a second acknowledgement is ignored");
+            assert_eq!(o.oldest_unacked(), Some(oldest), "after the acknowledgement of {s}");
         }
         published.clear();
         let p = o

@@ -4,6 +4,7 @@
 //! and receives a skill; it runs pi_theta for H steps; at the end of an episode it publishes the
 //! trajectory as overlapping K*H-step chunks, keeping each until the learner acknowledges it.
 
+use crate::episode_log::EpisodeLog;
 use crate::outbox::Outbox;
 use crate::{EnvConfig, EnvModel, MazeEnv};
 use anyhow::{bail, Context, Result};
@@ -12,7 +13,6 @@ use salt_shared::ipc::{unix_us, ChunkHeader, RunServices, SkillRequestHeader, Te
 use salt_shared::run::{episodes_dir, run_section, section, EpisodeRecord};
 use salt_shared::salt::{Checkpoint, DecisionInputs, MpcActor, SaltModel, SkillSource, Stepped};
 use serde::{Deserialize, Serialize};
-use std::io::Write;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -112,10 +112,14 @@ pub fn run_worker(
     let resp_event = svc.event(&salt_shared::ipc::services::response_event_name(worker))?;
     let resp_listener = resp_event.listener_builder().create().map_err(ipc_error("response listener"))?;
     let chunk_service = svc.chunks()?;
-    let chunks = chunk_service.publisher_builder().initial_max_slice_len(chunk_floats).create().map_err(ipc_error("chunk publisher"))?;
     let chunk_event = svc.event("chunks")?;
-    let chunk_notifier = chunk_event.notifier_builder().create().map_err(ipc_error("chunk notifier"))?;
-    let acks = svc.acks()?.subscriber_builder().create().map_err(ipc_error("ack subscriber"))?;
+    let link = ChunkLink {
+        chunks: chunk_service.publisher_builder().initial_max_slice_len(chunk_floats).create().map_err(ipc_error("chunk publisher"))?,
+        notifier: chunk_event.notifier_builder().create().map_err(ipc_error("chunk notifier"))?,
+        acks: svc.acks()?.subscriber_builder().create().map_err(ipc_error("ack subscriber"))?,
+        worker,
+        incarnation,
+    };
     let weights_service = svc.weights()?;
     let weights = weights_service.subscriber_builder().create().map_err(ipc_error("weights subscriber"))?;
     let mut heartbeat = Heartbeat { publisher: svc.telemetry()?.publisher_builder().create().map_err(ipc_error("telemetry publisher"))?, last: None };
@@ -123,12 +127,7 @@ pub fn run_worker(
 
     let episodes_folder = episodes_dir(&run.dir());
     std::fs::create_dir_all(&episodes_folder).with_context(|| format!("cannot create {}", episodes_folder.display()))?;
-    let episodes_path = episodes_folder.join(format!("worker-{worker}.jsonl"));
-    let mut episodes_log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&episodes_path)
-        .with_context(|| format!("cannot open {}", episodes_path.display()))?;
+    let mut records = EpisodeLog::open(&episodes_folder.join(format!("worker-{worker}.jsonl")))?;
     let mut envs_v: Vec<MazeEnv> = (0..envs).map(|_| MazeEnv::new(env_model.clone())).collect();
     let mut mpc = MpcActor::new(&ck, envs);
     let n_params = ck.params.len();
@@ -147,7 +146,7 @@ pub fn run_worker(
         // Back-pressure: a learner slower than the workers makes them wait, never drop.
         let waited = Instant::now();
         while outbox.len() > cfg.max_unacked && !stop.load(Ordering::Relaxed) {
-            pump_outbox(&acks, &chunks, &chunk_notifier, &mut outbox, worker, incarnation, resend_after, &mut tel)?;
+            link.pump(&mut outbox, &mut records, resend_after, &mut tel)?;
             heartbeat.beat(&tel);
             std::thread::sleep(Duration::from_millis(5));
         }
@@ -220,10 +219,11 @@ pub fn run_worker(
             }
             tel.env_steps += envs as u64;
             // The outbox drains while the next episode runs, at the pace of the learner's acks.
-            pump_outbox(&acks, &chunks, &chunk_notifier, &mut outbox, worker, incarnation, resend_after, &mut tel)?;
+            link.pump(&mut outbox, &mut records, resend_after, &mut tel)?;
             heartbeat.beat(&tel);
         }
         // The episode as overlapping chunks; the last chunk of each carries its summary.
+        let mut last_seq = vec![0u64; envs];
         for e in 0..envs {
             let starts: Vec<usize> = (0..=steps - window).step_by(cfg.chunk_stride.max(1)).collect();
             for (i, &s) in starts.iter().enumerate() {
@@ -250,25 +250,28 @@ pub fn run_worker(
                     episode_final_distance: envs_v[e].distance_to_goal() as f32,
                     _pad: 0,
                 };
+                last_seq[e] = seq;
                 seq += 1;
                 outbox.push(header, data);
             }
         }
-        pump_outbox(&acks, &chunks, &chunk_notifier, &mut outbox, worker, incarnation, resend_after, &mut tel)?;
         for (e, env) in envs_v.iter().enumerate() {
-            let record = EpisodeRecord {
-                unix_ms: unix_us() / 1000,
-                worker,
-                incarnation,
-                episode: episode * envs as u64 + e as u64,
-                success: success[e],
-                episode_return: returns[e],
-                steps: steps as u32,
-                final_distance: env.distance_to_goal(),
-                weights_version: tel.weights_version,
-            };
-            writeln!(episodes_log, "{}", serde_json::to_string(&record)?).with_context(|| format!("cannot append to {}", episodes_path.display()))?;
+            records.finished(
+                last_seq[e],
+                EpisodeRecord {
+                    unix_ms: unix_us() / 1000,
+                    worker,
+                    incarnation,
+                    episode: episode * envs as u64 + e as u64,
+                    success: success[e],
+                    episode_return: returns[e],
+                    steps: steps as u32,
+                    final_distance: env.distance_to_goal(),
+                    weights_version: tel.weights_version,
+                },
+            );
         }
+        link.pump(&mut outbox, &mut records, resend_after, &mut tel)?;
         tel.episodes += envs as u64;
         episode += 1;
     }
@@ -277,7 +280,7 @@ pub fn run_worker(
     let t0 = Instant::now();
     let flush_resend = resend_after.min(Duration::from_millis(500));
     while !outbox.is_empty() && t0.elapsed() < Duration::from_secs_f64(cfg.flush_s) {
-        pump_outbox(&acks, &chunks, &chunk_notifier, &mut outbox, worker, incarnation, flush_resend, &mut tel)?;
+        link.pump(&mut outbox, &mut records, flush_resend, &mut tel)?;
         heartbeat.beat(&tel);
         std::thread::sleep(Duration::from_millis(2));
     }
@@ -297,9 +300,11 @@ pub fn run_worker(
     );
     if !outbox.is_empty() {
         bail!(
-            "{} chunks of finished episodes were not acknowledged within [worker] flush_s = {} s of stopping: they are lost",
+            "{} chunks of finished episodes were not acknowledged within [worker] flush_s = {} s of stopping: they are lost, \
+             and the records of those {} episodes are not written",
             outbox.len(),
-            cfg.flush_s
+            cfg.flush_s,
+            records.pending()
         );
     }
     Ok(())
@@ -428,34 +433,37 @@ fn publish_chunk(chunks: &ChunkPublisher, header: &ChunkHeader, data: &[f32]) ->
     Ok(())
 }
 
-/// Take the learner's acknowledgements, then resend overdue chunks and publish waiting ones
-/// within the worker's credit, waking the learner if anything went out.
-#[allow(clippy::too_many_arguments)]
-fn pump_outbox(
-    acks: &AckSubscriber,
-    chunks: &ChunkPublisher,
-    notifier: &Notifier,
-    outbox: &mut Outbox,
+/// The worker's side of the chunk channel: chunks out to the learner, acknowledgements back.
+struct ChunkLink {
+    acks: AckSubscriber,
+    chunks: ChunkPublisher,
+    notifier: Notifier,
     worker: u32,
     incarnation: u32,
-    resend_after: Duration,
-    tel: &mut Telemetry,
-) -> Result<()> {
-    let t0 = Instant::now();
-    while let Some(ack) = acks.receive().map_err(ipc_error("receiving acks"))? {
-        if ack.worker == worker && ack.incarnation == incarnation {
-            outbox.acknowledge(ack.seq);
+}
+
+impl ChunkLink {
+    /// Take the learner's acknowledgements and write the records of episodes now stored whole,
+    /// then resend overdue chunks and publish waiting ones within the worker's credit, waking
+    /// the learner if anything went out.
+    fn pump(&self, outbox: &mut Outbox, records: &mut EpisodeLog, resend_after: Duration, tel: &mut Telemetry) -> Result<()> {
+        let t0 = Instant::now();
+        while let Some(ack) = self.acks.receive().map_err(ipc_error("receiving acks"))? {
+            if ack.worker == self.worker && ack.incarnation == self.incarnation {
+                outbox.acknowledge(ack.seq);
+            }
         }
+        records.write_acknowledged(outbox.oldest_unacked())?;
+        let p = outbox.pump(t0, resend_after, |h, d| publish_chunk(&self.chunks, h, d))?;
+        if p.published() {
+            self.notifier.notify().map_err(ipc_error("notify learner"))?;
+        }
+        tel.chunks_sent += p.sent as u64;
+        tel.chunks_resent += p.resent as u64;
+        tel.chunks_unacked = outbox.len() as u64;
+        tel.ipc_us += t0.elapsed().as_micros() as u64;
+        Ok(())
     }
-    let p = outbox.pump(t0, resend_after, |h, d| publish_chunk(chunks, h, d))?;
-    if p.published() {
-        notifier.notify().map_err(ipc_error("notify learner"))?;
-    }
-    tel.chunks_sent += p.sent as u64;
-    tel.chunks_resent += p.resent as u64;
-    tel.chunks_unacked = outbox.len() as u64;
-    tel.ipc_us += t0.elapsed().as_micros() as u64;
-    Ok(())
 }
 
 #[cfg(test)]
