@@ -293,9 +293,10 @@ fn join_run(a: &AttachArgs, connect: &str, config: &std::path::Path) -> Result<(
     let pb = ProgressBar::new_spinner();
     pb.set_style(ProgressStyle::with_template("{elapsed_precise} {spinner} {msg}").expect("static template"));
     let until = Until { episodes: 0, seconds: a.seconds };
+    let mut lines = progress::LogLines::every(progress::LOG_EVERY);
     let result = supervise(&mut sup, until, &stop, &pb, |sup, steps_per_s| {
         let (totals, b) = (sup.worker_totals(), sup.bridge.unwrap_or_default());
-        Some(format!(
+        let msg = format!(
             "{steps_per_s:.0} steps/s | {} episodes | bridge: {} chunks out, {} acknowledged, {} skills ({} timed out), weights v{} | {} workers | {} restarts",
             totals.episodes,
             b.chunks,
@@ -305,7 +306,9 @@ fn join_run(a: &AttachArgs, connect: &str, config: &std::path::Path) -> Result<(
             totals.weights_version,
             sup.workers(),
             sup.restarts
-        ))
+        );
+        lines.tick(&pb, || format!("after {}: {msg}", HumanDuration(pb.elapsed())));
+        Some(msg)
     });
     pb.finish_and_clear();
     eprintln!("supervisor: shutting down (workers wait for the acknowledgement of their last chunks)");

@@ -621,6 +621,8 @@ fn a_remote_hosts_worker_loses_no_chunk_across_bridge_kills_and_a_partition() {
     let status = attached.0.wait().unwrap();
     let log = std::fs::read_to_string(dir.path().join("attach.log")).unwrap();
     assert!(status.success(), "attach-worker exited with {status}: {log}");
+    // Its log (no terminal) says how far this host's part is, as `salt up`'s does.
+    assert!(log.lines().any(|l| l.starts_with("after ") && l.contains("steps/s |") && l.contains("bridge:")), "{log}");
     let worker_log = std::fs::read_to_string(remote_dir.join("run/logs/worker-1.log")).unwrap();
     let line = worker_log.lines().rfind(|l| l.contains("stopped after")).unwrap_or_else(|| panic!("{worker_log}"));
     assert!(line.contains(" 0 unacknowledged;"), "{line}");
