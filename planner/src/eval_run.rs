@@ -4,10 +4,12 @@
 //! one summary per method, and `summary.json` written.
 
 use crate::agent::Agent;
+use crate::bc_policy::BcPolicy;
 use crate::cem::CemConfig;
-use crate::eval::{evaluate, BatchPolicy, BcPolicy, EvalOptions, Method, MethodSummary, SaltPolicy, TrialRecord};
+use crate::eval::{evaluate, BatchPolicy, EvalOptions, Method, MethodSummary, TrialRecord};
 use crate::library::SkillLibrary;
 use crate::oracle::OracleSkills;
+use crate::salt_policy::SaltPolicy;
 use crate::skill_basis::{BasisPart, SkillBasis};
 use crate::trial_log::{self, BasisSettings, EvalSettings, TrialLog};
 use anyhow::{anyhow, Context, Result};

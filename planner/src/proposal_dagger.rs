@@ -10,8 +10,9 @@
 //! user of D4RL's data does not have: this measures whether the drift is all that is lost.
 
 use crate::agent::Agent;
-use crate::eval::{evaluate, EvalOptions, Method, MethodSummary, SaltPolicy};
+use crate::eval::{evaluate, EvalOptions, Method, MethodSummary};
 use crate::oracle::OracleSkills;
+use crate::salt_policy::SaltPolicy;
 use crate::CemConfig;
 use anyhow::{bail, Result};
 use salt_learner::proposal_fit::{is_batch_share, DaggerRound, ProposalFitter, ProposalMeasurement, VisitedSkills};

@@ -294,14 +294,19 @@ fn the_oracle_reads_the_behaviour_policys_skills_without_moving_the_agent() {
     let s = randn(agent.model.cfg.state_dim, 9, 1.0);
     let z = &both[..zd];
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-    assert_eq!(salt_planner::eval::perturbed(&agent, &s, z, 0.0, &mut rng), z, "no noise, no move");
+    assert_eq!(salt_planner::skill_geometry::perturbed(&agent, &s, z, 0.0, &mut rng), z, "no noise, no move");
     // The prior's standard deviations at s, as the skill at eps = 1 less the one at eps = 0.
     let m = salt_planner::rollout::first_skills(&agent.model, agent.params(), &s.repeat(2), &[vec![0.0; zd], vec![1.0; zd]]);
     let sigma: Vec<f32> = m[1].iter().zip(&m[0]).map(|(a, b)| a - b).collect();
     assert!(agent.prior_std(&s).iter().zip(&sigma).all(|(a, b)| (a - b).abs() < 1e-4 * b.abs().max(1.0)));
     let whitened: Vec<f32> = (0..200)
         .flat_map(|_| {
-            salt_planner::eval::perturbed(&agent, &s, z, 0.5, &mut rng).iter().zip(z).zip(&sigma).map(|((p, z), s)| (p - z) / s).collect::<Vec<_>>()
+            salt_planner::skill_geometry::perturbed(&agent, &s, z, 0.5, &mut rng)
+                .iter()
+                .zip(z)
+                .zip(&sigma)
+                .map(|((p, z), s)| (p - z) / s)
+                .collect::<Vec<_>>()
         })
         .collect();
     let rms = (whitened.iter().map(|x| x * x).sum::<f32>() / whitened.len() as f32).sqrt();
@@ -499,9 +504,9 @@ fn a_search_in_the_skill_basis_plans_within_the_datas_directions() {
 /// run and differ from the oracle's.
 #[test]
 fn the_oracles_skills_cut_by_the_skill_basis() {
-    use salt_planner::eval::part_of_skill;
     use salt_planner::oracle::OracleSkills;
     use salt_planner::skill_basis::{BasisPart, SkillBasis};
+    use salt_planner::skill_geometry::part_of_skill;
     use salt_sim::controller::Behaviour;
     let dir = tempfile::tempdir().unwrap();
     let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
@@ -549,10 +554,10 @@ fn the_oracles_skills_cut_by_the_skill_basis() {
 #[test]
 fn the_oracles_skills_moved_along_the_skill_basis() {
     use rand::SeedableRng;
-    use salt_planner::eval::{part_of_skill, perturbed_in_basis};
     use salt_planner::oracle::OracleSkills;
     use salt_planner::rollout::whiten;
     use salt_planner::skill_basis::{BasisPart, SkillBasis};
+    use salt_planner::skill_geometry::{part_of_skill, perturbed_in_basis};
     use salt_sim::controller::Behaviour;
     let dir = tempfile::tempdir().unwrap();
     let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
@@ -703,9 +708,9 @@ fn the_subgoals_method_scores_the_proposals_rollouts_towards_several_targets() {
 /// it (a skill built at coordinates c reads back as c) and their distance.
 #[test]
 fn skills_compared_with_the_oracle_run_the_same_trials() {
-    use salt_planner::eval::{basis_coordinates, whitened_distance};
     use salt_planner::oracle::OracleSkills;
     use salt_planner::skill_basis::SkillBasis;
+    use salt_planner::skill_geometry::{basis_coordinates, whitened_distance};
     use salt_sim::controller::Behaviour;
     let dir = tempfile::tempdir().unwrap();
     let ck = Checkpoint::load(&small_checkpoint(dir.path())).unwrap();
