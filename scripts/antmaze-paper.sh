@@ -194,7 +194,16 @@ EOF
     fi
     # A finished run is not started again: its learner would write a new checkpoint at the stop,
     # and the evaluation of the old one could not be resumed.
-    collected() { (cat "$OUT"/online/episodes/*.jsonl 2> /dev/null || true) | wc -l; }
+    # Counted as `salt up --episodes` counts them: the episodes the learner stored whole, as the
+    # run's checkpoint records them (exact after a stop). The workers' episode records can lack
+    # a few of them (those of a killed worker's last chunks), so they would never reach the count.
+    collected() {
+        if [ -d "$OUT/online" ]; then
+            "$SALT" stats --run-dir "$OUT/online" --json | sed -n 's/.*"episodes":\([0-9]*\).*/\1/p'
+        else
+            echo 0
+        fi
+    }
     [ "$(collected)" -ge "$ONLINE_EPISODES" ] || shipped antmaze-medium-online.safetensors || "$SALT" up --config "$RUN_FILE" --episodes "$ONLINE_EPISODES"
     # `salt up` also ends cleanly when it is stopped by a signal: only a full run goes on.
     if [ "$(collected)" -lt "$ONLINE_EPISODES" ] && ! shipped antmaze-medium-online.safetensors; then

@@ -87,7 +87,10 @@ elif [ -f "$OUT/online/online.safetensors" ]; then
     for f in replay.snapshot replay.log sessions weights_version online_progress.jsonl episodes; do
         [ -e "$OUT/online/$f" ] && cp -r "$OUT/online/$f" "$CARRIED/online/"
     done
-    echo "$CARRIED/online <- $OUT/online ($( (cat "$OUT"/online/episodes/*.jsonl 2> /dev/null || true) | wc -l) episodes)"
+    echo "$CARRIED/online <- $OUT/online"
+    # How far it came (what is carried is copied already: a binary older than `stats --run-dir`
+    # only prints nothing).
+    "$SALT" stats --run-dir "$CARRIED/online" || true
 fi
 
 # The networks fitted on the offline model's encoders (policies, the relabelled score model),

@@ -5,6 +5,7 @@ use crate::progress;
 use anyhow::{anyhow, bail, Result};
 use clap::{Args, Subcommand};
 use indicatif::{HumanDuration, ProgressBar, ProgressStyle};
+use salt_learner::online::{online_checkpoint, OnlineProgress};
 use salt_pipeline::{Event, Finished, Supervisor, Until, SECTIONS};
 use salt_shared::ipc::{host_name_str, ReplayStats, RunStatus};
 use std::path::PathBuf;
@@ -50,9 +51,15 @@ pub struct AttachArgs {
 }
 
 #[derive(Args)]
+#[command(group(clap::ArgGroup::new("source").required(true).args(["run", "run_dir"])))]
 pub struct StatsArgs {
+    /// A running run, by its [run] name: the learner's live statistics.
     #[arg(long)]
-    pub run: String,
+    pub run: Option<String>,
+    /// A run's folder, running or not: the progress its online checkpoint records (written
+    /// every [learner] checkpoint_every episodes and at a stop).
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
     /// One JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -252,7 +259,7 @@ pub fn up(a: UpArgs) -> Result<()> {
         Ok(()) => eprintln!("wrote {}", dir.join("online_curve.png").display()),
         Err(e) => eprintln!("no learning curve: {e:#}"),
     }
-    eprintln!("online checkpoint: {}", salt_learner::online::online_checkpoint(&dir).display());
+    eprintln!("online checkpoint: {}", online_checkpoint(&dir).display());
     result?;
     if !unclean.is_empty() {
         // A worker that could not deliver its finished episodes says so in its log and exits 1.
@@ -419,13 +426,46 @@ pub fn stats_table(run: &str, s: &ReplayStats, status: Option<&RunStatus>) -> St
 }
 
 pub fn stats(a: StatsArgs) -> Result<()> {
+    let Some(run) = a.run else {
+        let dir = a.run_dir.expect("clap requires --run or --run-dir");
+        return checkpointed_stats(&dir, a.json);
+    };
     if !(a.wait.is_finite() && (0.0..=3600.0).contains(&a.wait)) {
         bail!("--wait must be 0 to 3600 seconds, got {}", a.wait);
     }
-    match salt_pipeline::client::read_stats(&a.run, Duration::from_secs_f64(a.wait))? {
-        Some((s, st)) if a.json => println!("{}", stats_json(&a.run, &s, st.as_ref())),
-        Some((s, st)) => print!("{}", stats_table(&a.run, &s, st.as_ref())),
-        None => bail!("no statistics from run '{}' within {:.1} s: is it up (`salt up`)?", a.run, a.wait),
+    match salt_pipeline::client::read_stats(&run, Duration::from_secs_f64(a.wait))? {
+        Some((s, st)) if a.json => println!("{}", stats_json(&run, &s, st.as_ref())),
+        Some((s, st)) => print!("{}", stats_table(&run, &s, st.as_ref())),
+        None => bail!("no statistics from run '{run}' within {:.1} s: is it up (`salt up`)?", a.wait),
+    }
+    Ok(())
+}
+
+/// `salt stats --run-dir`: how far a run came, from its online checkpoint (a run that has
+/// written none yet has collected nothing).
+fn checkpointed_stats(dir: &std::path::Path, json: bool) -> Result<()> {
+    if !dir.is_dir() {
+        bail!("{}: no such run folder", dir.display());
+    }
+    let progress = OnlineProgress::read(dir)?;
+    let p = progress.unwrap_or_default();
+    let checkpoint = online_checkpoint(dir);
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({"run_dir": dir, "checkpoint": progress.map(|_| &checkpoint), "episodes": p.episodes, "em_steps": p.em_steps, "weights_version": p.weights_version})
+        );
+    } else if progress.is_some() {
+        println!(
+            "run folder {}: {} episodes collected, {} online EM steps, weights v{} (as {} records them)",
+            dir.display(),
+            p.episodes,
+            p.em_steps,
+            p.weights_version,
+            checkpoint.display()
+        );
+    } else {
+        println!("run folder {}: no online checkpoint yet ({}), so no episodes collected", dir.display(), checkpoint.display());
     }
     Ok(())
 }

@@ -132,6 +132,21 @@ fn failures_name_the_file_and_exit_nonzero() {
     let (ok, stdout, err) = salt(&["eval", "--checkpoint", ck.to_str().unwrap(), "--env", "pointmaze-medium", "--trials", "1"]);
     assert!(!ok && err.contains("nope.safetensors") && err.contains("does not exist"), "{err}");
     assert!(stdout.trim().is_empty(), "nothing on stdout: {stdout}");
+
+    // A stopped run's progress: a folder that is not there, a damaged checkpoint, and one no
+    // online run wrote are refused by name; a folder without a checkpoint has collected nothing.
+    let run_dir = dir.path().join("run");
+    let (ok, _, err) = salt(&["stats", "--run-dir", run_dir.to_str().unwrap()]);
+    assert!(!ok && err.contains("no such run folder"), "{err}");
+    std::fs::create_dir_all(&run_dir).unwrap();
+    let (ok, out, err) = salt(&["stats", "--run-dir", run_dir.to_str().unwrap(), "--json"]);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: {out} {err}"));
+    assert!(ok && v["episodes"] == 0 && v["checkpoint"].is_null(), "{out}");
+    std::fs::write(run_dir.join("online.safetensors"), "garbage").unwrap();
+    let (ok, _, err) = salt(&["stats", "--run-dir", run_dir.to_str().unwrap()]);
+    assert!(!ok && err.contains("online.safetensors") && err.contains("not a safetensors file"), "{err}");
+    let (ok, _, err) = salt(&["stats"]);
+    assert!(!ok && err.contains("--run-dir"), "{err}");
 }
 
 #[test]

@@ -396,6 +396,11 @@ fn sixteen_environments_per_worker_lose_no_chunk_at_shutdown() {
     eprintln!("stored {stored}, {} records, {per_episode} chunks per episode", records.len());
     assert!(per_episode * 16 > 256, "each round's burst must exceed the learner's buffer");
     assert_eq!(stored, (records.len() * per_episode) as u64, "every finished episode's chunks are stored: {log}");
+    // After the clean stop, the run's checkpoint counts the same episodes (`salt stats --run-dir`,
+    // which the paper job reads).
+    let (ok, out, err) = salt(&["stats", "--run-dir", dir.path().join("run").to_str().unwrap(), "--json"]);
+    let progress: Value = serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: {out} {err}"));
+    assert!(ok && progress["episodes"] == records.len() as u64 && progress["em_steps"].as_u64() > Some(0), "{progress}");
     let line = worker_log.lines().rfind(|l| l.contains("stopped after")).unwrap_or_else(|| panic!("{worker_log}"));
     assert!(line.contains(" 0 unacknowledged;"), "{line}");
     // Where the rounds' time went, the worker's side and the planner's.

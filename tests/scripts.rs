@@ -159,16 +159,18 @@ fn carry_out_stops_the_job_and_puts_its_state_into_the_checkout() {
 
 /// A stand-in for the `salt` binary: it records each call in $CALLS, and writes the files the job
 /// reads next (a training's checkpoint where it has none, an export's copy, an evaluation's
-/// eval.json naming its model's hash, an online run's episodes up to --episodes).
+/// eval.json naming its model's hash, an online run's episodes up to --episodes, which `stats
+/// --run-dir` counts).
 const SALT_STAND_IN: &str = r#"#!/usr/bin/env bash
 set -euo pipefail
 echo "$*" >> "$CALLS"
 cmd=$1
 shift
-out="" model="" episodes=0 config=""
+out="" model="" episodes=0 config="" run_dir=""
 while [ $# -gt 0 ]; do
     case $1 in
         --out) out=$2 ;;
+        --run-dir) run_dir=$2 ;;
         --checkpoint | --bc-checkpoint) model=$2 ;;
         --episodes) episodes=$2 ;;
         --config) config=$2 ;;
@@ -191,6 +193,7 @@ case $cmd in
         echo "online here" > "$dir/online.safetensors"
         have=$( (cat "$dir"/episodes/*.jsonl 2> /dev/null || true) | wc -l)
         for _ in $(seq $((episodes - have))); do echo '{}' >> "$dir/episodes/here.jsonl"; done ;;
+    stats) echo "{\"episodes\":$( (cat "$run_dir"/episodes/*.jsonl 2> /dev/null || true) | wc -l)}" ;;
 esac
 "#;
 

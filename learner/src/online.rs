@@ -116,6 +116,54 @@ pub fn online_checkpoint(dir: &Path) -> PathBuf {
     dir.join("online.safetensors")
 }
 
+/// How far an online run has come, as its checkpoint records it (written every
+/// `[learner] checkpoint_every` episodes and at a stop, so exact after a clean stop): the
+/// episodes stored whole, the online EM steps and the last weights version published.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct OnlineProgress {
+    pub episodes: u64,
+    pub em_steps: u64,
+    pub weights_version: u64,
+}
+
+impl OnlineProgress {
+    const EPISODES: &str = "online_episodes";
+    const EM_STEPS: &str = "online_em_steps";
+    const WEIGHTS_VERSION: &str = "weights_version";
+
+    fn record(&self, info: &mut std::collections::HashMap<String, String>) {
+        info.insert(Self::EPISODES.into(), self.episodes.to_string());
+        info.insert(Self::EM_STEPS.into(), self.em_steps.to_string());
+        info.insert(Self::WEIGHTS_VERSION.into(), self.weights_version.to_string());
+    }
+
+    /// What a checkpoint's `info` (read from `src`) records; None for one no online run wrote
+    /// (the offline checkpoint a run starts from).
+    pub fn of(info: &std::collections::HashMap<String, String>, src: &Path) -> Result<Option<Self>> {
+        if !info.contains_key(Self::EPISODES) {
+            return Ok(None);
+        }
+        let read = |key: &str| -> Result<u64> {
+            let v = info.get(key).map_or("", String::as_str);
+            v.parse().map_err(|_| anyhow!("{}: {key} is '{v}', not a count", src.display()))
+        };
+        Ok(Some(OnlineProgress { episodes: read(Self::EPISODES)?, em_steps: read(Self::EM_STEPS)?, weights_version: read(Self::WEIGHTS_VERSION)? }))
+    }
+
+    /// What the online checkpoint in run folder `dir` records; None where the run has written
+    /// none yet.
+    pub fn read(dir: &Path) -> Result<Option<Self>> {
+        let path = online_checkpoint(dir);
+        if !path.exists() {
+            return Ok(None);
+        }
+        let ck = Checkpoint::load(&path)?;
+        Self::of(&ck.state.info, &path)?
+            .map(Some)
+            .ok_or_else(|| anyhow!("{}: not an online checkpoint (it records no {})", path.display(), Self::EPISODES))
+    }
+}
+
 /// Where the weights after `episodes` collected episodes are kept (`[learner] snapshot_every`).
 pub fn snapshot_path(dir: &Path, episodes: u64) -> PathBuf {
     dir.join("snapshots").join(format!("online-ep{episodes:05}.safetensors"))
@@ -285,9 +333,7 @@ impl OnlineLearner<'_> {
     fn checkpoint_of(&self, with_adam: bool) -> Checkpoint {
         let ck = self.base;
         let mut state = TrainState { epoch: ck.state.epoch, step: self.trainer.step, adam_steps: vec![], info: ck.state.info.clone() };
-        state.info.insert("online_em_steps".into(), self.em_steps.to_string());
-        state.info.insert("weights_version".into(), self.version.to_string());
-        state.info.insert("online_episodes".into(), self.replay.episodes.to_string());
+        OnlineProgress { episodes: self.replay.episodes, em_steps: self.em_steps, weights_version: self.version }.record(&mut state.info);
         Checkpoint {
             config: ck.config.clone(),
             norm: ck.norm.clone(),
@@ -334,7 +380,10 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     let n_params = SaltModel::new(&mcfg).num_params();
     check_shm(shm_estimate_bytes(&mcfg, n_params))?;
     let replay = Replay::open(&dir, cfg.replay_capacity)?;
-    let collected: u64 = ck.state.info.get("online_episodes").and_then(|s| s.parse().ok()).unwrap_or(0);
+    let source = if resumed { online_checkpoint(&dir) } else { run.checkpoint.clone() };
+    // The offline checkpoint a run starts from records no progress.
+    let progress = OnlineProgress::of(&ck.state.info, &source)?.unwrap_or_default();
+    let collected = progress.episodes;
     if resumed && replay.episodes < collected {
         // Deleted or older replay files: training goes on, but not silently on less data.
         eprintln!(
@@ -347,7 +396,7 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
     eprintln!(
         "learner[{incarnation}]: {} from {}, replay {} chunks ({} stored ever, {} episodes)",
         if resumed { "resumed" } else { "starting" },
-        if resumed { online_checkpoint(&dir) } else { run.checkpoint.clone() }.display(),
+        source.display(),
         replay.len(),
         replay.stored(),
         replay.episodes
@@ -374,7 +423,7 @@ pub fn run_learner(run_file: &Path, known_sections: &[&str], incarnation: u32, s
         frozen,
         trainer,
         version: last_version(&version_file(&dir))?,
-        em_steps: ck.state.info.get("online_em_steps").and_then(|s| s.parse().ok()).unwrap_or(0),
+        em_steps: progress.em_steps,
         rng: rand_chacha::ChaCha8Rng::seed_from_u64(run.seed ^ (incarnation as u64) << 32 ^ replay.stored()),
         snapshot_bucket: replay.episodes.checked_div(cfg.snapshot_every).unwrap_or(0),
         offline: Offline { ds: &ds, windows: &windows, norm: &ck.norm, cfg: &mcfg },
@@ -522,6 +571,24 @@ mod tests {
 
     /// `[learner] matmul`: f32 by default; bf16 passes the check only where a bf16 engine exists,
     /// and an unknown precision is a parse error naming the key's values.
+    #[test]
+    fn online_progress_is_read_back_as_written_and_a_damaged_count_is_refused() {
+        let src = Path::new("run/online.safetensors");
+        let mut info = std::collections::HashMap::from([("env".to_string(), "antmaze-medium".to_string())]);
+        assert_eq!(OnlineProgress::of(&info, src).unwrap(), None, "an offline checkpoint records no progress");
+        let p = OnlineProgress { episodes: 171, em_steps: 1687, weights_version: 174 };
+        p.record(&mut info);
+        assert_eq!(OnlineProgress::of(&info, src).unwrap(), Some(p));
+        info.insert("online_em_steps".into(), "many".into());
+        let e = OnlineProgress::of(&info, src).unwrap_err().to_string();
+        assert!(e.contains("run/online.safetensors") && e.contains("online_em_steps is 'many'"), "{e}");
+        info.remove("weights_version");
+        info.insert("online_em_steps".into(), "3".into());
+        assert!(OnlineProgress::of(&info, src).is_err(), "a count missing beside the others");
+        let dir = tempfile::tempdir().unwrap();
+        assert_eq!(OnlineProgress::read(dir.path()).unwrap(), None, "no checkpoint yet");
+    }
+
     #[test]
     fn the_learner_precision_is_checked_before_the_run_starts() {
         assert_eq!(LearnerSection::default().matmul, MatmulPrecision::F32);
