@@ -2,7 +2,8 @@
 //! lock-step and a copy of the model's weights (for the abstract-state filter and the low-level
 //! policy). Every H steps it sends each environment's history summary S_k and goal to the planner
 //! and receives a skill; it runs pi_theta for H steps; at the end of an episode it publishes the
-//! trajectory as overlapping K*H-step chunks, keeping each until the learner acknowledges it.
+//! trajectory as overlapping K*H-step chunks, keeping each until the learner acknowledges it, and
+//! records the episode once all of its chunks are acknowledged (`episode_log.rs`).
 
 use crate::episode_log::EpisodeLog;
 use crate::outbox::Outbox;
