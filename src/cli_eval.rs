@@ -5,7 +5,7 @@ use crate::plot::{self, MazePlot, Trajectory};
 use crate::progress;
 use anyhow::Result;
 use clap::Args;
-use indicatif::{HumanDuration, ProgressBar};
+use indicatif::{FormattedDuration, HumanDuration, ProgressBar};
 use plotters::style::RGBColor;
 use salt_planner::eval_run::{EvalObserver, EvalRun};
 use salt_planner::{bench as pbench, CemConfig, Execute, Method, MethodSummary, Start, TrialRecord};
@@ -226,7 +226,7 @@ impl EvalObserver for Table {
                 b.length().unwrap_or(0),
                 p.reached,
                 p.distance_sum / p.run as f64,
-                HumanDuration(b.elapsed()),
+                FormattedDuration(b.elapsed()),
                 HumanDuration(b.eta())
             )
         });

@@ -4,7 +4,7 @@
 use crate::progress;
 use anyhow::{anyhow, bail, Result};
 use clap::{Args, Subcommand};
-use indicatif::{HumanDuration, ProgressBar, ProgressStyle};
+use indicatif::{FormattedDuration, ProgressBar, ProgressStyle};
 use salt_learner::online::{online_checkpoint, OnlineProgress};
 use salt_pipeline::{Event, Finished, Supervisor, Until, SECTIONS};
 use salt_shared::ipc::{host_name_str, ReplayStats, RunStatus};
@@ -245,7 +245,7 @@ pub fn up(a: UpArgs) -> Result<()> {
             sup.restarts
         );
         let budget_text = if budget > 0 { format!(" of {budget}") } else { String::new() };
-        lines.tick(&pb, || format!("{} episodes{budget_text} after {}: {msg}", s.episodes, HumanDuration(pb.elapsed())));
+        lines.tick(&pb, || format!("{} episodes{budget_text} after {}: {msg}", s.episodes, FormattedDuration(pb.elapsed())));
         Some(msg)
     });
     pb.finish_and_clear();
@@ -314,7 +314,7 @@ fn join_run(a: &AttachArgs, connect: &str, config: &std::path::Path) -> Result<(
             sup.workers(),
             sup.restarts
         );
-        lines.tick(&pb, || format!("after {}: {msg}", HumanDuration(pb.elapsed())));
+        lines.tick(&pb, || format!("after {}: {msg}", FormattedDuration(pb.elapsed())));
         Some(msg)
     });
     pb.finish_and_clear();

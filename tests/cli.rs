@@ -312,7 +312,9 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     let (ok, out, err) = salt_owned(with(&["--trials", "2"]));
     assert!(ok && out.contains("score model over"), "{out}{err}");
     // Its stderr is no terminal: the bar's progress goes out as a line.
-    assert!(err.contains("salt: 1 of 2 trials run, ") && err.contains("about"), "{err}");
+    assert!(err.contains("salt: 1 of 2 trials run, ") && err.contains(" so far, about"), "{err}");
+    // The time so far exactly (hh:mm:ss), the time to go roughly.
+    assert!(err.lines().any(|l| l.contains("trials run, ") && l.contains("; 00:")), "{err}");
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p("eval/summary.json")).unwrap()).unwrap();
     let methods: Vec<&str> = summary.as_array().unwrap().iter().map(|m| m["method"].as_str().unwrap()).collect();
     assert_eq!(methods, ["salt", "lowlevel"], "{summary}");

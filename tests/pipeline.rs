@@ -482,7 +482,7 @@ fn deleted_replay_files_are_reported_on_resume() {
     wait_for(&run, 90, "a few episodes", |s| s["episodes"].as_u64() >= Some(4));
     // Its log, where no bar is drawn, has the bar's line in plain text, once the supervisor has
     // the learner's statistics (which `salt stats` may read first).
-    let has_bar_line = |log: &str| log.lines().any(|l| l.contains(" episodes after ") && l.contains("steps/s | success"));
+    let has_bar_line = |log: &str| log.lines().any(|l| l.contains(" episodes after 00:") && l.contains("steps/s | success"));
     let up_log = dir.path().join("up.log");
     let t0 = Instant::now();
     while !has_bar_line(&std::fs::read_to_string(&up_log).unwrap_or_default()) && t0.elapsed() < Duration::from_secs(30) {
@@ -627,7 +627,7 @@ fn a_remote_hosts_worker_loses_no_chunk_across_bridge_kills_and_a_partition() {
     let log = std::fs::read_to_string(dir.path().join("attach.log")).unwrap();
     assert!(status.success(), "attach-worker exited with {status}: {log}");
     // Its log (no terminal) says how far this host's part is, as `salt up`'s does.
-    assert!(log.lines().any(|l| l.starts_with("after ") && l.contains("steps/s |") && l.contains("bridge:")), "{log}");
+    assert!(log.lines().any(|l| l.starts_with("after 00:") && l.contains("steps/s |") && l.contains("bridge:")), "{log}");
     let worker_log = std::fs::read_to_string(remote_dir.join("run/logs/worker-1.log")).unwrap();
     let line = worker_log.lines().rfind(|l| l.contains("stopped after")).unwrap_or_else(|| panic!("{worker_log}"));
     assert!(line.contains(" 0 unacknowledged;"), "{line}");
