@@ -569,8 +569,8 @@ mod tests {
         assert!(e.contains("weights_version") && e.contains("not a weights version"), "{e}");
     }
 
-    /// `[learner] matmul`: f32 by default; bf16 passes the check only where a bf16 engine exists,
-    /// and an unknown precision is a parse error naming the key's values.
+    /// The progress keys the learner writes into its checkpoint read back as written; a damaged
+    /// or missing count is refused by name, not read as 0.
     #[test]
     fn online_progress_is_read_back_as_written_and_a_damaged_count_is_refused() {
         let src = Path::new("run/online.safetensors");
@@ -589,6 +589,8 @@ mod tests {
         assert_eq!(OnlineProgress::read(dir.path()).unwrap(), None, "no checkpoint yet");
     }
 
+    /// `[learner] matmul`: f32 by default; bf16 passes the check only where a bf16 engine exists,
+    /// and an unknown precision is a parse error naming the key's values.
     #[test]
     fn the_learner_precision_is_checked_before_the_run_starts() {
         assert_eq!(LearnerSection::default().matmul, MatmulPrecision::F32);
