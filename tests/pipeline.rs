@@ -97,6 +97,13 @@ fn stats_in(domain: Option<&str>, run: &str) -> Option<Value> {
     ok.then(|| serde_json::from_str(&out).expect("stats --json prints one JSON object"))
 }
 
+/// How far the run in `run_dir` came, as its checkpoint records it (`salt stats --run-dir`).
+fn run_progress(run_dir: &Path) -> Value {
+    let (ok, out, err) = salt(&["stats", "--run-dir", run_dir.to_str().unwrap(), "--json"]);
+    assert!(ok, "salt stats --run-dir failed: {err}");
+    serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: {out}"))
+}
+
 /// Poll `salt stats` until `pred` holds; panics with the last statistics after `secs`.
 fn wait_for(run: &str, secs: u64, what: &str, pred: impl Fn(&Value) -> bool) -> Value {
     wait_for_in(None, run, secs, what, pred)
@@ -277,6 +284,18 @@ fn supervised_pipeline_attaches_workers_publishes_weights_and_survives_kills() {
         assert!(unsafe { libc::kill(pid, 0) } != 0, "{} (pid {pid}) still runs after shutdown", p["role"]);
     }
     assert!(stats(&run).is_none(), "statistics still published after shutdown");
+    // A record is written once the learner acknowledged its episode's every chunk, so the records
+    // never name an episode the replay lacks. The killed worker leaves stored episodes without a
+    // record: those of its chunks in flight (at most CHUNK_CREDIT), which the learner stored
+    // after the kill or acknowledged too late. The learner's count after the stop is its
+    // checkpoint's (`salt stats --run-dir`).
+    let progress = run_progress(&dir.path().join("run"));
+    let stored_episodes = progress["episodes"].as_u64().unwrap_or_else(|| panic!("{progress}"));
+    assert!(
+        records.len() as u64 <= stored_episodes && records.len() as u64 + CHUNK_CREDIT as u64 >= stored_episodes,
+        "{} episode records, {stored_episodes} episodes stored by the first session: {progress}",
+        records.len()
+    );
 
     // Starting the same run file again resumes: the learner restores its replay, and the new
     // workers' chunks are stored, not taken for the ones of the first session.
@@ -289,18 +308,6 @@ fn supervised_pipeline_attaches_workers_publishes_weights_and_survives_kills() {
         .unwrap();
     let _up2 = Up(child);
     let first = wait_for(&run, 60, "statistics of the resumed run", |s| s["learner_incarnation"] == 0);
-    // A record is written once the learner acknowledged its episode's every chunk, so the records
-    // never name an episode the replay lacks. The killed worker leaves stored episodes without a
-    // record: those of its chunks in flight (at most CHUNK_CREDIT), which the learner stored
-    // after the kill or acknowledged too late.
-    let learner_log = std::fs::read_to_string(dir.path().join("run/logs/learner.log")).unwrap();
-    let resumed = learner_log.lines().rfind(|l| l.contains("resumed from")).unwrap_or_else(|| panic!("{learner_log}"));
-    let stored_episodes: u64 = resumed.split(" episodes)").next().and_then(|h| h.rsplit(' ').next()).and_then(|n| n.parse().ok()).unwrap();
-    assert!(
-        records.len() as u64 <= stored_episodes && records.len() as u64 + CHUNK_CREDIT as u64 >= stored_episodes,
-        "{} episode records, {stored_episodes} episodes stored by the first session: {resumed}",
-        records.len()
-    );
     assert!(first["chunks_stored"].as_u64() >= after["chunks_stored"].as_u64(), "the resumed learner restored its replay: {first}");
     let (n0, d0) = (first["chunks_stored"].as_u64().unwrap(), first["duplicates_dropped"].as_u64().unwrap());
     let s = wait_for(&run, 60, "new chunks in the resumed run", |s| s["chunks_stored"].as_u64() >= Some(n0 + 30));
@@ -398,9 +405,8 @@ fn sixteen_environments_per_worker_lose_no_chunk_at_shutdown() {
     assert_eq!(stored, (records.len() * per_episode) as u64, "every finished episode's chunks are stored: {log}");
     // After the clean stop, the run's checkpoint counts the same episodes (`salt stats --run-dir`,
     // which the paper job reads).
-    let (ok, out, err) = salt(&["stats", "--run-dir", dir.path().join("run").to_str().unwrap(), "--json"]);
-    let progress: Value = serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: {out} {err}"));
-    assert!(ok && progress["episodes"] == records.len() as u64 && progress["em_steps"].as_u64() > Some(0), "{progress}");
+    let progress = run_progress(&dir.path().join("run"));
+    assert!(progress["episodes"] == records.len() as u64 && progress["em_steps"].as_u64() > Some(0), "{progress}");
     let line = worker_log.lines().rfind(|l| l.contains("stopped after")).unwrap_or_else(|| panic!("{worker_log}"));
     assert!(line.contains(" 0 unacknowledged;"), "{line}");
     // Where the rounds' time went, the worker's side and the planner's.
