@@ -16,9 +16,10 @@ use std::fs::{File, OpenOptions};
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
-const MAGIC: u32 = 0x4C50_5253; // "SRPL"
-                                // Kinds 1 and 2 are the first format's chunk and meta records; 3 and 4 add each episode's final
-                                // distance to the goal. Both are read; the second is written.
+/// "SRPL"
+const MAGIC: u32 = 0x4C50_5253;
+// Kinds 1 and 2 are the first format's chunk and meta records; 3 and 4 add each episode's final
+// distance to the goal. Both are read; the second is written.
 const KIND_CHUNK_V1: u32 = 1;
 const KIND_META_V1: u32 = 2;
 const KIND_CHUNK: u32 = 3;
@@ -173,13 +174,27 @@ fn decode_header_v1(c: &mut Cursor) -> Result<ChunkHeader> {
     })
 }
 
-/// Frame `body` as one record: magic, kind, length, CRC32, body.
+/// CRC32 of a record's kind, length and body. The first files' CRC covered the body alone, so
+/// a flipped byte in a kind passed as a record of another kind.
+fn record_crc(kind: u32, body: &[u8]) -> u32 {
+    let mut h = crc32fast::Hasher::new();
+    h.update(&kind.to_le_bytes());
+    h.update(&(body.len() as u32).to_le_bytes());
+    h.update(body);
+    h.finalize()
+}
+
+/// Frame `body` as one record: magic, kind, length, CRC32 (of kind, length and body), body.
 fn frame(out: &mut Vec<u8>, kind: u32, body: &[u8]) {
     put_u32(out, MAGIC);
     put_u32(out, kind);
     put_u32(out, body.len() as u32);
-    put_u32(out, crc32fast::hash(body));
+    put_u32(out, record_crc(kind, body));
     out.extend_from_slice(body);
+}
+
+fn known_kind(kind: u32) -> bool {
+    matches!(kind, KIND_CHUNK_V1 | KIND_META_V1 | KIND_CHUNK | KIND_META)
 }
 
 /// (kind, body) of each record.
@@ -213,16 +228,19 @@ pub struct Recovery {
     pub files: Vec<DamagedFile>,
 }
 
-/// (kind, frame length) of a valid record starting at `off`.
+/// (kind, frame length) of a valid record starting at `off`. A record written before the CRC
+/// covered the header (its CRC that of the body alone) is valid if its kind is one this file
+/// knows; a damaged kind there stays undetected only where it names another known kind.
 fn frame_at(buf: &[u8], off: usize) -> Option<(u32, usize)> {
     let head = buf.get(off..off + 16)?;
     let word = |i: usize| u32::from_le_bytes(head[i..i + 4].try_into().expect("4 bytes"));
-    let (kind, len) = (word(4), word(8) as usize);
+    let (kind, len, crc) = (word(4), word(8) as usize, word(12));
     if word(0) != MAGIC {
         return None;
     }
     let body = buf.get(off + 16..(off + 16).checked_add(len)?)?;
-    (crc32fast::hash(body) == word(12)).then_some((kind, 16 + len))
+    let valid = known_kind(kind) && (record_crc(kind, body) == crc || crc32fast::hash(body) == crc);
+    valid.then_some((kind, 16 + len))
 }
 
 /// Every intact record of a file. Past a damaged record the scan goes on at the next offset
@@ -557,7 +575,8 @@ mod tests {
     }
 
     /// Each episode's final distance reaches the recent-episode records through the log and
-    /// through a snapshot; a log of the first format (kinds 1 and 2, without it) still opens.
+    /// through a snapshot; a log of the first format (kinds 1 and 2, without it) still opens, framed
+    /// as every file before the CRC covered the header was (the CRC of the body alone).
     #[test]
     fn final_distances_survive_and_first_format_logs_still_open() {
         let dir = tempfile::tempdir().unwrap();
@@ -578,8 +597,13 @@ mod tests {
         encode_header_v1(&mut body, &header(4, 2, true));
         put_u64(&mut body, 0);
         data(7).iter().for_each(|x| put_f32(&mut body, *x));
+        // As the first files framed it: the CRC of the body alone.
         let mut log = Vec::new();
-        frame(&mut log, KIND_CHUNK_V1, &body);
+        put_u32(&mut log, MAGIC);
+        put_u32(&mut log, KIND_CHUNK_V1);
+        put_u32(&mut log, body.len() as u32);
+        put_u32(&mut log, crc32fast::hash(&body));
+        log.extend_from_slice(&body);
         std::fs::write(old.path().join("replay.log"), &log).unwrap();
         let r = Replay::open(old.path(), 10).unwrap();
         assert_eq!((r.len(), r.episodes), (1, 1));
@@ -677,6 +701,26 @@ mod tests {
         assert_eq!(std::fs::metadata(&log).unwrap().len(), 0, "its intact records now live in the snapshot");
         drop(r);
         assert_eq!(Replay::open(dir.path(), 1000).unwrap().len(), 19);
+    }
+
+    /// The CRC of a record covers its kind and length too: a flipped byte there loses that
+    /// record alone, where a body-only CRC let it through as a record of an unknown (or the
+    /// wrong) kind and the whole replay refused to open.
+    #[test]
+    fn a_flipped_byte_in_a_header_loses_only_its_record() {
+        for (field, value) in [(4usize, 0x41u8), (7, 0x41), (4, 0x07), (8, 0x01)] {
+            let dir = tempfile::tempdir().unwrap();
+            let spans = log_of(dir.path(), 12);
+            let log = dir.path().join("replay.log");
+            let mut bytes = std::fs::read(&log).unwrap();
+            bytes[spans[5].1.start + field] ^= value;
+            std::fs::write(&log, &bytes).unwrap();
+            let r = Replay::open(dir.path(), 1000).unwrap_or_else(|e| panic!("header byte {field} ^ {value:#x}: {e:#}"));
+            let has = |k: ChunkKey| r.chunks.iter().any(|c| c.key() == k);
+            assert!(!has(spans[5].0), "header byte {field} ^ {value:#x}: the damaged record was kept");
+            assert_eq!(r.len(), 11, "header byte {field} ^ {value:#x}");
+            assert!(spans.iter().enumerate().all(|(i, (k, _))| i == 5 || has(*k)));
+        }
     }
 
     proptest::proptest! {
