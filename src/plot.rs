@@ -235,8 +235,11 @@ where
             .map_err(err)?;
         chart.configure_mesh().x_desc(x_desc).x_label_formatter(&|x| format!("{x:.0}")).draw().map_err(err)?;
         for &(name, pts, color) in lines {
+            // Each segment on its own: plotters joins a wide polyline's segments with miters,
+            // which at a noisy series' sharp turns reach far outside the panel (plotters #549).
+            // The points' circles cover the joints.
             chart
-                .draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2)))
+                .draw_series(pts.windows(2).map(|s| PathElement::new(vec![s[0], s[1]], color.stroke_width(2))))
                 .map_err(err)?
                 .label(name)
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
@@ -246,4 +249,28 @@ where
     }
     root.present().map_err(err)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A noisy curve stays inside its panel. plotters strokes a wide polyline with miter joins,
+    /// which at the sharp turns of a noisy series (an online run's loss) shoot spikes far past
+    /// the plot area, over the caption and the axis labels.
+    #[test]
+    fn a_noisy_curve_stays_inside_its_panel() {
+        // One panel of the online figure's three.
+        let (w, h) = (367u32, 450u32);
+        // Sharp turns, nearly vertical steps: the online loss's shape.
+        let pts: Vec<(f64, f64)> = (0..320).map(|i| (i as f64, if i % 2 == 0 { 1110.0 } else { 1180.0 } + (i % 7) as f64)).collect();
+        let panels: Vec<Panel> = vec![("noisy", vec![("loss", &pts, BLUE)], None)];
+        let mut buf = vec![255u8; (w * h * 3) as usize];
+        draw_curves(&BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area(), &panels, "x").unwrap();
+        // Rows above the caption's baseline and below the x axis's labels: margin 12, caption
+        // about 18 px, label area 30 px.
+        let blue_in_row = |y: u32| (0..w).any(|x| buf[((y * w + x) * 3) as usize..][..3] == [BLUE.0, BLUE.1, BLUE.2]);
+        let outside: Vec<u32> = (0..12).chain(h - 12..h).filter(|&y| blue_in_row(y)).collect();
+        assert!(outside.is_empty(), "the curve reaches rows {outside:?}, outside its panel");
+    }
 }
