@@ -7,8 +7,8 @@
 #   - each training's metrics.jsonl and metrics.csv -> results/antmaze-paper/training/<name>/
 #   - what each exported model knows (salt inspect --json) -> results/antmaze-paper/inspect-<name>.json
 #   - each evaluation's eval.json, trials.jsonl and summary.json -> results/antmaze-paper/<name>/
-#   - an unfinished online run -> results/antmaze-paper/online/ (its weights exported, its replay
-#     and episode records)
+#   - an unfinished online run -> results/antmaze-paper/online/ (its weights exported, its replay,
+#     its progress rows and episode records); a finished one keeps only the record there
 #   - the networks fitted on the offline model's encoders -> results/antmaze-paper/fitted/
 # It commits nothing: `git status` lists what it wrote.
 #
@@ -77,17 +77,25 @@ carry_training "$RAW" "$RAW/raw-state.safetensors" antmaze-medium-raw-state.safe
 ship "$RUNS/bc/bc-neural-h512-100000.safetensors" antmaze-medium-bc.safetensors
 
 # The online run: finished (the job exported its model), or its state so far.
-if [ -f "$OUT/online.safetensors" ]; then
-    ship "$OUT/online.safetensors" antmaze-medium-online.safetensors
-    rm -rf "$CARRIED/online"
-elif [ -f "$OUT/online/online.safetensors" ]; then
+carry_online() { # the files of $OUT/online to carry
     rm -rf "$CARRIED/online"
     mkdir -p "$CARRIED/online"
-    "$SALT" export --checkpoint "$OUT/online/online.safetensors" --out "$CARRIED/online/online.safetensors"
-    for f in replay.snapshot replay.log sessions weights_version online_progress.jsonl episodes; do
+    for f in "$@"; do
         [ -e "$OUT/online/$f" ] && cp -r "$OUT/online/$f" "$CARRIED/online/"
     done
-    echo "$CARRIED/online <- $OUT/online"
+    echo "$CARRIED/online <- $OUT/online ($*)"
+}
+# Its record (the curve's progress rows, the workers' episode records): what the run did.
+online_record="online_progress.jsonl episodes sessions"
+if [ -f "$OUT/online.safetensors" ]; then
+    ship "$OUT/online.safetensors" antmaze-medium-online.safetensors
+    # The shipped model replaces the weights and the replay; the record stays.
+    # shellcheck disable=SC2086
+    carry_online $online_record
+elif [ -f "$OUT/online/online.safetensors" ]; then
+    # shellcheck disable=SC2086
+    carry_online replay.snapshot replay.log weights_version $online_record
+    "$SALT" export --checkpoint "$OUT/online/online.safetensors" --out "$CARRIED/online/online.safetensors"
     # How far it came (what is carried is copied already: a binary older than `stats --run-dir`
     # only prints nothing).
     "$SALT" stats --run-dir "$CARRIED/online" || true

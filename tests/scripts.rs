@@ -155,6 +155,50 @@ fn carry_out_stops_the_job_and_puts_its_state_into_the_checkout() {
         let hash = std::fs::read_to_string(fitted.join(format!("{name}.offline-sha256"))).unwrap();
         assert_eq!(hash.trim(), salt_shared::sha256_hex(&std::fs::read(&offline).unwrap()), "{name}");
     }
+
+    // Online finetuning part-way: its weights exported without Adam's moments, its replay and
+    // its record carried.
+    let online = run.join("online");
+    std::fs::create_dir_all(online.join("episodes")).unwrap();
+    let tuned = training_checkpoint(&online.join("online.safetensors"));
+    let files = [
+        ("replay.snapshot", "snapshot"),
+        ("replay.log", "log"),
+        ("weights_version", "7"),
+        ("sessions", "2"),
+        ("online_progress.jsonl", "{\"episodes\":2}\n"),
+        ("episodes/worker-0.jsonl", "{}\n{}\n"),
+    ];
+    for (f, text) in files {
+        std::fs::write(online.join(f), text).unwrap();
+    }
+    let said = carry_out(&checkout, &runs);
+    let carried_online = checkout.join("results/antmaze-paper/online");
+    let weights = Checkpoint::load(&carried_online.join("online.safetensors")).unwrap_or_else(|e| panic!("{e:#}\n{said}"));
+    assert!(weights.adam.is_none() && weights.params == tuned.params, "{said}");
+    for (f, text) in files {
+        assert_eq!(std::fs::read_to_string(carried_online.join(f)).ok().as_deref(), Some(text), "{f}: {said}");
+    }
+    assert!(!checkout.join("models/antmaze-medium-online.safetensors").exists(), "shipped an unfinished online run");
+
+    // Finished (the job exported its model): the model ships, and of the run only its record
+    // stays, the replay and the weights gone.
+    let export = Command::new(env!("CARGO_BIN_EXE_salt"))
+        .args(["export", "--checkpoint"])
+        .arg(online.join("online.safetensors"))
+        .arg("--out")
+        .arg(run.join("online.safetensors"))
+        .status();
+    assert!(export.unwrap().success(), "salt export failed");
+    let said = carry_out(&checkout, &runs);
+    let shipped = checkout.join("models/antmaze-medium-online.safetensors");
+    assert_eq!(std::fs::read(&shipped).ok(), std::fs::read(run.join("online.safetensors")).ok(), "{said}");
+    for (f, text) in files {
+        let kept = std::fs::read_to_string(carried_online.join(f)).ok();
+        let record = ["sessions", "online_progress.jsonl", "episodes/worker-0.jsonl"].contains(&f);
+        assert_eq!(kept.as_deref(), record.then_some(text), "{f}: {said}");
+    }
+    assert!(!carried_online.join("online.safetensors").exists(), "{said}");
 }
 
 /// A stand-in for the `salt` binary: it records each call in $CALLS, and writes the files the job
