@@ -86,15 +86,13 @@ carry_online() { # the files of $OUT/online to carry
     echo "$CARRIED/online <- $OUT/online ($*)"
 }
 # Its record (the curve's progress rows, the workers' episode records): what the run did.
-online_record="online_progress.jsonl episodes sessions"
+online_record=(online_progress.jsonl episodes sessions)
 if [ -f "$OUT/online.safetensors" ]; then
     ship "$OUT/online.safetensors" antmaze-medium-online.safetensors
     # The shipped model replaces the weights and the replay; the record stays.
-    # shellcheck disable=SC2086
-    carry_online $online_record
+    carry_online "${online_record[@]}"
 elif [ -f "$OUT/online/online.safetensors" ]; then
-    # shellcheck disable=SC2086
-    carry_online replay.snapshot replay.log weights_version $online_record
+    carry_online replay.snapshot replay.log weights_version "${online_record[@]}"
     "$SALT" export --checkpoint "$OUT/online/online.safetensors" --out "$CARRIED/online/online.safetensors"
     # How far it came (what is carried is copied already: a binary older than `stats --run-dir`
     # only prints nothing).

@@ -267,8 +267,8 @@ mod tests {
         let panels: Vec<Panel> = vec![("noisy", vec![("loss", &pts, BLUE)], None)];
         let mut buf = vec![255u8; (w * h * 3) as usize];
         draw_curves(&BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area(), &panels, "x").unwrap();
-        // Rows above the caption's baseline and below the x axis's labels: margin 12, caption
-        // about 18 px, label area 30 px.
+        // The panel's 12-pixel margins above the caption and below the axis labels, where no
+        // curve belongs.
         let blue_in_row = |y: u32| (0..w).any(|x| buf[((y * w + x) * 3) as usize..][..3] == [BLUE.0, BLUE.1, BLUE.2]);
         let outside: Vec<u32> = (0..12).chain(h - 12..h).filter(|&y| blue_in_row(y)).collect();
         assert!(outside.is_empty(), "the curve reaches rows {outside:?}, outside its panel");
