@@ -204,6 +204,27 @@ fn group_means(values: &[f64], group: usize) -> Vec<(f64, f64)> {
     values.chunks_exact(group).enumerate().map(|(i, g)| (((i + 1) * group) as f64, g.iter().sum::<f64>() / group as f64)).collect()
 }
 
+/// The corner of the plot area where a legend hides the fewest points: the one whose box (a
+/// third of the width, a quarter of the height) holds the fewest.
+fn emptiest_corner(series: &[&[(f64, f64)]], x: (f64, f64), y: (f64, f64)) -> SeriesLabelPosition {
+    let (w, h) = (x.1 - x.0, y.1 - y.0);
+    let in_box = |left: bool, top: bool| {
+        let xs = if left { x.0..x.0 + w / 3.0 } else { x.1 - w / 3.0..x.1 };
+        let ys = if top { y.1 - h / 4.0..y.1 } else { y.0..y.0 + h / 4.0 };
+        series.iter().flat_map(|s| s.iter()).filter(|p| xs.contains(&p.0) && ys.contains(&p.1)).count()
+    };
+    // Ties go to the first: upper right, plotters' habit for a legend, then the others.
+    [
+        (false, true, SeriesLabelPosition::UpperRight),
+        (true, true, SeriesLabelPosition::UpperLeft),
+        (false, false, SeriesLabelPosition::LowerRight),
+        (true, false, SeriesLabelPosition::LowerLeft),
+    ]
+    .into_iter()
+    .min_by_key(|&(left, top, _)| in_box(left, top))
+    .map_or(SeriesLabelPosition::UpperRight, |c| c.2)
+}
+
 /// Title, named series, and a fixed y range (or `None` to fit the data).
 type Panel<'a> = (&'a str, Vec<(&'a str, &'a [(f64, f64)], RGBColor)>, Option<(f64, f64)>);
 
@@ -224,8 +245,10 @@ where
         (x0..x1.max(x0 + 1.0), (y0 - pad)..(y1 + pad))
     };
     for (area, (title, lines, fixed_y)) in areas.iter().zip(panels) {
-        let (xr, fitted_y) = range(&lines.iter().map(|l| l.1).collect::<Vec<_>>());
+        let series: Vec<&[(f64, f64)]> = lines.iter().map(|l| l.1).collect();
+        let (xr, fitted_y) = range(&series);
         let yr = fixed_y.map_or(fitted_y, |(lo, hi)| lo..hi);
+        let corner = emptiest_corner(&series, (xr.start, xr.end), (yr.start, yr.end));
         let mut chart = ChartBuilder::on(area)
             .caption(*title, ("sans-serif", 18))
             .margin(12)
@@ -245,7 +268,10 @@ where
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
             chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled()))).map_err(err)?;
         }
-        chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(err)?;
+        // A lone series is named by the panel's title; a legend would only hide part of it.
+        if lines.len() > 1 {
+            chart.configure_series_labels().position(corner).background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(err)?;
+        }
     }
     root.present().map_err(err)?;
     Ok(())
@@ -272,5 +298,51 @@ mod tests {
         let blue_in_row = |y: u32| (0..w).any(|x| buf[((y * w + x) * 3) as usize..][..3] == [BLUE.0, BLUE.1, BLUE.2]);
         let outside: Vec<u32> = (0..12).chain(h - 12..h).filter(|&y| blue_in_row(y)).collect();
         assert!(outside.is_empty(), "the curve reaches rows {outside:?}, outside its panel");
+    }
+
+    /// Several series' legend goes where the curves are not: a falling loss leaves the upper
+    /// right empty, a rising likelihood the upper left, curves along the top the bottom.
+    #[test]
+    fn a_legend_goes_to_the_emptiest_corner() {
+        let line = |y0: f64, y1: f64| -> Vec<(f64, f64)> { (0..=50).map(|i| (i as f64, y0 + (y1 - y0) * i as f64 / 50.0)).collect() };
+        let pick = |a: &[(f64, f64)], b: &[(f64, f64)]| format!("{:?}", emptiest_corner(&[a, b], (0.0, 50.0), (0.0, 10.0)));
+        let (falling, falling2) = (line(10.0, 0.0), line(9.0, 1.0));
+        assert_eq!(pick(&falling, &falling2), format!("{:?}", SeriesLabelPosition::UpperRight));
+        let (rising, rising2) = (line(0.0, 10.0), line(1.0, 9.0));
+        assert_eq!(pick(&rising, &rising2), format!("{:?}", SeriesLabelPosition::UpperLeft));
+        let (top, top2) = (line(9.5, 9.5), line(9.0, 9.0));
+        assert_eq!(pick(&top, &top2), format!("{:?}", SeriesLabelPosition::LowerRight));
+    }
+
+    /// A panel's only series is drawn whole: no legend box covers it (plotters puts one at the
+    /// middle right, where a flat curve runs).
+    #[test]
+    fn a_lone_curve_is_not_hidden_behind_a_legend() {
+        let (w, h) = (367u32, 450u32);
+        let pts: Vec<(f64, f64)> = (0..=100)
+            .map(|i| {
+                (
+                    i as f64,
+                    5.0 + if i == 0 {
+                        1.0
+                    } else if i == 100 {
+                        -1.0
+                    } else {
+                        0.0
+                    },
+                )
+            })
+            .collect();
+        let panels: Vec<Panel> = vec![("flat", vec![("distance", &pts, RED)], None)];
+        let mut buf = vec![255u8; (w * h * 3) as usize];
+        draw_curves(&BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area(), &panels, "x").unwrap();
+        let red = |x: u32, y: u32| buf[((y * w + x) * 3) as usize..][..3] == [RED.0, RED.1, RED.2];
+        // The flat part runs along one row at mid-height: every column between its ends holds red.
+        let row = (0..h).max_by_key(|&y| (0..w).filter(|&x| red(x, y)).count()).unwrap();
+        let cols: Vec<u32> = (0..w).filter(|&x| red(x, row)).collect();
+        let (first, last) = (cols[0], *cols.last().unwrap());
+        let gaps: Vec<u32> = (first..=last).filter(|&x| !(row.saturating_sub(2)..=row + 2).any(|y| red(x, y))).collect();
+        assert!(last - first > w / 2, "the curve spans columns {first}-{last} only");
+        assert!(gaps.is_empty(), "the curve is hidden in columns {gaps:?}");
     }
 }
