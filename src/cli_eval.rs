@@ -212,12 +212,15 @@ impl EvalObserver for Table {
         self.bar = Some(progress::bar(pending_trials as u64, &format!("{method:?}")));
         self.under_way = Some(MethodProgress { method, run: 0, reached: 0, distance_sum: 0.0 });
     }
-    fn trial_finished(&mut self, record: &TrialRecord) {
+    fn trials_finished(&mut self, records: &[TrialRecord]) {
         let (Some(b), Some(p)) = (&self.bar, &mut self.under_way) else { return };
-        b.inc(1);
-        p.run += 1;
-        p.reached += record.success as usize;
-        p.distance_sum += record.final_distance;
+        // A batch at once, so that the time to go counts the trials that ran together.
+        b.inc(records.len() as u64);
+        for r in records {
+            p.run += 1;
+            p.reached += r.success as usize;
+            p.distance_sum += r.final_distance;
+        }
         self.lines.tick(b, || {
             format!(
                 "{}: {} of {} trials run, {} reached the goal, {:.2} m from it on average; {} so far, about {} to go",

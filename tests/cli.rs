@@ -311,8 +311,9 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     let salt_owned = |v: Vec<String>| salt(&v.iter().map(String::as_str).collect::<Vec<_>>());
     let (ok, out, err) = salt_owned(with(&["--trials", "2"]));
     assert!(ok && out.contains("score model over"), "{out}{err}");
-    // Its stderr is no terminal: the bar's progress goes out as a line.
-    assert!(err.contains("salt: 1 of 2 trials run, ") && err.contains(" so far, about"), "{err}");
+    // Its stderr is no terminal: the bar's progress goes out as a line, a batch of trials (they
+    // finish together) counted at once, so that the time to go is not the first trial's.
+    assert!(err.contains("salt: 2 of 2 trials run, ") && err.contains(" so far, about"), "{err}");
     // The time so far exactly (hh:mm:ss), the time to go roughly.
     assert!(err.lines().any(|l| l.contains("trials run, ") && l.contains("; 00:")), "{err}");
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p("eval/summary.json")).unwrap()).unwrap();

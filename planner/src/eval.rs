@@ -218,7 +218,9 @@ pub fn wilson(successes: usize, n: usize) -> (f64, f64, f64) {
     (p, (centre - half).max(0.0), (centre + half).min(1.0))
 }
 
-pub fn evaluate(policy: &mut dyn BatchPolicy, opts: &EvalOptions, mut on_trial: impl FnMut(&TrialRecord)) -> Result<Vec<TrialRecord>> {
+/// Run the trials in batches of `batch_envs`; `on_batch` gets each batch's records together, as
+/// they finish together.
+pub fn evaluate(policy: &mut dyn BatchPolicy, opts: &EvalOptions, mut on_batch: impl FnMut(&[TrialRecord])) -> Result<Vec<TrialRecord>> {
     let model = EnvModel::new(opts.env.clone())?;
     if policy.obs_dim() != model.obs_dim() || policy.act_dim() != model.act_dim() {
         bail!(
@@ -285,8 +287,9 @@ pub fn evaluate(policy: &mut dyn BatchPolicy, opts: &EvalOptions, mut on_trial: 
                 break;
             }
         }
+        let mut batch = Vec::with_capacity(n);
         for (i, e) in envs.iter().enumerate() {
-            let rec = TrialRecord {
+            batch.push(TrialRecord {
                 trial: trials[i],
                 seed: seeds[i],
                 method: policy.method(),
@@ -299,10 +302,10 @@ pub fn evaluate(policy: &mut dyn BatchPolicy, opts: &EvalOptions, mut on_trial: 
                 decision_log: if opts.keep_decisions { policy.decisions(i).to_vec() } else { Vec::new() },
                 path: std::mem::take(&mut paths[i]),
                 matmul: policy.matmul(),
-            };
-            on_trial(&rec);
-            out.push(rec);
+            });
         }
+        on_batch(&batch);
+        out.extend(batch);
     }
     Ok(out)
 }

@@ -74,7 +74,8 @@ pub struct EvalRun {
 pub trait EvalObserver {
     fn resumed(&mut self, _log: &Path, _earlier_trials: usize) {}
     fn method_started(&mut self, _method: Method, _pending_trials: usize) {}
-    fn trial_finished(&mut self, _record: &TrialRecord) {}
+    /// The records of a batch of trials (`--batch-envs`), which finish together.
+    fn trials_finished(&mut self, _records: &[TrialRecord]) {}
     fn method_finished(&mut self, _summary: &MethodSummary) {}
 }
 
@@ -262,11 +263,13 @@ impl EvalRun {
             observer.method_started(method, (0..self.trials).filter(|i| !opts.skip.contains(i)).count());
             // A failed append stops nothing mid-batch; it is the run's error once the batch is in.
             let mut write_error = None;
-            let fresh = evaluate(policy.as_mut(), &opts, |r| {
-                if let Err(e) = log.append(r) {
-                    write_error.get_or_insert(e);
+            let fresh = evaluate(policy.as_mut(), &opts, |batch| {
+                for r in batch {
+                    if let Err(e) = log.append(r) {
+                        write_error.get_or_insert(e);
+                    }
                 }
-                observer.trial_finished(r);
+                observer.trials_finished(batch);
             })?;
             if let Some(e) = write_error {
                 return Err(e);
