@@ -230,7 +230,7 @@ impl EvalObserver for Table {
                 p.reached,
                 p.distance_sum / p.run as f64,
                 FormattedDuration(b.elapsed()),
-                HumanDuration(time_to_go(b.elapsed(), p.run, b.length().unwrap_or(0) as usize))
+                HumanDuration(progress::time_to_go(b.elapsed(), p.run as u64, b.length().unwrap_or(0)))
             )
         });
     }
@@ -288,13 +288,6 @@ impl EvalObserver for Table {
             }
         }
     }
-}
-
-/// The mean time of the trials run so far, times those left. indicatif's own estimate weighs
-/// the last few increments, and batches of trials that finish together make them bursts: after
-/// two batches of 8 antmaze trials in 22 minutes it said 3 days, where that pace leaves 6.5 hours.
-fn time_to_go(elapsed: std::time::Duration, run: usize, total: usize) -> std::time::Duration {
-    elapsed.mul_f64(total.saturating_sub(run) as f64 / run.max(1) as f64)
 }
 
 fn parse_goal(s: &str) -> Result<[f64; 2]> {
@@ -513,19 +506,4 @@ pub fn bench_planner(a: PlannerBenchArgs) -> Result<()> {
         }
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use std::time::Duration;
-
-    #[test]
-    fn the_time_to_go_is_the_mean_trial_time_times_the_trials_left() {
-        // Two batches of 8 in 22 minutes: 284 trials left at 82.5 s each.
-        assert_eq!(time_to_go(Duration::from_secs(22 * 60), 16, 300), Duration::from_secs_f64(284.0 * 82.5));
-        assert_eq!(time_to_go(Duration::from_secs(60), 300, 300), Duration::ZERO);
-        // Not called before a trial has run, but a zero count gives a number, not a panic.
-        assert_eq!(time_to_go(Duration::from_secs(60), 0, 300), Duration::from_secs(300 * 60));
-    }
 }

@@ -2,16 +2,29 @@
 //! and, where a bar is hidden, plain progress lines now and then, so that a run of hours in the
 //! background still says in its log how far it is.
 
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::{HumanDuration, ProgressBar, ProgressState, ProgressStyle};
 use std::time::{Duration, Instant};
 
 pub fn bar(total: u64, what: &str) -> ProgressBar {
     let pb = ProgressBar::new(total);
     pb.set_style(
-        ProgressStyle::with_template("{msg:>12} [{bar:40}] {pos}/{len} ({per_sec}, eta {eta})").expect("static template").progress_chars("=> "),
+        ProgressStyle::with_template("{msg:>12} [{bar:40}] {pos}/{len} ({per_sec}, eta {eta})")
+            .expect("static template")
+            .with_key("eta", |s: &ProgressState, w: &mut dyn std::fmt::Write| {
+                let _ = write!(w, "{:#}", HumanDuration(time_to_go(s.elapsed(), s.pos(), s.len().unwrap_or(0))));
+            })
+            .progress_chars("=> "),
     );
     pb.set_message(what.to_string());
     pb
+}
+
+/// The mean time of the work done so far, times the work left. indicatif's own estimate weighs
+/// the last few increments, and work that finishes in batches (an evaluation's trials, stepped
+/// together) makes them bursts: after two batches of 8 antmaze trials in 22 minutes it said 3
+/// days, where that pace leaves 6.5 hours.
+pub fn time_to_go(elapsed: Duration, done: u64, total: u64) -> Duration {
+    elapsed.mul_f64(total.saturating_sub(done) as f64 / done.max(1) as f64)
 }
 
 /// How often a hidden bar's line goes into a log.
@@ -43,6 +56,15 @@ impl LogLines {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_time_to_go_is_the_mean_time_so_far_times_what_is_left() {
+        // Two batches of 8 in 22 minutes: 284 trials left at 82.5 s each.
+        assert_eq!(time_to_go(Duration::from_secs(22 * 60), 16, 300), Duration::from_secs_f64(284.0 * 82.5));
+        assert_eq!(time_to_go(Duration::from_secs(60), 300, 300), Duration::ZERO);
+        // Nothing done yet gives a number, not a panic.
+        assert_eq!(time_to_go(Duration::from_secs(60), 0, 300), Duration::from_secs(300 * 60));
+    }
 
     #[test]
     fn lines_go_out_only_for_a_hidden_bar_and_no_more_often_than_asked() {
