@@ -319,20 +319,9 @@ mod tests {
     #[test]
     fn a_lone_curve_is_not_hidden_behind_a_legend() {
         let (w, h) = (367u32, 450u32);
-        let pts: Vec<(f64, f64)> = (0..=100)
-            .map(|i| {
-                (
-                    i as f64,
-                    5.0 + if i == 0 {
-                        1.0
-                    } else if i == 100 {
-                        -1.0
-                    } else {
-                        0.0
-                    },
-                )
-            })
-            .collect();
+        // Flat at mid-height, its ends a step up and down so that the panel spans it.
+        let mut pts: Vec<(f64, f64)> = (0..=100).map(|i| (i as f64, 5.0)).collect();
+        (pts[0].1, pts[100].1) = (6.0, 4.0);
         let panels: Vec<Panel> = vec![("flat", vec![("distance", &pts, RED)], None)];
         let mut buf = vec![255u8; (w * h * 3) as usize];
         draw_curves(&BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area(), &panels, "x").unwrap();
