@@ -248,13 +248,12 @@ where
         let series: Vec<&[(f64, f64)]> = lines.iter().map(|l| l.1).collect();
         let (xr, fitted_y) = range(&series);
         let yr = fixed_y.map_or(fitted_y, |(lo, hi)| lo..hi);
-        let corner = emptiest_corner(&series, (xr.start, xr.end), (yr.start, yr.end));
         let mut chart = ChartBuilder::on(area)
             .caption(*title, ("sans-serif", 18))
             .margin(12)
             .x_label_area_size(30)
             .y_label_area_size(60)
-            .build_cartesian_2d(xr, yr)
+            .build_cartesian_2d(xr.clone(), yr.clone())
             .map_err(err)?;
         chart.configure_mesh().x_desc(x_desc).x_label_formatter(&|x| format!("{x:.0}")).draw().map_err(err)?;
         for &(name, pts, color) in lines {
@@ -270,6 +269,7 @@ where
         }
         // A lone series is named by the panel's title; a legend would only hide part of it.
         if lines.len() > 1 {
+            let corner = emptiest_corner(&series, (xr.start, xr.end), (yr.start, yr.end));
             chart.configure_series_labels().position(corner).background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(err)?;
         }
     }
@@ -281,6 +281,18 @@ where
 mod tests {
     use super::*;
 
+    /// `panels` drawn into a `w` x `h` RGB buffer.
+    fn render(panels: &[Panel], w: u32, h: u32) -> Vec<u8> {
+        let mut buf = vec![255u8; (w * h * 3) as usize];
+        draw_curves(&BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area(), panels, "x").unwrap();
+        buf
+    }
+
+    /// Whether pixel (x, y) of a `w`-wide buffer is `c`.
+    fn is_colour(buf: &[u8], w: u32, (x, y): (u32, u32), c: RGBColor) -> bool {
+        buf[((y * w + x) * 3) as usize..][..3] == [c.0, c.1, c.2]
+    }
+
     /// A noisy curve stays inside its panel. plotters strokes a wide polyline with miter joins,
     /// which at the sharp turns of a noisy series (an online run's loss) shoot spikes far past
     /// the plot area, over the caption and the axis labels.
@@ -291,11 +303,10 @@ mod tests {
         // Sharp turns, nearly vertical steps: the online loss's shape.
         let pts: Vec<(f64, f64)> = (0..320).map(|i| (i as f64, if i % 2 == 0 { 1110.0 } else { 1180.0 } + (i % 7) as f64)).collect();
         let panels: Vec<Panel> = vec![("noisy", vec![("loss", &pts, BLUE)], None)];
-        let mut buf = vec![255u8; (w * h * 3) as usize];
-        draw_curves(&BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area(), &panels, "x").unwrap();
+        let buf = render(&panels, w, h);
         // The panel's 12-pixel margins above the caption and below the axis labels, where no
         // curve belongs.
-        let blue_in_row = |y: u32| (0..w).any(|x| buf[((y * w + x) * 3) as usize..][..3] == [BLUE.0, BLUE.1, BLUE.2]);
+        let blue_in_row = |y: u32| (0..w).any(|x| is_colour(&buf, w, (x, y), BLUE));
         let outside: Vec<u32> = (0..12).chain(h - 12..h).filter(|&y| blue_in_row(y)).collect();
         assert!(outside.is_empty(), "the curve reaches rows {outside:?}, outside its panel");
     }
@@ -314,24 +325,26 @@ mod tests {
         assert_eq!(pick(&top, &top2), format!("{:?}", SeriesLabelPosition::LowerRight));
     }
 
-    /// A panel's only series is drawn whole: no legend box covers it (plotters puts one at the
-    /// middle right, where a flat curve runs).
+    /// A panel's only series is drawn whole: no legend box covers it. The curve runs along the
+    /// top of the panel and back along the bottom, through all four corners, so that a legend
+    /// anywhere plotters or `emptiest_corner` would put one hides part of it.
     #[test]
     fn a_lone_curve_is_not_hidden_behind_a_legend() {
         let (w, h) = (367u32, 450u32);
-        // Flat at mid-height, its ends a step up and down so that the panel spans it.
-        let mut pts: Vec<(f64, f64)> = (0..=100).map(|i| (i as f64, 5.0)).collect();
-        (pts[0].1, pts[100].1) = (6.0, 4.0);
-        let panels: Vec<Panel> = vec![("flat", vec![("distance", &pts, RED)], None)];
-        let mut buf = vec![255u8; (w * h * 3) as usize];
-        draw_curves(&BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area(), &panels, "x").unwrap();
-        let red = |x: u32, y: u32| buf[((y * w + x) * 3) as usize..][..3] == [RED.0, RED.1, RED.2];
-        // The flat part runs along one row at mid-height: every column between its ends holds red.
-        let row = (0..h).max_by_key(|&y| (0..w).filter(|&x| red(x, y)).count()).unwrap();
-        let cols: Vec<u32> = (0..w).filter(|&x| red(x, row)).collect();
-        let (first, last) = (cols[0], *cols.last().unwrap());
-        let gaps: Vec<u32> = (first..=last).filter(|&x| !(row.saturating_sub(2)..=row + 2).any(|y| red(x, y))).collect();
-        assert!(last - first > w / 2, "the curve spans columns {first}-{last} only");
-        assert!(gaps.is_empty(), "the curve is hidden in columns {gaps:?}");
+        let pts: Vec<(f64, f64)> = (0..=100).map(|i| (i as f64, 10.0)).chain((0..=100).rev().map(|i| (i as f64, 0.0))).collect();
+        let panels: Vec<Panel> = vec![("top and bottom", vec![("distance", &pts, RED)], None)];
+        let buf = render(&panels, w, h);
+        let red = |x: u32, y: u32| is_colour(&buf, w, (x, y), RED);
+        let reds_in_row = |y: u32| (0..w).filter(|&x| red(x, y)).count();
+        // The two flat parts: the rows with the most red in the top and the bottom half.
+        let top = (0..h / 2).max_by_key(|&y| reds_in_row(y)).unwrap();
+        let bottom = (h / 2..h).max_by_key(|&y| reds_in_row(y)).unwrap();
+        for row in [top, bottom] {
+            let cols: Vec<u32> = (0..w).filter(|&x| red(x, row)).collect();
+            let (first, last) = (cols[0], *cols.last().unwrap());
+            let gaps: Vec<u32> = (first..=last).filter(|&x| !(row.saturating_sub(2)..=row + 2).any(|y| red(x, y))).collect();
+            assert!(last - first > w / 2, "the curve's row {row} spans columns {first}-{last} only");
+            assert!(gaps.is_empty(), "the curve's row {row} is hidden in columns {gaps:?}");
+        }
     }
 }
