@@ -4,6 +4,7 @@ use crate::plot::{self, MazePlot, Trajectory};
 use crate::progress;
 use anyhow::{bail, Result};
 use clap::{Args, Subcommand};
+use indicatif::{FormattedDuration, HumanDuration};
 use salt_shared::Dataset;
 use salt_sim::collect::{self, DatasetKind, GenerateOptions};
 use salt_sim::controller::Behaviour;
@@ -114,8 +115,23 @@ pub fn generate(a: &GenerateArgs) -> Result<Dataset> {
     let behaviour = Behaviour::choose(a.behaviour, a.policy.as_deref(), &model)?;
     eprintln!("behaviour policy: {}", behaviour.describe(model.config.robot));
     let opts = GenerateOptions { kind: a.kind, episodes, workers, seed: a.seed, action_noise: a.action_noise, behaviour };
-    let pb = progress::bar((episodes * model.config.max_episode_steps) as u64, "transitions");
-    let (ds, report) = collect::generate(&model, &opts, |n| pb.set_position(n as u64))?;
+    let total = (episodes * model.config.max_episode_steps) as u64;
+    let pb = progress::bar(total, "transitions");
+    // The workers report from their own threads; a line that another is writing is skipped.
+    let lines = std::sync::Mutex::new(progress::LogLines::every(progress::LOG_EVERY));
+    let (ds, report) = collect::generate(&model, &opts, |n| {
+        pb.set_position(n as u64);
+        if let Ok(mut lines) = lines.try_lock() {
+            lines.tick(&pb, || {
+                let elapsed = pb.elapsed();
+                format!(
+                    "dataset: {n} of {total} transitions after {}, about {} to go",
+                    FormattedDuration(elapsed),
+                    HumanDuration(progress::time_to_go(elapsed, n as u64, total))
+                )
+            });
+        }
+    })?;
     pb.finish_and_clear();
     ds.write_d4rl(&a.out)?;
     eprintln!(

@@ -16,6 +16,8 @@ fn generate_info_and_plot() {
     let (ok, _, err) = salt(&["dataset", "generate", "--env", "pointmaze-medium", "--episodes", "4", "--workers", "2", "--out", d]);
     assert!(ok, "{err}");
     assert!(err.contains("2400 transitions"), "{err}");
+    // With stderr not a terminal the bar is hidden, and a line says how far the work is.
+    assert!(err.contains("dataset: ") && err.contains(" of 2400 transitions after "), "{err}");
     let (ok, out, err) = salt(&["dataset", "info", d, "--json"]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
