@@ -89,6 +89,11 @@ fn bar(total: u64, show: bool) -> ProgressBar {
 }
 
 pub fn train(opts: &TrainOptions) -> Result<TrainSummary> {
+    // Refused before the dataset is read and the run folder made: a run of no epochs would leave
+    // a folder without a checkpoint.
+    if opts.config.train.epochs == 0 {
+        bail!("0 epochs asked for (--epochs, or epochs in the config's [train]): nothing to train");
+    }
     let (ds, _) = Dataset::read(&opts.dataset)?;
     let src = opts.dataset.display().to_string();
     let mut config = opts.config.clone();
