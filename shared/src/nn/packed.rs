@@ -6,35 +6,62 @@
 //! bias and ReLU to separate passes. With the weights packed once per weights version and bias
 //! and ReLU fused into the kernel's store, these products run close to the FMA peak.
 //!
-//! Layout (AVX-512 CPUs): panel `j` holds columns `32j .. 32j + w_j` of B (`w_j = min(32, n -
-//! 32j)`), row by row (`w_j` floats per row of B), starting at offset `32 j k`. A packed matrix
-//! therefore has exactly `k * n` floats and can replace the plain matrix in a buffer of the same
-//! layout. Other CPUs keep B row-major and multiply with gemm.
+//! Layout: panel `j` holds columns `Pj .. Pj + w_j` of B (`w_j = min(P, n - Pj)`), row by row
+//! (`w_j` floats per row of B), starting at offset `P j k`, where the panel width P is two vector
+//! registers: 32 columns on AVX-512 CPUs, 16 on AVX2 ones. A packed matrix therefore has exactly
+//! `k * n` floats and can replace the plain matrix in a buffer of the same layout. CPUs without
+//! AVX2 keep B row-major and multiply with gemm.
 
-/// Columns per panel: two AVX-512 registers.
-pub const PANEL: usize = 32;
-/// Most rows one kernel call keeps in registers (2 accumulators each).
-const MAX_ROWS: usize = 8;
-
-/// Whether this CPU uses the panel layout and kernel (AVX-512); elsewhere "packed" means plain
-/// row-major B and the products go to gemm, which is faster there than portable panel code.
-fn use_panels() -> bool {
-    super::kernels::simd_tier() == super::kernels::SimdTier::Avx512
+/// How B is laid out, and so which kernel multiplies by it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Layout {
+    /// 32-column panels, the AVX-512 kernel.
+    Avx512Panels,
+    /// 16-column panels, the AVX2 kernel. On an AVX2-only Zen 3 it multiplies the planner's and
+    /// the GRU's shapes at 82-83 GFLOP/s a thread where gemm made 65-70 (`examples/packed_kernel`),
+    /// and a CEM iteration at the paper's sizes takes 0.875x gemm's time (docs/benchmarks.md).
+    Avx2Panels,
+    /// Row-major, multiplied by gemm.
+    Plain,
 }
+
+impl Layout {
+    /// This CPU's layout (the `SALT_SIMD` cap applies, as it does to the other kernels).
+    fn detected() -> Self {
+        match super::kernels::simd_tier() {
+            super::kernels::SimdTier::Avx512 => Layout::Avx512Panels,
+            super::kernels::SimdTier::Avx2 => Layout::Avx2Panels,
+            super::kernels::SimdTier::Baseline => Layout::Plain,
+        }
+    }
+
+    /// Columns per panel; a plain matrix is one panel of all `n`.
+    fn panel_width(self, n: usize) -> usize {
+        match self {
+            Layout::Avx512Panels => 32,
+            Layout::Avx2Panels => 16,
+            Layout::Plain => n.max(1),
+        }
+    }
+}
+
+/// Deepest slice of B per pass over the row blocks: a 256-deep panel (32 KB on AVX-512, 16 KB on
+/// AVX2) stays in L1 beside its block of x.
+const K_SLICE: usize = 256;
 
 /// Pack the PyTorch-layout weight `w` (`n x k`, i.e. `out x in`) as B = W^T.
 pub fn pack_transposed(w: &[f32], n: usize, k: usize, dst: &mut [f32]) {
-    pack_with(use_panels(), n, k, dst, |row, col| w[col * k + row]);
+    pack_with(Layout::detected(), n, k, dst, |row, col| w[col * k + row]);
 }
 
 /// Pack a row-major `k x n` matrix as B.
 pub fn pack(b: &[f32], k: usize, n: usize, dst: &mut [f32]) {
-    pack_with(use_panels(), n, k, dst, |row, col| b[row * n + col]);
+    pack_with(Layout::detected(), n, k, dst, |row, col| b[row * n + col]);
 }
 
-fn pack_with(panels: bool, n: usize, k: usize, dst: &mut [f32], at: impl Fn(usize, usize) -> f32) {
+fn pack_with(layout: Layout, n: usize, k: usize, dst: &mut [f32], at: impl Fn(usize, usize) -> f32) {
     assert!(dst.len() >= k * n, "packed buffer too small");
-    let panel_width = if panels { PANEL } else { n.max(1) };
+    let panel_width = layout.panel_width(n);
     for c0 in (0..n).step_by(panel_width) {
         let w = (n - c0).min(panel_width);
         let panel = &mut dst[k * c0..k * (c0 + w)];
@@ -51,19 +78,19 @@ fn pack_with(panels: bool, n: usize, k: usize, dst: &mut [f32], at: impl Fn(usiz
 #[allow(clippy::too_many_arguments)]
 pub fn matmul_bias(rows: usize, k: usize, n: usize, x: &[f32], ldx: usize, packed: &[f32], bias: &[f32], relu: bool, y: &mut [f32], ldy: usize) {
     assert!(bias.len() >= n, "matmul_bias: bias too small");
-    matmul_with(use_panels(), rows, k, n, x, ldx, packed, Some(bias), relu, y, ldy)
+    matmul_with(Layout::detected(), rows, k, n, x, ldx, packed, Some(bias), relu, y, ldy)
 }
 
 /// `y[r][..n] += x[r][..k] . B` (B packed as for `matmul_bias`).
 #[allow(clippy::too_many_arguments)]
 pub fn matmul_add(rows: usize, k: usize, n: usize, x: &[f32], ldx: usize, packed: &[f32], y: &mut [f32], ldy: usize) {
-    matmul_with(use_panels(), rows, k, n, x, ldx, packed, None, false, y, ldy)
+    matmul_with(Layout::detected(), rows, k, n, x, ldx, packed, None, false, y, ldy)
 }
 
 /// The product starting from `bias` (`Some`) or from the current `y` (`None`).
 #[allow(clippy::too_many_arguments)]
 fn matmul_with(
-    panels: bool,
+    layout: Layout,
     rows: usize,
     k: usize,
     n: usize,
@@ -82,11 +109,15 @@ fn matmul_with(
     assert!(y.len() >= (rows - 1) * ldy + n && ldy >= n, "matmul: y too small");
     assert!(packed.len() >= k * n, "matmul: weights too small");
     #[cfg(target_arch = "x86_64")]
-    if panels {
-        // SAFETY: panels are only chosen where AVX-512 was detected; the asserts above (and the
-        // callers' on `bias`) bound every access.
-        unsafe { avx512::matmul(rows, k, n, x.as_ptr(), ldx, packed.as_ptr(), bias.map(<[f32]>::as_ptr), relu, y.as_mut_ptr(), ldy) };
-        return;
+    {
+        let (xp, pp, bp, yp) = (x.as_ptr(), packed.as_ptr(), bias.map(<[f32]>::as_ptr), y.as_mut_ptr());
+        // SAFETY: each panel layout is only chosen where its instruction set was detected; the
+        // asserts above (and the callers' on `bias`) bound every access.
+        match layout {
+            Layout::Avx512Panels => return unsafe { avx512::matmul(rows, k, n, xp, ldx, pp, bp, relu, yp, ldy) },
+            Layout::Avx2Panels => return unsafe { avx2::matmul(rows, k, n, xp, ldx, pp, bp, relu, yp, ldy) },
+            Layout::Plain => {}
+        }
     }
     if let Some(bias) = bias {
         for r in 0..rows {
@@ -124,10 +155,10 @@ fn matmul_with(
     }
 }
 
-/// Split `rows` into blocks of at most `MAX_ROWS`, as even as possible (50 rows: 8,7,7,7,7,7,7),
-/// so that every kernel call keeps enough accumulators in flight.
-fn row_blocks(rows: usize) -> impl Iterator<Item = (usize, usize)> {
-    let blocks = rows.div_ceil(MAX_ROWS);
+/// Split `rows` into blocks of at most `max_rows`, as even as possible (50 rows in blocks of at
+/// most 8: 8,7,7,7,7,7,7), so that every kernel call keeps enough accumulators in flight.
+fn row_blocks(rows: usize, max_rows: usize) -> impl Iterator<Item = (usize, usize)> {
+    let blocks = rows.div_ceil(max_rows);
     let (base, extra) = (rows / blocks, rows % blocks);
     (0..blocks).scan(0, move |start, i| {
         let len = base + usize::from(i < extra);
@@ -137,16 +168,60 @@ fn row_blocks(rows: usize) -> impl Iterator<Item = (usize, usize)> {
     })
 }
 
+/// One block of rows times one slice of one panel: `(rows, k, x, panel, w, bias, relu, y)`, with
+/// `x` and `y` at the block's first row and `k` the slice's depth.
+#[cfg(target_arch = "x86_64")]
+type Block<'a> = &'a dyn Fn(usize, usize, *const f32, *const f32, usize, Option<*const f32>, bool, *mut f32);
+
+/// The walk both panel kernels share: over B's panels of `panel_width` columns, each in slices of
+/// at most K_SLICE rows, and over x's rows in blocks of at most `max_rows`. The panel is reused by
+/// every row block, so it must stay in L1 beside a block of x: a 288-deep AVX-512 panel (36 KB)
+/// and its x block (9 KB) do not fit a 48 KB L1, so deep products run in equal slices,
+/// accumulating through y. Accumulators start from `bias` if given, else from `y`.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn panel_walk(
+    panel_width: usize,
+    max_rows: usize,
+    rows: usize,
+    k: usize,
+    n: usize,
+    x: *const f32,
+    ldx: usize,
+    packed: *const f32,
+    bias: Option<*const f32>,
+    relu: bool,
+    y: *mut f32,
+    ldy: usize,
+    block: Block,
+) {
+    let slices = k.div_ceil(K_SLICE);
+    let slice = k.div_ceil(slices);
+    for c0 in (0..n).step_by(panel_width) {
+        let w = (n - c0).min(panel_width);
+        let panel = packed.add(k * c0);
+        for k0 in (0..k).step_by(slice) {
+            let kc = (k - k0).min(slice);
+            let last = k0 + kc == k;
+            let (p, act) = (panel.add(k0 * w), relu && last);
+            for (r0, len) in row_blocks(rows, max_rows) {
+                let (xr, yr) = (x.add(r0 * ldx + k0), y.add(r0 * ldy + c0));
+                let b = if k0 == 0 { bias.map(|b| b.add(c0)) } else { None };
+                block(len, kc, xr, p, w, b, act, yr);
+            }
+        }
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::{row_blocks, PANEL};
-    /// Deepest slice of B per pass over the row blocks (32 KB of panel).
-    const K_SLICE: usize = 256;
     use std::arch::x86_64::*;
+    /// Columns per panel: two registers.
+    const PANEL: usize = 32;
+    /// Most rows one kernel call keeps in registers (2 accumulators each).
+    const MAX_ROWS: usize = 8;
 
-    /// Accumulators start from `bias` if given, else from `y`.
     #[allow(clippy::too_many_arguments)]
-    #[target_feature(enable = "avx512f")]
     pub unsafe fn matmul(
         rows: usize,
         k: usize,
@@ -159,34 +234,20 @@ mod avx512 {
         y: *mut f32,
         ldy: usize,
     ) {
-        // The panel is reused by every row block, so it must stay in L1 beside a block of x: a
-        // 288-deep panel (36 KB) and its x block (9 KB) do not fit a 48 KB L1, so deep products
-        // run in equal slices of at most K_SLICE rows of B, accumulating through y.
-        let slices = k.div_ceil(K_SLICE);
-        let slice = k.div_ceil(slices);
-        for c0 in (0..n).step_by(PANEL) {
-            let w = (n - c0).min(PANEL);
-            let panel = packed.add(k * c0);
-            for k0 in (0..k).step_by(slice) {
-                let kc = (k - k0).min(slice);
-                let last = k0 + kc == k;
-                let (p, act) = (panel.add(k0 * w), relu && last);
-                for (r0, len) in row_blocks(rows) {
-                    let (xr, yr) = (x.add(r0 * ldx + k0), y.add(r0 * ldy + c0));
-                    let b = if k0 == 0 { bias.map(|b| b.add(c0)) } else { None };
-                    macro_rules! call {
-                        ($($m:literal)*) => {
-                            match (len, w > 16) {
-                                $(($m, true) => block::<$m, true>(kc, xr, ldx, p, w, b, act, yr, ldy),
-                                  ($m, false) => block::<$m, false>(kc, xr, ldx, p, w, b, act, yr, ldy),)*
-                                _ => unreachable!("row block of {len}"),
-                            }
-                        };
+        let block = |len: usize, kc, xr, p, w: usize, b, act, yr| {
+            macro_rules! call {
+                ($($m:literal)*) => {
+                    match (len, w > 16) {
+                        $(($m, true) => block::<$m, true>(kc, xr, ldx, p, w, b, act, yr, ldy),
+                          ($m, false) => block::<$m, false>(kc, xr, ldx, p, w, b, act, yr, ldy),)*
+                        _ => unreachable!("row block of {len}"),
                     }
-                    call!(1 2 3 4 5 6 7 8);
-                }
+                };
             }
-        }
+            // SAFETY: as for `matmul`; the walk keeps every block inside x, the panel and y.
+            unsafe { call!(1 2 3 4 5 6 7 8) }
+        };
+        super::panel_walk(PANEL, MAX_ROWS, rows, k, n, x, ldx, packed, bias, relu, y, ldy, &block);
     }
 
     /// `M` rows times one panel of width `w` (`TWO`: w > 16, two registers per row).
@@ -247,9 +308,131 @@ mod avx512 {
     }
 }
 
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+    /// Columns per panel: two registers.
+    const PANEL: usize = 16;
+    /// Most rows one kernel call keeps in registers: 12 accumulators, 2 panel registers and the
+    /// broadcast x of the 16 there are.
+    const MAX_ROWS: usize = 6;
+
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn matmul(
+        rows: usize,
+        k: usize,
+        n: usize,
+        x: *const f32,
+        ldx: usize,
+        packed: *const f32,
+        bias: Option<*const f32>,
+        relu: bool,
+        y: *mut f32,
+        ldy: usize,
+    ) {
+        let block = |len: usize, kc, xr, p, w: usize, b, act, yr| {
+            macro_rules! call {
+                ($($m:literal)*) => {
+                    match (len, w) {
+                        $(($m, 16) => block::<$m, true, true>(kc, xr, ldx, p, w, b, act, yr, ldy),
+                          ($m, 9..=15) => block::<$m, true, false>(kc, xr, ldx, p, w, b, act, yr, ldy),
+                          ($m, _) => block::<$m, false, false>(kc, xr, ldx, p, w, b, act, yr, ldy),)*
+                        _ => unreachable!("row block of {len}"),
+                    }
+                };
+            }
+            // SAFETY: as for `matmul`; the walk keeps every block inside x, the panel and y.
+            unsafe { call!(1 2 3 4 5 6) }
+        };
+        super::panel_walk(PANEL, MAX_ROWS, rows, k, n, x, ldx, packed, bias, relu, y, ldy, &block);
+    }
+
+    /// Lanes `0..width` (at most 8) set, for masked loads and stores.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn lanes(width: usize) -> __m256i {
+        _mm256_cmpgt_epi32(_mm256_set1_epi32(width.min(8) as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
+    }
+
+    /// 8 floats from `p`, only the lanes of `m` unless the panel is `FULL`.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn load<const FULL: bool>(p: *const f32, m: __m256i) -> __m256 {
+        if FULL {
+            _mm256_loadu_ps(p)
+        } else {
+            _mm256_maskload_ps(p, m)
+        }
+    }
+
+    /// `M` rows times one panel of width `w` (`TWO`: w > 8, two registers per row; `FULL`: w =
+    /// 16, so that no load or store needs a mask).
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn block<const M: usize, const TWO: bool, const FULL: bool>(
+        k: usize,
+        x: *const f32,
+        ldx: usize,
+        panel: *const f32,
+        w: usize,
+        bias: Option<*const f32>,
+        relu: bool,
+        y: *mut f32,
+        ldy: usize,
+    ) {
+        let (m0, m1) = (lanes(w), lanes(w.saturating_sub(8)));
+        let zero = _mm256_setzero_ps();
+        let (mut acc0, mut acc1) = ([zero; M], [zero; M]);
+        for r in 0..M {
+            let init = bias.unwrap_or(y.add(r * ldy));
+            acc0[r] = load::<FULL>(init, m0);
+            if TWO {
+                acc1[r] = load::<FULL>(init.add(8), m1);
+            }
+        }
+        for kk in 0..k {
+            let p = panel.add(kk * w);
+            let v0 = load::<FULL>(p, m0);
+            let v1 = if TWO { load::<FULL>(p.add(8), m1) } else { v0 };
+            for r in 0..M {
+                let a = _mm256_broadcast_ss(&*x.add(r * ldx + kk));
+                acc0[r] = _mm256_fmadd_ps(a, v0, acc0[r]);
+                if TWO {
+                    acc1[r] = _mm256_fmadd_ps(a, v1, acc1[r]);
+                }
+            }
+        }
+        for r in 0..M {
+            let (mut a0, mut a1) = (acc0[r], acc1[r]);
+            if relu {
+                a0 = _mm256_max_ps(a0, zero);
+                a1 = _mm256_max_ps(a1, zero);
+            }
+            let out = y.add(r * ldy);
+            if FULL {
+                _mm256_storeu_ps(out, a0);
+                _mm256_storeu_ps(out.add(8), a1);
+            } else {
+                _mm256_maskstore_ps(out, m0, a0);
+                if TWO {
+                    _mm256_maskstore_ps(out.add(8), m1, a1);
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The layouts this CPU can multiply by (`SALT_SIMD` caps them, as it caps the detected one).
+    fn layouts() -> Vec<Layout> {
+        let all = [Layout::Avx512Panels, Layout::Avx2Panels, Layout::Plain];
+        let from = all.iter().position(|&l| l == Layout::detected()).unwrap();
+        all[from..].to_vec()
+    }
 
     fn naive(rows: usize, k: usize, n: usize, x: &[f32], b: &[f32], bias: &[f32], relu: bool) -> Vec<f32> {
         let mut y = vec![0.0; rows * n];
@@ -272,25 +455,25 @@ mod tests {
             let bias: Vec<f32> = (0..n).map(|i| i as f32 * 0.1 - 1.0).collect();
             // The same B given transposed (PyTorch layout) must pack to the same panels.
             let w: Vec<f32> = (0..n * k).map(|i| b[(i % k) * n + i / k]).collect();
-            // Both layouts: panels (AVX-512 CPUs) and plain row-major (elsewhere, via gemm).
-            for panels in [use_panels(), false] {
+            // Every layout this CPU can multiply: an AVX-512 CPU runs the AVX2 kernel too.
+            for layout in layouts() {
                 let (mut packed, mut packed_t) = (vec![0.0; k * n], vec![0.0; k * n]);
-                pack_with(panels, n, k, &mut packed, |row, col| b[row * n + col]);
-                pack_with(panels, n, k, &mut packed_t, |row, col| w[col * k + row]);
+                pack_with(layout, n, k, &mut packed, |row, col| b[row * n + col]);
+                pack_with(layout, n, k, &mut packed_t, |row, col| w[col * k + row]);
                 assert_eq!(packed, packed_t);
                 for relu in [false, true] {
                     let want = naive(rows, k, n, &x, &b, &bias, relu);
                     let mut got = vec![f32::NAN; rows * n];
-                    matmul_with(panels, rows, k, n, &x, k, &packed, Some(&bias), relu, &mut got, n);
+                    matmul_with(layout, rows, k, n, &x, k, &packed, Some(&bias), relu, &mut got, n);
                     // Accumulating onto y = bias gives the same product.
                     let mut acc: Vec<f32> = (0..rows * n).map(|i| bias[i % n]).collect();
                     if !relu {
-                        matmul_with(panels, rows, k, n, &x, k, &packed, None, false, &mut acc, n);
+                        matmul_with(layout, rows, k, n, &x, k, &packed, None, false, &mut acc, n);
                     }
                     for (i, ((g, a), w)) in got.iter().zip(&acc).zip(&want).enumerate() {
                         let tol = 1e-4 * (1.0 + w.abs()) * (k as f32).sqrt();
-                        assert!((g - w).abs() < tol, "{rows}x{k}x{n} relu {relu} panels {panels} at {i}: {g} vs {w}");
-                        assert!(relu || (a - w).abs() < tol, "{rows}x{k}x{n} accumulate panels {panels} at {i}: {a} vs {w}");
+                        assert!((g - w).abs() < tol, "{rows}x{k}x{n} relu {relu} {layout:?} at {i}: {g} vs {w}");
+                        assert!(relu || (a - w).abs() < tol, "{rows}x{k}x{n} accumulate {layout:?} at {i}: {a} vs {w}");
                     }
                 }
             }
@@ -322,10 +505,11 @@ mod tests {
 
     #[test]
     fn row_blocks_cover_the_rows_evenly() {
-        for rows in 1..70 {
-            let blocks: Vec<_> = row_blocks(rows).collect();
+        for (rows, max_rows) in (1..70).flat_map(|r| [(r, 6), (r, 8)]) {
+            let blocks: Vec<_> = row_blocks(rows, max_rows).collect();
             assert_eq!(blocks.iter().map(|b| b.1).sum::<usize>(), rows);
-            assert!(blocks.iter().all(|b| b.1 >= 1 && b.1 <= MAX_ROWS));
+            assert!(blocks.iter().all(|b| b.1 >= 1 && b.1 <= max_rows));
+            assert!(blocks.iter().all(|b| b.1 + 1 >= blocks[0].1), "uneven: {blocks:?}");
             assert!(blocks.windows(2).all(|w| w[0].0 + w[0].1 == w[1].0));
         }
     }
