@@ -114,8 +114,8 @@ fn matmul_with(
         // SAFETY: each panel layout is only chosen where its instruction set was detected; the
         // asserts above (and the callers' on `bias`) bound every access.
         match layout {
-            Layout::Avx512Panels => return unsafe { avx512::matmul(rows, k, n, xp, ldx, pp, bp, relu, yp, ldy) },
-            Layout::Avx2Panels => return unsafe { avx2::matmul(rows, k, n, xp, ldx, pp, bp, relu, yp, ldy) },
+            Layout::Avx512Panels => return unsafe { panel_walk(avx512::KERNEL, rows, k, n, xp, ldx, pp, bp, relu, yp, ldy) },
+            Layout::Avx2Panels => return unsafe { panel_walk(avx2::KERNEL, rows, k, n, xp, ldx, pp, bp, relu, yp, ldy) },
             Layout::Plain => {}
         }
     }
@@ -168,10 +168,10 @@ fn row_blocks(rows: usize, max_rows: usize) -> impl Iterator<Item = (usize, usiz
     })
 }
 
-/// One block of rows times one slice of one panel: `(rows, k, x, panel, w, bias, relu, y)`, with
-/// `x` and `y` at the block's first row and `k` the slice's depth.
+/// One block of rows times one slice of one panel: `(rows, k, x, ldx, panel, w, bias, relu, y,
+/// ldy)`, with `x` and `y` at the block's first row and `k` the slice's depth.
 #[cfg(target_arch = "x86_64")]
-type Block<'a> = &'a dyn Fn(usize, usize, *const f32, *const f32, usize, Option<*const f32>, bool, *mut f32);
+type Block = unsafe fn(usize, usize, *const f32, usize, *const f32, usize, Option<*const f32>, bool, *mut f32, usize);
 
 /// The walk both panel kernels share: over B's panels of `panel_width` columns, each in slices of
 /// at most K_SLICE rows, and over x's rows in blocks of at most `max_rows`. The panel is reused by
@@ -181,8 +181,7 @@ type Block<'a> = &'a dyn Fn(usize, usize, *const f32, *const f32, usize, Option<
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn panel_walk(
-    panel_width: usize,
-    max_rows: usize,
+    (panel_width, max_rows, block): (usize, usize, Block),
     rows: usize,
     k: usize,
     n: usize,
@@ -193,7 +192,6 @@ unsafe fn panel_walk(
     relu: bool,
     y: *mut f32,
     ldy: usize,
-    block: Block,
 ) {
     let slices = k.div_ceil(K_SLICE);
     let slice = k.div_ceil(slices);
@@ -207,7 +205,7 @@ unsafe fn panel_walk(
             for (r0, len) in row_blocks(rows, max_rows) {
                 let (xr, yr) = (x.add(r0 * ldx + k0), y.add(r0 * ldy + c0));
                 let b = if k0 == 0 { bias.map(|b| b.add(c0)) } else { None };
-                block(len, kc, xr, p, w, b, act, yr);
+                block(len, kc, xr, ldx, p, w, b, act, yr, ldy);
             }
         }
     }
@@ -220,34 +218,33 @@ mod avx512 {
     const PANEL: usize = 32;
     /// Most rows one kernel call keeps in registers (2 accumulators each).
     const MAX_ROWS: usize = 8;
+    /// The panel width, the most rows a block holds, and the kernel of one block.
+    pub const KERNEL: (usize, usize, super::Block) = (PANEL, MAX_ROWS, block_of);
 
+    /// `block` for a block of `len` rows and a panel of width `w`.
     #[allow(clippy::too_many_arguments)]
-    pub unsafe fn matmul(
-        rows: usize,
+    unsafe fn block_of(
+        len: usize,
         k: usize,
-        n: usize,
         x: *const f32,
         ldx: usize,
-        packed: *const f32,
-        bias: Option<*const f32>,
+        p: *const f32,
+        w: usize,
+        b: Option<*const f32>,
         relu: bool,
         y: *mut f32,
         ldy: usize,
     ) {
-        let block = |len: usize, kc, xr, p, w: usize, b, act, yr| {
-            macro_rules! call {
-                ($($m:literal)*) => {
-                    match (len, w > 16) {
-                        $(($m, true) => block::<$m, true>(kc, xr, ldx, p, w, b, act, yr, ldy),
-                          ($m, false) => block::<$m, false>(kc, xr, ldx, p, w, b, act, yr, ldy),)*
-                        _ => unreachable!("row block of {len}"),
-                    }
-                };
-            }
-            // SAFETY: as for `matmul`; the walk keeps every block inside x, the panel and y.
-            unsafe { call!(1 2 3 4 5 6 7 8) }
-        };
-        super::panel_walk(PANEL, MAX_ROWS, rows, k, n, x, ldx, packed, bias, relu, y, ldy, &block);
+        macro_rules! call {
+            ($($m:literal)*) => {
+                match (len, w > 16) {
+                    $(($m, true) => block::<$m, true>(k, x, ldx, p, w, b, relu, y, ldy),
+                      ($m, false) => block::<$m, false>(k, x, ldx, p, w, b, relu, y, ldy),)*
+                    _ => unreachable!("row block of {len}"),
+                }
+            };
+        }
+        call!(1 2 3 4 5 6 7 8)
     }
 
     /// `M` rows times one panel of width `w` (`TWO`: w > 16, two registers per row).
@@ -316,35 +313,34 @@ mod avx2 {
     /// Most rows one kernel call keeps in registers: 12 accumulators, 2 panel registers and the
     /// broadcast x of the 16 there are.
     const MAX_ROWS: usize = 6;
+    /// The panel width, the most rows a block holds, and the kernel of one block.
+    pub const KERNEL: (usize, usize, super::Block) = (PANEL, MAX_ROWS, block_of);
 
+    /// `block` for a block of `len` rows and a panel of width `w`.
     #[allow(clippy::too_many_arguments)]
-    pub unsafe fn matmul(
-        rows: usize,
+    unsafe fn block_of(
+        len: usize,
         k: usize,
-        n: usize,
         x: *const f32,
         ldx: usize,
-        packed: *const f32,
-        bias: Option<*const f32>,
+        p: *const f32,
+        w: usize,
+        b: Option<*const f32>,
         relu: bool,
         y: *mut f32,
         ldy: usize,
     ) {
-        let block = |len: usize, kc, xr, p, w: usize, b, act, yr| {
-            macro_rules! call {
-                ($($m:literal)*) => {
-                    match (len, w) {
-                        $(($m, 16) => block::<$m, true, true>(kc, xr, ldx, p, w, b, act, yr, ldy),
-                          ($m, 9..=15) => block::<$m, true, false>(kc, xr, ldx, p, w, b, act, yr, ldy),
-                          ($m, _) => block::<$m, false, false>(kc, xr, ldx, p, w, b, act, yr, ldy),)*
-                        _ => unreachable!("row block of {len}"),
-                    }
-                };
-            }
-            // SAFETY: as for `matmul`; the walk keeps every block inside x, the panel and y.
-            unsafe { call!(1 2 3 4 5 6) }
-        };
-        super::panel_walk(PANEL, MAX_ROWS, rows, k, n, x, ldx, packed, bias, relu, y, ldy, &block);
+        macro_rules! call {
+            ($($m:literal)*) => {
+                match (len, w) {
+                    $(($m, 16) => block::<$m, true, true>(k, x, ldx, p, w, b, relu, y, ldy),
+                      ($m, 9..=15) => block::<$m, true, false>(k, x, ldx, p, w, b, relu, y, ldy),
+                      ($m, _) => block::<$m, false, false>(k, x, ldx, p, w, b, relu, y, ldy),)*
+                    _ => unreachable!("row block of {len}"),
+                }
+            };
+        }
+        call!(1 2 3 4 5 6)
     }
 
     /// Lanes `0..width` (at most 8) set, for masked loads and stores.
