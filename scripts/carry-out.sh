@@ -14,6 +14,8 @@
 #
 #   bash scripts/carry-out.sh            # the job in $SALT_RUNS (default ~/salt-runs)
 #   KEEP_RUNNING=1 bash scripts/carry-out.sh   # copy what is there without stopping the job
+#   AFTER_TRIALS=1 bash scripts/carry-out.sh   # stop once the evaluation under way records its
+#                                              # next trials (at most AFTER_TRIALS_MINUTES, 60)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS=${SALT_RUNS:-$HOME/salt-runs}
@@ -24,6 +26,25 @@ RAW=$OUT-raw
 CARRIED=results/antmaze-paper
 [ -x "$SALT" ] || { echo "carry-out: no salt binary at $SALT (set SALT)" >&2; exit 1; }
 [ -d "$OUT" ] || { echo "carry-out: no run in $OUT" >&2; exit 1; }
+
+# An evaluation runs its trials in batches (8 environments stepped together) and records a batch
+# when it ends, so a stop loses the batch under way: up to 8 trials of 10-20 minutes each with the
+# paper's CEM. AFTER_TRIALS=1 waits for that batch first (the evaluation is the job's `eval`
+# process, its folder the one after --out).
+if [ "${AFTER_TRIALS:-0}" = 1 ] && [ "${KEEP_RUNNING:-0}" != 1 ] && [ -f "$RUNS/job.pgid" ]; then
+    pgid=$(tr -d ' ' < "$RUNS/job.pgid")
+    eval_dir=$(ps -e -o pgid=,args= | awk -v g="$pgid" '$1 == g' | sed -n 's/.* eval .*--out \([^ ]*\).*/\1/p' | head -1)
+    if [ -n "$eval_dir" ]; then
+        recorded() { wc -l < "$eval_dir/trials.jsonl" 2> /dev/null || echo 0; }
+        before=$(recorded)
+        limit=$((SECONDS + 60 * ${AFTER_TRIALS_MINUTES:-60}))
+        echo "waiting for $eval_dir to record more than its $before trials (at most ${AFTER_TRIALS_MINUTES:-60} minutes)"
+        while [ "$(recorded)" -le "$before" ] && [ "$SECONDS" -lt "$limit" ] && pgrep -g "$pgid" > /dev/null; do
+            sleep 1
+        done
+        echo "$eval_dir: $(recorded) trials recorded"
+    fi
+fi
 
 # Stop the job: SIGTERM to its process group. Training writes its checkpoint at the signal,
 # `salt up` stops its roles in order, and an evaluation keeps every finished trial.

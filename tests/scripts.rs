@@ -32,6 +32,35 @@ fn training_checkpoint(path: &Path) -> Checkpoint {
 struct JobGroup {
     pgid: u32,
     reaped: Arc<AtomicBool>,
+    waiter: Option<std::thread::JoinHandle<()>>,
+}
+
+impl JobGroup {
+    /// Starts `cmd` in a process group of its own, written to `runs/job.pgid` as the paper job
+    /// writes its own. Reaped as soon as it ends: the script waits until no process of the group
+    /// is left, and a zombie still counts.
+    fn start(mut cmd: Command, runs: &Path) -> JobGroup {
+        let mut job = cmd.process_group(0).spawn().unwrap();
+        let (pgid, reaped) = (job.id(), Arc::new(AtomicBool::new(false)));
+        std::fs::create_dir_all(runs).unwrap();
+        std::fs::write(runs.join("job.pgid"), format!("{pgid}\n")).unwrap();
+        let flag = reaped.clone();
+        let waiter = std::thread::spawn(move || {
+            let _ = job.wait();
+            flag.store(true, Ordering::SeqCst);
+        });
+        JobGroup { pgid, reaped, waiter: Some(waiter) }
+    }
+
+    /// Whether the job has ended, within 5 s (the waiting thread returns a moment after the
+    /// script has seen the group empty).
+    fn stopped(&self) -> bool {
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while !self.waiter.as_ref().is_some_and(|w| w.is_finished()) && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        self.waiter.as_ref().is_some_and(|w| w.is_finished())
+    }
 }
 
 impl Drop for JobGroup {
@@ -67,6 +96,8 @@ fn run_script(checkout: &Path, script: &str, runs: &Path, salt: &Path, env: &[(&
         "ONLINE_EPISODES",
         "FIT_STEPS",
         "KEEP_RUNNING",
+        "AFTER_TRIALS",
+        "AFTER_TRIALS_MINUTES",
         "LOW_PRIORITY",
         "CARRIED",
     ] {
@@ -99,26 +130,12 @@ fn carry_out_stops_the_job_and_puts_its_state_into_the_checkout() {
     let metrics = "{\"epoch\":11}\n{\"epoch\":12}\n";
     std::fs::write(run.join("metrics.jsonl"), metrics).unwrap();
     std::fs::write(run.join("inspect-offline.json"), "{}").unwrap();
-    let mut job = Command::new("sleep").arg("600").process_group(0).spawn().unwrap();
-    let group = JobGroup { pgid: job.id(), reaped: Arc::new(AtomicBool::new(false)) };
-    std::fs::write(runs.join("job.pgid"), format!("{}\n", group.pgid)).unwrap();
-    // Reaped as soon as it ends: the script waits until no process of the group is left, and a
-    // zombie still counts.
-    let reaped = group.reaped.clone();
-    let job = std::thread::spawn(move || {
-        let status = job.wait();
-        reaped.store(true, Ordering::SeqCst);
-        status
-    });
+    let mut sleep = Command::new("sleep");
+    sleep.arg("600");
+    let job = JobGroup::start(sleep, &runs);
 
     let said = carry_out(&checkout, &runs);
-    // The waiting thread returns a moment after the script has seen the group empty.
-    let deadline = Instant::now() + Duration::from_secs(5);
-    while !job.is_finished() && Instant::now() < deadline {
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    let stopped = job.is_finished();
-    assert!(stopped, "the job is still running after carry-out:\n{said}");
+    assert!(job.stopped(), "the job is still running after carry-out:\n{said}");
     let in_progress = checkout.join("models/in-progress/antmaze-neural-paper.safetensors");
     let carried = Checkpoint::load(&in_progress).unwrap_or_else(|e| panic!("{e:#}\n{said}"));
     assert!(carried.adam.is_none(), "the carried state ships Adam's moments");
@@ -199,6 +216,32 @@ fn carry_out_stops_the_job_and_puts_its_state_into_the_checkout() {
         assert_eq!(kept.as_deref(), record.then_some(text), "{f}: {said}");
     }
     assert!(!carried_online.join("online.safetensors").exists(), "{said}");
+}
+
+/// With AFTER_TRIALS=1 the evaluation under way records its batch of trials before the job
+/// is stopped, where a plain stop would lose it.
+#[test]
+fn carry_out_after_trials_waits_for_the_batch_under_way() {
+    let dir = tempfile::tempdir().unwrap();
+    let checkout = scratch_checkout(dir.path(), "carry-out.sh");
+    let runs = dir.path().join("runs");
+    let eval = runs.join("paper/antmaze-neural-paper/eval-online");
+    std::fs::create_dir_all(&eval).unwrap();
+    std::fs::write(eval.join("eval.json"), "{}").unwrap();
+    std::fs::write(eval.join("trials.jsonl"), "{\"trial\":0}\n").unwrap();
+    // A stand-in evaluation, called as the job calls `salt eval`: it records its next trial
+    // after 2 s, then runs on until it is stopped.
+    let stand_in = dir.path().join("salt-bin");
+    std::fs::write(&stand_in, "sleep 2\necho '{\"trial\":1}' >> \"$3/trials.jsonl\"\nexec sleep 600\n").unwrap();
+    let mut eval_cmd = Command::new("bash");
+    eval_cmd.arg(&stand_in).args(["eval", "--out"]).arg(&eval);
+    let job = JobGroup::start(eval_cmd, &runs);
+
+    let said = run_script(&checkout, "carry-out.sh", &runs, Path::new(env!("CARGO_BIN_EXE_salt")), &[("AFTER_TRIALS", "1")]);
+    assert!(said.contains("waiting for") && said.contains("2 trials recorded"), "{said}");
+    assert!(job.stopped(), "the job is still running after carry-out:\n{said}");
+    let carried = std::fs::read_to_string(checkout.join("results/antmaze-paper/eval-online/trials.jsonl")).unwrap();
+    assert_eq!(carried.lines().count(), 2, "the batch under way was not carried: {said}");
 }
 
 /// A stand-in for the `salt` binary: it records each call in $CALLS, and writes the files the job
