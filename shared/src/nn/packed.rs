@@ -221,8 +221,10 @@ mod avx512 {
     /// The panel width, the most rows a block holds, and the kernel of one block.
     pub const KERNEL: (usize, usize, super::Block) = (PANEL, MAX_ROWS, block_of);
 
-    /// `block` for a block of `len` rows and a panel of width `w`.
+    /// `block` for a block of `len` rows and a panel of width `w` (compiled for AVX-512, so
+    /// that `block` inlines into it).
     #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f")]
     unsafe fn block_of(
         len: usize,
         k: usize,
@@ -316,8 +318,10 @@ mod avx2 {
     /// The panel width, the most rows a block holds, and the kernel of one block.
     pub const KERNEL: (usize, usize, super::Block) = (PANEL, MAX_ROWS, block_of);
 
-    /// `block` for a block of `len` rows and a panel of width `w`.
+    /// `block` for a block of `len` rows and a panel of width `w` (compiled for AVX2, so that
+    /// `block` inlines into it).
     #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2,fma")]
     unsafe fn block_of(
         len: usize,
         k: usize,
