@@ -18,8 +18,8 @@ enum Layout {
     /// 32-column panels, the AVX-512 kernel.
     Avx512Panels,
     /// 16-column panels, the AVX2 kernel. On an AVX2-only Zen 3 it multiplies the planner's and
-    /// the GRU's shapes at 82-83 GFLOP/s a thread where gemm made 65-70 (`examples/packed_kernel`),
-    /// and a CEM iteration at the paper's sizes takes 0.875x gemm's time (docs/benchmarks.md).
+    /// the GRU's shapes at 84-91 GFLOP/s a thread where gemm made 69-76 (`examples/packed_kernel`),
+    /// and a CEM iteration at the paper's sizes takes 0.88x gemm's time (docs/benchmarks.md).
     Avx2Panels,
     /// Row-major, multiplied by gemm.
     Plain,
