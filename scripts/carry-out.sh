@@ -108,7 +108,10 @@ carry_online() { # the files of $OUT/online to carry
 }
 # Its record (the curve's progress rows, the workers' episode records): what the run did.
 online_record=(online_progress.jsonl episodes sessions)
-if [ -f "$OUT/online.safetensors" ]; then
+if [ ! -d "$OUT/online" ]; then
+    # No run here (a machine that took the shipped model): the record carried in stays as it is.
+    true
+elif [ -f "$OUT/online.safetensors" ]; then
     ship "$OUT/online.safetensors" antmaze-medium-online.safetensors
     # The shipped model replaces the weights and the replay; the record stays.
     carry_online "${online_record[@]}"

@@ -216,6 +216,13 @@ fn carry_out_stops_the_job_and_puts_its_state_into_the_checkout() {
         assert_eq!(kept.as_deref(), record.then_some(text), "{f}: {said}");
     }
     assert!(!carried_online.join("online.safetensors").exists(), "{said}");
+
+    // The next machine takes the shipped model and has no run folder: the carried record stays.
+    std::fs::remove_dir_all(&online).unwrap();
+    let said = carry_out(&checkout, &runs);
+    for f in ["sessions", "online_progress.jsonl", "episodes/worker-0.jsonl"] {
+        assert!(carried_online.join(f).is_file(), "{f} of the carried record is gone: {said}");
+    }
 }
 
 /// With AFTER_TRIALS=1 the evaluation under way records its batch of trials before the job
