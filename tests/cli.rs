@@ -647,12 +647,15 @@ fn out_of_range_command_line_values_are_errors_not_panics() {
         (&["bench", "learner", "--preset", "nope"], "nope"),
         (&["bench", "planner", "--preset", "nope"], "nope"),
     ];
+    // The 0-epoch training's folder must not appear: none is left from an earlier run.
+    let _ = std::fs::remove_dir_all("/tmp/salt-no-epochs");
     for (args, expect) in cases {
         let (ok, out, err) = salt(args);
         assert!(!ok && err.contains(expect) && !err.contains("panicked"), "{args:?}: {out}{err}");
         // Refused before any work starts: the behaviour policy is not loaded, PyTorch not started.
         assert!(!err.contains("behaviour policy:") && !err.contains("PyTorch"), "{args:?}: {err}");
     }
+    assert!(!std::path::Path::new("/tmp/salt-no-epochs").exists(), "the refused 0-epoch training made its run folder");
 }
 
 /// What `models/` may ship, and what each is: every file there must be one of these, so that a
