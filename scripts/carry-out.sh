@@ -33,7 +33,7 @@ CARRIED=results/antmaze-paper
 # process, its folder the one after --out).
 if [ "${AFTER_TRIALS:-0}" = 1 ] && [ "${KEEP_RUNNING:-0}" != 1 ] && [ -f "$RUNS/job.pgid" ]; then
     pgid=$(tr -d ' ' < "$RUNS/job.pgid")
-    eval_dir=$(ps -e -o pgid=,args= | awk -v g="$pgid" '$1 == g' | sed -n 's/.* eval .*--out \([^ ]*\).*/\1/p' | head -1)
+    eval_dir=$(pgrep -a -g "$pgid" | sed -n 's/.* eval .*--out \([^ ]*\).*/\1/p' | head -1)
     if [ -n "$eval_dir" ]; then
         recorded() { wc -l < "$eval_dir/trials.jsonl" 2> /dev/null || echo 0; }
         before=$(recorded)

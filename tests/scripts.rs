@@ -8,8 +8,6 @@ use salt_shared::salt::{Checkpoint, Normalizer, SaltConfig, SaltModel};
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// A `tiny` checkpoint with Adam's moments, as training writes it.
@@ -28,11 +26,11 @@ fn training_checkpoint(path: &Path) -> Checkpoint {
 }
 
 /// The stand-in job's process group, killed when the test ends however it ends, unless its
-/// leader has been reaped (its id may then belong to another process).
+/// leader has been reaped (its id may then belong to another process): the thread that waits
+/// for it has finished.
 struct JobGroup {
     pgid: u32,
-    reaped: Arc<AtomicBool>,
-    waiter: Option<std::thread::JoinHandle<()>>,
+    waiter: std::thread::JoinHandle<()>,
 }
 
 impl JobGroup {
@@ -41,31 +39,29 @@ impl JobGroup {
     /// is left, and a zombie still counts.
     fn start(mut cmd: Command, runs: &Path) -> JobGroup {
         let mut job = cmd.process_group(0).spawn().unwrap();
-        let (pgid, reaped) = (job.id(), Arc::new(AtomicBool::new(false)));
+        let pgid = job.id();
         std::fs::create_dir_all(runs).unwrap();
         std::fs::write(runs.join("job.pgid"), format!("{pgid}\n")).unwrap();
-        let flag = reaped.clone();
         let waiter = std::thread::spawn(move || {
             let _ = job.wait();
-            flag.store(true, Ordering::SeqCst);
         });
-        JobGroup { pgid, reaped, waiter: Some(waiter) }
+        JobGroup { pgid, waiter }
     }
 
     /// Whether the job has ended, within 5 s (the waiting thread returns a moment after the
     /// script has seen the group empty).
     fn stopped(&self) -> bool {
         let deadline = Instant::now() + Duration::from_secs(5);
-        while !self.waiter.as_ref().is_some_and(|w| w.is_finished()) && Instant::now() < deadline {
+        while !self.waiter.is_finished() && Instant::now() < deadline {
             std::thread::sleep(Duration::from_millis(100));
         }
-        self.waiter.as_ref().is_some_and(|w| w.is_finished())
+        self.waiter.is_finished()
     }
 }
 
 impl Drop for JobGroup {
     fn drop(&mut self) {
-        if !self.reaped.load(Ordering::SeqCst) {
+        if !self.waiter.is_finished() {
             // The system call, not /usr/bin/kill: procps's kill, given "-KILL -PGID", killed
             // far more than the group on a Debian machine.
             unsafe { libc::kill(-(self.pgid as libc::pid_t), libc::SIGKILL) };
