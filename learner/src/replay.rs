@@ -197,8 +197,66 @@ fn known_kind(kind: u32) -> bool {
     matches!(kind, KIND_CHUNK_V1 | KIND_META_V1 | KIND_CHUNK | KIND_META)
 }
 
-/// (kind, body) of each record.
-type Records = Vec<(u32, Vec<u8>)>;
+/// A record's content, decoded whole before any of it is applied.
+enum Decoded {
+    Chunk(StoredChunk),
+    Meta(Meta),
+}
+
+/// A meta record: the counters, every key stored, per-worker counts and the recent episodes.
+struct Meta {
+    episodes: u64,
+    env_steps: u64,
+    duplicates: u64,
+    keys: Vec<ChunkKey>,
+    per_worker: Vec<(u32, WorkerCounts)>,
+    recent: Vec<RecentEpisode>,
+}
+
+/// Decode a framed record. One that does not decode as its kind, or leaves bytes over, is an
+/// error: a first-format record (whose CRC covered the body alone) with its kind damaged into
+/// another known kind passes the frame check, and would otherwise apply garbage.
+fn decode_record(kind: u32, body: &[u8]) -> Result<Decoded> {
+    let mut c = Cursor(body);
+    let record = match kind {
+        KIND_CHUNK | KIND_CHUNK_V1 => {
+            let header = decode_header(&mut c, kind == KIND_CHUNK)?;
+            let arrival_episode = c.u64()?;
+            // In u128: a damaged header's dimensions may overflow `payload_len`.
+            let (len, obs, act) = (header.len as u128, header.obs_dim as u128, header.act_dim as u128);
+            let bytes = usize::try_from(((len + 1) * obs + len * act) * 4).unwrap_or(usize::MAX);
+            let data = c.take(bytes)?.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect();
+            Decoded::Chunk(StoredChunk { header, data, arrival_episode })
+        }
+        KIND_META | KIND_META_V1 => {
+            let (episodes, env_steps, duplicates) = (c.u64()?, c.u64()?, c.u64()?);
+            let mut keys = Vec::new();
+            for _ in 0..c.u64()? {
+                keys.push((c.u32()?, c.u32()?, c.u64()?));
+            }
+            let mut per_worker = Vec::new();
+            for _ in 0..c.u64()? {
+                let w = c.u32()?;
+                per_worker.push((w, WorkerCounts { chunks: c.u64()?, worker_weights_version: c.u64()?, planner_weights_version: c.u64()? }));
+            }
+            let mut recent = Vec::new();
+            for _ in 0..c.u64()? {
+                let (worker, episode, ret, success, steps) = (c.u32()?, c.u64()?, c.f32()?, c.u32()? != 0, c.u32()?);
+                let final_distance = if kind == KIND_META { c.f32()? } else { f32::NAN };
+                recent.push(RecentEpisode { worker, episode, ret, success, steps, final_distance });
+            }
+            Decoded::Meta(Meta { episodes, env_steps, duplicates, keys, per_worker, recent })
+        }
+        k => bail!("unknown record kind {k}"),
+    };
+    if !c.0.is_empty() {
+        bail!("{} bytes left over after a record of kind {kind}", c.0.len());
+    }
+    Ok(record)
+}
+
+/// (offset, kind, body) of each record.
+type Records = Vec<(u64, u32, Vec<u8>)>;
 
 /// What a scan of a record file found: the intact records, the damaged byte ranges skipped
 /// between or after them, and where a record cut short by the end of the file (a crash
@@ -230,7 +288,7 @@ pub struct Recovery {
 
 /// (kind, frame length) of a valid record starting at `off`. A record written before the CRC
 /// covered the header (its CRC that of the body alone) is valid if its kind is one this file
-/// knows; a damaged kind there stays undetected only where it names another known kind.
+/// knows; a damaged kind there that names another known kind is caught by `decode_record`.
 fn frame_at(buf: &[u8], off: usize) -> Option<(u32, usize)> {
     let head = buf.get(off..off + 16)?;
     let word = |i: usize| u32::from_le_bytes(head[i..i + 4].try_into().expect("4 bytes"));
@@ -255,7 +313,7 @@ fn scan_records(path: &Path) -> Result<Scan> {
     let mut off = 0usize;
     while off < buf.len() {
         if let Some((kind, n)) = frame_at(&buf, off) {
-            scan.records.push((kind, buf[off + 16..off + n].to_vec()));
+            scan.records.push((off as u64, kind, buf[off + 16..off + n].to_vec()));
             off += n;
             continue;
         }
@@ -327,23 +385,17 @@ impl Replay {
         if snap.exists() {
             let scan = scan_records(&snap)?;
             // A snapshot is written aside and renamed, so even a cut-short end is damage.
-            let mut damage = scan.damage.clone();
+            let mut damage = scan.damage;
             damage.extend(scan.torn_at.map(|o| (o, std::fs::metadata(&snap).map_or(0, |m| m.len()) - o)));
-            let kept = scan.records.len();
-            for (kind, body) in scan.records {
-                r.apply(kind, &body).with_context(|| format!("replay snapshot {}", snap.display()))?;
-            }
+            let kept = r.apply_scanned(scan.records, &snap, &mut damage);
             if !damage.is_empty() {
                 damaged.push(DamagedFile { path: snap.clone(), moved_to: PathBuf::new(), damage, kept });
             }
         }
-        let scan = scan_records(&log_path)?;
-        let kept = scan.records.len();
-        for (kind, body) in scan.records {
-            r.apply(kind, &body).with_context(|| format!("replay log {}", log_path.display()))?;
-        }
+        let mut scan = scan_records(&log_path)?;
+        let kept = r.apply_scanned(scan.records, &log_path, &mut scan.damage);
         if !scan.damage.is_empty() {
-            damaged.push(DamagedFile { path: log_path.clone(), moved_to: PathBuf::new(), damage: scan.damage.clone(), kept });
+            damaged.push(DamagedFile { path: log_path.clone(), moved_to: PathBuf::new(), damage: scan.damage, kept });
         } else if let Some(valid) = scan.torn_at {
             eprintln!("learner: {} ends in a record cut short (a crash mid-write); keeping its first {valid} bytes", log_path.display());
             r.log.set_len(valid).with_context(|| format!("cannot truncate {}", log_path.display()))?;
@@ -386,38 +438,38 @@ impl Replay {
         Ok(rec)
     }
 
-    fn apply(&mut self, kind: u32, body: &[u8]) -> Result<()> {
-        let mut c = Cursor(body);
-        match kind {
-            KIND_CHUNK | KIND_CHUNK_V1 => {
-                let header = decode_header(&mut c, kind == KIND_CHUNK)?;
-                let arrival_episode = c.u64()?;
-                let n = header.payload_len();
-                let data: Vec<f32> = c.take(n * 4)?.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect();
-                self.store(StoredChunk { header, data, arrival_episode });
-            }
-            KIND_META | KIND_META_V1 => {
-                self.episodes = self.episodes.max(c.u64()?);
-                self.env_steps = self.env_steps.max(c.u64()?);
-                self.duplicates = self.duplicates.max(c.u64()?);
-                for _ in 0..c.u64()? {
-                    self.keys.insert((c.u32()?, c.u32()?, c.u64()?));
+    /// Apply a file's intact records in order; one that does not decode is damage (its range
+    /// added to `damage`, in order) and changes nothing. Returns how many were applied.
+    fn apply_scanned(&mut self, records: Records, path: &Path, damage: &mut Vec<(u64, u64)>) -> usize {
+        let mut kept = 0;
+        for (offset, kind, body) in records {
+            match decode_record(kind, &body) {
+                Ok(record) => {
+                    self.apply(record);
+                    kept += 1;
                 }
-                for _ in 0..c.u64()? {
-                    let w = c.u32()?;
-                    let counts = WorkerCounts { chunks: c.u64()?, worker_weights_version: c.u64()?, planner_weights_version: c.u64()? };
-                    self.per_worker.insert(w, counts);
-                }
-                self.recent.clear();
-                for _ in 0..c.u64()? {
-                    let (worker, episode, ret, success, steps) = (c.u32()?, c.u64()?, c.f32()?, c.u32()? != 0, c.u32()?);
-                    let final_distance = if kind == KIND_META { c.f32()? } else { f32::NAN };
-                    self.recent.push_back(RecentEpisode { worker, episode, ret, success, steps, final_distance });
+                Err(e) => {
+                    eprintln!("learner: {}: the record at byte {offset} does not decode ({e:#})", path.display());
+                    damage.push((offset, 16 + body.len() as u64));
                 }
             }
-            k => bail!("unknown record kind {k}"),
         }
-        Ok(())
+        damage.sort_unstable();
+        kept
+    }
+
+    fn apply(&mut self, record: Decoded) {
+        match record {
+            Decoded::Chunk(chunk) => self.store(chunk),
+            Decoded::Meta(m) => {
+                self.episodes = self.episodes.max(m.episodes);
+                self.env_steps = self.env_steps.max(m.env_steps);
+                self.duplicates = self.duplicates.max(m.duplicates);
+                self.keys.extend(m.keys);
+                self.per_worker.extend(m.per_worker);
+                self.recent = m.recent.into();
+            }
+        }
     }
 
     /// In-memory effect of a new chunk (also used on replay of the log).
@@ -720,6 +772,34 @@ mod tests {
             assert!(!has(spans[5].0), "header byte {field} ^ {value:#x}: the damaged record was kept");
             assert_eq!(r.len(), 11, "header byte {field} ^ {value:#x}");
             assert!(spans.iter().enumerate().all(|(i, (k, _))| i == 5 || has(*k)));
+        }
+    }
+
+    /// A first-format record (its CRC that of the body alone) whose kind was damaged into
+    /// another known kind passes the frame check. Its body does not decode as that kind (too
+    /// short, or bytes left over), so it is damage: the replay opens with every other record
+    /// and the file kept aside, where it had refused to open (a chunk read as a meta record) or
+    /// stored a chunk of shifted floats (a kind-3 chunk read as kind 1).
+    #[test]
+    fn a_first_format_record_of_a_damaged_kind_loses_only_its_record() {
+        for wrong_kind in [KIND_META_V1, KIND_CHUNK_V1] {
+            let dir = tempfile::tempdir().unwrap();
+            let spans = log_of(dir.path(), 6);
+            let log = dir.path().join("replay.log");
+            let mut bytes = std::fs::read(&log).unwrap();
+            let span = spans[3].1.clone();
+            let body = bytes[span.start + 16..span.end].to_vec();
+            bytes[span.start + 4..span.start + 8].copy_from_slice(&wrong_kind.to_le_bytes());
+            bytes[span.start + 12..span.start + 16].copy_from_slice(&crc32fast::hash(&body).to_le_bytes());
+            std::fs::write(&log, &bytes).unwrap();
+            let r = Replay::open(dir.path(), 1000).unwrap_or_else(|e| panic!("kind {wrong_kind}: {e:#}"));
+            let has = |k: ChunkKey| r.chunks.iter().any(|c| c.key() == k);
+            assert_eq!(r.len(), 5, "kind {wrong_kind}");
+            assert!(!has(spans[3].0) && spans.iter().enumerate().all(|(i, (k, _))| i == 3 || has(*k)), "kind {wrong_kind}");
+            assert!(r.chunks.iter().all(|c| c.data == data(c.header.seq)), "kind {wrong_kind}: a chunk's floats changed");
+            let rec = r.recovery.clone().unwrap();
+            assert_eq!(rec.files[0].damage, vec![(span.start as u64, span.len() as u64)], "kind {wrong_kind}");
+            assert_eq!((rec.files[0].kept, std::fs::read(&rec.files[0].moved_to).unwrap()), (5, bytes), "kind {wrong_kind}");
         }
     }
 
