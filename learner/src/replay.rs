@@ -222,10 +222,8 @@ fn decode_record(kind: u32, body: &[u8]) -> Result<Decoded> {
         KIND_CHUNK | KIND_CHUNK_V1 => {
             let header = decode_header(&mut c, kind == KIND_CHUNK)?;
             let arrival_episode = c.u64()?;
-            // In u128: a damaged header's dimensions may overflow `payload_len`.
-            let (len, obs, act) = (header.len as u128, header.obs_dim as u128, header.act_dim as u128);
-            let bytes = usize::try_from(((len + 1) * obs + len * act) * 4).unwrap_or(usize::MAX);
-            let data = c.take(bytes)?.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect();
+            let data =
+                c.take(header.payload_len().saturating_mul(4))?.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect();
             Decoded::Chunk(StoredChunk { header, data, arrival_episode })
         }
         KIND_META | KIND_META_V1 => {

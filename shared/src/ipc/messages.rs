@@ -69,8 +69,11 @@ pub struct ChunkHeader {
 }
 
 impl ChunkHeader {
+    /// Floats of observations and actions the header implies; `usize::MAX` where a damaged
+    /// header's dimensions would overflow it, so that no payload matches.
     pub fn payload_len(&self) -> usize {
-        (self.len as usize + 1) * self.obs_dim as usize + self.len as usize * self.act_dim as usize
+        let (len, obs, act) = (self.len as u128, self.obs_dim as u128, self.act_dim as u128);
+        usize::try_from((len + 1) * obs + len * act).unwrap_or(usize::MAX)
     }
 }
 
