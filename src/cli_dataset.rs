@@ -63,16 +63,30 @@ pub enum PlotCommand {
     /// Draw an online run's curve (success rate, loss) from its folder, also while it runs.
     Online(CurvePlotArgs),
     /// Draw a training's learning curve from its `--out` folder (metrics.jsonl), also while it
-    /// runs.
-    Training(CurvePlotArgs),
+    /// runs; with `--compare`, several trainings' validation curves in one figure.
+    Training(TrainingPlotArgs),
+}
+
+#[derive(Args)]
+pub struct TrainingPlotArgs {
+    /// The training's `--out` folder.
+    #[arg(long)]
+    pub run_dir: PathBuf,
+    /// Another training's folder, drawn beside it (repeatable): the validation policy
+    /// log-likelihood and action error of each run, one colour each.
+    #[arg(long)]
+    pub compare: Vec<PathBuf>,
+    /// Default: `<run_dir>/learning_curve.png`, or `<run_dir>/compared_curves.png` with `--compare`.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
 }
 
 #[derive(Args)]
 pub struct CurvePlotArgs {
-    /// The run's folder: an online run's `[run] dir` (default `runs/<name>`), a training's `--out`.
+    /// The online run's `[run] dir` (default `runs/<name>`).
     #[arg(long)]
     pub run_dir: PathBuf,
-    /// Default: `<run_dir>/online_curve.png`, `<run_dir>/learning_curve.png`.
+    /// Default: `<run_dir>/online_curve.png`.
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
@@ -192,6 +206,15 @@ fn dataset_trajectories(ds: &Dataset, max: usize) -> Vec<Trajectory> {
         .collect()
 }
 
+/// Each training folder named for the legend and paired with its metrics: by its last
+/// component, or by the whole path where two runs share one (`a/run`, `b/run`).
+fn training_runs(first: &Path, others: &[PathBuf]) -> Vec<(String, PathBuf)> {
+    let dirs: Vec<&Path> = std::iter::once(first).chain(others.iter().map(PathBuf::as_path)).collect();
+    let short = |d: &Path| d.file_name().map_or_else(|| d.display().to_string(), |n| n.to_string_lossy().into_owned());
+    let unique = dirs.iter().map(|d| short(d)).collect::<std::collections::HashSet<_>>().len() == dirs.len();
+    dirs.iter().map(|d| (if unique { short(d) } else { d.display().to_string() }, d.join("metrics.jsonl"))).collect()
+}
+
 pub fn plot(cmd: PlotCommand) -> Result<()> {
     let a = match cmd {
         PlotCommand::Maze(a) => a,
@@ -202,8 +225,15 @@ pub fn plot(cmd: PlotCommand) -> Result<()> {
             return Ok(());
         }
         PlotCommand::Training(t) => {
-            let out = t.out.unwrap_or_else(|| t.run_dir.join("learning_curve.png"));
-            crate::plot::learning_curve(&t.run_dir.join("metrics.jsonl"), &out, true)?;
+            let out = if t.compare.is_empty() {
+                let out = t.out.unwrap_or_else(|| t.run_dir.join("learning_curve.png"));
+                crate::plot::learning_curve(&t.run_dir.join("metrics.jsonl"), &out, true)?;
+                out
+            } else {
+                let out = t.out.unwrap_or_else(|| t.run_dir.join("compared_curves.png"));
+                crate::plot::compared_learning_curves(&training_runs(&t.run_dir, &t.compare), &out, true)?;
+                out
+            };
             eprintln!("wrote {}", out.display());
             return Ok(());
         }
@@ -237,4 +267,19 @@ pub fn plot(cmd: PlotCommand) -> Result<()> {
     plot::render(&p, &a.out)?;
     eprintln!("wrote {}", a.out.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn trainings_are_named_by_their_folder_unless_two_share_it() {
+        let names = |first: &str, others: &[&str]| -> Vec<String> {
+            training_runs(Path::new(first), &others.iter().map(PathBuf::from).collect::<Vec<_>>()).into_iter().map(|r| r.0).collect()
+        };
+        assert_eq!(names("runs/salt", &["runs/raw"]), ["salt", "raw"]);
+        assert_eq!(names("a/run", &["b/run"]), ["a/run", "b/run"]);
+        assert_eq!(training_runs(Path::new("runs/salt"), &[])[0].1, Path::new("runs/salt/metrics.jsonl"));
+    }
 }

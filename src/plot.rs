@@ -4,7 +4,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use salt_sim::Maze;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// One polyline to draw over the maze.
 pub struct Trajectory {
@@ -127,21 +127,50 @@ pub fn palette(i: usize) -> RGBColor {
 /// log-likelihood, in two panels. `while_written`: the training may still be appending, so a
 /// torn line is skipped.
 pub fn learning_curve(jsonl: &Path, out: &Path, while_written: bool) -> Result<()> {
-    let rows = read_jsonl(jsonl, while_written)?;
-    if rows.is_empty() {
-        bail!("{}: no finished epoch yet", jsonl.display());
-    }
-    let series = |f: &dyn Fn(&serde_json::Value) -> Option<f64>| -> Vec<(f64, f64)> {
-        rows.iter().filter_map(|r| Some((r["epoch"].as_f64()?, f(r)?))).collect()
-    };
-    let train = series(&|r| r["train_loss"].as_f64());
-    let val = series(&|r| r["val_loss"].as_f64());
-    let pol = series(&|r| r["val"]["policy"].as_f64());
+    let rows = epochs(jsonl, while_written)?;
+    let train = metric_per_epoch(&rows, &|r| r["train_loss"].as_f64());
+    let val = metric_per_epoch(&rows, &|r| r["val_loss"].as_f64());
+    let pol = metric_per_epoch(&rows, &|r| r["val"]["policy"].as_f64());
     let panels: Vec<Panel> = vec![
         ("negative ELBO per window", vec![("train", &train, BLUE), ("validation", &val, RED)], None),
         ("validation policy log-likelihood per window", vec![("log-likelihood", &pol, GREEN)], None),
     ];
     render_curves(out, &panels, "epoch")
+}
+
+/// Several trainings' validation curves side by side, one colour per run (`(name, metrics.jsonl)`):
+/// the policy's log-likelihood and its action error per epoch. The ELBO is left out: its state
+/// terms differ between a model with state abstraction and one without (`--raw-state`), so
+/// the two runs' losses do not compare.
+pub fn compared_learning_curves(runs: &[(String, PathBuf)], out: &Path, while_written: bool) -> Result<()> {
+    let mut pol = Vec::with_capacity(runs.len());
+    let mut mse = Vec::with_capacity(runs.len());
+    for (_, jsonl) in runs {
+        let rows = epochs(jsonl, while_written)?;
+        pol.push(metric_per_epoch(&rows, &|r| r["val"]["policy"].as_f64()));
+        mse.push(metric_per_epoch(&rows, &|r| r["val"]["action_mse"].as_f64()));
+    }
+    // One series a run, in the run's colour and under its name.
+    fn lines<'a>(runs: &'a [(String, PathBuf)], series: &'a [Vec<(f64, f64)>]) -> Vec<Line<'a>> {
+        runs.iter().zip(series).enumerate().map(|(i, ((name, _), s))| (name.as_str(), s.as_slice(), palette(i))).collect()
+    }
+    let panels: Vec<Panel> =
+        vec![("validation policy log-likelihood per window", lines(runs, &pol), None), ("validation action MSE", lines(runs, &mse), None)];
+    render_curves(out, &panels, "epoch")
+}
+
+/// A training's finished epochs, one row each; an error where there is none.
+fn epochs(jsonl: &Path, while_written: bool) -> Result<Vec<serde_json::Value>> {
+    let rows = read_jsonl(jsonl, while_written)?;
+    if rows.is_empty() {
+        bail!("{}: no finished epoch yet", jsonl.display());
+    }
+    Ok(rows)
+}
+
+/// `(epoch, value)` for each row that has both.
+fn metric_per_epoch(rows: &[serde_json::Value], value: &dyn Fn(&serde_json::Value) -> Option<f64>) -> Vec<(f64, f64)> {
+    rows.iter().filter_map(|r| Some((r["epoch"].as_f64()?, value(r)?))).collect()
 }
 
 /// One JSON object per non-empty line. `skip_malformed` for a file another process is still
@@ -225,8 +254,11 @@ fn emptiest_corner(series: &[&[(f64, f64)]], x: (f64, f64), y: (f64, f64)) -> Se
     .map_or(SeriesLabelPosition::UpperRight, |c| c.2)
 }
 
+/// A named series and its colour.
+type Line<'a> = (&'a str, &'a [(f64, f64)], RGBColor);
+
 /// Title, named series, and a fixed y range (or `None` to fit the data).
-type Panel<'a> = (&'a str, Vec<(&'a str, &'a [(f64, f64)], RGBColor)>, Option<(f64, f64)>);
+type Panel<'a> = (&'a str, Vec<Line<'a>>, Option<(f64, f64)>);
 
 fn draw_curves<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, panels: &[Panel], x_desc: &str) -> Result<()>
 where

@@ -248,6 +248,14 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     assert!(std::fs::metadata(p("curve.png")).unwrap().len() > 1000);
     let (ok, _, err) = salt(&["plot", "training", "--run-dir", &p("pm.hdf5")]);
     assert!(!ok && err.contains("metrics.jsonl"), "{err}");
+    // Beside another training: here the same epochs under another folder.
+    std::fs::create_dir_all(p("other")).unwrap();
+    std::fs::copy(p("train/metrics.jsonl"), p("other/metrics.jsonl")).unwrap();
+    let (ok, _, err) = salt(&["plot", "training", "--run-dir", &p("train"), "--compare", &p("other"), "--out", &p("compared.png")]);
+    assert!(ok, "{err}");
+    assert!(std::fs::metadata(p("compared.png")).unwrap().len() > 1000);
+    let (ok, _, err) = salt(&["plot", "training", "--run-dir", &p("train"), "--compare", &p("missing")]);
+    assert!(!ok && err.contains("missing/metrics.jsonl"), "{err}");
     let ck = p("train/checkpoint.safetensors");
     let (ok, out, err) = salt(&["inspect", "--checkpoint", &ck, "--dataset", &p("pm.hdf5"), "--json"]);
     assert!(ok, "{err}");
