@@ -222,8 +222,7 @@ fn decode_record(kind: u32, body: &[u8]) -> Result<Decoded> {
         KIND_CHUNK | KIND_CHUNK_V1 => {
             let header = decode_header(&mut c, kind == KIND_CHUNK)?;
             let arrival_episode = c.u64()?;
-            let data =
-                c.take(header.payload_len().saturating_mul(4))?.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect();
+            let data = salt_shared::salt::checkpoint::floats(c.take(header.payload_len().saturating_mul(4))?);
             Decoded::Chunk(StoredChunk { header, data, arrival_episode })
         }
         KIND_META | KIND_META_V1 => {
