@@ -63,6 +63,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         resume: None,
         checkpoint_minutes: 10.0,
         epochs: Some(a.epochs),
+        steps: None,
         steps_per_epoch: Some(a.steps_per_epoch),
         threads: None,
         val_batches: 4,

@@ -10,7 +10,8 @@ use std::path::PathBuf;
 
 #[derive(Args)]
 pub struct TrainArgs {
-    /// A preset (paper, small, tiny) or a TOML file (may start from `preset = "..."`).
+    /// A preset (paper, small, tiny; oposm, oposm-tiny: the OPOSM reference) or a TOML file
+    /// (may start from `preset = "..."`).
     #[arg(long, default_value = "small")]
     pub config: String,
     #[arg(long)]
@@ -27,6 +28,9 @@ pub struct TrainArgs {
     pub checkpoint_minutes: f64,
     #[arg(long)]
     pub epochs: Option<usize>,
+    /// Training steps in all (the OPOSM presets, which count steps, not epochs).
+    #[arg(long)]
+    pub steps: Option<u64>,
     #[arg(long)]
     pub steps_per_epoch: Option<usize>,
     #[arg(long)]
@@ -473,6 +477,12 @@ pub struct LearnerBenchArgs {
 }
 
 pub fn train_cmd(a: TrainArgs) -> Result<()> {
+    if salt_shared::oposm::config::PRESETS.contains(&a.config.as_str()) {
+        return oposm_train_cmd(a);
+    }
+    if a.steps.is_some() {
+        bail!("--steps counts the OPOSM presets' training; SALT's training runs for --epochs");
+    }
     let mut config = SaltConfig::resolve(&a.config)?;
     if let Some(e) = a.epochs {
         config.train.epochs = e;
@@ -574,5 +584,59 @@ pub fn bench_learner(a: LearnerBenchArgs) -> Result<()> {
             _ => println!("  PyTorch: not available"),
         }
     }
+    Ok(())
+}
+
+/// `salt train --config oposm`: the OPOSM reference; it resumes from `--out` by itself.
+fn oposm_train_cmd(a: TrainArgs) -> Result<()> {
+    use salt_learner::oposm_train::{train_oposm, OposmTrainOptions};
+    let mut config = salt_shared::oposm::OposmConfig::preset(&a.config)?;
+    for (flag, set) in [
+        ("--epochs", a.epochs.is_some()),
+        ("--steps-per-epoch", a.steps_per_epoch.is_some()),
+        ("--raw-state", a.raw_state),
+        ("--state-kl-weight", a.state_kl_weight.is_some()),
+        ("--skill-e-step", a.skill_e_step.is_some()),
+        ("--lr-final-scale", a.lr_final_scale.is_some()),
+        ("--policy-hidden", a.policy_hidden.is_some()),
+        ("--score-target", a.score_target.is_some()),
+        ("--resume", a.resume.is_some()),
+    ] {
+        if set {
+            bail!("{flag} is a SALT training flag; --config {} takes --steps, --threads and --matmul (it resumes from --out's checkpoint by itself)", a.config);
+        }
+    }
+    if let Some(s) = a.steps {
+        config.train.steps = s;
+    }
+    if let Some(t) = a.threads {
+        config.train.threads = salt_shared::checked_threads(t)?;
+    }
+    if let Some(m) = a.matmul {
+        config.train.matmul = m;
+    }
+    if !(a.checkpoint_minutes.is_finite() && a.checkpoint_minutes > 0.0 && a.checkpoint_minutes <= 1e6) {
+        bail!("--checkpoint-minutes must be a positive number of minutes, got {}", a.checkpoint_minutes);
+    }
+    let opts = OposmTrainOptions {
+        config,
+        dataset: a.dataset,
+        out_dir: a.out.clone(),
+        progress: true,
+        checkpoint_every: std::time::Duration::from_secs_f64(a.checkpoint_minutes * 60.0),
+        stop: Some(crate::cli_pipeline::stop_flag()?),
+    };
+    let s = train_oposm(&opts)?;
+    eprintln!(
+        "{} parameters, {} training / {} held-out windows, products: {}",
+        s.num_params,
+        s.train_windows,
+        s.val_windows,
+        salt_shared::nn::amx::describe(opts.config.train.matmul)
+    );
+    if let Some(step) = s.interrupted {
+        bail!("stopped by a signal at step {step}; {} holds where it stopped, and the same command goes on from it", s.checkpoint.display());
+    }
+    eprintln!("wrote {} (resumable), {} (the best held-out s_T loss) and {}", s.checkpoint.display(), s.best.display(), s.metrics_jsonl.display());
     Ok(())
 }

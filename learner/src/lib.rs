@@ -4,6 +4,7 @@ pub mod bc;
 pub mod bench;
 pub mod fit;
 pub mod online;
+pub mod oposm_train;
 pub mod policy_fit;
 pub mod proposal_fit;
 pub mod replay;

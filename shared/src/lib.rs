@@ -8,6 +8,7 @@ pub mod geodesic;
 pub mod ipc;
 pub mod maze;
 pub mod nn;
+pub mod oposm;
 pub mod paired_script;
 pub mod run;
 pub mod salt;

@@ -11,6 +11,7 @@ pub mod mlp;
 pub mod ops;
 pub mod packed;
 pub mod params;
+pub mod tower;
 
 pub mod testdata;
 

@@ -66,41 +66,9 @@ fn evaluate(m: &SaltModel, batch: &Batch, q: &[f32]) -> super::model::ElboTerms 
     m.elbo_shard(q, batch, 77, Pass::Evaluate, 1.0, &mut scratch, &mut Workspace::default())
 }
 
-/// Compare `g` with central differences of `loss` at three entries of every tensor that
-/// `include` names; returns the worst relative error found, with where.
+/// `nn::gradcheck::check_layout` on the model's layout.
 fn check_against_finite_differences(m: &SaltModel, p: &[f32], g: &[f32], loss: impl Fn(&[f32]) -> f64, include: impl Fn(&str) -> bool) -> String {
-    let mut q = p.to_vec();
-    let mut worst = (0.0f64, String::new());
-    for e in m.layout.entries.iter().filter(|e| include(&e.name)) {
-        let r = e.range();
-        let picks = [r.start, r.start + r.len() / 2, r.end - 1];
-        for &i in &picks {
-            // ReLUs make the loss piecewise smooth and f32 rounding adds noise: a kink inside
-            // [x-h, x+h] spoils large steps, cancellation noise spoils small ones. A correct
-            // gradient agrees with the central difference at some step; a wrong one at none.
-            let orig = q[i];
-            let ana = g[i] as f64;
-            let mut err = f64::INFINITY;
-            let mut num = f64::NAN;
-            for h in [1e-2f32, 5e-3, 2e-3, 1e-3, 5e-4, 2e-4, 1e-4] {
-                q[i] = orig + h;
-                let lp = loss(&q);
-                q[i] = orig - h;
-                let lm = loss(&q);
-                q[i] = orig;
-                let d = (lp - lm) / (2.0 * h as f64);
-                let e = (d - ana).abs() / (d.abs().max(ana.abs()) + 1e-2);
-                if e < err {
-                    (err, num) = (e, d);
-                }
-            }
-            if err > worst.0 {
-                worst = (err, format!("{}[{}]: analytic {ana:.5e} numeric {num:.5e}", e.name, i - r.start));
-            }
-            assert!(err < 3e-2, "{}[{}]: analytic {ana:.6e} vs numeric {num:.6e} (rel err {err:.2e})", e.name, i - r.start);
-        }
-    }
-    format!("{:.2e} at {}", worst.0, worst.1)
+    crate::nn::gradcheck::check_layout(&m.layout, p, g, loss, include)
 }
 
 /// The E-step of eq. (4): the skill encoder's gradient is that of -(policy log-likelihood - skill
