@@ -120,6 +120,8 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         basis_windows: 10_000,
         oracle_part: None,
         batch_envs: 10,
+        max_steps: None,
+        action: Default::default(),
         goal: None,
         threads: 0,
         matmul: salt_shared::nn::amx::MatmulPrecision::F32,

@@ -37,8 +37,9 @@ pub struct EvalArgs {
     /// model ranks the data's skills), proposal (the checkpoint's skill proposal, no search),
     /// library (the model's pick among the skills of the --library dataset's windows nearest
     /// the agent's abstract state), subgoals (the model's pick among the skill proposal's
-    /// sequences towards the goal and --candidates - 1 random free cells); default:
-    /// salt,lowlevel with --checkpoint, plus bc with --bc-checkpoint.
+    /// sequences towards the goal and --candidates - 1 random free cells), oposm (the OPOSM
+    /// reference on its own checkpoint, `salt train --config oposm`, planned as its authors'
+    /// code plans); default: salt,lowlevel with --checkpoint, plus bc with --bc-checkpoint.
     #[arg(long)]
     pub method: Option<String>,
     #[arg(long, default_value_t = 100)]
@@ -128,6 +129,13 @@ pub struct EvalArgs {
     /// Environments run (and planned for) together.
     #[arg(long, default_value_t = 8)]
     pub batch_envs: usize,
+    /// Steps an episode may last (default: the environment's own; OPOSM's protocol: 2000).
+    #[arg(long)]
+    pub max_steps: Option<usize>,
+    /// Method oposm: the low-level policy's action is a draw from its Gaussian (`sample`, the
+    /// authors') or its mean (`mean`).
+    #[arg(long, default_value = "sample")]
+    pub action: salt_planner::oposm::ActionChoice,
     /// Override the goal: "x,y" in world coordinates.
     #[arg(long)]
     pub goal: Option<String>,
@@ -300,7 +308,13 @@ fn parse_goal(s: &str) -> Result<[f64; 2]> {
 }
 
 pub fn eval_cmd(a: EvalArgs) -> Result<()> {
-    let env = EnvConfig::resolve_with_radius(&a.env, Some(a.success_radius))?;
+    let mut env = EnvConfig::resolve_with_radius(&a.env, Some(a.success_radius))?;
+    if let Some(n) = a.max_steps {
+        if !(1..=1_000_000).contains(&n) {
+            anyhow::bail!("--max-steps must be 1 to 1000000, got {n}");
+        }
+        env.max_episode_steps = n;
+    }
     let default_methods =
         [a.checkpoint.as_ref().map(|_| "salt,lowlevel"), a.bc_checkpoint.as_ref().map(|_| "bc")].into_iter().flatten().collect::<Vec<_>>().join(",");
     let method_list = a.method.clone().unwrap_or(default_methods);
@@ -316,7 +330,8 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             "proposal" => Ok(Method::Proposal),
             "library" => Ok(Method::Library),
             "subgoals" => Ok(Method::Subgoals),
-            other => Err(anyhow::anyhow!("unknown method '{other}' (salt, lowlevel, bc, oracle, choice, proposal, library, subgoals)")),
+            "oposm" => Ok(Method::Oposm),
+            other => Err(anyhow::anyhow!("unknown method '{other}' (salt, lowlevel, bc, oposm, oracle, choice, proposal, library, subgoals)")),
         })
         .collect::<Result<_>>()?;
     if methods.is_empty() {
@@ -336,6 +351,17 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         ..CemConfig::default()
     };
     cem.validate("salt eval")?;
+    let oposm = salt_planner::oposm::OposmPlanConfig {
+        cem: CemConfig { min_std: 0.0, sample_std: true, ..cem.clone() },
+        action: a.action,
+        ..Default::default()
+    };
+    if methods.contains(&Method::Oposm) {
+        if methods.len() > 1 {
+            anyhow::bail!("--method oposm plans with its own checkpoint: evaluate it alone");
+        }
+        oposm.validate("salt eval --method oposm")?;
+    }
     if let Some(r) = a.skill_noise {
         if !(r.is_finite() && (0.0..=10.0).contains(&r)) {
             anyhow::bail!("--skill-noise must be 0 to 10 standard deviations, got {r}");
@@ -383,6 +409,8 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         checkpoint: a.checkpoint.clone(),
         bc_checkpoint: a.bc_checkpoint.clone(),
         cem,
+        oposm,
+        max_steps: a.max_steps,
         candidates: a.candidates,
         library: a.library.clone(),
         library_windows: a.library_windows,

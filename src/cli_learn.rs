@@ -603,7 +603,10 @@ fn oposm_train_cmd(a: TrainArgs) -> Result<()> {
         ("--resume", a.resume.is_some()),
     ] {
         if set {
-            bail!("{flag} is a SALT training flag; --config {} takes --steps, --threads and --matmul (it resumes from --out's checkpoint by itself)", a.config);
+            bail!(
+                "{flag} is a SALT training flag; --config {} takes --steps, --threads and --matmul (it resumes from --out's checkpoint by itself)",
+                a.config
+            );
         }
     }
     if let Some(s) = a.steps {

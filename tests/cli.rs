@@ -800,6 +800,8 @@ fn results_reports_evaluation_folders_even_while_they_are_written() {
         goal: None,
         methods: vec![Method::Salt, Method::Lowlevel],
         cem: CemConfig::default(),
+        oposm: None,
+        max_episode_steps: None,
         candidates: None,
         library_sha256: None,
         library_windows: None,

@@ -138,7 +138,11 @@ pub fn train_oposm(opts: &OposmTrainOptions) -> Result<OposmTrainSummary> {
     let tc = config.train.clone();
 
     let bar = if opts.progress { ProgressBar::new(tc.steps) } else { ProgressBar::hidden() };
-    bar.set_style(ProgressStyle::with_template("OPOSM [{bar:30}] {pos}/{len} steps ({per_sec}, eta {eta}) {msg}").expect("static template").progress_chars("=> "));
+    bar.set_style(
+        ProgressStyle::with_template("OPOSM [{bar:30}] {pos}/{len} steps ({per_sec}, eta {eta}) {msg}")
+            .expect("static template")
+            .progress_chars("=> "),
+    );
     bar.set_position(start);
     let mut order = EpochOrder::default();
     let mut interval = Interval::default();

@@ -38,6 +38,10 @@ pub struct CemConfig {
     /// The sampling standard deviation of the first iteration (the paper: 1, the prior's own).
     #[serde(default = "unit")]
     pub start_std: f32,
+    /// Refit the standard deviation with the elites' sample estimator (divided by n - 1, as
+    /// `torch.std`, OPOSM's) instead of the population one (divided by n).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub sample_std: bool,
 }
 
 fn unit() -> f32 {
@@ -106,6 +110,7 @@ impl Default for CemConfig {
             execute: Execute::Mean,
             start: Start::Prior,
             start_std: 1.0,
+            sample_std: false,
         }
     }
 }
@@ -196,12 +201,13 @@ pub fn top_k(scores: &[f32], k: usize, idx: &mut Vec<usize>) {
     idx.truncate(k);
 }
 
-/// Refit mean and std (per coordinate) to the elites; std floored at `min_std`. Reads contiguous
-/// pieces of the elite rows (a per-coordinate loop strides across rows), in parallel over
-/// coordinate chunks.
-pub fn refit(cands: &[f32], width: usize, elites: &[usize], min_std: f32, mean: &mut [f32], std: &mut [f32]) {
+/// Refit mean and std (per coordinate) to the elites; std floored at `min_std`, and divided by
+/// n - 1 instead of n where `sample_std` (and n > 1). Reads contiguous pieces of the elite rows
+/// (a per-coordinate loop strides across rows), in parallel over coordinate chunks.
+pub fn refit(cands: &[f32], width: usize, elites: &[usize], (min_std, sample_std): (f32, bool), mean: &mut [f32], std: &mut [f32]) {
     const CHUNK: usize = 512;
     let n = elites.len() as f32;
+    let dof = if sample_std && elites.len() > 1 { n - 1.0 } else { n };
     mean[..width].par_chunks_mut(CHUNK).zip(std[..width].par_chunks_mut(CHUNK)).enumerate().for_each(|(ci, (m, s))| {
         let d0 = ci * CHUNK;
         m.fill(0.0);
@@ -213,7 +219,7 @@ pub fn refit(cands: &[f32], width: usize, elites: &[usize], min_std: f32, mean: 
         for &e in elites {
             s.iter_mut().zip(m.iter()).zip(&cands[e * width + d0..]).for_each(|((v, mu), x)| *v += (x - mu) * (x - mu));
         }
-        s.iter_mut().for_each(|v| *v = (*v / n).sqrt().max(min_std));
+        s.iter_mut().for_each(|v| *v = (*v / dof).sqrt().max(min_std));
     });
 }
 
@@ -272,7 +278,7 @@ pub fn optimise(cfg: &CemConfig, obj: &mut dyn Objective, seeds: &[u64], init: O
             top_k(&ws.scores[p * pop..(p + 1) * pop], elites, &mut ws.idx);
             plan.best.copy_from_slice(&cands[ws.idx[0] * width..(ws.idx[0] + 1) * width]);
             plan.best_score = ws.scores[p * pop + ws.idx[0]];
-            refit(cands, width, &ws.idx, cfg.min_std, &mut plan.mean, &mut plan.std);
+            refit(cands, width, &ws.idx, (cfg.min_std, cfg.sample_std), &mut plan.mean, &mut plan.std);
         }
     }
     plans

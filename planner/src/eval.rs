@@ -45,6 +45,9 @@ pub enum Method {
     /// plan, and the low-level policy executes the best one's first skill. The choice's
     /// candidates made by the model instead of the simulator. Beyond the paper's protocol.
     Subgoals,
+    /// OPOSM, the reference of the paper's table, planned as its authors' AntMaze evaluation
+    /// does (`oposm.rs`): its own checkpoint (`salt train --config oposm`).
+    Oposm,
 }
 
 impl Method {
@@ -68,6 +71,7 @@ impl std::fmt::Display for Method {
             Method::Proposal => "proposal",
             Method::Library => "library",
             Method::Subgoals => "subgoals",
+            Method::Oposm => "oposm",
         })
     }
 }
@@ -316,7 +320,17 @@ mod tests {
 
     #[test]
     fn methods_print_as_trials_jsonl_names_them() {
-        for m in [Method::Salt, Method::Lowlevel, Method::Bc, Method::Oracle, Method::Choice, Method::Proposal, Method::Library, Method::Subgoals] {
+        for m in [
+            Method::Salt,
+            Method::Lowlevel,
+            Method::Bc,
+            Method::Oracle,
+            Method::Choice,
+            Method::Proposal,
+            Method::Library,
+            Method::Subgoals,
+            Method::Oposm,
+        ] {
             assert_eq!(serde_json::to_value(m).unwrap(), serde_json::Value::String(m.to_string()));
         }
     }

@@ -8,6 +8,7 @@ use crate::bc_policy::BcPolicy;
 use crate::cem::CemConfig;
 use crate::eval::{evaluate, BatchPolicy, EvalOptions, Method, MethodSummary, TrialRecord};
 use crate::library::SkillLibrary;
+use crate::oposm::{OposmPlanConfig, OposmPolicy};
 use crate::oracle::OracleSkills;
 use crate::salt_policy::SaltPolicy;
 use crate::skill_basis::{BasisPart, SkillBasis};
@@ -31,6 +32,11 @@ pub struct EvalRun {
     /// The behaviour-cloning checkpoint (method `bc`).
     pub bc_checkpoint: Option<PathBuf>,
     pub cem: CemConfig,
+    /// `Method::Oposm`'s planner (its checkpoint is `checkpoint`).
+    pub oposm: OposmPlanConfig,
+    /// The episode length where it is not the environment's own (recorded with the settings;
+    /// `env` already has it).
+    pub max_steps: Option<usize>,
     /// Look-aheads per decision for `Method::Choice` (the goal's and random cells'), or the
     /// nearest windows scored per decision for `Method::Library`.
     pub candidates: usize,
@@ -110,7 +116,19 @@ impl EvalRun {
                 "--compare-oracle measures the executed skills against the oracle's: it goes with --method proposal, salt or lowlevel, not {m}"
             );
         }
+        let oposm = self.methods.contains(&Method::Oposm);
+        let oposm_ck = match (&self.checkpoint, oposm) {
+            (Some(path), true) => Some(salt_shared::oposm::OposmCheckpoint::load(path)?),
+            (None, true) => anyhow::bail!("method oposm needs --checkpoint (an OPOSM checkpoint, `salt train --config oposm`)"),
+            _ => None,
+        };
+        // OPOSM's products for the whole run (a SALT agent sets its own).
+        let _products = oposm
+            .then(|| salt_shared::nn::amx::PrecisionGuard::set(self.matmul))
+            .transpose()
+            .map_err(|e| anyhow!("--matmul {}: {e}", self.matmul))?;
         let mut agent = match &self.checkpoint {
+            Some(_) if oposm => None,
             Some(path) => {
                 let mut agent = Agent::new(Checkpoint::load(path)?, self.threads)?;
                 agent.check_env(&self.env, &path.display().to_string())?;
@@ -145,7 +163,9 @@ impl EvalRun {
             batch_envs: self.batch_envs,
             goal: self.goal,
             methods: self.methods.clone(),
-            cem: self.cem.clone(),
+            cem: if oposm { self.oposm.cem.clone() } else { self.cem.clone() },
+            oposm: oposm.then(|| self.oposm.clone()),
+            max_episode_steps: self.max_steps,
             candidates: self.methods.iter().any(|m| matches!(m, Method::Choice | Method::Library | Method::Subgoals)).then_some(self.candidates),
             library_sha256: match (&self.library, self.methods.contains(&Method::Library)) {
                 (Some(path), true) => Some(salt_shared::file_sha256(path)?),
@@ -226,6 +246,18 @@ impl EvalRun {
                 Ok(OracleSkills::with_candidates(Behaviour::choose(None, None, &env)?, env, candidates))
             };
             let mut policy: Box<dyn BatchPolicy + '_> = match method {
+                Method::Oposm => {
+                    let ck = oposm_ck.clone().ok_or_else(|| anyhow!("method oposm needs --checkpoint"))?;
+                    if ck.config.model.obs_dim != EnvModel::new(self.env.clone())?.obs_dim() {
+                        anyhow::bail!(
+                            "{}: an OPOSM model of {}-dimensional observations cannot plan in '{}'",
+                            self.checkpoint.as_ref().map_or(String::new(), |p| p.display().to_string()),
+                            ck.config.model.obs_dim,
+                            self.env.name
+                        );
+                    }
+                    Box::new(OposmPolicy::new(ck, self.oposm.clone())?)
+                }
                 Method::Bc => Box::new(BcPolicy::new(bc.clone().ok_or_else(|| anyhow!("method bc needs --bc-checkpoint"))?)),
                 Method::Oracle | Method::Choice => {
                     let look_ahead = look_ahead(if method == Method::Choice { self.candidates } else { 1 })?;

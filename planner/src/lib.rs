@@ -9,6 +9,7 @@ pub mod eval;
 pub mod eval_run;
 pub mod inspect;
 pub mod library;
+pub mod oposm;
 pub mod oracle;
 pub mod plan_check;
 pub mod proposal_dagger;

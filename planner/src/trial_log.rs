@@ -23,6 +23,12 @@ pub struct EvalSettings {
     pub goal: Option<[f64; 2]>,
     pub methods: Vec<Method>,
     pub cem: CemConfig,
+    /// `Method::Oposm`'s planner settings (absent for the other methods).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub oposm: Option<crate::oposm::OposmPlanConfig>,
+    /// The episode length where it was not the environment's own (absent: the environment's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_episode_steps: Option<usize>,
     /// Look-aheads per decision of `Method::Choice`, or windows scored per decision of
     /// `Method::Library` (absent where neither is evaluated).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -237,6 +243,8 @@ mod tests {
             goal: None,
             methods: vec![Method::Salt, Method::Lowlevel],
             cem: CemConfig::default(),
+            oposm: None,
+            max_episode_steps: None,
             candidates: None,
             library_sha256: None,
             library_windows: None,

@@ -122,13 +122,16 @@ fn elite_selection_and_refit_are_exact() {
     // Candidates of width 2; elites 1, 3, 4.
     let cands = [0.0f32, 0.0, 1.0, 2.0, 9.0, 9.0, 3.0, 2.0, 2.0, 5.0];
     let (mut mean, mut std) = (vec![0.0; 2], vec![0.0; 2]);
-    refit(&cands, 2, &idx, 1e-3, &mut mean, &mut std);
+    refit(&cands, 2, &idx, (1e-3, false), &mut mean, &mut std);
     assert_eq!(mean, vec![2.0, 3.0]);
     let sd0 = ((1.0f32 + 1.0 + 0.0) / 3.0).sqrt();
     let sd1 = ((1.0f32 + 1.0 + 4.0) / 3.0).sqrt();
     assert!((std[0] - sd0).abs() < 1e-6 && (std[1] - sd1).abs() < 1e-6);
+    // The sample estimator (OPOSM's torch.std) divides by n - 1.
+    refit(&cands, 2, &idx, (0.0, true), &mut mean, &mut std);
+    assert!((std[0] - (2.0f32 / 2.0).sqrt()).abs() < 1e-6 && (std[1] - (6.0f32 / 2.0).sqrt()).abs() < 1e-6, "{std:?}");
     // The floor applies when elites coincide.
-    refit(&cands, 2, &[1, 1], 0.05, &mut mean, &mut std);
+    refit(&cands, 2, &[1, 1], (0.05, false), &mut mean, &mut std);
     assert_eq!(std, vec![0.05, 0.05]);
 }
 

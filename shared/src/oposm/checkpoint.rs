@@ -66,14 +66,14 @@ impl OposmCheckpoint {
             Some(other) => bail!("{src}: format '{other}', expected '{FORMAT}' (a SALT checkpoint goes to `--method salt`, not `oposm`)"),
             None => bail!("{src}: no 'format' in its metadata: not written by `salt train --config oposm`"),
         }
-        let config: OposmConfig =
-            serde_json::from_str(meta.get("config").with_context(|| format!("{src}: no 'config' in its metadata"))?).with_context(|| format!("{src}: its config"))?;
+        let config: OposmConfig = serde_json::from_str(meta.get("config").with_context(|| format!("{src}: no 'config' in its metadata"))?)
+            .with_context(|| format!("{src}: its config"))?;
         config.validate().with_context(|| format!("{src}: its config"))?;
         if config.model.obs_dim == 0 || config.model.act_dim == 0 {
             bail!("{src}: its config has no data dimensions");
         }
-        let state: OposmTrainState =
-            serde_json::from_str(meta.get("state").with_context(|| format!("{src}: no 'state' in its metadata"))?).with_context(|| format!("{src}: its state"))?;
+        let state: OposmTrainState = serde_json::from_str(meta.get("state").with_context(|| format!("{src}: no 'state' in its metadata"))?)
+            .with_context(|| format!("{src}: its state"))?;
         let model = OposmModel::new(&config.model);
         let mut params = vec![0.0; model.num_params()];
         let has_adam = tensors.keys().any(|k| k.starts_with("adam."));
