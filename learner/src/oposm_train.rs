@@ -177,6 +177,11 @@ pub fn train_oposm(opts: &OposmTrainOptions) -> Result<OposmTrainSummary> {
         if trainer.step % 20 == 0 {
             bar.set_message(format!("E {:.3} M {:.3}", s.e_loss, s.m_loss));
         }
+        // Where no bar is drawn (a log file), a line now and then says how far it is.
+        if opts.progress && !std::io::IsTerminal::is_terminal(&std::io::stderr()) && trainer.step % 200 == 0 {
+            let rate = (trainer.step - start) as f64 / t0.elapsed().as_secs_f64().max(1e-9);
+            eprintln!("step {}/{}: {rate:.2} steps/s, E {:.4} M {:.4}", trainer.step, tc.steps, s.e_loss, s.m_loss);
+        }
         let at_val = trainer.step % tc.val_every == 0 || trainer.step == tc.steps;
         if at_val {
             let mut terms = OposmTerms::default();
