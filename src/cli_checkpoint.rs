@@ -54,6 +54,20 @@ pub fn refuse_out_over_checkpoint(out: &Path, checkpoint: &Path, command: &str) 
 /// moments; `salt eval`, `inspect` and `up` read it as they read any checkpoint.
 pub fn export_cmd(a: ExportArgs) -> Result<()> {
     refuse_out_over_checkpoint(&a.out, &a.checkpoint, "export")?;
+    if salt_shared::oposm::checkpoint::is_oposm_file(&a.checkpoint)? {
+        let ck = salt_shared::oposm::OposmCheckpoint::load(&a.checkpoint)?.weights_only();
+        ck.save(&a.out)?;
+        let bytes = std::fs::read(&a.out).with_context(|| format!("cannot read back {}", a.out.display()))?;
+        println!(
+            "{}: OPOSM, {} parameters and training state (step {}), {:.1} MB, sha256 {}",
+            a.out.display(),
+            ck.params.len(),
+            ck.state.step,
+            bytes.len() as f64 / 1e6,
+            salt_shared::sha256_hex(&bytes)
+        );
+        return Ok(());
+    }
     let mut ck = Checkpoint::load(&a.checkpoint)?;
     ck.adam = None;
     ck.save(&a.out)?;

@@ -116,8 +116,19 @@ pub fn train_oposm(opts: &OposmTrainOptions) -> Result<OposmTrainSummary> {
         }
         let mut t = OposmTrainer::new(model, ck.params, config.train.threads, config.train.seed, (config.train.alpha, config.train.beta))?;
         t.step = ck.state.step;
-        t.adam = ck.adam.with_context(|| format!("{} has no Adam moments to resume from", ck_path.display()))?;
-        (t, ck.state)
+        let mut state = ck.state;
+        match ck.adam {
+            Some(adam) => t.adam = adam,
+            None => {
+                // A weights-only checkpoint carried between machines: Adam starts afresh here,
+                // and the state says where.
+                eprintln!("{}: no Adam moments (a carried checkpoint); they start afresh at step {}", ck_path.display(), t.step);
+                let key = "adam_restarted_at_steps";
+                let at = state.info.get(key).map_or(t.step.to_string(), |v| format!("{v},{}", t.step));
+                state.info.insert(key.into(), at);
+            }
+        }
+        (t, state)
     } else {
         let params = model.layout.init(config.train.seed);
         let mut state = OposmTrainState::default();

@@ -34,6 +34,31 @@ pub struct OposmCheckpoint {
     pub state: OposmTrainState,
 }
 
+/// Whether the safetensors file at `path` is an OPOSM checkpoint (by its header's format); a
+/// file that cannot be read is an error naming it.
+pub fn is_oposm_file(path: &Path) -> Result<bool> {
+    use std::io::Read;
+    let src = format!("checkpoint {}", path.display());
+    let mut f = std::fs::File::open(path).with_context(|| format!("cannot read {src}"))?;
+    let mut len = [0u8; 8];
+    if f.read_exact(&mut len).is_err() {
+        return Ok(false);
+    }
+    let n = u64::from_le_bytes(len);
+    if n > 100_000_000 {
+        return Ok(false);
+    }
+    let mut header = vec![0u8; n as usize];
+    if f.read_exact(&mut header).is_err() {
+        return Ok(false);
+    }
+    let v: serde_json::Value = match serde_json::from_slice(&header) {
+        Ok(v) => v,
+        Err(_) => return Ok(false),
+    };
+    Ok(v.get("__metadata__").and_then(|m| m.get("format")).and_then(|f| f.as_str()) == Some(FORMAT))
+}
+
 impl OposmCheckpoint {
     pub fn save(&self, path: &Path) -> Result<()> {
         let model = OposmModel::new(&self.config.model);
