@@ -159,10 +159,11 @@ pub fn train_oposm(opts: &OposmTrainOptions) -> Result<OposmTrainSummary> {
     let mut interval = Interval::default();
     let mut rows = rows_before;
     let (t0, mut last_save) = (Instant::now(), Instant::now());
-    let seconds_before = rows.last().map_or(0.0, |r| r.seconds);
+    let seconds_before = state.seconds;
     let save = |trainer: &OposmTrainer, state: &OposmTrainState, path: &Path| -> Result<()> {
         let mut s = state.clone();
         s.step = trainer.step;
+        s.seconds = seconds_before + t0.elapsed().as_secs_f64();
         OposmCheckpoint { config: config.clone(), params: trainer.params.clone(), adam: Some(trainer.adam.clone()), state: s }.save(path)
     };
     let mut interrupted = None;
@@ -206,6 +207,7 @@ pub fn train_oposm(opts: &OposmTrainOptions) -> Result<OposmTrainSummary> {
                 state.best_step = Some(trainer.step);
                 let mut s = state.clone();
                 s.step = trainer.step;
+                s.seconds = seconds_before + t0.elapsed().as_secs_f64();
                 OposmCheckpoint { config: config.clone(), params: trainer.params.clone(), adam: None, state: s }.save(&best_path)?;
             }
             let n = interval.steps.max(1) as f64;

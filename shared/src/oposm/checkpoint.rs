@@ -21,6 +21,9 @@ pub struct OposmTrainState {
     /// The best held-out s_T loss so far and the step that reached it.
     pub best_val_st_loss: Option<f64>,
     pub best_step: Option<u64>,
+    /// Seconds spent training so far, over every resumption.
+    #[serde(default)]
+    pub seconds: f64,
     /// Provenance (dataset path and hash, ...).
     #[serde(default)]
     pub info: HashMap<String, String>,
