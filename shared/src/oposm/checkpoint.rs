@@ -131,3 +131,58 @@ impl OposmCheckpoint {
         OposmCheckpoint { adam: None, ..self.clone() }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny() -> OposmCheckpoint {
+        let mut config = OposmConfig::preset("oposm-tiny").unwrap();
+        config.bind_data_dims(4, 2, "test").unwrap();
+        let model = OposmModel::new(&config.model);
+        let mut adam = Adam::new(model.num_params(), 2);
+        adam.m[3] = 0.25;
+        adam.steps = vec![7, 7];
+        let state = OposmTrainState { step: 7, best_val_st_loss: Some(1.5), best_step: Some(5), ..Default::default() };
+        OposmCheckpoint { params: model.layout.init(1), config, adam: Some(adam), state }
+    }
+
+    /// Weights, moments and state come back as written; a damaged file, a non-finite weight
+    /// and a SALT checkpoint are refused with the file's name.
+    #[test]
+    fn round_trip_and_refusals_name_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("op.safetensors");
+        let ck = tiny();
+        ck.save(&path).unwrap();
+        let back = OposmCheckpoint::load(&path).unwrap();
+        assert_eq!(back.params, ck.params);
+        assert_eq!(back.adam.as_ref().unwrap().m[3], 0.25);
+        assert_eq!(back.state.step, 7);
+        assert!(is_oposm_file(&path).unwrap());
+        let light = dir.path().join("w.safetensors");
+        ck.weights_only().save(&light).unwrap();
+        assert!(OposmCheckpoint::load(&light).unwrap().adam.is_none());
+
+        let bytes = std::fs::read(&path).unwrap();
+        let cut = dir.path().join("cut.safetensors");
+        std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+        let e = format!("{:#}", OposmCheckpoint::load(&cut).unwrap_err());
+        assert!(e.contains("cut.safetensors"), "{e}");
+
+        let mut bad = ck.weights_only();
+        bad.params[0] = f32::NAN;
+        let nan = dir.path().join("nan.safetensors");
+        bad.save(&nan).unwrap();
+        let e = format!("{:#}", OposmCheckpoint::load(&nan).unwrap_err());
+        assert!(e.contains("nan.safetensors") && e.contains("non-finite"), "{e}");
+
+        let other = dir.path().join("salt.safetensors");
+        write_safetensors(&other, &[("x".into(), vec![1], &[1.0][..])], HashMap::from([("format".to_string(), "salt-checkpoint-v1".to_string())]))
+            .unwrap();
+        assert!(!is_oposm_file(&other).unwrap());
+        let e = format!("{:#}", OposmCheckpoint::load(&other).unwrap_err());
+        assert!(e.contains("salt.safetensors") && e.contains("salt-checkpoint-v1"), "{e}");
+        assert!(is_oposm_file(&dir.path().join("missing.safetensors")).unwrap_err().to_string().contains("missing.safetensors"));
+    }
+}
