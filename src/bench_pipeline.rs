@@ -1,9 +1,9 @@
 //! `salt bench pipeline`: arguments and the printed table; the measurement is
-//! `salt_pipeline::bench`.
+//! `crate::pipeline::bench`.
 
 use anyhow::Result;
 use clap::Args;
-use salt_pipeline::bench::{self, PipelineBench};
+use crate::pipeline::bench::{self, PipelineBench};
 
 #[derive(Args)]
 pub struct PipelineBenchArgs {
@@ -111,7 +111,7 @@ fn bench_remote(a: &PipelineBenchArgs, b: &PipelineBench) -> Result<()> {
             a.workers, a.envs_per_worker, a.env, a.iterations, a.seconds
         );
     }
-    let rows = salt_pipeline::bench_remote::run(b, |r| {
+    let rows = crate::pipeline::bench_remote::run(b, |r| {
         if a.json {
             println!("{}", serde_json::to_string(r).expect("a row serialises"));
         } else {

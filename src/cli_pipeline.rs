@@ -6,7 +6,7 @@ use anyhow::{anyhow, bail, Result};
 use clap::{Args, Subcommand};
 use indicatif::{FormattedDuration, ProgressBar, ProgressStyle};
 use salt_learner::online::{online_checkpoint, OnlineProgress};
-use salt_pipeline::{Event, Finished, Supervisor, Until, SECTIONS};
+use crate::pipeline::{Event, Finished, Supervisor, Until, SECTIONS};
 use salt_shared::ipc::{host_name_str, ReplayStats, RunStatus};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -272,7 +272,7 @@ pub fn attach_worker(a: AttachArgs) -> Result<()> {
     if let (Some(connect), Some(config)) = (&a.connect, &a.config) {
         return join_run(&a, connect, config);
     }
-    let ids = salt_pipeline::client::attach_workers(&a.run, a.workers, a.envs)?;
+    let ids = crate::pipeline::client::attach_workers(&a.run, a.workers, a.envs)?;
     println!("attached worker(s) {ids:?} to run '{}' ({} env(s) each)", a.run, a.envs);
     Ok(())
 }
@@ -433,7 +433,7 @@ pub fn stats(a: StatsArgs) -> Result<()> {
     if !(a.wait.is_finite() && (0.0..=3600.0).contains(&a.wait)) {
         bail!("--wait must be 0 to 3600 seconds, got {}", a.wait);
     }
-    match salt_pipeline::client::read_stats(&run, Duration::from_secs_f64(a.wait))? {
+    match crate::pipeline::client::read_stats(&run, Duration::from_secs_f64(a.wait))? {
         Some((s, st)) if a.json => println!("{}", stats_json(&run, &s, st.as_ref())),
         Some((s, st)) => print!("{}", stats_table(&run, &s, st.as_ref())),
         None => bail!("no statistics from run '{run}' within {:.1} s: is it up (`salt up`)?", a.wait),

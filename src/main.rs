@@ -11,6 +11,7 @@ mod cli_learn;
 mod cli_pipeline;
 mod cli_results;
 mod cli_sim;
+mod pipeline;
 mod plot;
 mod progress;
 

@@ -4,7 +4,7 @@
 //! pipeline overhead (time in IPC calls and copies over MuJoCo stepping time). Then chunk and
 //! weight transfers over iceoryx2 against a plain Unix-socket copy of the same bytes.
 
-use crate::Supervisor;
+use crate::pipeline::Supervisor;
 use anyhow::{anyhow, Context, Result};
 use iceoryx2::prelude::*;
 use salt_shared::ipc::services::ipc_error;

@@ -1,4 +1,5 @@
-//! The online pipeline's supervision, apart from the command line: the supervisor of a run (it
+//! The online pipeline's supervision (above the roles it launches: sim, learner, planner and the
+//! bridge), apart from the command line: the supervisor of a run (it
 //! checks the run file before anything starts, launches the learner, the planner and the sim
 //! workers as child processes, restarts them within a budget, notices stalls, serves attach
 //! requests, and stops them in order), the run's progress log, the clients of a running run
@@ -12,4 +13,4 @@ pub mod progress;
 pub mod supervisor;
 
 pub use progress::ProgressLog;
-pub use supervisor::{check_run_file, Event, Finished, RestartPolicy, Role, Supervisor, SupervisorSection, Until, SECTIONS};
+pub use supervisor::{Event, Finished, Supervisor, Until, SECTIONS};

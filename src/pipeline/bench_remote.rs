@@ -6,8 +6,8 @@
 //! sender that keeps the learner's buffer full (the workers held meanwhile); and, bridged, the
 //! CPU both bridges use.
 
-use crate::bench::{artifacts, PipelineBench};
-use crate::Supervisor;
+use crate::pipeline::bench::{artifacts, PipelineBench};
+use crate::pipeline::Supervisor;
 use anyhow::{bail, Context, Result};
 use salt_shared::ipc::services::{ipc_error, CHUNK_BUFFER};
 use salt_shared::ipc::{ChunkHeader, RunServices, Telemetry};

@@ -210,7 +210,7 @@ pub struct Supervisor {
     /// `[worker] flush_s`: how long stopping workers may wait for their last acknowledgements.
     worker_flush: Duration,
     watch: SupervisorSection,
-    progress: crate::ProgressLog,
+    progress: crate::pipeline::ProgressLog,
     /// When each role (by label) last reported, and whether its silence was already reported.
     last_heard: BTreeMap<String, (Instant, bool)>,
     /// Roles waiting out their back-off: when to start them, and their next incarnation.
@@ -374,7 +374,7 @@ impl Supervisor {
             restart_policy: RestartPolicy::default(),
             worker_flush,
             watch,
-            progress: crate::ProgressLog::open(&dir)?,
+            progress: crate::pipeline::ProgressLog::open(&dir)?,
             last_heard: BTreeMap::new(),
             pending: Vec::new(),
             session: 0,
