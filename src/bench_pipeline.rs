@@ -1,9 +1,9 @@
 //! `salt bench pipeline`: arguments and the printed table; the measurement is
 //! `crate::pipeline::bench`.
 
+use crate::pipeline::bench::{self, PipelineBench};
 use anyhow::Result;
 use clap::Args;
-use crate::pipeline::bench::{self, PipelineBench};
 
 #[derive(Args)]
 pub struct PipelineBenchArgs {

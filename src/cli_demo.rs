@@ -122,6 +122,7 @@ pub fn demo(a: DemoArgs) -> Result<()> {
         batch_envs: 10,
         max_steps: None,
         action: Default::default(),
+        plan_score: Default::default(),
         goal: None,
         threads: 0,
         matmul: salt_shared::nn::amx::MatmulPrecision::F32,

@@ -129,6 +129,10 @@ pub struct EvalArgs {
     /// Environments run (and planned for) together.
     #[arg(long, default_value_t = 8)]
     pub batch_envs: usize,
+    /// How SALT's CEM scores a plan from its segments' scores: `sum` (the paper) or `best`
+    /// (the nearest the plan is predicted to come to the goal, as OPOSM's cost; beyond the paper).
+    #[arg(long, default_value = "sum")]
+    pub plan_score: salt_planner::cem::PlanScore,
     /// Steps an episode may last (default: the environment's own; OPOSM's protocol: 2000).
     #[arg(long)]
     pub max_steps: Option<usize>,
@@ -348,6 +352,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         execute: a.execute,
         start: a.start,
         start_std: a.start_std,
+        plan_score: a.plan_score,
         ..CemConfig::default()
     };
     cem.validate("salt eval")?;

@@ -1,12 +1,12 @@
 //! `salt up`, `salt attach-worker`, `salt stats` and the hidden `salt process ...` entry points of
 //! the learner, planner and sim-worker processes the supervisor launches.
 
+use crate::pipeline::{Event, Finished, Supervisor, Until, SECTIONS};
 use crate::progress;
 use anyhow::{anyhow, bail, Result};
 use clap::{Args, Subcommand};
 use indicatif::{FormattedDuration, ProgressBar, ProgressStyle};
 use salt_learner::online::{online_checkpoint, OnlineProgress};
-use crate::pipeline::{Event, Finished, Supervisor, Until, SECTIONS};
 use salt_shared::ipc::{host_name_str, ReplayStats, RunStatus};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};

@@ -1,9 +1,8 @@
 //! A loaded SALT model for acting: checks against the environment, the batched planner and the
 //! skill-conditioned policy.
 
-use crate::cem::{optimise, shifted, CemConfig, CemWorkspace, Plan, Start};
+use crate::cem::{optimise, shifted, CemConfig, CemWorkspace, Plan, SearchSpace, Start};
 use crate::rollout::{first_skills, whiten, RolloutTiles, SaltObjective};
-use crate::skill_basis::{InBasis, SkillBasis};
 use anyhow::{bail, Result};
 use salt_shared::nn::amx::MatmulPrecision;
 use salt_shared::nn::mlp::GaussianMlpCache;
@@ -22,9 +21,9 @@ pub struct Agent {
     cem_ws: CemWorkspace,
     actor: PolicyActor,
     skills_flat: Vec<f32>,
-    /// Where set, CEM searches the coordinates of these directions of the whitened skill
-    /// space rather than the whole space (`plan_in`).
-    skill_basis: Option<SkillBasis>,
+    /// Where set, CEM searches this space's coordinates rather than the whole whitened skill
+    /// space (`plan_in`).
+    search_space: Option<Box<dyn SearchSpace>>,
 }
 
 impl Agent {
@@ -42,7 +41,7 @@ impl Agent {
             cem_ws: CemWorkspace::default(),
             actor: PolicyActor::default(),
             skills_flat: Vec::new(),
-            skill_basis: None,
+            search_space: None,
         })
     }
 
@@ -80,8 +79,8 @@ impl Agent {
     /// proposal needs one, and a search in a skill basis has no whitened start (`source`
     /// names the checkpoint).
     pub fn check_planner(&self, cfg: &CemConfig, source: &str) -> Result<()> {
-        if self.skill_basis.is_some() {
-            cfg.check_searchable_in_basis().map_err(|e| anyhow::anyhow!("{source}: {e}"))?;
+        if let Some(space) = &self.search_space {
+            space.check(cfg).map_err(|e| anyhow::anyhow!("{source}: {e}"))?;
         }
         if cfg.start == Start::Proposal {
             self.require_rollable_proposal(source, "planning from the skill proposal")?;
@@ -89,13 +88,13 @@ impl Agent {
         Ok(())
     }
 
-    /// Plan in the coordinates of `basis` from now on (`skill_basis`): each skill of a
-    /// candidate is the data's mean whitened skill plus a combination of the basis's axes.
-    pub fn plan_in(&mut self, basis: SkillBasis) -> Result<()> {
-        if basis.variances.len() != self.model.cfg.skill_dim {
-            bail!("the skill basis has {}-value skills; this checkpoint's have {}", basis.variances.len(), self.model.cfg.skill_dim);
+    /// Plan in the coordinates of `space` from now on (a skill basis: each skill of a
+    /// candidate is the data's mean whitened skill plus a combination of the basis's axes).
+    pub fn plan_in(&mut self, space: Box<dyn SearchSpace>) -> Result<()> {
+        if space.skill_dim() != self.model.cfg.skill_dim {
+            bail!("the search space makes {}-value skills; this checkpoint's have {}", space.skill_dim(), self.model.cfg.skill_dim);
         }
-        self.skill_basis = Some(basis);
+        self.search_space = Some(space);
         Ok(())
     }
 
@@ -130,7 +129,8 @@ impl Agent {
             goals_norm.to_vec(),
             cfg.horizon,
             &self.pool,
-        );
+        )
+        .with_plan_score(cfg.plan_score);
         let init: Option<Vec<Vec<f32>>> = match cfg.start {
             Start::Proposal => Some(self.proposal_plans(s0, goals_norm, cfg.horizon).expect("check_planner() found a proposal")),
             Start::Prior if cfg.warm_start => warm.map(|w| w.iter().map(|m| shifted(m, self.model.cfg.skill_dim)).collect()),
@@ -139,14 +139,8 @@ impl Agent {
         // Sampling and refitting run on the same pool as the rollout: two pools on two cores
         // would leave one pool's spinning workers competing with the other's work.
         let ws = &mut self.cem_ws;
-        let plans = match &self.skill_basis {
-            // The plans in whitened skills, as callers read them; `std` stays per coordinate.
-            Some(basis) => self
-                .pool
-                .install(|| optimise(cfg, &mut InBasis::new(&mut obj, basis), seeds, None, ws))
-                .into_iter()
-                .map(|p| Plan { mean: basis.expand_sequence(&p.mean), best: basis.expand_sequence(&p.best), ..p })
-                .collect(),
+        let plans = match &self.search_space {
+            Some(space) => self.pool.install(|| space.optimise(cfg, &mut obj, seeds, ws)),
             None => self.pool.install(|| optimise(cfg, &mut obj, seeds, init.as_deref(), ws)),
         };
         let zd = self.model.cfg.skill_dim;

@@ -42,6 +42,38 @@ pub struct CemConfig {
     /// `torch.std`, OPOSM's) instead of the population one (divided by n).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub sample_std: bool,
+    /// How SALT's rollout scores a plan from its segments' scores (the paper: their sum).
+    #[serde(default, skip_serializing_if = "PlanScore::is_sum")]
+    pub plan_score: PlanScore,
+}
+
+/// A plan's score from the score model's predictions after each of its segments.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PlanScore {
+    /// Their sum (the paper's eq. 6).
+    #[default]
+    Sum,
+    /// The best of them: the nearest the plan is predicted to come to the goal, as OPOSM's
+    /// cost is its minimum distance over the plan. Beyond the paper.
+    Best,
+}
+
+impl PlanScore {
+    fn is_sum(&self) -> bool {
+        *self == PlanScore::Sum
+    }
+}
+
+impl std::str::FromStr for PlanScore {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "sum" => Ok(PlanScore::Sum),
+            "best" => Ok(PlanScore::Best),
+            _ => Err(format!("'{s}': expected sum or best")),
+        }
+    }
 }
 
 fn unit() -> f32 {
@@ -111,6 +143,7 @@ impl Default for CemConfig {
             start: Start::Prior,
             start_std: 1.0,
             sample_std: false,
+            plan_score: PlanScore::Sum,
         }
     }
 }
@@ -162,6 +195,18 @@ impl CemConfig {
     pub fn elites(&self) -> usize {
         ((self.population as f64 * self.elite_fraction).round() as usize).clamp(1, self.population)
     }
+}
+
+/// A space CEM may search instead of the whitened skills themselves (a few directions of them,
+/// `skill_basis::SkillBasis`): it runs the search in its own coordinates and hands back plans
+/// in whitened skills, as callers read them.
+pub trait SearchSpace: Send + Sync {
+    /// The size of the whitened skills its coordinates expand into.
+    fn skill_dim(&self) -> usize;
+    /// Whether `cfg` can search here.
+    fn check(&self, cfg: &CemConfig) -> anyhow::Result<()>;
+    /// `optimise` over its coordinates, with `obj` scoring the whitened skills they make.
+    fn optimise(&self, cfg: &CemConfig, obj: &mut dyn Objective, seeds: &[u64], ws: &mut CemWorkspace) -> Vec<Plan>;
 }
 
 /// Scores candidate sequences for several problems at once.

@@ -223,7 +223,7 @@ impl EvalRun {
                 }
             );
             if self.searches_in_basis() {
-                agent.plan_in(basis.clone())?;
+                agent.plan_in(Box::new(basis.clone()))?;
             }
             skill_basis = Some(basis);
         }

@@ -4,7 +4,7 @@
 //! allocated once. With `RolloutTiles` the large products run in bf16 (f32 sums) on AMX tiles
 //! or AVX512-BF16 (`nn::amx::Engine`).
 
-use crate::cem::Objective;
+use crate::cem::{Objective, PlanScore};
 use anyhow::{anyhow, Result};
 use rayon::prelude::*;
 use salt_shared::nn::amx::{self, MatmulPrecision};
@@ -65,11 +65,19 @@ pub struct SaltObjective<'a> {
     pub s0: Vec<f32>,
     pub goals: Vec<f32>,
     pub horizon: usize,
+    /// How the segments' scores make a plan's (the paper: their sum).
+    pub plan_score: PlanScore,
     chunks: Vec<ChunkWs>,
     pool: &'a rayon::ThreadPool,
 }
 
 impl<'a> SaltObjective<'a> {
+    /// The same objective, scoring plans by `plan_score`.
+    pub fn with_plan_score(mut self, plan_score: PlanScore) -> Self {
+        self.plan_score = plan_score;
+        self
+    }
+
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         model: &'a SaltModel,
@@ -82,7 +90,7 @@ impl<'a> SaltObjective<'a> {
         pool: &'a rayon::ThreadPool,
     ) -> Self {
         let chunks = (0..pool.current_num_threads()).map(|_| ChunkWs::default()).collect();
-        SaltObjective { model, params, packed, tiles, s0, goals, horizon, chunks, pool }
+        SaltObjective { model, params, packed, tiles, s0, goals, horizon, chunks, pool, plan_score: PlanScore::Sum }
     }
 
     /// Multiply-add FLOPs of evaluating `rows` candidates of `problems` problems (one CEM
@@ -105,7 +113,7 @@ fn rollout(
     tiles: Option<&RolloutTiles>,
     s0: &[f32],
     goals: &[f32],
-    horizon: usize,
+    (horizon, plan_score): (usize, PlanScore),
     first_row: usize,
     pop: usize,
     eps: &[f32],
@@ -158,8 +166,10 @@ fn rollout(
             }
         }
         model.score.mlp.infer_mean_tiled(ps, ts, bs, &w.szg, width, rows, &mut w.score);
-        for (s, u) in scores.iter_mut().zip(&w.score.head.mean) {
-            *s += u;
+        match plan_score {
+            PlanScore::Sum => scores.iter_mut().zip(&w.score.head.mean).for_each(|(s, u)| *s += u),
+            PlanScore::Best if l == 0 => scores.copy_from_slice(&w.score.head.mean[..rows]),
+            PlanScore::Best => scores.iter_mut().zip(&w.score.head.mean).for_each(|(s, u)| *s = s.max(*u)),
         }
         // The state after the last skill is never scored.
         if l + 1 < horizon {
@@ -174,8 +184,8 @@ impl Objective for SaltObjective<'_> {
         let rows = scores.len();
         let per = rows.div_ceil(self.chunks.len());
         let width = self.horizon * self.model.cfg.skill_dim;
-        let (model, params, packed, tiles, s0, goals, horizon) =
-            (self.model, self.params, self.packed, self.tiles, &self.s0, &self.goals, self.horizon);
+        let (model, params, packed, tiles, s0, goals, horizon, plan_score) =
+            (self.model, self.params, self.packed, self.tiles, &self.s0, &self.goals, self.horizon, self.plan_score);
         self.pool.install(|| {
             scores.par_chunks_mut(per).zip(self.chunks.par_iter_mut()).enumerate().for_each(|(i, (sc, w))| {
                 rollout(
@@ -185,7 +195,7 @@ impl Objective for SaltObjective<'_> {
                     tiles,
                     s0,
                     goals,
-                    horizon,
+                    (horizon, plan_score),
                     i * per,
                     population,
                     &eps[i * per * width..(i * per + sc.len()) * width],

@@ -9,7 +9,7 @@
 //! directions; a search restricted to them has fewer dimensions to find the score's errors in.
 
 use crate::agent::Agent;
-use crate::cem::Objective;
+use crate::cem::{optimise, CemConfig, CemWorkspace, Objective, Plan, SearchSpace};
 use crate::library::training_window_skills;
 use crate::rollout::whiten;
 use anyhow::{bail, Result};
@@ -195,6 +195,23 @@ impl Objective for InBasis<'_> {
 
     fn problems(&self) -> usize {
         self.inner.problems()
+    }
+}
+
+/// CEM in the basis's coordinates; the plans come back in whitened skills (`std` stays per
+/// coordinate).
+impl SearchSpace for SkillBasis {
+    fn skill_dim(&self) -> usize {
+        self.variances.len()
+    }
+    fn check(&self, cfg: &CemConfig) -> anyhow::Result<()> {
+        cfg.check_searchable_in_basis()
+    }
+    fn optimise(&self, cfg: &CemConfig, obj: &mut dyn Objective, seeds: &[u64], ws: &mut CemWorkspace) -> Vec<Plan> {
+        optimise(cfg, &mut InBasis::new(obj, self), seeds, None, ws)
+            .into_iter()
+            .map(|p| Plan { mean: self.expand_sequence(&p.mean), best: self.expand_sequence(&p.best), ..p })
+            .collect()
     }
 }
 

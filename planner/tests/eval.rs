@@ -465,7 +465,7 @@ fn a_search_in_the_skill_basis_plans_within_the_datas_directions() {
     let cem = CemConfig { population: 8, iterations: 3, horizon: h, ..CemConfig::default() };
     let (s0, goals) = (randn(2 * sd, 4, 1.0), randn(4, 5, 1.0));
     let (_, whole) = agent.plan(&cem, &s0, &goals, &[1, 2], None);
-    agent.plan_in(basis.clone()).unwrap();
+    agent.plan_in(Box::new(basis.clone())).unwrap();
     agent.check_planner(&cem, "ck").unwrap();
     let (z, plans) = agent.plan(&cem, &s0, &goals, &[1, 2], None);
     assert_ne!(plans[0].mean, whole[0].mean, "the basis changes the search");

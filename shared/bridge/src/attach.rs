@@ -3,7 +3,7 @@
 //! bridge refuses a different binary or other dimensions, and otherwise has its supervisor
 //! reserve the ids, so that no two workers of a run, on any host, share one.
 
-use crate::bridge::Dims;
+use crate::link::Dims;
 use anyhow::{anyhow, bail, Context, Result};
 use bytemuck::{Pod, Zeroable};
 use salt_shared::ipc::{host_name_str, ATTACH_NOT_MAIN, ATTACH_OK, ATTACH_TOO_MANY_ENVS, HOST_NAME_BYTES, MAX_ENVS_PER_WORKER, MAX_WORKERS};
@@ -121,7 +121,7 @@ pub fn ask(zenoh: zenoh::Config, run: &str, ask: &AttachAsk, connect: &str, time
     let session = zenoh::open(zenoh).wait().map_err(|e| anyhow!("cannot open a Zenoh session to {connect}: {e}"))?;
     // Zenoh connects in the background: a query sent before the link is up reaches no one.
     let t0 = std::time::Instant::now();
-    while !crate::bridge::has_peer(&session) {
+    while !crate::link::has_peer(&session) {
         if t0.elapsed() > timeout {
             bail!(
                 "cannot reach run '{run}' at {connect} within {:.0} s: is `salt up` running there with a [bridge] section that listens on it, \

@@ -3,7 +3,7 @@
 //! every peer must present (Zenoh's user/password authentication, the secret in a file of mode
 //! 0600 that the run file names, never on a command line).
 
-use crate::bridge::Side;
+use crate::link::Side;
 use anyhow::{bail, Context, Result};
 use serde::Deserialize;
 use std::os::unix::fs::PermissionsExt;

@@ -4,8 +4,9 @@
 //! `[run]` and `[bridge]`, takes the model's dimensions from the checkpoint, and publishes its
 //! counters about once a second, which is also how its supervisor knows it is alive.
 
-use crate::bridge::{run, BridgeOptions, Dims, Side};
+use crate::bridge::run;
 use crate::config::BridgeSection;
+use crate::link::{BridgeOptions, Dims, Side};
 use anyhow::{anyhow, Result};
 use salt_shared::ipc::services::{domain_from_env, ipc_error};
 use salt_shared::ipc::RunServices;

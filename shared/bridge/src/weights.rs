@@ -9,7 +9,7 @@
 //! query; the other host asks for it whenever its link to the main host comes up (a late joiner,
 //! or after a partition), and publishes each newer version to its workers (history 1).
 
-use crate::bridge::{has_peer, publisher_at, subscriber, take, zerr, BridgeOptions, FifoSubscriber, Side};
+use crate::link::{has_peer, publisher_at, subscriber, take, zerr, BridgeOptions, FifoSubscriber, Side};
 use crate::wire::encode;
 use anyhow::Result;
 use salt_shared::ipc::services::ipc_error;

@@ -2,9 +2,10 @@
 //! bridges over Zenoh on 127.0.0.1. A stand-in learner and planner live in the main domain, a
 //! stand-in sim worker in the remote one; they use the run's real services and message types.
 
-use salt_bridge::bridge::{run, BridgeOptions, Dims, Side};
+use salt_bridge::bridge::run;
 use salt_bridge::BridgeCounters;
 use salt_bridge::BridgeSection;
+use salt_bridge::{BridgeOptions, Dims, Side};
 use salt_shared::ipc::services::{response_event_name, ACK_BUFFER};
 use salt_shared::ipc::{ChunkAck, ChunkHeader, RunServices, SkillRequestHeader, SkillResponseHeader, WeightsHeader};
 use std::path::Path;
