@@ -1,7 +1,7 @@
 //! CEM: finds a known optimum in the whitened space, elite selection and refit are exact, seeded,
 //! and batched planning equals one-by-one planning.
 
-use salt_planner::cem::{optimise, project_rms, refit, rms, top_k, CemConfig, CemWorkspace, Execute, Objective};
+use salt_planner::cem::{optimise, project_rms, refit, rms, top_k, CemConfig, CemWorkspace, Execute, Objective, PlanScore};
 use salt_planner::rollout::SaltObjective;
 use salt_shared::nn::testdata::randn;
 use salt_shared::salt::{SaltConfig, SaltModel};
@@ -183,5 +183,32 @@ fn the_first_iteration_samples_with_the_start_spread() {
             assert!(m.is_finite());
         }
         assert!((plan.mean[0] - 0.5).abs() < 0.05 * start_std.max(0.2), "mean {:?}", plan.mean);
+    }
+}
+
+/// CEM improves its objective: on SALT's rollout objective (sum or best segment score), the
+/// final plan's mean scores higher than the first iteration's mean, the prior's (eps = 0), for
+/// every problem.
+#[test]
+fn the_final_plan_scores_better_than_the_first_iterations_mean() {
+    let (model, params, packed, pool) = salt_setup();
+    let sd = model.cfg.state_dim;
+    let (s0, goals) = (randn(4 * sd, 5, 1.0), randn(4 * 2, 6, 1.0));
+    for plan_score in [PlanScore::Sum, PlanScore::Best] {
+        let cfg = CemConfig { population: 64, iterations: 10, horizon: 3, plan_score, ..CemConfig::default() };
+        let mut obj = SaltObjective::new(&model, &params, &packed, None, s0.clone(), goals.clone(), cfg.horizon, &pool).with_plan_score(plan_score);
+        let plans = optimise(&cfg, &mut obj, &[1, 2, 3, 4], None, &mut CemWorkspace::default());
+        let width = cfg.horizon * model.cfg.skill_dim;
+        // Each problem's mean, and the first iteration's (zeros), scored as one candidate each.
+        let mut score = |means: &[f32]| {
+            let mut s = vec![0.0; 4];
+            obj.evaluate(means, 1, &mut s);
+            s
+        };
+        let finals = score(&plans.iter().flat_map(|p| p.mean.clone()).collect::<Vec<_>>());
+        let starts = score(&vec![0.0; 4 * width]);
+        for p in 0..4 {
+            assert!(finals[p] > starts[p], "{plan_score:?} problem {p}: final mean scores {} against the start's {}", finals[p], starts[p]);
+        }
     }
 }
