@@ -154,10 +154,10 @@ impl Objective for MinDistanceObjective<'_, '_> {
         let rows = self.problems() * population;
         self.s.resize(rows * o, 0.0);
         let mut cost = vec![0.0f32; rows];
-        for r in 0..rows {
+        for (r, c) in cost.iter_mut().enumerate() {
             let p = r / population;
             self.s[r * o..(r + 1) * o].copy_from_slice(&self.states[p * o..(p + 1) * o]);
-            cost[r] = xy_cost(&self.s[r * o..], &self.goals[p * 2..]);
+            *c = xy_cost(&self.s[r * o..], &self.goals[p * 2..]);
         }
         for i in 0..l {
             self.rollout.skills(&self.s, &eps[i * zd..], l * zd, rows);
@@ -277,7 +277,7 @@ impl BatchPolicy for OposmPolicy {
         if self.rngs.len() != n {
             self.rngs = trial_seeds.iter().map(|&s| rand_chacha::ChaCha8Rng::seed_from_u64(s ^ 0xac71_0e5e)).collect();
         }
-        let decided = t % self.cfg.replan_every == 0;
+        let decided = t.is_multiple_of(self.cfg.replan_every);
         if decided {
             self.decide(t, obs, goals, trial_seeds);
         }
