@@ -112,7 +112,13 @@ main() {
             cp "$carried/eval.json" "$carried/trials.jsonl" "$OUT/$name/"
         fi
         # shellcheck disable=SC2046
-        "$SALT" eval --env antmaze-medium --success-radius 1.0 --trials "${EVAL_TRIALS:-$TRIALS}" --out "$OUT/$name" "$flag" "$model" "$@" $(resume_if "$OUT/$name/eval.json" "")
+        # The probes' methods and flags are `salt probe eval`'s.
+        local verb=eval
+        case " $* " in
+            *" --method oracle"* | *" --method choice"* | *" --method proposal"* | *" --method library"* | *" --method subgoals"* | *" --skill-"* | *" --compare-oracle "* | *" --start"* | *" --filter-window "*) verb="probe eval" ;;
+        esac
+        # shellcheck disable=SC2086
+        "$SALT" $verb --env antmaze-medium --success-radius 1.0 --trials "${EVAL_TRIALS:-$TRIALS}" --out "$OUT/$name" "$flag" "$model" "$@" $(resume_if "$OUT/$name/eval.json" "")
     }
 
     # A model the repository ships (models/NAME) where it is there, else the one this run
@@ -253,24 +259,24 @@ EOF
     # The model's choice among the data's skills (`--method choice`): at every decision the
     # behaviour policy is run ahead towards the goal and towards 7 random cells, and the model
     # picks the sequence it scores highest. After epoch 35 the score model as EM trained it picked
-    # the goal's look-ahead less often than chance (5 of 50 goals); refitted (`salt fit-score`,
+    # the goal's look-ahead less often than chance (5 of 50 goals); refitted (`salt probe fit-score`,
     # 20,000 steps at lr 1e-3) it reached 7-12 of 50, as many as or more than the oracle's skills
     # (7), whether with goals drawn from the data, with the windows' own goals, or with maze
     # distances (docs/behaviour-policy.md). Diagnoses beside the table, not rows of it; the
     # paper's CEM runs on the straight-line refit.
     step "the model's choice among the data's skills, as trained and with the score refitted on relabelled goals"
     EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-choice --checkpoint "$OFFLINE" --method choice
-    fitted score-relabelled.safetensors "$SALT" fit-score --checkpoint "$OFFLINE" --dataset "$DATA" --out "$OUT/score-relabelled.safetensors"
+    fitted score-relabelled.safetensors "$SALT" probe fit-score --checkpoint "$OFFLINE" --dataset "$DATA" --out "$OUT/score-relabelled.safetensors"
     EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-choice-relabelled --checkpoint "$OUT/score-relabelled.safetensors" --method choice
-    fitted score-maze.safetensors "$SALT" fit-score --checkpoint "$OFFLINE" --dataset "$DATA" --score-target maze --out "$OUT/score-maze.safetensors"
+    fitted score-maze.safetensors "$SALT" probe fit-score --checkpoint "$OFFLINE" --dataset "$DATA" --score-target maze --out "$OUT/score-maze.safetensors"
     EVAL_TRIALS=${DIAG_TRIALS:-100} evaluate eval-choice-maze --checkpoint "$OUT/score-maze.safetensors" --method choice
 
     # Beyond the paper: a goal-conditioned skill proposal fitted to the encoder's skills
-    # (`salt fit-proposal`), its mean executed with no search: behaviour cloning in skill space,
+    # (`salt probe fit-proposal`), its mean executed with no search: behaviour cloning in skill space,
     # as cheap as the oracle. The search from it (`--start proposal`) runs with the diagnoses
     # after the table.
     step "a skill proposal fitted to the data's skills"
-    fitted proposal.safetensors "$SALT" fit-proposal --checkpoint "$OFFLINE" --dataset "$DATA" --out "$OUT/proposal.safetensors"
+    fitted proposal.safetensors "$SALT" probe fit-proposal --checkpoint "$OFFLINE" --dataset "$DATA" --out "$OUT/proposal.safetensors"
     evaluate eval-proposal --checkpoint "$OUT/proposal.safetensors" --method proposal
 
     # Policies fitted to the trained encoders' skills (`fit_policy WIDTH`: $OUT/policy-WIDTH.safetensors).
@@ -279,7 +285,7 @@ EOF
     # the same skills to 5 and a 2x512 to 12 (docs/behaviour-policy.md): the fits tell the policy's
     # training from its width. Reported beside the preset's rows, not instead of them.
     fit_policy() {
-        fitted "policy-$1.safetensors" "$SALT" fit-policy --checkpoint "$OFFLINE" --dataset "$DATA" --out "$OUT/policy-$1.safetensors" \
+        fitted "policy-$1.safetensors" "$SALT" probe fit-policy --checkpoint "$OFFLINE" --dataset "$DATA" --out "$OUT/policy-$1.safetensors" \
             --steps "${FIT_STEPS:-10000}" --lr 1e-3 --policy-hidden "$1"
     }
     step "policies fitted to the trained encoders' skills, with the data's skills"

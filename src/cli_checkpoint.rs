@@ -1,4 +1,4 @@
-//! Checkpoint files as files: `salt splice` (some networks taken from another checkpoint, to ask
+//! Checkpoint files as files: `salt probe splice` (some networks taken from another checkpoint, to ask
 //! which network a change of weights matters in) and `salt export` (weights, normalisation and
 //! training state without the Adam moments: a third of the size, for shipping a model or
 //! carrying a long run to another machine).

@@ -13,7 +13,8 @@ use salt_shared::nn::amx::MatmulPrecision;
 use salt_sim::EnvConfig;
 use std::path::{Path, PathBuf};
 
-#[derive(Args)]
+/// `salt eval`: what a user of the paper needs.
+#[derive(Args, Clone)]
 pub struct EvalArgs {
     /// A SALT checkpoint (`salt train`), for the salt and lowlevel methods.
     #[arg(long)]
@@ -30,16 +31,10 @@ pub struct EvalArgs {
     /// Success radius (1.0 as the SALT paper; 0.5 as D4RL).
     #[arg(long, default_value_t = 1.0)]
     pub success_radius: f64,
-    /// Comma-separated: salt (CEM planning), lowlevel (prior skills, no planning), bc, oracle
-    /// (the low-level policy executing the skills the behaviour policy's data would have: a
-    /// perfect planner's result with this policy), choice (the model's pick among the skills
-    /// of --candidates look-aheads of the behaviour policy, the goal's among them: how well the
-    /// model ranks the data's skills), proposal (the checkpoint's skill proposal, no search),
-    /// library (the model's pick among the skills of the --library dataset's windows nearest
-    /// the agent's abstract state), subgoals (the model's pick among the skill proposal's
-    /// sequences towards the goal and --candidates - 1 random free cells), oposm (the OPOSM
-    /// reference on its own checkpoint, `salt train --config oposm`, planned as its authors'
-    /// code plans); default: salt,lowlevel with --checkpoint, plus bc with --bc-checkpoint.
+    /// Comma-separated: salt (CEM planning, the paper's), lowlevel (prior skills, no planning), bc,
+    /// oposm (the OPOSM reference on its own checkpoint, `salt train --config oposm`, planned as
+    /// its authors' code plans; alone); default: salt,lowlevel with --checkpoint, plus bc with
+    /// --bc-checkpoint. The probes' methods are `salt probe eval`'s.
     #[arg(long)]
     pub method: Option<String>,
     #[arg(long, default_value_t = 100)]
@@ -51,6 +46,51 @@ pub struct EvalArgs {
     /// Skills per planned sequence.
     #[arg(long, default_value_t = 10)]
     pub horizon: usize,
+    /// Environments run (and planned for) together.
+    #[arg(long, default_value_t = 8)]
+    pub batch_envs: usize,
+    /// Steps an episode may last (default: the environment's own; OPOSM's protocol: 2000).
+    #[arg(long)]
+    pub max_steps: Option<usize>,
+    /// Method oposm: the low-level policy's action is a draw from its Gaussian (`sample`, the
+    /// authors') or its mean (`mean`).
+    #[arg(long, default_value = "sample")]
+    pub action: salt_planner::oposm::ActionChoice,
+    /// Override the goal: "x,y" in world coordinates.
+    #[arg(long)]
+    pub goal: Option<String>,
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// The planner's products: f32, or bf16 inputs with f32 sums on AMX tiles (about 2x faster
+    /// decisions) or AVX512-BF16 (0.69x the time); an error where the CPU has neither. Each trial
+    /// records its own, so a resumed evaluation may go on in the other.
+    #[arg(long, default_value = "f32")]
+    pub matmul: MatmulPrecision,
+    #[arg(long, default_value = "runs/eval")]
+    pub out: PathBuf,
+    /// Rollouts per method drawn in the Fig. 2-style plot (0: no plot).
+    #[arg(long, default_value_t = 3)]
+    pub plot_rollouts: usize,
+    /// Go on with the evaluation in --out: its finished trials (trials.jsonl) are kept and the
+    /// rest run with the same seeds. The settings must match its eval.json; --trials may grow.
+    /// A folder with nothing in it yet is started, so one command starts and resumes.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+/// `salt probe eval`: `salt eval` with the probes' methods (oracle, choice, proposal, library,
+/// subgoals) and the flags that take SALT's decision apart.
+#[derive(Args)]
+pub struct ProbeEvalArgs {
+    #[command(flatten)]
+    pub eval: EvalArgs,
+    #[command(flatten)]
+    pub probe: ProbeFlags,
+}
+
+/// The probes' flags of `salt probe eval`.
+#[derive(Args, Clone)]
+pub struct ProbeFlags {
     /// Start CEM from the previous decision's shifted mean.
     #[arg(long)]
     pub warm_start: bool,
@@ -63,7 +103,7 @@ pub struct EvalArgs {
     #[arg(long, default_value = "mean")]
     pub execute: Execute,
     /// Where each decision's search starts: `prior` (eps = 0, the paper) or `proposal`, the
-    /// checkpoint's skill proposal rolled out through the dynamics (`salt fit-proposal`).
+    /// checkpoint's skill proposal rolled out through the dynamics (`salt probe fit-proposal`).
     #[arg(long, default_value = "prior")]
     pub start: Start,
     /// The first iteration's sampling standard deviation in the whitened space (the paper: 1).
@@ -126,40 +166,20 @@ pub struct EvalArgs {
     /// Training windows of --skill-basis read (at most, spread evenly over them).
     #[arg(long, default_value_t = 10_000)]
     pub basis_windows: usize,
-    /// Environments run (and planned for) together.
-    #[arg(long, default_value_t = 8)]
-    pub batch_envs: usize,
     /// How SALT's CEM scores a plan from its segments' scores: `sum` (the paper) or `best`
     /// (the nearest the plan is predicted to come to the goal, as OPOSM's cost; beyond the paper).
     #[arg(long, default_value = "sum")]
     pub plan_score: salt_planner::cem::PlanScore,
-    /// Steps an episode may last (default: the environment's own; OPOSM's protocol: 2000).
-    #[arg(long)]
-    pub max_steps: Option<usize>,
-    /// Method oposm: the low-level policy's action is a draw from its Gaussian (`sample`, the
-    /// authors') or its mean (`mean`).
-    #[arg(long, default_value = "sample")]
-    pub action: salt_planner::oposm::ActionChoice,
-    /// Override the goal: "x,y" in world coordinates.
-    #[arg(long)]
-    pub goal: Option<String>,
-    #[arg(long, default_value_t = 0)]
-    pub threads: usize,
-    /// The planner's products: f32, or bf16 inputs with f32 sums on AMX tiles (about 2x faster
-    /// decisions) or AVX512-BF16 (0.69x the time); an error where the CPU has neither. Each trial
-    /// records its own, so a resumed evaluation may go on in the other.
-    #[arg(long, default_value = "f32")]
-    pub matmul: MatmulPrecision,
-    #[arg(long, default_value = "runs/eval")]
-    pub out: PathBuf,
-    /// Rollouts per method drawn in the Fig. 2-style plot (0: no plot).
-    #[arg(long, default_value_t = 3)]
-    pub plot_rollouts: usize,
-    /// Go on with the evaluation in --out: its finished trials (trials.jsonl) are kept and the
-    /// rest run with the same seeds. The settings must match its eval.json; --trials may grow.
-    /// A folder with nothing in it yet is started, so one command starts and resumes.
-    #[arg(long)]
-    pub resume: bool,
+}
+
+/// `ProbeFlags` at their defaults: `salt eval` runs with no probe.
+fn no_probe() -> ProbeFlags {
+    #[derive(clap::Parser)]
+    struct Defaults {
+        #[command(flatten)]
+        probe: ProbeFlags,
+    }
+    <Defaults as clap::Parser>::parse_from(["salt eval"]).probe
 }
 
 #[derive(Args)]
@@ -311,17 +331,31 @@ fn parse_goal(s: &str) -> Result<[f64; 2]> {
     Ok([parts[0].trim().parse().map_err(|_| bad())?, parts[1].trim().parse().map_err(|_| bad())?])
 }
 
-pub fn eval_cmd(a: EvalArgs) -> Result<()> {
-    let mut env = EnvConfig::resolve_with_radius(&a.env, Some(a.success_radius))?;
-    if let Some(n) = a.max_steps {
+/// `salt eval`: the paper's methods, no probe.
+pub fn eval_cmd(c: EvalArgs) -> Result<()> {
+    let probes = ["oracle", "choice", "proposal", "library", "subgoals"];
+    if let Some(m) = c.method.as_deref().and_then(|l| l.split(',').map(str::trim).find(|m| probes.contains(m))) {
+        anyhow::bail!("'{m}' is a probe, not a method of the paper: run it with `salt probe eval --method {m}`");
+    }
+    run_eval(c, no_probe())
+}
+
+/// `salt probe eval`: every method and flag.
+pub fn probe_eval_cmd(a: ProbeEvalArgs) -> Result<()> {
+    run_eval(a.eval, a.probe)
+}
+
+fn run_eval(c: EvalArgs, p: ProbeFlags) -> Result<()> {
+    let mut env = EnvConfig::resolve_with_radius(&c.env, Some(c.success_radius))?;
+    if let Some(n) = c.max_steps {
         if !(1..=1_000_000).contains(&n) {
             anyhow::bail!("--max-steps must be 1 to 1000000, got {n}");
         }
         env.max_episode_steps = n;
     }
     let default_methods =
-        [a.checkpoint.as_ref().map(|_| "salt,lowlevel"), a.bc_checkpoint.as_ref().map(|_| "bc")].into_iter().flatten().collect::<Vec<_>>().join(",");
-    let method_list = a.method.clone().unwrap_or(default_methods);
+        [c.checkpoint.as_ref().map(|_| "salt,lowlevel"), c.bc_checkpoint.as_ref().map(|_| "bc")].into_iter().flatten().collect::<Vec<_>>().join(",");
+    let method_list = c.method.clone().unwrap_or(default_methods);
     let methods: Vec<Method> = method_list
         .split(',')
         .filter(|m| !m.is_empty())
@@ -341,24 +375,24 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     if methods.is_empty() {
         anyhow::bail!("nothing to evaluate: give --checkpoint (salt, lowlevel) and/or --bc-checkpoint (bc)");
     }
-    let goal = a.goal.as_deref().map(parse_goal).transpose()?;
+    let goal = c.goal.as_deref().map(parse_goal).transpose()?;
     let cem = CemConfig {
-        population: a.population,
-        elite_fraction: a.elite_fraction,
-        iterations: a.iterations,
-        horizon: a.horizon,
-        warm_start: a.warm_start,
-        max_skill_rms: a.max_skill_rms,
-        execute: a.execute,
-        start: a.start,
-        start_std: a.start_std,
-        plan_score: a.plan_score,
+        population: c.population,
+        elite_fraction: c.elite_fraction,
+        iterations: c.iterations,
+        horizon: c.horizon,
+        warm_start: p.warm_start,
+        max_skill_rms: p.max_skill_rms,
+        execute: p.execute,
+        start: p.start,
+        start_std: p.start_std,
+        plan_score: p.plan_score,
         ..CemConfig::default()
     };
     cem.validate("salt eval")?;
     let oposm = salt_planner::oposm::OposmPlanConfig {
         cem: CemConfig { min_std: 0.0, sample_std: true, ..cem.clone() },
-        action: a.action,
+        action: c.action,
         ..Default::default()
     };
     if methods.contains(&Method::Oposm) {
@@ -367,7 +401,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
         }
         oposm.validate("salt eval --method oposm")?;
     }
-    if let Some(r) = a.skill_noise {
+    if let Some(r) = p.skill_noise {
         if !(r.is_finite() && (0.0..=10.0).contains(&r)) {
             anyhow::bail!("--skill-noise must be 0 to 10 standard deviations, got {r}");
         }
@@ -375,78 +409,78 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             anyhow::bail!("--skill-noise perturbs the oracle's skills: it goes with --method oracle alone");
         }
     }
-    if a.oracle_part.is_some() && (a.skill_basis.is_none() || methods != [Method::Oracle] || a.skill_noise.is_some()) {
+    if p.oracle_part.is_some() && (p.skill_basis.is_none() || methods != [Method::Oracle] || p.skill_noise.is_some()) {
         anyhow::bail!(
             "--oracle-part cuts the oracle's skills by --skill-basis: it goes with --skill-basis and --method oracle alone, without --skill-noise"
         );
     }
-    let edits_oracle = a.oracle_part.is_some() || a.skill_noise.is_some();
-    if a.skill_basis.is_some() && !edits_oracle && !a.compare_oracle && methods.iter().any(|&m| m != Method::Salt) {
+    let edits_oracle = p.oracle_part.is_some() || p.skill_noise.is_some();
+    if p.skill_basis.is_some() && !edits_oracle && !p.compare_oracle && methods.iter().any(|&m| m != Method::Salt) {
         anyhow::bail!(
             "--skill-basis shapes the planner's search: it goes with --method salt alone (or with --method oracle and --oracle-part or --skill-noise, or with --compare-oracle)"
         );
     }
-    if !(1..=100_000).contains(&a.basis_windows) || !(1..=4096).contains(&a.basis_dims) {
+    if !(1..=100_000).contains(&p.basis_windows) || !(1..=4096).contains(&p.basis_dims) {
         anyhow::bail!(
             "--basis-windows must be 1 to 100000 and --basis-dims 1 to 4096 (at most the skill's size), got {} and {}",
-            a.basis_windows,
-            a.basis_dims
+            p.basis_windows,
+            p.basis_dims
         );
     }
-    if a.filter_window.is_some_and(|w| w > 1_000_000) {
-        anyhow::bail!("--filter-window must be 0 to 1000000 steps, got {:?}", a.filter_window);
+    if p.filter_window.is_some_and(|w| w > 1_000_000) {
+        anyhow::bail!("--filter-window must be 0 to 1000000 steps, got {:?}", p.filter_window);
     }
-    if !(1..=1_000_000).contains(&a.trials) || !(1..=1024).contains(&a.batch_envs) {
-        anyhow::bail!("--trials must be 1 to 1000000 and --batch-envs 1 to 1024, got {} and {}", a.trials, a.batch_envs);
+    if !(1..=1_000_000).contains(&c.trials) || !(1..=1024).contains(&c.batch_envs) {
+        anyhow::bail!("--trials must be 1 to 1000000 and --batch-envs 1 to 1024, got {} and {}", c.trials, c.batch_envs);
     }
-    if !(1..=10_000_000).contains(&a.library_windows) {
-        anyhow::bail!("--library-windows must be 1 to 10000000, got {}", a.library_windows);
+    if !(1..=10_000_000).contains(&p.library_windows) {
+        anyhow::bail!("--library-windows must be 1 to 10000000, got {}", p.library_windows);
     }
-    if methods.contains(&Method::Library) != a.library.is_some() {
+    if methods.contains(&Method::Library) != p.library.is_some() {
         anyhow::bail!("--library (a dataset) goes with --method library, and the library method needs it");
     }
-    if !(2..=64).contains(&a.candidates) {
-        anyhow::bail!("--candidates must be 2 to 64 (the goal's look-ahead and at least one other), got {}", a.candidates);
+    if !(2..=64).contains(&p.candidates) {
+        anyhow::bail!("--candidates must be 2 to 64 (the goal's look-ahead and at least one other), got {}", p.candidates);
     }
     let run = EvalRun {
         env: env.clone(),
         methods,
-        checkpoint: a.checkpoint.clone(),
-        bc_checkpoint: a.bc_checkpoint.clone(),
+        checkpoint: c.checkpoint.clone(),
+        bc_checkpoint: c.bc_checkpoint.clone(),
         cem,
         oposm,
-        max_steps: a.max_steps,
-        candidates: a.candidates,
-        library: a.library.clone(),
-        library_windows: a.library_windows,
-        library_match: a.library_match,
-        matmul: a.matmul,
-        trials: a.trials,
-        seed: a.seed,
-        batch_envs: a.batch_envs,
+        max_steps: c.max_steps,
+        candidates: p.candidates,
+        library: p.library.clone(),
+        library_windows: p.library_windows,
+        library_match: p.library_match,
+        matmul: c.matmul,
+        trials: c.trials,
+        seed: c.seed,
+        batch_envs: c.batch_envs,
         goal,
-        log_decisions: a.log_decisions,
-        filter_window: a.filter_window,
-        skill_noise: a.skill_noise,
-        compare_oracle: a.compare_oracle,
-        skill_basis: a.skill_basis.clone().map(|d| (d, a.basis_windows, a.basis_dims)),
-        oracle_part: a.oracle_part,
-        threads: a.threads,
-        out: a.out.clone(),
-        resume: a.resume,
+        log_decisions: p.log_decisions,
+        filter_window: p.filter_window,
+        skill_noise: p.skill_noise,
+        compare_oracle: p.compare_oracle,
+        skill_basis: p.skill_basis.clone().map(|d| (d, p.basis_windows, p.basis_dims)),
+        oracle_part: p.oracle_part,
+        threads: c.threads,
+        out: c.out.clone(),
+        resume: c.resume,
     };
     let outcome = run.run(&mut Table::new())?;
     eprintln!("per-trial results in {}, per-method summary in {}", outcome.trials_path.display(), outcome.summary_path.display());
     let all = outcome.records;
-    if a.plot_rollouts > 0 {
+    if c.plot_rollouts > 0 {
         let maze = env.maze_grid()?;
         let mut trajectories = vec![];
         // Name the planner that ran: with one iteration and the best candidate executed, CEM
         // is random shooting.
-        let salt_label = match (a.execute, a.iterations, a.start) {
-            (Execute::Best, 1, Start::Prior) => format!("SALT (best of {} prior draws)", a.population),
-            (_, _, Start::Prior) => format!("SALT (CEM, {} iterations)", a.iterations),
-            (_, _, Start::Proposal) => format!("SALT (CEM from the skill proposal, {} iterations)", a.iterations),
+        let salt_label = match (p.execute, c.iterations, p.start) {
+            (Execute::Best, 1, Start::Prior) => format!("SALT (best of {} prior draws)", c.population),
+            (_, _, Start::Prior) => format!("SALT (CEM, {} iterations)", c.iterations),
+            (_, _, Start::Proposal) => format!("SALT (CEM from the skill proposal, {} iterations)", c.iterations),
         };
         for (method, color, label) in [
             (Method::Salt, RGBColor(214, 39, 40), salt_label.as_str()),
@@ -459,12 +493,12 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
             (Method::Subgoals, RGBColor(23, 190, 207), "low-level policy, the model's pick of the proposal's subgoal skills"),
         ] {
             // Trials recorded before a resume kept no path.
-            for r in all.iter().filter(|r| r.method == method && !r.path.is_empty()).take(a.plot_rollouts) {
+            for r in all.iter().filter(|r| r.method == method && !r.path.is_empty()).take(c.plot_rollouts) {
                 trajectories.push(Trajectory { xy: r.path.iter().map(|p| [p[0] as f64, p[1] as f64]).collect(), color, label: Some(label.into()) });
             }
         }
         let g = all.first().map(|r| r.goal).unwrap_or(maze.cell_to_xy(env.goal_cell));
-        let out = a.out.join("rollouts.png");
+        let out = c.out.join("rollouts.png");
         plot::render(
             &MazePlot {
                 maze: &maze,

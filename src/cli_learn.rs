@@ -300,7 +300,7 @@ pub struct DaggerArgs {
     /// on the data alone).
     #[arg(long, default_value_t = 0)]
     pub dagger_rounds: usize,
-    /// Start the rounds from this checkpoint's proposal (an earlier `salt fit-proposal` of
+    /// Start the rounds from this checkpoint's proposal (an earlier `salt probe fit-proposal` of
     /// --checkpoint with the same width and input) instead of fitting one on the data first.
     #[arg(long)]
     pub dagger_start: Option<PathBuf>,

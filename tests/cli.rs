@@ -302,6 +302,7 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     // Evaluation writes the per-method summary and, with --log-decisions, every decision.
     let eval_dir = p("eval");
     let eval_args = [
+        "probe",
         "eval",
         "--checkpoint",
         &ck,
@@ -419,8 +420,18 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     };
     let (ok, _, err) = resume(&ck, "train2");
     assert!(ok, "{err}");
-    let (ok, _, err) =
-        salt(&["splice", "--base", &ck, "--donor", &p("train2/checkpoint.safetensors"), "--nets", "policy", "--out", &p("spliced.safetensors")]);
+    let (ok, _, err) = salt(&[
+        "probe",
+        "splice",
+        "--base",
+        &ck,
+        "--donor",
+        &p("train2/checkpoint.safetensors"),
+        "--nets",
+        "policy",
+        "--out",
+        &p("spliced.safetensors"),
+    ]);
     assert!(ok, "{err}");
     let load = |f: &str| salt_shared::salt::Checkpoint::load(std::path::Path::new(f)).unwrap();
     let (base, donor, spliced) = (load(&ck), load(&p("train2/checkpoint.safetensors")), load(&p("spliced.safetensors")));
@@ -428,7 +439,7 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     assert_ne!(base.params[policy.clone()], donor.params[policy.clone()], "training moved the policy");
     assert_eq!(spliced.params[policy.clone()], donor.params[policy.clone()]);
     assert_eq!(spliced.params[..policy.start], base.params[..policy.start]);
-    let (ok, _, err) = salt(&["splice", "--base", &ck, "--donor", &ck, "--nets", "planner", "--out", &p("x.safetensors")]);
+    let (ok, _, err) = salt(&["probe", "splice", "--base", &ck, "--donor", &ck, "--nets", "planner", "--out", &p("x.safetensors")]);
     assert!(!ok && err.contains("no network 'planner'"), "{err}");
     let (ok, _, err) = salt(&["dataset", "generate", "--env", "antmaze-umaze", "--episodes", "1", "--out", &p("am.hdf5")]);
     assert!(ok, "{err}");
@@ -459,6 +470,7 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     // without one is refused, by name, before any trial runs.
     let fit_proposal = |out: &str, input: &str| {
         salt(&[
+            "probe",
             "fit-proposal",
             "--checkpoint",
             &ck,
@@ -481,6 +493,7 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     assert_eq!(load(&p("proposal.safetensors")).config.model.skill_proposal_hidden, Some(16));
     let eval_method = |checkpoint: &str, out: &str, method: &str| {
         salt(&[
+            "probe",
             "eval",
             "--checkpoint",
             checkpoint,
@@ -512,7 +525,7 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     // CEM started from the proposal, likewise.
     let cem_from_proposal = |checkpoint: &str, out: &str| {
         let common = ["--env", "pointmaze-medium", "--trials", "1", "--plot-rollouts", "0", "--method", "salt", "--iterations", "2"];
-        let args: Vec<&str> = ["eval", "--checkpoint", checkpoint]
+        let args: Vec<&str> = ["probe", "eval", "--checkpoint", checkpoint]
             .into_iter()
             .chain(common)
             .chain(["--start", "proposal", "--start-std", "0.2", "--out", out])
@@ -527,7 +540,7 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     // instead of shaping it: the start from the proposal stays allowed.
     #[rustfmt::skip]
     let compared = [
-        "eval", "--checkpoint", &p("proposal.safetensors"), "--env", "pointmaze-medium", "--trials", "1", "--plot-rollouts", "0",
+        "probe", "eval", "--checkpoint", &p("proposal.safetensors"), "--env", "pointmaze-medium", "--trials", "1", "--plot-rollouts", "0",
         "--method", "salt", "--iterations", "2", "--start", "proposal", "--start-std", "0.2", "--compare-oracle",
         "--skill-basis", &p("pm.hdf5"), "--basis-dims", "2", "--basis-windows", "50", "--out", &p("eval-cem-compared"),
     ];
@@ -546,6 +559,7 @@ fn inspect_reports_what_a_checkpoint_knows_and_rejects_a_foreign_dataset() {
     // every round; a second run with more rounds in all goes on from them with the next round.
     let dagger = |start: &str, rounds: &str| {
         salt(&[
+            "probe",
             "fit-proposal",
             "--checkpoint",
             &ck,
@@ -628,28 +642,50 @@ fn out_of_range_command_line_values_are_errors_not_panics() {
         (&["dataset", "generate", "--env", "pointmaze-umaze", "--action-noise", "nan", "--out", "/tmp/x.hdf5"], "--action-noise"),
         (&["controller", "eval", "--env", "antmaze-umaze", "--success-radius=-1"], "--success-radius"),
         (&["controller", "eval", "--env", "antmaze-umaze", "--behaviour", "gait"], "unknown behaviour"),
-        (&["fit-score", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--windows", "0"], "--windows"),
-        (&["fit-score", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--lr", "nan"], "--lr"),
-        (&["fit-proposal", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--hidden", "0"], "--hidden"),
+        (&["probe", "fit-score", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--windows", "0"], "--windows"),
+        (&["probe", "fit-score", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--lr", "nan"], "--lr"),
+        (&["probe", "fit-proposal", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--hidden", "0"], "--hidden"),
         (
-            &["fit-proposal", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--dagger-rounds", "1", "--dagger-fraction", "0"],
+            &[
+                "probe",
+                "fit-proposal",
+                "--checkpoint",
+                "none",
+                "--dataset",
+                "none.hdf5",
+                "--out",
+                "x",
+                "--dagger-rounds",
+                "1",
+                "--dagger-fraction",
+                "0",
+            ],
             "--dagger-fraction",
         ),
-        (&["fit-proposal", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--dagger-rounds", "1", "--env", "nowhere"], "nowhere"),
-        (&["fit-proposal", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--dagger-start", "p.safetensors"], "--dagger-rounds"),
-        (&["eval", "--checkpoint", "none", "--method", "choice", "--candidates", "1"], "--candidates"),
-        (&["eval", "--checkpoint", "none", "--method", "oracle", "--skill-noise", "nan"], "--skill-noise"),
-        (&["eval", "--checkpoint", "none", "--method", "salt", "--skill-noise", "0.1"], "--method oracle alone"),
-        (&["eval", "--checkpoint", "none", "--method", "lowlevel", "--skill-basis", "none.hdf5", "--skill-noise", "0.5"], "--method oracle alone"),
-        (&["eval", "--checkpoint", "none", "--method", "oracle", "--compare-oracle"], "--method proposal, salt or lowlevel"),
-        (&["eval", "--checkpoint", "none", "--method", "library"], "--library"),
-        (&["eval", "--checkpoint", "none", "--method", "salt", "--library", "none.hdf5"], "--method library"),
-        (&["eval", "--checkpoint", "none", "--method", "library", "--library", "none.hdf5", "--library-windows", "0"], "--library-windows"),
-        (&["eval", "--checkpoint", "none", "--method", "lowlevel", "--skill-basis", "none.hdf5"], "--method salt alone"),
-        (&["eval", "--checkpoint", "none", "--method", "salt", "--skill-basis", "none.hdf5", "--basis-windows", "0"], "--basis-windows"),
-        (&["eval", "--checkpoint", "none", "--method", "salt", "--skill-basis", "none.hdf5", "--basis-dims", "0"], "--basis-dims"),
-        (&["eval", "--checkpoint", "none", "--method", "oracle", "--oracle-part", "within"], "--skill-basis and --method oracle alone"),
-        (&["eval", "--checkpoint", "none", "--method", "oracle", "--skill-basis", "d.hdf5", "--oracle-part", "across"], "within or outside"),
+        (
+            &["probe", "fit-proposal", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--dagger-rounds", "1", "--env", "nowhere"],
+            "nowhere",
+        ),
+        (
+            &["probe", "fit-proposal", "--checkpoint", "none", "--dataset", "none.hdf5", "--out", "x", "--dagger-start", "p.safetensors"],
+            "--dagger-rounds",
+        ),
+        (&["probe", "eval", "--checkpoint", "none", "--method", "choice", "--candidates", "1"], "--candidates"),
+        (&["probe", "eval", "--checkpoint", "none", "--method", "oracle", "--skill-noise", "nan"], "--skill-noise"),
+        (&["probe", "eval", "--checkpoint", "none", "--method", "salt", "--skill-noise", "0.1"], "--method oracle alone"),
+        (
+            &["probe", "eval", "--checkpoint", "none", "--method", "lowlevel", "--skill-basis", "none.hdf5", "--skill-noise", "0.5"],
+            "--method oracle alone",
+        ),
+        (&["probe", "eval", "--checkpoint", "none", "--method", "oracle", "--compare-oracle"], "--method proposal, salt or lowlevel"),
+        (&["probe", "eval", "--checkpoint", "none", "--method", "library"], "--library"),
+        (&["probe", "eval", "--checkpoint", "none", "--method", "salt", "--library", "none.hdf5"], "--method library"),
+        (&["probe", "eval", "--checkpoint", "none", "--method", "library", "--library", "none.hdf5", "--library-windows", "0"], "--library-windows"),
+        (&["probe", "eval", "--checkpoint", "none", "--method", "lowlevel", "--skill-basis", "none.hdf5"], "--method salt alone"),
+        (&["probe", "eval", "--checkpoint", "none", "--method", "salt", "--skill-basis", "none.hdf5", "--basis-windows", "0"], "--basis-windows"),
+        (&["probe", "eval", "--checkpoint", "none", "--method", "salt", "--skill-basis", "none.hdf5", "--basis-dims", "0"], "--basis-dims"),
+        (&["probe", "eval", "--checkpoint", "none", "--method", "oracle", "--oracle-part", "within"], "--skill-basis and --method oracle alone"),
+        (&["probe", "eval", "--checkpoint", "none", "--method", "oracle", "--skill-basis", "d.hdf5", "--oracle-part", "across"], "within or outside"),
         (&["dataset", "generate", "--env", "antmaze-umaze", "--episodes", "0", "--out", "/tmp/x.hdf5"], "--episodes"),
         (&["dataset", "generate", "--env", "antmaze-umaze", "--workers", "0", "--out", "/tmp/x.hdf5"], "--workers"),
         (&["bench", "learner", "--preset", "nope"], "nope"),
@@ -774,7 +810,7 @@ fn shipped_models_fit_their_preset_and_play_an_episode() {
         let out = dir.path().join(i.to_string());
         #[rustfmt::skip]
         let (ok, stdout, err) = salt(&[
-            "eval", flag, path.to_str().unwrap(), "--env", env, "--method", method, "--trials", "1", "--iterations", "2",
+            "probe", "eval", flag, path.to_str().unwrap(), "--env", env, "--method", method, "--trials", "1", "--iterations", "2",
             "--batch-envs", "1", "--plot-rollouts", "0", "--out", out.to_str().unwrap(),
         ]);
         assert!(ok, "{file}: {err}");

@@ -253,9 +253,15 @@ fn carry_out_after_trials_waits_for_the_batch_under_way() {
 /// --run-dir` counts).
 const SALT_STAND_IN: &str = r#"#!/usr/bin/env bash
 set -euo pipefail
-echo "$*" >> "$CALLS"
+echo "$*" >> "$CALLS.raw"
 cmd=$1
 shift
+# `salt probe eval` and `salt probe fit-*` are recorded as the command they run.
+if [ "$cmd" = probe ]; then
+    cmd=$1
+    shift
+fi
+echo "$cmd $*" >> "$CALLS"
 out="" model="" episodes=0 config="" run_dir=""
 while [ $# -gt 0 ]; do
     case $1 in
@@ -370,6 +376,12 @@ fn the_job_goes_on_from_each_piece_carried_into_the_checkout() {
     {
         assert!(order("eval-raw-state") < order(diagnosis), "{diagnosis}: {context}");
     }
+    // The probes go through `salt probe`, the paper's rows through `salt eval`.
+    let raw = std::fs::read_to_string(format!("{calls_path}.raw")).unwrap();
+    let raw_of = |name: &str| raw.lines().find(|l| l.contains(&format!("/{name} "))).unwrap_or_else(|| panic!("no {name}\n{context}")).to_string();
+    assert!(raw_of("eval-oracle").starts_with("probe eval ") && raw_of("eval-choice").starts_with("probe eval "), "{context}");
+    assert!(raw_of("eval-offline").starts_with("eval ") && raw_of("eval-bc").starts_with("eval "), "{context}");
+    assert!(raw.lines().any(|l| l.starts_with("probe fit-score ")), "{context}");
     let at = |prefix: &str| calls.lines().position(|l| l.starts_with(prefix)).unwrap_or_else(|| panic!("no {prefix}\n{context}"));
     assert!(at("up ") < at("fit-score") && at("up ") < at("fit-policy") && at("up ") < at("fit-proposal"), "{context}");
     // Training, online finetuning and the evaluations take the machine's bf16 products (an

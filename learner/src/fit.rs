@@ -1,5 +1,5 @@
-//! What the fits of one network on a trained model's frozen encoders share (`salt fit-policy`,
-//! `salt fit-score`, `salt fit-proposal`): the schedule's checks, the checkpoint's own windows of
+//! What the fits of one network on a trained model's frozen encoders share (`salt probe fit-policy`,
+//! `salt probe fit-score`, `salt probe fit-proposal`): the schedule's checks, the checkpoint's own windows of
 //! the dataset, the encoders' posteriors of those windows, read once, and the Adam loop itself.
 
 use anyhow::{bail, Result};
@@ -26,8 +26,8 @@ pub fn check_schedule(steps: usize, batch: usize, lr: f32, val_windows: usize, m
     Ok(())
 }
 
-/// The schedule of a fit that reads a bounded number of training windows (`salt fit-score`,
-/// `salt fit-proposal`).
+/// The schedule of a fit that reads a bounded number of training windows (`salt probe fit-score`,
+/// `salt probe fit-proposal`).
 #[derive(Clone, Debug)]
 pub struct FitSchedule {
     pub steps: usize,

@@ -1,4 +1,4 @@
-//! `salt fit-policy`: the low-level policy fitted to the skills a trained model's encoder reads
+//! `salt probe fit-policy`: the low-level policy fitted to the skills a trained model's encoder reads
 //! off the data, everything else of the checkpoint unchanged.
 //!
 //! The objective is the M-step's policy term, log pi(a_t | o_t, z_k), with z_k drawn from the
@@ -6,7 +6,7 @@
 //! state), over the checkpoint's own training windows (its split, stride and seed); the
 //! validation windows measure it at the posterior means, as `--method oracle` executes them. Why: in EM the policy moves
 //! with the model's learning rate (the paper's 5e-5) and only as far as the epochs allow, while
-//! `salt eval --method oracle` measures whether it can carry out the data's skills at all. With
+//! `salt probe eval --method oracle` measures whether it can carry out the data's skills at all. With
 //! the encoders frozen the skills are computed once, and the policy alone trains in seconds per
 //! thousand steps.
 

@@ -1,4 +1,4 @@
-//! `salt fit-proposal`: a goal-conditioned skill proposal q(z | S, g) added to a trained
+//! `salt probe fit-proposal`: a goal-conditioned skill proposal q(z | S, g) added to a trained
 //! checkpoint, fitted to the skills its frozen encoders read off the data; every other tensor
 //! is carried over unchanged.
 //!
@@ -8,7 +8,7 @@
 //! AntMaze CEM finds the plans the score model overrates before it finds them. The proposal
 //! maps a boundary state and the goal the data was heading for to the skill the encoder read
 //! there: behaviour cloning in skill space, on SALT's abstract states, executed by SALT's
-//! low-level policy (`salt eval --method proposal`). It is beyond the paper's protocol.
+//! low-level policy (`salt probe eval --method proposal`). It is beyond the paper's protocol.
 //!
 //! The inputs are S_k at its posterior mean (as the planner's filter gives it) and the goal the
 //! data was heading for at the segment's start, normalised as the score model's; the target is
@@ -106,7 +106,7 @@ impl VisitedSkills {
         let src = path.display().to_string();
         let (meta, tensors) = read_safetensors(path, "visited-states file")?;
         if meta.get("format").map(String::as_str) != Some(VISITED_FORMAT) {
-            bail!("{src}: not a file of visited states (`salt fit-proposal --dagger-visited`)");
+            bail!("{src}: not a file of visited states (`salt probe fit-proposal --dagger-visited`)");
         }
         let rounds: usize = meta.get("rounds").and_then(|r| r.parse().ok()).ok_or_else(|| anyhow!("{src}: no round count in its metadata"))?;
         let n = tensors.get("skills").map_or(0, |(shape, _)| shape.first().copied().unwrap_or(0));

@@ -1,8 +1,8 @@
-//! `salt fit-score`: the segment score model refitted with relabelled goals, every other tensor
+//! `salt probe fit-score`: the segment score model refitted with relabelled goals, every other tensor
 //! of the checkpoint unchanged.
 //!
 //! Why: in EM the score model learns at the model's rate (the paper's 5e-5), and ranking skills
-//! is all a planner asks of it (`salt eval --method choice` measures that ranking). The ELBO's
+//! is all a planner asks of it (`salt probe eval --method choice` measures that ranking). The ELBO's
 //! score term also sees each window only with the goal its data was collected for, which the
 //! behaviour policy always heads for; here each row's goal is by default a position drawn from
 //! the dataset (`--goals own` keeps the ELBO's), and its target the negative distance (the

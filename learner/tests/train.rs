@@ -238,7 +238,7 @@ fn fitted_model_and_data() -> (tempfile::TempDir, std::path::PathBuf, Checkpoint
     (dir, data, ck, ds)
 }
 
-/// `salt fit-policy`: the policy explains the held-out actions better after fitting (by its own
+/// `salt probe fit-policy`: the policy explains the held-out actions better after fitting (by its own
 /// measurements and by the trainer's evaluation), and no other tensor moves.
 #[test]
 fn fitting_the_policy_improves_it_and_changes_nothing_else() {
@@ -281,7 +281,7 @@ fn fitting_the_policy_improves_it_and_changes_nothing_else() {
     assert_eq!(Checkpoint::load(&path).unwrap().config.model.policy_hidden, Some(48));
 }
 
-/// `salt fit-score`: with goals drawn from the data, the score model's distance error on held-out
+/// `salt probe fit-score`: with goals drawn from the data, the score model's distance error on held-out
 /// segments falls, and no other tensor moves.
 #[test]
 fn fitting_the_score_with_relabelled_goals_improves_it_and_changes_nothing_else() {
@@ -399,7 +399,7 @@ fn a_dagger_round_fits_the_proposal_towards_the_visited_states() {
     assert!(e.contains("other.safetensors") && e.contains("another model"), "{e}");
 }
 
-/// `salt fit-proposal`: a proposal network is added (every other tensor carried over as it
+/// `salt probe fit-proposal`: a proposal network is added (every other tensor carried over as it
 /// was), and on held-out segments it lies nearer the encoder's skills than the prior's mean.
 #[test]
 fn fitting_a_proposal_adds_it_and_beats_the_prior_mean() {

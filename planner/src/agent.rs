@@ -112,7 +112,7 @@ impl Agent {
     /// An error naming `source` and what needed it where the checkpoint has no skill proposal.
     pub fn require_proposal(&self, source: &str, what: &str) -> Result<()> {
         if self.model.proposal.is_none() {
-            bail!("{source}: {what} needs a checkpoint with a skill proposal (`salt fit-proposal` adds one); this one has none");
+            bail!("{source}: {what} needs a checkpoint with a skill proposal (`salt probe fit-proposal` adds one); this one has none");
         }
         Ok(())
     }

@@ -88,7 +88,7 @@ pub enum Start {
     #[default]
     Prior,
     /// The checkpoint's skill proposal q(z | S, g) rolled out through the dynamics, whitened
-    /// by the prior (`salt fit-proposal`; beyond the paper): the search starts among the skills
+    /// by the prior (`salt probe fit-proposal`; beyond the paper): the search starts among the skills
     /// the data would take towards this goal instead of the prior's whole space.
     Proposal,
 }

@@ -29,7 +29,7 @@ pub enum Method {
     /// data's skills, apart from the skills a search proposes.
     Choice,
     /// No search: every H steps the mean skill of the checkpoint's goal-conditioned skill
-    /// proposal q(z | S_k, g) (`salt fit-proposal`), fitted to the skills the encoder reads off
+    /// proposal q(z | S_k, g) (`salt probe fit-proposal`), fitted to the skills the encoder reads off
     /// the data with the goals the data was heading for: behaviour cloning in skill space, on
     /// SALT's abstract states and low-level policy. Beyond the paper's protocol.
     Proposal,

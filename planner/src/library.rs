@@ -1,4 +1,4 @@
-//! The data's skills as a planner's candidates (`salt eval --method library`; beyond the
+//! The data's skills as a planner's candidates (`salt probe eval --method library`; beyond the
 //! paper's protocol): the encoders read every training window of a dataset once, each window's
 //! K skills (posterior means) are kept with its key, its first boundary state S_0 or its first
 //! normalised observation, and at a decision the windows whose key lies nearest the agent's

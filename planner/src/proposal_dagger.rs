@@ -1,4 +1,4 @@
-//! DAgger in skill space (`salt fit-proposal --dagger-rounds`, beyond the paper): the skill
+//! DAgger in skill space (`salt probe fit-proposal --dagger-rounds`, beyond the paper): the skill
 //! proposal drives the ant, the behaviour policy's look-ahead labels every state it decides at
 //! with the skill the oracle would have executed there, and the proposal is fitted further on
 //! the data's windows and every round's visited states together.

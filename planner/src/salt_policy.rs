@@ -48,7 +48,7 @@ struct LocalSkills<'a> {
 
 /// The oracle looked up beside a method's decisions: the behaviour policy's look-ahead, the
 /// skill basis to measure the distance in, and (the proposal's only) the states visited with
-/// the oracle's skill there, where they are collected (`salt fit-proposal --dagger-rounds`).
+/// the oracle's skill there, where they are collected (`salt probe fit-proposal --dagger-rounds`).
 struct OracleComparison {
     look_ahead: OracleSkills,
     basis: Option<SkillBasis>,

@@ -612,7 +612,7 @@ fn the_oracles_skills_moved_along_the_skill_basis() {
 }
 
 /// `ck` with a small skill proposal reading `input` fitted on the dataset `small_checkpoint`
-/// left in `dir` (`salt fit-proposal`).
+/// left in `dir` (`salt probe fit-proposal`).
 fn with_small_proposal(dir: &std::path::Path, ck: &Checkpoint, input: salt_shared::salt::ProposalInput) -> Checkpoint {
     use salt_learner::fit::FitSchedule;
     use salt_learner::proposal_fit::{fit_proposal, ProposalFitOptions};

@@ -23,8 +23,8 @@ pub struct ModelConfig {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub policy_hidden: Option<usize>,
     /// Width of the goal-conditioned skill proposal q(z | S, g)'s two hidden layers, where the
-    /// checkpoint has one (`salt fit-proposal`; absent: none). It is not part of the ELBO: EM
-    /// neither trains nor needs it, and planning with `salt eval --method proposal` uses it.
+    /// checkpoint has one (`salt probe fit-proposal`; absent: none). It is not part of the ELBO: EM
+    /// neither trains nor needs it, and planning with `salt probe eval --method proposal` uses it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub skill_proposal_hidden: Option<usize>,
     /// What the skill proposal reads besides the goal: the abstract state S (the default, what
