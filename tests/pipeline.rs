@@ -679,3 +679,24 @@ fn the_remote_benchmark_measures_local_and_bridged_workers() {
     let cpu = rows[1]["bridge_cpu_fraction"].as_f64().unwrap();
     assert!(cpu > 0.0 && cpu < 2.0, "two bridges use between none and both cores: {}", rows[1]);
 }
+
+/// Two runs with different names on one run folder: the second is refused before it starts
+/// anything, naming the folder's lock and the first run's pid, and the first runs on; once the
+/// first has stopped, the folder can be used again.
+#[test]
+fn a_second_run_on_the_same_folder_is_refused() {
+    let Setup { dir, run, run_file, .. } = setup("shared-dir");
+    let mut up = start_up(dir.path(), &run_file, 300);
+    wait_for(&run, 90, "the first run", |s| s["episodes"].as_u64() >= Some(1));
+    let other = format!("{run}-other");
+    let text = std::fs::read_to_string(&run_file).unwrap().replace(&format!("name = \"{run}\""), &format!("name = \"{other}\""));
+    let other_file = dir.path().join("other.toml");
+    std::fs::write(&other_file, text).unwrap();
+    let (ok, _, err) = salt(&["up", "--config", other_file.to_str().unwrap(), "--episodes", "0", "--seconds", "5"]);
+    assert!(!ok && err.contains("run.lock") && err.contains(&format!("pid {}", up.0.id())), "{err}");
+    assert!(stats(&run).is_some(), "the first run is still up");
+    unsafe { libc::kill(up.0.id() as i32, libc::SIGTERM) };
+    assert!(up.0.wait().unwrap().success());
+    let (ok, _, err) = salt(&["up", "--config", other_file.to_str().unwrap(), "--episodes", "0", "--seconds", "3"]);
+    assert!(ok, "the folder is free once the first run has stopped: {err}");
+}

@@ -88,6 +88,8 @@ pub struct Replay {
     dir: PathBuf,
     log: File,
     scratch: Vec<u8>,
+    /// The claim on the folder (`replay.lock`), held while the replay is open.
+    _lock: salt_shared::run::FolderLock,
     /// What was repaired when the replay was opened (None: its files were intact).
     pub recovery: Option<Recovery>,
 }
@@ -360,7 +362,9 @@ fn describe(damage: &[(u64, u64)]) -> String {
 impl Replay {
     /// Open (or create) the replay of a run folder, restoring the snapshot and the log.
     pub fn open(dir: &Path, capacity: usize) -> Result<Self> {
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        // One learner a replay: a second one (another run on this folder, or an old learner
+        // still stopping) is refused until the first lets go.
+        let lock = salt_shared::run::FolderLock::acquire(dir, "replay.lock", "a learner's replay")?;
         let log_path = dir.join("replay.log");
         let log = OpenOptions::new().create(true).append(true).open(&log_path).with_context(|| format!("cannot open {}", log_path.display()))?;
         let mut r = Replay {
@@ -376,6 +380,7 @@ impl Replay {
             log,
             scratch: Vec::new(),
             recovery: None,
+            _lock: lock,
         };
         let snap = dir.join("replay.snapshot");
         let mut damaged: Vec<DamagedFile> = Vec::new();

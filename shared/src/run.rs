@@ -162,3 +162,70 @@ mod tests {
         assert!(err.contains("worker-2.jsonl") && err.contains("line 1"), "{err}");
     }
 }
+
+/// An exclusive claim on a folder, held while the value lives: an advisory lock (`flock`) on a
+/// file in it, which the kernel releases when the holder exits, however it exits. Two runs on
+/// one run folder, or two learners on one replay, would write the same files; the second is
+/// refused instead.
+#[derive(Debug)]
+pub struct FolderLock {
+    _file: std::fs::File,
+}
+
+impl FolderLock {
+    /// Claim `dir` through the lock file `name` in it for `what` (a run, a replay); refused
+    /// with the holder's pid where another process holds it.
+    pub fn acquire(dir: &Path, name: &str, what: &str) -> Result<Self> {
+        use std::io::{Read, Seek, Write};
+        use std::os::unix::io::AsRawFd;
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let path = dir.join(name);
+        let mut file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .with_context(|| format!("cannot open {}", path.display()))?;
+        // SAFETY: flock on a descriptor this function owns; it touches no memory.
+        if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+            let err = std::io::Error::last_os_error();
+            if err.raw_os_error() == Some(libc::EWOULDBLOCK) {
+                let mut holder = String::new();
+                let _ = file.read_to_string(&mut holder);
+                let holder = holder.trim();
+                let by = if holder.is_empty() { String::new() } else { format!(" (pid {holder})") };
+                bail!(
+                    "{}: another process holds this folder for {what}{by}, through {}: stop it, or use another folder",
+                    dir.display(),
+                    path.display()
+                );
+            }
+            return Err(err).with_context(|| format!("cannot lock {}", path.display()));
+        }
+        file.set_len(0)
+            .and_then(|_| file.rewind())
+            .and_then(|_| write!(file, "{}", std::process::id()))
+            .with_context(|| format!("cannot write {}", path.display()))?;
+        Ok(FolderLock { _file: file })
+    }
+}
+
+#[cfg(test)]
+mod folder_lock_tests {
+    use super::FolderLock;
+
+    /// A held folder is refused with the holder's pid and the lock file's name; once the
+    /// holder lets go, it can be claimed again.
+    #[test]
+    fn a_held_folder_is_refused_and_freed_when_its_holder_goes() {
+        let dir = tempfile::tempdir().unwrap();
+        let first = FolderLock::acquire(dir.path(), "run.lock", "run 'a'").unwrap();
+        let e = FolderLock::acquire(dir.path(), "run.lock", "run 'b'").unwrap_err().to_string();
+        assert!(e.contains("run.lock") && e.contains(&format!("pid {}", std::process::id())) && e.contains("run 'b'"), "{e}");
+        drop(first);
+        FolderLock::acquire(dir.path(), "run.lock", "run 'b'").unwrap();
+        let e = FolderLock::acquire(&dir.path().join("f/g"), "x.lock", "x").map(|_| ());
+        assert!(e.is_ok(), "a missing folder is made: {e:?}");
+    }
+}

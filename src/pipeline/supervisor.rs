@@ -218,6 +218,8 @@ pub struct Supervisor {
     /// How many times `salt up` has started this run folder before: workers number their
     /// chunks from `session << 40`, so a resumed run's chunks never collide with stored ones.
     session: u64,
+    /// This run's claim on its folder (`run.lock`), held until the supervisor exits.
+    _folder_lock: salt_shared::run::FolderLock,
 }
 
 /// Everything that can be checked before a process starts: the run file and its sections, the
@@ -348,6 +350,8 @@ impl Supervisor {
         let bridge_sub = svc.bridge_reports()?.subscriber_builder().create().map_err(ipc_error("bridge report subscriber"))?;
         let status_pub = svc.status()?.publisher_builder().create().map_err(ipc_error("status publisher"))?;
         let dir = run.dir();
+        // One run a folder: another run's supervisor, under any name, holds it while it lives.
+        let folder_lock = salt_shared::run::FolderLock::acquire(&dir, "run.lock", &format!("run '{}'", run.name))?;
         std::fs::create_dir_all(dir.join("logs")).with_context(|| format!("cannot create {}", dir.join("logs").display()))?;
         let run_file = dir.join("run.toml");
         if config.canonicalize().ok() != run_file.canonicalize().ok() {
@@ -380,6 +384,7 @@ impl Supervisor {
             session: 0,
             part,
             run,
+            _folder_lock: folder_lock,
         })
     }
 
