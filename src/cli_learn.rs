@@ -640,6 +640,14 @@ fn oposm_train_cmd(a: TrainArgs) -> Result<()> {
     if let Some(step) = s.interrupted {
         bail!("stopped by a signal at step {step}; {} holds where it stopped, and the same command goes on from it", s.checkpoint.display());
     }
-    eprintln!("wrote {} (resumable), {} (the best held-out s_T loss) and {}", s.checkpoint.display(), s.best.display(), s.metrics_jsonl.display());
+    let curve = a.out.join("learning_curve.png");
+    plot::learning_curve(&s.metrics_jsonl, &curve, false)?;
+    eprintln!(
+        "wrote {} (resumable), {} (the best held-out s_T loss), {} and {}",
+        s.checkpoint.display(),
+        s.best.display(),
+        s.metrics_jsonl.display(),
+        curve.display()
+    );
     Ok(())
 }

@@ -36,6 +36,8 @@ pub struct ResultRow {
     pub folder: String,
     pub env: String,
     pub success_radius: f64,
+    /// The episode length where the evaluation set one (OPOSM's protocol: 2,000 steps).
+    pub max_steps: Option<usize>,
     /// "population x iterations, elite, horizon, precision" for planning methods.
     pub planner: Option<String>,
     pub checkpoint_sha256: Option<String>,
@@ -56,16 +58,23 @@ pub fn rows(dirs: &[PathBuf]) -> Result<Vec<ResultRow>> {
 }
 
 fn row(dir: &Path, s: &EvalSettings, summary: MethodSummary) -> ResultRow {
-    let plans = summary.method == salt_planner::Method::Salt;
+    let plans = matches!(summary.method, salt_planner::Method::Salt | salt_planner::Method::Oposm);
     let c = &s.cem;
+    // OPOSM's planner: the same CEM numbers, and how often it replans.
+    let oposm = s
+        .oposm
+        .as_ref()
+        .filter(|_| summary.method == salt_planner::Method::Oposm)
+        .map_or(String::new(), |o| format!(", replan every {}", o.replan_every));
     ResultRow {
         folder: dir.file_name().map_or_else(|| dir.display().to_string(), |n| n.to_string_lossy().into_owned()),
         env: s.env.clone(),
         success_radius: s.success_radius,
+        max_steps: s.max_episode_steps,
         // The trials' own products: a resumed evaluation may mix them.
         planner: plans.then(|| {
             let products = summary.products().unwrap_or_else(|| s.matmul.to_string());
-            format!("CEM {}x{}, elite {}, L {}, {products}", c.population, c.iterations, c.elite_fraction, c.horizon)
+            format!("CEM {}x{}, elite {}, L {}{oposm}, {products}", c.population, c.iterations, c.elite_fraction, c.horizon)
         }),
         checkpoint_sha256: if summary.method == salt_planner::Method::Bc { s.bc_checkpoint_sha256.clone() } else { s.checkpoint_sha256.clone() },
         summary,
@@ -170,7 +179,7 @@ where
 
 pub fn markdown(rows: &[ResultRow]) -> String {
     let mut s =
-        String::from("| evaluation | method | trials | success | 95% CI | mean final distance (m) | env, radius | planner | model sha256 |\n");
+        String::from("| evaluation | method | trials | success | 95% CI | mean final distance (m) | env, radius, steps | planner | model sha256 |\n");
     s.push_str("|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
         let m = &r.summary;
@@ -189,12 +198,13 @@ pub fn markdown(rows: &[ResultRow]) -> String {
             )
         };
         s.push_str(&format!(
-            "| {} | {} | {} | {measured} | {}, {:?} | {} | {} |\n",
+            "| {} | {} | {} | {measured} | {}, {:?}{} | {} | {} |\n",
             r.folder,
             m.method,
             m.trials,
             r.env,
             r.success_radius,
+            r.max_steps.map_or(String::new(), |n| format!(", {n} steps")),
             r.planner.as_deref().unwrap_or("-"),
             r.checkpoint_sha256.as_deref().map_or("-", |h| &h[..h.len().min(12)]),
         ));

@@ -128,6 +128,9 @@ pub fn palette(i: usize) -> RGBColor {
 /// torn line is skipped.
 pub fn learning_curve(jsonl: &Path, out: &Path, while_written: bool) -> Result<()> {
     let rows = epochs(jsonl, while_written)?;
+    if rows[0]["val"].get("s_t_loss").is_some() {
+        return oposm_curve(&rows, out);
+    }
     let train = metric_per_epoch(&rows, &|r| r["train_loss"].as_f64());
     let val = metric_per_epoch(&rows, &|r| r["val_loss"].as_f64());
     let pol = metric_per_epoch(&rows, &|r| r["val"]["policy"].as_f64());
@@ -136,6 +139,22 @@ pub fn learning_curve(jsonl: &Path, out: &Path, while_written: bool) -> Result<(
         ("validation policy log-likelihood per window", vec![("log-likelihood", &pol, GREEN)], None),
     ];
     render_curves(out, &panels, "epoch")
+}
+
+/// An OPOSM training's held-out curves (`salt train --config oposm`'s rows, one a validation):
+/// the s_T and action losses per window-step, and the predicted s_T's x-y error in metres.
+fn oposm_curve(rows: &[serde_json::Value], out: &Path) -> Result<()> {
+    let by_step = |f: &dyn Fn(&serde_json::Value) -> Option<f64>| -> Vec<(f64, f64)> {
+        rows.iter().filter_map(|r| Some((r["step"].as_f64()?, f(r)?))).collect()
+    };
+    let st = by_step(&|r| r["val"]["s_t_loss"].as_f64());
+    let act = by_step(&|r| r["val"]["a_loss"].as_f64());
+    let xy = by_step(&|r| r["val"]["s_t_xy_error_m"].as_f64());
+    let panels: Vec<Panel> = vec![
+        ("held-out losses per window-step", vec![("s_T", &st, BLUE), ("action", &act, RED)], None),
+        ("held-out x-y error of the predicted s_T (m)", vec![("x-y error", &xy, GREEN)], None),
+    ];
+    render_curves(out, &panels, "training step")
 }
 
 /// Several trainings' validation curves side by side, one colour per run (`(name, metrics.jsonl)`):

@@ -28,6 +28,7 @@ fn oposm_trains_resumes_and_plans() {
     assert_eq!(rows.iter().map(|v| v["step"].as_u64().unwrap()).collect::<Vec<_>>(), vec![20, 40], "a validation every 20 steps");
     assert!(rows.iter().all(|v| v["val"]["s_t_loss"].as_f64().unwrap().is_finite()));
     assert!(run.join("best.safetensors").exists() && run.join("checkpoint.safetensors").exists());
+    assert!(std::fs::metadata(run.join("learning_curve.png")).unwrap().len() > 1000, "its held-out curves");
     // The same command with more steps goes on from the checkpoint.
     let (ok, _, err) = salt(&["train", "--config", "oposm-tiny", "--dataset", d, "--out", r, "--steps", "60"]);
     assert!(ok, "{err}");
@@ -72,6 +73,11 @@ fn oposm_trains_resumes_and_plans() {
     assert_eq!(settings["oposm"]["action"], "sample");
     assert_eq!(settings["cem"]["sample_std"], true);
     assert_eq!(settings["cem"]["min_std"], 0.0);
+    // `salt results` prints the row with its protocol and planner.
+    let (ok, table, err) = salt(&["results", eval.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let row = table.lines().find(|l| l.contains("| oposm |")).unwrap_or_else(|| panic!("{table}"));
+    assert!(row.contains("| 3 |") && row.contains("60 steps") && row.contains("replan every 10"), "{row}");
 }
 
 #[test]
