@@ -29,6 +29,8 @@ fn oposm_trains_resumes_and_plans() {
     assert!(rows.iter().all(|v| v["val"]["s_t_loss"].as_f64().unwrap().is_finite()));
     assert!(run.join("best.safetensors").exists() && run.join("checkpoint.safetensors").exists());
     assert!(std::fs::metadata(run.join("learning_curve.png")).unwrap().len() > 1000, "its held-out curves");
+    // A carried run has no best.safetensors: the resumed run writes one at its first validation.
+    std::fs::remove_file(run.join("best.safetensors")).unwrap();
     // The same command with more steps goes on from the checkpoint.
     let (ok, _, err) = salt(&["train", "--config", "oposm-tiny", "--dataset", d, "--out", r, "--steps", "60"]);
     assert!(ok, "{err}");

@@ -136,6 +136,11 @@ pub fn train_oposm(opts: &OposmTrainOptions) -> Result<OposmTrainSummary> {
         state.info.insert("dataset_sha256".into(), salt_shared::file_sha256(&opts.dataset)?);
         (OposmTrainer::new(model, params, config.train.threads, config.train.seed, (config.train.alpha, config.train.beta))?, state)
     };
+    // A carried checkpoint comes without the best one: the next validation writes it afresh.
+    if !best_path.exists() {
+        state.best_val_st_loss = None;
+        state.best_step = None;
+    }
     // Rows past the checkpoint (a run killed between a row and its checkpoint) are redone.
     let mut rows_before = read_metrics(&metrics_path)?;
     if rows_before.iter().any(|r| r.step > trainer.step) {
