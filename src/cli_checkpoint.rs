@@ -54,31 +54,19 @@ pub fn refuse_out_over_checkpoint(out: &Path, checkpoint: &Path, command: &str) 
 /// moments; `salt eval`, `inspect` and `up` read it as they read any checkpoint.
 pub fn export_cmd(a: ExportArgs) -> Result<()> {
     refuse_out_over_checkpoint(&a.out, &a.checkpoint, "export")?;
+    // What was written, read back: its size and hash name the exact file.
+    let report = |what: String| -> Result<()> {
+        let bytes = std::fs::read(&a.out).with_context(|| format!("cannot read back {}", a.out.display()))?;
+        println!("{}: {what}, {:.1} MB, sha256 {}", a.out.display(), bytes.len() as f64 / 1e6, salt_shared::sha256_hex(&bytes));
+        Ok(())
+    };
     if salt_shared::oposm::checkpoint::is_oposm_file(&a.checkpoint)? {
         let ck = salt_shared::oposm::OposmCheckpoint::load(&a.checkpoint)?.weights_only();
         ck.save(&a.out)?;
-        let bytes = std::fs::read(&a.out).with_context(|| format!("cannot read back {}", a.out.display()))?;
-        println!(
-            "{}: OPOSM, {} parameters and training state (step {}), {:.1} MB, sha256 {}",
-            a.out.display(),
-            ck.params.len(),
-            ck.state.step,
-            bytes.len() as f64 / 1e6,
-            salt_shared::sha256_hex(&bytes)
-        );
-        return Ok(());
+        return report(format!("OPOSM, {} parameters and training state (step {})", ck.params.len(), ck.state.step));
     }
     let mut ck = Checkpoint::load(&a.checkpoint)?;
     ck.adam = None;
     ck.save(&a.out)?;
-    let bytes = std::fs::read(&a.out).with_context(|| format!("cannot read back {}", a.out.display()))?;
-    println!(
-        "{}: {} parameters, normalisation and training state (epoch {}), {:.1} MB, sha256 {}",
-        a.out.display(),
-        ck.params.len(),
-        ck.state.epoch,
-        bytes.len() as f64 / 1e6,
-        salt_shared::sha256_hex(&bytes)
-    );
-    Ok(())
+    report(format!("{} parameters, normalisation and training state (epoch {})", ck.params.len(), ck.state.epoch))
 }

@@ -52,6 +52,22 @@ pub fn ensure(buf: &mut Vec<f32>, n: usize) {
     }
 }
 
+/// `grads[range] = sum of shard_grads[..][range]`: the gradients that the threads of a sharded
+/// pass computed, each over its part of the batch, summed in parallel chunks on the current
+/// rayon pool.
+pub fn sum_shard_grads(grads: &mut [f32], shard_grads: &[Vec<f32>], range: std::ops::Range<usize>) {
+    use rayon::prelude::*;
+    const CHUNK: usize = 1 << 16;
+    let start = range.start;
+    grads[range].par_chunks_mut(CHUNK).enumerate().for_each(|(ci, g)| {
+        let (off, len) = (start + ci * CHUNK, g.len());
+        g.copy_from_slice(&shard_grads[0][off..off + len]);
+        for sg in &shard_grads[1..] {
+            g.iter_mut().zip(&sg[off..off + len]).for_each(|(a, b)| *a += b);
+        }
+    });
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -63,13 +63,7 @@ impl TowerGaussian {
     }
 
     pub fn forward(&self, p: &[f32], x: &[f32], rows: usize, c: &mut TowerCache) {
-        let feat: &[f32] = match &self.trunk {
-            Some(t) => {
-                t.forward(p, x, rows, &mut c.trunk);
-                c.trunk.output()
-            }
-            None => x,
-        };
+        let feat = self.features(p, x, rows, &mut c.trunk);
         self.mean.forward(p, feat, rows, &mut c.mean);
         self.std.forward(p, feat, rows, &mut c.std_pre);
         ensure(&mut c.std, rows * self.out_dim());
@@ -78,14 +72,19 @@ impl TowerGaussian {
 
     /// The mean alone (planning reads no standard deviation).
     pub fn forward_mean(&self, p: &[f32], x: &[f32], rows: usize, c: &mut TowerCache) {
-        let feat: &[f32] = match &self.trunk {
+        let feat = self.features(p, x, rows, &mut c.trunk);
+        self.mean.forward(p, feat, rows, &mut c.mean);
+    }
+
+    /// What the towers read: the trunk's output, or the input where there is no trunk.
+    fn features<'a>(&self, p: &[f32], x: &'a [f32], rows: usize, trunk: &'a mut MlpCache) -> &'a [f32] {
+        match &self.trunk {
             Some(t) => {
-                t.forward(p, x, rows, &mut c.trunk);
-                c.trunk.output()
+                t.forward(p, x, rows, trunk);
+                trunk.output()
             }
             None => x,
-        };
-        self.mean.forward(p, feat, rows, &mut c.mean);
+        }
     }
 
     /// Backward from the gradients w.r.t. the mean and the standard deviation (`dstd` is

@@ -5,6 +5,7 @@
 use super::model::{OposmModel, OposmPass, OposmTerms, OposmWorkspace};
 use super::windows::OposmBatch;
 use crate::nn::adam::{grad_norm, Adam};
+use crate::nn::ops::sum_shard_grads;
 use anyhow::Result;
 use rayon::prelude::*;
 use std::ops::Range;
@@ -85,16 +86,8 @@ impl OposmTrainer {
                 .collect()
         });
         if grads_wanted {
-            let (shard_grads, start) = (&self.shard_grads, range.start);
-            self.pool.install(|| {
-                self.grads[range].par_chunks_mut(1 << 16).enumerate().for_each(|(ci, g)| {
-                    let (off, len) = (start + ci * (1 << 16), g.len());
-                    g.copy_from_slice(&shard_grads[0][off..off + len]);
-                    for sg in &shard_grads[1..] {
-                        g.iter_mut().zip(&sg[off..off + len]).for_each(|(a, b)| *a += b);
-                    }
-                });
-            });
+            let (grads, shard_grads) = (&mut self.grads, &self.shard_grads);
+            self.pool.install(|| sum_shard_grads(grads, shard_grads, range));
         }
         self.shards = shards;
         let mut total = OposmTerms::default();

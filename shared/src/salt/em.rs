@@ -14,6 +14,7 @@
 use super::config::SkillEStep;
 use super::model::{Batch, ElboTerms, Pass, SaltModel, Workspace};
 use crate::nn::adam::{clip_grad_norm, grad_norm, Adam};
+use crate::nn::ops::sum_shard_grads;
 use anyhow::Result;
 use rayon::prelude::*;
 use std::ops::Range;
@@ -138,18 +139,8 @@ impl Trainer {
                 .collect()
         });
         if !pass.forward_only() {
-            // Sum the shards' gradients, in parallel chunks.
-            let shard_grads = &self.shard_grads;
-            let start = range.start;
-            self.pool.install(|| {
-                self.grads[range].par_chunks_mut(1 << 16).enumerate().for_each(|(ci, g)| {
-                    let (off, len) = (start + ci * (1 << 16), g.len());
-                    g.copy_from_slice(&shard_grads[0][off..off + len]);
-                    for sg in &shard_grads[1..] {
-                        g.iter_mut().zip(&sg[off..off + len]).for_each(|(a, b)| *a += b);
-                    }
-                });
-            });
+            let (grads, shard_grads) = (&mut self.grads, &self.shard_grads);
+            self.pool.install(|| sum_shard_grads(grads, shard_grads, range));
         }
         self.shards = shards;
         let mut total = ElboTerms::default();
