@@ -712,9 +712,12 @@ enum Shipped {
     Salt { preset: &'static str, env: &'static str, raw_state: bool },
     /// A goal-conditioned BC policy for `env`.
     Bc { env: &'static str },
+    /// An OPOSM checkpoint of the `oposm` preset for `env` (`salt train --config oposm`).
+    Oposm { env: &'static str },
 }
 
-const SHIPPED: [(&str, Shipped); 7] = [
+const SHIPPED: [(&str, Shipped); 8] = [
+    ("models/in-progress/antmaze-medium-oposm.safetensors", Shipped::Oposm { env: "antmaze-medium" }),
     ("models/ant-behaviour.safetensors", Shipped::Behaviour),
     ("models/in-progress/antmaze-neural-paper.safetensors", Shipped::Salt { preset: "paper", env: "antmaze-medium", raw_state: false }),
     ("models/antmaze-medium-offline.safetensors", Shipped::Salt { preset: "paper", env: "antmaze-medium", raw_state: false }),
@@ -764,6 +767,15 @@ fn shipped_models_fit_their_preset_and_play_an_episode() {
         let (flag, method, env) = match *kind {
             Shipped::Behaviour => continue,
             Shipped::Bc { env } => ("--bc-checkpoint", "bc", env),
+            Shipped::Oposm { env } => {
+                let ck = salt_shared::oposm::OposmCheckpoint::load(&path).unwrap();
+                assert!(ck.adam.is_none(), "{file}: ships Adam moments");
+                let sizes = salt_sim::EnvConfig::resolve(env).unwrap();
+                let mut want = salt_shared::oposm::OposmConfig::preset("oposm").unwrap().model;
+                (want.obs_dim, want.act_dim) = (sizes.obs_dim(), sizes.act_dim());
+                assert_eq!(ck.config.model, want, "{file}: not the oposm preset for {env}");
+                ("--checkpoint", "oposm", env)
+            }
             Shipped::Salt { preset, env, raw_state } => {
                 salt_models += 1;
                 let ck = Checkpoint::load(&path).unwrap();
